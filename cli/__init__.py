@@ -1,0 +1,1 @@
+"""The `hyperdcm-pipe` command line (typer). Imports stay light: no torch here."""

@@ -1,0 +1,166 @@
+"""`hyperdcm-pipe`: the command line.
+
+Commands import what they use inside their bodies, so `--help`, `status`,
+`cache ...` and a fully cached `run` never load torch or transformers.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+from typing import TYPE_CHECKING, Annotated, Optional
+
+import typer
+
+from cli.cache import cache_app
+from pipeline.errors import HyperdcmError
+
+if TYPE_CHECKING:
+    from cli.session import Session
+
+app = typer.Typer(
+    name="hyperdcm-pipe",
+    help="Continual learning for diffusion navigation policies with a hyperbolic scene-graph memory (HyperDCM).",
+    no_args_is_help=True,
+    pretty_exceptions_enable=False,
+    add_completion=False,
+)
+config_app = typer.Typer(help="Show the project config.", no_args_is_help=True)
+app.add_typer(cache_app, name="cache")
+app.add_typer(config_app, name="config")
+
+
+def _mount_optional() -> None:
+    try:
+        from cli.sim import sim_app
+    except ImportError:  # the simulator is optional at import time
+        return
+    app.add_typer(sim_app, name="sim")
+
+
+_mount_optional()
+
+SceneOpt = Annotated[Optional[list[str]], typer.Option("--scene", "-s", help="Scene id(s), repeat or comma-separate; default all.")]
+SetOpt = Annotated[Optional[list[str]], typer.Option("--set", help="Override a config value: stages.decode.rate_hz=2 (or decode.rate_hz=2).")]
+
+
+@app.callback()
+def _global(
+    ctx: typer.Context,
+    config: Annotated[Optional[Path], typer.Option("--config", "-c", help="Project config (default: hyperdcm.toml here or above).", envvar="HYPERDCM_CONFIG")] = None,
+    artifacts: Annotated[Optional[Path], typer.Option("--artifacts", help="Artifact store directory.", envvar="HYPERDCM_ARTIFACTS")] = None,
+) -> None:
+    from cli.session import Session
+
+    ctx.obj = Session(config_path=config, artifacts=artifacts)
+
+
+def _session(ctx: typer.Context, overrides: list[str] | None = None) -> Session:
+    s: Session = ctx.obj
+    s.overrides = list(overrides or [])
+    return s
+
+
+@app.command()
+def run(
+    ctx: typer.Context,
+    target: Annotated[str, typer.Argument(help="Stage or target to build (e.g. decode, extract).")],
+    scene: SceneOpt = None,
+    dry_run: Annotated[bool, typer.Option("--dry-run", "-n", help="Show each stage's key, HIT/MISS and why; run nothing.")] = False,
+    force: Annotated[bool, typer.Option("--force", help="Rebuild TARGET's own entries even when cached (upstream is reused).")] = False,
+    set_: SetOpt = None,
+) -> None:
+    """Build TARGET for the scenes, and whatever upstream it needs that is missing."""
+    from cli.render import print_plan
+    from cli.progress import RichEvents
+
+    runner = _session(ctx, set_).runner()
+    plan = runner.plan(target, scene, force=force)
+    if dry_run:
+        print_plan(plan)
+        return
+    with RichEvents() as events:
+        summary = runner.run(plan, events)
+    typer.echo(
+        f"{len(summary.computed)} built, {len(summary.reused)} reused from another process, "
+        f"{len(summary.hits)} cached; store {runner.store.root}"
+    )
+
+
+@app.command()
+def status(ctx: typer.Context, set_: SetOpt = None) -> None:
+    """Table of stages x scenes: how many recordings each stage has built."""
+    from cli.render import print_status
+
+    print_status(_session(ctx, set_).runner())
+
+
+@app.command()
+def init(
+    ctx: typer.Context,
+    demo: Annotated[bool, typer.Option("--demo", help="Point scenes A..E at the built-in simulator's recordings.")] = False,
+    force: Annotated[bool, typer.Option("--force", help="Overwrite an existing hyperdcm.toml.")] = False,
+) -> None:
+    """Write a hyperdcm.toml in the current directory."""
+    from pipeline.errors import ConfigError
+    from pipeline.template import project_template
+
+    s = ctx.obj
+    path = s.config_path or Path("hyperdcm.toml")
+    if path.exists() and not force:
+        raise ConfigError(f"{path} exists; pass --force to overwrite it")
+    path.write_text(project_template(demo=demo, registry=s.registry))
+    typer.echo(f"wrote {path}")
+
+
+@config_app.command("show")
+def config_show(
+    ctx: typer.Context,
+    fmt: Annotated[str, typer.Option("--format", help="toml or json")] = "toml",
+    set_: SetOpt = None,
+) -> None:
+    """Print the resolved config: the file, overrides applied, every default filled in."""
+    import tomli_w
+
+    runner = _session(ctx, set_).runner()
+    cfg = runner.config.config.model_dump(mode="json", exclude={"stages"})
+    cfg["store"]["path"] = str(runner.store.root)
+    cfg["stages"] = runner.resolved_configs()
+    typer.echo(json.dumps(cfg, indent=2) if fmt == "json" else tomli_w.dumps(_drop_none(cfg)))
+
+
+def _drop_none(d: object) -> object:
+    # TOML has no null: an unset optional is simply absent
+    if isinstance(d, dict):
+        return {k: _drop_none(v) for k, v in d.items() if v is not None}
+    if isinstance(d, list):
+        return [_drop_none(v) for v in d]
+    return d
+
+
+@app.command()
+def demo(
+    ctx: typer.Context,
+    data: Annotated[Path, typer.Option("--data", help="Where the simulator writes recordings.")] = Path("data/sim"),
+    seed: Annotated[int, typer.Option(help="Simulator seed.")] = 0,
+) -> None:
+    """The embedded demo: simulate scenes A..E, then run everything built so far on them."""
+    from cli.demo import run_demo
+
+    run_demo(ctx.obj, data, seed)
+
+
+def main() -> None:
+    try:
+        app(prog_name="hyperdcm-pipe")
+    except HyperdcmError as exc:
+        typer.echo(f"error: {exc}", err=True)
+        sys.exit(exc.exit_code)
+    except KeyboardInterrupt:
+        typer.echo("interrupted; finished entries are kept and the next run resumes from them", err=True)
+        sys.exit(130)
+
+
+if __name__ == "__main__":
+    main()

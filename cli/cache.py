@@ -1,0 +1,169 @@
+"""`hyperdcm-pipe cache ls | show | verify | gc`."""
+
+from __future__ import annotations
+
+import json
+import sys
+from collections import defaultdict
+from typing import Annotated, Optional
+
+import typer
+
+cache_app = typer.Typer(help="Inspect, verify and clean the artifact store.", no_args_is_help=True)
+
+
+@cache_app.command("ls")
+def ls(
+    ctx: typer.Context,
+    stage: Annotated[Optional[str], typer.Option("--stage", help="Only this stage.")] = None,
+    fmt: Annotated[str, typer.Option("--format", help="table or json")] = "table",
+) -> None:
+    """Every committed entry with its size, rows and what it was built from."""
+    from rich.console import Console
+    from rich.table import Table
+
+    from cli.progress import human_bytes
+    from pipeline.store import Entry
+
+    store = ctx.obj.store()
+    rows = []
+    damaged = []
+    for e in store.iter_entries(stage):
+        if isinstance(e, Entry):
+            unit = e.manifest.get("unit") or {}
+            rows.append(
+                {
+                    "stage": e.stage,
+                    "key": e.key,
+                    "scene": unit.get("scene", ""),
+                    "recording": unit.get("recording", ""),
+                    "rows": e.num_rows,
+                    "bytes": e.size_bytes,
+                    "created": e.manifest.get("created", ""),
+                }
+            )
+        else:
+            damaged.append(str(e))
+    if fmt == "json":
+        typer.echo(json.dumps({"store": str(store.root), "entries": rows, "damaged": damaged}, indent=2))
+        return
+    table = Table(title=f"artifact store {store.root}")
+    for col in ("stage", "key", "scene", "recording", "rows", "size", "created"):
+        table.add_column(col, justify="right" if col in ("rows", "size") else "left")
+    for r in rows:
+        table.add_row(r["stage"], r["key"][:12], r["scene"], r["recording"], str(r["rows"]), human_bytes(r["bytes"]), r["created"][:19])
+    console = Console()
+    console.print(table)
+    console.print(f"{len(rows)} entries, {human_bytes(sum(r['bytes'] for r in rows))}")
+    for d in damaged:
+        console.print(f"[red]damaged[/] {d}")
+
+
+@cache_app.command("show")
+def show(ctx: typer.Context, key: Annotated[str, typer.Argument(help="Key or unique prefix (>= 4 hex digits).")]) -> None:
+    """The manifest of one entry: provenance, config, inputs, files, counters."""
+    entry = ctx.obj.store().find(key)
+    typer.echo(json.dumps({"path": str(entry.path), **entry.manifest}, indent=2, sort_keys=True))
+
+
+@cache_app.command("verify")
+def verify(
+    ctx: typer.Context,
+    keys: Annotated[Optional[list[str]], typer.Argument(help="Keys or prefixes; default every entry.")] = None,
+    keep: Annotated[bool, typer.Option("--keep-damaged", help="Report only; leave damaged entries in place.")] = False,
+) -> None:
+    """Re-hash every part file against its manifest. Damaged entries are taken out
+    of the store (moved to .trash) so the next `run` rebuilds them."""
+    from pipeline.store import Entry
+
+    store = ctx.obj.store()
+    if keys:
+        targets: list = [store.find(k) for k in keys]
+    else:
+        targets = list(store.iter_entries())
+    bad = 0
+    for e in targets:
+        if not isinstance(e, Entry):  # manifest itself unreadable
+            bad += 1
+            typer.echo(f"DAMAGED {e}")
+            if not keep:
+                store.quarantine(e.stage, e.key)
+            continue
+        problems = store.verify(e)
+        if problems:
+            bad += 1
+            typer.echo(f"DAMAGED {e.stage}/{e.key}: " + "; ".join(problems))
+            if not keep:
+                store.quarantine(e.stage, e.key)
+        else:
+            typer.echo(f"ok      {e.stage}/{e.key[:12]} ({len(e.manifest['files'])} files)")
+    typer.echo(f"{len(targets) - bad} ok, {bad} damaged" + ("" if keep or not bad else " (moved out; `run` rebuilds them)"))
+    if bad:
+        sys.exit(1)
+
+
+@cache_app.command("gc")
+def gc(
+    ctx: typer.Context,
+    dry_run: Annotated[bool, typer.Option("--dry-run", "-n", help="List what would be removed.")] = False,
+    keep_latest: Annotated[int, typer.Option("--keep-latest", help="Also keep the N newest entries of each stage and recording.")] = 0,
+    grace_s: Annotated[float, typer.Option("--grace", help="Never remove entries or staging dirs younger than this (seconds).")] = 3600.0,
+    yes: Annotated[bool, typer.Option("--yes", "-y", help="Do not ask for confirmation.")] = False,
+) -> None:
+    """Remove entries the project config no longer reaches (data and manifest together),
+    dead writers' staging dirs and the trash. Pinned keys (training runs) are kept."""
+    from datetime import datetime, timezone
+
+    from cli.progress import human_bytes
+    from pipeline.errors import HyperdcmError
+    from pipeline.store import Entry
+
+    runner = ctx.obj.runner()
+    store = runner.store
+    registry = runner.registry
+    live: set[str] = set(store.pinned_keys())
+    for scene in runner.config.scene_ids():
+        try:
+            live.update(n.key for n in runner.plan(registry.names, [scene]).nodes)
+        except HyperdcmError as exc:
+            typer.echo(f"note: scene {scene} not planned ({exc}); its entries fall to --keep-latest/--grace", err=True)
+    by_unit: dict[tuple, list[Entry]] = defaultdict(list)
+    entries = [e for e in store.iter_entries() if isinstance(e, Entry)]
+    for e in entries:
+        u = e.manifest.get("unit") or {}
+        by_unit[(e.stage, u.get("scene"), u.get("recording"))].append(e)
+    for group in by_unit.values():
+        group.sort(key=lambda e: e.manifest.get("created", ""), reverse=True)
+        live.update(e.key for e in group[:keep_latest])
+    now = datetime.now(timezone.utc)
+    doomed = []
+    for e in entries:
+        if e.key in live:
+            continue
+        created = datetime.fromisoformat(e.manifest.get("created", now.isoformat()))
+        if (now - created).total_seconds() < grace_s or store.lock(e.key).held_by_other():
+            continue
+        doomed.append(e)
+    staging = store.stale_staging(grace_s)
+    size = sum(e.size_bytes for e in doomed)
+    for e in doomed:
+        typer.echo(f"{'would remove' if dry_run else 'remove'} {e.stage}/{e.key[:12]} {human_bytes(e.size_bytes)}")
+    for p in staging:
+        typer.echo(f"{'would remove' if dry_run else 'remove'} staging leftover {p.name}")
+    typer.echo(f"{len(doomed)} entries ({human_bytes(size)}) and {len(staging)} staging dirs; {len(entries) - len(doomed)} entries kept")
+    if dry_run or not (doomed or staging):
+        if not dry_run:
+            store.empty_trash()
+        return
+    if not yes:
+        if not sys.stdin.isatty():
+            typer.echo("error: refusing to delete without confirmation; pass --yes (or --dry-run to look)", err=True)
+            sys.exit(2)
+        typer.confirm("remove them?", abort=True)
+    import shutil
+
+    for e in doomed:
+        store.remove(e.stage, e.key)
+    for p in staging:
+        shutil.rmtree(p, ignore_errors=True)
+    store.empty_trash()

@@ -1,0 +1,1 @@
+"""The framework: stage contract, keys, artifact store, runner, config."""

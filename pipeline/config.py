@@ -1,0 +1,198 @@
+"""The project config (``hyperdcm.toml``) and ``--set`` overrides.
+
+The file names the scenes with their recordings and holds each stage's
+settings. Every table is validated by a pydantic model that rejects unknown
+keys; errors come out as one line naming the file and the dotted field.
+"""
+
+from __future__ import annotations
+
+import glob
+import os
+import sys
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import Any, Literal
+
+from pydantic import BaseModel, ConfigDict, Field, ValidationError
+
+from pipeline.errors import ConfigError, UnknownSceneError
+
+if sys.version_info >= (3, 11):
+    import tomllib
+else:  # pragma: no cover
+    import tomli as tomllib
+
+CONFIG_NAME = "hyperdcm.toml"
+
+
+class _Strict(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+
+class ProjectMeta(_Strict):
+    name: str = "hyperdcm-project"
+    # Modules that add stages: each defines STAGE_SPECS (and optionally TARGETS)
+    # like the `stages` package does.
+    plugins: list[str] = Field(default_factory=list)
+
+
+class StoreSettings(_Strict):
+    path: str = "artifacts"
+    lock: Literal["flock", "soft"] = "flock"
+    lock_timeout_s: float = Field(6 * 3600.0, gt=0)
+    soft_lock_stale_after_s: float = Field(60.0, gt=0)
+
+
+class SceneConfig(_Strict):
+    # Files or directories; relative paths are relative to the config file,
+    # and glob patterns expand (sorted) when the pipeline plans.
+    recordings: list[str] = Field(min_length=1)
+    description: str = ""
+
+
+class ProjectConfig(_Strict):
+    project: ProjectMeta = ProjectMeta()
+    store: StoreSettings = StoreSettings()
+    scenes: dict[str, SceneConfig] = Field(default_factory=dict)
+    stages: dict[str, dict[str, Any]] = Field(default_factory=dict)
+
+
+def format_validation_error(exc: ValidationError, where: str, prefix: str = "") -> str:
+    err = exc.errors()[0]
+    loc = ".".join(str(p) for p in (prefix, *err["loc"]) if p != "")
+    if err["type"] == "extra_forbidden":
+        return f"{where}: unknown key '{loc}'; remove it or check its spelling"
+    if err["type"] == "missing":
+        return f"{where}: '{loc}' is required"
+    got = err.get("input")
+    shown = "" if isinstance(got, (dict, list)) else f" (got {got!r})"
+    more = f" (and {len(exc.errors()) - 1} more)" if len(exc.errors()) > 1 else ""
+    return f"{where}: '{loc}': {err['msg']}{shown}{more}"
+
+
+def parse_override(text: str) -> tuple[list[str], Any]:
+    """``stages.decode.rate_hz=2`` -> (["stages","decode","rate_hz"], 2); values are TOML literals."""
+    if "=" not in text:
+        raise ConfigError(f"--set {text!r}: expected key=value, e.g. --set stages.decode.rate_hz=2")
+    key, raw = text.split("=", 1)
+    parts = [p for p in key.strip().split(".") if p]
+    if not parts:
+        raise ConfigError(f"--set {text!r}: empty key")
+    try:
+        value = tomllib.loads(f"v = {raw}")["v"]
+    except tomllib.TOMLDecodeError:
+        value = raw  # bare words are strings: --set stages.caption.backend=openai
+    return parts, value
+
+
+def apply_overrides(data: dict[str, Any], overrides: Sequence[str], stage_names: Sequence[str]) -> dict[str, Any]:
+    out = _deep_copy(data)
+    for text in overrides:
+        parts, value = parse_override(text)
+        if parts[0] in stage_names:  # shorthand: decode.rate_hz=2
+            parts = ["stages", *parts]
+        node = out
+        for p in parts[:-1]:
+            nxt = node.setdefault(p, {})
+            if not isinstance(nxt, dict):
+                raise ConfigError(f"--set {text!r}: '{p}' is a value, not a table")
+            node = nxt
+        node[parts[-1]] = value
+    return out
+
+
+def _deep_copy(d: Mapping[str, Any]) -> dict[str, Any]:
+    return {k: _deep_copy(v) if isinstance(v, Mapping) else v for k, v in d.items()}
+
+
+def find_config(start: Path | None = None) -> Path | None:
+    env = os.environ.get("HYPERDCM_CONFIG")
+    if env:
+        return Path(env)
+    here = (start or Path.cwd()).resolve()
+    for d in (here, *here.parents):
+        if (d / CONFIG_NAME).is_file():
+            return d / CONFIG_NAME
+    return None
+
+
+def read_toml(path: Path) -> dict[str, Any]:
+    try:
+        with open(path, "rb") as f:
+            return tomllib.load(f)
+    except FileNotFoundError:
+        raise ConfigError(f"{path}: config file not found; run `hyperdcm-pipe init` to write one") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"{path}: not valid TOML ({exc})") from None
+
+
+class LoadedConfig:
+    """A validated project config plus where it came from."""
+
+    def __init__(self, config: ProjectConfig, path: Path | None, raw: dict[str, Any]) -> None:
+        self.config = config
+        self.path = path
+        self.raw = raw
+
+    @property
+    def base_dir(self) -> Path:
+        return self.path.parent if self.path else Path.cwd()
+
+    @property
+    def where(self) -> str:
+        return str(self.path) if self.path else CONFIG_NAME
+
+    def scene_ids(self, wanted: Sequence[str] | None = None) -> list[str]:
+        declared = list(self.config.scenes)
+        if not wanted:
+            return declared
+        out = []
+        for item in wanted:
+            for s in (p.strip() for p in item.split(",")):
+                if not s:
+                    continue
+                if s not in self.config.scenes:
+                    have = ", ".join(declared) or "none"
+                    raise UnknownSceneError(f"scene '{s}' is not declared in {self.where} (declared: {have})")
+                out.append(s)
+        return out
+
+    def recordings(self, scene: str) -> list[tuple[str, Path]]:
+        """(label as written, resolved path) for each recording of ``scene``."""
+        out: list[tuple[str, Path]] = []
+        for item in self.config.scenes[scene].recordings:
+            p = Path(item).expanduser()
+            full = p if p.is_absolute() else self.base_dir / p
+            if glob.has_magic(item):
+                matches = sorted(glob.glob(str(full)))
+                if not matches:
+                    raise ConfigError(
+                        f"{self.where}: scenes.{scene}.recordings: pattern '{item}' matches no file; "
+                        "generate the data (e.g. `hyperdcm-pipe sim generate`) or fix the pattern"
+                    )
+                for m in matches:
+                    mp = Path(m)
+                    out.append((mp.relative_to(self.base_dir).as_posix() if mp.is_relative_to(self.base_dir) else m, mp))
+            else:
+                out.append((item, full))
+        return out
+
+    def stage_settings(self, stage: str) -> dict[str, Any]:
+        return dict(self.config.stages.get(stage, {}))
+
+
+def load_config(path: Path | None, overrides: Sequence[str] = (), stage_names: Sequence[str] = ()) -> LoadedConfig:
+    raw = read_toml(path) if path else {}
+    data = apply_overrides(raw, overrides, stage_names)
+    where = str(path) if path else CONFIG_NAME
+    try:
+        cfg = ProjectConfig.model_validate(data)
+    except ValidationError as exc:
+        raise ConfigError(format_validation_error(exc, where)) from None
+    unknown = [s for s in cfg.stages if stage_names and s not in stage_names]
+    if unknown:
+        raise ConfigError(
+            f"{where}: unknown stage '[stages.{unknown[0]}]'; known stages: {', '.join(stage_names)}"
+        )
+    return LoadedConfig(cfg, path, data)

@@ -1,0 +1,55 @@
+"""Exception types of hyperdcm-pipe.
+
+Every error a user can cause derives from :class:`HyperdcmError`. Its message
+names the file, field or key at fault and says what to do; the CLI prints it
+on one line and exits with :attr:`HyperdcmError.exit_code` instead of a
+traceback.
+"""
+
+from __future__ import annotations
+
+
+class HyperdcmError(Exception):
+    """Base class: a problem the user can fix, with the fix in the message."""
+
+    exit_code: int = 1
+
+
+class ConfigError(HyperdcmError):
+    """The project config, a stage config or a ``--set`` override is invalid."""
+
+    exit_code = 2
+
+
+class UnknownSceneError(ConfigError):
+    """A scene id on the command line is not declared in the project config."""
+
+
+class UnknownStageError(ConfigError):
+    """A stage or target name is not registered."""
+
+
+class SourceError(HyperdcmError):
+    """A recording cannot be read: missing, empty, or in an unsupported format."""
+
+    exit_code = 3
+
+
+class StoreError(HyperdcmError):
+    """The artifact store is unusable (layout, permissions, corrupt entry)."""
+
+    exit_code = 4
+
+
+class CorruptEntryError(StoreError):
+    """A committed entry does not match its manifest."""
+
+
+class LockTimeoutError(StoreError):
+    """Another process held an entry's lock for longer than the wait limit."""
+
+
+class StageError(HyperdcmError):
+    """A stage produced output that breaks its declared contract."""
+
+    exit_code = 5

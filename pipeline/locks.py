@@ -1,0 +1,177 @@
+"""Per-key locks, so two writers of the same entry compute it once.
+
+Two modes:
+
+* ``flock`` (default): ``fcntl.flock`` on a lock file. The kernel drops it when
+  the holder dies, so a SIGKILLed writer never blocks the next run. Reliable
+  on local disks; on some NFS mounts flock is emulated per client or not at
+  all, so processes on two machines may both "hold" it.
+* ``soft``: an ``mkdir``-created lock directory (atomic on NFS too) with an
+  owner file whose mtime the holder refreshes from a heartbeat thread. A
+  waiter breaks the lock when the heartbeat is older than ``stale_after_s``
+  (its holder died or lost the mount), by renaming it aside first so two
+  waiters cannot both break and both take it.
+"""
+
+from __future__ import annotations
+
+import fcntl
+import json
+import os
+import shutil
+import socket
+import threading
+import time
+import uuid
+from pathlib import Path
+from types import TracebackType
+from typing import Literal, Protocol
+
+from pipeline.errors import LockTimeoutError
+
+LockMode = Literal["flock", "soft"]
+_POLL_S = 0.05
+
+
+class KeyLock(Protocol):
+    def __enter__(self) -> KeyLock: ...
+
+    def __exit__(self, et: type[BaseException] | None, e: BaseException | None, tb: TracebackType | None) -> None: ...
+
+    def held_by_other(self) -> bool:
+        """True when another live process holds the lock (a gc safety check)."""
+        ...
+
+
+class FlockLock:
+    def __init__(self, path: Path, timeout_s: float) -> None:
+        self.path = path
+        self.timeout_s = timeout_s
+        self._fd: int | None = None
+
+    def __enter__(self) -> FlockLock:
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o644)
+        deadline = time.monotonic() + self.timeout_s
+        while True:
+            try:
+                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+                break
+            except BlockingIOError:
+                if time.monotonic() > deadline:
+                    os.close(fd)
+                    raise LockTimeoutError(
+                        f"{self.path}: waited {self.timeout_s:.0f}s for another writer of this entry; "
+                        "if no other run is active, raise store.lock_timeout_s or delete the lock file"
+                    ) from None
+                time.sleep(_POLL_S)
+        self._fd = fd
+        return self
+
+    def __exit__(self, et, e, tb) -> None:  # type: ignore[no-untyped-def]
+        if self._fd is not None:
+            fcntl.flock(self._fd, fcntl.LOCK_UN)
+            os.close(self._fd)
+            self._fd = None
+
+    def held_by_other(self) -> bool:
+        if not self.path.exists():
+            return False
+        fd = os.open(self.path, os.O_RDWR)
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            return True
+        else:
+            fcntl.flock(fd, fcntl.LOCK_UN)
+            return False
+        finally:
+            os.close(fd)
+
+
+class SoftLock:
+    def __init__(self, path: Path, timeout_s: float, stale_after_s: float = 60.0) -> None:
+        self.path = path.with_suffix(".softlock")
+        self.timeout_s = timeout_s
+        self.stale_after_s = stale_after_s
+        self.heartbeat_s = max(stale_after_s / 6.0, 0.05)
+        self._token = f"{socket.gethostname()}:{os.getpid()}:{uuid.uuid4().hex}"
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+
+    @property
+    def _owner(self) -> Path:
+        return self.path / "owner.json"
+
+    def _try_take(self) -> bool:
+        try:
+            os.mkdir(self.path)
+        except FileExistsError:
+            return False
+        self._owner.write_text(json.dumps({"token": self._token, "since": time.time()}))
+        return True
+
+    def _heartbeat_age(self) -> float | None:
+        try:
+            return time.time() - self._owner.stat().st_mtime
+        except FileNotFoundError:
+            try:  # created but owner file not yet written: judge by the dir
+                return time.time() - self.path.stat().st_mtime
+            except FileNotFoundError:
+                return None
+
+    def _break_stale(self) -> None:
+        aside = self.path.with_name(f"{self.path.name}.broken-{uuid.uuid4().hex}")
+        try:
+            os.rename(self.path, aside)
+        except FileNotFoundError:
+            return
+        shutil.rmtree(aside, ignore_errors=True)
+
+    def __enter__(self) -> SoftLock:
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        deadline = time.monotonic() + self.timeout_s
+        while not self._try_take():
+            age = self._heartbeat_age()
+            if age is not None and age > self.stale_after_s:
+                self._break_stale()
+                continue
+            if time.monotonic() > deadline:
+                raise LockTimeoutError(
+                    f"{self.path}: waited {self.timeout_s:.0f}s for another writer of this entry; "
+                    "if no other run is active anywhere, delete this directory"
+                )
+            time.sleep(_POLL_S)
+        self._stop.clear()
+        self._thread = threading.Thread(target=self._beat, name="softlock-heartbeat", daemon=True)
+        self._thread.start()
+        return self
+
+    def _beat(self) -> None:
+        while not self._stop.wait(self.heartbeat_s):
+            try:
+                os.utime(self._owner)
+            except FileNotFoundError:  # broken by someone who judged us stale
+                return
+
+    def __exit__(self, et, e, tb) -> None:  # type: ignore[no-untyped-def]
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join()
+            self._thread = None
+        try:
+            owner = json.loads(self._owner.read_text())
+        except (FileNotFoundError, json.JSONDecodeError):
+            return
+        if owner.get("token") == self._token:  # never release a lock someone else took over
+            self._break_stale()
+
+    def held_by_other(self) -> bool:
+        age = self._heartbeat_age()
+        return age is not None and age <= self.stale_after_s
+
+
+def make_lock(mode: LockMode, path: Path, timeout_s: float, stale_after_s: float = 60.0) -> KeyLock:
+    if mode == "flock":
+        return FlockLock(path, timeout_s)
+    return SoftLock(path, timeout_s, stale_after_s)

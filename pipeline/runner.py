@@ -1,0 +1,306 @@
+"""Plan and run stages over the units (recordings) of scenes.
+
+Planning computes every key bottom-up without running anything: a node is a
+HIT when its entry is committed, otherwise a MISS with the reason found by
+comparing with the latest entry built for the same stage and unit. Running
+executes the MISS nodes in dependency order under the store's per-key locks.
+"""
+
+from __future__ import annotations
+
+import shutil
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Literal, Protocol
+
+from pydantic import ValidationError
+
+from pipeline.config import LoadedConfig, format_validation_error
+from pipeline.errors import ConfigError, CorruptEntryError
+from pipeline.filehash import FileDigests
+from pipeline.keys import entry_key
+from pipeline.registry import StageRegistry
+from pipeline.stage import NullProgress, Progress, SourceFile, StageConfig, StageContext, StageReport, Unit
+from pipeline.store import ArtifactStore, Entry
+
+Status = Literal["HIT", "MISS"]
+
+
+@dataclass
+class PlanNode:
+    stage: str
+    unit: Unit
+    config: StageConfig
+    config_dict: dict[str, Any]  # the keyed part of the resolved config
+    inputs: dict[str, PlanNode]
+    source: SourceFile | None
+    key: str
+    status: Status = "MISS"
+    reason: str = ""
+    entry: Entry | None = None
+
+    @property
+    def label(self) -> str:
+        return f"{self.stage}[{self.unit.scene}:{self.unit.recording}]"
+
+
+@dataclass
+class Plan:
+    nodes: list[PlanNode]  # dependency order
+    targets: list[str]
+
+    def misses(self) -> list[PlanNode]:
+        return [n for n in self.nodes if n.status == "MISS"]
+
+
+class RunEvents(Protocol):
+    """What the runner tells its caller; the CLI draws it, tests record it."""
+
+    def stage_started(self, node: PlanNode) -> Progress: ...
+
+    def stage_finished(self, node: PlanNode, entry: Entry, seconds: float, reused: bool) -> None: ...
+
+    def warning(self, node: PlanNode, message: str) -> None: ...
+
+
+class QuietEvents:
+    def stage_started(self, node: PlanNode) -> Progress:
+        return NullProgress()
+
+    def stage_finished(self, node: PlanNode, entry: Entry, seconds: float, reused: bool) -> None:
+        pass
+
+    def warning(self, node: PlanNode, message: str) -> None:
+        pass
+
+
+@dataclass
+class RunSummary:
+    computed: list[PlanNode] = field(default_factory=list)
+    reused: list[PlanNode] = field(default_factory=list)  # committed meanwhile by another process
+    hits: list[PlanNode] = field(default_factory=list)
+
+
+def _diff(old: Any, new: Any, path: str = "") -> list[str]:
+    if isinstance(old, dict) and isinstance(new, dict):
+        out = []
+        for k in sorted(set(old) | set(new)):
+            out += _diff(old.get(k, "<unset>"), new.get(k, "<unset>"), f"{path}.{k}" if path else k)
+        return out
+    return [] if old == new else [f"{path}: {old!r} -> {new!r}"]
+
+
+class Runner:
+    def __init__(
+        self,
+        config: LoadedConfig,
+        store: ArtifactStore,
+        registry: StageRegistry,
+        digests: FileDigests | None = None,
+    ) -> None:
+        self.config = config
+        self.store = store
+        self.registry = registry
+        self.digests = digests or FileDigests()
+        self._configs: dict[str, tuple[StageConfig, dict[str, Any]]] = {}
+        self._latest_cache: dict[str, list[Entry]] = {}
+
+    # ---- configs --------------------------------------------------------
+    def stage_config(self, name: str) -> tuple[StageConfig, dict[str, Any]]:
+        if name not in self._configs:
+            stage = self.registry.stage(name)
+            settings = self.config.stage_settings(name)
+            try:
+                cfg = stage.config_model.model_validate(settings)
+            except ValidationError as exc:
+                raise ConfigError(format_validation_error(exc, self.config.where, f"stages.{name}")) from None
+            self._configs[name] = (cfg, cfg.keyed_dump())
+        return self._configs[name]
+
+    def resolved_configs(self) -> dict[str, dict[str, Any]]:
+        return {name: self.stage_config(name)[0].model_dump(mode="json") for name in self.registry.names}
+
+    # ---- planning -------------------------------------------------------
+    def _source(self, path: Path) -> SourceFile:
+        digest, size = self.digests.tree_digest(path) if path.is_dir() else self.digests.digest(path)
+        return SourceFile(path=path, digest=digest, size=size)
+
+    def plan(self, target: str | Sequence[str], scenes: Sequence[str] | None = None, force: bool = False) -> Plan:
+        names = [target] if isinstance(target, str) else list(target)
+        wanted = [s for name in names for s in self.registry.resolve_target(name)]
+        order = self.registry.upstream_order(wanted)
+        nodes: list[PlanNode] = []
+        for scene in self.config.scene_ids(scenes):
+            for label, path in self.config.recordings(scene):
+                unit = Unit(scene=scene, recording=label)
+                built: dict[str, PlanNode] = {}
+                source: SourceFile | None = None
+                for name in order:
+                    stage = self.registry.stage(name)
+                    cfg, cfg_dict = self.stage_config(name)
+                    inputs = {dep: built[dep] for dep in stage.inputs}
+                    if stage.reads_source and source is None:
+                        source = self._source(path)
+                    src = source if stage.reads_source else None
+                    key = entry_key(
+                        stage=name,
+                        code_version=stage.version,
+                        config=cfg_dict,
+                        schema_version=stage.output.version,
+                        input_keys={d: n.key for d, n in inputs.items()},
+                        source_digest=src.digest if src else None,
+                    )
+                    node = PlanNode(name, unit, cfg, cfg_dict, inputs, src, key)
+                    self._classify(node, force=force and name in wanted)
+                    built[name] = node
+                    nodes.append(node)
+        return Plan(nodes=nodes, targets=wanted)
+
+    def _classify(self, node: PlanNode, force: bool) -> None:
+        try:
+            node.entry = self.store.get(node.stage, node.key)
+        except CorruptEntryError as exc:  # quarantined when rebuilt, not while only planning
+            node.status, node.reason = "MISS", f"damaged entry ({exc})"
+            return
+        if force:
+            node.status, node.reason = "MISS", "forced (--force)"
+            return
+        if node.entry is not None:
+            node.status, node.reason = "HIT", ""
+            return
+        node.status, node.reason = "MISS", self._why_new(node)
+
+    def _why_new(self, node: PlanNode) -> str:
+        upstream_new = [n.stage for n in node.inputs.values() if n.status == "MISS"]
+        previous = self._latest_for(node)
+        if previous is None:
+            return f"new input ({', '.join(upstream_new)} changed)" if upstream_new else "not built yet"
+        m = previous.manifest
+        reasons = []
+        stage = self.registry.stage(node.stage)
+        if m.get("code_version") != stage.version:
+            reasons.append(f"new code version ({m.get('code_version')} -> {stage.version})")
+        if m.get("schema", {}).get("version") != stage.output.version:
+            reasons.append(f"new schema version ({m.get('schema', {}).get('version')} -> {stage.output.version})")
+        changes = _diff(m.get("config", {}), node.config_dict)
+        if changes:
+            reasons.append("new config (" + "; ".join(changes) + ")")
+        old_inputs = m.get("inputs", {})
+        changed_inputs = [d for d, n in node.inputs.items() if old_inputs.get(d) != n.key]
+        if changed_inputs:
+            reasons.append(f"new input ({', '.join(changed_inputs)})")
+        if node.source and (m.get("source") or {}).get("digest") != node.source.digest:
+            reasons.append("new recording content")
+        return "; ".join(reasons) or "not built yet"
+
+    def _latest_for(self, node: PlanNode) -> Entry | None:
+        if node.stage not in self._latest_cache:
+            self._latest_cache[node.stage] = [
+                e for e in self.store.iter_entries(node.stage) if isinstance(e, Entry)
+            ]
+        same = [
+            e
+            for e in self._latest_cache[node.stage]
+            if e.manifest.get("unit") == {"scene": node.unit.scene, "recording": node.unit.recording}
+        ]
+        return max(same, key=lambda e: e.manifest.get("created", "")) if same else None
+
+    # ---- running --------------------------------------------------------
+    def run(self, plan: Plan, events: RunEvents | None = None) -> RunSummary:
+        events = events or QuietEvents()
+        summary = RunSummary()
+        for node in plan.nodes:
+            if node.status == "HIT":
+                summary.hits.append(node)
+                continue
+            self._build(node, events, summary)
+        return summary
+
+    def _build(self, node: PlanNode, events: RunEvents, summary: RunSummary) -> None:
+        forced = node.reason.startswith("forced")
+        with self.store.lock(node.key):
+            try:
+                existing = self.store.get(node.stage, node.key)
+            except CorruptEntryError:
+                self.store.quarantine(node.stage, node.key)
+                existing = None
+            if not forced:
+                if existing is not None:  # another process committed it while we waited
+                    node.entry, node.status = existing, "HIT"
+                    summary.reused.append(node)
+                    events.stage_finished(node, existing, 0.0, reused=True)
+                    return
+            self.store.clean_staging(node.key)
+            staging = self.store.new_staging(node.key)
+            try:
+                entry, seconds = self._compute(node, staging, events, replace=forced)
+            except BaseException:
+                shutil.rmtree(staging, ignore_errors=True)
+                raise
+        node.entry, node.status = entry, "HIT"
+        summary.computed.append(node)
+        events.stage_finished(node, entry, seconds, reused=False)
+
+    def _compute(self, node: PlanNode, staging: Path, events: RunEvents, replace: bool) -> tuple[Entry, float]:
+        stage = self.registry.stage(node.stage)
+        inputs = {}
+        for dep, dep_node in node.inputs.items():
+            assert dep_node.entry is not None, f"{dep_node.label} must be built before {node.label}"
+            inputs[dep] = dep_node.entry
+        provenance = {
+            "stage": node.stage,
+            "key": node.key,
+            "code_version": stage.version,
+            "config": node.config_dict,
+            "inputs": {d: n.key for d, n in node.inputs.items()},
+        }
+        writer = self.store.open_writer(staging, stage.output, provenance)
+        report = StageReport()
+        ctx = StageContext(
+            config=node.config,
+            unit=node.unit,
+            inputs=inputs,
+            source=node.source,
+            report=report,
+            progress=events.stage_started(node),
+            shards=self.store.journal(node.key),
+        )
+        t0 = time.perf_counter()
+        for batch in stage.run(ctx):
+            writer.write(batch, node.stage)
+        seconds = time.perf_counter() - t0
+        for w in report.warnings:
+            events.warning(node, w)
+        manifest = {
+            **provenance,
+            "unit": {"scene": node.unit.scene, "recording": node.unit.recording},
+            "source": (
+                {"digest": node.source.digest, "size": node.source.size, "path": str(node.source.path)}
+                if node.source
+                else None
+            ),
+            "settings": node.config.model_dump(mode="json"),  # keyed and unkeyed, for provenance
+            "report": report.as_dict(),
+            "seconds": round(seconds, 3),
+        }
+        entry = self.store.commit(staging, writer, manifest, replace=replace, packages=stage.packages)
+        assert ctx.shards is not None
+        ctx.shards.clear()
+        return entry, seconds
+
+
+def make_runner(
+    config: LoadedConfig,
+    registry: StageRegistry,
+    artifacts: Path | None = None,
+    digests: FileDigests | None = None,
+) -> Runner:
+    s = config.config.store
+    root = artifacts if artifacts is not None else config.base_dir / s.path
+    store = ArtifactStore(root, lock_mode=s.lock, lock_timeout_s=s.lock_timeout_s, stale_after_s=s.soft_lock_stale_after_s)
+    return Runner(config, store, registry, digests)
+
+
+EventsFactory = Callable[[], RunEvents]

@@ -1,0 +1,22 @@
+"""The concrete stages and the names that run them.
+
+Classes are referenced by "module:Class" so that nothing here imports a
+stage's dependencies until that stage is used.
+"""
+
+from __future__ import annotations
+
+from pipeline.registry import StageRegistry
+
+STAGE_SPECS: dict[str, str] = {
+    "decode": "stages.decode.stage:DecodeStage",
+}
+
+# Names users type that mean several stages: `hyperdcm-pipe run extract`.
+TARGETS: dict[str, tuple[str, ...]] = {
+    "extract": ("decode",),
+}
+
+
+def default_registry() -> StageRegistry:
+    return StageRegistry(specs=dict(STAGE_SPECS), targets=dict(TARGETS))

@@ -1,0 +1,77 @@
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+from collections.abc import Callable
+from pathlib import Path
+
+import pytest
+
+REPO = Path(__file__).resolve().parents[1]
+CLI = [sys.executable, "-m", "cli.app"]
+
+
+@pytest.fixture(autouse=True)
+def _isolated_state(tmp_path_factory: pytest.TempPathFactory, monkeypatch: pytest.MonkeyPatch) -> None:
+    # The digest state table and any env-selected store must never leak between tests.
+    monkeypatch.setenv("HYPERDCM_STATE_DIR", str(tmp_path_factory.mktemp("state")))
+    monkeypatch.delenv("HYPERDCM_ARTIFACTS", raising=False)
+    monkeypatch.delenv("HYPERDCM_CONFIG", raising=False)
+
+
+def cli_env(**extra: str) -> dict[str, str]:
+    env = dict(os.environ)
+    env["PYTHONPATH"] = str(REPO) + os.pathsep + env.get("PYTHONPATH", "")
+    env.update(extra)
+    return env
+
+
+def run_cli(args: list[str], cwd: Path, check: bool = False, **env: str) -> subprocess.CompletedProcess[str]:
+    proc = subprocess.run([*CLI, *args], cwd=cwd, env=cli_env(**env), capture_output=True, text=True, timeout=300)
+    if check and proc.returncode != 0:
+        raise AssertionError(f"{args} exited {proc.returncode}\nstdout:\n{proc.stdout}\nstderr:\n{proc.stderr}")
+    return proc
+
+
+TOY_CONFIG = """\
+[project]
+name = "toy"
+plugins = ["tests.toy_stages"]
+
+[scenes.A]
+recordings = ["data/a.txt"]
+
+[scenes.B]
+recordings = ["data/b1.txt", "data/b2.txt"]
+
+[stages.squares]
+offset = 1
+"""
+
+
+@pytest.fixture
+def toy_project(tmp_path: Path) -> Path:
+    """A project with three toy stages and two scenes (B has two recordings)."""
+    data = tmp_path / "data"
+    data.mkdir()
+    (data / "a.txt").write_text("\n".join(str(i) for i in range(100)))
+    (data / "b1.txt").write_text("\n".join(str(i) for i in range(7)))
+    (data / "b2.txt").write_text("\n".join(str(-i) for i in range(9)))
+    (tmp_path / "hyperdcm.toml").write_text(TOY_CONFIG)
+    return tmp_path
+
+
+@pytest.fixture
+def toy_runner(toy_project: Path) -> Callable[..., object]:
+    from pipeline.config import load_config
+    from pipeline.registry import load_registry
+    from pipeline.runner import make_runner
+    from stages import default_registry
+
+    def make(overrides: tuple[str, ...] = ()):  # type: ignore[no-untyped-def]
+        registry = load_registry(default_registry(), ["tests.toy_stages"])
+        cfg = load_config(toy_project / "hyperdcm.toml", overrides, registry.names)
+        return make_runner(cfg, registry)
+
+    return make

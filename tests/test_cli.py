@@ -1,0 +1,138 @@
+"""The command line as a user meets it: errors, cache commands, status, config."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+
+from tests.conftest import run_cli
+
+
+def _one_line_error(proc, *needles: str) -> None:
+    assert proc.returncode == 2, (proc.returncode, proc.stdout, proc.stderr)
+    err = proc.stderr.strip()
+    assert "Traceback" not in proc.stderr and len(err.splitlines()) == 1, proc.stderr
+    for n in needles:
+        assert n in err, err
+
+
+def test_unknown_config_key_is_a_one_line_error(toy_project: Path) -> None:
+    cfg = toy_project / "hyperdcm.toml"
+    cfg.write_text(cfg.read_text().replace("offset = 1", "offset = 1\nofset = 2"))
+    _one_line_error(run_cli(["run", "toy", "--dry-run"], toy_project), "hyperdcm.toml", "stages.squares.ofset", "unknown key")
+
+
+def test_wrong_type_is_a_one_line_error(toy_project: Path) -> None:
+    cfg = toy_project / "hyperdcm.toml"
+    cfg.write_text(cfg.read_text().replace("offset = 1", 'offset = "lots"'))
+    _one_line_error(run_cli(["status"], toy_project), "stages.squares.offset", "integer", "'lots'")
+
+
+def test_unknown_scene_and_stage_and_project_key(toy_project: Path) -> None:
+    _one_line_error(run_cli(["run", "toy", "--scene", "Z"], toy_project), "scene 'Z'", "declared: A, B")
+    _one_line_error(run_cli(["run", "nosuch"], toy_project), "unknown stage or target 'nosuch'")
+    _one_line_error(run_cli(["run", "toy", "--set", "store.colour=red"], toy_project), "store.colour")
+    cfg = toy_project / "hyperdcm.toml"
+    cfg.write_text(cfg.read_text() + "\n[stages.nosuch]\nx = 1\n")
+    _one_line_error(run_cli(["status"], toy_project), "[stages.nosuch]")
+
+
+def test_bad_toml_and_missing_recording(toy_project: Path) -> None:
+    cfg = toy_project / "hyperdcm.toml"
+    text = cfg.read_text()
+    cfg.write_text(text + "\n[scenes.C\n")
+    _one_line_error(run_cli(["status"], toy_project), "not valid TOML")
+    cfg.write_text(text.replace("data/a.txt", "data/missing.txt"))
+    proc = run_cli(["run", "toy", "--scene", "A"], toy_project)
+    assert proc.returncode == 3 and "data/missing.txt: recording not found" in proc.stderr and "Traceback" not in proc.stderr
+
+
+def test_no_config_says_how_to_make_one(tmp_path: Path) -> None:
+    _one_line_error(run_cli(["status"], tmp_path), "hyperdcm-pipe init")
+
+
+def test_dry_run_after_run_is_all_hit_and_verify_repairs(toy_project: Path) -> None:
+    run_cli(["run", "toy"], toy_project, check=True)
+    dry = run_cli(["run", "toy", "--dry-run"], toy_project, check=True)
+    assert "9 HIT, 0 MISS" in dry.stdout
+    status = run_cli(["status"], toy_project, check=True)
+    assert status.stdout.count("1/1") == 3 and status.stdout.count("2/2") == 3
+
+    ls = json.loads(run_cli(["cache", "ls", "--format", "json"], toy_project, check=True).stdout)
+    assert len(ls["entries"]) == 9
+    squares_a = next(e for e in ls["entries"] if e["stage"] == "squares" and e["scene"] == "A")
+    show = json.loads(run_cli(["cache", "show", squares_a["key"][:10]], toy_project, check=True).stdout)
+    assert show["config"] == {"offset": 1} and show["inputs"]["numbers"]
+    part = Path(show["path"]) / show["files"][0]["name"]
+    data = bytearray(part.read_bytes())
+    data[len(data) // 3] ^= 0x01
+    part.write_bytes(bytes(data))
+    total_b = next(e for e in ls["entries"] if e["stage"] == "total" and e["recording"] == "data/b2.txt")
+    mpath = Path(json.loads(run_cli(["cache", "show", total_b["key"]], toy_project, check=True).stdout)["path"]) / "manifest.json"
+    mpath.write_text(mpath.read_text()[:40])
+
+    verify = run_cli(["cache", "verify"], toy_project)
+    assert verify.returncode == 1
+    assert f"DAMAGED squares/{squares_a['key']}" in verify.stdout and "sha256" in verify.stdout
+    assert f"total/{total_b['key']}" in verify.stdout and "manifest.json is unreadable" in verify.stdout
+    assert "7 ok, 2 damaged" in verify.stdout
+    dry = run_cli(["run", "toy", "--dry-run"], toy_project, check=True)
+    assert "7 HIT, 2 MISS" in dry.stdout
+    rerun = run_cli(["run", "toy"], toy_project, check=True)
+    assert "2 built" in rerun.stdout
+    assert "9 ok, 0 damaged" in run_cli(["cache", "verify"], toy_project, check=True).stdout
+
+
+def test_gc_removes_unreachable_entries_with_their_manifests(toy_project: Path) -> None:
+    run_cli(["run", "toy", "--scene", "A"], toy_project, check=True)
+    run_cli(["run", "toy", "--scene", "A", "--set", "squares.offset=7"], toy_project, check=True)
+    assert len(list((toy_project / "artifacts").rglob("manifest.json"))) == 5
+    dry = run_cli(["cache", "gc", "--dry-run", "--grace", "0"], toy_project, check=True)
+    assert "2 entries" in dry.stdout and dry.stdout.count("would remove") == 2
+    assert len(list((toy_project / "artifacts").rglob("manifest.json"))) == 5
+    keep = run_cli(["cache", "gc", "--dry-run", "--grace", "0", "--keep-latest", "1"], toy_project, check=True)
+    assert "0 entries" in keep.stdout  # the offset=7 entries are the newest of their stage
+    refused = run_cli(["cache", "gc", "--grace", "0"], toy_project)
+    assert refused.returncode == 2 and "--yes" in refused.stderr
+    run_cli(["cache", "gc", "--grace", "0", "--yes"], toy_project, check=True)
+    left = list((toy_project / "artifacts").rglob("manifest.json"))
+    assert len(left) == 3 and not any((toy_project / "artifacts" / ".trash").iterdir())
+    assert "3 HIT, 0 MISS" in run_cli(["run", "toy", "--scene", "A", "--dry-run"], toy_project, check=True).stdout
+
+
+def test_config_show_resolves_defaults_and_overrides(toy_project: Path) -> None:
+    out = run_cli(["config", "show", "--format", "json", "--set", "numbers.scale=3"], toy_project, check=True)
+    cfg = json.loads(out.stdout)
+    assert cfg["stages"]["numbers"] == {"scale": 3, "batch_rows": 1000, "sleep_per_batch_s": 0.0}
+    assert cfg["stages"]["squares"] == {"offset": 1}
+    assert cfg["store"]["path"] == str(toy_project / "artifacts")
+
+
+def test_artifacts_flag_and_env_choose_the_store(toy_project: Path, tmp_path: Path) -> None:
+    other = tmp_path / "elsewhere"
+    run_cli(["--artifacts", str(other), "run", "numbers", "--scene", "A"], toy_project, check=True)
+    assert len(list(other.rglob("manifest.json"))) == 1
+    env_store = tmp_path / "viaenv"
+    run_cli(["run", "numbers", "--scene", "A"], toy_project, check=True, HYPERDCM_ARTIFACTS=str(env_store))
+    assert len(list(env_store.rglob("manifest.json"))) == 1
+    assert not (toy_project / "artifacts").exists()
+
+
+@pytest.mark.parametrize("args", [["--help"], ["status"], ["cache", "ls"], ["run", "toy", "--scene", "A"]])
+def test_light_commands_import_no_torch(toy_project: Path, args: list[str]) -> None:
+    run_cli(["run", "toy", "--scene", "A"], toy_project, check=True)
+    probe = (
+        "import sys, runpy; sys.argv = ['hyperdcm-pipe', *sys.argv[1:]]\n"
+        "try:\n    runpy.run_module('cli.app', run_name='__main__')\nexcept SystemExit:\n    pass\n"
+        "heavy = [m for m in ('torch', 'transformers', 'torch_geometric', 'diffusers', 'cv2') if m in sys.modules]\n"
+        "print('HEAVY', heavy, file=sys.stderr)\n"
+    )
+    import subprocess
+    import sys
+
+    from tests.conftest import cli_env
+
+    proc = subprocess.run([sys.executable, "-c", probe, *args], cwd=toy_project, env=cli_env(), capture_output=True, text=True)
+    assert "HEAVY []" in proc.stderr, proc.stderr

@@ -1,0 +1,141 @@
+"""The store: atomic commits, streaming writes, verification, locks."""
+
+from __future__ import annotations
+
+import json
+import threading
+import time
+from pathlib import Path
+
+import pyarrow as pa
+import pyarrow.parquet as pq
+import pytest
+
+from pipeline.errors import CorruptEntryError, StageError
+from pipeline.locks import SoftLock, make_lock
+from pipeline.store import ArtifactStore, EntryWriter
+from schemas.table import TableSchema
+
+SCHEMA = TableSchema("t", 1, pa.schema([("i", pa.int64()), ("blob", pa.binary())]))
+
+
+def _commit(store: ArtifactStore, key: str, batches: list[pa.RecordBatch], **writer_kw):
+    staging = store.new_staging(key)
+    writer = EntryWriter(staging, SCHEMA, {"stage": "t", "key": key}, **writer_kw)
+    for b in batches:
+        writer.write(b, "t")
+    return store.commit(staging, writer, {"key": key, "stage": "t", "config": {}, "inputs": {}})
+
+
+def _batch(start: int, n: int, blob: bytes = b"x" * 100) -> pa.RecordBatch:
+    return pa.RecordBatch.from_pydict({"i": list(range(start, start + n)), "blob": [blob] * n}, schema=SCHEMA.arrow)
+
+
+def test_commit_layout_manifest_and_provenance(tmp_path: Path) -> None:
+    store = ArtifactStore(tmp_path / "store")
+    key = "ab" + "0" * 62
+    entry = _commit(store, key, [_batch(0, 10), _batch(10, 5)])
+    assert entry.path == tmp_path / "store" / "t" / "ab" / key
+    m = json.loads((entry.path / "manifest.json").read_text())
+    assert m["rows"] == 15 and m["key"] == key and m["schema"]["version"] == 1
+    assert {"size", "sha256", "name", "rows"} <= set(m["files"][0])
+    assert "pyarrow" in m["packages"] and m["created"]
+    part = entry.part_paths[0]
+    assert pq.ParquetFile(part).metadata.row_group(0).column(0).compression == "ZSTD"
+    prov = json.loads(pq.read_schema(part).metadata[b"hyperdcm"])
+    assert prov["key"] == key
+    assert entry.read().column("i").to_pylist() == list(range(15))
+    assert not list((tmp_path / "store" / ".staging").iterdir())
+
+
+def test_large_output_streams_in_row_groups_and_parts(tmp_path: Path) -> None:
+    store = ArtifactStore(tmp_path / "s")
+    blob = bytes(range(256)) * 40  # ~10 KB rows, incompressible enough
+    entry = _commit(
+        store, "cd" + "1" * 62, [_batch(i * 50, 50, blob) for i in range(40)], row_group_rows=100, part_bytes=1 << 20
+    )
+    assert entry.num_rows == 2000
+    assert len(entry.part_paths) >= 5  # rolled over at ~1 MiB
+    groups = [pq.ParquetFile(p).metadata.num_row_groups for p in entry.part_paths]
+    assert sum(groups) == 20  # 100-row groups: buffered, never the whole output at once
+    assert sum(b.num_rows for b in entry.iter_batches()) == 2000
+
+
+def test_schema_mismatch_names_the_stage_and_columns(tmp_path: Path) -> None:
+    store = ArtifactStore(tmp_path / "s")
+    writer = EntryWriter(store.new_staging("ee" * 32), SCHEMA, {})
+    bad = pa.RecordBatch.from_pydict({"i": [1], "wrong": [b"x"]})
+    with pytest.raises(StageError, match=r"stage 'mystage'.*missing \['blob'\].*unexpected \['wrong'\]"):
+        writer.write(bad, "mystage")
+
+
+def test_quick_check_and_verify_catch_damage(tmp_path: Path) -> None:
+    store = ArtifactStore(tmp_path / "s")
+    key = "12" * 32
+    entry = _commit(store, key, [_batch(0, 100)])
+    assert store.verify(entry) == []
+    part = entry.part_paths[0]
+    data = bytearray(part.read_bytes())
+    data[len(data) // 2] ^= 0xFF
+    part.write_bytes(bytes(data))
+    assert store.get("t", key) is not None  # same size: only a re-hash can tell
+    assert "does not match its sha256" in store.verify(entry)[0]
+    (entry.path / "manifest.json").write_text('{"key": "12')
+    with pytest.raises(CorruptEntryError, match="manifest.json is unreadable"):
+        store.get("t", key)
+    assert store.quarantine("t", key) is not None
+    assert store.get("t", key) is None
+
+
+def test_second_commit_of_a_key_keeps_the_first(tmp_path: Path) -> None:
+    store = ArtifactStore(tmp_path / "s")
+    key = "34" * 32
+    first = _commit(store, key, [_batch(0, 3)])
+    second = _commit(store, key, [_batch(0, 4)])
+    assert second.num_rows == first.num_rows == 3
+    assert len(list((tmp_path / "s" / ".staging").iterdir())) == 0
+
+
+def _contended(lock_factory, n_threads: int = 4) -> list[tuple[float, float]]:
+    spans: list[tuple[float, float]] = []
+
+    def work() -> None:
+        with lock_factory():
+            t0 = time.monotonic()
+            time.sleep(0.05)
+            spans.append((t0, time.monotonic()))
+
+    threads = [threading.Thread(target=work) for _ in range(n_threads)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    return sorted(spans)
+
+
+@pytest.mark.parametrize("mode", ["flock", "soft"])
+def test_locks_exclude_each_other(tmp_path: Path, mode: str) -> None:
+    spans = _contended(lambda: make_lock(mode, tmp_path / "k.lock", timeout_s=10))  # type: ignore[arg-type]
+    assert len(spans) == 4
+    for (a0, a1), (b0, _) in zip(spans, spans[1:]):
+        assert b0 >= a1 - 1e-3, "two holders overlapped"
+
+
+def test_soft_lock_breaks_a_dead_holders_lock(tmp_path: Path) -> None:
+    dead = SoftLock(tmp_path / "k.lock", timeout_s=1, stale_after_s=0.3)
+    dead.path.parent.mkdir(parents=True, exist_ok=True)
+    dead.path.mkdir()  # a holder that died before its first heartbeat
+    (dead.path / "owner.json").write_text('{"token": "gone"}')
+    time.sleep(0.4)
+    with SoftLock(tmp_path / "k.lock", timeout_s=2, stale_after_s=0.3) as lock:
+        assert json.loads((lock.path / "owner.json").read_text())["token"] != "gone"
+    assert not lock.path.exists()
+
+
+def test_soft_lock_heartbeat_keeps_a_live_holder(tmp_path: Path) -> None:
+    with SoftLock(tmp_path / "k.lock", timeout_s=5, stale_after_s=0.3):
+        time.sleep(0.8)  # several stale periods: the heartbeat must keep it fresh
+        waiter = SoftLock(tmp_path / "k.lock", timeout_s=0.3, stale_after_s=0.3)
+        assert waiter.held_by_other()
+        with pytest.raises(Exception, match="waited"):
+            waiter.__enter__()
