@@ -18,6 +18,7 @@ from pipeline.template import DEMO_SCENES, project_template
 def run_demo(session: Session, data: Path, seed: int) -> None:
     from cli.progress import RichEvents
     from cli.render import print_status
+    from cli.sim import progress_printer
     from sim.generate import generate_dataset
 
     config = session.config_path or Path(CONFIG_NAME)
@@ -26,7 +27,8 @@ def run_demo(session: Session, data: Path, seed: int) -> None:
         typer.echo(f"wrote {config}")
     session.config_path = config
     typer.echo(f"simulating scenes {','.join(DEMO_SCENES)} into {data} (seed {seed})")
-    generate_dataset(data, DEMO_SCENES, seed=seed)
+    _, show = progress_printer(data)
+    generate_dataset(data, DEMO_SCENES, seed=seed, progress=show)
     runner = session.runner()
     plan = runner.plan(runner.registry.names)
     with RichEvents() as events:

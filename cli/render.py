@@ -29,6 +29,7 @@ def print_status(runner: Runner) -> None:
     registry = runner.registry
     order = registry.upstream_order(registry.names)
     scenes = runner.config.scene_ids()
+    runner.resolved_configs()  # a bad stage config is the user's error, not one scene's
     cells: dict[tuple[str, str], str] = {}
     for scene in scenes:
         try:

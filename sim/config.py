@@ -1,0 +1,83 @@
+"""The simulator's user-facing configuration.
+
+One frozen dataclass holds every knob that changes what a recording contains
+(and so enters the generation key) plus ``workers``, which only changes how
+fast it is made and is therefore left out of the key.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, fields
+from typing import Any
+
+from pipeline.errors import ConfigError
+
+
+@dataclass(frozen=True)
+class SimConfig:
+    """Dataset generation settings; defaults give the CPU demo data set.
+
+    ``trajectories_per_scene`` counts legs (stop-to-stop drives) per scene,
+    spread as evenly as possible over ``recordings_per_scene`` files.
+    """
+
+    image_width: int = 160
+    image_height: int = 120
+    camera_rate_hz: float = 8.0
+    odom_rate_hz: float = 20.0
+    recordings_per_scene: int = 2
+    trajectories_per_scene: int = 14
+    leg_min_s: float = 10.0
+    leg_max_s: float = 25.0
+    stop_s: float = 2.0
+    jpeg_quality: int = 90
+    odom_noise_xy_per_m: float = 0.0
+    odom_noise_yaw_per_m: float = 0.0
+    start_time_ns: int = 1_700_000_000 * 10**9
+    #: Parallel processes (0: one per CPU core, at most one per recording).
+    workers: int = 0
+
+    def __post_init__(self) -> None:
+        problems = []
+        if self.image_width < 32 or self.image_height < 32:
+            problems.append(f"image size {self.image_width}x{self.image_height} is below 32x32")
+        if self.image_width > 1024 or self.image_height > 1024:
+            problems.append(f"image size {self.image_width}x{self.image_height} is above 1024x1024")
+        if not 0.5 <= self.camera_rate_hz <= 60:
+            problems.append(f"camera_rate_hz {self.camera_rate_hz} outside 0.5..60")
+        if not 1 <= self.odom_rate_hz <= 200:
+            problems.append(f"odom_rate_hz {self.odom_rate_hz} outside 1..200")
+        if self.recordings_per_scene < 1:
+            problems.append("recordings_per_scene must be >= 1")
+        if self.trajectories_per_scene < self.recordings_per_scene:
+            problems.append(
+                f"trajectories_per_scene ({self.trajectories_per_scene}) must be >= recordings_per_scene "
+                f"({self.recordings_per_scene}): every recording holds at least one trajectory"
+            )
+        if not 0 < self.leg_min_s < self.leg_max_s:
+            problems.append(f"leg duration range {self.leg_min_s}..{self.leg_max_s} s is empty")
+        if self.stop_s < 1.5:
+            problems.append(f"stop_s {self.stop_s} is below 1.5 s, too short for the preprocessor to split trajectories")
+        if not 10 <= self.jpeg_quality <= 100:
+            problems.append(f"jpeg_quality {self.jpeg_quality} outside 10..100")
+        if self.odom_noise_xy_per_m < 0 or self.odom_noise_yaw_per_m < 0:
+            problems.append("odometry noise must be >= 0")
+        if self.workers < 0:
+            problems.append("workers must be >= 0")
+        if problems:
+            raise ConfigError("sim config: " + "; ".join(problems))
+
+    def legs_for(self, recording: int) -> int:
+        """Legs in recording ``recording`` (earlier recordings take the remainder)."""
+        base, extra = divmod(self.trajectories_per_scene, self.recordings_per_scene)
+        return base + (1 if recording < extra else 0)
+
+    def content_dict(self) -> dict[str, Any]:
+        """Every field that changes file content (all but ``workers``)."""
+        d = asdict(self)
+        d.pop("workers")
+        return d
+
+    @classmethod
+    def field_names(cls) -> list[str]:
+        return [f.name for f in fields(cls)]

@@ -1,0 +1,165 @@
+"""Config of the ``decode`` stage.
+
+Every field changes the rows decode writes, so every field is part of the
+entry key; nothing here is a pure performance knob except where noted (those
+are flagged because they change pixels slightly, which is why they are keys).
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Literal
+
+from pydantic import Field, field_validator, model_validator
+
+from pipeline.stage import StageConfig
+
+
+def _parse_aspect(value: object) -> object:
+    """Accept ``4/3``, ``1.3333`` or the string ``"4:3"`` for an aspect ratio."""
+    if isinstance(value, str):
+        text = value.strip()
+        for sep in (":", "/"):
+            if sep in text:
+                left, _, right = text.partition(sep)
+                try:
+                    w, h = float(left), float(right)
+                except ValueError:
+                    raise ValueError(f"crop_aspect {value!r}: write it as W:H, e.g. '4:3'") from None
+                if w <= 0 or h <= 0:
+                    raise ValueError(f"crop_aspect {value!r}: both sides must be positive")
+                return w / h
+        try:
+            return float(text)
+        except ValueError:
+            raise ValueError(f"crop_aspect {value!r}: write it as W:H (e.g. '4:3') or a number") from None
+    return value
+
+
+class DecodeConfig(StageConfig):
+    """How a recording becomes rows of the frames artifact."""
+
+    # --- which reader ------------------------------------------------------
+    format: Literal["auto", "mcap", "rosbag", "processed", "recon"] = Field(
+        "auto",
+        description="Reader to use; 'auto' looks at the file's magic bytes / folder layout.",
+    )
+    image_topic: str | None = Field(None, description="Image topic; None = the only image topic in the recording.")
+    pose_topic: str | None = Field(None, description="Pose topic; None = the only pose topic in the recording.")
+    timestamp_source: Literal["log", "header"] = Field(
+        "log",
+        description="'log' = the time the message was recorded (bag/MCAP log time, as NoMaD does); "
+        "'header' = the message's header.stamp.",
+    )
+
+    # --- sampling and pose pairing ----------------------------------------
+    rate_hz: float | None = Field(
+        4.0, gt=0, le=1000, description="Frames kept per second; None keeps every image."
+    )
+    pose_pairing: Literal["nearest", "interpolate"] = Field(
+        "nearest", description="Pose of a kept image: the nearest pose in time, or linear interpolation."
+    )
+    max_pose_gap_s: float = Field(
+        0.1, gt=0, le=60, description="Images with no pose this close in time are dropped (and counted)."
+    )
+    processed_rate_hz: float = Field(
+        4.0,
+        gt=0,
+        le=1000,
+        description="Frame rate of already-sampled formats (processed folders, RECON HDF5), "
+        "used to give their frames timestamps.",
+    )
+
+    # --- trajectories -----------------------------------------------------
+    trajectory_split: Literal["auto", "motion", "none"] = Field(
+        "auto",
+        description="'motion' cuts where the robot stops or moves backwards (NoMaD's rule); "
+        "'none' keeps time gaps and folder boundaries only; 'auto' = motion except for "
+        "processed folders, which are already cut into trajectories.",
+    )
+    stop_speed_mps: float = Field(
+        0.01,
+        ge=0,
+        le=10,
+        description="A step whose forward progress is below this speed times the step time "
+        "(and at least 1e-5 m, NoMaD's threshold) counts as stopped/backwards.",
+    )
+    min_trajectory_frames: int = Field(2, ge=1, le=100_000, description="Shorter trajectories are dropped (counted).")
+    max_frame_gap_s: float | None = Field(
+        None,
+        gt=0,
+        description="Cut a trajectory where consecutive kept frames are further apart than this; "
+        "None = 1.5 sampling periods.",
+    )
+
+    # --- images -----------------------------------------------------------
+    crop_aspect: float | None = Field(
+        4.0 / 3.0,
+        description="Centre-crop to this width/height ratio before resizing ('4:3' accepted); None = no crop.",
+    )
+    image_width: int = Field(160, ge=8, le=8192)
+    image_height: int = Field(120, ge=8, le=8192)
+    jpeg_quality: int = Field(90, ge=1, le=100)
+    jpeg_passthrough: bool = Field(
+        True,
+        description="Keep a source JPEG's bytes unchanged when no crop or resize is needed "
+        "(avoids a second lossy encode).",
+    )
+    fast_jpeg_downscale: bool = Field(
+        True,
+        description="Let libjpeg decode JPEGs at 1/2, 1/4 or 1/8 scale when the output is that much "
+        "smaller (several times faster; pixels differ slightly from a full decode + area resize).",
+    )
+
+    # --- poses ------------------------------------------------------------
+    yaw_offset: float = Field(0.0, description="Radians added to every yaw (per-robot camera/odometry offset).")
+
+    # --- train/test split --------------------------------------------------
+    split_train_ratio: float = Field(0.6, ge=0.0, le=1.0)
+    split_seed: int = Field(0, ge=0, lt=2**63)
+
+    # --- HDF5 (RECON) layout -----------------------------------------------
+    hdf5_image_key: str = "images/rgb_left"
+    hdf5_position_key: str = "jackal/position"
+    hdf5_yaw_key: str = "jackal/yaw"
+
+    @field_validator("crop_aspect", mode="before")
+    @classmethod
+    def _aspect(cls, value: object) -> object:
+        return _parse_aspect(value)
+
+    @field_validator("crop_aspect")
+    @classmethod
+    def _aspect_range(cls, value: float | None) -> float | None:
+        if value is not None and not (0.05 <= value <= 20.0 and math.isfinite(value)):
+            raise ValueError(f"crop_aspect {value} is not a sensible width/height ratio (0.05..20)")
+        return value
+
+    @field_validator("yaw_offset")
+    @classmethod
+    def _finite_yaw(cls, value: float) -> float:
+        if not math.isfinite(value):
+            raise ValueError("yaw_offset must be a finite number of radians")
+        return value
+
+    @field_validator("image_topic", "pose_topic")
+    @classmethod
+    def _topic(cls, value: str | None) -> str | None:
+        if value is not None and not value.strip():
+            raise ValueError("a topic name cannot be empty; leave it unset to detect the topic")
+        return value
+
+    @model_validator(mode="after")
+    def _gap(self) -> DecodeConfig:
+        if self.max_frame_gap_s is not None and self.rate_hz is not None and self.max_frame_gap_s < 1.0 / self.rate_hz:
+            raise ValueError(
+                f"max_frame_gap_s={self.max_frame_gap_s} is shorter than one sampling period "
+                f"(1/rate_hz = {1.0 / self.rate_hz:.3f} s): every trajectory would be cut after one frame"
+            )
+        return self
+
+    def motion_split_for(self, fmt: str) -> bool:
+        """Whether trajectories are cut where the robot stops or reverses, for reader ``fmt``."""
+        if self.trajectory_split == "auto":
+            return fmt != "processed"
+        return self.trajectory_split == "motion"

@@ -1,0 +1,372 @@
+"""From image and pose timestamps to a frame plan: which images to decode,
+with which pose, in which trajectory and split. Pure numpy; no pixels.
+
+Steps (each counts what it drops in the report):
+
+1. Clean: drop poses with a non-finite x, y or yaw (``nan_poses_dropped``),
+   drop stamps without a usable timestamp (``invalid_timestamps_dropped``),
+   sort by time what arrived out of order (``out_of_order_sorted``) and
+   keep the first of equal timestamps (``duplicate_timestamps_dropped``).
+2. Rate sampling (``rate_hz``): ticks every ``1/rate_hz`` from the first
+   image; each tick takes the image nearest to it if that image is within
+   half a period (an image is taken at most once). This keeps the kept
+   frames on a regular grid, where NoMaD's "latest image every 1/rate s"
+   drifts to a lower rate.
+3. Pose pairing: the nearest pose in time, or (``interpolate``) linear in
+   x, y and shortest-arc in yaw between the poses either side, both within
+   ``max_pose_gap_s``; images with no pose that close are dropped
+   (``images_without_pose``).
+4. Trajectories: cut where consecutive frames are further apart than the
+   frame gap, at reader segment boundaries (processed folders) and, with
+   motion splitting, where the forward progress ``dx cos(yaw) + dy
+   sin(yaw)`` of a step is below ``max(stop_speed_mps * dt, 1e-5 m)``
+   (NoMaD's backwards test, which also catches stops). Frames left alone
+   between stop/backwards steps are dropped (``stationary_frames_dropped``),
+   trajectories shorter than ``min_trajectory_frames`` too
+   (``short_trajectory_frames_dropped``).
+5. Split: :func:`stages.decode.split.assign_splits`.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from pipeline.stage import StageReport
+from stages.decode.messages import wrap_angle
+from stages.decode.split import assign_splits
+
+FORWARD_EPS_M = 1e-5  # NoMaD's threshold for "moved backwards"
+
+
+@dataclass
+class Poses:
+    t_ns: np.ndarray  # int64, sorted, unique
+    x: np.ndarray
+    y: np.ndarray
+    yaw: np.ndarray
+
+    def __len__(self) -> int:
+        return len(self.t_ns)
+
+
+@dataclass
+class Images:
+    key: np.ndarray  # int64
+    t_ns: np.ndarray  # int64, sorted, unique
+    segment: np.ndarray  # int64
+    pose: np.ndarray | None = None  # float64 [N, 3] (x, y, yaw) for already-sampled formats
+
+    def __len__(self) -> int:
+        return len(self.t_ns)
+
+    def take(self, idx: np.ndarray) -> Images:
+        return Images(
+            self.key[idx], self.t_ns[idx], self.segment[idx], None if self.pose is None else self.pose[idx]
+        )
+
+
+@dataclass
+class FramePlan:
+    """Frames to decode, in output order, with planned trajectory ids and splits."""
+
+    key: np.ndarray
+    t_ns: np.ndarray
+    x: np.ndarray
+    y: np.ndarray
+    yaw: np.ndarray
+    trajectory: np.ndarray  # planned trajectory index, 0..n-1, non-decreasing
+    train: np.ndarray  # bool per planned trajectory
+
+    def __len__(self) -> int:
+        return len(self.key)
+
+    @property
+    def n_trajectories(self) -> int:
+        return len(self.train)
+
+
+# ---------------------------------------------------------------------------
+# 1. cleaning
+
+
+def _order_and_dedupe(t: np.ndarray, report: StageReport, what: str) -> np.ndarray:
+    """Indices that sort ``t`` (stable) with duplicate timestamps removed, counting both."""
+    if len(t) == 0:
+        return np.zeros(0, dtype=np.int64)
+    running_max = np.maximum.accumulate(t)
+    late = int(np.count_nonzero(t[1:] < running_max[:-1]))
+    order = np.argsort(t, kind="stable")
+    if late:
+        report.count("out_of_order_sorted", late)
+        report.warn(f"{late} {what} arrived out of time order; decode sorted them by timestamp")
+    ts = t[order]
+    keep = np.ones(len(ts), dtype=bool)
+    keep[1:] = ts[1:] != ts[:-1]
+    dups = int(len(ts) - np.count_nonzero(keep))
+    if dups:
+        report.count("duplicate_timestamps_dropped", dups)
+        report.warn(f"{dups} {what} repeat an earlier timestamp; the first of each was kept")
+    return order[keep]
+
+
+def clean_poses(t_ns: object, x: object, y: object, yaw: object, report: StageReport, what: str = "poses") -> Poses:
+    t_arr, valid_t = _times(t_ns)
+    xa, ya, yawa = (np.asarray(v, dtype=np.float64) for v in (x, y, yaw))
+    finite = np.isfinite(xa) & np.isfinite(ya) & np.isfinite(yawa)
+    bad_t = int(np.count_nonzero(~valid_t))
+    if bad_t:
+        report.count("invalid_timestamps_dropped", bad_t)
+        report.warn(f"{bad_t} {what} have no usable timestamp and were dropped")
+    nan = int(np.count_nonzero(valid_t & ~finite))
+    if nan:
+        report.count("nan_poses_dropped", nan)
+        report.warn(f"{nan} {what} have a NaN/inf position or orientation and were dropped")
+    ok = np.flatnonzero(valid_t & finite)
+    idx = ok[_order_and_dedupe(t_arr[ok], report, what)]
+    return Poses(t_arr[idx], xa[idx], ya[idx], yawa[idx])
+
+
+def clean_images(
+    key: object,
+    t_ns: object,
+    segment: object,
+    pose: object | None,
+    report: StageReport,
+    what: str = "images",
+) -> Images:
+    t_arr, valid_t = _times(t_ns)
+    bad_t = int(np.count_nonzero(~valid_t))
+    if bad_t:
+        report.count("invalid_timestamps_dropped", bad_t)
+        report.warn(f"{bad_t} {what} have no usable timestamp and were dropped")
+    ok = valid_t
+    pose_arr = None
+    if pose is not None:
+        pose_arr = np.asarray(pose, dtype=np.float64).reshape(-1, 3)
+        finite = np.isfinite(pose_arr).all(axis=1)
+        nan = int(np.count_nonzero(valid_t & ~finite))
+        if nan:
+            report.count("nan_poses_dropped", nan)
+            report.warn(f"{nan} frames have a NaN/inf position or yaw and were dropped")
+        ok = ok & finite
+    okidx = np.flatnonzero(ok)
+    idx = okidx[_order_and_dedupe(t_arr[okidx], report, what)]
+    return Images(
+        np.asarray(key, dtype=np.int64)[idx],
+        t_arr[idx],
+        np.asarray(segment, dtype=np.int64)[idx],
+        None if pose_arr is None else pose_arr[idx],
+    )
+
+
+def _times(t_ns: object) -> tuple[np.ndarray, np.ndarray]:
+    """int64 times and a validity mask; None or negative entries (the readers' "no time") are invalid."""
+    if isinstance(t_ns, np.ndarray):
+        t_arr = t_ns.astype(np.int64, copy=False)
+    else:
+        t_arr = np.array([-1 if t is None else t for t in t_ns], dtype=np.int64)  # type: ignore[union-attr]
+    valid = t_arr >= 0
+    return np.where(valid, t_arr, 0), valid
+
+
+# ---------------------------------------------------------------------------
+# 2. rate sampling
+
+
+def sample_at_rate(t_ns: np.ndarray, period_ns: int) -> np.ndarray:
+    """Indices (sorted, unique) of the images nearest to ticks ``t0 + k*period``.
+
+    Each image belongs to its nearest tick; each tick keeps its nearest image
+    (the earlier one on a tie). Ticks with no image within half a period keep
+    nothing. Works on the images, never on a tick array, so a bogus far-future
+    timestamp costs nothing.
+    """
+    n = len(t_ns)
+    if n == 0:
+        return np.zeros(0, dtype=np.int64)
+    rel = t_ns - t_ns[0]
+    tick = (rel + period_ns // 2) // period_ns
+    dist = np.abs(rel - tick * period_ns)
+    order = np.lexsort((np.arange(n), dist, tick))
+    first = np.ones(n, dtype=bool)
+    first[1:] = tick[order][1:] != tick[order][:-1]
+    return np.sort(order[first])
+
+
+def sample_images(images: Images, rate_hz: float | None) -> Images:
+    """Rate-sample each reader segment on its own grid."""
+    if rate_hz is None or len(images) == 0:
+        return images
+    period = int(round(1e9 / rate_hz))
+    order = np.lexsort((images.t_ns, images.segment))  # by segment, then time
+    seg = images.segment[order]
+    starts = np.flatnonzero(np.r_[True, seg[1:] != seg[:-1]])
+    ends = np.r_[starts[1:], len(order)]
+    parts = [order[s:e][sample_at_rate(images.t_ns[order[s:e]], period)] for s, e in zip(starts, ends)]
+    return images.take(np.sort(np.concatenate(parts)))
+
+
+# ---------------------------------------------------------------------------
+# 3. pose pairing
+
+
+def pair_poses(t_ns: np.ndarray, poses: Poses, mode: str, max_gap_ns: int) -> tuple[np.ndarray, np.ndarray]:
+    """Poses ``[N, 3]`` for image times and a mask of images that got one."""
+    n, m = len(t_ns), len(poses)
+    out = np.full((n, 3), np.nan)
+    if n == 0 or m == 0:
+        return out, np.zeros(n, dtype=bool)
+    right = np.searchsorted(poses.t_ns, t_ns, side="left")
+    r = right.clip(0, m - 1)
+    lft = (right - 1).clip(0, m - 1)
+    d_r = np.abs(poses.t_ns[r] - t_ns)
+    d_l = np.abs(t_ns - poses.t_ns[lft])
+    nearest = np.where(d_l <= d_r, lft, r)
+    d_near = np.minimum(d_l, d_r)
+    ok = d_near <= max_gap_ns
+    out[:, 0] = poses.x[nearest]
+    out[:, 1] = poses.y[nearest]
+    out[:, 2] = poses.yaw[nearest]
+    if mode == "interpolate":
+        inside = (right > 0) & (right < m) & (d_l <= max_gap_ns) & (d_r <= max_gap_ns)
+        lo, hi = lft[inside], r[inside]
+        span = (poses.t_ns[hi] - poses.t_ns[lo]).astype(np.float64)
+        w = np.where(span > 0, (t_ns[inside] - poses.t_ns[lo]) / np.where(span > 0, span, 1.0), 0.0)
+        out[inside, 0] = poses.x[lo] + w * (poses.x[hi] - poses.x[lo])
+        out[inside, 1] = poses.y[lo] + w * (poses.y[hi] - poses.y[lo])
+        dyaw = wrap_angle(poses.yaw[hi] - poses.yaw[lo])
+        out[inside, 2] = wrap_angle(poses.yaw[lo] + w * dyaw)
+        ok = ok | inside
+    return out, ok
+
+
+# ---------------------------------------------------------------------------
+# 4. trajectories
+
+
+def cut_trajectories(
+    t_ns: np.ndarray,
+    x: np.ndarray,
+    y: np.ndarray,
+    yaw: np.ndarray,
+    segment: np.ndarray,
+    *,
+    motion: bool,
+    stop_speed_mps: float,
+    max_gap_ns: int,
+    min_frames: int,
+    report: StageReport,
+) -> np.ndarray:
+    """Trajectory id per frame (0-based, in time order), -1 for dropped frames."""
+    n = len(t_ns)
+    traj = np.full(n, -1, dtype=np.int64)
+    if n == 0:
+        return traj
+    cut = np.zeros(n, dtype=bool)  # cut[i]: frames i-1 and i are not in one trajectory
+    stop = np.zeros(n, dtype=bool)  # the cut is a stop/backwards step
+    cut[0] = True
+    if n > 1:
+        dt = np.diff(t_ns)
+        cut[1:] = (segment[1:] != segment[:-1]) | (dt > max_gap_ns)
+        if motion:
+            dx, dy = np.diff(x), np.diff(y)
+            forward = dx * np.cos(yaw[:-1]) + dy * np.sin(yaw[:-1])
+            threshold = np.maximum(stop_speed_mps * dt / 1e9, FORWARD_EPS_M)
+            stop[1:] = (forward < threshold) & ~cut[1:]
+            cut[1:] |= stop[1:]
+    starts = np.flatnonzero(cut)
+    ends = np.append(starts[1:], n)
+    stationary = short = 0
+    next_id = 0
+    for s, e in zip(starts, ends):
+        length = e - s
+        if length == 1 and (stop[s] or (e < n and stop[e])):
+            stationary += 1
+            continue
+        if length < min_frames:
+            short += length
+            continue
+        traj[s:e] = next_id
+        next_id += 1
+    if stationary:
+        report.count("stationary_frames_dropped", stationary)
+    if short:
+        report.count("short_trajectory_frames_dropped", short)
+    return traj
+
+
+# ---------------------------------------------------------------------------
+# all together
+
+
+def plan_frames(
+    images: Images,
+    poses: Poses | None,
+    *,
+    rate_hz: float | None,
+    pose_pairing: str,
+    max_pose_gap_s: float,
+    yaw_offset: float,
+    motion_split: bool,
+    stop_speed_mps: float,
+    max_frame_gap_s: float | None,
+    min_trajectory_frames: int,
+    split_train_ratio: float,
+    split_seed: int,
+    recording: str,
+    report: StageReport,
+) -> FramePlan:
+    sampled = sample_images(images, rate_hz)
+    report.count("frames_sampled", len(sampled))
+    if sampled.pose is not None:
+        pose_xyz = sampled.pose
+        has = np.ones(len(sampled), dtype=bool)
+    else:
+        assert poses is not None
+        pose_xyz, has = pair_poses(sampled.t_ns, poses, pose_pairing, int(round(max_pose_gap_s * 1e9)))
+        missing = int(np.count_nonzero(~has))
+        if missing:
+            report.count("images_without_pose", missing)
+    kept = sampled.take(np.flatnonzero(has))
+    pose_xyz = pose_xyz[has]
+    yaw = wrap_angle(pose_xyz[:, 2] + yaw_offset) if len(kept) else pose_xyz[:, 2]
+    gap_ns = _frame_gap_ns(kept.t_ns, rate_hz, max_frame_gap_s)
+    traj = cut_trajectories(
+        kept.t_ns,
+        pose_xyz[:, 0],
+        pose_xyz[:, 1],
+        yaw,
+        kept.segment,
+        motion=motion_split,
+        stop_speed_mps=stop_speed_mps,
+        max_gap_ns=gap_ns,
+        min_frames=min_trajectory_frames,
+        report=report,
+    )
+    sel = np.flatnonzero(traj >= 0)
+    n_traj = int(traj.max()) + 1 if len(sel) else 0
+    return FramePlan(
+        key=kept.key[sel],
+        t_ns=kept.t_ns[sel],
+        x=pose_xyz[sel, 0],
+        y=pose_xyz[sel, 1],
+        yaw=np.asarray(yaw)[sel],
+        trajectory=traj[sel],
+        train=assign_splits(n_traj, split_train_ratio, split_seed, recording),
+    )
+
+
+def _frame_gap_ns(t_ns: np.ndarray, rate_hz: float | None, max_frame_gap_s: float | None) -> int:
+    """Consecutive frames further apart than this are cut apart.
+
+    Default: 1.5 times the larger of the sampling period and the median
+    interval between kept frames (images slower than ``rate_hz`` are not gaps).
+    """
+    if max_frame_gap_s is not None:
+        return int(round(max_frame_gap_s * 1e9))
+    period = 1e9 / rate_hz if rate_hz is not None else 0.0
+    median = float(np.median(np.diff(t_ns))) if len(t_ns) >= 2 else 0.0
+    base = max(period, median)
+    return int(1.5 * base) if base > 0 else 2**62

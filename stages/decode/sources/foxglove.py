@@ -1,0 +1,74 @@
+"""Foxglove-schema messages in MCAP (JSON encoding).
+
+``foxglove.CompressedImage``, ``foxglove.RawImage`` and ``foxglove.PoseInFrame``
+as written by the Foxglove SDKs with ``message_encoding = "json"`` (bytes
+fields are base64). Protobuf-encoded Foxglove channels need the ``protobuf``
+package, which hyperdcm-pipe does not depend on; they are reported as
+unsupported with that hint.
+"""
+
+from __future__ import annotations
+
+import base64
+import json
+from typing import Any
+
+from stages.decode.messages import checked_yaw
+from stages.decode.sources.base import CorruptImage, EncodedImage, ImagePayload, RawImage
+
+FOXGLOVE_IMAGE = ("foxglove.CompressedImage", "foxglove.RawImage")
+FOXGLOVE_POSE = ("foxglove.PoseInFrame",)
+
+
+def supported_encoding(message_encoding: str) -> bool:
+    return message_encoding == "json"
+
+
+def _time_ns(obj: Any) -> int | None:
+    if not isinstance(obj, dict):
+        return None
+    try:
+        sec = int(obj.get("sec", 0))
+        nsec = int(obj.get("nsec", obj.get("nanosec", 0)))
+    except (TypeError, ValueError):
+        return None
+    if sec < 0 or (sec == 0 and nsec == 0):
+        return None
+    return sec * 1_000_000_000 + nsec
+
+
+def image_header_stamp(data: bytes | memoryview) -> int | None:
+    try:
+        return _time_ns(json.loads(bytes(data)).get("timestamp"))
+    except (ValueError, AttributeError):
+        return None
+
+
+def image_payload(schema: str, data: bytes | memoryview) -> ImagePayload:
+    try:
+        msg = json.loads(bytes(data))
+        pixels = base64.b64decode(msg.get("data", ""), validate=True)
+    except (ValueError, TypeError, AttributeError) as err:
+        return CorruptImage(f"{schema} JSON does not parse ({err})")
+    if schema == "foxglove.CompressedImage":
+        return EncodedImage(pixels, str(msg.get("format", "")).lower())
+    try:
+        return RawImage(
+            width=int(msg["width"]),
+            height=int(msg["height"]),
+            encoding=str(msg["encoding"]).lower(),
+            step=int(msg["step"]),
+            is_bigendian=False,
+            data=pixels,
+        )
+    except (KeyError, TypeError, ValueError) as err:
+        return CorruptImage(f"{schema} is missing a field ({err})")
+
+
+def pose(data: bytes | memoryview) -> tuple[float, float, float, int | None]:
+    """(x, y, yaw, timestamp) of a foxglove.PoseInFrame JSON message."""
+    msg = json.loads(bytes(data))
+    p = msg["pose"]["position"]
+    q = msg["pose"]["orientation"]
+    yaw = checked_yaw(float(q["x"]), float(q["y"]), float(q["z"]), float(q["w"]))
+    return float(p["x"]), float(p["y"]), yaw, _time_ns(msg.get("timestamp"))

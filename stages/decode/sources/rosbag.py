@@ -1,0 +1,390 @@
+"""ROS 1 ``.bag`` files and ROS 2 bags (``.db3`` file, or a bag folder with
+``metadata.yaml``) through ``rosbags``.
+
+A ROS 1 bag whose index is missing or damaged (cut short, or never
+indexed) is read record by record by
+:class:`~stages.decode.sources.ros1_records.Ros1Records` instead, with a
+warning. A ROS 2 bag that fails part-way (a truncated SQLite file) keeps
+the messages read up to that point; the number lost is the container's
+message count minus those read.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Collection, Iterator
+from pathlib import Path
+from typing import Any
+
+from pipeline.errors import SourceError
+from pipeline.stage import StageReport
+from stages.decode.messages import (
+    cdr_header_stamp,
+    image_payload_from_message,
+    pose_from_message,
+    ros1_header_stamp,
+)
+from stages.decode.sources.base import (
+    IMAGE_TYPES,
+    POSE_TYPES,
+    CorruptImage,
+    ImagePayload,
+    ImageStamp,
+    PoseStamp,
+    RecordingReader,
+    ScanEvent,
+    TopicTable,
+    normalise_type,
+)
+from stages.decode.sources.db3_records import Db3Recovery
+from stages.decode.sources.ros1_records import MAGIC as ROS1_MAGIC
+from stages.decode.sources.ros1_records import Ros1Records
+
+
+def _is_ros1(path: Path) -> bool:
+    if path.is_dir():
+        return False
+    try:
+        with open(path, "rb") as f:
+            return f.read(len(ROS1_MAGIC)) == ROS1_MAGIC
+    except OSError:
+        return False
+
+
+class RosbagReader(RecordingReader):
+    format = "rosbag"
+
+    def __init__(self, path: Path, report: StageReport, timestamp_source: str = "log") -> None:
+        super().__init__(path, report)
+        self.header_stamps = timestamp_source == "header"
+        self.ros1 = _is_ros1(path)
+        self._any: Any = None
+        self._linear = False
+        self._typestore: Any = None
+        self._table = TopicTable()
+        self._db3: Db3Recovery | None = None
+        self._open()
+
+    # -- opening ---------------------------------------------------------------
+    def _open(self) -> None:
+        from rosbags.highlevel import AnyReader
+        from rosbags.typesys import Stores, get_typestore
+
+        path = self.path
+        if path.is_file() and path.stat().st_size == 0:
+            raise SourceError(f"{path}: the recording is empty (0 bytes)")
+        if not self.ros1 and path.is_file() and path.suffix not in (".db3", ".mcap"):
+            raise SourceError(
+                f"{path}: not a ROS 1 bag (no '#ROSBAG V2.0' magic) and not a ROS 2 .db3 file; "
+                f"set decode.format or check the file"
+            )
+        default = get_typestore(Stores.ROS1_NOETIC if self.ros1 else Stores.ROS2_HUMBLE)
+        if self.ros1 and path.suffix != ".bag":
+            # rosbags tells ROS 1 from ROS 2 by the ".bag" suffix (".bag.active", renamed files)
+            self.report.info["rosbag_reader"] = "record by record (file name does not end in .bag)"
+            self._linear = True
+            self._typestore = default
+            return
+        try:
+            reader = AnyReader([path], default_typestore=default)
+            reader.open()
+        except Exception as err:  # noqa: BLE001 - rosbags raises several types
+            if self.ros1:
+                self.report.warn(
+                    f"{path.name}: rosbags cannot use the bag's index ({err}); reading it record by record "
+                    f"(a bag cut short or never indexed)"
+                )
+                self._linear = True
+                self._typestore = default
+                return
+            db3 = self._db3_file()
+            if db3 is None:
+                raise SourceError(
+                    f"{path}: cannot read the ROS 2 bag ({err}); check the file (or its metadata.yaml)"
+                ) from None
+            self._db3 = Db3Recovery(db3)
+            self.report.warn(
+                f"{path.name}: rosbags cannot open the bag ({err}); reading the readable rows of "
+                f"{db3.name} directly (a file cut short?)"
+            )
+            self._linear = True
+            self._typestore = default
+            for tid, (topic, msgtype) in self._db3.topics.items():
+                self._table.add(topic, normalise_type(msgtype))
+            return
+        self._any = reader
+        for conn in reader.connections:
+            self._table.add(conn.topic, normalise_type(conn.msgtype), conn.msgcount)
+
+    def _db3_file(self) -> Path | None:
+        if self.path.is_file() and self.path.suffix == ".db3":
+            return self.path
+        if self.path.is_dir():
+            files = sorted(self.path.glob("*.db3"))
+            if len(files) == 1:
+                return files[0]
+        return None
+
+    def close(self) -> None:
+        if self._db3 is not None:
+            self._db3.close()
+            self._db3 = None
+        if self._any is not None:
+            try:
+                self._any.close()
+            except Exception:  # noqa: BLE001
+                pass
+            self._any = None
+
+    def known_topics(self) -> TopicTable | None:
+        # rosbags lists the topics at open; so does a damaged .db3's topics table; a ROS 1 bag read
+        # record by record only reveals them as its connection records go by
+        return None if (self._linear and self._db3 is None) else self._table
+
+    def topics(self) -> TopicTable:
+        return self._table
+
+    # -- helpers -----------------------------------------------------------------
+    def _selected(self, image_topics: Collection[str] | None, pose_topics: Collection[str] | None) -> list[Any]:
+        out = []
+        for conn in self._any.connections:
+            t = normalise_type(conn.msgtype)
+            if t in IMAGE_TYPES and (image_topics is None or conn.topic in image_topics):
+                out.append(conn)
+            elif t in POSE_TYPES and (pose_topics is None or conn.topic in pose_topics):
+                out.append(conn)
+        return out
+
+    def _stamp(self, raw: Any) -> int | None:
+        return ros1_header_stamp(raw) if self.ros1 else cdr_header_stamp(raw)
+
+    def _deserialize(self, raw: Any, msgtype: str) -> Any:
+        if self._db3 is not None:
+            return self._typestore.deserialize_cdr(raw, msgtype)
+        if self._linear:
+            return self._typestore.deserialize_ros1(raw, msgtype)
+        return self._any.deserialize(raw, msgtype)
+
+    def _register_linear_types(self, msgtype: str, msgdef: str) -> None:
+        if not msgdef:
+            return
+        try:
+            from rosbags.typesys import get_types_from_msg
+
+            self._typestore.register(get_types_from_msg(msgdef, msgtype))
+        except Exception:  # noqa: BLE001 - the bundled ROS 1 types are the fallback
+            pass
+
+    # -- pass 1 ------------------------------------------------------------------
+    def scan(self, image_topics: Collection[str] | None, pose_topics: Collection[str] | None) -> Iterator[ScanEvent]:
+        self._scan_args = (image_topics, pose_topics)
+        if self._db3 is not None:
+            yield from self._scan_db3(image_topics, pose_topics)
+            return
+        if self._linear:
+            yield from self._scan_linear(image_topics, pose_topics)
+            return
+        conns = self._selected(image_topics, pose_topics)
+        if not conns:
+            return
+        expected = {c.topic: 0 for c in conns}
+        for c in conns:
+            expected[c.topic] += c.msgcount
+        read = dict.fromkeys(expected, 0)
+        ordinal: dict[str, int] = {}
+        bad_pose: dict[str, int] = {}
+        last_t = None
+        try:
+            for conn, t, raw in self._any.messages(connections=conns):
+                read[conn.topic] += 1
+                last_t = t
+                msgtype = normalise_type(conn.msgtype)
+                if msgtype in IMAGE_TYPES:
+                    k = ordinal.get(conn.topic, 0)
+                    ordinal[conn.topic] = k + 1
+                    yield ImageStamp(conn.topic, k, self._stamp(raw) if self.header_stamps else t)
+                else:
+                    try:
+                        x, y, yaw, stamp = pose_from_message(msgtype, self._deserialize(raw, conn.msgtype))
+                    except Exception:  # noqa: BLE001
+                        bad_pose[conn.topic] = bad_pose.get(conn.topic, 0) + 1
+                        continue
+                    yield PoseStamp(conn.topic, stamp if self.header_stamps else t, x, y, yaw)
+        except Exception as err:  # noqa: BLE001 - a damaged container: keep what was read
+            total_read = sum(read.values())
+            lost = max(0, sum(expected.values()) - total_read)
+            self.report.count("messages_lost", lost)
+            where = f" after message {total_read}" + (f" (log time {last_t} ns)" if last_t is not None else "")
+            self.report.warn(
+                f"{self.path.name}: reading stopped{where}: {type(err).__name__}: {err}; "
+                f"{lost} of {sum(expected.values())} messages on the decoded topics are lost"
+            )
+            self.report.info["messages_read"] = total_read
+        self._finish_pose_errors(bad_pose)
+
+    def _finish_pose_errors(self, bad_pose: dict[str, int]) -> None:
+        for topic, n in bad_pose.items():
+            self.report.count("corrupt_poses", n)
+            self.report.warn(f"{self.path.name}: {n} messages on {topic} do not deserialise and were skipped")
+
+    def _linear_role(self, conn: Any, image_topics: Collection[str] | None, pose_topics: Collection[str] | None) -> str | None:
+        msgtype = normalise_type(conn.msgtype)
+        if msgtype in IMAGE_TYPES and (image_topics is None or conn.topic in image_topics):
+            return "image"
+        if msgtype in POSE_TYPES and (pose_topics is None or conn.topic in pose_topics):
+            return "pose"
+        return None
+
+    def _scan_linear(self, image_topics: Collection[str] | None, pose_topics: Collection[str] | None) -> Iterator[ScanEvent]:
+        records = Ros1Records(self.path, self.report)
+        roles: dict[int, tuple[str, str, str | None]] = {}
+        ordinal: dict[str, int] = {}
+        bad_pose: dict[str, int] = {}
+        counts: dict[int, int] = {}
+        for item in records.iter_records():
+            if item[0] == "connection":
+                conn = item[1]
+                if conn.conn not in roles:
+                    msgtype = normalise_type(conn.msgtype)
+                    self._register_linear_types(msgtype, conn.msgdef)
+                    roles[conn.conn] = (conn.topic, msgtype, self._linear_role(conn, image_topics, pose_topics))
+                    self._table.add(conn.topic, msgtype)
+                continue
+            _, cid, t, data = item
+            counts[cid] = counts.get(cid, 0) + 1
+            role = roles.get(cid)
+            if role is None or role[2] is None:
+                continue
+            topic, msgtype, kind = role
+            if kind == "image":
+                k = ordinal.get(topic, 0)
+                ordinal[topic] = k + 1
+                yield ImageStamp(topic, k, ros1_header_stamp(data) if self.header_stamps else t)
+            else:
+                try:
+                    x, y, yaw, stamp = pose_from_message(msgtype, self._deserialize(bytes(data), msgtype))
+                except Exception:  # noqa: BLE001
+                    bad_pose[topic] = bad_pose.get(topic, 0) + 1
+                    continue
+                yield PoseStamp(topic, stamp if self.header_stamps else t, x, y, yaw)
+        for cid, n in counts.items():
+            if cid in roles:
+                self._table.add(roles[cid][0], roles[cid][1], n)
+        st = records.stats
+        if st.messages_lost:
+            self.report.count("messages_lost", st.messages_lost)
+        if st.truncated_at is not None:
+            self.report.info["truncated_at_byte"] = st.truncated_at
+            if st.last_time is not None:
+                self.report.info["last_readable_log_time_ns"] = st.last_time
+        self.report.info["messages_read"] = st.messages
+        self._finish_pose_errors(bad_pose)
+
+    def _scan_db3(self, image_topics: Collection[str] | None, pose_topics: Collection[str] | None) -> Iterator[ScanEvent]:
+        assert self._db3 is not None
+        roles: dict[int, tuple[str, str, str]] = {}
+        for tid, (topic, msgtype) in self._db3.topics.items():
+            t = normalise_type(msgtype)
+            if t in IMAGE_TYPES and (image_topics is None or topic in image_topics):
+                roles[tid] = (topic, t, "image")
+            elif t in POSE_TYPES and (pose_topics is None or topic in pose_topics):
+                roles[tid] = (topic, t, "pose")
+        need_data = {tid for tid, r in roles.items() if r[2] == "pose" or self.header_stamps}
+        bad_pose: dict[str, int] = {}
+        counts: dict[int, int] = {}
+        for rid, tid, t, data in self._db3.rows(need_data):
+            counts[tid] = counts.get(tid, 0) + 1
+            role = roles.get(tid)
+            if role is None:
+                continue
+            topic, msgtype, kind = role
+            if kind == "image":
+                yield ImageStamp(topic, rid, cdr_header_stamp(data) if self.header_stamps and data else t)
+            else:
+                try:
+                    x, y, yaw, stamp = pose_from_message(msgtype, self._deserialize(data, msgtype))
+                except Exception:  # noqa: BLE001
+                    bad_pose[topic] = bad_pose.get(topic, 0) + 1
+                    continue
+                yield PoseStamp(topic, stamp if self.header_stamps else t, x, y, yaw)
+        for tid, n in counts.items():
+            topic, msgtype = self._db3.topics[tid]
+            self._table.add(topic, normalise_type(msgtype), n)
+        st = self._db3.stats
+        declared = self._db3.declared_messages()
+        lost = st.messages_lost
+        if declared is not None:
+            lost = max(lost, declared - st.messages)
+        if lost:
+            self.report.count("messages_lost", lost)
+        where = f"after row id {st.stopped_at_id}" if st.stopped_at_id is not None else "at the last readable row"
+        total = (
+            f"; the bag's metadata declares {declared} messages, so {lost} are lost"
+            if declared is not None
+            else (f"; {lost} unreadable rows were skipped" if lost else "")
+            + "; rows stored in the missing part of the file cannot be counted"
+        )
+        self.report.warn(
+            f"{self.path.name}: recovered {st.messages} messages; reading stopped {where}"
+            + (f" (log time {st.last_time} ns)" if st.last_time is not None else "")
+            + total
+        )
+        self.report.info["messages_read"] = st.messages
+        self._finish_pose_errors(bad_pose)
+
+    # -- pass 2 ------------------------------------------------------------------
+    def read_images(self, topic: str, keys: Collection[int]) -> Iterator[tuple[int, ImagePayload]]:
+        wanted = keys if isinstance(keys, (set, frozenset)) else set(keys)
+        if not wanted:
+            return
+        if self._db3 is not None:
+            msgtype = next((normalise_type(t) for n, t in self._db3.topics.values() if n == topic), "")
+            for rid in sorted(wanted):
+                data = self._db3.data(rid)
+                if data is None:
+                    yield rid, CorruptImage("the row cannot be read from the damaged bag")
+                else:
+                    yield rid, self._payload(data, msgtype)
+            return
+        last = max(wanted)
+        k = -1
+        if self._linear:
+            records = Ros1Records(self.path, None)
+            msgtypes: dict[int, str] = {}
+            for item in records.iter_records():
+                if item[0] == "connection":
+                    conn = item[1]
+                    if conn.topic == topic:
+                        msgtypes[conn.conn] = normalise_type(conn.msgtype)
+                    continue
+                msgtype = msgtypes.get(item[1])
+                if msgtype is None or msgtype not in IMAGE_TYPES:
+                    continue
+                k += 1
+                if k in wanted:
+                    yield k, self._payload(item[3], msgtype)
+                    if k >= last:
+                        return
+            return
+        # Same connection set as the scan, so the per-topic order (hence the keys) is identical.
+        image_topics, pose_topics = getattr(self, "_scan_args", (None, None))
+        conns = self._selected(image_topics, pose_topics)
+        try:
+            for conn, _t, raw in self._any.messages(connections=conns):
+                if conn.topic != topic:
+                    continue
+                msgtype = normalise_type(conn.msgtype)
+                if msgtype not in IMAGE_TYPES:
+                    continue
+                k += 1
+                if k in wanted:
+                    yield k, self._payload(raw, conn.msgtype)
+                    if k >= last:
+                        return
+        except Exception:  # noqa: BLE001 - damage already reported by the scan
+            return
+
+    def _payload(self, raw: Any, msgtype: str) -> ImagePayload:
+        try:
+            return image_payload_from_message(normalise_type(msgtype), self._deserialize(bytes(raw), msgtype))
+        except Exception as err:  # noqa: BLE001
+            return CorruptImage(f"message does not deserialise as {msgtype} ({type(err).__name__}: {err})")

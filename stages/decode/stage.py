@@ -1,0 +1,480 @@
+"""The ``decode`` stage: one recording -> rows of the frames artifact.
+
+Two passes over the recording (see :mod:`stages.decode.sources.base`):
+
+1. scan: image timestamps and decoded poses only (poses are small; image
+   timestamps cost 8 bytes each);
+2. plan (:mod:`stages.decode.sampling`): rate sampling, pose pairing,
+   trajectory cuts and the train/test split, all from timestamps;
+3. read the kept images only, crop/resize/encode them
+   (:mod:`stages.decode.imaging`) and stream record batches of
+   :attr:`DecodeStage.BATCH_ROWS` rows.
+
+Memory is one chunk/message of the recording plus a batch of output rows
+(plus a reorder buffer of output rows when the file stores images out of
+time order), whatever the recording's length.
+
+A kept image that turns out to be corrupt is skipped and counted, and the
+trajectory is cut there (consumers assume consecutive frames are one
+sampling period apart); the pieces keep the trajectory's split.
+"""
+
+from __future__ import annotations
+
+from array import array
+from collections.abc import Iterator
+from pathlib import Path
+from typing import TYPE_CHECKING
+
+import numpy as np
+import pyarrow as pa
+
+from pipeline.errors import ConfigError, SourceError
+from pipeline.stage import Stage, StageContext, StageReport
+from schemas.frames import FRAMES
+from stages.decode.config import DecodeConfig
+from stages.decode.messages import CorruptImageError, UnsupportedEncodingError
+from stages.decode.sampling import FramePlan, clean_images, clean_poses, plan_frames
+from stages.decode.sources import open_reader
+from stages.decode.sources.base import (
+    IMAGE_TYPES,
+    POSE_TYPES,
+    ImageStamp,
+    RecordingReader,
+    TopicTable,
+)
+from stages.decode.split import ratio_fraction
+
+if TYPE_CHECKING:  # cv2 is imported only when a stage actually runs
+    from stages.decode.imaging import ProcessedImage
+
+_NO_TIME = -1
+_MISSING = "(not found in the second read)"
+_MAX_REASONS = 5
+
+
+class DecodeStage(Stage[DecodeConfig]):
+    name = "decode"
+    version = "1"
+    config_model = DecodeConfig
+    inputs = ()
+    output = FRAMES
+
+    BATCH_ROWS = 256
+
+    def run(self, ctx: StageContext[DecodeConfig]) -> Iterator[pa.RecordBatch]:
+        cfg = ctx.config
+        if ctx.source is None:
+            raise SourceError("decode reads a recording, but no source file was given to it")
+        path = Path(ctx.source.path)
+        recording = ctx.source.digest[:16]
+        report = ctx.report
+        with open_reader(path, cfg, report) as reader:
+            report.info["format"] = reader.format
+            image_topic, pose_topic = _early_topics(reader, cfg, path)
+            images, poses = _scan(reader, image_topic, pose_topic, report)
+            if image_topic is None:
+                image_topic, pose_topic = resolve_topics(reader.topics(), cfg, path, reader.presampled, reader)
+            plan = _plan(reader, cfg, path, recording, image_topic, pose_topic, images, poses, report)
+            yield from _emit(reader, cfg, path, recording, image_topic, plan, ctx)
+
+
+# ---------------------------------------------------------------------------
+# topics
+
+
+def _list(infos: list) -> str:  # type: ignore[type-arg]
+    return ", ".join(f"{t.topic} ({t.msgtype}" + (f", {t.count} messages)" if t.count is not None else ")") for t in infos)
+
+
+def _early_topics(reader: RecordingReader, cfg: DecodeConfig, path: Path) -> tuple[str | None, str | None]:
+    table = reader.known_topics()
+    if table is None:
+        return None, None
+    return resolve_topics(table, cfg, path, reader.presampled, reader)
+
+
+def resolve_topics(
+    table: TopicTable, cfg: DecodeConfig, path: Path, presampled: bool, reader: RecordingReader | None = None
+) -> tuple[str, str | None]:
+    """(image topic, pose topic) from the config or by detection; errors list what exists."""
+    if presampled:
+        topics = list(table.topics)
+        if not topics:
+            raise SourceError(f"{path}: the recording contains no frames")
+        return topics[0], None
+    if not table.topics:
+        raise SourceError(f"{path}: the recording contains no messages (no topics at all)")
+    image = _pick(table, cfg.image_topic, IMAGE_TYPES, "image", path)
+    pose = _pick(table, cfg.pose_topic, POSE_TYPES, "pose", path)
+    error = getattr(reader, "channel_error", None)
+    if error is not None:
+        for topic in (image, pose):
+            msg = error(topic)
+            if msg:
+                raise SourceError(f"{path}: {msg}")
+    return image, pose
+
+
+def _pick(table: TopicTable, wanted: str | None, types: tuple[str, ...], what: str, path: Path) -> str:
+    key = f"decode.{what}_topic"
+    candidates = table.of_types(types)
+    if wanted is not None:
+        info = table.topics.get(wanted)
+        if info is None:
+            hint = f"set {key} to one of: {_list(candidates)}" if candidates else f"no topic has a {what} type ({', '.join(types)})"
+            raise SourceError(
+                f"{path}: {what} topic {wanted!r} is not in the recording; topics in it: {table.describe()}; {hint}"
+            )
+        if info.msgtype not in types:
+            raise ConfigError(
+                f"{path}: {key} = {wanted!r} is a {info.msgtype} topic, not a {what} topic "
+                f"(decode reads {', '.join(types)})"
+                + (f"; {what} topics in the recording: {_list(candidates)}" if candidates else "")
+            )
+        return wanted
+    if not candidates:
+        raise SourceError(
+            f"{path}: no {what} topic in the recording; decode reads {what}s from {', '.join(types)} "
+            f"messages, and the recording has: {table.describe()}"
+        )
+    if len(candidates) > 1:
+        raise ConfigError(
+            f"{path}: {len(candidates)} {what} topics: {_list(candidates)}; set {key} to the one to decode"
+        )
+    return candidates[0].topic
+
+
+# ---------------------------------------------------------------------------
+# pass 1
+
+
+class _ImageColumns:
+    __slots__ = ("key", "t", "segment", "pose")
+
+    def __init__(self, with_pose: bool) -> None:
+        self.key = array("q")
+        self.t = array("q")
+        self.segment = array("q")
+        self.pose = array("d") if with_pose else None
+
+
+class _PoseColumns:
+    __slots__ = ("t", "x", "y", "yaw")
+
+    def __init__(self) -> None:
+        self.t = array("q")
+        self.x = array("d")
+        self.y = array("d")
+        self.yaw = array("d")
+
+
+def _time(t: int | None) -> int:
+    return t if t is not None and 0 <= t < 2**63 else _NO_TIME
+
+
+def _scan(
+    reader: RecordingReader, image_topic: str | None, pose_topic: str | None, report: StageReport
+) -> tuple[dict[str, _ImageColumns], dict[str, _PoseColumns]]:
+    images: dict[str, _ImageColumns] = {}
+    poses: dict[str, _PoseColumns] = {}
+    nan = float("nan")
+    image_filter = None if image_topic is None else [image_topic]
+    pose_filter = None if image_topic is None or pose_topic is None else [pose_topic]
+    for ev in reader.scan(image_filter, pose_filter):
+        if isinstance(ev, ImageStamp):
+            cols = images.get(ev.topic)
+            if cols is None:
+                cols = images[ev.topic] = _ImageColumns(reader.presampled)
+            cols.key.append(ev.key)
+            cols.t.append(_time(ev.t_ns))
+            cols.segment.append(ev.segment)
+            if cols.pose is not None:
+                cols.pose.extend(ev.pose if ev.pose is not None else (nan, nan, nan))
+        else:
+            pc = poses.get(ev.topic)
+            if pc is None:
+                pc = poses[ev.topic] = _PoseColumns()
+            pc.t.append(_time(ev.t_ns))
+            pc.x.append(ev.x)
+            pc.y.append(ev.y)
+            pc.yaw.append(ev.yaw)
+    return images, poses
+
+
+# ---------------------------------------------------------------------------
+# planning
+
+
+def _plan(
+    reader: RecordingReader,
+    cfg: DecodeConfig,
+    path: Path,
+    recording: str,
+    image_topic: str,
+    pose_topic: str | None,
+    images: dict[str, _ImageColumns],
+    poses: dict[str, _PoseColumns],
+    report: StageReport,
+) -> FramePlan:
+    info = report.info
+    info["image_topic"] = image_topic
+    table = reader.topics()
+    if image_topic in table.topics:
+        info["image_type"] = table.topics[image_topic].msgtype
+    cols = images.get(image_topic)
+    if cols is None or len(cols.key) == 0:
+        if reader.presampled:
+            raise SourceError(f"{path}: the recording contains no frames")
+        raise SourceError(f"{path}: image topic {image_topic} has no readable messages; topics: {table.describe()}")
+    report.count("images_read", len(cols.key))
+    img = clean_images(
+        np.frombuffer(cols.key, dtype=np.int64),
+        np.frombuffer(cols.t, dtype=np.int64),
+        np.frombuffer(cols.segment, dtype=np.int64),
+        None if cols.pose is None else np.frombuffer(cols.pose, dtype=np.float64).reshape(-1, 3),
+        report,
+        what=f"images on {image_topic}",
+    )
+    if len(img) == 0:
+        raise SourceError(f"{path}: none of the {len(cols.key)} images on {image_topic} has a usable timestamp or pose")
+    pose_data = None
+    if not reader.presampled:
+        assert pose_topic is not None
+        info["pose_topic"] = pose_topic
+        if pose_topic in table.topics:
+            info["pose_type"] = table.topics[pose_topic].msgtype
+        pc = poses.get(pose_topic)
+        if pc is None or len(pc.t) == 0:
+            raise SourceError(
+                f"{path}: pose topic {pose_topic} has no readable messages; topics: {table.describe()}"
+            )
+        report.count("poses_read", len(pc.t))
+        pose_data = clean_poses(
+            np.frombuffer(pc.t, dtype=np.int64),
+            np.frombuffer(pc.x, dtype=np.float64),
+            np.frombuffer(pc.y, dtype=np.float64),
+            np.frombuffer(pc.yaw, dtype=np.float64),
+            report,
+            what=f"poses on {pose_topic}",
+        )
+        if len(pose_data) == 0:
+            raise SourceError(f"{path}: none of the {len(pc.t)} poses on {pose_topic} is usable (all NaN or without time)")
+    motion = cfg.motion_split_for(reader.format)
+    plan = plan_frames(
+        img,
+        pose_data,
+        rate_hz=cfg.rate_hz,
+        pose_pairing=cfg.pose_pairing,
+        max_pose_gap_s=cfg.max_pose_gap_s,
+        yaw_offset=cfg.yaw_offset,
+        motion_split=motion,
+        stop_speed_mps=cfg.stop_speed_mps,
+        max_frame_gap_s=cfg.max_frame_gap_s,
+        min_trajectory_frames=cfg.min_trajectory_frames,
+        split_train_ratio=cfg.split_train_ratio,
+        split_seed=cfg.split_seed,
+        recording=recording,
+        report=report,
+    )
+    sampled = report.counters.get("frames_sampled", 0)
+    no_pose = report.counters.get("images_without_pose", 0)
+    if pose_data is not None and sampled and no_pose == sampled:
+        med = float(np.median(np.diff(pose_data.t_ns))) / 1e9 if len(pose_data) > 1 else float("nan")
+        raise SourceError(
+            f"{path}: none of the {sampled} sampled images on {image_topic} has a pose on {pose_topic} within "
+            f"max_pose_gap_s={cfg.max_pose_gap_s} s (images at {int(img.t_ns[0])}..{int(img.t_ns[-1])} ns, poses at "
+            f"{int(pose_data.t_ns[0])}..{int(pose_data.t_ns[-1])} ns, median pose interval {med:.3f} s); raise "
+            f"decode.max_pose_gap_s, or check decode.pose_topic / decode.timestamp_source"
+        )
+    if no_pose:
+        report.warn(
+            f"{path.name}: {no_pose} of {sampled} sampled images have no pose within max_pose_gap_s="
+            f"{cfg.max_pose_gap_s} s and were dropped"
+        )
+    if len(plan) == 0:
+        report.warn(
+            f"{path.name}: no frames left: of {sampled} sampled frames, "
+            f"{report.counters.get('stationary_frames_dropped', 0)} were stationary and "
+            f"{report.counters.get('short_trajectory_frames_dropped', 0)} in trajectories shorter than "
+            f"min_trajectory_frames={cfg.min_trajectory_frames}"
+        )
+    frac = ratio_fraction(cfg.split_train_ratio)
+    info["split_scheme"] = (
+        f"{frac.numerator} of every {frac.denominator} trajectories train (seeded by split_seed={cfg.split_seed} "
+        f"and the recording)"
+    )
+    info["trajectory_split"] = "motion" if motion else "gaps only"
+    return plan
+
+
+# ---------------------------------------------------------------------------
+# pass 2
+
+
+class _Writer:
+    """Rows -> record batches; trajectory pieces shorter than min_frames are held back, then dropped."""
+
+    def __init__(self, recording: str, min_frames: int, batch_rows: int, report: StageReport) -> None:
+        self.recording = recording
+        self.min_frames = min_frames
+        self.batch_rows = batch_rows
+        self.report = report
+        self.cols: dict[str, list] = {name: [] for name in FRAMES.column_names}  # type: ignore[type-arg]
+        self.piece: list[tuple] = []  # type: ignore[type-arg]
+        self.piece_id: int | None = None
+        self.piece_len = 0
+        self.next_id = 0
+        self.written = 0
+        self.trajectories: dict[int, str] = {}
+
+    def add(self, t_ns: int, img: ProcessedImage, x: float, y: float, yaw: float, split: str) -> Iterator[pa.RecordBatch]:
+        row = (t_ns, img, x, y, yaw, split)
+        if self.piece_id is None:
+            self.piece.append(row)
+            if len(self.piece) >= self.min_frames:
+                self.piece_id = self.next_id
+                self.next_id += 1
+                self.trajectories[self.piece_id] = split
+                held, self.piece = self.piece, []
+                for r in held:
+                    self._row(r)
+        else:
+            self._row(row)
+        if len(self.cols["frame"]) >= self.batch_rows:
+            yield self.batch()
+
+    def _row(self, r: tuple) -> None:  # type: ignore[type-arg]
+        t_ns, img, x, y, yaw, split = r
+        c = self.cols
+        c["recording"].append(self.recording)
+        c["trajectory"].append(self.piece_id)
+        c["frame"].append(self.piece_len)
+        c["timestamp_ns"].append(t_ns)
+        c["image"].append(img.jpeg)
+        c["width"].append(img.width)
+        c["height"].append(img.height)
+        c["orig_width"].append(img.orig_width)
+        c["orig_height"].append(img.orig_height)
+        c["x"].append(x)
+        c["y"].append(y)
+        c["yaw"].append(yaw)
+        c["split"].append(split)
+        self.piece_len += 1
+        self.written += 1
+
+    def end_piece(self) -> None:
+        if self.piece_id is None and self.piece:
+            self.report.count("short_trajectory_frames_dropped", len(self.piece))
+        self.piece = []
+        self.piece_id = None
+        self.piece_len = 0
+
+    def batch(self) -> pa.RecordBatch:
+        arrays = [pa.array(self.cols[f.name], type=f.type) for f in FRAMES.arrow]
+        for v in self.cols.values():
+            v.clear()
+        return pa.RecordBatch.from_arrays(arrays, schema=FRAMES.arrow)
+
+    def pending_rows(self) -> int:
+        return len(self.cols["frame"])
+
+
+def _emit(
+    reader: RecordingReader,
+    cfg: DecodeConfig,
+    path: Path,
+    recording: str,
+    image_topic: str,
+    plan: FramePlan,
+    ctx: StageContext[DecodeConfig],
+) -> Iterator[pa.RecordBatch]:
+    from stages.decode.imaging import ImageProcessor
+
+    report = ctx.report
+    n = len(plan)
+    ctx.progress.set_total(n)
+    writer = _Writer(recording, cfg.min_trajectory_frames, DecodeStage.BATCH_ROWS, report)
+    processor = ImageProcessor(cfg)
+    position = {int(k): i for i, k in enumerate(plan.key)}
+    pending: dict[int, ProcessedImage | str] = {}
+    failures: dict[str, list[int]] = {}
+    unsupported: set[str] = set()
+    nxt = 0
+    current_traj = -1
+    split_of = ["train" if t else "test" for t in plan.train]
+
+    def handle(p: int, res: ProcessedImage | str) -> Iterator[pa.RecordBatch]:
+        nonlocal current_traj
+        traj = int(plan.trajectory[p])
+        if traj != current_traj:
+            writer.end_piece()
+            current_traj = traj
+        if isinstance(res, str):
+            if res is not _MISSING:
+                failures.setdefault(res, []).append(int(plan.t_ns[p]))
+            writer.end_piece()
+        else:
+            yield from writer.add(int(plan.t_ns[p]), res, float(plan.x[p]), float(plan.y[p]), float(plan.yaw[p]), split_of[traj])
+        ctx.progress.advance(1)
+
+    if n:
+        for key, payload in reader.read_images(image_topic, set(position)):
+            p = position.get(key)
+            if p is None or p < nxt or p in pending:
+                continue
+            try:
+                res: ProcessedImage | str = processor.process(payload)
+            except UnsupportedEncodingError as err:
+                unsupported.add(str(err))
+                res = str(err)
+            except CorruptImageError as err:
+                res = str(err)
+            pending[p] = res
+            while nxt in pending:
+                yield from handle(nxt, pending.pop(nxt))
+                nxt += 1
+        missing = 0
+        while nxt < n:
+            res = pending.pop(nxt, None)
+            if res is None:
+                missing += 1
+                res = _MISSING
+            yield from handle(nxt, res)
+            nxt += 1
+        writer.end_piece()
+        if missing:
+            report.count("images_missing", missing)
+            report.warn(
+                f"{path.name}: {missing} kept images were not found when the file was read again "
+                f"(did it change while decoding?); their trajectories were cut there"
+            )
+    if writer.pending_rows():
+        yield writer.batch()
+
+    corrupt = sum(len(v) for v in failures.values())
+    if corrupt:
+        report.count("corrupt_images", corrupt)
+        ranked = sorted(failures.items(), key=lambda kv: -len(kv[1]))
+        for reason, times in ranked[:_MAX_REASONS]:
+            shown = ", ".join(str(t) for t in times[:3]) + (", ..." if len(times) > 3 else "")
+            report.warn(
+                f"{path.name}: {len(times)} images on {image_topic} were skipped: {reason} (timestamps {shown} ns); "
+                f"their trajectories were cut there"
+            )
+        rest = sum(len(t) for _, t in ranked[_MAX_REASONS:])
+        if rest:
+            report.warn(f"{path.name}: {rest} more images on {image_topic} were skipped for other reasons")
+    report.count("frames_written", writer.written)
+    train = sum(1 for s in writer.trajectories.values() if s == "train")
+    report.count("trajectories", len(writer.trajectories))
+    report.count("train_trajectories", train)
+    report.count("test_trajectories", len(writer.trajectories) - train)
+    report.info["images_decoded"] = processor.decoded
+    if writer.written == 0 and corrupt and corrupt >= n:
+        if unsupported:
+            raise SourceError(f"{path}: no image on {image_topic} can be decoded: {sorted(unsupported)[0]}")
+        raise SourceError(
+            f"{path}: none of the {n} kept images on {image_topic} decodes ({next(iter(failures))}); "
+            f"the image data is damaged or in a format decode does not read"
+        )

@@ -1,0 +1,411 @@
+"""Damaged and unusual recordings: clear errors, and nothing readable lost.
+
+Each test breaks a file itself (cuts it, flips bytes, drops a topic) and
+checks both the message and that the valid part decodes as before.
+"""
+
+from __future__ import annotations
+
+import pickle
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from pipeline.errors import ConfigError, SourceError
+from tests.fixtures.decode_run import Decoded, decode
+from tests.fixtures.recordings import (
+    IMAGE_TOPIC,
+    Scene,
+    make_scene,
+    mcap_to_db3,
+    mcap_to_ros1,
+    write_mcap,
+    write_processed,
+    write_recon,
+)
+
+
+@pytest.fixture(scope="module")
+def scene() -> Scene:
+    return make_scene()
+
+
+@pytest.fixture(scope="module")
+def base(tmp_path_factory: pytest.TempPathFactory, scene: Scene) -> tuple[Path, Decoded]:
+    path = write_mcap(tmp_path_factory.mktemp("bad") / "scene.mcap", scene)
+    return path, decode(path)
+
+
+def _cut(src: Path, dst: Path, fraction: float = 0.5) -> int:
+    data = src.read_bytes()
+    n = int(len(data) * fraction)
+    dst.write_bytes(data[:n])
+    return n
+
+
+def _assert_prefix(part: Decoded, ref: Decoded, spare: int = 3) -> int:
+    """The first rows of a partial decode equal the full decode's (the last few may pair differently)."""
+    n = part.table.num_rows - spare
+    assert n > 20
+    for c in ("image", "x", "y", "yaw", "timestamp_ns", "trajectory", "frame"):
+        assert part.col(c)[:n] == ref.col(c)[:n], c
+    return n
+
+
+# --------------------------------------------------------------------------- truncation
+
+
+def test_truncated_mcap_keeps_the_readable_half(base: tuple[Path, Decoded], tmp_path: Path) -> None:
+    path, ref = base
+    half = tmp_path / "half.mcap"
+    size = _cut(path, half)
+    out = decode(half)
+    _assert_prefix(out, ref)
+    assert ref.table.num_rows * 0.35 < out.table.num_rows < ref.table.num_rows * 0.65
+    assert out.counters["messages_lost"] >= 1
+    assert out.report.info["truncated_at_byte"] == size
+    (warning,) = [w for w in out.warnings if "truncated" in w]
+    assert warning.startswith("half.mcap:") and f"truncated at byte {size}" in warning
+    assert "messages were recovered" in warning and "lost" in warning
+    assert f"{out.report.info['last_readable_log_time_ns']} ns" in warning
+
+
+def test_mcap_cut_at_a_record_boundary_and_inside_the_header(base: tuple[Path, Decoded], tmp_path: Path) -> None:
+    from mcap.reader import make_reader
+
+    path, ref = base
+    cut = tmp_path / "cut.mcap"
+    _cut(path, cut, 0.8)
+    out = decode(cut)
+    _assert_prefix(out, ref)
+    # cut exactly where a chunk starts: nothing is half-read, so nothing is counted lost
+    with open(path, "rb") as f:
+        start = make_reader(f).get_summary().chunk_indexes[3].chunk_start_offset
+    clean = tmp_path / "clean.mcap"
+    clean.write_bytes(path.read_bytes()[:start])
+    out = decode(clean)
+    _assert_prefix(out, ref)
+    assert out.counters.get("messages_lost", 0) == 0
+    assert any(f"ends at byte {start} without its end-of-data record" in w for w in out.warnings)
+    tiny = tmp_path / "tiny.mcap"
+    tiny.write_bytes(path.read_bytes()[:12])
+    with pytest.raises(SourceError, match=r"tiny\.mcap.*no messages"):
+        decode(tiny)
+
+
+def test_truncated_ros1_bag_is_read_record_by_record(base: tuple[Path, Decoded], tmp_path: Path) -> None:
+    path, ref = base
+    bag = mcap_to_ros1(path, tmp_path / "full.bag", chunk_threshold=200_000)
+    half = tmp_path / "half.bag"
+    size = _cut(bag, half)
+    out = decode(half)
+    _assert_prefix(out, ref)
+    assert any("record by record" in w for w in out.warnings)
+    (warning,) = [w for w in out.warnings if "truncated at byte" in w]
+    assert f"truncated at byte {size}" in warning and "later chunks" in warning
+    # the estimate is in the right range: about half of the 1200 messages are gone
+    assert 300 < out.counters["messages_lost"] < 900
+    # an unindexed bag that does not end in .bag (rosbag record's .bag.active) reads the same
+    active = tmp_path / "rec.bag.active"
+    active.write_bytes(bag.read_bytes())
+    assert decode(active).table.equals(ref.table)
+    # a bz2 bag cut short too
+    bz = mcap_to_ros1(path, tmp_path / "bz.bag", "bz2", chunk_threshold=200_000)
+    _cut(bz, tmp_path / "bzhalf.bag")
+    _assert_prefix(decode(tmp_path / "bzhalf.bag"), ref, spare=10)
+
+
+def test_truncated_db3_recovers_rows_and_counts_the_lost(base: tuple[Path, Decoded], tmp_path: Path) -> None:
+    path, ref = base
+    db3 = mcap_to_db3(path, tmp_path / "bag2")
+    half = tmp_path / "half.db3"
+    _cut(db3, half)
+    out = decode(half)
+    _assert_prefix(out, ref)
+    read = out.report.info["messages_read"]
+    assert out.counters["messages_lost"] == 1200 - read
+    assert any(f"declares 1200 messages, so {1200 - read} are lost" in w for w in out.warnings)
+
+
+# --------------------------------------------------------------------------- damaged payloads
+
+
+def test_corrupt_image_payload_is_skipped_counted_and_cuts_the_trajectory(scene: Scene, tmp_path: Path) -> None:
+    path = write_mcap(tmp_path / "plain.mcap", scene, compression="none")
+    ref = decode(path)
+    # damage the image of the 10th kept frame of trajectory 0
+    victim_t = ref.col("timestamp_ns")[10]
+    i = int(np.flatnonzero(scene.image_t == victim_t)[0])
+    data = bytearray(path.read_bytes())
+    at = data.find(scene.jpeg(i))
+    assert at > 0
+    data[at + 2 : at + 200] = bytes(198)  # wipe the JPEG header segments
+    bad = tmp_path / "flipped.mcap"
+    bad.write_bytes(bytes(data))
+    out = decode(bad)
+    assert out.counters["corrupt_images"] == 1
+    assert out.counters.get("crc_mismatches") == 1  # the chunk CRC noticed, the frame was still isolated
+    assert victim_t not in out.col("timestamp_ns")
+    assert out.table.num_rows == ref.table.num_rows - 1
+    keep = [k for k, t in enumerate(ref.col("timestamp_ns")) if t != victim_t]
+    for c in ("image", "x", "y", "yaw", "timestamp_ns", "split"):
+        assert out.col(c) == [ref.col(c)[k] for k in keep], c
+    # the trajectory was cut at the bad frame: 0..9, then a new trajectory from the next frame
+    assert out.col("trajectory")[:12] == [0] * 10 + [1, 1]
+    assert out.col("frame")[9:12] == [9, 0, 1]
+    assert out.counters["trajectories"] == 4
+    (warning,) = [w for w in out.warnings if "were skipped" in w]
+    assert "flipped.mcap" in warning and "1 images" in warning and str(victim_t) in warning
+
+
+def test_raw_image_with_a_short_buffer_is_corrupt(tmp_path: Path) -> None:
+    short = make_scene(phases=(("move", 3.0),), width=64, height=48)
+    path = write_mcap(tmp_path / "raw.mcap", short, image_kind="raw", compression="none")
+    ref = decode(path, image_width=64, image_height=48)
+    # shrink the declared length of one image's data array (the last CDR field) by 100 bytes
+    data = bytearray(path.read_bytes())
+    from tests.fixtures.recordings import raw_bytes
+
+    victim_t = ref.col("timestamp_ns")[4]
+    i = int(np.flatnonzero(short.image_t == victim_t)[0])
+    blob, _ = raw_bytes(short.image(i), "bgr8")
+    at = data.find(blob)
+    assert data[at - 4 : at] == len(blob).to_bytes(4, "little")
+    data[at - 4 : at] = (len(blob) - 100).to_bytes(4, "little")
+    bad = tmp_path / "short.mcap"
+    bad.write_bytes(bytes(data))
+    out = decode(bad, image_width=64, image_height=48)
+    assert out.counters["corrupt_images"] == 1
+    assert victim_t not in out.col("timestamp_ns") and out.table.num_rows == ref.table.num_rows - 1
+    (warning,) = [w for w in out.warnings if "were skipped" in w]
+    assert f"{len(blob) - 100} data bytes" in warning and "64x48" in warning
+
+
+def test_undecompressable_chunk_loses_exactly_its_messages(scene: Scene, tmp_path: Path) -> None:
+    from mcap.reader import make_reader
+
+    path = write_mcap(tmp_path / "z.mcap", scene, compression="zstd", chunk_size=200_000)
+    ref = decode(path)
+    with open(path, "rb") as f:
+        summary = make_reader(f).get_summary()
+    chunk = summary.chunk_indexes[2]
+    in_chunk = sum(
+        1
+        for m in make_reader(open(path, "rb")).iter_messages()
+        if chunk.message_start_time <= m[2].log_time <= chunk.message_end_time
+    )
+    data = bytearray(path.read_bytes())
+    mid = chunk.chunk_start_offset + chunk.chunk_length // 2
+    data[mid : mid + 64] = bytes(64)
+    bad = tmp_path / "badchunk.mcap"
+    bad.write_bytes(bytes(data))
+    out = decode(bad)
+    assert out.counters["chunks_lost"] == 1
+    assert out.counters["messages_lost"] == in_chunk
+    (warning,) = [w for w in out.warnings if "does not decompress" in w]
+    assert f"byte {chunk.chunk_start_offset}" in warning and f"{in_chunk} messages" in warning
+    # frames outside the chunk's time span are all still there
+    lo, hi = chunk.message_start_time, chunk.message_end_time
+    outside = [t for t in ref.col("timestamp_ns") if t < lo - 200_000_000 or t > hi + 200_000_000]
+    assert set(outside) <= set(out.col("timestamp_ns"))
+
+
+# --------------------------------------------------------------------------- topics
+
+
+def test_missing_pose_topic_lists_the_topics(tmp_path: Path) -> None:
+    short = make_scene(phases=(("move", 3.0),))
+    path = write_mcap(tmp_path / "nopose.mcap", short, with_poses=False, imu_topic="/imu")
+    with pytest.raises(SourceError) as err:
+        decode(path)
+    msg = str(err.value)
+    assert "nopose.mcap" in msg and "no pose topic" in msg
+    assert IMAGE_TOPIC in msg and "/imu (sensor_msgs/msg/Imu, 30 messages)" in msg and "nav_msgs/msg/Odometry" in msg
+    with pytest.raises(SourceError, match=r"pose topic '/odometry' is not in the recording.*/imu"):
+        decode(path, pose_topic="/odometry")
+    # the same when the file has no summary (cut short): topics found by the scan are listed
+    data = path.read_bytes()
+    (tmp_path / "cut.mcap").write_bytes(data[: len(data) * 3 // 4])
+    with pytest.raises(SourceError, match=r"cut\.mcap: no pose topic.*/imu"):
+        decode(tmp_path / "cut.mcap")
+
+
+def test_ambiguous_topics_in_a_cut_file_ask_the_user(tmp_path: Path) -> None:
+    short = make_scene(phases=(("move", 3.0),))
+    path = write_mcap(tmp_path / "two.mcap", short, extra_image_topics=["/rear/compressed"])
+    data = path.read_bytes()
+    (tmp_path / "cut.mcap").write_bytes(data[: len(data) * 3 // 4])
+    with pytest.raises(ConfigError, match=r"2 image topics.*/rear/compressed.*decode.image_topic"):
+        decode(tmp_path / "cut.mcap")
+    assert decode(tmp_path / "cut.mcap", image_topic="/rear/compressed").table.num_rows > 5
+
+
+# --------------------------------------------------------------------------- timestamps and poses
+
+
+def test_out_of_order_file_is_sorted_and_counted(scene: Scene, base: tuple[Path, Decoded], tmp_path: Path) -> None:
+    _, ref = base
+    out = decode(write_mcap(tmp_path / "shuffled.mcap", scene, reverse_windows=7))
+    assert out.counters["out_of_order_sorted"] > 500
+    assert any("arrived out of time order" in w for w in out.warnings)
+    assert out.table.equals(ref.table)
+
+
+def test_nan_poses_are_dropped_and_counted(scene: Scene, base: tuple[Path, Decoded], tmp_path: Path) -> None:
+    _, ref = base
+    sc = make_scene()
+    bad = list(range(40, 400, 37))
+    sc.x[bad] = np.nan
+    sc.yaw[bad[::2]] = np.nan
+    out = decode(write_mcap(tmp_path / "nan.mcap", sc))
+    assert out.counters["nan_poses_dropped"] == len(bad)
+    assert any(f"{len(bad)} poses on /odom have a NaN" in w for w in out.warnings)
+    assert np.all(np.isfinite(out.col("x"))) and np.all(np.isfinite(out.col("yaw")))
+    assert out.col("image") == ref.col("image")
+    assert np.allclose(out.col("x"), ref.col("x"), atol=0.02)  # at worst the neighbouring pose, 1/30 s away
+
+
+def test_header_timestamps_out_of_order_and_unset(tmp_path: Path) -> None:
+    """With timestamp_source=header, zero stamps are dropped and late stamps sorted."""
+    short = make_scene(phases=(("move", 6.0),))
+    path = write_mcap(tmp_path / "hdr.mcap", short, header_offset_ns=-short.image_t[0] + 1_000_000_000)
+    out = decode(path, timestamp_source="header")
+    assert out.table.num_rows == decode(path).table.num_rows
+    zero = write_mcap(tmp_path / "zero.mcap", short, header_offset_ns=-short.image_t[0])  # first stamps are 0
+    z = decode(zero, timestamp_source="header")
+    assert z.counters["invalid_timestamps_dropped"] == 2  # the first image and the first pose
+    assert z.table.num_rows >= out.table.num_rows - 1
+
+
+def test_images_without_a_near_pose(tmp_path: Path) -> None:
+    short = make_scene(phases=(("move", 6.0),), pose_hz=2.0)
+    path = write_mcap(tmp_path / "slowpose.mcap", short)
+    out = decode(path)
+    assert out.counters["images_without_pose"] > 0
+    assert any("no pose within max_pose_gap_s" in w for w in out.warnings)
+    assert decode(path, max_pose_gap_s=0.5).counters.get("images_without_pose", 0) == 0
+    far = make_scene(phases=(("move", 6.0),))
+    far.pose_t = far.pose_t + 60_000_000_000
+    with pytest.raises(SourceError, match=r"none of the \d+ sampled images .* has a pose on /odom within max_pose_gap_s"):
+        decode(write_mcap(tmp_path / "far.mcap", far))
+
+
+# --------------------------------------------------------------------------- empty and wrong files
+
+
+def test_empty_and_unknown_files_are_errors_naming_the_file(tmp_path: Path) -> None:
+    for name in ("empty.mcap", "empty.bag", "empty.db3", "empty.h5"):
+        (tmp_path / name).write_bytes(b"")
+        with pytest.raises(SourceError, match=rf"{name}: the recording is empty"):
+            decode(tmp_path / name)
+        with pytest.raises(SourceError, match=rf"{name}.*empty"):
+            decode(tmp_path / name, format={"empty.mcap": "mcap", "empty.bag": "rosbag", "empty.db3": "rosbag", "empty.h5": "recon"}[name])
+    (tmp_path / "notes.txt").write_text("hello")
+    with pytest.raises(SourceError, match=r"notes\.txt: unknown recording type"):
+        decode(tmp_path / "notes.txt")
+    (tmp_path / "fake.mcap").write_text("hello")
+    with pytest.raises(SourceError, match=r"fake\.mcap.*not a valid \.mcap"):
+        decode(tmp_path / "fake.mcap")
+    with pytest.raises(SourceError, match="not found"):
+        decode(tmp_path / "missing.mcap")
+
+
+def test_mcap_without_messages_and_without_images(tmp_path: Path) -> None:
+    from mcap_ros2.writer import Writer
+
+    p = tmp_path / "nothing.mcap"
+    with open(p, "wb") as f:
+        Writer(f).finish()
+    with pytest.raises(SourceError, match=r"nothing\.mcap: the recording contains no messages"):
+        decode(p)
+    short = make_scene(phases=(("move", 3.0),))
+    short.image_t = short.image_t[:0]
+    with pytest.raises(SourceError, match=r"noimages\.mcap: no image topic"):
+        decode(write_mcap(tmp_path / "noimages.mcap", short))
+
+
+def test_processed_folder_problems(base: tuple[Path, Decoded], tmp_path: Path) -> None:
+    _, ref = base
+    root = write_processed(tmp_path / "proc", ref.table)
+    good = decode(root)
+
+    class Evil:
+        def __reduce__(self):  # noqa: ANN204
+            import os
+
+            return (os.system, ("echo pwned > /tmp/hyperdcm_pwned",))
+
+    (root / "scene_1" / "traj_data.pkl").write_bytes(pickle.dumps({"position": Evil(), "yaw": [0.0]}))
+    (root / "scene_2" / "5.jpg").unlink()
+    out = decode(root)
+    assert not Path("/tmp/hyperdcm_pwned").exists()
+    assert out.counters["trajectories_unreadable"] == 1 and out.counters["images_missing"] == 1
+    assert any("scene_1/traj_data.pkl" in w and "not allowed" in w for w in out.warnings)
+    assert any("scene_2" in w and "missing" in w for w in out.warnings)
+    n0 = ref.col("trajectory").count(0)
+    assert out.col("image")[:n0] == good.col("image")[:n0]  # trajectory 0 untouched
+    empty = tmp_path / "emptyproc"
+    empty.mkdir()
+    with pytest.raises(SourceError, match=r"emptyproc.*neither a ROS 2 bag .* nor a NoMaD processed folder"):
+        decode(empty)
+    with pytest.raises(SourceError, match=r"emptyproc: no traj_data\.pkl"):
+        decode(empty, format="processed")
+
+
+def test_recon_problems(base: tuple[Path, Decoded], tmp_path: Path) -> None:
+    import h5py
+
+    _, ref = base
+    path = write_recon(tmp_path / "r.h5", ref.table)
+    with pytest.raises(SourceError, match=r"r\.h5: no dataset 'images/rgb_right'; datasets in the file: .*jackal/yaw"):
+        decode(path, hdf5_image_key="images/rgb_right")
+    with h5py.File(path, "a") as f:
+        ds = f["images/rgb_left"]
+        ds[3] = np.frombuffer(b"\xff\xd8\xff garbage", np.uint8)
+    out = decode(path, trajectory_split="none")
+    assert out.counters["corrupt_images"] == 1 and out.table.num_rows == ref.table.num_rows - 1
+    assert out.col("image")[:3] == ref.col("image")[:3]
+    half = tmp_path / "half.h5"
+    _cut(path, half)
+    with pytest.raises(SourceError, match=r"half\.h5"):
+        decode(half)
+
+
+def test_damaged_record_header_resyncs_to_the_next_chunk(scene: Scene, tmp_path: Path) -> None:
+    """A flipped length field in the middle of a complete file: skip to the next chunk, count from the summary."""
+    from mcap.reader import make_reader
+
+    path = write_mcap(tmp_path / "z.mcap", scene, chunk_size=200_000)
+    ref = decode(path)
+    with open(path, "rb") as f:
+        summary = make_reader(f).get_summary()
+    chunk = summary.chunk_indexes[2]
+    total = summary.statistics.message_count
+    data = bytearray(path.read_bytes())
+    at = chunk.chunk_start_offset
+    assert data[at] == 0x06
+    data[at + 1 : at + 9] = (2**40).to_bytes(8, "little")  # absurd record length
+    bad = tmp_path / "badlen.mcap"
+    bad.write_bytes(bytes(data))
+    out = decode(bad)
+    assert out.counters["damaged_records"] == 1
+    nxt = summary.chunk_indexes[3].chunk_start_offset
+    assert any(f"record at byte {at} is damaged" in w and f"skipped up to the next chunk" in w and f"..{nxt}" in w for w in out.warnings)
+    read = out.report.info["messages_read"]
+    assert out.counters["messages_lost"] == total - read > 0
+    assert any(f"the summary declares {total} messages" in w for w in out.warnings)
+    lo, hi = chunk.message_start_time, chunk.message_end_time
+    outside = [t for t in ref.col("timestamp_ns") if t < lo - 200_000_000 or t > hi + 200_000_000]
+    assert set(outside) <= set(out.col("timestamp_ns"))
+
+
+def test_unsupported_raw_encoding_is_an_error_naming_it(tmp_path: Path) -> None:
+    short = make_scene(phases=(("move", 3.0),), width=64, height=48)
+    path = write_mcap(tmp_path / "raw.mcap", short, image_kind="raw", compression="none")
+    data = path.read_bytes()
+    assert data.count(b"bgr8\x00") >= len(short.image_t)
+    bad = tmp_path / "nv12.mcap"
+    bad.write_bytes(data.replace(b"bgr8\x00", b"nv12\x00"))
+    with pytest.raises(SourceError, match=r"nv12\.mcap: no image on /camera/image_raw can be decoded: raw image encoding 'nv12' is not supported \(supported: rgb8, bgr8"):
+        decode(bad, image_width=64, image_height=48)
