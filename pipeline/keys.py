@@ -63,6 +63,7 @@ def entry_key(
     schema_version: int,
     input_keys: Mapping[str, str],
     source_digest: str | None = None,
+    extras: Mapping[str, Any] | None = None,
 ) -> str:
     """The key of one stage output. The arguments are everything it depends on."""
     return content_key(
@@ -73,5 +74,6 @@ def entry_key(
             "schema_version": schema_version,
             "inputs": dict(input_keys),
             "source": source_digest,
+            "extras": dict(extras or {}),
         }
     )

@@ -37,6 +37,7 @@ class PlanNode:
     inputs: dict[str, PlanNode]
     source: SourceFile | None
     key: str
+    extras: dict[str, Any] = field(default_factory=dict)
     status: Status = "MISS"
     reason: str = ""
     entry: Entry | None = None
@@ -144,6 +145,7 @@ class Runner:
                     if stage.reads_source and source is None:
                         source = self._source(path)
                     src = source if stage.reads_source else None
+                    extras = stage.key_extras(cfg)
                     key = entry_key(
                         stage=name,
                         code_version=stage.version,
@@ -151,8 +153,9 @@ class Runner:
                         schema_version=stage.output.version,
                         input_keys={d: n.key for d, n in inputs.items()},
                         source_digest=src.digest if src else None,
+                        extras=extras,
                     )
-                    node = PlanNode(name, unit, cfg, cfg_dict, inputs, src, key)
+                    node = PlanNode(name, unit, cfg, cfg_dict, inputs, src, key, extras=extras)
                     self._classify(node, force=force and name in wanted)
                     built[name] = node
                     nodes.append(node)
@@ -184,7 +187,7 @@ class Runner:
             reasons.append(f"new code version ({m.get('code_version')} -> {stage.version})")
         if m.get("schema", {}).get("version") != stage.output.version:
             reasons.append(f"new schema version ({m.get('schema', {}).get('version')} -> {stage.output.version})")
-        changes = _diff(m.get("config", {}), node.config_dict)
+        changes = _diff(m.get("config", {}), node.config_dict) + _diff(m.get("extras", {}), node.extras)
         if changes:
             reasons.append("new config (" + "; ".join(changes) + ")")
         old_inputs = m.get("inputs", {})
@@ -255,6 +258,7 @@ class Runner:
             "code_version": stage.version,
             "config": node.config_dict,
             "inputs": {d: n.key for d, n in node.inputs.items()},
+            "extras": node.extras,
         }
         writer = self.store.open_writer(staging, stage.output, provenance)
         report = StageReport()

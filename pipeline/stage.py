@@ -162,6 +162,12 @@ class Stage(ABC, Generic[ConfigT]):
     def reads_source(self) -> bool:
         return not self.inputs
 
+    def key_extras(self, config: ConfigT) -> dict[str, Any]:
+        """Facts outside the config that the output depends on, e.g. the
+        fingerprint of a local model folder named in it. They enter the key;
+        keep them cheap, they are computed at every plan."""
+        return {}
+
     @abstractmethod
     def run(self, ctx: StageContext[ConfigT]) -> Iterator[pa.RecordBatch]:
         """Yield record batches matching :attr:`output`; they may be any size."""

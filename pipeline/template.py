@@ -38,14 +38,22 @@ def project_template(demo: bool, registry: StageRegistry) -> str:
             lines += [f"[scenes.{s}]", f'recordings = ["{DEMO_DATA}/{s}/*.mcap"]', ""]
     else:
         lines += ["[scenes.A]", 'recordings = ["data/A/*.mcap"]', "", "[scenes.B]", 'recordings = ["data/B/*.mcap"]', ""]
+    lines.append("# Stage settings, shown at their defaults; `hyperdcm-pipe config show` lists every one.")
     for name in registry.names:
         model = registry.stage(name).config_model
         lines.append(f"[stages.{name}]")
+        nested = []
         for field, info in model.model_fields.items():
             default = info.get_default(call_default_factory=True)
-            if default is None:
+            if hasattr(default, "model_dump"):
+                nested.append(field)
+            elif default is None:
                 lines.append(f"# {field} =   (unset)")
-            else:
-                lines.append(f"# {field} = {_toml_value(default if not hasattr(default, 'model_dump') else default.model_dump())}")
+            elif isinstance(default, (bool, int, float, str)) or (
+                isinstance(default, (list, tuple)) and all(isinstance(v, (int, float, str)) for v in default)
+            ):
+                lines.append(f"# {field} = {_toml_value(list(default) if isinstance(default, tuple) else default)}")
+        for field in nested:
+            lines.append(f"# [stages.{name}.{field}]   (settings of {field}: see `config show`)")
         lines.append("")
     return "\n".join(lines)

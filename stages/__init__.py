@@ -10,11 +10,13 @@ from pipeline.registry import StageRegistry
 
 STAGE_SPECS: dict[str, str] = {
     "decode": "stages.decode.stage:DecodeStage",
+    "caption": "stages.caption.stage:CaptionStage",
+    "triples": "stages.triples.stage:TriplesStage",
 }
 
 # Names users type that mean several stages: `hyperdcm-pipe run extract`.
 TARGETS: dict[str, tuple[str, ...]] = {
-    "extract": ("decode",),
+    "extract": ("triples",),
 }
 
 

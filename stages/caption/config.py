@@ -1,0 +1,136 @@
+"""Config of the ``caption`` stage: ``[stages.caption]`` plus one sub-table per backend.
+
+.. code-block:: toml
+
+    [stages.caption]
+    backend = "heuristic"            # or "transformers", "openai"
+
+    [stages.caption.transformers]
+    model = "Qwen/Qwen2.5-VL-3B-Instruct"
+    batch_size = 4
+
+    [stages.caption.openai]
+    base_url = "http://localhost:8000/v1"
+
+Every sub-table is validated (a misspelt key is an error even in a backend
+that is not selected), but only the selected backend's table is part of the
+resolved config, so only it enters the entry key: editing the ``openai``
+table does not recompute captions made by the heuristic backend.
+"""
+
+from __future__ import annotations
+
+from typing import Any, Literal
+
+from pydantic import Field, field_validator
+
+from pipeline.stage import StageConfig, unkeyed
+from stages.llm_client.hf import HFModelConfig
+from stages.llm_client.openai_client import OpenAIEndpointConfig
+from stages.llm_client.selection import BackendChoice
+
+Backend = Literal["heuristic", "transformers", "openai"]
+BACKENDS: tuple[str, ...] = ("heuristic", "transformers", "openai")
+
+DEFAULT_VLM = "Qwen/Qwen2.5-VL-3B-Instruct"
+
+DEFAULT_PROMPT = (
+    "Describe this robot camera image for a scene graph. Name every distinct object you can see together with "
+    "its colour, and say where objects are relative to each other, one short sentence per relation, for "
+    "example: 'a red chair is left of an orange table.', 'a lime plant is on an orange table.', "
+    "'a blue car is in front of a green tree.' Use only these relations: left of, right of, in front of, "
+    "behind, next to, on, near. Answer with the sentences only."
+)
+
+
+class PaletteEntry(StageConfig):
+    colour: str = Field(min_length=1, description="Colour word used in captions, e.g. 'red', 'spring green'.")
+    hue_deg: float = Field(ge=0.0, lt=360.0, description="Hue of the category colour (HSV, degrees).")
+    supports: bool = Field(
+        False, description="Things can stand on it (tables, shelves): only these are said to carry another region."
+    )
+
+
+# The simulator's category colours (see sim/catalog.py), written out so the
+# captioner depends on no simulator code and a project can swap in its own.
+DEFAULT_PALETTE: dict[str, dict[str, Any]] = {
+    "chair": {"colour": "red", "hue_deg": 0},
+    "table": {"colour": "orange", "hue_deg": 30, "supports": True},
+    "lamp": {"colour": "yellow", "hue_deg": 60},
+    "plant": {"colour": "lime", "hue_deg": 90},
+    "tree": {"colour": "green", "hue_deg": 120},
+    "bench": {"colour": "spring green", "hue_deg": 150},
+    "bin": {"colour": "cyan", "hue_deg": 180},
+    "shelf": {"colour": "azure", "hue_deg": 210, "supports": True},
+    "car": {"colour": "blue", "hue_deg": 240},
+    "sofa": {"colour": "violet", "hue_deg": 270},
+    "door": {"colour": "magenta", "hue_deg": 300},
+    "crate": {"colour": "rose", "hue_deg": 330, "supports": True},
+}
+
+
+class HeuristicCaptionConfig(StageConfig):
+    """The OpenCV describer: saturated regions, named by the palette, related by geometry."""
+
+    palette: dict[str, PaletteEntry] = Field(
+        default_factory=lambda: {k: PaletteEntry(**v) for k, v in DEFAULT_PALETTE.items()},
+        description="Category name -> {colour, hue_deg}. Regions within hue_tolerance_deg of an entry are "
+        "named after it; other saturated regions become '<colour> object'.",
+    )
+    hue_tolerance_deg: float = Field(12.0, gt=0.0, le=60.0)
+    min_saturation: float = Field(0.6, gt=0.0, le=1.0, description="HSV saturation (0..1) a pixel needs to count.")
+    min_value: float = Field(0.1, ge=0.0, le=1.0, description="HSV value (0..1) a pixel needs (dark hue is noise).")
+    min_area_fraction: float = Field(
+        2.5e-4, gt=0.0, lt=0.5, description="Smallest region, as a fraction of the image (2.5e-4 = 5 px at 160x120)."
+    )
+    fringe_width_px: int = Field(
+        2,
+        ge=0,
+        le=16,
+        description="Regions at most this thin that touch another coloured region are colour fringes "
+        "(JPEG chroma blur between two objects), not objects.",
+    )
+    max_objects: int = Field(6, ge=1, le=64, description="Largest regions described per frame.")
+    analysis_max_side: int = Field(
+        320, ge=32, le=4096, description="Larger images are shrunk to this longest side before analysis."
+    )
+    describe_background: bool = Field(True, description="Add 'the view shows a wall and the floor.' etc.")
+
+    @field_validator("palette")
+    @classmethod
+    def _palette(cls, value: dict[str, PaletteEntry]) -> dict[str, PaletteEntry]:
+        for name in value:
+            if not name.strip() or name != name.strip().lower():
+                raise ValueError(f"palette category {name!r}: use a lower-case noun, e.g. 'chair'")
+        return value
+
+
+class HFCaptionConfig(HFModelConfig):
+    model: str = Field(DEFAULT_VLM, description="Image-text-to-text model: hub id or local folder.")
+    prompt: str = Field(DEFAULT_PROMPT, min_length=1)
+    max_new_tokens: int = Field(128, ge=1, le=32768)
+    batch_size: int = unkeyed(4, ge=1, le=4096, description="Images per generate() call.")
+
+
+class OpenAICaptionConfig(OpenAIEndpointConfig):
+    model: str = Field(DEFAULT_VLM, description="Model name as the server knows it.")
+    prompt: str = Field(DEFAULT_PROMPT, min_length=1)
+    max_tokens: int = Field(128, ge=1, le=32768)
+
+
+class CaptionConfig(BackendChoice):
+    BACKENDS = BACKENDS
+    backend: Backend = Field("heuristic", description="heuristic (offline default), transformers or openai.")
+    shard_size: int = unkeyed(
+        256, ge=1, le=1_000_000, description="Distinct frames per journal shard: work lost at most on a crash."
+    )
+    max_failed_fraction: float = unkeyed(
+        0.01,
+        ge=0.0,
+        le=1.0,
+        description="Commit only when at most this fraction of distinct frames failed; otherwise stop with an "
+        "error, keeping finished shards, so a rerun retries just the failures.",
+    )
+    heuristic: HeuristicCaptionConfig = Field(default_factory=HeuristicCaptionConfig)
+    transformers: HFCaptionConfig = Field(default_factory=HFCaptionConfig)
+    openai: OpenAICaptionConfig = Field(default_factory=OpenAICaptionConfig)

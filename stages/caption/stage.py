@@ -1,0 +1,148 @@
+"""The ``caption`` stage: decode's frames -> one caption per frame.
+
+* Identical frames (same JPEG bytes, by sha256) are captioned once.
+* Distinct frames are captioned ``shard_size`` at a time and every finished
+  shard is written to the entry's shard journal at once, so a run killed
+  after N of M frames keeps its work and the rerun captions only the rest.
+* A frame the backend gives up on is stored with ``ok = False`` and an
+  empty caption. When more than ``max_failed_fraction`` of the distinct
+  frames failed, the stage stops with an error instead of committing; the
+  journal keeps everything, and a rerun retries only the failed frames.
+
+The manifest records the backend, model id/revision (resolved commit for a
+hub model, a fingerprint for a local folder) and prompt, plus counters:
+``frames``, ``distinct_images``, ``duplicate_frames``, ``resumed`` (distinct
+frames found in the journal), ``captioned`` (computed by this run),
+``failed``.
+"""
+
+from __future__ import annotations
+
+import hashlib
+from collections.abc import Callable, Iterator
+
+from typing import Any
+
+import pyarrow as pa
+
+from pipeline.errors import StageError
+from pipeline.stage import InputTable, Stage, StageContext
+from schemas.captions import CAPTIONS
+from schemas.frame_ref import FRAME_REF_COLUMNS
+from stages.caption.backends.base import CaptionBackend
+from stages.caption.config import CaptionConfig
+from stages.llm_client.resumable import KeyedWork, configured_info
+
+#: what one journal row holds
+SHARD_SCHEMA = pa.schema(
+    [
+        pa.field("image_sha256", pa.string(), nullable=False),
+        pa.field("caption", pa.string(), nullable=False),
+        pa.field("ok", pa.bool_(), nullable=False),
+    ]
+)
+READ_BATCH = 256
+WRITE_BATCH = 4096
+
+
+class CaptionStage(Stage[CaptionConfig]):
+    name = "caption"
+    version = "1"
+    config_model = CaptionConfig
+    inputs = ("decode",)
+    output = CAPTIONS
+    packages = ("opencv-python-headless", "numpy", "torch", "transformers")
+
+    def key_extras(self, config: CaptionConfig) -> dict[str, Any]:
+        if config.backend != "transformers":
+            return {}
+        from stages.llm_client.hf import local_model_extras
+
+        return local_model_extras(config.transformers.model)
+
+    def make_backend(self, config: CaptionConfig) -> CaptionBackend:
+        """The backend the config selects (tests override this to count calls)."""
+        from stages.caption.backends import make_backend
+
+        return make_backend(config)
+
+    def run(self, ctx: StageContext[CaptionConfig]) -> Iterator[pa.RecordBatch]:
+        cfg = ctx.config
+        frames = ctx.inputs["decode"]
+        report = ctx.report
+
+        # pass 1: frame refs and image digests (images are not kept)
+        refs: dict[str, list[int | str]] = {c: [] for c in FRAME_REF_COLUMNS}
+        digests: list[str] = []
+        for batch in frames.iter_batches(columns=[*FRAME_REF_COLUMNS, "image"], batch_size=READ_BATCH):
+            for c in FRAME_REF_COLUMNS:
+                refs[c].extend(batch.column(c).to_pylist())
+            digests.extend(hashlib.sha256(b).hexdigest() for b in batch.column("image").to_pylist())
+        distinct = len(set(digests))
+        work = KeyedWork(ctx.shards, SHARD_SCHEMA, key="image_sha256", ok="ok")
+        todo = {d for d in digests if work.needs(d)}
+        report.count("frames", len(digests))
+        report.count("distinct_images", distinct)
+        report.count("duplicate_frames", len(digests) - distinct)
+        report.count("resumed", distinct - len(todo))
+        ctx.progress.set_total(len(todo))
+
+        if todo:
+            backend = self.make_backend(cfg)
+            try:
+                work.run(self._pending(frames, digests, todo), self._compute(backend), cfg.shard_size, ctx.progress)
+                report.info.update(backend.describe_info())
+            finally:
+                backend.close()
+        else:  # everything came from the journal
+            report.info.update(configured_info(cfg))
+        report.count("captioned", work.computed)
+        failed = len(work.failed)
+        report.count("failed", failed)
+        if failed:
+            share = failed / max(distinct, 1)
+            last = report.info.get("last_error", "")
+            msg = f"caption: {failed} of {distinct} distinct frames failed" + (f" (last error: {last})" if last else "")
+            if share > cfg.max_failed_fraction:
+                raise StageError(
+                    f"{msg}, more than stages.caption.max_failed_fraction = {cfg.max_failed_fraction:g}; finished "
+                    "captions are kept, so rerunning retries only the failed frames (or raise the limit to accept them)"
+                )
+            report.warn(f"{msg}; stored with ok = false and an empty caption")
+
+        n = len(digests)
+        for start in range(0, n, WRITE_BATCH):
+            stop = min(n, start + WRITE_BATCH)
+            rows = [work.done.get(d) or work.failed[d] for d in digests[start:stop]]
+            yield pa.RecordBatch.from_pydict(
+                {
+                    **{c: refs[c][start:stop] for c in FRAME_REF_COLUMNS},
+                    "image_sha256": digests[start:stop],
+                    "caption": [r["caption"] for r in rows],
+                    "ok": [r["ok"] for r in rows],
+                },
+                schema=CAPTIONS.arrow,
+            )
+
+    @staticmethod
+    def _pending(frames: InputTable, digests: list[str], todo: set[str]) -> Iterator[tuple[str, bytes]]:
+        """(digest, JPEG bytes) of the frames still to caption, reading only image batches that hold one."""
+        row = 0
+        for batch in frames.iter_batches(columns=["image"], batch_size=READ_BATCH):
+            n = batch.num_rows
+            if any(d in todo for d in digests[row : row + n]):
+                images = batch.column("image")
+                for i in range(n):
+                    if digests[row + i] in todo:
+                        yield digests[row + i], images[i].as_py()
+            row += n
+
+    @staticmethod
+    def _compute(backend: CaptionBackend) -> Callable[[list[bytes]], list[dict[str, object]]]:
+        def compute(images: list[bytes]) -> list[dict[str, object]]:
+            captions = backend.caption_batch(images)
+            if len(captions) != len(images):
+                raise StageError(f"caption backend {backend.name} returned {len(captions)} captions for {len(images)} images")
+            return [{"caption": c or "", "ok": c is not None} for c in captions]
+
+        return compute

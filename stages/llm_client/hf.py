@@ -1,0 +1,298 @@
+"""Loading Hugging Face models for the ``transformers`` backends, and greedy
+batched generation.
+
+A model is named by a hub id (``Qwen/Qwen2.5-VL-3B-Instruct``, optionally
+pinned with ``revision``) or a local folder written by ``save_pretrained``;
+both go through the same ``from_pretrained`` calls. Every way loading can
+fail that a user can fix (a missing folder, no network for a hub id, a model
+of the wrong kind, a processor that needs a missing package) becomes one
+:class:`~pipeline.errors.ConfigError` naming the config field and the fix.
+
+torch and transformers are imported inside the functions.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Literal
+
+from pydantic import Field
+
+from pipeline.errors import ConfigError
+from pipeline.stage import StageConfig, unkeyed
+
+Kind = Literal["image-text-to-text", "causal-lm"]
+DType = Literal["auto", "float32", "bfloat16", "float16"]
+
+
+class HFModelConfig(StageConfig):
+    """How to load and run one transformers model (shared by caption and triples)."""
+
+    model: str = Field(description="Hub id (org/name) or a local folder saved with save_pretrained.")
+    revision: str | None = Field(
+        None, description="Hub branch, tag or commit; pin a commit for reproducible entries. Ignored for folders."
+    )
+    dtype: DType = Field(
+        "auto", description="Weights/compute dtype; auto = bfloat16 on CUDA (float16 without bf16), float32 on CPU."
+    )
+    device: str = unkeyed("auto", description="auto, cpu, cuda, cuda:N or mps (with dtype auto it picks the dtype).")
+    batch_size: int = unkeyed(8, ge=1, le=4096, description="Prompts per generate() call.")
+    max_new_tokens: int = Field(128, ge=1, le=32768)
+    trust_remote_code: bool = Field(False, description="Allow model code from the hub repo (only for repos you trust).")
+
+
+@dataclass
+class LoadedModel:
+    model: Any
+    #: the processor (image-text-to-text) or the tokenizer (causal LM)
+    processor: Any
+    tokenizer: Any
+    device: str
+    dtype: Any
+    info: dict[str, Any] = field(default_factory=dict)
+
+
+def _transformers_kwargs_dtype(dtype: Any) -> dict[str, Any]:
+    import transformers
+
+    major, minor = (int(x) for x in transformers.__version__.split(".")[:2])
+    return {"dtype": dtype} if (major, minor) >= (4, 56) else {"torch_dtype": dtype}
+
+
+def resolve_device(spec: str, where: str) -> str:
+    import torch
+
+    s = spec.strip().lower()
+    if s == "auto":
+        if torch.cuda.is_available():
+            return "cuda"
+        mps = getattr(torch.backends, "mps", None)
+        if mps is not None and mps.is_available():
+            return "mps"
+        return "cpu"
+    if s.startswith("cuda"):
+        if not torch.cuda.is_available():
+            raise ConfigError(f"{where}.device: '{spec}' asked for, but torch sees no CUDA GPU; use 'cpu' or 'auto'")
+        return s
+    if s == "mps":
+        mps = getattr(torch.backends, "mps", None)
+        if mps is None or not mps.is_available():
+            raise ConfigError(f"{where}.device: 'mps' asked for, but this torch has no MPS device; use 'cpu' or 'auto'")
+        return s
+    if s == "cpu":
+        return s
+    raise ConfigError(f"{where}.device: unknown device '{spec}'; use auto, cpu, cuda, cuda:N or mps")
+
+
+def resolve_dtype(spec: DType, device: str) -> Any:
+    import torch
+
+    if spec == "auto":
+        if device.startswith("cuda"):
+            return torch.bfloat16 if torch.cuda.is_bf16_supported() else torch.float16
+        if device == "mps":
+            return torch.float16
+        return torch.float32
+    return {"float32": torch.float32, "bfloat16": torch.bfloat16, "float16": torch.float16}[spec]
+
+
+def model_source(model: str, where: str, example: str) -> tuple[str, bool]:
+    """(what to pass to from_pretrained, is it a local folder)."""
+    path = Path(model).expanduser()
+    if path.exists():
+        if not path.is_dir() or not (path / "config.json").is_file():
+            raise ConfigError(
+                f"{where}.model: '{model}' is not a model folder (no config.json in it); point it at a folder "
+                f"written by save_pretrained or use a hub id such as {example}"
+            )
+        return str(path), True
+    looks_local = model.startswith(("/", "./", "../", "~", ".\\")) or model.count("/") > 1 or "\\" in model
+    if looks_local:
+        raise ConfigError(
+            f"{where}.model: local model folder '{model}' does not exist; fix the path or use a hub id such as {example}"
+        )
+    return model, False
+
+
+def local_model_extras(model: str) -> dict[str, str]:
+    """Key material for a model named by a local folder: its fingerprint, so
+    replacing the weights in place rebuilds the entries made with them. Hub
+    ids need none: their revision is in the config."""
+    path = Path(model).expanduser()
+    if path.is_dir() and (path / "config.json").is_file():
+        return {"model_fingerprint": folder_fingerprint(str(path))}
+    return {}
+
+
+def folder_fingerprint(path: str) -> str:
+    """sha256 over config.json and the names and sizes of the weight files:
+    cheap, and it changes when a folder's model is replaced."""
+    h = hashlib.sha256()
+    root = Path(path)
+    cfg = root / "config.json"
+    if cfg.is_file():
+        h.update(cfg.read_bytes())
+    for p in sorted(root.iterdir()):
+        if p.suffix in (".safetensors", ".bin", ".json", ".model", ".jinja") and p.is_file():
+            h.update(f"{p.name}:{p.stat().st_size}\n".encode())
+    return h.hexdigest()[:16]
+
+
+def _hub_error(where: str, model: str, revision: str | None, exc: BaseException) -> ConfigError:
+    reason = " ".join(str(exc).split())
+    if len(reason) > 200:
+        reason = reason[:200] + "..."
+    rev = f" at revision '{revision}'" if revision else ""
+    offline = " (this machine may be offline)" if os.environ.get("HF_HUB_OFFLINE") != "1" else ""
+    return ConfigError(
+        f"{where}.model: cannot load '{model}'{rev} from the Hugging Face hub{offline}: {reason}. "
+        f"Download it on a machine with network (`hf download {model}`), copy the folder here and set "
+        f"{where}.model to its path"
+    )
+
+
+def _check_kind(config: Any, kind: Kind, where: str, model: str, example: str) -> None:
+    """Reject a model whose architecture transformers cannot load as ``kind``."""
+    try:
+        from transformers.models.auto import modeling_auto
+    except ImportError:  # pragma: no cover - very old transformers: loading reports it
+        return
+    names = (
+        modeling_auto.MODEL_FOR_IMAGE_TEXT_TO_TEXT_MAPPING_NAMES
+        if kind == "image-text-to-text"
+        else modeling_auto.MODEL_FOR_CAUSAL_LM_MAPPING_NAMES
+    )
+    model_type = getattr(config, "model_type", None)
+    if model_type is not None and model_type not in names and not getattr(config, "auto_map", None):
+        what = "an image-text-to-text (vision-language)" if kind == "image-text-to-text" else "a causal language"
+        raise ConfigError(
+            f"{where}.model: '{model}' is a '{model_type}' model, which transformers cannot load as {what} "
+            f"model; choose one that is, e.g. {example}"
+        )
+
+
+def load_model(cfg: HFModelConfig, kind: Kind, where: str, example: str) -> LoadedModel:
+    """Load processor/tokenizer and model for ``kind``, on the configured device and dtype."""
+    try:
+        import torch  # noqa: F401
+        import transformers
+    except ImportError as exc:
+        raise ConfigError(
+            f"{where}: the transformers backend needs torch and transformers ({exc}); "
+            "install the ml extra: pip install -e '.[ml]'"
+        ) from None
+    from transformers import AutoConfig
+
+    src, local = model_source(cfg.model, where, example)
+    rev = None if local else cfg.revision
+    common: dict[str, Any] = {"revision": rev, "trust_remote_code": cfg.trust_remote_code}
+    try:
+        config = AutoConfig.from_pretrained(src, **common)
+    except OSError as exc:
+        if local:
+            raise ConfigError(f"{where}.model: cannot read the model config in '{src}': {exc}") from None
+        raise _hub_error(where, cfg.model, rev, exc) from None
+    except ValueError as exc:
+        raise ConfigError(f"{where}.model: transformers does not know the model in '{cfg.model}': {exc}") from None
+    _check_kind(config, kind, where, cfg.model, example)
+
+    device = resolve_device(cfg.device, where)
+    dtype = resolve_dtype(cfg.dtype, device)
+    try:
+        if kind == "image-text-to-text":
+            from transformers import AutoModelForImageTextToText, AutoProcessor
+
+            processor = AutoProcessor.from_pretrained(src, **common)
+            tokenizer = getattr(processor, "tokenizer", None)
+            if tokenizer is None or getattr(processor, "image_processor", None) is None:
+                raise ConfigError(
+                    f"{where}.model: '{cfg.model}' ships no image processor, so it cannot read images; "
+                    f"choose a vision-language model such as {example}"
+                )
+            model = AutoModelForImageTextToText.from_pretrained(src, **common, **_transformers_kwargs_dtype(dtype))
+        else:
+            from transformers import AutoModelForCausalLM, AutoTokenizer
+
+            processor = tokenizer = AutoTokenizer.from_pretrained(src, **common)
+            model = AutoModelForCausalLM.from_pretrained(src, **common, **_transformers_kwargs_dtype(dtype))
+    except ConfigError:
+        raise
+    except OSError as exc:
+        if local:
+            raise ConfigError(f"{where}.model: cannot load the model files in '{src}': {exc}") from None
+        raise _hub_error(where, cfg.model, rev, exc) from None
+    except ImportError as exc:
+        raise ConfigError(
+            f"{where}.model: loading '{cfg.model}' needs a package that is not installed ({exc}); install it "
+            "(Qwen2-VL-family processors need torchvision) and rerun"
+        ) from None
+    except ValueError as exc:
+        raise ConfigError(f"{where}.model: transformers cannot load '{cfg.model}' as {kind}: {exc}") from None
+
+    tokenizer.padding_side = "left"  # decoder-only batched generation pads on the left
+    if tokenizer.pad_token_id is None:
+        tokenizer.pad_token = tokenizer.eos_token
+    model.to(device)
+    model.eval()
+    info: dict[str, Any] = {
+        "model": cfg.model,
+        "revision": cfg.revision if not local else None,
+        "model_type": getattr(config, "model_type", None),
+        "dtype": str(dtype).replace("torch.", ""),
+        "device": device,
+        "transformers": transformers.__version__,
+    }
+    commit = getattr(config, "_commit_hash", None)
+    if commit and not local:
+        info["resolved_revision"] = commit
+    if local:
+        info["local_fingerprint"] = folder_fingerprint(src)
+    return LoadedModel(model=model, processor=processor, tokenizer=tokenizer, device=device, dtype=dtype, info=info)
+
+
+def generate_greedy(loaded: LoadedModel, inputs: Any, max_new_tokens: int, where: str) -> list[str]:
+    """Greedy-decode a padded batch; returns only the new text of each row."""
+    import torch
+
+    inputs = inputs.to(loaded.device)
+    if loaded.dtype != torch.float32:  # pixel values follow the weights' dtype
+        for k, v in list(inputs.items()):
+            if torch.is_tensor(v) and v.is_floating_point():
+                inputs[k] = v.to(loaded.dtype)
+    tok = loaded.tokenizer
+    gen_cfg = loaded.model.generation_config
+    kwargs: dict[str, Any] = {"max_new_tokens": max_new_tokens, "do_sample": False, "num_beams": 1}
+    # a checkpoint's sampling defaults would only draw warnings under greedy decoding
+    for name in ("temperature", "top_p", "top_k", "min_p", "typical_p"):
+        if getattr(gen_cfg, name, None) is not None:
+            kwargs[name] = None
+    if gen_cfg.pad_token_id is None:
+        kwargs["pad_token_id"] = tok.pad_token_id
+    try:
+        with torch.inference_mode():
+            out = loaded.model.generate(**inputs, **kwargs)
+    except torch.OutOfMemoryError:
+        raise ConfigError(
+            f"{where}.batch_size: {loaded.device} ran out of memory generating a batch of {len(inputs['input_ids'])}; "
+            "lower batch_size (or max_new_tokens, or use a smaller dtype)"
+        ) from None
+    new = out[:, inputs["input_ids"].shape[1] :]
+    texts = tok.batch_decode(new, skip_special_tokens=True, clean_up_tokenization_spaces=False)
+    return [t.strip() for t in texts]
+
+
+def chat_text(template_owner: Any, messages: list[dict[str, Any]], where: str, model: str, **template_kwargs: Any) -> str:
+    """The prompt string for ``messages`` through the model's own chat template."""
+    if getattr(template_owner, "chat_template", None) is None:
+        tok = getattr(template_owner, "tokenizer", None)
+        if tok is not None and getattr(tok, "chat_template", None) is not None:
+            template_owner = tok
+        else:
+            raise ConfigError(
+                f"{where}.model: '{model}' has no chat template, so prompts cannot be formatted for it; use an "
+                "instruction-tuned (chat) checkpoint"
+            )
+    return template_owner.apply_chat_template(messages, add_generation_prompt=True, tokenize=False, **template_kwargs)

@@ -1,0 +1,41 @@
+"""Triples from an OpenAI-compatible chat-completions server."""
+
+from __future__ import annotations
+
+from typing import Any
+
+from stages.llm_client.openai_client import OpenAIChatClient
+from stages.triples.backends.base import LLMExtractor, TripleResult
+from stages.triples.config import OpenAITriplesConfig
+
+WHERE = "stages.triples.openai"
+
+
+class OpenAITripleBackend:
+    name = "openai"
+
+    def __init__(self, config: OpenAITriplesConfig, max_triples: int) -> None:
+        self.cfg = config
+        self.client = OpenAIChatClient(config, WHERE)
+        self.extractor = LLMExtractor(config, self.client.complete_many, max_triples)
+
+    def triples_batch(self, captions: list[str]) -> list[TripleResult]:
+        return self.extractor.triples_batch(captions)
+
+    def describe_info(self) -> dict[str, Any]:
+        info: dict[str, Any] = {
+            "backend": self.name,
+            "model": self.cfg.model,
+            "base_url": self.cfg.base_url,
+            "prompt": self.cfg.prompt,
+            "http_attempts": self.client.attempts,
+            **self.extractor.info(),
+        }
+        if self.client.served:
+            info["served"] = dict(self.client.served)
+        if self.client.last_error:
+            info["last_error"] = self.client.last_error
+        return info
+
+    def close(self) -> None:
+        pass

@@ -1,0 +1,99 @@
+"""Config of the ``triples`` stage: ``[stages.triples]`` plus one sub-table per backend.
+
+.. code-block:: toml
+
+    [stages.triples]
+    backend = "rules"                 # or "transformers", "openai"
+
+    [stages.triples.openai]
+    base_url = "http://localhost:8000/v1"
+    model = "Qwen/Qwen3-8B"
+    extra_body = { chat_template_kwargs = { enable_thinking = false } }
+
+As for caption, only the selected backend's table is part of the resolved
+config (and so of the key).
+"""
+
+from __future__ import annotations
+
+from typing import Any, Literal
+
+from pydantic import Field, field_validator
+
+from pipeline.stage import StageConfig, unkeyed
+from stages.llm_client.hf import HFModelConfig
+from stages.llm_client.openai_client import OpenAIEndpointConfig
+from stages.llm_client.selection import BackendChoice
+
+Backend = Literal["rules", "transformers", "openai"]
+BACKENDS: tuple[str, ...] = ("rules", "transformers", "openai")
+
+DEFAULT_LLM = "Qwen/Qwen3-8B"
+CAPTION_SLOT = "{caption}"
+
+DEFAULT_PROMPT = (
+    "Extract the spatial relations stated in this image caption as (subject, predicate, object) triples. "
+    "Subjects and objects are short object names (one noun, e.g. chair, table, floor). The predicate is one "
+    "of: left of, right of, in front of, behind, next to, on, near. Answer with a JSON array only, for "
+    'example [["chair", "left of", "table"], ["plant", "on", "table"]], or [] when the caption states no '
+    "relation.\n\nCaption: " + CAPTION_SLOT
+)
+DEFAULT_RETRY_PROMPT = (
+    "That answer could not be read. Reply with only a JSON array of [subject, predicate, object] arrays, "
+    "or [] if the caption states no relation."
+)
+
+
+class RulesConfig(StageConfig):
+    keep_modifiers: bool = Field(
+        False, description="Keep colour/size words in entities ('red chair'); default keeps the head noun ('chair')."
+    )
+
+
+class TriplePrompts(StageConfig):
+    """The two messages an LLM backend sends."""
+
+    prompt: str = Field(DEFAULT_PROMPT, description="User message; {caption} is replaced by the caption.")
+    retry_prompt: str = Field(
+        DEFAULT_RETRY_PROMPT, min_length=1, description="Follow-up message after an unreadable answer."
+    )
+
+    @field_validator("prompt")
+    @classmethod
+    def _caption_slot(cls, value: str) -> str:
+        if CAPTION_SLOT not in value:
+            raise ValueError(f"must contain {CAPTION_SLOT} where the caption goes")
+        return value
+
+
+class HFTriplesConfig(HFModelConfig, TriplePrompts):
+    model: str = Field(DEFAULT_LLM, description="Causal LM: hub id or local folder.")
+    max_new_tokens: int = Field(256, ge=1, le=32768)
+    chat_template_kwargs: dict[str, Any] = Field(
+        default_factory=lambda: {"enable_thinking": False},
+        description="Extra variables for the chat template (Qwen3: enable_thinking).",
+    )
+
+
+class OpenAITriplesConfig(OpenAIEndpointConfig, TriplePrompts):
+    model: str = Field(DEFAULT_LLM, description="Model name as the server knows it.")
+    max_tokens: int = Field(512, ge=1, le=32768)
+
+
+class TriplesConfig(BackendChoice):
+    BACKENDS = BACKENDS
+    backend: Backend = Field("rules", description="rules (offline default), transformers or openai.")
+    max_triples: int = Field(64, ge=1, le=10_000, description="Triples kept per frame (first ones win).")
+    shard_size: int = unkeyed(
+        1024, ge=1, le=1_000_000, description="Distinct captions per journal shard: work lost at most on a crash."
+    )
+    max_failed_fraction: float = unkeyed(
+        0.01,
+        ge=0.0,
+        le=1.0,
+        description="Commit only when at most this fraction of distinct captions got no answer from the "
+        "backend (request failures; unparsable answers are results, flagged parsed = false).",
+    )
+    rules: RulesConfig = Field(default_factory=RulesConfig)
+    transformers: HFTriplesConfig = Field(default_factory=HFTriplesConfig)
+    openai: OpenAITriplesConfig = Field(default_factory=OpenAITriplesConfig)

@@ -1,0 +1,140 @@
+"""The ``triples`` stage: captions -> (subject, predicate, object) triples per frame.
+
+Identical captions are read once (heuristic captions repeat a lot; LLM
+calls cost). Work goes in journal shards like the caption stage, so an LLM
+backend resumes after a crash. Per frame:
+
+* a caption that failed upstream (``ok = False``): no triples, ``parsed = False``
+  (counted as ``caption_failed``);
+* an answer that cannot be read even after the retry: no triples,
+  ``parsed = False`` (counted as ``unparsed``);
+* otherwise the triples (possibly none), ``parsed = True``.
+
+Counters: ``frames``, ``distinct_captions``, ``resumed``, ``computed``,
+``unparsed``, ``caption_failed``, ``failed`` (no answer from the backend),
+``triples`` (total rows' triples), ``unknown_predicates`` (LLM predicates
+outside the vocabulary, kept as written).
+"""
+
+from __future__ import annotations
+
+import hashlib
+from collections.abc import Iterator
+from typing import Any
+
+import pyarrow as pa
+
+from pipeline.errors import StageError
+from pipeline.stage import Stage, StageContext
+from schemas.frame_ref import FRAME_REF_COLUMNS
+from schemas.triples import TRIPLE, TRIPLES
+from stages.llm_client.resumable import KeyedWork, configured_info
+from stages.triples.backends.base import TripleBackend
+from stages.triples.config import TriplesConfig
+
+SHARD_SCHEMA = pa.schema(
+    [
+        pa.field("caption_sha256", pa.string(), nullable=False),
+        pa.field("triples", pa.list_(TRIPLE), nullable=False),
+        pa.field("parsed", pa.bool_(), nullable=False),
+        pa.field("ok", pa.bool_(), nullable=False),
+    ]
+)
+_NO_CAPTION = ""  # key of frames whose caption failed upstream
+WRITE_BATCH = 4096
+
+
+class TriplesStage(Stage[TriplesConfig]):
+    name = "triples"
+    version = "1"
+    config_model = TriplesConfig
+    inputs = ("caption",)
+    output = TRIPLES
+    packages = ("torch", "transformers")
+
+    def key_extras(self, config: TriplesConfig) -> dict[str, Any]:
+        if config.backend != "transformers":
+            return {}
+        from stages.llm_client.hf import local_model_extras
+
+        return local_model_extras(config.transformers.model)
+
+    def make_backend(self, config: TriplesConfig) -> TripleBackend:
+        from stages.triples.backends import make_backend
+
+        return make_backend(config)
+
+    def run(self, ctx: StageContext[TriplesConfig]) -> Iterator[pa.RecordBatch]:
+        cfg = ctx.config
+        report = ctx.report
+        table = ctx.inputs["caption"].read([*FRAME_REF_COLUMNS, "caption", "ok"])
+        ref_arrays = {c: table.column(c).combine_chunks() for c in FRAME_REF_COLUMNS}
+        captions = table.column("caption").to_pylist()
+        oks = table.column("ok").to_pylist()
+        keys = [hashlib.sha256(c.encode()).hexdigest() if ok else _NO_CAPTION for c, ok in zip(captions, oks)]
+        text_of = {k: c for k, c in zip(keys, captions) if k}
+        work = KeyedWork(ctx.shards, SHARD_SCHEMA, key="caption_sha256", ok="ok")
+        todo = [k for k in text_of if work.needs(k)]
+        report.count("frames", len(keys))
+        report.count("distinct_captions", len(text_of))
+        report.count("resumed", len(text_of) - len(todo))
+        report.count("caption_failed", sum(1 for k in keys if not k))
+        ctx.progress.set_total(len(todo))
+
+        if todo:
+            backend = self.make_backend(cfg)
+            try:
+
+                def compute(texts: list[str]) -> list[dict[str, Any]]:
+                    results = backend.triples_batch(texts)
+                    if len(results) != len(texts):
+                        raise StageError(f"triples backend {backend.name} returned {len(results)} results for {len(texts)} captions")
+                    return [
+                        {
+                            "triples": [{"subject": s, "predicate": p, "object": o} for s, p, o in r.triples],
+                            "parsed": r.parsed,
+                            "ok": r.ok,
+                        }
+                        for r in results
+                    ]
+
+                work.run(((k, text_of[k]) for k in todo), compute, cfg.shard_size, ctx.progress)
+                info = backend.describe_info()
+            finally:
+                backend.close()
+            if "unknown_predicates" in info:
+                report.count("unknown_predicates", int(info["unknown_predicates"]))
+            report.info.update(info)
+        else:
+            report.info.update(configured_info(cfg))
+        report.count("computed", work.computed)
+
+        failed = len(work.failed)
+        report.count("failed", failed)
+        if failed:
+            msg = f"triples: {failed} of {len(text_of)} distinct captions got no answer from the backend"
+            last = report.info.get("last_error")
+            msg += f" (last error: {last})" if last else ""
+            if failed / max(len(text_of), 1) > cfg.max_failed_fraction:
+                raise StageError(
+                    f"{msg}, more than stages.triples.max_failed_fraction = {cfg.max_failed_fraction:g}; finished "
+                    "work is kept, so rerunning retries only those (or raise the limit to accept them)"
+                )
+            report.warn(f"{msg}; stored with no triples and parsed = false")
+
+        empty = {"triples": [], "parsed": False}
+        rows = [(work.done.get(k) or work.failed.get(k) or empty) if k else empty for k in keys]
+        report.count("unparsed", sum(1 for k, r in zip(keys, rows) if k and not r["parsed"] and r.get("ok", True)))
+        report.count("triples", sum(len(r["triples"]) for r in rows))
+        n = len(keys)
+        for start in range(0, n, WRITE_BATCH):
+            stop = min(n, start + WRITE_BATCH)
+            part = rows[start:stop]
+            yield pa.RecordBatch.from_pydict(
+                {
+                    **{c: ref_arrays[c].slice(start, stop - start) for c in FRAME_REF_COLUMNS},
+                    "triples": [r["triples"] for r in part],
+                    "parsed": [r["parsed"] for r in part],
+                },
+                schema=TRIPLES.arrow,
+            )

@@ -1,0 +1,152 @@
+"""A loopback server that speaks enough of the OpenAI chat-completions API for tests.
+
+``POST /v1/chat/completions`` answers in the OpenAI response shape. What it
+answers comes from ``responder(body) -> str | int`` (an int is an HTTP error
+status); by default an image request is answered "caption <first 12 hex of
+the sha256 of the decoded image bytes>" and a text request "[]". Tests can
+also queue per-request behaviour in arrival order (``stub.queue("delay",
+1.0)``, ``stub.queue("status", 500)``) and require an API key.
+
+It binds 127.0.0.1 on a free port, serves from a daemon thread, records
+every request (body and headers), and stops when the ``with`` block ends.
+"""
+
+from __future__ import annotations
+
+import base64
+import hashlib
+import json
+import threading
+import time
+from collections import deque
+from collections.abc import Callable
+from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
+from typing import Any
+
+Responder = Callable[[dict[str, Any]], "str | int"]
+
+
+def image_bytes(body: dict[str, Any]) -> list[bytes]:
+    """The images sent in a chat request (decoded from their data URLs)."""
+    out = []
+    for m in body.get("messages", []):
+        content = m.get("content")
+        if isinstance(content, list):
+            for part in content:
+                if part.get("type") == "image_url":
+                    url = part["image_url"]["url"]
+                    out.append(base64.b64decode(url.split(",", 1)[1]))
+    return out
+
+
+def user_text(body: dict[str, Any]) -> str:
+    """Text of the first user message."""
+    for m in body.get("messages", []):
+        if m.get("role") == "user":
+            c = m.get("content")
+            if isinstance(c, str):
+                return c
+            return "".join(p.get("text", "") for p in c if p.get("type") == "text")
+    return ""
+
+
+def default_responder(body: dict[str, Any]) -> str:
+    imgs = image_bytes(body)
+    if imgs:
+        return "caption " + hashlib.sha256(imgs[0]).hexdigest()[:12]
+    return "[]"
+
+
+class OpenAIStub:
+    def __init__(self, responder: Responder | None = None, api_key: str | None = None) -> None:
+        self.responder: Responder = responder or default_responder
+        self.api_key = api_key
+        self.requests: list[dict[str, Any]] = []
+        self.headers: list[dict[str, str]] = []
+        self._script: deque[tuple[str, float]] = deque()
+        self._lock = threading.Lock()
+        self._server: ThreadingHTTPServer | None = None
+        self._thread: threading.Thread | None = None
+
+    # -- control -----------------------------------------------------------
+    def queue(self, action: str, value: float) -> None:
+        """Behaviour of the next unscripted request: ("delay", seconds) then answer normally,
+        or ("status", code) to answer that HTTP error."""
+        assert action in ("delay", "status")
+        with self._lock:
+            self._script.append((action, value))
+
+    @property
+    def base_url(self) -> str:
+        assert self._server is not None
+        return f"http://127.0.0.1:{self._server.server_address[1]}/v1"
+
+    def __enter__(self) -> OpenAIStub:
+        stub = self
+
+        class Handler(BaseHTTPRequestHandler):
+            protocol_version = "HTTP/1.1"
+
+            def log_message(self, format: str, *args: Any) -> None:  # noqa: A002 - quiet
+                pass
+
+            def _send(self, status: int, payload: dict[str, Any]) -> None:
+                data = json.dumps(payload).encode()
+                try:
+                    self.send_response(status)
+                    self.send_header("Content-Type", "application/json")
+                    self.send_header("Content-Length", str(len(data)))
+                    self.end_headers()
+                    self.wfile.write(data)
+                except (BrokenPipeError, ConnectionResetError):
+                    pass  # the client gave up (a timeout test)
+
+            def do_POST(self) -> None:  # noqa: N802 - http.server naming
+                length = int(self.headers.get("Content-Length", "0"))
+                raw = self.rfile.read(length)
+                if self.path.rstrip("/") != "/v1/chat/completions":
+                    self._send(404, {"error": {"message": f"no route {self.path}"}})
+                    return
+                if stub.api_key is not None and self.headers.get("Authorization") != f"Bearer {stub.api_key}":
+                    self._send(401, {"error": {"message": "invalid api key", "type": "invalid_request_error"}})
+                    return
+                body = json.loads(raw)
+                with stub._lock:
+                    stub.requests.append(body)
+                    stub.headers.append(dict(self.headers))
+                    action = stub._script.popleft() if stub._script else None
+                if action is not None and action[0] == "delay":
+                    time.sleep(action[1])
+                if action is not None and action[0] == "status":
+                    self._send(int(action[1]), {"error": {"message": f"scripted {int(action[1])}"}})
+                    return
+                answer = stub.responder(body)
+                if isinstance(answer, int):
+                    self._send(answer, {"error": {"message": f"responder said {answer}"}})
+                    return
+                self._send(
+                    200,
+                    {
+                        "id": f"chatcmpl-{len(stub.requests)}",
+                        "object": "chat.completion",
+                        "created": 0,
+                        "model": body.get("model", ""),
+                        "system_fingerprint": "stub-1",
+                        "choices": [
+                            {"index": 0, "message": {"role": "assistant", "content": answer}, "finish_reason": "stop"}
+                        ],
+                        "usage": {"prompt_tokens": 1, "completion_tokens": 1, "total_tokens": 2},
+                    },
+                )
+
+        self._server = ThreadingHTTPServer(("127.0.0.1", 0), Handler)
+        self._server.daemon_threads = True
+        self._thread = threading.Thread(target=self._server.serve_forever, kwargs={"poll_interval": 0.05}, daemon=True)
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        assert self._server is not None and self._thread is not None
+        self._server.shutdown()
+        self._server.server_close()
+        self._thread.join(timeout=5)

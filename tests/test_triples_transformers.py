@@ -1,0 +1,72 @@
+"""The transformers triples backend on tiny causal LMs the test builds: batching, decoding, retries."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+pytest.importorskip("transformers")
+
+from pipeline.errors import ConfigError  # noqa: E402
+from stages.triples.backends.hf import HFTripleBackend  # noqa: E402
+from stages.triples.config import HFTriplesConfig  # noqa: E402
+from tests.caption_plugin import build, jpeg, project, save_tiny_llava, save_tiny_lm, synthetic_scene  # noqa: E402
+
+CAPTIONS = ["a red chair is left of an orange table.", "a lamp is near the door and a bin is behind it.", "the view shows a wall and the floor.", "a car"]
+
+
+@pytest.fixture(scope="module")
+def lm(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    return save_tiny_lm(tmp_path_factory.mktemp("tiny-lm"))
+
+
+@pytest.fixture(scope="module")
+def tuple_lm(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """Greedy decoding always says token 0, which spells a triple."""
+    return save_tiny_lm(tmp_path_factory.mktemp("tuple-lm"), first_tokens=["(chair,Ġon,Ġtable)"], constant=True)
+
+
+def test_random_lm_output_is_unreadable_retried_once_and_flagged(lm: Path) -> None:
+    cfg = HFTriplesConfig(model=str(lm), batch_size=8, max_new_tokens=5, device="cpu")
+    backend = HFTripleBackend(cfg, max_triples=16)
+    results = backend.triples_batch(CAPTIONS)
+    assert [(r.triples, r.parsed, r.ok) for r in results] == [([], False, True)] * 4
+    assert backend.generate_calls == 2  # one batch, one retry batch
+    info = backend.describe_info()
+    assert info["retried"] == 4 and info["unparsed"] == 4 and info["chat_template"] is True
+    # greedy batched decoding = one prompt at a time (left padding is masked out)
+    one = HFTripleBackend(cfg.model_copy(update={"batch_size": 1}), max_triples=16)
+    texts = [[{"role": "user", "content": c}] for c in CAPTIONS]
+    assert one._complete(texts) == backend._complete(texts)
+    assert len(set(backend._complete(texts))) > 1
+
+
+def test_chat_template_kwargs_reach_the_template(lm: Path) -> None:
+    conv = [{"role": "user", "content": "hi"}]
+    off = HFTripleBackend(HFTriplesConfig(model=str(lm), device="cpu"), 8)._text(conv)
+    on = HFTripleBackend(HFTriplesConfig(model=str(lm), device="cpu", chat_template_kwargs={}), 8)._text(conv)
+    assert off.endswith("<|im_start|>assistant\n<think>\n\n</think>\n\n") and on.endswith("<|im_start|>assistant\n")
+
+
+def test_stage_with_a_model_that_answers_a_triple(tuple_lm: Path, tmp_path: Path) -> None:
+    images = [jpeg(synthetic_scene(i)) for i in range(4)]
+    toml = (
+        f'\n[stages.triples]\nbackend = "transformers"\n[stages.triples.transformers]\nmodel = "{tuple_lm}"\n'
+        'max_new_tokens = 3\ndevice = "cpu"\n'
+    )
+    built = build(project(tmp_path, images, toml), "triples")
+    caps = built["caption"].rows
+    rows = built["triples"].rows
+    assert len(rows) == 4 and all(r["parsed"] for r in rows)
+    assert all(r["triples"] == [{"subject": "chair", "predicate": "on", "object": "table"}] for r in rows)
+    rep = built["triples"].manifest["report"]
+    assert rep["counters"]["distinct_captions"] == len({c["caption"] for c in caps})
+    assert rep["counters"]["unparsed"] == 0 and rep["info"]["retried"] == 0
+    assert rep["info"]["model"] == str(tuple_lm)
+
+
+def test_an_image_model_is_not_a_causal_lm(tmp_path: Path) -> None:
+    vlm = save_tiny_llava(tmp_path / "vlm")
+    with pytest.raises(ConfigError, match=r"stages\.triples\.transformers\.model: .* is a 'llava' model.*causal language"):
+        HFTripleBackend(HFTriplesConfig(model=str(vlm)), 8)
