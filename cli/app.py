@@ -31,15 +31,15 @@ app.add_typer(cache_app, name="cache")
 app.add_typer(config_app, name="config")
 
 
-def _mount_optional() -> None:
-    try:
-        from cli.sim import sim_app
-    except ImportError:  # the simulator is optional at import time
-        return
+def _mount_subcommands() -> None:
+    from cli.embed import embed_app
+    from cli.sim import sim_app
+
     app.add_typer(sim_app, name="sim")
+    app.add_typer(embed_app, name="embed")
 
 
-_mount_optional()
+_mount_subcommands()
 
 SceneOpt = Annotated[Optional[list[str]], typer.Option("--scene", "-s", help="Scene id(s), repeat or comma-separate; default all.")]
 SetOpt = Annotated[Optional[list[str]], typer.Option("--set", help="Override a config value: stages.decode.rate_hz=2 (or decode.rate_hz=2).")]

@@ -12,11 +12,15 @@ STAGE_SPECS: dict[str, str] = {
     "decode": "stages.decode.stage:DecodeStage",
     "caption": "stages.caption.stage:CaptionStage",
     "triples": "stages.triples.stage:TriplesStage",
+    "graph": "stages.graph.stage:GraphStage",
+    "embed": "stages.embed.stage:EmbedStage",
+    "project": "stages.project.stage:ProjectStage",
+    "visfeat": "stages.visfeat.stage:VisfeatStage",
 }
 
 # Names users type that mean several stages: `hyperdcm-pipe run extract`.
 TARGETS: dict[str, tuple[str, ...]] = {
-    "extract": ("triples",),
+    "extract": ("project", "visfeat"),
 }
 
 

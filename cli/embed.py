@@ -1,0 +1,255 @@
+"""`hyperdcm-pipe embed plot | pretrain`: look at the embeddings, pre-train the R-GCN.
+
+``plot`` reads committed ``project`` (or ``visfeat``) entries of the chosen
+scenes and draws, like the paper's Fig. 2, the Euclidean embeddings z beside
+their Poincare-ball points, plus the histogram of |ball| per scene:
+
+* Euclidean panel: PCA of z to 2-D.
+* Poincare panel: the points are moved by the Mobius translation that sends
+  their Karcher mean to the origin (an isometry of the ball), mapped to the
+  tangent space at the origin (log map), reduced to 2-D by PCA there and
+  mapped back into the 2-D disk of the same curvature (exp map): tangent PCA
+  at the Frechet mean, so distances from the centre are the true ones.
+* Each panel's title gives the separation of the scenes in its own geometry:
+  mean distance between points of different scenes / mean distance between
+  points of the same scene (Euclidean on z, d_H on the ball points).
+
+Nothing is built here: missing entries are an error naming the `run` to do.
+Torch, geoopt and matplotlib are imported inside the commands.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated, Any, Optional
+
+import typer
+
+embed_app = typer.Typer(help="Plot the scene embeddings; pre-train the R-GCN.", no_args_is_help=True)
+
+ScenesOpt = Annotated[
+    Optional[list[str]],
+    typer.Option("--scenes", "--scene", "-s", help="Scenes: A..E (a range in config order), A,C or repeated; default all."),
+]
+SetOpt = Annotated[Optional[list[str]], typer.Option("--set", help="Override a config value, as for `run`.")]
+
+
+def expand_scenes(items: list[str] | None, declared: list[str]) -> list[str] | None:
+    """``["A..C", "E"]`` -> ``["A", "B", "C", "E"]`` in the config's scene order."""
+    if not items:
+        return None
+    from pipeline.errors import UnknownSceneError
+
+    out: list[str] = []
+    for item in items:
+        for part in (p.strip() for p in item.split(",")):
+            if not part:
+                continue
+            if ".." in part:
+                lo, _, hi = part.partition("..")
+                for end in (lo, hi):
+                    if end not in declared:
+                        raise UnknownSceneError(f"scene '{end}' in '{part}' is not declared (declared: {', '.join(declared)})")
+                i, j = declared.index(lo), declared.index(hi)
+                if i > j:
+                    raise UnknownSceneError(f"scene range '{part}' runs backwards in the config's order ({', '.join(declared)})")
+                out += declared[i : j + 1]
+            else:
+                out.append(part)
+    return list(dict.fromkeys(out))
+
+
+def load_points(ctx: typer.Context, source: str, scenes: list[str] | None, overrides: list[str] | None) -> tuple[dict[str, dict[str, Any]], float]:
+    """Per scene: z, ball (float32 arrays) of the non-empty frames; and the curvature."""
+    import numpy as np
+
+    from pipeline.errors import HyperdcmError
+    from schemas.embeddings import vectors
+
+    session = ctx.obj
+    session.overrides = list(overrides or [])
+    runner = session.runner()
+    wanted = expand_scenes(scenes, runner.config.scene_ids())
+    plan = runner.plan(source, wanted)
+    nodes = [n for n in plan.nodes if n.stage == source]
+    missing = sorted({n.unit.scene for n in nodes if n.entry is None})
+    if missing:
+        raise HyperdcmError(
+            f"{source} is not built for scene(s) {', '.join(missing)}; run `hyperdcm-pipe run {source} --scene {','.join(missing)}` first"
+        )
+    if not nodes:
+        raise HyperdcmError("no scenes to plot")
+    per: dict[str, dict[str, list]] = {}
+    curvature = float(nodes[0].config_dict.get("curvature", 1.0))
+    for n in nodes:
+        assert n.entry is not None
+        t = n.entry.read(["z", "ball", "empty"])
+        keep = ~t.column("empty").to_numpy(zero_copy_only=False).astype(bool)
+        d = per.setdefault(n.unit.scene, {"z": [], "ball": [], "empty": 0})
+        if t.num_rows:
+            d["z"].append(vectors(t, "z")[keep])
+            d["ball"].append(vectors(t, "ball")[keep])
+        d["empty"] += int((~keep).sum())
+    out = {}
+    for scene, d in per.items():
+        if d["z"] and sum(len(a) for a in d["z"]):
+            out[scene] = {"z": np.concatenate(d["z"]), "ball": np.concatenate(d["ball"]), "empty": d["empty"]}
+    if not out:
+        raise HyperdcmError("every frame of the chosen scenes has an empty embedding; nothing to plot")
+    return out, curvature
+
+
+def _pca2(x: Any) -> Any:
+    import numpy as np
+
+    xc = x - x.mean(0)
+    _, _, vt = np.linalg.svd(xc, full_matrices=False)
+    axes = vt[:2] if vt.shape[0] >= 2 else np.vstack([vt, np.zeros((2 - vt.shape[0], x.shape[1]))])
+    return xc @ axes.T
+
+
+def separation(dist: Any, labels: Any) -> float:
+    """Mean distance across scenes / mean distance within scenes (off-diagonal)."""
+    import numpy as np
+
+    same = labels[:, None] == labels[None, :]
+    off = ~np.eye(len(labels), dtype=bool)
+    within = dist[same & off]
+    across = dist[~same]
+    if within.size == 0 or across.size == 0 or within.mean() == 0:
+        return float("nan")
+    return float(across.mean() / within.mean())
+
+
+def poincare_disk_coords(ball_points: Any, curvature: float) -> tuple[Any, Any]:
+    """Tangent PCA at the Karcher mean, drawn in the 2-D disk; returns (xy, mean)."""
+    import numpy as np
+    import torch
+
+    from hyperbolic import PoincareBall
+
+    b = PoincareBall(curvature)
+    x = torch.as_tensor(ball_points, dtype=torch.float64)
+    mu = b.karcher_mean(x)
+    v = b.logmap0(b.mobius_add(-mu.expand_as(x), x)).numpy()  # isometry sending mu to 0, then log map
+    # at the Karcher mean the tangent vectors sum to zero, so uncentred PCA axes are the principal ones
+    _, _, vt = np.linalg.svd(v, full_matrices=False)
+    axes = vt[:2] if vt.shape[0] >= 2 else np.vstack([vt, np.zeros((2 - vt.shape[0], v.shape[1]))])
+    return b.expmap0(torch.as_tensor(v @ axes.T)).numpy(), mu.numpy()
+
+
+@embed_app.command("plot")
+def plot(
+    ctx: typer.Context,
+    scenes: ScenesOpt = None,
+    source: Annotated[str, typer.Option("--source", help="project (scene graphs) or visfeat (image features).")] = "project",
+    out: Annotated[Path, typer.Option("--out", "-o", help="PNG to write.")] = Path("embeddings.png"),
+    max_points: Annotated[int, typer.Option("--max-points", help="At most this many frames per scene (random, seeded).")] = 400,
+    seed: Annotated[int, typer.Option(help="Seed of the subsampling.")] = 0,
+    set_: SetOpt = None,
+) -> None:
+    """Euclidean vs Poincare embeddings of SCENES and the |ball| histogram, as a PNG."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import numpy as np
+    import torch
+
+    from hyperbolic import PoincareBall
+
+    if source not in ("project", "visfeat"):
+        raise typer.BadParameter("--source must be project or visfeat")
+    data, c = load_points(ctx, source, scenes, set_)
+    rng = np.random.default_rng(seed)
+    names = list(data)
+    zs, balls, labels = [], [], []
+    for k, s in enumerate(names):
+        n = len(data[s]["z"])
+        idx = np.sort(rng.choice(n, size=min(n, max_points), replace=False))
+        zs.append(data[s]["z"][idx])
+        balls.append(data[s]["ball"][idx])
+        labels += [k] * len(idx)
+    z = np.concatenate(zs).astype(np.float64)
+    x = np.concatenate(balls).astype(np.float64)
+    lab = np.array(labels)
+    ball = PoincareBall(c)
+    d_e = np.linalg.norm(z[:, None, :] - z[None, :, :], axis=-1)
+    d_h = ball.pairwise_dist(torch.as_tensor(x)).numpy()
+    sep_e, sep_h = separation(d_e, lab), separation(d_h, lab)
+    xy_e = _pca2(z)
+    xy_h, _ = poincare_disk_coords(x, c)
+
+    fig, axes = plt.subplots(1, 3, figsize=(16, 5.2))
+    cmap = plt.get_cmap("tab10")
+    for k, s in enumerate(names):
+        m = lab == k
+        axes[0].scatter(xy_e[m, 0], xy_e[m, 1], s=7, alpha=0.6, color=cmap(k % 10), label=f"scene {s}")
+        axes[1].scatter(xy_h[m, 0], xy_h[m, 1], s=7, alpha=0.6, color=cmap(k % 10), label=f"scene {s}")
+    axes[0].set_title(f"Euclidean z (PCA)\nseparation across/within = {sep_e:.3f}")
+    axes[0].set_aspect("equal", adjustable="datalim")
+    r = 1.0 / np.sqrt(c)
+    axes[1].add_patch(plt.Circle((0, 0), r, fill=False, color="black", lw=1))
+    axes[1].set_xlim(-1.05 * r, 1.05 * r)
+    axes[1].set_ylim(-1.05 * r, 1.05 * r)
+    axes[1].set_aspect("equal")
+    axes[1].set_title(f"Poincare ball, c = {c:g} (tangent PCA at the Karcher mean)\nseparation across/within (d_H) = {sep_h:.3f}")
+    axes[1].legend(loc="upper right", fontsize=8, markerscale=2)
+    bins = np.linspace(0.0, r, 41)
+    for k, s in enumerate(names):
+        norms = np.linalg.norm(data[s]["ball"].astype(np.float64), axis=1)
+        axes[2].hist(norms, bins=bins, histtype="step", lw=1.5, color=cmap(k % 10), label=f"{s} (n={len(norms)}, empty {data[s]['empty']})")
+    axes[2].axvline(r, color="black", lw=0.8, ls="--")
+    axes[2].set_xlabel("|ball| (boundary at 1/sqrt(c), dashed)")
+    axes[2].set_ylabel("frames")
+    axes[2].set_title("norm of the ball points per scene")
+    axes[2].legend(fontsize=8)
+    fig.suptitle(f"{source}: {', '.join(names)}")
+    fig.tight_layout()
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out, dpi=110)
+    plt.close(fig)
+    typer.echo(f"wrote {out}: {len(lab)} frames of scenes {','.join(names)}; separation Euclidean {sep_e:.3f}, Poincare {sep_h:.3f}")
+
+
+@embed_app.command("pretrain")
+def pretrain_cmd(
+    ctx: typer.Context,
+    scenes: ScenesOpt = None,
+    out: Annotated[Path, typer.Option("--out", "-o", help="Weights file to write.")] = Path("weights/rgcn-distmult.pt"),
+    epochs: Annotated[int, typer.Option(min=1)] = 20,
+    lr: Annotated[float, typer.Option()] = 0.05,
+    negatives: Annotated[int, typer.Option(min=1, help="Corrupted triples per edge.")] = 4,
+    seed: Annotated[int, typer.Option()] = 0,
+    set_: SetOpt = None,
+) -> None:
+    """Train the R-GCN by DistMult link prediction on the committed graphs of SCENES and
+    write a weights file; the lines to put under [stages.embed] are printed."""
+    from pipeline.errors import HyperdcmError
+    from stages.embed.distmult import pretrain, save_weights
+    from stages.embed.stage import graph_relations
+
+    session = ctx.obj
+    session.overrides = list(set_ or [])
+    runner = session.runner()
+    wanted = expand_scenes(scenes, runner.config.scene_ids())
+    plan = runner.plan("graph", wanted)
+    nodes = [n for n in plan.nodes if n.stage == "graph"]
+    missing = sorted({n.unit.scene for n in nodes if n.entry is None})
+    if missing:
+        raise HyperdcmError(f"graph is not built for scene(s) {', '.join(missing)}; run `hyperdcm-pipe run graph --scene {','.join(missing)}` first")
+    relations = graph_relations(nodes[0].entry)
+    tables = [n.entry.read() for n in nodes if n.entry is not None]
+    cfg, _ = runner.stage_config("embed")
+    cfg = cfg.model_copy(update={"weights_path": None, "weights_sha256": None})
+    payload = pretrain(tables, relations, cfg, epochs=epochs, lr=lr, negatives=negatives, seed=seed, log=typer.echo)
+    payload["train"]["scenes"] = sorted({n.unit.scene for n in nodes})
+    last = payload["train"]["history"][-1]
+    if last["pos_beats_neg"] < 0.6:
+        typer.echo(
+            f"warning: positives outscore negatives only {last['pos_beats_neg']:.0%} of the time at the end; with "
+            "activation = 'relu' a large lr can kill every hidden unit: try --lr 0.01 or --set embed.activation=leaky_relu",
+            err=True,
+        )
+    sha = save_weights(payload, out)
+    typer.echo(f"wrote {out}; to use it, put under [stages.embed]:\nweights_path = \"{out.resolve()}\"\nweights_sha256 = \"{sha}\"")

@@ -1,0 +1,1 @@
+"""The ``embed`` stage: scene graphs -> fixed R-GCN embeddings (no heavy imports here)."""

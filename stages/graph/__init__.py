@@ -1,0 +1,1 @@
+"""The ``graph`` stage: per-frame triples -> typed scene graphs (no heavy imports)."""

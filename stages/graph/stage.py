@@ -1,0 +1,129 @@
+"""The ``graph`` stage: one typed scene graph per frame from its triples.
+
+Nodes are the distinct normalised entity names of the frame's triples (in
+order of first mention); each kept triple is one directed edge subject ->
+object (a self-loop when both name the same category, e.g. two trees) whose type is the canonical relation of its predicate (see
+:mod:`stages.graph.vocab`). The relation list, synonyms and catch-all are
+config, so they are part of the key; the edge-type names are written to the
+entry's report as ``info["relations"]`` for the stages downstream.
+"""
+
+from __future__ import annotations
+
+from collections import Counter
+from collections.abc import Iterator
+
+import pyarrow as pa
+
+from pipeline.stage import Stage, StageContext
+from schemas.frame_ref import FRAME_REF_COLUMNS
+from schemas.graphs import GRAPHS
+from stages.graph.config import GraphConfig
+from stages.graph.vocab import RelationVocabulary, normalize_entity, normalize_text
+
+
+class FrameGraph:
+    """Builds one frame's graph; counts what it drops into ``counts``."""
+
+    def __init__(self, cfg: GraphConfig, vocab: RelationVocabulary, counts: Counter, unknown: Counter) -> None:
+        self.cfg, self.vocab, self.counts, self.unknown = cfg, vocab, counts, unknown
+
+    def build(self, triples: list[dict]) -> dict:
+        nodes: dict[str, int] = {}
+        seen: set[tuple[int, int, int]] = set()
+        src: list[int] = []
+        dst: list[int] = []
+        typ: list[int] = []
+        n_unknown = 0
+        for t in triples:
+            self.counts["triples"] += 1
+            s = normalize_entity(t.get("subject") or "", self.cfg.determiners, self.cfg.entity_aliases)
+            o = normalize_entity(t.get("object") or "", self.cfg.determiners, self.cfg.entity_aliases)
+            if not s or not o:
+                self.counts["dropped_empty_entity"] += 1
+                continue
+            if s == o:
+                self.counts["self_loops"] += 1
+                if not self.cfg.keep_self_loops:
+                    self.counts["dropped_self_loop"] += 1
+                    continue
+            pred = t.get("predicate") or ""
+            r = self.vocab.lookup(pred)
+            if r is None:
+                self.counts["unknown_predicates"] += 1
+                self.unknown[normalize_text(pred)] += 1
+                n_unknown += 1
+                if self.cfg.drop_unknown:
+                    continue
+                r = self.vocab.catch_all_index
+            i = nodes.setdefault(s, len(nodes))
+            j = nodes.setdefault(o, len(nodes))
+            if self.cfg.dedupe:
+                if (i, r, j) in seen:
+                    self.counts["dropped_duplicate"] += 1
+                    continue
+                seen.add((i, r, j))
+            src.append(i)
+            dst.append(j)
+            typ.append(r)
+        return {
+            "nodes": list(nodes),
+            "edge_src": src,
+            "edge_dst": dst,
+            "edge_type": typ,
+            "num_nodes": len(nodes),
+            "num_edges": len(src),
+            "num_unknown": n_unknown,
+        }
+
+
+class GraphStage(Stage[GraphConfig]):
+    name = "graph"
+    version = "1"
+    config_model = GraphConfig
+    inputs = ("triples",)
+    output = GRAPHS
+
+    def run(self, ctx: StageContext[GraphConfig]) -> Iterator[pa.RecordBatch]:
+        cfg = ctx.config
+        vocab = cfg.vocabulary()
+        ignored = sorted(p for p, t in cfg.synonyms.items() if normalize_text(t) not in vocab.relations)
+        if ignored:
+            ctx.report.warn(f"graph: {len(ignored)} synonyms point at no configured relation and are ignored: {ignored[:8]}")
+        counts: Counter = Counter()
+        unknown: Counter = Counter()
+        per_type: Counter = Counter()
+        builder = FrameGraph(cfg, vocab, counts, unknown)
+        src = ctx.inputs["triples"]
+        ctx.progress.set_total(src.num_rows)
+        cols = [*FRAME_REF_COLUMNS, "triples", "parsed"]
+        for batch in src.iter_batches(columns=cols, batch_size=2048):
+            triples = batch.column("triples").to_pylist()
+            parsed = batch.column("parsed").to_pylist()
+            rows = [builder.build(t or []) for t in triples]
+            for row, ok in zip(rows, parsed):
+                counts["frames"] += 1
+                counts["unparsed_frames"] += 0 if ok else 1
+                counts["empty_graphs"] += 0 if row["num_nodes"] else 1
+                counts["edges"] += row["num_edges"]
+                counts["nodes"] += row["num_nodes"]
+                per_type.update(row["edge_type"])
+            data = {c: batch.column(c) for c in FRAME_REF_COLUMNS}
+            for field in GRAPHS.arrow.names[len(FRAME_REF_COLUMNS):]:
+                data[field] = [r[field] for r in rows]
+            yield pa.RecordBatch.from_pydict(data, schema=GRAPHS.arrow)
+            ctx.progress.advance(batch.num_rows)
+        for name in ("frames", "triples", "edges", "nodes", "empty_graphs", "unparsed_frames", "unknown_predicates",
+                     "self_loops", "dropped_empty_entity", "dropped_self_loop", "dropped_duplicate"):
+            ctx.report.count(name, counts[name])
+        ctx.report.info["relations"] = vocab.names
+        ctx.report.info["catch_all_index"] = vocab.catch_all_index
+        ctx.report.info["edges_per_type"] = {vocab.names[i]: per_type[i] for i in range(vocab.num_types)}
+        ctx.report.info["unknown_top"] = dict(unknown.most_common(20))
+        if counts["triples"] and counts["unknown_predicates"]:
+            share = counts["unknown_predicates"] / counts["triples"]
+            if share > 0.2:
+                ctx.report.warn(
+                    f"graph: {share:.0%} of predicates are unknown (typed '{vocab.catch_all}'); most common: "
+                    f"{', '.join(list(dict(unknown.most_common(5))))}; add them to stages.graph.synonyms"
+                )

@@ -1,0 +1,1 @@
+"""The ``project`` stage: Euclidean embeddings -> Poincare-ball points (no heavy imports here)."""
