@@ -6,7 +6,7 @@ from typing import Literal
 
 from pydantic import Field, model_validator
 
-from pipeline.stage import StageConfig
+from pipeline.stage import StageConfig, unkeyed
 
 
 class EmbedConfig(StageConfig):
@@ -30,7 +30,8 @@ class EmbedConfig(StageConfig):
         description="Graphs per R-GCN forward pass. Part of the key: it fixes which graphs share a matrix "
         "product, so float rounding is reproducible byte for byte.",
     )
-    weights_path: str | None = Field(
+    # the file's content is keyed through weights_sha256; where it lies is not
+    weights_path: str | None = unkeyed(
         None, description="R-GCN weights file written by `hyperdcm-pipe embed pretrain` (DistMult); None = seeded random weights."
     )
     weights_sha256: str | None = Field(None, description="sha256 of weights_path (required with it, so the key covers its content).")

@@ -18,7 +18,7 @@ from typing import Literal
 
 from pydantic import Field, model_validator
 
-from pipeline.stage import Stage, StageContext
+from pipeline.stage import Stage, StageContext, unkeyed
 from schemas.embeddings import VISFEAT
 from schemas.frame_ref import FRAME_REF_COLUMNS
 from stages.project.core import ProjectionConfig
@@ -34,7 +34,8 @@ class VisfeatConfig(ProjectionConfig):
     seed: int = Field(0, description="Seed of the random weights and of the 1280 -> dim projection.")
     dim: int | None = Field(128, ge=1, le=1280, description="Seeded random projection 1280 -> dim; None keeps the 1280 features.")
     norm: Literal["group", "batch"] = Field("group", description="'group': BatchNorm -> GroupNorm as in NoMaD; 'batch': keep BatchNorm (needs weights_path).")
-    weights_path: str | None = Field(None, description="An efficientnet-pytorch EfficientNet-B0 state dict (.pth); None = seeded random weights.")
+    # the file's content is keyed through weights_sha256; where it lies is not
+    weights_path: str | None = unkeyed(None, description="An efficientnet-pytorch EfficientNet-B0 state dict (.pth); None = seeded random weights.")
     weights_sha256: str | None = Field(None, description="sha256 of weights_path (required with it, so the key covers its content).")
     weights_prefix: str = Field("", description="Key prefix to strip from the state dict (e.g. NoMaD's 'vision_encoder.obs_encoder.').")
     batch_size: int = Field(32, ge=1, le=4096, description="Images per forward pass; part of the key (float rounding).")
