@@ -81,8 +81,11 @@ def verify(
         targets: list = [store.find(k) for k in keys]
     else:
         targets = list(store.iter_entries())
+    from rich.console import Console
+    from rich.progress import track
+
     bad = 0
-    for e in targets:
+    for e in track(targets, description="verifying", console=Console(stderr=True), transient=True):
         if not isinstance(e, Entry):  # manifest itself unreadable
             bad += 1
             typer.echo(f"DAMAGED {e}")
