@@ -33,10 +33,12 @@ app.add_typer(config_app, name="config")
 
 def _mount_subcommands() -> None:
     from cli.embed import embed_app
+    from cli.eval import eval_app
     from cli.sim import sim_app
 
     app.add_typer(sim_app, name="sim")
     app.add_typer(embed_app, name="embed")
+    app.add_typer(eval_app, name="eval")
 
 
 _mount_subcommands()

@@ -1,0 +1,267 @@
+"""Seeded evaluation episodes per scene: start pose, goal pose, goal image, shortest path.
+
+Episodes are drawn the way :func:`sim.motion.drive_recording` draws the
+recordings' legs (a random free start cell of the planner's reachable free
+space, a goal among the cells whose grid path length fits the leg duration
+range at the platform's speed, a smoothed collision-checked planner path
+between them), with three differences:
+
+* **Another random stream.** Recording ``i`` of scene ``s`` draws from
+  ``scene_rng(seed, s, 2, i)``; episode ``j`` draws from
+  ``scene_rng(seed, s, EPISODE_STREAM, episode_seed, j)``. So the world is
+  the recordings' world (same ``seed``), but the start/goal pairs are not
+  the training legs, and episode ``j`` is the same whatever the number of
+  episodes asked for.
+* **Independent episodes.** Each starts at a fresh random free point, not
+  where the previous one ended.
+* **No weave.** The reference path (what :class:`~evaluation.policy_api.OraclePolicy`
+  follows) is the planner's smoothed path without the platform's sway.
+
+Poses: the start heading is the reference path's heading 0.3 m after the
+start (recordings turn on the spot toward the path before driving); the
+goal heading is the path's heading over its last 0.3 m, and the goal image
+is the camera view at the goal pose (platform camera offsets applied by
+:meth:`sim.world.World.render`).
+
+Shortest path ``l`` (for SPL): the length of the metric shortest grid path
+(Dijkstra without the planner's soft obstacle cost, then string-pulled),
+i.e. the geodesic distance for a disc of robot radius + the planner's grid
+margin; it is never longer than the reference path. A goal must also be at
+least ``min_goal_distance_m`` from the start in a straight line, more than
+the default success radius, so standing still can never succeed.
+"""
+
+from __future__ import annotations
+
+import copy
+import math
+from dataclasses import asdict, dataclass, field, replace
+
+import numpy as np
+
+from pipeline.errors import ConfigError
+from sim.layout import build_world, scene_rng
+from sim.planner import OccupancyGrid, PlannerConfig, cell_path, geodesic_tree, plan_path, shortcut
+from sim.world import World
+
+#: Random stream of evaluation episodes (worlds use 1, recordings' legs 2, their noise 3).
+EPISODE_STREAM = 7
+#: Arc length (m) over which start and goal headings are measured.
+_HEADING_ARC_M = 0.3
+
+
+@dataclass(frozen=True)
+class EpisodeConfig:
+    """How an episode set is drawn. Durations in seconds at the platform's top speed.
+
+    ``seed`` is the simulator seed (it fixes the world: use the recordings'
+    seed); ``episode_seed`` picks another set of episodes in the same world.
+    ``image_width``/``image_height`` size the goal image (and, in the engine,
+    the context frames); the recordings' default is 160x120.
+    """
+
+    episodes_per_scene: int = 10
+    seed: int = 0
+    episode_seed: int = 0
+    leg_min_s: float = 10.0
+    leg_max_s: float = 25.0
+    min_goal_distance_m: float = 2.0
+    image_width: int = 160
+    image_height: int = 120
+
+    def __post_init__(self) -> None:
+        problems = []
+        if self.episodes_per_scene < 1:
+            problems.append(f"episodes_per_scene must be >= 1, got {self.episodes_per_scene}")
+        if self.seed < 0 or self.episode_seed < 0:
+            problems.append("seed and episode_seed must be >= 0")
+        if not 0 < self.leg_min_s < self.leg_max_s:
+            problems.append(f"leg duration range {self.leg_min_s}..{self.leg_max_s} s is empty")
+        if self.min_goal_distance_m < 0:
+            problems.append("min_goal_distance_m must be >= 0")
+        if not (32 <= self.image_width <= 1024 and 32 <= self.image_height <= 1024):
+            problems.append(f"image size {self.image_width}x{self.image_height} outside 32..1024")
+        if problems:
+            raise ConfigError("episode config: " + "; ".join(problems))
+
+    def to_dict(self) -> dict[str, float | int]:
+        return asdict(self)
+
+
+@dataclass(eq=False)
+class Episode:
+    """One start -> goal task. Poses are (x, y, yaw) in metres / radians, world frame."""
+
+    scene: str
+    index: int
+    start: tuple[float, float, float]
+    goal: tuple[float, float, float]
+    #: Reference path from start to goal, (N, 2), points ~4 cm apart.
+    path: np.ndarray
+    #: l_i of SPL: metric shortest path length (m).
+    shortest_path_m: float
+    #: Camera view at the goal pose, (H, W, 3) uint8.
+    goal_image: np.ndarray = field(repr=False)
+
+    @property
+    def reference_length_m(self) -> float:
+        return float(np.hypot(*np.diff(self.path, axis=0).T).sum())
+
+    @property
+    def straight_distance_m(self) -> float:
+        return math.hypot(self.goal[0] - self.start[0], self.goal[1] - self.start[1])
+
+    def describe(self) -> dict[str, object]:
+        return {
+            "scene": self.scene,
+            "episode": self.index,
+            "start": [round(v, 6) for v in self.start],
+            "goal": [round(v, 6) for v in self.goal],
+            "shortest_path_m": round(self.shortest_path_m, 6),
+            "reference_path_m": round(self.reference_length_m, 6),
+        }
+
+
+@dataclass(eq=False)
+class EpisodeSet:
+    """The episodes of one scene and the world they live in (shared by all of them)."""
+
+    scene: str
+    config: EpisodeConfig
+    world: World
+    grid: OccupancyGrid
+    episodes: list[Episode]
+
+    def __len__(self) -> int:
+        return len(self.episodes)
+
+    def __iter__(self):
+        return iter(self.episodes)
+
+
+def view(world: World, x: float, y: float, yaw: float) -> np.ndarray:
+    """The camera image at a pose: :meth:`World.render` without the ground-truth pass (same pixels)."""
+    return world.renderer.observe(x, y, yaw, with_visible=False).image
+
+
+def _heading(path: np.ndarray, at_end: bool) -> float:
+    seg = np.hypot(*np.diff(path, axis=0).T)
+    arc = np.concatenate([[0.0], np.cumsum(seg)])
+    if at_end:
+        j = int(np.searchsorted(arc, arc[-1] - _HEADING_ARC_M, side="right")) - 1
+        a, b = path[max(0, min(j, len(path) - 2))], path[-1]
+    else:
+        j = int(np.searchsorted(arc, _HEADING_ARC_M))
+        a, b = path[0], path[max(1, min(j, len(path) - 1))]
+    return math.atan2(float(b[1] - a[1]), float(b[0] - a[0]))
+
+
+def _metric_grid(grid: OccupancyGrid) -> OccupancyGrid:
+    """The same grid searched without the soft obstacle cost (plain metric Dijkstra)."""
+    g = copy.copy(grid)
+    g.cfg = replace(grid.cfg, soft_cost=0.0)
+    return g
+
+
+def shortest_path_length(grid: OccupancyGrid, start: tuple[float, float], goal: tuple[float, float]) -> float:
+    """Metric shortest path length (m) between two free points, string-pulled on the grid."""
+    mg = _metric_grid(grid)
+    s, g = mg.cell_of(*start), mg.cell_of(*goal)
+    _cost, _length, parent = geodesic_tree(mg, s, max_cost=math.inf)
+    goal_flat = g[0] * mg.nx + g[1]
+    cells = cell_path(parent, goal_flat)
+    if cells[0] != s[0] * mg.nx + s[1]:
+        raise ValueError(f"goal {goal} is not reachable from {start}")
+    pts = mg.centres(np.array(cells))
+    pts[0], pts[-1] = start, goal
+    poly = shortcut(mg, pts)
+    return float(np.hypot(*np.diff(poly, axis=0).T).sum())
+
+
+def make_episode(world: World, grid: OccupancyGrid, scene: str, index: int, start_xy: tuple[float, float], goal_xy: tuple[float, float], start_yaw: float | None = None) -> Episode | None:
+    """An episode between two given free points (None if no collision-free path is found).
+
+    ``start_yaw`` defaults to the path heading at the start. Used by
+    :func:`make_episodes` and by tests that need a hand-placed episode.
+    """
+    s_cell, g_cell = grid.cell_of(*start_xy), grid.cell_of(*goal_xy)
+    _cost, _length, parent = geodesic_tree(grid, s_cell, max_cost=math.inf)
+    goal_flat = g_cell[0] * grid.nx + g_cell[1]
+    if parent[goal_flat] < 0 and goal_flat != s_cell[0] * grid.nx + s_cell[1]:
+        return None
+    return _episode_from_tree(world, grid, scene, index, start_xy, parent, goal_flat, goal_xy, start_yaw)
+
+
+def _episode_from_tree(
+    world: World, grid: OccupancyGrid, scene: str, index: int, start_xy: tuple[float, float],
+    parent: np.ndarray, goal_flat: int, goal_xy: tuple[float, float] | None = None, start_yaw: float | None = None,
+) -> Episode | None:
+    pl = world.theme.platform
+    planned = plan_path(grid, parent, goal_flat, pl.smoothing_m, 0.0, start_xy=start_xy)
+    if planned is None:
+        return None
+    path = planned.xy
+    if goal_xy is not None:
+        path = path.copy()
+        if not world.is_free(*goal_xy):
+            return None
+        path[-1] = goal_xy
+    gx, gy = float(path[-1, 0]), float(path[-1, 1])
+    yaw0 = _heading(path, at_end=False) if start_yaw is None else float(start_yaw)
+    yaw1 = _heading(path, at_end=True)
+    ref = float(np.hypot(*np.diff(path, axis=0).T).sum())
+    try:
+        l_min = min(ref, shortest_path_length(grid, (float(path[0, 0]), float(path[0, 1])), (gx, gy)))
+    except ValueError:
+        return None
+    return Episode(
+        scene=scene,
+        index=index,
+        start=(float(path[0, 0]), float(path[0, 1]), yaw0),
+        goal=(gx, gy, yaw1),
+        path=path,
+        shortest_path_m=l_min,
+        goal_image=view(world, gx, gy, yaw1),
+    )
+
+
+def _draw_episode(world: World, grid: OccupancyGrid, scene: str, index: int, cfg: EpisodeConfig) -> Episode:
+    pl = world.theme.platform
+    rng = scene_rng(cfg.seed, scene, EPISODE_STREAM, cfg.episode_seed, index)
+    # the grid-length range drive_recording aims at for legs of leg_min_s..leg_max_s
+    lo_m = pl.speed_mps * (cfg.leg_min_s + 0.6)
+    hi_m = max(pl.speed_mps * (cfg.leg_max_s - 5.0), lo_m + pl.speed_mps * 2.0)
+    for _attempt in range(20):
+        x, y = grid.random_free_point(rng)
+        cost, length, parent = geodesic_tree(grid, grid.cell_of(x, y), max_cost=hi_m * 1.3)
+        reached = np.isfinite(cost) & (parent >= 0)
+        centres = grid.centres(np.arange(grid.nx * grid.ny))
+        far = np.hypot(centres[:, 0] - x, centres[:, 1] - y) >= cfg.min_goal_distance_m
+        cands = np.flatnonzero(reached & far & (length >= lo_m) & (length <= hi_m))
+        if cands.size == 0:  # world too small for the range: the farthest reachable cells
+            ok = np.flatnonzero(reached & far)
+            if ok.size == 0:
+                continue
+            cands = ok[np.argsort(length[ok])[-max(1, ok.size // 20):]]
+        for _try in range(12):
+            goal = int(cands[int(rng.integers(cands.size))])
+            ep = _episode_from_tree(world, grid, scene, index, (x, y), parent, goal)
+            if ep is not None:
+                return ep
+    raise RuntimeError(f"scene {scene}: could not draw evaluation episode {index} (seed {cfg.seed})")
+
+
+def make_episodes(scene: str, config: EpisodeConfig | None = None, world: World | None = None) -> EpisodeSet:
+    """The seeded episode set of ``scene`` (episodes 0..episodes_per_scene-1).
+
+    ``world`` may be passed to reuse one already built for ``(scene,
+    config.seed)`` at the configured image size.
+    """
+    cfg = config or EpisodeConfig()
+    if world is None:
+        world = build_world(scene, cfg.seed, cfg.image_width, cfg.image_height)
+    elif world.scene != scene or world.seed != cfg.seed:
+        raise ConfigError(f"world of scene {world.scene} seed {world.seed} passed for scene {scene} seed {cfg.seed}")
+    grid = OccupancyGrid(world, world.robot_radius, PlannerConfig())
+    episodes = [_draw_episode(world, grid, scene, j, cfg) for j in range(cfg.episodes_per_scene)]
+    return EpisodeSet(scene=scene, config=cfg, world=world, grid=grid, episodes=episodes)

@@ -1,0 +1,399 @@
+"""Closed-loop (online) evaluation: a policy drives the simulated robot to goal images.
+
+The Table II analog of the paper (online SR, SPL, collisions per metre), in
+the built-in simulator instead of Habitat.
+
+Episode loop (all episodes of a scene, or ``batch_size`` of them, run in
+lockstep in one shared :class:`~sim.world.World`):
+
+1. **Observe.** The context is the camera image at the robot's pose at the
+   last 4 control steps, oldest first (padded with the first frame at the
+   start); the goal image is the view at the goal pose
+   (:mod:`evaluation.episodes`).
+2. **Act.** The policy returns waypoints in metres in the robot frame
+   (:mod:`evaluation.policy_api`). The controller takes waypoint
+   ``target_waypoint`` (default 1, the 2nd, nominally 0.5 s ahead).
+3. **Control.** A unicycle with the scene platform's top speed and yaw rate
+   limit. If the target lies more than ``turn_in_place_deg`` off the heading
+   the robot turns on the spot toward it; otherwise it follows the circular
+   arc through the target (pure pursuit, curvature ``2 y / d^2``) at the
+   speed that reaches it in its nominal time (``(k + 1) / rate``), capped
+   by the top speed, slowed so the yaw rate stays within the limit. A target
+   closer than 1 mm means stand still. Commands are held for one control
+   period (1 / 4 Hz, the recording rate); there is no acceleration limit.
+4. **Integrate** with substeps of at most ``max_substep_m`` of travel. A
+   substep whose end pose would overlap an obstacle (the robot is a disc of
+   the platform's radius; :meth:`sim.world.World.is_free_many`) is
+   **blocked**: the robot stays where it is for the rest of that control
+   step (it still turns; turning a disc cannot collide) and the step counts
+   as **one collision event**. No sliding along the obstacle. The path
+   length ``p`` is the distance actually driven.
+5. **Terminate.** After each control step the episode ends with success
+   when the robot is within ``success_radius_m`` (default 1.0 m, Habitat's
+   ImageNav success distance) of the goal position (there is no stop action;
+   arrival is checked by the environment), or as a failure after
+   ``max(min_step_limit, ceil(step_limit_factor * l / speed * rate))``
+   control steps: three times the time the shortest path takes at top speed.
+
+Metrics per :mod:`evaluation.metrics`. Results are one row per episode
+(:data:`RESULT_COLUMNS`) plus aggregates by method and by (method, scene);
+:meth:`OnlineResults.write` stores ``online_episodes.parquet`` and
+``online_summary.json``.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import time
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from evaluation.episodes import Episode, EpisodeConfig, EpisodeSet, make_episodes, view
+from evaluation.metrics import aggregate, episode_spl
+from evaluation.policy_api import OnlinePolicy, PrivilegedPolicy, check_waypoints, uses_images, wrap_angle
+from pipeline.errors import ConfigError
+from sim.themes import SAMPLE_RATE_HZ
+from sim.world import World
+
+#: Columns of the per-episode results table, in order.
+RESULT_COLUMNS: tuple[str, ...] = (
+    "method",
+    "scene",
+    "episode",
+    "success",
+    "spl",
+    "path_length",
+    "shortest_path",
+    "collisions",
+    "steps",
+    "max_steps",
+    "final_distance",
+    "start_distance",
+)
+
+#: Bump when the same inputs would now give different numbers.
+ENGINE_VERSION = "1"
+
+
+@dataclass(frozen=True)
+class OnlineConfig:
+    """Engine settings; see the module docstring for what each does. Metres, seconds, degrees."""
+
+    success_radius_m: float = 1.0
+    step_limit_factor: float = 3.0
+    min_step_limit: int = 20
+    control_rate_hz: float = SAMPLE_RATE_HZ
+    target_waypoint: int = 1
+    turn_in_place_deg: float = 60.0
+    max_substep_m: float = 0.05
+    context_frames: int = 4
+    #: Episodes run in lockstep per policy call (0: all episodes of a scene).
+    batch_size: int = 0
+    #: Keep every episode's (steps + 1, 3) pose sequence in OnlineResults.trajectories.
+    record_trajectories: bool = False
+
+    def __post_init__(self) -> None:
+        problems = []
+        if not self.success_radius_m > 0:
+            problems.append(f"success_radius_m must be > 0, got {self.success_radius_m}")
+        if not self.step_limit_factor > 0:
+            problems.append(f"step_limit_factor must be > 0, got {self.step_limit_factor}")
+        if self.min_step_limit < 1:
+            problems.append("min_step_limit must be >= 1")
+        if not 0.5 <= self.control_rate_hz <= 60:
+            problems.append(f"control_rate_hz {self.control_rate_hz} outside 0.5..60")
+        if not 0 <= self.target_waypoint < 8:
+            problems.append(f"target_waypoint {self.target_waypoint} outside 0..7")
+        if not 0 < self.turn_in_place_deg <= 180:
+            problems.append(f"turn_in_place_deg {self.turn_in_place_deg} outside (0, 180]")
+        if not self.max_substep_m > 0:
+            problems.append("max_substep_m must be > 0")
+        if self.context_frames < 1:
+            problems.append("context_frames must be >= 1")
+        if self.batch_size < 0:
+            problems.append("batch_size must be >= 0")
+        if problems:
+            raise ConfigError("online eval config: " + "; ".join(problems))
+
+    def to_dict(self) -> dict[str, Any]:
+        d = asdict(self)
+        d.pop("record_trajectories")
+        d.pop("batch_size")  # does not change results
+        return d
+
+
+def step_limit(shortest_m: float, speed_mps: float, cfg: OnlineConfig) -> int:
+    """Control steps an episode may take before it fails."""
+    return max(cfg.min_step_limit, int(math.ceil(cfg.step_limit_factor * shortest_m / speed_mps * cfg.control_rate_hz)))
+
+
+def unicycle_command(
+    target: np.ndarray, t_ahead: float, speed: float, max_yaw_rate: float, turn_in_place_rad: float, period: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """(v, w) per robot for targets (n, 2) in the robot frame; see the module docstring."""
+    tx, ty = target[:, 0], target[:, 1]
+    d = np.hypot(tx, ty)
+    alpha = np.arctan2(ty, tx)
+    v = np.zeros(len(target))
+    w = np.zeros(len(target))
+    moving = d > 1e-3
+    turn = moving & (np.abs(alpha) > turn_in_place_rad)
+    w[turn] = np.clip(alpha[turn] / period, -max_yaw_rate, max_yaw_rate)
+    pp = moving & ~turn
+    if pp.any():
+        a, dd, yy = alpha[pp], d[pp], ty[pp]
+        sin_a = np.sin(a)
+        arc = np.where(np.abs(a) > 1e-6, dd * a / np.where(np.abs(sin_a) > 1e-12, sin_a, 1.0), dd)
+        kappa = 2.0 * yy / (dd * dd)
+        vv = np.minimum(speed, arc / t_ahead)
+        ww = vv * kappa
+        over = np.abs(ww) > max_yaw_rate
+        vv = np.where(over, max_yaw_rate / np.maximum(np.abs(kappa), 1e-12), vv)
+        ww = np.where(over, np.sign(kappa) * max_yaw_rate, ww)
+        v[pp], w[pp] = vv, ww
+    return v, w
+
+
+@dataclass
+class OnlineResults:
+    """Per-episode rows, their aggregates, and how long the evaluation took."""
+
+    rows: list[dict[str, Any]] = field(default_factory=list)
+    config: dict[str, Any] = field(default_factory=dict)
+    episodes: list[dict[str, Any]] = field(default_factory=list)
+    seconds: float = 0.0
+    env_steps: int = 0
+    #: (method, scene, episode) -> (steps + 1, 3) poses, when record_trajectories is on.
+    trajectories: dict[tuple[str, str, int], np.ndarray] = field(default_factory=dict)
+
+    def extend(self, other: OnlineResults) -> None:
+        self.rows += other.rows
+        seen = {(e["scene"], e["episode"]) for e in self.episodes}
+        self.episodes += [e for e in other.episodes if (e["scene"], e["episode"]) not in seen]
+        self.config = self.config or other.config
+        self.seconds += other.seconds
+        self.env_steps += other.env_steps
+        self.trajectories.update(other.trajectories)
+
+    def table(self) -> list[dict[str, Any]]:
+        """The Table II analog: one row per method (SR %, SPL %, collisions/m)."""
+        return aggregate(self.rows, by=("method",))
+
+    def per_scene(self) -> list[dict[str, Any]]:
+        return aggregate(self.rows, by=("method", "scene"))
+
+    @property
+    def episodes_per_second(self) -> float:
+        return len(self.rows) / self.seconds if self.seconds > 0 else float("nan")
+
+    @property
+    def steps_per_second(self) -> float:
+        return self.env_steps / self.seconds if self.seconds > 0 else float("nan")
+
+    def summary(self) -> dict[str, Any]:
+        return {
+            "engine_version": ENGINE_VERSION,
+            "config": self.config,
+            "table": self.table(),
+            "per_scene": self.per_scene(),
+            "episodes": self.episodes,
+            "timing": {"seconds": self.seconds, "episodes": len(self.rows), "env_steps": self.env_steps},
+        }
+
+    def arrow_table(self):  # -> pyarrow.Table
+        import pyarrow as pa
+
+        schema = pa.schema(
+            [
+                ("method", pa.string()),
+                ("scene", pa.string()),
+                ("episode", pa.int32()),
+                ("success", pa.bool_()),
+                ("spl", pa.float64()),
+                ("path_length", pa.float64()),
+                ("shortest_path", pa.float64()),
+                ("collisions", pa.int32()),
+                ("steps", pa.int32()),
+                ("max_steps", pa.int32()),
+                ("final_distance", pa.float64()),
+                ("start_distance", pa.float64()),
+            ],
+            metadata={"hyperdcm.online": json.dumps({"engine_version": ENGINE_VERSION, "config": self.config}, sort_keys=True)},
+        )
+        cols = {c: [r[c] for r in self.rows] for c in RESULT_COLUMNS}
+        return pa.table(cols, schema=schema)
+
+    def write(self, out_dir: Path) -> dict[str, Path]:
+        """Write ``online_episodes.parquet`` and ``online_summary.json`` (atomically) into ``out_dir``."""
+        import pyarrow.parquet as pq
+
+        out_dir = Path(out_dir)
+        out_dir.mkdir(parents=True, exist_ok=True)
+        pq_path, js_path = out_dir / "online_episodes.parquet", out_dir / "online_summary.json"
+        tmp = out_dir / f".{pq_path.name}.{os.getpid()}.tmp"
+        pq.write_table(self.arrow_table(), tmp, compression="zstd")
+        os.replace(tmp, pq_path)
+        tmp = out_dir / f".{js_path.name}.{os.getpid()}.tmp"
+        tmp.write_text(json.dumps(self.summary(), indent=2, sort_keys=False))
+        os.replace(tmp, js_path)
+        return {"parquet": pq_path, "summary": js_path}
+
+
+def run_batch(world: World, episodes: Sequence[Episode], policy: OnlinePolicy, config: OnlineConfig, method: str) -> OnlineResults:
+    """Drive ``policy`` through ``episodes`` (all in ``world``) in lockstep."""
+    cfg = config
+    pl = world.theme.platform
+    B = len(episodes)
+    t0 = time.perf_counter()
+    pose = np.array([ep.start for ep in episodes], dtype=np.float64).reshape(B, 3)
+    goal = np.array([ep.goal[:2] for ep in episodes], dtype=np.float64).reshape(B, 2)
+    shortest = np.array([ep.shortest_path_m for ep in episodes])
+    start_dist = np.hypot(goal[:, 0] - pose[:, 0], goal[:, 1] - pose[:, 1])
+    for ep, d in zip(episodes, start_dist):
+        if d <= cfg.success_radius_m:
+            raise ConfigError(
+                f"scene {ep.scene} episode {ep.index} starts {d:.2f} m from its goal, inside the success radius "
+                f"{cfg.success_radius_m} m: lower the radius or raise the episodes' min_goal_distance_m"
+            )
+    max_steps = np.array([step_limit(l, pl.speed_mps, cfg) for l in shortest], dtype=np.int64)
+    period = 1.0 / cfg.control_rate_hz
+    n_sub = max(1, int(math.ceil(pl.speed_mps * period / cfg.max_substep_m)))
+    dt = period / n_sub
+    k = cfg.target_waypoint
+    t_ahead = (k + 1) * period
+    turn_rad = math.radians(cfg.turn_in_place_deg)
+
+    policy.reset(np.stack([ep.goal_image for ep in episodes]))
+    privileged = isinstance(policy, PrivilegedPolicy)
+    if privileged:
+        policy.begin(world, episodes)
+    need_images = uses_images(policy)
+    frames = None
+    if need_images:
+        H, W = world.camera.height, world.camera.width
+        frames = np.empty((B, cfg.context_frames, H, W, 3), dtype=np.uint8)
+        for i in range(B):
+            frames[i, :] = view(world, *pose[i])[None]
+
+    steps = np.zeros(B, dtype=np.int64)
+    path = np.zeros(B)
+    coll = np.zeros(B, dtype=np.int64)
+    success = np.zeros(B, dtype=bool)
+    active = np.ones(B, dtype=bool)
+    traj: list[list[np.ndarray]] = [[pose[i].copy()] for i in range(B)] if cfg.record_trajectories else []
+    env_steps = 0
+    while active.any():
+        idx = np.flatnonzero(active)
+        n = len(idx)
+        if privileged:
+            policy.observe_poses(pose[idx].copy(), idx)
+        ctx = frames[idx] if frames is not None else None
+        wp = check_waypoints(policy, policy.act(ctx, idx), n, k + 1)
+        v, w = unicycle_command(wp[:, k], t_ahead, pl.speed_mps, pl.max_yaw_rate_rps, turn_rad, period)
+        x, y, yaw = pose[idx, 0].copy(), pose[idx, 1].copy(), pose[idx, 2].copy()
+        blocked = np.zeros(n, dtype=bool)
+        driven = np.zeros(n)
+        for _ in range(n_sub):
+            mid = yaw + 0.5 * w * dt
+            nx, ny = x + v * np.cos(mid) * dt, y + v * np.sin(mid) * dt
+            mv = ~blocked & (v > 0)
+            if mv.any():
+                free = world.is_free_many(nx[mv], ny[mv])
+                ok = mv.copy()
+                ok[mv] = free
+                hit = mv.copy()
+                hit[mv] = ~free
+                driven[ok] += np.hypot(nx[ok] - x[ok], ny[ok] - y[ok])
+                x[ok], y[ok] = nx[ok], ny[ok]
+                blocked |= hit
+            yaw = yaw + w * dt
+        pose[idx, 0], pose[idx, 1], pose[idx, 2] = x, y, wrap_angle(yaw)
+        path[idx] += driven
+        coll[idx] += blocked
+        steps[idx] += 1
+        env_steps += n
+        if cfg.record_trajectories:
+            for i in idx:
+                traj[i].append(pose[i].copy())
+        dist = np.hypot(goal[idx, 0] - x, goal[idx, 1] - y)
+        reached = dist <= cfg.success_radius_m
+        success[idx[reached]] = True
+        done = reached | (steps[idx] >= max_steps[idx])
+        active[idx[done]] = False
+        if frames is not None:
+            for i in idx[~done]:
+                frames[i, :-1] = frames[i, 1:]
+                frames[i, -1] = view(world, *pose[i])
+
+    final = np.hypot(goal[:, 0] - pose[:, 0], goal[:, 1] - pose[:, 1])
+    out = OnlineResults(seconds=time.perf_counter() - t0, env_steps=env_steps)
+    for i, ep in enumerate(episodes):
+        out.rows.append(
+            {
+                "method": method,
+                "scene": ep.scene,
+                "episode": int(ep.index),
+                "success": bool(success[i]),
+                "spl": episode_spl(bool(success[i]), float(shortest[i]), float(path[i])),
+                "path_length": float(path[i]),
+                "shortest_path": float(shortest[i]),
+                "collisions": int(coll[i]),
+                "steps": int(steps[i]),
+                "max_steps": int(max_steps[i]),
+                "final_distance": float(final[i]),
+                "start_distance": float(start_dist[i]),
+            }
+        )
+        out.episodes.append(ep.describe())
+        if cfg.record_trajectories:
+            out.trajectories[(method, ep.scene, int(ep.index))] = np.array(traj[i])
+    return out
+
+
+def run_episode_set(episode_set: EpisodeSet, policy: OnlinePolicy, config: OnlineConfig | None = None, method: str | None = None) -> OnlineResults:
+    """All episodes of one scene, ``config.batch_size`` at a time (0: all at once)."""
+    cfg = config or OnlineConfig()
+    label = method or getattr(policy, "name", type(policy).__name__)
+    eps = episode_set.episodes
+    bs = cfg.batch_size or len(eps)
+    out = OnlineResults()
+    for i in range(0, len(eps), bs):
+        out.extend(run_batch(episode_set.world, eps[i : i + bs], policy, cfg, label))
+    return out
+
+
+def evaluate_online(
+    policy_factory: Callable[[str], OnlinePolicy],
+    scenes: Sequence[str],
+    method: str | None = None,
+    episodes: EpisodeConfig | None = None,
+    config: OnlineConfig | None = None,
+    episode_sets: Mapping[str, EpisodeSet] | None = None,
+    progress: Callable[[str, OnlineResults], None] | None = None,
+) -> OnlineResults:
+    """Evaluate one method on ``scenes``: ``policy_factory(scene)`` gives its policy for a scene.
+
+    Pass ``episode_sets`` (from :func:`make_episodes`) to reuse the same
+    episodes and worlds across several methods; otherwise they are drawn
+    from ``episodes`` (default :class:`EpisodeConfig`). ``progress`` is
+    called after each scene with that scene's results.
+    """
+    cfg = config or OnlineConfig()
+    ecfg = episodes or EpisodeConfig()
+    out = OnlineResults(config={"engine": cfg.to_dict(), "episodes": ecfg.to_dict()})
+    for scene in scenes:
+        es = episode_sets[scene] if episode_sets is not None and scene in episode_sets else make_episodes(scene, ecfg)
+        if episode_sets is not None:
+            out.config["episodes"] = es.config.to_dict()
+        policy = policy_factory(scene)
+        res = run_episode_set(es, policy, cfg, method)
+        if progress is not None:
+            progress(scene, res)
+        out.extend(res)
+    return out

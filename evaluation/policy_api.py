@@ -1,0 +1,257 @@
+"""What the closed-loop engine drives: the policy protocol and scripted reference policies.
+
+The protocol
+------------
+A policy steers a *batch* of ``B`` episodes of one scene in lockstep (``B``
+may be 1). The engine calls::
+
+    policy.reset(goal_images)        # (B, H, W, 3) uint8, one goal per episode slot
+    wp = policy.act(context, index)  # every control step, for the slots still running
+
+* ``context``: ``(n, 4, H, W, 3)`` uint8 RGB, the camera images at the robot's
+  pose at the last 4 control steps, **oldest first**, the newest being the
+  current view; at the start of an episode the missing past is padded with
+  the first frame. ``None`` when the policy declares ``uses_images = False``
+  (scripted policies), so the engine skips rendering for them.
+* ``index``: ``(n,)`` int, which slots of the ``reset`` batch these rows are
+  (finished episodes drop out, so ``n`` shrinks).
+* returns ``(n, K, 2)`` float, ``K >= 2`` (NoMaD: ``K = 8``): future waypoints
+  **in metres, in the robot's current frame** (x forward, y to the left;
+  the camera's yaw offset is not applied, the frame is the robot base's).
+  Waypoint ``k`` (0-based) is where the robot should be ``(k + 1) / 4 s``
+  from now. A learned NoMaD policy predicts in units of the scene's metric
+  waypoint spacing (``speed / 4 Hz``): multiply by it, as
+  :class:`SpacingUnitsPolicy` does.
+
+There is no stop action: the environment ends an episode once the robot is
+within the success radius (see :mod:`evaluation.online`).
+
+Privileged (scripted) policies
+------------------------------
+Reference policies used to validate the engine need ground truth that a
+learned policy must never see. They subclass :class:`PrivilegedPolicy`; the
+engine hands them the world and the episodes (:meth:`PrivilegedPolicy.begin`)
+and the true robot poses before each ``act``
+(:meth:`PrivilegedPolicy.observe_poses`). Nothing else gets those calls.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Sequence
+from typing import TYPE_CHECKING, Protocol, runtime_checkable
+
+import numpy as np
+
+from pipeline.errors import HyperdcmError
+
+if TYPE_CHECKING:
+    from evaluation.episodes import Episode
+    from sim.world import World
+
+#: Waypoints NoMaD predicts per step.
+NUM_WAYPOINTS = 8
+#: Frames of context (NoMaD: context_size 3 + the current frame).
+CONTEXT_FRAMES = 4
+
+
+class PolicyOutputError(HyperdcmError):
+    """A policy returned waypoints of the wrong shape or with NaN/inf values."""
+
+    exit_code = 7
+
+
+@runtime_checkable
+class OnlinePolicy(Protocol):
+    """The protocol of a policy the engine can drive (see the module docstring for units)."""
+
+    #: Label used for the results' ``method`` column when the caller gives none.
+    name: str
+
+    def reset(self, goal_images: np.ndarray) -> None:
+        """Start a batch of episodes; ``goal_images`` is (B, H, W, 3) uint8."""
+        ...
+
+    def act(self, context: np.ndarray | None, index: np.ndarray) -> np.ndarray:
+        """(n, K, 2) waypoints in metres, robot frame, for the batch slots ``index``."""
+        ...
+
+
+def uses_images(policy: OnlinePolicy) -> bool:
+    """Whether the engine must render context frames for ``policy`` (default True)."""
+    return bool(getattr(policy, "uses_images", True))
+
+
+def check_waypoints(policy: OnlinePolicy, wp: object, n: int, min_k: int) -> np.ndarray:
+    """Validate a policy's output; returns it as float64 (n, K, 2) or raises PolicyOutputError."""
+    name = getattr(policy, "name", type(policy).__name__)
+    arr = np.asarray(wp, dtype=np.float64)
+    if arr.ndim != 3 or arr.shape[0] != n or arr.shape[2] != 2 or arr.shape[1] < min_k:
+        raise PolicyOutputError(
+            f"policy {name!r} returned waypoints of shape {arr.shape}; expected ({n}, K, 2) with K >= {min_k} "
+            "(metres, robot frame, one row per episode in `index`)"
+        )
+    if not np.isfinite(arr).all():
+        raise PolicyOutputError(f"policy {name!r} returned NaN or infinite waypoints; check its unnormalisation")
+    return arr
+
+
+class SpacingUnitsPolicy:
+    """Adapter for a NoMaD-style sampler that predicts in waypoint-spacing units.
+
+    ``sampler(context, goals)`` gets ``(n, 4, H, W, 3)`` uint8 context and the
+    ``(n, H, W, 3)`` uint8 goal images of those slots and returns ``(n, 8, 2)``
+    positions divided by the scene's metric waypoint spacing (NoMaD's
+    normalised-then-unnormalised, cumsummed output). This adapter multiplies
+    by ``spacing_m`` so the engine gets metres.
+    """
+
+    uses_images = True
+
+    def __init__(self, sampler: Callable[[np.ndarray, np.ndarray], np.ndarray], spacing_m: float, name: str = "learned") -> None:
+        if not spacing_m > 0:
+            raise ValueError(f"spacing_m must be > 0, got {spacing_m}")
+        self.sampler = sampler
+        self.spacing_m = float(spacing_m)
+        self.name = name
+        self._goals: np.ndarray | None = None
+
+    def reset(self, goal_images: np.ndarray) -> None:
+        self._goals = np.asarray(goal_images)
+
+    def act(self, context: np.ndarray | None, index: np.ndarray) -> np.ndarray:
+        assert self._goals is not None and context is not None, "reset() first; this policy needs images"
+        out = np.asarray(self.sampler(context, self._goals[index]), dtype=np.float64)
+        return out * self.spacing_m
+
+
+# ---------------------------------------------------------------------------
+# scripted reference policies
+
+
+class PrivilegedPolicy:
+    """Base of scripted policies that see ground truth (world, episodes, true poses).
+
+    Subclasses override :meth:`act`; ``self.poses`` holds the (n, 3) true
+    poses (x, y, yaw) of the slots passed to the current ``act`` call.
+    """
+
+    name = "privileged"
+    uses_images = False
+
+    def __init__(self, uses_images: bool = False) -> None:
+        # True makes the engine render context frames anyway (benchmarks measure that cost)
+        self.uses_images = uses_images
+        self.world: World | None = None
+        self.episodes: list[Episode] = []
+        self.poses = np.zeros((0, 3))
+
+    def reset(self, goal_images: np.ndarray) -> None:
+        pass
+
+    def begin(self, world: World, episodes: Sequence[Episode]) -> None:
+        """Called by the engine after :meth:`reset` with the batch's world and episodes."""
+        self.world = world
+        self.episodes = list(episodes)
+
+    def observe_poses(self, poses: np.ndarray, index: np.ndarray) -> None:
+        """Called by the engine right before :meth:`act` with the true poses of ``index``."""
+        self.poses = np.asarray(poses, dtype=np.float64)
+
+    @property
+    def spacing_m(self) -> float:
+        assert self.world is not None, "begin() first"
+        return self.world.theme.platform.metric_waypoint_spacing
+
+    def act(self, context: np.ndarray | None, index: np.ndarray) -> np.ndarray:  # pragma: no cover - abstract
+        raise NotImplementedError
+
+
+def to_robot_frame(points: np.ndarray, poses: np.ndarray) -> np.ndarray:
+    """World points (n, K, 2) into the frames of robots at ``poses`` (n, 3): x forward, y left."""
+    d = points - poses[:, None, :2]
+    c, s = np.cos(poses[:, 2])[:, None], np.sin(poses[:, 2])[:, None]
+    return np.stack([c * d[..., 0] + s * d[..., 1], -s * d[..., 0] + c * d[..., 1]], axis=-1)
+
+
+class StandStillPolicy(PrivilegedPolicy):
+    """Never moves: every waypoint at the robot's position. SR 0, SPL 0 by construction."""
+
+    name = "still"
+
+    def act(self, context: np.ndarray | None, index: np.ndarray) -> np.ndarray:
+        return np.zeros((len(index), NUM_WAYPOINTS, 2))
+
+
+class StraightAheadPolicy(PrivilegedPolicy):
+    """Drives straight ahead at full speed forever (waypoint k at (k+1) spacings); finds walls."""
+
+    name = "straight"
+
+    def act(self, context: np.ndarray | None, index: np.ndarray) -> np.ndarray:
+        k = np.arange(1, NUM_WAYPOINTS + 1, dtype=np.float64) * self.spacing_m
+        wp = np.stack([k, np.zeros_like(k)], axis=1)
+        return np.repeat(wp[None], len(index), axis=0)
+
+
+class OraclePolicy(PrivilegedPolicy):
+    """Follows each episode's ground-truth planner path at the platform's nominal spacing.
+
+    It projects the true pose onto the path (searching a window ahead of the
+    progress made so far, so a path that passes near itself is not skipped),
+    then returns the path points ``1..K`` spacings further along the arc,
+    clamped at the goal, in the robot frame.
+    """
+
+    name = "oracle"
+
+    #: How far back/ahead of the last progress (m) the projection may look.
+    BACK_M = 0.5
+    AHEAD_M = 3.0
+
+    def begin(self, world: World, episodes: Sequence[Episode]) -> None:
+        super().begin(world, episodes)
+        self._arc = []
+        for ep in self.episodes:
+            seg = np.hypot(*np.diff(ep.path, axis=0).T)
+            self._arc.append(np.concatenate([[0.0], np.cumsum(seg)]))
+        self._progress = np.zeros(len(self.episodes))
+
+    def act(self, context: np.ndarray | None, index: np.ndarray) -> np.ndarray:
+        out = np.zeros((len(index), NUM_WAYPOINTS, 2))
+        steps = np.arange(1, NUM_WAYPOINTS + 1, dtype=np.float64) * self.spacing_m
+        for row, i in enumerate(np.asarray(index)):
+            path, arc = self.episodes[i].path, self._arc[i]
+            s0 = self._progress[i]
+            win = np.flatnonzero((arc >= s0 - self.BACK_M) & (arc <= s0 + self.AHEAD_M))
+            if win.size == 0:
+                win = np.arange(len(arc))
+            d = np.hypot(path[win, 0] - self.poses[row, 0], path[win, 1] - self.poses[row, 1])
+            s = max(s0, float(arc[win[int(np.argmin(d))]]))
+            self._progress[i] = s
+            q = np.minimum(s + steps, arc[-1])
+            pts = np.stack([np.interp(q, arc, path[:, 0]), np.interp(q, arc, path[:, 1])], axis=1)
+            out[row] = to_robot_frame(pts[None], self.poses[row : row + 1])[0]
+        return out
+
+
+SCRIPTED_POLICIES: dict[str, type[PrivilegedPolicy]] = {
+    "oracle": OraclePolicy,
+    "still": StandStillPolicy,
+    "straight": StraightAheadPolicy,
+}
+
+
+def scripted_policy(name: str, uses_images: bool = False) -> PrivilegedPolicy:
+    """A fresh scripted policy by name (oracle, still, straight)."""
+    try:
+        cls = SCRIPTED_POLICIES[name]
+    except KeyError:
+        from pipeline.errors import ConfigError
+
+        raise ConfigError(f"unknown scripted policy {name!r}; choose one of {', '.join(SCRIPTED_POLICIES)}") from None
+    return cls(uses_images=uses_images)
+
+
+def wrap_angle(a: np.ndarray | float) -> np.ndarray:
+    return (np.asarray(a) + math.pi) % (2 * math.pi) - math.pi

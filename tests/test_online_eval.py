@@ -1,0 +1,273 @@
+"""Online (closed-loop) evaluation: metrics, episodes, the engine, scripted policies, the CLI.
+
+The engine is validated by policies whose outcome is known: an oracle that
+follows the ground-truth path must succeed everywhere with SPL near 1, a
+robot that stands still never succeeds, and one that drives into a wall
+registers collisions and stops at the wall.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pytest
+
+from evaluation.episodes import EPISODE_STREAM, EpisodeConfig, make_episode, make_episodes
+from evaluation.metrics import aggregate, collisions_per_metre, episode_spl, spl, success_rate
+from evaluation.online import RESULT_COLUMNS, OnlineConfig, evaluate_online, run_batch, run_episode_set, step_limit
+from evaluation.policy_api import (
+    OraclePolicy,
+    PolicyOutputError,
+    SpacingUnitsPolicy,
+    StandStillPolicy,
+    StraightAheadPolicy,
+    to_robot_frame,
+)
+from pipeline.errors import ConfigError, HyperdcmError
+from sim.layout import scene_rng
+from sim.themes import SCENE_IDS
+
+SMALL = EpisodeConfig(episodes_per_scene=3)
+
+
+@pytest.fixture(scope="module")
+def sets() -> dict:
+    return {s: make_episodes(s, SMALL) for s in SCENE_IDS}
+
+
+# ---------------------------------------------------------------- metrics
+
+
+def test_spl_on_hand_made_numbers() -> None:
+    # S=1, l=10, p=10 -> 1; S=1, l=10, p=20 -> 0.5; failure -> 0; p < l is capped at 1
+    assert spl([1, 1, 0], [10.0, 10.0, 5.0], [10.0, 20.0, 5.0]) == pytest.approx(0.5)
+    assert spl([True, True], [4.0, 3.0], [2.0, 4.0]) == pytest.approx((1.0 + 0.75) / 2)
+    assert episode_spl(False, 5.0, 5.0) == 0.0
+    assert episode_spl(True, 5.0, 0.0) == 1.0
+    with pytest.raises(ValueError):
+        episode_spl(True, 0.0, 1.0)
+    assert success_rate([1, 0, 0, 1]) == 0.5
+    assert collisions_per_metre([2, 1], [1.0, 2.0]) == pytest.approx(1.0)
+    assert collisions_per_metre([0, 0], [0.0, 0.0]) == 0.0
+    assert collisions_per_metre([1], [0.0]) is None
+
+
+def test_aggregate_groups_and_percentages() -> None:
+    rows = [
+        {"method": "m", "scene": "A", "success": True, "shortest_path": 10.0, "path_length": 20.0, "collisions": 1, "steps": 4},
+        {"method": "m", "scene": "B", "success": False, "shortest_path": 10.0, "path_length": 5.0, "collisions": 2, "steps": 6},
+        {"method": "n", "scene": "A", "success": True, "shortest_path": 2.0, "path_length": 2.0, "collisions": 0, "steps": 2},
+    ]
+    t = aggregate(rows)
+    assert [r["method"] for r in t] == ["m", "n"]
+    assert t[0]["sr"] == pytest.approx(50.0) and t[0]["spl"] == pytest.approx(25.0)
+    assert t[0]["collisions_per_m"] == pytest.approx(3 / 25) and t[0]["mean_steps"] == 5.0
+    assert t[1]["sr"] == 100.0 and t[1]["spl"] == 100.0 and t[1]["collisions_per_m"] == 0.0
+    assert len(aggregate(rows, by=("method", "scene"))) == 3
+
+
+# --------------------------------------------------------------- episodes
+
+
+def test_episodes_are_seeded_valid_and_not_training_legs(sets: dict) -> None:
+    for scene, es in sets.items():
+        world, grid = es.world, es.grid
+        for ep in es:
+            assert world.is_free(*ep.start[:2]) and world.is_free(*ep.goal[:2])
+            assert ep.straight_distance_m >= SMALL.min_goal_distance_m
+            assert 0 < ep.shortest_path_m <= ep.reference_length_m + 1e-9
+            assert ep.shortest_path_m >= ep.straight_distance_m - 1e-6
+            assert world.clearance(ep.path[:, 0], ep.path[:, 1]).min() >= world.robot_radius
+            np.testing.assert_array_equal(ep.goal_image, world.render(*ep.goal))
+            assert ep.goal_image.shape == (SMALL.image_height, SMALL.image_width, 3)
+        # the recordings' legs start where stream 2 draws; episodes use their own stream
+        rec_starts = {grid.random_free_point(scene_rng(0, scene, 2, i)) for i in range(2)}
+        assert not rec_starts & {ep.start[:2] for ep in es}
+    assert EPISODE_STREAM not in (1, 2, 3)
+    # deterministic, and episode j does not depend on how many are drawn
+    again = make_episodes("E", EpisodeConfig(episodes_per_scene=2), world=sets["E"].world)
+    for a, b in zip(again, sets["E"]):
+        assert a.start == b.start and a.goal == b.goal and a.shortest_path_m == b.shortest_path_m
+    other = make_episodes("E", EpisodeConfig(episodes_per_scene=1, episode_seed=1), world=sets["E"].world)
+    assert other.episodes[0].start != sets["E"].episodes[0].start
+    with pytest.raises(ConfigError):
+        EpisodeConfig(episodes_per_scene=0)
+
+
+# ----------------------------------------------------------------- engine
+
+
+def test_oracle_succeeds_everywhere_with_spl_near_one(sets: dict) -> None:
+    res = evaluate_online(lambda s: OraclePolicy(), SCENE_IDS, episode_sets=sets, episodes=SMALL)
+    assert len(res.rows) == 3 * len(SCENE_IDS)
+    assert list(res.rows[0]) == list(RESULT_COLUMNS)
+    (row,) = res.table()
+    assert row["method"] == "oracle" and row["sr"] == 100.0 and row["spl"] >= 90.0
+    assert row["collisions_per_m"] < 0.05
+    for r in res.per_scene():
+        assert r["sr"] == 100.0 and r["spl"] >= 90.0, r
+    cfg = OnlineConfig()
+    for r in res.rows:
+        assert r["final_distance"] <= cfg.success_radius_m
+        assert r["steps"] < r["max_steps"]
+        assert r["spl"] == pytest.approx(r["shortest_path"] / max(r["path_length"], r["shortest_path"]))
+
+
+def test_standing_still_never_succeeds(sets: dict) -> None:
+    res = evaluate_online(lambda s: StandStillPolicy(), SCENE_IDS, episode_sets=sets, episodes=SMALL)
+    (row,) = res.table()
+    assert row["sr"] == 0.0 and row["spl"] == 0.0 and row["collisions"] == 0 and row["path_length"] == 0.0
+    for r in res.rows:
+        assert r["steps"] == r["max_steps"]
+        assert r["final_distance"] == pytest.approx(r["start_distance"])
+        speed = sets[r["scene"]].world.theme.platform.speed_mps
+        assert r["max_steps"] == step_limit(r["shortest_path"], speed, OnlineConfig())
+
+
+def _facing_wall(es):
+    """An episode whose start has an obstacle 0.8..3 m ahead in some heading: (episode, heading, distance)."""
+    world = es.world
+    for ep in es:
+        x, y = ep.start[:2]
+        for yaw in np.linspace(-math.pi, math.pi, 72, endpoint=False):
+            d = np.arange(0.0, 6.0, 0.005)
+            free = world.is_free_many(x + d * math.cos(yaw), y + d * math.sin(yaw))
+            hit = float(d[np.argmin(free)]) if not free.all() else math.inf
+            if 0.8 <= hit <= 3.0:
+                return ep, float(yaw), hit
+    raise AssertionError("no start faces a wall")
+
+
+def test_driving_into_a_wall_registers_collisions(sets: dict) -> None:
+    es = sets["A"]
+    base, yaw, hit = _facing_wall(es)
+    ep = make_episode(es.world, es.grid, "A", 99, base.start[:2], base.goal[:2], start_yaw=yaw)
+    assert ep is not None and ep.start[2] == pytest.approx(yaw)
+    cfg = OnlineConfig(record_trajectories=True)
+    res = run_batch(es.world, [ep], StraightAheadPolicy(), cfg, "straight")
+    (r,) = res.rows
+    assert r["collisions"] > 0 and not r["success"]
+    (row,) = res.table()
+    assert row["collisions_per_m"] > 0
+    # it drove up to the wall (within one substep of the first blocked point) and no further
+    assert hit - 0.06 <= r["path_length"] <= hit + 1e-6
+    # blocked every control step after reaching the wall: collisions = steps - steps needed to get there
+    spacing = es.world.theme.platform.metric_waypoint_spacing
+    assert r["collisions"] >= r["steps"] - math.ceil(hit / spacing) - 1
+    traj = res.trajectories[("straight", "A", 99)]
+    assert es.world.is_free_many(traj[:, 0], traj[:, 1]).all()
+
+
+def test_context_frames_and_goal_image_reach_the_policy(sets: dict) -> None:
+    es = sets["E"]
+    seen: list[np.ndarray] = []
+    goals: list[np.ndarray] = []
+
+    class Recorder(OraclePolicy):
+        def reset(self, goal_images: np.ndarray) -> None:
+            goals.append(goal_images.copy())
+
+        def act(self, context, index):
+            seen.append(context.copy())
+            return super().act(context, index)
+
+    pol = Recorder(uses_images=True)
+    res = run_batch(es.world, es.episodes[:2], pol, OnlineConfig(record_trajectories=True), "rec")
+    assert goals[0].shape == (2, *es.episodes[0].goal_image.shape)
+    np.testing.assert_array_equal(goals[0][1], es.episodes[1].goal_image)
+    first = seen[0]
+    assert first.shape == (2, 4, *es.episodes[0].goal_image.shape) and first.dtype == np.uint8
+    start_view = es.world.render(*es.episodes[0].start)
+    for k in range(4):  # padded with the first frame
+        np.testing.assert_array_equal(first[0, k], start_view)
+    traj = res.trajectories[("rec", "E", es.episodes[0].index)]
+    np.testing.assert_array_equal(seen[1][0, 3], es.world.render(*traj[1]))  # newest last
+    np.testing.assert_array_equal(seen[1][0, 2], start_view)
+    np.testing.assert_array_equal(seen[3][0, 0], start_view)
+    np.testing.assert_array_equal(seen[4][0, 0], es.world.render(*traj[1]))  # oldest first, window slides
+    assert all(r["success"] for r in res.rows)
+
+
+def test_spacing_units_adapter_matches_metres(sets: dict) -> None:
+    es = sets["E"]
+    spacing = es.world.theme.platform.metric_waypoint_spacing
+
+    def sampler(context: np.ndarray, goals: np.ndarray) -> np.ndarray:
+        assert context.shape[1] == 4 and goals.shape[0] == context.shape[0]
+        k = np.arange(1, 9, dtype=np.float64)
+        return np.repeat(np.stack([k, np.zeros(8)], 1)[None], len(context), axis=0)  # straight, spacing units
+
+    cfg = OnlineConfig(step_limit_factor=0.5)
+    a = run_batch(es.world, es.episodes[:1], SpacingUnitsPolicy(sampler, spacing), cfg, "x").rows[0]
+    b = run_batch(es.world, es.episodes[:1], StraightAheadPolicy(), cfg, "x").rows[0]
+    assert a == b
+
+
+def test_bad_policy_output_is_a_clear_error(sets: dict) -> None:
+    es = sets["E"]
+
+    class Bad(StandStillPolicy):
+        name = "bad"
+
+        def __init__(self, out) -> None:
+            super().__init__()
+            self.out = out
+
+        def act(self, context, index):
+            return self.out(len(index))
+
+    with pytest.raises(PolicyOutputError, match="shape"):
+        run_episode_set(es, Bad(lambda n: np.zeros((n, 2))))
+    with pytest.raises(PolicyOutputError, match="NaN"):
+        run_episode_set(es, Bad(lambda n: np.full((n, 8, 2), np.nan)))
+    with pytest.raises(ConfigError, match="success radius"):
+        run_episode_set(es, StandStillPolicy(), OnlineConfig(success_radius_m=50.0))
+    with pytest.raises(ConfigError):
+        OnlineConfig(target_waypoint=8)
+
+
+def test_robot_frame_and_batching_do_not_change_results(sets: dict) -> None:
+    p = to_robot_frame(np.array([[[1.0, 1.0]]]), np.array([[1.0, 0.0, math.pi / 2]]))
+    np.testing.assert_allclose(p, [[[1.0, 0.0]]], atol=1e-12)  # ahead of a robot facing +y
+    es = sets["C"]
+    a = run_episode_set(es, OraclePolicy(), OnlineConfig(batch_size=0)).rows
+    b = run_episode_set(es, OraclePolicy(), OnlineConfig(batch_size=1)).rows
+    assert a == b
+
+
+# -------------------------------------------------------------------- CLI
+
+
+def test_cli_online_scripted_writes_table(tmp_path) -> None:
+    import pyarrow.parquet as pq
+    import typer
+    from typer.testing import CliRunner
+
+    from cli.eval import eval_app
+
+    app = typer.Typer()
+    app.add_typer(eval_app, name="eval")
+    out = tmp_path / "ev"
+    res = CliRunner().invoke(app, ["eval", "online", "--policy", "oracle,still", "--scenes", "E", "-n", "2", "-o", str(out)])
+    assert res.exit_code == 0, res.output
+    assert "oracle" in res.output and "SPL" in res.output
+    t = pq.read_table(out / "online_episodes.parquet")
+    assert t.column_names == list(RESULT_COLUMNS) and t.num_rows == 4
+    assert b"hyperdcm.online" in t.schema.metadata
+    summary = json.loads((out / "online_summary.json").read_text())
+    by = {r["method"]: r for r in summary["table"]}
+    assert by["oracle"]["sr"] == 100.0 and by["still"]["sr"] == 0.0
+    assert summary["config"]["engine"]["success_radius_m"] == 1.0
+    bad = CliRunner().invoke(app, ["eval", "online", "--scenes", "E"])
+    assert bad.exit_code != 0 and isinstance(bad.exception, ConfigError)
+
+
+def test_load_run_policy_says_what_is_missing(tmp_path) -> None:
+    from cli.eval import load_run_policy
+
+    with pytest.raises(HyperdcmError, match="training consumer"):
+        load_run_policy(tmp_path, "A")
+    with pytest.raises(HyperdcmError, match="no such training run"):
+        load_run_policy(tmp_path / "nope", "A")
