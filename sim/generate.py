@@ -19,6 +19,7 @@ import json
 import os
 import time
 from collections.abc import Callable, Sequence
+import multiprocessing
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import asdict, dataclass
 from importlib.metadata import version
@@ -290,7 +291,9 @@ def generate_dataset(
             done += 1
             emit(GenerationEvent(s, recording_name(i), Path(p), "written", frames, secs, done, total))
     elif todo:
-        with ProcessPoolExecutor(max_workers=workers) as pool:
+        # spawn, not fork: a parent that has loaded torch (tests, the demo) holds
+        # OpenMP/allocator locks that a forked child can inherit locked and hang on
+        with ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("spawn")) as pool:
             futs = {pool.submit(_generate_one, str(out_dir), s, i, seed, cfg, key): (s, i) for s, i, key, _ in todo}
             for fut in as_completed(futs):
                 s, i = futs[fut]
