@@ -35,7 +35,10 @@ def _mount_subcommands() -> None:
     from cli.embed import embed_app
     from cli.eval import eval_app
     from cli.sim import sim_app
+    from cli.train import memory_app, train
 
+    app.command("train")(train)
+    app.add_typer(memory_app, name="memory")
     app.add_typer(sim_app, name="sim")
     app.add_typer(embed_app, name="embed")
     app.add_typer(eval_app, name="eval")

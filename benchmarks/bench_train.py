@@ -1,0 +1,222 @@
+"""Training benchmarks on a project's extracted scenes (the demo: `hyperdcm-pipe demo` first).
+
+Prints three things:
+
+1. **Pipeline overhead**: optimizer steps/s of the trainer's loop (``cpu``
+   preset, method ``none``: sample drawing, batch assembly from the uint8
+   caches, loss, AdamW, LR schedule, EMA, hooks, bookkeeping) against a bare
+   PyTorch loop (forward, backward, AdamW step) over the same model size and
+   the same, pre-assembled batches. Rounds alternate between the two so
+   machine load affects both alike; medians are reported.
+2. **Memory cost per step**: insertion of the current batch into the cluster
+   memory (hyp settings, real ``project`` embeddings) and the replay draw,
+   per step, against the measured step time; also the reservoir's.
+3. **Per-stage wall time, hyp vs joint**: the trainer's ``stage_seconds`` per
+   stage (runs are cached in the store: a finished run is read back, not retrained).
+
+Usage (from the project directory)::
+
+    python benchmarks/bench_train.py [--scenes A,B,C,D,E] [--epochs 12] [--skip-stages]
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import statistics
+import sys
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+
+def _load() -> str:
+    try:
+        return " ".join(f"{x:.2f}" for x in os.getloadavg())
+    except OSError:
+        return "n/a"
+
+
+def bench_overhead(runner, scene: str, rounds: int, steps: int) -> float:
+    import numpy as np
+    import torch
+
+    from continual.base import ContinualConfig
+    from continual.registry import make_method
+    from policies.nomad.config import preset
+    from policies.nomad.diffusion import NomadDiffusion
+    from policies.nomad.model import NomadPolicy
+    from training.data import BatchAssembler, load_scene, resolve_inputs
+    from training.samples import draw_train_samples
+
+    cfg = preset("cpu")
+    inputs = resolve_inputs(runner, [scene], None)
+    frames, _ = load_scene(inputs[scene], 0, cfg, {})
+    asm = BatchAssembler(cfg)
+    asm.add_scene(frames)
+    rng = np.random.default_rng(0)
+    samples = draw_train_samples(frames, cfg, rng)
+    b = cfg.batch_size
+    batches = [asm.assemble(samples[i * b : (i + 1) * b], rng.random(b) < 0.5) for i in range(len(samples) // b)]
+    diff = NomadDiffusion(cfg)
+
+    epochs = max(1, round(steps / max(1, len(batches))))
+    n_steps = epochs * len(batches)  # the trainer's step count (ceil; the last batch is partial)
+
+    def bare() -> float:
+        torch.manual_seed(0)
+        model = NomadPolicy(cfg).train()
+        opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+        gen = torch.Generator().manual_seed(0)
+        t0 = time.perf_counter()  # first steps included, as in the trainer's stage time
+        for k in range(n_steps):
+            out = diff.loss(model, batches[k % len(batches)], gen)
+            opt.zero_grad(set_to_none=True)
+            out.total.backward()
+            opt.step()
+        return n_steps / (time.perf_counter() - t0)
+
+    def pipeline() -> float:
+        import tempfile
+
+        from training.config import TrainConfig
+        from training.run_dir import RunDir, RunSpec
+        from training.trainer import SequentialTrainer
+
+        with tempfile.TemporaryDirectory() as tmp:
+            spec = RunSpec("none", (scene,), "cpu", 0, cfg.to_dict(), {}, {})
+            rd = RunDir(Path(tmp) / "run")
+            rd.checkpoints.mkdir(parents=True)
+            mcfg = ContinualConfig()
+            tr = SequentialTrainer(spec, rd, inputs, cfg, TrainConfig(epochs_per_scene=epochs, checkpoint_every_epochs=0, eval_cases=1), mcfg, make_method("none", mcfg, 0))
+            row = tr.run()[0]
+            # the whole training loop of the stage: epoch set-up, steps, hooks (no eval, no checkpoint write)
+            return row["stage_steps"] / row["stage_seconds"]
+
+    bare_rates, pipe_rates, overheads = [], [], []
+    for r in range(rounds):
+        bare_rates.append(bare())
+        pipe_rates.append(pipeline())
+        overheads.append(1 - pipe_rates[-1] / bare_rates[-1])
+        print(f"  round {r + 1}: bare {bare_rates[-1]:.2f} steps/s, pipeline {pipe_rates[-1]:.2f} steps/s, "
+              f"overhead {100 * overheads[-1]:.1f}% (load {_load()})", flush=True)
+    bm, pm = statistics.median(bare_rates), statistics.median(pipe_rates)
+    print(f"cpu preset, batch {b}, 1 thread: bare loop {bm:.2f} steps/s, trainer loop {pm:.2f} steps/s, "
+          f"overhead median over rounds {100 * statistics.median(overheads):.1f}%")
+    # where the trainer's extra time goes, measured directly
+    model = NomadPolicy(cfg)
+    from policies.nomad.diffusion import EmaWeights
+
+    ema = EmaWeights(model, cfg.ema_power, cfg.ema_max_decay)
+
+    def per_call(f, n: int = 50) -> float:
+        f()
+        t0 = time.perf_counter()
+        for _ in range(n):
+            f()
+        return (time.perf_counter() - t0) / n
+
+    t_asm = per_call(lambda: asm.assemble(samples[:b], rng.random(b) < 0.5))
+    t_ema = per_call(lambda: ema.step(model))
+    step = 1.0 / bm
+    print(f"  per step: batch assembly {1000 * t_asm:.2f} ms ({100 * t_asm / step:.1f}%), EMA {1000 * t_ema:.2f} ms "
+          f"({100 * t_ema / step:.1f}%) of a {1000 * step:.0f} ms bare step")
+    return 1.0 / pm
+
+
+def bench_memory(runner, scene: str, step_seconds: float) -> None:
+    import numpy as np
+
+    from continual.base import ContinualConfig
+    from continual.cluster_memory import ClusterMemory
+    from continual.reservoir import ReservoirBuffer
+    from policies.nomad.config import preset
+    from training.data import load_scene, resolve_inputs
+    from training.samples import draw_train_samples
+
+    cfg = preset("cpu")
+    mcfg = ContinualConfig()
+    inputs = resolve_inputs(runner, [scene], "project")
+    frames, emb = load_scene(inputs[scene], 0, cfg, {}, "ball")
+    assert emb is not None and frames.anchors is not None
+    samples = draw_train_samples(frames, cfg, np.random.default_rng(0))
+    x = emb[frames.anchors["train"].rows[samples["anchor"]]]
+    b = cfg.batch_size
+    n_replay = round(mcfg.replay_ratio * b)
+    curv = float(inputs[scene].embeddings[0].manifest.get("config", {}).get("curvature", 1.0))
+    mem = ClusterMemory(mcfg.clusters, mcfg.memory_size // mcfg.clusters, mcfg.tau_hyp, "poincare", curv, mcfg.karcher_iters)
+    rng = np.random.default_rng(0)
+    # pre-fill with 3 scenes' worth so clusters are full, as in later stages
+    for rep in range(3):
+        mem.insert_many(x + 0.0, samples)
+    ins, draw = [], []
+    for k in range(len(samples) // b):
+        sl = slice(k * b, (k + 1) * b)
+        t0 = time.perf_counter()
+        mem.insert_many(x[sl], samples[sl])
+        ins.append(time.perf_counter() - t0)
+        t0 = time.perf_counter()
+        mem.sample(n_replay, rng)
+        draw.append(time.perf_counter() - t0)
+    res = ReservoirBuffer(mcfg.memory_size, 0)
+    res.add(np.concatenate([samples] * 4))
+    rins, rdraw = [], []
+    for k in range(len(samples) // b):
+        t0 = time.perf_counter()
+        res.add(samples[k * b : (k + 1) * b])
+        rins.append(time.perf_counter() - t0)
+        t0 = time.perf_counter()
+        res.sample(n_replay)
+        rdraw.append(time.perf_counter() - t0)
+    ms = 1000.0
+    i_m, d_m = statistics.median(ins), statistics.median(draw)
+    from training.launch import DEFAULT_EPOCHS
+
+    epochs = DEFAULT_EPOCHS["cpu"]
+    print(f"cluster memory (C={mcfg.clusters}, M={mcfg.memory_size // mcfg.clusters}, {x.shape[1]}-d, {mcfg.karcher_iters} Karcher it.), per step of {b} + {n_replay}:")
+    print(f"  insert {i_m * ms:.2f} ms, replay draw {d_m * ms:.3f} ms; step {step_seconds * ms:.0f} ms")
+    print(f"  first epoch (insert + draw): {100 * (i_m + d_m) / step_seconds:.2f}% of a step; later epochs (draw): {100 * d_m / step_seconds:.3f}%; "
+          f"averaged over {epochs} epochs: {100 * (i_m / epochs + d_m) / step_seconds:.2f}%")
+    print(f"reservoir: insert {statistics.median(rins) * ms:.3f} ms, draw {statistics.median(rdraw) * ms:.3f} ms per step")
+
+
+def bench_stages(runner, scenes: list[str], epochs: int) -> None:
+    from training.launch import prepare
+
+    tables = {}
+    for method in ("hyp", "joint"):
+        prepared = prepare(runner, method, scenes, "cpu", epochs, 0, log=None)
+        rows = prepared.trainer.run()
+        tables[method] = {int(r["stage"]): (r["stage_seconds"], r["stage_steps"]) for r in rows}
+    print(f"per-stage training time, cpu preset, {epochs} epochs per scene (seconds / optimizer steps):")
+    print(f"{'stage':<8}{'hyp':>16}{'joint':>16}")
+    for s in sorted(tables["hyp"]):
+        h, j = tables["hyp"][s], tables["joint"][s]
+        print(f"1~{scenes[s - 1]:<6}{h[0]:>10.1f}s {h[1]:>4d}{j[0]:>10.1f}s {j[1]:>4d}")
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--scenes", default="A,B,C,D,E")
+    ap.add_argument("--epochs", type=int, default=12)
+    ap.add_argument("--rounds", type=int, default=5)
+    ap.add_argument("--steps", type=int, default=100)
+    ap.add_argument("--skip-stages", action="store_true")
+    a = ap.parse_args()
+    import torch
+
+    torch.set_num_threads(1)
+    from cli.session import Session
+
+    runner = Session().runner()
+    scenes = a.scenes.split(",")
+    print(f"load average {_load()} (other processes on this machine slow every number alike)")
+    step_s = bench_overhead(runner, scenes[0], a.rounds, a.steps)
+    bench_memory(runner, scenes[0], step_s)
+    if not a.skip_stages:
+        bench_stages(runner, scenes, a.epochs)
+
+
+if __name__ == "__main__":
+    main()

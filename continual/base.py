@@ -1,0 +1,208 @@
+"""The protocol every continual-learning method implements, and the settings they share.
+
+The sequential trainer (:mod:`training.trainer`) owns the loop; a method only
+reacts to it through these hooks, in this order::
+
+    begin_scene(ctx)                      once per stage, before its first step
+    training_scenes(ctx) -> [i, ...]      which scenes' samples the stage trains on
+    per step:
+        replay_draw(n, ctx) -> samples    memory samples appended to the current batch
+        extra_loss(out, batch, ctx)       added to the policy loss (regularisers, distillation)
+        before_optimizer_step(ctx)        after backward, before the update (SI)
+        after_optimizer_step(step, ctx)   after the update (SI path integral, memory insertion)
+    end_scene(ctx)                        after the stage's last step (Fisher, importance, teacher)
+    state_dict() / load_state_dict()      everything needed to resume bit-identically
+
+Memories see the current scene's stream through ``after_optimizer_step``:
+during a stage's first epoch every training sample of the scene passes
+exactly once (``step.first_epoch``), which is the single-pass stream the
+reservoir and the cluster memory are defined on; later epochs revisit the
+same samples and are not inserted again.
+
+:class:`ContinualConfig` holds every method's strength in one flat table so
+``--set method.ewc_lambda=...`` works the same for all of them; each method
+reads only its own fields, and only the fields a method reads enter its run
+id (:meth:`ContinualConfig.for_method`).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from abc import ABC
+from dataclasses import dataclass
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+
+if TYPE_CHECKING:
+    import torch
+    from torch import Tensor
+
+    from policies.nomad.batch import NomadBatch
+    from policies.nomad.diffusion import LossOutput
+    from training.trainer import StepInfo, TrainContext
+
+
+@dataclass(frozen=True)
+class ContinualConfig:
+    """Strengths and memory settings of all methods.
+
+    How the defaults were chosen (a small grid search, as the paper does):
+    ``cpu`` preset (with lr 1e-3, before its default became 3e-3), 12 epochs
+    per scene, seed 0, scenes A, B, C of the demo
+    data generated with per-platform odometry yaw offsets (see the report on
+    the simulator), success delta 2.0; the value with the lowest
+    Drop = SR(1~A) - SR(1~C) was kept (ties: the middle of the flat range).
+    ``none`` scored 10.4 and ``joint`` -44.4 on the same protocol. Each
+    value is one run; with 96 test cases per scene the SR of one scene has a
+    sampling noise of about +-5 points, so differences of a few points are
+    not significant.
+
+    =========== ======================================================= ======
+    method      grid (Drop)                                             chosen
+    =========== ======================================================= ======
+    ewc_lambda  1e2 (10.4), 1e3 (10.4), 1e4 (11.1), 1e5 (11.1),         1e7
+                1e6 (8.7), 1e7 (3.8), 1e8 (11.1)
+    si_lambda   0.1 (10.1), 1 (10.1), 10 (11.1), 100 (12.2),            1
+                1e3 (10.8), 1e4 (13.9), 1e5 (14.9)
+    lwf_lambda  0.3 (11.1), 1 (9.7), 3 (13.2), 10 (13.9)                1
+    =========== ======================================================= ======
+
+    EWC needs a large lambda because the Fisher is the mean of squared
+    *mini-batch* gradients (SPEC section 3), which for a 32-sample batch of a
+    low-loss diffusion objective is ~1e-8 per weight. SI and LwF never beat
+    ``none`` by more than the noise here: above lambda ~10 they mostly cost
+    plasticity (SR on the newest scene falls from 30 to 4-10).
+
+    tau (one per embedding space, whose scales differ): the memory was
+    streamed with the demo scenes' training samples (no training needed) and
+    tau set where the first scene no longer takes all C = 10 clusters, so
+    later scenes still open their own: hyp 0.7 (clusters opened per scene A..E:
+    6, 4, 0, 0, 0; pairwise distances between ball points have median 0.82),
+    euc 1.3 (6, 4; median pairwise |z| distance 1.19), visfeat 0.75 (7 of 10 in
+    A; the visfeat stage's points currently all sit at |x| = 0.987, the radius
+    clip, so this one should be recalibrated once that stage is final).
+    """
+
+    # ---- replay (tiny-er, visfeat, euc, hyp): same capacity and ratio for all
+    #: total replay capacity in samples (paper: 1280 for every replay method)
+    memory_size: int = 1280
+    #: replayed samples per step = round(replay_ratio * batch_size), appended to the current batch
+    replay_ratio: float = 0.5
+
+    # ---- EWC (online, diagonal empirical Fisher) ---------------------------
+    #: penalty lambda * sum F (theta - theta*)^2 (grid: see the class docstring)
+    ewc_lambda: float = 1e7
+    #: online decay F <- gamma F_old + F_new
+    ewc_gamma: float = 1.0
+    #: mini-batches of the finished scene that estimate F
+    ewc_fisher_batches: int = 8
+
+    # ---- SI -------------------------------------------------------------------
+    #: penalty (lambda / 2) sum Omega (theta - theta*)^2
+    si_lambda: float = 1.0
+    #: damping xi of Omega = w / (delta^2 + xi)
+    si_xi: float = 1e-3
+
+    # ---- LwF (distil the previous model's predicted noise) ------------------
+    #: lambda * MSE(eps_student, eps_teacher)
+    lwf_lambda: float = 1.0
+
+    # ---- dynamic cluster memory (visfeat, euc, hyp) -------------------------
+    #: C, the most clusters; per-cluster capacity M = memory_size // C
+    clusters: int = 10
+    #: tau for the 'hyp' method (Euclidean distance between ball points; see the class docstring)
+    tau_hyp: float = 0.7
+    #: tau for 'euc' (Euclidean distance between raw z)
+    tau_euc: float = 1.3
+    #: tau for 'visfeat' (Euclidean distance between visual ball points)
+    tau_visfeat: float = 0.75
+    #: Lou et al. iterations per centre refresh (warm enough from the Euclidean mean; see ClusterMemory)
+    karcher_iters: int = 5
+
+    def __post_init__(self) -> None:
+        from pipeline.errors import ConfigError
+
+        if self.memory_size < 1 or self.clusters < 1 or self.memory_size < self.clusters:
+            raise ConfigError("method config: need memory_size >= clusters >= 1")
+        if not 0 <= self.replay_ratio <= 4:
+            raise ConfigError(f"method config: replay_ratio {self.replay_ratio} outside 0..4")
+        if min(self.ewc_lambda, self.si_lambda, self.lwf_lambda, self.si_xi) < 0 or not 0 <= self.ewc_gamma <= 1:
+            raise ConfigError("method config: strengths must be >= 0 and ewc_gamma in [0, 1]")
+
+    def replace(self, **changes: Any) -> ContinualConfig:
+        from pipeline.errors import ConfigError
+
+        known = {f.name for f in dataclasses.fields(self)}
+        unknown = sorted(set(changes) - known)
+        if unknown:
+            raise ConfigError(f"unknown method setting(s) {', '.join(unknown)}; known: {', '.join(sorted(known))}")
+        return dataclasses.replace(self, **changes)
+
+    def for_method(self, fields: tuple[str, ...]) -> dict[str, Any]:
+        """The subset of settings a method reads (what enters its run id)."""
+        return {f: getattr(self, f) for f in fields}
+
+
+class ContinualMethod(ABC):
+    """Base class: every hook is a no-op, so a method overrides only what it changes."""
+
+    #: the name users pass to --method (class attributes; HyperDCM sets them per variant)
+    name: str = ""
+    #: ContinualConfig fields the method reads
+    config_fields: tuple[str, ...] = ()
+    #: (stage, column) of the per-frame embedding it needs, or None
+    embedding: tuple[str, str] | None = None
+
+    def __init__(self, config: ContinualConfig) -> None:
+        self.config = config
+
+    # ---- structure -----------------------------------------------------------
+    def training_scenes(self, ctx: TrainContext) -> list[int]:
+        """Scene indices whose samples this stage trains on (default: the current scene)."""
+        return [ctx.stage]
+
+    # ---- hooks ---------------------------------------------------------------
+    def begin_scene(self, ctx: TrainContext) -> None:
+        pass
+
+    def replay_draw(self, n: int, ctx: TrainContext) -> np.ndarray | None:
+        """Up to ``n`` stored samples (training.samples.SAMPLE_DTYPE) to append to the batch."""
+        return None
+
+    def extra_loss(self, out: LossOutput, batch: NomadBatch, ctx: TrainContext) -> Tensor | None:
+        return None
+
+    def before_optimizer_step(self, ctx: TrainContext) -> None:
+        pass
+
+    def after_optimizer_step(self, step: StepInfo, ctx: TrainContext) -> None:
+        pass
+
+    def end_scene(self, ctx: TrainContext) -> None:
+        pass
+
+    # ---- state -----------------------------------------------------------------
+    def state_dict(self) -> dict[str, Any]:
+        return {}
+
+    def load_state_dict(self, state: dict[str, Any], ctx: TrainContext) -> None:
+        pass
+
+    # ---- inspection ------------------------------------------------------------
+    def memory_summary(self) -> dict[str, Any] | None:
+        """What ``hyperdcm-pipe memory show`` prints; None for methods without memory."""
+        return None
+
+    @property
+    def uses_replay(self) -> bool:
+        return False
+
+
+def parameters_snapshot(model: torch.nn.Module) -> list[torch.Tensor]:
+    """Detached copies of the trainable parameters, in ``model.parameters()`` order."""
+    return [p.detach().clone() for p in model.parameters() if p.requires_grad]
+
+
+def trainable(model: torch.nn.Module) -> list[torch.nn.Parameter]:
+    return [p for p in model.parameters() if p.requires_grad]

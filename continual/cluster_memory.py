@@ -1,0 +1,289 @@
+"""The dynamic cluster memory of HyperDCM (paper, section III-C/D).
+
+At most ``max_clusters`` (C) clusters of at most ``capacity`` (M) items each;
+an item is a sample reference plus its embedding (no pixels). For each new
+embedding x:
+
+1. **Assignment** (Euclidean, for speed, in both geometries): d_E to every
+   centre; if the smallest exceeds ``tau`` and fewer than C clusters exist, x
+   opens a new cluster (its centre is x); otherwise it joins the nearest.
+2. **Insertion**: a cluster with room appends x. A full cluster applies the
+   structure-sensitive rule with the *structural* distance d_S (d_H in the
+   ball for ``poincare``, L2 for ``euclidean``): let x_j be the member closest
+   to the centre; if d_S(x, centre) > d_S(x_j, centre), x replaces x_j (it is
+   "structurally richer"), else x is rejected.
+3. **Centre refresh**, only in the cluster that changed (after each item, or
+   once per mini-batch for the clusters the batch changed; see
+   :meth:`ClusterMemory.insert_many`): the Karcher mean
+   argmin_y sum d_H(y, x_i)^2 by Lou et al.'s fixed-point iteration
+   (:meth:`hyperbolic.PoincareBall.karcher_mean`, float64) with a small fixed
+   number of iterations (``karcher_iters``; the paper: "a small fixed number
+   of Riemannian gradient steps within the affected cluster"), or the
+   arithmetic mean for ``euclidean``. A rejected x changes nothing.
+
+Replay draws n items uniformly without replacement from the union of all
+clusters. Everything is float64 NumPy except the two hyperbolic calls,
+which go through :class:`hyperbolic.PoincareBall` (geoopt underneath).
+
+Every member's d_S to its centre is cached and recomputed with the centre,
+so the rule costs one distance per insertion; the refresh is the only
+O(M * D * iterations) part.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any, Literal
+
+import numpy as np
+
+from training.samples import SAMPLE_DTYPE, samples_from_state, samples_to_state
+
+Geometry = Literal["poincare", "euclidean"]
+Refresh = Literal["item", "batch"]
+Outcome = Literal["created", "appended", "replaced", "rejected"]
+
+
+@dataclass(frozen=True)
+class Insertion:
+    outcome: Outcome
+    cluster: int
+    slot: int | None  # the slot written (None when rejected)
+
+
+class ClusterMemory:
+    """C clusters x M slots of (sample reference, embedding); references are SAMPLE_DTYPE records."""
+
+    def __init__(
+        self,
+        max_clusters: int,
+        capacity: int,
+        tau: float,
+        geometry: Geometry = "poincare",
+        curvature: float = 1.0,
+        karcher_iters: int = 5,
+    ) -> None:
+        if max_clusters < 1 or capacity < 1:
+            raise ValueError("max_clusters and capacity must be >= 1")
+        if geometry not in ("poincare", "euclidean"):
+            raise ValueError(f"geometry must be 'poincare' or 'euclidean', got {geometry!r}")
+        if tau < 0 or karcher_iters < 1:
+            raise ValueError("tau must be >= 0 and karcher_iters >= 1")
+        self.max_clusters = max_clusters
+        self.capacity = capacity
+        self.tau = float(tau)
+        self.geometry: Geometry = geometry
+        self.curvature = float(curvature)
+        self.karcher_iters = karcher_iters
+        self.dim: int | None = None
+        self.num_clusters = 0
+        self.sizes = np.zeros(max_clusters, dtype=np.int64)
+        self.refs = np.zeros((max_clusters, capacity), dtype=SAMPLE_DTYPE)
+        self.emb = np.zeros((max_clusters, capacity, 0))
+        self.centres = np.zeros((max_clusters, 0))
+        self.centre_dist = np.zeros((max_clusters, capacity))
+        self.counts = {"created": 0, "appended": 0, "replaced": 0, "rejected": 0}
+        self._pending: set[int] = set()
+        self._ball: Any = None
+        if geometry == "poincare":
+            from hyperbolic import PoincareBall
+
+            self._ball = PoincareBall(curvature)
+
+    # ---- geometry ----------------------------------------------------------------
+    def structural_distance(self, points: np.ndarray, centre: np.ndarray) -> np.ndarray:
+        """d_S of each row of ``points`` (N, D) to ``centre`` (D,): d_H in the ball, else L2."""
+        if self._ball is not None:
+            return self._ball.dist(points, centre[None, :]).numpy()
+        return np.linalg.norm(points - centre[None, :], axis=-1)
+
+    def centre_of(self, points: np.ndarray) -> np.ndarray:
+        """Karcher mean (poincare, ``karcher_iters`` Lou iterations) or arithmetic mean (euclidean)."""
+        if len(points) == 1:
+            return points[0].copy()
+        if self._ball is not None:
+            return self._ball.karcher_mean(points, max_iter=self.karcher_iters).numpy()
+        return points.mean(axis=0)
+
+    # ---- insertion -------------------------------------------------------------------
+    def _allocate(self, dim: int) -> None:
+        self.dim = dim
+        self.emb = np.zeros((self.max_clusters, self.capacity, dim))
+        self.centres = np.zeros((self.max_clusters, dim))
+
+    def _check(self, x: np.ndarray) -> np.ndarray:
+        x = np.asarray(x, dtype=np.float64).reshape(-1)
+        if self.dim is None:
+            self._allocate(x.shape[0])
+        if x.shape[0] != self.dim:
+            raise ValueError(f"embedding has {x.shape[0]} values, the memory holds {self.dim}-d points")
+        if self._ball is not None and self.curvature * float(x @ x) >= 1.0:
+            raise ValueError("embedding lies on or outside the Poincare ball; project it first")
+        return x
+
+    def _refresh(self, k: int) -> None:
+        n = int(self.sizes[k])
+        members = self.emb[k, :n]
+        self.centres[k] = self.centre_of(members)
+        self.centre_dist[k, :n] = self.structural_distance(members, self.centres[k])
+
+    def nearest(self, x: np.ndarray) -> tuple[int, float]:
+        """(index, Euclidean distance) of the nearest centre; (-1, inf) with no clusters."""
+        if self.num_clusters == 0:
+            return -1, float("inf")
+        d = np.linalg.norm(self.centres[: self.num_clusters] - x[None, :], axis=1)
+        k = int(np.argmin(d))
+        return k, float(d[k])
+
+    def insert(self, x: np.ndarray, ref: Any, defer_refresh: bool = False) -> Insertion:
+        """Assign, insert or reject ``x`` (see the module docstring).
+
+        ``defer_refresh``: leave the changed cluster's centre for :meth:`refresh_pending`
+        (used by :meth:`insert_many`); the new member's cached distance is then
+        measured to the centre as it stands.
+        """
+        x = self._check(x)
+        k, d = self.nearest(x)
+        if k < 0 or (d > self.tau and self.num_clusters < self.max_clusters):
+            k = self.num_clusters
+            self.num_clusters += 1
+            self.emb[k, 0] = x
+            self.refs[k, 0] = ref
+            self.sizes[k] = 1
+            self.centres[k] = x
+            self.centre_dist[k, 0] = 0.0
+            self.counts["created"] += 1
+            return Insertion("created", k, 0)
+        n = int(self.sizes[k])
+        if n < self.capacity:
+            slot, outcome = n, "appended"
+            self.sizes[k] = n + 1
+            d_new = float(self.structural_distance(x[None, :], self.centres[k])[0]) if defer_refresh else 0.0
+        else:
+            j = int(np.argmin(self.centre_dist[k, :n]))
+            d_new = float(self.structural_distance(x[None, :], self.centres[k])[0])
+            if not d_new > self.centre_dist[k, j]:
+                self.counts["rejected"] += 1
+                return Insertion("rejected", k, None)
+            slot, outcome = j, "replaced"
+        self.emb[k, slot] = x
+        self.refs[k, slot] = ref
+        self.counts[outcome] += 1
+        if defer_refresh:
+            self.centre_dist[k, slot] = d_new
+            self._pending.add(k)
+        else:
+            self._refresh(k)
+        return Insertion(outcome, k, slot)  # type: ignore[arg-type]
+
+    def refresh_pending(self) -> None:
+        """Recompute the centres (and cached distances) of clusters changed since the last refresh."""
+        for k in sorted(self._pending):
+            self._refresh(k)
+        self._pending.clear()
+
+    def insert_many(self, xs: np.ndarray, refs: np.ndarray, refresh: Refresh = "batch") -> list[Insertion]:
+        """Insert rows of ``xs`` with ``refs`` in order.
+
+        ``refresh="item"`` recomputes a cluster's centre after every change, the
+        rule read literally. ``"batch"`` (the trainer's default) recomputes each
+        changed cluster once, after the whole batch: items of the same batch are
+        assigned and judged against the centres as they stood at the batch's
+        start (new clusters excepted), which changes a decision only when two
+        items of one mini-batch fall into the same cluster, and costs at most C
+        Karcher means per step instead of one per item (see benchmarks/bench_train.py).
+        """
+        if refresh == "item":
+            return [self.insert(x, r) for x, r in zip(xs, refs)]
+        out = [self.insert(x, r, defer_refresh=True) for x, r in zip(xs, refs)]
+        self.refresh_pending()
+        return out
+
+    # ---- replay ----------------------------------------------------------------------
+    def __len__(self) -> int:
+        return int(self.sizes.sum())
+
+    def _occupied(self) -> np.ndarray:
+        """Flat (cluster * capacity + slot) indices of the stored items, cluster-major."""
+        slots = np.arange(self.capacity)[None, :] < self.sizes[:, None]
+        return np.flatnonzero(slots)
+
+    def stored(self) -> tuple[np.ndarray, np.ndarray]:
+        """(refs, embeddings) of every stored item, cluster-major."""
+        flat = self._occupied()
+        return self.refs.reshape(-1)[flat].copy(), self.emb.reshape(-1, self.dim or 0)[flat].copy()
+
+    def sample(self, n: int, rng: np.random.Generator) -> np.ndarray:
+        """``min(n, len)`` references drawn uniformly without replacement from the union of clusters."""
+        flat = self._occupied()
+        if len(flat) == 0 or n <= 0:
+            return self.refs.reshape(-1)[:0].copy()
+        pick = rng.choice(flat, size=min(n, len(flat)), replace=False)
+        return self.refs.reshape(-1)[pick].copy()
+
+    # ---- inspection --------------------------------------------------------------------
+    def summary(self, scene_names: list[str] | None = None) -> dict[str, Any]:
+        clusters = []
+        for k in range(self.num_clusters):
+            n = int(self.sizes[k])
+            scenes, counts = np.unique(self.refs[k, :n]["scene"], return_counts=True)
+            names = [scene_names[int(s)] if scene_names and int(s) < len(scene_names) else str(int(s)) for s in scenes]
+            centre = self.centres[k]
+            entry: dict[str, Any] = {
+                "id": k,
+                "size": n,
+                "scenes": {nm: int(c) for nm, c in zip(names, counts)},
+                "centre_norm": float(np.linalg.norm(centre)),
+                "mean_dist_to_centre": float(self.centre_dist[k, :n].mean()) if n else 0.0,
+            }
+            if self._ball is not None:
+                entry["centre_radius"] = float(self._ball.radius(centre[None, :])[0])
+            clusters.append(entry)
+        return {
+            "kind": "clusters",
+            "geometry": self.geometry,
+            "curvature": self.curvature,
+            "tau": self.tau,
+            "max_clusters": self.max_clusters,
+            "capacity_per_cluster": self.capacity,
+            "size": len(self),
+            "counts": dict(self.counts),
+            "clusters": clusters,
+        }
+
+    # ---- state -------------------------------------------------------------------------
+    def state_dict(self) -> dict[str, Any]:
+        import torch
+
+        return {
+            "config": {
+                "max_clusters": self.max_clusters,
+                "capacity": self.capacity,
+                "tau": self.tau,
+                "geometry": self.geometry,
+                "curvature": self.curvature,
+                "karcher_iters": self.karcher_iters,
+            },
+            "dim": self.dim,
+            "num_clusters": self.num_clusters,
+            "sizes": torch.from_numpy(self.sizes.copy()),
+            "refs": samples_to_state(self.refs.reshape(-1)),
+            "emb": torch.from_numpy(self.emb.copy()),
+            "centres": torch.from_numpy(self.centres.copy()),
+            "centre_dist": torch.from_numpy(self.centre_dist.copy()),
+            "counts": dict(self.counts),
+        }
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        cfg = state["config"]
+        mine = {"max_clusters": self.max_clusters, "capacity": self.capacity, "tau": self.tau, "geometry": self.geometry}
+        if any(cfg[k] != v for k, v in mine.items()):
+            raise ValueError(f"memory state was saved with {cfg}, this memory is {mine}")
+        self.dim = state["dim"]
+        self.num_clusters = int(state["num_clusters"])
+        self.sizes = state["sizes"].numpy().copy()
+        self.refs = samples_from_state(state["refs"]).reshape(self.max_clusters, self.capacity)
+        self.emb = state["emb"].numpy().copy()
+        self.centres = state["centres"].numpy().copy()
+        self.centre_dist = state["centre_dist"].numpy().copy()
+        self.counts = dict(state["counts"])

@@ -1,0 +1,96 @@
+"""``ewc``: online Elastic Weight Consolidation with a diagonal empirical Fisher.
+
+After each scene (SPEC section 3, the "online" form of Schwarz et al.):
+
+    F_new = mean over B mini-batches of (d loss / d theta)^2   (model in eval mode)
+    F     = gamma * F + F_new
+    theta* = the weights at the end of the scene
+
+and while training later scenes the loss gets ``lambda * sum F (theta - theta*)^2``.
+The loss whose gradient is squared is the policy's own training loss on the
+finished scene's samples (fresh noise and diffusion steps per batch), i.e. the
+empirical Fisher of the diffusion objective. The paper estimates it "from
+replay samples"; EWC keeps no replay memory, so it uses the scene's training
+set, which is what the replay samples of that scene would have been drawn from.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Iterable
+from typing import TYPE_CHECKING, Any
+
+import torch
+from torch import Tensor, nn
+
+from continual.base import ContinualMethod, parameters_snapshot, trainable
+
+if TYPE_CHECKING:
+    from policies.nomad.batch import NomadBatch
+    from policies.nomad.diffusion import LossOutput
+    from training.trainer import TrainContext
+
+
+def empirical_fisher(model: nn.Module, loss_fn: Callable[[Any], Tensor], batches: Iterable[Any]) -> list[Tensor]:
+    """Diagonal empirical Fisher: the mean over ``batches`` of the squared gradient of ``loss_fn(batch)``.
+
+    The model is put in eval mode (no dropout) while the gradients are taken
+    and restored afterwards; ``.grad`` is left zeroed.
+    """
+    params = trainable(model)
+    fisher = [torch.zeros_like(p) for p in params]
+    was_training = model.training
+    model.eval()
+    n = 0
+    for batch in batches:
+        model.zero_grad(set_to_none=True)
+        loss_fn(batch).backward()
+        for f, p in zip(fisher, params):
+            if p.grad is not None:
+                f.add_(p.grad.detach() ** 2)
+        n += 1
+    model.zero_grad(set_to_none=True)
+    model.train(was_training)
+    if n == 0:
+        return fisher
+    return [f / n for f in fisher]
+
+
+def ewc_penalty(params: Iterable[Tensor], fisher: Iterable[Tensor], anchor: Iterable[Tensor], lam: float) -> Tensor:
+    """lambda * sum_i F_i (theta_i - theta*_i)^2."""
+    total: Tensor | None = None
+    for p, f, a in zip(params, fisher, anchor):
+        term = (f * (p - a) ** 2).sum()
+        total = term if total is None else total + term
+    assert total is not None, "no parameters"
+    return lam * total
+
+
+class EWC(ContinualMethod):
+    name = "ewc"
+    config_fields = ("ewc_lambda", "ewc_gamma", "ewc_fisher_batches")
+
+    def __init__(self, config: Any) -> None:
+        super().__init__(config)
+        self.fisher: list[Tensor] | None = None
+        self.anchor: list[Tensor] | None = None
+
+    def extra_loss(self, out: LossOutput, batch: NomadBatch, ctx: TrainContext) -> Tensor | None:
+        if self.fisher is None or self.anchor is None or self.config.ewc_lambda == 0:
+            return None
+        return ewc_penalty(trainable(ctx.model), self.fisher, self.anchor, self.config.ewc_lambda)
+
+    def end_scene(self, ctx: TrainContext) -> None:
+        batches = ctx.scene_batches(self.config.ewc_fisher_batches)
+        new = empirical_fisher(ctx.model, lambda b: ctx.policy_loss(b).total, batches)
+        if self.fisher is None:
+            self.fisher = new
+        else:
+            self.fisher = [self.config.ewc_gamma * f + n for f, n in zip(self.fisher, new)]
+        self.anchor = parameters_snapshot(ctx.model)
+
+    def state_dict(self) -> dict[str, Any]:
+        return {"fisher": self.fisher, "anchor": self.anchor}
+
+    def load_state_dict(self, state: dict[str, Any], ctx: TrainContext) -> None:
+        self.fisher = state.get("fisher")
+        self.anchor = state.get("anchor")

@@ -1,0 +1,1 @@
+"""Policies trained by the training consumer: one folder per policy, config next to model."""

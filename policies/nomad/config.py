@@ -1,0 +1,202 @@
+"""Configuration of the NoMaD policy and its two presets.
+
+:class:`NomadConfig` holds everything that defines the policy: how samples
+are cut from trajectories, the network sizes, the diffusion process, the
+loss and the optimiser recipe NoMaD trains it with. The defaults are the
+reference values of NoMaD's public training code (SPEC section 2), so
+``NomadConfig()`` *is* the ``paper`` preset.
+
+Presets
+-------
+``paper``
+    The exact NoMaD sizes: 96x96 input, EfficientNet-B0 observation encoder
+    and a 6-channel EfficientNet-B0 goal encoder (random init, BatchNorm ->
+    GroupNorm), 1280 -> 256 projection, 4-layer / 4-head transformer with
+    feed-forward 1024, ConditionalUnet1D down_dims (64, 128, 256), distance
+    head 256-64-16-1, batch 256, AdamW lr 1e-4; 18.3 M parameters (NoMaD
+    reports ~19 M). For GPUs: one EfficientNet-B0 forward+backward over 160
+    images of 96x96 takes ~6 s on the 2-core demo machine.
+``cpu``
+    Same structure, sized so that the nine-method, five-scene demo trains on
+    two CPU cores in about 20 minutes: 32x32 input, a 4-stage strided conv
+    encoder (channels 16-32-64-96, GroupNorm, SiLU) for observations and
+    goals instead of EfficientNet-B0, 96-d tokens, a 2-layer / 4-head
+    transformer (feed-forward 192), down_dims (32, 64, 128) with a 32-d
+    diffusion-step embedding, distance head 96-64-16-1, batch 32 (1.06 M
+    parameters, ~13 optimizer steps/s on one core),
+    lr 3e-3 (batch 32 and ~160 steps per scene instead of 256 and tens of
+    thousands; on demo scene A after 12 epochs, SR at delta 2: lr 1e-4 0%
+    (loss still 0.38), 1e-3 25%, 3e-3 35-50%), warm-up 1 epoch of the 12 the
+    demo trains per scene.
+    Everything else (context 4 frames, 8 waypoints, goal offsets 0..20,
+    negatives, goal masking 0.5, 10 DDPM steps, squaredcos_cap_v2, clipping,
+    epsilon prediction, alpha 1e-4, EMA power 0.75) is NoMaD's.
+
+Any field can be overridden per run (``--set policy.lr=3e-4``); overrides are
+part of the run id, so a changed config is a new run, never a silent resume.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+from typing import Any, Literal
+
+EncoderKind = Literal["efficientnet-b0", "conv"]
+
+
+@dataclass(frozen=True)
+class NomadConfig:
+    """One NoMaD policy: sample construction, networks, diffusion, loss, optimiser."""
+
+    # ---- samples (NoMaD's ViNT_Dataset) ------------------------------------
+    #: context frames before the current one (NoMaD context_size 3 -> 4 frames, oldest first)
+    context_size: int = 3
+    #: predicted waypoints (len_traj_pred)
+    len_traj_pred: int = 8
+    #: goal offsets are drawn uniformly from min_dist_cat..max_dist_cat frames; 0 = negative
+    min_dist_cat: int = 0
+    max_dist_cat: int = 20
+    #: actions are supervised only when min_action_distance < distance < max_action_distance
+    min_action_distance: int = 3
+    max_action_distance: int = 20
+    #: per-sample probability of masking the goal (unconditional / exploration mode)
+    goal_mask_prob: float = 0.5
+    #: NoMaD's action_stats: deltas (in waypoint-spacing units) are mapped from [min, max] to [-1, 1]
+    action_min: tuple[float, float] = (-2.5, -4.0)
+    action_max: tuple[float, float] = (5.0, 4.0)
+    #: input images are resized to (height, width); NoMaD: 96x96 after a 4:3 centre crop
+    image_size: tuple[int, int] = (96, 96)
+    image_mean: tuple[float, float, float] = (0.485, 0.456, 0.406)
+    image_std: tuple[float, float, float] = (0.229, 0.224, 0.225)
+
+    # ---- vision encoder + fusion -------------------------------------------
+    encoder: EncoderKind = "efficientnet-b0"
+    #: channels of the strided conv stages when ``encoder == "conv"``
+    conv_channels: tuple[int, ...] = (16, 32, 64, 96)
+    #: token width; EfficientNet's 1280 features are projected to it
+    encoding_size: int = 256
+    mha_num_layers: int = 4
+    mha_num_heads: int = 4
+    mha_ff_dim: int = 1024
+    #: dropout inside the transformer layers (torch's default, as NoMaD leaves it)
+    mha_dropout: float = 0.1
+
+    # ---- noise network (ConditionalUnet1D) ---------------------------------
+    down_dims: tuple[int, ...] = (64, 128, 256)
+    kernel_size: int = 3
+    n_groups: int = 8
+    diffusion_step_embed_dim: int = 256
+    #: FiLM with scale and bias (True) or bias only (False, NoMaD)
+    cond_predict_scale: bool = False
+
+    # ---- distance head -----------------------------------------------------
+    dist_hidden: tuple[int, ...] = (64, 16)
+
+    # ---- diffusion (diffusers DDPMScheduler) -------------------------------
+    num_diffusion_iters: int = 10
+    beta_schedule: str = "squaredcos_cap_v2"
+    clip_sample: bool = True
+    prediction_type: str = "epsilon"
+
+    # ---- loss --------------------------------------------------------------
+    #: loss = alpha * distance MSE + (1 - alpha) * masked noise MSE
+    alpha: float = 1e-4
+
+    # ---- optimiser recipe --------------------------------------------------
+    lr: float = 1e-4
+    #: AdamW's weight decay; NoMaD passes none, so torch's default 0.01 applies
+    weight_decay: float = 0.01
+    batch_size: int = 256
+    #: linear warm-up epochs of the cosine schedule (restarted at every scene)
+    warmup_epochs: float = 4.0
+    #: EMA decay 1 - (1 + step)^-power, capped at ema_max_decay (NoMaD's EMAModel(power=0.75))
+    ema_power: float = 0.75
+    ema_max_decay: float = 0.9999
+    #: gradient-norm clip; None = no clipping (NoMaD does not clip)
+    grad_clip_norm: float | None = None
+
+    def __post_init__(self) -> None:
+        from pipeline.errors import ConfigError
+
+        problems = []
+        if self.context_size < 0 or self.len_traj_pred < 1:
+            problems.append("context_size must be >= 0 and len_traj_pred >= 1")
+        if not 0 <= self.min_dist_cat < self.max_dist_cat:
+            problems.append("need 0 <= min_dist_cat < max_dist_cat")
+        if not 0.0 <= self.goal_mask_prob <= 1.0:
+            problems.append("goal_mask_prob must lie in [0, 1]")
+        if any(lo >= hi for lo, hi in zip(self.action_min, self.action_max)):
+            problems.append("action_min must be below action_max in every coordinate")
+        if self.encoding_size % self.mha_num_heads:
+            problems.append(f"encoding_size {self.encoding_size} is not divisible by mha_num_heads {self.mha_num_heads}")
+        if any(d % self.n_groups for d in self.down_dims):
+            problems.append(f"every down_dims entry must be divisible by n_groups {self.n_groups}")
+        if self.len_traj_pred % (2 ** (len(self.down_dims) - 1)):
+            problems.append(f"len_traj_pred {self.len_traj_pred} must be divisible by 2^(len(down_dims)-1) for the U-Net")
+        if self.num_diffusion_iters < 1 or self.batch_size < 1 or self.lr <= 0:
+            problems.append("num_diffusion_iters, batch_size and lr must be positive")
+        if min(self.image_size) < 16:
+            problems.append(f"image_size {self.image_size} is below 16 pixels")
+        if problems:
+            raise ConfigError("policy config: " + "; ".join(problems))
+
+    @property
+    def num_context_frames(self) -> int:
+        return self.context_size + 1
+
+    def to_dict(self) -> dict[str, Any]:
+        return {k: list(v) if isinstance(v, tuple) else v for k, v in dataclasses.asdict(self).items()}
+
+    def replace(self, **changes: Any) -> NomadConfig:
+        """A copy with ``changes`` applied; lists become tuples; unknown names are an error."""
+        from pipeline.errors import ConfigError
+
+        known = {f.name: f for f in dataclasses.fields(self)}
+        unknown = sorted(set(changes) - set(known))
+        if unknown:
+            raise ConfigError(f"unknown policy setting(s) {', '.join(unknown)}; known: {', '.join(sorted(known))}")
+        fixed = {k: tuple(v) if isinstance(v, list) else v for k, v in changes.items()}
+        return dataclasses.replace(self, **fixed)
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> NomadConfig:
+        return cls().replace(**data)
+
+
+def paper_preset() -> NomadConfig:
+    """NoMaD's reference sizes (SPEC section 2)."""
+    return NomadConfig()
+
+
+def cpu_preset() -> NomadConfig:
+    """The 2-core demo preset; sizes and the reasons are in the module docstring."""
+    return NomadConfig(
+        image_size=(32, 32),
+        encoder="conv",
+        conv_channels=(16, 32, 64, 96),
+        encoding_size=96,
+        mha_num_layers=2,
+        mha_num_heads=4,
+        mha_ff_dim=192,
+        down_dims=(32, 64, 128),
+        diffusion_step_embed_dim=32,
+        batch_size=32,
+        lr=3e-3,
+        warmup_epochs=1.0,
+    )
+
+
+PRESETS = {"paper": paper_preset, "cpu": cpu_preset}
+
+
+def preset(name: str, **overrides: Any) -> NomadConfig:
+    """The named preset with ``overrides`` applied."""
+    from pipeline.errors import ConfigError
+
+    if name not in PRESETS:
+        raise ConfigError(f"unknown preset {name!r}; choose one of: {', '.join(PRESETS)}")
+    return PRESETS[name]().replace(**overrides)
+
+
+__all__ = ["NomadConfig", "PRESETS", "preset", "paper_preset", "cpu_preset"]

@@ -1,0 +1,161 @@
+"""Diffusion around the NoMaD networks: action normalisation, loss, sampling, EMA.
+
+Uses diffusers' ``DDPMScheduler`` (10 train steps, squaredcos_cap_v2,
+clip_sample, epsilon prediction) and ``EMAModel``.
+
+The EMA trap (SPEC section 2): NoMaD was written against the old diffusers
+API, ``EMAModel(model, power=0.75)`` / ``ema.step(model)`` /
+``ema.averaged_model``. Current diffusers takes *parameters*, has no
+``averaged_model``, and -- the silent part -- ignores ``power`` unless
+``use_ema_warmup=True``: without it the decay is (1 + step) / (10 + step), not
+NoMaD's 1 - (1 + step)^-0.75. :class:`EmaWeights` therefore passes
+``use_ema_warmup=True, inv_gamma=1, power=0.75`` and caps the decay at 0.9999
+(the old default), copies the averaged weights into an evaluation module with
+``copy_to``, and checkpoints through ``state_dict`` (which includes the step
+count the decay depends on). ``foreach=True`` updates all tensors in one
+fused call; the per-parameter path re-checks for DeepSpeed on every tensor,
+which on a small CPU model costs more than the averaging itself.
+"""
+
+from __future__ import annotations
+
+import copy
+from dataclasses import dataclass
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+from policies.nomad.batch import NomadBatch
+from policies.nomad.config import NomadConfig
+from policies.nomad.model import NomadPolicy
+
+
+class ActionNormalizer:
+    """Waypoints <-> the [-1, 1] deltas the noise network models (NoMaD's get_delta/normalize_data)."""
+
+    def __init__(self, cfg: NomadConfig) -> None:
+        self.low = torch.tensor(cfg.action_min, dtype=torch.float32)
+        self.high = torch.tensor(cfg.action_max, dtype=torch.float32)
+
+    def to_model(self, waypoints: Tensor) -> Tensor:
+        """(B, T, 2) positions -> per-step deltas (first relative to the origin) scaled to [-1, 1]."""
+        deltas = torch.diff(waypoints, dim=1, prepend=torch.zeros_like(waypoints[:, :1]))
+        low, high = self.low.to(waypoints), self.high.to(waypoints)
+        return 2.0 * (deltas - low) / (high - low) - 1.0
+
+    def to_waypoints(self, model_actions: Tensor) -> Tensor:
+        """Inverse of :meth:`to_model`: unscale the deltas, then cumulative sum."""
+        low, high = self.low.to(model_actions), self.high.to(model_actions)
+        deltas = (model_actions + 1.0) / 2.0 * (high - low) + low
+        return torch.cumsum(deltas, dim=1)
+
+
+@dataclass
+class LossOutput:
+    """The loss and the intermediate tensors methods such as LwF reuse."""
+
+    total: Tensor
+    diffusion: Tensor
+    distance: Tensor
+    noisy_actions: Tensor
+    timesteps: Tensor
+    noise: Tensor
+    noise_pred: Tensor
+    cond: Tensor
+
+
+def masked_mean(per_sample: Tensor, mask: Tensor) -> Tensor:
+    """NoMaD's action_reduce: mean over the masked samples, stabilised by +1e-2 in the denominator."""
+    return (per_sample * mask).mean() / (mask.mean() + 1e-2)
+
+
+class NomadDiffusion:
+    """Training loss and DDPM sampling of a :class:`NomadPolicy`."""
+
+    def __init__(self, cfg: NomadConfig) -> None:
+        from diffusers import DDPMScheduler
+
+        self.cfg = cfg
+        kwargs = dict(
+            num_train_timesteps=cfg.num_diffusion_iters,
+            beta_schedule=cfg.beta_schedule,
+            clip_sample=cfg.clip_sample,
+            prediction_type=cfg.prediction_type,
+        )
+        # two schedulers: set_timesteps() mutates state, training only needs add_noise
+        self.train_scheduler = DDPMScheduler(**kwargs)
+        self.sample_scheduler = DDPMScheduler(**kwargs)
+        self.sample_scheduler.set_timesteps(cfg.num_diffusion_iters)
+        self.normalizer = ActionNormalizer(cfg)
+
+    def loss(self, policy: NomadPolicy, batch: NomadBatch, generator: torch.Generator | None = None) -> LossOutput:
+        """alpha * distance MSE (goal-visible samples) + (1 - alpha) * noise MSE (action-masked samples).
+
+        NoMaD reduces the distance MSE to a scalar *before* applying the goal
+        mask, so goal-masked samples leak into it; here the mask is applied per
+        sample, which is what its code evidently intends.
+        """
+        target = self.normalizer.to_model(batch.actions)
+        b = target.shape[0]
+        noise = torch.randn(target.shape, generator=generator, dtype=target.dtype).to(target.device)
+        timesteps = torch.randint(0, self.cfg.num_diffusion_iters, (b,), generator=generator).to(target.device)
+        noisy = self.train_scheduler.add_noise(target, noise, timesteps)
+        cond = policy.encode(batch.obs, batch.goal, batch.goal_mask)
+        noise_pred = policy.predict_noise(noisy, timesteps, cond)
+        dist_pred = policy.predict_distance(cond)
+        visible = (~batch.goal_mask).to(dist_pred.dtype)
+        dist_loss = ((dist_pred - batch.distance) ** 2 * visible).sum() / visible.sum().clamp_min(1.0)
+        diff_loss = masked_mean(F.mse_loss(noise_pred, noise, reduction="none").mean(dim=(1, 2)), batch.action_mask)
+        total = self.cfg.alpha * dist_loss + (1.0 - self.cfg.alpha) * diff_loss
+        return LossOutput(total, diff_loss, dist_loss, noisy, timesteps, noise, noise_pred, cond)
+
+    @torch.no_grad()
+    def sample(self, policy: NomadPolicy, cond: Tensor, generator: torch.Generator | None = None) -> Tensor:
+        """Waypoints (B, T, 2), in waypoint-spacing units, by ``num_diffusion_iters`` DDPM steps."""
+        b = cond.shape[0]
+        x = torch.randn((b, self.cfg.len_traj_pred, 2), generator=generator).to(cond.device)
+        for t in self.sample_scheduler.timesteps:
+            eps = policy.predict_noise(x, t.to(cond.device), cond)
+            x = self.sample_scheduler.step(eps, t, x, generator=generator).prev_sample
+        return self.normalizer.to_waypoints(x)
+
+
+class EmaWeights:
+    """NoMaD's EMA (power 0.75 warm-up) on the current diffusers ``EMAModel`` API."""
+
+    def __init__(self, module: nn.Module, power: float, max_decay: float) -> None:
+        from diffusers.training_utils import EMAModel
+
+        self.ema = EMAModel(
+            module.parameters(),
+            decay=max_decay,
+            min_decay=0.0,
+            update_after_step=0,
+            use_ema_warmup=True,  # without it diffusers ignores `power` (see module docstring)
+            inv_gamma=1.0,
+            power=power,
+            foreach=True,
+        )
+
+    @property
+    def steps(self) -> int:
+        return int(self.ema.optimization_step)
+
+    def decay(self, step: int) -> float:
+        return float(self.ema.get_decay(step))
+
+    def step(self, module: nn.Module) -> None:
+        self.ema.step(module.parameters())
+
+    def averaged(self, module: nn.Module) -> nn.Module:
+        """A copy of ``module`` holding the averaged weights, in eval mode."""
+        out = copy.deepcopy(module)
+        self.ema.copy_to(out.parameters())
+        return out.eval()
+
+    def state_dict(self) -> dict:
+        return self.ema.state_dict()
+
+    def load_state_dict(self, state: dict) -> None:
+        self.ema.load_state_dict(state)

@@ -1,0 +1,215 @@
+"""ClusterMemory: assignment at tau, the structure-sensitive rule, centres, uniform replay, state."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from continual.cluster_memory import ClusterMemory
+from hyperbolic import PoincareBall
+from training.samples import SAMPLE_DTYPE
+
+# chi-square critical values at p = 0.001 (upper tail), from standard tables
+CHI2_999 = {9: 27.877, 19: 43.820, 29: 59.703}
+
+
+def refs(ids: list[int], scene: int = 0) -> np.ndarray:
+    r = np.zeros(len(ids), dtype=SAMPLE_DTYPE)
+    r["anchor"] = ids
+    r["scene"] = scene
+    return r
+
+
+def test_cluster_creation_at_tau_euclidean() -> None:
+    mem = ClusterMemory(max_clusters=3, capacity=4, tau=0.5, geometry="euclidean")
+    pts = np.array([[0.0, 0.0], [0.6, 0.0], [0.0, 0.5], [-0.8, 0.0], [0.0, -0.9]])
+    out = mem.insert_many(pts, refs([0, 1, 2, 3, 4]), refresh="item")
+    # x0 opens cluster 0; x1 is 0.6 > tau from it: cluster 1
+    assert (out[0].outcome, out[0].cluster) == ("created", 0)
+    assert (out[1].outcome, out[1].cluster) == ("created", 1)
+    # x2 is exactly tau from centre 0: "exceeds tau" is strict, so it joins; centre 0 -> (0, 0.25)
+    assert (out[2].outcome, out[2].cluster) == ("appended", 0)
+    np.testing.assert_allclose(mem.centres[0], [0.0, 0.25])
+    # x3: |(-0.8, -0.25)| = 0.838 > tau and only 2 of 3 clusters exist: cluster 2
+    assert (out[3].outcome, out[3].cluster) == ("created", 2)
+    # x4 is beyond tau of every centre but C = 3 is reached: joins the nearest,
+    # distances 1.15 (c0), sqrt(0.36 + 0.81) = 1.082 (c1), sqrt(0.64 + 0.81) = 1.204 (c2)
+    assert (out[4].outcome, out[4].cluster) == ("appended", 1)
+    np.testing.assert_allclose(mem.centres[1], [0.3, -0.45])
+    assert mem.num_clusters == 3 and len(mem) == 5
+    assert mem.counts == {"created": 3, "appended": 2, "replaced": 0, "rejected": 0}
+
+
+def test_cluster_creation_just_beyond_tau_in_the_ball() -> None:
+    tau = 0.25  # binary fractions: the distances below are exact
+    mem = ClusterMemory(max_clusters=2, capacity=8, tau=tau, geometry="poincare")
+    mem.insert(np.array([0.125, 0.0]), refs([0])[0])
+    assert mem.insert(np.array([0.125 + tau, 0.0]), refs([1])[0]).outcome == "appended"  # d_E = tau: joins
+    c = mem.centres[0].copy()
+    beyond = c + np.array([0.0, tau + 1e-9])
+    assert mem.insert(beyond, refs([2])[0]).outcome == "created"
+    assert mem.num_clusters == 2
+
+
+def test_replacement_rule_on_a_hand_built_euclidean_cluster() -> None:
+    mem = ClusterMemory(max_clusters=1, capacity=3, tau=100.0, geometry="euclidean")
+    mem.insert_many(np.array([[1.0, 0.0], [-1.0, 0.0], [0.0, 0.2]]), refs([10, 11, 12]))
+    # centre (0, 0.2/3); member distances 1.0022, 1.0022, 0.1333: slot 2 is closest
+    np.testing.assert_allclose(mem.centres[0], [0.0, 0.2 / 3])
+    np.testing.assert_allclose(mem.centre_dist[0], [math.hypot(1, 0.2 / 3)] * 2 + [0.4 / 3])
+    # a point nearer to the centre than the closest member (0.0333 < 0.1333) is rejected
+    before = mem.emb.copy()
+    assert mem.insert(np.array([0.0, 0.1]), refs([13])[0]).outcome == "rejected"
+    np.testing.assert_array_equal(mem.emb, before)
+    np.testing.assert_allclose(mem.centres[0], [0.0, 0.2 / 3])
+    # a farther point (2.0667 > 0.1333) replaces slot 2; the centre becomes the new mean
+    ins = mem.insert(np.array([0.0, -2.0]), refs([14])[0])
+    assert (ins.outcome, ins.slot) == ("replaced", 2)
+    assert list(mem.refs[0]["anchor"]) == [10, 11, 14]
+    np.testing.assert_allclose(mem.centres[0], [0.0, -2.0 / 3])
+
+
+def test_replacement_rule_uses_the_hyperbolic_distance_to_the_karcher_mean() -> None:
+    # (+-0.5, 0) and (0, +-0.3): symmetric under both reflections, so the Karcher mean is the origin
+    mem = ClusterMemory(max_clusters=1, capacity=4, tau=100.0, geometry="poincare", karcher_iters=200)
+    mem.insert_many(np.array([[0.5, 0.0], [-0.5, 0.0], [0.0, 0.3], [0.0, -0.3]]), refs([0, 1, 2, 3]))
+    np.testing.assert_allclose(mem.centres[0], [0.0, 0.0], atol=1e-12)
+    # d_H(0, x) = 2 artanh |x|
+    np.testing.assert_allclose(mem.centre_dist[0], [2 * math.atanh(0.5)] * 2 + [2 * math.atanh(0.3)] * 2, rtol=1e-12)
+    # 2 artanh(0.25) = 0.511 < 2 artanh(0.3) = 0.619: rejected
+    assert mem.insert(np.array([0.0, 0.25]), refs([4])[0]).outcome == "rejected"
+    # 2 artanh(0.7) = 1.735 > 0.619: replaces the first of the two closest members (slot 2)
+    ins = mem.insert(np.array([0.0, 0.7]), refs([5])[0])
+    assert (ins.outcome, ins.slot) == ("replaced", 2)
+    ball = PoincareBall(1.0)
+    members = np.array([[0.5, 0.0], [-0.5, 0.0], [0.0, 0.7], [0.0, -0.3]])
+    expected = ball.karcher_mean(members).numpy()
+    np.testing.assert_allclose(mem.centres[0], expected, atol=1e-10)
+    assert expected[1] > 0.05  # the new member pulled the centre up the y axis
+    np.testing.assert_allclose(mem.centre_dist[0], ball.dist(members, expected[None]).numpy(), rtol=1e-10)
+
+
+def test_centres_are_the_karcher_mean_in_the_ball_and_the_mean_in_euclidean_space() -> None:
+    """Two points 0 and (0.9, 0): the Karcher mean is the geodesic midpoint, radius artanh(0.9)."""
+    members = np.array([[0.0, 0.0], [0.9, 0.0]])
+    euc = ClusterMemory(1, 2, 100.0, "euclidean")
+    hyp = ClusterMemory(1, 2, 100.0, "poincare", karcher_iters=200)
+    euc.insert_many(members, refs([0, 1]))
+    hyp.insert_many(members, refs([0, 1]))
+    np.testing.assert_allclose(euc.centres[0], [0.45, 0.0])
+    # d_H(0, r) = 2 artanh r, so the midpoint of 0 and 0.9 has |x| = tanh(artanh(0.9) / 2) = 0.6268
+    np.testing.assert_allclose(hyp.centres[0], [math.tanh(math.atanh(0.9) / 2), 0.0], atol=1e-12)
+    np.testing.assert_allclose(hyp.centre_dist[0], [math.atanh(0.9)] * 2, rtol=1e-10)
+
+
+def test_few_karcher_iterations_are_close_to_converged() -> None:
+    """The default 5 Lou iterations from the Euclidean mean, on spread 128-d points near the boundary."""
+    rng = np.random.default_rng(0)
+    z = rng.normal(size=(128, 128))
+    z *= (rng.uniform(0.5, 2.5, size=(128, 1)) / np.linalg.norm(z, axis=1, keepdims=True))
+    ball = PoincareBall(1.0)
+    x = ball.project(z).numpy()  # radii 1..5, |x| up to tanh(2.5) = 0.987
+    few = ball.karcher_mean(x, max_iter=5)
+    full = ball.karcher_mean(x)
+    f_few, f_full = float(ball.karcher_objective(few, x)), float(ball.karcher_objective(full, x))
+    assert f_full * (1 - 1e-12) <= f_few < f_full * (1 + 1e-3)
+    assert float(ball.dist(few[None], full[None])[0]) < 0.05
+
+
+def test_batch_refresh_judges_a_batch_against_the_centres_at_its_start() -> None:
+    pts = np.array([[0.0, 0.0], [0.6, 0.0], [0.0, 0.5], [-0.8, 0.0], [0.0, -0.9]])
+    mem = ClusterMemory(max_clusters=3, capacity=4, tau=0.5, geometry="euclidean")
+    out = mem.insert_many(pts, refs([0, 1, 2, 3, 4]))  # one batch
+    # x4 now sees centre 0 still at (0, 0) (distance 0.9 < 1.08 to centre 1), so it joins cluster 0
+    assert [o.cluster for o in out] == [0, 1, 0, 2, 0]
+    # after the batch every changed centre is the mean of its members, and the cache matches
+    np.testing.assert_allclose(mem.centres[0], pts[[0, 2, 4]].mean(0))
+    np.testing.assert_allclose(mem.centre_dist[0, :3], np.linalg.norm(pts[[0, 2, 4]] - mem.centres[0], axis=1))
+    # with one item per cluster in a batch, batch and item refresh agree exactly
+    a = ClusterMemory(3, 4, 0.5, "poincare", karcher_iters=5)
+    b = ClusterMemory(3, 4, 0.5, "poincare", karcher_iters=5)
+    rng = np.random.default_rng(0)
+    seeds = np.array([[0.5, 0.0], [-0.5, 0.0], [0.0, 0.5]])
+    a.insert_many(seeds, refs([0, 1, 2]))
+    b.insert_many(seeds, refs([0, 1, 2]), refresh="item")
+    for step in range(6):
+        batch = seeds + rng.normal(scale=0.05, size=seeds.shape)
+        oa = a.insert_many(batch, refs([3 * step + 3 + i for i in range(3)]))
+        ob = b.insert_many(batch, refs([3 * step + 3 + i for i in range(3)]), refresh="item")
+        assert oa == ob
+    np.testing.assert_allclose(a.centres, b.centres, rtol=0, atol=1e-15)
+
+
+def test_replay_samples_uniformly_from_the_union_of_clusters() -> None:
+    # 20 items in clusters of very different sizes: 12, 5, 2, 1
+    mem = ClusterMemory(max_clusters=4, capacity=12, tau=0.5, geometry="euclidean")
+    pts, ids = [], []
+    for k, size in enumerate([12, 5, 2, 1]):
+        for j in range(size):
+            pts.append([10.0 * k, 0.0])
+            ids.append(len(ids))
+    mem.insert_many(np.array(pts), refs(ids))
+    assert list(mem.sizes) == [12, 5, 2, 1]
+    rng = np.random.default_rng(0)
+    draws, n = 4000, 5
+    counts = np.zeros(20)
+    for _ in range(draws):
+        pick = mem.sample(n, rng)["anchor"]
+        assert len(set(pick.tolist())) == n  # without replacement
+        counts[pick] += 1
+    expected = draws * n / 20
+    chi2 = float(((counts - expected) ** 2 / expected).sum())
+    assert chi2 < CHI2_999[19], (chi2, counts)
+    # a per-cluster-uniform sampler would give the single-item cluster 1/4 of the draws instead of 1/20
+    assert counts[19] / (draws * n) < 0.08
+
+
+def test_sample_more_than_stored_returns_everything_once() -> None:
+    mem = ClusterMemory(2, 4, 0.1, "euclidean")
+    mem.insert_many(np.array([[0.0], [1.0], [2.0]]), refs([7, 8, 9]))
+    got = mem.sample(10, np.random.default_rng(1))
+    assert sorted(got["anchor"].tolist()) == [7, 8, 9]
+
+
+def test_state_round_trip_preserves_structure_and_draws() -> None:
+    rng = np.random.default_rng(3)
+    pts = rng.normal(size=(60, 8)) * 0.1
+    mem = ClusterMemory(4, 10, 0.25, "poincare", karcher_iters=5)
+    mem.insert_many(pts, refs(list(range(60))))
+    other = ClusterMemory(4, 10, 0.25, "poincare", karcher_iters=5)
+    other.load_state_dict(mem.state_dict())
+    assert other.summary() == mem.summary()
+    a = mem.sample(7, np.random.default_rng(5))
+    b = other.sample(7, np.random.default_rng(5))
+    np.testing.assert_array_equal(a, b)
+    # both continue identically
+    x = rng.normal(size=8) * 0.1
+    assert mem.insert(x, refs([99])[0]) == other.insert(x, refs([99])[0])
+    np.testing.assert_array_equal(mem.centres, other.centres)
+
+
+def test_points_outside_the_ball_are_refused() -> None:
+    mem = ClusterMemory(2, 2, 0.1, "poincare", curvature=4.0)
+    with pytest.raises(ValueError, match="outside the Poincare ball"):
+        mem.insert(np.array([0.5, 0.0]), refs([0])[0])  # c|x|^2 = 1
+    mem.insert(np.array([0.49, 0.0]), refs([0])[0])
+
+
+def test_summary_names_scenes_and_centre_norms() -> None:
+    mem = ClusterMemory(3, 4, 0.2, "poincare")
+    mem.insert_many(np.array([[0.1, 0.0], [0.12, 0.0]]), refs([0, 1], scene=0))
+    mem.insert_many(np.array([[-0.5, 0.0]]), refs([2], scene=1))
+    s = mem.summary(["A", "B"])
+    assert [c["scenes"] for c in s["clusters"]] == [{"A": 2}, {"B": 1}]
+    assert s["clusters"][1]["centre_norm"] == pytest.approx(0.5)
+    assert s["clusters"][1]["centre_radius"] == pytest.approx(2 * math.atanh(0.5))
+
+
+def test_karcher_mean_reference_test_exists() -> None:
+    """The brute-force Karcher check lives with the hyperbolic maths (another module's test)."""
+    import tests.test_hyperbolic as th
+
+    assert hasattr(th, "test_karcher_mean_matches_brute_force_in_2d")
+    assert hasattr(th, "test_karcher_mean_is_a_stationary_minimum_in_128d")

@@ -1,0 +1,258 @@
+"""The NoMaD policy: sample construction, action normalisation, networks, diffusion, EMA, metrics."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from pipeline.errors import ConfigError
+from policies.nomad.batch import NomadBatch
+from policies.nomad.config import NomadConfig, preset
+from policies.nomad.diffusion import ActionNormalizer, EmaWeights, NomadDiffusion
+from policies.nomad.model import NomadPolicy, count_parameters
+from training.evaluate import successes, trajectory_cosine, waypoint_cosine
+from training.samples import (
+    SceneFrames,
+    build_anchors,
+    draw_test_cases,
+    draw_train_samples,
+    future_waypoints,
+    median_step_length,
+)
+
+TINY = dict(image_size=(16, 16), conv_channels=(8, 16), encoding_size=16, mha_num_layers=1, mha_ff_dim=32,
+            down_dims=(8, 16, 32), diffusion_step_embed_dim=8, dist_hidden=(8,), mha_dropout=0.0)
+
+
+# ---- samples -----------------------------------------------------------------------------
+def straight_scene(lengths: list[int], step: float = 0.25, train: list[bool] | None = None) -> SceneFrames:
+    """Trajectories driving along +x at ``step`` metres per frame, yaw 0."""
+    traj = np.concatenate([np.full(n, i) for i, n in enumerate(lengths)]).astype(np.int32)
+    frame = np.concatenate([np.arange(n) for n in lengths]).astype(np.int32)
+    xy = np.stack([frame * step, traj * 10.0], axis=1).astype(np.float64)
+    flags = train if train is not None else [True] * len(lengths)
+    return SceneFrames(
+        name="S", index=0, images=np.zeros((len(traj), 3, 4, 4), np.uint8), traj=traj, frame=frame, xy=xy,
+        yaw=np.zeros(len(traj)), train=np.concatenate([np.full(n, f) for n, f in zip(lengths, flags)]),
+        recording=np.array(["r"] * len(traj), dtype=object), spacing=step,
+    )
+
+
+def test_future_waypoints_are_rotated_into_the_robot_frame_and_scaled() -> None:
+    xy = np.array([[1.0, 1.0], [1.0, 2.0], [1.0, 3.0], [0.0, 3.0]])
+    yaw = np.full(4, math.pi / 2)  # facing +y
+    got = future_waypoints(xy, yaw, 0, 3, spacing=0.5)
+    # forward 1 m, forward 2 m, then 1 m to the robot's left (-x in the world is +y for the robot)
+    np.testing.assert_allclose(got, [[2.0, 0.0], [4.0, 0.0], [4.0, 2.0]], atol=1e-12)
+
+
+def test_anchors_need_context_and_the_full_horizon() -> None:
+    cfg = NomadConfig()
+    scene = straight_scene([15, 30])
+    anchors = build_anchors(scene, cfg)["train"]
+    # frames 3..(T-1-8) of each trajectory: 4 + 19 anchors
+    assert len(anchors) == 4 + 19
+    assert anchors.rows[:4].tolist() == [3, 4, 5, 6]
+    assert anchors.context[0].tolist() == [0, 1, 2, 3]  # oldest first, ending at the current frame
+    np.testing.assert_allclose(anchors.actions[0], [[k, 0.0] for k in range(1, 9)])  # one spacing per step
+    # largest goal offset: frames left in the trajectory, capped at max_dist_cat = 20
+    assert anchors.max_offset[:4].tolist() == [11, 10, 9, 8]
+    assert anchors.max_offset[4] == 20 and anchors.max_offset[-1] == 8
+
+
+def test_goal_offsets_negatives_and_action_masks_follow_nomad() -> None:
+    cfg = NomadConfig()
+    scene = straight_scene([40, 40, 40])
+    build_anchors(scene, cfg)
+    anchors = scene.anchors["train"]
+    rng = np.random.default_rng(0)
+    s = np.concatenate([draw_train_samples(scene, cfg, rng) for _ in range(300)])
+    rows = anchors.rows[s["anchor"]]
+    neg = s["negative"]
+    # negatives: goal from another trajectory, distance label max_dist_cat, no action loss
+    assert (scene.traj[s["goal"][neg]] != scene.traj[rows[neg]]).all()
+    assert (s["distance"][neg] == 20).all() and not s["action_mask"][neg].any()
+    # positives: goal k frames ahead on the same trajectory, 1 <= k <= max offset
+    k = s["goal"][~neg] - rows[~neg]
+    assert (k == s["distance"][~neg]).all() and (k >= 1).all() and (k <= anchors.max_offset[s["anchor"][~neg]]).all()
+    assert (scene.traj[s["goal"][~neg]] == scene.traj[rows[~neg]]).all()
+    # action mask exactly on 3 < k < 20
+    np.testing.assert_array_equal(s["action_mask"][~neg], (k > 3) & (k < 20))
+    # offsets are uniform on 0..max: anchors with max 20 draw a negative with probability 1/21
+    full = anchors.max_offset[s["anchor"]] == 20
+    assert neg[full].mean() == pytest.approx(1 / 21, abs=0.01)
+
+
+def test_test_cases_are_later_frames_of_the_same_test_trajectory_and_fixed() -> None:
+    cfg = NomadConfig()
+    scene = straight_scene([40, 40, 40, 40], train=[True, False, True, False])
+    build_anchors(scene, cfg)
+    a = draw_test_cases(scene, cfg, 20, seed=0)
+    b = draw_test_cases(scene, cfg, 20, seed=0)
+    np.testing.assert_array_equal(a, b)
+    rows = scene.anchors["test"].rows[a["anchor"]]
+    assert not scene.train[rows].any()
+    assert (scene.traj[a["goal"]] == scene.traj[rows]).all()
+    k = a["goal"] - rows
+    assert ((k > 3) & (k < 20)).all() and a["action_mask"].all() and len(a) == 20
+
+
+def test_waypoint_spacing_is_the_median_step() -> None:
+    xy = np.array([[0, 0], [0.1, 0], [0.3, 0], [0.6, 0], [5, 5], [5.2, 5]], dtype=float)
+    traj = np.array([0, 0, 0, 0, 1, 1])
+    # steps within trajectories: 0.1, 0.2, 0.3, 0.2 (the 0 -> 1 jump is not a step)
+    assert median_step_length(xy, traj) == pytest.approx(0.2)
+
+
+# ---- action normalisation ------------------------------------------------------------------
+def test_action_normalisation_by_hand_and_round_trip() -> None:
+    norm = ActionNormalizer(NomadConfig())
+    wp = torch.tensor([[[1.0, 0.0], [2.0, 0.5], [2.5, 4.5]]])
+    got = norm.to_model(wp)
+    # deltas (1, 0), (1, 0.5), (0.5, 4); x: 2 (d + 2.5) / 7.5 - 1, y: 2 (d + 4) / 8 - 1
+    expected = [[2 * 3.5 / 7.5 - 1, 0.0], [2 * 3.5 / 7.5 - 1, 0.125], [2 * 3.0 / 7.5 - 1, 1.0]]
+    np.testing.assert_allclose(got[0].numpy(), expected, rtol=1e-6)
+    np.testing.assert_allclose(norm.to_waypoints(got).numpy(), wp.numpy(), atol=1e-6)
+
+
+# ---- networks --------------------------------------------------------------------------------
+def tiny_batch(cfg: NomadConfig, b: int = 4, seed: int = 0) -> NomadBatch:
+    g = torch.Generator().manual_seed(seed)
+    h, w = cfg.image_size
+    return NomadBatch(
+        obs=torch.randn(b, cfg.num_context_frames, 3, h, w, generator=g),
+        goal=torch.randn(b, 3, h, w, generator=g),
+        actions=torch.randn(b, cfg.len_traj_pred, 2, generator=g),
+        distance=torch.arange(b, dtype=torch.float32),
+        action_mask=torch.ones(b),
+        goal_mask=torch.zeros(b, dtype=torch.bool),
+    )
+
+
+def test_goal_masking_removes_the_goal_from_the_condition() -> None:
+    cfg = preset("cpu", **TINY)
+    torch.manual_seed(0)
+    model = NomadPolicy(cfg).eval()
+    b = tiny_batch(cfg)
+    other_goal = torch.randn_like(b.goal)
+    masked = torch.ones(4, dtype=torch.bool)
+    with torch.no_grad():
+        c1 = model.encode(b.obs, b.goal, masked)
+        c2 = model.encode(b.obs, other_goal, masked)
+        c3 = model.encode(b.obs, b.goal, ~masked)
+        c4 = model.encode(b.obs, other_goal, ~masked)
+    torch.testing.assert_close(c1, c2)  # masked: the goal image cannot matter
+    assert (c3 - c4).abs().max() > 1e-4  # unmasked: it does
+    assert c1.shape == (4, cfg.encoding_size)
+    noise = model.predict_noise(b.actions, torch.tensor([3]), c1)
+    assert noise.shape == b.actions.shape and model.predict_distance(c1).shape == (4,)
+
+
+def test_loss_masks_by_hand() -> None:
+    cfg = preset("cpu", **TINY)
+    torch.manual_seed(0)
+    model = NomadPolicy(cfg)
+    diff = NomadDiffusion(cfg)
+    b = tiny_batch(cfg)
+    b.action_mask = torch.zeros(4)
+    out = diff.loss(model, b, torch.Generator().manual_seed(0))
+    assert float(out.diffusion) == 0.0  # no supervised action
+    # the distance loss ignores goal-masked samples: changing their labels changes nothing
+    b.action_mask = torch.ones(4)
+    b.goal_mask = torch.tensor([True, True, False, False])
+    base = diff.loss(model, b, torch.Generator().manual_seed(0))
+    b.distance = torch.tensor([100.0, -50.0, 2.0, 3.0])
+    moved = diff.loss(model, b, torch.Generator().manual_seed(0))
+    assert float(moved.distance) == pytest.approx(float(base.distance), rel=1e-6)
+    pred = model.predict_distance(base.cond).detach()
+    assert float(base.distance) == pytest.approx(float(((pred[2:] - torch.tensor([2.0, 3.0])) ** 2).mean()), rel=1e-5)
+    assert float(base.total) == pytest.approx(1e-4 * float(base.distance) + (1 - 1e-4) * float(base.diffusion), rel=1e-6)
+
+
+def test_ddpm_is_nomads_and_sampling_is_seeded() -> None:
+    cfg = preset("cpu", **TINY)
+    diff = NomadDiffusion(cfg)
+    sc = diff.train_scheduler.config
+    assert (sc.num_train_timesteps, sc.beta_schedule, sc.clip_sample, sc.prediction_type) == (10, "squaredcos_cap_v2", True, "epsilon")
+    assert diff.sample_scheduler.timesteps.tolist() == list(range(9, -1, -1))
+    torch.manual_seed(0)
+    model = NomadPolicy(cfg).eval()
+    cond = torch.randn(3, cfg.encoding_size)
+    a = diff.sample(model, cond, torch.Generator().manual_seed(5))
+    b = diff.sample(model, cond, torch.Generator().manual_seed(5))
+    assert a.shape == (3, 8, 2)
+    torch.testing.assert_close(a, b)
+    # clip_sample bounds the modelled deltas to [-1, 1]: waypoints stay inside action_stats' reach
+    step_max = torch.tensor([5.0, 4.0])
+    assert (torch.diff(a, dim=1, prepend=torch.zeros(3, 1, 2)).abs() <= step_max + 1e-5).all()
+
+
+def test_ema_uses_nomads_power_schedule_on_the_new_diffusers_api() -> None:
+    lin = torch.nn.Linear(1, 1, bias=False)
+    with torch.no_grad():
+        lin.weight.fill_(1.0)
+    ema = EmaWeights(lin, power=0.75, max_decay=0.9999)
+    # diffusers counts from 1 and uses step - 1: decay(1) = 0, decay(n) = 1 - n'^-0.75 with n' = n - 1 ... + 1
+    assert ema.decay(1) == 0.0
+    assert ema.decay(101) == pytest.approx(1 - 101 ** -0.75)  # not (1 + 100) / (10 + 100)
+    ema.step(lin)  # decay 0: shadow = 1
+    with torch.no_grad():
+        lin.weight.fill_(3.0)
+    ema.step(lin)  # decay(2) = 1 - 2^-0.75
+    d = 1 - 2 ** -0.75
+    assert float(ema.averaged(lin).weight) == pytest.approx(d * 1.0 + (1 - d) * 3.0)
+    assert float(lin.weight) == 3.0  # the trained weights are untouched
+    state = ema.state_dict()
+    other = EmaWeights(lin, 0.75, 0.9999)
+    other.load_state_dict(state)
+    assert other.steps == 2 and float(other.averaged(lin).weight) == pytest.approx(d + (1 - d) * 3.0)
+
+
+# ---- presets ------------------------------------------------------------------------------------
+def test_paper_preset_has_nomads_sizes() -> None:
+    cfg = preset("paper")
+    assert (cfg.context_size, cfg.len_traj_pred, cfg.image_size, cfg.encoding_size) == (3, 8, (96, 96), 256)
+    assert (cfg.mha_num_layers, cfg.mha_num_heads, cfg.mha_ff_dim, cfg.down_dims) == (4, 4, 1024, (64, 128, 256))
+    assert (cfg.num_diffusion_iters, cfg.batch_size, cfg.lr, cfg.ema_power, cfg.alpha) == (10, 256, 1e-4, 0.75, 1e-4)
+    model = NomadPolicy(cfg)
+    enc = model.vision_encoder
+    assert enc.compress_obs.in_features == 1280
+    assert not any(isinstance(m, torch.nn.BatchNorm2d) for m in model.modules())  # GroupNorm instead
+    assert 15e6 < count_parameters(model) < 25e6  # NoMaD reports ~19M
+    with torch.no_grad():
+        b = tiny_batch(cfg, b=1)
+        cond = model.encode(b.obs, b.goal, b.goal_mask)
+    assert cond.shape == (1, 256)
+
+
+def test_cpu_preset_and_config_errors() -> None:
+    cfg = preset("cpu")
+    assert cfg.encoder == "conv" and cfg.image_size == (32, 32) and cfg.batch_size == 32
+    assert count_parameters(NomadPolicy(cfg)) < 2e6
+    with pytest.raises(ConfigError, match="choose one of: paper, cpu"):
+        preset("gpu")
+    with pytest.raises(ConfigError, match="unknown policy setting"):
+        preset("cpu", lr_max=1.0)
+    with pytest.raises(ConfigError, match="divisible by n_groups"):
+        preset("cpu", down_dims=(12, 24, 48))
+
+
+# ---- metrics ------------------------------------------------------------------------------------
+def test_success_needs_more_than_90_percent_of_waypoints_within_delta() -> None:
+    truth = torch.zeros(3, 8, 2)
+    pred = torch.zeros(3, 8, 2)
+    pred[1, 7] = torch.tensor([1.01, 0.0])  # 7 of 8 within 1.0: 87.5% is not more than 90%
+    pred[2, :] = torch.tensor([0.6, 0.8])  # every waypoint at distance exactly 1.0: within
+    assert successes(pred, truth, delta=1.0, fraction=0.9).tolist() == [True, False, True]
+    assert successes(pred, truth, delta=1.0, fraction=0.8).tolist() == [True, True, True]
+
+
+def test_cosine_metrics() -> None:
+    truth = torch.tensor([[[1.0, 0.0], [2.0, 0.0]]])
+    pred = torch.tensor([[[0.0, 1.0], [4.0, 0.0]]])
+    assert waypoint_cosine(pred, truth).item() == pytest.approx(0.5)  # (0 + 1) / 2
+    # flattened (0, 1, 4, 0) . (1, 0, 2, 0) = 8; norms sqrt(17), sqrt(5)
+    assert trajectory_cosine(pred, truth).item() == pytest.approx(8 / math.sqrt(17 * 5))

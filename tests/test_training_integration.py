@@ -1,0 +1,178 @@
+"""End to end: simulator -> extraction -> `train --method hyp` over 3 tiny scenes, kill, resume.
+
+Checks the missing-artifact and bad-method errors, the checkpoints and the
+results table, that a run killed mid-stage and rerun with the same arguments
+resumes from its last checkpoint and ends with exactly the results of an
+uninterrupted run, that a finished run is not retrained, and `memory show`.
+Uses the ``cpu`` preset with tiny overrides so it fits in well under 3 minutes.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from tests.conftest import cli_env
+
+# Stages this test needs; registered through the project's plugin mechanism only
+# where the installation does not register them itself (``[project] plugins``).
+_NEEDED = {
+    "caption": "stages.caption.stage:CaptionStage",
+    "triples": "stages.triples.stage:TriplesStage",
+    "graph": "stages.graph.stage:GraphStage",
+    "embed": "stages.embed.stage:EmbedStage",
+    "project": "stages.project.stage:ProjectStage",
+}
+
+
+def _base_specs() -> dict[str, str]:
+    from stages import STAGE_SPECS as base
+
+    return dict(base)
+
+
+STAGE_SPECS = {k: v for k, v in _NEEDED.items() if k not in _base_specs()}
+
+SCENES = ["A", "B", "C"]
+TINY = [
+    "policy.image_size=[16,16]",
+    "policy.conv_channels=[8,16]",
+    "policy.encoding_size=16",
+    "policy.mha_num_layers=1",
+    "policy.mha_ff_dim=32",
+    "policy.down_dims=[8,16,32]",
+    "policy.diffusion_step_embed_dim=8",
+    "policy.dist_hidden=[8]",
+    "policy.batch_size=16",
+    "train.eval_cases=12",
+    "train.checkpoint_every_epochs=1",
+    "method.memory_size=64",
+    "method.clusters=4",
+]
+COST_COLUMNS = {"stage_seconds", "eval_seconds", "hook_seconds"}
+
+
+def _cli_module() -> str:
+    """`cli.app` once it mounts `train`; until then the standalone entry point of cli.train."""
+    from cli import app as app_module
+
+    names = {c.name or (c.callback.__name__ if c.callback else "") for c in app_module.app.registered_commands}
+    return "cli.app" if "train" in names else "cli.train"
+
+
+def cli(args: list[str], cwd: Path, timeout: float = 240) -> subprocess.CompletedProcess[str]:
+    return subprocess.run([sys.executable, "-m", _cli_module(), *args], cwd=cwd, env=cli_env(), capture_output=True, text=True, timeout=timeout)
+
+
+def train_args(epochs: int = 3) -> list[str]:
+    args = ["train", "--method", "hyp", "--scenes", ",".join(SCENES), "--preset", "cpu", "--epochs-per-scene", str(epochs), "--seed", "1"]
+    for s in TINY:
+        args += ["--set", s]
+    return args
+
+
+@pytest.fixture(scope="module")
+def project(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    from sim.config import SimConfig
+    from sim.generate import generate_dataset
+
+    root = tmp_path_factory.mktemp("train_project")
+    generate_dataset(root / "data", SCENES, seed=3, config=SimConfig(trajectories_per_scene=5, recordings_per_scene=1, workers=1))
+    plugins = '["tests.test_training_integration"]' if STAGE_SPECS else "[]"
+    scenes = "".join(f'[scenes.{s}]\nrecordings = ["data/{s}/*.mcap"]\n\n' for s in SCENES)
+    (root / "hyperdcm.toml").write_text(f'[project]\nname = "it"\nplugins = {plugins}\n\n[store]\npath = "artifacts"\n\n{scenes}')
+    return root
+
+
+def test_train_hyp_checkpoints_results_and_resume(project: Path) -> None:
+    # ---- errors first: bad method, then missing embeddings name the exact command
+    bad = cli(["train", "--method", "hyperbolic"], project)
+    assert bad.returncode == 2
+    assert "unknown method 'hyperbolic'; choose one of: none, ewc, si, lwf, tiny-er, visfeat, euc, hyp, joint" in bad.stderr
+    built = cli(["run", "project", "--scene", "A,B"], project)
+    assert built.returncode == 0, built.stderr
+    missing = cli(train_args(), project)
+    assert missing.returncode == 6, missing.stderr
+    assert "scene C" in missing.stderr and "`hyperdcm-pipe run extract --scene C`" in missing.stderr
+    assert "scene A" not in missing.stderr
+    assert cli(["run", "project", "--scene", "C"], project).returncode == 0
+
+    # ---- a run killed in the middle of stage 2 (after its first in-stage checkpoint)
+    proc = subprocess.Popen(
+        [sys.executable, "-m", _cli_module(), *train_args()], cwd=project, env=cli_env(), stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT, text=True, start_new_session=True,
+    )
+    lines: list[str] = []
+    deadline = time.monotonic() + 150
+    assert proc.stdout is not None
+    for line in proc.stdout:
+        lines.append(line)
+        if "stage 2/3 (B) epoch 2/3" in line:  # the checkpoint after epoch 1 of stage 2 is on disk
+            os.killpg(proc.pid, signal.SIGKILL)
+            break
+        assert time.monotonic() < deadline, "".join(lines)
+    proc.wait(timeout=30)
+    assert proc.returncode == -signal.SIGKILL, "".join(lines)
+    run_line = next(l for l in lines if l.startswith("run "))
+    run_id, run_path = run_line.split()[1], Path(run_line.split()[3])
+    assert run_path == project / "artifacts" / "runs" / run_id
+    ckpts = run_path / "checkpoints"
+    assert (ckpts / "stage-01-A.pt").exists() and not (ckpts / "stage-02-B.pt").exists()
+    assert not list(ckpts.glob(".*.tmp"))  # no torn writes
+    results = json.loads((run_path / "results.json").read_text())["rows"]
+    assert {r["stage"] for r in results} == {1}
+
+    # ---- rerun the same command: resumes at stage 2, epoch 1, and finishes
+    resumed = cli(train_args(), project)
+    assert resumed.returncode == 0, resumed.stdout + resumed.stderr
+    assert f"resuming {run_id} from latest.pt: stage 2 (B) at epoch 1" in resumed.stdout
+    assert "stage 1/3" not in resumed.stdout  # stage 1 was not retrained
+    assert "Drop = SR(1~A) - SR(1~C)" in resumed.stdout
+
+    import pyarrow.parquet as pq
+    import torch
+
+    table = pq.read_table(run_path / "results.parquet").to_pylist()
+    assert [(r["stage"], r["eval_scene"]) for r in table] == [(1, "A"), (2, "A"), (2, "B"), (3, "A"), (3, "B"), (3, "C")]
+    for r in table:
+        assert r["method"] == "hyp" and r["seed"] == 1 and r["run_id"] == run_id
+        assert 0.0 <= r["sr"] <= 100.0 and -1.0 <= r["gc_waypoint_cos"] <= 1.0 and r["gc_action_mse"] >= 0
+        assert r["n_cases"] == 12 and r["stage_steps"] > 0 and r["stage_seconds"] > 0
+        assert 0 < r["memory_size"] <= 64
+    steps = {r["stage"]: r["stage_steps"] for r in table}
+    for st in (1, 2, 3):
+        ck = torch.load(ckpts / f"stage-{st:02d}-{SCENES[st - 1]}.pt", weights_only=True)
+        assert set(ck) >= {"model", "ema", "optimizer", "method", "rng", "position", "run_id"}
+        pos = ck["position"]
+        assert pos["stage"] == st - 1 and pos["stage_done"] and pos["epoch"] == 3
+        assert pos["stage_steps"] == steps[st] and steps[st] % 3 == 0  # 3 epochs of equal length
+        mem = ck["method"]["memory"]
+        assert mem["num_clusters"] <= 4 and int(mem["sizes"].sum()) <= 64
+        assert ck["ema"]["optimization_step"] == pos["global_step"] == sum(steps[s] for s in range(1, st + 1))
+
+    # ---- the same command again: complete, nothing retrained
+    again = cli(train_args(), project)
+    assert again.returncode == 0 and "is complete" in again.stdout and "epoch" not in again.stdout
+
+    # ---- memory show: clusters, sizes, scenes represented, centre norms
+    shown = cli(["memory", "show", run_id[:8]], project)
+    assert shown.returncode == 0, shown.stderr
+    assert "poincare memory" in shown.stdout and "|centre|" in shown.stdout and "A:" in shown.stdout
+    as_json = json.loads(cli(["memory", "show", run_id, "--format", "json", "--stage", "1"], project).stdout)
+    assert as_json["stage"] == 1 and set().union(*[c["scenes"] for c in as_json["clusters"]]) == {"A"}
+
+    # ---- an uninterrupted run of the same arguments gives the same numbers
+    shutil.rmtree(run_path)
+    fresh = cli(train_args(), project)
+    assert fresh.returncode == 0, fresh.stderr
+    again_table = pq.read_table(run_path / "results.parquet").to_pylist()
+    for a, b in zip(table, again_table):
+        assert {k: v for k, v in a.items() if k not in COST_COLUMNS} == {k: v for k, v in b.items() if k not in COST_COLUMNS}

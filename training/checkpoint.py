@@ -1,0 +1,135 @@
+"""Full, atomic training checkpoints.
+
+A checkpoint holds everything the next step depends on -- model, EMA,
+optimizer, LR scheduler, the method's state (memories, Fisher, importance,
+teacher), RNG states, and the position in the run (stage, next epoch, global
+and stage step counts, accumulated stage seconds, per-epoch losses) -- unlike
+NoMaD's bare ``state_dict`` files, which cannot resume an optimizer or a
+schedule.
+
+Writes go to a temporary file in the same directory, are fsynced, and are
+renamed over ``latest.pt`` in one step, so a kill at any moment leaves the
+previous checkpoint intact. At each stage end the same file is also kept as
+``stage-NN-<scene>.pt`` (the "1~X" model the paper evaluates).
+
+Everything stored is tensors, numbers, strings, lists and dicts, so loading
+uses ``torch.load(weights_only=True)``: a checkpoint cannot run code.
+"""
+
+from __future__ import annotations
+
+import os
+import shutil
+import uuid
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import torch
+
+CHECKPOINT_FORMAT = 1
+LATEST = "latest.pt"
+
+
+@dataclass
+class Position:
+    """Where a run stands: ``epoch`` is the next epoch to train in ``stage``."""
+
+    stage: int = 0
+    epoch: int = 0
+    stage_done: bool = False
+    global_step: int = 0
+    stage_steps: int = 0
+    stage_seconds: float = 0.0
+    #: seconds of stage_seconds spent in the method's per-step hooks (replay draws, memory insertion, SI)
+    hook_seconds: float = 0.0
+    epoch_losses: list[dict[str, float]] = field(default_factory=list)
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "stage": self.stage,
+            "epoch": self.epoch,
+            "stage_done": self.stage_done,
+            "global_step": self.global_step,
+            "stage_steps": self.stage_steps,
+            "stage_seconds": self.stage_seconds,
+            "hook_seconds": self.hook_seconds,
+            "epoch_losses": list(self.epoch_losses),
+        }
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> Position:
+        return cls(**d)
+
+
+def _fsync_dir(path: Path) -> None:
+    fd = os.open(path, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+def save_atomic(obj: dict[str, Any], path: Path) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.{uuid.uuid4().hex[:8]}.tmp")
+    try:
+        with open(tmp, "wb") as f:
+            torch.save(obj, f)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)
+    _fsync_dir(path.parent)
+
+
+def save_checkpoint(directory: Path, payload: dict[str, Any], stage_name: str | None = None) -> Path:
+    """Write ``latest.pt``; with ``stage_name`` also keep a copy as the stage's checkpoint."""
+    payload = {"format": CHECKPOINT_FORMAT, **payload}
+    latest = directory / LATEST
+    save_atomic(payload, latest)
+    if stage_name is not None:
+        keep_stage_copy(directory, int(payload["position"]["stage"]), stage_name)
+    return latest
+
+
+def stage_checkpoint_path(directory: Path, stage: int, stage_name: str) -> Path:
+    return directory / f"stage-{stage + 1:02d}-{stage_name}.pt"
+
+
+def keep_stage_copy(directory: Path, stage: int, stage_name: str) -> Path:
+    """Copy ``latest.pt`` (a finished stage) to ``stage-NN-<scene>.pt``, atomically."""
+    dest = stage_checkpoint_path(directory, stage, stage_name)
+    tmp = dest.with_name(f".{dest.name}.{uuid.uuid4().hex[:8]}.tmp")
+    shutil.copyfile(directory / LATEST, tmp)
+    os.replace(tmp, dest)
+    _fsync_dir(directory)
+    return dest
+
+
+def load_checkpoint(path: Path) -> dict[str, Any]:
+    data = torch.load(path, map_location="cpu", weights_only=True)
+    if data.get("format") != CHECKPOINT_FORMAT:
+        from pipeline.errors import HyperdcmError
+
+        raise HyperdcmError(f"{path}: checkpoint format {data.get('format')}, this version reads {CHECKPOINT_FORMAT}")
+    return data
+
+
+def latest_checkpoint(directory: Path) -> Path | None:
+    p = directory / LATEST
+    return p if p.exists() else None
+
+
+def stage_checkpoints(directory: Path) -> list[Path]:
+    return sorted(directory.glob("stage-*.pt"))
+
+
+def rng_state(generator: torch.Generator) -> dict[str, Any]:
+    return {"torch": torch.get_rng_state(), "generator": generator.get_state()}
+
+
+def restore_rng(state: dict[str, Any], generator: torch.Generator) -> None:
+    torch.set_rng_state(state["torch"])
+    generator.set_state(state["generator"])

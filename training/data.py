@@ -1,0 +1,223 @@
+"""What training reads from the artifact store, and how samples become tensors.
+
+Training is a pure consumer: it plans the stages it needs through the same
+:class:`pipeline.runner.Runner` the CLI uses, takes the committed entries and
+never builds one. A missing entry stops the run with the command that builds
+it (:class:`MissingArtifactsError`).
+
+Each scene's frames are JPEG-decoded and resized *once* into a uint8 array
+(N, 3, H, W) kept in memory for the whole run (``cpu`` preset, 32x32: 3 KB a
+frame, under 3 MB a demo scene; ``paper``, 96x96: 27 KB, ~25 MB), so a training step only gathers rows and normalises B x 5 images.
+Replayed samples of earlier scenes are gathered from those same arrays:
+memories hold references, the pixels stay in the store's frames.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+
+from pipeline.errors import HyperdcmError, UnknownStageError
+from pipeline.runner import Runner
+from pipeline.store import Entry
+from policies.nomad.batch import NomadBatch
+from policies.nomad.config import NomadConfig
+from training.samples import SceneFrames, build_anchors, resolve_spacing
+
+FRAME_COLUMNS = ["recording", "trajectory", "frame", "image", "x", "y", "yaw", "split"]
+
+
+class MissingArtifactsError(HyperdcmError):
+    """An artifact training needs has not been built; the message has the command to build it."""
+
+    exit_code = 6
+
+
+@dataclass
+class SceneInputs:
+    """The committed entries one scene contributes, one per recording, in config order."""
+
+    scene: str
+    frames: list[Entry]
+    embeddings: list[Entry] = field(default_factory=list)
+
+    @property
+    def keys(self) -> list[str]:
+        return [e.key for e in (*self.frames, *self.embeddings)]
+
+
+def extract_command(scenes: Sequence[str]) -> str:
+    return f"hyperdcm-pipe run extract --scene {','.join(scenes)}"
+
+
+def resolve_inputs(runner: Runner, scenes: Sequence[str], embedding_stage: str | None) -> dict[str, SceneInputs]:
+    """The frames (and, if asked, embedding) entries of every scene; error if any is missing."""
+    stages = ["decode"] + ([embedding_stage] if embedding_stage else [])
+    try:
+        plan = runner.plan(stages, scenes)
+    except UnknownStageError:
+        raise MissingArtifactsError(
+            f"this method reads the '{embedding_stage}' stage, which is not registered in this installation; "
+            "add it to stages.STAGE_SPECS (or a [project] plugin) and run "
+            f"`{extract_command(scenes)}`"
+        ) from None
+    out = {s: SceneInputs(s, []) for s in scenes}
+    missing: dict[str, list[str]] = {}
+    for node in plan.nodes:
+        if node.stage not in stages:
+            continue
+        if node.status != "HIT" or node.entry is None:
+            missing.setdefault(node.unit.scene, []).append(f"{node.stage}[{node.unit.recording}]")
+            continue
+        inputs = out[node.unit.scene]
+        (inputs.frames if node.stage == "decode" else inputs.embeddings).append(node.entry)
+    if missing:
+        lines = [f"scene {s}: {len(v)} missing ({', '.join(v[:3])}{', ...' if len(v) > 3 else ''})" for s, v in missing.items()]
+        need = list(missing)
+        raise MissingArtifactsError(
+            "training reads artifacts and builds none; "
+            + "; ".join(lines)
+            + f". Build them with `{extract_command(need)}`, then rerun the same train command"
+        )
+    return out
+
+
+def decode_images(jpegs: Sequence[bytes], size: tuple[int, int]) -> np.ndarray:
+    """JPEG bytes -> (N, 3, H, W) uint8 RGB resized to ``size`` = (H, W) with area interpolation."""
+    import cv2
+
+    h, w = size
+    out = np.empty((len(jpegs), 3, h, w), dtype=np.uint8)
+    for i, b in enumerate(jpegs):
+        img = cv2.imdecode(np.frombuffer(b, dtype=np.uint8), cv2.IMREAD_COLOR)
+        if img is None:
+            raise HyperdcmError(f"frame {i}: image bytes are not a decodable JPEG; run `hyperdcm-pipe cache verify`")
+        if img.shape[:2] != (h, w):
+            img = cv2.resize(img, (w, h), interpolation=cv2.INTER_AREA)
+        out[i] = img[:, :, ::-1].transpose(2, 0, 1)
+    return out
+
+
+def load_scene(
+    inputs: SceneInputs,
+    index: int,
+    cfg: NomadConfig,
+    spacing_overrides: Mapping[str, float],
+    embedding_column: str | None = None,
+) -> tuple[SceneFrames, np.ndarray | None]:
+    """The scene's frames (images decoded and resized) and, if asked, a float64 (N, D) embedding per frame."""
+    from schemas.embeddings import vectors
+
+    tables = [e.read(FRAME_COLUMNS) for e in inputs.frames]
+    cols: dict[str, list[np.ndarray]] = {k: [] for k in ("traj", "frame", "x", "y", "yaw", "train", "recording")}
+    jpegs: list[bytes] = []
+    keys: list[tuple[str, int, int]] = []  # (recording, trajectory, frame) of every row, for the embedding join
+    traj_base = 0
+    for t in tables:
+        traj = t.column("trajectory").to_numpy().astype(np.int64)
+        frame = t.column("frame").to_numpy().astype(np.int64)
+        order = np.lexsort((frame, traj))
+        traj, frame = traj[order], frame[order]
+        # dense trajectory ids, unique across the scene's recordings
+        _, dense = np.unique(traj, return_inverse=True)
+        cols["traj"].append(dense + traj_base)
+        traj_base += int(dense.max()) + 1 if len(dense) else 0
+        cols["frame"].append(frame)
+        for c in ("x", "y", "yaw"):
+            cols[c].append(t.column(c).to_numpy()[order])
+        cols["train"].append(np.asarray(t.column("split").to_pylist(), dtype=object)[order] == "train")
+        cols["recording"].append(np.asarray(t.column("recording").to_pylist(), dtype=object)[order])
+        images = t.column("image").to_pylist()
+        jpegs.extend(images[i] for i in order)
+        rec = cols["recording"][-1]
+        keys.extend((str(rec[i]), int(traj[i]), int(frame[i])) for i in range(len(order)))
+    cat = {k: np.concatenate(v) if v else np.zeros(0) for k, v in cols.items()}
+    xy = np.stack([cat["x"], cat["y"]], axis=1).astype(np.float64)
+    traj = cat["traj"].astype(np.int32)
+    scene = SceneFrames(
+        name=inputs.scene,
+        index=index,
+        images=decode_images(jpegs, cfg.image_size),
+        traj=traj,
+        frame=cat["frame"].astype(np.int32),
+        xy=xy,
+        yaw=cat["yaw"].astype(np.float64),
+        train=cat["train"].astype(bool),
+        recording=cat["recording"],
+        spacing=resolve_spacing(inputs.scene, xy, traj, spacing_overrides),
+    )
+    build_anchors(scene, cfg)
+    if embedding_column is None:
+        return scene, None
+    lookup: dict[tuple[str, int, int], np.ndarray] = {}
+    for e in inputs.embeddings:
+        t = e.read(["recording", "trajectory", "frame", embedding_column])
+        vec = vectors(t, embedding_column).astype(np.float64)
+        for i, key in enumerate(zip(t.column("recording").to_pylist(), t.column("trajectory").to_pylist(), t.column("frame").to_pylist())):
+            lookup[key] = vec[i]
+    try:
+        emb = np.stack([lookup[k] for k in keys])
+    except KeyError as exc:
+        raise MissingArtifactsError(
+            f"scene {inputs.scene}: the embedding entries do not cover frame {exc.args[0]}; they were built from other "
+            f"frames. Rebuild with `{extract_command([inputs.scene])}`"
+        ) from None
+    return scene, emb
+
+
+class BatchAssembler:
+    """Samples (frame references) -> a :class:`NomadBatch` of normalised float tensors."""
+
+    def __init__(self, cfg: NomadConfig, device: torch.device | str = "cpu") -> None:
+        self.cfg = cfg
+        self.device = torch.device(device)
+        self.scenes: dict[int, SceneFrames] = {}
+        self._images: dict[int, torch.Tensor] = {}
+        self._mean = torch.tensor(cfg.image_mean, dtype=torch.float32).view(1, 3, 1, 1) * 255.0
+        self._std = torch.tensor(cfg.image_std, dtype=torch.float32).view(1, 3, 1, 1) * 255.0
+
+    def add_scene(self, scene: SceneFrames) -> None:
+        self.scenes[scene.index] = scene
+        self._images[scene.index] = torch.from_numpy(scene.images)
+
+    def _normalise(self, images: torch.Tensor) -> torch.Tensor:
+        return ((images.float() - self._mean) / self._std).to(self.device)
+
+    def assemble(self, samples: np.ndarray, goal_mask: np.ndarray, split: str = "train") -> NomadBatch:
+        """Gather the context/goal images and labels of ``samples`` (in their order)."""
+        k = self.cfg.num_context_frames
+        h, w = self.cfg.image_size
+        b = len(samples)
+        obs = torch.empty((b, k, 3, h, w), dtype=torch.uint8)
+        goal = torch.empty((b, 3, h, w), dtype=torch.uint8)
+        actions = np.empty((b, self.cfg.len_traj_pred, 2), dtype=np.float32)
+        for s in np.unique(samples["scene"]):
+            sel = np.flatnonzero(samples["scene"] == s)
+            scene = self.scenes[int(s)]
+            assert scene.anchors is not None
+            anchors = scene.anchors[split]
+            idx = samples["anchor"][sel]
+            images = self._images[int(s)]
+            obs[torch.from_numpy(sel)] = images[torch.from_numpy(anchors.context[idx].reshape(-1).astype(np.int64))].view(len(sel), k, 3, h, w)
+            goal[torch.from_numpy(sel)] = images[torch.from_numpy(samples["goal"][sel].astype(np.int64))]
+            actions[sel] = anchors.actions[idx]
+        return NomadBatch(
+            obs=self._normalise(obs.view(b * k, 3, h, w)).view(b, k, 3, h, w),
+            goal=self._normalise(goal),
+            actions=torch.from_numpy(actions).to(self.device),
+            distance=torch.from_numpy(samples["distance"].astype(np.float32)).to(self.device),
+            action_mask=torch.from_numpy(samples["action_mask"].astype(np.float32)).to(self.device),
+            goal_mask=torch.from_numpy(np.asarray(goal_mask, dtype=bool)).to(self.device),
+        )
+
+    def anchor_rows(self, samples: np.ndarray, split: str = "train") -> list[tuple[int, np.ndarray]]:
+        """(scene index, frame rows of the current frames) per scene present in ``samples``."""
+        out = []
+        for s in np.unique(samples["scene"]):
+            scene = self.scenes[int(s)]
+            assert scene.anchors is not None
+            out.append((int(s), scene.anchors[split].rows[samples["anchor"][samples["scene"] == s]]))
+        return out

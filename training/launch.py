@@ -1,0 +1,105 @@
+"""From command-line arguments to a ready :class:`training.trainer.SequentialTrainer`.
+
+Resolves the preset and ``--set`` overrides into the three configs, checks
+that every artifact the method reads is committed (and stops with the
+``hyperdcm-pipe run extract --scene X`` command if not), computes the run id
+from all of it and opens the run directory inside the store.
+
+Overrides are ``section.field=value`` with section ``policy``
+(:class:`policies.nomad.config.NomadConfig`), ``train``
+(:class:`training.config.TrainConfig`) or ``method``
+(:class:`continual.base.ContinualConfig`); values are TOML literals
+(``--set policy.lr=3e-4 --set train.waypoint_spacing={A=0.125}``).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Any
+
+from continual.base import ContinualConfig
+from continual.registry import make_method
+from pipeline.config import parse_override
+from pipeline.errors import ConfigError
+from pipeline.runner import Runner
+from policies.nomad.config import NomadConfig, preset as make_preset
+from training.config import TrainConfig
+from training.data import SceneInputs, resolve_inputs
+from training.run_dir import RunDir, RunSpec, run_dir_for
+from training.trainer import Log, SequentialTrainer
+
+#: epochs per scene when --epochs-per-scene is not given: the paper's 20 for
+#: 'paper'; for 'cpu', what fits the 2-core demo budget (see training.config docs)
+DEFAULT_EPOCHS = {"paper": 20, "cpu": 12}
+SECTIONS = ("policy", "train", "method")
+
+
+@dataclass
+class PreparedRun:
+    spec: RunSpec
+    run_dir: RunDir
+    trainer: SequentialTrainer
+    inputs: dict[str, SceneInputs]
+
+
+def split_overrides(overrides: Sequence[str]) -> tuple[dict[str, dict[str, Any]], list[str]]:
+    """(training overrides by section, the rest -- project-config overrides for the Session)."""
+    out: dict[str, dict[str, Any]] = {s: {} for s in SECTIONS}
+    rest = []
+    for text in overrides:
+        parts, value = parse_override(text)
+        if parts[0] in SECTIONS:
+            if len(parts) != 2:
+                raise ConfigError(f"--set {text!r}: write {parts[0]}.FIELD=VALUE")
+            out[parts[0]][parts[1]] = value
+        else:
+            rest.append(text)
+    return out, rest
+
+
+def parse_scenes(scenes: Sequence[str] | None, runner: Runner) -> list[str]:
+    names = runner.config.scene_ids(scenes)
+    if len(set(names)) != len(names):
+        raise ConfigError(f"--scenes lists a scene twice: {','.join(names)}")
+    if not names:
+        raise ConfigError("no scenes: declare [scenes.X] in hyperdcm.toml or pass --scenes")
+    return names
+
+
+def prepare(
+    runner: Runner,
+    method: str,
+    scenes: Sequence[str] | None = None,
+    preset: str = "cpu",
+    epochs_per_scene: int | None = None,
+    seed: int = 0,
+    overrides: dict[str, dict[str, Any]] | None = None,
+    device: str = "cpu",
+    log: Log | None = None,
+) -> PreparedRun:
+    overrides = overrides or {s: {} for s in SECTIONS}
+    policy: NomadConfig = make_preset(preset, **overrides.get("policy", {}))
+    train_over = dict(overrides.get("train", {}))
+    if epochs_per_scene is not None:
+        train_over["epochs_per_scene"] = epochs_per_scene
+    train_over.setdefault("epochs_per_scene", DEFAULT_EPOCHS[preset])
+    train = TrainConfig().replace(**train_over)
+    method_cfg = ContinualConfig().replace(**overrides.get("method", {}))
+    cl = make_method(method, method_cfg, seed)
+    names = parse_scenes(scenes, runner)
+    inputs = resolve_inputs(runner, names, cl.embedding[0] if cl.embedding else None)
+    spec = RunSpec(
+        method=method,
+        scenes=tuple(names),
+        preset=preset,
+        seed=seed,
+        policy=policy.to_dict(),
+        train=train.to_dict(),
+        method_config=method_cfg.for_method(cl.config_fields),
+        inputs={s: inputs[s].keys for s in names},
+    )
+    run_dir = run_dir_for(runner.store, spec)
+    run_dir.initialise(spec, runner.store)
+    trainer = SequentialTrainer(spec, run_dir, inputs, policy, train, method_cfg, cl, device=device, log=log)
+    return PreparedRun(spec, run_dir, trainer, inputs)

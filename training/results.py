@@ -1,0 +1,155 @@
+"""The results table of a run and the paper's summary numbers.
+
+One row per (stage, evaluated scene): after stage X (model "1~X") every scene
+seen so far is evaluated. Columns: identification (run_id, method, seed,
+preset), ``stage`` (1-based) and ``stage_scene``, ``eval_scene``, the metrics of
+:class:`training.evaluate.SceneMetrics`, and the stage's cost and losses
+(repeated on each of its rows): ``stage_seconds`` (training wall time, hooks
+included, evaluation and checkpoint writes excluded), ``stage_steps``
+(optimizer steps), ``hook_seconds`` (the part of stage_seconds spent in the method's
+per-step hooks: replay draws, memory insertion, SI bookkeeping), ``train_loss`` / ``train_diffusion_loss`` / ``train_extra_loss``
+(means over the stage's last epoch), ``memory_size`` (replay items held).
+
+The table is written as Parquet and JSON after every stage (atomically), so
+a resumed run knows which stages are finished.
+
+Summary (paper, Table I): SR(1~X) is the mean SR over the scenes seen so far
+(1..X), evaluated with the checkpoint after stage X -- so SR(1~A) is SR on A
+after training A, and SR(1~E) averages A..E after training E.
+Drop = SR(1~first) - SR(1~last). Also per stage: SR on the latest scene
+(adaptation, Fig. 6 right) and the stage cost (Fig. 6 left); and, beyond the
+paper, the average forgetting (best minus final SR of each earlier scene).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import uuid
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import pyarrow as pa
+import pyarrow.parquet as pq
+
+RESULT_FIELDS: list[tuple[str, pa.DataType]] = [
+    ("run_id", pa.string()),
+    ("method", pa.string()),
+    ("seed", pa.int64()),
+    ("preset", pa.string()),
+    ("stage", pa.int64()),
+    ("stage_scene", pa.string()),
+    ("eval_scene", pa.string()),
+    ("sr", pa.float64()),
+    ("gc_waypoint_cos", pa.float64()),
+    ("gc_trajectory_cos", pa.float64()),
+    ("gc_action_mse", pa.float64()),
+    ("uc_waypoint_cos", pa.float64()),
+    ("uc_action_mse", pa.float64()),
+    ("dist_mse", pa.float64()),
+    ("n_cases", pa.int64()),
+    ("success_delta", pa.float64()),
+    ("train_loss", pa.float64()),
+    ("train_diffusion_loss", pa.float64()),
+    ("train_extra_loss", pa.float64()),
+    ("stage_seconds", pa.float64()),
+    ("stage_steps", pa.int64()),
+    ("hook_seconds", pa.float64()),
+    ("eval_seconds", pa.float64()),
+    ("memory_size", pa.int64()),
+]
+RESULT_SCHEMA = pa.schema([pa.field(n, t) for n, t in RESULT_FIELDS])
+
+
+class ResultsTable:
+    """Rows of one run, persisted next to its checkpoints."""
+
+    def __init__(self, parquet: Path, json_path: Path) -> None:
+        self.parquet = parquet
+        self.json_path = json_path
+        self.rows: list[dict[str, Any]] = []
+        if parquet.exists():
+            self.rows = pq.read_table(parquet).to_pylist()
+
+    def stages_done(self) -> set[int]:
+        return {int(r["stage"]) for r in self.rows}
+
+    def add_stage(self, rows: Sequence[dict[str, Any]]) -> None:
+        stages = {int(r["stage"]) for r in rows}
+        self.rows = [r for r in self.rows if int(r["stage"]) not in stages] + [dict(r) for r in rows]
+        self.rows.sort(key=lambda r: (int(r["stage"]), str(r["eval_scene"])))
+        self._write()
+
+    def _write(self) -> None:
+        table = pa.Table.from_pylist([{n: r.get(n) for n, _ in RESULT_FIELDS} for r in self.rows], schema=RESULT_SCHEMA)
+        tmp = self.parquet.with_name(f".{self.parquet.name}.{uuid.uuid4().hex[:8]}")
+        pq.write_table(table, tmp, compression="zstd")
+        os.replace(tmp, self.parquet)
+        tmpj = self.json_path.with_name(f".{self.json_path.name}.{uuid.uuid4().hex[:8]}")
+        tmpj.write_text(json.dumps({"rows": self.rows, "summary": summarise(self.rows)}, indent=2) + "\n")
+        os.replace(tmpj, self.json_path)
+
+
+def summarise(rows: Sequence[dict[str, Any]]) -> dict[str, Any]:
+    """SR(1~X) per stage, Drop, SR on the latest scene, and per-stage cost."""
+    by_stage: dict[int, list[dict[str, Any]]] = {}
+    for r in rows:
+        by_stage.setdefault(int(r["stage"]), []).append(r)
+    stages = []
+    for s in sorted(by_stage):
+        rs = by_stage[s]
+        latest = [r for r in rs if r["eval_scene"] == r["stage_scene"]]
+        stages.append(
+            {
+                "stage": s,
+                "scene": rs[0]["stage_scene"],
+                "sr_seen": sum(r["sr"] for r in rs) / len(rs),
+                "sr_latest": latest[0]["sr"] if latest else None,
+                "gc_waypoint_cos_seen": sum(r["gc_waypoint_cos"] for r in rs) / len(rs),
+                "gc_action_mse_seen": sum(r["gc_action_mse"] for r in rs) / len(rs),
+                "stage_seconds": rs[0]["stage_seconds"],
+                "stage_steps": rs[0]["stage_steps"],
+                "train_loss": rs[0]["train_loss"],
+            }
+        )
+    drop = stages[0]["sr_seen"] - stages[-1]["sr_seen"] if len(stages) >= 2 else None
+    return {"stages": stages, "drop": drop, "forgetting": forgetting(rows)}
+
+
+def forgetting(rows: Sequence[dict[str, Any]]) -> float | None:
+    """Mean over the scenes before the last of (best SR on the scene at any stage - its SR at the last stage).
+
+    Not a number of the paper; it complements Drop, which also moves with how
+    well stage 1 learned and with how well the last scene is learned.
+    """
+    if not rows:
+        return None
+    last = max(int(r["stage"]) for r in rows)
+    final = {r["eval_scene"]: r["sr"] for r in rows if int(r["stage"]) == last}
+    latest_scene = next(r["stage_scene"] for r in rows if int(r["stage"]) == last)
+    best: dict[str, float] = {}
+    for r in rows:
+        best[r["eval_scene"]] = max(best.get(r["eval_scene"], float("-inf")), r["sr"])
+    old = [s for s in final if s != latest_scene]
+    return sum(best[s] - final[s] for s in old) / len(old) if old else None
+
+
+def format_summary(rows: Sequence[dict[str, Any]]) -> str:
+    """A small text table: one line per stage, then Drop."""
+    s = summarise(rows)
+    if not s["stages"]:
+        return "no finished stages"
+    lines = [f"{'stage':<8}{'SR(1~X)':>9}{'SR latest':>11}{'gc cos':>8}{'gc mse':>9}{'seconds':>9}{'steps':>7}"]
+    for st in s["stages"]:
+        label = f"1~{st['scene']}"
+        latest = "" if st["sr_latest"] is None else f"{st['sr_latest']:.1f}"
+        lines.append(
+            f"{label:<8}{st['sr_seen']:>9.1f}{latest:>11}{st['gc_waypoint_cos_seen']:>8.3f}"
+            f"{st['gc_action_mse_seen']:>9.3f}{st['stage_seconds']:>9.1f}{st['stage_steps']:>7d}"
+        )
+    if s["drop"] is not None:
+        lines.append(f"Drop = SR(1~{s['stages'][0]['scene']}) - SR(1~{s['stages'][-1]['scene']}) = {s['drop']:.1f}")
+    if s["forgetting"] is not None:
+        lines.append(f"Forgetting = mean over earlier scenes of (best SR - final SR) = {s['forgetting']:.1f}")
+    return "\n".join(lines)

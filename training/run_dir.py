@@ -1,0 +1,155 @@
+"""Run directories: where one training run keeps its checkpoints and results.
+
+A run is named by a hash of everything that determines its results: the
+method and the settings it reads, the scene order, preset, epochs, seed, the
+fully resolved policy/train/method configs, the keys of every artifact it
+reads, and the trainer's code version. Rerunning the same command therefore
+finds the same directory and resumes it; changing anything -- a setting, a
+scene's frames, the code version -- starts a new run instead of silently
+mixing two.
+
+Layout, inside the artifact store (so a store moved or shared carries its
+runs along)::
+
+    <store>/runs/<run-id>/run.json          the spec (inputs, configs) and the run id
+    <store>/runs/<run-id>/checkpoints/      latest.pt (atomic) + stage-NN-<scene>.pt
+    <store>/runs/<run-id>/results.parquet   one row per (stage, evaluated scene)
+    <store>/runs/<run-id>/results.json      the same rows, for people and scripts
+
+The artifact keys a run read are pinned (``ArtifactStore.pin("run-<id>")``),
+so ``hyperdcm-pipe cache gc`` never deletes data a run's results depend on.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import uuid
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from pipeline.errors import HyperdcmError
+from pipeline.keys import content_key
+from pipeline.store import ArtifactStore
+
+#: bump when the trainer would produce different results from the same spec
+TRAINER_VERSION = "1"
+RUNS_DIR = "runs"
+
+
+@dataclass(frozen=True)
+class RunSpec:
+    """Everything that determines a run's results."""
+
+    method: str
+    scenes: tuple[str, ...]
+    preset: str
+    seed: int
+    policy: dict[str, Any]
+    train: dict[str, Any]
+    method_config: dict[str, Any]
+    inputs: dict[str, list[str]] = field(default_factory=dict)  # scene -> artifact keys read
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "method": self.method,
+            "scenes": list(self.scenes),
+            "preset": self.preset,
+            "seed": self.seed,
+            "policy": self.policy,
+            "train": self.train,
+            "method_config": self.method_config,
+            "inputs": self.inputs,
+            "trainer_version": TRAINER_VERSION,
+        }
+
+    @property
+    def run_id(self) -> str:
+        return f"{self.method}-{content_key(self.to_dict())[:12]}"
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> RunSpec:
+        return cls(
+            method=d["method"],
+            scenes=tuple(d["scenes"]),
+            preset=d["preset"],
+            seed=int(d["seed"]),
+            policy=d["policy"],
+            train=d["train"],
+            method_config=d["method_config"],
+            inputs={k: list(v) for k, v in d.get("inputs", {}).items()},
+        )
+
+
+def write_json_atomic(path: Path, data: Any) -> None:
+    tmp = path.with_name(f".{path.name}.{uuid.uuid4().hex[:8]}")
+    with open(tmp, "w") as f:
+        json.dump(data, f, indent=2, sort_keys=True)
+        f.write("\n")
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+
+
+class RunDir:
+    """One run's directory (created on first use)."""
+
+    def __init__(self, path: Path) -> None:
+        self.path = Path(path)
+
+    @property
+    def checkpoints(self) -> Path:
+        return self.path / "checkpoints"
+
+    @property
+    def results_parquet(self) -> Path:
+        return self.path / "results.parquet"
+
+    @property
+    def results_json(self) -> Path:
+        return self.path / "results.json"
+
+    @property
+    def spec_path(self) -> Path:
+        return self.path / "run.json"
+
+    @property
+    def run_id(self) -> str:
+        return self.path.name
+
+    def spec(self) -> RunSpec:
+        try:
+            return RunSpec.from_dict(json.loads(self.spec_path.read_text())["spec"])
+        except (OSError, KeyError, json.JSONDecodeError) as exc:
+            raise HyperdcmError(f"{self.spec_path}: not a readable run spec ({exc})") from None
+
+    def initialise(self, spec: RunSpec, store: ArtifactStore) -> None:
+        """Create the directory, write run.json (once) and pin the artifact keys."""
+        self.checkpoints.mkdir(parents=True, exist_ok=True)
+        if not self.spec_path.exists():
+            write_json_atomic(self.spec_path, {"run_id": spec.run_id, "spec": spec.to_dict()})
+        store.pin(f"run-{spec.run_id}", [k for keys in spec.inputs.values() for k in keys])
+
+
+def runs_root(store: ArtifactStore) -> Path:
+    return store.root / RUNS_DIR
+
+
+def run_dir_for(store: ArtifactStore, spec: RunSpec) -> RunDir:
+    return RunDir(runs_root(store) / spec.run_id)
+
+
+def find_run(store: ArtifactStore, name: str) -> RunDir:
+    """A run by directory path, full id or unique id prefix (``hyperdcm-pipe memory show RUN``)."""
+    p = Path(name)
+    if (p / "run.json").exists():
+        return RunDir(p)
+    root = runs_root(store)
+    hits = sorted(d for d in root.iterdir() if d.is_dir() and d.name.startswith(name)) if root.exists() else []
+    if not hits:
+        known = ", ".join(d.name for d in sorted(root.iterdir())[:8]) if root.exists() else "none"
+        raise HyperdcmError(f"no training run {name!r} in {root} (runs: {known or 'none'}); pass a run id or a run directory")
+    if len(hits) > 1:
+        raise HyperdcmError(f"run prefix {name!r} is ambiguous: {', '.join(h.name for h in hits[:5])}; give more of the id")
+    return RunDir(hits[0])

@@ -1,0 +1,221 @@
+"""NoMaD sample construction from a scene's frames.
+
+A *sample* is (context frames, goal frame, future waypoints, distance label,
+action mask), cut from one trajectory as NoMaD's ViNT_Dataset cuts it
+(SPEC section 2):
+
+* context: ``context_size + 1`` consecutive frames ending at the current one,
+  oldest first (waypoint_spacing 1: consecutive 4 Hz frames);
+* actions: the next ``len_traj_pred + 1`` positions, rotated into the current
+  robot frame, ``(p - p0) @ R(yaw0)``, the first (zero) one dropped, divided by
+  the scene's metric waypoint spacing -> (8, 2), one nominal step ~ 1.0;
+* goal offset k uniform in ``min_dist_cat..min(max_dist_cat, frames left)``;
+  k == 0 makes a *negative*: the goal is a random training frame of another
+  trajectory of the scene, distance label ``max_dist_cat``, action mask 0;
+* action_mask = ``min_action_distance < k < max_action_distance`` and not negative.
+
+One deliberate difference: NoMaD lets the current frame run to the end of a
+trajectory and pads the missing future by repeating the last position; here
+a current frame needs all 8 future frames in its trajectory, so no label is
+ever an artificial stop. (Trajectories of the demo are 44-83 frames long; this
+drops 8 of them per trajectory.)
+
+Goal offsets are redrawn every epoch, as NoMaD's ``__getitem__`` does, from a
+generator seeded by (run seed, stage, epoch), so an epoch's samples are a
+pure function of its seed: a resumed run sees the same samples. A drawn
+sample is a :data:`SAMPLE_DTYPE` record: frame *references* (rows of the
+scene's frame table), never pixels, which is what replay memories store.
+
+The waypoint spacing of a scene is the median step length over its
+trajectories (robust to the slow frames at the start and end of a leg) unless
+the run config gives one per scene.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from dataclasses import dataclass
+
+import numpy as np
+
+from policies.nomad.config import NomadConfig
+
+#: One drawn sample: frame references into a scene's frame table plus labels.
+SAMPLE_DTYPE = np.dtype(
+    [
+        ("scene", np.int16),  # index of the scene in the run's scene order
+        ("anchor", np.int32),  # index into the scene's train anchors (test anchors for test cases)
+        ("goal", np.int32),  # row of the goal frame in the scene's frame table
+        ("distance", np.int16),
+        ("negative", np.bool_),
+        ("action_mask", np.bool_),
+    ]
+)
+
+
+@dataclass
+class SceneFrames:
+    """One scene's frames as arrays (rows sorted by recording, trajectory, frame)."""
+
+    name: str
+    index: int  # position in the run's scene order
+    images: np.ndarray  # (N, 3, H, W) uint8, resized to the policy's image size
+    traj: np.ndarray  # (N,) int32, unique per (recording, trajectory) within the scene
+    frame: np.ndarray  # (N,) int32, 0-based within the trajectory
+    xy: np.ndarray  # (N, 2) float64, world frame, metres
+    yaw: np.ndarray  # (N,) float64, radians
+    train: np.ndarray  # (N,) bool, split == "train"
+    recording: np.ndarray  # (N,) object: the recording column (content-digest prefix)
+    spacing: float  # metres per waypoint step used to normalise actions
+    # filled by build_anchors
+    anchors: dict[str, AnchorSet] | None = None
+
+    @property
+    def num_frames(self) -> int:
+        return int(self.traj.shape[0])
+
+
+@dataclass
+class AnchorSet:
+    """The current frames of one split that can start a sample, and their labels."""
+
+    rows: np.ndarray  # (A,) int32 row of the current frame
+    context: np.ndarray  # (A, K) int32 rows of the context frames, oldest first
+    actions: np.ndarray  # (A, T, 2) float32 future waypoints in spacing units
+    max_offset: np.ndarray  # (A,) int32 largest goal offset inside the trajectory (<= max_dist_cat)
+
+    def __len__(self) -> int:
+        return int(self.rows.shape[0])
+
+
+def median_step_length(xy: np.ndarray, traj: np.ndarray) -> float:
+    """Median distance between consecutive frames of the same trajectory (metres)."""
+    same = traj[1:] == traj[:-1]
+    steps = np.linalg.norm(np.diff(xy, axis=0), axis=1)[same]
+    if steps.size == 0:
+        raise ValueError("no trajectory has two frames: cannot measure the waypoint spacing")
+    return float(np.median(steps))
+
+
+def future_waypoints(xy: np.ndarray, yaw: np.ndarray, row: int, horizon: int, spacing: float) -> np.ndarray:
+    """Waypoints row+1..row+horizon in the frame of ``row``, divided by ``spacing``: (horizon, 2)."""
+    p0 = xy[row]
+    c, s = np.cos(yaw[row]), np.sin(yaw[row])
+    rot = np.array([[c, -s], [s, c]])
+    local = (xy[row + 1 : row + 1 + horizon] - p0) @ rot
+    return (local / spacing).astype(np.float32)
+
+
+def build_anchors(scene: SceneFrames, cfg: NomadConfig) -> dict[str, AnchorSet]:
+    """Anchors of the train and test splits; a trajectory's frames all share its split."""
+    k, horizon = cfg.context_size, cfg.len_traj_pred
+    n = scene.num_frames
+    # trajectory bounds for every row: rows are contiguous per trajectory
+    starts = np.zeros(n, dtype=np.int64)
+    ends = np.zeros(n, dtype=np.int64)  # index of the trajectory's last row
+    boundaries = np.flatnonzero(np.diff(scene.traj) != 0) + 1
+    seg_starts = np.concatenate([[0], boundaries])
+    seg_ends = np.concatenate([boundaries, [n]]) - 1
+    for a, b in zip(seg_starts, seg_ends):
+        starts[a : b + 1] = a
+        ends[a : b + 1] = b
+    rows = np.arange(n)
+    ok = (rows - starts >= k) & (ends - rows >= horizon)
+    out = {}
+    for split, flag in (("train", True), ("test", False)):
+        sel = np.flatnonzero(ok & (scene.train == flag)).astype(np.int32)
+        context = sel[:, None] + np.arange(-k, 1, dtype=np.int32)[None, :]
+        actions = np.stack([future_waypoints(scene.xy, scene.yaw, int(r), horizon, scene.spacing) for r in sel]) if len(sel) else np.zeros((0, horizon, 2), np.float32)
+        max_off = np.minimum(ends[sel] - sel, cfg.max_dist_cat).astype(np.int32)
+        out[split] = AnchorSet(sel, context.astype(np.int32), actions, max_off)
+    scene.anchors = out
+    return out
+
+
+def draw_train_samples(scene: SceneFrames, cfg: NomadConfig, rng: np.random.Generator) -> np.ndarray:
+    """One epoch of training samples of ``scene``: one per train anchor, fresh goal offsets."""
+    assert scene.anchors is not None, "build_anchors first"
+    anchors = scene.anchors["train"]
+    a = len(anchors)
+    out = np.zeros(a, dtype=SAMPLE_DTYPE)
+    if a == 0:
+        return out
+    offsets = rng.integers(cfg.min_dist_cat, anchors.max_offset + 1)  # inclusive upper bound, per anchor
+    negative = offsets == 0
+    goal = anchors.rows + offsets
+    if negative.any():
+        goal[negative] = _negative_goals(scene, anchors.rows[negative], rng)
+    distance = np.where(negative, cfg.max_dist_cat, offsets)
+    out["scene"] = scene.index
+    out["anchor"] = np.arange(a)
+    out["goal"] = goal
+    out["distance"] = distance
+    out["negative"] = negative
+    out["action_mask"] = (distance > cfg.min_action_distance) & (distance < cfg.max_action_distance) & ~negative
+    return out
+
+
+def _negative_goals(scene: SceneFrames, rows: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    """A random training frame from another trajectory than each row's (any frame if there is none)."""
+    train_rows = np.flatnonzero(scene.train)
+    pool = train_rows if len(train_rows) else np.arange(scene.num_frames)
+    goals = pool[rng.integers(0, len(pool), size=len(rows))]
+    for i, r in enumerate(rows):  # redraw the rare same-trajectory picks (bounded: give up after 16)
+        for _ in range(16):
+            if scene.traj[goals[i]] != scene.traj[r]:
+                break
+            goals[i] = pool[rng.integers(0, len(pool))]
+    return goals
+
+
+def draw_test_cases(scene: SceneFrames, cfg: NomadConfig, n_cases: int, seed: int) -> np.ndarray:
+    """A fixed, seeded subset of goal-conditioned test cases of ``scene``.
+
+    The goal is a later frame of the same test trajectory, at an offset drawn
+    uniformly from the range whose actions training supervises
+    (``min_action_distance < k < max_action_distance``, capped by the frames
+    left). The seed combines ``seed`` and the scene *name*, so every method,
+    run seed and stage evaluates a scene on the same cases.
+    """
+    assert scene.anchors is not None, "build_anchors first"
+    anchors = scene.anchors["test"]
+    lo = cfg.min_action_distance + 1
+    hi = np.minimum(anchors.max_offset, cfg.max_action_distance - 1)
+    eligible = np.flatnonzero(hi >= lo)
+    rng = np.random.default_rng([seed, *scene.name.encode()])
+    pick = np.sort(rng.permutation(eligible)[: min(n_cases, len(eligible))])
+    out = np.zeros(len(pick), dtype=SAMPLE_DTYPE)
+    if len(pick) == 0:
+        return out
+    offsets = rng.integers(lo, hi[pick] + 1)
+    out["scene"] = scene.index
+    out["anchor"] = pick
+    out["goal"] = anchors.rows[pick] + offsets
+    out["distance"] = offsets
+    out["negative"] = False
+    out["action_mask"] = True
+    return out
+
+
+def resolve_spacing(name: str, xy: np.ndarray, traj: np.ndarray, overrides: Mapping[str, float]) -> float:
+    """The scene's waypoint spacing: the configured value, else the median step length."""
+    if name in overrides:
+        return float(overrides[name])
+    return median_step_length(xy, traj)
+
+
+def samples_to_state(samples: np.ndarray) -> dict[str, object]:
+    """A SAMPLE_DTYPE array as a dict of torch tensors (checkpoints load with ``weights_only=True``)."""
+    import torch
+
+    return {name: torch.from_numpy(np.ascontiguousarray(samples[name])) for name in SAMPLE_DTYPE.names or ()}
+
+
+def samples_from_state(state: Mapping[str, object]) -> np.ndarray:
+    """Inverse of :func:`samples_to_state`."""
+    names = SAMPLE_DTYPE.names or ()
+    n = len(state[names[0]])  # type: ignore[arg-type]
+    out = np.zeros(n, dtype=SAMPLE_DTYPE)
+    for name in names:
+        out[name] = state[name].numpy()  # type: ignore[union-attr]
+    return out

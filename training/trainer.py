@@ -1,0 +1,425 @@
+"""The sequential trainer: scene after scene, checkpoint and evaluation after each.
+
+For stage X (the X-th scene of the order) the trainer
+
+1. loads the scene's frames (and embeddings if the method uses them) from
+   the artifact store, once per process;
+2. calls ``method.begin_scene``; trains ``epochs_per_scene`` epochs over the
+   samples of ``method.training_scenes`` (the current scene; all seen scenes
+   for ``joint``), each step appending ``method.replay_draw`` samples and
+   ``method.extra_loss``; AdamW, cosine schedule with linear warm-up restarted
+   per stage (NoMaD's recipe; every method shares it), EMA after every step;
+3. calls ``method.end_scene`` and writes a full checkpoint (also every
+   ``checkpoint_every_epochs`` epochs inside the stage);
+4. evaluates the EMA weights on the test cases of every scene seen so far and
+   appends the rows to the results table.
+
+Determinism and resume: all randomness the trainer owns -- goal offsets,
+negatives, shuffling, goal masks, diffusion noise and steps, dropout -- is
+re-derived at the start of every epoch from (seed, stage, epoch); methods keep
+their own generators and save them. Checkpoints are taken at epoch
+boundaries, so a run killed anywhere and rerun with the same arguments
+repeats the interrupted epoch from the same state and reaches the same
+results as an uninterrupted run (bit-identical on the same machine and
+thread count). Finished stages (rows in the results table) are skipped.
+
+Stage cost (``stage_seconds``) is the wall time of the training loop and the
+method's hooks, without evaluation and checkpoint writes; after a kill it
+counts the time up to the last checkpoint plus the resumed part.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable, Iterator, Mapping
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+import torch
+
+from continual.base import ContinualConfig, ContinualMethod
+from pipeline.errors import HyperdcmError
+from policies.nomad.batch import NomadBatch
+from policies.nomad.config import NomadConfig
+from policies.nomad.diffusion import EmaWeights, LossOutput, NomadDiffusion
+from policies.nomad.model import NomadPolicy
+from training.checkpoint import (
+    Position,
+    keep_stage_copy,
+    latest_checkpoint,
+    load_checkpoint,
+    restore_rng,
+    rng_state,
+    save_checkpoint,
+    stage_checkpoint_path,
+)
+from training.config import TrainConfig
+from training.data import BatchAssembler, SceneInputs, load_scene
+from training.evaluate import evaluate_cases
+from training.results import ResultsTable
+from training.run_dir import RunDir, RunSpec
+from training.samples import SAMPLE_DTYPE, SceneFrames, draw_test_cases, draw_train_samples
+
+Log = Callable[[str], None]
+
+# tags of the per-epoch random streams
+_S_GOALS, _S_PERM, _S_MASK, _S_TORCH, _S_NOISE, _S_FISHER = range(6)
+
+
+def derive_seed(*parts: int) -> int:
+    """A 63-bit seed from integers (NumPy's SeedSequence mixing)."""
+    return int(np.random.SeedSequence(list(parts)).generate_state(2, dtype=np.uint64)[0] >> np.uint64(1))
+
+
+@dataclass
+class StepInfo:
+    """What ``after_optimizer_step`` learns about the step that just ran."""
+
+    current: np.ndarray  # SAMPLE_DTYPE: the current scene's samples of this batch
+    replay: np.ndarray | None  # the replayed samples appended to it
+    epoch: int
+    first_epoch: bool
+    global_step: int
+    loss: float
+
+
+@dataclass
+class TrainContext:
+    """What methods may use: the model, the loss, the data of the scenes seen so far."""
+
+    model: NomadPolicy
+    diffusion: NomadDiffusion
+    assembler: BatchAssembler
+    policy: NomadConfig
+    stage: int
+    scene_names: list[str]
+    scenes: dict[int, SceneFrames]
+    embeddings: dict[int, np.ndarray]
+    embedding_curvature: float
+    generator: torch.Generator
+    seed: int
+    batch_size: int
+
+    def policy_loss(self, batch: NomadBatch) -> LossOutput:
+        return self.diffusion.loss(self.model, batch, self.generator)
+
+    def scene_batches(self, n_batches: int) -> Iterator[NomadBatch]:
+        """Up to ``n_batches`` batches of the current scene's training samples (seeded, fixed)."""
+        scene = self.scenes[self.stage]
+        rng = np.random.default_rng([self.seed, self.stage, _S_FISHER])
+        samples = draw_train_samples(scene, self.policy, rng)
+        samples = samples[rng.permutation(len(samples))]
+        for b in range(min(n_batches, math.ceil(len(samples) / self.batch_size))):
+            part = samples[b * self.batch_size : (b + 1) * self.batch_size]
+            yield self.assembler.assemble(part, rng.random(len(part)) < self.policy.goal_mask_prob)
+
+    def embeddings_of(self, samples: np.ndarray) -> np.ndarray:
+        """(N, D) float64 embedding of each sample's current frame."""
+        out: np.ndarray | None = None
+        for s in np.unique(samples["scene"]):
+            sel = samples["scene"] == s
+            scene = self.scenes[int(s)]
+            assert scene.anchors is not None
+            emb = self.embeddings[int(s)][scene.anchors["train"].rows[samples["anchor"][sel]]]
+            if out is None:
+                out = np.zeros((len(samples), emb.shape[1]))
+            out[sel] = emb
+        return out if out is not None else np.zeros((0, 0))
+
+
+@dataclass
+class HookTimes:
+    """Seconds spent in the method's per-step hooks (the memory's cost), per stage."""
+
+    replay_draw: float = 0.0
+    after_step: float = 0.0
+    steps: int = 0
+    step_seconds: float = 0.0
+    per_stage: list[dict[str, float]] = field(default_factory=list)
+
+
+class SequentialTrainer:
+    def __init__(
+        self,
+        spec: RunSpec,
+        run_dir: RunDir,
+        inputs: Mapping[str, SceneInputs],
+        policy: NomadConfig,
+        train: TrainConfig,
+        method_config: ContinualConfig,
+        method: ContinualMethod,
+        device: str = "cpu",
+        log: Log | None = None,
+    ) -> None:
+        self.spec = spec
+        self.run_dir = run_dir
+        self.inputs = inputs
+        self.cfg = policy
+        self.train_cfg = train
+        self.method_cfg = method_config
+        self.method = method
+        self.device = torch.device(device)
+        self.log = log or (lambda s: None)
+        self.scene_names = list(spec.scenes)
+        self.seed = spec.seed
+        self.scenes: dict[int, SceneFrames] = {}
+        self.embeddings: dict[int, np.ndarray] = {}
+        self.test_cases: dict[int, np.ndarray] = {}
+        self.curvature = self._embedding_curvature()
+        self.assembler = BatchAssembler(policy, device)
+        self.diffusion = NomadDiffusion(policy)
+        torch.manual_seed(derive_seed(self.seed, 0xA11))
+        self.model = NomadPolicy(policy).to(self.device)
+        self.model.train()
+        self.optimizer = torch.optim.AdamW(self.model.parameters(), lr=policy.lr, weight_decay=policy.weight_decay)
+        self.ema = EmaWeights(self.model, policy.ema_power, policy.ema_max_decay)
+        self.generator = torch.Generator()
+        self.results = ResultsTable(run_dir.results_parquet, run_dir.results_json)
+        self.hook_times = HookTimes()
+
+    # ---- data -------------------------------------------------------------------------
+    def _embedding_curvature(self) -> float:
+        if self.method.embedding is None:
+            return 1.0
+        values = {float(e.manifest.get("config", {}).get("curvature", 1.0)) for i in self.inputs.values() for e in i.embeddings}
+        if len(values) > 1:
+            raise HyperdcmError(
+                f"the {self.method.embedding[0]} entries of these scenes were projected with different curvatures "
+                f"{sorted(values)}; rebuild them with one curvature (`hyperdcm-pipe run extract`)"
+            )
+        return values.pop() if values else 1.0
+
+    def _ensure_scenes(self, upto: int) -> None:
+        column = self.method.embedding[1] if self.method.embedding else None
+        for i in range(upto + 1):
+            if i in self.scenes:
+                continue
+            name = self.scene_names[i]
+            scene, emb = load_scene(self.inputs[name], i, self.cfg, self.train_cfg.waypoint_spacing, column)
+            if scene.anchors is None or len(scene.anchors["train"]) == 0:
+                raise HyperdcmError(
+                    f"scene {name} has no training sample: every train trajectory is shorter than "
+                    f"{self.cfg.context_size + self.cfg.len_traj_pred + 1} frames"
+                )
+            self.scenes[i] = scene
+            if emb is not None:
+                self.embeddings[i] = emb
+            self.assembler.add_scene(scene)
+            self.test_cases[i] = draw_test_cases(scene, self.cfg, self.train_cfg.eval_cases, self.train_cfg.eval_seed)
+            self.log(
+                f"scene {name}: {scene.num_frames} frames, {len(scene.anchors['train'])} train / "
+                f"{len(scene.anchors['test'])} test anchors, {len(self.test_cases[i])} test cases, "
+                f"waypoint spacing {scene.spacing:.3f} m"
+            )
+
+    def context(self, stage: int) -> TrainContext:
+        return TrainContext(
+            model=self.model,
+            diffusion=self.diffusion,
+            assembler=self.assembler,
+            policy=self.cfg,
+            stage=stage,
+            scene_names=self.scene_names,
+            scenes=self.scenes,
+            embeddings=self.embeddings,
+            embedding_curvature=self.curvature,
+            generator=self.generator,
+            seed=self.seed,
+            batch_size=self.cfg.batch_size,
+        )
+
+    # ---- checkpoints ------------------------------------------------------------------
+    def _payload(self, pos: Position, scheduler: Any) -> dict[str, Any]:
+        return {
+            "run_id": self.spec.run_id,
+            "position": pos.to_dict(),
+            "model": self.model.state_dict(),
+            "ema": self.ema.state_dict(),
+            "optimizer": self.optimizer.state_dict(),
+            "lr_scheduler": scheduler.state_dict() if scheduler is not None else None,
+            "method": self.method.state_dict(),
+            "rng": rng_state(self.generator),
+        }
+
+    def _resume(self) -> tuple[Position, dict[str, Any] | None]:
+        path = latest_checkpoint(self.run_dir.checkpoints)
+        if path is None:
+            return Position(), None
+        state = load_checkpoint(path)
+        if state.get("run_id") != self.spec.run_id:
+            raise HyperdcmError(f"{path} belongs to run {state.get('run_id')}, not {self.spec.run_id}; move it away")
+        pos = Position.from_dict(state["position"])
+        self.model.load_state_dict(state["model"])
+        self.ema.load_state_dict(state["ema"])
+        self.optimizer.load_state_dict(state["optimizer"])
+        restore_rng(state["rng"], self.generator)
+        self._ensure_scenes(pos.stage)
+        self.method.load_state_dict(state["method"], self.context(pos.stage))
+        name = self.scene_names[pos.stage]
+        if pos.stage_done and not stage_checkpoint_path(self.run_dir.checkpoints, pos.stage, name).exists():
+            keep_stage_copy(self.run_dir.checkpoints, pos.stage, name)  # killed between the two writes
+        where = "finished" if pos.stage_done else f"at epoch {pos.epoch}"
+        self.log(f"resuming {self.spec.run_id} from {path.name}: stage {pos.stage + 1} ({self.scene_names[pos.stage]}) {where}")
+        return pos, state
+
+    # ---- the loop -----------------------------------------------------------------------
+    def run(self) -> list[dict[str, Any]]:
+        pos, state = self._resume()
+        n_stages = len(self.scene_names)
+        stage = pos.stage
+        while stage < n_stages:
+            self._ensure_scenes(stage)
+            if not pos.stage_done:
+                mid = state is not None and pos.epoch > 0 and pos.stage == stage
+                sched_state = state.get("lr_scheduler") if (mid and state is not None) else None
+                self._train_stage(stage, pos, resume_scheduler=sched_state)
+            if stage + 1 not in self.results.stages_done():
+                self.results.add_stage(self._evaluate(stage, pos))
+                self.log(self._stage_line(stage))
+            stage += 1
+            pos = Position(stage=stage, global_step=pos.global_step)
+            state = None
+        return self.results.rows
+
+    def _scheduler(self, total_steps: int, warmup_steps: int) -> Any:
+        from diffusers.optimization import get_cosine_schedule_with_warmup
+
+        return get_cosine_schedule_with_warmup(self.optimizer, num_warmup_steps=warmup_steps, num_training_steps=total_steps)
+
+    def _train_stage(self, stage: int, pos: Position, resume_scheduler: dict[str, Any] | None) -> None:
+        cfg, tc = self.cfg, self.train_cfg
+        ctx = self.context(stage)
+        train_scenes = self.method.training_scenes(ctx)
+        self._ensure_scenes(max(train_scenes))
+        n_samples = sum(len(self.scenes[i].anchors["train"]) for i in train_scenes)  # type: ignore[index]
+        b = cfg.batch_size
+        steps_per_epoch = math.ceil(n_samples / b)
+        epochs = tc.epochs_per_scene
+        scheduler = self._scheduler(epochs * steps_per_epoch, round(cfg.warmup_epochs * steps_per_epoch))
+        n_replay = round(self.method_cfg.replay_ratio * b) if self.method.uses_replay else 0
+        if resume_scheduler is not None:
+            # a new LambdaLR has just set the groups' lr to its step-0 value; the saved state only
+            # restores the scheduler's counters, so put the lr of the next step back explicitly
+            scheduler.load_state_dict(resume_scheduler)
+            for group, lr in zip(self.optimizer.param_groups, scheduler.get_last_lr()):
+                group["lr"] = lr
+        else:
+            pos.epoch, pos.stage_steps, pos.stage_seconds, pos.hook_seconds, pos.epoch_losses = 0, 0, 0.0, 0.0, []
+            t0 = time.perf_counter()
+            self.method.begin_scene(ctx)
+            pos.stage_seconds += time.perf_counter() - t0
+        name = self.scene_names[stage]
+        hooks = HookTimes()
+        hook_base = pos.hook_seconds  # hook time before a resume
+        for epoch in range(pos.epoch, epochs):
+            t_epoch = time.perf_counter()
+            torch.manual_seed(derive_seed(self.seed, stage, epoch, _S_TORCH))
+            self.generator.manual_seed(derive_seed(self.seed, stage, epoch, _S_NOISE))
+            parts = [draw_train_samples(self.scenes[i], cfg, np.random.default_rng([self.seed, stage, epoch, _S_GOALS, i])) for i in train_scenes]
+            samples = np.concatenate(parts) if parts else np.zeros(0, SAMPLE_DTYPE)
+            order = np.random.default_rng([self.seed, stage, epoch, _S_PERM]).permutation(len(samples))
+            mask_rng = np.random.default_rng([self.seed, stage, epoch, _S_MASK])
+            sums = {"loss": 0.0, "diffusion": 0.0, "extra": 0.0}
+            for k in range(steps_per_epoch):
+                t_step = time.perf_counter()
+                current = samples[order[k * b : (k + 1) * b]]
+                replay = None
+                if n_replay:
+                    t = time.perf_counter()
+                    replay = self.method.replay_draw(n_replay, ctx)
+                    hooks.replay_draw += time.perf_counter() - t
+                batch_samples = current if replay is None or len(replay) == 0 else np.concatenate([current, replay])
+                goal_mask = mask_rng.random(len(batch_samples)) < cfg.goal_mask_prob
+                batch = self.assembler.assemble(batch_samples, goal_mask)
+                out = self.diffusion.loss(self.model, batch, self.generator)
+                extra = self.method.extra_loss(out, batch, ctx)
+                loss = out.total if extra is None else out.total + extra
+                self.optimizer.zero_grad(set_to_none=True)
+                loss.backward()
+                if cfg.grad_clip_norm is not None:
+                    torch.nn.utils.clip_grad_norm_(self.model.parameters(), cfg.grad_clip_norm)
+                self.method.before_optimizer_step(ctx)
+                self.optimizer.step()
+                scheduler.step()
+                self.ema.step(self.model)
+                pos.global_step += 1
+                pos.stage_steps += 1
+                t = time.perf_counter()
+                self.method.after_optimizer_step(
+                    StepInfo(current, replay, epoch, epoch == 0, pos.global_step, float(loss.detach())), ctx
+                )
+                hooks.after_step += time.perf_counter() - t
+                hooks.steps += 1
+                hooks.step_seconds += time.perf_counter() - t_step
+                sums["loss"] += float(loss.detach())
+                sums["diffusion"] += float(out.diffusion.detach())
+                sums["extra"] += float(extra.detach()) if extra is not None else 0.0
+            pos.epoch = epoch + 1
+            pos.stage_seconds += time.perf_counter() - t_epoch
+            pos.hook_seconds = hooks.replay_draw + hooks.after_step + hook_base
+            pos.epoch_losses.append({k: v / max(steps_per_epoch, 1) for k, v in sums.items()})
+            self.log(
+                f"[{self.spec.method}] stage {stage + 1}/{len(self.scene_names)} ({name}) epoch {epoch + 1}/{epochs} "
+                f"loss {pos.epoch_losses[-1]['loss']:.4f} steps {pos.stage_steps} {pos.stage_seconds:.1f}s"
+            )
+            every = tc.checkpoint_every_epochs
+            if every and pos.epoch < epochs and pos.epoch % every == 0:
+                save_checkpoint(self.run_dir.checkpoints, self._payload(pos, scheduler))
+        t0 = time.perf_counter()
+        self.method.end_scene(ctx)
+        pos.stage_seconds += time.perf_counter() - t0
+        pos.stage_done = True
+        self.hook_times.per_stage.append(
+            {"stage": stage + 1, "steps": hooks.steps, "step_seconds": hooks.step_seconds, "replay_draw": hooks.replay_draw, "after_step": hooks.after_step}
+        )
+        save_checkpoint(self.run_dir.checkpoints, self._payload(pos, None), stage_name=name)
+
+    # ---- evaluation ---------------------------------------------------------------------
+    def _evaluate(self, stage: int, pos: Position) -> list[dict[str, Any]]:
+        t0 = time.perf_counter()
+        ema_model = self.ema.averaged(self.model)
+        tc = self.train_cfg
+        rows = []
+        last = pos.epoch_losses[-1] if pos.epoch_losses else {"loss": float("nan"), "diffusion": float("nan"), "extra": float("nan")}
+        summary = self.method.memory_summary()
+        memory_size = int(summary.get("size", 0)) if summary else 0
+        for i in range(stage + 1):
+            m = evaluate_cases(
+                ema_model, self.diffusion, self.assembler, self.test_cases[i], tc.success_delta, tc.success_fraction,
+                seed=[tc.eval_seed, stage, i],
+            )
+            rows.append(
+                {
+                    "run_id": self.spec.run_id,
+                    "method": self.spec.method,
+                    "seed": self.seed,
+                    "preset": self.spec.preset,
+                    "stage": stage + 1,
+                    "stage_scene": self.scene_names[stage],
+                    "eval_scene": self.scene_names[i],
+                    **m.to_dict(),
+                    "success_delta": tc.success_delta,
+                    "train_loss": last["loss"],
+                    "train_diffusion_loss": last["diffusion"],
+                    "train_extra_loss": last["extra"],
+                    "stage_seconds": pos.stage_seconds,
+                    "stage_steps": pos.stage_steps,
+                    "hook_seconds": pos.hook_seconds,
+                    "memory_size": memory_size,
+                }
+            )
+        seconds = time.perf_counter() - t0
+        for r in rows:
+            r["eval_seconds"] = seconds
+        return rows
+
+    def _stage_line(self, stage: int) -> str:
+        rows = [r for r in self.results.rows if r["stage"] == stage + 1]
+        seen = sum(r["sr"] for r in rows) / len(rows)
+        per = " ".join(f"{r['eval_scene']}:{r['sr']:.0f}" for r in rows)
+        return (
+            f"[{self.spec.method}] after 1~{self.scene_names[stage]}: SR(seen) {seen:.1f}  ({per})  "
+            f"{rows[0]['stage_steps']} steps, {rows[0]['stage_seconds']:.1f}s training, {rows[0]['eval_seconds']:.1f}s eval"
+        )
