@@ -28,7 +28,7 @@ def _memory() -> None:
 
 def train(
     ctx: typer.Context,
-    method: Annotated[str, typer.Option("--method", "-m", help="none, joint, ewc, si, lwf, tiny-er, visfeat, euc or hyp.")],
+    method: Annotated[str, typer.Option("--method", "-m", help="none, ewc, si, lwf, tiny-er, visfeat, euc, hyp or joint.")],
     scenes: Annotated[Optional[list[str]], typer.Option("--scenes", "-s", help="Scene order, comma-separated (default: as declared in hyperdcm.toml).")] = None,
     preset: Annotated[str, typer.Option("--preset", help="Policy sizes: 'cpu' (2-core demo) or 'paper' (NoMaD's, for GPUs).")] = "cpu",
     epochs_per_scene: Annotated[Optional[int], typer.Option("--epochs-per-scene", help="Epochs per scene (default: 12 for cpu, 20 for paper).")] = None,
