@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import math
 import os
 import time
 from collections.abc import Callable, Sequence
@@ -48,7 +49,7 @@ from sim.recorder import (
 from sim.themes import SAMPLE_RATE_HZ, SCENE_IDS, theme
 
 #: Bump when the same key would now produce different bytes.
-SIM_VERSION = "1"
+SIM_VERSION = "2"
 #: Random streams of one scene (see :func:`sim.layout.scene_rng`).
 _STREAM_TRAJECTORY = 2
 _STREAM_NOISE = 3
@@ -158,6 +159,7 @@ def _metadata(scene: str, index: int, seed: int, config: SimConfig, key: str, ex
         "camera_height_m": repr(pl.camera_height_m),
         "camera_pitch_deg": repr(pl.camera_pitch_deg),
         "camera_yaw_offset_deg": repr(pl.camera_yaw_offset_deg),
+        "odom_yaw_offset_deg": repr(pl.odom_yaw_offset_deg),
         "image_width": str(config.image_width),
         "image_height": str(config.image_height),
         "jpeg_quality": str(config.jpeg_quality),
@@ -191,6 +193,7 @@ def _generate_one(out_dir: str, scene: str, index: int, seed: int, config: SimCo
         stop_s=config.stop_s,
         odom_noise_xy_per_m=config.odom_noise_xy_per_m,
         odom_noise_yaw_per_m=config.odom_noise_yaw_per_m,
+        odom_yaw_offset_rad=math.radians(world.theme.platform.odom_yaw_offset_deg),
     )
     timeline = drive_recording(world, scene_rng(seed, scene, _STREAM_TRAJECTORY, index), motion)
     rec = RecorderConfig(

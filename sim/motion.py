@@ -40,6 +40,8 @@ class MotionConfig:
     #: (a random walk, as wheel odometry drifts; 0 = perfect odometry).
     odom_noise_xy_per_m: float = 0.0
     odom_noise_yaw_per_m: float = 0.0
+    #: constant yaw of the odometry frame relative to the driving direction (radians)
+    odom_yaw_offset_rad: float = 0.0
 
     def __post_init__(self) -> None:
         if self.stop_s < 1.5:

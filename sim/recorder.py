@@ -164,7 +164,7 @@ def write_recording(
         if kind == 0:
             x = float(odo["x"][i] + ddx[i])
             y = float(odo["y"][i] + ddy[i])
-            yaw = float(odo["yaw"][i] + ddyaw[i])
+            yaw = float(odo["yaw"][i] + ddyaw[i] + motion.odom_yaw_offset_rad)
             msg: dict[str, Any] = {
                 "header": {"stamp": _stamp(ns), "frame_id": FRAME_WORLD},
                 "child_frame_id": FRAME_BASE,

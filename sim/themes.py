@@ -40,6 +40,13 @@ class Platform:
     > 0 turns it left of the driving direction. ``weave_*`` superimpose a
     gentle side-to-side sway on planned paths (0 disables it), a behavioural
     signature of the platform's controller.
+
+    ``odom_yaw_offset_deg`` is the yaw of the platform's odometry frame
+    relative to its driving direction (> 0: left), as on robots whose IMU or
+    base frame is mounted or calibrated turned: the recorded heading is off
+    by this constant, so the same visual motion has different action labels
+    on different platforms. It is what makes a policy trained scene after
+    scene forget the earlier platforms (see README, "Why the demo forgets").
     """
 
     speed_mps: float
@@ -53,6 +60,7 @@ class Platform:
     smoothing_m: float = 0.6
     weave_amplitude_m: float = 0.0
     weave_period_m: float = 6.0
+    odom_yaw_offset_deg: float = 0.0
 
     @property
     def metric_waypoint_spacing(self) -> float:
@@ -120,6 +128,7 @@ THEMES: dict[str, Theme] = {
             camera_height_m=0.55,
             camera_pitch_deg=0.0,
             camera_yaw_offset_deg=0.0,
+            odom_yaw_offset_deg=0.0,
             smoothing_m=0.5,
         ),
         floor_rgbs=(hsv(210, 0.05, 0.72), hsv(220, 0.28, 0.45), hsv(200, 0.08, 0.60)),
@@ -155,6 +164,7 @@ THEMES: dict[str, Theme] = {
             camera_height_m=0.9,
             camera_pitch_deg=8.0,
             camera_yaw_offset_deg=12.0,
+            odom_yaw_offset_deg=40.0,
             smoothing_m=1.5,
             weave_amplitude_m=0.35,
             weave_period_m=7.0,
@@ -192,6 +202,7 @@ THEMES: dict[str, Theme] = {
             camera_height_m=0.35,
             camera_pitch_deg=-4.0,
             camera_yaw_offset_deg=-15.0,
+            odom_yaw_offset_deg=-40.0,
             smoothing_m=0.4,
         ),
         floor_rgbs=(hsv(30, 0.06, 0.48), hsv(30, 0.05, 0.40)),
@@ -227,6 +238,7 @@ THEMES: dict[str, Theme] = {
             camera_height_m=1.2,
             camera_pitch_deg=12.0,
             camera_yaw_offset_deg=5.0,
+            odom_yaw_offset_deg=25.0,
             smoothing_m=1.2,
         ),
         floor_rgbs=(hsv(240, 0.05, 0.30),),
@@ -262,6 +274,7 @@ THEMES: dict[str, Theme] = {
             camera_height_m=0.25,
             camera_pitch_deg=-10.0,
             camera_yaw_offset_deg=-8.0,
+            odom_yaw_offset_deg=-25.0,
             smoothing_m=0.3,
             weave_amplitude_m=0.12,
             weave_period_m=2.5,

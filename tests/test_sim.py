@@ -208,6 +208,27 @@ def test_recorded_odometry_never_collides_and_stops_between_legs(dataset: dict[s
         assert (lengths >= 8).sum() == 2, f"scene {scene}: expected 2 trajectories, runs {lengths}"
 
 
+def test_odometry_heading_is_off_by_the_platforms_yaw_offset(messages: dict[str, dict[str, list]]) -> None:
+    """Recorded yaw = driving direction + the platform's odometry yaw offset; ground truth keeps the true yaw."""
+    for scene, msgs in messages.items():
+        offset = math.radians(build_world(scene, 3).theme.platform.odom_yaw_offset_deg)
+        _, x, y, yaw = _poses(msgs)
+        step = np.hypot(np.diff(x), np.diff(y))
+        moving = step > 0.3 * step.max()  # driving, not accelerating from a stop
+        heading = np.arctan2(np.diff(y), np.diff(x))[moving]
+        err = np.angle(np.exp(1j * (yaw[:-1][moving] - heading - offset)))
+        assert np.median(np.abs(err)) < math.radians(3), f"scene {scene}: heading error {np.degrees(np.median(err)):.1f} deg"
+        gt_yaw = np.array([json.loads(m.ros_msg.data)["robot"]["yaw"] for m in msgs[TOPIC_GROUND_TRUTH]])
+        gt_t = np.array([m.log_time_ns for m in msgs[TOPIC_GROUND_TRUTH]])
+        odo_t = np.array([m.log_time_ns for m in msgs[TOPIC_ODOM]])
+        at = np.searchsorted(odo_t, gt_t)
+        at = at[at < len(odo_t)]
+        diff = np.angle(np.exp(1j * (yaw[at] - gt_yaw[: len(at)])))
+        assert np.allclose(diff, offset, atol=0.05), scene
+    offsets = {build_world(s, 0).theme.platform.odom_yaw_offset_deg for s in SCENE_IDS}
+    assert len(offsets) == len(SCENE_IDS), "every demo platform carries its own offset"
+
+
 def test_default_legs_are_collision_free_and_10_to_25_s_in_every_theme() -> None:
     cfg = MotionConfig(legs=3)
     for scene in SCENE_IDS:
