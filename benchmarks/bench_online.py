@@ -1,7 +1,8 @@
-"""Online evaluation benchmark: episode drawing, and engine throughput with and without rendering.
+"""Online evaluation benchmark: episode drawing, engine throughput, and the cost of a learned policy.
 
     .venv/bin/python benchmarks/bench_online.py                 # 4 episodes per scene, A..E
     .venv/bin/python benchmarks/bench_online.py --episodes 10 --scenes A,E
+    .venv/bin/python benchmarks/bench_online.py --learned --episodes 8 --scenes A,B   # cpu-preset policy
 
 Reports, per scene and over all scenes:
 
@@ -13,6 +14,16 @@ Reports, per scene and over all scenes:
 * ``still``: the worst case, every episode runs to its step limit.
 
 Env steps are control steps of one robot (4 Hz of simulated time each).
+
+``--learned`` instead drives a random-init ``--preset`` (default ``cpu``)
+NoMaD policy through the same adapter a trained run gets
+(:mod:`evaluation.learned_policy`: training's preprocessing, the 10-step
+DDPM sampler, spacing and odometry rotation); nothing is trained. It
+reports seconds per episode, per env step and per policy call (one call
+steers every running episode of the scene), and how the time splits into
+preprocessing, sampling and the rest (engine + rendering). An untrained
+policy rarely reaches a goal, so most episodes run to their step limit:
+the per-episode figure is the pessimistic one to size a demo with.
 """
 
 from __future__ import annotations
@@ -22,6 +33,8 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
+
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from evaluation.episodes import EpisodeConfig, make_episodes  # noqa: E402
@@ -30,12 +43,77 @@ from evaluation.policy_api import OraclePolicy, StandStillPolicy  # noqa: E402
 from sim.generate import parse_scenes  # noqa: E402
 
 
+def bench_learned(scenes: list[str], episodes: int, preset: str, threads: int) -> None:
+    """Seconds per episode / env step / policy call of a random-init learned policy (see the module docstring)."""
+    import math
+
+    import torch
+
+    from evaluation.learned_policy import FramePreprocessor, NomadSampler, noise_seed
+    from evaluation.policy_api import SpacingUnitsPolicy
+    from policies.nomad.config import preset as make_preset
+    from policies.nomad.model import NomadPolicy, count_parameters
+
+    torch.set_num_threads(threads)
+    torch.manual_seed(0)
+    cfg = make_preset(preset)
+    model = NomadPolicy(cfg).eval()
+    print(
+        f"learned policy: random-init {preset} preset ({count_parameters(model) / 1e6:.2f} M parameters, "
+        f"{cfg.image_size[0]}x{cfg.image_size[1]} input, {cfg.num_diffusion_iters} DDPM steps), {episodes} episodes per scene, "
+        f"{threads} torch thread(s)"
+    )
+    ecfg = EpisodeConfig(episodes_per_scene=episodes)
+    cfg_online = OnlineConfig()
+    tot = {"episodes": 0, "steps": 0, "calls": 0, "seconds": 0.0, "pre": 0.0, "sample": 0.0}
+    for s in scenes:
+        es = make_episodes(s, ecfg)
+        pl = es.world.theme.platform
+        sampler = NomadSampler(model, cfg, FramePreprocessor(cfg), noise_seed(0, s))
+        pol = SpacingUnitsPolicy(sampler, pl.metric_waypoint_spacing, "random", math.radians(pl.odom_yaw_offset_deg))
+        res = run_episode_set(es, pol, cfg_online)
+        n, st, sec = len(res.rows), res.env_steps, res.seconds
+        pre, smp = sampler.seconds["preprocess"], sampler.seconds["sample"]
+        for k, v in (("episodes", n), ("steps", st), ("calls", sampler.calls), ("seconds", sec), ("pre", pre), ("sample", smp)):
+            tot[k] += v
+        print(
+            f"  {s}  {sec / n:6.2f} s/episode  {1e3 * sec / st:6.1f} ms/env step  {1e3 * sec / sampler.calls:6.1f} ms/call "
+            f"(mean {st / sampler.calls:4.1f} robots)  sampling {100 * smp / sec:4.1f} %  preprocessing {100 * pre / sec:4.1f} %  "
+            f"SR {100 * sum(r['success'] for r in res.rows) / n:5.1f} %  ({n} episodes, {st} steps, {sec:.1f} s)"
+        )
+    n, st, calls, sec = tot["episodes"], tot["steps"], tot["calls"], tot["seconds"]
+    print(
+        f"  all {sec / n:6.2f} s/episode  {1e3 * sec / st:6.1f} ms/env step  {1e3 * sec / calls:6.1f} ms/call  "
+        f"sampling {100 * tot['sample'] / sec:4.1f} %  preprocessing {100 * tot['pre'] / sec:4.1f} %  "
+        f"rest (engine, rendering) {100 * (sec - tot['sample'] - tot['pre']) / sec:4.1f} %  ({n} episodes, {st} steps, {sec:.1f} s)"
+    )
+    # the sampler alone against the batch size: what lockstep batching buys
+    es = make_episodes(scenes[0], EpisodeConfig(episodes_per_scene=1))
+    img = es.episodes[0].goal_image
+    for b in (1, 4, 16):
+        sampler = NomadSampler(model, cfg, FramePreprocessor(cfg), 0)
+        ctx, goals = np.repeat(img[None, None], b, 0).repeat(4, 1), np.repeat(img[None], b, 0)
+        sampler(ctx, goals)  # warm-up
+        t0 = time.perf_counter()
+        reps = 5
+        for _ in range(reps):
+            sampler(ctx, goals)
+        dt = (time.perf_counter() - t0) / reps
+        print(f"  sampler alone, batch {b:2d}: {1e3 * dt:6.1f} ms/call, {1e3 * dt / b:6.1f} ms/robot")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--episodes", type=int, default=4, help="episodes per scene")
     ap.add_argument("--scenes", default="A,B,C,D,E")
+    ap.add_argument("--learned", action="store_true", help="time a random-init learned policy instead of the scripted ones")
+    ap.add_argument("--preset", default="cpu", help="policy preset of --learned")
+    ap.add_argument("--threads", type=int, default=1, help="torch threads of --learned")
     args = ap.parse_args()
     scenes = parse_scenes(args.scenes)
+    if args.learned:
+        bench_learned(scenes, args.episodes, args.preset, args.threads)
+        return
     ecfg = EpisodeConfig(episodes_per_scene=args.episodes)
     cfg = OnlineConfig()
     runs = {

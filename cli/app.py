@@ -34,14 +34,18 @@ app.add_typer(config_app, name="config")
 def _mount_subcommands() -> None:
     from cli.embed import embed_app
     from cli.eval import eval_app
+    from cli.report import report
     from cli.sim import sim_app
+    from cli.demo import demo
     from cli.train import memory_app, train
 
+    app.command("demo")(demo)
     app.command("train")(train)
     app.add_typer(memory_app, name="memory")
     app.add_typer(sim_app, name="sim")
     app.add_typer(embed_app, name="embed")
     app.add_typer(eval_app, name="eval")
+    app.command("report")(report)
 
 
 _mount_subcommands()
@@ -144,16 +148,6 @@ def _drop_none(d: object) -> object:
     return d
 
 
-@app.command()
-def demo(
-    ctx: typer.Context,
-    data: Annotated[Path, typer.Option("--data", help="Where the simulator writes recordings.")] = Path("data/sim"),
-    seed: Annotated[int, typer.Option(help="Simulator seed.")] = 0,
-) -> None:
-    """The embedded demo: simulate scenes A..E, then run everything built so far on them."""
-    from cli.demo import run_demo
-
-    run_demo(ctx.obj, data, seed)
 
 
 def main() -> None:

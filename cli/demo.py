@@ -1,37 +1,61 @@
 """`hyperdcm-pipe demo`: the embedded study on simulator data, end to end.
 
-Grows with the project: today it simulates the five scenes and runs every
-stage that exists on them; each step is cached, so a rerun is quick.
+Simulates the five demo scenes, extracts them, trains every Table I method
+(``--seeds N`` seeds each) with the ``cpu`` preset on a pool of worker
+processes, evaluates each run offline and in closed loop, and writes the
+report (``REPORT.md``, ``REPORT.html``, figures). ``--quick`` runs the same
+pipeline on small scenes with 2 epochs per scene, as a smoke look. Every
+step is cached, so rerunning the command only re-renders the report.
 """
 
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Annotated, Optional
 
 import typer
 
-from cli.session import Session
 from pipeline.config import CONFIG_NAME
-from pipeline.template import DEMO_SCENES, project_template
+from pipeline.errors import ConfigError
+from pipeline.template import project_template
 
 
-def run_demo(session: Session, data: Path, seed: int) -> None:
-    from cli.progress import RichEvents
-    from cli.render import print_status
-    from cli.sim import progress_printer
-    from sim.generate import generate_dataset
+def demo(
+    ctx: typer.Context,
+    quick: Annotated[bool, typer.Option("--quick", help="Small scenes, 2 epochs per scene, 2 online episodes: a smoke look (a few minutes).")] = False,
+    seeds: Annotated[int, typer.Option("--seeds", help="Seeds per method (3 for the real comparison).")] = 1,
+    methods: Annotated[Optional[str], typer.Option("--methods", help="Comma-separated subset of the Table I methods (default: all nine).")] = None,
+    workers: Annotated[int, typer.Option("--workers", "-j", help="Training processes in parallel, one torch thread each (0: one per core).")] = 0,
+    out: Annotated[Optional[Path], typer.Option("--out", help="Report directory (default: report/ or report-quick/).")] = None,
+    data: Annotated[Optional[Path], typer.Option("--data", help="Where the simulator writes recordings (default: data/sim or data/sim-quick).")] = None,
+    online_episodes: Annotated[Optional[int], typer.Option("--online-episodes", help="Closed-loop episodes per scene and run (0: skip).")] = None,
+) -> None:
+    """The embedded study: simulate scenes A..E, extract, train all nine methods, evaluate, write the report."""
+    from dataclasses import replace
 
+    from study.plan import TABLE_I_METHODS, demo_plan, quick_plan
+    from study.runner import run_study
+
+    session = ctx.obj
+    if seeds < 1:
+        raise ConfigError("--seeds must be >= 1")
+    plan = quick_plan(data) if quick and data else quick_plan() if quick else demo_plan(data) if data else demo_plan()
+    plan = plan.with_seeds(seeds)
+    if methods:
+        chosen = tuple(m.strip() for m in methods.split(",") if m.strip())
+        unknown = [m for m in chosen if m not in TABLE_I_METHODS]
+        if unknown:
+            raise ConfigError(f"--methods: unknown {', '.join(unknown)}; choose from {', '.join(TABLE_I_METHODS)}")
+        plan = replace(plan, methods=tuple(m for m in TABLE_I_METHODS if m in chosen))
+    if online_episodes is not None:
+        if online_episodes < 0:
+            raise ConfigError("--online-episodes must be >= 0")
+        plan = replace(plan, online_episodes=online_episodes)
     config = session.config_path or Path(CONFIG_NAME)
     if not config.exists():
         config.write_text(project_template(demo=True, registry=session.registry))
         typer.echo(f"wrote {config}")
     session.config_path = config
-    typer.echo(f"simulating scenes {','.join(DEMO_SCENES)} into {data} (seed {seed})")
-    _, show = progress_printer(data)
-    generate_dataset(data, DEMO_SCENES, seed=seed, progress=show)
-    runner = session.runner()
-    plan = runner.plan(runner.registry.names)
-    with RichEvents() as events:
-        summary = runner.run(plan, events)
-    typer.echo(f"{len(summary.computed)} built, {len(summary.hits)} cached")
-    print_status(runner)
+    report_dir = out or Path("report-quick" if quick else "report")
+    result = run_study(session, plan, report_dir, workers=workers or None, echo=typer.echo)
+    typer.echo(f"done in {result.seconds.get('total', 0):.0f}s; open {result.report}")

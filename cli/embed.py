@@ -99,45 +99,6 @@ def load_points(ctx: typer.Context, source: str, scenes: list[str] | None, overr
     return out, curvature
 
 
-def _pca2(x: Any) -> Any:
-    import numpy as np
-
-    xc = x - x.mean(0)
-    _, _, vt = np.linalg.svd(xc, full_matrices=False)
-    axes = vt[:2] if vt.shape[0] >= 2 else np.vstack([vt, np.zeros((2 - vt.shape[0], x.shape[1]))])
-    return xc @ axes.T
-
-
-def separation(dist: Any, labels: Any) -> float:
-    """Mean distance across scenes / mean distance within scenes (off-diagonal)."""
-    import numpy as np
-
-    same = labels[:, None] == labels[None, :]
-    off = ~np.eye(len(labels), dtype=bool)
-    within = dist[same & off]
-    across = dist[~same]
-    if within.size == 0 or across.size == 0 or within.mean() == 0:
-        return float("nan")
-    return float(across.mean() / within.mean())
-
-
-def poincare_disk_coords(ball_points: Any, curvature: float) -> tuple[Any, Any]:
-    """Tangent PCA at the Karcher mean, drawn in the 2-D disk; returns (xy, mean)."""
-    import numpy as np
-    import torch
-
-    from hyperbolic import PoincareBall
-
-    b = PoincareBall(curvature)
-    x = torch.as_tensor(ball_points, dtype=torch.float64)
-    mu = b.karcher_mean(x)
-    v = b.logmap0(b.mobius_add(-mu.expand_as(x), x)).numpy()  # isometry sending mu to 0, then log map
-    # at the Karcher mean the tangent vectors sum to zero, so uncentred PCA axes are the principal ones
-    _, _, vt = np.linalg.svd(v, full_matrices=False)
-    axes = vt[:2] if vt.shape[0] >= 2 else np.vstack([vt, np.zeros((2 - vt.shape[0], v.shape[1]))])
-    return b.expmap0(torch.as_tensor(v @ axes.T)).numpy(), mu.numpy()
-
-
 @embed_app.command("plot")
 def plot(
     ctx: typer.Context,
@@ -154,9 +115,8 @@ def plot(
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
     import numpy as np
-    import torch
 
-    from hyperbolic import PoincareBall
+    from hyperbolic.maps import pairwise_euclidean, pairwise_poincare, pca2, separation, tangent_pca_disk
 
     if source not in ("project", "visfeat"):
         raise typer.BadParameter("--source must be project or visfeat")
@@ -173,12 +133,9 @@ def plot(
     z = np.concatenate(zs).astype(np.float64)
     x = np.concatenate(balls).astype(np.float64)
     lab = np.array(labels)
-    ball = PoincareBall(c)
-    d_e = np.linalg.norm(z[:, None, :] - z[None, :, :], axis=-1)
-    d_h = ball.pairwise_dist(torch.as_tensor(x)).numpy()
-    sep_e, sep_h = separation(d_e, lab), separation(d_h, lab)
-    xy_e = _pca2(z)
-    xy_h, _ = poincare_disk_coords(x, c)
+    sep_e, sep_h = separation(pairwise_euclidean(z), lab), separation(pairwise_poincare(x, c), lab)
+    xy_e = pca2(z)
+    xy_h, _ = tangent_pca_disk(x, c)
 
     fig, axes = plt.subplots(1, 3, figsize=(16, 5.2))
     cmap = plt.get_cmap("tab10")

@@ -1,13 +1,10 @@
 """`hyperdcm-pipe eval online`: closed-loop evaluation in the simulator (the paper's Table II analog).
 
-Mount in :mod:`cli.app`::
-
-    from cli.eval import eval_app
-    app.add_typer(eval_app, name="eval")
-
-Until then ``python -m cli.eval eval online ...`` runs the full CLI with it
-mounted. Learned policies come from training run directories through
-:func:`load_run_policy`; the scripted reference policies (``--policy oracle,
+Mounted by :mod:`cli.app` as ``hyperdcm-pipe eval``. Learned policies come
+from training run directories (or run ids) through
+:mod:`evaluation.learned_policy`: each run's results are written into
+``<run_dir>/online/`` and reused by a rerun with the same settings
+(``--force`` recomputes). The scripted reference policies (``--policy oracle,
 still, straight``) need nothing but the simulator. Nothing here imports
 torch unless a run is evaluated.
 """
@@ -23,6 +20,7 @@ import typer
 if TYPE_CHECKING:
     from evaluation.online import OnlineResults
     from evaluation.policy_api import OnlinePolicy
+    from training.run_dir import RunDir
 
 eval_app = typer.Typer(help="Evaluate policies in closed loop in the built-in simulator.", no_args_is_help=True)
 
@@ -33,32 +31,34 @@ def _eval() -> None:
     # a callback keeps `eval` a command group while it has a single command
 
 
-def load_run_policy(run_dir: Path, scene: str) -> OnlinePolicy:
-    """The learned policy of a training run, for closed-loop evaluation in ``scene``.
+def load_run_policy(run_dir: Path, scene: str, stage: int | None = None) -> OnlinePolicy:
+    """The learned (EMA) policy of a training run's final stage (or ``stage``), for closed loop in ``scene``.
 
-    To be wired to the trainer's checkpoints: build the EMA NoMaD policy of
-    the run's final stage, wrap its 10-step DDPM sampler (context (n, 4, H,
-    W, 3) uint8 + goals (n, H, W, 3) uint8 -> (n, 8, 2) in waypoint-spacing
-    units) in :class:`evaluation.policy_api.SpacingUnitsPolicy` with the
-    scene's ``metric_waypoint_spacing``, named after the run's method.
+    See :func:`evaluation.learned_policy.load_run_policy`.
     """
+    from evaluation.learned_policy import load_run_policy as load
+
+    return load(Path(run_dir), scene, stage=stage)
+
+
+def resolve_run(ctx: typer.Context | None, name: str) -> RunDir:
+    """A RUN argument: a run directory, or a run id / unique prefix under the project's store."""
+    from training.run_dir import RunDir, find_run
+
+    p = Path(name)
+    if p.exists():
+        return RunDir(p)  # evaluation.learned_policy says what is wrong with it, if anything
+    if p.is_absolute() or len(p.parts) > 1:
+        return RunDir(p)  # a path that does not exist: reported as such
+    from cli.session import Session
     from pipeline.errors import HyperdcmError
 
-    run_dir = Path(run_dir)
-    if not run_dir.exists():
-        raise HyperdcmError(f"{run_dir}: no such training run directory (give the directory `hyperdcm-pipe train` printed)")
+    session = ctx.obj if ctx is not None and isinstance(ctx.obj, Session) else Session()
     try:
-        import training.checkpoint  # noqa: F401
-        import policies.nomad  # noqa: F401
-    except ImportError as exc:
-        raise HyperdcmError(
-            f"{run_dir}: learned-policy loading arrives with the training consumer, which is not importable here "
-            f"({exc}); evaluate a scripted policy with --policy oracle|still|straight meanwhile"
-        ) from None
-    raise HyperdcmError(
-        f"{run_dir}: learned-policy loading arrives with the training consumer and is not wired to its checkpoints "
-        "yet; evaluate a scripted policy with --policy oracle|still|straight meanwhile"
-    )
+        store = session.store()
+    except HyperdcmError as exc:
+        raise HyperdcmError(f"RUN {name!r} is not a directory, and no store to look it up in ({exc})") from None
+    return find_run(store, name)
 
 
 def _fmt(v: float | None, digits: int) -> str:
@@ -88,22 +88,41 @@ def print_table(results: OnlineResults, per_scene: bool = False) -> None:
         console.print(s)
 
 
+def _relabel(results: OnlineResults, label: str) -> OnlineResults:
+    """A copy of ``results`` whose rows carry ``label`` as the method (two runs of one method in one table)."""
+    from evaluation.online import OnlineResults
+
+    out = OnlineResults(config=results.config, episodes=list(results.episodes), seconds=results.seconds, env_steps=results.env_steps)
+    out.rows = [{**r, "method": label} for r in results.rows]
+    return out
+
+
 @eval_app.command("online")
 def online(
-    runs: Annotated[Optional[list[Path]], typer.Argument(help="Training run directories to evaluate (learned policies).", show_default=False)] = None,
+    ctx: typer.Context,
+    runs: Annotated[Optional[list[str]], typer.Argument(help="Training runs to evaluate (learned policies): run directories, run ids or unique id prefixes.", show_default=False)] = None,
     policy: Annotated[Optional[list[str]], typer.Option("--policy", "-p", help="Scripted policy: oracle, still or straight (repeatable).")] = None,
-    scenes: Annotated[str, typer.Option("--scenes", "-s", help="Scenes, e.g. A,B,C or ABCDE.")] = "A,B,C,D,E",
+    scenes: Annotated[Optional[str], typer.Option("--scenes", "-s", help="Scenes, e.g. A,B,C or ABCDE (default: the runs' training scenes, else A..E).", show_default=False)] = None,
     episodes: Annotated[int, typer.Option("--episodes", "-n", help="Episodes per scene.")] = 10,
-    seed: Annotated[int, typer.Option("--seed", help="Simulator seed: use the one the training recordings were made with.")] = 0,
+    seed: Annotated[Optional[int], typer.Option("--seed", help="Simulator seed of the worlds (default: the one the runs' recordings were made with, else 0).", show_default=False)] = None,
     episode_seed: Annotated[int, typer.Option("--episode-seed", help="Pick another seeded episode set in the same worlds.")] = 0,
     success_radius: Annotated[float, typer.Option("--success-radius", help="Success when this close to the goal (m).")] = 1.0,
     step_factor: Annotated[float, typer.Option("--step-factor", help="Step limit: this many times the shortest path's duration at top speed.")] = 3.0,
-    out: Annotated[Optional[Path], typer.Option("--out", "-o", help="Write online_episodes.parquet and online_summary.json here.")] = None,
+    stage: Annotated[Optional[int], typer.Option("--stage", help="Evaluate the runs' checkpoint after this stage (1-based; default: the final stage).", show_default=False)] = None,
+    policy_seed: Annotated[int, typer.Option("--policy-seed", help="Seed of the learned policies' diffusion noise.")] = 0,
+    force: Annotated[bool, typer.Option("--force", help="Recompute runs' results even when <run>/online/ holds them for these settings.")] = False,
+    threads: Annotated[int, typer.Option("--threads", help="torch CPU threads (not part of the results' settings).")] = 1,
+    device: Annotated[str, typer.Option("--device", help="torch device of the learned policies, e.g. cpu or cuda.")] = "cpu",
+    out: Annotated[Optional[Path], typer.Option("--out", "-o", help="Also write the combined online_episodes.parquet and online_summary.json here.")] = None,
     per_scene: Annotated[bool, typer.Option("--per-scene", help="Also print SR/SPL/collisions per scene.")] = False,
     fmt: Annotated[str, typer.Option("--format", help="table or json")] = "table",
 ) -> None:
-    """Drive each policy from start poses to goal images in every scene; print SR, SPL and collisions per metre."""
-    from evaluation.episodes import EpisodeConfig, make_episodes
+    """Drive each policy from start poses to goal images in every scene; print SR, SPL and collisions per metre.
+
+    Each RUN's results go to <run>/online/ and are reused by a rerun with the
+    same settings; all methods of one call drive the same episodes.
+    """
+    from evaluation.episodes import EpisodeConfig, EpisodeSet, make_episodes
     from evaluation.online import OnlineConfig, OnlineResults, evaluate_online
     from evaluation.policy_api import SCRIPTED_POLICIES, scripted_policy
     from pipeline.errors import ConfigError
@@ -115,35 +134,77 @@ def online(
     for n in names:
         if n not in SCRIPTED_POLICIES:
             raise ConfigError(f"--policy {n!r}: choose one of {', '.join(SCRIPTED_POLICIES)}")
-    runs = list(runs or [])
-    if not names and not runs:
-        raise ConfigError("nothing to evaluate: give training run directories (RUN ...) or --policy oracle|still|straight")
-    scene_ids = parse_scenes(scenes)
-    ecfg = EpisodeConfig(episodes_per_scene=episodes, seed=seed, episode_seed=episode_seed)
+    run_args = list(runs or [])
+    if not names and not run_args:
+        raise ConfigError("nothing to evaluate: give training runs (RUN ...: directories or run ids) or --policy oracle|still|straight")
     cfg = OnlineConfig(success_radius_m=success_radius, step_limit_factor=step_factor)
+    say = (lambda m: None) if fmt == "json" else (lambda m: typer.echo(m, err=True))
 
-    # load every run's policy for the first scene before any work, so a bad RUN fails fast
-    first: dict[Path, Any] = {r: load_run_policy(r, scene_ids[0]) for r in runs}
+    plans: list[Any] = []
+    if run_args:
+        from evaluation.learned_policy import open_run, plan_run_evaluation
+        from sim.themes import SCENE_IDS
 
-    def run_factory(r: Path) -> Any:
-        def make(scene: str) -> Any:
-            return first.pop(r) if scene == scene_ids[0] and r in first else load_run_policy(r, scene)
+        dirs = [resolve_run(ctx, r).path for r in run_args]
+        if scenes is None:
+            # every method of the call on the same scenes: the union of the runs' training scenes
+            trained = {s for d in dirs for s in open_run(d)[1].scenes}
+            scene_ids = [s for s in SCENE_IDS if s in trained] or parse_scenes("A,B,C,D,E")
+        else:
+            scene_ids = parse_scenes(scenes)
+        shared: dict[str, EpisodeConfig] | None = None
+        for d in dirs:  # plan all first (cheap), so a bad RUN fails before any work
+            plan = plan_run_evaluation(
+                d, scene_ids, episodes, cfg, stage=stage, seed=seed, episode_seed=episode_seed,
+                policy_seed=policy_seed, episode_configs=shared, device=device,
+            )
+            shared = shared or plan.episode_configs  # the first run's worlds for everyone
+            plans.append(plan)
+        ecfgs = dict(shared or {})
+    else:
+        scene_ids = parse_scenes(scenes or "A,B,C,D,E")
+        ecfgs = {s: EpisodeConfig(episodes_per_scene=episodes, seed=seed or 0, episode_seed=episode_seed) for s in scene_ids}
 
-        return make
+    sets: dict[str, EpisodeSet] = {}
 
-    sets = {s: make_episodes(s, ecfg) for s in scene_ids}
-    methods: list[tuple[str, Any]] = [(n, lambda scene, n=n: scripted_policy(n)) for n in names]
-    run_names = [r.name for r in runs]
-    methods += [(r.name if run_names.count(r.name) == 1 else str(r), run_factory(r)) for r in runs]
+    def episode_sets() -> dict[str, EpisodeSet]:
+        for s in scene_ids:
+            if s not in sets:
+                sets[s] = make_episodes(s, ecfgs[s])
+        return sets
+
     results = OnlineResults()
-    for label, factory in methods:
-        res = evaluate_online(factory, scene_ids, method=label, episodes=ecfg, config=cfg, episode_sets=sets)
-        results.extend(res)
+    for n in names:
+        results.extend(evaluate_online(lambda scene, n=n: scripted_policy(n), scene_ids, method=n, config=cfg, episode_sets=episode_sets()))
+    methods = [p.spec.method for p in plans]
+    reused = 0
+    for plan in plans:
+        res = None if force else plan.cached()
+        if res is not None:
+            say(f"{plan.spec.run_id}: reusing {plan.out_dir} (same settings; --force recomputes)")
+            reused += len(res.rows)
+        else:
+            import torch
+
+            torch.set_num_threads(max(1, threads))
+            ck = plan.settings["checkpoint"]
+            say(f"{plan.spec.run_id}: {ck['file']} (after stage {ck['stage']}, {ck['stage_scene']}) on {','.join(plan.scenes)}")
+            if plan.unseen_scenes:
+                say(f"{plan.spec.run_id}: not trained on {','.join(plan.unseen_scenes)} (marked unseen in the results)")
+
+            def show(scene: str, r: OnlineResults, run_id: str = plan.spec.run_id) -> None:
+                say(f"  {run_id} {scene}: {len(r.rows)} episodes, {r.env_steps} steps in {r.seconds:.1f} s")
+
+            res = plan.run_episodes(episode_sets(), show)
+            say(f"{plan.spec.run_id}: wrote {plan.out_dir}")
+        clash = methods.count(plan.spec.method) > 1 or plan.spec.method in names
+        results.extend(_relabel(res, plan.spec.run_id) if clash else res)
     if fmt == "json":
         typer.echo(json.dumps({"table": results.table(), "per_scene": results.per_scene()}, indent=2))
     else:
         print_table(results, per_scene)
-        typer.echo(f"{len(results.rows)} episodes in {results.seconds:.1f} s ({results.episodes_per_second:.1f} episodes/s)")
+        note = f"; {reused} of them reused from the runs' online/ results, with their stored timing" if reused else ""
+        typer.echo(f"{len(results.rows)} episodes in {results.seconds:.1f} s ({results.episodes_per_second:.1f} episodes/s){note}")
     if out is not None:
         paths = results.write(out)
         if fmt != "json":

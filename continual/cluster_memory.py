@@ -23,7 +23,7 @@ embedding x:
 
 Replay draws n items uniformly without replacement from the union of all
 clusters. Everything is float64 NumPy except the two hyperbolic calls,
-which go through :class:`hyperbolic.PoincareBall` (geoopt underneath).
+which go through :class:`hyperbolic.PoincareBall`'s NumPy entry points.
 
 Every member's d_S to its centre is cached and recomputed with the centre,
 so the rule costs one distance per insertion; the refresh is the only
@@ -94,7 +94,7 @@ class ClusterMemory:
     def structural_distance(self, points: np.ndarray, centre: np.ndarray) -> np.ndarray:
         """d_S of each row of ``points`` (N, D) to ``centre`` (D,): d_H in the ball, else L2."""
         if self._ball is not None:
-            return self._ball.dist(points, centre[None, :]).numpy()
+            return self._ball.dist_array(points, centre[None, :])
         return np.linalg.norm(points - centre[None, :], axis=-1)
 
     def centre_of(self, points: np.ndarray) -> np.ndarray:
@@ -102,7 +102,7 @@ class ClusterMemory:
         if len(points) == 1:
             return points[0].copy()
         if self._ball is not None:
-            return self._ball.karcher_mean(points, max_iter=self.karcher_iters).numpy()
+            return self._ball.karcher_mean_array(points, max_iter=self.karcher_iters)[0]
         return points.mean(axis=0)
 
     # ---- insertion -------------------------------------------------------------------

@@ -6,9 +6,13 @@
   images and shortest-path lengths, drawn apart from the training legs;
 * :mod:`evaluation.online`: the engine (controller, collisions, termination)
   and its results table;
-* :mod:`evaluation.metrics`: SR, SPL (Anderson et al. 2018), collisions per metre.
+* :mod:`evaluation.metrics`: SR, SPL (Anderson et al. 2018), collisions per metre;
+* :mod:`evaluation.learned_policy`: a training run's EMA policy as an online
+  policy (same image preprocessing as training, odometry-frame rotation),
+  and ``evaluate_run_online`` storing results in ``<run>/online/``.
 
-Only numpy and the simulator are needed; torch is never imported here.
+Only numpy and the simulator are needed, except by ``learned_policy``, which
+imports torch when a run is loaded.
 """
 
 from __future__ import annotations
@@ -22,6 +26,8 @@ _EXPORTS = {
     "StandStillPolicy": "evaluation.policy_api",
     "StraightAheadPolicy": "evaluation.policy_api",
     "SpacingUnitsPolicy": "evaluation.policy_api",
+    "evaluate_run_online": "evaluation.learned_policy",
+    "load_run_policy": "evaluation.learned_policy",
     "Episode": "evaluation.episodes",
     "EpisodeConfig": "evaluation.episodes",
     "EpisodeSet": "evaluation.episodes",

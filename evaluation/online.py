@@ -244,6 +244,32 @@ class OnlineResults:
         os.replace(tmp, js_path)
         return {"parquet": pq_path, "summary": js_path}
 
+    @classmethod
+    def read(cls, out_dir: Path) -> OnlineResults | None:
+        """What :meth:`write` stored in ``out_dir`` (trajectories are not stored); None if absent or unreadable.
+
+        Lets a caller reuse finished results instead of driving the episodes again.
+        """
+        import pyarrow.parquet as pq
+
+        out_dir = Path(out_dir)
+        pq_path, js_path = out_dir / "online_episodes.parquet", out_dir / "online_summary.json"
+        try:
+            summary = json.loads(js_path.read_text())
+            rows = pq.read_table(pq_path).to_pylist()
+        except (OSError, ValueError):
+            return None
+        if summary.get("engine_version") != ENGINE_VERSION or any(set(r) != set(RESULT_COLUMNS) for r in rows):
+            return None
+        timing = summary.get("timing", {})
+        return cls(
+            rows=rows,
+            config=summary.get("config", {}),
+            episodes=summary.get("episodes", []),
+            seconds=float(timing.get("seconds", 0.0)),
+            env_steps=int(timing.get("env_steps", 0)),
+        )
+
 
 def run_batch(world: World, episodes: Sequence[Episode], policy: OnlinePolicy, config: OnlineConfig, method: str) -> OnlineResults:
     """Drive ``policy`` through ``episodes`` (all in ``world``) in lockstep."""

@@ -20,8 +20,9 @@ may be 1). The engine calls::
   the camera's yaw offset is not applied, the frame is the robot base's).
   Waypoint ``k`` (0-based) is where the robot should be ``(k + 1) / 4 s``
   from now. A learned NoMaD policy predicts in units of the scene's metric
-  waypoint spacing (``speed / 4 Hz``): multiply by it, as
-  :class:`SpacingUnitsPolicy` does.
+  waypoint spacing (``speed / 4 Hz``), in the platform's (possibly turned)
+  odometry frame: multiply by the spacing and rotate by the odometry yaw
+  offset, as :class:`SpacingUnitsPolicy` does.
 
 There is no stop action: the environment ends an episode once the robot is
 within the success radius (see :mod:`evaluation.online`).
@@ -97,23 +98,40 @@ def check_waypoints(policy: OnlinePolicy, wp: object, n: int, min_k: int) -> np.
 
 
 class SpacingUnitsPolicy:
-    """Adapter for a NoMaD-style sampler that predicts in waypoint-spacing units.
+    """Adapter for a NoMaD-style sampler that predicts in waypoint-spacing units, in the odometry frame.
 
     ``sampler(context, goals)`` gets ``(n, 4, H, W, 3)`` uint8 context and the
     ``(n, H, W, 3)`` uint8 goal images of those slots and returns ``(n, 8, 2)``
     positions divided by the scene's metric waypoint spacing (NoMaD's
     normalised-then-unnormalised, cumsummed output). This adapter multiplies
     by ``spacing_m`` so the engine gets metres.
+
+    ``odom_yaw_offset_rad`` is the platform's odometry yaw offset (the
+    recorded heading is the true heading plus it; ``sim.themes.Platform``).
+    Training labels are expressed in that rotated odometry frame, so a
+    policy's waypoints are too: ``p_odom = R(-offset) p_base``. The adapter
+    rotates them back, ``p_base = R(offset) p_odom``, because the engine
+    steers the robot base. A deployed robot knows its own calibration; the
+    policy does not, which is why this lives here and not in the network.
     """
 
     uses_images = True
 
-    def __init__(self, sampler: Callable[[np.ndarray, np.ndarray], np.ndarray], spacing_m: float, name: str = "learned") -> None:
+    def __init__(
+        self,
+        sampler: Callable[[np.ndarray, np.ndarray], np.ndarray],
+        spacing_m: float,
+        name: str = "learned",
+        odom_yaw_offset_rad: float = 0.0,
+    ) -> None:
         if not spacing_m > 0:
             raise ValueError(f"spacing_m must be > 0, got {spacing_m}")
+        if not math.isfinite(odom_yaw_offset_rad):
+            raise ValueError(f"odom_yaw_offset_rad must be finite, got {odom_yaw_offset_rad}")
         self.sampler = sampler
         self.spacing_m = float(spacing_m)
         self.name = name
+        self.odom_yaw_offset_rad = float(odom_yaw_offset_rad)
         self._goals: np.ndarray | None = None
 
     def reset(self, goal_images: np.ndarray) -> None:
@@ -122,7 +140,16 @@ class SpacingUnitsPolicy:
     def act(self, context: np.ndarray | None, index: np.ndarray) -> np.ndarray:
         assert self._goals is not None and context is not None, "reset() first; this policy needs images"
         out = np.asarray(self.sampler(context, self._goals[index]), dtype=np.float64)
-        return out * self.spacing_m
+        return odom_to_base(out, self.odom_yaw_offset_rad) * self.spacing_m
+
+
+def odom_to_base(points: np.ndarray, odom_yaw_offset_rad: float) -> np.ndarray:
+    """Points (..., 2) in an odometry frame turned by ``odom_yaw_offset_rad`` -> the base frame: R(offset) p."""
+    if odom_yaw_offset_rad == 0.0:
+        return points
+    c, s = math.cos(odom_yaw_offset_rad), math.sin(odom_yaw_offset_rad)
+    x, y = points[..., 0], points[..., 1]
+    return np.stack([c * x - s * y, s * x + c * y], axis=-1)
 
 
 # ---------------------------------------------------------------------------

@@ -11,7 +11,11 @@ out (HyperDCM, section III-B/C) and computes them in float64:
   Frechet mean"), which needs no learning rate and converges in a few
   dozen iterations even for spread-out or near-boundary points.
 
-Everything returns float64 tensors. Callers that store float32 should keep
+Everything returns float64 tensors. ``dist_array`` and ``karcher_mean``
+(``karcher_mean_array``) compute in NumPy float64: the cluster memory calls
+them on a few hundred points per training step, where torch's per-operation
+overhead was most of the cost (measured in ``benchmarks/bench_train.py``).
+``dist`` stays in torch, differentiable. Callers that store float32 should keep
 points well inside ``float32_safe_norm(c)``: geoopt clamps float32 points at
 norm (1 - 4e-3)/sqrt(c), where every distance saturates near 6.2/sqrt(c).
 """
@@ -22,6 +26,7 @@ import math
 from typing import Any
 
 import geoopt
+import numpy as np
 import torch
 from torch import Tensor
 
@@ -35,13 +40,25 @@ def float32_safe_norm(c: float) -> float:
     return (1.0 - _GEOOPT_EPS[torch.float32]) / math.sqrt(c)
 
 
-def _arcosh1p(delta: Tensor) -> Tensor:
-    """arcosh(1 + delta) without the cancellation of acosh near 1."""
-    return torch.log1p(delta + torch.sqrt(delta * (delta + 2.0)))
+def _arcosh1p(delta: Any, xp: Any = np) -> Any:
+    """arcosh(1 + delta) without the cancellation of acosh near 1 (``xp``: numpy or torch)."""
+    return xp.log1p(delta + xp.sqrt(delta * (delta + 2.0)))
+
+
+def _dist(u: Any, v: Any, c: float, xp: Any) -> Any:
+    num = 2.0 * c * ((u - v) ** 2).sum(-1)
+    den = (1.0 - c * (u**2).sum(-1)) * (1.0 - c * (v**2).sum(-1))
+    return _arcosh1p(num / den, xp) / math.sqrt(c)  # paper Eq. d_H (arcosh form), curvature c
 
 
 def _f64(x: Any) -> Tensor:
     return torch.as_tensor(x, dtype=torch.float64)
+
+
+def _a64(x: Any) -> np.ndarray:
+    if isinstance(x, torch.Tensor):
+        return x.detach().to(torch.float64).cpu().numpy()
+    return np.asarray(x, dtype=np.float64)
 
 
 class PoincareBall:
@@ -72,12 +89,12 @@ class PoincareBall:
 
     # ---- distance ----------------------------------------------------------
     def dist(self, u: Any, v: Any) -> Tensor:
-        """Geodesic distance between rows of ``u`` and ``v`` (broadcasting), float64."""
-        u, v = _f64(u), _f64(v)
-        c = self.c
-        num = 2.0 * c * ((u - v) ** 2).sum(-1)
-        den = (1.0 - c * (u**2).sum(-1)) * (1.0 - c * (v**2).sum(-1))
-        return _arcosh1p(num / den) / math.sqrt(c)  # paper Eq. d_H (arcosh form), curvature c
+        """Geodesic distance between rows of ``u`` and ``v`` (broadcasting), float64, differentiable."""
+        return _dist(_f64(u), _f64(v), self.c, torch)
+
+    def dist_array(self, u: Any, v: Any) -> np.ndarray:
+        """:meth:`dist` in NumPy (no autograd, no per-op overhead)."""
+        return np.asarray(_dist(_a64(u), _a64(v), self.c, np))
 
     def pairwise_dist(self, x: Any, y: Any | None = None) -> Tensor:
         """(N, M) matrix of d_H between the rows of ``x`` (N, D) and ``y`` (M, D)."""
@@ -100,10 +117,15 @@ class PoincareBall:
         sqrt(c) (an isometry up to the factor 1/sqrt(c) in every distance,
         which leaves the argmin unchanged) and the result is mapped back.
         """
-        x = _f64(x)
-        if x.dim() != 2 or x.shape[0] == 0:
+        out, it = self.karcher_mean_array(x, weights, max_iter, tol)
+        return (torch.from_numpy(out), it) if return_iterations else torch.from_numpy(out)
+
+    def karcher_mean_array(self, x: Any, weights: Any | None = None, max_iter: int = 200, tol: float = 1e-12) -> tuple[np.ndarray, int]:
+        """:meth:`karcher_mean` as (NumPy array, iterations used)."""
+        x = _a64(x)
+        if x.ndim != 2 or x.shape[0] == 0:
             raise ValueError(f"karcher_mean needs a non-empty (N, D) array, got shape {tuple(x.shape)}")
-        w = torch.ones(x.shape[0], dtype=torch.float64) if weights is None else _f64(weights)
+        w = np.ones(x.shape[0]) if weights is None else _a64(weights)
         if w.shape != (x.shape[0],) or bool((w < 0).any()) or not float(w.sum()) > 0:
             raise ValueError("weights must be (N,), non-negative, with a positive sum")
         sc = math.sqrt(self.c)
@@ -114,20 +136,19 @@ class PoincareBall:
         mu = (w[:, None] * p).sum(0) / w.sum()  # Euclidean mean: inside the ball, a good start
         it = 0
         for it in range(1, max_iter + 1):
-            mu_sq = (mu**2).sum()
+            mu_sq = float(mu @ mu)
             y = ((p - mu) ** 2).sum(-1) / ((1.0 - p_sq) * (1.0 - mu_sq))
             alpha = w * _lou_g(y) / (1.0 - p_sq)
-            a, b, cc = alpha.sum(), (alpha[:, None] * p).sum(0), (alpha * p_sq).sum()
+            a, b, cc = alpha.sum(), alpha @ p, alpha @ p_sq
             s = a + cc
             # Lou et al. (2020), Frechet mean in the ball: mu = (s - sqrt(s^2 - 4|b|^2)) / (2|b|^2) * b,
             # written as 2 b / (s + sqrt(s^2 - 4|b|^2)) so that |b| -> 0 stays exact.
-            new = 2.0 * b / (s + torch.sqrt(torch.clamp(s * s - 4.0 * (b**2).sum(), min=0.0)))
-            step = float((new - mu).norm())
+            new = 2.0 * b / (s + math.sqrt(max(s * s - 4.0 * float(b @ b), 0.0)))
+            step = float(np.linalg.norm(new - mu))
             mu = new
             if step < tol:
                 break
-        out = mu / sc
-        return (out, it) if return_iterations else out
+        return mu / sc, it
 
     def karcher_objective(self, y: Any, x: Any, weights: Any | None = None) -> Tensor:
         """sum_i w_i d_H(y, x_i)^2, the quantity the Karcher mean minimises."""
@@ -146,10 +167,10 @@ class PoincareBall:
         return self.manifold.expmap0(_f64(u))
 
 
-def _lou_g(y: Tensor) -> Tensor:
+def _lou_g(y: np.ndarray) -> np.ndarray:
     """g(y) = 2 arcosh(1 + 2y) / sqrt(y^2 + y), with its limit g(0) = 4."""
-    s = torch.sqrt(y * y + y)
-    safe = torch.where(s > 0, s, torch.ones_like(s))
+    s = np.sqrt(y * y + y)
+    safe = np.where(s > 0, s, 1.0)
     # arcosh(1+2y) = log1p(2y + 2 sqrt(y^2+y)); for y < 1e-12 the series 4 - 8y/3 is exact to float64
-    g = 2.0 * torch.log1p(2.0 * y + 2.0 * s) / safe
-    return torch.where(y > 1e-12, g, 4.0 - 8.0 * y / 3.0)
+    g = 2.0 * np.log1p(2.0 * y + 2.0 * s) / safe
+    return np.where(y > 1e-12, g, 4.0 - 8.0 * y / 3.0)

@@ -183,7 +183,12 @@ class BatchAssembler:
         self.scenes[scene.index] = scene
         self._images[scene.index] = torch.from_numpy(scene.images)
 
-    def _normalise(self, images: torch.Tensor) -> torch.Tensor:
+    def normalise(self, images: torch.Tensor) -> torch.Tensor:
+        """(N, 3, H, W) uint8 RGB -> ImageNet-normalised float on the device.
+
+        Public so that closed-loop evaluation (:mod:`evaluation.learned_policy`)
+        feeds camera images through exactly the transform training uses.
+        """
         return ((images.float() - self._mean) / self._std).to(self.device)
 
     def assemble(self, samples: np.ndarray, goal_mask: np.ndarray, split: str = "train") -> NomadBatch:
@@ -205,8 +210,8 @@ class BatchAssembler:
             goal[torch.from_numpy(sel)] = images[torch.from_numpy(samples["goal"][sel].astype(np.int64))]
             actions[sel] = anchors.actions[idx]
         return NomadBatch(
-            obs=self._normalise(obs.view(b * k, 3, h, w)).view(b, k, 3, h, w),
-            goal=self._normalise(goal),
+            obs=self.normalise(obs.view(b * k, 3, h, w)).view(b, k, 3, h, w),
+            goal=self.normalise(goal),
             actions=torch.from_numpy(actions).to(self.device),
             distance=torch.from_numpy(samples["distance"].astype(np.float32)).to(self.device),
             action_mask=torch.from_numpy(samples["action_mask"].astype(np.float32)).to(self.device),

@@ -23,6 +23,10 @@ and goal-masked / unconditional (uc) sampling:
 * ``gc_trajectory_cos``: cosine similarity of the flattened 16-d trajectories;
 * ``dist_mse``: squared error of the temporal-distance head on the true offset.
 
+The first ``preview`` cases' sampled and true waypoints are also returned
+(:class:`CasePreview`); the trainer keeps them in ``predictions.parquet`` of
+the run for the report's predicted-vs-true figure (paper, Fig. 4).
+
 Sampling noise comes from a generator seeded by (eval seed, stage, scene), so
 every evaluation is reproducible and all methods draw the same noise.
 """
@@ -72,6 +76,15 @@ def trajectory_cosine(pred: Tensor, truth: Tensor) -> Tensor:
     return F.cosine_similarity(pred.flatten(1), truth.flatten(1), dim=-1, eps=1e-8)
 
 
+@dataclass(frozen=True)
+class CasePreview:
+    """Waypoints of the first few test cases, in waypoint-spacing units: (k, 8, 2) each."""
+
+    truth: np.ndarray
+    goal_conditioned: np.ndarray
+    unconditional: np.ndarray
+
+
 @torch.no_grad()
 def evaluate_cases(
     model: NomadPolicy,
@@ -82,12 +95,14 @@ def evaluate_cases(
     fraction: float,
     seed: list[int],
     chunk: int = 128,
-) -> SceneMetrics:
+    preview: int = 0,
+) -> tuple[SceneMetrics, CasePreview]:
     """Metrics of ``model`` (an EMA copy, eval mode) on the test ``cases`` of one scene."""
     model.eval()
     gen = torch.Generator().manual_seed(int(np.random.SeedSequence(seed).generate_state(1)[0]))
     sums = {k: 0.0 for k in ("sr", "gc_wc", "gc_tc", "gc_mse", "uc_wc", "uc_mse", "dist")}
     n = len(cases)
+    kept: dict[str, list[np.ndarray]] = {"truth": [], "gc": [], "uc": []}
     for start in range(0, n, chunk):
         part = cases[start : start + chunk]
         b = len(part)
@@ -98,6 +113,10 @@ def evaluate_cases(
         cond_uc = model.encode(batch.obs, batch.goal, torch.ones(b, dtype=torch.bool))
         uc = diffusion.sample(model, cond_uc, gen)
         dist = model.predict_distance(cond)
+        room = preview - start
+        if room > 0:
+            for name, t in (("truth", truth), ("gc", gc), ("uc", uc)):
+                kept[name].append(t[:room].numpy().astype(np.float32))
         sums["sr"] += float(successes(gc, truth, delta, fraction).float().sum())
         sums["gc_wc"] += float(waypoint_cosine(gc, truth).sum())
         sums["gc_tc"] += float(trajectory_cosine(gc, truth).sum())
@@ -106,7 +125,11 @@ def evaluate_cases(
         sums["uc_mse"] += float(((uc - truth) ** 2).mean(dim=(1, 2)).sum())
         sums["dist"] += float(((dist - batch.distance) ** 2).sum())
     d = max(n, 1)
-    return SceneMetrics(
+
+    def stacked(name: str) -> np.ndarray:
+        return np.concatenate(kept[name]) if kept[name] else np.zeros((0, 0, 2), np.float32)
+
+    metrics = SceneMetrics(
         sr=100.0 * sums["sr"] / d,
         gc_waypoint_cos=sums["gc_wc"] / d,
         gc_trajectory_cos=sums["gc_tc"] / d,
@@ -116,3 +139,4 @@ def evaluate_cases(
         dist_mse=sums["dist"] / d,
         n_cases=n,
     )
+    return metrics, CasePreview(stacked("truth"), stacked("gc"), stacked("uc"))

@@ -14,7 +14,7 @@ Overrides are ``section.field=value`` with section ``policy``
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -27,7 +27,7 @@ from policies.nomad.config import NomadConfig, preset as make_preset
 from training.config import TrainConfig
 from training.data import SceneInputs, resolve_inputs
 from training.run_dir import RunDir, RunSpec, run_dir_for
-from training.trainer import Log, SequentialTrainer
+from training.trainer import EpochDone, Log, SequentialTrainer
 
 #: epochs per scene when --epochs-per-scene is not given: the paper's 20 for
 #: 'paper'; for 'cpu', what fits the 2-core demo budget (see training.config docs)
@@ -77,6 +77,7 @@ def prepare(
     overrides: dict[str, dict[str, Any]] | None = None,
     device: str = "cpu",
     log: Log | None = None,
+    on_epoch: Callable[[EpochDone], None] | None = None,
 ) -> PreparedRun:
     overrides = overrides or {s: {} for s in SECTIONS}
     policy: NomadConfig = make_preset(preset, **overrides.get("policy", {}))
@@ -101,5 +102,5 @@ def prepare(
     )
     run_dir = run_dir_for(runner.store, spec)
     run_dir.initialise(spec, runner.store)
-    trainer = SequentialTrainer(spec, run_dir, inputs, policy, train, method_cfg, cl, device=device, log=log)
+    trainer = SequentialTrainer(spec, run_dir, inputs, policy, train, method_cfg, cl, device=device, log=log, on_epoch=on_epoch)
     return PreparedRun(spec, run_dir, trainer, inputs)

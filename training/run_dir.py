@@ -111,6 +111,10 @@ class RunDir:
         return self.path / "results.json"
 
     @property
+    def predictions_parquet(self) -> Path:
+        return self.path / "predictions.parquet"
+
+    @property
     def spec_path(self) -> Path:
         return self.path / "run.json"
 

@@ -58,11 +58,27 @@ from training.checkpoint import (
 from training.config import TrainConfig
 from training.data import BatchAssembler, SceneInputs, load_scene
 from training.evaluate import evaluate_cases
+from training.predictions import PredictionsTable, preview_rows
 from training.results import ResultsTable
 from training.run_dir import RunDir, RunSpec
 from training.samples import SAMPLE_DTYPE, SceneFrames, draw_test_cases, draw_train_samples
 
 Log = Callable[[str], None]
+
+
+@dataclass(frozen=True)
+class EpochDone:
+    """Reported to ``on_epoch`` after every finished epoch (progress bars, ETAs)."""
+
+    stage: int  # 0-based
+    epoch: int  # 1-based, of ``epochs``
+    epochs: int
+    scenes_trained: int  # scenes whose samples the stage trains on (joint: all seen)
+    stage_steps: int
+    stage_seconds: float
+
+#: test cases per (stage, scene) whose waypoints are kept in predictions.parquet (report, Fig. 4)
+PREVIEW_CASES = 4
 
 # tags of the per-epoch random streams
 _S_GOALS, _S_PERM, _S_MASK, _S_TORCH, _S_NOISE, _S_FISHER = range(6)
@@ -152,6 +168,7 @@ class SequentialTrainer:
         method: ContinualMethod,
         device: str = "cpu",
         log: Log | None = None,
+        on_epoch: Callable[[EpochDone], None] | None = None,
     ) -> None:
         self.spec = spec
         self.run_dir = run_dir
@@ -162,6 +179,7 @@ class SequentialTrainer:
         self.method = method
         self.device = torch.device(device)
         self.log = log or (lambda s: None)
+        self.on_epoch = on_epoch or (lambda e: None)
         self.scene_names = list(spec.scenes)
         self.seed = spec.seed
         self.scenes: dict[int, SceneFrames] = {}
@@ -177,6 +195,7 @@ class SequentialTrainer:
         self.ema = EmaWeights(self.model, policy.ema_power, policy.ema_max_decay)
         self.generator = torch.Generator()
         self.results = ResultsTable(run_dir.results_parquet, run_dir.results_json)
+        self.predictions = PredictionsTable(run_dir.predictions_parquet)
         self.hook_times = HookTimes()
 
     # ---- data -------------------------------------------------------------------------
@@ -364,6 +383,9 @@ class SequentialTrainer:
                 f"[{self.spec.method}] stage {stage + 1}/{len(self.scene_names)} ({name}) epoch {epoch + 1}/{epochs} "
                 f"loss {pos.epoch_losses[-1]['loss']:.4f} steps {pos.stage_steps} {pos.stage_seconds:.1f}s"
             )
+            self.on_epoch(
+                EpochDone(stage, epoch + 1, epochs, len(train_scenes), pos.stage_steps, pos.stage_seconds)
+            )
             every = tc.checkpoint_every_epochs
             if every and pos.epoch < epochs and pos.epoch % every == 0:
                 save_checkpoint(self.run_dir.checkpoints, self._payload(pos, scheduler))
@@ -382,23 +404,28 @@ class SequentialTrainer:
         ema_model = self.ema.averaged(self.model)
         tc = self.train_cfg
         rows = []
+        previews: list[dict[str, Any]] = []
         last = pos.epoch_losses[-1] if pos.epoch_losses else {"loss": float("nan"), "diffusion": float("nan"), "extra": float("nan")}
         summary = self.method.memory_summary()
         memory_size = int(summary.get("size", 0)) if summary else 0
         for i in range(stage + 1):
-            m = evaluate_cases(
+            m, preview = evaluate_cases(
                 ema_model, self.diffusion, self.assembler, self.test_cases[i], tc.success_delta, tc.success_fraction,
-                seed=[tc.eval_seed, stage, i],
+                seed=[tc.eval_seed, stage, i], preview=PREVIEW_CASES,
             )
+            ident = {
+                "run_id": self.spec.run_id,
+                "method": self.spec.method,
+                "seed": self.seed,
+                "stage": stage + 1,
+                "stage_scene": self.scene_names[stage],
+                "eval_scene": self.scene_names[i],
+            }
+            previews += preview_rows(ident, self.test_cases[i], preview)
             rows.append(
                 {
-                    "run_id": self.spec.run_id,
-                    "method": self.spec.method,
-                    "seed": self.seed,
+                    **ident,
                     "preset": self.spec.preset,
-                    "stage": stage + 1,
-                    "stage_scene": self.scene_names[stage],
-                    "eval_scene": self.scene_names[i],
                     **m.to_dict(),
                     "success_delta": tc.success_delta,
                     "train_loss": last["loss"],
@@ -413,6 +440,8 @@ class SequentialTrainer:
         seconds = time.perf_counter() - t0
         for r in rows:
             r["eval_seconds"] = seconds
+        # before the results table: a stage counts as done once its results rows exist
+        self.predictions.add_stage(stage + 1, previews)
         return rows
 
     def _stage_line(self, stage: int) -> str:

@@ -1,0 +1,22 @@
+"""The study report: Table I/II analogs, figures and provenance, computed only from result files.
+
+* :mod:`reporting.collect`: run directories -> a validated :class:`~reporting.collect.Study`
+  (runs grouped by method variant and seed);
+* :mod:`reporting.tables`: Table I / Table II analogs, mean ± std over seeds, best per column;
+* :mod:`reporting.summary`: the plain-language paragraph, chosen by the numbers;
+* :mod:`reporting.figures`: matplotlib PNGs (Agg); :mod:`reporting.embeddings` and
+  :mod:`hyperbolic.maps` feed the embedding map;
+* :mod:`reporting.document` / :mod:`reporting.render`: one block list, rendered to
+  Markdown and self-contained HTML, written atomically;
+* :mod:`reporting.paper`: the paper's labels and published numbers;
+* :mod:`reporting.report`: :func:`write_report`, which ties them together.
+
+Importing this package loads neither matplotlib nor torch.
+"""
+
+from __future__ import annotations
+
+from reporting.errors import ReportError
+from reporting.report import write_report
+
+__all__ = ["ReportError", "write_report"]

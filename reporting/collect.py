@@ -1,0 +1,354 @@
+"""Load training run directories into one study: runs grouped by method (and variant) and seed.
+
+Only result files are read: ``run.json`` (the spec), ``results.parquet``,
+``predictions.parquet``, ``online/online_episodes.parquet`` (or
+``online_summary.json``) and, for the memory figure only, the final
+checkpoint. Nothing is recomputed, so a report is as cheap to rerun as it is
+to read.
+
+Rules, checked here so every later step can rely on them:
+
+* every path is a run directory (has ``run.json``) or a folder of them such
+  as ``<store>/runs`` (expanded);
+* all runs share one scene order: Table I's columns are 1~first .. 1~last,
+  and runs trained in another order cannot share them;
+* a run is *complete* when its results hold every stage 1..len(scenes);
+  only complete runs enter tables and figures, the others are listed;
+  with no complete run at all there is nothing to report (an error);
+* runs of one method with different settings (say two EWC lambdas) are
+  separate *variants*, labelled by the settings that differ, never averaged
+  together; two runs of one variant with the same seed are an error.
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import pyarrow.parquet as pq
+
+from pipeline.keys import content_key
+from reporting.errors import ReportError
+from reporting.paper import method_rank, paper_method
+from training.run_dir import RunDir, RunSpec
+
+#: results.parquet columns the report needs
+RESULT_COLUMNS = ("stage", "stage_scene", "eval_scene", "sr", "gc_waypoint_cos", "stage_seconds", "stage_steps")
+#: methods whose checkpoints hold a replay memory worth drawing
+MEMORY_METHODS = ("hyp", "euc", "visfeat", "tiny-er")
+ONLINE_DIR = "online"
+
+
+@dataclass
+class OnlineRecord:
+    """A run's closed-loop episodes (the rows of ``online_episodes.parquet``)."""
+
+    rows: list[dict[str, Any]]
+    source: Path
+
+
+@dataclass
+class RunRecord:
+    """One training run as the report sees it."""
+
+    path: Path
+    run_id: str
+    spec: RunSpec
+    rows: list[dict[str, Any]]
+    predictions: list[dict[str, Any]] = field(default_factory=list)
+    online: OnlineRecord | None = None
+    online_note: str | None = None
+
+    @property
+    def method(self) -> str:
+        return self.spec.method
+
+    @property
+    def seed(self) -> int:
+        return self.spec.seed
+
+    @property
+    def stages_done(self) -> list[int]:
+        return sorted({int(r["stage"]) for r in self.rows})
+
+    @property
+    def complete(self) -> bool:
+        return self.stages_done == list(range(1, len(self.spec.scenes) + 1))
+
+    @property
+    def wall_seconds(self) -> float:
+        """Training plus evaluation time: stage_seconds + eval_seconds, once per stage."""
+        per_stage: dict[int, float] = {}
+        for r in self.rows:
+            per_stage[int(r["stage"])] = float(r.get("stage_seconds") or 0.0) + float(r.get("eval_seconds") or 0.0)
+        return sum(per_stage.values())
+
+    def stage_rows(self, stage: int) -> list[dict[str, Any]]:
+        return [r for r in self.rows if int(r["stage"]) == stage]
+
+    def final_checkpoint(self) -> Path | None:
+        """The checkpoint after the last stage (``stage-NN-<scene>.pt``), or ``latest.pt`` when that is missing."""
+        n = len(self.spec.scenes)
+        ck = RunDir(self.path).checkpoints
+        stage_file = ck / f"stage-{n:02d}-{self.spec.scenes[-1]}.pt"
+        if stage_file.exists():
+            return stage_file
+        latest = ck / "latest.pt"
+        return latest if latest.exists() and self.complete else None
+
+
+@dataclass
+class MethodGroup:
+    """The runs of one method and one set of settings, one per seed."""
+
+    method: str
+    variant: str  #: "" or the settings that tell this variant apart from the method's others
+    runs: list[RunRecord]
+
+    @property
+    def label(self) -> str:
+        """The paper's row label, plus the variant's settings when the method has several."""
+        base = paper_method(self.method).label
+        return f"{base} [{self.variant}]" if self.variant else base
+
+    @property
+    def short(self) -> str:
+        base = paper_method(self.method).short
+        return f"{base} [{self.variant}]" if self.variant else base
+
+    @property
+    def key(self) -> str:
+        """A unique id: the method id, with the variant when there is one."""
+        return f"{self.method}[{self.variant}]" if self.variant else self.method
+
+    @property
+    def reference(self) -> bool:
+        return paper_method(self.method).reference
+
+    @property
+    def seeds(self) -> list[int]:
+        return [r.seed for r in self.runs]
+
+    @property
+    def settings_key(self) -> str:
+        """The training settings shared across methods (preset, policy, train): equal keys make two methods comparable."""
+        s = self.runs[0].spec
+        return content_key({"preset": s.preset, "policy": s.policy, "train": s.train})
+
+
+@dataclass
+class Study:
+    """Everything the report shows, grouped and validated."""
+
+    scenes: tuple[str, ...]
+    groups: list[MethodGroup]
+    incomplete: list[RunRecord]
+
+    @property
+    def runs(self) -> list[RunRecord]:
+        return [r for g in self.groups for r in g.runs]
+
+    @property
+    def all_runs(self) -> list[RunRecord]:
+        return sorted(self.runs + self.incomplete, key=lambda r: (method_rank(r.method), r.method, r.seed, r.run_id))
+
+    def groups_of(self, method: str) -> list[MethodGroup]:
+        return [g for g in self.groups if g.method == method]
+
+    def first_group(self, method: str) -> MethodGroup | None:
+        gs = self.groups_of(method)
+        return gs[0] if gs else None
+
+    @property
+    def stage_labels(self) -> list[str]:
+        return [f"1~{s}" for s in self.scenes]
+
+
+def expand_paths(paths: Sequence[Path]) -> list[Path]:
+    """Run directories from the arguments: a run dir itself, or every run dir directly inside a folder."""
+    out: list[Path] = []
+    for p in paths:
+        p = Path(p)
+        if (p / "run.json").is_file():
+            out.append(p)
+            continue
+        if p.is_dir():
+            children = sorted(c for c in p.iterdir() if (c / "run.json").is_file())
+            if children:
+                out += children
+                continue
+            raise ReportError(
+                f"{p}: not a training run directory (no run.json) and holds none; pass run directories under "
+                "<store>/runs/ (the path `hyperdcm-pipe train` printed) or <store>/runs itself"
+            )
+        raise ReportError(f"{p}: no such directory; pass run directories under <store>/runs/ or <store>/runs itself")
+    seen: set[Path] = set()
+    unique = []
+    for p in out:
+        rp = p.resolve()
+        if rp not in seen:
+            seen.add(rp)
+            unique.append(p)
+    return unique
+
+
+def _read_parquet_rows(path: Path, what: str) -> list[dict[str, Any]]:
+    try:
+        return pq.read_table(path).to_pylist()
+    except Exception as exc:  # pyarrow raises several types for damaged files
+        raise ReportError(f"{path}: unreadable {what} ({exc}); rerun the training command to rewrite it, or leave this run out") from None
+
+
+def _load_online(path: Path, spec: RunSpec, run_id: str) -> tuple[OnlineRecord | None, str | None]:
+    """A run's online episodes, with a note when absent or ambiguous."""
+    folder = path / ONLINE_DIR
+    pq_path = folder / "online_episodes.parquet"
+    js_path = folder / "online_summary.json"
+    rows: list[dict[str, Any]] | None = None
+    source = pq_path
+    if pq_path.is_file():
+        rows = _read_parquet_rows(pq_path, "online episodes table")
+    elif js_path.is_file():
+        return None, f"{js_path} has aggregates only; online_episodes.parquet is needed to average per run"
+    if rows is None:
+        return None, "no online results"
+    labels = sorted({str(r.get("method")) for r in rows})
+    if len(labels) > 1:
+        mine = {run_id, spec.method, path.name, str(path)}
+        picked = [r for r in rows if str(r.get("method")) in mine]
+        if not picked:
+            return None, f"{pq_path} holds methods {', '.join(labels)}, none of them this run ({run_id})"
+        rows = picked
+    if not rows:
+        return None, f"{pq_path} has no episodes"
+    return OnlineRecord(rows, source), None
+
+
+def load_run(path: Path) -> RunRecord:
+    """One run directory: its spec, result rows, predictions and online episodes (whichever exist)."""
+    run_dir = RunDir(path)
+    if not run_dir.spec_path.is_file():
+        raise ReportError(f"{path}: not a training run directory (no run.json); pass directories under <store>/runs/")
+    spec = run_dir.spec()
+    rows = _read_parquet_rows(run_dir.results_parquet, "results table") if run_dir.results_parquet.is_file() else []
+    if rows:
+        missing = [c for c in RESULT_COLUMNS if c not in rows[0]]
+        if missing:
+            raise ReportError(f"{run_dir.results_parquet}: columns {', '.join(missing)} missing; was it written by this version's trainer?")
+    preds = _read_parquet_rows(run_dir.predictions_parquet, "predictions table") if run_dir.predictions_parquet.is_file() else []
+    online, note = _load_online(run_dir.path, spec, run_dir.run_id)
+    return RunRecord(path=run_dir.path, run_id=run_dir.run_id, spec=spec, rows=rows, predictions=preds, online=online, online_note=note)
+
+
+def _config_signature(spec: RunSpec) -> dict[str, Any]:
+    """What must agree for two runs to be seeds of one variant: everything but the seed."""
+    return {
+        "preset": spec.preset,
+        "policy": spec.policy,
+        "train": spec.train,
+        "method": spec.method_config,
+        "inputs": spec.inputs,
+    }
+
+
+def _flatten(d: Any, prefix: str = "") -> dict[str, Any]:
+    if isinstance(d, dict):
+        out: dict[str, Any] = {}
+        for k, v in d.items():
+            out.update(_flatten(v, f"{prefix}.{k}" if prefix else str(k)))
+        return out
+    return {prefix: d}
+
+
+def _variant_labels(signatures: list[dict[str, Any]]) -> list[str]:
+    """For several variants of one method: the settings that differ, ``key=value`` (inputs by a short hash)."""
+    flats = []
+    for sig in signatures:
+        flat = _flatten({k: v for k, v in sig.items() if k != "inputs"})
+        flat["inputs"] = content_key(sig["inputs"])[:8]
+        flats.append(flat)
+    keys = sorted({k for f in flats for k in f})
+    differ = [k for k in keys if len({json.dumps(f.get(k), sort_keys=True) for f in flats}) > 1]
+    labels = []
+    for f in flats:
+        parts = [f"{k}={json.dumps(f.get(k)) if not isinstance(f.get(k), str) else f.get(k)}" for k in differ[:3]]
+        if len(differ) > 3:
+            parts.append(f"+{len(differ) - 3} more")
+        labels.append(", ".join(parts))
+    return labels
+
+
+def settings_diff(groups: Sequence[MethodGroup]) -> list[str]:
+    """The preset/policy/train fields whose values differ between ``groups`` (dotted names, sorted)."""
+    flats = [_flatten({"preset": g.runs[0].spec.preset, "policy": g.runs[0].spec.policy, "train": g.runs[0].spec.train}) for g in groups]
+    keys = sorted({k for f in flats for k in f})
+    return [k for k in keys if len({json.dumps(f.get(k), sort_keys=True) for f in flats}) > 1]
+
+
+def build_study(records: Sequence[RunRecord]) -> Study:
+    """Check the rules of the module docstring and group the complete runs."""
+    if not records:
+        raise ReportError("no runs given; pass run directories under <store>/runs/ (or <store>/runs itself)")
+    orders: dict[tuple[str, ...], list[str]] = {}
+    for r in records:
+        orders.setdefault(tuple(r.spec.scenes), []).append(r.run_id)
+    if len(orders) > 1:
+        desc = "; ".join(f"{','.join(o)}: {', '.join(ids)}" for o, ids in orders.items())
+        raise ReportError(f"runs were trained in different scene orders and cannot share a table ({desc}); report each order separately")
+    scenes = next(iter(orders))
+    complete = [r for r in records if r.complete]
+    incomplete = [r for r in records if not r.complete]
+    if not complete:
+        desc = ", ".join(f"{r.run_id} ({len(r.stages_done)}/{len(scenes)} stages)" for r in records)
+        raise ReportError(
+            f"no run has finished all {len(scenes)} stages yet: {desc}; rerun each run's `hyperdcm-pipe train` command "
+            "to resume it, then report again"
+        )
+    by_method: dict[str, dict[str, list[RunRecord]]] = {}
+    sigs: dict[str, dict[str, dict[str, Any]]] = {}
+    for r in complete:
+        sig = _config_signature(r.spec)
+        key = content_key(sig)
+        by_method.setdefault(r.method, {}).setdefault(key, []).append(r)
+        sigs.setdefault(r.method, {})[key] = sig
+    groups: list[MethodGroup] = []
+    for method, variants in by_method.items():
+        keys = list(variants)
+        labels = _variant_labels([sigs[method][k] for k in keys]) if len(keys) > 1 else [""]
+        for k, label in zip(keys, labels):
+            runs = sorted(variants[k], key=lambda r: r.seed)
+            for a, b in zip(runs, runs[1:]):
+                if a.seed == b.seed:
+                    raise ReportError(
+                        f"runs {a.run_id} and {b.run_id} are the same method, settings and seed {a.seed}; pass only one of them"
+                    )
+            groups.append(MethodGroup(method, label, runs))
+    groups.sort(key=lambda g: (method_rank(g.method), g.method, g.variant))
+    return Study(scenes=tuple(scenes), groups=groups, incomplete=incomplete)
+
+
+def load_study(paths: Sequence[Path]) -> Study:
+    """Expand, load and group: the single entry point of this module."""
+    return build_study([load_run(p) for p in expand_paths(paths)])
+
+
+def memory_summary(run: RunRecord) -> tuple[dict[str, Any] | None, str | None]:
+    """The replay memory after the last stage (``training.memory_view``), or why there is none.
+
+    Needs torch to read the checkpoint; without it the figure is skipped with a note.
+    """
+    path = run.final_checkpoint()
+    if path is None:
+        return None, f"{run.run_id}: no final checkpoint in {RunDir(run.path).checkpoints}"
+    try:
+        from training.checkpoint import load_checkpoint
+        from training.memory_view import memory_from_checkpoint
+    except ImportError as exc:
+        return None, f"{run.run_id}: reading checkpoints needs torch ({exc})"
+    try:
+        return memory_from_checkpoint(load_checkpoint(path), run.spec), None
+    except Exception as exc:  # a damaged or foreign checkpoint must not stop the report
+        return None, f"{run.run_id}: {path.name} unreadable ({type(exc).__name__}: {exc})"

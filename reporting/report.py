@@ -1,0 +1,260 @@
+"""``write_report``: the study report (REPORT.md, a self-contained REPORT.html, PNG figures) from result files.
+
+Order of work: load and validate the runs (:mod:`reporting.collect`, which
+raises before anything is written), compute the tables, draw the figures
+into ``<out>/figures/`` (each PNG atomically), then write REPORT.html and
+last REPORT.md, both atomically. A rerun overwrites all of them and removes
+a figure of a previous report that this one no longer draws (say the
+embedding map when no store is given), so the folder never shows a stale
+figure as current.
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import time
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+from pipeline.errors import HyperdcmError
+from pipeline.store import ArtifactStore
+from reporting.collect import MEMORY_METHODS, ONLINE_DIR, Study, load_study, memory_summary, settings_diff
+from reporting.document import Bullets, Code, Details, Document, Figure, Heading, Paragraph, Table
+from reporting.paper import PAPER_METHODS, PAPER_TABLE_I, PAPER_TABLE_I_COLUMNS, PAPER_TABLE_II, TABLE_I_SOURCE, TABLE_II_SOURCE
+from reporting.provenance import caller_value, machine, now_utc, package_versions, run_config
+from reporting.render import render_html, render_markdown, write_atomic
+from reporting.summary import sampling_noise, summary_paragraph
+from reporting.tables import ResultTable, table_one, table_two
+
+REPORT_MD = "REPORT.md"
+REPORT_HTML = "REPORT.html"
+FIG_DIR = "figures"
+#: every figure a report may draw; the ones not drawn this time are removed from FIG_DIR
+FIGURE_FILES = ("forgetting.png", "sr_seen.png", "gc_cosine.png", "training_cost.png", "embeddings.png", "waypoints.png", "memory.png")
+
+
+def _cells(table: ResultTable, row: int) -> list[str]:
+    out = []
+    for j, (col, cell) in enumerate(zip(table.columns, table.rows[row].cells)):
+        text = cell.fmt(col.digits)
+        out.append(f"**{text}**" if table.is_best(row, j) else text)
+    return out
+
+
+def _paper(v: float | None, digits: int = 1) -> str:
+    return "–" if v is None else f"{v:.{digits}f}"
+
+
+def _distinct(values: Sequence[Any]) -> str:
+    seen = list(dict.fromkeys(str(v) for v in values))
+    return " / ".join(seen) if seen else "?"
+
+
+def _table_one_blocks(study: Study, t1: ResultTable) -> list[Any]:
+    runs = study.runs
+    deltas = _distinct([r.spec.train.get("success_delta", "?") for r in runs])
+    fractions = _distinct([f"{100 * float(r.spec.train.get('success_fraction', 0.9)):g}" for r in runs])
+    n_cases = sorted({int(row["n_cases"]) for r in runs for row in r.rows if row.get("n_cases")})
+    cases = _distinct(n_cases)
+    first, last = study.stage_labels[0], study.stage_labels[-1]
+    explain = Paragraph(
+        f"SR(1~X) is the success rate averaged over scenes 1..X, evaluated with the checkpoint after stage X "
+        f"(scene order {' → '.join(study.scenes)}). A test case succeeds when more than {fractions} % of the 8 sampled "
+        f"waypoints lie within {deltas} waypoint-spacing units of the true ones; {cases} fixed test cases per scene. "
+        f"Drop = SR({first}) − SR({last}). Cells: mean ± sample std over the n seeds (std only for n ≥ 2). "
+        "**Bold**: the best continual-learning method per column (highest SR, lowest Drop), judged on the printed "
+        "values; Joint, the upper bound, is not ranked, as in the paper. The last column is the paper's Drop on its "
+        "real data (SACSoN + RECON), for orientation only."
+    )
+    header = ["Method", "id", "n", *[c.name for c in t1.columns[:-1]], "Drop ↓", "Paper Drop ↓ (real data)"]
+    rows = []
+    for i, r in enumerate(t1.rows):
+        paper = _paper(r.paper[5]) if r.paper else "–"
+        rows.append([r.group.label, f"`{r.group.key}`", str(r.n_seeds), *_cells(t1, i), paper])
+    ours = Table(header, rows, caption=f"Table I analog: offline SR % per stage and Drop, {len(runs)} runs.", align=["l", "l", *["r"] * (len(header) - 2)])
+    paper_rows = [[m.label, *[_paper(v) for v in PAPER_TABLE_I[m.method]]] for m in PAPER_METHODS]
+    paper = Table(["Method (paper)", *PAPER_TABLE_I_COLUMNS[:-1], "Drop ↓"], paper_rows, caption=f"The paper's numbers, for orientation: {TABLE_I_SOURCE}. Not comparable with ours: other data, robots and scale.")
+    blocks: list[Any] = [Heading("Table I analog: offline success rate and forgetting"), explain, ours]
+    diff = settings_diff(study.groups)
+    if diff:
+        blocks.append(Paragraph(f"Caution: the rows were not all trained with the same settings; they differ in {', '.join(f'`{d}`' for d in diff)}. Compare rows with equal settings only (see Provenance)."))
+    return [*blocks, paper]
+
+
+def _table_two_blocks(study: Study) -> list[Any]:
+    t2, missing = table_two(study)
+    blocks: list[Any] = [Heading("Table II analog: closed-loop navigation in the simulator")]
+    where = f"`<run>/{ONLINE_DIR}/online_episodes.parquet`"
+    if t2 is None:
+        blocks.append(Paragraph(f"No run has closed-loop results ({where}, as `evaluation.online.OnlineResults.write` writes them), so there is no Table II analog yet."))
+    else:
+        blocks.append(
+            Paragraph(
+                "Per run, over all its episodes: SR % (reached the goal), SPL % (success weighted by shortest path / "
+                "driven path) and collisions per metre driven (`evaluation.metrics`); then mean ± sample std over the "
+                "runs (seeds) that have online results (n). **Bold**: best continual-learning method per column. The "
+                "paper's columns are its Habitat numbers, for orientation only."
+            )
+        )
+        header = ["Method", "id", "n", "SR % ↑", "SPL % ↑", "Collisions/m ↓", "Episodes", "Paper SR", "Paper SPL", "Paper coll./m"]
+        rows = []
+        for i, r in enumerate(t2.rows):
+            p = r.paper
+            episodes = sum(len(run.online.rows) for run in r.group.runs if run.online is not None)
+            rows.append(
+                [r.group.label, f"`{r.group.key}`", str(r.cells[0].n), *_cells(t2, i), str(episodes),
+                 _paper(p[0] if p else None), _paper(p[1] if p else None), _paper(p[2] if p else None, 2)]
+            )  # fmt: skip
+        blocks.append(Table(header, rows, caption="Table II analog: closed-loop SR, SPL and collisions per metre (Episodes: all runs together).", align=["l", "l", *["r"] * 8]))
+    if missing:
+        items = [f"`{r.run_id}` ({r.method}, seed {r.seed}): {r.online_note or 'no online results'}" for r in missing]
+        blocks += [Paragraph(f"Runs without online results ({len(missing)}), left out of this table:"), Bullets(items)]
+    paper_rows = [[m.label, *[_paper(v, 2 if k == 2 else 1) for k, v in enumerate(PAPER_TABLE_II[m.method])]] for m in PAPER_METHODS if m.method in PAPER_TABLE_II]
+    blocks.append(Table(["Method (paper)", "SR ↑", "SPL ↑", "Collision ↓"], paper_rows, caption=f"The paper's numbers, for orientation: {TABLE_II_SOURCE}."))
+    return blocks
+
+
+def _figure_blocks(study: Study, out_dir: Path, store: ArtifactStore | None) -> tuple[list[Any], set[str]]:
+    """Draw every figure that the inputs allow; a note for each that cannot be drawn."""
+    blocks: list[Any] = [Heading("Figures")]
+    written: set[str] = set()
+    if importlib.util.find_spec("matplotlib") is None:
+        blocks.append(Paragraph("matplotlib is not installed, so there are no figures; install it with `pip install -e \".[ml]\"` and rerun."))
+        return blocks, written
+    from reporting import figures as F
+    from reporting.embeddings import load_embeddings
+
+    fig_dir = out_dir / FIG_DIR
+
+    def add(title: str, name: str, caption: str | None, note: str) -> None:
+        blocks.append(Heading(title, 3))
+        if caption is None:
+            blocks.append(Paragraph(f"Not drawn: {note}"))
+        else:
+            written.add(name)
+            blocks.append(Figure(f"{FIG_DIR}/{name}", caption, alt=title))
+
+    add("Forgetting curves", "forgetting.png", F.forgetting_curves(study, fig_dir / "forgetting.png"), "")
+    add("SR(1~X) per stage", "sr_seen.png", F.sr_seen_curves(study, fig_dir / "sr_seen.png"), "")
+    add("Goal-conditioned cosine similarity (Fig. 5 analog)", "gc_cosine.png", F.gc_cosine(study, fig_dir / "gc_cosine.png"), "")
+    add(
+        "Training cost per stage (Fig. 6 analog)", "training_cost.png",
+        F.training_cost(study, fig_dir / "training_cost.png"), "neither a `joint` nor a `hyp` run is among the complete runs.",
+    )  # fmt: skip
+    if store is None:
+        add("Scene embeddings (Fig. 2 analog)", "embeddings.png", None, "no artifact store was given (pass `--artifacts DIR` or run inside the project), so the embeddings cannot be read.")
+    else:
+        try:
+            emb = load_embeddings(store, study)
+        except HyperdcmError as exc:
+            add("Scene embeddings (Fig. 2 analog)", "embeddings.png", None, str(exc))
+        else:
+            cap = F.embedding_map(emb, fig_dir / "embeddings.png")
+            keys = "; ".join(f"{s}: {', '.join(k[:12] for k in p.keys)}" for s, p in emb.scenes.items())
+            add("Scene embeddings (Fig. 2 analog)", "embeddings.png", f"{cap} project entries: {keys}." + (" " + " ".join(n + "." for n in emb.notes) if emb.notes else ""), "")
+    add(
+        "Predicted vs true waypoints (Fig. 4 analog)", "waypoints.png", F.waypoints(study, fig_dir / "waypoints.png"),
+        "no complete `none` or `hyp` run has predictions.parquet rows for the final stage.",
+    )  # fmt: skip
+    items, notes = [], []
+    for g in study.groups:
+        if g.method in MEMORY_METHODS:
+            summary, note = memory_summary(g.runs[0])
+            if summary is not None:
+                items.append((g, g.runs[0], summary))
+            elif note:
+                notes.append(note)
+    cap = F.memory_composition(items, study.scenes, fig_dir / "memory.png") if items else None
+    if cap is not None:
+        cap += " Drawn for the lowest seed of each method: " + ", ".join(f"`{r.run_id}`" for _, r, _ in items) + "."
+    if cap is not None and notes:
+        cap += " Not shown: " + "; ".join(notes) + "."
+    add("Replay memory composition", "memory.png", cap, "; ".join(notes) if notes else f"no complete run of a replay method ({', '.join(MEMORY_METHODS)}).")
+    return blocks, written
+
+
+def _incomplete_blocks(study: Study) -> list[Any]:
+    if not study.incomplete:
+        return []
+    rows = [[f"`{r.run_id}`", r.method, str(r.seed), f"{len(r.stages_done)}/{len(r.spec.scenes)}", str(r.path)] for r in study.incomplete]
+    return [
+        Heading("Incomplete runs"),
+        Paragraph("These runs have not finished every stage and are left out of every table and figure; rerun their `hyperdcm-pipe train` command to resume them."),
+        Table(["Run", "Method", "Seed", "Stages done", "Path"], rows, align=["l", "l", "r", "r", "l"]),
+    ]
+
+
+def _provenance_blocks(study: Study, out_dir: Path, provenance: Mapping[str, Any] | None, started: str, seconds: float, store: ArtifactStore | None) -> list[Any]:
+    blocks: list[Any] = [Heading("Provenance")]
+    if provenance:
+        blocks += [Heading("Caller", 3), Table(["Key", "Value"], [[str(k), caller_value(v)] for k, v in provenance.items()], align=["l", "l"])]
+    info = [
+        ["generated", started],
+        ["report generation", f"{seconds:.1f} s"],
+        ["output", str(out_dir)],
+        ["artifact store", str(store.root) if store is not None else "none given"],
+    ]
+    blocks += [Heading("Report", 3), Table(["Key", "Value"], info, align=["l", "l"])]
+    blocks += [Heading("Machine", 3), Table(["Key", "Value"], [[k, str(v)] for k, v in machine().items()], align=["l", "l"])]
+    blocks += [Heading("Packages", 3), Table(["Package", "Version"], [[k, v] for k, v in package_versions().items()], align=["l", "l"])]
+    runs = study.all_runs
+    total = sum(r.wall_seconds for r in runs)
+    variant = {id(r): g.variant for g in study.groups for r in g.runs}
+    rows = [
+        [f"`{r.run_id}`", r.method, variant.get(id(r), "") or "–", str(r.seed), r.spec.preset, f"{len(r.stages_done)}/{len(r.spec.scenes)}", f"{r.wall_seconds:.1f}", str(r.path)]
+        for r in runs
+    ]
+    blocks += [
+        Heading("Runs", 3),
+        Paragraph(f"Wall time per run = the sum over its stages of training (`stage_seconds`) and evaluation (`eval_seconds`); {total:.1f} s over all {len(runs)} runs. Seeds: {', '.join(sorted({str(r.seed) for r in runs}))}."),
+        Table(["Run", "Method", "Variant", "Seed", "Preset", "Stages", "Wall s", "Path"], rows, align=["l", "l", "l", "r", "l", "r", "r", "l"]),
+        Paragraph("Each run's full configuration and the artifact keys it read (`hyperdcm-pipe cache show KEY` prints an input's manifest):"),
+    ]
+    blocks += [Details(f"{r.run_id} ({r.method}, seed {r.seed})", [Code(run_config(r), "json")]) for r in runs]
+    return blocks
+
+
+def write_report(runs: Sequence[Path], out_dir: Path, store: ArtifactStore | None = None, provenance: dict | None = None) -> Path:
+    """Write REPORT.md, REPORT.html and figures/*.png for ``runs`` into ``out_dir``; return REPORT.md's path.
+
+    ``runs``: run directories or folders of them (``<store>/runs``). ``store``:
+    the artifact store, for the embedding map (skipped with a note without
+    it). ``provenance``: extra key/values for the provenance section (the
+    demo passes its command line and total wall time). Raises
+    :class:`reporting.errors.ReportError` (before writing anything) for paths
+    that are not runs, mixed scene orders, or when no run is complete.
+    """
+    t0 = time.perf_counter()
+    started = now_utc()
+    study = load_study(runs)
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    t1 = table_one(study)
+    n_cases = sorted({int(row["n_cases"]) for r in study.runs for row in r.rows if row.get("n_cases")})
+    doc = Document("HyperDCM study report")
+    methods = len({g.method for g in study.groups})
+    doc.add(
+        Paragraph(
+            f"Generated {started} from {len(study.all_runs)} training runs ({len(study.runs)} complete) of {methods} "
+            f"methods, scenes trained in the order {' → '.join(study.scenes)}. Every number is computed from the runs' "
+            "result files (results.parquet, predictions.parquet, online results, checkpoints) and the artifact store."
+        ),
+        Heading("Summary"),
+        Paragraph(summary_paragraph(study, t1)),
+    )
+    if n_cases:
+        doc.add(Paragraph(f"Sampling noise for scale: with {n_cases[0]} test cases per scene, one scene's SR has a binomial std of up to {sampling_noise(n_cases[0]):.1f} points."))
+    doc.add(*_table_one_blocks(study, t1))
+    doc.add(*_table_two_blocks(study))
+    fig_blocks, written = _figure_blocks(study, out_dir, store)
+    doc.add(*fig_blocks)
+    doc.add(*_incomplete_blocks(study))
+    doc.add(*_provenance_blocks(study, out_dir, provenance, started, time.perf_counter() - t0, store))
+    for name in FIGURE_FILES:
+        if name not in written:
+            (out_dir / FIG_DIR / name).unlink(missing_ok=True)
+    write_atomic(out_dir / REPORT_HTML, render_html(doc, out_dir))
+    md = out_dir / REPORT_MD
+    write_atomic(md, render_markdown(doc))
+    return md

@@ -1,0 +1,93 @@
+"""What the study runs: every Table I method x seeds on the five demo scenes, in two sizes.
+
+``demo`` is the real comparison at the ``cpu`` preset's defaults (12 epochs
+per scene, 96 test cases per scene, the full simulator scenes). ``quick`` is
+a smoke look at the same pipeline: small scenes (5 short trajectories each),
+2 epochs per scene, 24 test cases, 2 closed-loop episodes per scene. Its
+numbers only show that every part runs; they are not a result.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+
+from pipeline.template import DEMO_SCENES
+from sim.config import SimConfig
+
+#: the rows of the paper's Table I, in its order (upper bound first)
+TABLE_I_METHODS: tuple[str, ...] = ("joint", "none", "ewc", "si", "lwf", "tiny-er", "visfeat", "euc", "hyp")
+
+#: epochs per scene the cpu preset trains when the plan does not say (training.launch.DEFAULT_EPOCHS)
+_CPU_EPOCHS = 12
+
+
+@dataclass(frozen=True)
+class TrainJob:
+    """One training run of the study (and its closed-loop evaluation)."""
+
+    method: str
+    seed: int
+    scenes: tuple[str, ...]
+    preset: str
+    epochs_per_scene: int | None
+    #: ``--set`` overrides of the run (policy./train./method. sections)
+    sets: tuple[str, ...]
+    online_episodes: int
+
+    @property
+    def label(self) -> str:
+        return f"{self.method}/seed{self.seed}"
+
+    def units(self) -> float:
+        """Relative amount of training work, for the ETA: scene-epochs (joint retrains all seen scenes)."""
+        epochs = self.epochs_per_scene or _CPU_EPOCHS
+        n = len(self.scenes)
+        return float(epochs * (n * (n + 1) / 2 if self.method == "joint" else n))
+
+
+@dataclass(frozen=True)
+class StudyPlan:
+    name: str
+    data_dir: Path
+    sim: SimConfig
+    sim_seed: int = 0
+    methods: tuple[str, ...] = TABLE_I_METHODS
+    seeds: tuple[int, ...] = (0,)
+    scenes: tuple[str, ...] = DEMO_SCENES
+    preset: str = "cpu"
+    epochs_per_scene: int | None = None
+    train_sets: tuple[str, ...] = ()
+    #: closed-loop episodes per scene and run (5 x 5 scenes: ~50 s per run on one core)
+    online_episodes: int = 5
+    #: project-config overrides (``--set`` strings), e.g. pointing the scenes at this plan's recordings
+    project_sets: tuple[str, ...] = field(default=())
+
+    def jobs(self) -> list[TrainJob]:
+        """All runs, the most work first (joint), so the pool's last job is a short one."""
+        jobs = [
+            TrainJob(m, s, self.scenes, self.preset, self.epochs_per_scene, self.train_sets, self.online_episodes)
+            for s in self.seeds
+            for m in self.methods
+        ]
+        return sorted(jobs, key=lambda j: -j.units())
+
+    def with_seeds(self, n: int) -> StudyPlan:
+        return replace(self, seeds=tuple(range(n)))
+
+
+def demo_plan(data_dir: Path = Path("data/sim")) -> StudyPlan:
+    return StudyPlan(name="demo", data_dir=data_dir, sim=SimConfig())
+
+
+def quick_plan(data_dir: Path = Path("data/sim-quick")) -> StudyPlan:
+    scenes = DEMO_SCENES
+    return StudyPlan(
+        name="quick",
+        data_dir=data_dir,
+        sim=SimConfig(recordings_per_scene=1, trajectories_per_scene=5, leg_min_s=8.0, leg_max_s=12.0),
+        epochs_per_scene=2,
+        train_sets=("train.eval_cases=24", "train.checkpoint_every_epochs=0"),
+        online_episodes=2,
+        project_sets=tuple(f'scenes.{s}.recordings=["{(data_dir / s).as_posix()}/*.mcap"]' for s in scenes),
+    )

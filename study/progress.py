@@ -1,0 +1,89 @@
+"""Progress of a study: which job is at which stage, and an ETA from the training work done so far."""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+from study.plan import TrainJob
+
+
+def _duration(seconds: float) -> str:
+    seconds = max(0, int(round(seconds)))
+    m, s = divmod(seconds, 60)
+    return f"{m}m{s:02d}s" if m else f"{s}s"
+
+
+@dataclass
+class StudyProgress:
+    """Counts scene-epochs (the unit of :meth:`TrainJob.units`) and extrapolates the rate.
+
+    The ETA assumes the remaining work trains at the rate measured so far;
+    methods whose steps cost more (EWC, SI) make it optimistic while they run.
+    """
+
+    jobs: list[TrainJob]
+    echo: Callable[[str], None]
+    every_s: float = 20.0
+    started: float = field(default_factory=time.perf_counter)
+    done_units: dict[str, float] = field(default_factory=dict)
+    finished: set[str] = field(default_factory=set)
+    #: jobs found complete in the store: no work, so they leave the ETA's totals
+    cached: set[str] = field(default_factory=set)
+    where: dict[str, str] = field(default_factory=dict)
+    _last_line: float = 0.0
+    _first_epoch_at: float | None = None
+
+    @property
+    def total_units(self) -> float:
+        return sum(j.units() for j in self.jobs if j.label not in self.cached)
+
+    def _units_of(self, label: str) -> float:
+        return next(j.units() for j in self.jobs if j.label == label)
+
+    def eta(self) -> str:
+        done = sum(self.done_units.values())
+        if done <= 0 or self._first_epoch_at is None:
+            return "ETA: measuring"
+        rate = done / max(time.perf_counter() - self._first_epoch_at, 1e-6)
+        return f"ETA ~{_duration((self.total_units - done) / rate)}"
+
+    def status_line(self) -> str:
+        elapsed = _duration(time.perf_counter() - self.started)
+        running = ", ".join(f"{k} {v}" for k, v in sorted(self.where.items()) if k not in self.finished)
+        return f"[{len(self.finished)}/{len(self.jobs)} runs done, {elapsed}, {self.eta()}] {running}"
+
+    def handle(self, event: tuple) -> None:
+        kind, label = event[0], event[1]
+        if kind == "start":
+            self.where[label] = "starting"
+            self.echo(f"{label}: run {event[2]}")
+        elif kind == "epoch":
+            _, _, stage, epoch, epochs, scenes_trained = event
+            if self._first_epoch_at is None:
+                self._first_epoch_at = time.perf_counter()
+            self.done_units[label] = self.done_units.get(label, 0.0) + scenes_trained
+            self.where[label] = f"stage {stage + 1} epoch {epoch}/{epochs}"
+            if epoch == epochs:
+                self.echo(f"{label}: stage {stage + 1} trained  {self.status_line()}")
+                self._last_line = time.perf_counter()
+        elif kind == "online":
+            self.where[label] = "closed-loop evaluation"
+        self.tick()
+
+    def job_done(self, label: str, note: str, trained: bool = True) -> None:
+        self.finished.add(label)
+        if trained:
+            self.done_units[label] = self._units_of(label)
+        else:
+            self.cached.add(label)
+            self.done_units.pop(label, None)
+        self.where.pop(label, None)
+        self.echo(f"{label}: {note}  {self.status_line()}")
+        self._last_line = time.perf_counter()
+
+    def tick(self) -> None:
+        if time.perf_counter() - self._last_line >= self.every_s:
+            self.echo(self.status_line())
+            self._last_line = time.perf_counter()

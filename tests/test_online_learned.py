@@ -1,0 +1,355 @@
+"""Learned policies of training runs in closed loop (`hyperdcm-pipe eval online RUN`).
+
+One tiny real run is built once for the module: simulator scenes A and B
+(seed 3), `decode`, then `train --method none` over A,B for one epoch per
+scene with a tiny cpu preset, in process. Against it:
+
+(a) the adapter's EMA weights and sampler reproduce the trainer's offline
+    evaluation: the run's stored metrics, and the sampled waypoints of
+    :func:`training.evaluate.evaluate_cases` for the same inputs and seed;
+(b) a view rendered online is preprocessed into exactly the tensor training
+    made of the same camera image (the real decode stage's frame, and the
+    decode functions applied by hand for a camera size that needs a crop);
+(c) waypoints in scene B's odometry frame are rotated by its +40 deg offset
+    into the base frame -- checked against B's recorded action labels;
+(d) the CLI evaluates the run, writes <run>/online/, reuses it, recomputes
+    on a changed setting;
+(e) clear errors for a directory that is not a run, a missing path, a run
+    without checkpoints and an unfinished run.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from evaluation.learned_policy import (
+    ONLINE_DIR,
+    FramePreprocessor,
+    LearnedPolicyError,
+    evaluate_run_online,
+    load_run,
+    noise_seed,
+    plan_run_evaluation,
+    scene_setup,
+)
+from evaluation.online import RESULT_COLUMNS, OnlineConfig
+
+torch.set_num_threads(1)
+
+SCENES = ["A", "B"]
+SIM_SEED = 3
+TINY = [
+    "policy.image_size=[16,16]",
+    "policy.conv_channels=[8,16]",
+    "policy.encoding_size=16",
+    "policy.mha_num_layers=1",
+    "policy.mha_ff_dim=32",
+    "policy.down_dims=[8,16,32]",
+    "policy.diffusion_step_embed_dim=8",
+    "policy.dist_hidden=[8]",
+    "policy.batch_size=16",
+    "train.eval_cases=8",
+]
+
+
+@pytest.fixture(scope="module")
+def project(tmp_path_factory: pytest.TempPathFactory) -> dict:
+    """A store with decoded scenes A, B and a finished 2-stage `none` run over them."""
+    from cli.session import Session
+    from sim.config import SimConfig
+    from sim.generate import generate_dataset
+    from training.launch import prepare, split_overrides
+
+    root = tmp_path_factory.mktemp("online_learned")
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setenv("HYPERDCM_STATE_DIR", str(tmp_path_factory.mktemp("state")))
+        generate_dataset(root / "data", SCENES, seed=SIM_SEED, config=SimConfig(trajectories_per_scene=3, recordings_per_scene=1, workers=1))
+        scenes = "".join(f'[scenes.{s}]\nrecordings = ["data/{s}/*.mcap"]\n\n' for s in SCENES)
+        (root / "hyperdcm.toml").write_text(f'[project]\nname = "ol"\n\n[store]\npath = "artifacts"\n\n{scenes}')
+        runner = Session(config_path=root / "hyperdcm.toml").runner()
+        runner.run(runner.plan("decode", SCENES))
+        over, _ = split_overrides(TINY)
+        prepared = prepare(runner, "none", SCENES, "cpu", 1, 0, over)
+        prepared.trainer.run()
+        frames = {n.unit.scene: n.entry for n in runner.plan("decode", SCENES).nodes}
+    return {"root": root, "runner": runner, "prepared": prepared, "run": prepared.run_dir.path, "frames": frames}
+
+
+def _recorded_views(entry, n_max: int = 400, exact_only: bool = True) -> tuple[list[int], list[np.ndarray], list[bytes]]:
+    """(frames-table rows, re-rendered views, stored JPEGs) of frames whose camera image re-renders byte for byte.
+
+    Ground truth keeps the pose rounded to 1e-4, so some re-renders differ
+    from the recorded image by a pixel level; those are left out (that is
+    rendering, not preprocessing), the rest must preprocess identically.
+    """
+    import cv2
+    from mcap.reader import make_reader
+    from mcap_ros2.decoder import DecoderFactory
+
+    from evaluation.episodes import view
+    from sim.layout import build_world
+    from sim.recorder import TOPIC_GROUND_TRUTH, TOPIC_IMAGE
+
+    table = entry.read(["timestamp_ns", "image"])
+    gt: dict[int, dict] = {}
+    camera: dict[int, bytes] = {}
+    with open(entry.manifest["source"]["path"], "rb") as f:
+        for _s, ch, msg, ros in make_reader(f, decoder_factories=[DecoderFactory()]).iter_decoded_messages(topics=[TOPIC_GROUND_TRUTH, TOPIC_IMAGE]):
+            if ch.topic == TOPIC_GROUND_TRUTH:
+                gt[msg.log_time] = json.loads(ros.data)["robot"]
+            else:
+                camera[msg.log_time] = bytes(ros.data)
+    world = build_world(entry.manifest["unit"]["scene"], SIM_SEED, 160, 120)
+    rows, views, jpegs = [], [], []
+    for i, (t, jpg) in enumerate(zip(table.column("timestamp_ns").to_pylist(), table.column("image").to_pylist())):
+        if i >= n_max:
+            break
+        r = gt[t]
+        v = view(world, r["x"], r["y"], r["yaw"])
+        ok, enc = cv2.imencode(".jpg", cv2.cvtColor(v, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, 90])
+        if not exact_only or (ok and enc.tobytes() == camera[t]):
+            rows.append(i)
+            views.append(v)
+            jpegs.append(jpg)
+    return rows, views, jpegs
+
+
+# --------------------------------------------------------------------------------- (a)
+
+
+def test_loaded_ema_policy_reproduces_the_trainers_stored_metrics(project: dict) -> None:
+    """load_run's EMA weights are the trainer's evaluated model: its stored stage-2 metrics come out again."""
+    import pyarrow.parquet as pq
+
+    from training.data import BatchAssembler, load_scene, resolve_inputs
+    from training.evaluate import evaluate_cases
+    from training.samples import draw_test_cases
+
+    loaded = load_run(project["run"])
+    assert loaded.stage == 2 and loaded.checkpoint.name == "stage-02-B.pt"
+    spec, cfg = loaded.spec, loaded.cfg
+    inputs = resolve_inputs(project["runner"], SCENES, None)
+    assembler = BatchAssembler(cfg)
+    rows = {r["eval_scene"]: r for r in pq.read_table(loaded.run.results_parquet).to_pylist() if r["stage"] == 2}
+    for i, s in enumerate(SCENES):
+        scene, _ = load_scene(inputs[s], i, cfg, spec.train["waypoint_spacing"])
+        assembler.add_scene(scene)
+        cases = draw_test_cases(scene, cfg, spec.train["eval_cases"], spec.train["eval_seed"])
+        m, _ = evaluate_cases(loaded.model, loaded.diffusion, assembler, cases, spec.train["success_delta"], spec.train["success_fraction"], seed=[spec.train["eval_seed"], 1, i])
+        for k in ("sr", "gc_action_mse", "uc_action_mse", "gc_waypoint_cos", "dist_mse"):
+            assert m.to_dict()[k] == pytest.approx(rows[s][k], rel=1e-5, abs=1e-6), (s, k)
+
+
+def test_sampler_equals_the_trainers_offline_sampling(project: dict) -> None:
+    """Same preprocessed inputs, same generator seed: NomadSampler == evaluate_cases' goal-conditioned samples."""
+    from training.data import BatchAssembler
+    from training.evaluate import evaluate_cases
+    from training.samples import SAMPLE_DTYPE, AnchorSet, SceneFrames
+
+    loaded = load_run(project["run"])
+    rows, views, _ = _recorded_views(project["frames"]["A"], n_max=12, exact_only=False)
+    views_arr = np.stack(views[:12])
+    setup = scene_setup(loaded.run, loaded.spec, "A")
+    policy = loaded.policy(setup)
+    sampler = policy.sampler
+    # the trainer's side: a scene whose frame table holds these views, as preprocessed for training
+    n = 5
+    anchors = np.arange(3, 3 + n)
+    scene = SceneFrames(
+        name="A", index=0, images=sampler.preprocess.to_uint8(views_arr), traj=np.zeros(12, np.int32), frame=np.arange(12, dtype=np.int32),
+        xy=np.zeros((12, 2)), yaw=np.zeros(12), train=np.zeros(12, bool), recording=np.array(["r"] * 12, dtype=object), spacing=0.125,
+    )
+    context = anchors[:, None] + np.arange(-3, 1)[None]
+    scene.anchors = {"test": AnchorSet(anchors.astype(np.int32), context.astype(np.int32), np.zeros((n, 8, 2), np.float32), np.full(n, 6, np.int32))}
+    assembler = BatchAssembler(loaded.cfg)
+    assembler.add_scene(scene)
+    cases = np.zeros(n, SAMPLE_DTYPE)
+    cases["anchor"], cases["goal"], cases["distance"], cases["action_mask"] = np.arange(n), anchors + 4, 4, True
+    seed = [7, 1, 0]
+    _, preview = evaluate_cases(loaded.model, loaded.diffusion, assembler, cases, 2.0, 0.9, seed=seed, preview=n)
+    # the adapter's side: raw views in, as the engine hands them over
+    sampler.reseed(int(np.random.SeedSequence(seed).generate_state(1)[0]))
+    got = sampler(views_arr[context], views_arr[anchors + 4])
+    assert got.shape == (n, 8, 2) and got.dtype == np.float32
+    np.testing.assert_array_equal(got, preview.goal_conditioned)
+    assert np.abs(got).max() > 0.1  # real numbers, not a zero placeholder
+    # and the policy scales them by the spacing (scene A: no odometry offset)
+    sampler.reseed(int(np.random.SeedSequence(seed).generate_state(1)[0]))
+    policy.reset(views_arr[anchors + 4])
+    np.testing.assert_allclose(policy.act(views_arr[context], np.arange(n)), preview.goal_conditioned * 0.125, rtol=1e-6)
+    # reproducible noise: a policy per scene is seeded by (policy seed, scene)
+    assert noise_seed(0, "A") != noise_seed(0, "B") and noise_seed(0, "A") == noise_seed(0, "A")
+
+
+# --------------------------------------------------------------------------------- (b)
+
+
+def test_online_views_preprocess_exactly_like_the_decoded_training_frames(project: dict) -> None:
+    from training.data import BatchAssembler, decode_images
+
+    loaded = load_run(project["run"])
+    pre = FramePreprocessor(loaded.cfg, scene_setup(loaded.run, loaded.spec, "A").provenance.decode_config(), 90)
+    rows, views, jpegs = _recorded_views(project["frames"]["A"], n_max=120)
+    assert len(rows) >= 10, "too few frames re-render exactly to compare"
+    train = decode_images(jpegs, loaded.cfg.image_size)  # what load_scene stores for these rows
+    online = pre.to_uint8(np.stack(views))
+    np.testing.assert_array_equal(online, train)
+    assert all(pre.frame_jpeg(v) == j for v, j in zip(views[:5], jpegs[:5]))  # byte for byte the frames table's JPEG
+    assembler = BatchAssembler(loaded.cfg)
+    torch.testing.assert_close(pre(np.stack(views)), assembler.normalise(torch.from_numpy(train)), rtol=0, atol=0)
+    # a frame is encoded once while it stays in the context window (the cache keeps the last call's frames)
+    before = pre.processed
+    pre.to_uint8(np.stack([views[0], views[0]]))  # in the last call
+    assert pre.processed == before
+    pre.to_uint8(np.stack([views[1], views[1], views[0]]))  # views[1] dropped out with the previous call
+    assert pre.processed == before + 1
+
+
+def test_crop_and_resize_follow_decode_for_other_camera_sizes() -> None:
+    """A 4:3 camera that is not 160x120 and a 16:9 one: recorder JPEG -> decode's ImageProcessor -> decode_images."""
+    import cv2
+
+    from evaluation.episodes import view
+    from policies.nomad.config import cpu_preset
+    from sim.layout import build_world
+    from stages.decode.config import DecodeConfig
+    from stages.decode.imaging import ImageProcessor
+    from stages.decode.sources.base import EncodedImage
+    from training.data import decode_images
+
+    cfg = cpu_preset()
+    for w, h in ((200, 150), (224, 126)):
+        world = build_world("C", 0, w, h)
+        v = view(world, 3.0, 3.0, 0.5)
+        camera = cv2.imencode(".jpg", cv2.cvtColor(v, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, 80])[1].tobytes()
+        frame = ImageProcessor(DecodeConfig()).process(EncodedImage(camera, "jpeg")).jpeg
+        want = decode_images([frame], cfg.image_size)
+        got = FramePreprocessor(cfg, DecodeConfig(), camera_jpeg_quality=80).to_uint8(v[None])
+        np.testing.assert_array_equal(got, want)
+
+
+# --------------------------------------------------------------------------------- (c)
+
+
+def test_odometry_frame_waypoints_are_rotated_by_the_platform_offset(project: dict) -> None:
+    loaded = load_run(project["run"])
+    setup = scene_setup(loaded.run, loaded.spec, "B")
+    assert setup.odom_yaw_offset_deg == 40.0 and setup.trained_on and setup.spacing_source == "platform"
+    policy = loaded.policy(setup)
+    k = np.arange(1, 9, dtype=np.float64)
+    straight = np.stack([k, np.zeros(8)], axis=1)  # straight ahead, in B's odometry frame
+    policy.sampler = lambda context, goals: np.repeat(straight[None], len(context), axis=0)
+    img = np.zeros((2, 120, 160, 3), np.uint8)
+    policy.reset(img)
+    wp = policy.act(np.zeros((2, 4, 120, 160, 3), np.uint8), np.arange(2))
+    angle = np.degrees(np.arctan2(wp[..., 1], wp[..., 0]))
+    np.testing.assert_allclose(angle, 40.0, atol=1e-9)
+    np.testing.assert_allclose(np.hypot(wp[..., 0], wp[..., 1]), k * setup.spacing_m * np.ones((2, 1)), rtol=1e-12)
+
+    # the physics: B's recorded labels, rotated back, are the true base-frame motion (heading = yaw - offset)
+    from training.samples import future_waypoints, median_step_length
+
+    t = project["frames"]["B"].read(["trajectory", "frame", "x", "y", "yaw"]).sort_by([("trajectory", "ascending"), ("frame", "ascending")])
+    xy = np.stack([t.column("x").to_numpy(), t.column("y").to_numpy()], 1)
+    yaw, traj = t.column("yaw").to_numpy(), t.column("trajectory").to_numpy()
+    s_med = median_step_length(xy, traj)
+    first = np.flatnonzero(traj == traj[0])
+    r = int(first[len(first) // 2])  # mid-leg: driving
+    label = future_waypoints(xy, yaw, r, 8, s_med)  # what training supervises (odometry frame)
+    policy.sampler = lambda context, goals: label[None].astype(np.float64)
+    policy.reset(img[:1])
+    base = policy.act(np.zeros((1, 4, 120, 160, 3), np.uint8), np.arange(1))[0]
+    true_yaw = yaw[r] - math.radians(40.0)
+    c, s = math.cos(true_yaw), math.sin(true_yaw)
+    d = xy[r + 1 : r + 9] - xy[r]
+    truth = np.stack([c * d[:, 0] + s * d[:, 1], -s * d[:, 0] + c * d[:, 1]], axis=1)
+    np.testing.assert_allclose(base, truth * setup.spacing_m / s_med, atol=1e-6)  # labels are float32
+    assert truth[-1, 0] > 0 and abs(truth[-1, 1]) < 0.3 * truth[-1, 0]  # the robot drives forward, not off at 40 deg
+
+
+# --------------------------------------------------------------------------------- (d)
+
+
+def _app():
+    import typer
+
+    from cli.eval import eval_app
+
+    app = typer.Typer()
+    app.add_typer(eval_app, name="eval")
+    return app
+
+
+def test_cli_evaluates_a_run_writes_and_reuses_its_results(project: dict) -> None:
+    import pyarrow.parquet as pq
+    from typer.testing import CliRunner
+
+    run = project["run"]
+    args = ["eval", "online", str(run), "--scenes", "A", "--episodes", "2"]
+    res = CliRunner().invoke(_app(), args)
+    assert res.exit_code == 0, res.output
+    assert "none" in res.stdout and "SPL" in res.stdout
+    out = run / ONLINE_DIR
+    t = pq.read_table(out / "online_episodes.parquet")
+    assert t.column_names == list(RESULT_COLUMNS) and t.num_rows == 2
+    assert set(t.column("method").to_pylist()) == {"none"} and set(t.column("scene").to_pylist()) == {"A"}
+    summary = json.loads((out / "online_summary.json").read_text())
+    learned = summary["config"]["learned"]
+    assert learned["checkpoint"]["file"] == "stage-02-B.pt" and learned["scenes"] == ["A"] and learned["unseen_scenes"] == []
+    assert learned["episodes"]["A"]["seed"] == SIM_SEED  # the worlds of the recordings, read from their metadata
+    assert learned["per_scene"]["A"]["preprocessing"]["source"] == "run inputs"
+    mtime = (out / "online_episodes.parquet").stat().st_mtime_ns
+
+    again = CliRunner().invoke(_app(), args)
+    assert again.exit_code == 0, again.output
+    assert "reusing" in again.stderr and (out / "online_episodes.parquet").stat().st_mtime_ns == mtime
+    assert again.stdout.split("episodes in")[0] == res.stdout.split("episodes in")[0]  # the same table
+    # the Python entry point the demo uses sees the same stored results
+    api = evaluate_run_online(run, scenes=["A"], episodes_per_scene=2)
+    assert api.rows == t.to_pylist()
+
+    # a changed setting recomputes (a short step limit keeps it quick)
+    short = CliRunner().invoke(_app(), [*args, "--step-factor", "0.2"])
+    assert short.exit_code == 0, short.output
+    assert "reusing" not in short.stderr
+    rows = pq.read_table(out / "online_episodes.parquet").to_pylist()
+    assert len(rows) == 2 and all(r["max_steps"] == 20 for r in rows)
+    assert plan_run_evaluation(run, ["A"], 2, OnlineConfig(step_limit_factor=0.2)).cached() is not None
+
+
+# --------------------------------------------------------------------------------- (e)
+
+
+def test_clear_errors_for_what_is_not_an_evaluable_run(project: dict, tmp_path: Path) -> None:
+    from typer.testing import CliRunner
+
+    def fails(arg: str) -> str:
+        res = CliRunner().invoke(_app(), ["eval", "online", arg, "--scenes", "A", "-n", "1"])
+        assert res.exit_code != 0 and isinstance(res.exception, LearnedPolicyError), res.output
+        return str(res.exception)
+
+    msg = fails(str(tmp_path))
+    assert "not a training run directory (no run.json)" in msg and str(tmp_path) in msg
+    assert "no such training run directory" in fails(str(tmp_path / "nope"))
+
+    bare = tmp_path / "runs" / "none-000000000000"
+    (bare / "checkpoints").mkdir(parents=True)
+    shutil.copy(project["run"] / "run.json", bare / "run.json")
+    msg = fails(str(bare))
+    assert "no stage checkpoint" in msg and "hyperdcm-pipe train --method none --scenes A,B --preset cpu --seed 0" in msg
+
+    shutil.copy(project["run"] / "checkpoints" / "stage-01-A.pt", bare / "checkpoints" / "stage-01-A.pt")
+    msg = fails(str(bare))
+    assert "the final stage (B) has no checkpoint" in msg and "--stage 1" in msg
+    (bare / "checkpoints" / "stage-01-A.pt").write_bytes(b"not a checkpoint")
+    with pytest.raises(LearnedPolicyError, match="unreadable checkpoint"):
+        evaluate_run_online(bare, scenes=["A"], episodes_per_scene=1, stage=1)
+    with pytest.raises(LearnedPolicyError, match="not a simulator scene"):
+        plan_run_evaluation(project["run"], ["Z"])

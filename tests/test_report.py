@@ -1,0 +1,448 @@
+"""The study report: numbers from known result tables, figures, HTML, errors, and the CLI command.
+
+Synthetic run directories (run.json + results.parquet written by the
+trainer's own ResultsTable, predictions.parquet by PredictionsTable, online
+episodes by OnlineResults.write, a hyp checkpoint with a real ClusterMemory)
+hold chosen SR numbers for 3 methods x 2 seeds; every Table I cell of
+REPORT.md is checked against means and stds computed here independently.
+"""
+
+from __future__ import annotations
+
+import json
+import re
+import statistics
+import subprocess
+import sys
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pyarrow as pa
+import pytest
+
+from tests.conftest import cli_env, run_cli
+
+SCENES = ("A", "B", "C")
+SEEDS = (0, 1)
+METHODS = ("joint", "none", "hyp")
+LABELS = {"joint": "Joint NoMaD (upper bound)", "none": "NoMaD-CL (No Replay)", "hyp": "HyperDCM-Hyp (Poincaré, Ours)"}
+
+# SR % after stage s (1-based) on eval scene e, seed 0; seed 1 adds DELTA[m] * s to every cell.
+BASE: dict[str, dict[int, dict[str, float]]] = {
+    "joint": {1: {"A": 60.0}, 2: {"A": 58.0, "B": 62.0}, 3: {"A": 57.0, "B": 60.0, "C": 63.0}},
+    "none": {1: {"A": 70.0}, 2: {"A": 30.0, "B": 72.0}, 3: {"A": 20.0, "B": 35.0, "C": 71.0}},
+    "hyp": {1: {"A": 66.0}, 2: {"A": 55.0, "B": 66.0}, 3: {"A": 50.0, "B": 58.0, "C": 65.0}},
+}
+DELTA = {"joint": 1.0, "none": 4.0, "hyp": -1.5}
+PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
+
+
+def sr(method: str, seed: int, stage: int, scene: str) -> float:
+    return BASE[method][stage][scene] + DELTA[method] * stage * seed
+
+
+def _spec(method: str, seed: int, inputs: dict[str, list[str]]) -> Any:
+    from training.run_dir import RunSpec
+
+    return RunSpec(
+        method=method,
+        scenes=SCENES,
+        preset="cpu",
+        seed=seed,
+        policy={"lr": 0.003, "batch_size": 32},
+        train={"epochs_per_scene": 2, "eval_cases": 96, "success_delta": 2.0, "success_fraction": 0.9},
+        method_config={"tau": 0.5} if method == "hyp" else {},
+        inputs=inputs,
+    )
+
+
+def _write_run(root: Path, method: str, seed: int, inputs: dict[str, list[str]], stages: int = 3) -> Path:
+    from training.predictions import PredictionsTable
+    from training.results import ResultsTable
+    from training.run_dir import RunDir, write_json_atomic
+
+    spec = _spec(method, seed, inputs)
+    run = RunDir(root / spec.run_id)
+    run.checkpoints.mkdir(parents=True)
+    write_json_atomic(run.spec_path, {"run_id": spec.run_id, "spec": spec.to_dict()})
+    results = ResultsTable(run.results_parquet, run.results_json)
+    preds = PredictionsTable(run.predictions_parquet)
+    rng = np.random.default_rng(seed)
+    for s in range(1, stages + 1):
+        rows, prows = [], []
+        for e in SCENES[:s]:
+            rows.append(
+                {
+                    "run_id": spec.run_id, "method": method, "seed": seed, "preset": "cpu", "stage": s,
+                    "stage_scene": SCENES[s - 1], "eval_scene": e, "sr": sr(method, seed, s, e),
+                    "gc_waypoint_cos": 0.9 - 0.01 * s, "gc_trajectory_cos": 0.9, "gc_action_mse": 1.0,
+                    "uc_waypoint_cos": 0.8, "uc_action_mse": 2.0, "dist_mse": 3.0, "n_cases": 96,
+                    "success_delta": 2.0, "train_loss": 0.1, "train_diffusion_loss": 0.1, "train_extra_loss": 0.0,
+                    "stage_seconds": 10.0 * (s if method == "joint" else 1), "stage_steps": 100 * (s if method == "joint" else 1),
+                    "hook_seconds": 0.1, "eval_seconds": 0.5, "memory_size": 0,
+                }
+            )  # fmt: skip
+            for k in range(4):
+                truth = np.cumsum(np.c_[np.ones(8), 0.1 * k * np.ones(8)], axis=0)
+                prows.append(
+                    {
+                        "run_id": spec.run_id, "method": method, "seed": seed, "stage": s, "stage_scene": SCENES[s - 1],
+                        "eval_scene": e, "case": k, "anchor": k, "goal": k + 5, "distance": 5,
+                        "truth": truth.reshape(-1).tolist(),
+                        "goal_conditioned": (truth + rng.normal(0, 0.2, truth.shape)).reshape(-1).tolist(),
+                        "unconditional": (truth + rng.normal(0, 0.5, truth.shape)).reshape(-1).tolist(),
+                    }
+                )  # fmt: skip
+        results.add_stage(rows)
+        preds.add_stage(s, prows)
+    return run.path
+
+
+def _write_online(run: Path, method: str, seed: int) -> None:
+    from evaluation.online import OnlineResults
+
+    rows = []
+    for e in range(10):
+        ok = e < (6 if method == "hyp" else 4) + seed
+        rows.append(
+            {
+                "method": run.name, "scene": SCENES[e % 3], "episode": e, "success": ok, "spl": 0.8 if ok else 0.0,
+                "path_length": 10.0, "shortest_path": 8.0, "collisions": 1 if method == "none" else 0,
+                "steps": 40, "max_steps": 100, "final_distance": 0.5 if ok else 3.0, "start_distance": 8.0,
+            }
+        )  # fmt: skip
+    OnlineResults(rows=rows, config={"engine": {}}).write(run / "online")
+
+
+def _write_memory_checkpoint(run: Path) -> None:
+    import torch
+
+    from continual.cluster_memory import ClusterMemory
+    from training.samples import SAMPLE_DTYPE
+
+    rng = np.random.default_rng(0)
+    mem = ClusterMemory(max_clusters=3, capacity=8, tau=0.3, geometry="poincare")
+    centres = np.array([[0.5, 0.0, 0.0, 0.0], [0.0, 0.5, 0.0, 0.0], [0.0, 0.0, 0.5, 0.0]])
+    xs = np.concatenate([c + rng.normal(0, 0.02, (6, 4)) for c in centres])
+    refs = np.zeros(len(xs), dtype=SAMPLE_DTYPE)
+    refs["scene"] = np.repeat([0, 1, 2], 6)
+    mem.insert_many(xs, refs)
+    state = {"format": 1, "method": {"memory": mem.state_dict()}, "position": {"stage": 2, "stage_done": True, "epoch": 0}}
+    torch.save(state, run / "checkpoints" / "stage-03-C.pt")
+
+
+def _write_embeddings(store: Any) -> dict[str, list[str]]:
+    """One embed + project entry per scene, each chained to a (manifest-only) decode key."""
+    from schemas.embeddings import BALL, EMBEDDINGS, vector_array
+
+    rng = np.random.default_rng(1)
+    keys: dict[str, list[str]] = {}
+    for k, scene in enumerate(SCENES):
+        n = 30
+        z = rng.normal(0, 0.1, (n, 8)) + np.eye(8)[k]
+        ball = np.tanh(np.linalg.norm(z, axis=1, keepdims=True)) * z / np.linalg.norm(z, axis=1, keepdims=True)
+        refs = {"recording": [f"{scene}.mcap"] * n, "trajectory": [0] * n, "frame": list(range(n))}
+        empty = [i == 0 for i in range(n)]
+        ekey, pkey = f"{k:02d}" + "e" * 62, f"{k:02d}" + "b" * 62
+        tables = {
+            ("embed", ekey, EMBEDDINGS): {**refs, "z": vector_array(z), "empty": empty, "num_nodes": [3] * n, "num_edges": [2] * n},
+            ("project", pkey, BALL): {
+                **refs, "z": vector_array(z), "ball": vector_array(ball), "ball_norm": np.linalg.norm(ball, axis=1),
+                "radius": np.ones(n), "clipped": [False] * n, "empty": empty,
+            },
+        }  # fmt: skip
+        for (stage, key, schema), cols in tables.items():
+            staging = store.new_staging(key)
+            writer = store.open_writer(staging, schema, {"stage": stage, "key": key})
+            writer.write(pa.table(cols), stage)
+            inputs = {"graph": "f" * 64} if stage == "embed" else {"embed": ekey}
+            config = {"curvature": 1.0} if stage == "project" else {}
+            store.commit(staging, writer, {"key": key, "stage": stage, "config": config, "inputs": inputs, "unit": {"scene": scene}})
+        keys[scene] = [f"{k:02d}" + "d" * 62, pkey]
+    return keys
+
+
+@pytest.fixture(scope="module")
+def study(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
+    from pipeline.store import ArtifactStore
+
+    base = tmp_path_factory.mktemp("study")
+    store = ArtifactStore(base / "store")
+    emb_keys = _write_embeddings(store)
+    runs_root = store.root / "runs"
+    runs: dict[tuple[str, int], Path] = {}
+    for m in METHODS:
+        for seed in SEEDS:
+            inputs = emb_keys if m == "hyp" else {s: [v[0]] for s, v in emb_keys.items()}
+            runs[m, seed] = _write_run(runs_root, m, seed, inputs)
+    for m in ("none", "hyp"):
+        for seed in SEEDS:
+            _write_online(runs[m, seed], m, seed)
+    _write_memory_checkpoint(runs["hyp", 0])
+    partial = _write_run(base / "partial", "none", 5, {s: [v[0]] for s, v in emb_keys.items()}, stages=1)
+    out = base / "report"
+    from reporting import write_report
+
+    md = write_report([*runs.values(), partial], out, store=store, provenance={"command": "pytest demo", "total_seconds": 12.5})
+    return {"base": base, "store": store, "runs": runs, "partial": partial, "out": out, "md": md, "text": md.read_text()}
+
+
+def _table_rows(text: str, heading: str) -> list[list[str]]:
+    """The first Markdown table after ``heading``: its rows (header first) as stripped cells."""
+    section = text.split(heading, 1)[1]
+    lines = [ln for ln in section.splitlines()]
+    start = next(i for i, ln in enumerate(lines) if ln.startswith("|"))
+    rows = []
+    for ln in lines[start:]:
+        if not ln.startswith("|"):
+            break
+        cells = [c.strip().replace("\\~", "~") for c in re.split(r"(?<!\\)\|", ln.strip().strip("|"))]
+        if not set("".join(cells)) <= set(":-"):
+            rows.append(cells)
+    return rows
+
+
+def _expected(method: str) -> tuple[list[tuple[float, float]], tuple[float, float]]:
+    """(mean, std) of SR(1~X) per stage and of Drop, computed directly from BASE/DELTA."""
+    per_seed = []
+    for seed in SEEDS:
+        seen = [statistics.mean(sr(method, seed, s, e) for e in SCENES[:s]) for s in (1, 2, 3)]
+        per_seed.append(seen + [seen[0] - seen[-1]])
+    cols = list(zip(*per_seed))
+    stats = [(statistics.mean(c), statistics.stdev(c)) for c in cols]
+    return stats[:3], stats[3]
+
+
+def _unbold(cell: str) -> tuple[str, bool]:
+    return (cell[2:-2], True) if cell.startswith("**") and cell.endswith("**") else (cell, False)
+
+
+def test_table_one_numbers_best_marks_and_drop(study: dict[str, Any]) -> None:
+    rows = _table_rows(study["text"], "## Table I analog")
+    header, body = rows[0], rows[1:]
+    assert header[:6] == ["Method", "id", "n", "1~A", "1~B", "1~C"] and header[6] == "Drop ↓"
+    assert [r[0] for r in body] == [LABELS[m] for m in METHODS]  # the paper's order and labels
+    expect = {m: _expected(m) for m in METHODS}
+    best_sr = [max(round(expect[m][0][k][0], 1) for m in ("none", "hyp")) for k in range(3)]
+    best_drop = min(round(expect[m][1][0], 1) for m in ("none", "hyp"))
+    for row in body:
+        m = row[1].strip("`")
+        assert row[2] == "2"
+        srs, drop = expect[m]
+        for k, (mean, std) in enumerate([*srs, drop]):
+            text, bold = _unbold(row[3 + k])
+            assert text == f"{mean:.1f} ± {std:.1f}", (m, k, text)
+            if m == "joint":
+                assert not bold  # the upper bound is never ranked
+            elif k < 3:
+                assert bold == (round(mean, 1) == best_sr[k]), (m, k)
+            else:
+                assert bold == (round(mean, 1) == best_drop), m
+    paper_drop = {"joint": "6.3", "none": "43.3", "hyp": "28.5"}
+    assert {r[1].strip("`"): r[-1] for r in body} == paper_drop
+    # hyp forgets least: 66 - 57.67 = 8.3 (seed 0) and 64.5 - 53.17 = 11.3 (seed 1); none 28 and 20
+    assert _unbold(next(r for r in body if r[1] == "`hyp`")[6]) == ("9.8 ± 2.1", True)
+
+
+def test_paper_numbers_match_the_tex_table() -> None:
+    from reporting.paper import PAPER_METHODS, PAPER_TABLE_I, PAPER_TABLE_II
+
+    tex = Path("/work/shared/paper/HyperDCM.tex")
+    if not tex.exists():
+        pytest.skip("paper source not available")
+    text = tex.read_text()
+    table1 = text.split(r"\label{tab:performance_comparison}")[0].rsplit(r"\begin{tabular}", 1)[1]
+    table2 = text.split(r"\label{tab:habitat_metrics}")[0].rsplit(r"\begin{tabular}", 1)[1]
+
+    def numbers(table: str, label_start: str) -> list[float]:
+        line = next(ln for ln in table.splitlines() if ln.strip().startswith(label_start))
+        return [float(x) for x in re.findall(r"\d+\.\d+", line)]
+
+    starts = {"joint": "Joint", "none": "NoMaD-CL (No", "ewc": "NoMaD-CL + EWC", "si": "NoMaD-CL + SI", "lwf": "NoMaD-CL + LwF",
+              "tiny-er": "NoMaD-CL + TinyER", "visfeat": "HyperDCM-VisFeat", "euc": "HyperDCM-Euc", "hyp": "HyperDCM-Hyp"}  # fmt: skip
+    for m in PAPER_METHODS:
+        assert numbers(table1, starts[m.method]) == list(PAPER_TABLE_I[m.method]), m.method
+        if m.method in PAPER_TABLE_II:
+            assert numbers(table2, starts[m.method]) == list(PAPER_TABLE_II[m.method]), m.method
+
+
+def test_summary_paragraph_names_the_best_and_compares(study: dict[str, Any]) -> None:
+    para = study["text"].split("## Summary", 1)[1].strip().split("\n\n")[0].replace("\\~", "~")
+    assert "HyperDCM-Hyp (`hyp`) has the lowest Drop" in para
+    assert "highest final SR(1~C)" in para
+    # two seeds: the gap is judged against the seed spread, and none forgets relative to joint
+    assert "seed spread" in para
+    assert "Training without replay forgets" in para
+
+
+def test_one_seed_summary_says_spread_is_unknown(study: dict[str, Any], tmp_path: Path) -> None:
+    from reporting.collect import load_study
+    from reporting.summary import summary_paragraph
+    from reporting.tables import table_one
+
+    runs = study["runs"]
+    s = load_study([runs["none", 0], runs["hyp", 0]])
+    para = summary_paragraph(s, table_one(s))
+    assert "HyperDCM-Hyp (`hyp`) has the lowest Drop" in para
+    assert "seed spread is unknown" in para and "sampling noise of 96 cases" in para
+
+
+def test_table_two_from_online_results_and_runs_without(study: dict[str, Any]) -> None:
+    text = study["text"]
+    rows = _table_rows(text, "## Table II analog")
+    header, body = rows[0], rows[1:]
+    assert header[3:6] == ["SR % ↑", "SPL % ↑", "Collisions/m ↓"]
+    got = {r[1].strip("`"): r for r in body}
+    assert set(got) == {"none", "hyp"}
+    # hyp: successes 6 and 7 of 10 -> 60, 70 -> 65.0 ± 7.1; none: 40, 50 -> 45.0 ± 7.1
+    assert _unbold(got["hyp"][3]) == ("65.0 ± 7.1", True)
+    assert _unbold(got["none"][3]) == ("45.0 ± 7.1", False)
+    assert _unbold(got["none"][5]) == ("0.10 ± 0.00", False)  # 10 collisions / 100 m
+    assert got["hyp"][6] == "20"  # episodes of both seeds
+    assert got["hyp"][-3:] == ["56.0", "48.3", "0.17"]  # the paper's Table II beside ours
+    section = text.split("## Table II analog", 1)[1].split("## Figures", 1)[0]
+    for seed in SEEDS:
+        assert study["runs"]["joint", seed].name in section  # listed as having no online results
+
+
+def test_figures_are_pngs_and_html_inlines_them(study: dict[str, Any]) -> None:
+    out: Path = study["out"]
+    text = study["text"]
+    names = ["forgetting.png", "sr_seen.png", "gc_cosine.png", "training_cost.png", "embeddings.png", "waypoints.png", "memory.png"]
+    html = (out / "REPORT.html").read_text()
+    for n in names:
+        p = out / "figures" / n
+        assert p.read_bytes()[:8] == PNG_MAGIC, n
+        assert f"](figures/{n})" in text, n
+    assert html.count('src="data:image/png;base64,') == len(names)
+    assert 'src="figures/' not in html
+    assert "<table>" in html and "<strong>" in html
+    assert not list(out.glob(".*.tmp")) and not list((out / "figures").glob(".*"))
+
+
+def test_incomplete_runs_and_provenance_are_listed(study: dict[str, Any]) -> None:
+    text = study["text"]
+    incomplete = text.split("## Incomplete runs", 1)[1].split("## Provenance", 1)[0]
+    assert study["partial"].name in incomplete and "1/3" in incomplete
+    prov = text.split("## Provenance", 1)[1]
+    assert "pytest demo" in prov and "12.5" in prov
+    assert "numpy" in prov and "cpu_count" in prov
+    # wall time of a hyp run: 3 stages x (10 s training + 0.5 s eval)
+    row = next(ln for ln in prov.splitlines() if study["runs"]["hyp", 0].name in ln and ln.startswith("|"))
+    assert "| 31.5 |" in row
+    assert '"success_delta": 2.0' in prov and '"epochs_per_scene": 2' in prov
+
+
+def test_rerun_overwrites_and_drops_stale_figures(study: dict[str, Any], tmp_path: Path) -> None:
+    import shutil
+
+    from reporting import write_report
+
+    out = tmp_path / "rep"
+    shutil.copytree(study["out"], out)
+    runs = study["runs"]
+    md = write_report([runs["none", 0], runs["hyp", 0]], out)  # no store: no embedding map
+    text = md.read_text()
+    assert "no artifact store was given" in text
+    assert not (out / "figures" / "embeddings.png").exists()
+    assert "| `none` | 1 |" in text  # one seed now: mean only, no std
+    row = next(r for r in _table_rows(text, "## Table I analog")[1:] if r[1] == "`none`")
+    assert _unbold(row[3])[0] == "70.0"
+
+
+def test_invalid_inputs_are_errors(study: dict[str, Any], tmp_path: Path) -> None:
+    from reporting import ReportError, write_report
+    from training.run_dir import write_json_atomic
+
+    runs = study["runs"]
+    (tmp_path / "empty").mkdir()
+    with pytest.raises(ReportError, match="not a training run directory"):
+        write_report([tmp_path / "empty"], tmp_path / "o1")
+    with pytest.raises(ReportError, match="no such directory"):
+        write_report([tmp_path / "missing"], tmp_path / "o1")
+    with pytest.raises(ReportError, match="no run has finished all 3 stages"):
+        write_report([study["partial"]], tmp_path / "o1")
+    assert not (tmp_path / "o1" / "REPORT.md").exists()
+    # a run trained in another scene order cannot share the table
+    other = tmp_path / "runs" / "none-reordered"
+    other.mkdir(parents=True)
+    spec = json.loads((runs["none", 0] / "run.json").read_text())
+    spec["spec"]["scenes"] = ["B", "A", "C"]
+    write_json_atomic(other / "run.json", spec)
+    with pytest.raises(ReportError, match=r"different scene orders.*B,A,C: none-reordered"):
+        write_report([runs["none", 0], other], tmp_path / "o2")
+    # the same method, settings and seed twice
+    dup = tmp_path / "runs" / "dup"
+    shutil_copy = __import__("shutil").copytree
+    shutil_copy(runs["none", 0], dup)
+    with pytest.raises(ReportError, match="same method, settings and seed 0"):
+        write_report([runs["none", 0], dup], tmp_path / "o3")
+
+
+def test_variants_of_one_method_are_kept_apart(study: dict[str, Any], tmp_path: Path) -> None:
+    from reporting.collect import load_study
+
+    runs = study["runs"]
+    variant = tmp_path / "none-lr"
+    __import__("shutil").copytree(runs["none", 1], variant)
+    spec = json.loads((variant / "run.json").read_text())
+    spec["spec"]["policy"]["lr"] = 0.01
+    (variant / "run.json").write_text(json.dumps(spec))
+    s = load_study([runs["none", 0], variant])
+    assert sorted(g.variant for g in s.groups) == ["policy.lr=0.003", "policy.lr=0.01"]
+
+
+def test_memory_figure_from_a_real_cluster_memory(study: dict[str, Any]) -> None:
+    from reporting.collect import load_run, memory_summary
+
+    summary, note = memory_summary(load_run(study["runs"]["hyp", 0]))
+    assert note is None and summary is not None
+    assert summary["size"] == 18 and {tuple(c["scenes"]) for c in summary["clusters"]} == {("A",), ("B",), ("C",)}
+    assert "Replay memory after the last stage" in study["text"]
+    section = study["text"].split("### Replay memory composition", 1)[1].split("##", 1)[0]
+    assert study["runs"]["hyp", 0].name in section  # the run drawn is named
+
+
+def test_tangent_pca_disk_keeps_distances_from_the_karcher_mean_of_planar_points() -> None:
+    """For points already in a 2-D disk the map is an isometry: d_H to the mean survives."""
+    from hyperbolic import PoincareBall
+    from hyperbolic.maps import tangent_pca_disk
+
+    rng = np.random.default_rng(3)
+    x = rng.normal(0, 0.3, (40, 2))
+    x = x / (1 + np.linalg.norm(x, axis=1, keepdims=True))
+    for c in (1.0, 2.0):
+        xc = x / np.sqrt(c)
+        xy, mu = tangent_pca_disk(xc, c)
+        ball = PoincareBall(c)
+        before = ball.dist(xc, mu[None]).numpy()
+        after = ball.dist(xy, np.zeros((1, 2))).numpy()
+        np.testing.assert_allclose(after, before, rtol=1e-9, atol=1e-12)
+
+
+def test_cli_report_command(study: dict[str, Any], tmp_path: Path) -> None:
+    runs = study["runs"]
+    out = tmp_path / "cli-report"
+    args = ["report", *(str(p) for p in runs.values()), "--out", str(out)]
+    proc = run_cli(args, tmp_path, check=True)
+    assert "wrote" in proc.stdout and (out / "REPORT.md").exists() and (out / "REPORT.html").exists()
+    text = (out / "REPORT.md").read_text()
+    assert "hyperdcm-pipe report" in text  # the command line in the provenance
+    # the store is found around the run directories (<store>/runs/<id>): the embedding map is drawn
+    assert (out / "figures" / "embeddings.png").read_bytes()[:8] == PNG_MAGIC
+    bad = run_cli(["report", str(tmp_path / "nothing-here"), "--out", str(out)], tmp_path)
+    assert bad.returncode == 1 and "error:" in bad.stderr and "no such directory" in bad.stderr
+
+
+def test_help_imports_neither_matplotlib_nor_torch(tmp_path: Path) -> None:
+    probe = (
+        "import sys, runpy; sys.argv = ['hyperdcm-pipe', *sys.argv[1:]]\n"
+        "try:\n    runpy.run_module('cli.app', run_name='__main__')\nexcept SystemExit:\n    pass\n"
+        "heavy = [m for m in ('matplotlib', 'torch', 'reporting.figures') if m in sys.modules]\n"
+        "print('HEAVY', heavy, file=sys.stderr)\n"
+    )
+    for args in (["--help"], ["report", "--help"]):
+        proc = subprocess.run([sys.executable, "-c", probe, *args], cwd=tmp_path, env=cli_env(), capture_output=True, text=True)
+        assert "HEAVY []" in proc.stderr, proc.stderr
+    assert "report" in proc.stdout or "report" in run_cli(["--help"], tmp_path).stdout
