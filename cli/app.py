@@ -58,7 +58,7 @@ SetOpt = Annotated[Optional[list[str]], typer.Option("--set", help="Override a c
 def _global(
     ctx: typer.Context,
     config: Annotated[Optional[Path], typer.Option("--config", "-c", help="Project config (default: hyperdcm.toml here or above).", envvar="HYPERDCM_CONFIG")] = None,
-    artifacts: Annotated[Optional[Path], typer.Option("--artifacts", help="Artifact store directory.", envvar="HYPERDCM_ARTIFACTS")] = None,
+    artifacts: Annotated[Optional[str], typer.Option("--artifacts", help="Artifact store: a directory, or s3://bucket/prefix.", envvar="HYPERDCM_ARTIFACTS")] = None,
 ) -> None:
     from cli.session import Session
 
@@ -79,18 +79,22 @@ def run(
     dry_run: Annotated[bool, typer.Option("--dry-run", "-n", help="Show each stage's key, HIT/MISS and why; run nothing.")] = False,
     force: Annotated[bool, typer.Option("--force", help="Rebuild TARGET's own entries even when cached (upstream is reused).")] = False,
     set_: SetOpt = None,
+    executor: Annotated[Optional[str], typer.Option("--executor", help="local, or ray: per-frame stages on Ray Data (pip install 'hyperdcm-pipe[ray]'). Default: [executor] kind.")] = None,
+    ray_address: Annotated[Optional[str], typer.Option("--ray-address", help="Ray cluster to join ('auto': the running one; ray://host:10001). Default: a local Ray instance.")] = None,
 ) -> None:
     """Build TARGET for the scenes, and whatever upstream it needs that is missing."""
     from cli.render import print_plan
     from cli.progress import RichEvents
+    from pipeline.executors import executor_for_run
 
     runner = _session(ctx, set_).runner()
+    ex = executor_for_run(runner.config, runner.registry.names, executor, ray_address)
     plan = runner.plan(target, scene, force=force)
     if dry_run:
         print_plan(plan)
         return
-    with RichEvents() as events:
-        summary = runner.run(plan, events)
+    with ex, RichEvents() as events:
+        summary = runner.run(plan, events, executor=ex)
     typer.echo(
         f"{len(summary.computed)} built, {len(summary.reused)} reused from another process, "
         f"{len(summary.hits)} cached; store {runner.store.root}"

@@ -45,9 +45,9 @@ def ls(
         else:
             damaged.append(str(e))
     if fmt == "json":
-        typer.echo(json.dumps({"store": str(store.root), "entries": rows, "damaged": damaged}, indent=2))
+        typer.echo(json.dumps({"store": store.location, "entries": rows, "damaged": damaged}, indent=2))
         return
-    table = Table(title=f"artifact store {store.root}")
+    table = Table(title=f"artifact store {store.location}")
     for col in ("stage", "key", "scene", "recording", "rows", "size", "created"):
         table.add_column(col, justify="right" if col in ("rows", "size") else "left")
     for r in rows:
@@ -63,7 +63,7 @@ def ls(
 def show(ctx: typer.Context, key: Annotated[str, typer.Argument(help="Key or unique prefix (>= 4 hex digits).")]) -> None:
     """The manifest of one entry: provenance, config, inputs, files, counters."""
     entry = ctx.obj.store().find(key)
-    typer.echo(json.dumps({"path": str(entry.path), **entry.manifest}, indent=2, sort_keys=True))
+    typer.echo(json.dumps({"path": entry.location, **entry.manifest}, indent=2, sort_keys=True))
 
 
 @cache_app.command("verify")
@@ -114,7 +114,9 @@ def gc(
     yes: Annotated[bool, typer.Option("--yes", "-y", help="Do not ask for confirmation.")] = False,
 ) -> None:
     """Remove entries the project config no longer reaches (data and manifest together),
-    dead writers' staging dirs and the trash. Pinned keys (training runs) are kept."""
+    dead writers' staging dirs and the trash. Pinned keys (training runs), entries a live
+    lease names (a reader or writer in another process or machine) and entries younger
+    than --grace are kept."""
     from datetime import datetime, timezone
 
     from cli.progress import human_bytes
@@ -138,13 +140,19 @@ def gc(
     for group in by_unit.values():
         group.sort(key=lambda e: e.manifest.get("created", ""), reverse=True)
         live.update(e.key for e in group[:keep_latest])
+    leases = store.leases()
+    leased = {k for rec in leases for k in rec.keys}
     now = datetime.now(timezone.utc)
     doomed = []
+    held = 0
     for e in entries:
         if e.key in live:
             continue
         created = datetime.fromisoformat(e.manifest.get("created", now.isoformat()))
-        if (now - created).total_seconds() < grace_s or store.lock(e.key).held_by_other():
+        if (now - created).total_seconds() < grace_s:
+            continue
+        if e.key in leased or store.lock(e.key).held_by_other():
+            held += 1
             continue
         doomed.append(e)
     staging = store.stale_staging(grace_s)
@@ -153,20 +161,25 @@ def gc(
         typer.echo(f"{'would remove' if dry_run else 'remove'} {e.stage}/{e.key[:12]} {human_bytes(e.size_bytes)}")
     for p in staging:
         typer.echo(f"{'would remove' if dry_run else 'remove'} staging leftover {p.name}")
-    typer.echo(f"{len(doomed)} entries ({human_bytes(size)}) and {len(staging)} staging dirs; {len(entries) - len(doomed)} entries kept")
+    note = f" ({held} unreachable ones kept: leased or being written by {len(leases)} live holder(s))" if held else ""
+    typer.echo(
+        f"{len(doomed)} entries ({human_bytes(size)}) and {len(staging)} staging dirs; "
+        f"{len(entries) - len(doomed)} entries kept{note}"
+    )
     if dry_run or not (doomed or staging):
         if not dry_run:
             store.empty_trash()
+            store.prune_leases()
         return
     if not yes:
         if not sys.stdin.isatty():
             typer.echo("error: refusing to delete without confirmation; pass --yes (or --dry-run to look)", err=True)
             sys.exit(2)
         typer.confirm("remove them?", abort=True)
-    import shutil
-
     for e in doomed:
-        store.remove(e.stage, e.key)
+        if not store.remove_unless_leased(e.stage, e.key):
+            typer.echo(f"kept {e.stage}/{e.key[:12]}: a lease on it appeared while gc ran")
     for p in staging:
-        shutil.rmtree(p, ignore_errors=True)
+        store.remove_leftover(p)
     store.empty_trash()
+    store.prune_leases()

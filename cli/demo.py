@@ -22,7 +22,7 @@ from pipeline.template import project_template
 
 def demo(
     ctx: typer.Context,
-    quick: Annotated[bool, typer.Option("--quick", help="Small scenes, 2 epochs per scene, 2 online episodes: a smoke look (a few minutes).")] = False,
+    quick: Annotated[bool, typer.Option("--quick", help="Small scenes, 2 epochs per scene, 1 online episode per scene: a smoke look (a few minutes).")] = False,
     seeds: Annotated[int, typer.Option("--seeds", help="Seeds per method (3 for the real comparison).")] = 1,
     methods: Annotated[Optional[str], typer.Option("--methods", help="Comma-separated subset of the Table I methods (default: all nine).")] = None,
     workers: Annotated[int, typer.Option("--workers", "-j", help="Training processes in parallel, one torch thread each (0: one per core).")] = 0,
@@ -50,7 +50,7 @@ def demo(
     if online_episodes is not None:
         if online_episodes < 0:
             raise ConfigError("--online-episodes must be >= 0")
-        plan = replace(plan, online_episodes=online_episodes)
+        plan = replace(plan, online=replace(plan.online, episodes_per_scene=online_episodes))
     config = session.config_path or Path(CONFIG_NAME)
     if not config.exists():
         config.write_text(project_template(demo=True, registry=session.registry))

@@ -10,13 +10,14 @@ from pipeline.config import LoadedConfig, find_config, load_config
 from pipeline.errors import ConfigError
 from pipeline.registry import StageRegistry
 from pipeline.runner import Runner, make_runner
-from pipeline.store import ArtifactStore
+from pipeline.storage import uri_scheme
+from pipeline.store import ArtifactStore, open_store
 
 
 @dataclass
 class Session:
     config_path: Path | None = None
-    artifacts: Path | None = None
+    artifacts: Path | str | None = None  # a directory, or a URI such as s3://bucket/prefix
     overrides: list[str] = field(default_factory=list)
     _registry: StageRegistry | None = None
 
@@ -32,12 +33,11 @@ class Session:
             self._registry = load_registry(default_registry(), plugins)
         return self._registry
 
-    def artifacts_root(self, loaded: LoadedConfig | None) -> Path | None:
-        if self.artifacts is not None:
-            return self.artifacts
-        env = os.environ.get("HYPERDCM_ARTIFACTS")
-        if env:
-            return Path(env)
+    def artifacts_root(self, loaded: LoadedConfig | None) -> Path | str | None:
+        """--artifacts / HYPERDCM_ARTIFACTS (a Path, or the URI string of an object store), else None."""
+        given = self.artifacts if self.artifacts is not None else os.environ.get("HYPERDCM_ARTIFACTS") or None
+        if given is not None:
+            return given if isinstance(given, Path) or uri_scheme(given) else Path(given)
         return None if loaded is not None else Path("artifacts")
 
     def load(self, required: bool = True) -> LoadedConfig:
@@ -51,7 +51,14 @@ class Session:
 
     def runner(self) -> Runner:
         loaded = self.load()
-        return make_runner(loaded, self.registry, self.artifacts_root(loaded))
+        root = self.artifacts_root(loaded)
+        remote = uri_scheme(root if root is not None else loaded.config.store.path) is not None
+        runner = make_runner(loaded, self.registry, root if isinstance(root, Path) else None)
+        if remote:  # s3:// or file://: make_runner knows directories only, so the store is opened here
+            runner.store = open_store(loaded.config.store, loaded.base_dir, root)
+        else:
+            runner.store.lease_ttl_s = loaded.config.store.lease_ttl_s
+        return runner
 
     def store(self) -> ArtifactStore:
         """The store, from the config when there is one (cache commands work without)."""
@@ -59,5 +66,7 @@ class Session:
         if path is None:
             root = self.artifacts_root(None)
             assert root is not None
-            return ArtifactStore(root)
+            from pipeline.config import StoreSettings
+
+            return open_store(StoreSettings(), Path.cwd(), root)
         return self.runner().store

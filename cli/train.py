@@ -9,12 +9,17 @@ Mount in :mod:`cli.app`::
 Both read the global ``--config`` / ``--artifacts`` options through the
 :class:`cli.session.Session` the app callback puts in ``ctx.obj``. Heavy
 imports (torch, diffusers) happen inside the command bodies.
+
+``train --nproc N`` spawns N ranks (:func:`training.distributed.launch`), each
+running :func:`train_rank`; under torchrun the command itself is one rank.
 """
 
 from __future__ import annotations
 
 import json
-from typing import Annotated, Optional
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Annotated, Any, Optional
 
 import typer
 
@@ -34,19 +39,46 @@ def train(
     epochs_per_scene: Annotated[Optional[int], typer.Option("--epochs-per-scene", help="Epochs per scene (default: 12 for cpu, 20 for paper).")] = None,
     seed: Annotated[int, typer.Option("--seed", help="Seed of initialisation, sampling and replay.")] = 0,
     set_: Annotated[Optional[list[str]], typer.Option("--set", help="policy.FIELD=V, train.FIELD=V, method.FIELD=V (or a project-config override).")] = None,
-    threads: Annotated[int, typer.Option("--threads", help="torch CPU threads (1 is fastest on a shared 2-core machine; not part of the run id).")] = 1,
+    threads: Annotated[int, typer.Option("--threads", help="torch CPU threads per process (1 is fastest on a shared 2-core machine; not part of the run id).")] = 1,
     device: Annotated[str, typer.Option("--device", help="torch device, e.g. cpu or cuda (not part of the run id).")] = "cpu",
+    nproc: Annotated[Optional[int], typer.Option("--nproc", help="Data-parallel processes on this machine (DistributedDataParallel: gloo on cpu, nccl on cuda, rank r on cuda:r); under torchrun, its WORLD_SIZE. Not part of the run id.")] = None,
     quiet: Annotated[bool, typer.Option("--quiet", "-q", help="Only the final table.")] = False,
 ) -> None:
     """Train a policy scene after scene with a continual-learning METHOD; rerun the same command to resume."""
     import torch
 
-    from training.launch import prepare, split_overrides
-    from training.results import format_summary
+    from training import distributed
+    from training.launch import plan_run, prepare, split_overrides
+    from training.results import ResultsTable, format_summary
 
+    env = distributed.torchrun_env()
+    n = distributed.check_request(nproc, device, env)
     train_over, project_over = split_overrides(set_ or [])
     session = ctx.obj
     session.overrides = project_over
+    request = TrainRequest(
+        config_path=session.config_path, artifacts=session.artifacts, project_overrides=tuple(project_over),
+        method=method, scenes=tuple(scenes) if scenes else None, preset=preset, epochs_per_scene=epochs_per_scene,
+        seed=seed, train_overrides=train_over, threads=threads, device=device, quiet=quiet, launched=env is None,
+    )
+    if n > 1 and env is not None:  # torchrun started this process as one rank
+        distributed.run_torchrun_rank(train_rank, request, device, env)
+        return
+    if n > 1:  # spawn the ranks here; this process only checks, names the run and reports
+        runner = session.runner()
+        plan = plan_run(runner, method, scenes, preset, epochs_per_scene, seed, train_over)
+        plan.run_dir.initialise(plan.spec, runner.store)
+        results = ResultsTable(plan.run_dir.results_parquet, plan.run_dir.results_json)
+        if len(results.stages_done()) == len(plan.spec.scenes):
+            typer.echo(f"run {plan.spec.run_id} is complete; results in {plan.run_dir.path}")
+        else:
+            backend = "nccl" if torch.device(device).type == "cuda" else "gloo"
+            typer.echo(f"run {plan.spec.run_id} in {plan.run_dir.path} ({n} processes, {backend})")
+            distributed.launch(train_rank, n, request, device)
+            results = ResultsTable(plan.run_dir.results_parquet, plan.run_dir.results_json)
+        typer.echo(format_summary(results.rows))
+        typer.echo(f"results: {plan.run_dir.results_parquet}")
+        return
     runner = session.runner()
     torch.set_num_threads(max(1, threads))
     log = (lambda s: None) if quiet else (lambda s: typer.echo(s))
@@ -59,6 +91,57 @@ def train(
         prepared.trainer.run()
     typer.echo(format_summary(prepared.trainer.results.rows))
     typer.echo(f"results: {prepared.run_dir.results_parquet}")
+
+
+@dataclass(frozen=True)
+class TrainRequest:
+    """What every rank of a data-parallel `train` needs to rebuild the run (picklable)."""
+
+    config_path: Optional[Path]
+    artifacts: Optional[Path]
+    project_overrides: tuple[str, ...]
+    method: str
+    scenes: Optional[tuple[str, ...]]
+    preset: str
+    epochs_per_scene: Optional[int]
+    seed: int
+    train_overrides: dict[str, dict[str, Any]]
+    threads: int
+    device: str
+    quiet: bool
+    #: True when `train --nproc` spawned the ranks (it created the run directory and reports);
+    #: False under torchrun, where rank 0 does both
+    launched: bool
+
+
+def train_rank(dist: Any, request: TrainRequest) -> None:
+    """One rank of a data-parallel run (``dist``: :class:`training.distributed.Dist`).
+
+    Every rank calls ``trainer.run()``, also for a finished run: what it
+    trains is decided by the checkpoint alone, which only rank 0 writes and
+    only after steps every rank takes part in, so the ranks always agree.
+    """
+    import torch
+
+    from cli.session import Session
+    from training.launch import prepare
+    from training.results import format_summary
+
+    torch.set_num_threads(max(1, request.threads))
+    session = Session(config_path=request.config_path, artifacts=request.artifacts, overrides=list(request.project_overrides))
+    speak = dist.is_main and not request.launched  # under torchrun rank 0 reports what the launcher would
+    log = (lambda s: typer.echo(s)) if dist.is_main and not request.quiet else (lambda s: None)
+    prepared = prepare(
+        session.runner(), request.method, list(request.scenes) if request.scenes else None, request.preset,
+        request.epochs_per_scene, request.seed, request.train_overrides, device=str(dist.device), log=log, dist=dist,
+        initialise=speak,
+    )
+    if speak:
+        typer.echo(f"run {prepared.spec.run_id} in {prepared.run_dir.path} (rank 0 of {dist.world})")
+    prepared.trainer.run()
+    if speak:
+        typer.echo(format_summary(prepared.trainer.results.rows))
+        typer.echo(f"results: {prepared.run_dir.results_parquet}")
 
 
 @memory_app.command("show")

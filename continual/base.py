@@ -13,6 +13,16 @@ reacts to it through these hooks, in this order::
     end_scene(ctx)                        after the stage's last step (Fisher, importance, teacher)
     state_dict() / load_state_dict()      everything needed to resume bit-identically
 
+In data-parallel training (:mod:`training.distributed`) every hook except
+``extra_loss`` runs on rank 0 only, so memories, the SI path integral and the
+EWC Fisher live there; ``replay_draw``'s samples are broadcast to every
+rank, and after ``end_scene`` rank 0's ``state_dict()`` is loaded into the
+other ranks' method objects, which only serve ``extra_loss``. A penalty on
+the parameters (EWC, SI) is therefore computed identically on every rank and
+keeps its scale under gradient averaging; a loss over the batch (LwF) must be
+each rank's share of the global mean (``out.shard``, see
+:class:`policies.nomad.diffusion.BatchShard`).
+
 Memories see the current scene's stream through ``after_optimizer_step``:
 during a stage's first epoch every training sample of the scene passes
 exactly once (``step.first_epoch``), which is the single-pass stream the
@@ -50,8 +60,8 @@ class ContinualConfig:
     How the defaults were chosen (a small grid search, as the paper does):
     ``cpu`` preset (with lr 1e-3, before its default became 3e-3), 12 epochs
     per scene, seed 0, scenes A, B, C of the demo
-    data generated with per-platform odometry yaw offsets (see the report on
-    the simulator), success delta 2.0; the value with the lowest
+    data (with the platforms' odometry yaw offsets, ``sim/themes.py``),
+    success delta 2.0; the value with the lowest
     Drop = SR(1~A) - SR(1~C) was kept (ties: the middle of the flat range).
     ``none`` scored 10.4 and ``joint`` -44.4 on the same protocol. Each
     value is one run; with 96 test cases per scene the SR of one scene has a
@@ -79,9 +89,12 @@ class ContinualConfig:
     tau set where the first scene no longer takes all C = 10 clusters, so
     later scenes still open their own: hyp 0.7 (clusters opened per scene A..E:
     6, 4, 0, 0, 0; pairwise distances between ball points have median 0.82),
-    euc 1.3 (6, 4; median pairwise |z| distance 1.19), visfeat 0.75 (7 of 10 in
-    A; the visfeat stage's points currently all sit at |x| = 0.987, the radius
-    clip, so this one should be recalibrated once that stage is final).
+    euc 1.3 (6, 4; median pairwise |z| distance 1.19). visfeat 0.5: the
+    visual ball points (median pairwise distance 0.68) do not separate the
+    scenes, so no tau makes later scenes open clusters; at the earlier 0.75 a
+    demo run opened only 2 clusters and held 256 of its 1280 items, at 0.5 it
+    opens all 10 and holds 1163 (hyp: 1078), the capacity the comparison
+    assumes (`hyperdcm-pipe memory show RUN`).
     """
 
     # ---- replay (tiny-er, visfeat, euc, hyp): same capacity and ratio for all
@@ -116,7 +129,7 @@ class ContinualConfig:
     #: tau for 'euc' (Euclidean distance between raw z)
     tau_euc: float = 1.3
     #: tau for 'visfeat' (Euclidean distance between visual ball points)
-    tau_visfeat: float = 0.75
+    tau_visfeat: float = 0.5
     #: Lou et al. iterations per centre refresh (warm enough from the Euclidean mean; see ClusterMemory)
     karcher_iters: int = 5
 
@@ -206,3 +219,11 @@ def parameters_snapshot(model: torch.nn.Module) -> list[torch.Tensor]:
 
 def trainable(model: torch.nn.Module) -> list[torch.nn.Parameter]:
     return [p for p in model.parameters() if p.requires_grad]
+
+
+def to_model_device(tensors: list[torch.Tensor] | None, model: torch.nn.Module) -> list[torch.Tensor] | None:
+    """``tensors`` on the device of ``model``'s parameters (checkpoints and broadcast state arrive on the CPU)."""
+    if tensors is None:
+        return None
+    device = next(model.parameters()).device
+    return [t.to(device) for t in tensors]

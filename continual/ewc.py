@@ -22,7 +22,7 @@ from typing import TYPE_CHECKING, Any
 import torch
 from torch import Tensor, nn
 
-from continual.base import ContinualMethod, parameters_snapshot, trainable
+from continual.base import ContinualMethod, parameters_snapshot, to_model_device, trainable
 
 if TYPE_CHECKING:
     from policies.nomad.batch import NomadBatch
@@ -92,5 +92,5 @@ class EWC(ContinualMethod):
         return {"fisher": self.fisher, "anchor": self.anchor}
 
     def load_state_dict(self, state: dict[str, Any], ctx: TrainContext) -> None:
-        self.fisher = state.get("fisher")
-        self.anchor = state.get("anchor")
+        self.fisher = to_model_device(state.get("fisher"), ctx.model)
+        self.anchor = to_model_device(state.get("anchor"), ctx.model)

@@ -11,6 +11,8 @@ where each network computes its own condition from the images, so the whole
 image-to-noise map is distilled, not only the U-Net. The teacher runs in eval
 mode (no dropout) under ``no_grad``. It uses the current batch (the new
 scene's data, classic LwF); with no memory there are no replay samples.
+In data-parallel training the MSE is each rank's share of the mean over the
+global batch (:class:`policies.nomad.diffusion.BatchShard`), like the policy loss.
 """
 
 from __future__ import annotations
@@ -43,7 +45,9 @@ def distillation_loss(teacher: NomadPolicy, out: LossOutput, batch: NomadBatch) 
     with torch.no_grad():
         cond = teacher.encode(batch.obs, batch.goal, batch.goal_mask)
         target = teacher.predict_noise(out.noisy_actions, out.timesteps, cond)
-    return F.mse_loss(out.noise_pred, target)
+    if out.shard is None:
+        return F.mse_loss(out.noise_pred, target)
+    return out.shard.mean(F.mse_loss(out.noise_pred, target, reduction="none").mean(dim=(1, 2)))
 
 
 class LwF(ContinualMethod):

@@ -23,7 +23,7 @@ from typing import TYPE_CHECKING, Any
 import torch
 from torch import Tensor
 
-from continual.base import ContinualMethod, trainable
+from continual.base import ContinualMethod, to_model_device, trainable
 
 if TYPE_CHECKING:
     from policies.nomad.batch import NomadBatch
@@ -110,7 +110,7 @@ class SynapticIntelligence(ContinualMethod):
         if not state:
             return
         s = self._ensure(ctx)
-        s.w, s.omega, s.star, s.start = state["w"], state["omega"], state["star"], state["start"]
+        s.w, s.omega, s.star, s.start = (to_model_device(state[k], ctx.model) for k in ("w", "omega", "star", "start"))
 
 
 __all__ = ["SIState", "SynapticIntelligence"]

@@ -66,6 +66,7 @@ from evaluation.episodes import EpisodeConfig, EpisodeSet, make_episodes
 from evaluation.online import ENGINE_VERSION, OnlineConfig, OnlineResults, run_episode_set
 from evaluation.policy_api import SpacingUnitsPolicy
 from pipeline.errors import ConfigError, HyperdcmError
+from pipeline.filehash import sha256_file
 
 if TYPE_CHECKING:
     import torch
@@ -155,13 +156,6 @@ def select_checkpoint(run: RunDir, spec: RunSpec, stage: int | None = None) -> t
     return found[want], want
 
 
-def file_sha256(path: Path) -> str:
-    """Content digest of a checkpoint: the reuse key must change when the weights do, whatever the mtime."""
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
 
 
 def load_ema_policy(path: Path, spec: RunSpec, device: str = "cpu") -> tuple[NomadPolicy, NomadConfig]:
@@ -599,6 +593,7 @@ def plan_run_evaluation(
     episode_seed: int = 0,
     policy_seed: int = 0,
     episode_configs: Mapping[str, EpisodeConfig] | None = None,
+    episode_config: EpisodeConfig | None = None,
     device: str = "cpu",
 ) -> RunEvaluation:
     """Resolve everything an online evaluation of ``run_dir`` depends on, without running it.
@@ -608,7 +603,9 @@ def plan_run_evaluation(
     ``seed`` is the simulator seed of the worlds; None takes each scene's
     recordings' seed from their metadata (0 when unknown), so episodes run in
     the worlds the run was trained in. ``episode_configs`` fixes the episode
-    config of some scenes outright (callers sharing episode sets across runs).
+    config of some scenes outright (callers sharing episode sets across runs);
+    ``episode_config`` is the template of the others (leg durations, goal
+    distance; its seed, size and count are filled in here).
     """
     run, spec = open_run(run_dir)
     path, st = select_checkpoint(run, spec, stage)
@@ -618,7 +615,9 @@ def plan_run_evaluation(
     if not names:
         raise ConfigError("no scenes to evaluate: pass at least one simulator scene")
     setups = {s: scene_setup(run, spec, s) for s in names}
-    base = EpisodeConfig() if episodes_per_scene is None else EpisodeConfig(episodes_per_scene=int(episodes_per_scene))
+    base = episode_config or EpisodeConfig()
+    if episodes_per_scene is not None:
+        base = replace(base, episodes_per_scene=int(episodes_per_scene))
     known_seeds = [p.provenance.sim_seed for p in setups.values() if p.provenance.sim_seed is not None]
     ecfgs: dict[str, EpisodeConfig] = {}
     for s in names:
@@ -635,7 +634,7 @@ def plan_run_evaluation(
         "run_id": spec.run_id,
         "method": spec.method,
         "run_scenes": list(spec.scenes),
-        "checkpoint": {"file": path.name, "stage": st, "stage_scene": spec.scenes[st - 1], "sha256": file_sha256(path)},
+        "checkpoint": {"file": path.name, "stage": st, "stage_scene": spec.scenes[st - 1], "sha256": sha256_file(path)},
         "scenes": names,
         "unseen_scenes": [s for s in names if not setups[s].trained_on],
         "engine": cfg.to_dict(),
@@ -664,6 +663,7 @@ def evaluate_run_online(
     episode_seed: int = 0,
     policy_seed: int = 0,
     episode_sets: Mapping[str, EpisodeSet] | None = None,
+    episode_config: EpisodeConfig | None = None,
     device: str = "cpu",
 ) -> OnlineResults:
     """Closed-loop results of a run's learned policy, from ``<run_dir>/online/`` when current, else computed.
@@ -676,7 +676,7 @@ def evaluate_run_online(
     fixed = {s: es.config for s, es in episode_sets.items()} if episode_sets else None
     plan = plan_run_evaluation(
         run_dir, scenes, episodes_per_scene, config, stage=stage, seed=seed, episode_seed=episode_seed,
-        policy_seed=policy_seed, episode_configs=fixed, device=device,
+        policy_seed=policy_seed, episode_configs=fixed, episode_config=episode_config, device=device,
     )
     if not force:
         cached = plan.cached()

@@ -12,11 +12,12 @@ import os
 import sys
 from collections.abc import Mapping, Sequence
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any, Literal, Optional
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from pipeline.errors import ConfigError, UnknownSceneError
+from pipeline.executors.settings import ExecutorSettings
 
 if sys.version_info >= (3, 11):
     import tomllib
@@ -38,10 +39,17 @@ class ProjectMeta(_Strict):
 
 
 class StoreSettings(_Strict):
+    # a directory (relative to this file), or s3://bucket/prefix (see pipeline/storage/s3.py)
     path: str = "artifacts"
     lock: Literal["flock", "soft"] = "flock"
     lock_timeout_s: float = Field(6 * 3600.0, gt=0)
     soft_lock_stale_after_s: float = Field(60.0, gt=0)
+    # how long a reader's or writer's lease outlives its last heartbeat (gc keeps leased entries)
+    lease_ttl_s: float = Field(120.0, gt=0)
+    # S3-compatible server for s3:// stores, e.g. "http://127.0.0.1:9000"; HYPERDCM_S3_ENDPOINT overrides it,
+    # AWS_ENDPOINT_URL(_S3) applies when neither is set. Region likewise (HYPERDCM_S3_REGION, AWS_REGION).
+    s3_endpoint: Optional[str] = None
+    s3_region: Optional[str] = None
 
 
 class SceneConfig(_Strict):
@@ -56,6 +64,8 @@ class ProjectConfig(_Strict):
     store: StoreSettings = StoreSettings()
     scenes: dict[str, SceneConfig] = Field(default_factory=dict)
     stages: dict[str, dict[str, Any]] = Field(default_factory=dict)
+    # where `run` builds entries (local or Ray); never part of a key
+    executor: ExecutorSettings = ExecutorSettings()
 
 
 def format_validation_error(exc: ValidationError, where: str, prefix: str = "") -> str:

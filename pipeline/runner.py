@@ -19,6 +19,7 @@ from pydantic import ValidationError
 
 from pipeline.config import LoadedConfig, format_validation_error
 from pipeline.errors import ConfigError, CorruptEntryError
+from pipeline.executors import Executor, LocalExecutor
 from pipeline.filehash import FileDigests
 from pipeline.keys import entry_key
 from pipeline.registry import StageRegistry
@@ -100,11 +101,14 @@ class Runner:
         store: ArtifactStore,
         registry: StageRegistry,
         digests: FileDigests | None = None,
+        executor: Executor | None = None,
     ) -> None:
         self.config = config
         self.store = store
         self.registry = registry
         self.digests = digests or FileDigests()
+        # where MISS entries are computed; keys, locks and commits stay here
+        self.executor: Executor = executor or LocalExecutor()
         self._configs: dict[str, tuple[StageConfig, dict[str, Any]]] = {}
         self._latest_cache: dict[str, list[Entry]] = {}
 
@@ -211,17 +215,19 @@ class Runner:
         return max(same, key=lambda e: e.manifest.get("created", "")) if same else None
 
     # ---- running --------------------------------------------------------
-    def run(self, plan: Plan, events: RunEvents | None = None) -> RunSummary:
+    def run(self, plan: Plan, events: RunEvents | None = None, executor: Executor | None = None) -> RunSummary:
+        """Build the plan's MISS nodes on ``executor`` (default: the runner's)."""
         events = events or QuietEvents()
+        executor = executor or self.executor
         summary = RunSummary()
         for node in plan.nodes:
             if node.status == "HIT":
                 summary.hits.append(node)
                 continue
-            self._build(node, events, summary)
+            self._build(node, events, summary, executor)
         return summary
 
-    def _build(self, node: PlanNode, events: RunEvents, summary: RunSummary) -> None:
+    def _build(self, node: PlanNode, events: RunEvents, summary: RunSummary, executor: Executor) -> None:
         forced = node.reason.startswith("forced")
         with self.store.lock(node.key):
             try:
@@ -238,7 +244,7 @@ class Runner:
             self.store.clean_staging(node.key)
             staging = self.store.new_staging(node.key)
             try:
-                entry, seconds = self._compute(node, staging, events, replace=forced)
+                entry, seconds = self._compute(node, staging, events, executor, replace=forced)
             except BaseException:
                 shutil.rmtree(staging, ignore_errors=True)
                 raise
@@ -246,7 +252,9 @@ class Runner:
         summary.computed.append(node)
         events.stage_finished(node, entry, seconds, reused=False)
 
-    def _compute(self, node: PlanNode, staging: Path, events: RunEvents, replace: bool) -> tuple[Entry, float]:
+    def _compute(
+        self, node: PlanNode, staging: Path, events: RunEvents, executor: Executor, replace: bool
+    ) -> tuple[Entry, float]:
         stage = self.registry.stage(node.stage)
         inputs = {}
         for dep, dep_node in node.inputs.items():
@@ -272,7 +280,7 @@ class Runner:
             shards=self.store.journal(node.key),
         )
         t0 = time.perf_counter()
-        for batch in stage.run(ctx):
+        for batch in executor.run_stage(stage, ctx):
             writer.write(batch, node.stage)
         seconds = time.perf_counter() - t0
         for w in report.warnings:
@@ -300,11 +308,12 @@ def make_runner(
     registry: StageRegistry,
     artifacts: Path | None = None,
     digests: FileDigests | None = None,
+    executor: Executor | None = None,
 ) -> Runner:
     s = config.config.store
     root = artifacts if artifacts is not None else config.base_dir / s.path
     store = ArtifactStore(root, lock_mode=s.lock, lock_timeout_s=s.lock_timeout_s, stale_after_s=s.soft_lock_stale_after_s)
-    return Runner(config, store, registry, digests)
+    return Runner(config, store, registry, digests, executor=executor)
 
 
 EventsFactory = Callable[[], RunEvents]

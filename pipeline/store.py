@@ -1,336 +1,136 @@
 """The content-addressed artifact store.
 
-Layout (nothing outside this module knows it)::
+``ArtifactStore`` is the only interface the rest of the code uses; where
+entries lie is known only here and by the backends in :mod:`pipeline.storage`:
 
-    <root>/STORE.json                         layout version
-    <root>/<stage>/<key[:2]>/<key>/           one committed entry, immutable
-        part-00000.parquet ...                zstd, provenance in key-value metadata
-        manifest.json                         written last; its presence = committed
-    <root>/.staging/<key>.<token>/            an entry being written
-    <root>/.partial/<key>/                    finished shards of an interrupted entry
-    <root>/.locks/<key>.lock                  per-key writer lock
-    <root>/.trash/                            entries on their way out (gc, quarantine)
-    <root>/.pins/<name>.json                  key sets that gc must keep (e.g. training runs)
+* a directory (local disk, or NFS and the like with ``lock = "soft"``):
+  :mod:`pipeline.storage.local` -- its layout, commits by ``rename``;
+* ``s3://bucket/prefix`` (or another ``pyarrow.fs`` URI):
+  :mod:`pipeline.storage.object_backend` -- create-only manifest commits.
 
-An entry becomes visible by one ``rename`` of its finished staging directory,
-so a reader sees a whole entry or none, and a writer killed at any point
-leaves only a staging directory that the next writer of that key removes.
+Either way a reader sees a whole entry or none, two writers of one key
+publish one entry, and ``cache gc`` keeps what a live lease names
+(:meth:`ArtifactStore.lease`).
 """
 
 from __future__ import annotations
 
-import json
-import os
-import shutil
-import socket
-import time
-import uuid
 from collections.abc import Iterable, Iterator, Mapping
-from dataclasses import dataclass
-from datetime import datetime, timezone
-from importlib import metadata
-from pathlib import Path
+from pathlib import Path, PurePosixPath
 from typing import Any
 
-import pyarrow as pa
-import pyarrow.parquet as pq
-
-from pipeline.errors import CorruptEntryError, StageError, StoreError
-from pipeline.filehash import sha256_file
-from pipeline.locks import KeyLock, LockMode, make_lock
+from pipeline.errors import CorruptEntryError, StoreError
+from pipeline.locks import KeyLock, LockMode
 from pipeline.shards import ShardJournal
+from pipeline.storage import open_backend, uri_scheme
+from pipeline.storage.entry import (
+    LAYOUT_VERSION,
+    MANIFEST,
+    DamagedEntry,
+    Entry,
+    EntryWriter,
+    package_versions,
+)
+from pipeline.storage.leases import DEFAULT_TTL_S, Lease, LeaseKind, LeaseRecord, live_leases, prune_dead_leases
 from schemas.table import TableSchema
 
-LAYOUT_VERSION = 1
-MANIFEST = "manifest.json"
-_BASE_PACKAGES = ("hyperdcm-pipe", "pyarrow", "numpy", "pydantic")
+__all__ = [
+    "LAYOUT_VERSION",
+    "MANIFEST",
+    "ArtifactStore",
+    "DamagedEntry",
+    "Entry",
+    "EntryWriter",
+    "Lease",
+    "open_store",
+    "package_versions",
+]
 
 
-def _fsync_dir(path: Path) -> None:
-    fd = os.open(path, os.O_RDONLY)
-    try:
-        os.fsync(fd)
-    finally:
-        os.close(fd)
+class ArtifactStore:
+    """Committed entries by (stage, key); see the module docstring.
 
-
-def package_versions(extra: Iterable[str] = ()) -> dict[str, str]:
-    out: dict[str, str] = {}
-    for name in (*_BASE_PACKAGES, *extra):
-        try:
-            out[name] = metadata.version(name)
-        except metadata.PackageNotFoundError:
-            out[name] = "not installed"
-    return out
-
-
-@dataclass(frozen=True)
-class Entry:
-    """A committed entry: its manifest and read access to its rows."""
-
-    path: Path
-    manifest: dict[str, Any]
-
-    @property
-    def key(self) -> str:
-        return self.manifest["key"]
-
-    @property
-    def stage(self) -> str:
-        return self.manifest["stage"]
-
-    @property
-    def num_rows(self) -> int:
-        return int(self.manifest["rows"])
-
-    @property
-    def stats(self) -> Mapping[str, Any]:
-        return self.manifest.get("report", {})
-
-    @property
-    def size_bytes(self) -> int:
-        return sum(int(f["size"]) for f in self.manifest["files"])
-
-    @property
-    def part_paths(self) -> list[Path]:
-        return [self.path / f["name"] for f in self.manifest["files"]]
-
-    def iter_batches(self, columns: list[str] | None = None, batch_size: int = 1024) -> Iterator[pa.RecordBatch]:
-        for part in self.part_paths:
-            pf = pq.ParquetFile(part)
-            yield from pf.iter_batches(batch_size=batch_size, columns=columns)
-
-    def read(self, columns: list[str] | None = None) -> pa.Table:
-        tables = [pq.read_table(p, columns=columns) for p in self.part_paths]
-        if not tables:
-            raise CorruptEntryError(f"{self.path}: entry lists no part files")
-        return pa.concat_tables(tables)
-
-
-@dataclass(frozen=True)
-class DamagedEntry:
-    """A committed entry whose manifest cannot be read."""
-
-    stage: str
-    key: str
-    path: Path
-    problem: str
-
-    def __str__(self) -> str:
-        return f"{self.stage}/{self.key}: {self.problem}"
-
-
-class EntryWriter:
-    """Streams record batches into part files of a staging directory.
-
-    Batches are buffered into row groups of about ``row_group_bytes`` (or
-    ``row_group_rows``) and a new part file starts after ``part_bytes``, so an
-    output of any length is written with bounded memory.
+    ``root`` is a directory (``Path``) or a URI string (``s3://bucket/prefix``,
+    ``file:///dir``). For S3, ``s3_endpoint`` / ``s3_region`` name the server
+    (see :mod:`pipeline.storage.s3` for the environment variables that
+    override them). ``lease_ttl_s`` is how long a lease outlives its holder's
+    last heartbeat.
     """
 
     def __init__(
         self,
-        staging: Path,
-        schema: TableSchema,
-        provenance: Mapping[str, Any],
-        row_group_rows: int = 4096,
-        row_group_bytes: int = 64 << 20,
-        part_bytes: int = 512 << 20,
-    ) -> None:
-        self.staging = staging
-        self.schema = schema
-        meta = {b"hyperdcm": json.dumps(provenance, sort_keys=True).encode()}
-        self._arrow = schema.arrow.with_metadata(meta)
-        self._row_group_rows = row_group_rows
-        self._row_group_bytes = row_group_bytes
-        self._part_bytes = part_bytes
-        self._buffer: list[pa.RecordBatch] = []
-        self._buffer_rows = 0
-        self._buffer_bytes = 0
-        self._writer: pq.ParquetWriter | None = None
-        self._part_index = 0
-        self._part_written = 0
-        self.rows = 0
-        self._parts: list[dict[str, Any]] = []
-        self._part_rows = 0
-
-    def _conform(self, batch: pa.RecordBatch | pa.Table, stage: str) -> pa.Table:
-        table = pa.Table.from_batches([batch]) if isinstance(batch, pa.RecordBatch) else batch
-        want = self.schema.arrow
-        missing = [n for n in want.names if n not in table.column_names]
-        extra = [n for n in table.column_names if n not in want.names]
-        if missing or extra:
-            raise StageError(
-                f"stage {stage!r} yielded columns that do not match schema {self.schema.name} "
-                f"v{self.schema.version}: missing {missing}, unexpected {extra}"
-            )
-        table = table.select(want.names)
-        try:
-            return table.cast(want)
-        except (pa.ArrowInvalid, pa.ArrowTypeError, pa.ArrowNotImplementedError) as exc:
-            raise StageError(f"stage {stage!r}: output does not fit schema {self.schema.name}: {exc}") from None
-
-    def write(self, batch: pa.RecordBatch | pa.Table, stage: str) -> None:
-        table = self._conform(batch, stage)
-        if table.num_rows == 0:
-            return
-        for b in table.to_batches():
-            self._buffer.append(b)
-            self._buffer_rows += b.num_rows
-            self._buffer_bytes += b.nbytes
-        if self._buffer_rows >= self._row_group_rows or self._buffer_bytes >= self._row_group_bytes:
-            self._flush()
-
-    def _flush(self) -> None:
-        if not self._buffer:
-            return
-        if self._writer is None:
-            self._open_part()
-        table = pa.Table.from_batches(self._buffer, schema=self._arrow)
-        assert self._writer is not None
-        self._writer.write_table(table, row_group_size=max(table.num_rows, 1))
-        self._part_written += self._buffer_bytes
-        self._part_rows += table.num_rows
-        self.rows += table.num_rows
-        self._buffer, self._buffer_rows, self._buffer_bytes = [], 0, 0
-        if self._part_written >= self._part_bytes:
-            self._close_part()
-
-    def _part_name(self) -> str:
-        return f"part-{self._part_index:05d}.parquet"
-
-    def _open_part(self) -> None:
-        self._writer = pq.ParquetWriter(self.staging / self._part_name(), self._arrow, compression="zstd")
-
-    def _close_part(self) -> None:
-        if self._writer is None:
-            return
-        self._writer.close()
-        path = self.staging / self._part_name()
-        with open(path, "rb+") as f:
-            os.fsync(f.fileno())
-        self._parts.append(
-            {"name": path.name, "size": path.stat().st_size, "sha256": sha256_file(path), "rows": self._part_rows}
-        )
-        self._writer = None
-        self._part_index += 1
-        self._part_written = 0
-        self._part_rows = 0
-
-    def finish(self) -> list[dict[str, Any]]:
-        self._flush()
-        if self._writer is None and not self._parts:
-            self._open_part()  # an empty output is still a valid (zero-row) entry
-        self._close_part()
-        return self._parts
-
-
-class ArtifactStore:
-    def __init__(
-        self,
-        root: Path,
+        root: Path | str,
         lock_mode: LockMode = "flock",
         lock_timeout_s: float = 6 * 3600.0,
         stale_after_s: float = 60.0,
+        *,
+        s3_endpoint: str | None = None,
+        s3_region: str | None = None,
+        lease_ttl_s: float = DEFAULT_TTL_S,
+        backend: Any = None,
     ) -> None:
-        self.root = Path(root)
+        self.backend = backend or open_backend(root, lock_mode, lock_timeout_s, stale_after_s, s3_endpoint, s3_region)
+        self.root: Path | str = self.backend.root
         self.lock_mode: LockMode = lock_mode
         self.lock_timeout_s = lock_timeout_s
         self.stale_after_s = stale_after_s
+        self.lease_ttl_s = lease_ttl_s
+
+    @property
+    def remote(self) -> bool:
+        """True for an object store (no local directory behind ``root``)."""
+        return bool(self.backend.remote)
+
+    @property
+    def location(self) -> str:
+        return str(self.backend.location)
+
+    def __repr__(self) -> str:
+        return f"ArtifactStore({self.location!r})"
 
     # ---- layout -------------------------------------------------------
     def _ensure(self) -> None:
-        marker = self.root / "STORE.json"
-        if marker.exists():
-            try:
-                layout = json.loads(marker.read_text()).get("layout")
-            except json.JSONDecodeError:
-                raise StoreError(f"{marker}: unreadable; restore it or point --artifacts at another directory") from None
-            if layout != LAYOUT_VERSION:
-                raise StoreError(
-                    f"{self.root}: store layout {layout}, this hyperdcm-pipe writes layout {LAYOUT_VERSION}; "
-                    "use a new --artifacts directory or a matching hyperdcm-pipe version"
-                )
-            return
-        try:
-            self.root.mkdir(parents=True, exist_ok=True)
-        except OSError as exc:
-            raise StoreError(f"{self.root}: cannot create the artifact store ({exc.strerror})") from None
-        tmp = marker.with_name(f".STORE.{uuid.uuid4().hex}")
-        tmp.write_text(json.dumps({"layout": LAYOUT_VERSION, "created_by": "hyperdcm-pipe"}) + "\n")
-        os.replace(tmp, marker)
+        self.backend.ensure()
 
-    def entry_dir(self, stage: str, key: str) -> Path:
-        return self.root / stage / key[:2] / key
-
-    def _staging_root(self) -> Path:
-        return self.root / ".staging"
+    def entry_dir(self, stage: str, key: str) -> Path | PurePosixPath:
+        return self.backend.entry_dir(stage, key)
 
     def journal(self, key: str) -> ShardJournal:
-        return ShardJournal(self.root / ".partial" / key)
+        return self.backend.journal(key)
 
     def lock(self, key: str) -> KeyLock:
-        return make_lock(self.lock_mode, self.root / ".locks" / f"{key}.lock", self.lock_timeout_s, self.stale_after_s)
+        return self.backend.lock(key)
 
     # ---- reading ------------------------------------------------------
     def get(self, stage: str, key: str, quick_check: bool = True) -> Entry | None:
         """The committed entry, None when absent; CorruptEntryError when damaged.
 
         The quick check (manifest parses, part files present with their
-        recorded sizes) costs a few stat calls; ``verify`` re-hashes.
+        recorded sizes) costs a few stat calls (one listing on S3); ``verify``
+        re-hashes.
         """
-        path = self.entry_dir(stage, key)
-        mpath = path / MANIFEST
-        if not mpath.exists():
-            return None
-        try:
-            manifest = json.loads(mpath.read_text())
-            files = manifest["files"]
-            if manifest.get("key") != key:
-                raise ValueError("manifest names another key")
-        except (json.JSONDecodeError, KeyError, ValueError, TypeError) as exc:
-            raise CorruptEntryError(f"{path}: manifest.json is unreadable ({exc})") from None
-        if quick_check:
-            for f in files:
-                p = path / f["name"]
-                try:
-                    size = p.stat().st_size
-                except FileNotFoundError:
-                    raise CorruptEntryError(f"{path}: part file {f['name']} is missing") from None
-                if size != f["size"]:
-                    raise CorruptEntryError(f"{path}: {f['name']} is {size} bytes, manifest says {f['size']}")
-        return Entry(path, manifest)
+        return self.backend.get(stage, key, quick_check)
 
     def iter_entries(self, stage: str | None = None) -> Iterator[Entry | DamagedEntry]:
         """Every committed entry (unreadable ones as DamagedEntry), in a stable order."""
-        if not self.root.exists():
-            return
-        stages = [stage] if stage else sorted(p.name for p in self.root.iterdir() if p.is_dir() and not p.name.startswith("."))
-        for s in stages:
-            sdir = self.root / s
-            if not sdir.is_dir():
-                continue
-            for fan in sorted(sdir.iterdir()):
-                if not fan.is_dir() or len(fan.name) != 2:
-                    continue
-                for edir in sorted(fan.iterdir()):
-                    if edir.name.startswith(".") or not (edir / MANIFEST).exists():
-                        continue
-                    try:
-                        entry = self.get(s, edir.name, quick_check=False)
-                    except CorruptEntryError as exc:
-                        yield DamagedEntry(s, edir.name, edir, str(exc).split(": ", 1)[-1])
-                        continue
-                    if entry is not None:
-                        yield entry
+        return self.backend.iter_entries(stage)
 
     def find(self, key_prefix: str) -> Entry:
         """The entry whose key starts with ``key_prefix`` (at least 4 hex digits)."""
         if len(key_prefix) < 4:
             raise StoreError(f"key prefix {key_prefix!r} is too short; give at least 4 hex digits")
-        hits = [e for e in self.iter_entries() if isinstance(e, Entry) and e.key.startswith(key_prefix)]
+        hits: list[Entry] = []
+        for stage, key in self.backend.list_keys():
+            if not key.startswith(key_prefix):
+                continue
+            try:
+                entry = self.get(stage, key, quick_check=False)
+            except CorruptEntryError:
+                continue
+            if entry is not None:
+                hits.append(entry)
         if not hits:
-            raise StoreError(f"no committed entry with key {key_prefix}... in {self.root}; see `hyperdcm-pipe cache ls`")
+            raise StoreError(f"no committed entry with key {key_prefix}... in {self.location}; see `hyperdcm-pipe cache ls`")
         if len(hits) > 1:
             names = ", ".join(f"{e.stage}/{e.key[:12]}" for e in hits[:5])
             raise StoreError(f"key prefix {key_prefix} is ambiguous ({names}); give more digits")
@@ -339,24 +139,14 @@ class ArtifactStore:
     # ---- writing ------------------------------------------------------
     def clean_staging(self, key: str) -> int:
         """Remove staging leftovers of ``key``; call only while holding its lock."""
-        n = 0
-        root = self._staging_root()
-        if root.exists():
-            for p in root.glob(f"{key}.*"):
-                shutil.rmtree(p, ignore_errors=True)
-                n += 1
-        return n
+        return self.backend.clean_staging(key)
 
     def new_staging(self, key: str) -> Path:
-        self._ensure()
-        root = self._staging_root()
-        root.mkdir(exist_ok=True)
-        path = root / f"{key}.{socket.gethostname()}-{os.getpid()}-{uuid.uuid4().hex[:8]}"
-        path.mkdir()
-        return path
+        """A fresh local directory to write ``key``'s parts into (on the store for a directory store)."""
+        return self.backend.new_staging(key)
 
     def open_writer(self, staging: Path, schema: TableSchema, provenance: Mapping[str, Any]) -> EntryWriter:
-        return EntryWriter(staging, schema, provenance)
+        return self.backend.open_writer(staging, schema, provenance)
 
     def commit(
         self,
@@ -366,111 +156,103 @@ class ArtifactStore:
         replace: bool = False,
         packages: Iterable[str] = (),
     ) -> Entry:
-        """Finish ``writer``, write the manifest last, and publish by rename."""
-        files = writer.finish()
-        key, stage = manifest["key"], manifest["stage"]
-        full = {
-            **manifest,
-            "schema": writer.schema.describe(),
-            "rows": writer.rows,
-            "files": files,
-            "created": datetime.now(timezone.utc).isoformat(timespec="milliseconds"),
-            "host": socket.gethostname(),
-            "packages": package_versions(packages),
-            "layout": LAYOUT_VERSION,
-        }
-        mpath = staging / MANIFEST
-        with open(mpath, "w") as f:
-            json.dump(full, f, indent=2, sort_keys=True)
-            f.write("\n")
-            f.flush()
-            os.fsync(f.fileno())
-        _fsync_dir(staging)
-        final = self.entry_dir(stage, key)
-        final.parent.mkdir(parents=True, exist_ok=True)
-        if final.exists():
-            if not replace:  # committed by someone who did not honour the lock: theirs stands
-                shutil.rmtree(staging, ignore_errors=True)
-                entry = self.get(stage, key)
-                assert entry is not None
-                return entry
-            self._to_trash(final, "replaced")
-        os.rename(staging, final)
-        _fsync_dir(final.parent)
-        return Entry(final, full)
+        """Finish ``writer``, write the manifest last, and publish (rename, or create-only put).
+
+        When another writer published ``key`` first (and ``replace`` is
+        false), theirs stands and is returned; ``staging`` is gone either way.
+        """
+        return self.backend.commit(staging, writer, manifest, replace=replace, packages=packages)
 
     # ---- removal ------------------------------------------------------
-    def _to_trash(self, path: Path, why: str) -> Path:
-        trash = self.root / ".trash"
-        trash.mkdir(parents=True, exist_ok=True)
-        dest = trash / f"{path.name}.{why}.{int(time.time())}.{uuid.uuid4().hex[:6]}"
-        os.rename(path, dest)  # the entry leaves the index in one step, data and manifest together
-        return dest
-
     def remove(self, stage: str, key: str, why: str = "gc") -> None:
-        path = self.entry_dir(stage, key)
-        if path.exists():
-            shutil.rmtree(self._to_trash(path, why), ignore_errors=True)
+        self.backend.remove(stage, key, why)
 
-    def quarantine(self, stage: str, key: str) -> Path | None:
+    def remove_unless_leased(self, stage: str, key: str) -> bool:
+        """gc's removal: take the entry out, look at the leases once more, put it back if one names it.
+
+        Returns True when the entry is gone.
+        """
+        return bool(self.backend.remove_unless_leased(stage, key, self.leased_keys))
+
+    def quarantine(self, stage: str, key: str) -> Path | PurePosixPath | None:
         """Take a damaged entry out of the index but keep its files for inspection."""
-        path = self.entry_dir(stage, key)
-        return self._to_trash(path, "corrupt") if path.exists() else None
+        return self.backend.quarantine(stage, key)
 
     def empty_trash(self, older_than_s: float = 0.0) -> int:
-        trash = self.root / ".trash"
-        n = 0
-        if trash.exists():
-            now = time.time()
-            for p in trash.iterdir():
-                if now - p.stat().st_mtime >= older_than_s:
-                    shutil.rmtree(p, ignore_errors=True) if p.is_dir() else p.unlink(missing_ok=True)
-                    n += 1
-        return n
+        return self.backend.empty_trash(older_than_s)
 
     def stale_staging(self, grace_s: float) -> list[Path]:
-        """Staging and partial dirs whose writer is gone: lock free, older than ``grace_s``."""
-        now = time.time()
-        out = []
-        dirs = [d for d in (self._staging_root(), self.root / ".partial") if d.exists()]
-        for p in sorted(p for d in dirs for p in d.iterdir()):
-            key = p.name.split(".", 1)[0]
-            if now - p.stat().st_mtime < grace_s or self.lock(key).held_by_other():
-                continue
-            out.append(p)
-        return out
+        """Leftovers whose writer is gone: lock free, not leased, older than ``grace_s``.
+
+        Staging and partial dirs; on an object store also parts no manifest
+        names (relative ``PurePosixPath``s). Remove each with ``remove_leftover``.
+        """
+        return self.backend.stale_staging(grace_s, self.leased_keys())
+
+    def remove_leftover(self, path: Path | PurePosixPath) -> None:
+        self.backend.remove_leftover(path)
 
     # ---- verification -------------------------------------------------
     def verify(self, entry: Entry) -> list[str]:
         """Re-hash every part file; return the problems found (empty = sound)."""
-        problems = []
-        for f in entry.manifest["files"]:
-            p = entry.path / f["name"]
-            if not p.exists():
-                problems.append(f"{f['name']} is missing")
-                continue
-            if p.stat().st_size != f["size"]:
-                problems.append(f"{f['name']} is {p.stat().st_size} bytes, manifest says {f['size']}")
-                continue
-            if sha256_file(p) != f["sha256"]:
-                problems.append(f"{f['name']} does not match its sha256 (bytes changed on disk)")
-        return problems
+        return self.backend.verify(entry)
 
     # ---- pins ---------------------------------------------------------
     def pin(self, name: str, keys: Iterable[str]) -> None:
-        pins = self.root / ".pins"
-        pins.mkdir(parents=True, exist_ok=True)
-        tmp = pins / f".{name}.{uuid.uuid4().hex}"
-        tmp.write_text(json.dumps(sorted(set(keys))))
-        os.replace(tmp, pins / f"{name}.json")
+        self.backend.pin(name, keys)
 
     def pinned_keys(self) -> set[str]:
-        pins = self.root / ".pins"
-        out: set[str] = set()
-        if pins.exists():
-            for p in pins.glob("*.json"):
-                try:
-                    out.update(json.loads(p.read_text()))
-                except json.JSONDecodeError:
-                    continue
-        return out
+        return self.backend.pinned_keys()
+
+    # ---- leases -------------------------------------------------------
+    def lease(
+        self, keys: Iterable[str], holder: str, ttl_s: float | None = None, kind: LeaseKind = "read"
+    ) -> Lease:
+        """A lease on ``keys`` while the ``with`` block runs: gc keeps those entries.
+
+        ::
+
+            with store.lease(keys, holder=f"train {run_id}") as lease:
+                entries = [store.get(stage, k) for stage, k in ...]  # look up *after* taking it
+                ...
+                lease.add(more_keys)
+
+        A heartbeat thread renews it every ``ttl_s / 3``; it lapses ``ttl_s``
+        after the holder stops (killed, hung, lost the mount), at once for a
+        dead process on the gc's own host.
+        """
+        return Lease(self.backend, keys, holder, ttl_s if ttl_s is not None else self.lease_ttl_s, kind)
+
+    def leases(self) -> list[LeaseRecord]:
+        """The live leases."""
+        return live_leases(self.backend)
+
+    def leased_keys(self) -> set[str]:
+        return {k for rec in self.leases() for k in rec.keys}
+
+    def prune_leases(self, min_age_s: float = 0.0) -> int:
+        """Delete the records of expired or dead holders; returns how many."""
+        return prune_dead_leases(self.backend, min_age_s)
+
+
+def open_store(settings: Any, base_dir: Path, override: Path | str | None = None) -> ArtifactStore:
+    """The store a project config names (``[store]`` settings), or ``override`` (``--artifacts``).
+
+    A relative directory is relative to ``base_dir``; a URI (``s3://...``) is taken as it is.
+    """
+    root: Path | str
+    if override is not None:
+        root = override if isinstance(override, Path) or uri_scheme(override) else Path(override)
+    elif uri_scheme(settings.path):
+        root = settings.path
+    else:
+        root = base_dir / settings.path
+    return ArtifactStore(
+        root,
+        lock_mode=settings.lock,
+        lock_timeout_s=settings.lock_timeout_s,
+        stale_after_s=settings.soft_lock_stale_after_s,
+        s3_endpoint=getattr(settings, "s3_endpoint", None),
+        s3_region=getattr(settings, "s3_region", None),
+        lease_ttl_s=getattr(settings, "lease_ttl_s", DEFAULT_TTL_S),
+    )

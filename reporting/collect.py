@@ -48,6 +48,23 @@ class OnlineRecord:
 
     rows: list[dict[str, Any]]
     source: Path
+    #: the engine and episode settings (``online_summary.json``'s config), empty when unknown
+    protocol: dict[str, Any] = field(default_factory=dict)
+
+    def protocol_text(self) -> str | None:
+        """E.g. "success within 0.5 m; start-goal legs of 3-5 s at top speed, >= 1 m apart"."""
+        engine = self.protocol.get("engine") or {}
+        episodes = self.protocol.get("episodes") or {}
+        if "success_radius_m" not in engine:
+            return None
+        text = f"success within {engine['success_radius_m']:g} m of the goal"
+        if "leg_min_s" in episodes:
+            text += (
+                f"; start-goal legs of {episodes['leg_min_s']:g}-{episodes['leg_max_s']:g} s at the platform's top speed, "
+                f"at least {episodes.get('min_goal_distance_m', 0):g} m apart; step limit {engine.get('step_limit_factor', '?')}x "
+                "the shortest path's time"
+            )
+        return text
 
 
 @dataclass
@@ -224,7 +241,13 @@ def _load_online(path: Path, spec: RunSpec, run_id: str) -> tuple[OnlineRecord |
         rows = picked
     if not rows:
         return None, f"{pq_path} has no episodes"
-    return OnlineRecord(rows, source), None
+    protocol: dict[str, Any] = {}
+    if js_path.is_file():
+        try:
+            protocol = dict(json.loads(js_path.read_text()).get("config") or {})
+        except (OSError, ValueError):
+            protocol = {}
+    return OnlineRecord(rows, source, protocol), None
 
 
 def load_run(path: Path) -> RunRecord:

@@ -82,6 +82,15 @@ def _table_one_blocks(study: Study, t1: ResultTable) -> list[Any]:
     return [*blocks, paper]
 
 
+def _protocol_sentence(study: Study) -> str:
+    texts = sorted({t for run in study.runs if run.online is not None for t in [run.online.protocol_text()] if t})
+    if not texts:
+        return ""
+    if len(texts) == 1:
+        return f" Protocol: {texts[0]}."
+    return " Caution: the runs were evaluated under different protocols (" + " | ".join(texts) + "); their rows are not comparable."
+
+
 def _table_two_blocks(study: Study) -> list[Any]:
     t2, missing = table_two(study)
     blocks: list[Any] = [Heading("Table II analog: closed-loop navigation in the simulator")]
@@ -95,6 +104,7 @@ def _table_two_blocks(study: Study) -> list[Any]:
                 "driven path) and collisions per metre driven (`evaluation.metrics`); then mean ± sample std over the "
                 "runs (seeds) that have online results (n). **Bold**: best continual-learning method per column. The "
                 "paper's columns are its Habitat numbers, for orientation only."
+                + _protocol_sentence(study)
             )
         )
         header = ["Method", "id", "n", "SR % ↑", "SPL % ↑", "Collisions/m ↓", "Episodes", "Paper SR", "Paper SPL", "Paper coll./m"]

@@ -71,9 +71,12 @@ def run_job(job: TrainJob, args: SessionArgs, queue: Any) -> JobOutcome:
         prepared.trainer.run()
     train_s = time.perf_counter() - t0
     t1 = time.perf_counter()
-    if job.online_episodes > 0:
+    if job.online.episodes_per_scene > 0:
         from evaluation.learned_policy import evaluate_run_online
 
         queue.put(("online", job.label))
-        evaluate_run_online(prepared.run_dir.path, scenes=list(job.scenes), episodes_per_scene=job.online_episodes)
+        evaluate_run_online(
+            prepared.run_dir.path, scenes=list(job.scenes), config=job.online.engine_config(),
+            episode_config=job.online.episode_config(),
+        )
     return JobOutcome(job, prepared.run_dir.path, trained, train_s, time.perf_counter() - t1)

@@ -3,7 +3,7 @@
 ``demo`` is the real comparison at the ``cpu`` preset's defaults (12 epochs
 per scene, 96 test cases per scene, the full simulator scenes). ``quick`` is
 a smoke look at the same pipeline: small scenes (5 short trajectories each),
-2 epochs per scene, 24 test cases, 2 closed-loop episodes per scene. Its
+2 epochs per scene, 24 test cases, 1 closed-loop episode per scene. Its
 numbers only show that every part runs; they are not a result.
 """
 
@@ -11,6 +11,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field, replace
 from pathlib import Path
+from typing import Any
 
 from pipeline.template import DEMO_SCENES
 from sim.config import SimConfig
@@ -20,6 +21,38 @@ TABLE_I_METHODS: tuple[str, ...] = ("joint", "none", "ewc", "si", "lwf", "tiny-e
 
 #: epochs per scene the cpu preset trains when the plan does not say (training.launch.DEFAULT_EPOCHS)
 _CPU_EPOCHS = 12
+
+
+@dataclass(frozen=True)
+class OnlineProtocol:
+    """The study's closed-loop protocol (Table II analog).
+
+    Episodes are matched to what the policy learned: NoMaD's goals lie at
+    most ``max_dist_cat`` = 20 frames (5 s) ahead, and there is no
+    topological graph to chain subgoals, so start-goal legs take 3-5 s at
+    the platform's top speed (1.4-7 m of path), at least 1 m apart; success
+    is arriving within 0.5 m of the goal. With the engine's defaults (legs of
+    10-25 s, 1.0 m radius) every demo policy scores 0 %.
+    """
+
+    episodes_per_scene: int = 8
+    leg_min_s: float = 3.0
+    leg_max_s: float = 5.0
+    min_goal_distance_m: float = 1.0
+    success_radius_m: float = 0.5
+
+    def episode_config(self) -> Any:
+        from evaluation.episodes import EpisodeConfig
+
+        return EpisodeConfig(
+            episodes_per_scene=self.episodes_per_scene, leg_min_s=self.leg_min_s, leg_max_s=self.leg_max_s,
+            min_goal_distance_m=self.min_goal_distance_m,
+        )
+
+    def engine_config(self) -> Any:
+        from evaluation.online import OnlineConfig
+
+        return OnlineConfig(success_radius_m=self.success_radius_m)
 
 
 @dataclass(frozen=True)
@@ -33,7 +66,7 @@ class TrainJob:
     epochs_per_scene: int | None
     #: ``--set`` overrides of the run (policy./train./method. sections)
     sets: tuple[str, ...]
-    online_episodes: int
+    online: OnlineProtocol
 
     @property
     def label(self) -> str:
@@ -58,15 +91,14 @@ class StudyPlan:
     preset: str = "cpu"
     epochs_per_scene: int | None = None
     train_sets: tuple[str, ...] = ()
-    #: closed-loop episodes per scene and run (5 x 5 scenes: ~50 s per run on one core)
-    online_episodes: int = 5
+    online: OnlineProtocol = OnlineProtocol()
     #: project-config overrides (``--set`` strings), e.g. pointing the scenes at this plan's recordings
     project_sets: tuple[str, ...] = field(default=())
 
     def jobs(self) -> list[TrainJob]:
         """All runs, the most work first (joint), so the pool's last job is a short one."""
         jobs = [
-            TrainJob(m, s, self.scenes, self.preset, self.epochs_per_scene, self.train_sets, self.online_episodes)
+            TrainJob(m, s, self.scenes, self.preset, self.epochs_per_scene, self.train_sets, self.online)
             for s in self.seeds
             for m in self.methods
         ]
@@ -88,6 +120,6 @@ def quick_plan(data_dir: Path = Path("data/sim-quick")) -> StudyPlan:
         sim=SimConfig(recordings_per_scene=1, trajectories_per_scene=5, leg_min_s=8.0, leg_max_s=12.0),
         epochs_per_scene=2,
         train_sets=("train.eval_cases=24", "train.checkpoint_every_epochs=0"),
-        online_episodes=2,
+        online=OnlineProtocol(episodes_per_scene=1),
         project_sets=tuple(f'scenes.{s}.recordings=["{(data_dir / s).as_posix()}/*.mcap"]' for s in scenes),
     )

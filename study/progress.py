@@ -45,9 +45,9 @@ class StudyProgress:
     def eta(self) -> str:
         done = sum(self.done_units.values())
         if done <= 0 or self._first_epoch_at is None:
-            return "ETA: measuring"
+            return "training ETA: measuring"
         rate = done / max(time.perf_counter() - self._first_epoch_at, 1e-6)
-        return f"ETA ~{_duration((self.total_units - done) / rate)}"
+        return f"training ETA ~{_duration((self.total_units - done) / rate)}"
 
     def status_line(self) -> str:
         elapsed = _duration(time.perf_counter() - self.started)

@@ -17,7 +17,7 @@ import sys
 import time
 from collections.abc import Callable
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from queue import Empty
 from typing import Any
@@ -126,7 +126,7 @@ def provenance(plan: StudyPlan, seconds: dict[str, float], workers: int) -> dict
         "preset": plan.preset,
         "epochs_per_scene": plan.epochs_per_scene,
         "train_overrides": list(plan.train_sets),
-        "online_episodes_per_scene": plan.online_episodes,
+        "online": asdict(plan.online),
         "simulator": {"seed": plan.sim_seed, "data": str(plan.data_dir), **plan.sim.__dict__},
         "workers": workers,
         "seconds": {k: round(v, 1) for k, v in seconds.items()},

@@ -20,6 +20,20 @@ def _isolated_state(tmp_path_factory: pytest.TempPathFactory, monkeypatch: pytes
     monkeypatch.delenv("HYPERDCM_CONFIG", raising=False)
 
 
+#: `--set` overrides that shrink the cpu preset to a policy trained in seconds (training tests)
+TINY_POLICY = [
+    "policy.image_size=[16,16]",
+    "policy.conv_channels=[8,16]",
+    "policy.encoding_size=16",
+    "policy.mha_num_layers=1",
+    "policy.mha_ff_dim=32",
+    "policy.down_dims=[8,16,32]",
+    "policy.diffusion_step_embed_dim=8",
+    "policy.dist_hidden=[8]",
+    "policy.batch_size=16",
+]
+
+
 def cli_env(**extra: str) -> dict[str, str]:
     env = dict(os.environ)
     env["PYTHONPATH"] = str(REPO) + os.pathsep + env.get("PYTHONPATH", "")

@@ -40,21 +40,13 @@ from evaluation.learned_policy import (
     scene_setup,
 )
 from evaluation.online import RESULT_COLUMNS, OnlineConfig
+from tests.conftest import TINY_POLICY
 
 torch.set_num_threads(1)
 
 SCENES = ["A", "B"]
 SIM_SEED = 3
-TINY = [
-    "policy.image_size=[16,16]",
-    "policy.conv_channels=[8,16]",
-    "policy.encoding_size=16",
-    "policy.mha_num_layers=1",
-    "policy.mha_ff_dim=32",
-    "policy.down_dims=[8,16,32]",
-    "policy.diffusion_step_embed_dim=8",
-    "policy.dist_hidden=[8]",
-    "policy.batch_size=16",
+TINY = TINY_POLICY + [
     "train.eval_cases=8",
 ]
 

@@ -20,7 +20,7 @@ from pathlib import Path
 
 import pytest
 
-from tests.conftest import cli_env
+from tests.conftest import TINY_POLICY, cli_env
 
 # Stages this test needs; registered through the project's plugin mechanism only
 # where the installation does not register them itself (``[project] plugins``).
@@ -42,16 +42,7 @@ def _base_specs() -> dict[str, str]:
 STAGE_SPECS = {k: v for k, v in _NEEDED.items() if k not in _base_specs()}
 
 SCENES = ["A", "B", "C"]
-TINY = [
-    "policy.image_size=[16,16]",
-    "policy.conv_channels=[8,16]",
-    "policy.encoding_size=16",
-    "policy.mha_num_layers=1",
-    "policy.mha_ff_dim=32",
-    "policy.down_dims=[8,16,32]",
-    "policy.diffusion_step_embed_dim=8",
-    "policy.dist_hidden=[8]",
-    "policy.batch_size=16",
+TINY = TINY_POLICY + [
     "train.eval_cases=12",
     "train.checkpoint_every_epochs=1",
     "method.memory_size=64",

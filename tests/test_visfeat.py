@@ -79,14 +79,15 @@ def test_visfeat_rows_projection_and_determinism() -> None:
 
 
 def test_visfeat_loads_a_weights_file(tmp_path: Path) -> None:
-    from stages.visfeat.encoder import VisualEncoder, sha256_of
+    from pipeline.filehash import sha256_file
+    from stages.visfeat.encoder import VisualEncoder
 
     frames = MemoryInput(_frames(6))
     enc = VisualEncoder(input_size=64, seed=3)
     state = {f"vision_encoder.obs_encoder.{k}": v for k, v in enc.model.state_dict().items()}
     path = tmp_path / "effnet.pth"
     torch.save(state, path)
-    sha = sha256_of(path)
+    sha = sha256_file(path)
     seeded, _ = run_stage(VisfeatStage(), VisfeatConfig(input_size=64, seed=3), decode=frames)
     # the same weights from the file (the seed now only picks the 1280 -> 128 projection)
     loaded, report = run_stage(

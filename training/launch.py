@@ -18,7 +18,7 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Any
 
-from continual.base import ContinualConfig
+from continual.base import ContinualConfig, ContinualMethod
 from continual.registry import make_method
 from pipeline.config import parse_override
 from pipeline.errors import ConfigError
@@ -26,6 +26,7 @@ from pipeline.runner import Runner
 from policies.nomad.config import NomadConfig, preset as make_preset
 from training.config import TrainConfig
 from training.data import SceneInputs, resolve_inputs
+from training.distributed import Dist
 from training.run_dir import RunDir, RunSpec, run_dir_for
 from training.trainer import EpochDone, Log, SequentialTrainer
 
@@ -41,6 +42,19 @@ class PreparedRun:
     run_dir: RunDir
     trainer: SequentialTrainer
     inputs: dict[str, SceneInputs]
+
+
+@dataclass
+class RunPlan:
+    """A run resolved from its arguments, before anything is built: configs, inputs, id, directory."""
+
+    spec: RunSpec
+    run_dir: RunDir
+    inputs: dict[str, SceneInputs]
+    policy: NomadConfig
+    train: TrainConfig
+    method_config: ContinualConfig
+    method: ContinualMethod
 
 
 def split_overrides(overrides: Sequence[str]) -> tuple[dict[str, dict[str, Any]], list[str]]:
@@ -67,7 +81,7 @@ def parse_scenes(scenes: Sequence[str] | None, runner: Runner) -> list[str]:
     return names
 
 
-def prepare(
+def plan_run(
     runner: Runner,
     method: str,
     scenes: Sequence[str] | None = None,
@@ -75,10 +89,8 @@ def prepare(
     epochs_per_scene: int | None = None,
     seed: int = 0,
     overrides: dict[str, dict[str, Any]] | None = None,
-    device: str = "cpu",
-    log: Log | None = None,
-    on_epoch: Callable[[EpochDone], None] | None = None,
-) -> PreparedRun:
+) -> RunPlan:
+    """Resolve configs and inputs (a missing artifact is an error here) and name the run; writes nothing."""
     overrides = overrides or {s: {} for s in SECTIONS}
     policy: NomadConfig = make_preset(preset, **overrides.get("policy", {}))
     train_over = dict(overrides.get("train", {}))
@@ -100,7 +112,33 @@ def prepare(
         method_config=method_cfg.for_method(cl.config_fields),
         inputs={s: inputs[s].keys for s in names},
     )
-    run_dir = run_dir_for(runner.store, spec)
-    run_dir.initialise(spec, runner.store)
-    trainer = SequentialTrainer(spec, run_dir, inputs, policy, train, method_cfg, cl, device=device, log=log, on_epoch=on_epoch)
-    return PreparedRun(spec, run_dir, trainer, inputs)
+    return RunPlan(spec, run_dir_for(runner.store, spec), inputs, policy, train, method_cfg, cl)
+
+
+def prepare(
+    runner: Runner,
+    method: str,
+    scenes: Sequence[str] | None = None,
+    preset: str = "cpu",
+    epochs_per_scene: int | None = None,
+    seed: int = 0,
+    overrides: dict[str, dict[str, Any]] | None = None,
+    device: str = "cpu",
+    log: Log | None = None,
+    on_epoch: Callable[[EpochDone], None] | None = None,
+    dist: Dist | None = None,
+    initialise: bool = True,
+) -> PreparedRun:
+    """:func:`plan_run`, then create the run directory (unless ``initialise`` is False) and the trainer.
+
+    ``dist``: this process's rank in a data-parallel run (:mod:`training.distributed`);
+    only one process (the launcher, or rank 0) should initialise the directory.
+    """
+    plan = plan_run(runner, method, scenes, preset, epochs_per_scene, seed, overrides)
+    if initialise:
+        plan.run_dir.initialise(plan.spec, runner.store)
+    trainer = SequentialTrainer(
+        plan.spec, plan.run_dir, plan.inputs, plan.policy, plan.train, plan.method_config, plan.method,
+        device=device, log=log, on_epoch=on_epoch, dist=dist,
+    )
+    return PreparedRun(plan.spec, plan.run_dir, trainer, plan.inputs)

@@ -23,6 +23,17 @@ repeats the interrupted epoch from the same state and reaches the same
 results as an uninterrupted run (bit-identical on the same machine and
 thread count). Finished stages (rows in the results table) are skipped.
 
+Data parallelism (``--nproc N`` / torchrun; :mod:`training.distributed`): the
+trainer takes a :class:`training.distributed.Dist` and calls it at a few
+marked points (``self.dist``): every rank assembles the same global batch and
+computes on its slice of it (``shard_batch``) through the DDP-wrapped model;
+replay draws are made on rank 0 and broadcast (``broadcast_samples``); the
+method's other hooks, the EMA, checkpoints, evaluation and the results run on
+rank 0 only, and the method's state is broadcast after each scene
+(``broadcast_object``); epoch losses are averaged over ranks (``mean``).
+With one process each of these is a no-op. Results match a single-process
+run within float tolerance, not bit for bit (see that module).
+
 Stage cost (``stage_seconds``) is the wall time of the training loop and the
 method's hooks, without evaluation and checkpoint writes; after a kill it
 counts the time up to the last checkpoint plus the resumed part.
@@ -57,6 +68,7 @@ from training.checkpoint import (
 )
 from training.config import TrainConfig
 from training.data import BatchAssembler, SceneInputs, load_scene
+from training.distributed import SINGLE, Dist, StepTrace
 from training.evaluate import evaluate_cases
 from training.predictions import PredictionsTable, preview_rows
 from training.results import ResultsTable
@@ -169,6 +181,7 @@ class SequentialTrainer:
         device: str = "cpu",
         log: Log | None = None,
         on_epoch: Callable[[EpochDone], None] | None = None,
+        dist: Dist | None = None,
     ) -> None:
         self.spec = spec
         self.run_dir = run_dir
@@ -197,6 +210,9 @@ class SequentialTrainer:
         self.results = ResultsTable(run_dir.results_parquet, run_dir.results_json)
         self.predictions = PredictionsTable(run_dir.predictions_parquet)
         self.hook_times = HookTimes()
+        self.dist = dist or SINGLE
+        self.train_model: torch.nn.Module = self.model  # DDP-wrapped in run() when data-parallel
+        self.trace = StepTrace.from_env(self.dist.rank)
 
     # ---- data -------------------------------------------------------------------------
     def _embedding_curvature(self) -> float:
@@ -277,7 +293,7 @@ class SequentialTrainer:
         self._ensure_scenes(pos.stage)
         self.method.load_state_dict(state["method"], self.context(pos.stage))
         name = self.scene_names[pos.stage]
-        if pos.stage_done and not stage_checkpoint_path(self.run_dir.checkpoints, pos.stage, name).exists():
+        if self.dist.is_main and pos.stage_done and not stage_checkpoint_path(self.run_dir.checkpoints, pos.stage, name).exists():
             keep_stage_copy(self.run_dir.checkpoints, pos.stage, name)  # killed between the two writes
         where = "finished" if pos.stage_done else f"at epoch {pos.epoch}"
         self.log(f"resuming {self.spec.run_id} from {path.name}: stage {pos.stage + 1} ({self.scene_names[pos.stage]}) {where}")
@@ -286,6 +302,7 @@ class SequentialTrainer:
     # ---- the loop -----------------------------------------------------------------------
     def run(self) -> list[dict[str, Any]]:
         pos, state = self._resume()
+        self.train_model = self.dist.wrap(self.model)
         n_stages = len(self.scene_names)
         stage = pos.stage
         while stage < n_stages:
@@ -294,7 +311,7 @@ class SequentialTrainer:
                 mid = state is not None and pos.epoch > 0 and pos.stage == stage
                 sched_state = state.get("lr_scheduler") if (mid and state is not None) else None
                 self._train_stage(stage, pos, resume_scheduler=sched_state)
-            if stage + 1 not in self.results.stages_done():
+            if self.dist.is_main and stage + 1 not in self.results.stages_done():
                 self.results.add_stage(self._evaluate(stage, pos))
                 self.log(self._stage_line(stage))
             stage += 1
@@ -327,7 +344,8 @@ class SequentialTrainer:
         else:
             pos.epoch, pos.stage_steps, pos.stage_seconds, pos.hook_seconds, pos.epoch_losses = 0, 0, 0.0, 0.0, []
             t0 = time.perf_counter()
-            self.method.begin_scene(ctx)
+            if self.dist.is_main:
+                self.method.begin_scene(ctx)
             pos.stage_seconds += time.perf_counter() - t0
         name = self.scene_names[stage]
         hooks = HookTimes()
@@ -347,34 +365,42 @@ class SequentialTrainer:
                 replay = None
                 if n_replay:
                     t = time.perf_counter()
-                    replay = self.method.replay_draw(n_replay, ctx)
+                    drawn = self.method.replay_draw(n_replay, ctx) if self.dist.is_main else None
+                    replay = self.dist.broadcast_samples(drawn, SAMPLE_DTYPE)
                     hooks.replay_draw += time.perf_counter() - t
                 batch_samples = current if replay is None or len(replay) == 0 else np.concatenate([current, replay])
                 goal_mask = mask_rng.random(len(batch_samples)) < cfg.goal_mask_prob
-                batch = self.assembler.assemble(batch_samples, goal_mask)
-                out = self.diffusion.loss(self.model, batch, self.generator)
+                rows, shard = self.dist.shard_batch(batch_samples, goal_mask)
+                self.trace.record(stage, epoch, pos.global_step, batch_samples, shard, replay)
+                batch = self.assembler.assemble(batch_samples[rows], goal_mask[rows])
+                out = self.diffusion.loss(self.train_model, batch, self.generator, shard)
                 extra = self.method.extra_loss(out, batch, ctx)
                 loss = out.total if extra is None else out.total + extra
                 self.optimizer.zero_grad(set_to_none=True)
                 loss.backward()
                 if cfg.grad_clip_norm is not None:
                     torch.nn.utils.clip_grad_norm_(self.model.parameters(), cfg.grad_clip_norm)
-                self.method.before_optimizer_step(ctx)
+                if self.dist.is_main:
+                    self.method.before_optimizer_step(ctx)
                 self.optimizer.step()
                 scheduler.step()
-                self.ema.step(self.model)
+                if self.dist.is_main:
+                    self.ema.step(self.model)
                 pos.global_step += 1
                 pos.stage_steps += 1
                 t = time.perf_counter()
-                self.method.after_optimizer_step(
-                    StepInfo(current, replay, epoch, epoch == 0, pos.global_step, float(loss.detach())), ctx
-                )
+                if self.dist.is_main:
+                    self.method.after_optimizer_step(
+                        StepInfo(current, replay, epoch, epoch == 0, pos.global_step, float(loss.detach())), ctx
+                    )
                 hooks.after_step += time.perf_counter() - t
                 hooks.steps += 1
                 hooks.step_seconds += time.perf_counter() - t_step
                 sums["loss"] += float(loss.detach())
                 sums["diffusion"] += float(out.diffusion.detach())
                 sums["extra"] += float(extra.detach()) if extra is not None else 0.0
+            if self.dist.enabled:  # each rank summed its share of the loss; their mean is the batch loss
+                sums = dict(zip(sums, self.dist.mean(list(sums.values()))))
             pos.epoch = epoch + 1
             pos.stage_seconds += time.perf_counter() - t_epoch
             pos.hook_seconds = hooks.replay_draw + hooks.after_step + hook_base
@@ -387,16 +413,30 @@ class SequentialTrainer:
                 EpochDone(stage, epoch + 1, epochs, len(train_scenes), pos.stage_steps, pos.stage_seconds)
             )
             every = tc.checkpoint_every_epochs
-            if every and pos.epoch < epochs and pos.epoch % every == 0:
+            if every and pos.epoch < epochs and pos.epoch % every == 0 and self.dist.is_main:
                 save_checkpoint(self.run_dir.checkpoints, self._payload(pos, scheduler))
         t0 = time.perf_counter()
-        self.method.end_scene(ctx)
+        if self.dist.is_main:
+            self.method.end_scene(ctx)
+        self._share_method_state(ctx)
         pos.stage_seconds += time.perf_counter() - t0
         pos.stage_done = True
         self.hook_times.per_stage.append(
             {"stage": stage + 1, "steps": hooks.steps, "step_seconds": hooks.step_seconds, "replay_draw": hooks.replay_draw, "after_step": hooks.after_step}
         )
-        save_checkpoint(self.run_dir.checkpoints, self._payload(pos, None), stage_name=name)
+        if self.dist.is_main:
+            save_checkpoint(self.run_dir.checkpoints, self._payload(pos, None), stage_name=name)
+
+    def _share_method_state(self, ctx: TrainContext) -> None:
+        """Data-parallel: rank 0's method state (Fisher, importance, teacher, memory) into every rank's copy.
+
+        The other ranks use theirs only in ``extra_loss``, which must see the
+        same penalty terms as rank 0's.
+        """
+        if self.dist.enabled:
+            shared = self.dist.broadcast_object(self.method.state_dict() if self.dist.is_main else None)
+            if not self.dist.is_main:
+                self.method.load_state_dict(shared, ctx)
 
     # ---- evaluation ---------------------------------------------------------------------
     def _evaluate(self, stage: int, pos: Position) -> list[dict[str, Any]]:

@@ -51,9 +51,55 @@ class ActionNormalizer:
         return torch.cumsum(deltas, dim=1)
 
 
+@dataclass(frozen=True)
+class BatchShard:
+    """This process's rows ``start:stop`` of a global batch of ``size`` samples (data-parallel training).
+
+    DistributedDataParallel *averages* the ranks' gradients, so each rank's
+    loss is ``world`` times its share of the global loss: sums over its rows
+    divided by the *global* normalisers (sample count, goal-visible samples,
+    supervised samples), which every rank computes from the global batch it
+    knows. The average of the ranks' gradients is then the single-process
+    gradient of the whole batch, up to float summation order. A rank whose
+    slice is empty (a global batch smaller than the world) runs on row 0 with
+    weight 0 (``padded``), so it still joins every collective.
+    """
+
+    start: int
+    stop: int
+    size: int
+    world: int
+    #: goal-visible samples in the global batch (the distance loss's denominator)
+    visible: float
+    #: sum of the global batch's action mask (the noise loss's denominator)
+    supervised: float
+
+    @property
+    def padded(self) -> bool:
+        return self.stop <= self.start
+
+    @property
+    def rows(self) -> slice:
+        """The rows of the global batch this rank computes on (row 0 when padded)."""
+        return slice(0, 1) if self.padded else slice(self.start, self.stop)
+
+    def scaled_sum(self, per_sample: Tensor) -> Tensor:
+        """``world * sum`` of this rank's per-sample values (0 when padded)."""
+        total = per_sample.sum()
+        return total * 0.0 if self.padded else total * float(self.world)
+
+    def mean(self, per_sample: Tensor) -> Tensor:
+        """This rank's share of the mean over the global batch, scaled for gradient averaging."""
+        return self.scaled_sum(per_sample) / float(self.size)
+
+
 @dataclass
 class LossOutput:
-    """The loss and the intermediate tensors methods such as LwF reuse."""
+    """The loss and the intermediate tensors methods such as LwF reuse.
+
+    With a :class:`BatchShard` the tensors are this rank's rows and the
+    losses its scaled share (their mean over ranks is the global loss).
+    """
 
     total: Tensor
     diffusion: Tensor
@@ -63,6 +109,7 @@ class LossOutput:
     noise: Tensor
     noise_pred: Tensor
     cond: Tensor
+    shard: BatchShard | None = None
 
 
 def masked_mean(per_sample: Tensor, mask: Tensor) -> Tensor:
@@ -89,26 +136,46 @@ class NomadDiffusion:
         self.sample_scheduler.set_timesteps(cfg.num_diffusion_iters)
         self.normalizer = ActionNormalizer(cfg)
 
-    def loss(self, policy: NomadPolicy, batch: NomadBatch, generator: torch.Generator | None = None) -> LossOutput:
+    def loss(
+        self,
+        policy: nn.Module,
+        batch: NomadBatch,
+        generator: torch.Generator | None = None,
+        shard: BatchShard | None = None,
+    ) -> LossOutput:
         """alpha * distance MSE (goal-visible samples) + (1 - alpha) * noise MSE (action-masked samples).
 
         NoMaD reduces the distance MSE to a scalar *before* applying the goal
         mask, so goal-masked samples leak into it; here the mask is applied per
         sample, which is what its code evidently intends.
+
+        ``policy`` is called through ``forward`` (a :class:`NomadPolicy` or the
+        DistributedDataParallel module wrapping one). With ``shard``, ``batch``
+        holds this rank's rows of a global batch: noise and diffusion steps are
+        drawn for the whole global batch (the generator advances exactly as in
+        a single process) and sliced, and the losses are the rank's scaled
+        share (see :class:`BatchShard`).
         """
         target = self.normalizer.to_model(batch.actions)
-        b = target.shape[0]
-        noise = torch.randn(target.shape, generator=generator, dtype=target.dtype).to(target.device)
-        timesteps = torch.randint(0, self.cfg.num_diffusion_iters, (b,), generator=generator).to(target.device)
+        n = target.shape[0] if shard is None else shard.size
+        noise = torch.randn((n, *target.shape[1:]), generator=generator, dtype=target.dtype)
+        timesteps = torch.randint(0, self.cfg.num_diffusion_iters, (n,), generator=generator)
+        if shard is not None:
+            noise, timesteps = noise[shard.rows], timesteps[shard.rows]
+        noise, timesteps = noise.to(target.device), timesteps.to(target.device)
         noisy = self.train_scheduler.add_noise(target, noise, timesteps)
-        cond = policy.encode(batch.obs, batch.goal, batch.goal_mask)
-        noise_pred = policy.predict_noise(noisy, timesteps, cond)
-        dist_pred = policy.predict_distance(cond)
+        cond, noise_pred, dist_pred = policy(batch.obs, batch.goal, batch.goal_mask, noisy, timesteps)
         visible = (~batch.goal_mask).to(dist_pred.dtype)
-        dist_loss = ((dist_pred - batch.distance) ** 2 * visible).sum() / visible.sum().clamp_min(1.0)
-        diff_loss = masked_mean(F.mse_loss(noise_pred, noise, reduction="none").mean(dim=(1, 2)), batch.action_mask)
+        dist_sq = (dist_pred - batch.distance) ** 2 * visible
+        noise_mse = F.mse_loss(noise_pred, noise, reduction="none").mean(dim=(1, 2))
+        if shard is None:
+            dist_loss = dist_sq.sum() / visible.sum().clamp_min(1.0)
+            diff_loss = masked_mean(noise_mse, batch.action_mask)
+        else:
+            dist_loss = shard.scaled_sum(dist_sq) / max(shard.visible, 1.0)
+            diff_loss = shard.mean(noise_mse * batch.action_mask) / (shard.supervised / shard.size + 1e-2)
         total = self.cfg.alpha * dist_loss + (1.0 - self.cfg.alpha) * diff_loss
-        return LossOutput(total, diff_loss, dist_loss, noisy, timesteps, noise, noise_pred, cond)
+        return LossOutput(total, diff_loss, dist_loss, noisy, timesteps, noise, noise_pred, cond, shard)
 
     @torch.no_grad()
     def sample(self, policy: NomadPolicy, cond: Tensor, generator: torch.Generator | None = None) -> Tensor:

@@ -12,6 +12,10 @@
     [stages.caption.openai]
     base_url = "http://localhost:8000/v1"
 
+    [stages.caption.vllm]            # vLLM through ray.data.llm (GPU cluster)
+    model = "Qwen/Qwen2.5-VL-3B-Instruct"
+    engine_kwargs = { max_model_len = 8192 }
+
 Every sub-table is validated (a misspelt key is an error even in a backend
 that is not selected), but only the selected backend's table is part of the
 resolved config, so only it enters the entry key: editing the ``openai``
@@ -27,10 +31,11 @@ from pydantic import Field, field_validator
 from pipeline.stage import StageConfig, unkeyed
 from stages.llm_client.hf import HFModelConfig
 from stages.llm_client.openai_client import OpenAIEndpointConfig
+from stages.llm_client.ray_vllm import VLLMEngineConfig
 from stages.llm_client.selection import BackendChoice
 
-Backend = Literal["heuristic", "transformers", "openai"]
-BACKENDS: tuple[str, ...] = ("heuristic", "transformers", "openai")
+Backend = Literal["heuristic", "transformers", "openai", "vllm"]
+BACKENDS: tuple[str, ...] = ("heuristic", "transformers", "openai", "vllm")
 
 DEFAULT_VLM = "Qwen/Qwen2.5-VL-3B-Instruct"
 
@@ -118,9 +123,19 @@ class OpenAICaptionConfig(OpenAIEndpointConfig):
     max_tokens: int = Field(128, ge=1, le=32768)
 
 
+class VLLMCaptionConfig(VLLMEngineConfig):
+    """vLLM engines inside Ray Data (``ray.data.llm``); needs ``ray[data,llm]`` and GPUs."""
+
+    model: str = Field(DEFAULT_VLM, description="Image-text-to-text model: hub id or local folder.")
+    prompt: str = Field(DEFAULT_PROMPT, min_length=1)
+    max_tokens: int = Field(128, ge=1, le=32768)
+
+
 class CaptionConfig(BackendChoice):
     BACKENDS = BACKENDS
-    backend: Backend = Field("heuristic", description="heuristic (offline default), transformers or openai.")
+    backend: Backend = Field(
+        "heuristic", description="heuristic (offline default), transformers, openai, or vllm (vLLM via ray.data.llm)."
+    )
     shard_size: int = unkeyed(
         256, ge=1, le=1_000_000, description="Distinct frames per journal shard: work lost at most on a crash."
     )
@@ -134,3 +149,4 @@ class CaptionConfig(BackendChoice):
     heuristic: HeuristicCaptionConfig = Field(default_factory=HeuristicCaptionConfig)
     transformers: HFCaptionConfig = Field(default_factory=HFCaptionConfig)
     openai: OpenAICaptionConfig = Field(default_factory=OpenAICaptionConfig)
+    vllm: VLLMCaptionConfig = Field(default_factory=VLLMCaptionConfig)

@@ -9,6 +9,11 @@
   frames failed, the stage stops with an error instead of committing; the
   journal keeps everything, and a rerun retries only the failed frames.
 
+The stage follows the per-batch contract of :mod:`pipeline.batch`: the
+driver finds the distinct frames still to caption and cuts them into shards;
+``process`` captions one shard (on whichever executor runs it); ``finish``
+journals each shard as it comes back and writes the rows.
+
 The manifest records the backend, model id/revision (resolved commit for a
 hub model, a fingerprint for a local folder) and prompt, plus counters:
 ``frames``, ``distinct_images``, ``duplicate_frames``, ``resumed`` (distinct
@@ -19,14 +24,15 @@ frames found in the journal), ``captioned`` (computed by this run),
 from __future__ import annotations
 
 import hashlib
-from collections.abc import Callable, Iterator
-
+from collections.abc import Iterator
+from dataclasses import dataclass
 from typing import Any
 
 import pyarrow as pa
 
+from pipeline.batch import BatchJob, BatchResults, BatchStage
 from pipeline.errors import StageError
-from pipeline.stage import InputTable, Stage, StageContext
+from pipeline.stage import InputTable, StageContext
 from schemas.captions import CAPTIONS
 from schemas.frame_ref import FRAME_REF_COLUMNS
 from stages.caption.backends.base import CaptionBackend
@@ -41,11 +47,23 @@ SHARD_SCHEMA = pa.schema(
         pa.field("ok", pa.bool_(), nullable=False),
     ]
 )
+#: what the driver sends a worker: the distinct frames of one shard
+WORK_SCHEMA = pa.schema(
+    [pa.field("image_sha256", pa.string(), nullable=False), pa.field("image", pa.binary(), nullable=False)]
+)
 READ_BATCH = 256
 WRITE_BATCH = 4096
 
 
-class CaptionStage(Stage[CaptionConfig]):
+@dataclass
+class _Plan:
+    refs: dict[str, list[Any]]
+    digests: list[str]
+    distinct: int
+    work: KeyedWork
+
+
+class CaptionStage(BatchStage[CaptionConfig]):
     name = "caption"
     version = "1"
     config_model = CaptionConfig
@@ -54,11 +72,11 @@ class CaptionStage(Stage[CaptionConfig]):
     packages = ("opencv-python-headless", "numpy", "torch", "transformers")
 
     def key_extras(self, config: CaptionConfig) -> dict[str, Any]:
-        if config.backend != "transformers":
+        if config.backend not in ("transformers", "vllm"):
             return {}
         from stages.llm_client.hf import local_model_extras
 
-        return local_model_extras(config.transformers.model)
+        return local_model_extras(config.active.model)
 
     def make_backend(self, config: CaptionConfig) -> CaptionBackend:
         """The backend the config selects (tests override this to count calls)."""
@@ -66,13 +84,20 @@ class CaptionStage(Stage[CaptionConfig]):
 
         return make_backend(config)
 
-    def run(self, ctx: StageContext[CaptionConfig]) -> Iterator[pa.RecordBatch]:
-        cfg = ctx.config
+    # ---- driver side --------------------------------------------------------
+    def chunk_rows(self, config: CaptionConfig, requested: int | None) -> int:
+        if config.backend == "vllm":  # one ray.data.llm job (one engine start) per shard
+            return config.vllm.job_size
+        return requested or config.shard_size
+
+    def distributed(self, config: CaptionConfig) -> bool:
+        return config.backend != "vllm"
+
+    def prepare(self, ctx: StageContext[CaptionConfig], chunk_rows: int) -> BatchJob:
         frames = ctx.inputs["decode"]
         report = ctx.report
-
         # pass 1: frame refs and image digests (images are not kept)
-        refs: dict[str, list[int | str]] = {c: [] for c in FRAME_REF_COLUMNS}
+        refs: dict[str, list[Any]] = {c: [] for c in FRAME_REF_COLUMNS}
         digests: list[str] = []
         for batch in frames.iter_batches(columns=[*FRAME_REF_COLUMNS, "image"], batch_size=READ_BATCH):
             for c in FRAME_REF_COLUMNS:
@@ -86,16 +111,35 @@ class CaptionStage(Stage[CaptionConfig]):
         report.count("duplicate_frames", len(digests) - distinct)
         report.count("resumed", distinct - len(todo))
         ctx.progress.set_total(len(todo))
+        return BatchJob(
+            chunks=self._chunks(self._pending(frames, digests, todo), chunk_rows),
+            result_schema=SHARD_SCHEMA,
+            state=_Plan(refs, digests, distinct, work),
+        )
 
-        if todo:
-            backend = self.make_backend(cfg)
-            try:
-                work.run(self._pending(frames, digests, todo), self._compute(backend), cfg.shard_size, ctx.progress)
-                report.info.update(backend.describe_info())
-            finally:
-                backend.close()
-        else:  # everything came from the journal
-            report.info.update(configured_info(cfg))
+    @staticmethod
+    def _chunks(pending: Iterator[tuple[str, bytes]], rows: int) -> Iterator[pa.RecordBatch]:
+        keys: list[str] = []
+        images: list[bytes] = []
+        for k, image in pending:
+            keys.append(k)
+            images.append(image)
+            if len(keys) >= rows:
+                yield pa.RecordBatch.from_pydict({"image_sha256": keys, "image": images}, schema=WORK_SCHEMA)
+                keys, images = [], []
+        if keys:
+            yield pa.RecordBatch.from_pydict({"image_sha256": keys, "image": images}, schema=WORK_SCHEMA)
+
+    def finish(self, ctx: StageContext[CaptionConfig], job: BatchJob, results: BatchResults) -> Iterator[pa.RecordBatch]:
+        cfg = ctx.config
+        report = ctx.report
+        plan: _Plan = job.state
+        work, digests, distinct = plan.work, plan.digests, plan.distinct
+        for shard in results:
+            work.commit(shard.to_pylist())  # journalled at once: a crash keeps it
+            ctx.progress.advance(shard.num_rows)
+        # backend, model and prompt from the workers; as configured when the journal held everything
+        report.info.update(results.info or configured_info(cfg))
         report.count("captioned", work.computed)
         failed = len(work.failed)
         report.count("failed", failed)
@@ -110,6 +154,7 @@ class CaptionStage(Stage[CaptionConfig]):
                 )
             report.warn(f"{msg}; stored with ok = false and an empty caption")
 
+        refs = plan.refs
         n = len(digests)
         for start in range(0, n, WRITE_BATCH):
             stop = min(n, start + WRITE_BATCH)
@@ -126,23 +171,41 @@ class CaptionStage(Stage[CaptionConfig]):
 
     @staticmethod
     def _pending(frames: InputTable, digests: list[str], todo: set[str]) -> Iterator[tuple[str, bytes]]:
-        """(digest, JPEG bytes) of the frames still to caption, reading only image batches that hold one."""
+        """(digest, JPEG bytes) of the distinct frames still to caption, in first-seen order,
+        reading only image batches that hold one."""
         row = 0
+        seen: set[str] = set()
         for batch in frames.iter_batches(columns=["image"], batch_size=READ_BATCH):
             n = batch.num_rows
             if any(d in todo for d in digests[row : row + n]):
                 images = batch.column("image")
                 for i in range(n):
-                    if digests[row + i] in todo:
-                        yield digests[row + i], images[i].as_py()
+                    d = digests[row + i]
+                    if d in todo and d not in seen:
+                        seen.add(d)
+                        yield d, images[i].as_py()
             row += n
 
-    @staticmethod
-    def _compute(backend: CaptionBackend) -> Callable[[list[bytes]], list[dict[str, object]]]:
-        def compute(images: list[bytes]) -> list[dict[str, object]]:
-            captions = backend.caption_batch(images)
-            if len(captions) != len(images):
-                raise StageError(f"caption backend {backend.name} returned {len(captions)} captions for {len(images)} images")
-            return [{"caption": c or "", "ok": c is not None} for c in captions]
+    # ---- worker side --------------------------------------------------------
+    def setup(self, config: CaptionConfig, params: dict[str, Any]) -> CaptionBackend:
+        return self.make_backend(config)
 
-        return compute
+    def process(self, state: CaptionBackend, batch: pa.RecordBatch) -> pa.RecordBatch:
+        images = batch.column("image").to_pylist()
+        captions = state.caption_batch(images)
+        if len(captions) != len(images):
+            raise StageError(f"caption backend {state.name} returned {len(captions)} captions for {len(images)} images")
+        return pa.RecordBatch.from_pydict(
+            {
+                "image_sha256": batch.column("image_sha256"),
+                "caption": [c or "" for c in captions],
+                "ok": [c is not None for c in captions],
+            },
+            schema=SHARD_SCHEMA,
+        )
+
+    def batch_info(self, state: CaptionBackend) -> dict[str, Any]:
+        return state.describe_info()
+
+    def teardown(self, state: CaptionBackend) -> None:
+        state.close()

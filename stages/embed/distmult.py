@@ -18,7 +18,6 @@ shape match.
 
 from __future__ import annotations
 
-import hashlib
 from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
@@ -30,6 +29,7 @@ from torch import nn
 
 from pipeline.errors import ConfigError
 from stages.embed.config import EmbedConfig
+from pipeline.filehash import sha256_file
 
 FORMAT = "hyperdcm-rgcn-distmult/1"
 
@@ -139,12 +139,6 @@ def _positives(graphs: Sequence[tuple]) -> tuple[np.ndarray, np.ndarray, np.ndar
     return as_np(s), as_np(o), as_np(r), torch.tensor(lo, dtype=torch.int64), torch.tensor(size, dtype=torch.int64)
 
 
-def sha256_of(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
 
 
 def save_weights(payload: dict[str, Any], path: Path) -> str:
@@ -153,7 +147,7 @@ def save_weights(payload: dict[str, Any], path: Path) -> str:
     tmp = path.with_suffix(path.suffix + ".tmp")
     torch.save(payload, tmp)
     tmp.replace(path)
-    return sha256_of(path)
+    return sha256_file(path)
 
 
 def load_weights(model: nn.Module, cfg: EmbedConfig, relations: list[str]) -> dict[str, Any]:
@@ -162,7 +156,7 @@ def load_weights(model: nn.Module, cfg: EmbedConfig, relations: list[str]) -> di
     path = Path(cfg.weights_path).expanduser()
     if not path.is_file():
         raise ConfigError(f"stages.embed.weights_path: {path} does not exist; write it with `hyperdcm-pipe embed pretrain`")
-    digest = sha256_of(path)
+    digest = sha256_file(path)
     if digest != cfg.weights_sha256:
         raise ConfigError(f"stages.embed.weights_sha256 does not match {path} (its sha256 is {digest}); update the config")
     payload = torch.load(path, map_location="cpu", weights_only=True)

@@ -3,7 +3,7 @@
 .. code-block:: toml
 
     [stages.triples]
-    backend = "rules"                 # or "transformers", "openai"
+    backend = "rules"                 # or "transformers", "openai", "vllm" (ray.data.llm)
 
     [stages.triples.openai]
     base_url = "http://localhost:8000/v1"
@@ -23,10 +23,11 @@ from pydantic import Field, field_validator
 from pipeline.stage import StageConfig, unkeyed
 from stages.llm_client.hf import HFModelConfig
 from stages.llm_client.openai_client import OpenAIEndpointConfig
+from stages.llm_client.ray_vllm import VLLMEngineConfig
 from stages.llm_client.selection import BackendChoice
 
-Backend = Literal["rules", "transformers", "openai"]
-BACKENDS: tuple[str, ...] = ("rules", "transformers", "openai")
+Backend = Literal["rules", "transformers", "openai", "vllm"]
+BACKENDS: tuple[str, ...] = ("rules", "transformers", "openai", "vllm")
 
 DEFAULT_LLM = "Qwen/Qwen3-8B"
 CAPTION_SLOT = "{caption}"
@@ -80,9 +81,22 @@ class OpenAITriplesConfig(OpenAIEndpointConfig, TriplePrompts):
     max_tokens: int = Field(512, ge=1, le=32768)
 
 
+class VLLMTriplesConfig(VLLMEngineConfig, TriplePrompts):
+    """vLLM engines inside Ray Data (``ray.data.llm``); needs ``ray[data,llm]`` and GPUs."""
+
+    model: str = Field(DEFAULT_LLM, description="Causal LM: hub id or local folder.")
+    max_tokens: int = Field(512, ge=1, le=32768)
+    chat_template_kwargs: dict[str, Any] = Field(
+        default_factory=lambda: {"enable_thinking": False},
+        description="Extra variables for the chat template (Qwen3: enable_thinking).",
+    )
+
+
 class TriplesConfig(BackendChoice):
     BACKENDS = BACKENDS
-    backend: Backend = Field("rules", description="rules (offline default), transformers or openai.")
+    backend: Backend = Field(
+        "rules", description="rules (offline default), transformers, openai, or vllm (vLLM via ray.data.llm)."
+    )
     max_triples: int = Field(64, ge=1, le=10_000, description="Triples kept per frame (first ones win).")
     shard_size: int = unkeyed(
         1024, ge=1, le=1_000_000, description="Distinct captions per journal shard: work lost at most on a crash."
@@ -97,3 +111,4 @@ class TriplesConfig(BackendChoice):
     rules: RulesConfig = Field(default_factory=RulesConfig)
     transformers: HFTriplesConfig = Field(default_factory=HFTriplesConfig)
     openai: OpenAITriplesConfig = Field(default_factory=OpenAITriplesConfig)
+    vllm: VLLMTriplesConfig = Field(default_factory=VLLMTriplesConfig)

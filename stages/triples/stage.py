@@ -14,18 +14,24 @@ Counters: ``frames``, ``distinct_captions``, ``resumed``, ``computed``,
 ``unparsed``, ``caption_failed``, ``failed`` (no answer from the backend),
 ``triples`` (total rows' triples), ``unknown_predicates`` (LLM predicates
 outside the vocabulary, kept as written).
+
+Per-batch contract (:mod:`pipeline.batch`): the driver deduplicates and
+shards the captions, ``process`` answers one shard on whichever executor
+runs it, ``finish`` journals the shards and writes the rows.
 """
 
 from __future__ import annotations
 
 import hashlib
 from collections.abc import Iterator
+from dataclasses import dataclass
 from typing import Any
 
 import pyarrow as pa
 
+from pipeline.batch import BatchJob, BatchResults, BatchStage
 from pipeline.errors import StageError
-from pipeline.stage import Stage, StageContext
+from pipeline.stage import StageContext
 from schemas.frame_ref import FRAME_REF_COLUMNS
 from schemas.triples import TRIPLE, TRIPLES
 from stages.llm_client.resumable import KeyedWork, configured_info
@@ -40,11 +46,22 @@ SHARD_SCHEMA = pa.schema(
         pa.field("ok", pa.bool_(), nullable=False),
     ]
 )
+WORK_SCHEMA = pa.schema(
+    [pa.field("caption_sha256", pa.string(), nullable=False), pa.field("caption", pa.string(), nullable=False)]
+)
 _NO_CAPTION = ""  # key of frames whose caption failed upstream
 WRITE_BATCH = 4096
 
 
-class TriplesStage(Stage[TriplesConfig]):
+@dataclass
+class _Plan:
+    ref_arrays: dict[str, pa.Array]
+    keys: list[str]
+    distinct: int
+    work: KeyedWork
+
+
+class TriplesStage(BatchStage[TriplesConfig]):
     name = "triples"
     version = "1"
     config_model = TriplesConfig
@@ -53,19 +70,27 @@ class TriplesStage(Stage[TriplesConfig]):
     packages = ("torch", "transformers")
 
     def key_extras(self, config: TriplesConfig) -> dict[str, Any]:
-        if config.backend != "transformers":
+        if config.backend not in ("transformers", "vllm"):
             return {}
         from stages.llm_client.hf import local_model_extras
 
-        return local_model_extras(config.transformers.model)
+        return local_model_extras(config.active.model)
 
     def make_backend(self, config: TriplesConfig) -> TripleBackend:
         from stages.triples.backends import make_backend
 
         return make_backend(config)
 
-    def run(self, ctx: StageContext[TriplesConfig]) -> Iterator[pa.RecordBatch]:
-        cfg = ctx.config
+    # ---- driver side --------------------------------------------------------
+    def chunk_rows(self, config: TriplesConfig, requested: int | None) -> int:
+        if config.backend == "vllm":  # one ray.data.llm job (one engine start) per shard
+            return config.vllm.job_size
+        return requested or config.shard_size
+
+    def distributed(self, config: TriplesConfig) -> bool:
+        return config.backend != "vllm"
+
+    def prepare(self, ctx: StageContext[TriplesConfig], chunk_rows: int) -> BatchJob:
         report = ctx.report
         table = ctx.inputs["caption"].read([*FRAME_REF_COLUMNS, "caption", "ok"])
         ref_arrays = {c: table.column(c).combine_chunks() for c in FRAME_REF_COLUMNS}
@@ -80,42 +105,39 @@ class TriplesStage(Stage[TriplesConfig]):
         report.count("resumed", len(text_of) - len(todo))
         report.count("caption_failed", sum(1 for k in keys if not k))
         ctx.progress.set_total(len(todo))
+        chunks = (
+            pa.RecordBatch.from_pydict(
+                {"caption_sha256": todo[i : i + chunk_rows], "caption": [text_of[k] for k in todo[i : i + chunk_rows]]},
+                schema=WORK_SCHEMA,
+            )
+            for i in range(0, len(todo), chunk_rows)
+        )
+        return BatchJob(chunks=chunks, result_schema=SHARD_SCHEMA, state=_Plan(ref_arrays, keys, len(text_of), work))
 
-        if todo:
-            backend = self.make_backend(cfg)
-            try:
-
-                def compute(texts: list[str]) -> list[dict[str, Any]]:
-                    results = backend.triples_batch(texts)
-                    if len(results) != len(texts):
-                        raise StageError(f"triples backend {backend.name} returned {len(results)} results for {len(texts)} captions")
-                    return [
-                        {
-                            "triples": [{"subject": s, "predicate": p, "object": o} for s, p, o in r.triples],
-                            "parsed": r.parsed,
-                            "ok": r.ok,
-                        }
-                        for r in results
-                    ]
-
-                work.run(((k, text_of[k]) for k in todo), compute, cfg.shard_size, ctx.progress)
-                info = backend.describe_info()
-            finally:
-                backend.close()
+    def finish(self, ctx: StageContext[TriplesConfig], job: BatchJob, results: BatchResults) -> Iterator[pa.RecordBatch]:
+        cfg = ctx.config
+        report = ctx.report
+        plan: _Plan = job.state
+        work, keys = plan.work, plan.keys
+        for shard in results:
+            work.commit(shard.to_pylist())  # journalled at once: a crash keeps it
+            ctx.progress.advance(shard.num_rows)
+        if results.info:
+            info = results.info
             if "unknown_predicates" in info:
                 report.count("unknown_predicates", int(info["unknown_predicates"]))
             report.info.update(info)
-        else:
+        else:  # nothing to compute: everything came from the journal
             report.info.update(configured_info(cfg))
         report.count("computed", work.computed)
 
         failed = len(work.failed)
         report.count("failed", failed)
         if failed:
-            msg = f"triples: {failed} of {len(text_of)} distinct captions got no answer from the backend"
+            msg = f"triples: {failed} of {plan.distinct} distinct captions got no answer from the backend"
             last = report.info.get("last_error")
             msg += f" (last error: {last})" if last else ""
-            if failed / max(len(text_of), 1) > cfg.max_failed_fraction:
+            if failed / max(plan.distinct, 1) > cfg.max_failed_fraction:
                 raise StageError(
                     f"{msg}, more than stages.triples.max_failed_fraction = {cfg.max_failed_fraction:g}; finished "
                     "work is kept, so rerunning retries only those (or raise the limit to accept them)"
@@ -132,9 +154,34 @@ class TriplesStage(Stage[TriplesConfig]):
             part = rows[start:stop]
             yield pa.RecordBatch.from_pydict(
                 {
-                    **{c: ref_arrays[c].slice(start, stop - start) for c in FRAME_REF_COLUMNS},
+                    **{c: plan.ref_arrays[c].slice(start, stop - start) for c in FRAME_REF_COLUMNS},
                     "triples": [r["triples"] for r in part],
                     "parsed": [r["parsed"] for r in part],
                 },
                 schema=TRIPLES.arrow,
             )
+
+    # ---- worker side --------------------------------------------------------
+    def setup(self, config: TriplesConfig, params: dict[str, Any]) -> TripleBackend:
+        return self.make_backend(config)
+
+    def process(self, state: TripleBackend, batch: pa.RecordBatch) -> pa.RecordBatch:
+        texts = batch.column("caption").to_pylist()
+        results = state.triples_batch(texts)
+        if len(results) != len(texts):
+            raise StageError(f"triples backend {state.name} returned {len(results)} results for {len(texts)} captions")
+        return pa.RecordBatch.from_pydict(
+            {
+                "caption_sha256": batch.column("caption_sha256"),
+                "triples": [[{"subject": s, "predicate": p, "object": o} for s, p, o in r.triples] for r in results],
+                "parsed": [r.parsed for r in results],
+                "ok": [r.ok for r in results],
+            },
+            schema=SHARD_SCHEMA,
+        )
+
+    def batch_info(self, state: TripleBackend) -> dict[str, Any]:
+        return state.describe_info()
+
+    def teardown(self, state: TripleBackend) -> None:
+        state.close()

@@ -33,7 +33,6 @@ HyperDCM-Hyp only in where the vector comes from.
 
 from __future__ import annotations
 
-import hashlib
 import math
 from pathlib import Path
 
@@ -42,18 +41,13 @@ import torch
 from torch import nn
 
 from pipeline.errors import ConfigError
+from pipeline.filehash import sha256_file
 
 IMAGENET_MEAN = np.array([0.485, 0.456, 0.406], dtype=np.float32)
 IMAGENET_STD = np.array([0.229, 0.224, 0.225], dtype=np.float32)
 FEATURE_DIM = 1280  # EfficientNet-B0 head channels
 
 
-def sha256_of(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
 
 
 def batchnorm_to_groupnorm_(module: nn.Module) -> None:
@@ -108,7 +102,7 @@ class VisualEncoder:
     def _load(self, path: Path, sha256: str | None, prefix: str) -> None:
         if not path.is_file():
             raise ConfigError(f"stages.visfeat.weights_path: {path} does not exist")
-        digest = sha256_of(path)
+        digest = sha256_file(path)
         if digest != sha256:
             raise ConfigError(f"stages.visfeat.weights_sha256 does not match {path} (its sha256 is {digest})")
         state = torch.load(path, map_location="cpu", weights_only=True)

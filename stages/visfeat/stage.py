@@ -5,22 +5,26 @@ for the encoder and where its weights come from), mapped to ``dim``; the
 ball point uses the projection rule and code of the ``project`` stage
 (:mod:`stages.project.core`). Rows have the same columns as ``project``'s,
 so the training consumer swaps one for the other.
+
+Per-batch contract (:mod:`pipeline.batch`): images are encoded in fixed
+chunks of ``batch_size`` (keyed: float rounding) by ``process``, on any
+executor; the projection runs in ``finish`` over the whole entry.
 """
 
 from __future__ import annotations
 
-import time
 from collections.abc import Iterator
+from typing import Any, Literal
 
 import numpy as np
 import pyarrow as pa
-from typing import Literal
-
 from pydantic import Field, model_validator
 
-from pipeline.stage import Stage, StageContext, unkeyed
-from schemas.embeddings import VISFEAT
-from schemas.frame_ref import FRAME_REF_COLUMNS
+from pipeline.batch import BatchJob, BatchResults, BatchStage, rechunk
+from pipeline.errors import ConfigError
+from pipeline.stage import StageContext, unkeyed
+from schemas.embeddings import VECTOR, VISFEAT, vector_array, vectors
+from schemas.frame_ref import FRAME_REF_COLUMNS, FRAME_REF_FIELDS
 from stages.project.core import ProjectionConfig
 
 
@@ -52,7 +56,11 @@ class VisfeatConfig(ProjectionConfig):
         return self
 
 
-class VisfeatStage(Stage[VisfeatConfig]):
+#: what ``process`` returns: the frame and its encoder feature
+RESULT_SCHEMA = pa.schema([*FRAME_REF_FIELDS, pa.field("z", VECTOR, nullable=False)])
+
+
+class VisfeatStage(BatchStage[VisfeatConfig]):
     name = "visfeat"
     version = "1"
     config_model = VisfeatConfig
@@ -60,38 +68,50 @@ class VisfeatStage(Stage[VisfeatConfig]):
     output = VISFEAT
     packages = ("torch", "efficientnet-pytorch", "opencv-python-headless", "geoopt")
 
-    def run(self, ctx: StageContext[VisfeatConfig]) -> Iterator[pa.RecordBatch]:
-        import torch
+    # ---- driver side --------------------------------------------------------
+    def chunk_rows(self, config: VisfeatConfig, requested: int | None) -> int:
+        if requested is not None and requested != config.batch_size:
+            raise ConfigError(
+                f"executor.ray.stages.visfeat.batch_size = {requested}: visfeat batches are fixed by "
+                f"stages.visfeat.batch_size = {config.batch_size} (part of the key: float rounding); "
+                "remove the executor setting or change stages.visfeat.batch_size"
+            )
+        return config.batch_size
 
+    def prepare(self, ctx: StageContext[VisfeatConfig], chunk_rows: int) -> BatchJob:
+        frames = ctx.inputs["decode"]
+        ctx.progress.set_total(frames.num_rows)
+        # encode in fixed chunks of batch_size whatever the reader's batch sizes
+        batches = frames.iter_batches(columns=[*FRAME_REF_COLUMNS, "image"], batch_size=chunk_rows)
+        return BatchJob(chunks=rechunk(batches, chunk_rows), result_schema=RESULT_SCHEMA)
+
+    def finish(self, ctx: StageContext[VisfeatConfig], job: BatchJob, results: BatchResults) -> Iterator[pa.RecordBatch]:
         from stages.project.stage import ball_batches
-        from stages.visfeat.encoder import VisualEncoder
 
         cfg = ctx.config
-        frames = ctx.inputs["decode"]
-        with torch.random.fork_rng(devices=[]):
-            encoder = VisualEncoder(cfg.input_size, cfg.seed, cfg.dim, cfg.norm, cfg.weights_path, cfg.weights_sha256, cfg.weights_prefix)
-        ctx.progress.set_total(frames.num_rows)
-        feats: list[np.ndarray] = []
-        seconds = 0.0
-        pending: list[bytes] = []
-        ref_parts: list[pa.RecordBatch] = []
-        for batch in frames.iter_batches(columns=[*FRAME_REF_COLUMNS, "image"], batch_size=cfg.batch_size):
-            ref_parts.append(batch.select(FRAME_REF_COLUMNS))
-            pending += batch.column("image").to_pylist()
-            # encode in fixed chunks of batch_size whatever the reader's batch sizes
-            while len(pending) >= cfg.batch_size:
-                t0 = time.perf_counter()
-                feats.append(encoder.encode(pending[: cfg.batch_size]))
-                seconds += time.perf_counter() - t0
-                pending = pending[cfg.batch_size :]
-                ctx.progress.advance(cfg.batch_size)
-        if pending:
-            t0 = time.perf_counter()
-            feats.append(encoder.encode(pending))
-            seconds += time.perf_counter() - t0
-            ctx.progress.advance(len(pending))
-        refs = pa.Table.from_batches(ref_parts) if ref_parts else pa.schema([f for f in VISFEAT.arrow if f.name in FRAME_REF_COLUMNS]).empty_table()
-        z = np.concatenate(feats) if feats else np.zeros((0, encoder.out_dim), dtype=np.float32)
-        ctx.report.info["frames_per_s"] = round(len(z) / seconds, 1) if seconds > 0 else None
+        parts: list[pa.RecordBatch] = []
+        for out in results:
+            parts.append(out)
+            ctx.progress.advance(out.num_rows)
+        table = pa.Table.from_batches(parts, schema=RESULT_SCHEMA)
+        out_dim = cfg.dim or 1280
+        z = np.concatenate([vectors(p, "z") for p in parts]) if parts else np.zeros((0, out_dim), dtype=np.float32)
+        ctx.report.info["frames_per_s"] = round(len(z) / results.seconds, 1) if results.seconds > 0 else None
         ctx.report.info["encoder"] = cfg.encoder + (" (weights file)" if cfg.weights_path else f" (seeded random weights, {cfg.norm} norm)")
-        yield from ball_batches(ctx, refs, z, np.zeros(len(z), dtype=bool), cfg, VISFEAT, advance=False)
+        yield from ball_batches(ctx, table.select(FRAME_REF_COLUMNS), z, np.zeros(len(z), dtype=bool), cfg, VISFEAT, advance=False)
+
+    # ---- worker side --------------------------------------------------------
+    def setup(self, config: VisfeatConfig, params: dict[str, Any]) -> Any:
+        import torch
+
+        from stages.visfeat.encoder import VisualEncoder
+
+        cfg = config
+        with torch.random.fork_rng(devices=[]):
+            return VisualEncoder(cfg.input_size, cfg.seed, cfg.dim, cfg.norm, cfg.weights_path, cfg.weights_sha256, cfg.weights_prefix)
+
+    def process(self, state: Any, batch: pa.RecordBatch) -> pa.RecordBatch:
+        z = state.encode(batch.column("image").to_pylist())
+        data = {c: batch.column(c) for c in FRAME_REF_COLUMNS}
+        data["z"] = vector_array(z)
+        return pa.RecordBatch.from_pydict(data, schema=RESULT_SCHEMA)

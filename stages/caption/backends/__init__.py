@@ -19,6 +19,10 @@ def make_backend(config: CaptionConfig) -> CaptionBackend:
         from stages.caption.backends.hf import HFCaptioner
 
         return HFCaptioner(config.transformers)
+    if config.backend == "vllm":
+        from stages.caption.backends.vllm import VLLMCaptioner
+
+        return VLLMCaptioner(config.vllm)
     from stages.caption.backends.openai_compat import OpenAICaptioner
 
     return OpenAICaptioner(config.openai)

@@ -15,6 +15,10 @@ def make_backend(config: TriplesConfig) -> TripleBackend:
         from stages.triples.backends.hf import HFTripleBackend
 
         return HFTripleBackend(config.transformers, config.max_triples)
+    if config.backend == "vllm":
+        from stages.triples.backends.vllm import VLLMTripleBackend
+
+        return VLLMTripleBackend(config.vllm, config.max_triples)
     from stages.triples.backends.openai_compat import OpenAITripleBackend
 
     return OpenAITripleBackend(config.openai, config.max_triples)

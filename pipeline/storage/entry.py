@@ -1,0 +1,232 @@
+"""What the store hands out and takes in: committed entries and the writer of new ones.
+
+These types are re-exported by :mod:`pipeline.store`, which is where the rest
+of the code imports them from. An :class:`Entry` of a local store reads its
+part files from disk; one of an object store carries the ``pyarrow``
+filesystem its parts live on (``Entry.fs``), so the same ``read`` and
+``iter_batches`` work on both.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from collections.abc import Iterable, Iterator, Mapping
+from dataclasses import dataclass, field
+from importlib import metadata
+from pathlib import Path, PurePosixPath
+from typing import Any
+
+import pyarrow as pa
+import pyarrow.parquet as pq
+
+from pipeline.errors import CorruptEntryError, StageError
+from pipeline.filehash import sha256_file
+from schemas.table import TableSchema
+
+LAYOUT_VERSION = 1
+MANIFEST = "manifest.json"
+_BASE_PACKAGES = ("hyperdcm-pipe", "pyarrow", "numpy", "pydantic")
+
+
+def _fsync_dir(path: Path) -> None:
+    fd = os.open(path, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+def package_versions(extra: Iterable[str] = ()) -> dict[str, str]:
+    out: dict[str, str] = {}
+    for name in (*_BASE_PACKAGES, *extra):
+        try:
+            out[name] = metadata.version(name)
+        except metadata.PackageNotFoundError:
+            out[name] = "not installed"
+    return out
+
+
+@dataclass(frozen=True)
+class Entry:
+    """A committed entry: its manifest and read access to its rows.
+
+    ``path`` is a local directory, or for an object store the entry's prefix
+    on ``fs`` (a ``pyarrow.fs.FileSystem``, or a picklable factory of one, so
+    an Entry can be shipped to a worker process); ``location`` is what to show
+    a person (the directory, or an ``s3://`` URI).
+    """
+
+    path: Path | PurePosixPath
+    manifest: dict[str, Any]
+    fs: Any = field(default=None, compare=False, repr=False)
+    uri: str | None = field(default=None, compare=False)
+
+    @property
+    def key(self) -> str:
+        return self.manifest["key"]
+
+    @property
+    def stage(self) -> str:
+        return self.manifest["stage"]
+
+    @property
+    def num_rows(self) -> int:
+        return int(self.manifest["rows"])
+
+    @property
+    def stats(self) -> Mapping[str, Any]:
+        return self.manifest.get("report", {})
+
+    @property
+    def size_bytes(self) -> int:
+        return sum(int(f["size"]) for f in self.manifest["files"])
+
+    @property
+    def location(self) -> str:
+        return self.uri if self.uri is not None else str(self.path)
+
+    def filesystem(self) -> Any:
+        """The pyarrow filesystem of the parts (None: local files); a factory is called once."""
+        return self.fs() if callable(self.fs) else self.fs
+
+    @property
+    def part_paths(self) -> list[Path]:
+        return [self.path / f["name"] for f in self.manifest["files"]]  # type: ignore[misc]
+
+    def iter_batches(self, columns: list[str] | None = None, batch_size: int = 1024) -> Iterator[pa.RecordBatch]:
+        for part in self.part_paths:
+            if self.fs is None:
+                pf = pq.ParquetFile(part)
+                yield from pf.iter_batches(batch_size=batch_size, columns=columns)
+            else:
+                with self.filesystem().open_input_file(str(part)) as f:
+                    yield from pq.ParquetFile(f).iter_batches(batch_size=batch_size, columns=columns)
+
+    def read(self, columns: list[str] | None = None) -> pa.Table:
+        if self.fs is None:
+            tables = [pq.read_table(p, columns=columns) for p in self.part_paths]
+        else:
+            fs = self.filesystem()
+            tables = [pq.read_table(str(p), columns=columns, filesystem=fs) for p in self.part_paths]
+        if not tables:
+            raise CorruptEntryError(f"{self.location}: entry lists no part files")
+        return pa.concat_tables(tables)
+
+
+@dataclass(frozen=True)
+class DamagedEntry:
+    """A committed entry whose manifest cannot be read."""
+
+    stage: str
+    key: str
+    path: Path
+    problem: str
+
+    def __str__(self) -> str:
+        return f"{self.stage}/{self.key}: {self.problem}"
+
+
+class EntryWriter:
+    """Streams record batches into part files of a staging directory.
+
+    Batches are buffered into row groups of about ``row_group_bytes`` (or
+    ``row_group_rows``) and a new part file starts after ``part_bytes``, so an
+    output of any length is written with bounded memory.
+    """
+
+    def __init__(
+        self,
+        staging: Path,
+        schema: TableSchema,
+        provenance: Mapping[str, Any],
+        row_group_rows: int = 4096,
+        row_group_bytes: int = 64 << 20,
+        part_bytes: int = 512 << 20,
+    ) -> None:
+        self.staging = staging
+        self.schema = schema
+        meta = {b"hyperdcm": json.dumps(provenance, sort_keys=True).encode()}
+        self._arrow = schema.arrow.with_metadata(meta)
+        self._row_group_rows = row_group_rows
+        self._row_group_bytes = row_group_bytes
+        self._part_bytes = part_bytes
+        self._buffer: list[pa.RecordBatch] = []
+        self._buffer_rows = 0
+        self._buffer_bytes = 0
+        self._writer: pq.ParquetWriter | None = None
+        self._part_index = 0
+        self._part_written = 0
+        self.rows = 0
+        self._parts: list[dict[str, Any]] = []
+        self._part_rows = 0
+
+    def _conform(self, batch: pa.RecordBatch | pa.Table, stage: str) -> pa.Table:
+        table = pa.Table.from_batches([batch]) if isinstance(batch, pa.RecordBatch) else batch
+        want = self.schema.arrow
+        missing = [n for n in want.names if n not in table.column_names]
+        extra = [n for n in table.column_names if n not in want.names]
+        if missing or extra:
+            raise StageError(
+                f"stage {stage!r} yielded columns that do not match schema {self.schema.name} "
+                f"v{self.schema.version}: missing {missing}, unexpected {extra}"
+            )
+        table = table.select(want.names)
+        try:
+            return table.cast(want)
+        except (pa.ArrowInvalid, pa.ArrowTypeError, pa.ArrowNotImplementedError) as exc:
+            raise StageError(f"stage {stage!r}: output does not fit schema {self.schema.name}: {exc}") from None
+
+    def write(self, batch: pa.RecordBatch | pa.Table, stage: str) -> None:
+        table = self._conform(batch, stage)
+        if table.num_rows == 0:
+            return
+        for b in table.to_batches():
+            self._buffer.append(b)
+            self._buffer_rows += b.num_rows
+            self._buffer_bytes += b.nbytes
+        if self._buffer_rows >= self._row_group_rows or self._buffer_bytes >= self._row_group_bytes:
+            self._flush()
+
+    def _flush(self) -> None:
+        if not self._buffer:
+            return
+        if self._writer is None:
+            self._open_part()
+        table = pa.Table.from_batches(self._buffer, schema=self._arrow)
+        assert self._writer is not None
+        self._writer.write_table(table, row_group_size=max(table.num_rows, 1))
+        self._part_written += self._buffer_bytes
+        self._part_rows += table.num_rows
+        self.rows += table.num_rows
+        self._buffer, self._buffer_rows, self._buffer_bytes = [], 0, 0
+        if self._part_written >= self._part_bytes:
+            self._close_part()
+
+    def _part_name(self) -> str:
+        return f"part-{self._part_index:05d}.parquet"
+
+    def _open_part(self) -> None:
+        self._writer = pq.ParquetWriter(self.staging / self._part_name(), self._arrow, compression="zstd")
+
+    def _close_part(self) -> None:
+        if self._writer is None:
+            return
+        self._writer.close()
+        path = self.staging / self._part_name()
+        with open(path, "rb+") as f:
+            os.fsync(f.fileno())
+        self._parts.append(
+            {"name": path.name, "size": path.stat().st_size, "sha256": sha256_file(path), "rows": self._part_rows}
+        )
+        self._writer = None
+        self._part_index += 1
+        self._part_written = 0
+        self._part_rows = 0
+
+    def finish(self) -> list[dict[str, Any]]:
+        self._flush()
+        if self._writer is None and not self._parts:
+            self._open_part()  # an empty output is still a valid (zero-row) entry
+        self._close_part()
+        return self._parts

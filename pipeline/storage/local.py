@@ -1,0 +1,341 @@
+"""A store on a local or shared (NFS) filesystem: commits by ``rename``.
+
+Layout (only this module and :mod:`pipeline.store` know it)::
+
+    <root>/STORE.json                         layout version
+    <root>/<stage>/<key[:2]>/<key>/           one committed entry, immutable
+        part-00000.parquet ...                zstd, provenance in key-value metadata
+        manifest.json                         written last; its presence = committed
+    <root>/.staging/<key>.<token>/            an entry being written
+    <root>/.partial/<key>/                    finished shards of an interrupted entry
+    <root>/.locks/<key>.lock                  per-key writer lock (flock, or .softlock dir)
+    <root>/.leases/<id>.json                  readers' and writers' leases (gc keeps their keys)
+    <root>/.trash/                            entries on their way out (gc, quarantine)
+    <root>/.pins/<name>.json                  key sets that gc must keep (e.g. training runs)
+
+An entry becomes visible by one ``rename`` of its finished staging directory,
+so a reader sees a whole entry or none, and a writer killed at any point
+leaves only a staging directory that the next writer of that key removes.
+
+On NFS: ``rename`` and ``mkdir`` are atomic on the server, so commits and
+soft locks hold across clients; ``flock`` may not (use ``lock = "soft"``).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import socket
+import time
+import uuid
+from collections.abc import Callable, Iterable, Iterator, Mapping
+from datetime import datetime, timezone
+from pathlib import Path
+from typing import Any
+
+from pipeline.errors import CorruptEntryError, StoreError
+from pipeline.filehash import sha256_file
+from pipeline.locks import KeyLock, LockMode, make_lock
+from pipeline.shards import ShardJournal
+from pipeline.storage.entry import LAYOUT_VERSION, MANIFEST, DamagedEntry, Entry, EntryWriter, _fsync_dir, package_versions
+from schemas.table import TableSchema
+
+
+class LocalBackend:
+    remote = False
+
+    def __init__(
+        self,
+        root: Path,
+        lock_mode: LockMode = "flock",
+        lock_timeout_s: float = 6 * 3600.0,
+        stale_after_s: float = 60.0,
+    ) -> None:
+        self.root = Path(root)
+        self.lock_mode: LockMode = lock_mode
+        self.lock_timeout_s = lock_timeout_s
+        self.stale_after_s = stale_after_s
+
+    @property
+    def location(self) -> str:
+        return str(self.root)
+
+    # ---- layout -------------------------------------------------------
+    def ensure(self) -> None:
+        marker = self.root / "STORE.json"
+        if marker.exists():
+            try:
+                layout = json.loads(marker.read_text()).get("layout")
+            except json.JSONDecodeError:
+                raise StoreError(f"{marker}: unreadable; restore it or point --artifacts at another directory") from None
+            if layout != LAYOUT_VERSION:
+                raise StoreError(
+                    f"{self.root}: store layout {layout}, this hyperdcm-pipe writes layout {LAYOUT_VERSION}; "
+                    "use a new --artifacts directory or a matching hyperdcm-pipe version"
+                )
+            return
+        try:
+            self.root.mkdir(parents=True, exist_ok=True)
+        except OSError as exc:
+            raise StoreError(f"{self.root}: cannot create the artifact store ({exc.strerror})") from None
+        tmp = marker.with_name(f".STORE.{uuid.uuid4().hex}")
+        tmp.write_text(json.dumps({"layout": LAYOUT_VERSION, "created_by": "hyperdcm-pipe"}) + "\n")
+        os.replace(tmp, marker)
+
+    def entry_dir(self, stage: str, key: str) -> Path:
+        return self.root / stage / key[:2] / key
+
+    def _staging_root(self) -> Path:
+        return self.root / ".staging"
+
+    def journal(self, key: str) -> ShardJournal:
+        return ShardJournal(self.root / ".partial" / key)
+
+    def lock(self, key: str) -> KeyLock:
+        return make_lock(self.lock_mode, self.root / ".locks" / f"{key}.lock", self.lock_timeout_s, self.stale_after_s)
+
+    # ---- reading ------------------------------------------------------
+    def get(self, stage: str, key: str, quick_check: bool = True) -> Entry | None:
+        path = self.entry_dir(stage, key)
+        mpath = path / MANIFEST
+        if not mpath.exists():
+            return None
+        try:
+            manifest = json.loads(mpath.read_text())
+            files = manifest["files"]
+            if manifest.get("key") != key:
+                raise ValueError("manifest names another key")
+        except (json.JSONDecodeError, KeyError, ValueError, TypeError) as exc:
+            raise CorruptEntryError(f"{path}: manifest.json is unreadable ({exc})") from None
+        if quick_check:
+            for f in files:
+                p = path / f["name"]
+                try:
+                    size = p.stat().st_size
+                except FileNotFoundError:
+                    raise CorruptEntryError(f"{path}: part file {f['name']} is missing") from None
+                if size != f["size"]:
+                    raise CorruptEntryError(f"{path}: {f['name']} is {size} bytes, manifest says {f['size']}")
+        return Entry(path, manifest)
+
+    def _entry_dirs(self, stage: str | None) -> Iterator[tuple[str, Path]]:
+        if not self.root.exists():
+            return
+        stages = [stage] if stage else sorted(p.name for p in self.root.iterdir() if p.is_dir() and not p.name.startswith("."))
+        for s in stages:
+            sdir = self.root / s
+            if not sdir.is_dir():
+                continue
+            for fan in sorted(sdir.iterdir()):
+                if not fan.is_dir() or len(fan.name) != 2:
+                    continue
+                for edir in sorted(fan.iterdir()):
+                    if edir.name.startswith(".") or not (edir / MANIFEST).exists():
+                        continue
+                    yield s, edir
+
+    def iter_entries(self, stage: str | None = None) -> Iterator[Entry | DamagedEntry]:
+        for s, edir in self._entry_dirs(stage):
+            try:
+                entry = self.get(s, edir.name, quick_check=False)
+            except CorruptEntryError as exc:
+                yield DamagedEntry(s, edir.name, edir, str(exc).split(": ", 1)[-1])
+                continue
+            if entry is not None:
+                yield entry
+
+    def list_keys(self) -> Iterator[tuple[str, str]]:
+        """(stage, key) of every directory with a manifest, without reading one."""
+        for s, edir in self._entry_dirs(None):
+            yield s, edir.name
+
+    # ---- writing ------------------------------------------------------
+    def clean_staging(self, key: str) -> int:
+        n = 0
+        root = self._staging_root()
+        if root.exists():
+            for p in root.glob(f"{key}.*"):
+                shutil.rmtree(p, ignore_errors=True)
+                n += 1
+        return n
+
+    def new_staging(self, key: str) -> Path:
+        self.ensure()
+        root = self._staging_root()
+        root.mkdir(exist_ok=True)
+        path = root / f"{key}.{socket.gethostname()}-{os.getpid()}-{uuid.uuid4().hex[:8]}"
+        path.mkdir()
+        return path
+
+    def open_writer(self, staging: Path, schema: TableSchema, provenance: Mapping[str, Any]) -> EntryWriter:
+        return EntryWriter(staging, schema, provenance)
+
+    def commit(
+        self,
+        staging: Path,
+        writer: EntryWriter,
+        manifest: dict[str, Any],
+        replace: bool = False,
+        packages: Iterable[str] = (),
+    ) -> Entry:
+        files = writer.finish()
+        key, stage = manifest["key"], manifest["stage"]
+        full = {
+            **manifest,
+            "schema": writer.schema.describe(),
+            "rows": writer.rows,
+            "files": files,
+            "created": datetime.now(timezone.utc).isoformat(timespec="milliseconds"),
+            "host": socket.gethostname(),
+            "packages": package_versions(packages),
+            "layout": LAYOUT_VERSION,
+        }
+        mpath = staging / MANIFEST
+        with open(mpath, "w") as f:
+            json.dump(full, f, indent=2, sort_keys=True)
+            f.write("\n")
+            f.flush()
+            os.fsync(f.fileno())
+        _fsync_dir(staging)
+        final = self.entry_dir(stage, key)
+        final.parent.mkdir(parents=True, exist_ok=True)
+        if final.exists():
+            if not replace:  # committed by someone who did not honour the lock: theirs stands
+                shutil.rmtree(staging, ignore_errors=True)
+                entry = self.get(stage, key)
+                assert entry is not None
+                return entry
+            self._to_trash(final, "replaced")
+        os.rename(staging, final)
+        _fsync_dir(final.parent)
+        return Entry(final, full)
+
+    # ---- removal ------------------------------------------------------
+    def _to_trash(self, path: Path, why: str) -> Path:
+        trash = self.root / ".trash"
+        trash.mkdir(parents=True, exist_ok=True)
+        dest = trash / f"{path.name}.{why}.{int(time.time())}.{uuid.uuid4().hex[:6]}"
+        os.rename(path, dest)  # the entry leaves the index in one step, data and manifest together
+        return dest
+
+    def remove(self, stage: str, key: str, why: str = "gc") -> None:
+        path = self.entry_dir(stage, key)
+        if path.exists():
+            shutil.rmtree(self._to_trash(path, why), ignore_errors=True)
+
+    def remove_unless_leased(self, stage: str, key: str, leased: Callable[[], set[str]]) -> bool:
+        """gc's removal: take the entry out of the index, then look at the leases again.
+
+        A reader takes its lease *before* it reads a manifest, so one whose
+        lease gc did not see yet either finds the entry gone (and rebuilds it)
+        or has a lease that this second look sees, and the entry goes back.
+        """
+        path = self.entry_dir(stage, key)
+        if not path.exists():
+            return False
+        trashed = self._to_trash(path, "gc")
+        if key in leased():
+            try:
+                os.rename(trashed, path)
+            except OSError:  # someone committed the key again meanwhile: theirs stands
+                shutil.rmtree(trashed, ignore_errors=True)
+            return False
+        shutil.rmtree(trashed, ignore_errors=True)
+        return True
+
+    def quarantine(self, stage: str, key: str) -> Path | None:
+        path = self.entry_dir(stage, key)
+        return self._to_trash(path, "corrupt") if path.exists() else None
+
+    def empty_trash(self, older_than_s: float = 0.0) -> int:
+        trash = self.root / ".trash"
+        n = 0
+        if trash.exists():
+            now = time.time()
+            for p in trash.iterdir():
+                if now - p.stat().st_mtime >= older_than_s:
+                    shutil.rmtree(p, ignore_errors=True) if p.is_dir() else p.unlink(missing_ok=True)
+                    n += 1
+        return n
+
+    def stale_staging(self, grace_s: float, leased: set[str] | None = None) -> list[Path]:
+        now = time.time()
+        out = []
+        dirs = [d for d in (self._staging_root(), self.root / ".partial") if d.exists()]
+        for p in sorted(p for d in dirs for p in d.iterdir()):
+            key = p.name.split(".", 1)[0]
+            if now - p.stat().st_mtime < grace_s or (leased and key in leased) or self.lock(key).held_by_other():
+                continue
+            out.append(p)
+        return out
+
+    def remove_leftover(self, path: Path) -> None:
+        shutil.rmtree(path, ignore_errors=True)
+
+    # ---- verification -------------------------------------------------
+    def verify(self, entry: Entry) -> list[str]:
+        problems = []
+        for f in entry.manifest["files"]:
+            p = Path(entry.path) / f["name"]
+            if not p.exists():
+                problems.append(f"{f['name']} is missing")
+                continue
+            if p.stat().st_size != f["size"]:
+                problems.append(f"{f['name']} is {p.stat().st_size} bytes, manifest says {f['size']}")
+                continue
+            if sha256_file(p) != f["sha256"]:
+                problems.append(f"{f['name']} does not match its sha256 (bytes changed on disk)")
+        return problems
+
+    # ---- pins ---------------------------------------------------------
+    def pin(self, name: str, keys: Iterable[str]) -> None:
+        pins = self.root / ".pins"
+        pins.mkdir(parents=True, exist_ok=True)
+        tmp = pins / f".{name}.{uuid.uuid4().hex}"
+        tmp.write_text(json.dumps(sorted(set(keys))))
+        os.replace(tmp, pins / f"{name}.json")
+
+    def pinned_keys(self) -> set[str]:
+        pins = self.root / ".pins"
+        out: set[str] = set()
+        if pins.exists():
+            for p in pins.glob("*.json"):
+                try:
+                    out.update(json.loads(p.read_text()))
+                except json.JSONDecodeError:
+                    continue
+        return out
+
+    # ---- leases (pipeline.storage.leases.LeaseBackend) ----------------
+    def _lease_dir(self) -> Path:
+        return self.root / ".leases"
+
+    def write_lease(self, lease_id: str, data: bytes) -> None:
+        d = self._lease_dir()
+        d.mkdir(parents=True, exist_ok=True)
+        tmp = d / f".{lease_id}.{uuid.uuid4().hex[:8]}.tmp"
+        tmp.write_bytes(data)
+        os.replace(tmp, d / f"{lease_id}.json")  # atomic on the NFS server too: readers never see half a record
+
+    def delete_lease(self, lease_id: str) -> None:
+        (self._lease_dir() / f"{lease_id}.json").unlink(missing_ok=True)
+
+    def read_leases(self) -> list[tuple[str, dict[str, Any] | None, float]]:
+        d = self._lease_dir()
+        out: list[tuple[str, dict[str, Any] | None, float]] = []
+        if not d.exists():
+            return out
+        now = time.time()
+        for p in sorted(d.glob("*.json")):
+            try:
+                raw = p.read_bytes()
+                age = now - p.stat().st_mtime
+            except FileNotFoundError:  # released while we looked
+                continue
+            try:
+                data = json.loads(raw)
+            except json.JSONDecodeError:
+                data = None
+            out.append((p.stem, data if isinstance(data, dict) else None, age))
+        return out

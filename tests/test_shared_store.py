@@ -1,0 +1,213 @@
+"""A store that several processes (or machines, over NFS) share: soft locks, leases, gc.
+
+Everything here runs against a local directory with ``lock = "soft"``, the
+mode meant for shared filesystems; it checks the protocol (mkdir locks with a
+heartbeat, lease records, gc's second look), not an NFS server's semantics.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pyarrow as pa
+
+from pipeline.store import ArtifactStore, EntryWriter
+from schemas.table import TableSchema
+from tests.conftest import CLI, REPO, cli_env, run_cli
+
+SOFT = '\n[store]\nlock = "soft"\nsoft_lock_stale_after_s = 1.5\n'
+SLOW = ["--set", "numbers.batch_rows=10", "--set", "numbers.sleep_per_batch_s=0.1"]
+SCHEMA = TableSchema("t", 1, pa.schema([("i", pa.int64())]))
+
+
+def _soft(project: Path) -> None:
+    cfg = project / "hyperdcm.toml"
+    cfg.write_text(cfg.read_text() + SOFT)
+
+
+def _calls(log: Path) -> list[str]:
+    return log.read_text().splitlines() if log.exists() else []
+
+
+def _manifests(project: Path) -> list[Path]:
+    return [p for p in (project / "artifacts").rglob("manifest.json") if ".trash" not in p.parts]
+
+
+def _wait_for(path: Path, proc: subprocess.Popen, what: str, timeout: float = 60) -> None:
+    deadline = time.monotonic() + timeout
+    while not path.exists():
+        assert proc.poll() is None, f"{what}: process ended early ({proc.returncode})"
+        assert time.monotonic() < deadline, f"{what}: timed out"
+        time.sleep(0.02)
+
+
+def test_soft_locks_two_processes_build_each_entry_once(toy_project: Path, tmp_path: Path) -> None:
+    _soft(toy_project)
+    log = tmp_path / "calls.log"
+    env = cli_env(TOY_CALLS_LOG=str(log))
+    procs = [
+        subprocess.Popen([*CLI, "run", "toy", "--scene", "A", *SLOW], cwd=toy_project, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        for _ in range(2)
+    ]
+    outs = [p.communicate(timeout=120) for p in procs]
+    assert [p.returncode for p in procs] == [0, 0], outs
+    assert sorted(line.split()[0] for line in _calls(log)) == ["numbers", "squares", "total"], "an entry was computed twice"
+    assert "reused from another process" in " ".join(o[0] for o in outs)
+    assert len(_manifests(toy_project)) == 3
+    locks = toy_project / "artifacts" / ".locks"
+    assert not any(p.suffix == ".softlock" for p in locks.iterdir()), "a soft lock was left behind"
+
+
+def test_soft_lock_of_a_killed_writer_is_broken_after_the_stale_time(toy_project: Path, tmp_path: Path) -> None:
+    _soft(toy_project)
+    marker = tmp_path / "halfway"
+    proc = subprocess.Popen(
+        [*CLI, "run", "numbers", "--scene", "A", *SLOW], cwd=toy_project, env=cli_env(TOY_MARKER=str(marker)),
+        stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+    )
+    _wait_for(marker, proc, "writer")
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.wait()
+    killed_at = time.monotonic()
+    held = [p for p in (toy_project / "artifacts" / ".locks").iterdir() if p.suffix == ".softlock"]
+    assert len(held) == 1, "the killed writer should have left its lock directory"
+    rerun = run_cli(["run", "numbers", "--scene", "A", *SLOW], toy_project, check=True)
+    waited = time.monotonic() - killed_at
+    assert "1 built" in rerun.stdout
+    assert waited >= 1.5, f"the lock was broken after {waited:.2f}s, before it went stale"
+    assert not held[0].exists() and len(_manifests(toy_project)) == 1
+
+
+def _holder_script(store: Path, keys: list[str], ready: Path, release: Path, ttl: float = 0.6) -> list[str]:
+    code = (
+        "import sys, time; from pathlib import Path\n"
+        f"sys.path.insert(0, {str(REPO)!r})\n"
+        "from pipeline.store import ArtifactStore\n"
+        f"store = ArtifactStore(Path({str(store)!r}))\n"
+        f"with store.lease({keys!r}, holder='test reader', ttl_s={ttl}):\n"
+        f"    Path({str(ready)!r}).touch()\n"
+        f"    while not Path({str(release)!r}).exists():\n"
+        "        time.sleep(0.05)\n"
+    )
+    return [sys.executable, "-c", code]
+
+
+def _unreachable_keys(project: Path) -> list[str]:
+    ls = json.loads(run_cli(["cache", "ls", "--format", "json"], project, check=True).stdout)
+    dry = run_cli(["run", "toy", "--scene", "A", "--dry-run"], project, check=True).stdout
+    return [e["key"] for e in ls["entries"] if e["key"][:12] not in dry]
+
+
+def test_gc_keeps_entries_a_live_lease_names_and_collects_them_after(toy_project: Path, tmp_path: Path) -> None:
+    _soft(toy_project)
+    run_cli(["run", "toy", "--scene", "A"], toy_project, check=True)
+    run_cli(["run", "toy", "--scene", "A", "--set", "squares.offset=7"], toy_project, check=True)
+    doomed = _unreachable_keys(toy_project)
+    assert len(doomed) == 2  # squares and total of offset=7
+    ready, release = tmp_path / "ready", tmp_path / "release"
+    holder = subprocess.Popen(_holder_script(toy_project / "artifacts", doomed, ready, release), env=cli_env())
+    try:
+        _wait_for(ready, holder, "lease holder")
+        time.sleep(1.5)  # several heartbeats: a lease of ttl 0.6 s stays live only by being renewed
+        gc = run_cli(["cache", "gc", "--grace", "0", "--yes"], toy_project, check=True)
+        assert "0 entries" in gc.stdout and "2 unreachable ones kept" in gc.stdout, gc.stdout
+        assert len(_manifests(toy_project)) == 5
+        release.touch()
+        assert holder.wait(timeout=30) == 0
+    finally:
+        if holder.poll() is None:
+            holder.kill()
+    assert not list((toy_project / "artifacts" / ".leases").glob("*.json")), "a released lease left its record"
+    gc = run_cli(["cache", "gc", "--grace", "0", "--yes"], toy_project, check=True)
+    assert "2 entries" in gc.stdout, gc.stdout
+    assert len(_manifests(toy_project)) == 3
+
+
+def test_gc_ignores_the_lease_of_a_killed_holder(toy_project: Path, tmp_path: Path) -> None:
+    run_cli(["run", "toy", "--scene", "A"], toy_project, check=True)
+    run_cli(["run", "toy", "--scene", "A", "--set", "squares.offset=7"], toy_project, check=True)
+    doomed = _unreachable_keys(toy_project)
+    ready = tmp_path / "ready"
+    holder = subprocess.Popen(_holder_script(toy_project / "artifacts", doomed, ready, tmp_path / "never", ttl=3600), env=cli_env())
+    _wait_for(ready, holder, "lease holder")
+    os.kill(holder.pid, signal.SIGKILL)
+    holder.wait()
+    assert len(list((toy_project / "artifacts" / ".leases").glob("*.json"))) == 1  # not expired for an hour
+    gc = run_cli(["cache", "gc", "--grace", "0", "--yes"], toy_project, check=True)
+    assert "2 entries" in gc.stdout, gc.stdout  # same host, dead pid: the lease counts for nothing
+    assert not list((toy_project / "artifacts" / ".leases").glob("*.json")), "gc should prune dead holders' leases"
+
+
+def test_gc_spares_a_writer_mid_write(toy_project: Path, tmp_path: Path) -> None:
+    _soft(toy_project)
+    marker = tmp_path / "halfway"
+    writer = subprocess.Popen(
+        [*CLI, "run", "numbers", "--scene", "A", "--set", "numbers.batch_rows=10", "--set", "numbers.sleep_per_batch_s=0.25"],
+        cwd=toy_project, env=cli_env(TOY_MARKER=str(marker)), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+    )
+    _wait_for(marker, writer, "writer")
+    staging = list((toy_project / "artifacts" / ".staging").iterdir())
+    assert len(staging) == 1
+    gc = run_cli(["cache", "gc", "--grace", "0", "--yes"], toy_project, check=True)
+    assert "0 staging dirs" in gc.stdout, gc.stdout
+    out, err = writer.communicate(timeout=120)
+    assert writer.returncode == 0, err
+    assert "1 built" in out
+    assert "1 ok, 0 damaged" in run_cli(["cache", "verify"], toy_project, check=True).stdout
+
+
+# ---- leases, in-process ----------------------------------------------------
+
+
+def _commit(store: ArtifactStore, key: str) -> None:
+    staging = store.new_staging(key)
+    writer = EntryWriter(staging, SCHEMA, {"stage": "t", "key": key})
+    writer.write(pa.RecordBatch.from_pydict({"i": [1, 2]}, schema=SCHEMA.arrow), "t")
+    store.commit(staging, writer, {"key": key, "stage": "t", "config": {}, "inputs": {}})
+
+
+def test_lease_heartbeat_keeps_it_live_and_release_removes_it(tmp_path: Path) -> None:
+    store = ArtifactStore(tmp_path / "s")
+    with store.lease(["k1"], holder="reader", ttl_s=0.3) as lease:
+        time.sleep(1.0)  # three times the ttl: alive only through renewals
+        assert store.leased_keys() == {"k1"} and lease.renewals >= 3
+        lease.add(["k2"])
+        assert store.leased_keys() == {"k1", "k2"}
+        rec = store.leases()[0]
+        assert rec.holder == "reader" and rec.host == socket.gethostname() and rec.pid == os.getpid()
+    assert store.leased_keys() == set()
+    assert not list((tmp_path / "s" / ".leases").glob("*.json"))
+
+
+def test_expired_and_foreign_leases(tmp_path: Path) -> None:
+    store = ArtifactStore(tmp_path / "s")
+    now = time.time()
+    for lease_id, host, expires, key in [
+        ("expired", "other-host", now - 1, "old"),
+        ("foreign", "other-host", now + 600, "theirs"),  # another machine, within its ttl: live
+        ("deadpid", socket.gethostname(), now + 600, "dead"),
+    ]:
+        rec = {"id": lease_id, "holder": "x", "kind": "read", "host": host, "pid": 2**22 + 12345, "keys": [key], "created": now, "expires": expires}
+        store.backend.write_lease(lease_id, json.dumps(rec).encode())
+    assert store.leased_keys() == {"theirs"}
+    assert store.prune_leases() == 2
+    assert [r.id for r in store.leases()] == ["foreign"]
+
+
+def test_gc_second_look_puts_back_an_entry_leased_meanwhile(tmp_path: Path) -> None:
+    store = ArtifactStore(tmp_path / "s")
+    key = "ab" * 32
+    _commit(store, key)
+    # a reader's lease that gc's first look missed shows up before the entry is deleted
+    assert store.backend.remove_unless_leased("t", key, lambda: {key}) is False
+    entry = store.get("t", key)
+    assert entry is not None and entry.read().num_rows == 2
+    assert store.remove_unless_leased("t", key) is True
+    assert store.get("t", key) is None
