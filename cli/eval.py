@@ -209,16 +209,3 @@ def online(
         paths = results.write(out)
         if fmt != "json":
             typer.echo(f"wrote {paths['parquet']} and {paths['summary']}")
-
-
-def _standalone() -> None:
-    """`python -m cli.eval ...`: the full CLI with `eval` mounted (until cli.app mounts it)."""
-    from cli import app as app_module
-
-    if "eval" not in {g.name for g in app_module.app.registered_groups}:
-        app_module.app.add_typer(eval_app, name="eval")
-    app_module.main()
-
-
-if __name__ == "__main__":
-    _standalone()

@@ -1,12 +1,6 @@
 """`hyperdcm-pipe train` and `hyperdcm-pipe memory show`: the training consumer's commands.
 
-Mount in :mod:`cli.app`::
-
-    from cli.train import memory_app, train
-    app.command("train")(train)
-    app.add_typer(memory_app, name="memory")
-
-Both read the global ``--config`` / ``--artifacts`` options through the
+Mounted by :mod:`cli.app`. Both read the global ``--config`` / ``--artifacts`` options through the
 :class:`cli.session.Session` the app callback puts in ``ctx.obj``. Heavy
 imports (torch, diffusers) happen inside the command bodies.
 
@@ -174,19 +168,3 @@ def memory_show(
         typer.echo(json.dumps(summary, indent=2))
     else:
         typer.echo(render_memory(summary, run_dir.run_id, path.name))
-
-
-def _standalone() -> None:
-    """`python -m cli.train ...`: the full CLI with these commands mounted (until cli.app mounts them)."""
-    from cli import app as app_module
-
-    commands = {c.name or (c.callback.__name__ if c.callback else "") for c in app_module.app.registered_commands}
-    if "train" not in commands:
-        app_module.app.command("train")(train)
-    if "memory" not in {g.name for g in app_module.app.registered_groups}:
-        app_module.app.add_typer(memory_app, name="memory")
-    app_module.main()
-
-
-if __name__ == "__main__":
-    _standalone()

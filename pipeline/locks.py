@@ -9,8 +9,11 @@ Two modes:
 * ``soft``: an ``mkdir``-created lock directory (atomic on NFS too) with an
   owner file whose mtime the holder refreshes from a heartbeat thread. A
   waiter breaks the lock when the heartbeat is older than ``stale_after_s``
-  (its holder died or lost the mount), by renaming it aside first so two
-  waiters cannot both break and both take it.
+  (its holder died or lost the mount), or at once when the holder ran on the
+  waiter's own node (:func:`node_id`) and its pid has exited, by renaming it
+  aside first so two waiters cannot both break and both take it. Staleness
+  compares the owner file's mtime (set by the file server) with the waiter's
+  clock: hosts need clocks well within ``stale_after_s`` of the server's.
 """
 
 from __future__ import annotations
@@ -31,6 +34,50 @@ from pipeline.errors import LockTimeoutError
 
 LockMode = Literal["flock", "soft"]
 _POLL_S = 0.05
+
+
+def pid_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # someone else's process: alive
+        return True
+    except (OverflowError, ValueError):
+        return False
+    return True
+
+
+_NODE: str | None = None
+
+
+def node_id() -> str:
+    """Where this process's pid means something: host name, boot id and pid namespace.
+
+    Two processes with equal node ids can judge each other's liveness by pid;
+    containers that share a host name (host networking) have different pid
+    namespaces, so they never mistake each other's pids.
+    """
+    global _NODE
+    if _NODE is None:
+        try:
+            boot = Path("/proc/sys/kernel/random/boot_id").read_text().strip()
+        except OSError:
+            boot = ""
+        try:
+            ns = os.stat("/proc/self/ns/pid").st_ino
+        except OSError:
+            ns = 0
+        _NODE = f"{socket.gethostname()}/{boot}/{ns}"
+    return _NODE
+
+
+def holder_dead(owner: dict) -> bool:  # type: ignore[type-arg]
+    """True when a lock or lease record was written by a process on this node that has exited."""
+    node, pid = owner.get("node"), owner.get("pid")
+    if not node or node != node_id() or not isinstance(pid, int):
+        return False
+    return not pid_alive(pid)
 
 
 class KeyLock(Protocol):
@@ -108,8 +155,17 @@ class SoftLock:
             os.mkdir(self.path)
         except FileExistsError:
             return False
-        self._owner.write_text(json.dumps({"token": self._token, "since": time.time()}))
+        self._owner.write_text(
+            json.dumps({"token": self._token, "since": time.time(), "host": socket.gethostname(), "pid": os.getpid(), "node": node_id()})
+        )
         return True
+
+    def _owner_dead(self) -> bool:
+        try:
+            owner = json.loads(self._owner.read_text())
+        except (FileNotFoundError, json.JSONDecodeError):
+            return False
+        return isinstance(owner, dict) and holder_dead(owner)
 
     def _heartbeat_age(self) -> float | None:
         try:
@@ -133,7 +189,7 @@ class SoftLock:
         deadline = time.monotonic() + self.timeout_s
         while not self._try_take():
             age = self._heartbeat_age()
-            if age is not None and age > self.stale_after_s:
+            if age is not None and (age > self.stale_after_s or self._owner_dead()):
                 self._break_stale()
                 continue
             if time.monotonic() > deadline:
@@ -168,7 +224,7 @@ class SoftLock:
 
     def held_by_other(self) -> bool:
         age = self._heartbeat_age()
-        return age is not None and age <= self.stale_after_s
+        return age is not None and age <= self.stale_after_s and not self._owner_dead()
 
 
 def make_lock(mode: LockMode, path: Path, timeout_s: float, stale_after_s: float = 60.0) -> KeyLock:

@@ -26,6 +26,8 @@ def project_template(demo: bool, registry: StageRegistry) -> str:
         "",
         "[store]",
         '# Shared between runs and machines; `--artifacts DIR` or HYPERDCM_ARTIFACTS override it.',
+        '# Or an object store: path = "s3://bucket/prefix" (pip install "hyperdcm-pipe[s3]"), with',
+        '# s3_endpoint = "http://host:9000" for an S3-compatible server (or HYPERDCM_S3_ENDPOINT).',
         'path = "artifacts"',
         '# "flock" for local disks; "soft" (lock directories with a heartbeat) on NFS and the like.',
         'lock = "flock"',

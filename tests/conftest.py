@@ -41,6 +41,28 @@ def cli_env(**extra: str) -> dict[str, str]:
     return env
 
 
+def kill_cli_when(args: list[str], cwd: Path, marker: str, deadline_s: float = 180) -> list[str]:
+    """Start the CLI, SIGKILL its whole process group once a line contains ``marker``; the lines so far."""
+    import signal
+    import time
+
+    proc = subprocess.Popen(
+        [*CLI, *args], cwd=cwd, env=cli_env(), stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, start_new_session=True
+    )
+    lines: list[str] = []
+    deadline = time.monotonic() + deadline_s
+    assert proc.stdout is not None
+    for line in proc.stdout:
+        lines.append(line)
+        if marker in line:
+            os.killpg(proc.pid, signal.SIGKILL)
+            break
+        assert time.monotonic() < deadline, "".join(lines)
+    proc.wait(timeout=30)
+    assert proc.returncode == -signal.SIGKILL, f"the CLI ended before {marker!r}:\n" + "".join(lines)
+    return lines
+
+
 def run_cli(args: list[str], cwd: Path, check: bool = False, **env: str) -> subprocess.CompletedProcess[str]:
     proc = subprocess.run([*CLI, *args], cwd=cwd, env=cli_env(**env), capture_output=True, text=True, timeout=300)
     if check and proc.returncode != 0:

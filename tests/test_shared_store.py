@@ -18,11 +18,12 @@ from pathlib import Path
 
 import pyarrow as pa
 
+from pipeline.locks import node_id
 from pipeline.store import ArtifactStore, EntryWriter
 from schemas.table import TableSchema
 from tests.conftest import CLI, REPO, cli_env, run_cli
 
-SOFT = '\n[store]\nlock = "soft"\nsoft_lock_stale_after_s = 1.5\n'
+SOFT = '\n[store]\nlock = "soft"\n'
 SLOW = ["--set", "numbers.batch_rows=10", "--set", "numbers.sleep_per_batch_s=0.1"]
 SCHEMA = TableSchema("t", 1, pa.schema([("i", pa.int64())]))
 
@@ -65,24 +66,43 @@ def test_soft_locks_two_processes_build_each_entry_once(toy_project: Path, tmp_p
     assert not any(p.suffix == ".softlock" for p in locks.iterdir()), "a soft lock was left behind"
 
 
-def test_soft_lock_of_a_killed_writer_is_broken_after_the_stale_time(toy_project: Path, tmp_path: Path) -> None:
-    _soft(toy_project)
+def _kill_mid_write(project: Path, tmp_path: Path) -> Path:
+    """Start a writer, SIGKILL it halfway; return the lock directory it left."""
     marker = tmp_path / "halfway"
     proc = subprocess.Popen(
-        [*CLI, "run", "numbers", "--scene", "A", *SLOW], cwd=toy_project, env=cli_env(TOY_MARKER=str(marker)),
+        [*CLI, "run", "numbers", "--scene", "A", *SLOW], cwd=project, env=cli_env(TOY_MARKER=str(marker)),
         stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
     )
     _wait_for(marker, proc, "writer")
     os.kill(proc.pid, signal.SIGKILL)
     proc.wait()
-    killed_at = time.monotonic()
-    held = [p for p in (toy_project / "artifacts" / ".locks").iterdir() if p.suffix == ".softlock"]
+    held = [p for p in (project / "artifacts" / ".locks").iterdir() if p.suffix == ".softlock"]
     assert len(held) == 1, "the killed writer should have left its lock directory"
-    rerun = run_cli(["run", "numbers", "--scene", "A", *SLOW], toy_project, check=True)
-    waited = time.monotonic() - killed_at
+    return held[0]
+
+
+def test_soft_lock_of_a_writer_killed_on_this_machine_is_broken_at_once(toy_project: Path, tmp_path: Path) -> None:
+    _soft(toy_project)
+    lock = _kill_mid_write(toy_project, tmp_path)
+    t0 = time.monotonic()
+    rerun = run_cli(["run", "numbers", "--scene", "A", *SLOW], toy_project, check=True)  # stale time: the default 60 s
+    assert "1 built" in rerun.stdout and time.monotonic() - t0 < 30, "a dead local holder's lock should not wait to go stale"
+    assert not lock.exists() and len(_manifests(toy_project)) == 1
+
+
+def test_soft_lock_of_a_writer_killed_elsewhere_is_broken_after_the_stale_time(toy_project: Path, tmp_path: Path) -> None:
+    _soft(toy_project)
+    lock = _kill_mid_write(toy_project, tmp_path)
+    owner = json.loads((lock / "owner.json").read_text())
+    owner["node"] = "another-machine/boot/1"  # its pid means nothing here: only the heartbeat's age counts
+    (lock / "owner.json").write_text(json.dumps(owner))
+    t0 = time.monotonic()
+    # the waiter judges staleness by its own setting; a short one keeps the test quick
+    rerun = run_cli(["run", "numbers", "--scene", "A", "--set", "store.soft_lock_stale_after_s=1.5", *SLOW], toy_project, check=True)
+    waited = time.monotonic() - t0
     assert "1 built" in rerun.stdout
     assert waited >= 1.5, f"the lock was broken after {waited:.2f}s, before it went stale"
-    assert not held[0].exists() and len(_manifests(toy_project)) == 1
+    assert not lock.exists() and len(_manifests(toy_project)) == 1
 
 
 def _holder_script(store: Path, keys: list[str], ready: Path, release: Path, ttl: float = 0.6) -> list[str]:
@@ -189,16 +209,19 @@ def test_lease_heartbeat_keeps_it_live_and_release_removes_it(tmp_path: Path) ->
 def test_expired_and_foreign_leases(tmp_path: Path) -> None:
     store = ArtifactStore(tmp_path / "s")
     now = time.time()
-    for lease_id, host, expires, key in [
-        ("expired", "other-host", now - 1, "old"),
-        ("foreign", "other-host", now + 600, "theirs"),  # another machine, within its ttl: live
-        ("deadpid", socket.gethostname(), now + 600, "dead"),
+    here = socket.gethostname()
+    for lease_id, host, node, expires, key in [
+        ("expired", "other-host", "other-host/b/1", now - 1, "old"),
+        ("foreign", "other-host", "other-host/b/1", now + 600, "theirs"),  # another machine, within its ttl: live
+        ("deadpid", here, node_id(), now + 600, "dead"),  # this node, pid gone: dead at once
+        ("container", here, f"{here}/b/999", now + 600, "sibling"),  # same host name, other pid namespace: live
     ]:
-        rec = {"id": lease_id, "holder": "x", "kind": "read", "host": host, "pid": 2**22 + 12345, "keys": [key], "created": now, "expires": expires}
+        rec = {"id": lease_id, "holder": "x", "kind": "read", "host": host, "node": node, "pid": 2**22 + 12345,
+               "keys": [key], "created": now, "expires": expires}
         store.backend.write_lease(lease_id, json.dumps(rec).encode())
-    assert store.leased_keys() == {"theirs"}
+    assert store.leased_keys() == {"theirs", "sibling"}
     assert store.prune_leases() == 2
-    assert [r.id for r in store.leases()] == ["foreign"]
+    assert sorted(r.id for r in store.leases()) == ["container", "foreign"]
 
 
 def test_gc_second_look_puts_back_an_entry_leased_meanwhile(tmp_path: Path) -> None:
@@ -211,3 +234,43 @@ def test_gc_second_look_puts_back_an_entry_leased_meanwhile(tmp_path: Path) -> N
     assert entry is not None and entry.read().num_rows == 2
     assert store.remove_unless_leased("t", key) is True
     assert store.get("t", key) is None
+
+
+def test_object_backend_over_a_pyarrow_filesystem(tmp_path: Path) -> None:
+    """The object layout and create-only commits without S3: ObjectBackend over pyarrow's LocalFileSystem."""
+    import pyarrow.fs as pafs
+
+    from pipeline.storage.object_backend import ObjectBackend
+    from pipeline.storage.objects import FsObjectClient
+
+    def make() -> ArtifactStore:
+        client = FsObjectClient(pafs.LocalFileSystem(), str(tmp_path / "bucket"), uri_prefix="local-object://bucket")
+        return ArtifactStore("unused", backend=ObjectBackend(client, staging_dir=tmp_path / "staging"))
+
+    a, b = make(), make()
+    key = "ab" * 32
+    staged = []
+    for store, n in ((a, 3), (b, 4)):
+        staging = store.new_staging(key)
+        writer = EntryWriter(staging, SCHEMA, {"stage": "t", "key": key})
+        writer.write(pa.RecordBatch.from_pydict({"i": list(range(n))}, schema=SCHEMA.arrow), "t")
+        staged.append((store, staging, writer))
+    first = staged[0][0].commit(staged[0][1], staged[0][2], {"key": key, "stage": "t", "config": {}, "inputs": {}})
+    second = staged[1][0].commit(staged[1][1], staged[1][2], {"key": key, "stage": "t", "config": {}, "inputs": {}})
+    assert first.manifest["writer"] == second.manifest["writer"] and second.num_rows == 3, "the second writer must reuse the first"
+    edir = tmp_path / "bucket" / "t" / "ab" / key
+    assert sorted(p.name for p in edir.iterdir()) == sorted(["manifest.json", first.manifest["files"][0]["name"]])
+    assert a.get("t", key).read().num_rows == 3 and a.verify(first) == []
+    part = edir / first.manifest["files"][0]["name"]
+    data = bytearray(part.read_bytes())
+    data[len(data) // 2] ^= 0xFF
+    part.write_bytes(bytes(data))
+    assert "sha256" in a.verify(first)[0]
+    (edir / "part-00000.0rphan000000.parquet").write_bytes(b"x")  # a writer killed before publishing
+    leftovers = a.stale_staging(0)
+    assert [p.name for p in leftovers] == ["part-00000.0rphan000000.parquet"]
+    a.remove_leftover(leftovers[0])
+    with a.lease([key], holder="reader"):
+        assert a.remove_unless_leased("t", key) is False
+    assert a.remove_unless_leased("t", key) is True
+    assert a.get("t", key) is None and [p.name for p in edir.iterdir()] == []

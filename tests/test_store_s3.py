@@ -224,10 +224,14 @@ def test_a_killed_writers_lock_object_goes_stale(toy_project: Path, s3, tmp_path
     os.kill(proc.pid, signal.SIGKILL)
     proc.wait()
     assert len(s3.keys(".locks/")) == 1 and s3.manifests() == []
+    # as if the writer had run on another machine: its pid means nothing here, only the heartbeat's age counts
+    lock_key = "store/" + s3.keys(".locks/")[0]
+    body = json.loads(s3.client.get_object(Bucket=s3.bucket, Key=lock_key)["Body"].read())
+    s3.client.put_object(Bucket=s3.bucket, Key=lock_key, Body=json.dumps({**body, "node": "another-machine/boot/1", "beat": time.time()}))
     t0 = time.monotonic()
     rerun = run_cli(["--artifacts", s3.uri, "run", "numbers", "--scene", "A", "--set", "store.soft_lock_stale_after_s=1.5", *SLOW],
                     toy_project, check=True)
-    assert "1 built" in rerun.stdout and time.monotonic() - t0 >= 1.0
+    assert "1 built" in rerun.stdout and time.monotonic() - t0 >= 1.5, "the lock was broken before it went stale"
     assert s3.keys(".locks/") == [] and len(s3.manifests()) == 1
 
 
@@ -262,3 +266,31 @@ def test_gc_on_s3_keeps_leased_entries_and_removes_orphans(toy_project: Path, s3
     left = {k.split("/")[2] for k in s3.keys() if not k.startswith(".") and "/" in k}
     assert left == {e["key"] for e in ls["entries"]} - {e["key"] for e in doomed}, "parts of removed entries remain"
     assert "3 HIT, 0 MISS" in run_cli([*art, "run", "toy", "--scene", "A", "--dry-run"], toy_project, check=True).stdout
+
+
+def test_an_interrupted_sharded_stage_resumes_from_its_journal_on_s3(toy_project: Path, s3, tmp_path: Path) -> None:  # type: ignore[no-untyped-def]
+    log = tmp_path / "calls.log"
+    art = ["--artifacts", s3.uri]
+    crashed = run_cli([*art, "run", "chunked", "--scene", "A"], toy_project, TOY_CALLS_LOG=str(log), TOY_CRASH_AFTER="4")
+    assert crashed.returncode == 9
+    assert len([k for k in s3.keys(".partial/") if k.endswith(".parquet")]) == 4
+    run_cli([*art, "run", "chunked", "--scene", "A"], toy_project, check=True, TOY_CALLS_LOG=str(log))
+    shards = [line for line in _calls(log) if line.startswith("chunked-shard")]
+    assert shards == [f"chunked-shard {i}" for i in range(10)], "finished shards were recomputed"
+    assert s3.keys(".partial/") == []
+    entry = json.loads(run_cli([*art, "cache", "ls", "--format", "json", "--stage", "chunked"], toy_project, check=True).stdout)["entries"][0]
+    assert entry["rows"] == 100
+
+
+def test_an_s3_entry_pickles_for_worker_processes(s3) -> None:  # type: ignore[no-untyped-def]
+    import pickle
+
+    store = s3.store()
+    key = "ab" * 32
+    staging, writer = _write(store, key, rows=5)
+    store.commit(staging, writer, {"key": key, "stage": "t", "config": {}, "inputs": {}})  # type: ignore[arg-type]
+    entry = store.get("t", key)
+    assert entry is not None and entry.location == f"{s3.uri}/t/ab/{key}"
+    clone = pickle.loads(pickle.dumps(entry))
+    assert clone.read().column("i").to_pylist() == list(range(5))
+    assert sum(b.num_rows for b in clone.iter_batches()) == 5

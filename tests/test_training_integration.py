@@ -10,17 +10,14 @@ Uses the ``cpu`` preset with tiny overrides so it fits in well under 3 minutes.
 from __future__ import annotations
 
 import json
-import os
 import shutil
-import signal
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import pytest
 
-from tests.conftest import TINY_POLICY, cli_env
+from tests.conftest import TINY_POLICY, cli_env, kill_cli_when
 
 # Stages this test needs; registered through the project's plugin mechanism only
 # where the installation does not register them itself (``[project] plugins``).
@@ -51,16 +48,8 @@ TINY = TINY_POLICY + [
 COST_COLUMNS = {"stage_seconds", "eval_seconds", "hook_seconds"}
 
 
-def _cli_module() -> str:
-    """`cli.app` once it mounts `train`; until then the standalone entry point of cli.train."""
-    from cli import app as app_module
-
-    names = {c.name or (c.callback.__name__ if c.callback else "") for c in app_module.app.registered_commands}
-    return "cli.app" if "train" in names else "cli.train"
-
-
 def cli(args: list[str], cwd: Path, timeout: float = 240) -> subprocess.CompletedProcess[str]:
-    return subprocess.run([sys.executable, "-m", _cli_module(), *args], cwd=cwd, env=cli_env(), capture_output=True, text=True, timeout=timeout)
+    return subprocess.run([sys.executable, "-m", "cli.app", *args], cwd=cwd, env=cli_env(), capture_output=True, text=True, timeout=timeout)
 
 
 def train_args(epochs: int = 3) -> list[str]:
@@ -97,21 +86,8 @@ def test_train_hyp_checkpoints_results_and_resume(project: Path) -> None:
     assert cli(["run", "project", "--scene", "C"], project).returncode == 0
 
     # ---- a run killed in the middle of stage 2 (after its first in-stage checkpoint)
-    proc = subprocess.Popen(
-        [sys.executable, "-m", _cli_module(), *train_args()], cwd=project, env=cli_env(), stdout=subprocess.PIPE,
-        stderr=subprocess.STDOUT, text=True, start_new_session=True,
-    )
-    lines: list[str] = []
-    deadline = time.monotonic() + 150
-    assert proc.stdout is not None
-    for line in proc.stdout:
-        lines.append(line)
-        if "stage 2/3 (B) epoch 2/3" in line:  # the checkpoint after epoch 1 of stage 2 is on disk
-            os.killpg(proc.pid, signal.SIGKILL)
-            break
-        assert time.monotonic() < deadline, "".join(lines)
-    proc.wait(timeout=30)
-    assert proc.returncode == -signal.SIGKILL, "".join(lines)
+    # the checkpoint after epoch 1 of stage 2 is on disk once epoch 2 is announced
+    lines = kill_cli_when(train_args(), project, "stage 2/3 (B) epoch 2/3", deadline_s=150)
     run_line = next(l for l in lines if l.startswith("run "))
     run_id, run_path = run_line.split()[1], Path(run_line.split()[3])
     assert run_path == project / "artifacts" / "runs" / run_id

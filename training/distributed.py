@@ -355,7 +355,8 @@ def _first_failure(tmp: Path, world: int, exc: Exception) -> RankFailedError:
         index = getattr(exc, "error_index", "?")
         signal_name = getattr(exc, "signal_name", None)
         how = f"was killed by {signal_name}" if signal_name else f"exited with code {getattr(exc, 'exit_code', '?')}"
-        return RankFailedError(f"training rank {index} of {world} {how} without an error message (out of memory?)")
+        hint = " (out of memory?)" if signal_name == "SIGKILL" else ""
+        return RankFailedError(f"training rank {index} of {world} {how} without an error message{hint}")
     first = min(records, key=lambda r: r["time_ns"])
     if not first["user_error"] and first["traceback"]:
         sys.stderr.write(f"traceback of training rank {first['rank']} of {world}, the first to fail:\n{first['traceback']}")

@@ -21,7 +21,7 @@ from typing import Any
 from continual.base import ContinualConfig, ContinualMethod
 from continual.registry import make_method
 from pipeline.config import parse_override
-from pipeline.errors import ConfigError
+from pipeline.errors import ConfigError, HyperdcmError
 from pipeline.runner import Runner
 from policies.nomad.config import NomadConfig, preset as make_preset
 from training.config import TrainConfig
@@ -134,9 +134,16 @@ def prepare(
     ``dist``: this process's rank in a data-parallel run (:mod:`training.distributed`);
     only one process (the launcher, or rank 0) should initialise the directory.
     """
-    plan = plan_run(runner, method, scenes, preset, epochs_per_scene, seed, overrides)
-    if initialise:
-        plan.run_dir.initialise(plan.spec, runner.store)
+    # A lease keeps a concurrent `cache gc` off the inputs between finding them and pinning them
+    # (RunDir.initialise); entries are looked up again once the lease names them.
+    with runner.store.lease([], holder=f"train {method} seed {seed}") as lease:
+        plan = plan_run(runner, method, scenes, preset, epochs_per_scene, seed, overrides)
+        lease.add([k for s in plan.inputs.values() for k in s.keys])
+        gone = [e.key[:12] for s in plan.inputs.values() for e in (*s.frames, *s.embeddings) if runner.store.get(e.stage, e.key) is None]
+        if gone:
+            raise HyperdcmError(f"input entries {', '.join(gone)} were removed while the run started (a concurrent `cache gc`?); rerun the command")
+        if initialise:
+            plan.run_dir.initialise(plan.spec, runner.store)
     trainer = SequentialTrainer(
         plan.spec, plan.run_dir, plan.inputs, plan.policy, plan.train, plan.method_config, plan.method,
         device=device, log=log, on_epoch=on_epoch, dist=dist,

@@ -22,6 +22,9 @@ boundaries, so a run killed anywhere and rerun with the same arguments
 repeats the interrupted epoch from the same state and reaches the same
 results as an uninterrupted run (bit-identical on the same machine and
 thread count). Finished stages (rows in the results table) are skipped.
+The process count is not part of the run either: a checkpoint written by
+a data-parallel run resumes in one process and vice versa, with results
+equal within float tolerance (not bit-identical).
 
 Data parallelism (``--nproc N`` / torchrun; :mod:`training.distributed`): the
 trainer takes a :class:`training.distributed.Dist` and calls it at a few
@@ -110,7 +113,7 @@ class StepInfo:
     epoch: int
     first_epoch: bool
     global_step: int
-    loss: float
+    loss: float  # data-parallel: rank 0's share of the batch loss (see policies.nomad.diffusion.BatchShard)
 
 
 @dataclass
@@ -335,6 +338,7 @@ class SequentialTrainer:
         epochs = tc.epochs_per_scene
         scheduler = self._scheduler(epochs * steps_per_epoch, round(cfg.warmup_epochs * steps_per_epoch))
         n_replay = round(self.method_cfg.replay_ratio * b) if self.method.uses_replay else 0
+        main = self.dist.is_main  # rank 0, or the only process: method hooks, EMA, checkpoints
         if resume_scheduler is not None:
             # a new LambdaLR has just set the groups' lr to its step-0 value; the saved state only
             # restores the scheduler's counters, so put the lr of the next step back explicitly
@@ -344,7 +348,7 @@ class SequentialTrainer:
         else:
             pos.epoch, pos.stage_steps, pos.stage_seconds, pos.hook_seconds, pos.epoch_losses = 0, 0, 0.0, 0.0, []
             t0 = time.perf_counter()
-            if self.dist.is_main:
+            if main:
                 self.method.begin_scene(ctx)
             pos.stage_seconds += time.perf_counter() - t0
         name = self.scene_names[stage]
@@ -365,7 +369,7 @@ class SequentialTrainer:
                 replay = None
                 if n_replay:
                     t = time.perf_counter()
-                    drawn = self.method.replay_draw(n_replay, ctx) if self.dist.is_main else None
+                    drawn = self.method.replay_draw(n_replay, ctx) if main else None
                     replay = self.dist.broadcast_samples(drawn, SAMPLE_DTYPE)
                     hooks.replay_draw += time.perf_counter() - t
                 batch_samples = current if replay is None or len(replay) == 0 else np.concatenate([current, replay])
@@ -380,16 +384,16 @@ class SequentialTrainer:
                 loss.backward()
                 if cfg.grad_clip_norm is not None:
                     torch.nn.utils.clip_grad_norm_(self.model.parameters(), cfg.grad_clip_norm)
-                if self.dist.is_main:
+                if main:
                     self.method.before_optimizer_step(ctx)
                 self.optimizer.step()
                 scheduler.step()
-                if self.dist.is_main:
+                if main:
                     self.ema.step(self.model)
                 pos.global_step += 1
                 pos.stage_steps += 1
                 t = time.perf_counter()
-                if self.dist.is_main:
+                if main:
                     self.method.after_optimizer_step(
                         StepInfo(current, replay, epoch, epoch == 0, pos.global_step, float(loss.detach())), ctx
                     )
@@ -413,10 +417,10 @@ class SequentialTrainer:
                 EpochDone(stage, epoch + 1, epochs, len(train_scenes), pos.stage_steps, pos.stage_seconds)
             )
             every = tc.checkpoint_every_epochs
-            if every and pos.epoch < epochs and pos.epoch % every == 0 and self.dist.is_main:
+            if main and every and pos.epoch < epochs and pos.epoch % every == 0:
                 save_checkpoint(self.run_dir.checkpoints, self._payload(pos, scheduler))
         t0 = time.perf_counter()
-        if self.dist.is_main:
+        if main:
             self.method.end_scene(ctx)
         self._share_method_state(ctx)
         pos.stage_seconds += time.perf_counter() - t0
@@ -424,7 +428,7 @@ class SequentialTrainer:
         self.hook_times.per_stage.append(
             {"stage": stage + 1, "steps": hooks.steps, "step_seconds": hooks.step_seconds, "replay_draw": hooks.replay_draw, "after_step": hooks.after_step}
         )
-        if self.dist.is_main:
+        if main:
             save_checkpoint(self.run_dir.checkpoints, self._payload(pos, None), stage_name=name)
 
     def _share_method_state(self, ctx: TrainContext) -> None:

@@ -19,14 +19,14 @@ import importlib.util
 from collections.abc import Iterator, Sequence
 from typing import TYPE_CHECKING, Any, Protocol
 
-import pyarrow as pa
-
 from pipeline.errors import ConfigError
 from pipeline.executors.settings import ExecutorSettings
-from pipeline.stage import Stage, StageContext
 
-if TYPE_CHECKING:
+if TYPE_CHECKING:  # kept out of the import: pipeline.config (hence --help) imports this package
+    import pyarrow as pa
+
     from pipeline.config import LoadedConfig
+    from pipeline.stage import Stage, StageContext
 
 KINDS = ("local", "ray")
 RAY_INSTALL_HINT = "pip install 'hyperdcm-pipe[ray]' (or pip install 'ray[data]>=2.40,<3')"

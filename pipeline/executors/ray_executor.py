@@ -2,14 +2,26 @@
 
 For a :class:`~pipeline.batch.BatchStage` the driver (this process, holding
 the entry's lock) runs ``prepare``; every chunk becomes one block of a Ray
-dataset, tagged with its index; ``map_batches`` runs :class:`RayBatchWorker`,
-a callable class that calls the stage's ``setup`` once per actor and
-``process`` once per chunk (``compute=ActorPoolStrategy``, ``num_cpus`` /
-``num_gpus`` per actor from ``[executor.ray.stages.<name>]``). Results
-stream back to the driver, are put back in chunk order and go through the
+dataset, tagged with its index, and ``map_batches`` runs the stage's
+``process`` once per chunk, in one of two ways (``compute`` in
+``[executor.ray.stages.<name>]``, with ``num_cpus`` / ``num_gpus`` per worker):
+
+* ``actors``: :class:`RayBatchWorker`, a callable class on an actor pool
+  (``ActorPoolStrategy``), ``setup`` (the model load) once per actor. Ray
+  Data starts a fresh pool for every dataset, i.e. for every entry: seconds
+  of process start and imports each time. The default where ``num_gpus > 0``.
+* ``tasks``: :func:`run_chunks_task` as Ray tasks on Ray's long-lived worker
+  processes, ``setup`` once per process and stage config, kept there for the
+  next entries; nothing starts per entry. The default on CPUs.
+
+Results stream back to the driver, are put back in chunk order and go through the
 stage's ``finish``: journal shards, counters, output batches. The runner then
 commits the entry through the store exactly as for the local executor: Ray
 itself writes nothing into the store.
+
+A user error raised on a worker (a :class:`~pipeline.errors.HyperdcmError`:
+bad config, bad input) comes back as data with the chunk and is raised here
+as the same class with the same one-line message.
 
 Stages that are not frame-wise (decode, graph, project) run in the driver as
 with the local executor; so does a stage whose backend distributes itself
@@ -27,6 +39,7 @@ import json
 import logging
 import math
 import time
+from collections import OrderedDict
 from collections.abc import Iterator
 from typing import Any
 
@@ -66,52 +79,101 @@ def _to_batch(table: pa.Table) -> pa.RecordBatch:
     return batches[0] if batches else pa.RecordBatch.from_pylist([], schema=table.schema)
 
 
+def _error_block(table: pa.Table, exc: HyperdcmError) -> pa.Table:
+    """A user error (bad config, bad input) travels back as data, not as a Ray
+    exception: Ray's wrappers lose the exception object, and the CLI must
+    print the one-line message."""
+    cell = json.dumps({"error": {"type": type(exc).__name__, "message": str(exc)}})
+    n = table.num_rows
+    return pa.table({CHUNK_COLUMN: table.column(CHUNK_COLUMN), INFO_COLUMN: pa.array([cell] + [None] * (n - 1), pa.string())})
+
+
+def _process_tagged(worker: BatchWorker | HyperdcmError, table: pa.Table) -> pa.Table:
+    """Run ``worker`` on each chunk of a tagged block; results keep the tag and carry the info."""
+    if isinstance(worker, HyperdcmError):  # setup() failed
+        return _error_block(table, worker)
+    ids = table.column(CHUNK_COLUMN).to_numpy()
+    outs = []
+    for start, stop, chunk in _runs(ids):
+        part = _to_batch(table.slice(start, stop - start).drop_columns([CHUNK_COLUMN]))
+        try:
+            out, delta, seconds = worker(part)
+        except HyperdcmError as exc:
+            return _error_block(table, exc)
+        n = out.num_rows
+        info = json.dumps({"info": delta, "seconds": seconds}, default=str)
+        t = pa.Table.from_batches([out])
+        t = t.append_column(CHUNK_COLUMN, pa.array(np.full(n, chunk, dtype=np.int64)))
+        t = t.append_column(INFO_COLUMN, pa.array([info] + [None] * (n - 1), pa.string()))
+        outs.append(t)
+    return pa.concat_tables(outs)
+
+
 class RayBatchWorker:
-    """The callable class ``map_batches`` runs on each actor."""
+    """The callable class ``map_batches`` runs on each actor (compute = "actors")."""
 
     def __init__(self, stage: BatchStage[Any], config: Any, params: dict[str, Any]) -> None:
-        self.worker = BatchWorker(stage, config, params)
+        self.worker: BatchWorker | HyperdcmError
+        try:
+            self.worker = BatchWorker(stage, config, params)
+        except HyperdcmError as exc:  # reported with the first batch
+            self.worker = exc
 
     def __call__(self, table: pa.Table) -> pa.Table:
-        ids = table.column(CHUNK_COLUMN).to_numpy()
-        outs = []
-        for start, stop, chunk in _runs(ids):
-            part = _to_batch(table.slice(start, stop - start).drop_columns([CHUNK_COLUMN]))
-            out, delta, seconds = self.worker(part)
-            n = out.num_rows
-            info = json.dumps({"info": delta, "seconds": seconds}, default=str)
-            t = pa.Table.from_batches([out])
-            t = t.append_column(CHUNK_COLUMN, pa.array(np.full(n, chunk, dtype=np.int64)))
-            t = t.append_column(INFO_COLUMN, pa.array([info] + [None] * (n - 1), pa.string()))
-            outs.append(t)
-        return pa.concat_tables(outs)
+        return _process_tagged(self.worker, table)
 
     def __del__(self) -> None:
         try:
-            self.worker.close()
+            if isinstance(self.worker, BatchWorker):
+                self.worker.close()
         except Exception:  # noqa: BLE001 - an actor going away must not raise
             pass
 
 
-def _user_error(exc: BaseException) -> HyperdcmError | None:
-    """The HyperdcmError a worker raised, out of Ray's wrappers (so the CLI prints one line)."""
-    seen: set[int] = set()
-    todo: list[BaseException | None] = [exc]
-    while todo:
-        e = todo.pop()
-        if e is None or id(e) in seen:
-            continue
-        seen.add(id(e))
-        cause = getattr(e, "cause", None)
-        if isinstance(cause, BaseException):
-            todo.append(cause)
-        if isinstance(e, HyperdcmError):
-            # RayTaskError subclasses the user's exception type; rebuild a plain one
-            base = next((c for c in type(e).__mro__ if issubclass(c, HyperdcmError) and c.__module__.startswith("pipeline")), StageError)
-            msg = e.args[0] if e.args and isinstance(e.args[0], str) else str(e)
-            return base(msg)
-        todo += [e.__cause__, e.__context__]
-    return None
+#: compute = "tasks": this Ray worker process's workers by (stage, config, params), least recently used first
+_PROCESS_WORKERS: OrderedDict[str, BatchWorker] = OrderedDict()
+#: at most this many set-up stages per process (one per frame-wise stage of `extract`)
+PROCESS_WORKERS_MAX = 4
+
+
+def _task_key(stage: BatchStage[Any], config: Any, params: dict[str, Any]) -> str:
+    cls = type(stage)
+    return json.dumps(
+        [cls.__module__, cls.__qualname__, config.model_dump(mode="json"), params], sort_keys=True, default=str
+    )
+
+
+def run_chunks_task(table: pa.Table, stage: BatchStage[Any], config: Any, params: dict[str, Any]) -> pa.Table:
+    """The function ``map_batches`` runs as Ray tasks (compute = "tasks"): setup()
+    once per worker process and (stage, config, params), kept for the next
+    tasks, entries and runs of that process (the least recently used of more
+    than :data:`PROCESS_WORKERS_MAX` is torn down)."""
+    key = _task_key(stage, config, params)
+    worker = _PROCESS_WORKERS.get(key)
+    if worker is None:
+        try:
+            worker = BatchWorker(stage, config, params)
+        except HyperdcmError as exc:
+            return _error_block(table, exc)
+        _PROCESS_WORKERS[key] = worker
+        while len(_PROCESS_WORKERS) > PROCESS_WORKERS_MAX:
+            _PROCESS_WORKERS.popitem(last=False)[1].close()
+    _PROCESS_WORKERS.move_to_end(key)
+    return _process_tagged(worker, table)
+
+
+def _raise_remote(cell: str | None) -> None:
+    """Re-raise a worker's user error (see :func:`_error_block`) as its own class."""
+    if not cell or '"error"' not in cell:
+        return
+    rec = json.loads(cell).get("error")
+    if rec:
+        import pipeline.errors as errors
+
+        cls = getattr(errors, rec["type"], None)
+        if not (isinstance(cls, type) and issubclass(cls, HyperdcmError)):
+            cls = StageError
+        raise cls(rec["message"])
 
 
 class RayResults(BatchResults):
@@ -139,20 +201,21 @@ class RayResults(BatchResults):
         if self._gen is not None:
             self._gen.close()
 
-    def _pool(self, ray: Any, chunks: int) -> Any:
+    def _pool(self, ray: Any, chunks: int) -> tuple[int, int]:
+        """(min, max) actors, or tasks at once."""
         s = self.settings
-        if isinstance(s.concurrency, tuple):
-            return ray.data.ActorPoolStrategy(min_size=s.concurrency[0], max_size=s.concurrency[1])
-        if s.concurrency is not None:
-            return ray.data.ActorPoolStrategy(size=s.concurrency)
         res = ray.cluster_resources()
         if s.num_gpus > res.get("GPU", 0):
             raise ConfigError(
                 f"executor.ray.stages.{self.stage.name}.num_gpus = {s.num_gpus:g}, but the Ray cluster has "
                 f"{res.get('GPU', 0):g} GPUs"
             )
+        if isinstance(s.concurrency, tuple):
+            return s.concurrency
+        if s.concurrency is not None:
+            return s.concurrency, s.concurrency
         size = default_pool_size(res.get("CPU", 1), res.get("GPU", 0), s.num_cpus, s.num_gpus, chunks)
-        return ray.data.ActorPoolStrategy(size=size)
+        return size, size
 
     def _run(self) -> Iterator[pa.RecordBatch]:
         chunks: list[pa.Table] = []
@@ -167,53 +230,66 @@ class RayResults(BatchResults):
         remote: dict[str, Any] = {}
         if s.memory_mb:
             remote["memory"] = s.memory_mb * 1024 * 1024
-        pool = self._pool(ray, len(chunks))
-        if s.max_tasks_in_flight_per_actor is not None:
-            pool = ray.data.ActorPoolStrategy(
-                min_size=pool.min_size, max_size=pool.max_size, max_tasks_in_flight_per_actor=s.max_tasks_in_flight_per_actor
+        lo, hi = self._pool(ray, len(chunks))
+        compute = s.compute if s.compute != "auto" else ("actors" if s.num_gpus > 0 else "tasks")
+        if compute == "tasks" and s.num_gpus > 0:
+            raise ConfigError(
+                f"executor.ray.stages.{self.stage.name}: compute = 'tasks' is for CPU stages (a model cached in a "
+                "worker process cannot follow a task to another GPU); use compute = 'actors' with num_gpus"
             )
         # provenance: where the rows were computed (not part of the key)
         self.report.info["executor"] = {
             "kind": "ray",
             "ray": ray.__version__,
+            "compute": compute,
             "chunks": len(chunks),
-            "actors": [pool.min_size, pool.max_size] if pool.min_size != pool.max_size else pool.min_size,
+            "workers": lo if lo == hi else [lo, hi],
             "num_cpus": s.num_cpus,
             "num_gpus": s.num_gpus,
         }
-        ds = ray.data.from_arrow(chunks).map_batches(
-            RayBatchWorker,
-            fn_constructor_args=(self.stage, self.config, self.job.params),
+        common: dict[str, Any] = dict(
             batch_size=None,  # one block = one chunk = one process() call
             batch_format="pyarrow",
             zero_copy_batch=True,
-            compute=pool,
             num_cpus=s.num_cpus,
             num_gpus=s.num_gpus or None,
             **remote,
         )
+        data = ray.data.from_arrow(chunks)
+        if compute == "tasks":
+            ds = data.map_batches(
+                run_chunks_task,
+                fn_kwargs={"stage": self.stage, "config": self.config, "params": self.job.params},
+                compute=ray.data.TaskPoolStrategy(size=hi),
+                **common,
+            )
+        else:
+            pool_kw: dict[str, Any] = {"min_size": lo, "max_size": hi}
+            if s.max_tasks_in_flight_per_actor is not None:
+                pool_kw["max_tasks_in_flight_per_actor"] = s.max_tasks_in_flight_per_actor
+            ds = data.map_batches(
+                RayBatchWorker,
+                fn_constructor_args=(self.stage, self.config, self.job.params),
+                compute=ray.data.ActorPoolStrategy(**pool_kw),
+                **common,
+            )
         pieces: dict[int, list[pa.Table]] = {}
         got = [0] * len(chunks)
         next_chunk = 0
-        try:
-            for block in ds.iter_batches(batch_size=None, batch_format="pyarrow"):
-                for start, stop, chunk in _runs(block.column(CHUNK_COLUMN).to_numpy()):
-                    pieces.setdefault(chunk, []).append(block.slice(start, stop - start))
-                    got[chunk] += stop - start
-                    if got[chunk] > expected[chunk]:
-                        raise StageError(f"{self.stage.name}: Ray returned {got[chunk]} rows for a chunk of {expected[chunk]}")
-                while next_chunk < len(chunks) and got[next_chunk] == expected[next_chunk]:
-                    yield self._assemble(pieces.pop(next_chunk))
-                    next_chunk += 1
-        except HyperdcmError:
-            raise
-        except Exception as exc:
-            err = _user_error(exc)
-            if err is not None:
-                raise err from None
-            raise
+        for block in ds.iter_batches(batch_size=None, batch_format="pyarrow"):
+            for cell in block.column(INFO_COLUMN).to_pylist():
+                _raise_remote(cell)
+            for start, stop, chunk in _runs(block.column(CHUNK_COLUMN).to_numpy()):
+                pieces.setdefault(chunk, []).append(block.slice(start, stop - start))
+                got[chunk] += stop - start
+                if got[chunk] > expected[chunk]:
+                    raise StageError(f"{self.stage.name}: Ray returned {got[chunk]} rows for a chunk of {expected[chunk]}")
+            while next_chunk < len(chunks) and got[next_chunk] == expected[next_chunk]:
+                yield self._assemble(pieces.pop(next_chunk))
+                next_chunk += 1
         if next_chunk != len(chunks):
             raise StageError(f"{self.stage.name}: Ray returned results for {next_chunk} of {len(chunks)} chunks")
+        self.report.info["executor"]["process_s"] = round(self.seconds, 3)  # in process(), summed over workers
 
     def _assemble(self, parts: list[pa.Table]) -> pa.RecordBatch:
         table = pa.concat_tables(parts)

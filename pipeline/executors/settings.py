@@ -10,7 +10,7 @@
     num_cpus = 8                # local instance only
 
     [executor.ray.stages.caption]
-    num_gpus = 1                # per actor
+    num_gpus = 1                # per actor (GPU stages run on an actor pool)
     concurrency = [1, 4]        # actor pool: fixed size, or [min, max] to autoscale
     batch_size = 64             # distinct frames per map_batches call (= journal shard)
 
@@ -38,10 +38,18 @@ class RayStageSettings(_Strict):
         "shard (default: the stage's shard_size). embed/visfeat batch by their keyed batch_graphs/batch_size and "
         "take no other value.",
     )
+    compute: Literal["auto", "actors", "tasks"] = Field(
+        "auto",
+        description="actors: a pool of callable-class actors, setup() (the model load) once per actor; Ray Data "
+        "starts a fresh pool for every entry. tasks: Ray tasks on Ray's long-lived worker processes, setup() "
+        "once per process and stage config (kept there for the next entries), so no start-up per entry; CPU "
+        "only (a cached model cannot follow a task to another GPU). auto: actors when num_gpus > 0, else tasks.",
+    )
     concurrency: int | tuple[int, int] | None = Field(
         None,
-        description="Actor pool size (model loaded once per actor): n, or [min, max] to autoscale. "
-        "Default: as many actors as the cluster's CPUs (GPUs with num_gpus > 0) hold, at most one per batch.",
+        description="Actor pool size (model loaded once per actor): n, or [min, max] to autoscale; with "
+        "compute = 'tasks', the most tasks at once. Default: as many as the cluster's CPUs (GPUs with "
+        "num_gpus > 0) hold, at most one per batch.",
     )
     num_cpus: float = Field(1.0, gt=0, description="CPUs reserved per actor (also its torch threads).")
     num_gpus: float = Field(0.0, ge=0, description="GPUs per actor; fractions share a GPU.")
@@ -76,6 +84,7 @@ class RaySettings(_Strict):
     stages: dict[str, RayStageSettings] = Field(default_factory=dict, description="Per-stage settings by stage name.")
 
     def for_stage(self, name: str) -> RayStageSettings:
+        """The settings of stage ``name`` (defaults where it has no table)."""
         return self.stages.get(name) or RayStageSettings()
 
 

@@ -8,8 +8,9 @@ A lease is one small record per holder, ``<root>/.leases/<id>.json``::
 The holder rewrites it from a heartbeat thread every ``ttl_s / 3`` with a new
 ``expires``, and deletes it when done. ``cache gc`` keeps every entry whose
 key is named by a *live* lease: one that has not expired and whose holder,
-when it ran on the gc's own host, is still alive (a SIGKILLed holder's lease
-is ignored at once there; on another host it is ignored once it expires).
+when it ran on the gc's own node (host, boot and pid namespace:
+:func:`pipeline.locks.node_id`), is still alive (a SIGKILLed holder's lease
+is ignored at once there; elsewhere it is ignored once it expires).
 
 One record per holder rather than one per key keeps a long reader (a training
 run over hundreds of entries) at one small write per heartbeat, and gc at one
@@ -32,6 +33,8 @@ from dataclasses import dataclass
 from types import TracebackType
 from typing import Any, Literal, Protocol
 
+from pipeline.locks import node_id, pid_alive
+
 LeaseKind = Literal["read", "write"]
 DEFAULT_TTL_S = 120.0
 
@@ -46,16 +49,6 @@ class LeaseBackend(Protocol):
         ...
 
 
-def pid_alive(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:  # someone else's process: alive
-        return True
-    return True
-
-
 @dataclass(frozen=True)
 class LeaseRecord:
     id: str
@@ -66,6 +59,7 @@ class LeaseRecord:
     keys: tuple[str, ...]
     created: float
     expires: float
+    node: str = ""
 
     @classmethod
     def parse(cls, lease_id: str, data: dict[str, Any]) -> LeaseRecord:
@@ -78,19 +72,20 @@ class LeaseRecord:
             keys=tuple(str(k) for k in data.get("keys", [])),
             created=float(data.get("created", 0.0)),
             expires=float(data.get("expires", 0.0)),
+            node=str(data.get("node", "")),
         )
 
-    def live(self, now: float | None = None, this_host: str | None = None) -> bool:
+    def dead_here(self) -> bool:
+        """Written by a process of this node (host, boot, pid namespace) that has exited."""
+        return bool(self.node) and self.node == node_id() and not pid_alive(self.pid)
+
+    def live(self, now: float | None = None) -> bool:
         now = time.time() if now is None else now
-        if now >= self.expires:
-            return False
-        if (this_host or socket.gethostname()) == self.host and not pid_alive(self.pid):
-            return False
-        return True
+        return now < self.expires and not self.dead_here()
 
 
 def live_leases(backend: LeaseBackend) -> list[LeaseRecord]:
-    now, host = time.time(), socket.gethostname()
+    now = time.time()
     out = []
     for lease_id, data, _age in backend.read_leases():
         if data is None:
@@ -99,14 +94,14 @@ def live_leases(backend: LeaseBackend) -> list[LeaseRecord]:
             rec = LeaseRecord.parse(lease_id, data)
         except (TypeError, ValueError):
             continue
-        if rec.live(now, host):
+        if rec.live(now):
             out.append(rec)
     return out
 
 
 def prune_dead_leases(backend: LeaseBackend, min_age_s: float = 0.0) -> int:
     """Delete the records of dead or expired holders (and unreadable ones older than ``min_age_s``)."""
-    now, host = time.time(), socket.gethostname()
+    now = time.time()
     n = 0
     for lease_id, data, age in backend.read_leases():
         if data is None:
@@ -118,8 +113,7 @@ def prune_dead_leases(backend: LeaseBackend, min_age_s: float = 0.0) -> int:
             rec = LeaseRecord.parse(lease_id, data)
         except (TypeError, ValueError):
             continue
-        dead_here = rec.host == host and not pid_alive(rec.pid)
-        if dead_here or (now >= rec.expires and now - rec.expires >= min_age_s):
+        if rec.dead_here() or (now >= rec.expires and now - rec.expires >= min_age_s):
             backend.delete_lease(lease_id)
             n += 1
     return n
@@ -169,6 +163,7 @@ class Lease:
                 "kind": self.kind,
                 "host": self.host,
                 "pid": self.pid,
+                "node": node_id(),
                 "keys": sorted(self.keys),
                 "created": self.created,
                 "expires": time.time() + self.ttl_s,

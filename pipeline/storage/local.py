@@ -207,7 +207,15 @@ class LocalBackend:
                 assert entry is not None
                 return entry
             self._to_trash(final, "replaced")
-        os.rename(staging, final)
+        try:
+            os.rename(staging, final)
+        except OSError:  # ENOTEMPTY/EEXIST: a writer whose lock went stale under it published first
+            if replace or not (final / MANIFEST).exists():
+                raise
+            shutil.rmtree(staging, ignore_errors=True)
+            entry = self.get(stage, key)
+            assert entry is not None
+            return entry
         _fsync_dir(final.parent)
         return Entry(final, full)
 

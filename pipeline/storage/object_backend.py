@@ -22,8 +22,9 @@ manifest names (a writer killed between upload and publish) are removed by
 
 The per-key lock is a lock *object* (``.locks/<key>.json``) created with the
 same create-only put and renewed with ``If-Match`` puts; one whose heartbeat
-is older than the stale time is taken over by an ``If-Match`` put, so of two
-breakers only one succeeds. It only saves duplicate work: correctness rests
+is older than the stale time (or whose holder ran on this node and has
+exited) is taken over by an ``If-Match`` put, so of two breakers only one
+succeeds. Staleness compares the holder's clock with the waiter's. It only saves duplicate work: correctness rests
 on the manifest's create-only put alone.
 """
 
@@ -49,6 +50,7 @@ import pyarrow.parquet as pq
 
 from pipeline.errors import CorruptEntryError, LockTimeoutError, StoreError
 from pipeline.filehash import default_state_dir
+from pipeline.locks import holder_dead, node_id
 from pipeline.storage.entry import LAYOUT_VERSION, MANIFEST, DamagedEntry, Entry, EntryWriter, package_versions
 from pipeline.storage.objects import ObjectClient, ObjInfo, PreconditionFailed
 from schemas.table import TableSchema
@@ -83,7 +85,7 @@ class ObjectLock:
 
     def _body(self, since: float) -> bytes:
         return json.dumps(
-            {"token": self._token, "host": socket.gethostname(), "pid": os.getpid(), "since": since, "beat": time.time()}
+            {"token": self._token, "host": socket.gethostname(), "pid": os.getpid(), "node": node_id(), "since": since, "beat": time.time()}
         ).encode()
 
     def _state(self) -> tuple[dict[str, Any], str] | None:
@@ -111,7 +113,7 @@ class ObjectLock:
                 continue  # released meanwhile: try again at once
             data, etag = st
             beat = float(data.get("beat", 0.0) or 0.0)
-            if time.time() - beat > self.stale_after_s:
+            if time.time() - beat > self.stale_after_s or holder_dead(data):
                 try:  # take over a dead holder's lock; of two breakers only one If-Match put succeeds
                     self._etag = self.client.put(self.key, self._body(since), if_match=etag)
                     break
@@ -156,7 +158,8 @@ class ObjectLock:
         if st is None:
             return False
         data = st[0]
-        return data.get("token") != self._token and time.time() - float(data.get("beat", 0.0) or 0.0) <= self.stale_after_s
+        fresh = time.time() - float(data.get("beat", 0.0) or 0.0) <= self.stale_after_s
+        return data.get("token") != self._token and fresh and not holder_dead(data)
 
 
 class ObjectShardJournal:

@@ -91,15 +91,22 @@ class S3ObjectClient:
             raise _missing_boto3() from None
         self.bucket, self.prefix = split_s3_uri(uri)
         self.settings = settings
-        cfg: dict[str, Any] = {"retries": {"max_attempts": 5, "mode": "standard"}, "max_pool_connections": 32}
+        cfg: dict[str, Any] = {
+            "retries": {"max_attempts": 5, "mode": "standard"},
+            "max_pool_connections": 32,
+            "connect_timeout": 10,
+            "read_timeout": 120,
+        }
         if settings.endpoint:
             cfg["s3"] = {"addressing_style": "path"}  # MinIO, moto, Ceph: no virtual-host DNS
         self.s3 = boto3.session.Session().client(
             "s3", endpoint_url=settings.endpoint, region_name=settings.region, config=Config(**cfg)
         )
-        from botocore.exceptions import ClientError
+        from botocore.exceptions import BotoCoreError, ClientError
 
-        self._ClientError = ClientError
+        # ClientError: the server answered with an error; BotoCoreError: no answer (endpoint down,
+        # no credentials). Both become one-line StoreErrors.
+        self._ClientError = (ClientError, BotoCoreError)
         kw: dict[str, Any] = {"region": settings.region}
         if settings.endpoint:
             ep = urlparse(settings.endpoint)

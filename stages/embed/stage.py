@@ -42,13 +42,20 @@ def graph_relations(graph_input) -> list[str]:  # type: ignore[no-untyped-def]
 
 @contextmanager
 def deterministic_torch():  # type: ignore[no-untyped-def]
+    """Deterministic kernels on one intra-op thread. BLAS splits a matrix
+    product's inner dimension over threads, so with more threads the float
+    rounding (the bytes of z) would follow the thread count of the process,
+    which differs between a local run and a Ray actor (one per CPU)."""
     import torch
 
     was = torch.are_deterministic_algorithms_enabled()
+    threads = torch.get_num_threads()
     torch.use_deterministic_algorithms(True)
+    torch.set_num_threads(1)
     try:
         yield
     finally:
+        torch.set_num_threads(threads)
         torch.use_deterministic_algorithms(was)
 
 

@@ -65,6 +65,15 @@ def vllm_available() -> bool:
         return False
 
 
+def _version(dist: str) -> str | None:
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        return version(dist)
+    except PackageNotFoundError:
+        return None
+
+
 def _engine_kwargs(cfg: VLLMEngineConfig) -> dict[str, Any]:
     kw: dict[str, Any] = {"dtype": cfg.dtype, "seed": cfg.seed}
     if cfg.revision:
@@ -140,14 +149,13 @@ class RayVLLMClient:
         return out
 
     def info(self) -> dict[str, Any]:
-        import vllm
-
         info: dict[str, Any] = {
             "model": self.cfg.model,
             "revision": self.cfg.revision,
             "dtype": self.cfg.dtype,
             "engine": "vllm via ray.data.llm",
-            "vllm": getattr(vllm, "__version__", "?"),
+            "vllm": _version("vllm"),
+            "ray": _version("ray"),
             "vllm_jobs": self.jobs,
             "vllm_failed": self.failed,
         }

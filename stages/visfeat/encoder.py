@@ -34,6 +34,8 @@ HyperDCM-Hyp only in where the vector comes from.
 from __future__ import annotations
 
 import math
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 
 import numpy as np
@@ -140,8 +142,23 @@ class VisualEncoder:
         if not jpegs:
             return np.zeros((0, self.out_dim), dtype=np.float32)
         x = self.preprocess(jpegs)
-        with torch.inference_mode():
+        with one_torch_thread(), torch.inference_mode():
             f = self.model.extract_features(x).mean(dim=(2, 3))
             if self.proj is not None:
                 f = f @ self.proj
         return f.numpy().astype(np.float32, copy=False)
+
+
+@contextmanager
+def one_torch_thread() -> Iterator[None]:
+    """Run on one intra-op thread. How torch and BLAS split a reduction over
+    threads changes the float rounding, so with the default (one thread per
+    core) the features' bytes would follow the machine and the executor (a Ray
+    actor gets one thread per reserved CPU). Parallelism comes from running
+    several batches at once instead (actors)."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(threads)

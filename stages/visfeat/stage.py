@@ -62,7 +62,8 @@ RESULT_SCHEMA = pa.schema([*FRAME_REF_FIELDS, pa.field("z", VECTOR, nullable=Fal
 
 class VisfeatStage(BatchStage[VisfeatConfig]):
     name = "visfeat"
-    version = "1"
+    # 2: the encoder runs on one intra-op thread (rows no longer depend on the thread count)
+    version = "2"
     config_model = VisfeatConfig
     inputs = ("decode",)
     output = VISFEAT

@@ -13,8 +13,6 @@ from stages.caption.config import VLLMCaptionConfig
 from stages.llm_client.openai_client import image_data_url
 from stages.llm_client.ray_vllm import RayVLLMClient
 
-WHERE = "stages.caption.vllm"
-
 
 class VLLMCaptioner:
     name = "vllm"
