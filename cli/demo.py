@@ -15,9 +15,7 @@ from typing import Annotated, Optional
 
 import typer
 
-from pipeline.config import CONFIG_NAME
 from pipeline.errors import ConfigError
-from pipeline.template import project_template
 
 
 def demo(
@@ -33,6 +31,8 @@ def demo(
     """The embedded study: simulate scenes A..E, extract, train all nine methods, evaluate, write the report."""
     from dataclasses import replace
 
+    from pipeline.config import CONFIG_NAME
+    from pipeline.template import project_template
     from study.plan import TABLE_I_METHODS, demo_plan, quick_plan
     from study.runner import run_study
 

@@ -68,7 +68,7 @@ def test_online_update_and_method_hooks() -> None:
     assert ewc.anchor[0].tolist() == [0.5, -0.5]
     with torch.no_grad():
         model.w.copy_(torch.tensor([1.0, 0.0], dtype=torch.float64))
-    assert float(ewc.extra_loss(None, None, ctx)) == pytest.approx(51.25)  # type: ignore[arg-type]
+    assert float(ewc.extra_loss(None, None, ctx).detach()) == pytest.approx(51.25)  # type: ignore[arg-type]
     # second scene at w = (1, 0): batch 1 r = 0, grad 0; batch 2 r = 3, grad (18, -6)
     ewc.end_scene(ctx)  # type: ignore[arg-type]
     # F = 0.5 * (76.5, 26) + ((0 + 324) / 2, (0 + 36) / 2)

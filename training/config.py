@@ -23,7 +23,7 @@ class TrainConfig:
     #: seed of the test-case subset and of the evaluation's DDPM noise
     eval_seed: int = 0
     #: success radius delta, in waypoint-spacing units (1.0 = one nominal 4 Hz step of that scene's robot);
-    #: 2.0 puts the joint model's SR(1~X) on the demo scenes at 50-72% (see training.evaluate)
+    #: 2.0 puts the joint model's SR(1~X) on the demo scenes at 47-75% (see training.evaluate)
     success_delta: float = 2.0
     #: a case succeeds when more than this fraction of its waypoints lie within delta (paper: 90%)
     success_fraction: float = 0.9

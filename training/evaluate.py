@@ -11,7 +11,7 @@ waypoint-spacing units (the space the policy predicts in), so one delta means
 the same relative accuracy for a slow indoor robot and a fast outdoor one;
 delta = 1.0 is one nominal 4 Hz step. The default, 2.0, was chosen so the
 ``joint`` model's SR on the demo scenes is neither near 0 nor near 100: with
-the ``cpu`` preset its SR(1~X) runs 50-72% over A..E. (An earlier joint run
+the ``cpu`` preset its SR(1~X) runs 47-75% over A..E (demo, seed 0). (An earlier joint run
 with lr 1e-3 gave per-scene SRs of 7-48% at delta 1.0 and 47-98% at 3.0.)
 
 Also computed, as NoMaD's evaluation logs them, for goal-conditioned (gc)
