@@ -74,4 +74,4 @@ def test_online_update_and_method_hooks() -> None:
     # F = 0.5 * (76.5, 26) + ((0 + 324) / 2, (0 + 36) / 2)
     assert ewc.fisher[0].tolist() == pytest.approx([38.25 + 162.0, 13.0 + 18.0])
     assert ewc.anchor[0].tolist() == [1.0, 0.0]
-    assert float(ewc.extra_loss(None, None, ctx)) == 0.0  # type: ignore[arg-type]
+    assert float(ewc.extra_loss(None, None, ctx).detach()) == 0.0  # type: ignore[arg-type]
