@@ -63,6 +63,16 @@ class BatchResults(Iterable[pa.RecordBatch]):
 
     info: dict[str, Any]
     seconds: float
+    _gen: Iterator[pa.RecordBatch] | None = None
+
+    def __iter__(self) -> Iterator[pa.RecordBatch]:
+        # one generator per results object: iterating again continues, never reruns the chunks
+        if self._gen is None:
+            self._gen = self._run()
+        return self._gen
+
+    def _run(self) -> Iterator[pa.RecordBatch]:  # pragma: no cover - abstract
+        raise NotImplementedError
 
     def close(self) -> None:  # pragma: no cover - default
         pass
@@ -210,12 +220,7 @@ class LocalResults(BatchResults):
         self.stage, self.config, self.job = stage, config, job
         self.info: dict[str, Any] = {}
         self.seconds = 0.0
-        self._gen: Iterator[pa.RecordBatch] | None = None
-
-    def __iter__(self) -> Iterator[pa.RecordBatch]:
-        if self._gen is None:
-            self._gen = self._run()
-        return self._gen
+        self._gen = None
 
     def _run(self) -> Iterator[pa.RecordBatch]:
         worker: BatchWorker | None = None

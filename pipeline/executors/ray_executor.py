@@ -190,12 +190,7 @@ class RayResults(BatchResults):
         self.report = report
         self.info: dict[str, Any] = {}
         self.seconds = 0.0
-        self._gen: Iterator[pa.RecordBatch] | None = None
-
-    def __iter__(self) -> Iterator[pa.RecordBatch]:
-        if self._gen is None:
-            self._gen = self._run()
-        return self._gen
+        self._gen = None
 
     def close(self) -> None:
         if self._gen is not None:

@@ -37,6 +37,17 @@ def _fsync_dir(path: Path) -> None:
         os.close(fd)
 
 
+def new_staging_dir(root: Path, key: str) -> Path:
+    """A fresh directory under ``root`` for one writer of ``key``; the name says which host and process own it."""
+    import socket
+    import uuid
+
+    root.mkdir(parents=True, exist_ok=True)
+    path = root / f"{key}.{socket.gethostname()}-{os.getpid()}-{uuid.uuid4().hex[:8]}"
+    path.mkdir()
+    return path
+
+
 def package_versions(extra: Iterable[str] = ()) -> dict[str, str]:
     out: dict[str, str] = {}
     for name in (*_BASE_PACKAGES, *extra):

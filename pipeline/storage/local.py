@@ -38,7 +38,7 @@ from pipeline.errors import CorruptEntryError, StoreError
 from pipeline.filehash import sha256_file
 from pipeline.locks import KeyLock, LockMode, make_lock
 from pipeline.shards import ShardJournal
-from pipeline.storage.entry import LAYOUT_VERSION, MANIFEST, DamagedEntry, Entry, EntryWriter, _fsync_dir, package_versions
+from pipeline.storage.entry import LAYOUT_VERSION, MANIFEST, DamagedEntry, Entry, EntryWriter, _fsync_dir, new_staging_dir, package_versions
 from schemas.table import TableSchema
 
 
@@ -162,11 +162,7 @@ class LocalBackend:
 
     def new_staging(self, key: str) -> Path:
         self.ensure()
-        root = self._staging_root()
-        root.mkdir(exist_ok=True)
-        path = root / f"{key}.{socket.gethostname()}-{os.getpid()}-{uuid.uuid4().hex[:8]}"
-        path.mkdir()
-        return path
+        return new_staging_dir(self._staging_root(), key)
 
     def open_writer(self, staging: Path, schema: TableSchema, provenance: Mapping[str, Any]) -> EntryWriter:
         return EntryWriter(staging, schema, provenance)

@@ -51,7 +51,7 @@ import pyarrow.parquet as pq
 from pipeline.errors import CorruptEntryError, LockTimeoutError, StoreError
 from pipeline.filehash import default_state_dir
 from pipeline.locks import holder_dead, node_id
-from pipeline.storage.entry import LAYOUT_VERSION, MANIFEST, DamagedEntry, Entry, EntryWriter, package_versions
+from pipeline.storage.entry import LAYOUT_VERSION, MANIFEST, DamagedEntry, Entry, EntryWriter, new_staging_dir, package_versions
 from pipeline.storage.objects import ObjectClient, ObjInfo, PreconditionFailed
 from schemas.table import TableSchema
 
@@ -364,10 +364,7 @@ class ObjectBackend:
 
     def new_staging(self, key: str) -> Path:
         self.ensure()
-        self.staging_root.mkdir(parents=True, exist_ok=True)
-        path = self.staging_root / f"{key}.{socket.gethostname()}-{os.getpid()}-{uuid.uuid4().hex[:8]}"
-        path.mkdir()
-        return path
+        return new_staging_dir(self.staging_root, key)
 
     def open_writer(self, staging: Path, schema: TableSchema, provenance: Mapping[str, Any]) -> EntryWriter:
         return EntryWriter(staging, schema, provenance)
