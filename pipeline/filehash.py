@@ -12,11 +12,14 @@ from __future__ import annotations
 import hashlib
 import os
 import sqlite3
+import time
+import warnings
 from pathlib import Path
 
 from pipeline.errors import SourceError
 
 _CHUNK = 8 << 20  # 8 MiB reads keep hashlib (which releases the GIL) near disk speed
+_SETUP_WAIT_S = 30.0
 
 
 def default_state_dir() -> Path:
@@ -38,22 +41,77 @@ def sha256_file(path: Path) -> str:
 
 
 class FileDigests:
-    """sha256 of files, memoised by (st_dev, st_ino, st_size, st_mtime_ns)."""
+    """sha256 of files, memoised by (st_dev, st_ino, st_size, st_mtime_ns).
+
+    The table is only a memo: when it cannot be used (a damaged file, a disk
+    that refuses locks) files are hashed every time, with one warning, and the
+    run goes on.
+    """
 
     def __init__(self, state_dir: Path | None = None) -> None:
         self._dir = state_dir or default_state_dir()
         self._db: sqlite3.Connection | None = None
+        self._unusable = False
 
-    def _conn(self) -> sqlite3.Connection:
-        if self._db is None:
-            self._dir.mkdir(parents=True, exist_ok=True)
-            self._db = sqlite3.connect(self._dir / "filehash.sqlite", timeout=30, isolation_level=None)
-            self._db.execute("PRAGMA journal_mode=WAL")
-            self._db.execute(
-                "CREATE TABLE IF NOT EXISTS digests (dev INTEGER, ino INTEGER, size INTEGER,"
-                " mtime_ns INTEGER, sha256 TEXT NOT NULL, PRIMARY KEY (dev, ino, size, mtime_ns))"
-            )
+    def _open(self) -> sqlite3.Connection:
+        self._dir.mkdir(parents=True, exist_ok=True)
+        db = sqlite3.connect(self._dir / "filehash.sqlite", timeout=_SETUP_WAIT_S, isolation_level=None)
+        # Processes that start together race to switch a new file to WAL; SQLite answers the losers
+        # "database is locked" at once, without waiting out the busy timeout, so wait here.
+        deadline = time.monotonic() + _SETUP_WAIT_S
+        pause = 0.01
+        while True:
+            try:
+                db.execute("PRAGMA journal_mode=WAL")
+                db.execute(
+                    "CREATE TABLE IF NOT EXISTS digests (dev INTEGER, ino INTEGER, size INTEGER,"
+                    " mtime_ns INTEGER, sha256 TEXT NOT NULL, PRIMARY KEY (dev, ino, size, mtime_ns))"
+                )
+                return db
+            except sqlite3.OperationalError as exc:
+                if "locked" not in str(exc) or time.monotonic() > deadline:
+                    db.close()
+                    raise
+                time.sleep(pause)
+                pause = min(pause * 2, 0.5)
+
+    def _table(self) -> sqlite3.Connection | None:
+        if self._db is None and not self._unusable:
+            try:
+                self._db = self._open()
+            except (sqlite3.Error, OSError) as exc:
+                self._give_up(exc)
         return self._db
+
+    def _give_up(self, exc: Exception) -> None:
+        self._unusable = True
+        self.close()
+        warnings.warn(
+            f"{self._dir / 'filehash.sqlite'}: file digest memo unusable ({exc}); hashing recordings every run. "
+            "Delete that file (or set HYPERDCM_STATE_DIR to a local directory) to get the memo back",
+            RuntimeWarning,
+            stacklevel=3,
+        )
+
+    def _recall(self, ident: tuple[int, int, int, int]) -> str | None:
+        db = self._table()
+        if db is None:
+            return None
+        try:
+            row = db.execute("SELECT sha256 FROM digests WHERE dev=? AND ino=? AND size=? AND mtime_ns=?", ident).fetchone()
+        except sqlite3.Error as exc:
+            self._give_up(exc)
+            return None
+        return row[0] if row else None
+
+    def _remember(self, ident: tuple[int, int, int, int], digest: str) -> None:
+        db = self._table()
+        if db is None:
+            return
+        try:
+            db.execute("INSERT OR REPLACE INTO digests VALUES (?,?,?,?,?)", (*ident, digest))
+        except sqlite3.Error as exc:
+            self._give_up(exc)
 
     def digest(self, path: Path) -> tuple[str, int]:
         """Return (sha256 hex, size) of ``path``."""
@@ -64,16 +122,13 @@ class FileDigests:
         if not path.is_file():
             raise SourceError(f"{path}: is not a file; recordings are files (a NoMaD processed folder is keyed by its files)")
         ident = (st.st_dev, st.st_ino, st.st_size, st.st_mtime_ns)
-        db = self._conn()
-        row = db.execute(
-            "SELECT sha256 FROM digests WHERE dev=? AND ino=? AND size=? AND mtime_ns=?", ident
-        ).fetchone()
-        if row:
-            return row[0], st.st_size
+        known = self._recall(ident)
+        if known is not None:
+            return known, st.st_size
         digest = sha256_file(path)
         # A file modified while we hashed it would be recorded under a stale identity.
         if path.stat().st_mtime_ns == st.st_mtime_ns:
-            db.execute("INSERT OR REPLACE INTO digests VALUES (?,?,?,?,?)", (*ident, digest))
+            self._remember(ident, digest)
         return digest, st.st_size
 
     def tree_digest(self, root: Path) -> tuple[str, int]:
