@@ -31,9 +31,10 @@ What the policy says must be read as training meant it
 and cumsummed), so its output is in the units of ``batch.actions``: metres
 divided by the scene's waypoint spacing, in the frame of the *recorded*
 heading. :class:`~evaluation.policy_api.SpacingUnitsPolicy` then multiplies
-by the spacing (``train.waypoint_spacing[scene]`` when the run set one,
-else the platform's ``metric_waypoint_spacing``, speed / 4 Hz, which is also
-what the trainer measures on the simulator's recordings) and rotates by the
+by the spacing the trainer normalised that scene's actions with (the
+``waypoint_spacing_m`` of its rows in results.parquet; for a scene the run
+never trained on, ``train.waypoint_spacing[scene]`` when set, else the
+platform's ``metric_waypoint_spacing``, speed / 4 Hz) and rotates by the
 odometry yaw offset the labels carry: the platform's
 ``odom_yaw_offset_deg`` plus decode's ``yaw_offset``.
 
@@ -427,7 +428,7 @@ class SceneSetup:
     scene: str
     trained_on: bool
     spacing_m: float
-    spacing_source: str  # "train.waypoint_spacing" or "platform"
+    spacing_source: str  # "trained" (results.parquet), "train.waypoint_spacing" or "platform"
     odom_yaw_offset_deg: float  # platform offset + decode's yaw_offset
     provenance: SceneProvenance
 
@@ -450,11 +451,15 @@ class SceneSetup:
 def scene_setup(run: RunDir, spec: RunSpec, scene: str) -> SceneSetup:
     """Spacing, odometry yaw offset and preprocessing of ``scene`` for this run (``scene`` a simulator scene)."""
     from sim.themes import theme
+    from training.results import ResultsTable
 
     pl = theme(scene).platform
     prov = scene_provenance(run, spec, scene)
+    trained = ResultsTable(run.results_parquet, run.results_json).waypoint_spacing()
     overrides = dict(spec.train.get("waypoint_spacing", {}) or {})
-    if scene in overrides:
+    if scene in trained:
+        spacing, source = trained[scene], "trained"
+    elif scene in overrides:
         spacing, source = float(overrides[scene]), "train.waypoint_spacing"
     else:
         spacing, source = float(pl.metric_waypoint_spacing), "platform"

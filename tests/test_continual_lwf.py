@@ -37,7 +37,7 @@ def test_loss_is_zero_when_teacher_equals_student() -> None:
     loss = distillation_loss(teacher, out, b)
     # zero up to rounding: the frozen teacher runs in eval mode under no_grad, where torch takes
     # TransformerEncoderLayer's fused fast path; it rounds differently from the training path
-    assert float(loss) < 1e-10
+    assert float(loss.detach()) < 1e-10
     assert float(((out.noise_pred.detach()) ** 2).mean()) > 1e-3  # ... while the predictions are not tiny
     assert all(not p.requires_grad for p in teacher.parameters())
 
@@ -57,7 +57,7 @@ def test_loss_is_the_mse_to_the_teachers_noise_on_the_same_inputs() -> None:
     with torch.no_grad():
         cond = teacher.encode(b.obs, b.goal, b.goal_mask)
         target = teacher.predict_noise(out.noisy_actions, out.timesteps, cond)
-    assert float(loss) > 0
+    assert float(loss.detach()) > 0
     assert torch.allclose(loss, ((out.noise_pred - target) ** 2).mean())
     loss.backward()  # gradients reach the student only
     assert any(p.grad is not None and p.grad.abs().sum() > 0 for p in student.parameters())

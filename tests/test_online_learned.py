@@ -175,7 +175,8 @@ def test_sampler_equals_the_trainers_offline_sampling(project: dict) -> None:
     # and the policy scales them by the spacing (scene A: no odometry offset)
     sampler.reseed(int(np.random.SeedSequence(seed).generate_state(1)[0]))
     policy.reset(views_arr[anchors + 4])
-    np.testing.assert_allclose(policy.act(views_arr[context], np.arange(n)), preview.goal_conditioned * 0.125, rtol=1e-6)
+    np.testing.assert_allclose(policy.act(views_arr[context], np.arange(n)), preview.goal_conditioned * setup.spacing_m, rtol=1e-6)
+    assert setup.spacing_source == "trained" and abs(setup.spacing_m - 0.125) < 0.01  # A's median step ~ its nominal 0.5 m/s / 4 Hz
     # reproducible noise: a policy per scene is seeded by (policy seed, scene)
     assert noise_seed(0, "A") != noise_seed(0, "B") and noise_seed(0, "A") == noise_seed(0, "A")
 
@@ -233,7 +234,7 @@ def test_crop_and_resize_follow_decode_for_other_camera_sizes() -> None:
 def test_odometry_frame_waypoints_are_rotated_by_the_platform_offset(project: dict) -> None:
     loaded = load_run(project["run"])
     setup = scene_setup(loaded.run, loaded.spec, "B")
-    assert setup.odom_yaw_offset_deg == 40.0 and setup.trained_on and setup.spacing_source == "platform"
+    assert setup.odom_yaw_offset_deg == 40.0 and setup.trained_on and setup.spacing_source == "trained"
     policy = loaded.policy(setup)
     k = np.arange(1, 9, dtype=np.float64)
     straight = np.stack([k, np.zeros(8)], axis=1)  # straight ahead, in B's odometry frame
@@ -252,6 +253,7 @@ def test_odometry_frame_waypoints_are_rotated_by_the_platform_offset(project: di
     xy = np.stack([t.column("x").to_numpy(), t.column("y").to_numpy()], 1)
     yaw, traj = t.column("yaw").to_numpy(), t.column("trajectory").to_numpy()
     s_med = median_step_length(xy, traj)
+    assert setup.spacing_m == s_med, "deployment must scale by the spacing training normalised B's actions with"
     first = np.flatnonzero(traj == traj[0])
     r = int(first[len(first) // 2])  # mid-leg: driving
     label = future_waypoints(xy, yaw, r, 8, s_med)  # what training supervises (odometry frame)
@@ -262,8 +264,22 @@ def test_odometry_frame_waypoints_are_rotated_by_the_platform_offset(project: di
     c, s = math.cos(true_yaw), math.sin(true_yaw)
     d = xy[r + 1 : r + 9] - xy[r]
     truth = np.stack([c * d[:, 0] + s * d[:, 1], -s * d[:, 0] + c * d[:, 1]], axis=1)
-    np.testing.assert_allclose(base, truth * setup.spacing_m / s_med, atol=1e-6)  # labels are float32
+    np.testing.assert_allclose(base, truth, atol=1e-6)  # labels are float32
     assert truth[-1, 0] > 0 and abs(truth[-1, 1]) < 0.3 * truth[-1, 0]  # the robot drives forward, not off at 40 deg
+
+
+def test_spacing_comes_from_training_and_falls_back_for_scenes_it_never_saw(project: dict) -> None:
+    from sim.themes import theme
+    from training.results import ResultsTable
+
+    loaded = load_run(project["run"])
+    recorded = ResultsTable(loaded.run.results_parquet, loaded.run.results_json).waypoint_spacing()
+    assert set(recorded) == set(SCENES) and all(v > 0 for v in recorded.values())
+    for s in SCENES:
+        assert scene_setup(loaded.run, loaded.spec, s).spacing_m == recorded[s]
+    unseen = scene_setup(loaded.run, loaded.spec, "C")
+    assert not unseen.trained_on and unseen.spacing_source == "platform"
+    assert unseen.spacing_m == theme("C").platform.metric_waypoint_spacing
 
 
 # --------------------------------------------------------------------------------- (d)

@@ -58,6 +58,9 @@ RESULT_FIELDS: list[tuple[str, pa.DataType]] = [
     ("hook_seconds", pa.float64()),
     ("eval_seconds", pa.float64()),
     ("memory_size", pa.int64()),
+    # metres per waypoint unit the eval scene's actions were normalised by; deployment
+    # multiplies the policy's output by the same number (absent in runs before it was recorded)
+    ("waypoint_spacing_m", pa.float64()),
 ]
 RESULT_SCHEMA = pa.schema([pa.field(n, t) for n, t in RESULT_FIELDS])
 
@@ -71,6 +74,10 @@ class ResultsTable:
         self.rows: list[dict[str, Any]] = []
         if parquet.exists():
             self.rows = pq.read_table(parquet).to_pylist()
+
+    def waypoint_spacing(self) -> dict[str, float]:
+        """Eval scene -> the waypoint spacing (m) the run trained it with, where recorded."""
+        return {str(r["eval_scene"]): float(r["waypoint_spacing_m"]) for r in self.rows if r.get("waypoint_spacing_m")}
 
     def stages_done(self) -> set[int]:
         return {int(r["stage"]) for r in self.rows}

@@ -479,6 +479,7 @@ class SequentialTrainer:
                     "stage_steps": pos.stage_steps,
                     "hook_seconds": pos.hook_seconds,
                     "memory_size": memory_size,
+                    "waypoint_spacing_m": self.scenes[i].spacing,
                 }
             )
         seconds = time.perf_counter() - t0
