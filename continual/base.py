@@ -37,7 +37,6 @@ id (:meth:`ContinualConfig.for_method`).
 
 from __future__ import annotations
 
-import dataclasses
 from abc import ABC
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
@@ -144,13 +143,9 @@ class ContinualConfig:
             raise ConfigError("method config: strengths must be >= 0 and ewc_gamma in [0, 1]")
 
     def replace(self, **changes: Any) -> ContinualConfig:
-        from pipeline.errors import ConfigError
+        from pipeline.overrides import replace_fields
 
-        known = {f.name for f in dataclasses.fields(self)}
-        unknown = sorted(set(changes) - known)
-        if unknown:
-            raise ConfigError(f"unknown method setting(s) {', '.join(unknown)}; known: {', '.join(sorted(known))}")
-        return dataclasses.replace(self, **changes)
+        return replace_fields(self, "method", changes)
 
     def for_method(self, fields: tuple[str, ...]) -> dict[str, Any]:
         """The subset of settings a method reads (what enters its run id)."""

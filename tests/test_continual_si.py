@@ -56,7 +56,7 @@ def test_w_is_the_loss_decrease_for_small_steps() -> None:
     lr, steps = 1e-3, 4000
     si, theta = run_sgd(lr, steps, 1e-3)
     for i in range(2):
-        t = float(theta[i])
+        t = float(theta[i].detach())
         drop = 0.5 * A[i] * ((START[i] - C[i]) ** 2 - (t - C[i]) ** 2)
         assert float(si.w[0][i]) == pytest.approx(drop, rel=2e-3)
 

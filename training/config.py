@@ -12,6 +12,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from pipeline.errors import ConfigError
+from pipeline.overrides import replace_fields
 
 
 @dataclass(frozen=True)
@@ -48,11 +49,7 @@ class TrainConfig:
             raise ConfigError("train config: " + "; ".join(problems))
 
     def replace(self, **changes: Any) -> TrainConfig:
-        known = {f.name for f in dataclasses.fields(self)}
-        unknown = sorted(set(changes) - known)
-        if unknown:
-            raise ConfigError(f"unknown train setting(s) {', '.join(unknown)}; known: {', '.join(sorted(known))}")
-        return dataclasses.replace(self, **changes)
+        return replace_fields(self, "train", changes)
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)

@@ -149,15 +149,10 @@ class NomadConfig:
         return {k: list(v) if isinstance(v, tuple) else v for k, v in dataclasses.asdict(self).items()}
 
     def replace(self, **changes: Any) -> NomadConfig:
-        """A copy with ``changes`` applied; lists become tuples; unknown names are an error."""
-        from pipeline.errors import ConfigError
+        """A copy with ``changes`` applied, converted to the fields' types; unknown names are an error."""
+        from pipeline.overrides import replace_fields
 
-        known = {f.name: f for f in dataclasses.fields(self)}
-        unknown = sorted(set(changes) - set(known))
-        if unknown:
-            raise ConfigError(f"unknown policy setting(s) {', '.join(unknown)}; known: {', '.join(sorted(known))}")
-        fixed = {k: tuple(v) if isinstance(v, list) else v for k, v in changes.items()}
-        return dataclasses.replace(self, **fixed)
+        return replace_fields(self, "policy", changes)
 
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> NomadConfig:
