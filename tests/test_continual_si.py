@@ -74,5 +74,5 @@ def test_penalty_by_hand_and_negative_importance_is_clamped() -> None:
     with torch.no_grad():
         theta.copy_(torch.tensor([5.0, 10.0], dtype=torch.float64))
     # (lambda / 2) * (1 * 2^2 + 0 * 7^2) with lambda = 3
-    assert float(si.penalty(3.0)) == pytest.approx(6.0)
+    assert float(si.penalty(3.0).detach()) == pytest.approx(6.0)
     assert SIState([theta], 1e-3).penalty(3.0) is None
