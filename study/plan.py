@@ -70,7 +70,9 @@ class TrainJob:
 
     @property
     def label(self) -> str:
-        return f"{self.method}/seed{self.seed}"
+        """``hyp/seed0``; method settings show, so that jobs of a grid stay apart: ``ewc[ewc_lambda=1e6]/seed0``."""
+        tuned = ",".join(s[len("method.") :] for s in self.sets if s.startswith("method."))
+        return f"{self.method}[{tuned}]/seed{self.seed}" if tuned else f"{self.method}/seed{self.seed}"
 
     def units(self) -> float:
         """Relative amount of training work, for the ETA: scene-epochs (joint retrains all seen scenes)."""

@@ -1,0 +1,23 @@
+"""Study progress: every job counted once, also when a grid trains one method and seed at several settings."""
+
+from __future__ import annotations
+
+from study.plan import OnlineProtocol, TrainJob
+from study.progress import StudyProgress
+
+
+def _job(method: str, seed: int, sets: tuple[str, ...] = ()) -> TrainJob:
+    return TrainJob(method, seed, ("A", "B"), "cpu", 2, sets, OnlineProtocol(episodes_per_scene=0))
+
+
+def test_grid_jobs_have_their_own_labels_and_are_each_counted() -> None:
+    jobs = [_job("ewc", 0, ("method.ewc_lambda=1e6",)), _job("ewc", 0, ("method.ewc_lambda=1e8",)), _job("ewc", 0)]
+    assert [j.label for j in jobs] == ["ewc[ewc_lambda=1e6]/seed0", "ewc[ewc_lambda=1e8]/seed0", "ewc/seed0"]
+    assert _job("hyp", 1, ("train.eval_cases=24",)).label == "hyp/seed1", "train settings are shared by a whole study"
+    lines: list[str] = []
+    progress = StudyProgress(jobs, lines.append)
+    progress.handle(("epoch", jobs[0].label, 0, 2, 2, 1))
+    progress.job_done(jobs[0].label, "trained")
+    progress.job_done(jobs[1].label, "already trained (cached)", trained=False)
+    assert progress.status_line().startswith("[2/3 runs done"), progress.status_line()
+    assert progress.total_units == jobs[0].units() + jobs[2].units()
