@@ -154,7 +154,34 @@ def _drop_none(d: object) -> object:
 
 
 
+#: exit status of an unexpected exception (sysexits' EX_SOFTWARE)
+EXIT_INTERNAL = 70
+_KEEP_TRACEBACKS = 20
+
+
+def _save_traceback() -> Path | None:
+    """Write the current exception's traceback under the state dir; the newest few are kept."""
+    import os
+    import time
+    import traceback
+
+    from pipeline.filehash import default_state_dir
+
+    try:
+        folder = default_state_dir() / "errors"
+        folder.mkdir(parents=True, exist_ok=True)
+        path = folder / f"{time.strftime('%Y%m%dT%H%M%S', time.gmtime())}-{os.getpid()}.txt"
+        path.write_text(f"hyperdcm-pipe {' '.join(sys.argv[1:])}\n\n{traceback.format_exc()}")
+        for old in sorted(folder.glob("*.txt"))[:-_KEEP_TRACEBACKS]:
+            old.unlink(missing_ok=True)
+        return path
+    except OSError:
+        return None
+
+
 def main() -> None:
+    import os
+
     try:
         app(prog_name="hyperdcm-pipe")
     except HyperdcmError as exc:
@@ -163,6 +190,18 @@ def main() -> None:
     except KeyboardInterrupt:
         typer.echo("interrupted; finished entries are kept and the next run resumes from them", err=True)
         sys.exit(130)
+    except Exception as exc:  # a bug or a failure nobody foresaw: one line here, the traceback kept for the report
+        if os.environ.get("HYPERDCM_DEBUG"):
+            raise
+        saved = _save_traceback()
+        where = f"its traceback is in {saved}" if saved else "its traceback could not be saved"
+        typer.echo(
+            f"error: unexpected {type(exc).__name__}: {exc}\n"
+            f"  This is a bug in hyperdcm-pipe or a failure it does not handle yet; {where} "
+            "(HYPERDCM_DEBUG=1 prints it here). Finished entries are kept; the next run resumes from them.",
+            err=True,
+        )
+        sys.exit(EXIT_INTERNAL)
 
 
 if __name__ == "__main__":

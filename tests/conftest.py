@@ -37,6 +37,7 @@ TINY_POLICY = [
 def cli_env(**extra: str) -> dict[str, str]:
     env = dict(os.environ)
     env["PYTHONPATH"] = str(REPO) + os.pathsep + env.get("PYTHONPATH", "")
+    env.setdefault("HYPERDCM_DEBUG", "1")  # a failing CLI call shows its whole traceback in the test report
     env.update(extra)
     return env
 

@@ -49,6 +49,24 @@ def test_bad_toml_and_missing_recording(toy_project: Path) -> None:
     assert proc.returncode == 3 and "data/missing.txt: recording not found" in proc.stderr and "Traceback" not in proc.stderr
 
 
+def test_an_unexpected_exception_is_two_lines_and_a_saved_traceback(toy_project: Path, tmp_path: Path) -> None:
+    state = tmp_path / "state-dir"
+    proc = run_cli(["run", "toy", "--scene", "A"], toy_project, TOY_BUG="A", HYPERDCM_DEBUG="", HYPERDCM_STATE_DIR=str(state))
+    assert proc.returncode == 70, (proc.stdout, proc.stderr)
+    err = proc.stderr.strip().splitlines()
+    assert "Traceback" not in proc.stderr and len(err) == 2, proc.stderr
+    assert err[0] == "error: unexpected KeyError: 'a key nobody set'"
+    saved = sorted((state / "errors").glob("*.txt"))
+    assert len(saved) == 1 and str(saved[0]) in err[1] and "HYPERDCM_DEBUG=1" in err[1]
+    text = saved[0].read_text()
+    assert text.startswith("hyperdcm-pipe run toy --scene A") and "Traceback" in text and "toy_stages.py" in text
+    # what was finished before the bug stays; nothing half-written is left as an entry
+    assert "0 damaged" in run_cli(["cache", "verify"], toy_project, HYPERDCM_STATE_DIR=str(state), check=True).stdout
+    debug = run_cli(["run", "toy", "--scene", "A"], toy_project, TOY_BUG="A", HYPERDCM_DEBUG="1", HYPERDCM_STATE_DIR=str(state))
+    assert debug.returncode == 1 and "Traceback" in debug.stderr and "KeyError" in debug.stderr
+    assert len(list((state / "errors").glob("*.txt"))) == 1, "HYPERDCM_DEBUG prints the traceback instead of saving it"
+
+
 def test_no_config_says_how_to_make_one(tmp_path: Path) -> None:
     _one_line_error(run_cli(["status"], tmp_path), "hyperdcm-pipe init")
 

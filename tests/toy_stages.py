@@ -49,6 +49,8 @@ class NumbersStage(Stage[NumbersConfig]):
         values = [int(x) * ctx.config.scale for x in Path(ctx.source.path).read_text().split()]
         ctx.progress.set_total(len(values))
         marker = os.environ.get("TOY_MARKER")
+        if os.environ.get("TOY_BUG") == ctx.unit.scene:
+            {}["a key nobody set"]  # a plain bug deep in a stage  # noqa: B018
         step = ctx.config.batch_rows
         for start in range(0, len(values), step):
             chunk = values[start : start + step]
