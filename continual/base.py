@@ -57,31 +57,37 @@ class ContinualConfig:
     """Strengths and memory settings of all methods.
 
     How the defaults were chosen (a small grid search, as the paper does):
-    ``cpu`` preset (with lr 1e-3, before its default became 3e-3), 12 epochs
-    per scene, seed 0, scenes A, B, C of the demo
-    data (with the platforms' odometry yaw offsets, ``sim/themes.py``),
-    success delta 2.0; the value with the lowest
-    Drop = SR(1~A) - SR(1~C) was kept (ties: the middle of the flat range).
-    ``none`` scored 10.4 and ``joint`` -44.4 on the same protocol. Each
-    value is one run; with 96 test cases per scene the SR of one scene has a
-    sampling noise of about +-5 points, so differences of a few points are
-    not significant.
+    the demo's own protocol, i.e. the ``cpu`` preset (lr 3e-3), 12 epochs per
+    scene, scenes A..E of the demo data, success delta 2.0, seeds 0, 1, 2;
+    the value with the lowest mean Drop = SR(1~A) - SR(1~E) was kept.
+    ``python benchmarks/grid_regularisers.py --seeds 3`` in a demo project
+    reruns it (45 runs, 27 min on 2 cores, 2026-12-12) and prints this table;
+    mean +- std over the seeds. ``none`` scored 23.2 +- 1.3 and ``joint``
+    -24.9 +- 1.7.
 
-    =========== ======================================================= ======
-    method      grid (Drop)                                             chosen
-    =========== ======================================================= ======
-    ewc_lambda  1e2 (10.4), 1e3 (10.4), 1e4 (11.1), 1e5 (11.1),         1e7
-                1e6 (8.7), 1e7 (3.8), 1e8 (11.1)
-    si_lambda   0.1 (10.1), 1 (10.1), 10 (11.1), 100 (12.2),            1
-                1e3 (10.8), 1e4 (13.9), 1e5 (14.9)
-    lwf_lambda  0.3 (11.1), 1 (9.7), 3 (13.2), 10 (13.9)                1
-    =========== ======================================================= ======
+    =========== ============================================================ ======
+    method      grid: Drop (SR(1~E))                                         chosen
+    =========== ============================================================ ======
+    ewc_lambda  1e5: 30.1 +- 1.7 (15.8), 1e6: 30.9 +- 1.9 (14.9),           1e8
+                1e7: 26.5 +- 1.1 (19.4), 1e8: 24.8 +- 1.9 (21.0),
+                1e9: 29.4 +- 2.7 (16.5)
+    si_lambda   0.1: 24.7 +- 1.6 (21.2), 1: 27.6 +- 1.3 (18.2),             0.1
+                10: 30.3 +- 1.1 (15.5), 100: 28.3 +- 3.1 (17.5)
+    lwf_lambda  0.3: 25.8 +- 2.1 (20.1), 1: 27.4 +- 1.6 (18.4),             0.3
+                3: 28.2 +- 1.1 (17.6), 10: 29.5 +- 1.4 (16.3)
+    =========== ============================================================ ======
+
+    No value of any of the three forgets less than ``none`` here: what a
+    penalty keeps of the old scenes it loses on the new ones (SR(1~E) falls
+    with it), so SI and LwF are best at the grid's smallest strength, where
+    they come closest to ``none``. An earlier one-seed grid (scenes A..C, lr
+    1e-3) had chosen EWC 1e7, SI 1, LwF 1; on this protocol those are 1.7,
+    2.9 and 1.6 points worse than the values now chosen, one to two seed
+    spreads.
 
     EWC needs a large lambda because the Fisher is the mean of squared
     *mini-batch* gradients (SPEC section 3), which for a 32-sample batch of a
-    low-loss diffusion objective is ~1e-8 per weight. SI and LwF never beat
-    ``none`` by more than the noise here: above lambda ~10 they mostly cost
-    plasticity (SR on the newest scene falls from 30 to 4-10).
+    low-loss diffusion objective is ~1e-8 per weight.
 
     tau (one per embedding space, whose scales differ): the memory was
     streamed with the demo scenes' training samples (no training needed) and
@@ -104,7 +110,7 @@ class ContinualConfig:
 
     # ---- EWC (online, diagonal empirical Fisher) ---------------------------
     #: penalty lambda * sum F (theta - theta*)^2 (grid: see the class docstring)
-    ewc_lambda: float = 1e7
+    ewc_lambda: float = 1e8
     #: online decay F <- gamma F_old + F_new
     ewc_gamma: float = 1.0
     #: mini-batches of the finished scene that estimate F
@@ -112,13 +118,13 @@ class ContinualConfig:
 
     # ---- SI -------------------------------------------------------------------
     #: penalty (lambda / 2) sum Omega (theta - theta*)^2
-    si_lambda: float = 1.0
+    si_lambda: float = 0.1
     #: damping xi of Omega = w / (delta^2 + xi)
     si_xi: float = 1e-3
 
     # ---- LwF (distil the previous model's predicted noise) ------------------
     #: lambda * MSE(eps_student, eps_teacher)
-    lwf_lambda: float = 1.0
+    lwf_lambda: float = 0.3
 
     # ---- dynamic cluster memory (visfeat, euc, hyp) -------------------------
     #: C, the most clusters; per-cluster capacity M = memory_size // C

@@ -21,11 +21,12 @@ def test_an_int_for_a_float_field_names_the_same_run_as_the_default() -> None:
     section, change = _set("method.si_lambda=1")
     assert section == "method" and change == {"si_lambda": 1} and type(change["si_lambda"]) is int
     cfg = ContinualConfig().replace(**change)
+    typed = ContinualConfig(si_lambda=1.0)
     fields = ("si_lambda", "si_xi")
-    assert cfg.for_method(fields) == ContinualConfig().for_method(fields)
-    assert content_key(cfg.for_method(fields)) == content_key(ContinualConfig().for_method(fields))
+    assert content_key(cfg.for_method(fields)) == content_key(typed.for_method(fields))
     assert type(cfg.si_lambda) is float
-    assert ContinualConfig().replace(**_set("method.ewc_lambda=1e7")[1]) == ContinualConfig()
+    default = ContinualConfig()
+    assert default.replace(**_set(f"method.ewc_lambda={default.ewc_lambda:g}")[1]) == default
 
 
 def test_values_take_the_declared_types() -> None:
