@@ -159,7 +159,7 @@ def test_loss_masks_by_hand() -> None:
     b = tiny_batch(cfg)
     b.action_mask = torch.zeros(4)
     out = diff.loss(model, b, torch.Generator().manual_seed(0))
-    assert float(out.diffusion) == 0.0  # no supervised action
+    assert float(out.diffusion.detach()) == 0.0  # no supervised action
     # the distance loss ignores goal-masked samples: changing their labels changes nothing
     b.action_mask = torch.ones(4)
     b.goal_mask = torch.tensor([True, True, False, False])
