@@ -154,12 +154,12 @@ def test_goal_masking_removes_the_goal_from_the_condition() -> None:
 def test_loss_masks_by_hand() -> None:
     cfg = preset("cpu", **TINY)
     torch.manual_seed(0)
-    model = NomadPolicy(cfg)
+    model = NomadPolicy(cfg).requires_grad_(False)  # loss values only: no autograd graph
     diff = NomadDiffusion(cfg)
     b = tiny_batch(cfg)
     b.action_mask = torch.zeros(4)
     out = diff.loss(model, b, torch.Generator().manual_seed(0))
-    assert float(out.diffusion.detach()) == 0.0  # no supervised action
+    assert float(out.diffusion) == 0.0  # no supervised action
     # the distance loss ignores goal-masked samples: changing their labels changes nothing
     b.action_mask = torch.ones(4)
     b.goal_mask = torch.tensor([True, True, False, False])
@@ -203,12 +203,12 @@ def test_ema_uses_nomads_power_schedule_on_the_new_diffusers_api() -> None:
         lin.weight.fill_(3.0)
     ema.step(lin)  # decay(2) = 1 - 2^-0.75
     d = 1 - 2 ** -0.75
-    assert float(ema.averaged(lin).weight) == pytest.approx(d * 1.0 + (1 - d) * 3.0)
-    assert float(lin.weight) == 3.0  # the trained weights are untouched
+    assert float(ema.averaged(lin).weight.detach()) == pytest.approx(d * 1.0 + (1 - d) * 3.0)
+    assert float(lin.weight.detach()) == 3.0  # the trained weights are untouched
     state = ema.state_dict()
     other = EmaWeights(lin, 0.75, 0.9999)
     other.load_state_dict(state)
-    assert other.steps == 2 and float(other.averaged(lin).weight) == pytest.approx(d + (1 - d) * 3.0)
+    assert other.steps == 2 and float(other.averaged(lin).weight.detach()) == pytest.approx(d + (1 - d) * 3.0)
 
 
 # ---- presets ------------------------------------------------------------------------------------
