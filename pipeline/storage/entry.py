@@ -11,8 +11,10 @@ from __future__ import annotations
 
 import json
 import os
+import socket
 from collections.abc import Iterable, Iterator, Mapping
 from dataclasses import dataclass, field
+from datetime import datetime, timezone
 from importlib import metadata
 from pathlib import Path, PurePosixPath
 from typing import Any
@@ -56,6 +58,20 @@ def package_versions(extra: Iterable[str] = ()) -> dict[str, str]:
         except metadata.PackageNotFoundError:
             out[name] = "not installed"
     return out
+
+
+def complete_manifest(manifest: Mapping[str, Any], writer: EntryWriter, files: list[dict[str, Any]], packages: Iterable[str] = ()) -> dict[str, Any]:
+    """The manifest a backend publishes: the runner's part plus what the writer and this process know."""
+    return {
+        **manifest,
+        "schema": writer.schema.describe(),
+        "rows": writer.rows,
+        "files": files,
+        "created": datetime.now(timezone.utc).isoformat(timespec="milliseconds"),
+        "host": socket.gethostname(),
+        "packages": package_versions(packages),
+        "layout": LAYOUT_VERSION,
+    }
 
 
 @dataclass(frozen=True)

@@ -26,11 +26,9 @@ from __future__ import annotations
 import json
 import os
 import shutil
-import socket
 import time
 import uuid
 from collections.abc import Callable, Iterable, Iterator, Mapping
-from datetime import datetime, timezone
 from pathlib import Path
 from typing import Any
 
@@ -38,7 +36,7 @@ from pipeline.errors import CorruptEntryError, StoreError
 from pipeline.filehash import sha256_file
 from pipeline.locks import KeyLock, LockMode, make_lock
 from pipeline.shards import ShardJournal
-from pipeline.storage.entry import LAYOUT_VERSION, MANIFEST, DamagedEntry, Entry, EntryWriter, _fsync_dir, new_staging_dir, package_versions
+from pipeline.storage.entry import LAYOUT_VERSION, MANIFEST, DamagedEntry, Entry, EntryWriter, _fsync_dir, complete_manifest, new_staging_dir
 from schemas.table import TableSchema
 
 
@@ -177,16 +175,7 @@ class LocalBackend:
     ) -> Entry:
         files = writer.finish()
         key, stage = manifest["key"], manifest["stage"]
-        full = {
-            **manifest,
-            "schema": writer.schema.describe(),
-            "rows": writer.rows,
-            "files": files,
-            "created": datetime.now(timezone.utc).isoformat(timespec="milliseconds"),
-            "host": socket.gethostname(),
-            "packages": package_versions(packages),
-            "layout": LAYOUT_VERSION,
-        }
+        full = complete_manifest(manifest, writer, files, packages)
         mpath = staging / MANIFEST
         with open(mpath, "w") as f:
             json.dump(full, f, indent=2, sort_keys=True)

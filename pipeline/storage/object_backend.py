@@ -41,7 +41,6 @@ import uuid
 from collections import defaultdict
 from collections.abc import Callable, Iterable, Iterator, Mapping
 from concurrent.futures import ThreadPoolExecutor
-from datetime import datetime, timezone
 from pathlib import Path, PurePosixPath
 from typing import Any
 
@@ -51,7 +50,7 @@ import pyarrow.parquet as pq
 from pipeline.errors import CorruptEntryError, LockTimeoutError, StoreError
 from pipeline.filehash import default_state_dir
 from pipeline.locks import holder_dead, node_id
-from pipeline.storage.entry import LAYOUT_VERSION, MANIFEST, DamagedEntry, Entry, EntryWriter, new_staging_dir, package_versions
+from pipeline.storage.entry import LAYOUT_VERSION, MANIFEST, DamagedEntry, Entry, EntryWriter, complete_manifest, new_staging_dir
 from pipeline.storage.objects import ObjectClient, ObjInfo, PreconditionFailed
 from schemas.table import TableSchema
 
@@ -389,17 +388,7 @@ class ObjectBackend:
                 f["name"] = f"{stem}.{token}.parquet"
                 self.client.upload(prefix + f["name"], local)
                 uploaded.append(prefix + f["name"])
-            full = {
-                **manifest,
-                "schema": writer.schema.describe(),
-                "rows": writer.rows,
-                "files": files,
-                "created": datetime.now(timezone.utc).isoformat(timespec="milliseconds"),
-                "host": socket.gethostname(),
-                "packages": package_versions(packages),
-                "layout": LAYOUT_VERSION,
-                "writer": token,
-            }
+            full = {**complete_manifest(manifest, writer, files, packages), "writer": token}
             body = (json.dumps(full, indent=2, sort_keys=True) + "\n").encode()
             mkey = prefix + MANIFEST
             try:
