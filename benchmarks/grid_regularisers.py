@@ -54,34 +54,27 @@ def main() -> None:
         sys.exit(f"{a.config}: not found; run this inside a demo project (`hyperdcm-pipe demo` creates one)")
     scenes = tuple(a.scenes.split(","))
     no_online = OnlineProtocol(episodes_per_scene=0)
-    grid: list[tuple[str, str, str]] = []  # (method, field, value as typed)
+    grid: list[tuple[str, str, tuple[str, ...]]] = []  # (method, value as typed, --set strings)
     for method, (field, _) in GRID.items():
-        grid += [(method, field, v) for v in getattr(a, method).split(",") if v]
-    jobs = {
-        (m, v, s): TrainJob(m, s, scenes, "cpu", None, (f"method.{f}={v}",), no_online)
-        for m, f, v in grid
-        for s in range(a.seeds)
-    }
-    # joint and none frame the grid: how much is there to recover
-    jobs |= {(m, "-", s): TrainJob(m, s, scenes, "cpu", None, (), no_online) for m in ("none", "joint") for s in range(a.seeds)}
+        grid += [(method, v, (f"method.{field}={v}",)) for v in getattr(a, method).split(",") if v]
+    grid += [(m, "-", ()) for m in ("none", "joint")]  # they frame the grid: how much is there to recover
+    jobs = {(m, v, s): TrainJob(m, s, scenes, "cpu", None, sets, no_online) for m, v, sets in grid for s in range(a.seeds)}
     t0 = time.perf_counter()
     args = SessionArgs(a.config.resolve(), None, ())
     outcomes, failed = train_all(list(jobs.values()), args, a.workers, print)
     if failed:
         sys.exit("failed runs: " + "; ".join(f"{k}: {v}" for k, v in failed.items()))
-    by_job = {o.job: o for o in outcomes}
+    run_of = {o.job: RunDir(o.run_dir) for o in outcomes}
     print(f"\n{len(outcomes)} runs ({sum(o.trained for o in outcomes)} trained now) in {time.perf_counter() - t0:.0f} s; "
           f"seeds 0..{a.seeds - 1}, scenes {','.join(scenes)}, cpu preset\n")
     print(f"{'method':<8}{'value':>8}   {'Drop':>13}   {'SR(1~' + scenes[-1] + ')':>13}   runs")
     best: dict[str, tuple[float, str]] = {}
-    for (m, v, _), job in sorted(jobs.items(), key=lambda kv: (kv[0][0], float(kv[0][1]) if kv[0][1] != "-" else 0.0, kv[0][2])):
-        if job.seed != 0:
-            continue
-        runs = [by_job[jobs[(m, v, s)]] for s in range(a.seeds)]
-        sums = [summarise(ResultsTable(RunDir(o.run_dir).results_parquet, RunDir(o.run_dir).results_json).rows) for o in runs]
+    for m, v, _ in grid:
+        runs = [run_of[jobs[(m, v, s)]] for s in range(a.seeds)]
+        sums = [summarise(ResultsTable(r.results_parquet, r.results_json).rows) for r in runs]
         drops = [float(x["drop"]) for x in sums]
         final = [float(x["stages"][-1]["sr_seen"]) for x in sums]
-        print(f"{m:<8}{v:>8}   {_mean_std(drops)}   {_mean_std(final)}   {' '.join(o.run_dir.name for o in runs)}")
+        print(f"{m:<8}{v:>8}   {_mean_std(drops)}   {_mean_std(final)}   {' '.join(r.run_id for r in runs)}")
         if v != "-" and (m not in best or statistics.mean(drops) < best[m][0]):
             best[m] = (statistics.mean(drops), v)
     print()
