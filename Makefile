@@ -1,27 +1,55 @@
 # Two entry points: `make demo` (the embedded study) and `make test`.
 # Each creates the virtual environment first when it is missing or stale.
+#
+# The environment is installed from requirements/lock.txt (exact versions of every
+# package the extras below need, made by a resolver: `make lock`). `LOCK=0` installs
+# from pyproject.toml's ranges instead, taking the newest releases they admit;
+# `make test-latest` does that in a separate .venv-latest to show drift before it
+# breaks anyone.
 PYTHON ?= python3
-VENV ?= .venv
+LOCK ?= 1
+VENV ?= $(if $(filter 0,$(LOCK)),.venv-latest,.venv)
 PY := $(VENV)/bin/python
-# The CPU build of torch. On this project's machines pip finds it on disk; elsewhere
-# add the CPU wheel index of PyTorch with TORCH_PIP_ARGS="--index-url <url>".
+LOCKFILE := requirements/lock.txt
+EXTRAS := ml,dev,ray,s3
+# pip itself is held to one version so the install behaves the same on every day
+PIP_VERSION ?= 26.3.1
+PIP_TOOLS_VERSION ?= 7.7.0
+# Without the lock: the CPU build of torch first, so pip never pulls a CUDA wheel.
+# The lock names torch's CPU build (+cpu). On this project's machines pip finds it on
+# disk; elsewhere add PyTorch's CPU wheel index: TORCH_PIP_ARGS="--extra-index-url <url>".
 TORCH_SPEC ?= torch==2.13.0
 TORCH_PIP_ARGS ?=
 STAMP := $(VENV)/.installed
 
-.PHONY: venv test demo bench clean-venv
+.PHONY: venv test test-latest demo bench lock clean-venv
 
 venv: $(STAMP)
 
+ifeq ($(LOCK),0)
 $(STAMP): pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
-	$(PY) -m pip install --quiet --upgrade pip
+	$(PY) -m pip install --quiet "pip==$(PIP_VERSION)"
 	$(PY) -m pip install --quiet $(TORCH_PIP_ARGS) "$(TORCH_SPEC)"
-	$(PY) -m pip install --quiet -e ".[ml,dev,ray,s3]"
+	$(PY) -m pip install --quiet --upgrade --upgrade-strategy eager -e ".[$(EXTRAS)]"
+	$(PY) -m pip freeze --exclude-editable > $(VENV)/installed.txt
 	touch $(STAMP)
+else
+$(STAMP): pyproject.toml $(LOCKFILE)
+	test -x $(PY) || $(PYTHON) -m venv $(VENV)
+	$(PY) -m pip install --quiet "pip==$(PIP_VERSION)"
+	$(PY) -m pip install --quiet $(TORCH_PIP_ARGS) -r $(LOCKFILE)
+	$(PY) -m pip install --quiet --no-deps --no-build-isolation -e .
+	$(PY) -m pip check
+	touch $(STAMP)
+endif
 
 test: $(STAMP)
 	$(PY) -m pytest
+
+# The suite against the newest releases pyproject.toml admits (no lock).
+test-latest:
+	$(MAKE) LOCK=0 test
 
 demo: $(STAMP)
 	$(VENV)/bin/hyperdcm-pipe demo
@@ -29,5 +57,15 @@ demo: $(STAMP)
 bench: $(STAMP)
 	$(PY) benchmarks/bench_store.py
 
+# Refresh the lock on purpose: resolve the extras anew to the newest releases.
+lock:
+	test -x .venv-lock/bin/pip-compile || ($(PYTHON) -m venv .venv-lock && \
+		.venv-lock/bin/pip install --quiet "pip==$(PIP_VERSION)" "pip-tools==$(PIP_TOOLS_VERSION)")
+	.venv-lock/bin/pip-compile --quiet --upgrade --strip-extras --allow-unsafe \
+		--no-emit-index-url --no-emit-find-links --extra $(subst $(comma), --extra ,$(EXTRAS)) \
+		--output-file $(LOCKFILE) pyproject.toml requirements/pins.in
+
+comma := ,
+
 clean-venv:
-	rm -rf $(VENV)
+	rm -rf .venv .venv-latest .venv-lock

@@ -4,7 +4,11 @@ Each recording is a pure function of (seed, scene, recording index, the
 content fields of :class:`~sim.config.SimConfig`, the theme, the simulator
 version). Those go into a generation key stored in the file's metadata; a
 rerun skips every file whose key matches, so generation is idempotent and an
-interrupted run resumes where it stopped. Files are written under a hidden
+interrupted run resumes where it stopped. Installed library versions are not
+part of the key nor of the file: the same seed gives the same bytes whatever
+opencv, numpy or mcap release is installed (decode's digest of the file names
+its artifacts). They are recorded beside the files, in
+:data:`GENERATION_REPORT`, for provenance. Files are written under a hidden
 temporary name in the same directory and renamed into place, so a reader
 (or a glob such as ``<scene>/*.mcap``) never sees a half-written recording.
 
@@ -49,7 +53,11 @@ from sim.recorder import (
 from sim.themes import SAMPLE_RATE_HZ, SCENE_IDS, theme
 
 #: Bump when the same key would now produce different bytes.
-SIM_VERSION = "2"
+SIM_VERSION = "3"
+#: The MCAP header's writer name.
+SIM_LIBRARY = f"hyperdcm-pipe sim {SIM_VERSION}"
+#: Written beside the scene folders: seed, simulator version, library versions, files.
+GENERATION_REPORT = "GENERATION.json"
 #: Random streams of one scene (see :func:`sim.layout.scene_rng`).
 _STREAM_TRAJECTORY = 2
 _STREAM_NOISE = 3
@@ -115,12 +123,11 @@ def generation_params(scene: str, index: int, seed: int, config: SimConfig) -> d
         "config": content,
         "theme": theme(scene).describe(),
         "catalog": [asdict(c) for c in CATEGORIES],
-        "libraries": _library_versions(),
     }
 
 
-def _library_versions() -> dict[str, str]:
-    """Versions that can change bytes (JPEG encoder, MCAP writer, numpy)."""
+def library_versions() -> dict[str, str]:
+    """The libraries that render and write recordings (provenance only; see the module doc)."""
 
     def v(name: str) -> str:
         try:
@@ -218,7 +225,9 @@ def _generate_one(out_dir: str, scene: str, index: int, seed: int, config: SimCo
     tmp = final.parent / f".{final.name}.{os.getpid()}.tmp"
     try:
         with open(tmp, "wb") as f:
-            stats = write_recording(f, world, timeline, rec, motion, md, scene_rng(seed, scene, _STREAM_NOISE, index))
+            stats = write_recording(
+                f, world, timeline, rec, motion, md, scene_rng(seed, scene, _STREAM_NOISE, index), library=SIM_LIBRARY
+            )
             f.flush()
             os.fsync(f.fileno())
         os.replace(tmp, final)
@@ -303,4 +312,29 @@ def generate_dataset(
                 p, frames, secs = fut.result()
                 done += 1
                 emit(GenerationEvent(s, recording_name(i), Path(p), "written", frames, secs, done, total))
+    written = {(s, i) for s, i, _, _ in todo}
+    _write_report(out_dir, seed, [(s, i, key, path, (s, i) in written) for s, i, key, path in jobs])
     return result
+
+
+def _write_report(out_dir: Path, seed: int, files: list[tuple[str, int, str, Path, bool]]) -> None:
+    """Record (or update) :data:`GENERATION_REPORT`: which libraries wrote which file, for provenance."""
+    report_path = out_dir / GENERATION_REPORT
+    try:
+        report = json.loads(report_path.read_text())
+        recordings = dict(report["recordings"]) if isinstance(report, dict) and isinstance(report.get("recordings"), dict) else {}
+    except (OSError, ValueError):
+        recordings = {}
+    libraries = library_versions()
+    for scene, index, key, path, written in files:
+        name = f"{scene}/{path.name}"
+        entry = recordings.get(name)
+        if written or not isinstance(entry, dict) or entry.get("generation_key") != key:
+            # files kept from before keep the versions that wrote them, where known
+            entry = {"generation_key": key, "seed": int(seed), "libraries": libraries if written else None}
+        recordings[name] = entry
+    body = {"generator": SIM_LIBRARY, "sim_version": SIM_VERSION, "recordings": dict(sorted(recordings.items()))}
+    tmp = report_path.parent / f".{report_path.name}.{os.getpid()}.tmp"
+    out_dir.mkdir(parents=True, exist_ok=True)
+    tmp.write_text(json.dumps(body, indent=1, sort_keys=True) + "\n")
+    os.replace(tmp, report_path)

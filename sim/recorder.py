@@ -14,8 +14,9 @@ with the same stamp as each image. Header stamps equal log times.
 
 Byte-identical output for identical inputs: times come from the timeline,
 never the clock; metadata is written in sorted key order; JSON is dumped
-with sorted keys; JPEG encoding and zstd chunk compression are
-deterministic.
+with sorted keys; JPEG encoding is deterministic; the header names the
+simulator, not the installed libraries, and chunks are stored uncompressed
+(:mod:`sim.ros2_writer`), so the bytes do not move with a library release.
 """
 
 from __future__ import annotations
@@ -29,10 +30,10 @@ from typing import Any, BinaryIO
 
 import cv2
 import numpy as np
-from mcap_ros2.writer import Writer
 
 from sim.groundtruth import frame_record
 from sim.motion import MotionConfig, Timeline, odometry_drift
+from sim.ros2_writer import Ros2McapWriter
 from sim.world import World
 
 TOPIC_IMAGE = "/camera/image/compressed"
@@ -135,8 +136,11 @@ def write_recording(
     metadata: Mapping[str, str],
     noise_rng: np.random.Generator,
     on_frame: Callable[[int, int], None] | None = None,
+    library: str = "hyperdcm-pipe sim",
 ) -> RecordingStats:
     """Render and write one recording to the binary stream ``out``.
+
+    ``library`` is the MCAP header's writer name (the simulator and its version).
 
     ``metadata`` goes into the MCAP metadata record :data:`METADATA_NAME`
     (keys sorted). ``on_frame(done, total)`` reports camera-frame progress.
@@ -154,7 +158,7 @@ def write_recording(
     events.sort()
     params = [int(cv2.IMWRITE_JPEG_QUALITY), int(config.jpeg_quality)]
 
-    w = Writer(out)
+    w = Ros2McapWriter(out, library=library)
     s_img = w.register_msgdef("sensor_msgs/msg/CompressedImage", MSGDEF_COMPRESSED_IMAGE)
     s_odo = w.register_msgdef("nav_msgs/msg/Odometry", MSGDEF_ODOMETRY)
     s_str = w.register_msgdef("std_msgs/msg/String", MSGDEF_STRING)

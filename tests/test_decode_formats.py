@@ -101,8 +101,13 @@ def test_processed_folder_and_recon_hdf5_give_the_same_frames(base: tuple[Path, 
     assert proc.report.info["format"] == "processed"
     assert proc.col("image") == ref.col("image")  # JPEGs at output size pass through unchanged
     _pose_close(proc, ref)
-    for c in ("trajectory", "frame", "split", "width", "height"):
+    for c in ("trajectory", "frame", "width", "height"):
         assert proc.col(c) == ref.col(c), c
+    # the folder's timestamps are made up (i / processed_rate_hz): other content, so its
+    # own split draw, with the same exact 3-of-5 counts and one split per trajectory
+    for counter in ("train_trajectories", "test_trajectories"):
+        assert proc.counters[counter] == ref.counters[counter]
+    assert len(set(zip(proc.col("trajectory"), proc.col("split")))) == len(set(proc.col("trajectory")))
     assert set(proc.col("orig_width")) == {160}  # the folder's images are the source now
     assert np.all(np.diff(proc.col("timestamp_ns")) == 250_000_000)  # i / processed_rate_hz
     # yaw stored as [T, 1] works the same

@@ -35,7 +35,7 @@ import numpy as np
 
 from pipeline.stage import StageReport
 from stages.decode.messages import wrap_angle
-from stages.decode.split import assign_splits
+from stages.decode.split import assign_splits, content_key
 
 FORWARD_EPS_M = 1e-5  # NoMaD's threshold for "moved backwards"
 
@@ -315,7 +315,6 @@ def plan_frames(
     min_trajectory_frames: int,
     split_train_ratio: float,
     split_seed: int,
-    recording: str,
     report: StageReport,
 ) -> FramePlan:
     sampled = sample_images(images, rate_hz)
@@ -347,6 +346,8 @@ def plan_frames(
     )
     sel = np.flatnonzero(traj >= 0)
     n_traj = int(traj.max()) + 1 if len(sel) else 0
+    split_key = content_key(kept.t_ns[sel], traj[sel], pose_xyz[sel, 0], pose_xyz[sel, 1])
+    report.info["split_key"] = split_key
     return FramePlan(
         key=kept.key[sel],
         t_ns=kept.t_ns[sel],
@@ -354,7 +355,7 @@ def plan_frames(
         y=pose_xyz[sel, 1],
         yaw=np.asarray(yaw)[sel],
         trajectory=traj[sel],
-        train=assign_splits(n_traj, split_train_ratio, split_seed, recording),
+        train=assign_splits(n_traj, split_train_ratio, split_seed, split_key),
     )
 
 

@@ -10,12 +10,15 @@ Scheme (exact for any prefix that ends on a block boundary):
   train trajectories plus one more with probability equal to the
   fractional part, so short recordings are unbiased on average instead of
   all landing in train.
-* The random stream of block ``b`` is seeded by ``(split_seed, recording,
-  b)``, where ``recording`` is the first 16 hex digits of the recording's
-  content digest. A block's assignment never depends on later
-  trajectories, and different recordings get independent draws (two
-  one-trajectory recordings do not both land in the same split because
-  they share a seed).
+* The random stream of block ``b`` is seeded by ``(split_seed, content,
+  b)``, where ``content`` (:func:`content_key`) is a digest of what the
+  recording holds: its kept frames' timestamps and positions and the
+  trajectory each belongs to. Bytes that carry no content (a writer's name in the
+  header, an extra metadata record, another chunk compression) leave the
+  split alone; the file digest names the artifact, never the split. A
+  block's assignment never depends on later trajectories, and different
+  recordings get independent draws (two one-trajectory recordings do not
+  both land in the same split because they share a seed).
 """
 
 from __future__ import annotations
@@ -32,6 +35,19 @@ def ratio_fraction(ratio: float) -> Fraction:
     return Fraction(ratio).limit_denominator(MAX_BLOCK)
 
 
+def content_key(t_ns: np.ndarray, trajectory: np.ndarray, x: np.ndarray, y: np.ndarray) -> str:
+    """16 hex digits from the kept frames' timestamps, trajectory ids and positions.
+
+    Positions enter at 0.1 mm (formats without timestamps, such as processed
+    folders, still get a key of their own) and everything is hashed as
+    integers, so the key is the same on every machine and numpy build.
+    """
+    h = hashlib.sha256()
+    for a in (t_ns, trajectory, np.round(np.asarray(x) * 1e4), np.round(np.asarray(y) * 1e4)):
+        h.update(np.ascontiguousarray(a, dtype="<i8").tobytes())
+    return h.hexdigest()[:16]
+
+
 def recording_seed(recording: str) -> int:
     """A 64-bit integer from a recording key (hex digest prefix, or any string)."""
     try:
@@ -41,7 +57,10 @@ def recording_seed(recording: str) -> int:
 
 
 def assign_splits(n_trajectories: int, ratio: float, seed: int, recording: str) -> np.ndarray:
-    """Boolean array, True = train, for trajectories ``0..n-1`` of one recording."""
+    """Boolean array, True = train, for trajectories ``0..n-1`` of one recording.
+
+    ``recording`` keys the recording's random stream: its :func:`content_key`.
+    """
     frac = ratio_fraction(ratio)
     k, block = frac.numerator, frac.denominator
     train = np.zeros(n_trajectories, dtype=bool)

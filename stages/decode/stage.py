@@ -55,7 +55,8 @@ _MAX_REASONS = 5
 
 class DecodeStage(Stage[DecodeConfig]):
     name = "decode"
-    version = "1"
+    # 2: the train/test split is seeded by the recording's content, not its file digest
+    version = "2"
     config_model = DecodeConfig
     inputs = ()
     output = FRAMES
@@ -75,7 +76,7 @@ class DecodeStage(Stage[DecodeConfig]):
             images, poses = _scan(reader, image_topic, pose_topic, report)
             if image_topic is None:
                 image_topic, pose_topic = resolve_topics(reader.topics(), cfg, path, reader.presampled, reader)
-            plan = _plan(reader, cfg, path, recording, image_topic, pose_topic, images, poses, report)
+            plan = _plan(reader, cfg, path, image_topic, pose_topic, images, poses, report)
             yield from _emit(reader, cfg, path, recording, image_topic, plan, ctx)
 
 
@@ -210,7 +211,6 @@ def _plan(
     reader: RecordingReader,
     cfg: DecodeConfig,
     path: Path,
-    recording: str,
     image_topic: str,
     pose_topic: str | None,
     images: dict[str, _ImageColumns],
@@ -274,7 +274,6 @@ def _plan(
         min_trajectory_frames=cfg.min_trajectory_frames,
         split_train_ratio=cfg.split_train_ratio,
         split_seed=cfg.split_seed,
-        recording=recording,
         report=report,
     )
     sampled = report.counters.get("frames_sampled", 0)
@@ -302,7 +301,7 @@ def _plan(
     frac = ratio_fraction(cfg.split_train_ratio)
     info["split_scheme"] = (
         f"{frac.numerator} of every {frac.denominator} trajectories train (seeded by split_seed={cfg.split_seed} "
-        f"and the recording)"
+        f"and the recording's frame timestamps)"
     )
     info["trajectory_split"] = "motion" if motion else "gaps only"
     return plan
