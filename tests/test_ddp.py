@@ -8,7 +8,7 @@ simulator scenes built once for the module.
     an LwF distillation and an EWC penalty, with uneven shards and a
     padded rank -- is the single-process gradient (relative L2 error < 1e-4).
 (b) `hyp`, 2 ranks vs 1 process, same arguments (same run id): equal SR,
-    metrics within 1e-3, weights within the stated tolerance; the trace shows
+    metrics within 1 %, weights within the stated tolerance; the trace shows
     both ranks trained on the same global batches and replay draws (those of
     the single process) and split them exactly; the run directory holds the
     same files, none half-written.
@@ -21,7 +21,7 @@ simulator scenes built once for the module.
 (e) One clear error line: `--nproc 0`, `--nproc 2 --device cuda` without
     CUDA, and a rank that fails while its peer waits in a collective.
 
-Tolerance (all lr 1e-4, 48 optimizer steps): the whole model's and the EMA's
+Tolerance (all lr 1e-4, a few dozen optimizer steps): the whole model's and the EMA's
 relative L2 distance to the single-process weights < 5e-4 (measured ~9e-5;
 `--threads 2` against `--threads 1` in one process moves them as much), and
 every weight within 1e-4 relative + 20 lr absolute: Adam turns the rounding
@@ -32,11 +32,13 @@ to lr in a random direction.
 from __future__ import annotations
 
 import json
+import math
 import os
 import shutil
 import subprocess
 import sys
 import time
+from collections import Counter
 from pathlib import Path
 from typing import Any
 
@@ -60,6 +62,9 @@ COMMON = TINY_POLICY + [
 ]
 COST_COLUMNS = {"stage_seconds", "eval_seconds", "hook_seconds"}
 WEIGHT_RELNORM = 5e-4
+# metrics go through 10 sampled denoising steps of a barely trained policy, which turn the
+# ~1e-4 weight differences into up to ~0.4 % (measured on uc_action_mse)
+METRIC_RTOL = 1e-2
 WEIGHT_RTOL, WEIGHT_ATOL = 1e-4, 20 * LR
 
 
@@ -91,6 +96,11 @@ def project(tmp_path_factory: pytest.TempPathFactory) -> Path:
     built = cli(["run", "project", "--scene", "A,B"], root)
     assert built.returncode == 0, built.stderr
     return root
+
+
+@pytest.fixture(scope="module")
+def steps(project: Path) -> int:
+    return expected_steps(project)
 
 
 @pytest.fixture(scope="module")
@@ -127,15 +137,44 @@ def assert_results_match(got: list[dict[str, Any]], ref: list[dict[str, Any]]) -
             if k in COST_COLUMNS or k == "sr":
                 continue
             if isinstance(v, float):
-                assert a[k] == pytest.approx(v, rel=1e-3, abs=1e-6), (k, a[k], v)
+                assert a[k] == pytest.approx(v, rel=METRIC_RTOL, abs=1e-6), (k, a[k], v)
             else:
                 assert a[k] == v, k
 
 
-def assert_weights_match(got: Path, ref: Path) -> None:
+def expected_steps(project: Path) -> int:
+    """Optimizer steps a 2-scene run takes: epochs x sum over scenes of ceil(train anchors / batch).
+
+    Counted from the frames artifacts themselves: an anchor is a train frame with
+    ``context_size`` frames before it and ``len_traj_pred`` after it in its trajectory.
+    """
+    from pipeline.config import load_config
+    from pipeline.runner import make_runner
+    from policies.nomad.config import preset
+    from stages import default_registry
+    from training.data import resolve_inputs
+
+    registry = default_registry()
+    runner = make_runner(load_config(project / "hyperdcm.toml", (), registry.names), registry)
+    cfg = preset("cpu")
+    batch = int(next(s.split("=")[1] for s in TINY_POLICY if s.startswith("policy.batch_size=")))
+    total = 0
+    for inputs in resolve_inputs(runner, SCENES, None).values():
+        anchors = 0
+        for entry in inputs.frames:
+            t = entry.read(["recording", "trajectory", "split"])
+            for (rec, traj, split), n in Counter(zip(*(t.column(c).to_pylist() for c in ("recording", "trajectory", "split")))).items():
+                if split == "train":
+                    anchors += max(0, n - cfg.context_size - cfg.len_traj_pred)
+        total += EPOCHS * math.ceil(anchors / batch)
+    assert total > EPOCHS * len(SCENES)  # the fixture has more than one batch per scene
+    return total
+
+
+def assert_weights_match(got: Path, ref: Path, steps: int) -> None:
     a = torch.load(got / "checkpoints" / "latest.pt", weights_only=True)
     b = torch.load(ref / "checkpoints" / "latest.pt", weights_only=True)
-    assert a["position"]["global_step"] == b["position"]["global_step"] == 48
+    assert a["position"]["global_step"] == b["position"]["global_step"] == steps
     for name, x, y in (
         ("model", list(a["model"].values()), list(b["model"].values())),
         ("ema", a["ema"]["shadow_params"], b["ema"]["shadow_params"]),
@@ -244,7 +283,7 @@ def test_sharded_ddp_gradient_is_the_single_process_gradient(tmp_path: Path) -> 
 
 
 @pytest.mark.slow
-def test_hyp_on_two_ranks_matches_single_process(project: Path, single_hyp: dict[str, Any], tmp_path: Path) -> None:
+def test_hyp_on_two_ranks_matches_single_process(project: Path, single_hyp: dict[str, Any], steps: int, tmp_path: Path) -> None:
     done = cli([*train_args("hyp"), "--nproc", "2"], project, HYPERDCM_TRAIN_TRACE=str(tmp_path))
     assert done.returncode == 0, done.stdout + done.stderr
     run = run_dir_of(done.stdout)
@@ -254,12 +293,13 @@ def test_hyp_on_two_ranks_matches_single_process(project: Path, single_hyp: dict
     assert "Traceback" not in done.stderr
 
     assert_results_match(results(run), results(single_hyp["dir"]))
-    assert_weights_match(run, single_hyp["dir"])
+    assert_weights_match(run, single_hyp["dir"], steps)
+    assert sum({r["stage"]: r["stage_steps"] for r in results(run)}.values()) == steps
 
     # the same global batches and replay draws on both ranks, and the single process's; rows split them
     t0, t1 = (read_trace(tmp_path / f"rank-{r}.jsonl") for r in (0, 1))
     ref = single_hyp["trace"]
-    assert len(t0) == len(t1) == len(ref) == 48
+    assert len(t0) == len(t1) == len(ref) == steps
     replayed = 0
     for a, b, s in zip(t0, t1, ref):
         assert a["step"] == b["step"] == s["step"]
@@ -267,7 +307,7 @@ def test_hyp_on_two_ranks_matches_single_process(project: Path, single_hyp: dict
         replayed += a["replay"] is not None
         n = a["size"]
         assert a["rows"] == [0, n // 2] and b["rows"] == [n // 2, n]
-    assert replayed == 47  # all but the run's first step, when the memory is still empty
+    assert replayed == steps - 1  # all but the run's first step, when the memory is still empty
 
     # only whole files, and the same ones as the single-process run
     assert run_files(run) == run_files(single_hyp["dir"])
@@ -282,7 +322,7 @@ def test_hyp_on_two_ranks_matches_single_process(project: Path, single_hyp: dict
 
 
 @pytest.mark.slow
-def test_resume_across_process_counts(project: Path, single_hyp: dict[str, Any]) -> None:
+def test_resume_across_process_counts(project: Path, single_hyp: dict[str, Any], steps: int) -> None:
     ref = single_hyp["dir"]
     for first, then in ((["--nproc", "2"], []), ([], ["--nproc", "2"])):
         out = kill_during([*train_args("hyp"), *first], project, "stage 2/2 (B) epoch 2/3")
@@ -294,7 +334,7 @@ def test_resume_across_process_counts(project: Path, single_hyp: dict[str, Any])
         assert f"resuming {run.name} from latest.pt: stage 2 (B) at epoch" in resumed.stdout, (first, resumed.stdout)
         assert "stage 1/2" not in resumed.stdout
         assert_results_match(results(run), results(ref))
-        assert_weights_match(run, ref)
+        assert_weights_match(run, ref, steps)
         shutil.rmtree(run)
 
 
@@ -335,7 +375,7 @@ def _spy_rank(dist: Any, payload: tuple[Any, str]) -> None:
 
 
 @pytest.mark.slow
-def test_ewc_on_two_ranks_matches_single_process_and_only_rank0_writes(project: Path, tmp_path: Path) -> None:
+def test_ewc_on_two_ranks_matches_single_process_and_only_rank0_writes(project: Path, steps: int, tmp_path: Path) -> None:
     from cli.train import TrainRequest
     from training.distributed import launch
     from training.launch import split_overrides
@@ -356,7 +396,7 @@ def test_ewc_on_two_ranks_matches_single_process_and_only_rank0_writes(project: 
     launch(_spy_rank, 2, (request, str(log)), "cpu")
     run = project / "artifacts" / "runs" / ref_dir.name
     assert_results_match(results(run), results(ref_dir))
-    assert_weights_match(run, ref_dir)
+    assert_weights_match(run, ref_dir, steps)
     a = torch.load(run / "checkpoints" / "latest.pt", weights_only=True)["method"]
     b = torch.load(ref_dir / "checkpoints" / "latest.pt", weights_only=True)["method"]
     for key, tol in (("anchor", WEIGHT_RELNORM), ("fisher", 5e-2)):  # squared gradients: as sensitive as --threads

@@ -109,10 +109,14 @@ def test_train_hyp_checkpoints_results_and_resume(project: Path) -> None:
 
     table = pq.read_table(run_path / "results.parquet").to_pylist()
     assert [(r["stage"], r["eval_scene"]) for r in table] == [(1, "A"), (2, "A"), (2, "B"), (3, "A"), (3, "B"), (3, "C")]
+    cases: dict[str, int] = {}
     for r in table:
         assert r["method"] == "hyp" and r["seed"] == 1 and r["run_id"] == run_id
         assert 0.0 <= r["sr"] <= 100.0 and -1.0 <= r["gc_waypoint_cos"] <= 1.0 and r["gc_action_mse"] >= 0
-        assert r["n_cases"] == 12 and r["stage_steps"] > 0 and r["stage_seconds"] > 0
+        # eval_cases=12, fewer where a scene's test split has fewer eligible cases;
+        # one fixed set of cases per scene, so the same count after every stage
+        assert 0 < r["n_cases"] <= 12 and r["n_cases"] == cases.setdefault(r["eval_scene"], r["n_cases"])
+        assert r["stage_steps"] > 0 and r["stage_seconds"] > 0
         assert 0 < r["memory_size"] <= 64
     steps = {r["stage"]: r["stage_steps"] for r in table}
     for st in (1, 2, 3):
