@@ -31,7 +31,7 @@ $(STAMP): pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install --quiet "pip==$(PIP_VERSION)"
 	$(PY) -m pip install --quiet $(TORCH_PIP_ARGS) "$(TORCH_SPEC)"
-	$(PY) -m pip install --quiet --upgrade --upgrade-strategy eager -e ".[$(EXTRAS)]"
+	$(PY) -m pip install --quiet -e ".[$(EXTRAS)]"
 	$(PY) -m pip freeze --exclude-editable > $(VENV)/installed.txt
 	touch $(STAMP)
 else
@@ -47,8 +47,10 @@ endif
 test: $(STAMP)
 	$(PY) -m pytest
 
-# The suite against the newest releases pyproject.toml admits (no lock).
+# The suite against the newest releases pyproject.toml admits (no lock), in a venv
+# made anew each time; torch stays the CPU build TORCH_SPEC names.
 test-latest:
+	rm -rf .venv-latest
 	$(MAKE) LOCK=0 test
 
 demo: $(STAMP)
