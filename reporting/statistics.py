@@ -1,0 +1,135 @@
+"""Paired comparisons of two methods over seeds: bootstrap CI, exact sign test, and the decision they allow.
+
+Seeds are paired across methods: seed s fixes the initialisation, the sample
+order and the evaluation noise of every method, so method a on seed s is
+compared with method b on the same seed s, and the unit of evidence is the
+per-seed difference d_s = a_s - b_s.
+
+* the mean difference with a 95 % percentile bootstrap interval: resample
+  the n differences with replacement ``resamples`` times (seeded, so a report
+  is reproducible), take the 2.5th and 97.5th percentiles of the resampled
+  means (Efron & Tibshirani, "An Introduction to the Bootstrap");
+* an exact two-sided sign test: under "no difference" each non-zero d_s is
+  positive with probability 1/2, so p = min(1, 2 * sum_{i <= min(k, m-k)}
+  C(m, i) / 2^m) with m non-zero differences of which k are positive;
+* the decision, read off the interval only: "better" or "worse" when it
+  excludes 0, "no difference within ±margin" when it lies inside
+  [-margin, +margin], otherwise "inconclusive"; and "cannot be decided"
+  with fewer than ``min_pairs`` paired seeds.
+
+Why ``min_pairs`` = 5 by default: the percentile bootstrap of n <= 4 values
+is close to their range (with n = 3 the smallest value is the whole resample
+with probability 1/27 > 2.5 %, so the interval is exactly [min, max]), and it
+excludes 0 whenever all differences share a sign -- which two equal methods
+do with probability 1/4 at n = 3. From 5 pairs on that chance is 1/16.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping
+from dataclasses import dataclass
+
+import numpy as np
+
+#: half-width (points) inside which a difference counts as none: a documented choice, not a law
+EQUIVALENCE_MARGIN = 2.0
+#: the fewest paired seeds a decision is drawn from (see the module docstring)
+MIN_PAIRS = 5
+RESAMPLES = 10_000
+BOOTSTRAP_SEED = 0
+LEVEL = 0.95
+
+
+def binomial_std(n_cases: int, p: float = 0.5) -> float:
+    """Std (SR points) of one scene's SR over ``n_cases`` test cases at success rate ``p``; largest at 0.5."""
+    return 100.0 * math.sqrt(p * (1 - p) / n_cases) if n_cases > 0 else float("nan")
+
+
+def paired_differences(a: Mapping[int, float | None], b: Mapping[int, float | None]) -> dict[int, float]:
+    """Seed -> a_s - b_s over the seeds both have a finite value for."""
+    ok = lambda v: v is not None and math.isfinite(v)  # noqa: E731
+    return {s: float(a[s]) - float(b[s]) for s in sorted(set(a) & set(b)) if ok(a[s]) and ok(b[s])}  # type: ignore[arg-type]
+
+
+def bootstrap_ci(diffs: np.ndarray, level: float = LEVEL, resamples: int = RESAMPLES, seed: int = BOOTSTRAP_SEED) -> tuple[float, float]:
+    """Percentile bootstrap interval of the mean of ``diffs`` (Efron & Tibshirani)."""
+    rng = np.random.default_rng(seed)
+    means = diffs[rng.integers(0, len(diffs), size=(resamples, len(diffs)))].mean(axis=1)
+    tail = 100.0 * (1.0 - level) / 2.0
+    lo, hi = np.percentile(means, [tail, 100.0 - tail])
+    return float(lo), float(hi)
+
+
+def sign_test_p(diffs: np.ndarray) -> float:
+    """Exact two-sided sign test (zero differences dropped); 1.0 when none is left."""
+    m, k = int(np.count_nonzero(diffs)), int(np.sum(diffs > 0))
+    if m == 0:
+        return 1.0
+    tail = sum(math.comb(m, i) for i in range(min(k, m - k) + 1))
+    return min(1.0, 2.0 * tail / 2**m)
+
+
+@dataclass(frozen=True)
+class Comparison:
+    """a against b on one metric, paired by seed; ``diff`` = mean of a_s - b_s."""
+
+    seeds: tuple[int, ...]
+    diff: float | None
+    ci: tuple[float, float] | None
+    p: float | None
+    decision: str  #: "better", "worse", "equivalent", "inconclusive" or "undecided" (a's view)
+    margin: float
+    min_pairs: int
+
+    @property
+    def n(self) -> int:
+        return len(self.seeds)
+
+    @property
+    def separated(self) -> bool:
+        return self.decision in ("better", "worse")
+
+    def words(self) -> str:
+        """The decision as the report prints it."""
+        if self.decision == "equivalent":
+            return f"no difference within ±{self.margin:g} points"
+        if self.decision == "undecided":
+            if self.n == 0:
+                return "cannot be decided (no seed in common)"
+            return f"cannot be decided (needs at least {self.min_pairs} paired seeds)"
+        return self.decision
+
+    def interval(self, digits: int = 1) -> str:
+        """E.g. "-3.6 [95% CI -10.1, 2.9]"; the difference alone when there is no interval."""
+        if self.diff is None:
+            return "–"
+        if self.ci is None:
+            return f"{self.diff:+.{digits}f}"
+        return f"{self.diff:+.{digits}f} [95% CI {self.ci[0]:+.{digits}f}, {self.ci[1]:+.{digits}f}]"
+
+
+def compare(
+    a: Mapping[int, float | None],
+    b: Mapping[int, float | None],
+    higher_is_better: bool,
+    margin: float = EQUIVALENCE_MARGIN,
+    min_pairs: int = MIN_PAIRS,
+) -> Comparison:
+    """a against b paired by seed (a and b: seed -> value): the mean difference, its CI, p and the decision."""
+    paired = paired_differences(a, b)
+    seeds, d = tuple(paired), np.array(list(paired.values()), dtype=float)
+    if len(d) == 0:
+        return Comparison(seeds, None, None, None, "undecided", margin, min_pairs)
+    if len(d) < 2:
+        return Comparison(seeds, float(d.mean()), None, None, "undecided", margin, min_pairs)
+    lo, hi = bootstrap_ci(d)
+    if len(d) < min_pairs:
+        decision = "undecided"
+    elif lo > 0 or hi < 0:
+        decision = "better" if (lo > 0) == higher_is_better else "worse"
+    elif -margin <= lo and hi <= margin:
+        decision = "equivalent"
+    else:
+        decision = "inconclusive"
+    return Comparison(seeds, float(d.mean()), (lo, hi), sign_test_p(d), decision, margin, min_pairs)
