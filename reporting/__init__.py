@@ -2,8 +2,12 @@
 
 * :mod:`reporting.collect`: run directories -> a validated :class:`~reporting.collect.Study`
   (runs grouped by method variant and seed);
-* :mod:`reporting.tables`: Table I / Table II analogs, mean ± std over seeds, best per column;
-* :mod:`reporting.summary`: the plain-language paragraph, chosen by the numbers;
+* :mod:`reporting.metrics`: a run's SR matrix and its continual-learning metrics (final SR,
+  Forgetting, BWT, SR relative to joint's);
+* :mod:`reporting.statistics`: paired comparisons over seeds (bootstrap CI, sign test, decision);
+* :mod:`reporting.tables`: Table I / Table II analogs and the forgetting metrics, mean ± std over
+  seeds, a best per column only where it is separated from the runner-up;
+* :mod:`reporting.summary`: the plain-language paragraph, in the decisions' words;
 * :mod:`reporting.figures`: matplotlib PNGs (Agg); :mod:`reporting.embeddings` and
   :mod:`hyperbolic.maps` feed the embedding map;
 * :mod:`reporting.document` / :mod:`reporting.render`: one block list, rendered to

@@ -179,6 +179,15 @@ class Study:
         gs = self.groups_of(method)
         return gs[0] if gs else None
 
+    def counterpart(self, method: str, like: MethodGroup) -> MethodGroup | None:
+        """``method``'s variant trained with ``like``'s preset/policy/train settings; its only variant when
+        both methods have one; else None (so a learning-rate sweep never pairs one lr with another's)."""
+        groups = self.groups_of(method)
+        same = [g for g in groups if g.settings_key == like.settings_key]
+        if same:
+            return same[0]
+        return groups[0] if len(groups) == 1 and len(self.groups_of(like.method)) == 1 else None
+
     @property
     def stage_labels(self) -> list[str]:
         return [f"1~{s}" for s in self.scenes]

@@ -24,8 +24,9 @@ from reporting.document import Bullets, Code, Details, Document, Figure, Heading
 from reporting.paper import PAPER_METHODS, PAPER_TABLE_I, PAPER_TABLE_I_COLUMNS, PAPER_TABLE_II, TABLE_I_SOURCE, TABLE_II_SOURCE
 from reporting.provenance import caller_value, machine, now_utc, package_versions, run_config
 from reporting.render import render_html, render_markdown, write_atomic
-from reporting.summary import sampling_noise, summary_paragraph
-from reporting.tables import ResultTable, table_one, table_two
+from reporting.statistics import BOOTSTRAP_SEED, EQUIVALENCE_MARGIN, LEVEL, MIN_PAIRS, RESAMPLES, binomial_std
+from reporting.summary import summary_paragraph
+from reporting.tables import ResultTable, comparisons, sr_matrix, table_forgetting, table_one, table_relative, table_two
 
 REPORT_MD = "REPORT.md"
 REPORT_HTML = "REPORT.html"
@@ -34,12 +35,40 @@ FIG_DIR = "figures"
 FIGURE_FILES = ("forgetting.png", "sr_seen.png", "gc_cosine.png", "training_cost.png", "embeddings.png", "waypoints.png", "memory.png")
 
 
+#: marks a number computed without an evaluation that had no SR (zero test cases)
+PARTIAL = "†"
+
+
 def _cells(table: ResultTable, row: int) -> list[str]:
     out = []
-    for j, (col, cell) in enumerate(zip(table.columns, table.rows[row].cells)):
-        text = cell.fmt(col.digits)
+    r = table.rows[row]
+    for j, (col, cell) in enumerate(zip(table.columns, r.cells)):
+        text = cell.fmt(col.digits) + (f" {PARTIAL}" if r.is_partial(j) else "")
         out.append(f"**{text}**" if table.is_best(row, j) else text)
     return out
+
+
+def _bold_note(table: ResultTable) -> Paragraph:
+    """Which columns have a bold best, and for the others the comparison that withheld it."""
+    withheld, undecided = [], []
+    for j, sep in sorted(table.separation.items()):
+        c, name = sep.comparison, table.columns[j].name
+        if c.decision == "undecided":
+            undecided.append(name)
+        elif c.decision != "better":
+            best, second = table.rows[sep.best].group.key, table.rows[sep.runner_up].group.key
+            withheld.append(f"{name} (`{best}` against `{second}`: {c.interval(table.columns[j].digits)}, {c.words()})")
+    if undecided:
+        withheld.append(f"{', '.join(undecided)} (fewer than {MIN_PAIRS} paired seeds: cannot be decided)")
+    rule = (
+        "**Bold** marks the best continual-learning mean of a column only where its paired "
+        f"{100 * LEVEL:g} % bootstrap CI against the runner-up (the second-best mean) excludes 0."
+    )
+    if not table.separation:
+        return Paragraph(f"{rule} Fewer than two continual-learning methods have values here, so no column has a best.")
+    if not withheld:
+        return Paragraph(f"{rule} Every ranked column's best is separated from its runner-up.")
+    return Paragraph(f"{rule} Not separated, so no bold: " + "; ".join(withheld) + ".")
 
 
 def _paper(v: float | None, digits: int = 1) -> str:
@@ -63,8 +92,7 @@ def _table_one_blocks(study: Study, t1: ResultTable) -> list[Any]:
         f"(scene order {' → '.join(study.scenes)}). A test case succeeds when more than {fractions} % of the 8 sampled "
         f"waypoints lie within {deltas} waypoint-spacing units of the true ones; {cases} fixed test cases per scene. "
         f"Drop = SR({first}) − SR({last}). Cells: mean ± sample std over the n seeds (std only for n ≥ 2). "
-        "**Bold**: the best continual-learning method per column (highest SR, lowest Drop), judged on the printed "
-        "values; Joint, the upper bound, is not ranked, as in the paper. The last column is the paper's Drop on its "
+        "Joint, the upper bound, is not ranked, as in the paper. The last column is the paper's Drop on its "
         "real data (SACSoN + RECON), for orientation only."
     )
     header = ["Method", "id", "n", *[c.name for c in t1.columns[:-1]], "Drop ↓", "Paper Drop ↓ (real data)"]
@@ -75,11 +103,87 @@ def _table_one_blocks(study: Study, t1: ResultTable) -> list[Any]:
     ours = Table(header, rows, caption=f"Table I analog: offline SR % per stage and Drop, {len(runs)} runs.", align=["l", "l", *["r"] * (len(header) - 2)])
     paper_rows = [[m.label, *[_paper(v) for v in PAPER_TABLE_I[m.method]]] for m in PAPER_METHODS]
     paper = Table(["Method (paper)", *PAPER_TABLE_I_COLUMNS[:-1], "Drop ↓"], paper_rows, caption=f"The paper's numbers, for orientation: {TABLE_I_SOURCE}. Not comparable with ours: other data, robots and scale.")
-    blocks: list[Any] = [Heading("Table I analog: offline success rate and forgetting"), explain, ours]
+    blocks: list[Any] = [Heading("Table I analog: offline success rate and forgetting"), explain, ours, _bold_note(t1)]
     diff = settings_diff(study.groups)
     if diff:
         blocks.append(Paragraph(f"Caution: the rows were not all trained with the same settings; they differ in {', '.join(f'`{d}`' for d in diff)}. Compare rows with equal settings only (see Provenance)."))
     return [*blocks, paper]
+
+
+def _missing_note(study: Study) -> list[Any]:
+    """The (run, stage, scene) evaluations without an SR that the † numbers were computed without."""
+    items = [f"`{r.run_id}`: " + ", ".join(f"stage {t} on {s}" for t, s in m.missing) for r in study.runs if (m := sr_matrix(r)).missing]
+    if not items:
+        return []
+    return [
+        Paragraph(f"{PARTIAL}: computed without these evaluations, which have no SR (no test cases); they are skipped, never counted as 0:"),
+        Bullets(items),
+    ]
+
+
+def _metric_table(table: ResultTable, caption: str, arrows: dict[str, str]) -> Table:
+    header = ["Method", "id", "n", *[f"{c.name} {arrows.get(c.name, '')}".strip() for c in table.columns]]
+    rows = [[r.group.label, f"`{r.group.key}`", str(r.n_seeds), *_cells(table, i)] for i, r in enumerate(table.rows)]
+    return Table(header, rows, caption=caption, align=["l", "l", *["r"] * (len(header) - 2)])
+
+
+def _forgetting_blocks(study: Study, tf: ResultTable, rel: ResultTable | None) -> list[Any]:
+    last = study.stage_labels[-1]
+    blocks: list[Any] = [
+        Heading("Forgetting metrics"),
+        Paragraph(
+            f"Per run, from its SR matrix R[t, j] (SR on scene j after stage t), then mean ± sample std over seeds. "
+            f"Drop as in Table I, kept for parity with the paper; it also moves with how hard the later scenes are. "
+            f"**Final SR** = mean over all scenes of R[T, j] (= SR({last})). **Forgetting** = mean over the earlier scenes "
+            "of the best SR the scene had before the last stage minus its final SR (Chaudhry et al., \"Riemannian Walk "
+            "for Incremental Learning\"); lower is better, negative when scenes improved. **BWT** = mean over the earlier "
+            "scenes of R[T, j] − R[j, j] (Lopez-Paz & Ranzato, \"Gradient Episodic Memory for Continual Learning\"); "
+            "negative means forgetting."
+        ),
+        _metric_table(tf, "Forgetting metrics per method (SR points).", {"Drop": "↓", "Final SR": "↑", "Forgetting": "↓", "BWT": "↑"}),
+        _bold_note(tf),
+    ]
+    if rel is None:
+        blocks.append(Paragraph("No `joint` run was given, so there is no SR relative to joint's."))
+    else:
+        blocks += [
+            Paragraph(
+                "Final SR on each scene as a percentage of the joint run's final SR on the same scene with the same seed "
+                "(100 = as good as retraining on everything seen), and its mean over the scenes; seeds without a joint "
+                "run, and scenes where joint's SR is 0, are left out."
+            ),
+            _metric_table(rel, "Final SR relative to joint's (%).", {}),
+            _bold_note(rel),
+        ]
+    return [*blocks, *_missing_note(study)]
+
+
+def _paired_blocks(t1: ResultTable, tf: ResultTable, rel: ResultTable | None, key: str = "hyp") -> list[Any]:
+    """``key`` against every other method on Drop and the forgetting metrics, paired by seed."""
+    wanted = [(t1, ["Drop"]), (tf, ["Final SR", "Forgetting", "BWT"]), *([(rel, ["mean"])] if rel is not None else [])]
+    names = {"mean": "SR / joint's (%)"}
+    rows = []
+    for table, cols in wanted:
+        for other, col, c in comparisons(table, key, cols):
+            ci = f"[{c.ci[0]:+.1f}, {c.ci[1]:+.1f}]" if c.ci else "–"
+            p = f"{c.p:.2g}" if c.p is not None else "–"
+            diff = f"{c.diff:+.1f}" if c.diff is not None else "–"
+            better = "higher" if col.higher_is_better else "lower"
+            rows.append([other.group.label, f"`{other.group.key}`", f"{names.get(col.name, col.name)} ({better} is better)", str(c.n), diff, ci, p, c.words()])
+    if not rows:
+        return []
+    explain = Paragraph(
+        f"`{key}` against every other method, paired by seed (seed s fixes initialisation, sample order and evaluation "
+        f"noise for every method): the mean over the paired seeds of `{key}`'s value minus the other's, its "
+        f"{100 * LEVEL:g} % percentile bootstrap CI ({RESAMPLES:,} resamples, seed {BOOTSTRAP_SEED}), and the exact two-sided "
+        "sign test. Decision, from the CI alone: **better** / **worse** when it excludes 0 (in the metric's better "
+        f"direction or against it), **no difference within ±{EQUIVALENCE_MARGIN:g} points** when it lies inside that "
+        f"equivalence margin, otherwise **inconclusive**; with fewer than {MIN_PAIRS} paired seeds the comparison "
+        "cannot be decided (a percentile bootstrap of so few values is about their range)."
+    )
+    header = ["Other method", "id", "Metric", "n", f"{key} − other", "95% CI", "sign test p", "Decision"]
+    table = Table(header, rows, caption=f"Paired comparisons of `{key}` with every other method.", align=["l", "l", "l", "r", "r", "r", "r", "l"])
+    return [Heading(f"Paired comparisons: `{key}` against every other method"), explain, table]
 
 
 def _protocol_sentence(study: Study) -> str:
@@ -102,8 +206,7 @@ def _table_two_blocks(study: Study) -> list[Any]:
             Paragraph(
                 "Per run, over all its episodes: SR % (reached the goal), SPL % (success weighted by shortest path / "
                 "driven path) and collisions per metre driven (`evaluation.metrics`); then mean ± sample std over the "
-                "runs (seeds) that have online results (n). **Bold**: best continual-learning method per column. The "
-                "paper's columns are its Habitat numbers, for orientation only."
+                "runs (seeds) that have online results (n). The paper's columns are its Habitat numbers, for orientation only."
                 + _protocol_sentence(study)
             )
         )
@@ -117,6 +220,7 @@ def _table_two_blocks(study: Study) -> list[Any]:
                  _paper(p[0] if p else None), _paper(p[1] if p else None), _paper(p[2] if p else None, 2)]
             )  # fmt: skip
         blocks.append(Table(header, rows, caption="Table II analog: closed-loop SR, SPL and collisions per metre (Episodes: all runs together).", align=["l", "l", *["r"] * 8]))
+        blocks.append(_bold_note(t2))
     if missing:
         items = [f"`{r.run_id}` ({r.method}, seed {r.seed}): {r.online_note or 'no online results'}" for r in missing]
         blocks += [Paragraph(f"Runs without online results ({len(missing)}), left out of this table:"), Bullets(items)]
@@ -240,7 +344,7 @@ def write_report(runs: Sequence[Path], out_dir: Path, store: ArtifactStore | Non
     study = load_study(runs)
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
-    t1 = table_one(study)
+    t1, tf, rel = table_one(study), table_forgetting(study), table_relative(study)
     n_cases = sorted({int(row["n_cases"]) for r in study.runs for row in r.rows if row.get("n_cases")})
     doc = Document("HyperDCM study report")
     methods = len({g.method for g in study.groups})
@@ -251,11 +355,14 @@ def write_report(runs: Sequence[Path], out_dir: Path, store: ArtifactStore | Non
             "result files (results.parquet, predictions.parquet, online results, checkpoints) and the artifact store."
         ),
         Heading("Summary"),
-        Paragraph(summary_paragraph(study, t1)),
+        Paragraph(summary_paragraph(study, t1, tf)),
     )
     if n_cases:
-        doc.add(Paragraph(f"Sampling noise for scale: with {n_cases[0]} test cases per scene, one scene's SR has a binomial std of up to {sampling_noise(n_cases[0]):.1f} points."))
+        noise = ", ".join(f"{binomial_std(n):.1f} points with {n} test cases" for n in n_cases)
+        doc.add(Paragraph(f"Sampling noise for scale: one scene's SR has a binomial std of up to {noise} per scene (at SR 50 %)."))
     doc.add(*_table_one_blocks(study, t1))
+    doc.add(*_forgetting_blocks(study, tf, rel))
+    doc.add(*_paired_blocks(t1, tf, rel))
     doc.add(*_table_two_blocks(study))
     fig_blocks, written = _figure_blocks(study, out_dir, store)
     doc.add(*fig_blocks)

@@ -1,29 +1,40 @@
-"""Table I and Table II analogs: mean ± std over seeds per method, the best per column marked.
+"""The report's tables: mean ± std over seeds per method, bold only where the best is separated.
 
 * **Table I** (offline, from ``results.parquet``): SR(1~X) for every stage X
   and Drop = SR(1~first) - SR(1~last), computed per run by
   :func:`training.results.summarise`, then averaged over the variant's seeds.
+* **Forgetting metrics** (:mod:`reporting.metrics`): Drop again, beside final
+  SR, Forgetting and BWT per run; and the final SR of each scene as a
+  percentage of joint's on the same scene and seed.
 * **Table II** (closed loop, from ``online/online_episodes.parquet``): SR %,
   SPL % and collisions per metre per run (:func:`evaluation.metrics.aggregate`
   over all the run's episodes), then averaged over seeds.
 
-The std is the sample standard deviation (ddof = 1) over seeds, shown only
-with two or more seeds. "Best" is judged on the printed (rounded) means, so
-what is bold always agrees with what is read; ties are all marked. The
-upper-bound row (Joint) is shown but not ranked, as in the paper, where
-Joint's lower Drop is not the bold one.
+Every cell keeps its per-seed values, so any two rows can be compared
+paired by seed (:func:`reporting.statistics.compare`). The std is the sample
+standard deviation (ddof = 1) over seeds, shown only with two or more seeds.
+**Bold**: in each column, the continual-learning method with the best mean,
+and only when its paired 95 % CI against the runner-up (the second-best
+mean) excludes 0; otherwise the column has no bold. The upper-bound row
+(Joint) is shown but not ranked, as in the paper, where Joint's lower Drop is
+not the bold one.
 """
 
 from __future__ import annotations
 
 import math
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
 from reporting.collect import MethodGroup, RunRecord, Study
+from reporting.metrics import METRICS, SRMatrix, run_metrics
 from reporting.paper import PAPER_TABLE_I, PAPER_TABLE_II
+from reporting.statistics import EQUIVALENCE_MARGIN, Comparison, compare
 from training.results import summarise
+
+#: seed -> a run's value in one column (None: the run has no value there)
+SeedValues = dict[int, float | None]
 
 
 @dataclass(frozen=True)
@@ -59,40 +70,60 @@ class Column:
     name: str
     digits: int
     higher_is_better: bool
+    #: half-width of "no difference" in the column's unit (SR points by default)
+    margin: float = EQUIVALENCE_MARGIN
 
 
 @dataclass
 class TableRow:
     group: MethodGroup
-    cells: list[Stat]
+    values: list[SeedValues]  #: per column: seed -> value
     paper: tuple[float, ...] | None  #: the paper's numbers for this method, if it has them
+    #: per column: computed without an evaluation that had no SR (see reporting.metrics); empty: none
+    partial: list[bool] = field(default_factory=list)
+
+    def __post_init__(self) -> None:
+        self.cells = [Stat.of(list(v.values())) for v in self.values]
 
     @property
     def n_seeds(self) -> int:
         return len(self.group.runs)
 
+    def is_partial(self, col: int) -> bool:
+        return bool(self.partial) and self.partial[col]
+
+
+@dataclass(frozen=True)
+class Separation:
+    """A column's best and runner-up rows, and the paired comparison of the two."""
+
+    best: int
+    runner_up: int
+    comparison: Comparison
+
 
 @dataclass
 class ResultTable:
-    """Rows of Stats, the columns' precision and direction, and which rows are best per column."""
+    """Rows of per-seed values, the columns' precision and direction, and which row is bold per column."""
 
     columns: list[Column]
     rows: list[TableRow]
-    best: dict[int, set[int]] = field(default_factory=dict)  #: column index -> row indices
+    separation: dict[int, Separation] = field(default_factory=dict)  #: column index -> best vs runner-up
 
     def mark_best(self) -> None:
-        """Best per column among ranked (non-reference) rows, on the printed precision."""
-        self.best = {}
+        """Per column: the best ranked (non-reference) row by mean against the second best, paired by seed."""
+        self.separation = {}
         for j, col in enumerate(self.columns):
-            vals = [(i, r.cells[j].rounded(col.digits)) for i, r in enumerate(self.rows) if not r.group.reference]
-            vals = [(i, v) for i, v in vals if v is not None]
-            if len(vals) < 2:  # a single ranked row is not "best" of anything
+            ranked = [(i, r) for i, r in enumerate(self.rows) if not r.group.reference and r.cells[j].mean is not None]
+            if len(ranked) < 2:  # a single ranked row is not "best" of anything
                 continue
-            target = max(v for _, v in vals) if col.higher_is_better else min(v for _, v in vals)
-            self.best[j] = {i for i, v in vals if v == target}
+            ranked.sort(key=lambda ir: ir[1].cells[j].mean, reverse=col.higher_is_better)  # type: ignore[arg-type,return-value]
+            (i, best), (k, second) = ranked[:2]
+            self.separation[j] = Separation(i, k, compare(best.values[j], second.values[j], col.higher_is_better, col.margin))
 
     def is_best(self, row: int, col: int) -> bool:
-        return row in self.best.get(col, set())
+        sep = self.separation.get(col)
+        return sep is not None and sep.best == row and sep.comparison.decision == "better"
 
     def row_of(self, key: str) -> TableRow | None:
         for r in self.rows:
@@ -115,13 +146,68 @@ def table_one(study: Study, digits: int = 1) -> ResultTable:
     cols = [Column(label, digits, True) for label in study.stage_labels] + [Column("Drop", digits, False)]
     rows = []
     for g in study.groups:
-        per_run = [run_sr_summary(r) for r in g.runs]
-        cells = [Stat.of([srs[k] for srs, _ in per_run]) for k in range(len(study.scenes))]
-        cells.append(Stat.of([drop for _, drop in per_run]))
-        rows.append(TableRow(g, cells, PAPER_TABLE_I.get(g.method)))
+        per_run = {r.seed: run_sr_summary(r) for r in g.runs}
+        values: list[SeedValues] = [{s: srs[k] for s, (srs, _) in per_run.items()} for k in range(len(study.scenes))]
+        values.append({s: drop for s, (_, drop) in per_run.items()})
+        rows.append(TableRow(g, values, PAPER_TABLE_I.get(g.method)))
     t = ResultTable(cols, rows)
     t.mark_best()
     return t
+
+
+def sr_matrix(run: RunRecord) -> SRMatrix:
+    return SRMatrix.from_rows(run.rows, run.spec.scenes)
+
+
+def table_forgetting(study: Study, digits: int = 1) -> ResultTable:
+    """Drop beside final SR, Forgetting and BWT (:mod:`reporting.metrics`) per method variant."""
+    cols = [Column("Drop", digits, False)] + [Column(name, digits, up) for name, up in METRICS.items()]
+    rows = []
+    for g in study.groups:
+        matrices = {r.seed: sr_matrix(r) for r in g.runs}
+        metrics = {s: run_metrics(m) for s, m in matrices.items()}
+        values: list[SeedValues] = [{r.seed: run_sr_summary(r)[1] for r in g.runs}]
+        values += [{s: m[name] for s, m in metrics.items()} for name in METRICS]
+        partial = [False] + [any(m.partial(name) for m in matrices.values()) for name in METRICS]
+        rows.append(TableRow(g, values, None, partial))
+    t = ResultTable(cols, rows)
+    t.mark_best()
+    return t
+
+
+def table_relative(study: Study, digits: int = 1) -> ResultTable | None:
+    """Final SR per scene as % of joint's on the same scene and seed, and its mean over scenes; None without joint."""
+    cols = [Column(s, digits, True) for s in study.scenes] + [Column("mean", digits, True)]
+    rows = []
+    for g in study.groups:
+        joint = study.counterpart("joint", g)
+        if g.method == "joint" or joint is None:
+            continue
+        joint_runs = {r.seed: sr_matrix(r) for r in joint.runs}
+        mine = {r.seed: sr_matrix(r) for r in g.runs if r.seed in joint_runs}
+        rel = {s: m.relative_to(joint_runs[s]) for s, m in mine.items()}
+        values: list[SeedValues] = [{s: v.get(scene) for s, v in rel.items()} for scene in study.scenes]
+        values.append({s: sum(v.values()) / len(v) if v else None for s, v in rel.items()})
+        partial = any(m.partial("Final SR") or joint_runs[s].partial("Final SR") for s, m in mine.items())
+        rows.append(TableRow(g, values, None, [partial] * len(cols)))
+    if not rows:
+        return None
+    t = ResultTable(cols, rows)
+    t.mark_best()
+    return t
+
+
+def comparisons(table: ResultTable, key: str, columns: Sequence[str]) -> list[tuple[TableRow, Column, Comparison]]:
+    """Row ``key`` against every other row of ``table`` on ``columns``, paired by seed (``key``'s view)."""
+    mine = table.row_of(key)
+    if mine is None:
+        return []
+    out = []
+    for name in columns:
+        j = table.column_index(name)
+        col = table.columns[j]
+        out += [(other, col, compare(mine.values[j], other.values[j], col.higher_is_better, col.margin)) for other in table.rows if other is not mine]
+    return out
 
 
 def _online_numbers(run: RunRecord) -> dict[str, Any] | None:
@@ -135,21 +221,22 @@ def _online_numbers(run: RunRecord) -> dict[str, Any] | None:
 
 def table_two(study: Study) -> tuple[ResultTable | None, list[RunRecord]]:
     """Closed-loop SR, SPL, collisions/m per variant; and the complete runs that have no online results."""
-    cols = [Column("SR %", 1, True), Column("SPL %", 1, True), Column("Collisions/m", 2, False)]
+    # no equivalence margin for collisions per metre: "points" do not apply, only a CI that excludes 0 decides
+    cols = [Column("SR %", 1, True), Column("SPL %", 1, True), Column("Collisions/m", 2, False, margin=0.0)]
     rows = []
     missing: list[RunRecord] = []
     for g in study.groups:
-        nums = []
+        nums: dict[int, dict[str, Any]] = {}
         for r in g.runs:
             n = _online_numbers(r)
             if n is None:
                 missing.append(r)
             else:
-                nums.append(n)
+                nums[r.seed] = n
         if not nums:
             continue
-        pick: Callable[[str], Stat] = lambda k: Stat.of([n[k] for n in nums])  # noqa: E731
-        rows.append(TableRow(g, [pick("sr"), pick("spl"), pick("collisions_per_m")], PAPER_TABLE_II.get(g.method)))
+        values: list[SeedValues] = [{s: n[k] for s, n in nums.items()} for k in ("sr", "spl", "collisions_per_m")]
+        rows.append(TableRow(g, values, PAPER_TABLE_II.get(g.method)))
     if not rows:
         return None, missing
     t = ResultTable(cols, rows)

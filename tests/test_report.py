@@ -218,14 +218,12 @@ def _unbold(cell: str) -> tuple[str, bool]:
     return (cell[2:-2], True) if cell.startswith("**") and cell.endswith("**") else (cell, False)
 
 
-def test_table_one_numbers_best_marks_and_drop(study: dict[str, Any]) -> None:
+def test_table_one_numbers_and_no_bold_from_two_seeds(study: dict[str, Any]) -> None:
     rows = _table_rows(study["text"], "## Table I analog")
     header, body = rows[0], rows[1:]
     assert header[:6] == ["Method", "id", "n", "1~A", "1~B", "1~C"] and header[6] == "Drop ↓"
     assert [r[0] for r in body] == [LABELS[m] for m in METHODS]  # the paper's order and labels
     expect = {m: _expected(m) for m in METHODS}
-    best_sr = [max(round(expect[m][0][k][0], 1) for m in ("none", "hyp")) for k in range(3)]
-    best_drop = min(round(expect[m][1][0], 1) for m in ("none", "hyp"))
     for row in body:
         m = row[1].strip("`")
         assert row[2] == "2"
@@ -233,16 +231,13 @@ def test_table_one_numbers_best_marks_and_drop(study: dict[str, Any]) -> None:
         for k, (mean, std) in enumerate([*srs, drop]):
             text, bold = _unbold(row[3 + k])
             assert text == f"{mean:.1f} ± {std:.1f}", (m, k, text)
-            if m == "joint":
-                assert not bold  # the upper bound is never ranked
-            elif k < 3:
-                assert bold == (round(mean, 1) == best_sr[k]), (m, k)
-            else:
-                assert bold == (round(mean, 1) == best_drop), m
+            assert not bold  # two paired seeds cannot separate a best (tests/test_report_stats.py has the rule)
     paper_drop = {"joint": "6.3", "none": "43.3", "hyp": "28.5"}
     assert {r[1].strip("`"): r[-1] for r in body} == paper_drop
     # hyp forgets least: 66 - 57.67 = 8.3 (seed 0) and 64.5 - 53.17 = 11.3 (seed 1); none 28 and 20
-    assert _unbold(next(r for r in body if r[1] == "`hyp`")[6]) == ("9.8 ± 2.1", True)
+    assert _unbold(next(r for r in body if r[1] == "`hyp`")[6]) == ("9.8 ± 2.1", False)
+    note = study["text"].split("## Table I analog", 1)[1].split("| Method (paper)", 1)[0].replace("\\~", "~")
+    assert "Not separated, so no bold: 1~A, 1~B, 1~C, Drop (fewer than 5 paired seeds: cannot be decided)" in note
 
 
 def test_paper_numbers_match_the_tex_table() -> None:
@@ -267,25 +262,25 @@ def test_paper_numbers_match_the_tex_table() -> None:
             assert numbers(table2, starts[m.method]) == list(PAPER_TABLE_II[m.method]), m.method
 
 
-def test_summary_paragraph_names_the_best_and_compares(study: dict[str, Any]) -> None:
+def test_summary_paragraph_names_the_best_and_leaves_it_undecided(study: dict[str, Any]) -> None:
     para = study["text"].split("## Summary", 1)[1].strip().split("\n\n")[0].replace("\\~", "~")
-    assert "HyperDCM-Hyp (`hyp`) has the lowest Drop" in para
-    assert "highest final SR(1~C)" in para
-    # two seeds: the gap is judged against the seed spread, and none forgets relative to joint
-    assert "seed spread" in para
-    assert "Training without replay forgets" in para
+    assert "Best mean Drop: HyperDCM-Hyp (`hyp`) (9.8 ± 2.1); against the runner-up NoMaD-CL (`none`) (24.0 ± 5.7)" in para
+    assert "Best mean final SR: HyperDCM-Hyp (`hyp`)" in para
+    # two seeds: every comparison, none against joint included, is undecided and quotes no difference
+    assert para.count("cannot be decided") == 3 + 3 + 1 and "95% CI" not in para
+    assert "NoMaD-CL (`none`) against Joint NoMaD (`joint`) on Drop" in para
 
 
 def test_one_seed_summary_says_spread_is_unknown(study: dict[str, Any], tmp_path: Path) -> None:
     from reporting.collect import load_study
     from reporting.summary import summary_paragraph
-    from reporting.tables import table_one
+    from reporting.tables import table_forgetting, table_one
 
     runs = study["runs"]
     s = load_study([runs["none", 0], runs["hyp", 0]])
-    para = summary_paragraph(s, table_one(s))
-    assert "HyperDCM-Hyp (`hyp`) has the lowest Drop" in para
-    assert "seed spread is unknown" in para and "sampling noise of 96 cases" in para
+    para = summary_paragraph(s, table_one(s), table_forgetting(s))
+    assert "Best mean Drop: HyperDCM-Hyp (`hyp`) (8.3)" in para
+    assert "with 1 paired seed: cannot be decided" in para and "95% CI" not in para
 
 
 def test_table_two_from_online_results_and_runs_without(study: dict[str, Any]) -> None:
@@ -296,7 +291,7 @@ def test_table_two_from_online_results_and_runs_without(study: dict[str, Any]) -
     got = {r[1].strip("`"): r for r in body}
     assert set(got) == {"none", "hyp"}
     # hyp: successes 6 and 7 of 10 -> 60, 70 -> 65.0 ± 7.1; none: 40, 50 -> 45.0 ± 7.1
-    assert _unbold(got["hyp"][3]) == ("65.0 ± 7.1", True)
+    assert _unbold(got["hyp"][3]) == ("65.0 ± 7.1", False)  # two seeds: no bold
     assert _unbold(got["none"][3]) == ("45.0 ± 7.1", False)
     assert _unbold(got["none"][5]) == ("0.10 ± 0.00", False)  # 10 collisions / 100 m
     assert got["hyp"][6] == "20"  # episodes of both seeds

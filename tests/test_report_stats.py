@@ -1,0 +1,350 @@
+"""Forgetting metrics and paired statistics of the report, against references computed here.
+
+The maths (:mod:`reporting.metrics`, :mod:`reporting.statistics`) is checked
+against hand sums, analytically known intervals and an exact enumeration of
+the bootstrap distribution; the report (bolding, the paired table, the
+summary's decisions) against hand-built results tables of 6 paired seeds
+whose per-seed differences are known here.
+"""
+
+from __future__ import annotations
+
+import itertools
+import math
+import re
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+
+from reporting.metrics import SRMatrix, run_metrics
+from reporting.statistics import bootstrap_ci, compare, paired_differences, sign_test_p
+
+NAN = float("nan")
+
+
+# ---- reporting.statistics -----------------------------------------------------------------
+
+
+def reference_bootstrap(d: np.ndarray, seed: int = 0, resamples: int = 10_000) -> tuple[float, float]:
+    """One resample at a time, with the report's seed: the same stream, drawn independently."""
+    rng = np.random.default_rng(seed)
+    means = [d[rng.integers(0, len(d), size=len(d))].mean() for _ in range(resamples)]
+    lo, hi = np.percentile(means, [2.5, 97.5])
+    return float(lo), float(hi)
+
+
+def exact_bootstrap_quantiles(d: np.ndarray) -> tuple[float, float]:
+    """The 2.5 % / 97.5 % points of the exact bootstrap distribution: all n^n equally likely resamples."""
+    means = np.sort([float(np.mean(c)) for c in itertools.product(d, repeat=len(d))])
+    return float(np.quantile(means, 0.025)), float(np.quantile(means, 0.975))
+
+
+def test_bootstrap_of_equal_differences_is_that_point() -> None:
+    lo, hi = bootstrap_ci(np.full(6, -2.5))
+    assert lo == pytest.approx(-2.5, abs=1e-12) and hi == pytest.approx(-2.5, abs=1e-12)
+
+
+@pytest.mark.parametrize("d", [[1.0, 4.0], [3.0, -2.0, 7.0]])
+def test_bootstrap_of_two_or_three_values_is_their_range(d: list[float]) -> None:
+    # the smallest (largest) value fills a whole resample with probability 1/n^n > 2.5 % (1/4, 1/27)
+    assert bootstrap_ci(np.array(d)) == (min(d), max(d))
+
+
+def test_bootstrap_matches_a_direct_resampling_and_the_exact_distribution() -> None:
+    d = np.array([1.0, 2.0, 3.0, 5.0, 8.0, -1.0])
+    lo, hi = bootstrap_ci(d)
+    assert (lo, hi) == pytest.approx(reference_bootstrap(d), abs=1e-12)
+    d5 = d[:5]
+    exact = exact_bootstrap_quantiles(d5)  # 3125 resamples, every one once
+    got = bootstrap_ci(d5)
+    # Monte Carlo error of a 2.5 % quantile from 10,000 draws is a few hundredths of the spread here
+    assert got == pytest.approx(exact, abs=0.1 * float(np.std(d5)))
+    assert got[0] < np.mean(d5) < got[1]
+
+
+def binom_two_sided(n: int, k: int) -> float:
+    """By hand: 2 * P(X <= min(k, n-k)) for X ~ Binomial(n, 1/2), capped at 1."""
+    return min(1.0, 2 * sum(math.comb(n, i) for i in range(min(k, n - k) + 1)) / 2**n)
+
+
+def test_sign_test_against_binomial_sums() -> None:
+    assert sign_test_p(np.array([1.0] * 6)) == pytest.approx(2 / 64)
+    assert sign_test_p(np.array([-1.0] * 6)) == pytest.approx(2 / 64)
+    assert sign_test_p(np.array([1.0, 2, 3, 4, 5, -1])) == pytest.approx(2 * (1 + 6) / 64)
+    assert sign_test_p(np.array([1.0, 1, 1, -1, -1, -1])) == 1.0
+    assert sign_test_p(np.array([1.0, 1, 1, 1, 1, 0])) == pytest.approx(2 / 32)  # the zero is dropped
+    d = np.array([3.0, 1, 2, 5, 1, 1, 4, -2, -1])
+    assert sign_test_p(d) == pytest.approx(2 * (1 + 9 + 36) / 512) == pytest.approx(binom_two_sided(9, 7))
+    assert sign_test_p(np.zeros(4)) == 1.0
+
+
+def test_decisions_better_worse_equivalent_inconclusive_undecided() -> None:
+    seeds = range(6)
+    base = {s: 50.0 for s in seeds}
+    clearly = {s: 50.0 + 10 + (-1) ** s * 0.5 for s in seeds}
+    c = compare(clearly, base, higher_is_better=True)
+    assert c.decision == "better" and c.words() == "better" and c.separated
+    assert c.diff == pytest.approx(10.0) and c.ci == pytest.approx(reference_bootstrap(np.array([10.5, 9.5] * 3)))
+    assert c.p == pytest.approx(2 / 64)
+    assert compare(clearly, base, higher_is_better=False).words() == "worse"  # say, a higher Drop
+    close = {s: 50.0 + [0.3, -0.2, 0.1, -0.4, 0.2, 0.0][s] for s in seeds}
+    e = compare(close, base, higher_is_better=True)
+    assert e.decision == "equivalent" and e.words() == "no difference within ±2 points" and not e.separated
+    assert compare(close, base, higher_is_better=True, margin=0.1).decision == "inconclusive"
+    wide = {s: 50.0 + [-5.0, 6.0, -3.0, 8.0, -2.0, 4.0][s] for s in seeds}
+    i = compare(wide, base, higher_is_better=True)
+    lo, hi = reference_bootstrap(np.array([-5.0, 6.0, -3.0, 8.0, -2.0, 4.0]))
+    assert i.ci == pytest.approx((lo, hi)) and lo < 0 < hi and hi > 2
+    assert i.decision == "inconclusive" and i.words() == "inconclusive"
+    assert i.p == pytest.approx(binom_two_sided(6, 3)) == 1.0
+    # one seed, too few seeds, or no seed in common: no decision, whatever the values
+    one = compare({0: 90.0}, {0: 10.0}, higher_is_better=True)
+    assert one.decision == "undecided" and one.ci is None and one.p is None and "cannot be decided" in one.words()
+    few = compare({s: clearly[s] for s in range(3)}, base, higher_is_better=True)
+    assert few.n == 3 and few.decision == "undecided"
+    apart = compare({0: 1.0, 1: 2.0}, {2: 1.0, 3: 2.0}, higher_is_better=True)
+    assert apart.n == 0 and apart.words() == "cannot be decided (no seed in common)"
+
+
+def test_pairs_only_seeds_with_values_on_both_sides() -> None:
+    a = {0: 5.0, 1: None, 2: NAN, 3: 7.0, 4: 1.0}
+    b = {0: 1.0, 1: 2.0, 2: 3.0, 3: 2.0, 5: 9.0}
+    assert paired_differences(a, b) == {0: 4.0, 3: 5.0}
+
+
+# ---- reporting.metrics --------------------------------------------------------------------
+
+
+def matrix_rows(R: dict[tuple[int, str], float | None]) -> list[dict[str, Any]]:
+    return [{"stage": t, "eval_scene": s, "sr": v} for (t, s), v in R.items()]
+
+
+R3 = {(1, "A"): 70.0, (2, "A"): 40.0, (2, "B"): 80.0, (3, "A"): 50.0, (3, "B"): 60.0, (3, "C"): 90.0}
+
+
+def test_final_sr_forgetting_bwt_by_hand() -> None:
+    m = SRMatrix.from_rows(matrix_rows(R3), ("A", "B", "C"))
+    got = run_metrics(m)
+    assert got["Final SR"] == pytest.approx((50 + 60 + 90) / 3)
+    # Forgetting: A best before the end 70 (stage 1) -> 70 - 50; B best 80 -> 80 - 60
+    assert got["Forgetting"] == pytest.approx(((70 - 50) + (80 - 60)) / 2)
+    # BWT: A 50 - 70, B 60 - 80
+    assert got["BWT"] == pytest.approx(((50 - 70) + (60 - 80)) / 2)
+    # a scene that improved later forgets negatively; BWT positive
+    up = SRMatrix.from_rows(matrix_rows({(1, "A"): 40.0, (2, "A"): 45.0, (2, "B"): 60.0}), ("A", "B"))
+    assert run_metrics(up) == {"Final SR": pytest.approx(52.5), "Forgetting": pytest.approx(-5.0), "BWT": pytest.approx(5.0)}
+    assert m.missing == ()
+
+
+def test_missing_sr_is_skipped_never_zero() -> None:
+    for hole in (None, NAN):
+        R = dict(R3)
+        R[1, "A"] = hole  # A's own-stage SR is unknown
+        m = SRMatrix.from_rows(matrix_rows(R), ("A", "B", "C"))
+        got = run_metrics(m)
+        assert m.missing == ((1, "A"),)
+        assert got["Forgetting"] == pytest.approx(((40 - 50) + (80 - 60)) / 2)  # A's best before the end is now 40
+        assert got["BWT"] == pytest.approx(60 - 80)  # only B has R[j, j]
+        assert got["Final SR"] == pytest.approx((50 + 60 + 90) / 3)
+    R = {k: v for k, v in R3.items() if k != (3, "B")}  # the row is absent altogether
+    m = SRMatrix.from_rows(matrix_rows(R), ("A", "B", "C"))
+    assert m.missing == ((3, "B"),)
+    assert run_metrics(m) == {"Final SR": pytest.approx(70.0), "Forgetting": pytest.approx(20.0), "BWT": pytest.approx(-20.0)}
+
+
+def test_relative_to_joint_per_scene() -> None:
+    m = SRMatrix.from_rows(matrix_rows(R3), ("A", "B", "C"))
+    joint = SRMatrix.from_rows(matrix_rows({**R3, (3, "A"): 62.5, (3, "B"): 0.0, (3, "C"): 90.0}), ("A", "B", "C"))
+    assert m.relative_to(joint) == {"A": pytest.approx(80.0), "C": pytest.approx(100.0)}  # B: joint's SR is 0
+
+
+# ---- the report ---------------------------------------------------------------------------
+
+SCENES = ("A", "B", "C")
+SEEDS = tuple(range(6))
+# SR after stage t on scene j, before the per-seed offsets
+BASE = {
+    "joint": {(1, "A"): 60.0, (2, "A"): 61.0, (2, "B"): 62.0, (3, "A"): 62.0, (3, "B"): 63.0, (3, "C"): 64.0},
+    "none": {(1, "A"): 66.0, (2, "A"): 30.0, (2, "B"): 70.0, (3, "A"): 20.0, (3, "B"): 30.0, (3, "C"): 70.0},
+    "euc": {(1, "A"): 66.0, (2, "A"): 50.0, (2, "B"): 66.0, (3, "A"): 45.0, (3, "B"): 52.0, (3, "C"): 66.0},
+    "hyp": {(1, "A"): 66.0, (2, "A"): 56.0, (2, "B"): 66.0, (3, "A"): 52.0, (3, "B"): 58.0, (3, "C"): 66.0},
+    "tiny-er": {(1, "A"): 66.0, (2, "A"): 56.0, (2, "B"): 66.0, (3, "A"): 52.0, (3, "B"): 58.0, (3, "C"): 66.0},
+}
+# per seed: an offset on stage 1 and one on the later stages
+STAGE1 = {"hyp": [0, 0.2, -0.2, 0.1, -0.1, 0], "euc": [0.1, 0, 0, -0.1, 0.1, -0.2]}
+LATER = {"hyp": [0, 1, -1, 0.5, -0.5, 0], "euc": [0.5, -0.5, 1, -1, 0, 0.3], "none": [1, -1, 0, 0, 1, -1], "tiny-er": [8, -8, 6, -6, 7, -6]}
+HOLE = ("hyp", 5, (2, "A"))  # this run's evaluation has no SR (NaN in results.parquet)
+
+
+def sr(method: str, seed: int, stage: int, scene: str) -> float:
+    if (method, seed, (stage, scene)) == HOLE:
+        return NAN
+    offset = (STAGE1 if stage == 1 else LATER).get(method, [0.0] * 6)[seed]
+    return BASE[method][stage, scene] + offset
+
+
+def expected(method: str, seed: int) -> dict[str, float]:
+    """Drop, final SR, Forgetting, BWT of one run, by the definitions (NaN cells skipped)."""
+    R = {k: sr(method, seed, *k) for k in BASE[method]}
+    ok = {k: v for k, v in R.items() if not math.isnan(v)}
+    seen = lambda t: np.mean([v for (s, _), v in ok.items() if s == t])  # noqa: E731
+    final = [ok[3, j] for j in SCENES]
+    forget = [max(ok[t, j] for t in range(1, 3) if (t, j) in ok) - ok[3, j] for j in SCENES[:2]]
+    bwt = [ok[3, j] - ok[i, j] for i, j in enumerate(SCENES[:2], start=1) if (i, j) in ok]
+    relative = np.mean([100 * ok[3, j] / sr("joint", seed, 3, j) for j in SCENES])
+    return {"Drop": seen(1) - seen(3), "Final SR": np.mean(final), "Forgetting": np.mean(forget), "BWT": np.mean(bwt), "SR / joint's": relative}
+
+
+def write_run(root: Path, method: str, seed: int) -> Path:
+    from training.results import ResultsTable
+    from training.run_dir import RunDir, RunSpec, write_json_atomic
+
+    spec = RunSpec(
+        method=method, scenes=SCENES, preset="cpu", seed=seed, policy={"lr": 0.003}, train={"eval_cases": 96},
+        method_config={}, inputs={s: ["0" * 64] for s in SCENES},
+    )  # fmt: skip
+    run = RunDir(root / spec.run_id)
+    run.checkpoints.mkdir(parents=True)
+    write_json_atomic(run.spec_path, {"run_id": spec.run_id, "spec": spec.to_dict()})
+    results = ResultsTable(run.results_parquet, run.results_json)
+    for t in range(1, len(SCENES) + 1):
+        results.add_stage(
+            [
+                {
+                    "run_id": spec.run_id, "method": method, "seed": seed, "stage": t, "stage_scene": SCENES[t - 1],
+                    "eval_scene": j, "sr": sr(method, seed, t, j), "n_cases": 96, "gc_waypoint_cos": 0.9,
+                    "gc_action_mse": 1.0, "train_loss": 0.1, "stage_seconds": 1.0, "stage_steps": 10, "eval_seconds": 0.1,
+                }
+                for j in SCENES[:t]
+            ]
+        )  # fmt: skip
+    return run.path
+
+
+@pytest.fixture(scope="module")
+def runs(tmp_path_factory: pytest.TempPathFactory) -> dict[tuple[str, int], Path]:
+    root = tmp_path_factory.mktemp("paired") / "runs"
+    return {(m, s): write_run(root, m, s) for m in BASE for s in SEEDS}
+
+
+def study_of(runs: dict[tuple[str, int], Path], methods: tuple[str, ...], seeds: tuple[int, ...] = SEEDS) -> Any:
+    from reporting.collect import load_study
+
+    return load_study([runs[m, s] for m in methods for s in seeds])
+
+
+def reference(a: str, b: str, metric: str) -> tuple[float, tuple[float, float], float]:
+    """Mean paired difference a - b, its bootstrap CI and sign-test p, from this file's own numbers."""
+    d = np.array([expected(a, s)[metric] - expected(b, s)[metric] for s in SEEDS])
+    return float(d.mean()), reference_bootstrap(d), binom_two_sided(int(np.count_nonzero(d)), int(np.sum(d > 0)))
+
+
+def test_bold_only_where_the_best_is_separated(runs: dict[tuple[str, int], Path]) -> None:
+    from reporting.tables import table_forgetting, table_one
+
+    study = study_of(runs, ("joint", "none", "euc", "hyp"))
+    t1 = table_one(study)
+    keys = [r.group.key for r in t1.rows]
+    drop = t1.column_index("Drop")
+    # Drop: hyp best, euc runner-up, every paired difference about -4.3: bold
+    sep = t1.separation[drop]
+    assert (keys[sep.best], keys[sep.runner_up]) == ("hyp", "euc")
+    diff, ci, p = reference("hyp", "euc", "Drop")
+    assert sep.comparison.diff == pytest.approx(diff) and sep.comparison.ci == pytest.approx(ci) and sep.comparison.p == pytest.approx(p)
+    assert ci[1] < 0 and t1.is_best(keys.index("hyp"), drop)
+    assert sum(t1.is_best(i, drop) for i in range(len(keys))) == 1
+    # 1~A: none, euc, hyp within a few tenths of each other on every seed: equivalent, so no bold
+    assert t1.separation[0].comparison.words() == "no difference within ±2 points"
+    assert not any(t1.is_best(i, 0) for i in range(len(keys)))
+    # a fifth method whose Drop swings ±7 around hyp's: best by mean, but inconclusive: Drop loses its bold
+    study5 = study_of(runs, ("joint", "none", "euc", "hyp", "tiny-er"))
+    t5 = table_one(study5)
+    keys5 = [r.group.key for r in t5.rows]
+    sep5 = t5.separation[drop]
+    assert (keys5[sep5.best], keys5[sep5.runner_up]) == ("tiny-er", "hyp")
+    diff, ci, _ = reference("tiny-er", "hyp", "Drop")
+    assert sep5.comparison.ci == pytest.approx(ci) and ci[0] < 0 < ci[1]
+    assert sep5.comparison.decision == "inconclusive"
+    assert not any(t5.is_best(i, drop) for i in range(len(keys5)))
+    # the forgetting table follows the same rule
+    tf = table_forgetting(study)
+    f = tf.column_index("Forgetting")
+    assert [r.group.key for r in tf.rows][tf.separation[f].best] == "hyp" and tf.separation[f].comparison.separated
+
+
+def _md_table(text: str, heading: str) -> list[list[str]]:
+    section = text.split(heading, 1)[1]
+    rows = []
+    for ln in section.splitlines()[1:]:
+        if rows and not ln.startswith("|"):
+            break
+        if ln.startswith("|") and not set(ln) <= set("|:- "):
+            rows.append([c.strip().replace("\\~", "~") for c in ln.strip().strip("|").split("|")])
+    return rows
+
+
+@pytest.fixture(scope="module")
+def report(runs: dict[tuple[str, int], Path], tmp_path_factory: pytest.TempPathFactory) -> str:
+    from reporting import write_report
+
+    out = tmp_path_factory.mktemp("paired-report")
+    return write_report([runs[m, s] for m in ("joint", "none", "euc", "hyp", "tiny-er") for s in SEEDS], out).read_text()
+
+
+def test_paired_table_numbers_and_decisions(report: str) -> None:
+    rows = _md_table(report, "## Paired comparisons")
+    header, body = rows[0], rows[1:]
+    assert header == ["Other method", "id", "Metric", "n", "hyp − other", "95% CI", "sign test p", "Decision"]
+    got = {(r[1].strip("`"), r[2].split(" (")[0]): r for r in body}
+    assert {k[0] for k in got} == {"joint", "none", "euc", "tiny-er"}
+    for other in ("joint", "none", "euc", "tiny-er"):
+        metrics = (("Drop", False), ("Final SR", True), ("Forgetting", False), ("BWT", True), ("SR / joint's", True))
+        for metric, up in metrics if other != "joint" else metrics[:-1]:
+            diff, (lo, hi), p = reference("hyp", other, metric)
+            row = got[other, metric]
+            assert row[3] == "6"
+            assert row[4] == f"{diff:+.1f}" and row[5] == f"[{lo:+.1f}, {hi:+.1f}]", (other, metric)
+            assert row[6] == f"{p:.2g}"
+            want = ("better" if (lo > 0) == up else "worse") if lo > 0 or hi < 0 else ("no difference within ±2 points" if -2 <= lo and hi <= 2 else "inconclusive")
+            assert row[7] == want, (other, metric)
+    assert got["euc", "Drop"][7] == "better" and got["tiny-er", "Drop"][7] == "inconclusive" and got["joint", "Drop"][7] == "worse"
+
+
+def test_report_marks_the_run_without_an_sr_and_notes_the_bold_rule(report: str) -> None:
+    rows = _md_table(report, "## Forgetting metrics")
+    hyp = next(r for r in rows if r[1] == "`hyp`")
+    # only Forgetting reads R[2, A]; Drop, final SR and BWT (R[1, A], R[3, A]) do not
+    assert [c.endswith("†") for c in hyp[3:7]] == [False, False, True, False]
+    relative = _md_table(report, "percentage of the joint run's")
+    assert relative[0][-4:] == ["A", "B", "C", "mean"] and not any(c.endswith("†") for r in relative for c in r)
+    mean_forget = np.mean([expected("hyp", s)["Forgetting"] for s in SEEDS])
+    std_forget = np.std([expected("hyp", s)["Forgetting"] for s in SEEDS], ddof=1)
+    assert re.sub(r"[*†]", "", hyp[5]).strip() == f"{mean_forget:.1f} ± {std_forget:.1f}"
+    section = report.split("## Forgetting metrics", 1)[1].split("## Paired comparisons", 1)[0]
+    assert "stage 2 on A" in section and "never counted as 0" in section
+    table_one = report.split("## Table I analog", 1)[1].split("## Forgetting metrics", 1)[0]
+    assert "1~A (`none` against `tiny-er`: +0.0 [95% CI +0.0, +0.0], no difference within ±2 points)" in table_one.replace("\\~", "~")
+    assert "Drop (`tiny-er` against `hyp`" in table_one and "inconclusive" in table_one
+    assert "binomial std of up to 5.1 points with 96 test cases" in report
+
+
+def test_summary_speaks_only_in_decisions(report: str, runs: dict[tuple[str, int], Path]) -> None:
+    from reporting.summary import summary_paragraph
+    from reporting.tables import table_forgetting, table_one
+
+    para = report.split("## Summary", 1)[1].strip().split("\n\n")[0]
+    assert "Best mean Drop: TinyER (`tiny-er`)" in para and ": inconclusive." in para
+    diff, (lo, hi), _ = reference("hyp", "none", "Drop")
+    assert f"better than NoMaD-CL (`none`) ({diff:+.1f} [95% CI {lo:+.1f}, {hi:+.1f}])" in para
+    assert "training without replay forgets more than joint retraining" in para
+    # no bare gap: 3 best-vs-runner-up, 3 x 3 hyp-vs-other, 1 none-vs-joint differences, each with its CI;
+    # with the means (m ± s) and the differences with their CI taken out, no signed number is left
+    rest = re.sub(r"-?\d+\.\d ± \d+\.\d", "<mean>", para)
+    rest, n_diffs = re.subn(r"[+-]\d+\.\d \[95% CI [+-]\d+\.\d, [+-]\d+\.\d\]", "<diff>", rest)
+    assert n_diffs == 3 + 3 * 3 + 1 and not re.search(r"[+-]\d", rest), rest
+    # one seed: nothing can be decided, and no difference is quoted
+    s1 = study_of(runs, ("joint", "none", "euc", "hyp"), seeds=(0,))
+    one = summary_paragraph(s1, table_one(s1), table_forgetting(s1))
+    assert "cannot be decided" in one and "95% CI" not in one and "is better" not in one
