@@ -19,7 +19,7 @@ from typing import Any
 
 from pipeline.errors import HyperdcmError
 from pipeline.store import ArtifactStore
-from reporting.collect import MEMORY_METHODS, ONLINE_DIR, Study, load_study, memory_summary, settings_diff
+from reporting.collect import MEMORY_METHODS, ONLINE_DIR, RunRecord, Study, load_study, memory_summary, settings_diff
 from reporting.document import Bullets, Code, Details, Document, Figure, Heading, Paragraph, Table
 from reporting.paper import PAPER_METHODS, PAPER_TABLE_I, PAPER_TABLE_I_COLUMNS, PAPER_TABLE_II, TABLE_I_SOURCE, TABLE_II_SOURCE
 from reporting.provenance import caller_value, machine, now_utc, package_versions, run_config
@@ -158,13 +158,12 @@ def _forgetting_blocks(study: Study, tf: ResultTable, rel: ResultTable | None) -
     return [*blocks, *_missing_note(study)]
 
 
-def _paired_blocks(t1: ResultTable, tf: ResultTable, rel: ResultTable | None, key: str = "hyp") -> list[Any]:
-    """``key`` against every other method on Drop and the forgetting metrics, paired by seed."""
-    wanted = [(t1, ["Drop"]), (tf, ["Final SR", "Forgetting", "BWT"]), *([(rel, ["mean"])] if rel is not None else [])]
-    names = {"mean": "SR / joint's (%)"}
+def _paired_blocks(wanted: Sequence[tuple[ResultTable | None, list[str]]], key: str) -> list[Any]:
+    """``key`` against every other method on the ``wanted`` columns of the tables (None: a table not drawn), paired by seed."""
+    names = {"mean": "SR / joint's (%)", "SR %": "closed-loop SR %"}
     rows = []
     for table, cols in wanted:
-        for other, col, c in comparisons(table, key, cols):
+        for other, col, c in comparisons(table, key, cols) if table is not None else []:
             ci = f"[{c.ci[0]:+.1f}, {c.ci[1]:+.1f}]" if c.ci else "–"
             p = f"{c.p:.2g}" if c.p is not None else "–"
             diff = f"{c.diff:+.1f}" if c.diff is not None else "–"
@@ -195,8 +194,7 @@ def _protocol_sentence(study: Study) -> str:
     return " Caution: the runs were evaluated under different protocols (" + " | ".join(texts) + "); their rows are not comparable."
 
 
-def _table_two_blocks(study: Study) -> list[Any]:
-    t2, missing = table_two(study)
+def _table_two_blocks(study: Study, t2: ResultTable | None, missing: list[RunRecord]) -> list[Any]:
     blocks: list[Any] = [Heading("Table II analog: closed-loop navigation in the simulator")]
     where = f"`<run>/{ONLINE_DIR}/online_episodes.parquet`"
     if t2 is None:
@@ -362,8 +360,13 @@ def write_report(runs: Sequence[Path], out_dir: Path, store: ArtifactStore | Non
         doc.add(Paragraph(f"Sampling noise for scale: one scene's SR has a binomial std of up to {noise} per scene (at SR 50 %)."))
     doc.add(*_table_one_blocks(study, t1))
     doc.add(*_forgetting_blocks(study, tf, rel))
-    doc.add(*_paired_blocks(t1, tf, rel))
-    doc.add(*_table_two_blocks(study))
+    t2, no_online = table_two(study)
+    hyps = study.groups_of("hyp")
+    for g in hyps:
+        doc.add(*_paired_blocks([(t1, ["Drop"]), (tf, ["Final SR", "Forgetting", "BWT"]), (rel, ["mean"]), (t2, ["SR %"])], g.key))
+    if not hyps:
+        doc.add(Paragraph("No complete `hyp` run, so there are no paired comparisons of it."))
+    doc.add(*_table_two_blocks(study, t2, no_online))
     fig_blocks, written = _figure_blocks(study, out_dir, store)
     doc.add(*fig_blocks)
     doc.add(*_incomplete_blocks(study))

@@ -296,6 +296,10 @@ def test_table_two_from_online_results_and_runs_without(study: dict[str, Any]) -
     assert _unbold(got["none"][5]) == ("0.10 ± 0.00", False)  # 10 collisions / 100 m
     assert got["hyp"][6] == "20"  # episodes of both seeds
     assert got["hyp"][-3:] == ["56.0", "48.3", "0.17"]  # the paper's Table II beside ours
+    # hyp paired with none on closed-loop SR: 60 - 40 and 70 - 50, two seeds (sign test 2 / 2^2): undecided
+    paired = _table_rows(text, "## Paired comparisons")
+    row = next(r for r in paired if r[1] == "`none`" and r[2].startswith("closed-loop SR %"))
+    assert row[3:] == ["2", "+20.0", "[+20.0, +20.0]", "0.5", "cannot be decided (needs at least 5 paired seeds)"]
     section = text.split("## Table II analog", 1)[1].split("## Figures", 1)[0]
     for seed in SEEDS:
         assert study["runs"]["joint", seed].name in section  # listed as having no online results
