@@ -54,9 +54,6 @@ class Stat:
         std = math.sqrt(sum((v - mean) ** 2 for v in vals) / (len(vals) - 1)) if len(vals) >= 2 else None
         return cls(mean, std, len(vals))
 
-    def rounded(self, digits: int) -> float | None:
-        return None if self.mean is None else round(self.mean, digits)
-
     def fmt(self, digits: int) -> str:
         if self.mean is None:
             return "n/a"
