@@ -53,3 +53,15 @@ class StageError(HyperdcmError):
     """A stage produced output that breaks its declared contract."""
 
     exit_code = 5
+
+
+class BackendError(HyperdcmError):
+    """A caption or triples backend (a model server or a local model) gave up: it failed on
+    more inputs than the stage accepts, or answered a batch with the wrong number of results.
+
+    Its own exit code, so a script can tell "the server is down or the model is broken; retry
+    later" from a stage that broke its output contract (5): rerunning resumes from the
+    finished work.
+    """
+
+    exit_code = 6

@@ -9,7 +9,7 @@ from pathlib import Path
 
 import pytest
 
-from pipeline.errors import ConfigError, StageError
+from pipeline.errors import BackendError, ConfigError
 from stages.caption.backends.openai_compat import OpenAICaptioner
 from stages.caption.config import OpenAICaptionConfig
 from tests.openai_stub import OpenAIStub, image_bytes
@@ -116,7 +116,7 @@ def test_stage_commits_few_failures_refuses_many_and_resumes_only_the_failed(tmp
     with OpenAIStub(responder=responder) as stub:
         toml = f'\n[stages.caption]\nbackend = "openai"\nshard_size = 4\n[stages.caption.openai]\nbase_url = "{stub.base_url}"\nmax_retries = 0\n'
         root = project(tmp_path, images, toml)
-        with pytest.raises(StageError, match=r"2 of 10 distinct frames failed.*max_failed_fraction"):
+        with pytest.raises(BackendError, match=r"2 of 10 distinct frames failed.*max_failed_fraction"):
             build(root, "caption")
         first = len(stub.requests)
         assert first == 10

@@ -31,7 +31,7 @@ from typing import Any
 import pyarrow as pa
 
 from pipeline.batch import BatchJob, BatchResults, BatchStage
-from pipeline.errors import StageError
+from pipeline.errors import BackendError
 from pipeline.stage import InputTable, StageContext
 from schemas.captions import CAPTIONS
 from schemas.frame_ref import FRAME_REF_COLUMNS
@@ -148,7 +148,7 @@ class CaptionStage(BatchStage[CaptionConfig]):
             last = report.info.get("last_error", "")
             msg = f"caption: {failed} of {distinct} distinct frames failed" + (f" (last error: {last})" if last else "")
             if share > cfg.max_failed_fraction:
-                raise StageError(
+                raise BackendError(
                     f"{msg}, more than stages.caption.max_failed_fraction = {cfg.max_failed_fraction:g}; finished "
                     "captions are kept, so rerunning retries only the failed frames (or raise the limit to accept them)"
                 )
@@ -194,7 +194,7 @@ class CaptionStage(BatchStage[CaptionConfig]):
         images = batch.column("image").to_pylist()
         captions = state.caption_batch(images)
         if len(captions) != len(images):
-            raise StageError(f"caption backend {state.name} returned {len(captions)} captions for {len(images)} images")
+            raise BackendError(f"caption backend {state.name} returned {len(captions)} captions for {len(images)} images")
         return pa.RecordBatch.from_pydict(
             {
                 "image_sha256": batch.column("image_sha256"),

@@ -30,7 +30,7 @@ from typing import Any
 import pyarrow as pa
 
 from pipeline.batch import BatchJob, BatchResults, BatchStage
-from pipeline.errors import StageError
+from pipeline.errors import BackendError
 from pipeline.stage import StageContext
 from schemas.frame_ref import FRAME_REF_COLUMNS
 from schemas.triples import TRIPLE, TRIPLES
@@ -138,7 +138,7 @@ class TriplesStage(BatchStage[TriplesConfig]):
             last = report.info.get("last_error")
             msg += f" (last error: {last})" if last else ""
             if failed / max(plan.distinct, 1) > cfg.max_failed_fraction:
-                raise StageError(
+                raise BackendError(
                     f"{msg}, more than stages.triples.max_failed_fraction = {cfg.max_failed_fraction:g}; finished "
                     "work is kept, so rerunning retries only those (or raise the limit to accept them)"
                 )
@@ -169,7 +169,7 @@ class TriplesStage(BatchStage[TriplesConfig]):
         texts = batch.column("caption").to_pylist()
         results = state.triples_batch(texts)
         if len(results) != len(texts):
-            raise StageError(f"triples backend {state.name} returned {len(results)} results for {len(texts)} captions")
+            raise BackendError(f"triples backend {state.name} returned {len(results)} results for {len(texts)} captions")
         return pa.RecordBatch.from_pydict(
             {
                 "caption_sha256": batch.column("caption_sha256"),
