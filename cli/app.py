@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import json
 import sys
+from enum import Enum
 from pathlib import Path
 from typing import TYPE_CHECKING, Annotated, Optional
 
@@ -24,7 +25,14 @@ app = typer.Typer(
     help="Continual learning for diffusion navigation policies with a hyperbolic scene-graph memory (HyperDCM).",
     no_args_is_help=True,
     pretty_exceptions_enable=False,
+    # typer's own completion options guess the shell (shellingham) and ignore a shell named after
+    # them, so `--show-completion zsh` run from bash would print bash's script: ours take the shell
     add_completion=False,
+    # -h beside --help; click hands help_option_names down to every subcommand's context
+    context_settings={"help_option_names": ["-h", "--help"]},
+    # help text is printed as written: rich markup would swallow "[ray]" and "[executor]",
+    # markdown would swallow "<store>"; every subcommand inherits this from the root
+    rich_markup_mode=None,
 )
 config_app = typer.Typer(help="Show the project config.", no_args_is_help=True)
 app.add_typer(cache_app, name="cache")
@@ -52,6 +60,40 @@ _mount_subcommands()
 
 SceneOpt = Annotated[Optional[list[str]], typer.Option("--scene", "-s", help="Scene id(s), repeat or comma-separate; default all.")]
 SetOpt = Annotated[Optional[list[str]], typer.Option("--set", help="Override a config value: stages.decode.rate_hz=2 (or decode.rate_hz=2).")]
+FORMATS = ("table", "json")
+FormatOpt = Annotated[str, typer.Option("--format", help="table (for people) or json (for scripts: stable keys, nothing else on stdout; see the README).")]
+
+
+def _check_format(fmt: str) -> str:
+    if fmt not in FORMATS:
+        raise typer.BadParameter(f"'{fmt}' is not one of {', '.join(FORMATS)}", param_hint="--format")
+    return fmt
+
+
+class Shell(str, Enum):
+    bash = "bash"
+    zsh = "zsh"
+    fish = "fish"
+    powershell = "powershell"
+    pwsh = "pwsh"
+
+
+def _completion(ctx: typer.Context, param: typer.CallbackParam, value: Optional[Shell]) -> None:
+    # eager, like --version; typer's callbacks do the work once they are handed the shell by name
+    if value is None or ctx.resilient_parsing:
+        return
+    from typer import completion
+
+    (completion.show_callback if param.name == "show_completion" else completion.install_callback)(ctx, param, value.value)
+
+
+def _print_version(value: bool) -> None:
+    # eager: answered before the callback below opens a config or a store
+    if value:
+        from cli.version import version_line
+
+        typer.echo(version_line())
+        raise typer.Exit()
 
 
 @app.callback()
@@ -59,10 +101,16 @@ def _global(
     ctx: typer.Context,
     config: Annotated[Optional[Path], typer.Option("--config", "-c", help="Project config (default: hyperdcm.toml here or above).", envvar="HYPERDCM_CONFIG")] = None,
     artifacts: Annotated[Optional[str], typer.Option("--artifacts", help="Artifact store: a directory, or s3://bucket/prefix.", envvar="HYPERDCM_ARTIFACTS")] = None,
+    verbose: Annotated[bool, typer.Option("--verbose", "-v", help="Also a line per cached entry and why each entry is built.")] = False,
+    quiet: Annotated[bool, typer.Option("--quiet", "-q", help="Only the result and errors: no progress, no line per entry; warnings counted in the summary.")] = False,
+    version: Annotated[bool, typer.Option("--version", help="Print the version and exit.", is_eager=True, callback=_print_version)] = False,
+    install_completion: Annotated[Optional[Shell], typer.Option("--install-completion", metavar="SHELL", help="Install TAB completion for SHELL (bash, zsh, fish, powershell) and exit.", is_eager=True, callback=_completion, expose_value=False)] = None,
+    show_completion: Annotated[Optional[Shell], typer.Option("--show-completion", metavar="SHELL", help="Print SHELL's completion script (to install it yourself) and exit.", is_eager=True, callback=_completion, expose_value=False)] = None,
 ) -> None:
     from cli.session import Session
+    from cli.verbosity import verbosity_from_flags
 
-    ctx.obj = Session(config_path=config, artifacts=artifacts)
+    ctx.obj = Session(config_path=config, artifacts=artifacts, verbosity=verbosity_from_flags(verbose, quiet))
 
 
 def _session(ctx: typer.Context, overrides: list[str] | None = None) -> Session:
@@ -81,32 +129,50 @@ def run(
     set_: SetOpt = None,
     executor: Annotated[Optional[str], typer.Option("--executor", help="local, or ray: per-frame stages on Ray Data (pip install 'hyperdcm-pipe[ray]'). Default: [executor] kind.")] = None,
     ray_address: Annotated[Optional[str], typer.Option("--ray-address", help="Ray cluster to join ('auto': the running one; ray://host:10001). Default: a local Ray instance.")] = None,
+    fmt: FormatOpt = "table",
 ) -> None:
     """Build TARGET for the scenes, and whatever upstream it needs that is missing."""
-    from cli.render import print_plan
+    from cli.render import plan_json, print_plan, print_plan_lines
     from cli.progress import RichEvents
+    from cli.verbosity import Verbosity
     from pipeline.executors import executor_for_run
 
-    runner = _session(ctx, set_).runner()
+    if _check_format(fmt) == "json" and not dry_run:
+        raise typer.BadParameter("json is for --dry-run (the plan); a build reports on stdout in one summary line", param_hint="--format")
+    session = _session(ctx, set_)
+    runner = session.runner()
     ex = executor_for_run(runner.config, runner.registry.names, executor, ray_address)
     plan = runner.plan(target, scene, force=force)
     if dry_run:
-        print_plan(plan)
+        if fmt == "json":
+            typer.echo(json.dumps(plan_json(plan, runner.store.location), indent=2))
+        else:
+            print_plan(plan)
         return
-    with ex, RichEvents() as events:
+    with ex, RichEvents(verbosity=session.verbosity) as events:
+        if session.verbosity >= Verbosity.VERBOSE:
+            print_plan_lines(plan, events.console)
         summary = runner.run(plan, events, executor=ex)
     typer.echo(
         f"{len(summary.computed)} built, {len(summary.reused)} reused from another process, "
         f"{len(summary.hits)} cached; store {runner.store.root}"
     )
+    hidden = events.hidden_warnings_note()
+    if hidden:
+        typer.echo(hidden, err=True)
 
 
 @app.command()
-def status(ctx: typer.Context, set_: SetOpt = None) -> None:
+def status(ctx: typer.Context, set_: SetOpt = None, fmt: FormatOpt = "table") -> None:
     """Table of stages x scenes: how many recordings each stage has built."""
-    from cli.render import print_status
+    from cli.render import print_status, status_grid, status_json
 
-    print_status(_session(ctx, set_).runner())
+    _check_format(fmt)
+    grid = status_grid(_session(ctx, set_).runner())
+    if fmt == "json":
+        typer.echo(json.dumps(status_json(grid), indent=2))
+    else:
+        print_status(grid)
 
 
 @app.command()
@@ -182,6 +248,10 @@ def _save_traceback() -> Path | None:
 def main() -> None:
     import os
 
+    if os.environ.get("_HYPERDCM_PIPE_COMPLETE"):  # a TAB press asks for completions (the script's call)
+        from typer.completion import completion_init
+
+        completion_init()  # registers typer's bash/zsh/fish/powershell completers with click
     try:
         app(prog_name="hyperdcm-pipe")
     except HyperdcmError as exc:

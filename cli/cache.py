@@ -98,7 +98,7 @@ def verify(
             typer.echo(f"DAMAGED {e.stage}/{e.key}: " + "; ".join(problems))
             if not keep:
                 store.quarantine(e.stage, e.key)
-        else:
+        elif ctx.obj.verbosity >= 0:  # -q: damaged entries and the summary only
             typer.echo(f"ok      {e.stage}/{e.key[:12]} ({len(e.manifest['files'])} files)")
     typer.echo(f"{len(targets) - bad} ok, {bad} damaged" + ("" if keep or not bad else " (moved out; `run` rebuilds them)"))
     if bad:

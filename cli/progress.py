@@ -7,6 +7,7 @@ from types import TracebackType
 from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, SpinnerColumn, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 
+from cli.verbosity import Verbosity
 from pipeline.runner import PlanNode
 from pipeline.store import Entry
 
@@ -32,8 +33,13 @@ class _Task:
 
 
 class RichEvents:
-    def __init__(self, console: Console | None = None) -> None:
+    """Progress bars, a line per built entry and every warning, on stderr; with
+    ``Verbosity.QUIET`` none of them, the warnings counted for the summary instead."""
+
+    def __init__(self, console: Console | None = None, verbosity: Verbosity = Verbosity.NORMAL) -> None:
         self.console = console or Console(stderr=True)
+        self.quiet = verbosity <= Verbosity.QUIET
+        self.hidden: dict[str, int] = {}  #: entry key -> warnings not printed (quiet)
         self._progress = Progress(
             SpinnerColumn(),
             TextColumn("{task.description}"),
@@ -43,6 +49,7 @@ class RichEvents:
             TimeRemainingColumn(),
             console=self.console,
             transient=True,
+            disable=self.quiet,
         )
         self._tasks: dict[str, int] = {}
 
@@ -62,10 +69,26 @@ class RichEvents:
         tid = self._tasks.pop(node.key, None)
         if tid is not None:
             self._progress.remove_task(tid)
+        if self.quiet:
+            return
         how = "reused (built by another process)" if reused else f"built in {seconds:.1f}s"
         self._progress.console.print(
             f"[green]✓[/] {node.label} {entry.num_rows} rows, {human_bytes(entry.size_bytes)}, {how}  [dim]{node.key[:12]}[/]"
         )
 
     def warning(self, node: PlanNode, message: str) -> None:
+        if self.quiet:
+            self.hidden[node.key] = self.hidden.get(node.key, 0) + 1
+            return
         self._progress.console.print(f"[yellow]warning[/] {node.label}: {message}")
+
+    def hidden_warnings_note(self) -> str:
+        """One line for the warnings -q kept off the terminal ('' when none): never silently dropped."""
+        if not self.hidden:
+            return ""
+        n = sum(self.hidden.values())
+        keys = ", ".join(k[:12] for k in self.hidden)
+        return (
+            f"{n} warning{'s' if n > 1 else ''} not shown (-q); the entries' manifests keep them: "
+            f"hyperdcm-pipe cache show KEY for {keys}"
+        )

@@ -1,8 +1,15 @@
-"""Tables the commands print (rich)."""
+"""What `run --dry-run` and `status` print: rich tables for people, JSON for scripts.
+
+Both formats come from one computation (:class:`StatusGrid`, the plan's
+nodes), so they never disagree. The JSON keys are documented in the README
+("Output for scripts") and kept stable: new keys may be added, existing ones
+are not renamed or removed.
+"""
 
 from __future__ import annotations
 
-from collections import defaultdict
+from dataclasses import dataclass, field
+from typing import Any
 
 from rich.console import Console
 from rich.table import Table
@@ -11,6 +18,23 @@ from pipeline.errors import HyperdcmError
 from pipeline.runner import Plan, Runner
 
 console = Console()
+
+
+def plan_json(plan: Plan, store_location: str) -> dict[str, Any]:
+    """``run --dry-run --format json``: every entry of the plan in dependency order."""
+    entries = [
+        {
+            "stage": n.stage,
+            "scene": n.unit.scene,
+            "recording": n.unit.recording,
+            "key": n.key,
+            "status": n.status,
+            "reason": n.reason,
+        }
+        for n in plan.nodes
+    ]
+    misses = len(plan.misses())
+    return {"targets": list(plan.targets), "store": store_location, "entries": entries, "hits": len(entries) - misses, "misses": misses}
 
 
 def print_plan(plan: Plan) -> None:
@@ -25,32 +49,69 @@ def print_plan(plan: Plan) -> None:
     console.print(f"{len(plan.nodes) - misses} HIT, {misses} MISS")
 
 
-def print_status(runner: Runner) -> None:
+def print_plan_lines(plan: Plan, out: Console) -> None:
+    """``run -v``: one line per entry before building, cached or why it is built."""
+    for n in plan.nodes:
+        if n.status == "HIT":
+            out.print(f"[dim]cached[/] {n.label} [dim]{n.key[:12]}[/]")
+        else:
+            out.print(f"[yellow]build[/]  {n.label} [dim]{n.key[:12]}[/]: {n.reason}")
+
+
+@dataclass
+class StatusGrid:
+    store: str
+    stages: list[str]  #: dependency order
+    scenes: list[str]
+    #: (stage, scene) -> (entries built, entries the config asks for); planned scenes only
+    counts: dict[tuple[str, str], tuple[int, int]] = field(default_factory=dict)
+    #: scene -> why it could not be planned (e.g. a missing recording)
+    errors: dict[str, str] = field(default_factory=dict)
+
+
+def status_grid(runner: Runner) -> StatusGrid:
     registry = runner.registry
     order = registry.upstream_order(registry.names)
-    scenes = runner.config.scene_ids()
     runner.resolved_configs()  # a bad stage config is the user's error, not one scene's
-    cells: dict[tuple[str, str], str] = {}
-    for scene in scenes:
+    grid = StatusGrid(runner.store.location, list(order), list(runner.config.scene_ids()))
+    for scene in grid.scenes:
         try:
             nodes = runner.plan(order, [scene]).nodes
         except HyperdcmError as exc:
-            console.print(f"[red]scene {scene}[/]: {exc}")
-            for stage in order:
-                cells[(stage, scene)] = "[red]no data[/]"
+            grid.errors[scene] = str(exc)
             continue
-        counts: dict[str, list[int]] = defaultdict(lambda: [0, 0])
-        for n in nodes:
-            counts[n.stage][1] += 1
-            counts[n.stage][0] += n.status == "HIT"
         for stage in order:
-            hit, total = counts[stage]
-            colour = "green" if hit == total else ("yellow" if hit else "dim")
-            cells[(stage, scene)] = f"[{colour}]{hit}/{total}[/]"
-    table = Table(title=f"built recordings per stage and scene  (store {runner.store.root})")
+            mine = [n for n in nodes if n.stage == stage]
+            grid.counts[(stage, scene)] = (sum(n.status == "HIT" for n in mine), len(mine))
+    return grid
+
+
+def status_json(grid: StatusGrid) -> dict[str, Any]:
+    cells = []
+    for stage in grid.stages:
+        for scene in grid.scenes:
+            if (stage, scene) in grid.counts:
+                built, total = grid.counts[(stage, scene)]
+                cells.append({"stage": stage, "scene": scene, "built": built, "total": total})
+    errors = [{"scene": s, "error": e} for s, e in grid.errors.items()]
+    return {"store": grid.store, "stages": grid.stages, "scenes": grid.scenes, "cells": cells, "errors": errors}
+
+
+def print_status(grid: StatusGrid) -> None:
+    for scene, error in grid.errors.items():
+        console.print(f"[red]scene {scene}[/]: {error}")
+    table = Table(title=f"built recordings per stage and scene  (store {grid.store})")
     table.add_column("stage")
-    for scene in scenes:
+    for scene in grid.scenes:
         table.add_column(scene, justify="center")
-    for stage in order:
-        table.add_row(stage, *(cells[(stage, s)] for s in scenes))
+    for stage in grid.stages:
+        row = []
+        for scene in grid.scenes:
+            if scene in grid.errors:
+                row.append("[red]no data[/]")
+                continue
+            hit, total = grid.counts[(stage, scene)]
+            colour = "green" if hit == total else ("yellow" if hit else "dim")
+            row.append(f"[{colour}]{hit}/{total}[/]")
+        table.add_row(stage, *row)
     console.print(table)

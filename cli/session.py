@@ -6,6 +6,7 @@ import os
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from cli.verbosity import Verbosity
 from pipeline.config import LoadedConfig, find_config, load_config
 from pipeline.errors import ConfigError
 from pipeline.registry import StageRegistry
@@ -19,6 +20,7 @@ class Session:
     config_path: Path | None = None
     artifacts: Path | str | None = None  # a directory, or a URI such as s3://bucket/prefix
     overrides: list[str] = field(default_factory=list)
+    verbosity: Verbosity = Verbosity.NORMAL  # the global -q / -v
     _registry: StageRegistry | None = None
 
     @property

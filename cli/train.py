@@ -50,6 +50,7 @@ def train(
     train_over, project_over = split_overrides(set_ or [])
     session = ctx.obj
     session.overrides = project_over
+    quiet = quiet or session.verbosity < 0  # the global -q means what train -q does
     request = TrainRequest(
         config_path=session.config_path, artifacts=session.artifacts, project_overrides=tuple(project_over),
         method=method, scenes=tuple(scenes) if scenes else None, preset=preset, epochs_per_scene=epochs_per_scene,

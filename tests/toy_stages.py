@@ -4,7 +4,8 @@
 a recording); the others transform upstream tables. Every call of ``run`` is
 appended to the file named by $TOY_CALLS_LOG, so tests can count stage work
 across processes; $TOY_MARKER names a file touched halfway through
-``numbers``, so a test can kill a writer mid-entry.
+``numbers``, so a test can kill a writer mid-entry; $TOY_WARN=SCENE makes
+``numbers`` warn on that scene.
 """
 
 from __future__ import annotations
@@ -61,6 +62,8 @@ class NumbersStage(Stage[NumbersConfig]):
             yield pa.RecordBatch.from_pydict({"i": list(range(start, start + len(chunk))), "value": chunk}, schema=NUMBERS.arrow)
             ctx.progress.advance(len(chunk))
         ctx.report.count("values", len(values))
+        if os.environ.get("TOY_WARN") == ctx.unit.scene:
+            ctx.report.warn(f"numbers: {len(values)} values, a warning for the tests")
 
 
 class SquaresConfig(StageConfig):
