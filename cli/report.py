@@ -68,18 +68,24 @@ def report(
     runs: Annotated[Optional[list[str]], typer.Argument(help="Run directories, <store>/runs, or run ids; default: every run in the store.", show_default=False)] = None,
     out: Annotated[Path, typer.Option("--out", "-o", help="Folder for REPORT.md, REPORT.html and figures/.")] = Path("report"),
     no_store: Annotated[bool, typer.Option("--no-store", help="Do not read the artifact store (no embedding map).")] = False,
+    figure_format: Annotated[str, typer.Option("--figure-format", help="Comma-separated: png, svg, pdf. PNG is always written (the pages show it); SVG/PDF for papers and slides.")] = "png,svg",
 ) -> None:
     """Write the study report (Table I/II analogs, figures, provenance) from training runs' result files."""
     import sys
     import time
 
     from reporting import write_report
+    from reporting.style import parse_formats
 
+    try:
+        formats = parse_formats(figure_format)
+    except ValueError as exc:
+        raise typer.BadParameter(str(exc), param_hint="--figure-format") from None
     t0 = time.perf_counter()
     names = list(runs or [])
     store = None if no_store else _store_of(ctx)
     paths = resolve_runs(names, store)
     if store is None and not no_store:
         store = _store_around(paths)
-    md = write_report(paths, out, store=store, provenance={"command": " ".join(["hyperdcm-pipe", *sys.argv[1:]])})
+    md = write_report(paths, out, store=store, provenance={"command": " ".join(["hyperdcm-pipe", *sys.argv[1:]])}, figure_formats=formats)
     typer.echo(f"wrote {md} and {md.with_name('REPORT.html')} ({time.perf_counter() - t0:.1f} s)")

@@ -8,7 +8,8 @@
 * :mod:`reporting.tables`: Table I / Table II analogs and the forgetting metrics, mean ± std over
   seeds, a best per column only where it is separated from the runner-up;
 * :mod:`reporting.summary`: the plain-language paragraph, in the decisions' words;
-* :mod:`reporting.figures`: matplotlib PNGs (Agg); :mod:`reporting.embeddings` and
+* :mod:`reporting.figures`: matplotlib figures (Agg) as PNG + SVG/PDF, styled by
+  :mod:`reporting.style`; :mod:`reporting.embeddings` and
   :mod:`hyperbolic.maps` feed the embedding map;
 * :mod:`reporting.document` / :mod:`reporting.render`: one block list, rendered to
   Markdown and self-contained HTML, written atomically;

@@ -40,6 +40,8 @@ class Figure:
     path: str  #: relative to the report's folder
     caption: str
     alt: str = ""  #: a short text for the image itself (the caption follows it)
+    #: the same figure in other formats (SVG, PDF), relative to the report's folder
+    alternates: list[str] = field(default_factory=list)
 
 
 @dataclass(frozen=True)

@@ -3,6 +3,7 @@
 The Markdown references the PNGs by relative path (so it reads well in a
 repository browser next to its ``figures/`` folder); the HTML inlines them
 as base64 data URIs, so the one file can be mailed or archived alone. Both
+link each figure's SVG/PDF files (for papers and slides) beside it. Both
 are written to a temporary file in the target folder and renamed into place:
 an interrupted report leaves the previous REPORT.md, never half of a new one.
 """
@@ -66,13 +67,18 @@ def _md_block(b: Block) -> str:
             lines += ["", f"*{_md_text(b.caption)}*"]
         return "\n".join(lines)
     if isinstance(b, Figure):
-        return f"![{_md_text(b.alt or b.path)}]({b.path})\n\n*{_md_text(b.caption)}*"
+        return f"![{_md_text(b.alt or b.path)}]({b.path})\n\n*{_md_text(b.caption)}*{_md_alternates(b)}"
     if isinstance(b, Code):
         return f"```{b.lang}\n{b.text.rstrip()}\n```"
     if isinstance(b, Details):
         inner = "\n\n".join(_md_block(x) for x in b.blocks)
         return f"<details><summary>{html.escape(b.summary)}</summary>\n\n{inner}\n\n</details>"
     raise TypeError(f"unknown block {type(b).__name__}")
+
+
+def _md_alternates(b: Figure) -> str:
+    links = ", ".join(f"[{Path(p).suffix.lstrip('.').upper()}]({p})" for p in b.alternates)
+    return f" Also as {links}." if links else ""
 
 
 def render_markdown(doc: Document) -> str:
@@ -116,7 +122,10 @@ def _html_block(b: Block, base: Path) -> str:
         return f"<table>{cap}<thead><tr>{head}</tr></thead><tbody>{body}</tbody></table>"
     if isinstance(b, Figure):
         src = _data_uri(base / b.path)
-        return f'<figure><img src="{src}" alt="{html.escape(b.alt or b.path)}"><figcaption class="caption">{_inline(b.caption)}</figcaption></figure>'
+        # the PNG is inlined (the page stays one file); the vector files are linked beside it
+        links = ", ".join(f'<a href="{html.escape(p)}">{Path(p).suffix.lstrip(".").upper()}</a>' for p in b.alternates)
+        also = f" Also as {links}." if links else ""
+        return f'<figure><img src="{src}" alt="{html.escape(b.alt or b.path)}"><figcaption class="caption">{_inline(b.caption)}{also}</figcaption></figure>'
     if isinstance(b, Code):
         return f"<pre><code>{html.escape(b.text.rstrip())}</code></pre>"
     if isinstance(b, Details):

@@ -1,12 +1,12 @@
-"""``write_report``: the study report (REPORT.md, a self-contained REPORT.html, PNG figures) from result files.
+"""``write_report``: the study report (REPORT.md, a self-contained REPORT.html, figures as PNG plus SVG/PDF) from result files.
 
 Order of work: load and validate the runs (:mod:`reporting.collect`, which
 raises before anything is written), compute the tables, draw the figures
-into ``<out>/figures/`` (each PNG atomically), then write REPORT.html and
+into ``<out>/figures/`` (each file atomically), then write REPORT.html and
 last REPORT.md, both atomically. A rerun overwrites all of them and removes
 a figure of a previous report that this one no longer draws (say the
-embedding map when no store is given), so the folder never shows a stale
-figure as current.
+embedding map when no store is given, or an SVG when only PDFs are asked
+for now), so the folder never shows a stale figure as current.
 """
 
 from __future__ import annotations
@@ -24,6 +24,7 @@ from reporting.document import Bullets, Code, Details, Document, Figure, Heading
 from reporting.paper import PAPER_METHODS, PAPER_TABLE_I, PAPER_TABLE_I_COLUMNS, PAPER_TABLE_II, TABLE_I_SOURCE, TABLE_II_SOURCE
 from reporting.provenance import caller_value, machine, now_utc, package_versions, run_config
 from reporting.render import render_html, render_markdown, write_atomic
+from reporting.style import DEFAULT_FIGURE_FORMATS, FIGURE_FORMATS
 from reporting.statistics import BOOTSTRAP_SEED, EQUIVALENCE_MARGIN, LEVEL, MIN_PAIRS, RESAMPLES, binomial_std
 from reporting.summary import summary_paragraph
 from reporting.tables import ResultTable, comparisons, sr_matrix, table_forgetting, table_one, table_relative, table_two
@@ -31,8 +32,8 @@ from reporting.tables import ResultTable, comparisons, sr_matrix, table_forgetti
 REPORT_MD = "REPORT.md"
 REPORT_HTML = "REPORT.html"
 FIG_DIR = "figures"
-#: every figure a report may draw; the ones not drawn this time are removed from FIG_DIR
-FIGURE_FILES = ("forgetting.png", "sr_seen.png", "gc_cosine.png", "training_cost.png", "embeddings.png", "waypoints.png", "memory.png")
+#: every figure a report may draw (file stems); the files not written this time are removed from FIG_DIR
+FIGURE_STEMS = ("forgetting", "sr_seen", "gc_cosine", "training_cost", "embeddings", "waypoints", "memory")
 
 
 #: marks a number computed without an evaluation that had no SR (zero test cases)
@@ -227,8 +228,8 @@ def _table_two_blocks(study: Study, t2: ResultTable | None, missing: list[RunRec
     return blocks
 
 
-def _figure_blocks(study: Study, out_dir: Path, store: ArtifactStore | None) -> tuple[list[Any], set[str]]:
-    """Draw every figure that the inputs allow; a note for each that cannot be drawn."""
+def _figure_blocks(study: Study, out_dir: Path, store: ArtifactStore | None, formats: Sequence[str]) -> tuple[list[Any], set[str]]:
+    """Draw every figure that the inputs allow; a note for each that cannot be drawn. Returns the file names written."""
     blocks: list[Any] = [Heading("Figures")]
     written: set[str] = set()
     if importlib.util.find_spec("matplotlib") is None:
@@ -239,34 +240,35 @@ def _figure_blocks(study: Study, out_dir: Path, store: ArtifactStore | None) -> 
 
     fig_dir = out_dir / FIG_DIR
 
-    def add(title: str, name: str, caption: str | None, note: str) -> None:
+    def add(title: str, stem: str, drawn: F.Drawn | None, note: str, extra: str = "") -> None:
         blocks.append(Heading(title, 3))
-        if caption is None:
+        if drawn is None:
             blocks.append(Paragraph(f"Not drawn: {note}"))
-        else:
-            written.add(name)
-            blocks.append(Figure(f"{FIG_DIR}/{name}", caption, alt=title))
+            return
+        paths = [p.relative_to(out_dir).as_posix() for p in F.save(drawn, fig_dir / stem, formats)]
+        written.update(Path(p).name for p in paths)
+        png = f"{FIG_DIR}/{stem}.png"
+        blocks.append(Figure(png, drawn.caption + extra, alt=title, alternates=[p for p in paths if p != png]))
 
-    add("Forgetting curves", "forgetting.png", F.forgetting_curves(study, fig_dir / "forgetting.png"), "")
-    add("SR(1~X) per stage", "sr_seen.png", F.sr_seen_curves(study, fig_dir / "sr_seen.png"), "")
-    add("Goal-conditioned cosine similarity (Fig. 5 analog)", "gc_cosine.png", F.gc_cosine(study, fig_dir / "gc_cosine.png"), "")
+    add("Forgetting curves", "forgetting", F.forgetting_curves(study), "")
+    add("SR(1~X) per stage", "sr_seen", F.sr_seen_curves(study), "")
+    add("Goal-conditioned cosine similarity (Fig. 5 analog)", "gc_cosine", F.gc_cosine(study), "")
     add(
-        "Training cost per stage (Fig. 6 analog)", "training_cost.png",
-        F.training_cost(study, fig_dir / "training_cost.png"), "neither a `joint` nor a `hyp` run is among the complete runs.",
+        "Training cost per stage (Fig. 6 analog)", "training_cost",
+        F.training_cost(study), "neither a `joint` nor a `hyp` run is among the complete runs.",
     )  # fmt: skip
     if store is None:
-        add("Scene embeddings (Fig. 2 analog)", "embeddings.png", None, "no artifact store was given (pass `--artifacts DIR` or run inside the project), so the embeddings cannot be read.")
+        add("Scene embeddings (Fig. 2 analog)", "embeddings", None, "no artifact store was given (pass `--artifacts DIR` or run inside the project), so the embeddings cannot be read.")
     else:
         try:
             emb = load_embeddings(store, study)
         except HyperdcmError as exc:
-            add("Scene embeddings (Fig. 2 analog)", "embeddings.png", None, str(exc))
+            add("Scene embeddings (Fig. 2 analog)", "embeddings", None, str(exc))
         else:
-            cap = F.embedding_map(emb, fig_dir / "embeddings.png")
             keys = "; ".join(f"{s}: {', '.join(k[:12] for k in p.keys)}" for s, p in emb.scenes.items())
-            add("Scene embeddings (Fig. 2 analog)", "embeddings.png", f"{cap} project entries: {keys}." + (" " + " ".join(n + "." for n in emb.notes) if emb.notes else ""), "")
+            add("Scene embeddings (Fig. 2 analog)", "embeddings", F.embedding_map(emb), "", f" project entries: {keys}." + (" " + " ".join(n + "." for n in emb.notes) if emb.notes else ""))
     add(
-        "Predicted vs true waypoints (Fig. 4 analog)", "waypoints.png", F.waypoints(study, fig_dir / "waypoints.png"),
+        "Predicted vs true waypoints (Fig. 4 analog)", "waypoints", F.waypoints(study),
         "no complete `none` or `hyp` run has predictions.parquet rows for the final stage.",
     )  # fmt: skip
     items, notes = [], []
@@ -277,12 +279,11 @@ def _figure_blocks(study: Study, out_dir: Path, store: ArtifactStore | None) -> 
                 items.append((g, g.runs[0], summary))
             elif note:
                 notes.append(note)
-    cap = F.memory_composition(items, study.scenes, fig_dir / "memory.png") if items else None
-    if cap is not None:
-        cap += " Drawn for the lowest seed of each method: " + ", ".join(f"`{r.run_id}`" for _, r, _ in items) + "."
-    if cap is not None and notes:
-        cap += " Not shown: " + "; ".join(notes) + "."
-    add("Replay memory composition", "memory.png", cap, "; ".join(notes) if notes else f"no complete run of a replay method ({', '.join(MEMORY_METHODS)}).")
+    memory = F.memory_composition(items, study.scenes) if items else None
+    extra = " Drawn for the lowest seed of each method: " + ", ".join(f"`{r.run_id}`" for _, r, _ in items) + "."
+    if notes:
+        extra += " Not shown: " + "; ".join(notes) + "."
+    add("Replay memory composition", "memory", memory, "; ".join(notes) if notes else f"no complete run of a replay method ({', '.join(MEMORY_METHODS)}).", extra)
     return blocks, written
 
 
@@ -327,13 +328,21 @@ def _provenance_blocks(study: Study, out_dir: Path, provenance: Mapping[str, Any
     return blocks
 
 
-def write_report(runs: Sequence[Path], out_dir: Path, store: ArtifactStore | None = None, provenance: dict | None = None) -> Path:
-    """Write REPORT.md, REPORT.html and figures/*.png for ``runs`` into ``out_dir``; return REPORT.md's path.
+def write_report(
+    runs: Sequence[Path],
+    out_dir: Path,
+    store: ArtifactStore | None = None,
+    provenance: dict | None = None,
+    figure_formats: Sequence[str] = DEFAULT_FIGURE_FORMATS,
+) -> Path:
+    """Write REPORT.md, REPORT.html and figures/ for ``runs`` into ``out_dir``; return REPORT.md's path.
 
     ``runs``: run directories or folders of them (``<store>/runs``). ``store``:
     the artifact store, for the embedding map (skipped with a note without
     it). ``provenance``: extra key/values for the provenance section (the
-    demo passes its command line and total wall time). Raises
+    demo passes its command line and total wall time). ``figure_formats``:
+    any of png, svg, pdf (see :func:`reporting.style.parse_formats`); PNG is
+    always written, the pages show it. Raises
     :class:`reporting.errors.ReportError` (before writing anything) for paths
     that are not runs, mixed scene orders, or when no run is complete.
     """
@@ -367,13 +376,14 @@ def write_report(runs: Sequence[Path], out_dir: Path, store: ArtifactStore | Non
     if not hyps:
         doc.add(Paragraph("No complete `hyp` run, so there are no paired comparisons of it."))
     doc.add(*_table_two_blocks(study, t2, no_online))
-    fig_blocks, written = _figure_blocks(study, out_dir, store)
+    fig_blocks, written = _figure_blocks(study, out_dir, store, figure_formats)
     doc.add(*fig_blocks)
     doc.add(*_incomplete_blocks(study))
     doc.add(*_provenance_blocks(study, out_dir, provenance, started, time.perf_counter() - t0, store))
-    for name in FIGURE_FILES:
-        if name not in written:
-            (out_dir / FIG_DIR / name).unlink(missing_ok=True)
+    for stem in FIGURE_STEMS:
+        for fmt in FIGURE_FORMATS:
+            if f"{stem}.{fmt}" not in written:
+                (out_dir / FIG_DIR / f"{stem}.{fmt}").unlink(missing_ok=True)
     write_atomic(out_dir / REPORT_HTML, render_html(doc, out_dir))
     md = out_dir / REPORT_MD
     write_atomic(md, render_markdown(doc))

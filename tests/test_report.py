@@ -305,19 +305,167 @@ def test_table_two_from_online_results_and_runs_without(study: dict[str, Any]) -
         assert study["runs"]["joint", seed].name in section  # listed as having no online results
 
 
-def test_figures_are_pngs_and_html_inlines_them(study: dict[str, Any]) -> None:
+FIGURES = ["forgetting", "sr_seen", "gc_cosine", "training_cost", "embeddings", "waypoints", "memory"]
+SVG_NS = "{http://www.w3.org/2000/svg}"
+#: an axis label that every figure shows, with its unit
+UNIT_LABELS = {
+    "forgetting": "SR (%)",
+    "sr_seen": "SR(1~X) (%), mean over scenes seen",
+    "gc_cosine": "GC waypoint cosine similarity (-1 to 1)",
+    "training_cost": "training time in the stage (s)",
+    "embeddings": "PC 1 of z (R-GCN embedding units)",
+    "waypoints": "forward (waypoint spacings)",
+    "memory": "items (count)",
+}
+
+
+def test_figures_are_png_and_svg_and_html_inlines_the_pngs(study: dict[str, Any]) -> None:
     out: Path = study["out"]
     text = study["text"]
-    names = ["forgetting.png", "sr_seen.png", "gc_cosine.png", "training_cost.png", "embeddings.png", "waypoints.png", "memory.png"]
     html = (out / "REPORT.html").read_text()
-    for n in names:
-        p = out / "figures" / n
-        assert p.read_bytes()[:8] == PNG_MAGIC, n
-        assert f"](figures/{n})" in text, n
-    assert html.count('src="data:image/png;base64,') == len(names)
+    for n in FIGURES:
+        assert (out / "figures" / f"{n}.png").read_bytes()[:8] == PNG_MAGIC, n
+        assert (out / "figures" / f"{n}.svg").read_bytes().lstrip().startswith(b"<?xml"), n
+        assert not (out / "figures" / f"{n}.pdf").exists()  # not asked for
+        assert f"](figures/{n}.png)" in text and f"[SVG](figures/{n}.svg)" in text, n
+        assert f'<a href="figures/{n}.svg">SVG</a>' in html, n
+    assert html.count('src="data:image/png;base64,') == len(FIGURES)
     assert 'src="figures/' not in html
     assert "<table>" in html and "<strong>" in html
     assert not list(out.glob(".*.tmp")) and not list((out / "figures").glob(".*"))
+
+
+def _svg_texts(path: Path) -> list[tuple[str, float]]:
+    """(text, font size in pt) of every <text> element: matplotlib's SVG user unit is the point."""
+    import xml.etree.ElementTree as ET
+
+    out = []
+    for el in ET.parse(path).getroot().iter(f"{SVG_NS}text"):
+        size = re.search(r"font[^;]*?([\d.]+)px", el.get("style", ""))
+        assert size, el.attrib
+        out.append(("".join(el.itertext()), float(size.group(1))))
+    return out
+
+
+def test_svg_figures_keep_text_with_units_at_readable_sizes_at_text_width(study: dict[str, Any]) -> None:
+    import xml.etree.ElementTree as ET
+
+    from reporting.style import MIN_FONT_PT, TEXT_WIDTH_IN
+
+    for n in FIGURES:
+        path = study["out"] / "figures" / f"{n}.svg"
+        root = ET.parse(path).getroot()
+        width_pt = float(root.get("width", "0").removesuffix("pt"))
+        assert 0 < width_pt <= TEXT_WIDTH_IN * 72 + 1, (n, width_pt)  # printed at text width: fonts as set
+        texts = _svg_texts(path)
+        assert UNIT_LABELS[n] in [t for t, _ in texts], (n, sorted({t for t, _ in texts})[:40])
+        small = [(t, pt) for t, pt in texts if pt < MIN_FONT_PT]
+        assert not small, (n, small)
+
+
+def test_every_axis_label_names_its_unit(study: dict[str, Any]) -> None:
+    for n, drawn in _drawn(study).items():
+        labels = [lab for ax in drawn.fig.axes for lab in (ax.get_xlabel(), ax.get_ylabel()) if lab]
+        assert any(ax.get_xlabel() for ax in drawn.fig.axes) and any(ax.get_ylabel() for ax in drawn.fig.axes), n
+        assert all(re.search(r"\(.+\)", lab) for lab in labels), (n, labels)
+        _close(drawn)
+
+
+def _drawn(study: dict[str, Any]) -> dict[str, Any]:
+    from reporting import figures as F
+    from reporting.collect import load_run, load_study, memory_summary
+    from reporting.embeddings import load_embeddings
+
+    s = load_study(list(study["runs"].values()))
+    hyp = load_run(study["runs"]["hyp", 0])
+    summary, _ = memory_summary(hyp)
+    group = next(g for g in s.groups if g.method == "hyp")
+    return {
+        "forgetting": F.forgetting_curves(s),
+        "sr_seen": F.sr_seen_curves(s),
+        "gc_cosine": F.gc_cosine(s),
+        "training_cost": F.training_cost(s),
+        "embeddings": F.embedding_map(load_embeddings(study["store"], s)),
+        "waypoints": F.waypoints(s),
+        "memory": F.memory_composition([(group, hyp, summary)], s.scenes),
+    }
+
+
+def _close(drawn: Any) -> None:
+    import matplotlib.pyplot as plt
+
+    plt.close(drawn.fig)
+
+
+def _wcag_contrast(hex_a: str, hex_b: str) -> float:
+    """WCAG 2.1 contrast ratio (L1 + 0.05) / (L2 + 0.05) of two sRGB colours."""
+
+    def luminance(h: str) -> float:
+        def lin(c: float) -> float:
+            return c / 12.92 if c <= 0.04045 else ((c + 0.055) / 1.055) ** 2.4
+
+        r, g, b = (lin(int(h.lstrip("#")[i : i + 2], 16) / 255) for i in (0, 2, 4))
+        return 0.2126 * r + 0.7152 * g + 0.0722 * b
+
+    hi, lo = sorted((luminance(hex_a), luminance(hex_b)), reverse=True)
+    return (hi + 0.05) / (lo + 0.05)
+
+
+def test_palette_is_visible_on_white_and_the_figures_use_it(study: dict[str, Any]) -> None:
+    from matplotlib.colors import to_hex
+
+    from reporting.style import MIN_CONTRAST, PALETTE
+
+    assert MIN_CONTRAST >= 3.0  # WCAG 2.1 SC 1.4.11 (graphical objects)
+    assert len(set(PALETTE)) == len(PALETTE) >= 5
+    for c in PALETTE:
+        assert _wcag_contrast(c, "#FFFFFF") >= MIN_CONTRAST, c
+    assert _wcag_contrast("#F0E442", "#FFFFFF") < MIN_CONTRAST  # Okabe-Ito's yellow, rightly left out
+    drawn = _drawn(study)
+    for n, d in drawn.items():  # every line, bar, band and point drawn takes its colour from the palette
+        axes = d.fig.axes
+        used = {to_hex(line.get_color()) for ax in axes for line in ax.get_lines()}
+        used |= {to_hex(p.get_facecolor()) for ax in axes for p in ax.patches if p.get_fill()}
+        used |= {to_hex(c.get_facecolor()[0]) for ax in axes for c in ax.collections if len(c.get_facecolor())}
+        assert used and {u.upper() for u in used} <= set(PALETTE), (n, used)
+    for d in drawn.values():
+        _close(d)
+
+
+def test_titles_overlap_nothing_and_nothing_is_cut_off(study: dict[str, Any]) -> None:
+    drawn = _drawn(study)
+    for n, d in drawn.items():
+        fig = d.fig
+        fig.canvas.draw()
+        renderer = fig.canvas.get_renderer()
+        boxes = [ax.title.get_window_extent(renderer) for ax in fig.axes if ax.get_title()]
+        # everything an axes draws: its title, tick labels and axis labels (ticks out of view are not drawn)
+        boxes += [ax.get_tightbbox(renderer) for ax in fig.axes if ax.axison]
+        if n == "waypoints":
+            assert fig._suptitle is not None and len([ax for ax in fig.axes if ax.get_title()]) == len(SCENES)
+        if fig._suptitle is not None:
+            sup = fig._suptitle.get_window_extent(renderer)
+            assert not any(sup.overlaps(b) for b in boxes), n
+        titles = [ax.title.get_window_extent(renderer) for ax in fig.axes if ax.get_title()]
+        assert not any(a.overlaps(b) for i, a in enumerate(titles) for b in titles[i + 1 :]), n
+        page = fig.bbox.padded(1.0)  # nothing cut off at the figure's edge
+        assert all(page.x0 <= b.x0 and b.x1 <= page.x1 and page.y0 <= b.y0 and b.y1 <= page.y1 for b in boxes), n
+        _close(d)
+
+
+def test_figure_formats_pdf_and_stale_svgs_go(study: dict[str, Any], tmp_path: Path) -> None:
+    import shutil
+
+    from reporting import write_report
+
+    out = tmp_path / "rep"
+    shutil.copytree(study["out"], out)
+    runs = study["runs"]
+    write_report(list(runs.values()), out, store=study["store"], figure_formats=("png", "pdf"))
+    for n in FIGURES:
+        assert (out / "figures" / f"{n}.pdf").read_bytes()[:5] == b"%PDF-", n
+        assert (out / "figures" / f"{n}.png").exists() and not (out / "figures" / f"{n}.svg").exists(), n
+    assert "[PDF](figures/forgetting.pdf)" in (out / "REPORT.md").read_text()
 
 
 def test_incomplete_runs_and_provenance_are_listed(study: dict[str, Any]) -> None:
@@ -344,7 +492,7 @@ def test_rerun_overwrites_and_drops_stale_figures(study: dict[str, Any], tmp_pat
     md = write_report([runs["none", 0], runs["hyp", 0]], out)  # no store: no embedding map
     text = md.read_text()
     assert "no artifact store was given" in text
-    assert not (out / "figures" / "embeddings.png").exists()
+    assert not (out / "figures" / "embeddings.png").exists() and not (out / "figures" / "embeddings.svg").exists()
     assert "| `none` | 1 |" in text  # one seed now: mean only, no std
     row = next(r for r in _table_rows(text, "## Table I analog")[1:] if r[1] == "`none`")
     assert _unbold(row[3])[0] == "70.0"
@@ -423,8 +571,11 @@ def test_tangent_pca_disk_keeps_distances_from_the_karcher_mean_of_planar_points
 def test_cli_report_command(study: dict[str, Any], tmp_path: Path) -> None:
     runs = study["runs"]
     out = tmp_path / "cli-report"
-    args = ["report", *(str(p) for p in runs.values()), "--out", str(out)]
+    args = ["report", *(str(p) for p in runs.values()), "--out", str(out), "--figure-format", "svg,pdf"]
     proc = run_cli(args, tmp_path, check=True)
+    assert {p.suffix for p in (out / "figures").glob("embeddings.*")} == {".png", ".svg", ".pdf"}  # PNG always
+    bad_format = run_cli([*args[:-1], "png,eps"], tmp_path)
+    assert bad_format.returncode == 2 and "eps" in bad_format.stderr
     assert "wrote" in proc.stdout and (out / "REPORT.md").exists() and (out / "REPORT.html").exists()
     text = (out / "REPORT.md").read_text()
     assert "hyperdcm-pipe report" in text  # the command line in the provenance
