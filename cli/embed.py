@@ -138,11 +138,12 @@ def plot(
     xy_h, _ = tangent_pca_disk(x, c)
 
     fig, axes = plt.subplots(1, 3, figsize=(16, 5.2))
-    cmap = plt.get_cmap("tab10")
+    from reporting.style import colour  # the report's colour-blind-safe palette, >= 3:1 on white
+
     for k, s in enumerate(names):
         m = lab == k
-        axes[0].scatter(xy_e[m, 0], xy_e[m, 1], s=7, alpha=0.6, color=cmap(k % 10), label=f"scene {s}")
-        axes[1].scatter(xy_h[m, 0], xy_h[m, 1], s=7, alpha=0.6, color=cmap(k % 10), label=f"scene {s}")
+        axes[0].scatter(xy_e[m, 0], xy_e[m, 1], s=7, alpha=0.6, color=colour(k), label=f"scene {s}")
+        axes[1].scatter(xy_h[m, 0], xy_h[m, 1], s=7, alpha=0.6, color=colour(k), label=f"scene {s}")
     axes[0].set_title(f"Euclidean z (PCA)\nseparation across/within = {sep_e:.3f}")
     axes[0].set_aspect("equal", adjustable="datalim")
     r = 1.0 / np.sqrt(c)
@@ -155,7 +156,7 @@ def plot(
     bins = np.linspace(0.0, r, 41)
     for k, s in enumerate(names):
         norms = np.linalg.norm(data[s]["ball"].astype(np.float64), axis=1)
-        axes[2].hist(norms, bins=bins, histtype="step", lw=1.5, color=cmap(k % 10), label=f"{s} (n={len(norms)}, empty {data[s]['empty']})")
+        axes[2].hist(norms, bins=bins, histtype="step", lw=1.5, color=colour(k), label=f"{s} (n={len(norms)}, empty {data[s]['empty']})")
     axes[2].axvline(r, color="black", lw=0.8, ls="--")
     axes[2].set_xlabel("|ball| (boundary at 1/sqrt(c), dashed)")
     axes[2].set_ylabel("frames")
