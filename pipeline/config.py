@@ -7,11 +7,12 @@ keys; errors come out as one line naming the file and the dotted field.
 
 from __future__ import annotations
 
+import fnmatch
 import glob
 import os
 import sys
 from collections.abc import Mapping, Sequence
-from pathlib import Path
+from pathlib import Path, PurePosixPath
 from typing import Any, Literal, Optional
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
@@ -52,11 +53,24 @@ class StoreSettings(_Strict):
     s3_region: Optional[str] = None
 
 
+class RecordingSettings(_Strict):
+    """Stage settings for the recordings of a scene that ``match`` names."""
+
+    # a glob matched against the recording as listed (after expansion, relative to the config file) and
+    # against its file name: "stereo_*.bag", "data/A/run2.mcap"
+    match: str = Field(min_length=1)
+    stages: dict[str, dict[str, Any]] = Field(default_factory=dict)
+
+
 class SceneConfig(_Strict):
     # Files or directories; relative paths are relative to the config file,
     # and glob patterns expand (sorted) when the pipeline plans.
     recordings: list[str] = Field(min_length=1)
     description: str = ""
+    # layered over [stages.X] for this scene's recordings, then the matching per_recording tables in order;
+    # they enter only those recordings' entry keys
+    stages: dict[str, dict[str, Any]] = Field(default_factory=dict)
+    per_recording: list[RecordingSettings] = Field(default_factory=list)
 
 
 class ProjectConfig(_Strict):
@@ -188,8 +202,34 @@ class LoadedConfig:
                 out.append((item, full))
         return out
 
-    def stage_settings(self, stage: str) -> dict[str, Any]:
-        return dict(self.config.stages.get(stage, {}))
+    def stage_settings(self, stage: str, scene: str | None = None, recording: str | None = None) -> dict[str, Any]:
+        """``[stages.<stage>]``, with the scene's and the matching per-recording tables layered on top."""
+        out = dict(self.config.stages.get(stage, {}))
+        if scene is None:
+            return out
+        sc = self.config.scenes[scene]
+        out.update(sc.stages.get(stage, {}))
+        if recording is not None:
+            for table in sc.per_recording:
+                if recording_matches(table.match, recording):
+                    out.update(table.stages.get(stage, {}))
+        return out
+
+    def settings_origin(self, stage: str, scene: str, recording: str | None = None) -> str:
+        """Where a unit's settings of ``stage`` come from, for error messages."""
+        sc = self.config.scenes[scene]
+        parts = [f"stages.{stage}"]
+        if stage in sc.stages:
+            parts.append(f"scenes.{scene}.stages.{stage}")
+        for i, table in enumerate(sc.per_recording):
+            if recording is not None and stage in table.stages and recording_matches(table.match, recording):
+                parts.append(f"scenes.{scene}.per_recording[{i}] (match = {table.match!r})")
+        return " + ".join(parts)
+
+
+def recording_matches(pattern: str, recording: str) -> bool:
+    """A per-recording table's ``match`` against a recording as listed: the whole path or the file name."""
+    return fnmatch.fnmatchcase(recording, pattern) or fnmatch.fnmatchcase(PurePosixPath(recording).name, pattern)
 
 
 def load_config(path: Path | None, overrides: Sequence[str] = (), stage_names: Sequence[str] = ()) -> LoadedConfig:
@@ -205,4 +245,12 @@ def load_config(path: Path | None, overrides: Sequence[str] = (), stage_names: S
         raise ConfigError(
             f"{where}: unknown stage '[stages.{unknown[0]}]'; known stages: {', '.join(stage_names)}"
         )
+    for scene_id, sc in cfg.scenes.items():
+        tables = [(f"scenes.{scene_id}.stages", sc.stages)] + [
+            (f"scenes.{scene_id}.per_recording[{i}].stages", t.stages) for i, t in enumerate(sc.per_recording)
+        ]
+        for prefix, table in tables:
+            bad = [s for s in table if stage_names and s not in stage_names]
+            if bad:
+                raise ConfigError(f"{where}: unknown stage '{prefix}.{bad[0]}'; known stages: {', '.join(stage_names)}")
     return LoadedConfig(cfg, path, data)

@@ -109,20 +109,25 @@ class Runner:
         self.digests = digests or FileDigests()
         # where MISS entries are computed; keys, locks and commits stay here
         self.executor: Executor = executor or LocalExecutor()
-        self._configs: dict[str, tuple[StageConfig, dict[str, Any]]] = {}
+        self._configs: dict[tuple[str, str], tuple[StageConfig, dict[str, Any]]] = {}
         self._latest_cache: dict[str, list[Entry]] = {}
 
     # ---- configs --------------------------------------------------------
-    def stage_config(self, name: str) -> tuple[StageConfig, dict[str, Any]]:
-        if name not in self._configs:
+    def stage_config(
+        self, name: str, scene: str | None = None, recording: str | None = None
+    ) -> tuple[StageConfig, dict[str, Any]]:
+        """A stage's validated config: the project's, or one unit's with its scene/recording tables on top."""
+        settings = self.config.stage_settings(name, scene, recording)
+        cache_key = (name, repr(sorted(settings.items())))
+        if cache_key not in self._configs:
             stage = self.registry.stage(name)
-            settings = self.config.stage_settings(name)
             try:
                 cfg = stage.config_model.model_validate(settings)
             except ValidationError as exc:
-                raise ConfigError(format_validation_error(exc, self.config.where, f"stages.{name}")) from None
-            self._configs[name] = (cfg, cfg.keyed_dump())
-        return self._configs[name]
+                where = f"stages.{name}" if scene is None else self.config.settings_origin(name, scene, recording)
+                raise ConfigError(format_validation_error(exc, self.config.where, where)) from None
+            self._configs[cache_key] = (cfg, cfg.keyed_dump())
+        return self._configs[cache_key]
 
     def resolved_configs(self) -> dict[str, dict[str, Any]]:
         return {name: self.stage_config(name)[0].model_dump(mode="json") for name in self.registry.names}
@@ -144,7 +149,7 @@ class Runner:
                 source: SourceFile | None = None
                 for name in order:
                     stage = self.registry.stage(name)
-                    cfg, cfg_dict = self.stage_config(name)
+                    cfg, cfg_dict = self.stage_config(name, scene, label)
                     inputs = {dep: built[dep] for dep in stage.inputs}
                     if stage.reads_source and source is None:
                         source = self._source(path)

@@ -19,6 +19,7 @@ from typing import TYPE_CHECKING, Any, ClassVar, Generic, Protocol, TypeVar
 import pyarrow as pa
 from pydantic import BaseModel, ConfigDict, Field
 
+from pipeline.plain import count_value, plain
 from schemas.table import TableSchema
 
 if TYPE_CHECKING:
@@ -108,13 +109,13 @@ class StageReport:
     info: dict[str, Any] = field(default_factory=dict)
 
     def count(self, name: str, n: int = 1) -> None:
-        self.counters[name] = self.counters.get(name, 0) + n
+        self.counters[name] = self.counters.get(name, 0) + count_value(n)
 
     def warn(self, message: str) -> None:
         self.warnings.append(message)
 
     def as_dict(self) -> dict[str, Any]:
-        return {"counters": dict(self.counters), "warnings": list(self.warnings), "info": dict(self.info)}
+        return plain({"counters": self.counters, "warnings": self.warnings, "info": self.info})
 
 
 class Progress(Protocol):

@@ -34,7 +34,7 @@ def scene() -> Scene:
 @pytest.fixture(scope="module")
 def base(tmp_path_factory: pytest.TempPathFactory, scene: Scene) -> tuple[Path, Decoded]:
     path = write_mcap(tmp_path_factory.mktemp("base") / "scene.mcap", scene)
-    return path, decode(path)
+    return path, decode(path, pose_pairing="nearest")  # the reference checks nearest pairing pose by pose
 
 
 def _pose_close(a: Decoded, b: Decoded) -> None:
@@ -89,7 +89,7 @@ def test_ros2_db3_and_ros1_bag_give_identical_frames(base: tuple[Path, Decoded],
     path, ref = base
     db3 = mcap_to_db3(path, tmp_path / "bag2")
     for source in (db3, db3.parent, mcap_to_ros1(path, tmp_path / "scene.bag"), mcap_to_ros1(path, tmp_path / "lz4.bag", "lz4")):
-        out = decode(source)
+        out = decode(source, pose_pairing="nearest")
         assert out.report.info["format"] == "rosbag"
         assert out.table.equals(ref.table), source
         assert out.warnings == []
@@ -166,13 +166,15 @@ def test_interpolated_poses_header_timestamps_and_yaw_offset(scene: Scene, tmp_p
     hdr = decode(path, timestamp_source="header")
     assert np.array_equal(np.array(hdr.col("timestamp_ns")), np.array(decode(path).col("timestamp_ns")) + 5_000_000)
     plain = decode(path, trajectory_split="none")
-    off = decode(path, yaw_offset=math.pi, trajectory_split="none")
+    # turned around, the robot drives backwards: the motion check would stop decode, so it only warns here
+    off = decode(path, yaw_offset=math.pi, trajectory_split="none", motion_check="warn")
+    assert any("implausible motion" in w and "backwards" in w for w in off.warnings)
     assert off.col("timestamp_ns") == plain.col("timestamp_ns")
     turned = np.angle(np.exp(1j * (np.array(plain.col("yaw")) + math.pi)))
     assert np.allclose(np.exp(1j * np.array(off.col("yaw"))), np.exp(1j * turned), atol=1e-12)
     assert all(-math.pi <= v < math.pi for v in off.col("yaw"))
     # the offset heading is the one "forward" is judged by: turned around, only the reversal moves forward
-    moving = decode(path, yaw_offset=math.pi)
+    moving = decode(path, yaw_offset=math.pi, motion_check="off")
     assert moving.counters["trajectories"] == 1
     assert 10 <= moving.table.num_rows <= 14  # the 3 s reversal at 4 Hz
 
@@ -197,7 +199,7 @@ def test_topic_detection_and_choice(scene: Scene, tmp_path: Path) -> None:
 def test_batches_stream_in_bounded_sizes_and_only_kept_images_are_decoded(tmp_path: Path) -> None:
     long = make_scene(phases=(("move", 40.0),), width=160, height=120)
     path = write_mcap(tmp_path / "long.mcap", long)
-    out = decode(path, rate_hz=None)
+    out = decode(path, rate_hz=None, segment_frames="off")
     assert out.table.num_rows == len(long.image_t) == 400
     assert [b.num_rows for b in out.batches] == [256, 144]
     assert out.col("trajectory") == [0] * 400 and out.col("frame") == list(range(400))

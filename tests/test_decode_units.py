@@ -93,8 +93,9 @@ def test_cdr_pose_fast_path_matches_the_schema_decoder(msgtype: str) -> None:
     data = serialize_dynamic(msgtype, text)[msgtype](msg)
     slow = pose_from_message(msgtype, generate_dynamic(msgtype, text)[msgtype](data))
     fast = cdr_pose(msgtype, data)
-    assert fast == pytest.approx(slow) and fast[3] == 1_700_000_000_123_456_789
-    assert fast[:3] == pytest.approx((1.25, -3.5, 0.7))
+    assert fast == pytest.approx(slow) and fast[7] == 1_700_000_000_123_456_789
+    assert fast[:3] == pytest.approx((1.25, -3.5, 0.0))
+    assert checked_yaw(*fast[3:7]) == pytest.approx(0.7)
     assert cdr_header_stamp(data) == 1_700_000_000_123_456_789
     with pytest.raises(ValueError):
         cdr_pose(msgtype, data[:30])

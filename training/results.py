@@ -33,6 +33,8 @@ from typing import Any
 import pyarrow as pa
 import pyarrow.parquet as pq
 
+from pipeline.plain import plain
+
 RESULT_FIELDS: list[tuple[str, pa.DataType]] = [
     ("run_id", pa.string()),
     ("method", pa.string()),
@@ -94,7 +96,7 @@ class ResultsTable:
         pq.write_table(table, tmp, compression="zstd")
         os.replace(tmp, self.parquet)
         tmpj = self.json_path.with_name(f".{self.json_path.name}.{uuid.uuid4().hex[:8]}")
-        tmpj.write_text(json.dumps({"rows": self.rows, "summary": summarise(self.rows)}, indent=2) + "\n")
+        tmpj.write_text(json.dumps(plain({"rows": self.rows, "summary": summarise(self.rows)}), indent=2) + "\n")
         os.replace(tmpj, self.json_path)
 
 

@@ -31,6 +31,7 @@ from typing import Any
 
 from pipeline.errors import HyperdcmError
 from pipeline.keys import content_key
+from pipeline.plain import plain
 from pipeline.store import ArtifactStore
 
 #: bump when the trainer would produce different results from the same spec
@@ -85,7 +86,7 @@ class RunSpec:
 def write_json_atomic(path: Path, data: Any) -> None:
     tmp = path.with_name(f".{path.name}.{uuid.uuid4().hex[:8]}")
     with open(tmp, "w") as f:
-        json.dump(data, f, indent=2, sort_keys=True)
+        json.dump(plain(data), f, indent=2, sort_keys=True)
         f.write("\n")
         f.flush()
         os.fsync(f.fileno())

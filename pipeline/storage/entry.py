@@ -24,6 +24,7 @@ import pyarrow.parquet as pq
 
 from pipeline.errors import CorruptEntryError, StageError
 from pipeline.filehash import sha256_file
+from pipeline.plain import plain
 from schemas.table import TableSchema
 
 LAYOUT_VERSION = 1
@@ -62,7 +63,7 @@ def package_versions(extra: Iterable[str] = ()) -> dict[str, str]:
 
 def complete_manifest(manifest: Mapping[str, Any], writer: EntryWriter, files: list[dict[str, Any]], packages: Iterable[str] = ()) -> dict[str, Any]:
     """The manifest a backend publishes: the runner's part plus what the writer and this process know."""
-    return {
+    return plain({
         **manifest,
         "schema": writer.schema.describe(),
         "rows": writer.rows,
@@ -71,7 +72,7 @@ def complete_manifest(manifest: Mapping[str, Any], writer: EntryWriter, files: l
         "host": socket.gethostname(),
         "packages": package_versions(packages),
         "layout": LAYOUT_VERSION,
-    }
+    })
 
 
 @dataclass(frozen=True)
@@ -173,7 +174,7 @@ class EntryWriter:
     ) -> None:
         self.staging = staging
         self.schema = schema
-        meta = {b"hyperdcm": json.dumps(provenance, sort_keys=True).encode()}
+        meta = {b"hyperdcm": json.dumps(plain(provenance), sort_keys=True).encode()}
         self._arrow = schema.arrow.with_metadata(meta)
         self._row_group_rows = row_group_rows
         self._row_group_bytes = row_group_bytes

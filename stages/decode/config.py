@@ -56,8 +56,17 @@ class DecodeConfig(StageConfig):
     rate_hz: float | None = Field(
         4.0, gt=0, le=1000, description="Frames kept per second; None keeps every image."
     )
-    pose_pairing: Literal["nearest", "interpolate"] = Field(
-        "nearest", description="Pose of a kept image: the nearest pose in time, or linear interpolation."
+    pose_pairing: Literal["auto", "nearest", "interpolate"] = Field(
+        "auto",
+        description="Pose of a kept image: the nearest pose in time, or linear interpolation between the poses "
+        "either side; 'auto' interpolates when poses are sparse (median interval above sparse_pose_interval_s).",
+    )
+    sparse_pose_interval_s: float = Field(
+        0.02,
+        gt=0,
+        le=60,
+        description="With pose_pairing = 'auto', poses further apart than this (median) are interpolated: "
+        "at 20 Hz odometry the nearest pose can be 25 ms away from the image.",
     )
     max_pose_gap_s: float = Field(
         0.1, gt=0, le=60, description="Images with no pose this close in time are dropped (and counted)."
@@ -85,6 +94,22 @@ class DecodeConfig(StageConfig):
         "(and at least 1e-5 m, NoMaD's threshold) counts as stopped/backwards.",
     )
     min_trajectory_frames: int = Field(2, ge=1, le=100_000, description="Shorter trajectories are dropped (counted).")
+    segment_frames: int | Literal["auto", "off"] = Field(
+        "auto",
+        description="Cut trajectories into segments of this many frames before the train/test split; 'auto' = "
+        "only when a recording has fewer trajectories than one split block (so one long trajectory still gives "
+        "both splits), into segments of at least min_segment_frames; 'off' = never.",
+    )
+    min_segment_frames: int = Field(
+        32, ge=2, le=100_000, description="Shortest segment segment_frames = 'auto' makes."
+    )
+
+    @field_validator("segment_frames")
+    @classmethod
+    def _segment(cls, value: int | str) -> int | str:
+        if isinstance(value, int) and value < 2:
+            raise ValueError("segment_frames must be at least 2 frames (or 'auto' / 'off')")
+        return value
     max_frame_gap_s: float | None = Field(
         None,
         gt=0,
@@ -113,6 +138,28 @@ class DecodeConfig(StageConfig):
 
     # --- poses ------------------------------------------------------------
     yaw_offset: float = Field(0.0, description="Radians added to every yaw (per-robot camera/odometry offset).")
+    pose_frame: Literal["base", "optical", "extrinsic"] = Field(
+        "base",
+        description="Convention of the recorded poses: 'base' = the robot base (REP-103: x forward, z up); "
+        "'optical' = a camera optical frame (z forward, x right, y down) in a world of the same convention, "
+        "as visual SLAM writes them; 'extrinsic' = a sensor mounted on the base at decode.extrinsic, or at the "
+        "transform the recording's /tf_static holds from base_frame to the pose's frame.",
+    )
+    extrinsic: list[list[float]] | None = Field(
+        None,
+        description="With pose_frame = 'extrinsic': the 4x4 pose of the posed sensor frame in the base frame "
+        "(row major, as /tf_static's base_frame -> sensor transform); None = read it from /tf_static.",
+    )
+    base_frame: str = Field("base_link", description="The robot's base frame in /tf_static.")
+    pose_child_frame: str | None = Field(
+        None,
+        description="The frame the poses describe, for /tf_static; None = the first pose message's child_frame_id.",
+    )
+    motion_check: Literal["error", "warn", "off"] = Field(
+        "error",
+        description="What to do when the decoded motion is implausible for a ground robot (mostly vertical, "
+        "or mostly sideways/backwards): stop with the setting to change, warn, or nothing.",
+    )
 
     # --- train/test split --------------------------------------------------
     split_train_ratio: float = Field(0.6, ge=0.0, le=1.0)
@@ -147,6 +194,17 @@ class DecodeConfig(StageConfig):
     def _topic(cls, value: str | None) -> str | None:
         if value is not None and not value.strip():
             raise ValueError("a topic name cannot be empty; leave it unset to detect the topic")
+        return value
+
+    @field_validator("extrinsic")
+    @classmethod
+    def _rigid(cls, value: list[list[float]] | None) -> list[list[float]] | None:
+        if value is not None:
+            from stages.decode.pose_frames import check_rigid
+
+            problem = check_rigid(value, "extrinsic")  # type: ignore[arg-type]
+            if problem:
+                raise ValueError(problem)
         return value
 
     @model_validator(mode="after")

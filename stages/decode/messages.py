@@ -72,8 +72,12 @@ def stamp_ns(stamp: Any) -> int:
     return int(sec) * 1_000_000_000 + int(nsec)
 
 
-def pose_from_message(msgtype: str, msg: Any) -> tuple[float, float, float, int | None]:
-    """(x, y, yaw, header stamp ns) of a supported pose message."""
+PoseReading = tuple[float, float, float, float, float, float, float, "int | None"]
+"""(x, y, z, qx, qy, qz, qw, header stamp ns): a pose as the message holds it, before any frame convention."""
+
+
+def pose_from_message(msgtype: str, msg: Any) -> PoseReading:
+    """Position, orientation quaternion and header stamp of a supported pose message."""
     if msgtype in ("nav_msgs/msg/Odometry", "geometry_msgs/msg/PoseWithCovarianceStamped"):
         pose = msg.pose.pose
     elif msgtype == "geometry_msgs/msg/PoseStamped":
@@ -81,12 +85,11 @@ def pose_from_message(msgtype: str, msg: Any) -> tuple[float, float, float, int 
     else:
         raise ValueError(f"not a pose message type: {msgtype}")
     p, q = pose.position, pose.orientation
-    yaw = checked_yaw(float(q.x), float(q.y), float(q.z), float(q.w))
     try:
         t = stamp_ns(msg.header.stamp)
     except AttributeError:
         t = None
-    return float(p.x), float(p.y), yaw, t
+    return float(p.x), float(p.y), float(p.z), float(q.x), float(q.y), float(q.z), float(q.w), t
 
 
 def image_payload_from_message(msgtype: str, msg: Any) -> ImagePayload:
@@ -144,8 +147,8 @@ def _valid_stamp(sec: int, nsec: int) -> int | None:
 _CDR_SKIP_POSE_COV = {"nav_msgs/msg/Odometry": 2, "geometry_msgs/msg/PoseWithCovarianceStamped": 1, "geometry_msgs/msg/PoseStamped": 1}
 
 
-def cdr_pose(msgtype: str, data: bytes | memoryview) -> tuple[float, float, float, int | None]:
-    """Fast path for the three standard pose types in CDR: (x, y, yaw, header stamp).
+def cdr_pose(msgtype: str, data: bytes | memoryview) -> PoseReading:
+    """Fast path for the three standard pose types in CDR: (x, y, z, qx, qy, qz, qw, header stamp).
 
     Reads header.stamp, skips header.frame_id (and Odometry's child_frame_id),
     then reads position and orientation. Raises ValueError on anything
@@ -163,10 +166,10 @@ def cdr_pose(msgtype: str, data: bytes | memoryview) -> tuple[float, float, floa
             (n,) = struct.unpack_from(e + "I", data, o)
             o += 4 + n
         o = (o - 4 + 7) // 8 * 8 + 4
-        x, y, _z, qx, qy, qz, qw = struct.unpack_from(e + "7d", data, o)
+        x, y, z, qx, qy, qz, qw = struct.unpack_from(e + "7d", data, o)
     except struct.error as err:
         raise ValueError(f"CDR message too short for {msgtype}") from err
-    return x, y, checked_yaw(qx, qy, qz, qw), _valid_stamp(sec, nsec)
+    return x, y, z, qx, qy, qz, qw, _valid_stamp(sec, nsec)
 
 
 # ---------------------------------------------------------------------------

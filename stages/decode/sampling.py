@@ -35,7 +35,7 @@ import numpy as np
 
 from pipeline.stage import StageReport
 from stages.decode.messages import wrap_angle
-from stages.decode.split import assign_splits, content_key
+from stages.decode.split import assign_splits, content_key, ratio_fraction
 
 FORWARD_EPS_M = 1e-5  # NoMaD's threshold for "moved backwards"
 
@@ -46,6 +46,7 @@ class Poses:
     x: np.ndarray
     y: np.ndarray
     yaw: np.ndarray
+    z: np.ndarray | None = None  # height, kept for the plausibility check (stages.decode.motion_check)
 
     def __len__(self) -> int:
         return len(self.t_ns)
@@ -111,7 +112,9 @@ def _order_and_dedupe(t: np.ndarray, report: StageReport, what: str) -> np.ndarr
     return order[keep]
 
 
-def clean_poses(t_ns: object, x: object, y: object, yaw: object, report: StageReport, what: str = "poses") -> Poses:
+def clean_poses(
+    t_ns: object, x: object, y: object, yaw: object, report: StageReport, what: str = "poses", z: object | None = None
+) -> Poses:
     t_arr, valid_t = _times(t_ns)
     xa, ya, yawa = (np.asarray(v, dtype=np.float64) for v in (x, y, yaw))
     finite = np.isfinite(xa) & np.isfinite(ya) & np.isfinite(yawa)
@@ -125,7 +128,8 @@ def clean_poses(t_ns: object, x: object, y: object, yaw: object, report: StageRe
         report.warn(f"{nan} {what} have a NaN/inf position or orientation and were dropped")
     ok = np.flatnonzero(valid_t & finite)
     idx = ok[_order_and_dedupe(t_arr[ok], report, what)]
-    return Poses(t_arr[idx], xa[idx], ya[idx], yawa[idx])
+    za = None if z is None else np.asarray(z, dtype=np.float64)[idx]
+    return Poses(t_arr[idx], xa[idx], ya[idx], yawa[idx], za)
 
 
 def clean_images(
@@ -280,7 +284,7 @@ def cut_trajectories(
     ends = np.append(starts[1:], n)
     stationary = short = 0
     next_id = 0
-    for s, e in zip(starts, ends):
+    for s, e in zip(starts.tolist(), ends.tolist()):  # Python ints: the counts end up in JSON
         length = e - s
         if length == 1 and (stop[s] or (e < n and stop[e])):
             stationary += 1
@@ -295,6 +299,53 @@ def cut_trajectories(
     if short:
         report.count("short_trajectory_frames_dropped", short)
     return traj
+
+
+# ---------------------------------------------------------------------------
+# 4b. segments
+
+
+def segment_trajectories(
+    traj: np.ndarray, segment_frames: int | str, min_segment_frames: int, block: int, report: StageReport
+) -> np.ndarray:
+    """Trajectory ids after cutting long trajectories into segments (dropped frames stay -1).
+
+    The split assigns whole trajectories, so a recording with one long
+    trajectory would go wholly to train or to test. With ``segment_frames``
+    every trajectory is cut into pieces of that many frames (the last piece
+    takes the remainder). With ``"auto"``, recordings with fewer trajectories than one split ``block`` have their
+    long trajectories cut into about ``block`` pieces overall, none shorter
+    than ``min_segment_frames``. Segments keep time order, so ids stay
+    non-decreasing.
+    """
+    kept = traj[traj >= 0]
+    if len(kept) == 0 or segment_frames == "off":
+        return traj
+    lengths = np.bincount(kept)
+    fixed = isinstance(segment_frames, int)
+    if not fixed:
+        if len(lengths) >= block:
+            return traj
+        size = max(min_segment_frames, int(lengths.sum()) // block)
+    else:
+        size = int(segment_frames)
+    pieces = [max(1, n // size) if fixed or n >= 2 * size else 1 for n in lengths.tolist()]
+    if sum(pieces) == len(lengths):
+        return traj
+    out = np.full(len(traj), -1, dtype=np.int64)
+    next_id = 0
+    start = 0
+    order = np.flatnonzero(traj >= 0)
+    for n, k in zip(lengths.tolist(), pieces):
+        idx = order[start : start + n]
+        start += n
+        cuts = [round(i * n / k) for i in range(k + 1)]
+        for a, b in zip(cuts[:-1], cuts[1:]):
+            out[idx[a:b]] = next_id
+            next_id += 1
+    report.count("trajectory_segments_added", next_id - len(lengths))
+    report.info["segment_frames"] = size
+    return out
 
 
 # ---------------------------------------------------------------------------
@@ -316,6 +367,8 @@ def plan_frames(
     split_train_ratio: float,
     split_seed: int,
     report: StageReport,
+    segment_frames: int | str = "auto",
+    min_segment_frames: int = 32,
 ) -> FramePlan:
     sampled = sample_images(images, rate_hz)
     report.count("frames_sampled", len(sampled))
@@ -344,6 +397,7 @@ def plan_frames(
         min_frames=min_trajectory_frames,
         report=report,
     )
+    traj = segment_trajectories(traj, segment_frames, min_segment_frames, ratio_fraction(split_train_ratio).denominator, report)
     sel = np.flatnonzero(traj >= 0)
     n_traj = int(traj.max()) + 1 if len(sel) else 0
     split_key = content_key(kept.t_ns[sel], traj[sel], pose_xyz[sel, 0], pose_xyz[sel, 1])

@@ -33,8 +33,10 @@ from pipeline.errors import ConfigError, SourceError
 from pipeline.stage import Stage, StageContext, StageReport
 from schemas.frames import FRAMES
 from stages.decode.config import DecodeConfig
-from stages.decode.messages import CorruptImageError, UnsupportedEncodingError
-from stages.decode.sampling import FramePlan, clean_images, clean_poses, plan_frames
+from stages.decode.messages import CorruptImageError, UnsupportedEncodingError, wrap_angle
+from stages.decode.motion_check import check_motion
+from stages.decode.pose_frames import to_base_frame
+from stages.decode.sampling import FramePlan, Images, Poses, clean_images, clean_poses, plan_frames
 from stages.decode.sources import open_reader
 from stages.decode.sources.base import (
     IMAGE_TYPES,
@@ -56,7 +58,8 @@ _MAX_REASONS = 5
 class DecodeStage(Stage[DecodeConfig]):
     name = "decode"
     # 2: the train/test split is seeded by the recording's content, not its file digest
-    version = "2"
+    # 3: poses through decode.pose_frame; long trajectories cut into segments before the split
+    version = "3"
     config_model = DecodeConfig
     inputs = ()
     output = FRAMES
@@ -161,13 +164,14 @@ class _ImageColumns:
 
 
 class _PoseColumns:
-    __slots__ = ("t", "x", "y", "yaw")
+    __slots__ = ("t", "pose")
 
     def __init__(self) -> None:
         self.t = array("q")
-        self.x = array("d")
-        self.y = array("d")
-        self.yaw = array("d")
+        self.pose = array("d")  # x, y, z, qx, qy, qz, qw per pose, as recorded
+
+    def poses(self) -> np.ndarray:
+        return np.frombuffer(self.pose, dtype=np.float64).reshape(-1, 7)
 
 
 def _time(t: int | None) -> int:
@@ -197,9 +201,7 @@ def _scan(
             if pc is None:
                 pc = poses[ev.topic] = _PoseColumns()
             pc.t.append(_time(ev.t_ns))
-            pc.x.append(ev.x)
-            pc.y.append(ev.y)
-            pc.yaw.append(ev.yaw)
+            pc.pose.extend(ev[2:])
     return images, poses
 
 
@@ -250,22 +252,28 @@ def _plan(
                 f"{path}: pose topic {pose_topic} has no readable messages; topics: {table.describe()}"
             )
         report.count("poses_read", len(pc.t))
+        raw = pc.poses()
+        base = to_base_frame(raw[:, :3], raw[:, 3:], cfg.pose_frame, _extrinsic(cfg, path, pose_topic, report))
+        info["pose_frame"] = cfg.pose_frame
         pose_data = clean_poses(
             np.frombuffer(pc.t, dtype=np.int64),
-            np.frombuffer(pc.x, dtype=np.float64),
-            np.frombuffer(pc.y, dtype=np.float64),
-            np.frombuffer(pc.yaw, dtype=np.float64),
+            base[:, 0],
+            base[:, 1],
+            base[:, 3],
             report,
             what=f"poses on {pose_topic}",
+            z=base[:, 2],
         )
         if len(pose_data) == 0:
             raise SourceError(f"{path}: none of the {len(pc.t)} poses on {pose_topic} is usable (all NaN or without time)")
+    _check_motion(cfg, path, img, pose_data, report)
+    pairing = _pairing(cfg, pose_data, info)
     motion = cfg.motion_split_for(reader.format)
     plan = plan_frames(
         img,
         pose_data,
         rate_hz=cfg.rate_hz,
-        pose_pairing=cfg.pose_pairing,
+        pose_pairing=pairing,
         max_pose_gap_s=cfg.max_pose_gap_s,
         yaw_offset=cfg.yaw_offset,
         motion_split=motion,
@@ -274,6 +282,8 @@ def _plan(
         min_trajectory_frames=cfg.min_trajectory_frames,
         split_train_ratio=cfg.split_train_ratio,
         split_seed=cfg.split_seed,
+        segment_frames=cfg.segment_frames,
+        min_segment_frames=cfg.min_segment_frames,
         report=report,
     )
     sampled = report.counters.get("frames_sampled", 0)
@@ -292,11 +302,15 @@ def _plan(
             f"{cfg.max_pose_gap_s} s and were dropped"
         )
     if len(plan) == 0:
+        raise SourceError(f"{path}: 0 usable frames: {_why_empty(cfg, report, motion)}")
+    n_train = int(np.count_nonzero(plan.train))
+    if 0.0 < cfg.split_train_ratio < 1.0 and n_train in (0, plan.n_trajectories):
+        only = "train" if n_train else "test"
+        report.count("recordings_in_one_split", 1)
         report.warn(
-            f"{path.name}: no frames left: of {sampled} sampled frames, "
-            f"{report.counters.get('stationary_frames_dropped', 0)} were stationary and "
-            f"{report.counters.get('short_trajectory_frames_dropped', 0)} in trajectories shorter than "
-            f"min_trajectory_frames={cfg.min_trajectory_frames}"
+            f"{path.name}: all {plan.n_trajectories} trajectories ({len(plan)} frames) went to {only}: too few frames "
+            f"to cut into segments of min_segment_frames={cfg.min_segment_frames} for both splits "
+            f"(lower decode.min_segment_frames or set decode.segment_frames)"
         )
     frac = ratio_fraction(cfg.split_train_ratio)
     info["split_scheme"] = (
@@ -305,6 +319,73 @@ def _plan(
     )
     info["trajectory_split"] = "motion" if motion else "gaps only"
     return plan
+
+
+def _extrinsic(cfg: DecodeConfig, path: Path, pose_topic: str, report: StageReport) -> np.ndarray | None:
+    """The sensor's 4x4 pose in the base frame for pose_frame = 'extrinsic' (config, else /tf_static)."""
+    if cfg.pose_frame != "extrinsic":
+        return None
+    if cfg.extrinsic is not None:
+        report.info["extrinsic_source"] = "decode.extrinsic"
+        return np.asarray(cfg.extrinsic, dtype=np.float64)
+    from stages.decode.tf_static import sensor_in_base
+
+    found = sensor_in_base(path, pose_topic, cfg.base_frame, cfg.pose_child_frame)
+    report.info["extrinsic_source"] = "/tf_static"
+    report.info["extrinsic"] = found.round(9).tolist()
+    return found
+
+
+def _check_motion(cfg: DecodeConfig, path: Path, img: Images, poses: Poses | None, report: StageReport) -> None:
+    if cfg.motion_check == "off":
+        return
+    if poses is not None:
+        finding = check_motion(
+            poses.t_ns, poses.x, poses.y, wrap_angle(poses.yaw + cfg.yaw_offset), poses.z, cfg.stop_speed_mps, True
+        )
+    else:
+        assert img.pose is not None
+        p = img.pose
+        finding = check_motion(img.t_ns, p[:, 0], p[:, 1], wrap_angle(p[:, 2] + cfg.yaw_offset), None, cfg.stop_speed_mps, False)
+    if finding is None:
+        return
+    if cfg.motion_check == "error":
+        raise SourceError(f"{path}: implausible motion: {finding.message}")
+    report.count("implausible_motion", 1)
+    report.warn(f"{path.name}: implausible motion: {finding.message}")
+
+
+def _pairing(cfg: DecodeConfig, poses: Poses | None, info: dict) -> str:  # type: ignore[type-arg]
+    """'nearest' or 'interpolate'; 'auto' interpolates sparse poses (and says so in the manifest)."""
+    if cfg.pose_pairing != "auto" or poses is None:
+        return "nearest" if cfg.pose_pairing == "auto" else cfg.pose_pairing
+    interval = float(np.median(np.diff(poses.t_ns))) / 1e9 if len(poses) > 1 else 0.0
+    chosen = "interpolate" if interval > cfg.sparse_pose_interval_s else "nearest"
+    info["pose_pairing"] = f"{chosen} (auto: median pose interval {interval * 1e3:.1f} ms)"
+    return chosen
+
+
+def _why_empty(cfg: DecodeConfig, report: StageReport, motion: bool) -> str:
+    """The reason a recording kept no frame, and the setting to try."""
+    c = report.counters
+    sampled = c.get("frames_sampled", 0)
+    stationary = c.get("stationary_frames_dropped", 0)
+    short = c.get("short_trajectory_frames_dropped", 0)
+    parts = [f"of {sampled} sampled frames"]
+    if stationary:
+        parts.append(
+            f"{stationary} were stationary or moving backwards"
+            + (" (the motion split; decode.trajectory_split = \"none\" keeps them, and decode.pose_frame sets the "
+               "pose convention)" if motion else "")
+        )
+    if short:
+        parts.append(
+            f"{short} lay in trajectories shorter than min_trajectory_frames={cfg.min_trajectory_frames} "
+            f"(lower decode.min_trajectory_frames; the recording may simply be too short)"
+        )
+    if c.get("implausible_motion"):
+        parts.append("and the motion check found implausible motion (see the warning; decode.pose_frame)")
+    return ", ".join(parts) if len(parts) > 1 else f"{parts[0]}, none was kept"
 
 
 # ---------------------------------------------------------------------------
@@ -476,4 +557,11 @@ def _emit(
         raise SourceError(
             f"{path}: none of the {n} kept images on {image_topic} decodes ({next(iter(failures))}); "
             f"the image data is damaged or in a format decode does not read"
+        )
+    if writer.written == 0:
+        raise SourceError(
+            f"{path}: 0 usable frames: of {n} planned frames on {image_topic}, {corrupt} did not decode, "
+            f"{report.counters.get('images_missing', 0)} were missing on the second read, and the pieces between "
+            f"them are shorter than min_trajectory_frames={cfg.min_trajectory_frames} "
+            f"(lower decode.min_trajectory_frames, or check the recording)"
         )

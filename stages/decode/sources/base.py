@@ -62,11 +62,17 @@ class ImageStamp(NamedTuple):
 
 
 class PoseStamp(NamedTuple):
+    """A pose as recorded; the stage turns it into the base frame (:mod:`stages.decode.pose_frames`)."""
+
     topic: str
     t_ns: int | None
     x: float
     y: float
-    yaw: float  # radians, from the quaternion, before yaw_offset
+    z: float
+    qx: float
+    qy: float
+    qz: float
+    qw: float
 
 
 ScanEvent = Union[ImageStamp, PoseStamp]

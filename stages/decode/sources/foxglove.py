@@ -13,7 +13,7 @@ import base64
 import json
 from typing import Any
 
-from stages.decode.messages import checked_yaw
+from stages.decode.messages import PoseReading
 from stages.decode.sources.base import CorruptImage, EncodedImage, ImagePayload, RawImage
 
 FOXGLOVE_IMAGE = ("foxglove.CompressedImage", "foxglove.RawImage")
@@ -65,10 +65,13 @@ def image_payload(schema: str, data: bytes | memoryview) -> ImagePayload:
         return CorruptImage(f"{schema} is missing a field ({err})")
 
 
-def pose(data: bytes | memoryview) -> tuple[float, float, float, int | None]:
-    """(x, y, yaw, timestamp) of a foxglove.PoseInFrame JSON message."""
+def pose(data: bytes | memoryview) -> PoseReading:
+    """(x, y, z, qx, qy, qz, qw, timestamp) of a foxglove.PoseInFrame JSON message."""
     msg = json.loads(bytes(data))
     p = msg["pose"]["position"]
     q = msg["pose"]["orientation"]
-    yaw = checked_yaw(float(q["x"]), float(q["y"]), float(q["z"]), float(q["w"]))
-    return float(p["x"]), float(p["y"]), yaw, _time_ns(msg.get("timestamp"))
+    return (
+        float(p["x"]), float(p["y"]), float(p.get("z", 0.0)),
+        float(q["x"]), float(q["y"]), float(q["z"]), float(q["w"]),
+        _time_ns(msg.get("timestamp")),
+    )

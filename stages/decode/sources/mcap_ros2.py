@@ -17,7 +17,7 @@ from pathlib import Path
 from typing import Any
 
 from pipeline.stage import StageReport
-from stages.decode.messages import cdr_header_stamp, cdr_pose, image_payload_from_message, pose_from_message
+from stages.decode.messages import PoseReading, cdr_header_stamp, cdr_pose, image_payload_from_message, pose_from_message
 from stages.decode.sources import foxglove
 from stages.decode.sources.base import (
     IMAGE_TYPES,
@@ -62,7 +62,7 @@ def _same(a: tuple, b: tuple) -> bool:  # type: ignore[type-arg]
     return all((u == v) or (isinstance(u, float) and math.isnan(u) and math.isnan(v)) for u, v in zip(a, b))
 
 
-def _ros2_pose(ch: _Channel, data: memoryview) -> tuple[float, float, float, int | None]:
+def _ros2_pose(ch: _Channel, data: memoryview) -> PoseReading:
     """Pose of a CDR message: struct fast path once it has matched the schema decoder on this channel."""
     if ch.fast:
         try:
@@ -180,13 +180,13 @@ class McapReader(RecordingReader):
                         continue
                     try:
                         if ch.family == "ros2":
-                            x, y, yaw, stamp = _ros2_pose(ch, data)
+                            *pose, stamp = _ros2_pose(ch, data)
                         else:
-                            x, y, yaw, stamp = foxglove.pose(data)
+                            *pose, stamp = foxglove.pose(data)
                     except Exception:  # noqa: BLE001 - a damaged pose message is skipped and counted
                         bad_pose[ch.topic] = bad_pose.get(ch.topic, 0) + 1
                         continue
-                    yield PoseStamp(ch.topic, stamp if header else item[2], x, y, yaw)
+                    yield PoseStamp(ch.topic, stamp if header else item[2], *pose)
             elif tag == "channel":
                 rec = item[1]
                 if rec.id not in channels or seen_topics.get(rec.id) != rec.topic:

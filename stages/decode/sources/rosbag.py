@@ -204,11 +204,11 @@ class RosbagReader(RecordingReader):
                     yield ImageStamp(conn.topic, k, self._stamp(raw) if self.header_stamps else t)
                 else:
                     try:
-                        x, y, yaw, stamp = pose_from_message(msgtype, self._deserialize(raw, conn.msgtype))
+                        *pose, stamp = pose_from_message(msgtype, self._deserialize(raw, conn.msgtype))
                     except Exception:  # noqa: BLE001
                         bad_pose[conn.topic] = bad_pose.get(conn.topic, 0) + 1
                         continue
-                    yield PoseStamp(conn.topic, stamp if self.header_stamps else t, x, y, yaw)
+                    yield PoseStamp(conn.topic, stamp if self.header_stamps else t, *pose)
         except Exception as err:  # noqa: BLE001 - a damaged container: keep what was read
             total_read = sum(read.values())
             lost = max(0, sum(expected.values()) - total_read)
@@ -261,11 +261,11 @@ class RosbagReader(RecordingReader):
                 yield ImageStamp(topic, k, ros1_header_stamp(data) if self.header_stamps else t)
             else:
                 try:
-                    x, y, yaw, stamp = pose_from_message(msgtype, self._deserialize(bytes(data), msgtype))
+                    *pose, stamp = pose_from_message(msgtype, self._deserialize(bytes(data), msgtype))
                 except Exception:  # noqa: BLE001
                     bad_pose[topic] = bad_pose.get(topic, 0) + 1
                     continue
-                yield PoseStamp(topic, stamp if self.header_stamps else t, x, y, yaw)
+                yield PoseStamp(topic, stamp if self.header_stamps else t, *pose)
         for cid, n in counts.items():
             if cid in roles:
                 self._table.add(roles[cid][0], roles[cid][1], n)
@@ -301,11 +301,11 @@ class RosbagReader(RecordingReader):
                 yield ImageStamp(topic, rid, cdr_header_stamp(data) if self.header_stamps and data else t)
             else:
                 try:
-                    x, y, yaw, stamp = pose_from_message(msgtype, self._deserialize(data, msgtype))
+                    *pose, stamp = pose_from_message(msgtype, self._deserialize(data, msgtype))
                 except Exception:  # noqa: BLE001
                     bad_pose[topic] = bad_pose.get(topic, 0) + 1
                     continue
-                yield PoseStamp(topic, stamp if self.header_stamps else t, x, y, yaw)
+                yield PoseStamp(topic, stamp if self.header_stamps else t, *pose)
         for tid, n in counts.items():
             topic, msgtype = self._db3.topics[tid]
             self._table.add(topic, normalise_type(msgtype), n)

@@ -1,0 +1,87 @@
+"""Is the decoded motion plausible for a ground robot in the base frame?
+
+Poses read in the wrong convention do not fail: they yield numbers. A camera
+optical frame read as a base frame moves along "z" (up) while x and y barely
+change; a sensor mounted sideways moves perpendicular to its "heading". Either
+way the motion split then calls every step stopped or backwards and nothing
+is kept, or worse, wrong actions are learned. This check looks at the whole
+path once, before any frame is dropped, and names the setting to change.
+
+Steps are taken between poses about :data:`STEP_S` apart, so sensor noise at
+a high pose rate does not count as motion.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from stages.decode.sampling import sample_at_rate
+
+STEP_S = 0.25
+MIN_PATH_M = 1.0  # below this, too little motion to judge
+VERTICAL_RATIO = 1.0  # a ground robot's path is never more vertical than horizontal
+SIDEWAYS_FRACTION = 0.5  # more than this share of moving steps off the heading is implausible
+HEADING_COS = 0.5  # a step more than 60 degrees off the heading counts as sideways/backwards
+
+
+@dataclass(frozen=True)
+class MotionFinding:
+    """What looks wrong, in words that name the setting to change."""
+
+    message: str
+
+
+def check_motion(
+    t_ns: np.ndarray,
+    x: np.ndarray,
+    y: np.ndarray,
+    yaw: np.ndarray,
+    z: np.ndarray | None,
+    stop_speed_mps: float,
+    conventions_apply: bool,
+) -> MotionFinding | None:
+    """None when the motion looks like a ground robot driving forwards, else what is wrong.
+
+    ``conventions_apply``: the poses came from pose messages (so ``decode.pose_frame`` can fix them);
+    already-sampled formats carry x, y, yaw only and are pointed at ``decode.yaw_offset``.
+    """
+    if len(t_ns) < 3:
+        return None
+    idx = sample_at_rate(np.asarray(t_ns, dtype=np.int64), int(STEP_S * 1e9))
+    if len(idx) < 3:
+        idx = np.arange(len(t_ns))
+    dx, dy = np.diff(x[idx]), np.diff(y[idx])
+    dt = np.diff(np.asarray(t_ns, dtype=np.int64)[idx]) / 1e9
+    horizontal = np.hypot(dx, dy)
+    h_path = float(horizontal.sum())
+    fix = (
+        "set decode.pose_frame = \"optical\" if the poses are a camera optical frame (z forward, x right, y down), "
+        "or \"extrinsic\" with decode.extrinsic (or the recording's /tf_static) for a sensor mounted otherwise"
+        if conventions_apply
+        else "the positions must be the base's in a z-up frame with yaw about z; fix the data or decode.yaw_offset"
+    )
+    silence = "; decode.motion_check = \"warn\" keeps the poses as they are"
+    if z is not None:
+        v_path = float(np.abs(np.diff(z[idx])).sum())
+        if v_path >= MIN_PATH_M and v_path > VERTICAL_RATIO * h_path:
+            return MotionFinding(
+                f"the poses move {v_path:.2f} m along z (taken as up) but only {h_path:.2f} m horizontally; {fix}{silence}"
+            )
+    moving = horizontal > np.maximum(stop_speed_mps * dt, 1e-3)
+    path = float(horizontal[moving].sum())
+    if path < MIN_PATH_M or not moving.any():
+        return None
+    heading = np.asarray(yaw)[idx][:-1]
+    along = (dx * np.cos(heading) + dy * np.sin(heading))[moving]
+    off = along < HEADING_COS * horizontal[moving]
+    share = float(np.count_nonzero(off)) / int(np.count_nonzero(moving))
+    if share > SIDEWAYS_FRACTION:
+        backwards = float(np.count_nonzero(along < 0)) / int(np.count_nonzero(moving))
+        return MotionFinding(
+            f"{100 * share:.0f} % of the moving steps go sideways or backwards relative to the heading "
+            f"({100 * backwards:.0f} % backwards) over a path of {path:.2f} m: the pose's x axis is not the "
+            f"robot's forward axis; {fix}{silence}"
+        )
+    return None
