@@ -99,6 +99,8 @@ def run(
         f"{len(summary.computed)} built, {len(summary.reused)} reused from another process, "
         f"{len(summary.hits)} cached; store {runner.store.root}"
     )
+    for line in runner.scene_summaries(plan):
+        typer.echo(f"WARNING {line}", err=True)
 
 
 @app.command()

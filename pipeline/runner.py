@@ -219,6 +219,19 @@ class Runner:
         ]
         return max(same, key=lambda e: e.manifest.get("created", "")) if same else None
 
+    def scene_summaries(self, plan: Plan) -> list[str]:
+        """Each stage's :meth:`Stage.scene_summary` over the plan's built entries, per scene."""
+        by: dict[tuple[str, str], list[dict[str, Any]]] = {}
+        for node in plan.nodes:
+            if node.entry is not None:
+                by.setdefault((node.unit.scene, node.stage), []).append(dict(node.entry.stats))
+        lines = []
+        for (scene, stage), reports in by.items():
+            line = self.registry.stage(stage).scene_summary(reports)
+            if line:
+                lines.append(f"scene {scene}: {stage}: {line}")
+        return lines
+
     # ---- running --------------------------------------------------------
     def run(self, plan: Plan, events: RunEvents | None = None, executor: Executor | None = None) -> RunSummary:
         """Build the plan's MISS nodes on ``executor`` (default: the runner's)."""

@@ -169,6 +169,12 @@ class Stage(ABC, Generic[ConfigT]):
         keep them cheap, they are computed at every plan."""
         return {}
 
+    @classmethod
+    def scene_summary(cls, reports: list[dict[str, Any]]) -> str | None:
+        """One line about a whole scene from its entries' reports (counters, warnings, info), when something needs attention
+        (most frames lost, most graphs empty); None when all is well. ``run`` prints it after the counts."""
+        return None
+
     @abstractmethod
     def run(self, ctx: StageContext[ConfigT]) -> Iterator[pa.RecordBatch]:
         """Yield record batches matching :attr:`output`; they may be any size."""

@@ -15,6 +15,8 @@ from tests.caption_plugin import LoggedCaptionStage, build, jpeg, project, runne
 
 DISTINCT = [jpeg(synthetic_scene(i)) for i in range(23)]
 IMAGES = DISTINCT + DISTINCT[:7]  # 30 frames, 7 repeats
+# the test recordings carry no simulator metadata, so the stage captions them as footage from elsewhere
+OFF_SIM = HeuristicCaptionConfig(footage="other")
 
 
 def test_one_caption_per_frame_identical_frames_once(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
@@ -22,7 +24,7 @@ def test_one_caption_per_frame_identical_frames_once(tmp_path: Path, monkeypatch
     monkeypatch.setenv("CAPTION_CALLS_LOG", str(log))
     built = build(project(tmp_path, IMAGES, "\n[stages.caption]\nshard_size = 5\n"), "caption")["caption"]
     rows = built.rows
-    direct = HeuristicCaptioner(HeuristicCaptionConfig()).caption_batch(IMAGES)
+    direct = HeuristicCaptioner(OFF_SIM).caption_batch(IMAGES)
     assert [r["caption"] for r in rows] == direct and all(r["ok"] for r in rows)
     assert [r["frame"] for r in rows] == list(range(30))
     assert [r["image_sha256"] for r in rows] == [hashlib.sha256(b).hexdigest() for b in IMAGES]
@@ -86,7 +88,7 @@ def test_interrupted_run_keeps_finished_shards_and_resumes(tmp_path: Path, monke
     built = build(root, "caption")["caption"]
     assert len(seen) == 23 and len(set(seen)) == 23  # the rerun did the 11 missing frames only
     assert built.manifest["report"]["counters"]["resumed"] == 12
-    assert [r["caption"] for r in built.rows] == HeuristicCaptioner(HeuristicCaptionConfig()).caption_batch(IMAGES)
+    assert [r["caption"] for r in built.rows] == HeuristicCaptioner(OFF_SIM).caption_batch(IMAGES)
 
 
 def test_killed_cli_run_resumes_with_only_the_missing_frames(tmp_path: Path) -> None:
@@ -102,7 +104,7 @@ def test_killed_cli_run_resumes_with_only_the_missing_frames(tmp_path: Path) -> 
     dry = run_cli(["run", "caption", "--dry-run"], root, check=True)
     assert "MISS" not in dry.stdout.replace("0 MISS", "")
     rows = build(root, "caption")["caption"].rows
-    assert [r["caption"] for r in rows] == HeuristicCaptioner(HeuristicCaptionConfig()).caption_batch(IMAGES)
+    assert [r["caption"] for r in rows] == HeuristicCaptioner(OFF_SIM).caption_batch(IMAGES)
 
 
 def test_config_errors_are_one_line(tmp_path: Path) -> None:

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import json
 import math
+import re
 from pathlib import Path
 
 import numpy as np
@@ -347,3 +348,17 @@ def test_recordings_that_keep_nothing_exit_3_never_0_or_70(tmp_path: Path) -> No
     proc = run_cli(["run", "decode", "--scene", "A"], root, HYPERDCM_DEBUG="0")
     assert proc.returncode == 3, (proc.stdout, proc.stderr)
     assert "0 usable frames" in proc.stderr and "decode.trajectory_split" in proc.stderr
+
+
+def test_a_scene_that_loses_most_of_its_frames_says_so_on_the_summary_line(tmp_path: Path) -> None:
+    from tests.conftest import run_cli
+
+    data = tmp_path / "data"
+    write_mcap(data / "waits.mcap", make_scene(phases=(("move", 4.0), ("stop", 20.0), ("move", 4.0))))
+    root = _project(tmp_path, f'[scenes.A]\nrecordings = ["{data}/waits.mcap"]\n')
+    proc = run_cli(["run", "decode", "--scene", "A"], root)
+    assert proc.returncode == 0, proc.stderr
+    line = [x for x in proc.stderr.splitlines() if x.startswith("WARNING scene A: decode: kept")]
+    assert len(line) == 1 and "stationary_frames_dropped" in line[0]
+    kept, sampled = (int(v) for v in re.findall(r"kept (\d+) of (\d+)", line[0])[0])
+    assert kept < sampled / 2

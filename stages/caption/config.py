@@ -77,10 +77,18 @@ DEFAULT_PALETTE: dict[str, dict[str, Any]] = {
 class HeuristicCaptionConfig(StageConfig):
     """The OpenCV describer: saturated regions, named by the palette, related by geometry."""
 
-    palette: dict[str, PaletteEntry] = Field(
-        default_factory=lambda: {k: PaletteEntry(**v) for k, v in DEFAULT_PALETTE.items()},
+    palette: dict[str, PaletteEntry] | None = Field(
+        None,
         description="Category name -> {colour, hue_deg}. Regions within hue_tolerance_deg of an entry are "
-        "named after it; other saturated regions become '<colour> object'.",
+        "named after it; other saturated regions become '<colour> object'. None = the simulator's palette, "
+        "used on the simulator's recordings only (see footage); a palette set here names regions in every frame.",
+    )
+    footage: Literal["auto", "simulator", "other"] = Field(
+        "auto",
+        description="'simulator': name regions through the palette and describe floor, wall and sky, as the "
+        "simulator renders them; 'other': colour regions as '<colour> object' with image-plane relations only "
+        "(left of, right of, next to), no palette, no background; 'auto': 'simulator' for recordings with the "
+        "simulator's platform metadata or when a palette is set, else 'other'.",
     )
     hue_tolerance_deg: float = Field(12.0, gt=0.0, le=60.0)
     min_saturation: float = Field(0.6, gt=0.0, le=1.0, description="HSV saturation (0..1) a pixel needs to count.")
@@ -103,11 +111,27 @@ class HeuristicCaptionConfig(StageConfig):
 
     @field_validator("palette")
     @classmethod
-    def _palette(cls, value: dict[str, PaletteEntry]) -> dict[str, PaletteEntry]:
-        for name in value:
+    def _palette(cls, value: dict[str, PaletteEntry] | None) -> dict[str, PaletteEntry] | None:
+        for name in value or {}:
             if not name.strip() or name != name.strip().lower():
                 raise ValueError(f"palette category {name!r}: use a lower-case noun, e.g. 'chair'")
         return value
+
+
+    def categories(self) -> dict[str, PaletteEntry]:
+        """The palette that names regions ({} on footage from elsewhere)."""
+        if self.footage == "other":
+            return {}
+        if self.palette is not None:
+            return self.palette
+        return {k: PaletteEntry(**v) for k, v in DEFAULT_PALETTE.items()}
+
+    def for_footage(self, simulator: bool) -> HeuristicCaptionConfig:
+        """This config with 'auto' decided for one recording (simulator: it carries the simulator's metadata)."""
+        if self.footage != "auto":
+            return self
+        palette_mode = simulator or self.palette is not None
+        return self.model_copy(update={"footage": "simulator" if palette_mode else "other"})
 
 
 class HFCaptionConfig(HFModelConfig):

@@ -111,9 +111,22 @@ class CaptionStage(BatchStage[CaptionConfig]):
         report.count("duplicate_frames", len(digests) - distinct)
         report.count("resumed", distinct - len(todo))
         ctx.progress.set_total(len(todo))
+        params: dict[str, Any] = {}
+        if ctx.config.backend == "heuristic":
+            simulator = bool(frames.stats.get("info", {}).get("platform"))
+            footage = ctx.config.heuristic.for_footage(simulator).footage
+            params["footage"] = footage
+            report.info["footage"] = footage
+            if footage == "other":
+                report.warn(
+                    "caption: the heuristic backend describes colour regions only on footage that is not the "
+                    "simulator's (no platform metadata): no object names, no depth. For scene graphs of real objects "
+                    "set caption.backend = \"transformers\" or \"openai\" (a vision-language model)"
+                )
         return BatchJob(
             chunks=self._chunks(self._pending(frames, digests, todo), chunk_rows),
             result_schema=SHARD_SCHEMA,
+            params=params,
             state=_Plan(refs, digests, distinct, work),
         )
 
@@ -188,6 +201,9 @@ class CaptionStage(BatchStage[CaptionConfig]):
 
     # ---- worker side --------------------------------------------------------
     def setup(self, config: CaptionConfig, params: dict[str, Any]) -> CaptionBackend:
+        if "footage" in params:  # 'auto' decided per recording in prepare
+            heuristic = config.heuristic.model_copy(update={"footage": params["footage"]})
+            config = config.model_copy(update={"heuristic": heuristic})
         return self.make_backend(config)
 
     def process(self, state: CaptionBackend, batch: pa.RecordBatch) -> pa.RecordBatch:

@@ -66,6 +66,26 @@ class DecodeStage(Stage[DecodeConfig]):
 
     BATCH_ROWS = 256
 
+    #: a scene that keeps less than this share of its sampled frames is named on the summary line
+    MOSTLY_LOST = 0.5
+
+    @classmethod
+    def scene_summary(cls, reports: list[dict]) -> str | None:  # type: ignore[type-arg]
+        counters = [r.get("counters", {}) for r in reports]
+        sampled = sum(c.get("frames_sampled", 0) for c in counters)
+        written = sum(c.get("frames_written", 0) for c in counters)
+        if not sampled or written >= cls.MOSTLY_LOST * sampled:
+            return None
+        drops = {
+            name: sum(c.get(name, 0) for c in counters)
+            for name in ("stationary_frames_dropped", "short_trajectory_frames_dropped", "images_without_pose", "corrupt_images")
+        }
+        worst = ", ".join(f"{n} {name}" for name, n in sorted(drops.items(), key=lambda kv: -kv[1]) if n)
+        return (
+            f"kept {written} of {sampled} sampled frames ({100 * written / sampled:.0f} %): {worst}; "
+            f"see the entries' warnings (`hyperdcm-pipe cache show KEY`)"
+        )
+
     def run(self, ctx: StageContext[DecodeConfig]) -> Iterator[pa.RecordBatch]:
         cfg = ctx.config
         if ctx.source is None:
@@ -75,6 +95,9 @@ class DecodeStage(Stage[DecodeConfig]):
         report = ctx.report
         with open_reader(path, cfg, report) as reader:
             report.info["format"] = reader.format
+            platform = reader.platform()
+            if platform is not None:  # lets the offline captioner name simulator objects, and only those
+                report.info["platform"] = platform
             image_topic, pose_topic = _early_topics(reader, cfg, path)
             images, poses = _scan(reader, image_topic, pose_topic, report)
             if image_topic is None:

@@ -77,12 +77,34 @@ class FrameGraph:
         }
 
 
+EMPTY_GRAPHS_FIX = (
+    "the captions name no objects the triples could link; grayscale (mono8/mono16/Bayer) and real camera images "
+    "need a captioning model: caption.backend = \"transformers\" (caption.transformers.model = a vision-language "
+    "model) or \"openai\" (any OpenAI-compatible server)"
+)
+
+
+def empty_share(empty: int, frames: int) -> str:
+    return f"{empty} of {frames} scene graphs ({100 * empty / frames:.0f} %) are empty, so their embeddings are z = 0"
+
+
 class GraphStage(Stage[GraphConfig]):
     name = "graph"
     version = "1"
     config_model = GraphConfig
     inputs = ("triples",)
     output = GRAPHS
+
+    #: a scene with more empty graphs than this share is warned about on the summary line and in the manifest
+    MOSTLY_EMPTY = 0.5
+
+    @classmethod
+    def scene_summary(cls, reports: list[dict]) -> str | None:  # type: ignore[type-arg]
+        frames = sum(r.get("counters", {}).get("frames", 0) for r in reports)
+        empty = sum(r.get("counters", {}).get("empty_graphs", 0) for r in reports)
+        if not frames or empty <= cls.MOSTLY_EMPTY * frames:
+            return None
+        return f"{empty_share(empty, frames)}: {EMPTY_GRAPHS_FIX}"
 
     def run(self, ctx: StageContext[GraphConfig]) -> Iterator[pa.RecordBatch]:
         cfg = ctx.config
@@ -120,6 +142,9 @@ class GraphStage(Stage[GraphConfig]):
         ctx.report.info["catch_all_index"] = vocab.catch_all_index
         ctx.report.info["edges_per_type"] = {vocab.names[i]: per_type[i] for i in range(vocab.num_types)}
         ctx.report.info["unknown_top"] = dict(unknown.most_common(20))
+        if counts["frames"] and counts["empty_graphs"] > self.MOSTLY_EMPTY * counts["frames"]:
+            ctx.report.count("mostly_empty", 1)
+            ctx.report.warn(f"graph: {empty_share(counts['empty_graphs'], counts['frames'])}: {EMPTY_GRAPHS_FIX}")
         if counts["triples"] and counts["unknown_predicates"]:
             share = counts["unknown_predicates"] / counts["triples"]
             if share > 0.2:

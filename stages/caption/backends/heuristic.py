@@ -139,7 +139,8 @@ class HeuristicCaptioner:
         supports: list[bool] = []
         lut = np.full(256, -1, dtype=np.int16)
         best = np.full(256, np.inf)
-        for name, entry in config.palette.items():
+        self.honest = config.footage == "other"  # no palette, no floor/wall/sky, image-plane relations only
+        for name, entry in config.categories().items():
             d = np.abs((hues - entry.hue_deg + 180.0) % 360.0 - 180.0)
             take = (d <= config.hue_tolerance_deg) & (d < best)
             lut[take] = len(nouns)
@@ -166,7 +167,7 @@ class HeuristicCaptioner:
 
     # ------------------------------------------------------------------ api
     def describe_info(self) -> dict[str, Any]:
-        return {"backend": self.name, "model": "opencv-hsv-regions", "categories": sorted(self.cfg.palette)}
+        return {"backend": self.name, "model": "opencv-hsv-regions", "categories": sorted(self.cfg.categories())}
 
     def caption_batch(self, images: list[bytes]) -> list[str | None]:
         out: list[str | None] = []
@@ -293,12 +294,16 @@ class HeuristicCaptioner:
         )
 
     def _relate(self, a: Region, b: Region, ia: int, ib: int, H: int, W: int) -> tuple[int, str, int]:
+        overlap = min(a.x1, b.x1) - max(a.x0, b.x0) + 1
+        level = 0.04 * H
+        if self.honest:  # depth and support need the simulator's floor-standing geometry
+            if overlap > 0.3 * min(a.width, b.width):
+                return ia, "next to", ib
+            return ia, ("left of" if a.cx < b.cx else "right of"), ib
         if self._rests_on(a, b, H):
             return ia, "on", ib
         if self._rests_on(b, a, H):
             return ib, "on", ia
-        overlap = min(a.x1, b.x1) - max(a.x0, b.x0) + 1
-        level = 0.04 * H
         if overlap > 0.3 * min(a.width, b.width):
             if a.y1 > b.y1 + level:
                 return ia, "in front of", ib
@@ -312,7 +317,7 @@ class HeuristicCaptioner:
 
     def _relations(self, regions: list[Region], H: int, W: int) -> list[tuple[int, str, int]]:
         if len(regions) == 1:
-            return [(0, "on", -1)]
+            return [] if self.honest else [(0, "on", -1)]
         rels = []
         for i in range(1, len(regions)):
             a = regions[i]
@@ -332,6 +337,10 @@ class HeuristicCaptioner:
         for s, p, o in relations:
             obj = regions[o].phrase if o >= 0 else lower
             parts.append(f"{regions[s].phrase} is {p} {obj}.")
+        if self.honest:
+            if len(regions) == 1:
+                parts.append(f"{regions[0].phrase} is visible.")
+            return " ".join(parts) or "no saturated colour regions are visible."
         if self.cfg.describe_background:
             parts.append(f"the view shows {upper} and {lower}.")
         if not regions:

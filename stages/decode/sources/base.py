@@ -173,6 +173,11 @@ class RecordingReader(ABC):
     def read_images(self, topic: str, keys: Collection[int]) -> Iterator[tuple[int, ImagePayload]]:
         """Yield ``(key, payload)`` for the wanted keys, in read order; missing keys are simply absent."""
 
+    def platform(self) -> dict[str, str] | None:
+        """The recording platform's own description, when the file carries one (the built-in simulator's
+        metadata record); None for recordings from elsewhere."""
+        return None
+
     def close(self) -> None:  # noqa: B027 - optional hook
         pass
 

@@ -79,6 +79,10 @@ def _ros2_pose(ch: _Channel, data: memoryview) -> PoseReading:
     return slow
 
 
+#: the MCAP metadata record the built-in simulator writes (sim.recorder.METADATA_NAME)
+SIMULATOR_METADATA = "hyperdcm_sim"
+
+
 class McapReader(RecordingReader):
     format = "mcap"
 
@@ -91,6 +95,18 @@ class McapReader(RecordingReader):
         self._summary_checked = False
         self._known: TopicTable | None = None
         self._declared_messages: int | None = None
+
+    def platform(self) -> dict[str, str] | None:
+        try:
+            from mcap.reader import make_reader
+
+            with open(self.path, "rb") as f:
+                for record in make_reader(f).iter_metadata():
+                    if record.name == SIMULATOR_METADATA:
+                        return dict(sorted(record.metadata.items()))
+        except Exception:  # noqa: BLE001 - damaged or without an index: no platform claim
+            return None
+        return None
 
     # -- topics --------------------------------------------------------------
     def known_topics(self) -> TopicTable | None:
