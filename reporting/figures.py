@@ -75,7 +75,7 @@ def _scene_value(metric: str, scene: str) -> Callable[[RunRecord, int], float | 
     def f(run: RunRecord, stage: int) -> float | None:
         for r in run.stage_rows(stage):
             if r["eval_scene"] == scene:
-                return float(r[metric])
+                return None if r[metric] is None else float(r[metric])
         return None
 
     return f
@@ -83,8 +83,8 @@ def _scene_value(metric: str, scene: str) -> Callable[[RunRecord, int], float | 
 
 def _seen_value(metric: str) -> Callable[[RunRecord, int], float | None]:
     def f(run: RunRecord, stage: int) -> float | None:
-        rows = run.stage_rows(stage)
-        return float(np.mean([float(r[metric]) for r in rows])) if rows else None
+        vals = [float(r[metric]) for r in run.stage_rows(stage) if r[metric] is not None]  # null: no test cases
+        return float(np.mean(vals)) if vals else None
 
     return f
 
@@ -93,7 +93,7 @@ def _latest_value(metric: str) -> Callable[[RunRecord, int], float | None]:
     def f(run: RunRecord, stage: int) -> float | None:
         for r in run.stage_rows(stage):
             if r["eval_scene"] == r["stage_scene"]:
-                return float(r[metric])
+                return None if r[metric] is None else float(r[metric])
         return None
 
     return f

@@ -76,6 +76,15 @@ def _table_one_blocks(study: Study, t1: ResultTable) -> list[Any]:
     paper_rows = [[m.label, *[_paper(v) for v in PAPER_TABLE_I[m.method]]] for m in PAPER_METHODS]
     paper = Table(["Method (paper)", *PAPER_TABLE_I_COLUMNS[:-1], "Drop ↓"], paper_rows, caption=f"The paper's numbers, for orientation: {TABLE_I_SOURCE}. Not comparable with ours: other data, robots and scale.")
     blocks: list[Any] = [Heading("Table I analog: offline success rate and forgetting"), explain, ours]
+    without = sorted({str(row["eval_scene"]) for r in runs for row in r.rows if row.get("sr") is None})
+    if without:
+        blocks.append(
+            Paragraph(
+                f"n/a (0 test cases): scene{'s' if len(without) > 1 else ''} {', '.join(without)} had no test case, so "
+                "its SR is undefined (stored as null) and is left out of SR(1~X) and Drop; a cell is n/a where no "
+                "scene it averages has test cases."
+            )
+        )
     diff = settings_diff(study.groups)
     if diff:
         blocks.append(Paragraph(f"Caution: the rows were not all trained with the same settings; they differ in {', '.join(f'`{d}`' for d in diff)}. Compare rows with equal settings only (see Provenance)."))

@@ -104,10 +104,10 @@ class ResultTable:
         return [c.name for c in self.columns].index(name)
 
 
-def run_sr_summary(run: RunRecord) -> tuple[list[float], float | None]:
-    """(SR(1~X) for every stage, Drop) of one complete run."""
+def run_sr_summary(run: RunRecord) -> tuple[list[float | None], float | None]:
+    """(SR(1~X) for every stage, Drop) of one complete run; None where no scene had test cases."""
     s = summarise(run.rows)
-    return [float(st["sr_seen"]) for st in s["stages"]], (None if s["drop"] is None else float(s["drop"]))
+    return [None if st["sr_seen"] is None else float(st["sr_seen"]) for st in s["stages"]], (None if s["drop"] is None else float(s["drop"]))
 
 
 def table_one(study: Study, digits: int = 1) -> ResultTable:

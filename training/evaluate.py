@@ -47,16 +47,18 @@ from training.data import BatchAssembler
 
 @dataclass(frozen=True)
 class SceneMetrics:
-    sr: float
-    gc_waypoint_cos: float
-    gc_trajectory_cos: float
-    gc_action_mse: float
-    uc_waypoint_cos: float
-    uc_action_mse: float
-    dist_mse: float
+    """Means over a scene's test cases; None (null in the results table) when it has none."""
+
+    sr: float | None
+    gc_waypoint_cos: float | None
+    gc_trajectory_cos: float | None
+    gc_action_mse: float | None
+    uc_waypoint_cos: float | None
+    uc_action_mse: float | None
+    dist_mse: float | None
     n_cases: int
 
-    def to_dict(self) -> dict[str, float | int]:
+    def to_dict(self) -> dict[str, float | int | None]:
         return asdict(self)
 
 
@@ -124,19 +126,21 @@ def evaluate_cases(
         sums["uc_wc"] += float(waypoint_cosine(uc, truth).sum())
         sums["uc_mse"] += float(((uc - truth) ** 2).mean(dim=(1, 2)).sum())
         sums["dist"] += float(((dist - batch.distance) ** 2).sum())
-    d = max(n, 1)
-
     def stacked(name: str) -> np.ndarray:
         return np.concatenate(kept[name]) if kept[name] else np.zeros((0, 0, 2), np.float32)
 
+    def mean(total: float) -> float | None:  # a rate over zero cases is undefined, never 0
+        return total / n if n else None
+
+    sr = mean(sums["sr"])
     metrics = SceneMetrics(
-        sr=100.0 * sums["sr"] / d,
-        gc_waypoint_cos=sums["gc_wc"] / d,
-        gc_trajectory_cos=sums["gc_tc"] / d,
-        gc_action_mse=sums["gc_mse"] / d,
-        uc_waypoint_cos=sums["uc_wc"] / d,
-        uc_action_mse=sums["uc_mse"] / d,
-        dist_mse=sums["dist"] / d,
+        sr=None if sr is None else 100.0 * sr,
+        gc_waypoint_cos=mean(sums["gc_wc"]),
+        gc_trajectory_cos=mean(sums["gc_tc"]),
+        gc_action_mse=mean(sums["gc_mse"]),
+        uc_waypoint_cos=mean(sums["uc_wc"]),
+        uc_action_mse=mean(sums["uc_mse"]),
+        dist_mse=mean(sums["dist"]),
         n_cases=n,
     )
     return metrics, CasePreview(stacked("truth"), stacked("gc"), stacked("uc"))

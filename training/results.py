@@ -100,8 +100,22 @@ class ResultsTable:
         os.replace(tmpj, self.json_path)
 
 
+NO_CASES = "n/a (0 test cases)"
+
+
+def defined_mean(values: Sequence[float | None]) -> float | None:
+    """Mean of the values that exist; None when none does (a metric over zero test cases is undefined)."""
+    vals = [float(v) for v in values if v is not None]
+    return sum(vals) / len(vals) if vals else None
+
+
 def summarise(rows: Sequence[dict[str, Any]]) -> dict[str, Any]:
-    """SR(1~X) per stage, Drop, SR on the latest scene, and per-stage cost."""
+    """SR(1~X) per stage, Drop, SR on the latest scene, and per-stage cost.
+
+    Scenes without test cases (sr null) are left out of SR(1~X) and named in
+    ``scenes_without_test_cases``; a stage none of whose scenes has one has
+    SR(1~X) None, and so does Drop if it starts or ends there.
+    """
     by_stage: dict[int, list[dict[str, Any]]] = {}
     for r in rows:
         by_stage.setdefault(int(r["stage"]), []).append(r)
@@ -113,35 +127,43 @@ def summarise(rows: Sequence[dict[str, Any]]) -> dict[str, Any]:
             {
                 "stage": s,
                 "scene": rs[0]["stage_scene"],
-                "sr_seen": sum(r["sr"] for r in rs) / len(rs),
+                "sr_seen": defined_mean([r["sr"] for r in rs]),
                 "sr_latest": latest[0]["sr"] if latest else None,
-                "gc_waypoint_cos_seen": sum(r["gc_waypoint_cos"] for r in rs) / len(rs),
-                "gc_action_mse_seen": sum(r["gc_action_mse"] for r in rs) / len(rs),
+                "gc_waypoint_cos_seen": defined_mean([r["gc_waypoint_cos"] for r in rs]),
+                "gc_action_mse_seen": defined_mean([r["gc_action_mse"] for r in rs]),
                 "stage_seconds": rs[0]["stage_seconds"],
                 "stage_steps": rs[0]["stage_steps"],
                 "train_loss": rs[0]["train_loss"],
             }
         )
-    drop = stages[0]["sr_seen"] - stages[-1]["sr_seen"] if len(stages) >= 2 else None
-    return {"stages": stages, "drop": drop, "forgetting": forgetting(rows)}
+    ends = (stages[0]["sr_seen"], stages[-1]["sr_seen"]) if len(stages) >= 2 else (None, None)
+    drop = ends[0] - ends[1] if ends[0] is not None and ends[1] is not None else None
+    without = sorted({str(r["eval_scene"]) for r in rows if r["sr"] is None})
+    return {"stages": stages, "drop": drop, "forgetting": forgetting(rows), "scenes_without_test_cases": without}
 
 
 def forgetting(rows: Sequence[dict[str, Any]]) -> float | None:
     """Mean over the scenes before the last of (best SR on the scene at any stage - its SR at the last stage).
 
     Not a number of the paper; it complements Drop, which also moves with how
-    well stage 1 learned and with how well the last scene is learned.
+    well stage 1 learned and with how well the last scene is learned. Scenes
+    without test cases have no SR and are left out.
     """
     if not rows:
         return None
     last = max(int(r["stage"]) for r in rows)
-    final = {r["eval_scene"]: r["sr"] for r in rows if int(r["stage"]) == last}
+    final = {r["eval_scene"]: r["sr"] for r in rows if int(r["stage"]) == last and r["sr"] is not None}
     latest_scene = next(r["stage_scene"] for r in rows if int(r["stage"]) == last)
     best: dict[str, float] = {}
     for r in rows:
-        best[r["eval_scene"]] = max(best.get(r["eval_scene"], float("-inf")), r["sr"])
+        if r["sr"] is not None:
+            best[r["eval_scene"]] = max(best.get(r["eval_scene"], float("-inf")), r["sr"])
     old = [s for s in final if s != latest_scene]
     return sum(best[s] - final[s] for s in old) / len(old) if old else None
+
+
+def _num(value: float | None, spec: str) -> str:
+    return NO_CASES if value is None else format(value, spec)
 
 
 def format_summary(rows: Sequence[dict[str, Any]]) -> str:
@@ -149,16 +171,23 @@ def format_summary(rows: Sequence[dict[str, Any]]) -> str:
     s = summarise(rows)
     if not s["stages"]:
         return "no finished stages"
-    lines = [f"{'stage':<8}{'SR(1~X)':>9}{'SR latest':>11}{'gc cos':>8}{'gc mse':>9}{'seconds':>9}{'steps':>7}"]
+    w = len(NO_CASES) + 1
+    lines = [f"{'stage':<8}{'SR(1~X)':>{w}}{'SR latest':>{w}}{'gc cos':>{w}}{'gc mse':>{w}}{'seconds':>9}{'steps':>7}"]
     for st in s["stages"]:
         label = f"1~{st['scene']}"
-        latest = "" if st["sr_latest"] is None else f"{st['sr_latest']:.1f}"
         lines.append(
-            f"{label:<8}{st['sr_seen']:>9.1f}{latest:>11}{st['gc_waypoint_cos_seen']:>8.3f}"
-            f"{st['gc_action_mse_seen']:>9.3f}{st['stage_seconds']:>9.1f}{st['stage_steps']:>7d}"
+            f"{label:<8}{_num(st['sr_seen'], '.1f'):>{w}}{_num(st['sr_latest'], '.1f'):>{w}}"
+            f"{_num(st['gc_waypoint_cos_seen'], '.3f'):>{w}}{_num(st['gc_action_mse_seen'], '.3f'):>{w}}"
+            f"{st['stage_seconds']:>9.1f}{st['stage_steps']:>7d}"
         )
-    if s["drop"] is not None:
-        lines.append(f"Drop = SR(1~{s['stages'][0]['scene']}) - SR(1~{s['stages'][-1]['scene']}) = {s['drop']:.1f}")
-    if s["forgetting"] is not None:
-        lines.append(f"Forgetting = mean over earlier scenes of (best SR - final SR) = {s['forgetting']:.1f}")
+    first, last = s["stages"][0]["scene"], s["stages"][-1]["scene"]
+    if len(s["stages"]) >= 2:
+        lines.append(f"Drop = SR(1~{first}) - SR(1~{last}) = {_num(s['drop'], '.1f')}")
+    if len(s["stages"]) >= 2:
+        lines.append(f"Forgetting = mean over earlier scenes of (best SR - final SR) = {_num(s['forgetting'], '.1f')}")
+    if s["scenes_without_test_cases"]:
+        lines.append(
+            f"scenes without test cases (left out of SR(1~X), Drop and Forgetting): {', '.join(s['scenes_without_test_cases'])}; "
+            "their recordings put no trajectory in the test split (see decode's warnings; decode.min_segment_frames)"
+        )
     return "\n".join(lines)

@@ -132,6 +132,37 @@ def build_anchors(scene: SceneFrames, cfg: NomadConfig) -> dict[str, AnchorSet]:
     return out
 
 
+def _split_lengths(scene: SceneFrames, train: bool) -> list[int]:
+    """Frame counts of the scene's trajectories in one split."""
+    ids = scene.traj[scene.train == train]
+    return np.unique(ids, return_counts=True)[1].tolist() if len(ids) else []
+
+
+def _cause(scene: SceneFrames, cfg: NomadConfig, split: str, need: int) -> str:
+    lengths = _split_lengths(scene, split == "train")
+    if not lengths:
+        other = len(_split_lengths(scene, split != "train"))
+        return (
+            f"no trajectory is in the {split} split (all {other} are in the other one); cut long trajectories into "
+            f"segments (decode.segment_frames, decode.min_segment_frames) or add recordings"
+        )
+    return (
+        f"all {len(lengths)} {split} trajectories are shorter than the {need} frames a sample needs "
+        f"(longest {max(lengths)}); lower decode.min_segment_frames / raise decode.rate_hz, or add recordings"
+    )
+
+
+def no_train_cause(scene: SceneFrames, cfg: NomadConfig) -> str:
+    """Why a scene has no train anchor, in words that point at the setting."""
+    return _cause(scene, cfg, "train", cfg.context_size + cfg.len_traj_pred + 1)
+
+
+def no_test_cause(scene: SceneFrames, cfg: NomadConfig) -> str:
+    """Why a scene has no test case: an anchor needs its context before it, and after it both the
+    prediction horizon and a goal more than min_action_distance frames on."""
+    return _cause(scene, cfg, "test", cfg.context_size + 1 + max(cfg.len_traj_pred, cfg.min_action_distance + 1))
+
+
 def draw_train_samples(scene: SceneFrames, cfg: NomadConfig, rng: np.random.Generator) -> np.ndarray:
     """One epoch of training samples of ``scene``: one per train anchor, fresh goal offsets."""
     assert scene.anchors is not None, "build_anchors first"

@@ -74,9 +74,9 @@ from training.data import BatchAssembler, SceneInputs, load_scene
 from training.distributed import SINGLE, Dist, StepTrace
 from training.evaluate import evaluate_cases
 from training.predictions import PredictionsTable, preview_rows
-from training.results import ResultsTable
+from training.results import NO_CASES, ResultsTable, defined_mean
 from training.run_dir import RunDir, RunSpec
-from training.samples import SAMPLE_DTYPE, SceneFrames, draw_test_cases, draw_train_samples
+from training.samples import SAMPLE_DTYPE, SceneFrames, draw_test_cases, draw_train_samples, no_test_cause, no_train_cause
 
 Log = Callable[[str], None]
 
@@ -237,15 +237,14 @@ class SequentialTrainer:
             name = self.scene_names[i]
             scene, emb = load_scene(self.inputs[name], i, self.cfg, self.train_cfg.waypoint_spacing, column)
             if scene.anchors is None or len(scene.anchors["train"]) == 0:
-                raise HyperdcmError(
-                    f"scene {name} has no training sample: every train trajectory is shorter than "
-                    f"{self.cfg.context_size + self.cfg.len_traj_pred + 1} frames"
-                )
+                raise HyperdcmError(f"scene {name} has no training sample: {no_train_cause(scene, self.cfg)}")
             self.scenes[i] = scene
             if emb is not None:
                 self.embeddings[i] = emb
             self.assembler.add_scene(scene)
             self.test_cases[i] = draw_test_cases(scene, self.cfg, self.train_cfg.eval_cases, self.train_cfg.eval_seed)
+            if len(self.test_cases[i]) == 0:
+                self.log(f"WARNING scene {name}: 0 test cases, its SR is {NO_CASES}: {no_test_cause(scene, self.cfg)}")
             self.log(
                 f"scene {name}: {scene.num_frames} frames, {len(scene.anchors['train'])} train / "
                 f"{len(scene.anchors['test'])} test anchors, {len(self.test_cases[i])} test cases, "
@@ -491,9 +490,9 @@ class SequentialTrainer:
 
     def _stage_line(self, stage: int) -> str:
         rows = [r for r in self.results.rows if r["stage"] == stage + 1]
-        seen = sum(r["sr"] for r in rows) / len(rows)
-        per = " ".join(f"{r['eval_scene']}:{r['sr']:.0f}" for r in rows)
+        seen = defined_mean([r["sr"] for r in rows])
+        per = " ".join(f"{r['eval_scene']}:{NO_CASES if r['sr'] is None else format(r['sr'], '.0f')}" for r in rows)
         return (
-            f"[{self.spec.method}] after 1~{self.scene_names[stage]}: SR(seen) {seen:.1f}  ({per})  "
+            f"[{self.spec.method}] after 1~{self.scene_names[stage]}: SR(seen) {NO_CASES if seen is None else format(seen, '.1f')}  ({per})  "
             f"{rows[0]['stage_steps']} steps, {rows[0]['stage_seconds']:.1f}s training, {rows[0]['eval_seconds']:.1f}s eval"
         )
