@@ -7,6 +7,16 @@ import json
 from pipeline.registry import StageRegistry
 
 DEMO_SCENES = ("A", "B", "C", "D", "E")
+
+# Written (not commented) in a project for real recordings: settings whose default suits the simulator.
+REAL_DATA_TABLES: dict[tuple[str, str], tuple[str, dict[str, object]]] = {
+    ("caption", "heuristic"): (
+        "The offline captioner names no objects in real images (colour regions only, never the simulator's "
+        "palette; footage = \"auto\" with a palette of your own names yours). For scene graphs of real objects "
+        "set [stages.caption] backend = \"transformers\" or \"openai\".",
+        {"footage": "other"},
+    ),
+}
 DEMO_DATA = "data/sim"
 
 
@@ -39,7 +49,22 @@ def project_template(demo: bool, registry: StageRegistry) -> str:
         for s in DEMO_SCENES:
             lines += [f"[scenes.{s}]", f'recordings = ["{DEMO_DATA}/{s}/*.mcap"]', ""]
     else:
-        lines += ["[scenes.A]", 'recordings = ["data/A/*.mcap"]', "", "[scenes.B]", 'recordings = ["data/B/*.mcap"]', ""]
+        lines += [
+            "[scenes.A]",
+            'recordings = ["data/A/*.mcap"]',
+            "# Settings for this scene's recordings only, over [stages.*] (they enter only their entries' keys):",
+            "# [scenes.A.stages.decode]",
+            '# pose_frame = "optical"          # poses from visual SLAM: camera optical frame (z forward, y down)',
+            "# And for the recordings a glob matches (path as listed, or file name), applied in order:",
+            "# [[scenes.A.per_recording]]",
+            '# match = "stereo_*.bag"',
+            '# stages.decode.image_topic = "/camera/fisheye1/image_raw"',
+            '# stages.decode.pose_topic = "/camera/odom/sample"',
+            "",
+            "[scenes.B]",
+            'recordings = ["data/B/*.mcap"]',
+            "",
+        ]
     lines.append("# Stage settings, shown at their defaults; `hyperdcm-pipe config show` lists every one.")
     for name in registry.names:
         model = registry.stage(name).config_model
@@ -56,6 +81,12 @@ def project_template(demo: bool, registry: StageRegistry) -> str:
             ):
                 lines.append(f"# {field} = {_toml_value(list(default) if isinstance(default, tuple) else default)}")
         for field in nested:
+            if not demo and (name, field) in REAL_DATA_TABLES:
+                continue
             lines.append(f"# [stages.{name}.{field}]   (settings of {field}: see `config show`)")
         lines.append("")
+    if not demo:
+        for (name, field), (why, values) in REAL_DATA_TABLES.items():
+            if name in registry.names:
+                lines += [f"# {why}", f"[stages.{name}.{field}]", *(f"{k} = {_toml_value(v)}" for k, v in values.items()), ""]
     return "\n".join(lines)

@@ -95,3 +95,18 @@ def test_a_mono_camera_scene_warns_that_its_graphs_are_empty(drive: object, tmp_
     manifest = json.loads(run_cli(["cache", "show", key], root, check=True).stdout)
     assert manifest["report"]["counters"]["mostly_empty"] == 1
     assert manifest["report"]["counters"]["empty_graphs"] > manifest["report"]["counters"]["frames"] / 2
+
+
+def test_init_without_demo_writes_a_project_safe_for_real_recordings(tmp_path: Path) -> None:
+    import json
+
+    run_cli(["init"], tmp_path, check=True)
+    text = (tmp_path / "hyperdcm.toml").read_text()
+    assert "data/sim" not in text and "[[scenes.A.per_recording]]" in text  # the per-recording example, commented
+    shown = json.loads(run_cli(["config", "show", "--format", "json"], tmp_path, check=True).stdout)
+    assert shown["stages"]["caption"]["heuristic"]["footage"] == "other"
+    assert shown["stages"]["decode"]["motion_check"] == "error" and shown["stages"]["decode"]["pose_pairing"] == "auto"
+    demo = tmp_path / "demo"
+    demo.mkdir()
+    run_cli(["init", "--demo"], demo, check=True)
+    assert "footage" not in (demo / "hyperdcm.toml").read_text().replace("# footage", "")
