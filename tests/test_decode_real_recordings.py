@@ -20,6 +20,8 @@ from pipeline.errors import SourceError
 from tests.fixtures.decode_run import Decoded, decode
 from tests.fixtures.recordings import (
     Scene,
+    circle_position,
+    circle_scene,
     make_scene,
     mcap_to_db3,
     mcap_to_ros1,
@@ -245,30 +247,23 @@ def test_a_mono8_camera_decodes(scene: Scene, tmp_path: Path) -> None:
     assert np.abs(img[..., 0].astype(int) - img[..., 2].astype(int)).max() <= 2  # grey stays grey
 
 
-def _circle(image_hz: float, pose_hz: float, seconds: float = 20.0) -> tuple[Scene, float, float]:
-    """A robot on a circle (0.5 m/s, 0.3 rad/s), poses sampled exactly at ``pose_hz``; (scene, v, omega)."""
-    v, w = 0.5, 0.3
-    sc = make_scene(phases=(("move", seconds),), image_hz=image_hz, pose_hz=pose_hz)
-    s = (sc.pose_t - sc.pose_t[0]) / 1e9
-    sc.x, sc.y, sc.yaw = v / w * np.sin(w * s), v / w * (1 - np.cos(w * s)), w * s
-    return sc, v, w
-
-
-def pose_errors(out: Decoded, sc: Scene, v: float, w: float) -> np.ndarray:
+def pose_errors(out: Decoded, sc: Scene) -> np.ndarray:
     """Distance (m) of each decoded position from the robot's true position at the image time."""
-    s = (np.array(out.col("timestamp_ns")) - sc.pose_t[0]) / 1e9
-    return np.hypot(np.array(out.col("x")) - v / w * np.sin(w * s), np.array(out.col("y")) - v / w * (1 - np.cos(w * s)))
+    x, y, _ = circle_position((np.array(out.col("timestamp_ns")) - sc.pose_t[0]) / 1e9)
+    return np.hypot(np.array(out.col("x")) - x, np.array(out.col("y")) - y)
 
 
 def test_sparse_poses_are_interpolated_by_default_and_closer_to_the_truth(tmp_path: Path) -> None:
-    sc, v, w = _circle(image_hz=15.0, pose_hz=20.0)
+    sc = circle_scene(image_hz=15.0, pose_hz=20.0)
     path = write_mcap(tmp_path / "sparse.mcap", sc)
     auto = decode(path)
     assert auto.report.info["pose_pairing"].startswith("interpolate")
     nearest = decode(path, pose_pairing="nearest")
     assert auto.col("timestamp_ns") == nearest.col("timestamp_ns")
-    assert pose_errors(auto, sc, v, w).max() < 0.05 * pose_errors(nearest, sc, v, w).max()
-    dense, _, _ = _circle(image_hz=15.0, pose_hz=200.0, seconds=5.0)
+    assert pose_errors(auto, sc).max() < 0.05 * pose_errors(nearest, sc).max()
+    gap = auto.report.info["nearest_pose_gap_ms"]  # poses every 50 ms: the nearest is up to 25 ms away
+    assert 0 < gap["median"] <= gap["max"] <= 25.0 + 1e-6
+    dense = circle_scene(image_hz=15.0, pose_hz=200.0, seconds=5.0)
     assert decode(write_mcap(tmp_path / "dense.mcap", dense)).report.info["pose_pairing"].startswith("nearest")
 
 

@@ -62,11 +62,11 @@ class DecodeConfig(StageConfig):
         "either side; 'auto' interpolates when poses are sparse (median interval above sparse_pose_interval_s).",
     )
     sparse_pose_interval_s: float = Field(
-        0.02,
+        0.015,
         gt=0,
         le=60,
         description="With pose_pairing = 'auto', poses further apart than this (median) are interpolated: "
-        "at 20 Hz odometry the nearest pose can be 25 ms away from the image.",
+        "at 20 Hz odometry the nearest pose can be 25 ms away from the image (benchmarks/bench_pose_pairing.py).",
     )
     max_pose_gap_s: float = Field(
         0.1, gt=0, le=60, description="Images with no pose this close in time are dropped (and counted)."

@@ -246,6 +246,14 @@ def pair_poses(t_ns: np.ndarray, poses: Poses, mode: str, max_gap_ns: int) -> tu
     return out, ok
 
 
+def nearest_gap_ns(t_ns: np.ndarray, pose_t: np.ndarray) -> np.ndarray:
+    """Time from each image to its nearest pose (``pose_t`` sorted, not empty)."""
+    if len(pose_t) == 1:
+        return np.abs(t_ns - pose_t[0])
+    right = np.searchsorted(pose_t, t_ns).clip(1, len(pose_t) - 1)
+    return np.minimum(np.abs(t_ns - pose_t[right - 1]), np.abs(pose_t[right] - t_ns))
+
+
 # ---------------------------------------------------------------------------
 # 4. trajectories
 
@@ -378,6 +386,9 @@ def plan_frames(
     else:
         assert poses is not None
         pose_xyz, has = pair_poses(sampled.t_ns, poses, pose_pairing, int(round(max_pose_gap_s * 1e9)))
+        if has.any():  # how far in time the nearest pose is: the error nearest pairing would make, times speed
+            gap_ms = nearest_gap_ns(sampled.t_ns[has], poses.t_ns) / 1e6
+            report.info["nearest_pose_gap_ms"] = {"median": round(float(np.median(gap_ms)), 3), "max": round(float(gap_ms.max()), 3)}
         missing = int(np.count_nonzero(~has))
         if missing:
             report.count("images_without_pose", missing)
