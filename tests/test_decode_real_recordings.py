@@ -212,9 +212,14 @@ def test_report_counts_refuse_floats_and_turn_numpy_into_python() -> None:
         r.count("n", 1.5)
 
 
-def test_one_long_trajectory_is_cut_into_segments_for_both_splits(tmp_path: Path) -> None:
+@pytest.mark.parametrize("fmt", ["mcap", "db3", "bag", "processed"])
+def test_one_long_trajectory_is_cut_into_segments_for_both_splits(tmp_path: Path, fmt: str) -> None:
     long = make_scene(phases=(("move", 60.0),), image_hz=10.0, pose_hz=30.0)
     path = write_mcap(tmp_path / "long.mcap", long)
+    if fmt == "processed":  # the same drive as a NoMaD processed folder: one trajectory folder
+        path = write_processed(tmp_path / "long_processed", decode(path, segment_frames="off").table)
+    else:
+        path = _as(fmt, path, tmp_path)
     whole = decode(path, segment_frames="off")
     assert whole.counters["trajectories"] == 1 and len(set(whole.col("split"))) == 1
     out = decode(path)
@@ -237,8 +242,9 @@ def test_a_recording_too_short_for_both_splits_says_so(tmp_path: Path) -> None:
     assert any("min_segment_frames" in w for w in out.warnings)
 
 
-def test_a_mono8_camera_decodes(scene: Scene, tmp_path: Path) -> None:
-    path = write_mcap(tmp_path / "mono.mcap", scene, image_kind="raw", encoding="mono8")
+@pytest.mark.parametrize("fmt", ["mcap", "db3", "bag"])
+def test_a_mono8_camera_decodes(scene: Scene, tmp_path: Path, fmt: str) -> None:
+    path = _as(fmt, write_mcap(tmp_path / "mono.mcap", scene, image_kind="raw", encoding="mono8"), tmp_path)
     out = decode(path)
     assert out.table.num_rows > 0 and out.report.info["image_type"] == "sensor_msgs/msg/Image"
     import cv2
