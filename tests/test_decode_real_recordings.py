@@ -259,6 +259,21 @@ def pose_errors(out: Decoded, sc: Scene) -> np.ndarray:
     return np.hypot(np.array(out.col("x")) - x, np.array(out.col("y")) - y)
 
 
+@pytest.mark.parametrize("fmt", ["mcap", "bag"])
+def test_a_bayer_camera_decodes_to_colour(scene: Scene, tmp_path: Path, fmt: str) -> None:
+    import cv2
+
+    path = _as(fmt, write_mcap(tmp_path / "bayer.mcap", scene, image_kind="raw", encoding="bayer_rggb8"), tmp_path)
+    out = decode(path, crop_aspect=None, image_width=scene.width, image_height=scene.height, jpeg_quality=100)
+    ref = decode(write_mcap(tmp_path / "bgr.mcap", scene, image_kind="raw", encoding="bgr8"),
+                 crop_aspect=None, image_width=scene.width, image_height=scene.height, jpeg_quality=100)
+    assert out.col("timestamp_ns") == ref.col("timestamp_ns")
+    a = cv2.imdecode(np.frombuffer(out.col("image")[3], np.uint8), cv2.IMREAD_COLOR).astype(int)
+    b = cv2.imdecode(np.frombuffer(ref.col("image")[3], np.uint8), cv2.IMREAD_COLOR).astype(int)
+    inner = (slice(8, -8), slice(8, -8))  # demosaicing blurs edges; the scene's colour fields are smooth
+    assert np.median(np.abs(a[inner] - b[inner])) <= 6
+
+
 def test_sparse_poses_are_interpolated_by_default_and_closer_to_the_truth(tmp_path: Path) -> None:
     sc = circle_scene(image_hz=15.0, pose_hz=20.0)
     path = write_mcap(tmp_path / "sparse.mcap", sc)

@@ -26,8 +26,14 @@ _CHANNELS = {
     "8uc4": 4,
     "mono16": 1,
     "16uc1": 1,
+    "bayer_rggb8": 1,
+    "bayer_bggr8": 1,
+    "bayer_gbrg8": 1,
+    "bayer_grbg8": 1,
 }
-RAW_ENCODINGS = ("rgb8", "bgr8", "rgba8", "bgra8", "mono8", "mono16")
+RAW_ENCODINGS = ("rgb8", "bgr8", "rgba8", "bgra8", "mono8", "mono16", "bayer_rggb8", "bayer_bggr8", "bayer_gbrg8", "bayer_grbg8")
+# ROS names a Bayer pattern by its first row, OpenCV by its second (cv_bridge's mapping)
+_BAYER_TO_BGR = {"bayer_rggb8": "COLOR_BayerBG2BGR", "bayer_bggr8": "COLOR_BayerRG2BGR", "bayer_gbrg8": "COLOR_BayerGR2BGR", "bayer_grbg8": "COLOR_BayerGB2BGR"}
 
 
 class CorruptImageError(ValueError):
@@ -209,10 +215,16 @@ def raw_to_bgr(img: RawImage, crop: tuple[int, int, int, int] | None = None) -> 
     import cv2
 
     arr = raw_to_array(img)
+    enc = img.encoding.lower()
+    if enc in _BAYER_TO_BGR:  # demosaic the whole mosaic: a crop at an odd offset would shift the pattern
+        bgr = cv2.cvtColor(arr.reshape(arr.shape[0], arr.shape[1]), getattr(cv2, _BAYER_TO_BGR[enc]))
+        if crop is not None:
+            x0, y0, cw, ch = crop
+            bgr = bgr[y0 : y0 + ch, x0 : x0 + cw]
+        return np.ascontiguousarray(bgr)
     if crop is not None:
         x0, y0, cw, ch = crop
         arr = arr[y0 : y0 + ch, x0 : x0 + cw]
-    enc = img.encoding.lower()
     if arr.dtype != np.uint8:  # 16-bit mono: full range 0..65535 -> 0..255
         arr = ((arr.astype(np.uint32) * 255 + 32767) // 65535).astype(np.uint8)
         return cv2.cvtColor(arr, cv2.COLOR_GRAY2BGR)
