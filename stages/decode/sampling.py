@@ -12,8 +12,10 @@ Steps (each counts what it drops in the report):
    half a period (an image is taken at most once). This keeps the kept
    frames on a regular grid, where NoMaD's "latest image every 1/rate s"
    drifts to a lower rate.
-3. Pose pairing: the nearest pose in time, or (``interpolate``) linear in
-   x, y and shortest-arc in yaw between the poses either side, both within
+3. Pose pairing (poses already in the base frame,
+   :mod:`stages.decode.pose_frames`): the nearest pose in time, or
+   (``interpolate``; ``auto`` picks it for sparse poses) linear in x, y and
+   shortest-arc in yaw between the poses either side, both within
    ``max_pose_gap_s``; images with no pose that close are dropped
    (``images_without_pose``).
 4. Trajectories: cut where consecutive frames are further apart than the
@@ -24,6 +26,9 @@ Steps (each counts what it drops in the report):
    between stop/backwards steps are dropped (``stationary_frames_dropped``),
    trajectories shorter than ``min_trajectory_frames`` too
    (``short_trajectory_frames_dropped``).
+4b. Segments: recordings with fewer trajectories than a split block have
+   their long ones cut (:func:`segment_trajectories`,
+   ``trajectory_segments_added``), so both splits can exist.
 5. Split: :func:`stages.decode.split.assign_splits`.
 """
 

@@ -4,8 +4,12 @@ Two passes over the recording (see :mod:`stages.decode.sources.base`):
 
 1. scan: image timestamps and decoded poses only (poses are small; image
    timestamps cost 8 bytes each);
-2. plan (:mod:`stages.decode.sampling`): rate sampling, pose pairing,
-   trajectory cuts and the train/test split, all from timestamps;
+2. plan: poses into the base frame (:mod:`stages.decode.pose_frames`, the
+   extrinsic from the config or :mod:`stages.decode.tf_static`), the
+   plausibility check (:mod:`stages.decode.motion_check`), then
+   (:mod:`stages.decode.sampling`) rate sampling, pose pairing, trajectory
+   cuts, segments and the train/test split, all from timestamps; a plan
+   with no frame is an error that names the reason and the setting;
 3. read the kept images only, crop/resize/encode them
    (:mod:`stages.decode.imaging`) and stream record batches of
    :attr:`DecodeStage.BATCH_ROWS` rows.
@@ -24,7 +28,7 @@ from __future__ import annotations
 from array import array
 from collections.abc import Iterator
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import pyarrow as pa
@@ -70,7 +74,7 @@ class DecodeStage(Stage[DecodeConfig]):
     MOSTLY_LOST = 0.5
 
     @classmethod
-    def scene_summary(cls, reports: list[dict]) -> str | None:  # type: ignore[type-arg]
+    def scene_summary(cls, reports: list[dict[str, Any]]) -> str | None:
         counters = [r.get("counters", {}) for r in reports]
         sampled = sum(c.get("frames_sampled", 0) for c in counters)
         written = sum(c.get("frames_written", 0) for c in counters)
@@ -378,7 +382,7 @@ def _check_motion(cfg: DecodeConfig, path: Path, img: Images, poses: Poses | Non
     report.warn(f"{path.name}: implausible motion: {finding.message}")
 
 
-def _pairing(cfg: DecodeConfig, poses: Poses | None, info: dict) -> str:  # type: ignore[type-arg]
+def _pairing(cfg: DecodeConfig, poses: Poses | None, info: dict[str, Any]) -> str:
     """'nearest' or 'interpolate'; 'auto' interpolates sparse poses (and says so in the manifest)."""
     if cfg.pose_pairing != "auto" or poses is None:
         return "nearest" if cfg.pose_pairing == "auto" else cfg.pose_pairing

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 from collections import Counter
 from collections.abc import Iterator
+from typing import Any
 
 import pyarrow as pa
 
@@ -99,7 +100,7 @@ class GraphStage(Stage[GraphConfig]):
     MOSTLY_EMPTY = 0.5
 
     @classmethod
-    def scene_summary(cls, reports: list[dict]) -> str | None:  # type: ignore[type-arg]
+    def scene_summary(cls, reports: list[dict[str, Any]]) -> str | None:
         frames = sum(r.get("counters", {}).get("frames", 0) for r in reports)
         empty = sum(r.get("counters", {}).get("empty_graphs", 0) for r in reports)
         if not frames or empty <= cls.MOSTLY_EMPTY * frames:
