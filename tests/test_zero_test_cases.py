@@ -41,13 +41,24 @@ def test_a_first_scene_without_cases_has_no_drop() -> None:
     assert f"Drop = SR(1~A) - SR(1~B) = {NO_CASES}" in format_summary(rows)
 
 
-def test_train_on_a_scene_without_test_cases_prints_na_stores_null_and_the_report_marks_it(tmp_path: Path) -> None:
-    write_mcap(tmp_path / "data" / "run.mcap", make_scene(phases=(("move", 30.0),), width=160, height=120))
-    (tmp_path / "hyperdcm.toml").write_text(
+def _one_split_project(root: Path, train_ratio: float) -> Path:
+    write_mcap(root / "data" / "run.mcap", make_scene(phases=(("move", 30.0),), width=160, height=120))
+    (root / "hyperdcm.toml").write_text(
         '[project]\nname = "t"\n[store]\npath = "artifacts"\n[scenes.A]\nrecordings = ["data/run.mcap"]\n'
-        "[stages.decode]\nsplit_train_ratio = 1.0\n"  # every trajectory to train: no test case exists
+        f"[stages.decode]\nsplit_train_ratio = {train_ratio}\n"
     )
-    run_cli(["run", "decode", "--scene", "A"], tmp_path, check=True)
+    run_cli(["run", "decode", "--scene", "A"], root, check=True)
+    return root
+
+
+def test_train_on_a_scene_without_train_trajectories_says_so(tmp_path: Path) -> None:
+    proc = run_cli(["train", "--method", "none", "--scenes", "A", "--epochs-per-scene", "1"], _one_split_project(tmp_path, 0.0))
+    assert proc.returncode == 1, (proc.stdout, proc.stderr)
+    assert "no trajectory is in the train split" in proc.stderr and "shorter than" not in proc.stderr
+
+
+def test_train_on_a_scene_without_test_cases_prints_na_stores_null_and_the_report_marks_it(tmp_path: Path) -> None:
+    _one_split_project(tmp_path, 1.0)  # every trajectory to train: no test case exists
     proc = run_cli(["train", "--method", "none", "--scenes", "A", "--epochs-per-scene", "1"], tmp_path, check=True)
     assert NO_CASES in proc.stdout and "0 test cases" in proc.stdout
     assert "SR(seen) 0.0" not in proc.stdout and " 0.0 " not in proc.stdout.split("stage")[-1].splitlines()[1]
