@@ -26,8 +26,14 @@ _CHANNELS = {
     "8uc4": 4,
     "mono16": 1,
     "16uc1": 1,
+    "bayer_rggb8": 1,
+    "bayer_bggr8": 1,
+    "bayer_gbrg8": 1,
+    "bayer_grbg8": 1,
 }
-RAW_ENCODINGS = ("rgb8", "bgr8", "rgba8", "bgra8", "mono8", "mono16")
+RAW_ENCODINGS = ("rgb8", "bgr8", "rgba8", "bgra8", "mono8", "mono16", "bayer_rggb8", "bayer_bggr8", "bayer_gbrg8", "bayer_grbg8")
+# ROS names a Bayer pattern by its first row, OpenCV by its second (cv_bridge's mapping)
+_BAYER_TO_BGR = {"bayer_rggb8": "COLOR_BayerBG2BGR", "bayer_bggr8": "COLOR_BayerRG2BGR", "bayer_gbrg8": "COLOR_BayerGR2BGR", "bayer_grbg8": "COLOR_BayerGB2BGR"}
 
 
 class CorruptImageError(ValueError):
@@ -72,8 +78,12 @@ def stamp_ns(stamp: Any) -> int:
     return int(sec) * 1_000_000_000 + int(nsec)
 
 
-def pose_from_message(msgtype: str, msg: Any) -> tuple[float, float, float, int | None]:
-    """(x, y, yaw, header stamp ns) of a supported pose message."""
+PoseReading = tuple[float, float, float, float, float, float, float, "int | None"]
+"""(x, y, z, qx, qy, qz, qw, header stamp ns): a pose as the message holds it, before any frame convention."""
+
+
+def pose_from_message(msgtype: str, msg: Any) -> PoseReading:
+    """Position, orientation quaternion and header stamp of a supported pose message."""
     if msgtype in ("nav_msgs/msg/Odometry", "geometry_msgs/msg/PoseWithCovarianceStamped"):
         pose = msg.pose.pose
     elif msgtype == "geometry_msgs/msg/PoseStamped":
@@ -81,12 +91,11 @@ def pose_from_message(msgtype: str, msg: Any) -> tuple[float, float, float, int 
     else:
         raise ValueError(f"not a pose message type: {msgtype}")
     p, q = pose.position, pose.orientation
-    yaw = checked_yaw(float(q.x), float(q.y), float(q.z), float(q.w))
     try:
         t = stamp_ns(msg.header.stamp)
     except AttributeError:
         t = None
-    return float(p.x), float(p.y), yaw, t
+    return float(p.x), float(p.y), float(p.z), float(q.x), float(q.y), float(q.z), float(q.w), t
 
 
 def image_payload_from_message(msgtype: str, msg: Any) -> ImagePayload:
@@ -144,8 +153,8 @@ def _valid_stamp(sec: int, nsec: int) -> int | None:
 _CDR_SKIP_POSE_COV = {"nav_msgs/msg/Odometry": 2, "geometry_msgs/msg/PoseWithCovarianceStamped": 1, "geometry_msgs/msg/PoseStamped": 1}
 
 
-def cdr_pose(msgtype: str, data: bytes | memoryview) -> tuple[float, float, float, int | None]:
-    """Fast path for the three standard pose types in CDR: (x, y, yaw, header stamp).
+def cdr_pose(msgtype: str, data: bytes | memoryview) -> PoseReading:
+    """Fast path for the three standard pose types in CDR: (x, y, z, qx, qy, qz, qw, header stamp).
 
     Reads header.stamp, skips header.frame_id (and Odometry's child_frame_id),
     then reads position and orientation. Raises ValueError on anything
@@ -163,10 +172,10 @@ def cdr_pose(msgtype: str, data: bytes | memoryview) -> tuple[float, float, floa
             (n,) = struct.unpack_from(e + "I", data, o)
             o += 4 + n
         o = (o - 4 + 7) // 8 * 8 + 4
-        x, y, _z, qx, qy, qz, qw = struct.unpack_from(e + "7d", data, o)
+        x, y, z, qx, qy, qz, qw = struct.unpack_from(e + "7d", data, o)
     except struct.error as err:
         raise ValueError(f"CDR message too short for {msgtype}") from err
-    return x, y, checked_yaw(qx, qy, qz, qw), _valid_stamp(sec, nsec)
+    return x, y, z, qx, qy, qz, qw, _valid_stamp(sec, nsec)
 
 
 # ---------------------------------------------------------------------------
@@ -206,10 +215,16 @@ def raw_to_bgr(img: RawImage, crop: tuple[int, int, int, int] | None = None) -> 
     import cv2
 
     arr = raw_to_array(img)
+    enc = img.encoding.lower()
+    if enc in _BAYER_TO_BGR:  # demosaic the whole mosaic: a crop at an odd offset would shift the pattern
+        bgr = cv2.cvtColor(arr.reshape(arr.shape[0], arr.shape[1]), getattr(cv2, _BAYER_TO_BGR[enc]))
+        if crop is not None:
+            x0, y0, cw, ch = crop
+            bgr = bgr[y0 : y0 + ch, x0 : x0 + cw]
+        return np.ascontiguousarray(bgr)
     if crop is not None:
         x0, y0, cw, ch = crop
         arr = arr[y0 : y0 + ch, x0 : x0 + cw]
-    enc = img.encoding.lower()
     if arr.dtype != np.uint8:  # 16-bit mono: full range 0..65535 -> 0..255
         arr = ((arr.astype(np.uint32) * 255 + 32767) // 65535).astype(np.uint8)
         return cv2.cvtColor(arr, cv2.COLOR_GRAY2BGR)

@@ -62,11 +62,17 @@ class ImageStamp(NamedTuple):
 
 
 class PoseStamp(NamedTuple):
+    """A pose as recorded; the stage turns it into the base frame (:mod:`stages.decode.pose_frames`)."""
+
     topic: str
     t_ns: int | None
     x: float
     y: float
-    yaw: float  # radians, from the quaternion, before yaw_offset
+    z: float
+    qx: float
+    qy: float
+    qz: float
+    qw: float
 
 
 ScanEvent = Union[ImageStamp, PoseStamp]
@@ -166,6 +172,11 @@ class RecordingReader(ABC):
     @abstractmethod
     def read_images(self, topic: str, keys: Collection[int]) -> Iterator[tuple[int, ImagePayload]]:
         """Yield ``(key, payload)`` for the wanted keys, in read order; missing keys are simply absent."""
+
+    def platform(self) -> dict[str, str] | None:
+        """The recording platform's own description, when the file carries one (the built-in simulator's
+        metadata record); None for recordings from elsewhere."""
+        return None
 
     def close(self) -> None:  # noqa: B027 - optional hook
         pass
