@@ -157,6 +157,8 @@ def run(
         f"{len(summary.computed)} built, {len(summary.reused)} reused from another process, "
         f"{len(summary.hits)} cached; store {runner.store.root}"
     )
+    for line in runner.scene_summaries(plan):  # one per scene, so printed under -q too
+        typer.echo(f"WARNING {line}", err=True)
     hidden = events.hidden_warnings_note()
     if hidden:
         typer.echo(hidden, err=True)
