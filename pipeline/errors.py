@@ -49,12 +49,6 @@ class LockTimeoutError(StoreError):
     """Another process held an entry's lock for longer than the wait limit."""
 
 
-class StageError(HyperdcmError):
-    """A stage produced output that breaks its declared contract."""
-
-    exit_code = 5
-
-
 class BackendError(HyperdcmError):
     """A caption or triples backend (a model server or a local model) gave up: it failed on
     more inputs than the stage accepts, or answered a batch with the wrong number of results.
@@ -65,3 +59,10 @@ class BackendError(HyperdcmError):
     """
 
     exit_code = 6
+
+
+class StageError(HyperdcmError):
+    """A stage produced output that breaks its declared contract."""
+
+    exit_code = 5
+
