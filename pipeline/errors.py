@@ -65,4 +65,3 @@ class StageError(HyperdcmError):
     """A stage produced output that breaks its declared contract."""
 
     exit_code = 5
-
