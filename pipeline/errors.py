@@ -55,10 +55,11 @@ class BackendError(HyperdcmError):
 
     Its own exit code, so a script can tell "the server is down or the model is broken; retry
     later" from a stage that broke its output contract (5): rerunning resumes from the
-    finished work.
+    finished work. (6-9 are taken: training/data.py, evaluation/policy_api.py,
+    study/runner.py, evaluation/learned_policy.py.)
     """
 
-    exit_code = 6
+    exit_code = 10
 
 
 class StageError(HyperdcmError):

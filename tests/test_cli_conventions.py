@@ -135,7 +135,7 @@ def test_verbose_says_what_is_cached_and_why_the_rest_is_built(toy_project: Path
     assert both.returncode == 2 and both.stderr.strip() == "error: -v/--verbose and -q/--quiet contradict each other; pass one of them"
 
 
-def test_a_backend_that_gives_up_exits_6(tmp_path: Path) -> None:
+def test_a_backend_that_gives_up_exits_10(tmp_path: Path) -> None:
     from tests.caption_plugin import jpeg, project, synthetic_scene
     from tests.openai_stub import OpenAIStub
 
@@ -144,8 +144,26 @@ def test_a_backend_that_gives_up_exits_6(tmp_path: Path) -> None:
         toml = f'\n[stages.caption]\nbackend = "openai"\n[stages.caption.openai]\nbase_url = "{stub.base_url}"\nmodel = "vl"\nmax_retries = 0\n'
         root = project(tmp_path, images, toml)
         proc = run_cli(["run", "caption"], root, HYPERDCM_DEBUG="")
-    assert proc.returncode == 6, (proc.stdout, proc.stderr)
+    assert proc.returncode == 10, (proc.stdout, proc.stderr)
     err = proc.stderr.strip().splitlines()[-1]
     assert err.startswith("error: caption: 4 of 4 distinct frames failed (last error: HTTP 503") and "max_failed_fraction" in err
     readme = (REPO / "README.md").read_text()
-    assert re.search(r"\b6 a caption or triples backend", readme)  # the documented meaning
+    assert re.search(r"\b10 a caption or triples backend", readme)  # the documented meaning
+
+
+def test_every_exit_code_means_one_thing() -> None:
+    """Each error class that sets ``exit_code`` sets its own number (subclasses inherit theirs)."""
+    import ast
+
+    declared: dict[int, list[str]] = {}
+    for path in REPO.rglob("*.py"):
+        if any(part.startswith(".") or part in ("tests", "build") for part in path.relative_to(REPO).parts):
+            continue
+        for node in ast.walk(ast.parse(path.read_text())):
+            if isinstance(node, ast.ClassDef):
+                for stmt in node.body:
+                    if isinstance(stmt, ast.Assign) and [getattr(t, "id", None) for t in stmt.targets] == ["exit_code"]:
+                        if isinstance(stmt.value, ast.Constant):
+                            declared.setdefault(stmt.value.value, []).append(f"{path.relative_to(REPO)}:{node.name}")
+    assert declared[10] == ["pipeline/errors.py:BackendError"] and 5 in declared and 6 in declared
+    assert {code: where for code, where in declared.items() if len(where) > 1} == {}
