@@ -84,23 +84,33 @@ def verify(
     from rich.console import Console
     from rich.progress import track
 
-    bad = 0
+    bad: list[str] = []
     for e in track(targets, description="verifying", console=Console(stderr=True), transient=True):
         if not isinstance(e, Entry):  # manifest itself unreadable
-            bad += 1
+            bad.append(e.key)
             typer.echo(f"DAMAGED {e}")
             if not keep:
                 store.quarantine(e.stage, e.key)
             continue
         problems = store.verify(e)
         if problems:
-            bad += 1
+            bad.append(e.key)
             typer.echo(f"DAMAGED {e.stage}/{e.key}: " + "; ".join(problems))
             if not keep:
                 store.quarantine(e.stage, e.key)
         else:
             typer.echo(f"ok      {e.stage}/{e.key[:12]} ({len(e.manifest['files'])} files)")
-    typer.echo(f"{len(targets) - bad} ok, {bad} damaged" + ("" if keep or not bad else " (moved out; `run` rebuilds them)"))
+    downstream = store.built_from(bad) if bad else []
+    for e, source in downstream:
+        typer.echo(f"REBUILD {e.stage}/{e.key}: built from damaged {source[:12]}")
+        if not keep:
+            store.quarantine(e.stage, e.key)
+    checked_ok = len(targets) - len(bad) - sum(1 for e, _ in downstream if e in targets)
+    typer.echo(
+        f"{checked_ok} ok, {len(bad)} damaged"
+        + (f", {len(downstream)} built from damaged ones" if downstream else "")
+        + ("" if keep or not bad else " (moved out; `run` rebuilds them)")
+    )
     if bad:
         sys.exit(1)
 
@@ -120,7 +130,7 @@ def gc(
     from datetime import datetime, timezone
 
     from cli.progress import human_bytes
-    from pipeline.errors import HyperdcmError
+    from pipeline.errors import HyperdcmError, StoreError
     from pipeline.store import Entry
 
     runner = ctx.obj.runner()
@@ -130,6 +140,8 @@ def gc(
     for scene in runner.config.scene_ids():
         try:
             live.update(n.key for n in runner.plan(registry.names, [scene]).nodes)
+        except StoreError:
+            raise  # the store itself is unusable: removing anything from it would be a guess
         except HyperdcmError as exc:
             typer.echo(f"note: scene {scene} not planned ({exc}); its entries fall to --keep-latest/--grace", err=True)
     by_unit: dict[tuple, list[Entry]] = defaultdict(list)

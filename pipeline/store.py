@@ -197,6 +197,28 @@ class ArtifactStore:
         """Re-hash every part file; return the problems found (empty = sound)."""
         return self.backend.verify(entry)
 
+    def built_from(self, damaged: Iterable[str]) -> list[tuple[Entry, str]]:
+        """Every entry built, directly or through others, from one of the ``damaged`` keys, with that key.
+
+        Such an entry may have read the damaged bytes, so ``cache verify`` moves it out too
+        and the next ``run`` rebuilds it from sound inputs.
+        """
+        bad = set(damaged)
+        entries = [e for e in self.iter_entries() if isinstance(e, Entry)]
+        out: list[tuple[Entry, str]] = []
+        grew = True
+        while grew:  # inputs may be listed after their users: repeat until nothing new is reached
+            grew = False
+            for e in entries:
+                if e.key in bad:
+                    continue
+                hit = next((k for k in (e.manifest.get("inputs") or {}).values() if k in bad), None)
+                if hit is not None:
+                    bad.add(e.key)
+                    out.append((e, hit))
+                    grew = True
+        return out
+
     # ---- pins ---------------------------------------------------------
     def pin(self, name: str, keys: Iterable[str]) -> None:
         self.backend.pin(name, keys)

@@ -91,15 +91,24 @@ def test_dry_run_after_run_is_all_hit_and_verify_repairs(toy_project: Path) -> N
     mpath = Path(json.loads(run_cli(["cache", "show", total_b["key"]], toy_project, check=True).stdout)["path"]) / "manifest.json"
     mpath.write_text(mpath.read_text()[:40])
 
+    total_a = next(e for e in ls["entries"] if e["stage"] == "total" and e["scene"] == "A")
+    reread = run_cli(["run", "total", "--scene", "A", "--force"], toy_project)  # reads the damaged squares part
+    assert reread.returncode == 4, (reread.stdout, reread.stderr)
+    assert f"part file {show['files'][0]['name']} does not match its sha256" in reread.stderr and "cache verify" in reread.stderr
+    assert len(reread.stderr.strip().splitlines()) == 1
+    again = json.loads(run_cli(["cache", "show", total_a["key"]], toy_project, check=True).stdout)
+    assert again["created"] == total_a["created"]  # the good entry was not replaced by one built from damage
+
     verify = run_cli(["cache", "verify"], toy_project)
     assert verify.returncode == 1
     assert f"DAMAGED squares/{squares_a['key']}" in verify.stdout and "sha256" in verify.stdout
     assert f"total/{total_b['key']}" in verify.stdout and "manifest.json is unreadable" in verify.stdout
-    assert "7 ok, 2 damaged" in verify.stdout
+    assert f"REBUILD total/{total_a['key']}: built from damaged {squares_a['key'][:12]}" in verify.stdout
+    assert "6 ok, 2 damaged, 1 built from damaged ones" in verify.stdout
     dry = run_cli(["run", "toy", "--dry-run"], toy_project, check=True)
-    assert "7 HIT, 2 MISS" in dry.stdout
+    assert "6 HIT, 3 MISS" in dry.stdout
     rerun = run_cli(["run", "toy"], toy_project, check=True)
-    assert "2 built" in rerun.stdout
+    assert "3 built" in rerun.stdout
     assert "9 ok, 0 damaged" in run_cli(["cache", "verify"], toy_project, check=True).stdout
 
 
@@ -118,6 +127,31 @@ def test_gc_removes_unreachable_entries_with_their_manifests(toy_project: Path) 
     left = list((toy_project / "artifacts").rglob("manifest.json"))
     assert len(left) == 3 and not any((toy_project / "artifacts" / ".trash").iterdir())
     assert "3 HIT, 0 MISS" in run_cli(["run", "toy", "--scene", "A", "--dry-run"], toy_project, check=True).stdout
+
+
+@pytest.mark.parametrize("inner", [".trash", ".staging", ".partial", "squares"])
+def test_no_store_command_follows_a_symlink_out_of_the_store(toy_project: Path, tmp_path: Path, inner: str) -> None:
+    run_cli(["run", "toy", "--scene", "A"], toy_project, check=True)
+    run_cli(["run", "toy", "--scene", "A", "--set", "squares.offset=7"], toy_project, check=True)
+    store = toy_project / "artifacts"
+    outside = tmp_path / "precious"
+    (outside / "sub").mkdir(parents=True)
+    (outside / "keep.txt").write_text("mine")
+    (outside / "sub" / "deep.txt").write_text("mine too")
+    before = sorted((p.relative_to(outside), p.read_bytes() if p.is_file() else b"") for p in outside.rglob("*"))
+    target = store / inner
+    if target.exists():
+        import shutil
+
+        shutil.rmtree(target)
+    target.symlink_to(outside, target_is_directory=True)
+    for args in (["cache", "gc", "--grace", "0", "-y"], ["cache", "ls"], ["run", "toy", "--scene", "A"]):
+        proc = run_cli(args, toy_project)
+        after = sorted((p.relative_to(outside), p.read_bytes() if p.is_file() else b"") for p in outside.rglob("*"))
+        assert after == before, args
+        assert proc.returncode == 4, (args, proc.returncode, proc.stderr)
+        err = proc.stderr.strip()
+        assert len(err.splitlines()) == 1 and f"{target}: is a symbolic link" in err and "never follows links" in err, err
 
 
 def test_config_show_resolves_defaults_and_overrides(toy_project: Path) -> None:

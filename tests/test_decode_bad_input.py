@@ -409,3 +409,50 @@ def test_unsupported_raw_encoding_is_an_error_naming_it(tmp_path: Path) -> None:
     bad.write_bytes(data.replace(b"bgr8\x00", b"nv12\x00"))
     with pytest.raises(SourceError, match=r"nv12\.mcap: no image on /camera/image_raw can be decoded: raw image encoding 'nv12' is not supported \(supported: rgb8, bgr8"):
         decode(bad, image_width=64, image_height=48)
+
+
+def test_recon_data_from_outside_the_file_is_refused(base: tuple[Path, Decoded], tmp_path: Path) -> None:
+    """External links, external raw storage, virtual datasets and absurd declared sizes never get read."""
+    import h5py
+
+    _, ref = base
+    secret = tmp_path / "secret.bin"
+    secret.write_bytes(np.arange(20, dtype=np.float64).tobytes())
+    outside = tmp_path / "outside.h5"
+    with h5py.File(outside, "w") as f:
+        f.create_dataset("x", data=np.zeros((5, 2)))
+
+    def hostile(name: str, build) -> Path:  # type: ignore[no-untyped-def]
+        path = write_recon(tmp_path / f"{name}.h5", ref.table)
+        with h5py.File(path, "a") as f:
+            del f["jackal/position"]
+            build(f)
+        return path
+
+    cases = {
+        "elink": (lambda f: f.__setitem__("jackal/position", h5py.ExternalLink(str(outside), "/x")), r"'jackal/position' is an external link to .*outside\.h5:/x"),
+        "extstore": (lambda f: f.create_dataset("jackal/position", (10, 2), "f8", external=[(str(secret), 0, 160)]), r"'jackal/position' keeps its raw data in external file\(s\) \(.*secret\.bin\)"),
+        "virtual": (
+            lambda f: f.create_virtual_dataset("jackal/position", _layout(outside)),
+            r"'jackal/position' is a virtual dataset",
+        ),
+        "huge": (lambda f: f.create_dataset("jackal/position", (10**9, 2), "f8"), r"'jackal/position' declares shape \(1000000000, 2\) .* in a file of \d+ bytes"),
+    }
+    for name, (build, message) in cases.items():
+        path = hostile(name, build)
+        with pytest.raises(SourceError, match=rf"{name}\.h5: {message}"):
+            decode(path)
+    # a soft link inside the file is fine when it ends inside the file
+    path = write_recon(tmp_path / "soft.h5", ref.table)
+    with h5py.File(path, "a") as f:
+        f.move("jackal/position", "jackal/pos_real")
+        f["jackal/position"] = h5py.SoftLink("/jackal/pos_real")
+    assert decode(path, trajectory_split="none").col("x") == decode(write_recon(tmp_path / "plain.h5", ref.table), trajectory_split="none").col("x")
+
+
+def _layout(outside: Path):  # type: ignore[no-untyped-def]
+    import h5py
+
+    layout = h5py.VirtualLayout((5, 2), "f8")
+    layout[:] = h5py.VirtualSource(str(outside), "x", (5, 2))
+    return layout

@@ -9,6 +9,7 @@ filesystem its parts live on (``Entry.fs``), so the same ``read`` and
 
 from __future__ import annotations
 
+import hashlib
 import json
 import os
 import socket
@@ -29,6 +30,10 @@ from schemas.table import TableSchema
 LAYOUT_VERSION = 1
 MANIFEST = "manifest.json"
 _BASE_PACKAGES = ("hyperdcm-pipe", "pyarrow", "numpy", "pydantic")
+# Part files this process has hashed and found sound, by (path, inode, size, mtime_ns):
+# an entry read several times (training's epochs, a stage reading its input twice) is
+# hashed once. Committed parts are immutable, so only a replaced file changes the key.
+_VERIFIED_PARTS: set[tuple[str, int, int, int]] = set()
 
 
 def _fsync_dir(path: Path) -> None:
@@ -121,21 +126,52 @@ class Entry:
     def part_paths(self) -> list[Path]:
         return [self.path / f["name"] for f in self.manifest["files"]]  # type: ignore[misc]
 
-    def iter_batches(self, columns: list[str] | None = None, batch_size: int = 1024) -> Iterator[pa.RecordBatch]:
-        for part in self.part_paths:
+    def _damaged(self, name: str, what: str) -> CorruptEntryError:
+        return CorruptEntryError(
+            f"{self.location}: part file {name} {what} (stage {self.stage}, key {self.key[:12]}); "
+            "run `hyperdcm-pipe cache verify` to move it and the entries built from it out, then rerun to rebuild them"
+        )
+
+    def _sound_parts(self) -> Iterator[Any]:
+        """Each part as something ``pyarrow.parquet`` reads, after checking its sha256 against the manifest.
+
+        Local parts are hashed from disk (once per process, see ``_VERIFIED_PARTS``) and
+        opened by path; an object store's part is fetched once, hashed, and parsed from memory.
+        """
+        for spec in self.manifest["files"]:
+            part = self.path / spec["name"]
             if self.fs is None:
-                pf = pq.ParquetFile(part)
-                yield from pf.iter_batches(batch_size=batch_size, columns=columns)
+                try:
+                    st = os.stat(part)
+                except FileNotFoundError:
+                    raise self._damaged(spec["name"], "is missing") from None
+                memo = (str(part), st.st_ino, st.st_size, st.st_mtime_ns)
+                if memo not in _VERIFIED_PARTS:
+                    if st.st_size != spec["size"]:
+                        raise self._damaged(spec["name"], f"is {st.st_size} bytes, the manifest says {spec['size']}")
+                    if sha256_file(part) != spec["sha256"]:  # type: ignore[arg-type]
+                        raise self._damaged(spec["name"], "does not match its sha256 in the manifest (bytes changed on disk)")
+                    _VERIFIED_PARTS.add(memo)
+                yield part
             else:
-                with self.filesystem().open_input_file(str(part)) as f:
-                    yield from pq.ParquetFile(f).iter_batches(batch_size=batch_size, columns=columns)
+                with self.filesystem().open_input_stream(str(part)) as f:
+                    data = f.read()
+                if hashlib.sha256(data).hexdigest() != spec["sha256"]:
+                    raise self._damaged(spec["name"], "does not match its sha256 in the manifest (bytes changed in storage)")
+                yield pa.BufferReader(data)
+
+    def _parquet(self, source: Any) -> pq.ParquetFile:
+        try:
+            return pq.ParquetFile(source)
+        except (pa.ArrowException, OSError) as exc:  # sound digest but unreadable: written by a broken writer
+            raise CorruptEntryError(f"{self.location}: a part file is not readable Parquet ({exc})") from None
+
+    def iter_batches(self, columns: list[str] | None = None, batch_size: int = 1024) -> Iterator[pa.RecordBatch]:
+        for source in self._sound_parts():
+            yield from self._parquet(source).iter_batches(batch_size=batch_size, columns=columns)
 
     def read(self, columns: list[str] | None = None) -> pa.Table:
-        if self.fs is None:
-            tables = [pq.read_table(p, columns=columns) for p in self.part_paths]
-        else:
-            fs = self.filesystem()
-            tables = [pq.read_table(str(p), columns=columns, filesystem=fs) for p in self.part_paths]
+        tables = [self._parquet(source).read(columns=columns) for source in self._sound_parts()]
         if not tables:
             raise CorruptEntryError(f"{self.location}: entry lists no part files")
         return pa.concat_tables(tables)

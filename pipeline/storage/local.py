@@ -19,6 +19,11 @@ leaves only a staging directory that the next writer of that key removes.
 
 On NFS: ``rename`` and ``mkdir`` are atomic on the server, so commits and
 soft locks hold across clients; ``flock`` may not (use ``lock = "soft"``).
+
+No operation follows a symbolic link out of the store: every folder below the
+root is checked with ``lstat`` before it is read, renamed or emptied, and a
+link is a :class:`StoreError` (``cache gc`` would otherwise empty whatever
+folder a ``.trash`` link points at). The root itself may be a link.
 """
 
 from __future__ import annotations
@@ -40,6 +45,17 @@ from pipeline.storage.entry import LAYOUT_VERSION, MANIFEST, DamagedEntry, Entry
 from schemas.table import TableSchema
 
 
+INTERNAL_DIRS = (".staging", ".partial", ".locks", ".leases", ".trash", ".pins")
+
+
+def _remove_tree(path: Path) -> None:
+    """Delete ``path``; a link is unlinked, never followed."""
+    if path.is_symlink() or not path.is_dir():
+        path.unlink(missing_ok=True)
+    else:
+        shutil.rmtree(path, ignore_errors=True)  # rmtree itself unlinks links below, never descends them
+
+
 class LocalBackend:
     remote = False
 
@@ -54,8 +70,12 @@ class LocalBackend:
         self.lock_mode: LockMode = lock_mode
         self.lock_timeout_s = lock_timeout_s
         self.stale_after_s = stale_after_s
+        self._check_layout()
 
-    @property
+    def _check_layout(self) -> None:
+        """Refuse a store whose own folders are links, before any command reads or removes through one."""
+        for name in INTERNAL_DIRS:
+            self.inside(self.root / name)
     def location(self) -> str:
         return str(self.root)
 
@@ -72,6 +92,7 @@ class LocalBackend:
                     f"{self.root}: store layout {layout}, this hyperdcm-pipe writes layout {LAYOUT_VERSION}; "
                     "use a new --artifacts directory or a matching hyperdcm-pipe version"
                 )
+            self._check_layout()
             return
         try:
             self.root.mkdir(parents=True, exist_ok=True)
@@ -81,21 +102,34 @@ class LocalBackend:
         tmp.write_text(json.dumps({"layout": LAYOUT_VERSION, "created_by": "hyperdcm-pipe"}) + "\n")
         os.replace(tmp, marker)
 
+    def inside(self, path: Path) -> Path:
+        """``path`` (below the root), after checking that no folder on the way is a symbolic link."""
+        rel = path.relative_to(self.root)
+        here = self.root
+        for name in rel.parts:
+            here = here / name
+            if here.is_symlink():
+                raise StoreError(
+                    f"{here}: is a symbolic link (to {os.readlink(here)}); the store never follows links out of itself. "
+                    "Replace it with a real directory (or remove it) and rerun"
+                )
+        return path
+
     def entry_dir(self, stage: str, key: str) -> Path:
         return self.root / stage / key[:2] / key
 
     def _staging_root(self) -> Path:
-        return self.root / ".staging"
+        return self.inside(self.root / ".staging")
 
     def journal(self, key: str) -> ShardJournal:
-        return ShardJournal(self.root / ".partial" / key)
+        return ShardJournal(self.inside(self.root / ".partial" / key))
 
     def lock(self, key: str) -> KeyLock:
-        return make_lock(self.lock_mode, self.root / ".locks" / f"{key}.lock", self.lock_timeout_s, self.stale_after_s)
+        return make_lock(self.lock_mode, self.inside(self.root / ".locks") / f"{key}.lock", self.lock_timeout_s, self.stale_after_s)
 
     # ---- reading ------------------------------------------------------
     def get(self, stage: str, key: str, quick_check: bool = True) -> Entry | None:
-        path = self.entry_dir(stage, key)
+        path = self.inside(self.entry_dir(stage, key))
         mpath = path / MANIFEST
         if not mpath.exists():
             return None
@@ -122,16 +156,16 @@ class LocalBackend:
             return
         stages = [stage] if stage else sorted(p.name for p in self.root.iterdir() if p.is_dir() and not p.name.startswith("."))
         for s in stages:
-            sdir = self.root / s
+            sdir = self.inside(self.root / s)
             if not sdir.is_dir():
                 continue
             for fan in sorted(sdir.iterdir()):
                 if not fan.is_dir() or len(fan.name) != 2:
                     continue
-                for edir in sorted(fan.iterdir()):
+                for edir in sorted(self.inside(fan).iterdir()):
                     if edir.name.startswith(".") or not (edir / MANIFEST).exists():
                         continue
-                    yield s, edir
+                    yield s, self.inside(edir)
 
     def iter_entries(self, stage: str | None = None) -> Iterator[Entry | DamagedEntry]:
         for s, edir in self._entry_dirs(stage):
@@ -154,7 +188,7 @@ class LocalBackend:
         root = self._staging_root()
         if root.exists():
             for p in root.glob(f"{key}.*"):
-                shutil.rmtree(p, ignore_errors=True)
+                _remove_tree(p)
                 n += 1
         return n
 
@@ -183,7 +217,7 @@ class LocalBackend:
             f.flush()
             os.fsync(f.fileno())
         _fsync_dir(staging)
-        final = self.entry_dir(stage, key)
+        final = self.inside(self.entry_dir(stage, key))
         final.parent.mkdir(parents=True, exist_ok=True)
         if final.exists():
             if not replace:  # committed by someone who did not honour the lock: theirs stands
@@ -206,7 +240,8 @@ class LocalBackend:
 
     # ---- removal ------------------------------------------------------
     def _to_trash(self, path: Path, why: str) -> Path:
-        trash = self.root / ".trash"
+        self.inside(path)
+        trash = self.inside(self.root / ".trash")
         trash.mkdir(parents=True, exist_ok=True)
         dest = trash / f"{path.name}.{why}.{int(time.time())}.{uuid.uuid4().hex[:6]}"
         os.rename(path, dest)  # the entry leaves the index in one step, data and manifest together
@@ -215,7 +250,7 @@ class LocalBackend:
     def remove(self, stage: str, key: str, why: str = "gc") -> None:
         path = self.entry_dir(stage, key)
         if path.exists():
-            shutil.rmtree(self._to_trash(path, why), ignore_errors=True)
+            _remove_tree(self._to_trash(path, why))
 
     def remove_unless_leased(self, stage: str, key: str, leased: Callable[[], set[str]]) -> bool:
         """gc's removal: take the entry out of the index, then look at the leases again.
@@ -232,9 +267,9 @@ class LocalBackend:
             try:
                 os.rename(trashed, path)
             except OSError:  # someone committed the key again meanwhile: theirs stands
-                shutil.rmtree(trashed, ignore_errors=True)
+                _remove_tree(trashed)
             return False
-        shutil.rmtree(trashed, ignore_errors=True)
+        _remove_tree(trashed)
         return True
 
     def quarantine(self, stage: str, key: str) -> Path | None:
@@ -242,29 +277,29 @@ class LocalBackend:
         return self._to_trash(path, "corrupt") if path.exists() else None
 
     def empty_trash(self, older_than_s: float = 0.0) -> int:
-        trash = self.root / ".trash"
+        trash = self.inside(self.root / ".trash")
         n = 0
         if trash.exists():
             now = time.time()
             for p in trash.iterdir():
-                if now - p.stat().st_mtime >= older_than_s:
-                    shutil.rmtree(p, ignore_errors=True) if p.is_dir() else p.unlink(missing_ok=True)
+                if now - p.lstat().st_mtime >= older_than_s:
+                    _remove_tree(p)
                     n += 1
         return n
 
     def stale_staging(self, grace_s: float, leased: set[str] | None = None) -> list[Path]:
         now = time.time()
         out = []
-        dirs = [d for d in (self._staging_root(), self.root / ".partial") if d.exists()]
+        dirs = [d for d in (self._staging_root(), self.inside(self.root / ".partial")) if d.exists()]
         for p in sorted(p for d in dirs for p in d.iterdir()):
             key = p.name.split(".", 1)[0]
-            if now - p.stat().st_mtime < grace_s or (leased and key in leased) or self.lock(key).held_by_other():
+            if now - p.lstat().st_mtime < grace_s or (leased and key in leased) or self.lock(key).held_by_other():
                 continue
             out.append(p)
         return out
 
     def remove_leftover(self, path: Path) -> None:
-        shutil.rmtree(path, ignore_errors=True)
+        _remove_tree(self.inside(path.parent) / path.name)
 
     # ---- verification -------------------------------------------------
     def verify(self, entry: Entry) -> list[str]:
@@ -283,14 +318,14 @@ class LocalBackend:
 
     # ---- pins ---------------------------------------------------------
     def pin(self, name: str, keys: Iterable[str]) -> None:
-        pins = self.root / ".pins"
+        pins = self.inside(self.root / ".pins")
         pins.mkdir(parents=True, exist_ok=True)
         tmp = pins / f".{name}.{uuid.uuid4().hex}"
         tmp.write_text(json.dumps(sorted(set(keys))))
         os.replace(tmp, pins / f"{name}.json")
 
     def pinned_keys(self) -> set[str]:
-        pins = self.root / ".pins"
+        pins = self.inside(self.root / ".pins")
         out: set[str] = set()
         if pins.exists():
             for p in pins.glob("*.json"):
@@ -302,7 +337,7 @@ class LocalBackend:
 
     # ---- leases (pipeline.storage.leases.LeaseBackend) ----------------
     def _lease_dir(self) -> Path:
-        return self.root / ".leases"
+        return self.inside(self.root / ".leases")
 
     def write_lease(self, lease_id: str, data: bytes) -> None:
         d = self._lease_dir()

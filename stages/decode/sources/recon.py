@@ -28,6 +28,12 @@ from stages.decode.sources.base import (
 )
 
 HDF5_MAGIC = b"\x89HDF\r\n\x1a\n"
+# deflate cannot compress better than about 1032:1, so a dataset declaring more
+# bytes than this many times the file's size cannot be real data (it is unallocated
+# fill, and reading it would allocate the declared size).
+MAX_DECLARED_BYTES_PER_FILE_BYTE = 1100
+# soft links may chain; a loop must not hang the check
+MAX_SOFT_LINK_DEPTH = 16
 
 
 def _as_bytes(value: Any) -> bytes:
@@ -40,6 +46,52 @@ def _as_bytes(value: Any) -> bytes:
     if isinstance(value, str):
         return value.encode("latin-1")
     raise TypeError(f"image element of type {type(value).__name__}")
+
+
+def _refuse_outside_data(f: Any, key: str, path: Path, depth: int = 0) -> Any:
+    """The dataset at ``key``, refusing anything that makes HDF5 read bytes from outside ``path``.
+
+    External links, external raw storage and virtual datasets all read other
+    files (``/etc/passwd`` into the pose columns); checked link by link with
+    ``getlink`` so h5py never resolves an external link on the way.
+    """
+    import h5py
+
+    if depth > MAX_SOFT_LINK_DEPTH:
+        raise SourceError(f"{path}: {key!r} is reached through more than {MAX_SOFT_LINK_DEPTH} soft links; the file is not a RECON recording")
+    group = f
+    parts = [p for p in key.split("/") if p]
+    for i, name in enumerate(parts):
+        link = group.get(name, getlink=True)
+        here = "/".join(parts[: i + 1])
+        if link is None:
+            return None
+        if isinstance(link, h5py.ExternalLink):
+            raise SourceError(
+                f"{path}: {here!r} is an external link to {link.filename}:{link.path}; "
+                "recordings must hold their own data (copy it in, e.g. with h5copy)"
+            )
+        if isinstance(link, h5py.SoftLink):
+            target = link.path if link.path.startswith("/") else "/".join(parts[:i] + [link.path])
+            rest = "/".join(parts[i + 1 :])
+            return _refuse_outside_data(f, f"{target}/{rest}" if rest else target, path, depth + 1)
+        group = group[name]
+    if isinstance(group, h5py.Dataset):
+        if group.is_virtual:
+            raise SourceError(f"{path}: {key!r} is a virtual dataset that maps other files; recordings must hold their own data")
+        if group.external:
+            raise SourceError(
+                f"{path}: {key!r} keeps its raw data in external file(s) ({', '.join(str(e[0]) for e in group.external)}); "
+                "recordings must hold their own data"
+            )
+        declared = int(np.prod(group.shape, dtype=np.float64) * group.dtype.itemsize) if group.shape else group.dtype.itemsize
+        size = path.stat().st_size
+        if declared > MAX_DECLARED_BYTES_PER_FILE_BYTE * size:
+            raise SourceError(
+                f"{path}: {key!r} declares shape {group.shape} ({declared / 2**20:.1f} MiB) in a file of {size} bytes; "
+                "the file is damaged or not a real recording"
+            )
+    return group
 
 
 def _datasets(f: Any) -> list[str]:
@@ -63,7 +115,15 @@ class ReconReader(RecordingReader):
         except OSError as err:
             raise SourceError(f"{path}: cannot open as HDF5 ({err}); the file may be truncated or not HDF5") from None
         self.keys = {"image": image_key, "position": position_key, "yaw": yaw_key}
-        missing = [k for k in self.keys.values() if k not in self._f]
+        try:
+            found = {k: _refuse_outside_data(self._f, k, path) for k in self.keys.values()}
+        except SourceError:
+            self._f.close()
+            raise
+        except Exception as err:  # noqa: BLE001 - h5py raises OSError/KeyError/ValueError on damage
+            self._f.close()
+            raise SourceError(f"{path}: the HDF5 structure cannot be read ({err}); the file may be damaged") from None
+        missing = [k for k, obj in found.items() if obj is None]
         if missing:
             have = ", ".join(_datasets(self._f)) or "(none)"
             self._f.close()
