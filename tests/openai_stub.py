@@ -150,3 +150,83 @@ class OpenAIStub:
         self._server.shutdown()
         self._server.server_close()
         self._thread.join(timeout=5)
+
+
+class HostileServer:
+    """A loopback HTTP server that misbehaves in one ``mode`` per request, for the client's failure policy.
+
+    Modes: ``("raw", bytes)`` answers 200 with exactly that body (non-object JSON, empty content, ...);
+    ``("redirect", url)`` answers 302 to ``url``; ``("trickle", seconds)`` sends headers, then one body
+    byte every 0.1 s for ``seconds`` (never longer: the server thread ends); ``("status", (code, bytes))``
+    answers that error with that body. Every request's headers and method are recorded.
+    """
+
+    def __init__(self, mode: tuple[str, Any]) -> None:
+        self.mode = mode
+        self.seen: list[tuple[str, str, dict[str, str]]] = []
+        self._server: ThreadingHTTPServer | None = None
+
+    @property
+    def base_url(self) -> str:
+        assert self._server is not None
+        return f"http://127.0.0.1:{self._server.server_address[1]}/v1"
+
+    def __enter__(self) -> HostileServer:
+        srv = self
+
+        class Handler(BaseHTTPRequestHandler):
+            protocol_version = "HTTP/1.1"
+
+            def log_message(self, format: str, *args: Any) -> None:  # noqa: A002
+                pass
+
+            def _any(self) -> None:
+                length = int(self.headers.get("Content-Length", "0"))
+                if length:
+                    self.rfile.read(length)
+                srv.seen.append((self.command, self.path, dict(self.headers)))
+                kind, value = srv.mode
+                try:
+                    if kind == "redirect":
+                        self.send_response(302)
+                        self.send_header("Location", value)
+                        self.send_header("Content-Length", "0")
+                        self.end_headers()
+                    elif kind == "trickle":
+                        self.send_response(200)
+                        self.send_header("Content-Type", "application/json")
+                        self.send_header("Content-Length", "100000")
+                        self.end_headers()
+                        end = time.monotonic() + value
+                        while time.monotonic() < end:
+                            self.wfile.write(b" ")
+                            self.wfile.flush()
+                            time.sleep(0.1)
+                        self.close_connection = True
+                    else:
+                        code, body = (200, value) if kind == "raw" else value
+                        self.send_response(code)
+                        self.send_header("Content-Type", "application/json")
+                        self.send_header("Content-Length", str(len(body)))
+                        self.end_headers()
+                        self.wfile.write(body)
+                except (BrokenPipeError, ConnectionResetError):
+                    pass  # the client gave up, as it should
+
+            do_POST = _any  # noqa: N815
+            do_GET = _any  # noqa: N815
+
+        self._server = ThreadingHTTPServer(("127.0.0.1", 0), Handler)
+        self._server.daemon_threads = True
+        threading.Thread(target=self._server.serve_forever, kwargs={"poll_interval": 0.05}, daemon=True).start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        assert self._server is not None
+        self._server.shutdown()
+        self._server.server_close()
+
+
+def chat_answer(content: Any) -> bytes:
+    """A 200 body in the OpenAI shape with ``content`` as the message content."""
+    return json.dumps({"choices": [{"index": 0, "message": {"role": "assistant", "content": content}}]}).encode()

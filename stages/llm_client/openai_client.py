@@ -16,7 +16,15 @@ Failure policy, per request:
   ``max_retries`` times with exponential backoff (``Retry-After`` honoured,
   capped), then the request fails;
 * connection refused / unknown host on every attempt: the server is not
-  there -> :class:`ConfigError` naming ``base_url``.
+  there -> :class:`ConfigError` naming ``base_url``;
+* a redirect (3xx) -> :class:`ConfigError` naming where it points: redirects
+  are never followed, so the API key never reaches another origin and a POST
+  never turns into a body-less GET;
+* a 200 without usable content (not a JSON object, no choices, empty or
+  non-text content, more than ``max_answer_bytes``): a failed attempt,
+  retried like a 5xx, never an empty "good" answer;
+* ``timeout_s`` bounds the whole attempt (connect, headers and body), so a
+  server that trickles bytes cannot hang the stage.
 
 A failed request comes back as ``None`` from :meth:`OpenAIChatClient.complete_many`,
 so one bad frame does not sink a batch; the stage decides what a failure
@@ -25,6 +33,7 @@ means (see :mod:`stages.llm_client.resumable`).
 
 from __future__ import annotations
 
+import functools
 import http.client
 import json
 import os
@@ -68,7 +77,10 @@ class OpenAIEndpointConfig(StageConfig):
         description="Extra request fields, e.g. {chat_template_kwargs = {enable_thinking = false}} for vLLM.",
     )
     concurrency: int = unkeyed(8, ge=1, le=256, description="Requests in flight at once.")
-    timeout_s: float = unkeyed(120.0, gt=0, description="Per-request timeout (connect and each read).")
+    timeout_s: float = unkeyed(120.0, gt=0, description="Deadline of one attempt: connect, headers and the whole answer.")
+    max_answer_bytes: int = unkeyed(
+        2 << 20, ge=1024, le=1 << 30, description="Longest HTTP answer accepted; a longer one is a failed attempt."
+    )
     max_retries: int = unkeyed(3, ge=0, le=20, description="Retries of a timed-out or 5xx request.")
     backoff_s: float = unkeyed(1.0, ge=0, le=600, description="First retry delay; doubles per retry.")
 
@@ -83,6 +95,96 @@ class OpenAIEndpointConfig(StageConfig):
 
 class RequestFailed(Exception):
     """One request gave no usable answer after its retries."""
+
+
+# An answer longer than this many characters per requested token cannot be what
+# max_tokens asked for (a token is a few characters): the server ignored the limit.
+MAX_CHARS_PER_TOKEN = 32
+
+
+class _Deadline:
+    """Shuts down the sockets of one attempt when its time is up, wherever the read is blocked."""
+
+    def __init__(self, seconds: float) -> None:
+        self.seconds = seconds
+        self.expired = False
+        self._socks: list[socket.socket] = []
+        self._lock = threading.Lock()
+        self._timer = threading.Timer(seconds, self._cut)
+        self._timer.daemon = True
+
+    def watch(self, sock: socket.socket) -> None:
+        with self._lock:
+            self._socks.append(sock)
+            if self.expired:
+                self._shutdown(sock)
+
+    @staticmethod
+    def _shutdown(sock: socket.socket) -> None:
+        try:
+            sock.shutdown(socket.SHUT_RDWR)
+        except OSError:
+            pass
+
+    def _cut(self) -> None:
+        with self._lock:
+            self.expired = True
+            for sock in self._socks:
+                self._shutdown(sock)
+
+    def __enter__(self) -> _Deadline:
+        self._timer.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self._timer.cancel()
+
+
+class _Watched:
+    """Mixed into an ``http.client`` connection: its socket is handed to the attempt's deadline."""
+
+    sock: socket.socket
+
+    def __init__(self, *args: Any, deadline: _Deadline, **kwargs: Any) -> None:
+        super().__init__(*args, **kwargs)  # type: ignore[call-arg]
+        self._deadline = deadline
+
+    def connect(self) -> None:
+        super().connect()  # type: ignore[misc]
+        self._deadline.watch(self.sock)
+
+
+class _WatchedHTTPConnection(_Watched, http.client.HTTPConnection):
+    pass
+
+
+class _WatchedHTTPSConnection(_Watched, http.client.HTTPSConnection):
+    pass
+
+
+class _WatchedHTTPHandler(urllib.request.HTTPHandler):
+    def __init__(self, deadline: _Deadline) -> None:
+        super().__init__()
+        self._deadline = deadline
+
+    def http_open(self, req: urllib.request.Request) -> http.client.HTTPResponse:
+        return self.do_open(functools.partial(_WatchedHTTPConnection, deadline=self._deadline), req)  # type: ignore[arg-type]
+
+
+class _WatchedHTTPSHandler(urllib.request.HTTPSHandler):
+    def __init__(self, deadline: _Deadline) -> None:
+        super().__init__()
+        self._deadline = deadline
+
+    def https_open(self, req: urllib.request.Request) -> http.client.HTTPResponse:
+        return self.do_open(functools.partial(_WatchedHTTPSConnection, deadline=self._deadline), req, context=self._context)  # type: ignore[arg-type, attr-defined]
+
+
+class _NoRedirect(urllib.request.HTTPRedirectHandler):
+    """A 3xx comes back as an HTTPError: following it could send the API key to another origin."""
+
+    def redirect_request(self, *args: Any, **kwargs: Any) -> None:
+        return None
 
 
 def image_data_url(data: bytes) -> str:
@@ -100,14 +202,15 @@ def image_data_url(data: bytes) -> str:
 
 
 def _message_text(message: Any) -> str:
+    """The answer's text; :class:`RequestFailed` when there is none to use."""
     content = message.get("content") if isinstance(message, dict) else None
-    if isinstance(content, str):
-        return content
     if isinstance(content, list):  # some servers return content parts
-        return "".join(p.get("text", "") for p in content if isinstance(p, dict))
-    if content is None:
-        return ""
-    raise RequestFailed(f"unexpected message content {type(content).__name__}")
+        content = "".join(p["text"] for p in content if isinstance(p, dict) and isinstance(p.get("text"), str))
+    if not isinstance(content, str):
+        raise RequestFailed(f"the answer's message has no text content (content is {type(content).__name__})")
+    if not content.strip():
+        raise RequestFailed("the answer's message content is empty")
+    return content
 
 
 class OpenAIChatClient:
@@ -135,12 +238,32 @@ class OpenAIChatClient:
         req = urllib.request.Request(self.url, data=body, headers=self._headers, method="POST")
         with self._lock:
             self.attempts += 1
-        with urllib.request.urlopen(req, timeout=self.cfg.timeout_s) as resp:  # noqa: S310 (http/https checked)
-            raw = resp.read()
+        limit = self.cfg.max_answer_bytes
+        with _Deadline(self.cfg.timeout_s) as deadline:
+            opener = urllib.request.build_opener(_NoRedirect, _WatchedHTTPHandler(deadline), _WatchedHTTPSHandler(deadline))
+            try:
+                with opener.open(req, timeout=self.cfg.timeout_s) as resp:
+                    raw = resp.read(limit + 1)
+            except urllib.error.HTTPError as exc:
+                if deadline.expired:
+                    raise TimeoutError from None
+                exc.detail = _error_detail(exc)  # type: ignore[attr-defined]  # read while the deadline still holds
+                raise
+            except (OSError, http.client.HTTPException):
+                if deadline.expired:
+                    raise TimeoutError from None
+                raise
+            if deadline.expired:  # a shut-down socket reads as a short answer, not an error
+                raise TimeoutError
+        if len(raw) > limit:
+            raise RequestFailed(f"the answer is longer than {self.field}.max_answer_bytes = {limit}")
         try:
-            return json.loads(raw)
+            data = json.loads(raw)
         except ValueError:
             raise RequestFailed(f"the server answered with something that is not JSON: {raw[:120]!r}") from None
+        if not isinstance(data, dict):
+            raise RequestFailed(f"the server answered JSON that is not an object: {raw[:120]!r}")
+        return data
 
     def _fatal_http(self, code: int, detail: str) -> ConfigError | None:
         where = f"{self.field}: {self.url}"
@@ -174,14 +297,21 @@ class OpenAIChatClient:
         unreachable = 0
         last = ""
         attempts = self.cfg.max_retries + 1
+        made = 0
         for attempt in range(attempts):
+            made = attempt + 1
             delay = self.cfg.backoff_s * (2**attempt)
             try:
                 data = self._post(body)
-                choice = (data.get("choices") or [None])[0]
+                choices = data.get("choices")
+                choice = choices[0] if isinstance(choices, list) and choices else None
                 if not isinstance(choice, dict):
                     raise RequestFailed(f"no choices in the answer: {str(data)[:160]}")
                 text = _message_text(choice.get("message"))
+                if len(text) > self.cfg.max_tokens * MAX_CHARS_PER_TOKEN:
+                    raise RequestFailed(
+                        f"the answer has {len(text)} characters, more than max_tokens = {self.cfg.max_tokens} can give"
+                    )
                 with self._lock:
                     if not self.served:
                         self.served = {
@@ -189,7 +319,14 @@ class OpenAIChatClient:
                         }
                 return text
             except urllib.error.HTTPError as exc:
-                detail = _error_detail(exc)
+                if 300 <= exc.code < 400:
+                    where = exc.headers.get("Location", "?") if exc.headers else "?"
+                    raise ConfigError(
+                        f"{self.field}.base_url: {self.url} answered HTTP {exc.code}, a redirect to {where}; "
+                        "redirects are not followed for API calls (they would carry the API key and lose the request body): "
+                        "set base_url to the address the server really answers at"
+                    ) from None
+                detail = getattr(exc, "detail", None) or _error_detail(exc)
                 fatal = self._fatal_http(exc.code, detail)
                 if fatal is not None:
                     raise fatal from None
@@ -216,12 +353,12 @@ class OpenAIChatClient:
                 last = str(exc)
             if attempt + 1 < attempts:
                 time.sleep(delay * (1.0 + 0.1 * random.random()))
-        if unreachable == attempts:
+        if unreachable == made:
             raise ConfigError(
                 f"{self.field}.base_url: cannot reach {self.cfg.base_url} ({last}); start the model server "
                 f"(e.g. `vllm serve {self.cfg.model}`) or point base_url at it"
             )
-        raise RequestFailed(f"{last} (after {attempts} attempt{'s' if attempts > 1 else ''})")
+        raise RequestFailed(f"{last} (after {made} attempt{'s' if made > 1 else ''})")
 
     # -- many requests -----------------------------------------------------
     def complete_many(self, conversations: Sequence[Sequence[Message]]) -> list[str | None]:
@@ -253,15 +390,17 @@ class OpenAIChatClient:
 
 def _error_detail(exc: urllib.error.HTTPError) -> str:
     try:
-        raw = exc.read()[:2000]
+        raw = exc.read(2000)
     except Exception:  # noqa: BLE001 - the body is only decoration for the message
         raw = b""
     text = raw.decode("utf-8", "replace").strip()
     try:
         data = json.loads(text)
-        err = data.get("error", data) if isinstance(data, dict) else data
+        err = data.get("error", data.get("detail", data)) if isinstance(data, dict) else data
         if isinstance(err, dict):
-            text = str(err.get("message") or err)
+            text = str(err.get("message") or err.get("detail") or json.dumps(err))
+        elif isinstance(err, list):  # FastAPI's validation errors: [{"loc": [...], "msg": "..."}]
+            text = "; ".join(str(e.get("msg", e)) if isinstance(e, dict) else str(e) for e in err)
         else:
             text = str(err)
     except ValueError:
