@@ -456,3 +456,40 @@ def _layout(outside: Path):  # type: ignore[no-untyped-def]
     layout = h5py.VirtualLayout((5, 2), "f8")
     layout[:] = h5py.VirtualSource(str(outside), "x", (5, 2))
     return layout
+
+
+def _claiming(size: tuple[int, int], kind: str, real: bytes) -> bytes:
+    """``real`` (a small JPEG) or a PNG/WebP header, patched to declare ``size`` pixels."""
+    import struct
+
+    w, h = size
+    if kind == "jpeg":
+        data = bytearray(real)
+        i = 2
+        while not (0xC0 <= data[i + 1] <= 0xCF and data[i + 1] not in (0xC4, 0xC8, 0xCC)):
+            i += 2 + ((data[i + 2] << 8) | data[i + 3])
+        data[i + 5 : i + 9] = struct.pack(">HH", h, w)
+        return bytes(data)
+    if kind == "png":
+        return b"\x89PNG\r\n\x1a\n" + struct.pack(">I", 13) + b"IHDR" + struct.pack(">IIBBBBB", w, h, 8, 2, 0, 0, 0) + b"\0" * 64
+    return b"RIFF" + b"\0" * 4 + b"WEBPVP8X" + b"\0" * 8 + (w - 1).to_bytes(3, "little") + (h - 1).to_bytes(3, "little") + b"\0" * 64
+
+
+def test_image_bombs_are_refused_from_the_header(base: tuple[Path, Decoded], tmp_path: Path) -> None:
+    """A 65500x65500 JPEG header or a 20000x20000 PNG in a few KB: skipped unread, counted, warned about."""
+    _, ref = base
+    root = write_processed(tmp_path / "proc", ref.table)
+    first = sorted((root / "scene_0").glob("*.jpg"), key=lambda p: int(p.stem))
+    real = first[0].read_bytes()
+    bombs = {first[3]: ((65500, 65500), "jpeg"), first[5]: ((20000, 20000), "png"), first[7]: ((16383, 16383), "webp")}
+    for path, (size, kind) in bombs.items():
+        path.write_bytes(_claiming(size, kind, real))
+    out = decode(root, trajectory_split="none")
+    assert out.counters["images_too_large"] == 3 and out.counters["corrupt_images"] == 3
+    warned = [w for w in out.warnings if "more than decode.max_image_megapixels = 64" in w]
+    assert {next(s for s in ("65500x65500", "20000x20000", "16383x16383") if s in w) for w in warned} == {"65500x65500", "20000x20000", "16383x16383"}
+    assert out.report.info["images_decoded"] == ref.table.num_rows - 3  # none of them was decoded
+    # the cap is a setting: the 160x120 frames (0.0192 MP) pass 0.02 and are all refused at 0.019
+    assert decode(root, trajectory_split="none", max_image_megapixels=0.02).counters["images_too_large"] == 3
+    with pytest.raises(SourceError, match=r"proc: none of the \d+ kept images .* decodes \(the image declares 160x120 pixels"):
+        decode(root, trajectory_split="none", max_image_megapixels=0.019)

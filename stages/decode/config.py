@@ -110,6 +110,13 @@ class DecodeConfig(StageConfig):
         description="Let libjpeg decode JPEGs at 1/2, 1/4 or 1/8 scale when the output is that much "
         "smaller (several times faster; pixels differ slightly from a full decode + area resize).",
     )
+    max_image_megapixels: float = Field(
+        64.0,
+        gt=0,
+        le=4096,
+        description="Images whose header declares more pixels (millions) are skipped unread, counted "
+        "(images_too_large) and warned about: a 65500x65500 JPEG header in a few KB would otherwise take minutes and GBs.",
+    )
 
     # --- poses ------------------------------------------------------------
     yaw_offset: float = Field(0.0, description="Radians added to every yaw (per-robot camera/odometry offset).")

@@ -8,7 +8,9 @@ Pipeline per kept frame:
   encode. A JPEG that already has the output size and needs no crop is kept
   byte for byte (after a cheap validity check), so re-decoding a decode
   output (a processed folder, a RECON file written from frames) is lossless.
-* PNG / other cv2-readable formats: full decode, crop, resize, encode.
+* PNG / WebP: full decode, crop, resize, encode. Other formats are refused:
+  every image's size is read from its header first, and one declaring more
+  than ``max_image_megapixels`` is refused before a pixel is allocated.
 * Raw ``sensor_msgs/Image``: crop the buffer view first, convert to BGR,
   resize, encode.
 
@@ -26,8 +28,11 @@ import numpy as np
 from stages.decode.config import DecodeConfig
 from stages.decode.messages import (
     CorruptImageError,
+    OversizedImageError,
     encoded_kind,
     jpeg_info,
+    png_size,
+    webp_size,
     raw_to_array,
     raw_to_bgr,
 )
@@ -68,6 +73,7 @@ class ImageProcessor:
         self.params = [int(cv2.IMWRITE_JPEG_QUALITY), int(config.jpeg_quality)]
         self.passthrough = config.jpeg_passthrough
         self.fast = config.fast_jpeg_downscale
+        self.max_pixels = int(config.max_image_megapixels * 1e6)
         #: images actually decoded to pixels (for tests and the benchmark)
         self.decoded = 0
 
@@ -83,6 +89,14 @@ class ImageProcessor:
         raise CorruptImageError(f"unknown payload {type(payload).__name__}")
 
     # -- internals -----------------------------------------------------------
+    def _refuse_oversized(self, w: int, h: int) -> None:
+        """Checked on the header's declared size, before any pixel is allocated."""
+        if w * h > self.max_pixels:
+            raise OversizedImageError(
+                f"the image declares {w}x{h} pixels ({w * h / 1e6:.0f} MP), more than decode.max_image_megapixels = "
+                f"{self.max_pixels / 1e6:g}; raise it if such images are real"
+            )
+
     def _finish(self, img: np.ndarray, orig_w: int, orig_h: int, cropped: bool = False) -> ProcessedImage:
         if not cropped:
             x0, y0, cw, ch = crop_box(img.shape[1], img.shape[0], self.aspect)
@@ -100,6 +114,7 @@ class ImageProcessor:
     def _raw(self, payload: RawImage) -> ProcessedImage:
         arr = raw_to_array(payload)  # validates sizes and encoding
         h, w = arr.shape[0], arr.shape[1]
+        self._refuse_oversized(w, h)
         box = crop_box(w, h, self.aspect)
         self.decoded += 1
         img = raw_to_bgr(payload, crop=box)
@@ -112,27 +127,35 @@ class ImageProcessor:
         kind = encoded_kind(payload)
         buf = np.frombuffer(data, dtype=np.uint8)
         tw, th = self.size
+        if kind in ("png", "webp"):
+            size = (png_size if kind == "png" else webp_size)(data)
+            if size is None:
+                raise CorruptImageError(f"{kind.upper()} header gives no image size")
+            self._refuse_oversized(*size)
         if kind == "jpeg":
             info = jpeg_info(data)
-            if info is not None:
-                w, h, comps = info
-                x0, y0, cw, ch = crop_box(w, h, self.aspect)
-                if self.passthrough and comps == 3 and (w, h) == (tw, th) and (cw, ch) == (w, h):
-                    if cv2.imdecode(buf, cv2.IMREAD_REDUCED_COLOR_8 | cv2.IMREAD_IGNORE_ORIENTATION) is None:
-                        raise CorruptImageError("JPEG data does not decode")
-                    self.decoded += 1
-                    return ProcessedImage(bytes(data), w, h, w, h)
-                if self.fast:
-                    for factor, flag in _REDUCED:
-                        if cw // factor >= tw and ch // factor >= th:
-                            img = cv2.imdecode(buf, flag | cv2.IMREAD_IGNORE_ORIENTATION)
-                            if img is None:
-                                raise CorruptImageError("JPEG data does not decode")
-                            self.decoded += 1
-                            return self._finish(img, w, h)
+            if info is None:  # libjpeg would find a size we could not check
+                raise CorruptImageError("JPEG header gives no image size")
+            w, h, comps = info
+            self._refuse_oversized(w, h)
+            x0, y0, cw, ch = crop_box(w, h, self.aspect)
+            if self.passthrough and comps == 3 and (w, h) == (tw, th) and (cw, ch) == (w, h):
+                if cv2.imdecode(buf, cv2.IMREAD_REDUCED_COLOR_8 | cv2.IMREAD_IGNORE_ORIENTATION) is None:
+                    raise CorruptImageError("JPEG data does not decode")
+                self.decoded += 1
+                return ProcessedImage(bytes(data), w, h, w, h)
+            if self.fast:
+                for factor, flag in _REDUCED:
+                    if cw // factor >= tw and ch // factor >= th:
+                        img = cv2.imdecode(buf, flag | cv2.IMREAD_IGNORE_ORIENTATION)
+                        if img is None:
+                            raise CorruptImageError("JPEG data does not decode")
+                        self.decoded += 1
+                        return self._finish(img, w, h)
+        if kind == "unknown":  # only formats whose header size is checked above are decoded
+            raise CorruptImageError(f"{payload.format or 'image'} data is not JPEG, PNG or WebP")
         img = cv2.imdecode(buf, _COLOR)
         if img is None:
-            what = kind if kind != "unknown" else (payload.format or "image")
-            raise CorruptImageError(f"{what} data does not decode")
+            raise CorruptImageError(f"{kind} data does not decode")
         self.decoded += 1
         return self._finish(img, img.shape[1], img.shape[0])

@@ -34,6 +34,10 @@ class CorruptImageError(ValueError):
     """An image payload that cannot be turned into pixels (the frame is skipped and counted)."""
 
 
+class OversizedImageError(CorruptImageError):
+    """An image whose declared size is beyond ``decode.max_image_megapixels`` (refused before decoding)."""
+
+
 class UnsupportedEncodingError(CorruptImageError):
     """A raw image in an encoding decode does not convert."""
 
@@ -225,13 +229,36 @@ def raw_to_bgr(img: RawImage, crop: tuple[int, int, int, int] | None = None) -> 
 
 
 def encoded_kind(img: EncodedImage) -> str:
-    """'jpeg', 'png' or 'unknown', from the leading bytes (the format string is often wrong)."""
-    head = bytes(img.data[:8])
+    """'jpeg', 'png', 'webp' or 'unknown', from the leading bytes (the format string is often wrong)."""
+    head = bytes(img.data[:12])
     if head[:3] == b"\xff\xd8\xff":
         return "jpeg"
-    if head == b"\x89PNG\r\n\x1a\n":
+    if head[:8] == b"\x89PNG\r\n\x1a\n":
         return "png"
+    if head[:4] == b"RIFF" and head[8:12] == b"WEBP":
+        return "webp"
     return "unknown"
+
+
+def webp_size(data: bytes | memoryview) -> tuple[int, int] | None:
+    """(width, height) from a WebP's first chunk (VP8, VP8L or VP8X), or None."""
+    if len(data) < 30:
+        return None
+    chunk = bytes(data[12:16])
+    if chunk == b"VP8X":  # 24-bit canvas size minus one
+        w = int.from_bytes(data[24:27], "little") + 1
+        h = int.from_bytes(data[27:30], "little") + 1
+    elif chunk == b"VP8L":  # 14-bit sizes minus one after the 0x2f signature
+        bits = int.from_bytes(data[21:25], "little")
+        w, h = (bits & 0x3FFF) + 1, ((bits >> 14) & 0x3FFF) + 1
+    elif chunk == b"VP8 ":  # key frame header: start code, then 14-bit sizes
+        if bytes(data[23:26]) != b"\x9d\x01\x2a":
+            return None
+        w = int.from_bytes(data[26:28], "little") & 0x3FFF
+        h = int.from_bytes(data[28:30], "little") & 0x3FFF
+    else:
+        return None
+    return (w, h) if w and h else None
 
 
 def jpeg_info(data: bytes | memoryview) -> tuple[int, int, int] | None:

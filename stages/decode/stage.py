@@ -33,7 +33,7 @@ from pipeline.errors import ConfigError, SourceError
 from pipeline.stage import Stage, StageContext, StageReport
 from schemas.frames import FRAMES
 from stages.decode.config import DecodeConfig
-from stages.decode.messages import CorruptImageError, UnsupportedEncodingError
+from stages.decode.messages import CorruptImageError, OversizedImageError, UnsupportedEncodingError
 from stages.decode.sampling import FramePlan, clean_images, clean_poses, plan_frames
 from stages.decode.sources import open_reader
 from stages.decode.sources.base import (
@@ -426,6 +426,9 @@ def _emit(
                 res: ProcessedImage | str = processor.process(payload)
             except UnsupportedEncodingError as err:
                 unsupported.add(str(err))
+                res = str(err)
+            except OversizedImageError as err:
+                report.count("images_too_large", 1)  # also in corrupt_images, with its own warning line
                 res = str(err)
             except CorruptImageError as err:
                 res = str(err)
