@@ -131,6 +131,61 @@ def test_truncated_db3_recovers_rows_and_counts_the_lost(base: tuple[Path, Decod
 # --------------------------------------------------------------------------- damaged payloads
 
 
+def _chunk_around(path: Path, at: int):  # type: ignore[no-untyped-def]
+    from mcap.reader import make_reader
+
+    with open(path, "rb") as f:
+        chunks = make_reader(f).get_summary().chunk_indexes
+    return next((c for c in chunks if c.chunk_start_offset <= at < c.chunk_start_offset + c.chunk_length), None)
+
+
+def _clear_chunk_crc(path: Path, data: bytearray, at: int, missing_ok: bool = False) -> None:
+    """Set the CRC of ``path``'s chunk holding byte ``at`` to 0 ("not computed") in ``data``, an edit of it."""
+    chunk = _chunk_around(path, at)
+    if chunk is None and missing_ok:
+        return
+    start = chunk.chunk_start_offset
+    data[start + 9 + 24 : start + 9 + 28] = bytes(4)
+
+
+def test_a_chunk_failing_its_crc_is_dropped_counted_and_warned(scene: Scene, tmp_path: Path) -> None:
+    """One flipped bit inside a chunk's data: none of its messages is used, in either pass."""
+    plain = write_mcap(tmp_path / "plain.mcap", scene, chunk_size=200_000, compression="none")
+    data = bytearray(plain.read_bytes())
+    chunk = _chunk_around(plain, len(data) // 2)
+    lo, hi = chunk.message_start_time, chunk.message_end_time
+    data[chunk.chunk_start_offset + chunk.chunk_length // 2] ^= 0x10
+    bad = tmp_path / "crc.mcap"
+    bad.write_bytes(bytes(data))
+    out = decode(bad)
+    assert out.counters["crc_mismatches"] == 1
+    in_chunk = sum(1 for _ in _messages_in(plain, chunk))
+    assert out.counters["messages_lost"] == in_chunk > 0
+    assert any(
+        f"the chunk at byte {chunk.chunk_start_offset} (log times {lo}..{hi} ns) fails its CRC check; "
+        f"its {in_chunk} messages were dropped" in w
+        for w in out.warnings
+    )
+    kept = out.col("timestamp_ns")
+    assert not [t for t in kept if lo <= t <= hi]  # nothing from the damaged chunk
+    good = decode(plain)
+    outside = {t for t in good.col("timestamp_ns") if t < lo - 300_000_000 or t > hi + 300_000_000}
+    assert outside <= set(kept)
+    for t, img, x in zip(out.col("timestamp_ns"), out.col("image"), out.col("x")):  # both passes agree
+        if t in outside:
+            k = good.col("timestamp_ns").index(t)
+            assert (img, x) == (good.col("image")[k], good.col("x")[k])
+
+
+def _messages_in(path: Path, chunk):  # type: ignore[no-untyped-def]
+    from mcap.reader import make_reader
+
+    with open(path, "rb") as f:
+        for _s, _c, m in make_reader(f).iter_messages():
+            if chunk.message_start_time <= m.log_time <= chunk.message_end_time:
+                yield m
+
+
 def test_corrupt_image_payload_is_skipped_counted_and_cuts_the_trajectory(scene: Scene, tmp_path: Path) -> None:
     path = write_mcap(tmp_path / "plain.mcap", scene, compression="none")
     ref = decode(path)
@@ -141,11 +196,12 @@ def test_corrupt_image_payload_is_skipped_counted_and_cuts_the_trajectory(scene:
     at = data.find(scene.jpeg(i))
     assert at > 0
     data[at + 2 : at + 200] = bytes(198)  # wipe the JPEG header segments
+    _clear_chunk_crc(path, data, at)  # a writer that computes no CRC: only the decoder can notice
     bad = tmp_path / "flipped.mcap"
     bad.write_bytes(bytes(data))
     out = decode(bad)
     assert out.counters["corrupt_images"] == 1
-    assert out.counters.get("crc_mismatches") == 1  # the chunk CRC noticed, the frame was still isolated
+    assert "crc_mismatches" not in out.counters
     assert victim_t not in out.col("timestamp_ns")
     assert out.table.num_rows == ref.table.num_rows - 1
     keep = [k for k, t in enumerate(ref.col("timestamp_ns")) if t != victim_t]
@@ -173,6 +229,7 @@ def test_raw_image_with_a_short_buffer_is_corrupt(tmp_path: Path) -> None:
     at = data.find(blob)
     assert data[at - 4 : at] == len(blob).to_bytes(4, "little")
     data[at - 4 : at] = (len(blob) - 100).to_bytes(4, "little")
+    _clear_chunk_crc(path, data, at)
     bad = tmp_path / "short.mcap"
     bad.write_bytes(bytes(data))
     out = decode(bad, image_width=64, image_height=48)
@@ -406,7 +463,10 @@ def test_unsupported_raw_encoding_is_an_error_naming_it(tmp_path: Path) -> None:
     data = path.read_bytes()
     assert data.count(b"bgr8\x00") >= len(short.image_t)
     bad = tmp_path / "nv12.mcap"
-    bad.write_bytes(data.replace(b"bgr8\x00", b"nv12\x00"))
+    edited = bytearray(data.replace(b"bgr8\x00", b"nv12\x00"))
+    for at in range(0, len(edited), 50_000):
+        _clear_chunk_crc(path, edited, min(at, len(edited) - 1), missing_ok=True)
+    bad.write_bytes(bytes(edited))
     with pytest.raises(SourceError, match=r"nv12\.mcap: no image on /camera/image_raw can be decoded: raw image encoding 'nv12' is not supported \(supported: rgb8, bgr8"):
         decode(bad, image_width=64, image_height=48)
 

@@ -9,8 +9,11 @@ by record, keeps everything that is readable and reports what is not:
   uncompressed chunks all stream) and its complete messages are kept;
 * a chunk that does not decompress: skipped; its message count comes from
   the message index records that follow it (or the summary when present);
-* a chunk whose CRC does not match: its messages are still read (damaged
-  payloads are caught, and counted, when decoded).
+* a chunk whose CRC does not match: its messages are dropped (counted as
+  lost, with a warning), because poses and images must never come from bytes
+  known to be damaged; its schema and channel records are still read, so
+  later chunks' messages on those channels stay usable. Both passes of a
+  reader check CRCs, so they agree on which messages exist.
 
 Records are parsed with ``struct`` on memoryviews of one chunk at a time, so
 memory stays at about one chunk whatever the file size.
@@ -149,6 +152,15 @@ def _decompress(compression: str, data: memoryview, size: int, partial: bool) ->
     raise ValueError(f"unsupported chunk compression {compression!r}")
 
 
+@dataclass(frozen=True)
+class _CrcFailed:
+    """A chunk that decompressed but whose CRC does not match: its messages are not to be used."""
+
+    data: memoryview
+    start: int
+    end: int
+
+
 class McapRecords:
     """Iterate schemas, channels and messages of one MCAP file in file order.
 
@@ -158,10 +170,9 @@ class McapRecords:
     :attr:`stats` (and, if ``report`` is given, as warnings and counters).
     """
 
-    def __init__(self, path: Path, report: StageReport | None, check_crc: bool = True) -> None:
+    def __init__(self, path: Path, report: StageReport | None) -> None:
         self.path = path
         self.report = report
-        self.check_crc = check_crc
         self.stats = ReadStats()
         self._partial_tail: tuple[int, int] | None = None
 
@@ -239,6 +250,13 @@ class McapRecords:
                     result = self._chunk(body, pos)
                     if isinstance(result, tuple):
                         pending_lost_chunk, lost_index_count = result, 0
+                    elif isinstance(result, _CrcFailed):
+                        lost_before = self.stats.messages_lost
+                        yield from self._records(result.data, pos, in_chunk=True, drop_messages=True)
+                        self._problem(
+                            f"the chunk at byte {pos} (log times {result.start}..{result.end} ns) fails its CRC check; "
+                            f"its {self.stats.messages_lost - lost_before} messages were dropped (their bytes are damaged)"
+                        )
                     else:
                         yield from self._records(result, pos, in_chunk=True)
                 elif op in (OP_MESSAGE, OP_SCHEMA, OP_CHANNEL):
@@ -273,7 +291,7 @@ class McapRecords:
             f"{what} in it are lost"
         )
 
-    def _chunk(self, body: memoryview, pos: int) -> memoryview | bytes | tuple[int, int, int]:
+    def _chunk(self, body: memoryview, pos: int) -> memoryview | bytes | _CrcFailed | tuple[int, int, int]:
         self.stats.chunks += 1
         try:
             start, end, usize, crc, clen = _CHUNK_HEAD.unpack_from(body, 0)
@@ -294,13 +312,11 @@ class McapRecords:
             except struct.error:
                 start = end = 0
             return (pos, start, end)
-        if self.check_crc and crc != 0 and zlib.crc32(data) != crc:
+        view = memoryview(data) if not isinstance(data, memoryview) else data
+        if crc != 0 and zlib.crc32(view) != crc:  # 0: the writer computed no CRC
             self.stats.crc_mismatches += 1
-            self._problem(
-                f"the chunk at byte {pos} fails its CRC check; its messages are read anyway "
-                f"and damaged payloads are skipped when decoded"
-            )
-        return memoryview(data) if not isinstance(data, memoryview) else data
+            return _CrcFailed(view, start, end)
+        return view
 
     def _one(self, op: int, body: memoryview, pos: int) -> Iterator[tuple]:
         try:
@@ -326,7 +342,9 @@ class McapRecords:
         if st.last_log_time is None or log_time > st.last_log_time:
             st.last_log_time = log_time
 
-    def _records(self, data: memoryview | bytes, chunk_pos: int, in_chunk: bool, partial: bool = False) -> Iterator[tuple]:
+    def _records(
+        self, data: memoryview | bytes, chunk_pos: int, in_chunk: bool, partial: bool = False, drop_messages: bool = False
+    ) -> Iterator[tuple]:
         buf = data if isinstance(data, memoryview) else memoryview(data)
         n = len(buf)
         o = 0
@@ -349,7 +367,7 @@ class McapRecords:
                 self._partial_tail = (op, n - o)
                 break
             if op == OP_MESSAGE:
-                if ln < msg_size:
+                if ln < msg_size or drop_messages:
                     self._lost(1)
                 else:
                     cid, _seq, log_time, _pub = unpack_msg(buf, body_start)

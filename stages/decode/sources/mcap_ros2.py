@@ -239,7 +239,7 @@ class McapReader(RecordingReader):
         if not wanted:
             return
         last = max(wanted)
-        records = McapRecords(self.path, None, check_crc=False)
+        records = McapRecords(self.path, None)  # the same CRC checks as the scan: the same messages exist
         channels: dict[int, _Channel] = {}
         schemas: dict[int, SchemaRec] = {}
         k = -1
