@@ -220,12 +220,26 @@ class Runner:
         events = events or QuietEvents()
         executor = executor or self.executor
         summary = RunSummary()
-        for node in plan.nodes:
-            if node.status == "HIT":
-                summary.hits.append(node)
-                continue
-            self._build(node, events, summary, executor)
+        if not plan.misses():  # nothing will be read: no lease (and a read-only store serves a cached run)
+            summary.hits.extend(plan.nodes)
+            return summary
+        # The lease keeps a concurrent `cache gc` (another config, --grace 0) off every entry this run
+        # reads or writes; entries planned as HIT are looked up again once it names them.
+        with self.store.lease([n.key for n in plan.nodes], holder=f"run {','.join(plan.targets)}", kind="write"):
+            for node in plan.nodes:
+                if node.status == "HIT" and self._gone(node):
+                    node.status, node.reason, node.entry = "MISS", "removed while planning (cache gc)", None
+                if node.status == "HIT":
+                    summary.hits.append(node)
+                    continue
+                self._build(node, events, summary, executor)
         return summary
+
+    def _gone(self, node: PlanNode) -> bool:
+        try:
+            return self.store.get(node.stage, node.key) is None
+        except CorruptEntryError:
+            return True
 
     def _build(self, node: PlanNode, events: RunEvents, summary: RunSummary, executor: Executor) -> None:
         forced = node.reason.startswith("forced")

@@ -274,3 +274,38 @@ def test_object_backend_over_a_pyarrow_filesystem(tmp_path: Path) -> None:
         assert a.remove_unless_leased("t", key) is False
     assert a.remove_unless_leased("t", key) is True
     assert a.get("t", key) is None and [p.name for p in edir.iterdir()] == []
+
+
+# ---- extraction leases its inputs -----------------------------------------
+
+
+def test_extraction_leases_its_inputs_and_rebuilds_one_removed_after_planning(toy_runner) -> None:  # type: ignore[no-untyped-def]
+    from pipeline.runner import QuietEvents
+
+    toy_runner().run(toy_runner().plan("numbers", ["A"]))
+    runner = toy_runner()
+    plan = runner.plan("toy", ["A"])
+    numbers = next(n for n in plan.nodes if n.stage == "numbers")
+    assert numbers.status == "HIT"
+    kept: list[bool] = []
+
+    class GcWhileBuilding(QuietEvents):
+        def stage_started(self, node):  # type: ignore[no-untyped-def]
+            if node.stage == "squares":  # gc from another config, --grace 0: the input is unreachable to it
+                kept.append(not runner.store.remove_unless_leased("numbers", numbers.key))
+                assert numbers.key in runner.store.leased_keys()
+            return super().stage_started(node)
+
+    summary = runner.run(plan, GcWhileBuilding())
+    assert kept == [True] and runner.store.get("numbers", numbers.key) is not None
+    assert {n.stage for n in summary.computed} == {"squares", "total"}
+    assert runner.store.leased_keys() == set()  # released when the run ended
+
+    # removed between planning and running (before the lease named it): rebuilt, not a crash
+    again = toy_runner(("squares.offset=5",))
+    plan = again.plan("toy", ["A"])
+    assert [n.status for n in plan.nodes if n.stage == "numbers"] == ["HIT"]
+    again.store.remove("numbers", numbers.key)
+    summary = again.run(plan)
+    assert {n.stage for n in summary.computed} == {"numbers", "squares", "total"}
+    assert again.store.get("numbers", numbers.key) is not None
