@@ -14,7 +14,7 @@ from typing import TYPE_CHECKING, Annotated, Optional
 import typer
 
 from cli.cache import cache_app
-from pipeline.errors import HyperdcmError
+from pipeline.errors import HyperdcmError, environment_failure
 
 if TYPE_CHECKING:
     from cli.session import Session
@@ -179,6 +179,22 @@ def _save_traceback() -> Path | None:
         return None
 
 
+def _from_interrupt(exc: BaseException) -> bool:
+    seen: set[int] = set()
+    link: BaseException | None = exc
+    while link is not None and id(link) not in seen:
+        if isinstance(link, KeyboardInterrupt):
+            return True
+        seen.add(id(link))
+        link = link.__cause__ or link.__context__
+    return False
+
+
+def _say_interrupted() -> None:
+    typer.echo("interrupted; finished entries are kept and the next run resumes from them", err=True)
+    sys.exit(130)
+
+
 def main() -> None:
     import os
 
@@ -188,9 +204,16 @@ def main() -> None:
         typer.echo(f"error: {exc}", err=True)
         sys.exit(exc.exit_code)
     except KeyboardInterrupt:
-        typer.echo("interrupted; finished entries are kept and the next run resumes from them", err=True)
-        sys.exit(130)
+        _say_interrupted()
+    except SystemExit as exc:
+        if _from_interrupt(exc):  # typer turns Ctrl-C into a silent exit 130
+            _say_interrupted()
+        raise
     except Exception as exc:  # a bug or a failure nobody foresaw: one line here, the traceback kept for the report
+        machine = environment_failure(exc) if isinstance(exc, OSError) else None
+        if machine is not None:
+            typer.echo(f"error: {machine}", err=True)
+            sys.exit(machine.exit_code)
         if os.environ.get("HYPERDCM_DEBUG"):
             raise
         saved = _save_traceback()

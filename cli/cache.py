@@ -25,6 +25,10 @@ def ls(
     from cli.progress import human_bytes
     from pipeline.store import Entry
 
+    if stage is not None and stage not in ctx.obj.registry.names:  # a typo, or a path such as ../..
+        from pipeline.errors import UnknownStageError
+
+        raise UnknownStageError(f"--stage {stage!r}: unknown stage; known: {', '.join(ctx.obj.registry.names)}")
     store = ctx.obj.store()
     rows = []
     damaged = []

@@ -111,7 +111,7 @@ def online(
     stage: Annotated[Optional[int], typer.Option("--stage", help="Evaluate the runs' checkpoint after this stage (1-based; default: the final stage).", show_default=False)] = None,
     policy_seed: Annotated[int, typer.Option("--policy-seed", help="Seed of the learned policies' diffusion noise.")] = 0,
     force: Annotated[bool, typer.Option("--force", help="Recompute runs' results even when <run>/online/ holds them for these settings.")] = False,
-    threads: Annotated[int, typer.Option("--threads", help="torch CPU threads (not part of the results' settings).")] = 1,
+    threads: Annotated[int, typer.Option("--threads", min=1, help="torch CPU threads (not part of the results' settings).")] = 1,
     device: Annotated[str, typer.Option("--device", help="torch device of the learned policies, e.g. cpu or cuda.")] = "cpu",
     out: Annotated[Optional[Path], typer.Option("--out", "-o", help="Also write the combined online_episodes.parquet and online_summary.json here.")] = None,
     per_scene: Annotated[bool, typer.Option("--per-scene", help="Also print SR/SPL/collisions per scene.")] = False,

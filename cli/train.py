@@ -33,7 +33,7 @@ def train(
     epochs_per_scene: Annotated[Optional[int], typer.Option("--epochs-per-scene", help="Epochs per scene (default: 12 for cpu, 20 for paper).")] = None,
     seed: Annotated[int, typer.Option("--seed", help="Seed of initialisation, sampling and replay.")] = 0,
     set_: Annotated[Optional[list[str]], typer.Option("--set", help="policy.FIELD=V, train.FIELD=V, method.FIELD=V (or a project-config override).")] = None,
-    threads: Annotated[int, typer.Option("--threads", help="torch CPU threads per process (1 is fastest on a shared 2-core machine; not part of the run id).")] = 1,
+    threads: Annotated[int, typer.Option("--threads", min=1, help="torch CPU threads per process (1 is fastest on a shared 2-core machine; not part of the run id).")] = 1,
     device: Annotated[str, typer.Option("--device", help="torch device, e.g. cpu or cuda (not part of the run id).")] = "cpu",
     nproc: Annotated[Optional[int], typer.Option("--nproc", help="Data-parallel processes on this machine (DistributedDataParallel: gloo on cpu, nccl on cuda, rank r on cuda:r); under torchrun, its WORLD_SIZE. Not part of the run id.")] = None,
     quiet: Annotated[bool, typer.Option("--quiet", "-q", help="Only the final table.")] = False,
@@ -147,7 +147,13 @@ def memory_show(
 ) -> None:
     """Clusters, their sizes, the scenes each holds and the centre norms of a run's memory."""
     from pipeline.errors import HyperdcmError
-    from training.checkpoint import latest_checkpoint, load_checkpoint, stage_checkpoints
+    from training.checkpoint import (
+        CHECKPOINT_CONTENT_ERRORS,
+        latest_checkpoint,
+        load_checkpoint,
+        stage_checkpoints,
+        unusable_checkpoint,
+    )
     from training.memory_view import memory_from_checkpoint, render_memory
     from training.run_dir import find_run
 
@@ -163,7 +169,10 @@ def memory_show(
         path = latest_checkpoint(run_dir.checkpoints)
         if path is None:
             raise HyperdcmError(f"run {run_dir.run_id} has no checkpoint yet")
-    summary = memory_from_checkpoint(load_checkpoint(path), spec)
+    try:
+        summary = memory_from_checkpoint(load_checkpoint(path), spec)
+    except CHECKPOINT_CONTENT_ERRORS as exc:
+        raise unusable_checkpoint(path, exc) from None
     if fmt == "json":
         typer.echo(json.dumps(summary, indent=2))
     else:

@@ -9,15 +9,17 @@ from __future__ import annotations
 
 import glob
 import os
+import re
 import sys
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any, Literal, Optional
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError
+from pydantic import Field, ValidationError, field_validator
 
 from pipeline.errors import ConfigError, UnknownSceneError
 from pipeline.executors.settings import ExecutorSettings
+from pipeline.strict import StrictModel
 
 if sys.version_info >= (3, 11):
     import tomllib
@@ -25,10 +27,12 @@ else:  # pragma: no cover
     import tomli as tomllib
 
 CONFIG_NAME = "hyperdcm.toml"
+# Scene ids name files and folders (checkpoints, reports): no separators, no leading dot.
+SCENE_ID = re.compile(r"[A-Za-z0-9][A-Za-z0-9_-]{0,63}")
 
 
-class _Strict(BaseModel):
-    model_config = ConfigDict(extra="forbid")
+class _Strict(StrictModel):
+    pass
 
 
 class ProjectMeta(_Strict):
@@ -67,6 +71,16 @@ class ProjectConfig(_Strict):
     # where `run` builds entries (local or Ray); never part of a key
     executor: ExecutorSettings = ExecutorSettings()
 
+    @field_validator("scenes")
+    @classmethod
+    def _safe_scene_ids(cls, scenes: dict[str, SceneConfig]) -> dict[str, SceneConfig]:
+        for sid in scenes:
+            if not SCENE_ID.fullmatch(sid):
+                raise ValueError(
+                    f"scene id {sid!r} is not allowed: use 1-64 letters, digits, '_' or '-', starting with a letter or digit"
+                )
+        return scenes
+
 
 def format_validation_error(exc: ValidationError, where: str, prefix: str = "") -> str:
     err = exc.errors()[0]
@@ -93,6 +107,8 @@ def parse_override(text: str) -> tuple[list[str], Any]:
         value = tomllib.loads(f"v = {raw}")["v"]
     except tomllib.TOMLDecodeError:
         value = raw  # bare words are strings: --set stages.caption.backend=openai
+    except ValueError as exc:  # e.g. an integer of more digits than Python converts
+        raise ConfigError(f"--set {text!r}: the value cannot be read ({exc})") from None
     return parts, value
 
 
@@ -133,8 +149,16 @@ def read_toml(path: Path) -> dict[str, Any]:
             return tomllib.load(f)
     except FileNotFoundError:
         raise ConfigError(f"{path}: config file not found; run `hyperdcm-pipe init` to write one") from None
+    except IsADirectoryError:
+        raise ConfigError(f"{path}: is a directory, not a config file; give the path of its hyperdcm.toml") from None
+    except OSError as exc:
+        raise ConfigError(f"{path}: cannot read the config file ({exc.strerror or exc})") from None
+    except UnicodeDecodeError as exc:
+        raise ConfigError(f"{path}: not UTF-8 text (byte {exc.start}); TOML files must be UTF-8") from None
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(f"{path}: not valid TOML ({exc})") from None
+    except ValueError as exc:  # tomllib lets some out, e.g. an integer of more digits than Python converts
+        raise ConfigError(f"{path}: a value cannot be read ({exc})") from None
 
 
 class LoadedConfig:

@@ -53,3 +53,29 @@ class StageError(HyperdcmError):
     """A stage produced output that breaks its declared contract."""
 
     exit_code = 5
+
+
+# Failures of the machine rather than of hyperdcm-pipe: where the store or an output is written.
+_ENVIRONMENT_ERRNOS = ("EROFS", "ENOSPC", "EFBIG", "EDQUOT", "EACCES", "EPERM", "EMFILE", "ENFILE")
+
+
+def environment_failure(exc: OSError) -> StoreError | None:
+    """A one-line :class:`StoreError` for a read-only, full or size-limited filesystem (None: not one of those).
+
+    pyarrow raises plain ``OSError`` with the system's message and no errno, so the
+    message text is matched too.
+    """
+    import errno
+    import os
+
+    codes = {getattr(errno, name) for name in _ENVIRONMENT_ERRNOS if hasattr(errno, name)}
+    texts = [os.strerror(c) for c in codes]
+    message = str(exc)
+    if exc.errno not in codes and not any(t in message for t in texts):
+        return None
+    where = f"{exc.filename}: " if exc.filename else ""
+    what = exc.strerror or message
+    return StoreError(
+        f"{where}cannot write ({what}); free space, lift the file-size limit or make the store writable "
+        "(or point --artifacts at another directory), then rerun: finished entries are kept"
+    )

@@ -19,13 +19,14 @@ from typing import TYPE_CHECKING, Any, ClassVar, Generic, Protocol, TypeVar
 import pyarrow as pa
 from pydantic import BaseModel, ConfigDict, Field
 
+from pipeline.strict import StrictModel
 from schemas.table import TableSchema
 
 if TYPE_CHECKING:
     from pipeline.shards import ShardJournal
 
 
-class StageConfig(BaseModel):
+class StageConfig(StrictModel):
     """Base of every stage config: unknown keys are errors, values immutable.
 
     Every field enters the entry key unless declared with :func:`unkeyed`

@@ -27,6 +27,8 @@ from typing import Any
 
 import torch
 
+from pipeline.errors import StoreError
+
 CHECKPOINT_FORMAT = 1
 LATEST = "latest.pt"
 
@@ -108,12 +110,30 @@ def keep_stage_copy(directory: Path, stage: int, stage_name: str) -> Path:
     return dest
 
 
-def load_checkpoint(path: Path) -> dict[str, Any]:
-    data = torch.load(path, map_location="cpu", weights_only=True)
-    if data.get("format") != CHECKPOINT_FORMAT:
-        from pipeline.errors import HyperdcmError
+class CheckpointError(StoreError):
+    """A checkpoint in a run directory cannot be read, or does not hold what this version writes."""
 
-        raise HyperdcmError(f"{path}: checkpoint format {data.get('format')}, this version reads {CHECKPOINT_FORMAT}")
+
+#: what reading a torn, foreign or hostile checkpoint's contents raises (torch raises many kinds)
+CHECKPOINT_CONTENT_ERRORS = (KeyError, IndexError, TypeError, ValueError, AttributeError, RuntimeError)
+
+
+def unusable_checkpoint(path: Path, exc: BaseException) -> CheckpointError:
+    return CheckpointError(
+        f"{path}: not a checkpoint this version can use ({type(exc).__name__}: {str(exc)[:200]}); "
+        "move it out of the run's checkpoints/ (the run then resumes from the one before, or starts over)"
+    )
+
+
+def load_checkpoint(path: Path) -> dict[str, Any]:
+    try:
+        data = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as exc:  # noqa: BLE001 - pickle, zip and torch errors of every kind: never trusted
+        raise unusable_checkpoint(path, exc) from None
+    if not isinstance(data, dict):
+        raise unusable_checkpoint(path, TypeError(f"it holds a {type(data).__name__}, not a dict"))
+    if data.get("format") != CHECKPOINT_FORMAT:
+        raise CheckpointError(f"{path}: checkpoint format {data.get('format')!r}, this version reads {CHECKPOINT_FORMAT}")
     return data
 
 

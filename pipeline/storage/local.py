@@ -105,6 +105,8 @@ class LocalBackend:
     def inside(self, path: Path) -> Path:
         """``path`` (below the root), after checking that no folder on the way is a symbolic link."""
         rel = path.relative_to(self.root)
+        if any(name in ("..", ".") for name in rel.parts):
+            raise StoreError(f"{path}: names a place outside the store's layout; stage names and keys have no '..'")
         here = self.root
         for name in rel.parts:
             here = here / name
@@ -340,6 +342,7 @@ class LocalBackend:
         return self.inside(self.root / ".leases")
 
     def write_lease(self, lease_id: str, data: bytes) -> None:
+        self.ensure()  # a run's lease can be the first thing written to a new store
         d = self._lease_dir()
         d.mkdir(parents=True, exist_ok=True)
         tmp = d / f".{lease_id}.{uuid.uuid4().hex[:8]}.tmp"

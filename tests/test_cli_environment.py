@@ -1,0 +1,128 @@
+"""Hostile configs and a hostile machine: each is its documented exit code and one line, never exit 70."""
+
+from __future__ import annotations
+
+import errno
+import resource
+import subprocess
+from pathlib import Path
+
+import pytest
+
+from pipeline.errors import StoreError, environment_failure
+from tests.conftest import CLI, cli_env, run_cli
+
+
+def _one_line(proc: subprocess.CompletedProcess[str], code: int, *needles: str) -> str:
+    assert proc.returncode == code, (proc.returncode, proc.stdout, proc.stderr)
+    err = proc.stderr.strip()
+    assert "Traceback" not in proc.stderr and len(err.splitlines()) == 1, proc.stderr
+    for n in needles:
+        assert n in err, err
+    return err
+
+
+def _config(project: Path, extra: str) -> None:
+    cfg = project / "hyperdcm.toml"
+    cfg.write_text(cfg.read_text() + extra)
+
+
+@pytest.mark.parametrize(
+    "extra, needles",
+    [
+        ("", ["'stages.squares.offset'", "expected a number, not a boolean"]),  # offset = true via --set below
+        ("\n[scenes.'a/b']\nrecordings = ['data/a.txt']\n", ["scene id 'a/b' is not allowed"]),
+        ("\n[scenes.'..']\nrecordings = ['data/a.txt']\n", ["scene id '..' is not allowed"]),
+        ("\n[store]\nlease_ttl_s = " + "9" * 5000 + "\n", ["hyperdcm.toml: a value cannot be read", "4300"]),
+    ],
+)
+def test_bad_values_are_config_errors(toy_project: Path, extra: str, needles: list[str]) -> None:
+    _config(toy_project, extra)
+    args = ["run", "toy", "--dry-run"] + (["--set", "squares.offset=true"] if not extra else [])
+    _one_line(run_cli(args, toy_project), 2, *needles)
+    assert not (toy_project / "artifacts").exists()  # nothing was planned, nothing written
+
+
+def test_store_booleans_and_overrides_of_absurd_size(toy_project: Path) -> None:
+    _one_line(run_cli(["run", "toy", "--dry-run", "--set", "store.lease_ttl_s=true"], toy_project), 2, "'store.lease_ttl_s'", "not a boolean")
+    _one_line(run_cli(["run", "toy", "--dry-run", "--set", "squares.offset=" + "1" * 5000], toy_project), 2, "--set", "cannot be read")
+    assert "MISS" in run_cli(["run", "toy", "--dry-run", "--set", "squares.offset=2"], toy_project, check=True).stdout  # a number still is one
+
+
+def test_unreadable_config_paths(toy_project: Path, tmp_path: Path) -> None:
+    bad = tmp_path / "latin1.toml"
+    bad.write_bytes(b"[project]\nname = \"caf\xe9\"\n")
+    _one_line(run_cli(["--config", str(bad), "status"], toy_project), 2, "latin1.toml: not UTF-8 text")
+    _one_line(run_cli(["--config", str(tmp_path), "status"], toy_project), 2, "is a directory, not a config file")
+
+
+def test_bad_arguments(toy_project: Path) -> None:
+    run_cli(["run", "toy"], toy_project, check=True)
+    _one_line(run_cli(["cache", "ls", "--stage", "../.."], toy_project), 2, "--stage '../..': unknown stage")
+    assert run_cli(["train", "--method", "none", "--threads", "0"], toy_project).returncode == 2
+    assert run_cli(["eval", "online", "x", "--threads", "0"], toy_project).returncode == 2
+
+
+def test_a_file_size_limit_is_a_store_error_and_the_rerun_finishes(toy_project: Path) -> None:
+    def limit() -> None:
+        resource.setrlimit(resource.RLIMIT_FSIZE, (1000, 1000))
+
+    proc = subprocess.run([*CLI, "run", "toy"], cwd=toy_project, env=cli_env(HYPERDCM_DEBUG=""), capture_output=True, text=True, timeout=300, preexec_fn=limit)
+    assert proc.returncode == 4, (proc.stdout, proc.stderr)
+    assert "error: " in proc.stderr and "File too large" in proc.stderr and "lift the file-size limit" in proc.stderr
+    assert not list((toy_project / "artifacts").rglob("manifest.json"))  # nothing half-written was committed
+    run_cli(["run", "toy"], toy_project, check=True)
+    assert "0 damaged" in run_cli(["cache", "verify"], toy_project, check=True).stdout
+
+
+@pytest.mark.parametrize("code", [errno.EROFS, errno.ENOSPC, errno.EFBIG, errno.EDQUOT, errno.EACCES])
+def test_machine_failures_map_to_store_errors(code: int) -> None:
+    import os
+
+    err = environment_failure(OSError(code, os.strerror(code), "/store/t/ab/key/part-00000.parquet"))
+    assert isinstance(err, StoreError) and err.exit_code == 4
+    assert str(err).startswith("/store/t/ab/key/part-00000.parquet: cannot write (")
+    # pyarrow's form: no errno, the system's words in the message
+    assert environment_failure(OSError(f"Error writing bytes to file. Detail: [errno {code}] {os.strerror(code)}")) is not None
+    assert environment_failure(FileNotFoundError(errno.ENOENT, "No such file or directory", "x")) is None
+
+
+def test_a_read_only_store_is_a_store_error(toy_project: Path) -> None:
+    # /sys is mounted read-only for a container's processes, root included
+    proc = run_cli(["--artifacts", "/sys/hyperdcm-test-store", "run", "toy"], toy_project, HYPERDCM_DEBUG="")
+    if proc.returncode == 0:  # pragma: no cover - a machine where /sys is writable
+        pytest.skip("/sys is writable here")
+    _one_line(proc, 4, "/sys/hyperdcm-test-store")
+
+
+def test_hostile_checkpoints_are_store_errors(toy_project: Path, tmp_path: Path) -> None:
+    """`memory show` on a run whose checkpoint is garbage, a pickle that runs code, or the wrong shape."""
+    import pickle
+    import torch
+
+    from training.checkpoint import CheckpointError, load_checkpoint
+
+    class Boom:
+        def __reduce__(self):  # type: ignore[no-untyped-def]
+            return (os_system, ("touch " + str(tmp_path / "pwned"),))
+
+    garbage = tmp_path / "garbage.pt"
+    garbage.write_bytes(b"\x00" * 100)
+    evil = tmp_path / "evil.pt"
+    with open(evil, "wb") as f:
+        pickle.dump(Boom(), f)
+    alist = tmp_path / "list.pt"
+    torch.save([1, 2, 3], alist)
+    wrong = tmp_path / "wrong.pt"
+    torch.save({"format": 99}, wrong)
+    for path, needle in ((garbage, "not a checkpoint"), (evil, "not a checkpoint"), (alist, "holds a list"), (wrong, "checkpoint format 99")):
+        with pytest.raises(CheckpointError, match=needle) as info:
+            load_checkpoint(path)
+        assert info.value.exit_code == 4
+    assert not (tmp_path / "pwned").exists()
+
+
+def os_system(cmd: str) -> int:  # what a hostile pickle would call
+    import os
+
+    return os.system(cmd)
