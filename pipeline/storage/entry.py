@@ -174,7 +174,10 @@ class Entry:
         tables = [self._parquet(source).read(columns=columns) for source in self._sound_parts()]
         if not tables:
             raise CorruptEntryError(f"{self.location}: entry lists no part files")
-        return pa.concat_tables(tables)
+        table = pa.concat_tables(tables)
+        if columns is None and table.num_rows != self.num_rows:  # the manifest itself was edited or damaged
+            raise CorruptEntryError(f"{self.location}: the parts hold {table.num_rows} rows, the manifest says {self.num_rows}")
+        return table
 
 
 @dataclass(frozen=True)

@@ -96,8 +96,15 @@ class Db3Recovery:
                 batch = self._one_by_one(last)
             if not batch:
                 return
+            if not all(isinstance(r[0], int) and r[0] > last for r in batch):
+                # a damaged index hands back rows it already gave (or no ids): stop rather than loop
+                self.stats.stopped_at_id = last
+                return
             for rid, tid, ts in batch:
                 last = rid
+                if not (isinstance(tid, int) and isinstance(ts, int)):  # a damaged row (NULL or text in an integer column)
+                    self.stats.messages_lost += 1
+                    continue
                 data = None
                 if data_all or tid in with_data:
                     try:

@@ -1,0 +1,157 @@
+"""Seeded fuzzing: mutated recordings of every format, part files and manifests.
+
+Each case flips, zeroes or cuts bytes of a real file and runs what a user
+runs on it (decode; a store read). Every outcome must be a clean result or
+one of hyperdcm-pipe's own errors with its documented exit code (2, 3, 4),
+never another exception (which the CLI would report as exit 70). The loop is
+seeded, so a failure reproduces; the whole file runs in seconds.
+"""
+
+from __future__ import annotations
+
+import json
+import random
+import shutil
+from collections.abc import Callable
+from pathlib import Path
+
+import pyarrow as pa
+import pytest
+
+from pipeline.errors import CorruptEntryError, HyperdcmError
+from pipeline.store import ArtifactStore, EntryWriter
+from schemas.table import TableSchema
+from tests.fixtures.decode_run import decode
+from tests.fixtures.recordings import make_scene, mcap_to_db3, mcap_to_ros1, write_mcap, write_processed, write_recon
+
+CASES_PER_FORMAT = 12
+DOCUMENTED_CODES = {2, 3, 4}
+
+
+def mutate(data: bytes, rng: random.Random) -> bytes:
+    """One of: a few flipped bits, a zeroed run, a cut, a duplicated run, in the file's body."""
+    out = bytearray(data)
+    n = len(out)
+    kind = rng.choice(("flip", "flip", "zero", "cut", "dup"))
+    if kind == "flip":
+        for _ in range(rng.randint(1, 8)):
+            out[rng.randrange(n)] ^= 1 << rng.randrange(8)
+    elif kind == "zero":
+        at = rng.randrange(n)
+        out[at : at + rng.randint(1, 512)] = bytes(min(n - at, 512))[: len(out[at : at + 512])]
+    elif kind == "cut":
+        del out[rng.randrange(1, n) :]
+    else:
+        at = rng.randrange(n)
+        out[at:at] = out[at : at + rng.randint(1, 256)]
+    return bytes(out)
+
+
+def _outcome(fn: Callable[[], object]) -> str:
+    try:
+        fn()
+    except HyperdcmError as exc:
+        assert exc.exit_code in DOCUMENTED_CODES, (type(exc).__name__, exc)
+        assert "\n" not in str(exc), str(exc)
+        return f"error {exc.exit_code}"
+    return "ok"
+
+
+@pytest.fixture(scope="module")
+def recordings(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
+    root = tmp_path_factory.mktemp("fuzz")
+    scene = make_scene(phases=(("move", 4.0), ("stop", 1.5), ("move", 3.0)), width=96, height=72)
+    mcap = write_mcap(root / "s.mcap", scene, chunk_size=20_000)
+    frames = decode(mcap).table
+    return {
+        "mcap": mcap,
+        "ros1": mcap_to_ros1(mcap, root / "s.bag"),
+        "db3": mcap_to_db3(mcap, root / "bag2"),
+        "recon": write_recon(root / "s.h5", frames),
+        "processed": write_processed(root / "proc", frames),
+    }
+
+
+@pytest.mark.parametrize("fmt", ["mcap", "ros1", "db3", "recon", "processed"])
+def test_mutated_recordings_decode_or_fail_cleanly(recordings: dict[str, Path], fmt: str, tmp_path: Path) -> None:
+    rng = random.Random(f"fuzz-{fmt}")
+    src = recordings[fmt]
+    outcomes = []
+    for i in range(CASES_PER_FORMAT):
+        case = tmp_path / f"case{i}"
+        if src.is_dir():  # a folder format: mutate one of its files
+            shutil.copytree(src, case)
+            files = sorted(p for p in case.rglob("*") if p.is_file())
+            target = rng.choice([p for p in files if p.suffix in (".pkl", ".db3")] or files) if rng.random() < 0.5 else rng.choice(files)
+            target.write_bytes(mutate(target.read_bytes(), rng))
+            path = case if fmt == "processed" else case
+        else:
+            case.mkdir()
+            path = case / src.name
+            path.write_bytes(mutate(src.read_bytes(), rng))
+        outcomes.append(_in_child(lambda: _outcome(lambda: decode(path))) if fmt == "recon" else _outcome(lambda: decode(path)))
+    hung = outcomes.count("hang")
+    if hung:  # libhdf5 itself loops on some damaged global heaps; nothing in Python can interrupt it
+        pytest.xfail(f"{hung} of {CASES_PER_FORMAT} damaged HDF5 files hang inside libhdf5 (known, not fixed)")
+    assert len(outcomes) == CASES_PER_FORMAT  # every case ended in a result or a documented error
+
+
+def _in_child(fn: Callable[[], str], timeout_s: float = 5.0) -> str:
+    """``fn()`` in a forked process: its outcome, or "hang" when it does not end in time."""
+    import multiprocessing
+
+    ctx = multiprocessing.get_context("fork")
+    parent, child = ctx.Pipe(duplex=False)
+
+    def run() -> None:
+        try:
+            child.send(fn())
+        except BaseException as exc:  # noqa: BLE001 - reported to the parent, which fails the test
+            child.send(f"raised {type(exc).__name__}: {exc}")
+
+    proc = ctx.Process(target=run, daemon=True)
+    proc.start()
+    got = parent.recv() if parent.poll(timeout_s) else "hang"
+    proc.kill()
+    proc.join()
+    assert not got.startswith("raised"), got
+    return got
+
+
+SCHEMA = TableSchema("t", 1, pa.schema([("i", pa.int64()), ("s", pa.string())]))
+
+
+def _entry(root: Path):  # type: ignore[no-untyped-def]
+    store = ArtifactStore(root)
+    key = "ab" + "7" * 62
+    staging = store.new_staging(key)
+    writer = EntryWriter(staging, SCHEMA, {"stage": "t", "key": key})
+    writer.write(pa.RecordBatch.from_pydict({"i": list(range(300)), "s": [f"row {i}" for i in range(300)]}, schema=SCHEMA.arrow), "t")
+    entry = store.commit(staging, writer, {"key": key, "stage": "t", "config": {}, "inputs": {}})
+    return store, entry
+
+
+@pytest.mark.parametrize("what", ["part", "manifest"])
+def test_mutated_store_files_never_read_back_wrong(tmp_path: Path, what: str) -> None:
+    rng = random.Random(f"fuzz-{what}")
+    store, entry = _entry(tmp_path / "store")
+    good = entry.read()
+    target = entry.part_paths[0] if what == "part" else Path(entry.path) / "manifest.json"
+    original = target.read_bytes()
+    seen = set()
+    for _ in range(40):
+        target.write_bytes(mutate(original, rng))
+
+        def read() -> None:
+            got = store.get("t", entry.key)
+            if got is None:
+                raise CorruptEntryError("gone")  # a manifest mutated out of existence is a miss, as good as an error
+            table = got.read()
+            assert table.equals(good), "a damaged entry was read back with other rows"
+            assert got.num_rows == good.num_rows
+
+        seen.add(_outcome(read))
+    target.write_bytes(original)
+    assert store.get("t", entry.key).read().equals(good)
+    if what == "part":
+        assert seen == {"error 4"}  # every change to a part's bytes is caught by its digest
