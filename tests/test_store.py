@@ -139,3 +139,23 @@ def test_soft_lock_heartbeat_keeps_a_live_holder(tmp_path: Path) -> None:
         assert waiter.held_by_other()
         with pytest.raises(Exception, match="waited"):
             waiter.__enter__()
+
+
+def test_every_single_bit_flip_in_a_part_is_caught_on_read(tmp_path: Path) -> None:
+    """300 random single-bit flips (seeded): each read is a CorruptEntryError, never other rows."""
+    import random
+
+    store = ArtifactStore(tmp_path / "s")
+    entry = _commit(store, "ef" + "2" * 62, [_batch(0, 200, b"payload" * 20)])
+    good = entry.read()
+    part = entry.part_paths[0]
+    original = part.read_bytes()
+    rng = random.Random(13)
+    for _ in range(300):
+        data = bytearray(original)
+        data[rng.randrange(len(data))] ^= 1 << rng.randrange(8)
+        part.write_bytes(bytes(data))
+        with pytest.raises(CorruptEntryError, match=r"part-00000\.parquet does not match its sha256 in the manifest"):
+            store.get("t", entry.key).read()  # type: ignore[union-attr]
+    part.write_bytes(original)
+    assert store.get("t", entry.key).read().equals(good)  # type: ignore[union-attr]

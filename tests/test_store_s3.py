@@ -118,15 +118,17 @@ def test_cli_run_ls_show_and_verify_on_s3(toy_project: Path, s3, tmp_path: Path)
     data = bytearray(s3.client.get_object(Bucket=s3.bucket, Key=part_key)["Body"].read())
     data[len(data) // 3] ^= 0x01
     s3.client.put_object(Bucket=s3.bucket, Key=part_key, Body=bytes(data))
+    reread = run_cli([*art, "run", "total", "--scene", "A", "--force"], toy_project)  # reads the damaged part
+    assert reread.returncode == 4 and "does not match its sha256 in the manifest" in reread.stderr, reread.stderr
     verify = run_cli([*art, "cache", "verify"], toy_project)
     assert verify.returncode == 1, verify.stdout + verify.stderr
     assert f"DAMAGED squares/{squares_a['key']}" in verify.stdout and "sha256" in verify.stdout
-    assert "8 ok, 1 damaged" in verify.stdout
+    assert "7 ok, 1 damaged, 1 built from damaged ones" in verify.stdout  # total, which read the squares, goes too
     assert [k for k in s3.keys(".trash/") if k.endswith("manifest.json")], "the damaged entry is kept in .trash for inspection"
     dry = run_cli([*art, "run", "toy", "--dry-run"], toy_project, check=True)
-    assert "8 HIT, 1 MISS" in dry.stdout
+    assert "7 HIT, 2 MISS" in dry.stdout
     rerun = run_cli([*art, "run", "toy"], toy_project, check=True, TOY_CALLS_LOG=str(log))
-    assert "1 built" in rerun.stdout and len(_calls(log)) == 10
+    assert "2 built" in rerun.stdout and len(_calls(log)) == 11
     assert "9 ok, 0 damaged" in run_cli([*art, "cache", "verify"], toy_project, check=True).stdout
 
 
