@@ -169,12 +169,7 @@ def load_ema_policy(path: Path, spec: RunSpec, device: str = "cpu") -> tuple[Nom
     from training.checkpoint import load_checkpoint
 
     cfg = NomadConfig.from_dict(spec.policy)
-    try:
-        state = load_checkpoint(path)
-    except HyperdcmError:
-        raise
-    except Exception as exc:  # a torn or foreign file: torch raises many kinds
-        raise LearnedPolicyError(f"{path}: unreadable checkpoint ({type(exc).__name__}: {exc}); delete it and rerun `{train_command(spec)}`") from None
+    state = load_checkpoint(path)  # a torn or foreign file is a CheckpointError (exit 4)
     if state.get("run_id") != spec.run_id:
         raise LearnedPolicyError(f"{path} belongs to run {state.get('run_id')}, not {spec.run_id}; move it out of this run's checkpoints/")
     model = NomadPolicy(cfg)

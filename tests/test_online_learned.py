@@ -357,7 +357,10 @@ def test_clear_errors_for_what_is_not_an_evaluable_run(project: dict, tmp_path: 
     msg = fails(str(bare))
     assert "the final stage (B) has no checkpoint" in msg and "--stage 1" in msg
     (bare / "checkpoints" / "stage-01-A.pt").write_bytes(b"not a checkpoint")
-    with pytest.raises(LearnedPolicyError, match="unreadable checkpoint"):
+    from training.checkpoint import CheckpointError
+
+    with pytest.raises(CheckpointError, match="stage-01-A.pt: not a checkpoint this version can use") as info:
         evaluate_run_online(bare, scenes=["A"], episodes_per_scene=1, stage=1)
+    assert info.value.exit_code == 4
     with pytest.raises(LearnedPolicyError, match="not a simulator scene"):
         plan_run_evaluation(project["run"], ["Z"])
