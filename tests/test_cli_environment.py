@@ -126,3 +126,22 @@ def os_system(cmd: str) -> int:  # what a hostile pickle would call
     import os
 
     return os.system(cmd)
+
+
+def test_ctrl_c_says_it_was_interrupted_and_the_rerun_resumes(toy_project: Path) -> None:
+    import signal
+    import time
+
+    slow = ["--set", "numbers.batch_rows=10", "--set", "numbers.sleep_per_batch_s=0.3"]
+    proc = subprocess.Popen([*CLI, "run", "numbers", "--scene", "A", *slow], cwd=toy_project, env=cli_env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    staging = toy_project / "artifacts" / ".staging"
+    deadline = time.monotonic() + 120
+    while not (staging.exists() and any(staging.iterdir())):  # the stage is running
+        assert proc.poll() is None and time.monotonic() < deadline, proc.communicate()
+        time.sleep(0.05)
+    proc.send_signal(signal.SIGINT)
+    _out, err = proc.communicate(timeout=60)
+    assert proc.returncode == 130, err
+    assert "interrupted; finished entries are kept and the next run resumes from them" in err
+    assert not list((toy_project / "artifacts").rglob("manifest.json"))  # nothing half-built was committed
+    assert "1 built" in run_cli(["run", "numbers", "--scene", "A"], toy_project, check=True).stdout
