@@ -131,6 +131,61 @@ def test_truncated_db3_recovers_rows_and_counts_the_lost(base: tuple[Path, Decod
 # --------------------------------------------------------------------------- damaged payloads
 
 
+def _chunk_around(path: Path, at: int):  # type: ignore[no-untyped-def]
+    from mcap.reader import make_reader
+
+    with open(path, "rb") as f:
+        chunks = make_reader(f).get_summary().chunk_indexes
+    return next((c for c in chunks if c.chunk_start_offset <= at < c.chunk_start_offset + c.chunk_length), None)
+
+
+def _clear_chunk_crc(path: Path, data: bytearray, at: int, missing_ok: bool = False) -> None:
+    """Set the CRC of ``path``'s chunk holding byte ``at`` to 0 ("not computed") in ``data``, an edit of it."""
+    chunk = _chunk_around(path, at)
+    if chunk is None and missing_ok:
+        return
+    start = chunk.chunk_start_offset
+    data[start + 9 + 24 : start + 9 + 28] = bytes(4)
+
+
+def test_a_chunk_failing_its_crc_is_dropped_counted_and_warned(scene: Scene, tmp_path: Path) -> None:
+    """One flipped bit inside a chunk's data: none of its messages is used, in either pass."""
+    plain = write_mcap(tmp_path / "plain.mcap", scene, chunk_size=200_000, compression="none")
+    data = bytearray(plain.read_bytes())
+    chunk = _chunk_around(plain, len(data) // 2)
+    lo, hi = chunk.message_start_time, chunk.message_end_time
+    data[chunk.chunk_start_offset + chunk.chunk_length // 2] ^= 0x10
+    bad = tmp_path / "crc.mcap"
+    bad.write_bytes(bytes(data))
+    out = decode(bad)
+    assert out.counters["crc_mismatches"] == 1
+    in_chunk = sum(1 for _ in _messages_in(plain, chunk))
+    assert out.counters["messages_lost"] == in_chunk > 0
+    assert any(
+        f"the chunk at byte {chunk.chunk_start_offset} (log times {lo}..{hi} ns) fails its CRC check; "
+        f"its {in_chunk} messages were dropped" in w
+        for w in out.warnings
+    )
+    kept = out.col("timestamp_ns")
+    assert not [t for t in kept if lo <= t <= hi]  # nothing from the damaged chunk
+    good = decode(plain)
+    outside = {t for t in good.col("timestamp_ns") if t < lo - 300_000_000 or t > hi + 300_000_000}
+    assert outside <= set(kept)
+    for t, img, x in zip(out.col("timestamp_ns"), out.col("image"), out.col("x")):  # both passes agree
+        if t in outside:
+            k = good.col("timestamp_ns").index(t)
+            assert (img, x) == (good.col("image")[k], good.col("x")[k])
+
+
+def _messages_in(path: Path, chunk):  # type: ignore[no-untyped-def]
+    from mcap.reader import make_reader
+
+    with open(path, "rb") as f:
+        for _s, _c, m in make_reader(f).iter_messages():
+            if chunk.message_start_time <= m.log_time <= chunk.message_end_time:
+                yield m
+
+
 def test_corrupt_image_payload_is_skipped_counted_and_cuts_the_trajectory(scene: Scene, tmp_path: Path) -> None:
     path = write_mcap(tmp_path / "plain.mcap", scene, compression="none")
     ref = decode(path)
@@ -141,11 +196,12 @@ def test_corrupt_image_payload_is_skipped_counted_and_cuts_the_trajectory(scene:
     at = data.find(scene.jpeg(i))
     assert at > 0
     data[at + 2 : at + 200] = bytes(198)  # wipe the JPEG header segments
+    _clear_chunk_crc(path, data, at)  # a writer that computes no CRC: only the decoder can notice
     bad = tmp_path / "flipped.mcap"
     bad.write_bytes(bytes(data))
     out = decode(bad)
     assert out.counters["corrupt_images"] == 1
-    assert out.counters.get("crc_mismatches") == 1  # the chunk CRC noticed, the frame was still isolated
+    assert "crc_mismatches" not in out.counters
     assert victim_t not in out.col("timestamp_ns")
     assert out.table.num_rows == ref.table.num_rows - 1
     keep = [k for k, t in enumerate(ref.col("timestamp_ns")) if t != victim_t]
@@ -173,6 +229,7 @@ def test_raw_image_with_a_short_buffer_is_corrupt(tmp_path: Path) -> None:
     at = data.find(blob)
     assert data[at - 4 : at] == len(blob).to_bytes(4, "little")
     data[at - 4 : at] = (len(blob) - 100).to_bytes(4, "little")
+    _clear_chunk_crc(path, data, at)
     bad = tmp_path / "short.mcap"
     bad.write_bytes(bytes(data))
     out = decode(bad, image_width=64, image_height=48)
@@ -406,6 +463,93 @@ def test_unsupported_raw_encoding_is_an_error_naming_it(tmp_path: Path) -> None:
     data = path.read_bytes()
     assert data.count(b"bgr8\x00") >= len(short.image_t)
     bad = tmp_path / "nv12.mcap"
-    bad.write_bytes(data.replace(b"bgr8\x00", b"nv12\x00"))
+    edited = bytearray(data.replace(b"bgr8\x00", b"nv12\x00"))
+    for at in range(0, len(edited), 50_000):
+        _clear_chunk_crc(path, edited, min(at, len(edited) - 1), missing_ok=True)
+    bad.write_bytes(bytes(edited))
     with pytest.raises(SourceError, match=r"nv12\.mcap: no image on /camera/image_raw can be decoded: raw image encoding 'nv12' is not supported \(supported: rgb8, bgr8"):
         decode(bad, image_width=64, image_height=48)
+
+
+def test_recon_data_from_outside_the_file_is_refused(base: tuple[Path, Decoded], tmp_path: Path) -> None:
+    """External links, external raw storage, virtual datasets and absurd declared sizes never get read."""
+    import h5py
+
+    _, ref = base
+    secret = tmp_path / "secret.bin"
+    secret.write_bytes(np.arange(20, dtype=np.float64).tobytes())
+    outside = tmp_path / "outside.h5"
+    with h5py.File(outside, "w") as f:
+        f.create_dataset("x", data=np.zeros((5, 2)))
+
+    def hostile(name: str, build) -> Path:  # type: ignore[no-untyped-def]
+        path = write_recon(tmp_path / f"{name}.h5", ref.table)
+        with h5py.File(path, "a") as f:
+            del f["jackal/position"]
+            build(f)
+        return path
+
+    cases = {
+        "elink": (lambda f: f.__setitem__("jackal/position", h5py.ExternalLink(str(outside), "/x")), r"'jackal/position' is an external link to .*outside\.h5:/x"),
+        "extstore": (lambda f: f.create_dataset("jackal/position", (10, 2), "f8", external=[(str(secret), 0, 160)]), r"'jackal/position' keeps its raw data in external file\(s\) \(.*secret\.bin\)"),
+        "virtual": (
+            lambda f: f.create_virtual_dataset("jackal/position", _layout(outside)),
+            r"'jackal/position' is a virtual dataset",
+        ),
+        "huge": (lambda f: f.create_dataset("jackal/position", (10**9, 2), "f8"), r"'jackal/position' declares shape \(1000000000, 2\) .* in a file of \d+ bytes"),
+    }
+    for name, (build, message) in cases.items():
+        path = hostile(name, build)
+        with pytest.raises(SourceError, match=rf"{name}\.h5: {message}"):
+            decode(path)
+    # a soft link inside the file is fine when it ends inside the file
+    path = write_recon(tmp_path / "soft.h5", ref.table)
+    with h5py.File(path, "a") as f:
+        f.move("jackal/position", "jackal/pos_real")
+        f["jackal/position"] = h5py.SoftLink("/jackal/pos_real")
+    assert decode(path, trajectory_split="none").col("x") == decode(write_recon(tmp_path / "plain.h5", ref.table), trajectory_split="none").col("x")
+
+
+def _layout(outside: Path):  # type: ignore[no-untyped-def]
+    import h5py
+
+    layout = h5py.VirtualLayout((5, 2), "f8")
+    layout[:] = h5py.VirtualSource(str(outside), "x", (5, 2))
+    return layout
+
+
+def _claiming(size: tuple[int, int], kind: str, real: bytes) -> bytes:
+    """``real`` (a small JPEG) or a PNG/WebP header, patched to declare ``size`` pixels."""
+    import struct
+
+    w, h = size
+    if kind == "jpeg":
+        data = bytearray(real)
+        i = 2
+        while not (0xC0 <= data[i + 1] <= 0xCF and data[i + 1] not in (0xC4, 0xC8, 0xCC)):
+            i += 2 + ((data[i + 2] << 8) | data[i + 3])
+        data[i + 5 : i + 9] = struct.pack(">HH", h, w)
+        return bytes(data)
+    if kind == "png":
+        return b"\x89PNG\r\n\x1a\n" + struct.pack(">I", 13) + b"IHDR" + struct.pack(">IIBBBBB", w, h, 8, 2, 0, 0, 0) + b"\0" * 64
+    return b"RIFF" + b"\0" * 4 + b"WEBPVP8X" + b"\0" * 8 + (w - 1).to_bytes(3, "little") + (h - 1).to_bytes(3, "little") + b"\0" * 64
+
+
+def test_image_bombs_are_refused_from_the_header(base: tuple[Path, Decoded], tmp_path: Path) -> None:
+    """A 65500x65500 JPEG header or a 20000x20000 PNG in a few KB: skipped unread, counted, warned about."""
+    _, ref = base
+    root = write_processed(tmp_path / "proc", ref.table)
+    first = sorted((root / "scene_0").glob("*.jpg"), key=lambda p: int(p.stem))
+    real = first[0].read_bytes()
+    bombs = {first[3]: ((65500, 65500), "jpeg"), first[5]: ((20000, 20000), "png"), first[7]: ((16383, 16383), "webp")}
+    for path, (size, kind) in bombs.items():
+        path.write_bytes(_claiming(size, kind, real))
+    out = decode(root, trajectory_split="none")
+    assert out.counters["images_too_large"] == 3 and out.counters["corrupt_images"] == 3
+    warned = [w for w in out.warnings if "more than decode.max_image_megapixels = 64" in w]
+    assert {next(s for s in ("65500x65500", "20000x20000", "16383x16383") if s in w) for w in warned} == {"65500x65500", "20000x20000", "16383x16383"}
+    assert out.report.info["images_decoded"] == ref.table.num_rows - 3  # none of them was decoded
+    # the cap is a setting: the 160x120 frames (0.0192 MP) pass 0.02 and are all refused at 0.019
+    assert decode(root, trajectory_split="none", max_image_megapixels=0.02).counters["images_too_large"] == 3
+    with pytest.raises(SourceError, match=r"proc: none of the \d+ kept images .* decodes \(the image declares 160x120 pixels"):
+        decode(root, trajectory_split="none", max_image_megapixels=0.019)

@@ -37,7 +37,7 @@ from pipeline.errors import ConfigError, SourceError
 from pipeline.stage import Stage, StageContext, StageReport
 from schemas.frames import FRAMES
 from stages.decode.config import DecodeConfig
-from stages.decode.messages import CorruptImageError, UnsupportedEncodingError, wrap_angle
+from stages.decode.messages import CorruptImageError, OversizedImageError, UnsupportedEncodingError, wrap_angle
 from stages.decode.motion_check import check_motion
 from stages.decode.pose_frames import to_base_frame
 from stages.decode.sampling import FramePlan, Images, Poses, clean_images, clean_poses, plan_frames
@@ -534,6 +534,9 @@ def _emit(
                 res: ProcessedImage | str = processor.process(payload)
             except UnsupportedEncodingError as err:
                 unsupported.add(str(err))
+                res = str(err)
+            except OversizedImageError as err:
+                report.count("images_too_large", 1)  # also in corrupt_images, with its own warning line
                 res = str(err)
             except CorruptImageError as err:
                 res = str(err)
