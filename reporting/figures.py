@@ -336,8 +336,8 @@ def waypoints(study: Study, methods: Sequence[str] = ("none", "hyp"), max_cases:
                     ax.set_title(f"scene {scene}")
                 if j == 0:
                     ax.set_ylabel(f"{g.short}, seed {run.seed}\n{WAYPOINT_Y}")
-                if i == len(picks) - 1:
-                    ax.set_xlabel(WAYPOINT_X)
+                if i == len(picks) - 1 and j == len(scenes) // 2:
+                    ax.set_xlabel(WAYPOINT_X)  # once, under the middle column: one per column would overlap
         fig.suptitle(f"Sampled (dashed) vs true (solid) waypoints after the last stage, 1~{scenes[-1]}")
     return Drawn(
         fig,
