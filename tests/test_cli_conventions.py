@@ -148,7 +148,7 @@ def test_a_backend_that_gives_up_exits_10(tmp_path: Path) -> None:
     err = proc.stderr.strip().splitlines()[-1]
     assert err.startswith("error: caption: 4 of 4 distinct frames failed (last error: HTTP 503") and "max_failed_fraction" in err
     readme = (REPO / "README.md").read_text()
-    assert re.search(r"\b10 a caption or triples backend", readme)  # the documented meaning
+    assert re.search(r"\|\s*10\s*\|\s*a caption or triples backend", readme)  # the documented meaning (exit-code table)
 
 
 def test_every_exit_code_means_one_thing() -> None:

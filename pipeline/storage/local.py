@@ -76,6 +76,8 @@ class LocalBackend:
         """Refuse a store whose own folders are links, before any command reads or removes through one."""
         for name in INTERNAL_DIRS:
             self.inside(self.root / name)
+
+    @property
     def location(self) -> str:
         return str(self.root)
 
