@@ -12,7 +12,7 @@ from pathlib import Path
 
 import pytest
 
-from pipeline.errors import ConfigError, StageError
+from pipeline.errors import BackendError, ConfigError
 from stages.caption.backends.openai_compat import OpenAICaptioner
 from stages.caption.config import OpenAICaptionConfig
 from tests.caption_plugin import build, jpeg, project, synthetic_scene
@@ -94,7 +94,7 @@ def test_the_stage_never_caches_an_unusable_answer_as_a_caption(tmp_path: Path) 
             "max_retries = 0\nbackoff_s = 0.01\n"
         )
         root = project(tmp_path, images, toml)
-        with pytest.raises(StageError, match=r"4 of 4 distinct frames failed.*no choices in the answer"):
+        with pytest.raises(BackendError, match=r"4 of 4 distinct frames failed.*no choices in the answer"):
             build(root, "caption")
         assert not list((root / "artifacts").glob("caption/*/*/manifest.json"))  # nothing committed
     with OpenAIStub() as good:  # the same key against a good server: asked again, not reused
