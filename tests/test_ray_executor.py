@@ -247,7 +247,9 @@ def test_ray_resumes_a_local_runs_journal(tmp_path: Path, ray_local: Any, monkey
     c = node.entry.manifest["report"]["counters"]
     assert (c["resumed"], c["captioned"], c["distinct_images"], c["frames"]) == (12, 11, 23, 46)
     assert node.entry.manifest["report"]["info"]["executor"]["chunks"] == 3  # the 11 missing frames, 4 a shard
-    assert [row["caption"] for row in node.entry.read().to_pylist()] == HeuristicCaptioner(HeuristicCaptionConfig()).caption_batch(images)
+    # synthetic frames without the simulator's metadata: the captioner describes them as other footage
+    honest = HeuristicCaptioner(HeuristicCaptionConfig(footage="other"))
+    assert [row["caption"] for row in node.entry.read().to_pylist()] == honest.caption_batch(images)
 
 
 @needs_ray
