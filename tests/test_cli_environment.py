@@ -132,7 +132,8 @@ def test_ctrl_c_says_it_was_interrupted_and_the_rerun_resumes(toy_project: Path)
     import signal
     import time
 
-    slow = ["--set", "numbers.batch_rows=10", "--set", "numbers.sleep_per_batch_s=0.3"]
+    # 10 batches of 1 s: the interrupt lands mid-stage even on a loaded machine
+    slow = ["--set", "numbers.batch_rows=10", "--set", "numbers.sleep_per_batch_s=1.0"]
     proc = subprocess.Popen([*CLI, "run", "numbers", "--scene", "A", *slow], cwd=toy_project, env=cli_env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     staging = toy_project / "artifacts" / ".staging"
     deadline = time.monotonic() + 120

@@ -93,7 +93,11 @@ def test_train_hyp_checkpoints_results_and_resume(project: Path) -> None:
     assert run_path == project / "artifacts" / "runs" / run_id
     ckpts = run_path / "checkpoints"
     assert (ckpts / "stage-01-A.pt").exists() and not (ckpts / "stage-02-B.pt").exists()
-    assert not list(ckpts.glob(".*.tmp"))  # no torn writes
+    # no torn checkpoint: every named file loads (a SIGKILL mid-write may leave only a temporary)
+    import torch
+
+    for named in ckpts.glob("*.pt"):
+        torch.load(named, weights_only=True)
     results = json.loads((run_path / "results.json").read_text())["rows"]
     assert {r["stage"] for r in results} == {1}
 
@@ -103,9 +107,9 @@ def test_train_hyp_checkpoints_results_and_resume(project: Path) -> None:
     assert f"resuming {run_id} from latest.pt: stage 2 (B) at epoch 1" in resumed.stdout
     assert "stage 1/3" not in resumed.stdout  # stage 1 was not retrained
     assert "Drop = SR(1~A) - SR(1~C)" in resumed.stdout
+    assert not list(ckpts.glob(".*.tmp"))  # a killed writer's temporaries are gone after the resume
 
     import pyarrow.parquet as pq
-    import torch
 
     table = pq.read_table(run_path / "results.parquet").to_pylist()
     assert [(r["stage"], r["eval_scene"]) for r in table] == [(1, "A"), (2, "A"), (2, "B"), (3, "A"), (3, "B"), (3, "C")]

@@ -20,7 +20,6 @@ from __future__ import annotations
 
 import os
 import shutil
-import uuid
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -28,6 +27,7 @@ from typing import Any
 import torch
 
 from pipeline.errors import StoreError
+from training.temporaries import temporary_beside
 
 CHECKPOINT_FORMAT = 1
 LATEST = "latest.pt"
@@ -74,7 +74,7 @@ def _fsync_dir(path: Path) -> None:
 
 def save_atomic(obj: dict[str, Any], path: Path) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.{uuid.uuid4().hex[:8]}.tmp")
+    tmp = temporary_beside(path)
     try:
         with open(tmp, "wb") as f:
             torch.save(obj, f)
@@ -103,7 +103,7 @@ def stage_checkpoint_path(directory: Path, stage: int, stage_name: str) -> Path:
 def keep_stage_copy(directory: Path, stage: int, stage_name: str) -> Path:
     """Copy ``latest.pt`` (a finished stage) to ``stage-NN-<scene>.pt``, atomically."""
     dest = stage_checkpoint_path(directory, stage, stage_name)
-    tmp = dest.with_name(f".{dest.name}.{uuid.uuid4().hex[:8]}.tmp")
+    tmp = temporary_beside(dest)
     shutil.copyfile(directory / LATEST, tmp)
     os.replace(tmp, dest)
     _fsync_dir(directory)

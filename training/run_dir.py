@@ -33,6 +33,7 @@ from pipeline.errors import HyperdcmError
 from pipeline.keys import content_key
 from pipeline.plain import plain
 from pipeline.store import ArtifactStore
+from training.temporaries import remove_dead_writers_temporaries
 
 #: bump when the trainer would produce different results from the same spec
 TRAINER_VERSION = "1"
@@ -130,8 +131,9 @@ class RunDir:
             raise HyperdcmError(f"{self.spec_path}: not a readable run spec ({exc})") from None
 
     def initialise(self, spec: RunSpec, store: ArtifactStore) -> None:
-        """Create the directory, write run.json (once) and pin the artifact keys."""
+        """Create the directory, write run.json (once), pin the artifact keys, drop a killed writer's temporaries."""
         self.checkpoints.mkdir(parents=True, exist_ok=True)
+        remove_dead_writers_temporaries(self.checkpoints)
         if not self.spec_path.exists():
             write_json_atomic(self.spec_path, {"run_id": spec.run_id, "spec": spec.to_dict()})
         store.pin(f"run-{spec.run_id}", [k for keys in spec.inputs.values() for k in keys])

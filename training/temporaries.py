@@ -1,0 +1,41 @@
+"""Writer-unique temporary files beside a run's checkpoints, and the removal of a dead writer's.
+
+A checkpoint is written to a temporary name and renamed into place, so a
+reader never sees a torn file. A writer killed with SIGKILL cannot remove
+its temporary; the name carries the host and pid so that the next run on
+that host can tell a dead writer's leftover from a live writer's file.
+"""
+
+from __future__ import annotations
+
+import os
+import socket
+import uuid
+from pathlib import Path
+
+
+def temporary_beside(path: Path) -> Path:
+    return path.with_name(f".{path.name}.{socket.gethostname()}.{os.getpid()}.{uuid.uuid4().hex[:8]}.tmp")
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # another user's process
+        return True
+    return True
+
+
+def remove_dead_writers_temporaries(directory: Path) -> int:
+    """Remove the temporaries that writers on this host no longer running left in ``directory``; how many."""
+    host = socket.gethostname()
+    removed = 0
+    for tmp in directory.glob(".*.tmp"):
+        parts = tmp.name.rsplit(".", 3)  # [".<name>.<host>", pid, hex, "tmp"]
+        if len(parts) != 4 or not (parts[0].endswith(f".{host}") and parts[1].isdigit()) or _alive(int(parts[1])):
+            continue  # another host's, an unknown name, or a live writer's
+        tmp.unlink(missing_ok=True)
+        removed += 1
+    return removed
