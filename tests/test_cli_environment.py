@@ -134,7 +134,12 @@ def test_ctrl_c_says_it_was_interrupted_and_the_rerun_resumes(toy_project: Path)
 
     # 10 batches of 1 s: the interrupt lands mid-stage even on a loaded machine
     slow = ["--set", "numbers.batch_rows=10", "--set", "numbers.sleep_per_batch_s=1.0"]
-    proc = subprocess.Popen([*CLI, "run", "numbers", "--scene", "A", *slow], cwd=toy_project, env=cli_env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    # a shell without job control starts background jobs with SIGINT ignored, and Python keeps an
+    # ignored SIGINT ignored: give the CLI the default disposition, as a terminal would
+    proc = subprocess.Popen(
+        [*CLI, "run", "numbers", "--scene", "A", *slow], cwd=toy_project, env=cli_env(), stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE, text=True, preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),
+    )
     staging = toy_project / "artifacts" / ".staging"
     deadline = time.monotonic() + 120
     while not (staging.exists() and any(staging.iterdir())):  # the stage is running
