@@ -27,6 +27,7 @@ def study(
     sweep: Annotated[Optional[str], typer.Option("--sweep", help="'capacity': also train tiny-er, visfeat, euc, hyp at 64, 160, 320, 640, 1280 memory items.")] = None,
     scenes: Annotated[str, typer.Option("--scenes", help="Simulator worlds: hierarchical (area > room > furniture > objects) or flat (the same worlds without containment).")] = "hierarchical",
     yaw_offsets: Annotated[str, typer.Option("--yaw-offsets", help="on: each platform's camera and odometry yaw offsets (conflicting action labels); off: scenes differ in content only (no closed loop then).")] = "on",
+    closed_loop: Annotated[bool, typer.Option("--closed-loop/--no-closed-loop", help="Evaluate every Table I run in the closed loop (the costliest part after training).")] = True,
     quick: Annotated[bool, typer.Option("--quick", help="The quick plan's sizes (small scenes, 2 epochs, 24 test cases, sweep on seed 0): a smoke look, not a result.")] = False,
     workers: Annotated[int, typer.Option("--workers", "-j", help="Training processes in parallel, one torch thread each (0: one per core).")] = 0,
     out: Annotated[Optional[Path], typer.Option("--out", help="Report directory (default: report-<study name>/).")] = None,
@@ -47,7 +48,7 @@ def study(
         raise ConfigError(f"--scenes {scenes!r}: choose {' or '.join(SCENE_STRUCTURES)}")
     if yaw_offsets not in ("on", "off"):
         raise ConfigError(f"--yaw-offsets {yaw_offsets!r}: choose on or off")
-    plan = study_plan(seeds, sweep == "capacity", scenes, yaw_offsets == "on", data, quick)
+    plan = study_plan(seeds, sweep == "capacity", scenes, yaw_offsets == "on", data, quick, closed_loop)
     session = ctx.obj
     config = session.config_path or Path(CONFIG_NAME)
     if not config.exists():

@@ -8,8 +8,9 @@ episode per scene. Its numbers only show that every part runs; they are not
 a result. ``study`` (:func:`study_plan`, ``hyperdcm-pipe study``) is the
 benchmark that is meant to decide: 5 paired seeds, 288 test cases per scene
 (one scene's binomial std at most 100 * sqrt(0.25 / 288) = 2.95 points, at SR
-50 %; 22 legs per scene so the test splits hold that many, 8 epochs per scene
-so the training work stays the demo's), optionally the capacity sweep (:data:`CAPACITY_SWEEP` items for
+50 %; 22 legs per scene so the test splits hold that many, 3 epochs per scene,
+cut from 8 so that the study with its sweep fits about 2 hours on 2 cores),
+optionally the capacity sweep (:data:`CAPACITY_SWEEP` items for
 the four replay methods, 3 seeds, no closed loop), on hierarchical or flat
 scenes, with or without the platforms' yaw offsets. Each combination writes
 its own recordings and report, so switching between them is cached.
@@ -123,8 +124,9 @@ STUDY_EVAL_CASES = 288
 #: legs per scene in the study: the demo's 14 leave only 214-359 eligible test cases per scene
 #: (demo scenes A..E: 216, 359, 214, 248, 253), 22 give about 22/14 of that
 STUDY_TRAJECTORIES = 22
-#: epochs per scene in the study: the demo's 12 x 14 legs of training, about, spread over 22 legs
-STUDY_EPOCHS = 8
+#: epochs per scene in the study: 3 x 22 legs, 39 % of the demo's 12 x 14; cut (from 8, the demo's training
+#: work) so that the Table I runs and the capacity sweep fit about 2 hours on 2 cores
+STUDY_EPOCHS = 3
 
 
 def memory_size_of(sets: tuple[str, ...]) -> int:
@@ -210,6 +212,7 @@ def study_plan(
     yaw_offsets: bool = True,
     data_root: Path = Path("data"),
     quick: bool = False,
+    closed_loop: bool = True,
 ) -> StudyPlan:
     """The benchmark of ``hyperdcm-pipe study`` (see the module docstring); ``quick``: the quick plan's sizes.
 
@@ -226,7 +229,7 @@ def study_plan(
     if not quick:
         sim = replace(sim, trajectories_per_scene=STUDY_TRAJECTORIES)
     train_sets = base.train_sets if quick else (*base.train_sets, f"train.eval_cases={STUDY_EVAL_CASES}")
-    online = base.online if yaw_offsets else replace(base.online, episodes_per_scene=0)
+    online = base.online if yaw_offsets and closed_loop else replace(base.online, episodes_per_scene=0)
     return StudyPlan(
         name=name,
         data_dir=data_dir,
