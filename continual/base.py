@@ -49,7 +49,7 @@ if TYPE_CHECKING:
 
     from policies.nomad.batch import NomadBatch
     from policies.nomad.diffusion import LossOutput
-    from training.trainer import StepInfo, TrainContext
+    from continual.hooks import StepInfo, TrainContext
 
 
 @dataclass(frozen=True)
@@ -181,7 +181,7 @@ class ContinualMethod(ABC):
         pass
 
     def replay_draw(self, n: int, ctx: TrainContext) -> np.ndarray | None:
-        """Up to ``n`` stored samples (training.samples.SAMPLE_DTYPE) to append to the batch."""
+        """Up to ``n`` stored samples (training.sample_records.SAMPLE_DTYPE) to append to the batch."""
         return None
 
     def extra_loss(self, out: LossOutput, batch: NomadBatch, ctx: TrainContext) -> Tensor | None:

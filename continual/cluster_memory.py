@@ -58,7 +58,7 @@ from typing import Any, Literal
 
 import numpy as np
 
-from training.samples import SAMPLE_DTYPE, samples_from_state, samples_to_state
+from training.sample_records import SAMPLE_DTYPE, samples_from_state, samples_to_state
 
 Geometry = Literal["poincare", "euclidean"]
 Refresh = Literal["item", "batch"]

@@ -27,7 +27,7 @@ from continual.base import ContinualMethod, parameters_snapshot, to_model_device
 if TYPE_CHECKING:
     from policies.nomad.batch import NomadBatch
     from policies.nomad.diffusion import LossOutput
-    from training.trainer import TrainContext
+    from continual.hooks import TrainContext
 
 
 def empirical_fisher(model: nn.Module, loss_fn: Callable[[Any], Tensor], batches: Iterable[Any]) -> list[Tensor]:

@@ -37,7 +37,7 @@ from continual.base import ContinualConfig, ContinualMethod
 from continual.cluster_memory import ClusterMemory, Geometry
 
 if TYPE_CHECKING:
-    from training.trainer import StepInfo, TrainContext
+    from continual.hooks import StepInfo, TrainContext
 
 
 @dataclass(frozen=True)

@@ -16,7 +16,7 @@ from typing import TYPE_CHECKING
 from continual.base import ContinualMethod
 
 if TYPE_CHECKING:
-    from training.trainer import TrainContext
+    from continual.hooks import TrainContext
 
 
 class Joint(ContinualMethod):

@@ -30,7 +30,7 @@ if TYPE_CHECKING:
     from policies.nomad.batch import NomadBatch
     from policies.nomad.diffusion import LossOutput
     from policies.nomad.model import NomadPolicy
-    from training.trainer import TrainContext
+    from continual.hooks import TrainContext
 
 
 def freeze(model: nn.Module) -> nn.Module:

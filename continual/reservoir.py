@@ -1,6 +1,6 @@
 """``tiny-er``: tiny episodic memory with reservoir sampling (Chaudhry et al. 2019).
 
-The buffer holds sample references (:data:`training.samples.SAMPLE_DTYPE`),
+The buffer holds sample references (:data:`training.sample_records.SAMPLE_DTYPE`),
 ``memory_size`` of them. Every training sample of the stream is offered once
 (:mod:`continual.base`: during a scene's first epoch), and reservoir sampling
 (Vitter's algorithm R) keeps a uniform random subset of everything offered so
@@ -21,10 +21,10 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from continual.base import ContinualMethod
-from training.samples import SAMPLE_DTYPE, samples_from_state, samples_to_state
+from training.sample_records import SAMPLE_DTYPE, samples_from_state, samples_to_state
 
 if TYPE_CHECKING:
-    from training.trainer import StepInfo, TrainContext
+    from continual.hooks import StepInfo, TrainContext
 
 
 class ReservoirBuffer:

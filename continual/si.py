@@ -35,7 +35,7 @@ from continual.base import ContinualMethod, to_model_device, trainable
 if TYPE_CHECKING:
     from policies.nomad.batch import NomadBatch
     from policies.nomad.diffusion import LossOutput
-    from training.trainer import StepInfo, TrainContext
+    from continual.hooks import StepInfo, TrainContext
 
 
 class SIState:

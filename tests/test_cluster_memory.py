@@ -9,7 +9,7 @@ import pytest
 
 from continual.cluster_memory import ClusterMemory
 from hyperbolic import PoincareBall
-from training.samples import SAMPLE_DTYPE
+from training.sample_records import SAMPLE_DTYPE
 
 # chi-square critical values at p = 0.001 (upper tail), from standard tables
 CHI2_999 = {9: 27.877, 19: 43.820, 29: 59.703}

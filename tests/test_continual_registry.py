@@ -10,7 +10,7 @@ import pytest
 from continual.base import ContinualConfig
 from continual.registry import make_method, method_names
 from pipeline.errors import ConfigError
-from training.samples import SAMPLE_DTYPE
+from training.sample_records import SAMPLE_DTYPE
 
 
 def test_all_nine_methods_and_a_helpful_error() -> None:

@@ -6,7 +6,7 @@ import numpy as np
 
 from continual.base import ContinualConfig
 from continual.reservoir import ReservoirBuffer, TinyER
-from training.samples import SAMPLE_DTYPE
+from training.sample_records import SAMPLE_DTYPE
 
 CHI2_999 = {9: 27.877, 19: 43.820}  # upper-tail critical values at p = 0.001
 

@@ -16,7 +16,7 @@ import pytest
 
 from continual.base import ContinualConfig
 from continual.registry import make_method
-from training.samples import SAMPLE_DTYPE
+from training.sample_records import SAMPLE_DTYPE
 from training.trainer import memory_occupancy
 
 #: (scene, samples, centre along axis 0, spread): scene 1 is 20 near 0.3 and 5 near -0.3

@@ -143,7 +143,8 @@ def test_sampler_equals_the_trainers_offline_sampling(project: dict) -> None:
     """Same preprocessed inputs, same generator seed: NomadSampler == evaluate_cases' goal-conditioned samples."""
     from training.data import BatchAssembler
     from training.evaluate import evaluate_cases
-    from training.samples import SAMPLE_DTYPE, AnchorSet, SceneFrames
+    from training.sample_records import SAMPLE_DTYPE
+    from training.samples import AnchorSet, SceneFrames
 
     loaded = load_run(project["run"])
     rows, views, _ = _recorded_views(project["frames"]["A"], n_max=12, exact_only=False)

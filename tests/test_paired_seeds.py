@@ -23,7 +23,7 @@ from policies.nomad.config import preset
 from tests.conftest import TINY_POLICY
 from training.config import TrainConfig
 from training.run_dir import RunDir, RunSpec
-from training.samples import SAMPLE_DTYPE
+from training.sample_records import SAMPLE_DTYPE
 
 METHODS = ("none", "si", "tiny-er", "hyp")
 

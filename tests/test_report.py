@@ -120,7 +120,7 @@ def _write_memory_checkpoint(run: Path) -> None:
     import torch
 
     from continual.cluster_memory import ClusterMemory
-    from training.samples import SAMPLE_DTYPE
+    from training.sample_records import SAMPLE_DTYPE
 
     rng = np.random.default_rng(0)
     mem = ClusterMemory(max_clusters=3, capacity=8, tau=0.3, geometry="poincare")

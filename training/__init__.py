@@ -1,5 +1,6 @@
 """The training consumer: NoMaD samples from artifacts, the sequential loop, checkpoints, evaluation.
 
+* :mod:`training.sample_records`: the record of a drawn sample and its checkpoint form;
 * :mod:`training.samples`: NoMaD sample construction (goal offsets, negatives, action normalisation);
 * :mod:`training.data`: reading artifacts (missing ones stop the run with the command that builds them),
   in-memory image caches, batch assembly;

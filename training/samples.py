@@ -23,8 +23,9 @@ drops 8 of them per trajectory.)
 Goal offsets are redrawn every epoch, as NoMaD's ``__getitem__`` does, from a
 generator seeded by (run seed, stage, epoch), so an epoch's samples are a
 pure function of its seed: a resumed run sees the same samples. A drawn
-sample is a :data:`SAMPLE_DTYPE` record: frame *references* (rows of the
-scene's frame table), never pixels, which is what replay memories store.
+sample is a :data:`training.sample_records.SAMPLE_DTYPE` record: frame
+*references* (rows of the scene's frame table), never pixels, which is what
+replay memories store.
 
 The waypoint spacing of a scene is the median step length over its
 trajectories (robust to the slow frames at the start and end of a leg) unless
@@ -39,19 +40,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from policies.nomad.config import NomadConfig
-
-#: One drawn sample: frame references into a scene's frame table plus labels.
-SAMPLE_DTYPE = np.dtype(
-    [
-        ("scene", np.int16),  # index of the scene in the run's scene order
-        ("anchor", np.int32),  # index into the scene's train anchors (test anchors for test cases)
-        ("goal", np.int32),  # row of the goal frame in the scene's frame table
-        ("distance", np.int16),
-        ("negative", np.bool_),
-        ("action_mask", np.bool_),
-    ]
-)
-
+from training.sample_records import SAMPLE_DTYPE
 
 @dataclass
 class SceneFrames:
@@ -233,20 +222,3 @@ def resolve_spacing(name: str, xy: np.ndarray, traj: np.ndarray, overrides: Mapp
     if name in overrides:
         return float(overrides[name])
     return median_step_length(xy, traj)
-
-
-def samples_to_state(samples: np.ndarray) -> dict[str, object]:
-    """A SAMPLE_DTYPE array as a dict of torch tensors (checkpoints load with ``weights_only=True``)."""
-    import torch
-
-    return {name: torch.from_numpy(np.ascontiguousarray(samples[name])) for name in SAMPLE_DTYPE.names or ()}
-
-
-def samples_from_state(state: Mapping[str, object]) -> np.ndarray:
-    """Inverse of :func:`samples_to_state`."""
-    names = SAMPLE_DTYPE.names or ()
-    n = len(state[names[0]])  # type: ignore[arg-type]
-    out = np.zeros(n, dtype=SAMPLE_DTYPE)
-    for name in names:
-        out[name] = state[name].numpy()  # type: ignore[union-attr]
-    return out

@@ -50,7 +50,7 @@ from __future__ import annotations
 
 import math
 import time
-from collections.abc import Callable, Iterator, Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any
 
@@ -58,10 +58,10 @@ import numpy as np
 import torch
 
 from continual.base import ContinualConfig, ContinualMethod
+from continual.hooks import StepInfo, TrainContext
 from pipeline.errors import HyperdcmError
-from policies.nomad.batch import NomadBatch
 from policies.nomad.config import NomadConfig
-from policies.nomad.diffusion import EmaWeights, LossOutput, NomadDiffusion
+from policies.nomad.diffusion import EmaWeights, NomadDiffusion
 from policies.nomad.model import NomadPolicy
 from training.checkpoint import (
     Position,
@@ -81,7 +81,8 @@ from training.evaluate import evaluate_cases
 from training.predictions import PredictionsTable, preview_rows
 from training.results import NO_CASES, ResultsTable, defined_mean
 from training.run_dir import RunDir, RunSpec
-from training.samples import SAMPLE_DTYPE, SceneFrames, draw_test_cases, draw_train_samples, no_test_cause, no_train_cause
+from training.sample_records import SAMPLE_DTYPE
+from training.samples import SceneFrames, draw_test_cases, draw_train_samples, no_test_cause, no_train_cause
 
 if TYPE_CHECKING:  # tracking backends are imported only when a run asks for one
     from training.tracking.base import RunLoggers
@@ -106,69 +107,13 @@ PREVIEW_CASES = 4
 #: evaluation metrics (results.parquet columns) sent to experiment loggers per scene and stage
 _TRACKED_METRICS = ("sr", "gc_waypoint_cos", "gc_trajectory_cos", "gc_action_mse", "uc_waypoint_cos", "uc_action_mse", "dist_mse")
 
-# tags of the per-epoch random streams
-_S_GOALS, _S_PERM, _S_MASK, _S_TORCH, _S_NOISE, _S_FISHER = range(6)
+# tags of the per-epoch random streams (continual.hooks.SCENE_BATCHES_STREAM, 5, comes after them)
+_S_GOALS, _S_PERM, _S_MASK, _S_TORCH, _S_NOISE = range(5)
 
 
 def derive_seed(*parts: int) -> int:
     """A 63-bit seed from integers (NumPy's SeedSequence mixing)."""
     return int(np.random.SeedSequence(list(parts)).generate_state(2, dtype=np.uint64)[0] >> np.uint64(1))
-
-
-@dataclass
-class StepInfo:
-    """What ``after_optimizer_step`` learns about the step that just ran."""
-
-    current: np.ndarray  # SAMPLE_DTYPE: the current scene's samples of this batch
-    replay: np.ndarray | None  # the replayed samples appended to it
-    epoch: int
-    first_epoch: bool
-    global_step: int
-    loss: float  # data-parallel: rank 0's share of the batch loss (see policies.nomad.diffusion.BatchShard)
-
-
-@dataclass
-class TrainContext:
-    """What methods may use: the model, the loss, the data of the scenes seen so far."""
-
-    model: NomadPolicy
-    diffusion: NomadDiffusion
-    assembler: BatchAssembler
-    policy: NomadConfig
-    stage: int
-    scene_names: list[str]
-    scenes: dict[int, SceneFrames]
-    embeddings: dict[int, np.ndarray]
-    embedding_curvature: float
-    generator: torch.Generator
-    seed: int
-    batch_size: int
-
-    def policy_loss(self, batch: NomadBatch) -> LossOutput:
-        return self.diffusion.loss(self.model, batch, self.generator)
-
-    def scene_batches(self, n_batches: int) -> Iterator[NomadBatch]:
-        """Up to ``n_batches`` batches of the current scene's training samples (seeded, fixed)."""
-        scene = self.scenes[self.stage]
-        rng = np.random.default_rng([self.seed, self.stage, _S_FISHER])
-        samples = draw_train_samples(scene, self.policy, rng)
-        samples = samples[rng.permutation(len(samples))]
-        for b in range(min(n_batches, math.ceil(len(samples) / self.batch_size))):
-            part = samples[b * self.batch_size : (b + 1) * self.batch_size]
-            yield self.assembler.assemble(part, rng.random(len(part)) < self.policy.goal_mask_prob)
-
-    def embeddings_of(self, samples: np.ndarray) -> np.ndarray:
-        """(N, D) float64 embedding of each sample's current frame."""
-        out: np.ndarray | None = None
-        for s in np.unique(samples["scene"]):
-            sel = samples["scene"] == s
-            scene = self.scenes[int(s)]
-            assert scene.anchors is not None
-            emb = self.embeddings[int(s)][scene.anchors["train"].rows[samples["anchor"][sel]]]
-            if out is None:
-                out = np.zeros((len(samples), emb.shape[1]))
-            out[sel] = emb
-        return out if out is not None else np.zeros((0, 0))
 
 
 @dataclass
