@@ -44,6 +44,7 @@ def main() -> None:
         ap.add_argument(f"--{method}", default=values, help=f"{field} values (default {values})")
     a = ap.parse_args()
 
+    from cli.session import Session
     from study.jobs import SessionArgs
     from study.plan import OnlineProtocol, TrainJob
     from study.runner import train_all
@@ -60,7 +61,7 @@ def main() -> None:
     grid += [(m, "-", ()) for m in ("none", "joint")]  # they frame the grid: how much is there to recover
     jobs = {(m, v, s): TrainJob(m, s, scenes, "cpu", None, sets, no_online) for m, v, sets in grid for s in range(a.seeds)}
     t0 = time.perf_counter()
-    args = SessionArgs(a.config.resolve(), None, ())
+    args = SessionArgs(a.config.resolve(), None, (), Session)
     outcomes, failed = train_all(list(jobs.values()), args, a.workers, print)
     if failed:
         sys.exit("failed runs: " + "; ".join(f"{k}: {v}" for k, v in failed.items()))

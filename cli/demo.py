@@ -32,6 +32,7 @@ def demo(
     from dataclasses import replace
 
     from pipeline.config import CONFIG_NAME
+    from cli.study import study_frontend
     from pipeline.template import project_template
     from study.plan import TABLE_I_METHODS, demo_plan, quick_plan
     from study.runner import run_study
@@ -57,5 +58,5 @@ def demo(
         typer.echo(f"wrote {config}")
     session.config_path = config
     report_dir = out or Path("report-quick" if quick else "report")
-    result = run_study(session, plan, report_dir, workers=workers or None, echo=typer.echo)
+    result = run_study(session, plan, report_dir, study_frontend(), workers=workers or None)
     typer.echo(f"done in {result.seconds.get('total', 0):.0f}s; open {result.report}")

@@ -12,13 +12,26 @@ folder; every step is cached, so a rerun resumes where it stopped.
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Annotated, Optional
+from typing import TYPE_CHECKING, Annotated, Optional
 
 import typer
 
 from pipeline.errors import ConfigError
 
+if TYPE_CHECKING:
+    from study.frontend import StudyFrontend
+
 SWEEPS = ("capacity",)
+
+
+def study_frontend() -> StudyFrontend:
+    """The CLI's session type (rebuilt in each worker) and progress displays, lent to :func:`study.runner.run_study`."""
+    from cli.progress import RichEvents
+    from cli.session import Session
+    from cli.sim import progress_printer
+    from study.frontend import StudyFrontend
+
+    return StudyFrontend(make_session=Session, sim_progress=lambda out: progress_printer(out)[1], extraction_events=RichEvents, echo=typer.echo)
 
 
 def study(
@@ -60,5 +73,5 @@ def study(
     n_main, n_sweep = len(plan.main_jobs()), len(plan.sweep_jobs())
     typer.echo(f"study {plan.name}: {n_main} Table I runs" + (f" + {n_sweep} capacity-sweep runs" if n_sweep else ""))
     report_dir = out or Path(f"report-{plan.name}")
-    result = run_study(session, plan, report_dir, workers=workers or None, echo=typer.echo)
+    result = run_study(session, plan, report_dir, study_frontend(), workers=workers or None)
     typer.echo(f"done in {result.seconds.get('total', 0):.0f}s; open {result.report}")

@@ -9,20 +9,22 @@ progress; it returns a :class:`JobOutcome`.
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
+from study.frontend import SessionFactory, StudySession
 from study.plan import TrainJob
 
 
 @dataclass(frozen=True)
 class SessionArgs:
-    """What a worker needs to rebuild the parent's Session (all paths absolute)."""
+    """What a worker needs to rebuild the parent's session (all paths absolute)."""
 
     config_path: Path
     artifacts: Path | None
     overrides: tuple[str, ...]
+    make_session: SessionFactory
 
 
 @dataclass(frozen=True)
@@ -34,10 +36,8 @@ class JobOutcome:
     online_seconds: float
 
 
-def _session(args: SessionArgs) -> Any:
-    from cli.session import Session
-
-    return Session(config_path=args.config_path, artifacts=args.artifacts, overrides=list(args.overrides))
+def _session(args: SessionArgs) -> StudySession:
+    return args.make_session(config_path=args.config_path, artifacts=args.artifacts, overrides=list(args.overrides))
 
 
 def prepare_job(job: TrainJob, args: SessionArgs, on_epoch: Any = None) -> Any:
@@ -45,7 +45,7 @@ def prepare_job(job: TrainJob, args: SessionArgs, on_epoch: Any = None) -> Any:
     from training.launch import prepare, split_overrides
 
     train_over, project_over = split_overrides(list(job.sets))
-    session = _session(SessionArgs(args.config_path, args.artifacts, args.overrides + tuple(project_over)))
+    session = _session(replace(args, overrides=args.overrides + tuple(project_over)))
     runner = session.runner()
     return prepare(runner, job.method, list(job.scenes), job.preset, job.epochs_per_scene, job.seed, train_over, on_epoch=on_epoch)
 

@@ -15,7 +15,6 @@ import os
 import platform
 import sys
 import time
-from collections.abc import Callable
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -23,11 +22,10 @@ from queue import Empty
 from typing import Any
 
 from pipeline.errors import HyperdcmError
+from study.frontend import Echo, StudyFrontend, StudySession
 from study.jobs import JobOutcome, SessionArgs, run_job
 from study.plan import StudyPlan, TrainJob
 from study.progress import StudyProgress
-
-Echo = Callable[[str], None]
 
 
 class StudyError(HyperdcmError):
@@ -48,26 +46,23 @@ def default_workers() -> int:
     return max(1, min(os.cpu_count() or 1, 8))
 
 
-def simulate(plan: StudyPlan, echo: Echo) -> float:
-    from cli.sim import progress_printer
+def simulate(plan: StudyPlan, frontend: StudyFrontend) -> float:
     from sim.generate import generate_dataset
 
     t0 = time.perf_counter()
-    echo(f"simulating scenes {','.join(plan.scenes)} into {plan.data_dir} (seed {plan.sim_seed})")
-    _, show = progress_printer(plan.data_dir)
+    frontend.echo(f"simulating scenes {','.join(plan.scenes)} into {plan.data_dir} (seed {plan.sim_seed})")
+    show = frontend.sim_progress(plan.data_dir)
     generate_dataset(plan.data_dir, list(plan.scenes), seed=plan.sim_seed, config=plan.sim, progress=show)
     return time.perf_counter() - t0
 
 
-def extract(session: Any, echo: Echo) -> float:
-    from cli.progress import RichEvents
-
+def extract(session: StudySession, frontend: StudyFrontend) -> float:
     t0 = time.perf_counter()
     runner = session.runner()
     graph = runner.plan(runner.registry.names)
-    with RichEvents() as events:
+    with frontend.extraction_events() as events:
         summary = runner.run(graph, events)
-    echo(f"extraction: {len(summary.computed)} built, {len(summary.hits)} cached")
+    frontend.echo(f"extraction: {len(summary.computed)} built, {len(summary.hits)} cached")
     return time.perf_counter() - t0
 
 
@@ -137,19 +132,20 @@ def provenance(plan: StudyPlan, seconds: dict[str, float], workers: int) -> dict
     }
 
 
-def run_study(session: Any, plan: StudyPlan, report_dir: Path, workers: int | None = None, echo: Echo = print) -> StudyResult:
+def run_study(session: StudySession, plan: StudyPlan, report_dir: Path, frontend: StudyFrontend, workers: int | None = None) -> StudyResult:
     """The whole study; returns where the report is. Raises :class:`StudyError` after reporting if runs failed."""
     from reporting import write_report
 
+    echo = frontend.echo
     workers = workers or default_workers()
     t_all = time.perf_counter()
     seconds: dict[str, float] = {}
     session.overrides = list(session.overrides) + list(plan.project_sets)
-    seconds["simulate"] = simulate(plan, echo)
-    seconds["extract"] = extract(session, echo)
+    seconds["simulate"] = simulate(plan, frontend)
+    seconds["extract"] = extract(session, frontend)
     config = session.config_path.resolve()
     artifacts = session.artifacts_root(session.load())
-    args = SessionArgs(config, artifacts.resolve() if artifacts else None, tuple(session.overrides))
+    args = SessionArgs(config, artifacts.resolve() if artifacts else None, tuple(session.overrides), frontend.make_session)
     jobs = plan.jobs()
     echo(f"training {len(jobs)} runs ({', '.join(plan.methods)}; seeds {', '.join(map(str, plan.seeds))}) on {workers} worker process(es)")
     t0 = time.perf_counter()
