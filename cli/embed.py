@@ -14,8 +14,10 @@ their Poincare-ball points, plus the histogram of |ball| per scene:
   mean distance between points of different scenes / mean distance between
   points of the same scene (Euclidean on z, d_H on the ball points).
 
-Nothing is built here: missing entries are an error naming the `run` to do.
-Torch, geoopt and matplotlib are imported inside the commands.
+The figure is the report's (:func:`reporting.figures.embedding_map`) with
+its |ball| panel. Nothing is built here: missing entries are an error
+naming the `run` to do. Torch, geoopt and matplotlib are imported inside
+the commands.
 """
 
 from __future__ import annotations
@@ -32,6 +34,9 @@ ScenesOpt = Annotated[
     typer.Option("--scenes", "--scene", "-s", help="Scenes: A..E (a range in config order), A,C or repeated; default all."),
 ]
 SetOpt = Annotated[Optional[list[str]], typer.Option("--set", help="Override a config value, as for `run`.")]
+
+#: what the Euclidean vectors z of each source are
+Z_UNITS = {"project": "R-GCN embedding units", "visfeat": "image-feature units"}
 
 
 def expand_scenes(items: list[str] | None, declared: list[str]) -> list[str] | None:
@@ -104,70 +109,36 @@ def plot(
     ctx: typer.Context,
     scenes: ScenesOpt = None,
     source: Annotated[str, typer.Option("--source", help="project (scene graphs) or visfeat (image features).")] = "project",
-    out: Annotated[Path, typer.Option("--out", "-o", help="PNG to write.")] = Path("embeddings.png"),
+    out: Annotated[Path, typer.Option("--out", "-o", help="Figure to write (.png, .svg or .pdf).")] = Path("embeddings.png"),
     max_points: Annotated[int, typer.Option("--max-points", help="At most this many frames per scene (random, seeded).")] = 400,
     seed: Annotated[int, typer.Option(help="Seed of the subsampling.")] = 0,
     set_: SetOpt = None,
 ) -> None:
-    """Euclidean vs Poincare embeddings of SCENES and the |ball| histogram, as a PNG."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    """Euclidean vs Poincare embeddings of SCENES and the |ball| histogram, as a figure (PNG by default)."""
     import numpy as np
 
-    from hyperbolic.maps import pairwise_euclidean, pairwise_poincare, pca2, separation, tangent_pca_disk
+    from reporting.embeddings import EmbeddingSet, ScenePoints
+    from reporting.figures import embedding_layout, embedding_map, save
+    from reporting.style import FIGURE_FORMATS
 
-    if source not in ("project", "visfeat"):
+    if source not in Z_UNITS:
         raise typer.BadParameter("--source must be project or visfeat")
+    fmt = out.suffix.lstrip(".").lower() or "png"
+    if fmt not in FIGURE_FORMATS:
+        raise typer.BadParameter(f"--out {out}: end it in one of .{', .'.join(FIGURE_FORMATS)}")
     data, c = load_points(ctx, source, scenes, set_)
     rng = np.random.default_rng(seed)
-    names = list(data)
-    zs, balls, labels = [], [], []
-    for k, s in enumerate(names):
-        n = len(data[s]["z"])
-        idx = np.sort(rng.choice(n, size=min(n, max_points), replace=False))
-        zs.append(data[s]["z"][idx])
-        balls.append(data[s]["ball"][idx])
-        labels += [k] * len(idx)
-    z = np.concatenate(zs).astype(np.float64)
-    x = np.concatenate(balls).astype(np.float64)
-    lab = np.array(labels)
-    sep_e, sep_h = separation(pairwise_euclidean(z), lab), separation(pairwise_poincare(x, c), lab)
-    xy_e = pca2(z)
-    xy_h, _ = tangent_pca_disk(x, c)
-
-    fig, axes = plt.subplots(1, 3, figsize=(16, 5.2))
-    from reporting.style import colour  # the report's colour-blind-safe palette, >= 3:1 on white
-
-    for k, s in enumerate(names):
-        m = lab == k
-        axes[0].scatter(xy_e[m, 0], xy_e[m, 1], s=7, alpha=0.6, color=colour(k), label=f"scene {s}")
-        axes[1].scatter(xy_h[m, 0], xy_h[m, 1], s=7, alpha=0.6, color=colour(k), label=f"scene {s}")
-    axes[0].set_title(f"Euclidean z (PCA)\nseparation across/within = {sep_e:.3f}")
-    axes[0].set_aspect("equal", adjustable="datalim")
-    r = 1.0 / np.sqrt(c)
-    axes[1].add_patch(plt.Circle((0, 0), r, fill=False, color="black", lw=1))
-    axes[1].set_xlim(-1.05 * r, 1.05 * r)
-    axes[1].set_ylim(-1.05 * r, 1.05 * r)
-    axes[1].set_aspect("equal")
-    axes[1].set_title(f"Poincare ball, c = {c:g} (tangent PCA at the Karcher mean)\nseparation across/within (d_H) = {sep_h:.3f}")
-    axes[1].legend(loc="upper right", fontsize=8, markerscale=2)
-    bins = np.linspace(0.0, r, 41)
-    for k, s in enumerate(names):
-        norms = np.linalg.norm(data[s]["ball"].astype(np.float64), axis=1)
-        axes[2].hist(norms, bins=bins, histtype="step", lw=1.5, color=colour(k), label=f"{s} (n={len(norms)}, empty {data[s]['empty']})")
-    axes[2].axvline(r, color="black", lw=0.8, ls="--")
-    axes[2].set_xlabel("|ball| (boundary at 1/sqrt(c), dashed)")
-    axes[2].set_ylabel("frames")
-    axes[2].set_title("norm of the ball points per scene")
-    axes[2].legend(fontsize=8)
-    fig.suptitle(f"{source}: {', '.join(names)}")
-    fig.tight_layout()
-    out.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(out, dpi=110)
-    plt.close(fig)
-    typer.echo(f"wrote {out}: {len(lab)} frames of scenes {','.join(names)}; separation Euclidean {sep_e:.3f}, Poincare {sep_h:.3f}")
+    points = {}
+    for s, d in data.items():
+        idx = np.sort(rng.choice(len(d["z"]), size=min(len(d["z"]), max_points), replace=False))
+        points[s] = ScenePoints(s, d["z"][idx].astype(np.float64), d["ball"][idx].astype(np.float64), d["empty"])
+    emb = EmbeddingSet(points, c, notes=[])
+    layout = embedding_layout(emb)
+    written = save(embedding_map(emb, layout, z_units=Z_UNITS[source], norms=True), out.with_suffix(""), formats=(fmt,))
+    typer.echo(
+        f"wrote {written[0]}: {len(layout.labels)} frames of scenes {','.join(points)}; "
+        f"separation Euclidean {layout.separation_euclidean:.3f}, Poincare {layout.separation_poincare:.3f}"
+    )
 
 
 @embed_app.command("pretrain")

@@ -251,8 +251,19 @@ def training_cost(study: Study, methods: Sequence[str] = ("joint", "hyp")) -> Dr
     )
 
 
-def embedding_map(emb: EmbeddingSet) -> Drawn:
-    """Fig. 2 analog: Euclidean z by PCA beside the Poincaré points by tangent PCA at the Karcher mean."""
+@dataclass(frozen=True)
+class EmbeddingLayout:
+    """Where the Fig. 2 analog puts each frame, and how far apart its scenes lie in each geometry."""
+
+    labels: np.ndarray  #: (N,) index of each frame's scene in ``emb.scenes``
+    euclidean_xy: np.ndarray  #: (N, 2) PCA of z
+    disk_xy: np.ndarray  #: (N, 2) tangent PCA of the ball points, in the 2-D disk
+    separation_euclidean: float  #: mean distance across scenes / within a scene, Euclidean on z
+    separation_poincare: float  #: the same with d_H on the ball points
+
+
+def embedding_layout(emb: EmbeddingSet) -> EmbeddingLayout:
+    """The 2-D maps and separations of :func:`embedding_map` (computed once; callers may print the separations)."""
     names = list(emb.scenes)
     z = np.concatenate([emb.scenes[s].z for s in names])
     ball = np.concatenate([emb.scenes[s].ball for s in names])
@@ -260,9 +271,22 @@ def embedding_map(emb: EmbeddingSet) -> Drawn:
     c = emb.curvature
     sep_e = separation(pairwise_euclidean(z), lab)
     sep_h = separation(pairwise_poincare(ball, c), lab)
-    xy_e, xy_h = pca2(z), tangent_pca_disk(ball, c)[0]
+    return EmbeddingLayout(lab, pca2(z), tangent_pca_disk(ball, c)[0], sep_e, sep_h)
+
+
+def embedding_map(emb: EmbeddingSet, layout: EmbeddingLayout | None = None, *, z_units: str = "R-GCN embedding units", norms: bool = False) -> Drawn:
+    """Fig. 2 analog: Euclidean z by PCA beside the Poincaré points by tangent PCA at the Karcher mean.
+
+    ``norms`` adds a third panel, the histogram of |ball| per scene (how close to the boundary each scene lies).
+    """
+    names = list(emb.scenes)
+    layout = layout or embedding_layout(emb)
+    lab, xy_e, xy_h = layout.labels, layout.euclidean_xy, layout.disk_xy
+    sep_e, sep_h = layout.separation_euclidean, layout.separation_poincare
+    c = emb.curvature
     with _styled() as plt:
-        fig, axes = plt.subplots(1, 2, figsize=(style.TEXT_WIDTH_IN, 3.6))
+        width = style.TEXT_WIDTH_IN * (1.5 if norms else 1.0)
+        fig, axes = plt.subplots(1, 3 if norms else 2, figsize=(width, 3.6))
         for k, s in enumerate(names):
             m = lab == k
             for ax, xy in zip(axes, (xy_e, xy_h)):
@@ -275,10 +299,12 @@ def embedding_map(emb: EmbeddingSet) -> Drawn:
         axes[1].set_aspect("equal")
         axes[0].set_title(f"Euclidean z (PCA)\nseparation across/within = {sep_e:.3f}")
         axes[1].set_title(f"Poincaré ball (c = {c:g}), tangent PCA\nseparation across/within (d_H) = {sep_h:.3f}")
-        axes[0].set_xlabel("PC 1 of z (R-GCN embedding units)")
-        axes[0].set_ylabel("PC 2 of z (R-GCN embedding units)")
+        axes[0].set_xlabel(f"PC 1 of z ({z_units})")
+        axes[0].set_ylabel(f"PC 2 of z ({z_units})")
         axes[1].set_xlabel("disk coordinate 1 (ball units, |x| < 1/√c)")
         axes[1].set_ylabel("disk coordinate 2 (ball units)")
+        if norms:
+            _norm_histogram(axes[2], emb, r)
         fig.legend(*axes[1].get_legend_handles_labels(), loc="outside lower center", ncols=min(len(names), 5), markerscale=2)
     return Drawn(
         fig,
@@ -289,6 +315,18 @@ def embedding_map(emb: EmbeddingSet) -> Drawn:
         f"mean distance within a scene, in each geometry (> 1: scenes separate). Up to {max(len(v.z) for v in emb.scenes.values())} "
         "frames per scene, seeded; empty scene graphs left out.",
     )
+
+
+def _norm_histogram(ax: Any, emb: EmbeddingSet, r: float) -> None:
+    bins = np.linspace(0.0, r, 41)
+    for k, (s, points) in enumerate(emb.scenes.items()):
+        n = np.linalg.norm(points.ball, axis=1)
+        ax.hist(n, bins=bins, histtype="step", lw=1.5, color=style.colour(k), label=f"{s} (n={len(n)}, empty {points.empty})")
+    ax.axvline(r, color="black", lw=0.8, ls="--")
+    ax.set_xlabel("|ball| (boundary at 1/√c, dashed)")
+    ax.set_ylabel("frames")
+    ax.set_title("norm of the ball points per scene")
+    ax.legend(fontsize="small")
 
 
 def _final_predictions(run: RunRecord) -> list[dict[str, Any]]:
