@@ -40,7 +40,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from evaluation.episodes import EpisodeConfig, make_episodes  # noqa: E402
 from evaluation.online import OnlineConfig, run_episode_set  # noqa: E402
 from evaluation.policy_api import OraclePolicy, StandStillPolicy  # noqa: E402
-from sim.generate import parse_scenes  # noqa: E402
+from sim.generate import parse_scene_ids  # noqa: E402
 
 
 def bench_learned(scenes: list[str], episodes: int, preset: str, threads: int) -> None:
@@ -110,7 +110,7 @@ def main() -> None:
     ap.add_argument("--preset", default="cpu", help="policy preset of --learned")
     ap.add_argument("--threads", type=int, default=1, help="torch threads of --learned")
     args = ap.parse_args()
-    scenes = parse_scenes(args.scenes)
+    scenes = parse_scene_ids(args.scenes)
     if args.learned:
         bench_learned(scenes, args.episodes, args.preset, args.threads)
         return

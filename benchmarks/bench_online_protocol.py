@@ -69,11 +69,11 @@ def main() -> None:
     if args.runs:
         import torch
 
-        from evaluation.learned_policy import load_run, scene_setup
+        from evaluation.learned_policy import load_run_model, scene_setup
 
         torch.set_num_threads(args.threads)
         for run_dir in args.runs:
-            loaded = load_run(run_dir)
+            loaded = load_run_model(run_dir)
             t1 = time.perf_counter()
             for s in scenes:
                 pol = loaded.policy(scene_setup(loaded.run, loaded.spec, s), args.seed)

@@ -1,8 +1,10 @@
 """`hyperdcm-pipe eval online`: closed-loop evaluation in the simulator (the paper's Table II analog).
 
-Mounted by :mod:`cli.app` as ``hyperdcm-pipe eval``. Learned policies come
-from training run directories (or run ids) through
-:mod:`evaluation.learned_policy`: each run's results are written into
+Mounted by :mod:`cli.app` as ``hyperdcm-pipe eval``; what makes the methods
+of one call comparable (shared scenes and episodes) is
+:mod:`evaluation.comparison`. Learned policies come from training run
+directories (or run ids) through :mod:`evaluation.learned_policy`: each
+run's results are written into
 ``<run_dir>/online/`` and reused by a rerun with the same settings
 (``--force`` recomputes). The scripted reference policies (``--policy oracle,
 still, straight``) need nothing but the simulator. Nothing here imports
@@ -13,13 +15,14 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
-from typing import TYPE_CHECKING, Annotated, Any, Optional
+from typing import TYPE_CHECKING, Annotated, Optional
 
 import typer
 
+from pipeline.errors import ConfigError
+
 if TYPE_CHECKING:
     from evaluation.online import OnlineResults
-    from evaluation.policy_api import OnlinePolicy
     from training.run_dir import RunDir
 
 eval_app = typer.Typer(help="Evaluate policies in closed loop in the built-in simulator.", no_args_is_help=True)
@@ -29,16 +32,6 @@ eval_app = typer.Typer(help="Evaluate policies in closed loop in the built-in si
 def _eval() -> None:
     """Evaluate policies in closed loop in the built-in simulator."""
     # a callback keeps `eval` a command group while it has a single command
-
-
-def load_run_policy(run_dir: Path, scene: str, stage: int | None = None) -> OnlinePolicy:
-    """The learned (EMA) policy of a training run's final stage (or ``stage``), for closed loop in ``scene``.
-
-    See :func:`evaluation.learned_policy.load_run_policy`.
-    """
-    from evaluation.learned_policy import load_run_policy as load
-
-    return load(Path(run_dir), scene, stage=stage)
 
 
 def resolve_run(ctx: typer.Context | None, name: str) -> RunDir:
@@ -88,15 +81,6 @@ def print_table(results: OnlineResults, per_scene: bool = False) -> None:
         console.print(s)
 
 
-def _relabel(results: OnlineResults, label: str) -> OnlineResults:
-    """A copy of ``results`` whose rows carry ``label`` as the method (two runs of one method in one table)."""
-    from evaluation.online import OnlineResults
-
-    out = OnlineResults(config=results.config, episodes=list(results.episodes), seconds=results.seconds, env_steps=results.env_steps)
-    out.rows = [{**r, "method": label} for r in results.rows]
-    return out
-
-
 @eval_app.command("online")
 def online(
     ctx: typer.Context,
@@ -124,86 +108,41 @@ def online(
     Each RUN's results go to <run>/online/ and are reused by a rerun with the
     same settings; all methods of one call drive the same episodes.
     """
-    from dataclasses import replace
-
-    from evaluation.episodes import EpisodeConfig, EpisodeSet, make_episodes
-    from evaluation.online import OnlineConfig, OnlineResults, evaluate_online
-    from evaluation.policy_api import SCRIPTED_POLICIES, scripted_policy
-    from pipeline.errors import ConfigError
-    from sim.generate import parse_scenes
+    from evaluation.comparison import comparison_scenes, plan_comparison, run_comparison
+    from evaluation.episodes import EpisodeConfig
+    from evaluation.online import OnlineConfig
 
     if fmt not in ("table", "json"):
         raise ConfigError(f"--format must be table or json, got {fmt!r}")
-    names = [n.strip() for p in (policy or []) for n in p.split(",") if n.strip()]
-    for n in names:
-        if n not in SCRIPTED_POLICIES:
-            raise ConfigError(f"--policy {n!r}: choose one of {', '.join(SCRIPTED_POLICIES)}")
+    names = _scripted_names(policy)
     run_args = list(runs or [])
     if not names and not run_args:
         raise ConfigError("nothing to evaluate: give training runs (RUN ...: directories or run ids) or --policy oracle|still|straight")
     cfg = OnlineConfig(success_radius_m=success_radius, step_limit_factor=step_factor, subgoal_radius_m=subgoal_radius)
     template = EpisodeConfig(subgoal_spacing_s=subgoal_spacing)  # the routes' other settings stay the defaults
     say = (lambda m: None) if fmt == "json" else (lambda m: typer.echo(m, err=True))
+    dirs = [resolve_run(ctx, r).path for r in run_args]
+    plan = plan_comparison(
+        dirs, names, comparison_scenes(dirs, scenes), episodes, cfg, template,
+        stage=stage, seed=seed, episode_seed=episode_seed, policy_seed=policy_seed, device=device,
+    )
+    done = run_comparison(plan, force=force, threads=threads, say=say)
+    _show(done.results, done.reused, fmt, per_scene, out)
 
-    plans: list[Any] = []
-    if run_args:
-        from evaluation.learned_policy import open_run, plan_run_evaluation
-        from sim.themes import SCENE_IDS
 
-        dirs = [resolve_run(ctx, r).path for r in run_args]
-        if scenes is None:
-            # every method of the call on the same scenes: the union of the runs' training scenes
-            trained = {s for d in dirs for s in open_run(d)[1].scenes}
-            scene_ids = [s for s in SCENE_IDS if s in trained] or parse_scenes("A,B,C,D,E")
-        else:
-            scene_ids = parse_scenes(scenes)
-        shared: dict[str, EpisodeConfig] | None = None
-        for d in dirs:  # plan all first (cheap), so a bad RUN fails before any work
-            plan = plan_run_evaluation(
-                d, scene_ids, episodes, cfg, stage=stage, seed=seed, episode_seed=episode_seed,
-                policy_seed=policy_seed, episode_configs=shared, episode_config=template, device=device,
-            )
-            shared = shared or plan.episode_configs  # the first run's worlds for everyone
-            plans.append(plan)
-        ecfgs = dict(shared or {})
-    else:
-        scene_ids = parse_scenes(scenes or "A,B,C,D,E")
-        ecfgs = {s: replace(template, episodes_per_scene=episodes, seed=seed or 0, episode_seed=episode_seed) for s in scene_ids}
+def _scripted_names(policy: list[str] | None) -> list[str]:
+    """The --policy values (repeatable, comma-separated), each a scripted policy."""
+    from evaluation.policy_api import SCRIPTED_POLICIES
 
-    sets: dict[str, EpisodeSet] = {}
-
-    def episode_sets() -> dict[str, EpisodeSet]:
-        for s in scene_ids:
-            if s not in sets:
-                sets[s] = make_episodes(s, ecfgs[s])
-        return sets
-
-    results = OnlineResults()
+    names = [n.strip() for p in (policy or []) for n in p.split(",") if n.strip()]
     for n in names:
-        results.extend(evaluate_online(lambda scene, n=n: scripted_policy(n), scene_ids, method=n, config=cfg, episode_sets=episode_sets()))
-    methods = [p.spec.method for p in plans]
-    reused = 0
-    for plan in plans:
-        res = None if force else plan.cached()
-        if res is not None:
-            say(f"{plan.spec.run_id}: reusing {plan.out_dir} (same settings; --force recomputes)")
-            reused += len(res.rows)
-        else:
-            import torch
+        if n not in SCRIPTED_POLICIES:
+            raise ConfigError(f"--policy {n!r}: choose one of {', '.join(SCRIPTED_POLICIES)}")
+    return names
 
-            torch.set_num_threads(max(1, threads))
-            ck = plan.settings["checkpoint"]
-            say(f"{plan.spec.run_id}: {ck['file']} (after stage {ck['stage']}, {ck['stage_scene']}) on {','.join(plan.scenes)}")
-            if plan.unseen_scenes:
-                say(f"{plan.spec.run_id}: not trained on {','.join(plan.unseen_scenes)} (marked unseen in the results)")
 
-            def show(scene: str, r: OnlineResults, run_id: str = plan.spec.run_id) -> None:
-                say(f"  {run_id} {scene}: {len(r.rows)} episodes, {r.env_steps} steps in {r.seconds:.1f} s")
-
-            res = plan.run_episodes(episode_sets(), show)
-            say(f"{plan.spec.run_id}: wrote {plan.out_dir}")
-        clash = methods.count(plan.spec.method) > 1 or plan.spec.method in names
-        results.extend(_relabel(res, plan.spec.run_id) if clash else res)
+def _show(results: OnlineResults, reused: int, fmt: str, per_scene: bool, out: Path | None) -> None:
+    """Print the table (or JSON) and write the combined results to ``out`` when asked."""
     if fmt == "json":
         typer.echo(json.dumps({"table": results.table(), "per_scene": results.per_scene()}, indent=2))
     else:

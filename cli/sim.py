@@ -56,9 +56,9 @@ def generate(
     """Simulate the scenes and write their recordings; files already up to date are kept."""
     from pipeline.errors import ConfigError
     from sim.config import SimConfig
-    from sim.generate import generate_dataset, parse_scenes
+    from sim.generate import generate_dataset, parse_scene_ids
 
-    scene_ids = parse_scenes(scenes)
+    scene_ids = parse_scene_ids(scenes)
     if seed < 0:
         raise ConfigError(f"--seed must be >= 0, got {seed}")
     base = SimConfig()

@@ -65,6 +65,7 @@ import numpy as np
 
 from evaluation.episodes import EpisodeConfig, EpisodeSet, make_episodes
 from evaluation.online import ENGINE_VERSION, OnlineConfig, OnlineResults, run_episode_set
+from evaluation.online_files import ONLINE_DIR
 from evaluation.policy_api import SpacingUnitsPolicy
 from pipeline.errors import ConfigError, HyperdcmError
 from pipeline.filehash import sha256_file
@@ -80,8 +81,6 @@ if TYPE_CHECKING:
 
 #: Bump when the same run and settings would now give different online numbers.
 LEARNED_EVAL_VERSION = "1"
-#: Sub-directory of a run directory that holds its online results.
-ONLINE_DIR = "online"
 
 Progress = Callable[[str, OnlineResults], None]
 
@@ -482,7 +481,7 @@ class LoadedRun:
         return SpacingUnitsPolicy(sampler, setup.spacing_m, name=self.spec.method, odom_yaw_offset_rad=math.radians(setup.odom_yaw_offset_deg))
 
 
-def load_run(run_dir: Path, stage: int | None = None, device: str = "cpu") -> LoadedRun:
+def load_run_model(run_dir: Path, stage: int | None = None, device: str = "cpu") -> LoadedRun:
     """Open ``run_dir``, pick its checkpoint (final stage unless ``stage``) and load the EMA policy."""
     from policies.nomad.diffusion import NomadDiffusion
 
@@ -506,8 +505,8 @@ def check_sim_scene(scene: str, run: RunDir) -> str:
 
 
 def load_run_policy(run_dir: Path, scene: str, stage: int | None = None, policy_seed: int = 0, device: str = "cpu") -> SpacingUnitsPolicy:
-    """The learned policy of a run for one scene (loads the checkpoint; use :func:`load_run` for several scenes)."""
-    loaded = load_run(run_dir, stage, device)
+    """The learned policy of a run for one scene (loads the checkpoint; use :func:`load_run_model` for several scenes)."""
+    loaded = load_run_model(run_dir, stage, device)
     sid = check_sim_scene(scene, loaded.run)
     return loaded.policy(scene_setup(loaded.run, loaded.spec, sid), policy_seed)
 

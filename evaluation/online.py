@@ -47,7 +47,7 @@ Rows count the chain's ``subgoals`` (the goal included) and the
 ``subgoals_reached`` (the goal counts when the episode succeeded).
 
 Metrics per :mod:`evaluation.metrics`. Results are one row per episode
-(:data:`RESULT_COLUMNS`) plus aggregates by method and by (method, scene);
+(:data:`EPISODE_COLUMNS`) plus aggregates by method and by (method, scene);
 :meth:`OnlineResults.write` stores ``online_episodes.parquet`` and
 ``online_summary.json``.
 """
@@ -67,13 +67,14 @@ import numpy as np
 
 from evaluation.episodes import Episode, EpisodeConfig, EpisodeSet, make_episodes, view
 from evaluation.metrics import aggregate, episode_spl
+from evaluation.online_files import EPISODES_FILE, SUMMARY_FILE
 from evaluation.policy_api import OnlinePolicy, PrivilegedPolicy, check_waypoints, uses_images, wrap_angle
 from pipeline.errors import ConfigError
 from sim.themes import SAMPLE_RATE_HZ
 from sim.world import World
 
 #: Columns of the per-episode results table, in order.
-RESULT_COLUMNS: tuple[str, ...] = (
+EPISODE_COLUMNS: tuple[str, ...] = (
     "method",
     "scene",
     "episode",
@@ -245,7 +246,7 @@ class OnlineResults:
             ],
             metadata={"hyperdcm.online": json.dumps({"engine_version": ENGINE_VERSION, "config": self.config}, sort_keys=True)},
         )
-        cols = {c: [r[c] for r in self.rows] for c in RESULT_COLUMNS}
+        cols = {c: [r[c] for r in self.rows] for c in EPISODE_COLUMNS}
         return pa.table(cols, schema=schema)
 
     def write(self, out_dir: Path) -> dict[str, Path]:
@@ -254,7 +255,7 @@ class OnlineResults:
 
         out_dir = Path(out_dir)
         out_dir.mkdir(parents=True, exist_ok=True)
-        pq_path, js_path = out_dir / "online_episodes.parquet", out_dir / "online_summary.json"
+        pq_path, js_path = out_dir / EPISODES_FILE, out_dir / SUMMARY_FILE
         tmp = out_dir / f".{pq_path.name}.{os.getpid()}.tmp"
         pq.write_table(self.arrow_table(), tmp, compression="zstd")
         os.replace(tmp, pq_path)
@@ -272,13 +273,13 @@ class OnlineResults:
         import pyarrow.parquet as pq
 
         out_dir = Path(out_dir)
-        pq_path, js_path = out_dir / "online_episodes.parquet", out_dir / "online_summary.json"
+        pq_path, js_path = out_dir / EPISODES_FILE, out_dir / SUMMARY_FILE
         try:
             summary = json.loads(js_path.read_text())
             rows = pq.read_table(pq_path).to_pylist()
         except (OSError, ValueError):
             return None
-        if summary.get("engine_version") != ENGINE_VERSION or any(set(r) != set(RESULT_COLUMNS) for r in rows):
+        if summary.get("engine_version") != ENGINE_VERSION or any(set(r) != set(EPISODE_COLUMNS) for r in rows):
             return None
         timing = summary.get("timing", {})
         return cls(
@@ -469,7 +470,7 @@ def _control_step(world: World, batch: _Batch, policy: OnlinePolicy, motion: _Mo
 
 
 def _results(batch: _Batch, method: str, cfg: OnlineConfig, seconds: float) -> OnlineResults:
-    """One row per episode (:data:`RESULT_COLUMNS`), the episodes' descriptions, trajectories when recorded."""
+    """One row per episode (:data:`EPISODE_COLUMNS`), the episodes' descriptions, trajectories when recorded."""
     final = np.hypot(batch.goal[:, 0] - batch.pose[:, 0], batch.goal[:, 1] - batch.pose[:, 1])
     out = OnlineResults(seconds=seconds, env_steps=batch.env_steps)
     for i, ep in enumerate(batch.episodes):

@@ -30,6 +30,7 @@ from typing import Any
 
 import pyarrow.parquet as pq
 
+from evaluation.online_files import EPISODES_FILE, ONLINE_DIR, SUMMARY_FILE
 from pipeline.keys import content_key
 from reporting.errors import ReportError
 from reporting.paper import method_rank, paper_method
@@ -39,7 +40,6 @@ from training.run_dir import RunDir, RunSpec
 RESULT_COLUMNS = ("stage", "stage_scene", "eval_scene", "sr", "gc_waypoint_cos", "stage_seconds", "stage_steps")
 #: methods whose checkpoints hold a replay memory worth drawing
 MEMORY_METHODS = ("hyp", "euc", "visfeat", "tiny-er")
-ONLINE_DIR = "online"
 
 
 @dataclass
@@ -243,14 +243,14 @@ def _read_parquet_rows(path: Path, what: str) -> list[dict[str, Any]]:
 def _load_online(path: Path, spec: RunSpec, run_id: str) -> tuple[OnlineRecord | None, str | None]:
     """A run's online episodes, with a note when absent or ambiguous."""
     folder = path / ONLINE_DIR
-    pq_path = folder / "online_episodes.parquet"
-    js_path = folder / "online_summary.json"
+    pq_path = folder / EPISODES_FILE
+    js_path = folder / SUMMARY_FILE
     rows: list[dict[str, Any]] | None = None
     source = pq_path
     if pq_path.is_file():
         rows = _read_parquet_rows(pq_path, "online episodes table")
     elif js_path.is_file():
-        return None, f"{js_path} has aggregates only; online_episodes.parquet is needed to average per run"
+        return None, f"{js_path} has aggregates only; {EPISODES_FILE} is needed to average per run"
     if rows is None:
         return None, "no online results"
     labels = sorted({str(r.get("method")) for r in rows})

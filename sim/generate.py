@@ -85,7 +85,7 @@ class GenerationEvent:
 ProgressFn = Callable[[GenerationEvent], None]
 
 
-def parse_scenes(scenes: str | Sequence[str]) -> list[str]:
+def parse_scene_ids(scenes: str | Sequence[str]) -> list[str]:
     """Scene ids from "ABCDE", "A,B,C" or ["A", "C"]; ConfigError for unknown ones."""
     if isinstance(scenes, str):
         items = [s for s in scenes.replace(",", " ").split() if s]
@@ -262,7 +262,7 @@ def generate_dataset(
     recording as it finishes (and one per stale file found).
     """
     cfg = config or SimConfig()
-    scene_ids = parse_scenes(scenes)
+    scene_ids = parse_scene_ids(scenes)
     if not isinstance(seed, int) or seed < 0:
         raise ConfigError(f"seed must be a non-negative integer, got {seed!r}")
     out_dir = Path(out_dir)

@@ -16,7 +16,7 @@ import pytest
 
 from evaluation.episodes import EPISODE_STREAM, EpisodeConfig, make_episode, make_episodes
 from evaluation.metrics import aggregate, collisions_per_metre, episode_spl, spl, success_rate
-from evaluation.online import RESULT_COLUMNS, OnlineConfig, evaluate_online, run_batch, run_episode_set, step_limit
+from evaluation.online import EPISODE_COLUMNS, OnlineConfig, evaluate_online, run_batch, run_episode_set, step_limit
 from evaluation.policy_api import (
     OraclePolicy,
     PolicyOutputError,
@@ -102,7 +102,7 @@ def test_episodes_are_seeded_valid_and_not_training_legs(sets: dict) -> None:
 def test_oracle_succeeds_everywhere_with_spl_near_one(sets: dict) -> None:
     res = evaluate_online(lambda s: OraclePolicy(), SCENE_IDS, episode_sets=sets, episodes=SMALL)
     assert len(res.rows) == 3 * len(SCENE_IDS)
-    assert list(res.rows[0]) == list(RESULT_COLUMNS)
+    assert list(res.rows[0]) == list(EPISODE_COLUMNS)
     (row,) = res.table()
     assert row["method"] == "oracle" and row["sr"] == 100.0 and row["spl"] >= 90.0
     assert row["collisions_per_m"] < 0.05
@@ -258,7 +258,7 @@ def test_cli_online_scripted_writes_table(tmp_path) -> None:
     assert res.exit_code == 0, res.output
     assert "oracle" in res.output and "SPL" in res.output
     t = pq.read_table(out / "online_episodes.parquet")
-    assert t.column_names == list(RESULT_COLUMNS) and t.num_rows == 4
+    assert t.column_names == list(EPISODE_COLUMNS) and t.num_rows == 4
     assert b"hyperdcm.online" in t.schema.metadata
     summary = json.loads((out / "online_summary.json").read_text())
     by = {r["method"]: r for r in summary["table"]}
@@ -277,7 +277,7 @@ def test_cli_online_scripted_writes_table(tmp_path) -> None:
 
 
 def test_load_run_policy_says_what_is_missing(tmp_path) -> None:
-    from cli.eval import load_run_policy
+    from evaluation.learned_policy import load_run_policy
 
     with pytest.raises(HyperdcmError, match="training consumer"):
         load_run_policy(tmp_path, "A")

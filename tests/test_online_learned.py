@@ -30,16 +30,16 @@ import pytest
 import torch
 
 from evaluation.learned_policy import (
-    ONLINE_DIR,
     FramePreprocessor,
     LearnedPolicyError,
     evaluate_run_online,
-    load_run,
+    load_run_model,
     noise_seed,
     plan_run_evaluation,
     scene_setup,
 )
-from evaluation.online import RESULT_COLUMNS, OnlineConfig
+from evaluation.online import EPISODE_COLUMNS, OnlineConfig
+from evaluation.online_files import ONLINE_DIR
 from tests.conftest import TINY_POLICY
 
 torch.set_num_threads(1)
@@ -117,14 +117,14 @@ def _recorded_views(entry, n_max: int = 400, exact_only: bool = True) -> tuple[l
 
 
 def test_loaded_ema_policy_reproduces_the_trainers_stored_metrics(project: dict) -> None:
-    """load_run's EMA weights are the trainer's evaluated model: its stored stage-2 metrics come out again."""
+    """load_run_model's EMA weights are the trainer's evaluated model: its stored stage-2 metrics come out again."""
     import pyarrow.parquet as pq
 
     from training.data import BatchAssembler, load_scene, resolve_inputs
     from training.evaluate import evaluate_cases
     from training.samples import draw_test_cases
 
-    loaded = load_run(project["run"])
+    loaded = load_run_model(project["run"])
     assert loaded.stage == 2 and loaded.checkpoint.name == "stage-02-B.pt"
     spec, cfg = loaded.spec, loaded.cfg
     inputs = resolve_inputs(project["runner"], SCENES, None)
@@ -146,7 +146,7 @@ def test_sampler_equals_the_trainers_offline_sampling(project: dict) -> None:
     from training.sample_records import SAMPLE_DTYPE
     from training.samples import AnchorSet, SceneFrames
 
-    loaded = load_run(project["run"])
+    loaded = load_run_model(project["run"])
     rows, views, _ = _recorded_views(project["frames"]["A"], n_max=12, exact_only=False)
     views_arr = np.stack(views[:12])
     setup = scene_setup(loaded.run, loaded.spec, "A")
@@ -188,7 +188,7 @@ def test_sampler_equals_the_trainers_offline_sampling(project: dict) -> None:
 def test_online_views_preprocess_exactly_like_the_decoded_training_frames(project: dict) -> None:
     from training.data import BatchAssembler, decode_images
 
-    loaded = load_run(project["run"])
+    loaded = load_run_model(project["run"])
     pre = FramePreprocessor(loaded.cfg, scene_setup(loaded.run, loaded.spec, "A").provenance.decode_config(), 90)
     rows, views, jpegs = _recorded_views(project["frames"]["A"], n_max=120)
     assert len(rows) >= 10, "too few frames re-render exactly to compare"
@@ -233,7 +233,7 @@ def test_crop_and_resize_follow_decode_for_other_camera_sizes() -> None:
 
 
 def test_odometry_frame_waypoints_are_rotated_by_the_platform_offset(project: dict) -> None:
-    loaded = load_run(project["run"])
+    loaded = load_run_model(project["run"])
     setup = scene_setup(loaded.run, loaded.spec, "B")
     assert setup.odom_yaw_offset_deg == 40.0 and setup.trained_on and setup.spacing_source == "trained"
     policy = loaded.policy(setup)
@@ -273,7 +273,7 @@ def test_spacing_comes_from_training_and_falls_back_for_scenes_it_never_saw(proj
     from sim.themes import theme
     from training.results import ResultsTable
 
-    loaded = load_run(project["run"])
+    loaded = load_run_model(project["run"])
     recorded = ResultsTable(loaded.run.results_parquet, loaded.run.results_json).waypoint_spacing()
     assert set(recorded) == set(SCENES) and all(v > 0 for v in recorded.values())
     for s in SCENES:
@@ -307,7 +307,7 @@ def test_cli_evaluates_a_run_writes_and_reuses_its_results(project: dict) -> Non
     assert "none" in res.stdout and "SPL" in res.stdout
     out = run / ONLINE_DIR
     t = pq.read_table(out / "online_episodes.parquet")
-    assert t.column_names == list(RESULT_COLUMNS) and t.num_rows == 2
+    assert t.column_names == list(EPISODE_COLUMNS) and t.num_rows == 2
     assert set(t.column("method").to_pylist()) == {"none"} and set(t.column("scene").to_pylist()) == {"A"}
     summary = json.loads((out / "online_summary.json").read_text())
     learned = summary["config"]["learned"]

@@ -22,7 +22,7 @@ import pytest
 from pipeline.errors import ConfigError
 from sim.catalog import BACKGROUND_SATURATION_MAX, CATEGORIES, by_hue
 from sim.config import SimConfig
-from sim.generate import GenerationEvent, generate_dataset, parse_scenes
+from sim.generate import GenerationEvent, generate_dataset, parse_scene_ids
 from sim.groundtruth import frame_relations
 from sim.layout import build_world, scene_rng
 from sim.motion import MotionConfig, drive_recording
@@ -427,10 +427,10 @@ def test_worlds_are_deterministic_and_have_relations() -> None:
 
 
 def test_bad_inputs_raise_config_errors() -> None:
-    assert parse_scenes("A,c") == ["A", "C"] and parse_scenes("ABCDE") == list("ABCDE") == parse_scenes("abcde")
-    assert parse_scenes(("B", "A", "B")) == ["B", "A"]
+    assert parse_scene_ids("A,c") == ["A", "C"] and parse_scene_ids("ABCDE") == list("ABCDE") == parse_scene_ids("abcde")
+    assert parse_scene_ids(("B", "A", "B")) == ["B", "A"]
     with pytest.raises(ConfigError, match="unknown scene 'F'"):
-        parse_scenes("A,F")
+        parse_scene_ids("A,F")
     with pytest.raises(ConfigError):
         SimConfig(stop_s=1.0)
     with pytest.raises(ConfigError):

@@ -74,7 +74,8 @@ def split_overrides(overrides: Sequence[str]) -> tuple[dict[str, dict[str, Any]]
     return out, rest
 
 
-def parse_scenes(scenes: Sequence[str] | None, runner: Runner) -> list[str]:
+def run_scene_order(scenes: Sequence[str] | None, runner: Runner) -> list[str]:
+    """The scenes a run trains on, in order: ``scenes``, or every scene the project declares; each at most once."""
     names = runner.config.scene_ids(scenes)
     if len(set(names)) != len(names):
         raise ConfigError(f"--scenes lists a scene twice: {','.join(names)}")
@@ -102,7 +103,7 @@ def plan_run(
     train = TrainConfig().replace(**train_over)
     method_cfg = ContinualConfig().replace(**overrides.get("method", {}))
     cl = make_method(method, method_cfg, seed)
-    names = parse_scenes(scenes, runner)
+    names = run_scene_order(scenes, runner)
     inputs = resolve_inputs(runner, names, cl.embedding[0] if cl.embedding else None)
     spec = RunSpec(
         method=method,

@@ -1,0 +1,16 @@
+"""Where closed-loop results are stored: the folder inside a training run and the two files in it.
+
+The evaluation writes them (:meth:`evaluation.online.OnlineResults.write`,
+:mod:`evaluation.learned_policy`) and the report reads them
+(:mod:`reporting.collect`); this module imports nothing, so the report
+learns the layout without loading the simulator.
+"""
+
+from __future__ import annotations
+
+#: sub-directory of a run directory that holds its online results
+ONLINE_DIR = "online"
+#: one row per episode (:data:`evaluation.online.EPISODE_COLUMNS`)
+EPISODES_FILE = "online_episodes.parquet"
+#: the settings, the aggregates and the timing, as JSON
+SUMMARY_FILE = "online_summary.json"
