@@ -1,4 +1,4 @@
-"""What checking every part's sha256 on read costs (issue 13). Prints figures; asserts nothing.
+"""What checking every part's sha256 on read costs. Prints figures; asserts nothing.
 
 Run it in a project whose scenes are extracted (e.g. the demo project):
 

@@ -1,4 +1,4 @@
-"""Store and key benchmarks (issue 2). Prints figures; asserts nothing.
+"""Store and key benchmarks. Prints figures; asserts nothing.
 
 1. Hashing a 1 GB recording: first time vs `sha256sum` on the same file,
    second time (a state-table lookup).

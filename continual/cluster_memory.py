@@ -1,4 +1,4 @@
-"""The dynamic cluster memory of HyperDCM (the paper, section III-C/D), with an exact total budget.
+"""The HyperDCM paper's dynamic cluster memory (its memory scheduling, update and replay), with an exact total budget.
 
 At most ``max_clusters`` (C) clusters sharing a total ``budget`` of B items
 (default C x M, M = ``capacity``, the paper's per-cluster capacity); an item is

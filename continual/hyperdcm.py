@@ -1,6 +1,6 @@
 """HyperDCM and its ablations: replay from the dynamic cluster memory.
 
-One class, configured by geometry and embedding source (paper, section IV-G):
+One class, configured by geometry and embedding source (the HyperDCM paper's ablation study):
 
 ========== ================== =========== =======================================
 method     embedding           geometry    what it isolates

@@ -1,7 +1,8 @@
 """The Poincare ball of curvature -c: projection, distance, Karcher mean.
 
-A thin layer over ``geoopt.PoincareBall`` that writes the paper's formulas
-out (HyperDCM, section III-B/C) and computes them in float64:
+A thin layer over ``geoopt.PoincareBall`` that writes out the HyperDCM
+paper's formulas (its Poincaré mapping and the memory's distances and
+centres) and computes them in float64:
 
 * ``project``: phi(z) = tanh(sqrt(c)|z|) z / (sqrt(c)(|z| + eps)), the map of
   a Euclidean embedding into the ball (geoopt's ``expmap0`` up to eps).
@@ -79,7 +80,7 @@ class PoincareBall:
         z = _f64(z)
         sc = math.sqrt(self.c)
         n = z.norm(dim=-1, keepdim=True)
-        x = torch.tanh(sc * n) * z / (sc * (n + self.eps))  # paper Eq. phi(z), section III-B
+        x = torch.tanh(sc * n) * z / (sc * (n + self.eps))  # the paper's Poincaré mapping phi(z)
         return self.manifold.projx(x)
 
     def radius(self, x: Any) -> Tensor:

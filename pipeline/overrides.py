@@ -5,6 +5,14 @@ where the field is a float. Every field enters a run id, and an int 1 hashes
 unlike the default 1.0, so the same setting would name a second run; values
 are therefore converted to the field's declared type here, and a value of
 the wrong kind is refused with the field named.
+
+Why these configs are dataclasses while the stage configs and the tables of
+``hyperdcm.toml`` are pydantic models (:mod:`pipeline.strict`): they belong
+to the policy and method code, which imports neither pydantic nor the
+pipeline's config, so a trained policy is rebuilt from its run directory
+(:func:`evaluation.learned_policy.load_run_model`) with NumPy and torch
+alone; this module gives their ``--set`` values the conversions pydantic
+gives the others.
 """
 
 from __future__ import annotations

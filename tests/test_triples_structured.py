@@ -50,7 +50,7 @@ def llm_toml(url: str, triples_extra: str = "", openai_extra: str = "") -> str:
     )
 
 
-# ---- the echoing server (issue 15's "must show") ---------------------------------------------
+# ---- an echoing server: a model that repeats its prompt must give failures, never triples -------
 ECHOES = {
     "the prompt": lambda body: user_text(body),
     "the prompt's example": lambda body: EXAMPLE_ANSWER,

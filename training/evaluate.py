@@ -1,6 +1,6 @@
 """Evaluation after each stage: success rate, cosine similarities, action and distance MSE.
 
-Success rate (paper, section IV-C): for each test case (current frame of a
+Success rate (the HyperDCM paper's evaluation protocol): for each test case (current frame of a
 test trajectory, goal = a later frame of the same trajectory; see
 :func:`training.samples.draw_test_cases`) the EMA policy samples one
 trajectory by 10 DDPM steps; the case succeeds when **more than**

@@ -1,6 +1,6 @@
 """The R-GCN graph encoder with fixed, seeded weights, and graph batching.
 
-Layer l (paper section III-A, Schlichtkrull et al.'s R-GCN):
+Layer l (the HyperDCM paper's scene-graph encoder, Schlichtkrull et al.'s R-GCN):
     h_i' = sigma( sum_r sum_{j in N_r(i)} W_r h_j / |N_r(i)| + W_0 h_i + b )
 with torch-geometric's ``RGCNConv(aggr="mean", root_weight=True)``: the
 normaliser c_{i,r} = |N_r(i)| is the in-degree of i under relation r alone.
