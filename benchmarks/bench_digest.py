@@ -58,7 +58,7 @@ def _newest_per_unit(store, stage: str) -> dict[str, list]:  # type: ignore[no-u
 def bench_training_load(project: Path, repeat: int) -> None:
     from pipeline.storage import entry as entry_module
     from pipeline.store import ArtifactStore
-    from training.data import FRAME_COLUMNS, decode_images
+    from training.data import TRAINING_FRAME_COLUMNS, decode_images
 
     store = ArtifactStore(project / "artifacts")
     frames = _newest_per_unit(store, "decode")
@@ -73,7 +73,7 @@ def bench_training_load(project: Path, repeat: int) -> None:
         for _ in range(repeat):
             t0 = time.perf_counter()
             for e in frames[scene]:
-                decode_images(e.read(FRAME_COLUMNS).column("image").to_pylist(), (32, 32))
+                decode_images(e.read(TRAINING_FRAME_COLUMNS).column("image").to_pylist(), (32, 32))
             for e in ball.get(scene, []):
                 e.read(["recording", "trajectory", "frame", "ball"])
             best = min(best, time.perf_counter() - t0)

@@ -37,7 +37,8 @@ CHUNKS_SIZE = 1000
 DATA_PATH = "data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet"
 VIDEO_PATH = "videos/{video_key}/chunk-{chunk_index:03d}/file-{file_index:03d}.mp4"
 CAMERA_KEY = "observation.images.front"
-FRAME_COLUMNS = ["scene", "recording", "trajectory", "frame", "timestamp_ns", "image", "width", "height", "x", "y", "yaw"]
+#: the columns of a decode entry that the export reads
+EXPORTED_FRAME_COLUMNS = ["scene", "recording", "trajectory", "frame", "timestamp_ns", "image", "width", "height", "x", "y", "yaw"]
 
 
 def relative_waypoints(x: np.ndarray, y: np.ndarray, yaw: np.ndarray, k: int) -> np.ndarray:
@@ -81,7 +82,7 @@ def write_lerobot(entries: SceneEntries, out: Path, waypoints: int = 1) -> dict[
     """Write the dataset; returns its info.json."""
     import datasets
 
-    frames = pa.concat_tables([e.read(FRAME_COLUMNS) for e in require_frames(entries)])
+    frames = pa.concat_tables([e.read(EXPORTED_FRAME_COLUMNS) for e in require_frames(entries)])
     if frames.num_rows == 0:
         raise StageError(f"scene {entries.scene}: the current decode entries hold no frames; nothing to export")
     sizes = set(zip(frames.column("height").to_pylist(), frames.column("width").to_pylist()))

@@ -22,7 +22,7 @@ import pytest
 
 from sim.config import SimConfig
 from sim.generate import GENERATION_REPORT, generate_dataset
-from stages.decode.split import assign_splits, content_key
+from stages.decode.split import assign_splits, frames_digest
 from tests.fixtures.decode_run import decode
 
 SMALL = SimConfig(image_width=64, image_height=48, recordings_per_scene=1, trajectories_per_scene=5, leg_min_s=3.0, leg_max_s=6.0, workers=1)
@@ -133,20 +133,20 @@ def test_split_follows_content_not_incidental_bytes(tmp_path: Path) -> None:
     assert shorter.report.info["split_key"] != ref.report.info["split_key"]
 
 
-def test_content_key_moves_with_every_content_column_and_draws_another_split() -> None:
+def test_frames_digest_moves_with_every_content_column_and_draws_another_split() -> None:
     rng = np.random.default_rng(0)
     t = np.cumsum(rng.integers(200_000_000, 300_000_000, size=400)).astype(np.int64)
     traj = np.repeat(np.arange(50), 8)
     x, y = rng.normal(size=400), rng.normal(size=400)
-    key = content_key(t, traj, x, y)
-    assert key == content_key(t.copy(), traj.copy(), x.copy(), y.copy())
+    key = frames_digest(t, traj, x, y)
+    assert key == frames_digest(t.copy(), traj.copy(), x.copy(), y.copy())
     # a last-bit difference in a position (another libm) keeps the key
-    assert key == content_key(t, traj, np.nextafter(x, np.inf), y)
+    assert key == frames_digest(t, traj, np.nextafter(x, np.inf), y)
     moved = [
-        content_key(t + 1, traj, x, y),
-        content_key(t, np.repeat(np.arange(40), 10), x, y),
-        content_key(t, traj, x + 0.01, y),
-        content_key(t, traj, x, y - 0.01),
+        frames_digest(t + 1, traj, x, y),
+        frames_digest(t, np.repeat(np.arange(40), 10), x, y),
+        frames_digest(t, traj, x + 0.01, y),
+        frames_digest(t, traj, x, y - 0.01),
     ]
     assert len({key, *moved}) == 1 + len(moved)
     base = assign_splits(50, 0.6, 0, key)

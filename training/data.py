@@ -27,7 +27,8 @@ from policies.nomad.batch import NomadBatch
 from policies.nomad.config import NomadConfig
 from training.samples import SceneFrames, build_anchors, resolve_spacing
 
-FRAME_COLUMNS = ["recording", "trajectory", "frame", "image", "x", "y", "yaw", "split"]
+#: the columns of a decode entry that training reads
+TRAINING_FRAME_COLUMNS = ["recording", "trajectory", "frame", "image", "x", "y", "yaw", "split"]
 
 
 class MissingArtifactsError(HyperdcmError):
@@ -111,7 +112,7 @@ def load_scene(
     """The scene's frames (images decoded and resized) and, if asked, a float64 (N, D) embedding per frame."""
     from schemas.embeddings import vectors
 
-    tables = [e.read(FRAME_COLUMNS) for e in inputs.frames]
+    tables = [e.read(TRAINING_FRAME_COLUMNS) for e in inputs.frames]
     cols: dict[str, list[np.ndarray]] = {k: [] for k in ("traj", "frame", "x", "y", "yaw", "train", "recording")}
     jpegs: list[bytes] = []
     keys: list[tuple[str, int, int]] = []  # (recording, trajectory, frame) of every row, for the embedding join

@@ -40,7 +40,7 @@ import numpy as np
 
 from pipeline.stage import StageReport
 from stages.decode.messages import wrap_angle
-from stages.decode.split import assign_splits, content_key, ratio_fraction
+from stages.decode.split import assign_splits, frames_digest, ratio_fraction
 
 FORWARD_EPS_M = 1e-5  # NoMaD's threshold for "moved backwards"
 
@@ -416,7 +416,7 @@ def plan_frames(
     traj = segment_trajectories(traj, segment_frames, min_segment_frames, ratio_fraction(split_train_ratio).denominator, report)
     sel = np.flatnonzero(traj >= 0)
     n_traj = int(traj.max()) + 1 if len(sel) else 0
-    split_key = content_key(kept.t_ns[sel], traj[sel], pose_xyz[sel, 0], pose_xyz[sel, 1])
+    split_key = frames_digest(kept.t_ns[sel], traj[sel], pose_xyz[sel, 0], pose_xyz[sel, 1])
     report.info["split_key"] = split_key
     return FramePlan(
         key=kept.key[sel],

@@ -11,7 +11,7 @@ Scheme (exact for any prefix that ends on a block boundary):
   fractional part, so short recordings are unbiased on average instead of
   all landing in train.
 * The random stream of block ``b`` is seeded by ``(split_seed, content,
-  b)``, where ``content`` (:func:`content_key`) is a digest of what the
+  b)``, where ``content`` (:func:`frames_digest`) is a digest of what the
   recording holds: its kept frames' timestamps and positions and the
   trajectory each belongs to. Bytes that carry no content (a writer's name in the
   header, an extra metadata record, another chunk compression) leave the
@@ -35,7 +35,7 @@ def ratio_fraction(ratio: float) -> Fraction:
     return Fraction(ratio).limit_denominator(MAX_BLOCK)
 
 
-def content_key(t_ns: np.ndarray, trajectory: np.ndarray, x: np.ndarray, y: np.ndarray) -> str:
+def frames_digest(t_ns: np.ndarray, trajectory: np.ndarray, x: np.ndarray, y: np.ndarray) -> str:
     """16 hex digits from the kept frames' timestamps, trajectory ids and positions.
 
     Positions enter at 0.1 mm (formats without timestamps, such as processed
@@ -59,7 +59,7 @@ def recording_seed(recording: str) -> int:
 def assign_splits(n_trajectories: int, ratio: float, seed: int, recording: str) -> np.ndarray:
     """Boolean array, True = train, for trajectories ``0..n-1`` of one recording.
 
-    ``recording`` keys the recording's random stream: its :func:`content_key`.
+    ``recording`` keys the recording's random stream: its :func:`frames_digest`.
     """
     frac = ratio_fraction(ratio)
     k, block = frac.numerator, frac.denominator
