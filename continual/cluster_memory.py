@@ -1,4 +1,4 @@
-"""The dynamic cluster memory of HyperDCM (the paper, section III-C/D), with an exact total budget.
+"""The HyperDCM paper's dynamic cluster memory (its memory scheduling, update and replay), with an exact total budget.
 
 At most ``max_clusters`` (C) clusters sharing a total ``budget`` of B items
 (default C x M, M = ``capacity``, the paper's per-cluster capacity); an item is
@@ -58,7 +58,7 @@ from typing import Any, Literal
 
 import numpy as np
 
-from training.samples import SAMPLE_DTYPE, samples_from_state, samples_to_state
+from training.sample_records import SAMPLE_DTYPE, samples_from_state, samples_to_state
 
 Geometry = Literal["poincare", "euclidean"]
 Refresh = Literal["item", "batch"]
