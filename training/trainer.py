@@ -181,6 +181,39 @@ class HookTimes:
     step_seconds: float = 0.0
     per_stage: list[dict[str, float]] = field(default_factory=list)
 
+    @property
+    def hook_seconds(self) -> float:
+        return self.replay_draw + self.after_step
+
+    def stage_row(self, stage: int) -> dict[str, float]:
+        return {"stage": stage + 1, "steps": self.steps, "step_seconds": self.step_seconds, "replay_draw": self.replay_draw, "after_step": self.after_step}
+
+
+class _Timer:
+    """Adds the wall time of a ``with`` block to the float attribute ``name`` of ``target``."""
+
+    def __init__(self, target: Any, name: str) -> None:
+        self.target, self.name = target, name
+
+    def __enter__(self) -> None:
+        self.t0 = time.perf_counter()
+
+    def __exit__(self, *exc: object) -> None:
+        setattr(self.target, self.name, getattr(self.target, self.name) + time.perf_counter() - self.t0)
+
+
+@dataclass(frozen=True)
+class _StagePlan:
+    """What every step of a stage shares."""
+
+    stage: int
+    ctx: TrainContext
+    train_scenes: list[int]
+    epochs: int
+    steps_per_epoch: int
+    n_replay: int  # replayed samples appended to each batch
+    scheduler: Any  # the stage's LR schedule (diffusers' cosine with warm-up, a LambdaLR)
+
 
 def memory_occupancy(summary: dict[str, Any] | None) -> dict[str, Any]:
     """The results columns of a memory summary: items held, budget, samples offered, items per cluster."""
@@ -363,122 +396,133 @@ class SequentialTrainer:
         return get_cosine_schedule_with_warmup(self.optimizer, num_warmup_steps=warmup_steps, num_training_steps=total_steps)
 
     def _train_stage(self, stage: int, pos: Position, resume_scheduler: dict[str, Any] | None) -> None:
-        cfg, tc = self.cfg, self.train_cfg
+        plan = self._plan_stage(stage, resume_scheduler)
+        if resume_scheduler is None:
+            pos.epoch, pos.stage_steps, pos.stage_seconds, pos.hook_seconds, pos.epoch_losses = 0, 0, 0.0, 0.0, []
+            with _Timer(pos, "stage_seconds"):
+                if self.dist.is_main:
+                    self.method.begin_scene(plan.ctx)
+        times = HookTimes()
+        hook_base = pos.hook_seconds  # hook time before a resume
+        for epoch in range(pos.epoch, plan.epochs):
+            with _Timer(pos, "stage_seconds"):
+                sums = self._train_epoch(plan, epoch, pos, times)
+            pos.epoch = epoch + 1
+            pos.hook_seconds = times.hook_seconds + hook_base
+            pos.epoch_losses.append({k: v / max(plan.steps_per_epoch, 1) for k, v in sums.items()})
+            self._epoch_done(plan, epoch, pos)
+        with _Timer(pos, "stage_seconds"):
+            if self.dist.is_main:
+                self.method.end_scene(plan.ctx)
+            self._share_method_state(plan.ctx)
+        pos.stage_done = True
+        self.hook_times.per_stage.append(times.stage_row(stage))
+        if self.dist.is_main:
+            save_checkpoint(self.run_dir.checkpoints, self._payload(pos, None), stage_name=self.scene_names[stage])
+
+    def _plan_stage(self, stage: int, resume_scheduler: dict[str, Any] | None) -> _StagePlan:
+        """The stage's scenes, step counts and LR schedule (restored mid-stage from ``resume_scheduler``)."""
         ctx = self.context(stage)
         train_scenes = self.method.training_scenes(ctx)
         self._ensure_scenes(max(train_scenes))
         n_samples = sum(len(self.scenes[i].anchors["train"]) for i in train_scenes)  # type: ignore[index]
-        b = cfg.batch_size
+        b = self.cfg.batch_size
         steps_per_epoch = math.ceil(n_samples / b)
-        epochs = tc.epochs_per_scene
-        scheduler = self._scheduler(epochs * steps_per_epoch, round(cfg.warmup_epochs * steps_per_epoch))
-        n_replay = round(self.method_cfg.replay_ratio * b) if self.method.uses_replay else 0
-        main = self.dist.is_main  # rank 0, or the only process: method hooks, EMA, checkpoints
+        epochs = self.train_cfg.epochs_per_scene
+        scheduler = self._scheduler(epochs * steps_per_epoch, round(self.cfg.warmup_epochs * steps_per_epoch))
         if resume_scheduler is not None:
             # a new LambdaLR has just set the groups' lr to its step-0 value; the saved state only
             # restores the scheduler's counters, so put the lr of the next step back explicitly
             scheduler.load_state_dict(resume_scheduler)
             for group, lr in zip(self.optimizer.param_groups, scheduler.get_last_lr()):
                 group["lr"] = lr
-        else:
-            pos.epoch, pos.stage_steps, pos.stage_seconds, pos.hook_seconds, pos.epoch_losses = 0, 0, 0.0, 0.0, []
-            t0 = time.perf_counter()
+        n_replay = round(self.method_cfg.replay_ratio * b) if self.method.uses_replay else 0
+        return _StagePlan(stage, ctx, train_scenes, epochs, steps_per_epoch, n_replay, scheduler)
+
+    def _train_epoch(self, plan: _StagePlan, epoch: int, pos: Position, times: HookTimes) -> dict[str, float]:
+        """One epoch's steps on freshly drawn samples; the summed losses (averaged over ranks when data-parallel)."""
+        stage, b = plan.stage, self.cfg.batch_size
+        torch.manual_seed(derive_seed(self.seed, stage, epoch, _S_TORCH))
+        self.generator.manual_seed(derive_seed(self.seed, stage, epoch, _S_NOISE))
+        parts = [draw_train_samples(self.scenes[i], self.cfg, np.random.default_rng([self.seed, stage, epoch, _S_GOALS, i])) for i in plan.train_scenes]
+        samples = np.concatenate(parts) if parts else np.zeros(0, SAMPLE_DTYPE)
+        order = np.random.default_rng([self.seed, stage, epoch, _S_PERM]).permutation(len(samples))
+        mask_rng = np.random.default_rng([self.seed, stage, epoch, _S_MASK])
+        sums = {"loss": 0.0, "diffusion": 0.0, "extra": 0.0}
+        for k in range(plan.steps_per_epoch):
+            with _Timer(times, "step_seconds"):
+                losses = self._step(plan, epoch, samples[order[k * b : (k + 1) * b]], mask_rng, pos, times)
+            times.steps += 1
+            for key, value in losses.items():
+                sums[key] += value
+        if self.dist.enabled:  # each rank summed its share of the loss; their mean is the batch loss
+            sums = dict(zip(sums, self.dist.mean(list(sums.values()))))
+        return sums
+
+    def _step(self, plan: _StagePlan, epoch: int, current: np.ndarray, mask_rng: np.random.Generator, pos: Position, times: HookTimes) -> dict[str, float]:
+        """One optimizer step on ``current`` plus the method's replay; its losses as floats."""
+        cfg, ctx, main = self.cfg, plan.ctx, self.dist.is_main  # rank 0, or the only process: method hooks, EMA
+        replay = None
+        if plan.n_replay:
+            with _Timer(times, "replay_draw"):
+                drawn = self.method.replay_draw(plan.n_replay, ctx) if main else None
+                replay = self.dist.broadcast_samples(drawn, SAMPLE_DTYPE)
+        batch_samples = current if replay is None or len(replay) == 0 else np.concatenate([current, replay])
+        goal_mask = mask_rng.random(len(batch_samples)) < cfg.goal_mask_prob
+        rows, shard = self.dist.shard_batch(batch_samples, goal_mask)
+        self.trace.record(plan.stage, epoch, pos.global_step, batch_samples, shard, replay)
+        batch = self.assembler.assemble(batch_samples[rows], goal_mask[rows])
+        out = self.diffusion.loss(self.train_model, batch, self.generator, shard)
+        extra = self.method.extra_loss(out, batch, ctx)
+        loss = out.total if extra is None else out.total + extra
+        self.optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        if main:  # before clipping: SI separates the task gradient from the penalty's exactly
+            self.method.before_optimizer_step(ctx)
+        if cfg.grad_clip_norm is not None:
+            torch.nn.utils.clip_grad_norm_(self.model.parameters(), cfg.grad_clip_norm)
+        lr = self.optimizer.param_groups[0]["lr"]  # this step's, before the schedule moves on
+        self.optimizer.step()
+        plan.scheduler.step()
+        if main:
+            self.ema.step(self.model)
+        pos.global_step += 1
+        pos.stage_steps += 1
+        losses = {
+            "loss": float(loss.detach()),
+            "diffusion": float(out.diffusion.detach()),
+            "extra": float(extra.detach()) if extra is not None else 0.0,
+        }
+        with _Timer(times, "after_step"):
             if main:
-                self.method.begin_scene(ctx)
-            pos.stage_seconds += time.perf_counter() - t0
-        name = self.scene_names[stage]
-        hooks = HookTimes()
-        hook_base = pos.hook_seconds  # hook time before a resume
-        for epoch in range(pos.epoch, epochs):
-            t_epoch = time.perf_counter()
-            torch.manual_seed(derive_seed(self.seed, stage, epoch, _S_TORCH))
-            self.generator.manual_seed(derive_seed(self.seed, stage, epoch, _S_NOISE))
-            parts = [draw_train_samples(self.scenes[i], cfg, np.random.default_rng([self.seed, stage, epoch, _S_GOALS, i])) for i in train_scenes]
-            samples = np.concatenate(parts) if parts else np.zeros(0, SAMPLE_DTYPE)
-            order = np.random.default_rng([self.seed, stage, epoch, _S_PERM]).permutation(len(samples))
-            mask_rng = np.random.default_rng([self.seed, stage, epoch, _S_MASK])
-            sums = {"loss": 0.0, "diffusion": 0.0, "extra": 0.0}
-            for k in range(steps_per_epoch):
-                t_step = time.perf_counter()
-                current = samples[order[k * b : (k + 1) * b]]
-                replay = None
-                if n_replay:
-                    t = time.perf_counter()
-                    drawn = self.method.replay_draw(n_replay, ctx) if main else None
-                    replay = self.dist.broadcast_samples(drawn, SAMPLE_DTYPE)
-                    hooks.replay_draw += time.perf_counter() - t
-                batch_samples = current if replay is None or len(replay) == 0 else np.concatenate([current, replay])
-                goal_mask = mask_rng.random(len(batch_samples)) < cfg.goal_mask_prob
-                rows, shard = self.dist.shard_batch(batch_samples, goal_mask)
-                self.trace.record(stage, epoch, pos.global_step, batch_samples, shard, replay)
-                batch = self.assembler.assemble(batch_samples[rows], goal_mask[rows])
-                out = self.diffusion.loss(self.train_model, batch, self.generator, shard)
-                extra = self.method.extra_loss(out, batch, ctx)
-                loss = out.total if extra is None else out.total + extra
-                self.optimizer.zero_grad(set_to_none=True)
-                loss.backward()
-                if main:  # before clipping: SI separates the task gradient from the penalty's exactly
-                    self.method.before_optimizer_step(ctx)
-                if cfg.grad_clip_norm is not None:
-                    torch.nn.utils.clip_grad_norm_(self.model.parameters(), cfg.grad_clip_norm)
-                lr = self.optimizer.param_groups[0]["lr"]  # this step's, before the schedule moves on
-                self.optimizer.step()
-                scheduler.step()
-                if main:
-                    self.ema.step(self.model)
-                pos.global_step += 1
-                pos.stage_steps += 1
-                t = time.perf_counter()
-                if main:
-                    self.method.after_optimizer_step(
-                        StepInfo(current, replay, epoch, epoch == 0, pos.global_step, float(loss.detach())), ctx
-                    )
-                hooks.after_step += time.perf_counter() - t
-                hooks.steps += 1
-                hooks.step_seconds += time.perf_counter() - t_step
-                sums["loss"] += float(loss.detach())
-                sums["diffusion"] += float(out.diffusion.detach())
-                sums["extra"] += float(extra.detach()) if extra is not None else 0.0
-                if self.tracker is not None and main and pos.global_step % self.log_every_steps == 0:
-                    self.tracker.log_metrics(
-                        {
-                            "train/loss": float(loss.detach()),
-                            "train/diffusion_loss": float(out.diffusion.detach()),
-                            "train/extra_loss": float(extra.detach()) if extra is not None else 0.0,
-                            "train/lr": lr,
-                            "train/replay_fraction": (0 if replay is None else len(replay)) / max(len(batch_samples), 1),
-                        },
-                        pos.global_step,
-                    )
-            if self.dist.enabled:  # each rank summed its share of the loss; their mean is the batch loss
-                sums = dict(zip(sums, self.dist.mean(list(sums.values()))))
-            pos.epoch = epoch + 1
-            pos.stage_seconds += time.perf_counter() - t_epoch
-            pos.hook_seconds = hooks.replay_draw + hooks.after_step + hook_base
-            pos.epoch_losses.append({k: v / max(steps_per_epoch, 1) for k, v in sums.items()})
-            if self.tracker is not None and main:
-                self._track_epoch(stage, epoch, pos)
-            self.log(
-                f"[{self.spec.method}] stage {stage + 1}/{len(self.scene_names)} ({name}) epoch {epoch + 1}/{epochs} "
-                f"loss {pos.epoch_losses[-1]['loss']:.4f} steps {pos.stage_steps} {pos.stage_seconds:.1f}s"
+                self.method.after_optimizer_step(StepInfo(current, replay, epoch, epoch == 0, pos.global_step, losses["loss"]), ctx)
+        if self.tracker is not None and main and pos.global_step % self.log_every_steps == 0:
+            replay_fraction = (0 if replay is None else len(replay)) / max(len(batch_samples), 1)
+            self.tracker.log_metrics(
+                {
+                    "train/loss": losses["loss"],
+                    "train/diffusion_loss": losses["diffusion"],
+                    "train/extra_loss": losses["extra"],
+                    "train/lr": lr,
+                    "train/replay_fraction": replay_fraction,
+                },
+                pos.global_step,
             )
-            self.on_epoch(
-                EpochDone(stage, epoch + 1, epochs, len(train_scenes), pos.stage_steps, pos.stage_seconds)
-            )
-            every = tc.checkpoint_every_epochs
-            if main and every and pos.epoch < epochs and pos.epoch % every == 0:
-                save_checkpoint(self.run_dir.checkpoints, self._payload(pos, scheduler))
-        t0 = time.perf_counter()
-        if main:
-            self.method.end_scene(ctx)
-        self._share_method_state(ctx)
-        pos.stage_seconds += time.perf_counter() - t0
-        pos.stage_done = True
-        self.hook_times.per_stage.append(
-            {"stage": stage + 1, "steps": hooks.steps, "step_seconds": hooks.step_seconds, "replay_draw": hooks.replay_draw, "after_step": hooks.after_step}
+        return losses
+
+    def _epoch_done(self, plan: _StagePlan, epoch: int, pos: Position) -> None:
+        """After an epoch: loggers, the log line, ``on_epoch``, and the periodic checkpoint."""
+        main = self.dist.is_main
+        if self.tracker is not None and main:
+            self._track_epoch(plan.stage, epoch, pos)
+        self.log(
+            f"[{self.spec.method}] stage {plan.stage + 1}/{len(self.scene_names)} ({self.scene_names[plan.stage]}) epoch {epoch + 1}/{plan.epochs} "
+            f"loss {pos.epoch_losses[-1]['loss']:.4f} steps {pos.stage_steps} {pos.stage_seconds:.1f}s"
         )
-        if main:
-            save_checkpoint(self.run_dir.checkpoints, self._payload(pos, None), stage_name=name)
+        self.on_epoch(EpochDone(plan.stage, epoch + 1, plan.epochs, len(plan.train_scenes), pos.stage_steps, pos.stage_seconds))
+        every = self.train_cfg.checkpoint_every_epochs
+        if main and every and pos.epoch < plan.epochs and pos.epoch % every == 0:
+            save_checkpoint(self.run_dir.checkpoints, self._payload(pos, plan.scheduler))
 
     # ---- experiment logging ------------------------------------------------------------
     def _track_epoch(self, stage: int, epoch: int, pos: Position) -> None:
