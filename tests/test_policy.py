@@ -211,6 +211,32 @@ def test_ema_uses_nomads_power_schedule_on_the_new_diffusers_api() -> None:
     assert other.steps == 2 and float(other.averaged(lin).weight.detach()) == pytest.approx(d + (1 - d) * 3.0)
 
 
+
+def test_ema_lerp_update_gives_diffusers_weights() -> None:
+    """EmaWeights.step's foreach lerp against diffusers' EMAModel.step, warm-up included (bit-identical on x86)."""
+    from diffusers.training_utils import EMAModel
+
+    torch.manual_seed(0)
+    net = torch.nn.Sequential(torch.nn.Linear(7, 13), torch.nn.GELU(), torch.nn.Linear(13, 3))  # odd sizes: vector tails
+    ref = EMAModel(net.parameters(), decay=0.9999, min_decay=0.0, update_after_step=0, use_ema_warmup=True, inv_gamma=1.0, power=0.75, foreach=True)
+    ema = EmaWeights(net, power=0.75, max_decay=0.9999)
+    for _ in range(40):
+        with torch.no_grad():
+            for p in net.parameters():
+                p.add_(torch.randn_like(p))
+        ref.step(net.parameters())
+        ema.step(net)
+        assert ema.steps == ref.optimization_step and ema.ema.cur_decay_value == ref.cur_decay_value
+        for a, b in zip(ref.shadow_params, ema.ema.shadow_params):
+            assert float((a - b).abs().max()) <= 1e-6
+    net[0].bias.requires_grad_(False)  # frozen parameters: diffusers' path, which copies them
+    ref.step(net.parameters())
+    ema.step(net)
+    torch.testing.assert_close(ema.ema.shadow_params[1], net[0].bias, rtol=0, atol=0)
+    for a, b in zip(ref.shadow_params, ema.ema.shadow_params):
+        assert float((a - b).abs().max()) <= 1e-6
+
+
 # ---- presets ------------------------------------------------------------------------------------
 def test_paper_preset_has_nomads_sizes() -> None:
     cfg = preset("paper")

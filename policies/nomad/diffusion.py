@@ -14,7 +14,12 @@ NoMaD's 1 - (1 + step)^-0.75. :class:`EmaWeights` therefore passes
 ``copy_to``, and checkpoints through ``state_dict`` (which includes the step
 count the decay depends on). ``foreach=True`` updates all tensors in one
 fused call; the per-parameter path re-checks for DeepSpeed on every tensor,
-which on a small CPU model costs more than the averaging itself.
+which on a small CPU model costs more than the averaging itself. Once the
+averaging weight 1 - decay is below 0.5 (from the third step on),
+:meth:`EmaWeights.step` does diffusers' update s - w (s - p) as one
+``torch._foreach_lerp_`` (s + w (p - s)): the same fused multiply-add, so the
+same bits, without diffusers' temporary copy of every weight (a fifth of the
+cost of the update it replaces on the cpu preset; see benchmarks/bench_train.py).
 """
 
 from __future__ import annotations
@@ -204,6 +209,8 @@ class EmaWeights:
             power=power,
             foreach=True,
         )
+        self._module: nn.Module | None = None
+        self._params: list[nn.Parameter] = []
 
     @property
     def steps(self) -> int:
@@ -213,7 +220,20 @@ class EmaWeights:
         return float(self.ema.get_decay(step))
 
     def step(self, module: nn.Module) -> None:
-        self.ema.step(module.parameters())
+        ema = self.ema
+        if module is not self._module:  # walking the module tree costs as much as the update itself
+            self._module, self._params = module, list(module.parameters())
+        params = self._params
+        decay = ema.get_decay(ema.optimization_step + 1)
+        weight = 1.0 - decay
+        # lerp computes weights >= 0.5 as p - (1 - w)(p - s), which rounds differently
+        if weight >= 0.5 or not all(p.requires_grad for p in params):
+            ema.step(params)
+            return
+        ema.optimization_step += 1
+        ema.cur_decay_value = decay
+        with torch.no_grad():
+            torch._foreach_lerp_(ema.shadow_params, params, weight)
 
     def averaged(self, module: nn.Module) -> nn.Module:
         """A copy of ``module`` holding the averaged weights, in eval mode."""
