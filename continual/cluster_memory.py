@@ -38,7 +38,14 @@ a sample reference plus its embedding (no pixels). For each new embedding x:
    (:meth:`hyperbolic.PoincareBall.karcher_mean`, float64) with a small fixed
    number of iterations (``karcher_iters``; the paper: "a small fixed number
    of Riemannian gradient steps within the affected cluster"), or the
-   arithmetic mean for ``euclidean``. A rejected x changes nothing.
+   arithmetic mean for ``euclidean``. A rejected x changes nothing. The
+   clusters a batch changed iterate together, in one
+   :meth:`hyperbolic.PoincareBall.karcher_means_array` call. Starting from
+   the previous centre instead of the Euclidean mean does not pay: on the
+   demo's streams Lou's iteration then needs 7.6 iterations on average to
+   move less than 1e-8 (the Euclidean mean: 5 iterations leave a median
+   1e-8 from the converged mean), since a batch's replacements move a centre
+   by about 1e-2 and the iteration gains about a digit per step.
 
 Replay draws n items uniformly without replacement from the union of all
 clusters. Everything is float64 NumPy except the two hyperbolic calls,
@@ -119,18 +126,29 @@ class ClusterMemory:
 
     # ---- geometry ----------------------------------------------------------------
     def structural_distance(self, points: np.ndarray, centre: np.ndarray) -> np.ndarray:
-        """d_S of each row of ``points`` (N, D) to ``centre`` (D,): d_H in the ball, else L2."""
+        """d_S of each row of ``points`` (N, D) to ``centre`` (D,), or to the matching row of ``centre`` (N, D): d_H in the ball, else L2."""
+        centre = centre.reshape(-1, points.shape[1])
         if self._ball is not None:
-            return self._ball.dist_array(points, centre[None, :])
-        return np.linalg.norm(points - centre[None, :], axis=-1)
+            return self._ball.dist_array(points, centre)
+        return np.linalg.norm(points - centre, axis=-1)
 
     def centre_of(self, points: np.ndarray) -> np.ndarray:
         """Karcher mean (poincare, ``karcher_iters`` Lou iterations) or arithmetic mean (euclidean)."""
-        if len(points) == 1:
-            return points[0].copy()
-        if self._ball is not None:
-            return self._ball.karcher_mean_array(points, max_iter=self.karcher_iters)[0]
-        return points.mean(axis=0)
+        return self.centres_of(points, np.array([len(points)]))[0]
+
+    def centres_of(self, points: np.ndarray, sizes: np.ndarray) -> np.ndarray:
+        """:meth:`centre_of` of each group of consecutive rows of ``points``, ``sizes`` (G,) rows each."""
+        starts = np.cumsum(sizes) - sizes
+        if self._ball is None:
+            return np.stack([points[a : a + n].mean(axis=0) for a, n in zip(starts, sizes)])
+        out = points[starts].copy()  # a lone member is its own centre, exactly
+        several = np.flatnonzero(sizes > 1)
+        if len(several) == len(sizes):
+            out = self._ball.karcher_means_array(points, sizes, max_iter=self.karcher_iters)[0]
+        elif len(several):
+            rows = np.concatenate([np.arange(starts[g], starts[g] + sizes[g]) for g in several])
+            out[several] = self._ball.karcher_means_array(points[rows], sizes[several], max_iter=self.karcher_iters)[0]
+        return out
 
     # ---- insertion -------------------------------------------------------------------
     def _allocate(self, dim: int) -> None:
@@ -148,11 +166,15 @@ class ClusterMemory:
             raise ValueError("embedding lies on or outside the Poincare ball; project it first")
         return x
 
-    def _refresh(self, k: int) -> None:
-        n = int(self.sizes[k])
-        members = self.emb[k, :n]
-        self.centres[k] = self.centre_of(members)
-        self.centre_dist[k, :n] = self.structural_distance(members, self.centres[k])
+    def _refresh(self, clusters: list[int]) -> None:
+        """New centres and cached distances of ``clusters``, all in one call (see :meth:`centres_of`)."""
+        sizes = self.sizes[clusters]
+        members = np.concatenate([self.emb[k, :n] for k, n in zip(clusters, sizes)])
+        centres = self.centres_of(members, sizes)
+        self.centres[clusters] = centres
+        dist = self.structural_distance(members, np.repeat(centres, sizes, axis=0))
+        for k, n, start in zip(clusters, sizes, np.cumsum(sizes) - sizes):
+            self.centre_dist[k, :n] = dist[start : start + n]
 
     def nearest(self, x: np.ndarray) -> tuple[int, float]:
         """(index, Euclidean distance) of the nearest centre; (-1, inf) with no clusters."""
@@ -171,7 +193,7 @@ class ClusterMemory:
         if defer_refresh:
             self._pending.add(k)
         else:
-            self._refresh(k)
+            self._refresh([k])
 
     def _give_up_slot(self, defer_refresh: bool) -> None:
         """The fullest cluster drops its member closest to its centre (its last member fills the hole)."""
@@ -233,8 +255,8 @@ class ClusterMemory:
 
     def refresh_pending(self) -> None:
         """Recompute the centres (and cached distances) of clusters changed since the last refresh."""
-        for k in sorted(self._pending):
-            self._refresh(k)
+        if self._pending:
+            self._refresh(sorted(self._pending))
         self._pending.clear()
 
     def insert_many(self, xs: np.ndarray, refs: np.ndarray, refresh: Refresh = "batch") -> list[Insertion]:

@@ -12,9 +12,10 @@ out (HyperDCM, section III-B/C) and computes them in float64:
   dozen iterations even for spread-out or near-boundary points.
 
 Everything returns float64 tensors. ``dist_array`` and ``karcher_mean``
-(``karcher_mean_array``) compute in NumPy float64: the cluster memory calls
-them on a few hundred points per training step, where torch's per-operation
-overhead was most of the cost (measured in ``benchmarks/bench_train.py``).
+(``karcher_mean_array``, ``karcher_means_array`` for several groups at once)
+compute in NumPy float64: the cluster memory calls them on about a thousand
+points per training step, where torch's per-operation overhead was most of
+the cost (measured in ``benchmarks/bench_train.py``).
 ``dist`` stays in torch, differentiable. Callers that store float32 should keep
 points well inside ``float32_safe_norm(c)``: geoopt clamps float32 points at
 norm (1 - 4e-3)/sqrt(c), where every distance saturates near 6.2/sqrt(c).
@@ -125,30 +126,59 @@ class PoincareBall:
         x = _a64(x)
         if x.ndim != 2 or x.shape[0] == 0:
             raise ValueError(f"karcher_mean needs a non-empty (N, D) array, got shape {tuple(x.shape)}")
+        means, iterations = self.karcher_means_array(x, [x.shape[0]], weights, max_iter, tol)
+        return means[0], int(iterations[0])
+
+    def karcher_means_array(
+        self, x: Any, sizes: Any, weights: Any | None = None, max_iter: int = 200, tol: float = 1e-12
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """The Karcher means of groups of consecutive rows of ``x`` (N, D): (G, D) means, (G,) iterations used.
+
+        ``sizes`` (G,) are the groups' row counts, each >= 1, summing to N. All groups
+        iterate together, each until its own step is below ``tol``: the cluster memory
+        refreshes several clusters per training step, and the per-group NumPy calls
+        cost more than the arithmetic (see benchmarks/bench_train.py).
+        """
+        x = _a64(x)
+        sizes = np.asarray(sizes, dtype=np.int64)
+        if x.ndim != 2 or x.shape[0] == 0 or sizes.ndim != 1 or bool((sizes < 1).any()) or int(sizes.sum()) != x.shape[0]:
+            raise ValueError(f"karcher_means needs a non-empty (N, D) array and group sizes >= 1 summing to N, got {tuple(x.shape)} and {sizes.tolist()}")
         w = np.ones(x.shape[0]) if weights is None else _a64(weights)
-        if w.shape != (x.shape[0],) or bool((w < 0).any()) or not float(w.sum()) > 0:
-            raise ValueError("weights must be (N,), non-negative, with a positive sum")
+        starts = np.cumsum(sizes) - sizes
+        if w.shape != (x.shape[0],) or bool((w < 0).any()) or not bool((np.add.reduceat(w, starts) > 0).all()):
+            raise ValueError("weights must be (N,), non-negative, with a positive sum in every group")
         sc = math.sqrt(self.c)
-        p = x * sc  # points of the unit ball
+        p = x * sc if sc != 1.0 else x  # points of the unit ball
         p_sq = (p**2).sum(-1)
         if bool((p_sq >= 1.0).any()):
             raise ValueError("karcher_mean: a point lies on or outside the ball's boundary")
-        mu = (w[:, None] * p).sum(0) / w.sum()  # Euclidean mean: inside the ball, a good start
-        it = 0
+        spans = [slice(a, a + n) for a, n in zip(starts.tolist(), sizes.tolist())]
+        mu = np.stack([w[g] @ p[g] for g in spans]) / np.add.reduceat(w, starts)[:, None]  # Euclidean means: inside the ball, a good start
+        w_in = w / (1.0 - p_sq)  # the part of Lou's weight that does not move with mu
+        lift = 1.0 + p_sq
+        pm = np.empty(x.shape[0])
+        iterations = np.zeros(len(sizes), dtype=np.int64)
+        active = np.ones(len(sizes), dtype=bool)
         for it in range(1, max_iter + 1):
-            mu_sq = float(mu @ mu)
-            y = ((p - mu) ** 2).sum(-1) / ((1.0 - p_sq) * (1.0 - mu_sq))
-            alpha = w * _lou_g(y) / (1.0 - p_sq)
-            a, b, cc = alpha.sum(), alpha @ p, alpha @ p_sq
-            s = a + cc
+            for g, m in zip(spans, mu):
+                pm[g] = p[g] @ m
+            mu_sq = np.repeat((mu**2).sum(-1), sizes)
+            # |p - mu|^2 expanded: a matrix-vector product instead of an (N, D) difference; its rounding
+            # moves the mean by ~1e-16
+            y = np.maximum(p_sq - 2.0 * pm + mu_sq, 0.0) / ((1.0 - p_sq) * (1.0 - mu_sq))
+            alpha = w_in * _lou_g(y)
+            b = np.stack([alpha[g] @ p[g] for g in spans])
+            s = np.add.reduceat(alpha * lift, starts)
             # Lou et al. (2020), Frechet mean in the ball: mu = (s - sqrt(s^2 - 4|b|^2)) / (2|b|^2) * b,
             # written as 2 b / (s + sqrt(s^2 - 4|b|^2)) so that |b| -> 0 stays exact.
-            new = 2.0 * b / (s + math.sqrt(max(s * s - 4.0 * float(b @ b), 0.0)))
-            step = float(np.linalg.norm(new - mu))
-            mu = new
-            if step < tol:
+            new = 2.0 * b / (s + np.sqrt(np.maximum(s * s - 4.0 * (b**2).sum(-1), 0.0)))[:, None]
+            step = np.linalg.norm(new - mu, axis=-1)
+            mu[active] = new[active]
+            iterations[active] = it
+            active &= ~(step < tol)
+            if not active.any():
                 break
-        return mu / sc, it
+        return mu / sc, iterations
 
     def karcher_objective(self, y: Any, x: Any, weights: Any | None = None) -> Tensor:
         """sum_i w_i d_H(y, x_i)^2, the quantity the Karcher mean minimises."""

@@ -269,3 +269,37 @@ def test_occupancy_is_min_offered_budget_for_uneven_streams(geometry: str) -> No
             assert len(set(anchors.tolist())) == len(anchors)
         # clusters below the fair quota hold everything they were offered that fits
         assert mem.sizes.sum() == 32
+
+
+def _lou_reference(x: np.ndarray, iters: int) -> np.ndarray:
+    """Lou et al.'s Frechet-mean iteration from the Euclidean mean, written out directly (unit ball)."""
+    p_sq = (x**2).sum(-1)
+    mu = x.mean(0)
+    for _ in range(iters):
+        y = ((x - mu) ** 2).sum(-1) / ((1 - p_sq) * (1 - mu @ mu))
+        g = np.where(y > 1e-12, 2 * np.arccosh(1 + 2 * y) / np.sqrt(np.maximum(y * y + y, 1e-300)), 4 - 8 * y / 3)
+        alpha = g / (1 - p_sq)
+        b, s = alpha @ x, alpha.sum() + alpha @ p_sq
+        mu = 2 * b / (s + math.sqrt(max(s * s - 4 * (b @ b), 0.0)))
+    return mu
+
+
+def test_batched_centre_refresh_agrees_with_each_clusters_own_karcher_mean() -> None:
+    """A demo-shaped stream (128-d ball points, C = 10, 1280 items, batches of 32): after every batch, each
+    centre is its members' 5-iteration Karcher mean to 1e-6, though all changed clusters iterate in one call."""
+    rng = np.random.default_rng(3)
+    ball = PoincareBall(1.0)
+    directions = rng.normal(size=(14, 128))
+    z = directions[rng.integers(0, 14, size=1400)] * rng.uniform(0.05, 0.2, size=(1400, 1)) + rng.normal(scale=0.03, size=(1400, 128))
+    x = ball.project(z).numpy()
+    mem = ClusterMemory(10, 128, 0.7, "poincare", karcher_iters=5)
+    worst = 0.0
+    for start in range(0, len(x), 32):
+        changed = {o.cluster for o in mem.insert_many(x[start : start + 32], refs(list(range(start, start + 32)))) if o.outcome != "rejected"}
+        for k in changed:
+            members = mem.emb[k, : mem.sizes[k]]
+            expected = members[0] if len(members) == 1 else _lou_reference(members, 5)
+            worst = max(worst, float(np.abs(mem.centres[k] - expected).max()))
+            np.testing.assert_allclose(mem.centre_dist[k, : len(members)], ball.dist_array(members, mem.centres[k][None]), rtol=0, atol=0)
+    assert mem.num_clusters == 10 and len(mem) == 1280 and mem.counts["replaced"] > 0
+    assert worst <= 1e-6, worst
