@@ -189,7 +189,8 @@ class BatchAssembler:
         Public so that closed-loop evaluation (:mod:`evaluation.learned_policy`)
         feeds camera images through exactly the transform training uses.
         """
-        return ((images.float() - self._mean) / self._std).to(self.device)
+        # in place on a fresh float copy: the same two operations, without two more batch-sized buffers
+        return images.to(torch.float32, copy=True).sub_(self._mean).div_(self._std).to(self.device)
 
     def assemble(self, samples: np.ndarray, goal_mask: np.ndarray, split: str = "train") -> NomadBatch:
         """Gather the context/goal images and labels of ``samples`` (in their order)."""
