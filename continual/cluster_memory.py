@@ -41,11 +41,11 @@ a sample reference plus its embedding (no pixels). For each new embedding x:
    arithmetic mean for ``euclidean``. A rejected x changes nothing. The
    clusters a batch changed iterate together, in one
    :meth:`hyperbolic.PoincareBall.karcher_means_array` call. Starting from
-   the previous centre instead of the Euclidean mean does not pay: on the
-   demo's streams Lou's iteration then needs 7.6 iterations on average to
-   move less than 1e-8 (the Euclidean mean: 5 iterations leave a median
-   1e-8 from the converged mean), since a batch's replacements move a centre
-   by about 1e-2 and the iteration gains about a digit per step.
+   the previous centre instead does not pay: Lou's iteration gains about a
+   digit per step and a batch's replacements move a centre by about 1e-2, so
+   on the demo's streams it then needs 7.6 iterations on average to move less
+   than 1e-8, more than the 5 from the Euclidean mean, which end a median
+   1e-8 (at most 8e-5) from the converged mean.
 
 Replay draws n items uniformly without replacement from the union of all
 clusters. Everything is float64 NumPy except the two hyperbolic calls,
