@@ -6,11 +6,13 @@ Prints three things:
    preset, method ``none``: sample drawing, batch assembly from the uint8
    caches, loss, AdamW, LR schedule, EMA, hooks, bookkeeping) against a bare
    PyTorch loop (forward, backward, AdamW step) over the same model size and
-   the same, pre-assembled batches. Rounds alternate between the two so
-   machine load affects both alike; medians are reported.
+   the same, pre-assembled batches. Rounds run the two in ABBA order so
+   machine load affects both alike; the median overhead over rounds is
+   reported with its quartiles and range.
 2. **Memory cost per step**: insertion of the current batch into the cluster
-   memory (hyp settings, real ``project`` embeddings) and the replay draw,
-   per step, against the measured step time; also the reservoir's.
+   memory (hyp settings, real ``project`` embeddings; its centre refresh
+   apart) and the replay draw, per step (median over five passes), against
+   the measured step time; also the reservoir's.
 3. **Per-stage wall time, hyp vs joint**: the trainer's ``stage_seconds`` per
    stage (runs are cached in the store: a finished run is read back, not retrained).
 
@@ -96,14 +98,21 @@ def bench_overhead(runner, scene: str, rounds: int, steps: int) -> float:
 
     bare_rates, pipe_rates, overheads = [], [], []
     for r in range(rounds):
-        bare_rates.append(bare())
-        pipe_rates.append(pipeline())
+        # ABBA order: a load change during a round weighs on both loops alike over two rounds
+        if r % 2 == 0:
+            bare_rates.append(bare())
+            pipe_rates.append(pipeline())
+        else:
+            pipe_rates.append(pipeline())
+            bare_rates.append(bare())
         overheads.append(1 - pipe_rates[-1] / bare_rates[-1])
         print(f"  round {r + 1}: bare {bare_rates[-1]:.2f} steps/s, pipeline {pipe_rates[-1]:.2f} steps/s, "
               f"overhead {100 * overheads[-1]:.1f}% (load {_load()})", flush=True)
     bm, pm = statistics.median(bare_rates), statistics.median(pipe_rates)
+    q1, _, q3 = statistics.quantiles(overheads, n=4) if len(overheads) > 1 else (overheads[0],) * 3
     print(f"cpu preset, batch {b}, 1 thread: bare loop {bm:.2f} steps/s, trainer loop {pm:.2f} steps/s, "
-          f"overhead median over rounds {100 * statistics.median(overheads):.1f}%")
+          f"overhead median over {rounds} rounds {100 * statistics.median(overheads):.1f}% "
+          f"(quartiles {100 * q1:.1f}-{100 * q3:.1f}%, range {100 * min(overheads):.1f}-{100 * max(overheads):.1f}%)")
     # where the trainer's extra time goes, measured directly
     model = NomadPolicy(cfg)
     from policies.nomad.diffusion import EmaWeights
@@ -126,6 +135,8 @@ def bench_overhead(runner, scene: str, rounds: int, steps: int) -> float:
 
 
 def bench_memory(runner, scene: str, step_seconds: float) -> None:
+    import copy
+
     import numpy as np
 
     from continual.base import ContinualConfig
@@ -150,15 +161,21 @@ def bench_memory(runner, scene: str, step_seconds: float) -> None:
     # pre-fill with 3 scenes' worth so clusters are full, as in later stages
     for rep in range(3):
         mem.insert_many(x + 0.0, samples)
-    ins, draw = [], []
-    for k in range(len(samples) // b):
-        sl = slice(k * b, (k + 1) * b)
-        t0 = time.perf_counter()
-        mem.insert_many(x[sl], samples[sl])
-        ins.append(time.perf_counter() - t0)
-        t0 = time.perf_counter()
-        mem.sample(n_replay, rng)
-        draw.append(time.perf_counter() - t0)
+    ins, refresh, draw = [], [], []
+    for _ in range(5):  # the same batches five times over, on fresh copies of the full memory: medians
+        trial = copy.deepcopy(mem)
+        for k in range(len(samples) // b):
+            sl = slice(k * b, (k + 1) * b)
+            t0 = time.perf_counter()
+            for xi, ref in zip(x[sl], samples[sl]):  # insert_many, its two parts timed apart
+                trial.insert(xi, ref, defer_refresh=True)
+            t1 = time.perf_counter()
+            trial.refresh_pending()
+            t2 = time.perf_counter()
+            trial.sample(n_replay, rng)
+            draw.append(time.perf_counter() - t2)
+            ins.append(t2 - t0)
+            refresh.append(t2 - t1)
     res = ReservoirBuffer(mcfg.memory_size, 0)
     res.add(np.concatenate([samples] * 4))
     rins, rdraw = [], []
@@ -175,7 +192,7 @@ def bench_memory(runner, scene: str, step_seconds: float) -> None:
 
     epochs = DEFAULT_EPOCHS["cpu"]
     print(f"cluster memory (C={mcfg.clusters}, M={mcfg.memory_size // mcfg.clusters}, {x.shape[1]}-d, {mcfg.karcher_iters} Karcher it.), per step of {b} + {n_replay}:")
-    print(f"  insert {i_m * ms:.2f} ms, replay draw {d_m * ms:.3f} ms; step {step_seconds * ms:.0f} ms")
+    print(f"  insert {i_m * ms:.2f} ms (of which the centre refresh {statistics.median(refresh) * ms:.2f} ms), replay draw {d_m * ms:.3f} ms; step {step_seconds * ms:.0f} ms")
     print(f"  first epoch (insert + draw): {100 * (i_m + d_m) / step_seconds:.2f}% of a step; later epochs (draw): {100 * d_m / step_seconds:.3f}%; "
           f"averaged over {epochs} epochs: {100 * (i_m / epochs + d_m) / step_seconds:.2f}%")
     print(f"reservoir: insert {statistics.median(rins) * ms:.3f} ms, draw {statistics.median(rdraw) * ms:.3f} ms per step")
@@ -200,7 +217,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--scenes", default="A,B,C,D,E")
     ap.add_argument("--epochs", type=int, default=12)
-    ap.add_argument("--rounds", type=int, default=5)
+    ap.add_argument("--rounds", type=int, default=9)
     ap.add_argument("--steps", type=int, default=100)
     ap.add_argument("--skip-stages", action="store_true")
     a = ap.parse_args()
