@@ -31,9 +31,10 @@ def demo(
     """The embedded study: simulate scenes A..E, extract, train all nine methods, evaluate, write the report."""
     from dataclasses import replace
 
+    from continual.registry import table_i_methods
     from pipeline.config import CONFIG_NAME
     from pipeline.template import project_template
-    from study.plan import TABLE_I_METHODS, demo_plan, quick_plan
+    from study.plan import demo_plan, quick_plan
     from study.runner import run_study
 
     session = ctx.obj
@@ -43,10 +44,11 @@ def demo(
     plan = plan.with_seeds(seeds)
     if methods:
         chosen = tuple(m.strip() for m in methods.split(",") if m.strip())
-        unknown = [m for m in chosen if m not in TABLE_I_METHODS]
+        rows = table_i_methods()
+        unknown = [m for m in chosen if m not in rows]
         if unknown:
-            raise ConfigError(f"--methods: unknown {', '.join(unknown)}; choose from {', '.join(TABLE_I_METHODS)}")
-        plan = replace(plan, methods=tuple(m for m in TABLE_I_METHODS if m in chosen))
+            raise ConfigError(f"--methods: unknown {', '.join(unknown)}; choose from {', '.join(rows)}")
+        plan = replace(plan, methods=tuple(m for m in rows if m in chosen))
     if online_episodes is not None:
         if online_episodes < 0:
             raise ConfigError("--online-episodes must be >= 0")

@@ -39,7 +39,7 @@ from __future__ import annotations
 
 from abc import ABC
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, ClassVar
 
 import numpy as np
 
@@ -158,17 +158,41 @@ class ContinualConfig:
         return {f: getattr(self, f) for f in fields}
 
 
-class ContinualMethod(ABC):
-    """Base class: every hook is a no-op, so a method overrides only what it changes."""
+@dataclass(frozen=True)
+class MethodSpec:
+    """What a ``--method`` is, declared once in its own module and read by the trainer, the study and the report.
 
-    #: the name users pass to --method (class attributes; HyperDCM sets them per variant)
-    name: str = ""
-    #: ContinualConfig fields the method reads
+    The registry (:mod:`continual.registry`) is the table of these; the
+    study's method lists, the report's row labels and its memory figure all
+    derive from it, so a new method is its module plus one line there.
+    """
+
+    #: the name users pass to --method (and the run id's method part)
+    id: str
+    #: its row label in the paper's Table I, verbatim; for a method the paper lacks, the label our tables give it
+    label: str
+    #: the paper's short name for it, used in running text and figure legends
+    paper_name: str
+    #: ContinualConfig fields the method reads: only these enter its run id
     config_fields: tuple[str, ...] = ()
+    #: appends replay-memory samples to each batch (capacity sweep, memory figure, replay share of a batch)
+    replays: bool = False
+    #: an upper bound, not a continual-learning method: Table I's first row, never ranked "best"
+    reference: bool = False
+
+
+class ContinualMethod(ABC):
+    """Base class: every hook is a no-op, so a method overrides only what it changes.
+
+    Subclasses set :attr:`spec`; the registry builds them as ``cls(config, seed)``.
+    """
+
+    spec: ClassVar[MethodSpec]
     #: (stage, column) of the per-frame embedding it needs, or None
     embedding: tuple[str, str] | None = None
 
-    def __init__(self, config: ContinualConfig) -> None:
+    def __init__(self, config: ContinualConfig, seed: int = 0) -> None:
+        # seed: for methods with their own random generator (memories); the others ignore it
         self.config = config
 
     # ---- structure -----------------------------------------------------------
@@ -208,9 +232,18 @@ class ContinualMethod(ABC):
         """What ``hyperdcm-pipe memory show`` prints; None for methods without memory."""
         return None
 
+    # ---- what the spec says -------------------------------------------------
+    @property
+    def name(self) -> str:
+        return self.spec.id
+
+    @property
+    def config_fields(self) -> tuple[str, ...]:
+        return self.spec.config_fields
+
     @property
     def uses_replay(self) -> bool:
-        return False
+        return self.spec.replays
 
 
 def parameters_snapshot(model: torch.nn.Module) -> list[torch.Tensor]:

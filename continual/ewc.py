@@ -19,12 +19,12 @@ from __future__ import annotations
 from collections.abc import Callable, Iterable
 from typing import TYPE_CHECKING, Any
 
-import torch
-from torch import Tensor, nn
-
-from continual.base import ContinualMethod, parameters_snapshot, to_model_device, trainable
+# torch is imported where it is used, so that the method table (continual.registry) loads without it
+from continual.base import ContinualMethod, MethodSpec, parameters_snapshot, to_model_device, trainable
 
 if TYPE_CHECKING:
+    from torch import Tensor, nn
+
     from policies.nomad.batch import NomadBatch
     from policies.nomad.diffusion import LossOutput
     from training.trainer import TrainContext
@@ -36,6 +36,8 @@ def empirical_fisher(model: nn.Module, loss_fn: Callable[[Any], Tensor], batches
     The model is put in eval mode (no dropout) while the gradients are taken
     and restored afterwards; ``.grad`` is left zeroed.
     """
+    import torch
+
     params = trainable(model)
     fisher = [torch.zeros_like(p) for p in params]
     was_training = model.training
@@ -66,10 +68,9 @@ def ewc_penalty(params: Iterable[Tensor], fisher: Iterable[Tensor], anchor: Iter
 
 
 class EWC(ContinualMethod):
-    name = "ewc"
-    config_fields = ("ewc_lambda", "ewc_gamma", "ewc_fisher_batches")
+    spec = MethodSpec("ewc", "NoMaD-CL + EWC", "EWC", ("ewc_lambda", "ewc_gamma", "ewc_fisher_batches"))
 
-    def __init__(self, config: Any) -> None:
+    def __init__(self, config: Any, seed: int = 0) -> None:
         super().__init__(config)
         self.fisher: list[Tensor] | None = None
         self.anchor: list[Tensor] | None = None

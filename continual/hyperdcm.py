@@ -1,6 +1,6 @@
 """HyperDCM and its ablations: replay from the dynamic cluster memory.
 
-One class, configured by geometry and embedding source (paper, section IV-G):
+One class, one subclass per embedding source and geometry (paper, section IV-G):
 
 ========== ================== =========== =======================================
 method     embedding           geometry    what it isolates
@@ -29,11 +29,11 @@ with (read from its entries), so distances are those of the ball the points live
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, ClassVar
 
 import numpy as np
 
-from continual.base import ContinualConfig, ContinualMethod
+from continual.base import ContinualConfig, ContinualMethod, MethodSpec
 from continual.cluster_memory import ClusterMemory, Geometry
 
 if TYPE_CHECKING:
@@ -47,28 +47,22 @@ class Variant:
     geometry: Geometry
     tau_field: str
 
-
-VARIANTS: dict[str, Variant] = {
-    "hyp": Variant("project", "ball", "poincare", "tau_hyp"),
-    "euc": Variant("project", "z", "euclidean", "tau_euc"),
-    "visfeat": Variant("visfeat", "ball", "poincare", "tau_visfeat"),
-}
+    @property
+    def config_fields(self) -> tuple[str, ...]:
+        return ("memory_size", "replay_ratio", "clusters", self.tau_field, "karcher_iters")
 
 
 class HyperDCM(ContinualMethod):
-    def __init__(self, config: ContinualConfig, variant: str = "hyp", seed: int = 0) -> None:
+    """Replay from the dynamic cluster memory; each subclass below is one row of the table above."""
+
+    variant: ClassVar[Variant]
+
+    def __init__(self, config: ContinualConfig, seed: int = 0) -> None:
         super().__init__(config)
-        v = VARIANTS[variant]
-        self.variant = v
-        self.name = variant
+        v = self.variant
         self.embedding = (v.stage, v.column)
-        self.config_fields = ("memory_size", "replay_ratio", "clusters", v.tau_field, "karcher_iters")
         self.memory: ClusterMemory | None = None
         self.rng = np.random.default_rng(np.random.SeedSequence([seed, 0xDC]))
-
-    @property
-    def uses_replay(self) -> bool:
-        return True
 
     @property
     def tau(self) -> float:
@@ -106,3 +100,23 @@ class HyperDCM(ContinualMethod):
 
     def memory_summary(self) -> dict[str, Any] | None:
         return self.memory.summary() if self.memory is not None else {"kind": "clusters", "size": 0, "clusters": [], "budget": self.config.memory_size, "offered": 0}
+
+
+_VISFEAT = Variant("visfeat", "ball", "poincare", "tau_visfeat")
+_EUC = Variant("project", "z", "euclidean", "tau_euc")
+_HYP = Variant("project", "ball", "poincare", "tau_hyp")
+
+
+class HyperDCMVisFeat(HyperDCM):
+    variant = _VISFEAT
+    spec = MethodSpec("visfeat", "HyperDCM-VisFeat (w/o Scene Graph)", "HyperDCM-VisFeat", _VISFEAT.config_fields, replays=True)
+
+
+class HyperDCMEuc(HyperDCM):
+    variant = _EUC
+    spec = MethodSpec("euc", "HyperDCM-Euc (L2, Euclidean)", "HyperDCM-Euc", _EUC.config_fields, replays=True)
+
+
+class HyperDCMHyp(HyperDCM):
+    variant = _HYP
+    spec = MethodSpec("hyp", "HyperDCM-Hyp (Poincaré, Ours)", "HyperDCM-Hyp", _HYP.config_fields, replays=True)

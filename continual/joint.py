@@ -13,14 +13,14 @@ from __future__ import annotations
 
 from typing import TYPE_CHECKING
 
-from continual.base import ContinualMethod
+from continual.base import ContinualMethod, MethodSpec
 
 if TYPE_CHECKING:
     from training.trainer import TrainContext
 
 
 class Joint(ContinualMethod):
-    name = "joint"
+    spec = MethodSpec("joint", "Joint NoMaD (upper bound)", "Joint NoMaD", reference=True)
 
     def training_scenes(self, ctx: TrainContext) -> list[int]:
         return list(range(ctx.stage + 1))

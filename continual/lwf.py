@@ -20,13 +20,12 @@ from __future__ import annotations
 import copy
 from typing import TYPE_CHECKING, Any
 
-import torch
-import torch.nn.functional as F
-from torch import Tensor, nn
-
-from continual.base import ContinualMethod
+# torch is imported where it is used, so that the method table (continual.registry) loads without it
+from continual.base import ContinualMethod, MethodSpec
 
 if TYPE_CHECKING:
+    from torch import Tensor, nn
+
     from policies.nomad.batch import NomadBatch
     from policies.nomad.diffusion import LossOutput
     from policies.nomad.model import NomadPolicy
@@ -42,6 +41,9 @@ def freeze(model: nn.Module) -> nn.Module:
 
 def distillation_loss(teacher: NomadPolicy, out: LossOutput, batch: NomadBatch) -> Tensor:
     """MSE between the student's noise prediction in ``out`` and the teacher's on the same inputs."""
+    import torch
+    import torch.nn.functional as F
+
     with torch.no_grad():
         cond = teacher.encode(batch.obs, batch.goal, batch.goal_mask)
         target = teacher.predict_noise(out.noisy_actions, out.timesteps, cond)
@@ -51,10 +53,9 @@ def distillation_loss(teacher: NomadPolicy, out: LossOutput, batch: NomadBatch) 
 
 
 class LwF(ContinualMethod):
-    name = "lwf"
-    config_fields = ("lwf_lambda",)
+    spec = MethodSpec("lwf", "NoMaD-CL + LwF", "LwF", ("lwf_lambda",))
 
-    def __init__(self, config: Any) -> None:
+    def __init__(self, config: Any, seed: int = 0) -> None:
         super().__init__(config)
         self.teacher: NomadPolicy | None = None
 

@@ -6,8 +6,8 @@ a scene overwrites the previous ones.
 
 from __future__ import annotations
 
-from continual.base import ContinualMethod
+from continual.base import ContinualMethod, MethodSpec
 
 
 class NoReplay(ContinualMethod):
-    name = "none"
+    spec = MethodSpec("none", "NoMaD-CL (No Replay)", "NoMaD-CL")

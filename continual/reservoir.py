@@ -20,7 +20,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from continual.base import ContinualMethod
+from continual.base import ContinualMethod, MethodSpec
 from training.samples import SAMPLE_DTYPE, samples_from_state, samples_to_state
 
 if TYPE_CHECKING:
@@ -73,16 +73,11 @@ class ReservoirBuffer:
 
 
 class TinyER(ContinualMethod):
-    name = "tiny-er"
-    config_fields = ("memory_size", "replay_ratio")
+    spec = MethodSpec("tiny-er", "NoMaD-CL + TinyER", "TinyER", ("memory_size", "replay_ratio"), replays=True)
 
     def __init__(self, config: Any, seed: int = 0) -> None:
         super().__init__(config)
         self.buffer = ReservoirBuffer(config.memory_size, np.random.SeedSequence([seed, 0x5E5]))
-
-    @property
-    def uses_replay(self) -> bool:
-        return True
 
     def replay_draw(self, n: int, ctx: TrainContext) -> np.ndarray | None:
         return self.buffer.sample(n) if len(self.buffer) else None

@@ -27,12 +27,13 @@ from __future__ import annotations
 
 from typing import TYPE_CHECKING, Any
 
-import torch
-from torch import Tensor
-
-from continual.base import ContinualMethod, to_model_device, trainable
+# torch is imported where it is used, so that the method table (continual.registry) loads without it
+from continual.base import ContinualMethod, MethodSpec, to_model_device, trainable
 
 if TYPE_CHECKING:
+    import torch
+    from torch import Tensor
+
     from policies.nomad.batch import NomadBatch
     from policies.nomad.diffusion import LossOutput
     from training.trainer import StepInfo, TrainContext
@@ -42,6 +43,8 @@ class SIState:
     """The SI bookkeeping for a list of parameters, independent of the trainer (unit-testable)."""
 
     def __init__(self, params: list[torch.nn.Parameter], xi: float) -> None:
+        import torch
+
         self.params = params
         self.xi = xi
         self.w = [torch.zeros_like(p) for p in params]
@@ -56,6 +59,8 @@ class SIState:
 
     def before_step(self, lam: float = 0.0) -> None:
         """Record theta and the task-loss gradient; ``lam`` is the penalty strength the loss was built with."""
+        import torch
+
         self._before = [p.detach().clone() for p in self.params]
         grads = [p.grad.detach().clone() if p.grad is not None else torch.zeros_like(p) for p in self.params]
         if lam and self.omega is not None and self.star is not None:
@@ -70,12 +75,16 @@ class SIState:
         self._before = self._grad = None
 
     def end(self) -> None:
+        import torch
+
         new = [torch.clamp(w / ((p.detach() - s) ** 2 + self.xi), min=0.0) for w, p, s in zip(self.w, self.params, self.start)]
         self.omega = new if self.omega is None else [o + n for o, n in zip(self.omega, new)]
         self.w = [torch.zeros_like(p) for p in self.params]
         self.star = [p.detach().clone() for p in self.params]
 
     def penalty(self, lam: float) -> Tensor | None:
+        import torch
+
         if self.omega is None or self.star is None:
             return None
         total = sum(((o * (p - s) ** 2).sum() for o, p, s in zip(self.omega, self.params, self.star)), torch.zeros(()))
@@ -83,10 +92,9 @@ class SIState:
 
 
 class SynapticIntelligence(ContinualMethod):
-    name = "si"
-    config_fields = ("si_lambda", "si_xi")
+    spec = MethodSpec("si", "NoMaD-CL + SI", "SI", ("si_lambda", "si_xi"))
 
-    def __init__(self, config: Any) -> None:
+    def __init__(self, config: Any, seed: int = 0) -> None:
         super().__init__(config)
         self.state: SIState | None = None
 

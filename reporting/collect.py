@@ -37,8 +37,6 @@ from training.run_dir import RunDir, RunSpec
 
 #: results.parquet columns the report needs
 RESULT_COLUMNS = ("stage", "stage_scene", "eval_scene", "sr", "gc_waypoint_cos", "stage_seconds", "stage_steps")
-#: methods whose checkpoints hold a replay memory worth drawing
-MEMORY_METHODS = ("hyp", "euc", "visfeat", "tiny-er")
 ONLINE_DIR = "online"
 
 

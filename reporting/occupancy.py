@@ -11,7 +11,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from reporting.collect import MEMORY_METHODS, MethodGroup, Study
+from continual.registry import replay_methods
+from reporting.collect import MethodGroup, Study
 
 
 @dataclass(frozen=True)
@@ -47,7 +48,7 @@ def occupancy(study: Study) -> list[GroupOccupancy]:
     out = []
     n_stages = len(study.stage_labels)
     for g in study.groups:
-        if g.method not in MEMORY_METHODS:
+        if g.method not in replay_methods():
             continue
         stages: list[StageOccupancy | None] = []
         for t in range(1, n_stages + 1):

@@ -13,30 +13,17 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+from continual.registry import method_spec, table_i_methods
+
 
 @dataclass(frozen=True)
 class PaperMethod:
-    """One method as the paper's tables name it."""
+    """One method as the report names it: its :class:`continual.base.MethodSpec` seen from the tables."""
 
     method: str  #: our method id (``hyperdcm-pipe train --method``)
     label: str  #: the paper's row label, verbatim
     short: str  #: a short name for running text
     reference: bool = False  #: an upper bound, not a continual-learning method: never ranked "best"
-
-
-#: Table I's rows, in the paper's order; the report keeps this order.
-PAPER_METHODS: tuple[PaperMethod, ...] = (
-    PaperMethod("joint", "Joint NoMaD (upper bound)", "Joint NoMaD", reference=True),
-    PaperMethod("none", "NoMaD-CL (No Replay)", "NoMaD-CL"),
-    PaperMethod("ewc", "NoMaD-CL + EWC", "EWC"),
-    PaperMethod("si", "NoMaD-CL + SI", "SI"),
-    PaperMethod("lwf", "NoMaD-CL + LwF", "LwF"),
-    PaperMethod("tiny-er", "NoMaD-CL + TinyER", "TinyER"),
-    PaperMethod("visfeat", "HyperDCM-VisFeat (w/o Scene Graph)", "HyperDCM-VisFeat"),
-    PaperMethod("euc", "HyperDCM-Euc (L2, Euclidean)", "HyperDCM-Euc"),
-    PaperMethod("hyp", "HyperDCM-Hyp (Poincaré, Ours)", "HyperDCM-Hyp"),
-)
-_BY_ID = {m.method: m for m in PAPER_METHODS}
 
 #: Where the numbers below come from, for the report's captions.
 TABLE_I_SOURCE = "HyperDCM paper, Table I (tab:performance_comparison): offline SR % on real SACSoN + RECON data"
@@ -68,11 +55,18 @@ PAPER_TABLE_II: dict[str, tuple[float, float, float]] = {
 
 
 def paper_method(method: str) -> PaperMethod:
-    """The paper's naming of ``method``; a method the paper lacks is named by its id and sorted last."""
-    return _BY_ID.get(method) or PaperMethod(method, method, method)
+    """The naming its method spec declares; a method the registry lacks is named by its id and sorted last."""
+    spec = method_spec(method)
+    if spec is None:
+        return PaperMethod(method, method, method)
+    return PaperMethod(spec.id, spec.label, spec.paper_name, spec.reference)
 
 
 def method_rank(method: str) -> int:
-    """Position in the paper's Table I (unknown methods after the paper's)."""
-    ids = [m.method for m in PAPER_METHODS]
+    """Position in Table I's row order (methods the registry lacks after all of its)."""
+    ids = table_i_methods()
     return ids.index(method) if method in ids else len(ids)
+
+
+#: Table I's rows, in the paper's order; the report keeps this order.
+PAPER_METHODS: tuple[PaperMethod, ...] = tuple(paper_method(m) for m in table_i_methods() if m in PAPER_TABLE_I)

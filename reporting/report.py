@@ -17,10 +17,11 @@ from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
+from continual.registry import replay_methods
 from pipeline.errors import HyperdcmError
 from pipeline.store import ArtifactStore
 from reporting.capacity import SweepPoint, sweep_points
-from reporting.collect import MEMORY_METHODS, ONLINE_DIR, RunRecord, Study, expand_paths, load_run, load_study, memory_summary, settings_diff
+from reporting.collect import ONLINE_DIR, RunRecord, Study, expand_paths, load_run, load_study, memory_summary, settings_diff
 from reporting.document import Bullets, Code, Details, Document, Figure, Heading, Paragraph, Table
 from reporting.paper import PAPER_METHODS, PAPER_TABLE_I, PAPER_TABLE_I_COLUMNS, PAPER_TABLE_II, TABLE_I_SOURCE, TABLE_II_SOURCE
 from reporting.provenance import caller_value, machine, now_utc, package_versions, run_config
@@ -36,8 +37,6 @@ REPORT_HTML = "REPORT.html"
 FIG_DIR = "figures"
 #: every figure a report may draw (file stems); the files not written this time are removed from FIG_DIR
 FIGURE_STEMS = ("forgetting", "sr_seen", "gc_cosine", "training_cost", "embeddings", "waypoints", "memory", "capacity")
-#: the methods whose memory size a capacity sweep varies (study.plan.SWEEP_METHODS)
-SWEEP_METHODS = ("tiny-er", "visfeat", "euc", "hyp")
 
 
 #: marks a number computed without an evaluation that had no SR (zero test cases)
@@ -238,7 +237,7 @@ def _capacity_blocks(points: list[SweepPoint], study: Study) -> list[Any]:
     from reporting.paper import paper_method
 
     caps = sorted({p.capacity for p in points})
-    methods = [m for m in SWEEP_METHODS if any(p.method == m for p in points)]
+    methods = [m for m in replay_methods() if any(p.method == m for p in points)]
     cell = {(p.method, p.capacity): p for p in points}
 
     def row(m: str, what: str) -> list[str]:
@@ -350,7 +349,7 @@ def _figure_blocks(
     )  # fmt: skip
     items, notes = [], []
     for g in study.groups:
-        if g.method in MEMORY_METHODS:
+        if g.method in replay_methods():  # their checkpoints hold a memory worth drawing
             summary, note = memory_summary(g.runs[0])
             if summary is not None:
                 items.append((g, g.runs[0], summary))
@@ -360,9 +359,10 @@ def _figure_blocks(
     extra = " Drawn for the lowest seed of each method: " + ", ".join(f"`{r.run_id}`" for _, r, _ in items) + "."
     if notes:
         extra += " Not shown: " + "; ".join(notes) + "."
-    add("Replay memory composition", "memory", memory, "; ".join(notes) if notes else f"no complete run of a replay method ({', '.join(MEMORY_METHODS)}).", extra)
+    # the paper's own method first in the list of what would be drawn
+    add("Replay memory composition", "memory", memory, "; ".join(notes) if notes else f"no complete run of a replay method ({', '.join(reversed(replay_methods()))}).", extra)
     if sweep is not None:
-        add("Capacity sweep", "capacity", F.capacity_sweep(sweep, SWEEP_METHODS), "no replay method has complete runs at two or more memory sizes.")
+        add("Capacity sweep", "capacity", F.capacity_sweep(sweep, replay_methods()), "no replay method has complete runs at two or more memory sizes.")
     return blocks, written
 
 
@@ -462,7 +462,7 @@ def write_report(
     sweep = None
     if sweep_runs:
         extra = [load_run(p) for p in expand_paths(sweep_runs)]
-        sweep = sweep_points([*study.runs, *extra], SWEEP_METHODS)
+        sweep = sweep_points([*study.runs, *extra], replay_methods())
         doc.add(*_capacity_blocks(sweep, study))
     fig_blocks, written = _figure_blocks(study, out_dir, store, figure_formats, sweep)
     doc.add(*fig_blocks)

@@ -27,11 +27,9 @@ from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
+from continual.registry import replay_methods, table_i_methods
 from pipeline.template import DEMO_SCENES
 from sim.config import SimConfig
-
-#: the rows of the paper's Table I, in its order (upper bound first)
-TABLE_I_METHODS: tuple[str, ...] = ("joint", "none", "ewc", "si", "lwf", "tiny-er", "visfeat", "euc", "hyp")
 
 #: epochs per scene the cpu preset trains when the plan does not say (training.launch.DEFAULT_EPOCHS)
 _CPU_EPOCHS = 12
@@ -114,8 +112,6 @@ class TrainJob:
 
 #: memory sizes (items) of the capacity sweep; the paper's 1280 is the largest
 CAPACITY_SWEEP: tuple[int, ...] = (64, 160, 320, 640, 1280)
-#: the methods whose memory size the sweep varies
-SWEEP_METHODS: tuple[str, ...] = ("tiny-er", "visfeat", "euc", "hyp")
 #: the replay capacity every method has unless a run sets method.memory_size (continual.base.ContinualConfig)
 DEFAULT_MEMORY_SIZE = 1280
 #: test cases per scene in the study: the fewest multiple of 32 whose binomial std at SR 50 % is <= 3 points
@@ -143,7 +139,8 @@ class StudyPlan:
     data_dir: Path
     sim: SimConfig
     sim_seed: int = 0
-    methods: tuple[str, ...] = TABLE_I_METHODS
+    #: the rows of the paper's Table I, in its order (upper bound first)
+    methods: tuple[str, ...] = field(default_factory=table_i_methods)
     seeds: tuple[int, ...] = (0,)
     scenes: tuple[str, ...] = DEMO_SCENES
     preset: str = "cpu"
@@ -154,7 +151,8 @@ class StudyPlan:
     project_sets: tuple[str, ...] = field(default=())
     #: capacity sweep: memory sizes, methods and seeds (no sizes: no sweep); sweep runs skip the closed loop
     sweep_capacities: tuple[int, ...] = ()
-    sweep_methods: tuple[str, ...] = SWEEP_METHODS
+    #: the methods whose memory size the sweep varies: those with a replay memory
+    sweep_methods: tuple[str, ...] = field(default_factory=replay_methods)
     sweep_seeds: tuple[int, ...] = (0, 1, 2)
 
     def main_jobs(self) -> list[TrainJob]:

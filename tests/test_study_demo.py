@@ -16,7 +16,7 @@ from pathlib import Path
 import pyarrow.parquet as pq
 import pytest
 
-from study.plan import TABLE_I_METHODS
+from continual.registry import table_i_methods
 from tests.conftest import cli_env
 
 pytestmark = pytest.mark.slow
@@ -68,9 +68,9 @@ def test_quick_demo_reports_all_nine_methods_from_the_result_files(quick_demo: t
     assert report.exists() and (cwd / "report-quick" / "REPORT.html").exists()
     text = report.read_text()
     table1 = _table_rows(text, "## Table I analog")
-    assert set(table1) == set(TABLE_I_METHODS)
+    assert set(table1) == set(table_i_methods())
     runs = sorted((cwd / "artifacts" / "runs").iterdir())
-    assert {r.name.rsplit("-", 1)[0] for r in runs} == set(TABLE_I_METHODS)
+    assert {r.name.rsplit("-", 1)[0] for r in runs} == set(table_i_methods())
     for run in runs:
         method = run.name.rsplit("-", 1)[0]
         results = pq.read_table(run / "results.parquet").to_pylist()
@@ -86,7 +86,7 @@ def test_quick_demo_reports_all_nine_methods_from_the_result_files(quick_demo: t
         episodes = pq.read_table(run / "online" / "online_episodes.parquet").to_pylist()
         assert len(episodes) == 5 and {e["scene"] for e in episodes} == set("ABCDE")
     table2 = _table_rows(text, "## Table II analog")
-    assert set(table2) == set(TABLE_I_METHODS)
+    assert set(table2) == set(table_i_methods())
     assert "9/9 runs done" in proc.stdout and "ETA" in proc.stdout
 
 

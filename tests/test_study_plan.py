@@ -7,8 +7,9 @@ from pathlib import Path
 
 import pytest
 
+from continual.registry import replay_methods, table_i_methods
 from reporting.statistics import binomial_std
-from study.plan import CAPACITY_SWEEP, SWEEP_METHODS, TABLE_I_METHODS, memory_size_of, study_plan
+from study.plan import CAPACITY_SWEEP, memory_size_of, study_plan
 from tests.conftest import run_cli
 
 
@@ -16,14 +17,14 @@ def test_full_study_pairs_five_seeds_and_sweeps_four_sizes_besides_the_main_runs
     plan = study_plan(seeds=5, sweep=True)
     main = plan.main_jobs()
     # every method on every seed: seed s is paired across all nine methods
-    assert Counter(j.method for j in main) == {m: 5 for m in TABLE_I_METHODS}
-    assert {(j.method, j.seed) for j in main} == {(m, s) for m in TABLE_I_METHODS for s in range(5)}
+    assert Counter(j.method for j in main) == {m: 5 for m in table_i_methods()}
+    assert {(j.method, j.seed) for j in main} == {(m, s) for m in table_i_methods() for s in range(5)}
     cases = [int(s.split("=")[1]) for s in plan.train_sets if s.startswith("train.eval_cases=")]
     assert cases == [288] and binomial_std(cases[0]) <= 3.0 < binomial_std(256)
     sweep = plan.sweep_jobs()
     # 1280 is the Table I runs' own size: those runs are the sweep's last point, not trained twice
     assert sorted({memory_size_of(j.sets) for j in sweep}) == [c for c in CAPACITY_SWEEP if c != 1280]
-    assert Counter((j.method, memory_size_of(j.sets)) for j in sweep) == {(m, c): 3 for m in SWEEP_METHODS for c in CAPACITY_SWEEP[:-1]}
+    assert Counter((j.method, memory_size_of(j.sets)) for j in sweep) == {(m, c): 3 for m in replay_methods() for c in CAPACITY_SWEEP[:-1]}
     assert {j.seed for j in sweep} == {0, 1, 2} and all(j.online.episodes_per_scene == 0 for j in sweep)
     labels = [j.label for j in plan.jobs()]
     assert len(labels) == len(set(labels)) == 45 + 48
