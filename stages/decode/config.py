@@ -69,9 +69,10 @@ class DecodeConfig(StageConfig):
     """How a recording becomes rows of the frames artifact."""
 
     # --- which reader ------------------------------------------------------
-    format: Literal["auto", "mcap", "rosbag", "processed", "recon", "lerobot"] = Field(
+    format: str = Field(
         "auto",
-        description="Reader to use; 'auto' looks at the file's magic bytes / folder layout.",
+        description="Reader to use: a name in stages.decode.sources.formats.FORMATS (mcap, rosbag, lerobot, processed, "
+        "recon), or 'auto', which looks at the file's magic bytes / folder layout.",
     )
     image_topic: str | None = Field(None, description="Image topic; None = the only image topic in the recording.")
     pose_topic: str | None = Field(None, description="Pose topic; None = the only pose topic in the recording.")
@@ -215,6 +216,16 @@ class DecodeConfig(StageConfig):
 
     # --- LeRobot dataset features --------------------------------------------
     lerobot: LeRobotDecodeConfig = Field(default_factory=LeRobotDecodeConfig)
+
+    @field_validator("format")
+    @classmethod
+    def _known_format(cls, value: str) -> str:
+        # the reader table imports this module (readers take a DecodeConfig), hence the late import
+        from stages.decode.sources.formats import FORMATS
+
+        if value != "auto" and value not in FORMATS:
+            raise ValueError(f"unknown format {value!r}; choose 'auto' or one of: {', '.join(FORMATS)}")
+        return value
 
     @field_validator("crop_aspect", mode="before")
     @classmethod

@@ -22,12 +22,15 @@ with a message naming the file for anything they cannot work around.
 from __future__ import annotations
 
 from abc import ABC, abstractmethod
-from collections.abc import Collection, Iterator
+from collections.abc import Callable, Collection, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import NamedTuple, Union
+from typing import TYPE_CHECKING, NamedTuple, Union
 
 from pipeline.stage import StageReport
+
+if TYPE_CHECKING:
+    from stages.decode.config import DecodeConfig
 
 # Message types decode understands, by the names readers report (ROS 2 style;
 # rosbags reports ROS 1 types under the same names).
@@ -186,3 +189,23 @@ class RecordingReader(ABC):
 
     def __exit__(self, *exc: object) -> None:
         self.close()
+
+
+@dataclass(frozen=True)
+class RecordingFormat:
+    """A recording format as ``decode.format`` names it: declared in its reader's module, listed in
+    :data:`stages.decode.sources.formats.FORMATS`."""
+
+    #: the ``decode.format`` value
+    name: str
+    #: how "decode reads ..." lists it in error messages, e.g. "RECON HDF5"
+    reads: str
+    #: the reader of one recording with a decode config
+    open: Callable[[Path, DecodeConfig, StageReport], RecordingReader]
+    #: whether ``path`` is one (cheap: magic bytes or folder layout); ``head`` is the file's first
+    #: 16 bytes, None for a folder
+    detect: Callable[[Path, bytes | None], bool]
+    #: file name endings that promise this format (a file that has one but fails ``detect`` is damaged)
+    suffixes: tuple[str, ...] = ()
+    #: how the error for an unrecognised folder names it ("a ROS 2 bag (metadata.yaml)"); None: files only
+    folder: str | None = None

@@ -29,7 +29,7 @@ import math
 from array import array
 from collections.abc import Collection, Iterator
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -42,10 +42,15 @@ from stages.decode.sources.base import (
     ImagePayload,
     ImageStamp,
     RawImage,
+    RecordingFormat,
     RecordingReader,
     ScanEvent,
     TopicTable,
 )
+
+if TYPE_CHECKING:
+    from stages.decode.config import DecodeConfig
+
 
 INFO = Path("meta") / "info.json"
 SUPPORTED_VERSIONS = ("v3.0",)
@@ -370,3 +375,13 @@ class LeRobotReader(RecordingReader):
                 yield frames[n], RawImage(w, h, "bgr8", w * 3, False, img.tobytes())
         finally:
             cap.release()
+
+
+def _open(path: Path, config: DecodeConfig, report: StageReport) -> LeRobotReader:
+    return LeRobotReader(path, report, config.lerobot)
+
+
+FORMAT = RecordingFormat(
+    "lerobot", "LeRobot dataset folders", _open, lambda path, head: head is None and is_lerobot_dataset(path),
+    folder=f"a LeRobot dataset ({INFO})",
+)  # fmt: skip

@@ -14,7 +14,7 @@ import math
 import struct
 from collections.abc import Callable, Collection, Iterator
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from pipeline.stage import StageReport
 from stages.decode.messages import PoseReading, cdr_header_stamp, cdr_pose, image_payload_from_message, pose_from_message
@@ -26,12 +26,16 @@ from stages.decode.sources.base import (
     ImagePayload,
     ImageStamp,
     PoseStamp,
+    RecordingFormat,
     RecordingReader,
     ScanEvent,
     TopicTable,
     normalise_type,
 )
-from stages.decode.sources.mcap_records import ChannelRec, McapRecords, SchemaRec
+from stages.decode.sources.mcap_records import MAGIC, ChannelRec, McapRecords, SchemaRec
+
+if TYPE_CHECKING:
+    from stages.decode.config import DecodeConfig
 
 
 def _ros2_decoder(schema: SchemaRec) -> Callable[[bytes], Any]:
@@ -295,3 +299,12 @@ class McapReader(RecordingReader):
             return foxglove.image_payload(ch.msgtype, data)
         except Exception as err:  # noqa: BLE001 - damaged CDR
             return CorruptImage(f"message does not deserialise as {ch.msgtype} ({type(err).__name__}: {err})")
+
+
+def _open(path: Path, config: DecodeConfig, report: StageReport) -> McapReader:
+    return McapReader(path, report, config.timestamp_source)
+
+
+FORMAT = RecordingFormat(
+    "mcap", "MCAP", _open, lambda path, head: head is not None and head.startswith(MAGIC), suffixes=(".mcap",)
+)

@@ -19,7 +19,7 @@ import re
 from array import array
 from collections.abc import Collection, Iterator
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -30,10 +30,15 @@ from stages.decode.sources.base import (
     EncodedImage,
     ImagePayload,
     ImageStamp,
+    RecordingFormat,
     RecordingReader,
     ScanEvent,
     TopicTable,
 )
+
+if TYPE_CHECKING:
+    from stages.decode.config import DecodeConfig
+
 
 TRAJ_FILE = "traj_data.pkl"
 TOPIC = "frames"
@@ -168,3 +173,13 @@ class ProcessedReader(RecordingReader):
                 yield key, CorruptImage(f"{path} cannot be read ({err.strerror})")
                 continue
             yield key, EncodedImage(data, "jpeg")
+
+
+def _open(path: Path, config: DecodeConfig, report: StageReport) -> ProcessedReader:
+    return ProcessedReader(path, report, config.processed_rate_hz)
+
+
+FORMAT = RecordingFormat(
+    "processed", "NoMaD processed folders", _open, lambda path, head: head is None and bool(trajectory_dirs(path)),
+    folder=f"a NoMaD processed folder (<traj>/{TRAJ_FILE})",
+)  # fmt: skip

@@ -25,7 +25,7 @@ import threading
 import time
 from collections.abc import Collection, Iterator
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -36,11 +36,16 @@ from stages.decode.sources.base import (
     EncodedImage,
     ImagePayload,
     ImageStamp,
+    RecordingFormat,
     RecordingReader,
     ScanEvent,
     TopicTable,
 )
 from stages.decode.sources.hdf5_worker import FRAME_PREFIX, encode_frame, frame_sizes
+
+if TYPE_CHECKING:
+    from stages.decode.config import DecodeConfig
+
 
 # The child imports numpy and h5py before it says it is ready; on a loaded machine
 # that can take seconds, and it is not the file's fault, so it has its own limit.
@@ -302,3 +307,31 @@ class ReconReader(RecordingReader):
                 child.kill()
                 if self._child is child:
                     self._child = None
+
+
+_HDF5_MAGIC = b"\x89HDF\r\n\x1a\n"
+
+
+def _is_hdf5(path: Path, head: bytes | None) -> bool:
+    """HDF5 files may carry a user block: the superblock sits at 0, 512, 1024, ..."""
+    if head is None:
+        return False
+    size = path.stat().st_size
+    offset = 0
+    with open(path, "rb") as f:
+        while offset < min(size, 1 << 20):
+            f.seek(offset)
+            if f.read(8) == _HDF5_MAGIC:
+                return True
+            offset = 512 if offset == 0 else offset * 2
+    return False
+
+
+def _open(path: Path, config: DecodeConfig, report: StageReport) -> ReconReader:
+    return ReconReader(
+        path, report, config.processed_rate_hz, config.hdf5_image_key, config.hdf5_position_key, config.hdf5_yaw_key,
+        config.hdf5_read_timeout_s,
+    )  # fmt: skip
+
+
+FORMAT = RecordingFormat("recon", "RECON HDF5", _open, _is_hdf5, suffixes=(".h5", ".hdf5"))

@@ -13,7 +13,7 @@ from __future__ import annotations
 
 from collections.abc import Collection, Iterator
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from pipeline.errors import SourceError
 from pipeline.stage import StageReport
@@ -30,6 +30,7 @@ from stages.decode.sources.base import (
     ImagePayload,
     ImageStamp,
     PoseStamp,
+    RecordingFormat,
     RecordingReader,
     ScanEvent,
     TopicTable,
@@ -38,6 +39,9 @@ from stages.decode.sources.base import (
 from stages.decode.sources.db3_records import Db3Recovery
 from stages.decode.sources.ros1_records import MAGIC as ROS1_MAGIC
 from stages.decode.sources.ros1_records import Ros1Records
+
+if TYPE_CHECKING:
+    from stages.decode.config import DecodeConfig
 
 
 def _is_ros1(path: Path) -> bool:
@@ -388,3 +392,22 @@ class RosbagReader(RecordingReader):
             return image_payload_from_message(normalise_type(msgtype), self._deserialize(bytes(raw), msgtype))
         except Exception as err:  # noqa: BLE001
             return CorruptImage(f"message does not deserialise as {msgtype} ({type(err).__name__}: {err})")
+
+
+_SQLITE_MAGIC = b"SQLite format 3\x00"
+
+
+def _is_rosbag(path: Path, head: bytes | None) -> bool:
+    if head is None:
+        return (path / "metadata.yaml").is_file()
+    return head.startswith(ROS1_MAGIC) or head.startswith(_SQLITE_MAGIC)
+
+
+def _open(path: Path, config: DecodeConfig, report: StageReport) -> RosbagReader:
+    return RosbagReader(path, report, config.timestamp_source)
+
+
+FORMAT = RecordingFormat(
+    "rosbag", "ROS 1 .bag, ROS 2 .db3 / bag folders", _open, _is_rosbag,
+    suffixes=(".bag", ".db3"), folder="a ROS 2 bag (metadata.yaml)",
+)  # fmt: skip
