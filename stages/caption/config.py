@@ -29,13 +29,11 @@ from typing import Any, Literal
 from pydantic import Field, field_validator
 
 from pipeline.stage import StageConfig, unkeyed
+from stages.llm_client.batch_config import LLMBatchConfig
 from stages.llm_client.hf import HFModelConfig
 from stages.llm_client.openai_client import OpenAIEndpointConfig
 from stages.llm_client.ray_vllm import VLLMEngineConfig
-from stages.llm_client.selection import BackendChoice
-
-Backend = Literal["heuristic", "transformers", "openai", "vllm"]
-BACKENDS: tuple[str, ...] = ("heuristic", "transformers", "openai", "vllm")
+from stages.llm_client.selection import BackendSpec
 
 DEFAULT_VLM = "Qwen/Qwen2.5-VL-3B-Instruct"
 
@@ -225,29 +223,19 @@ class VLLMCaptionConfig(VLLMEngineConfig):
     max_tokens: int = Field(128, ge=1, le=32768)
 
 
-class CaptionConfig(BackendChoice):
-    BACKENDS = BACKENDS
-    backend: Backend = Field(
-        "heuristic", description="heuristic (offline default), transformers, openai, or vllm (vLLM via ray.data.llm)."
-    )
-    shard_size: int = unkeyed(
-        256, ge=1, le=1_000_000, description="Distinct frames per journal shard: work lost at most on a crash."
-    )
-    max_failed_fraction: float = unkeyed(
-        0.01,
-        ge=0.0,
-        le=1.0,
-        description="Commit only when at most this fraction of distinct frames failed; otherwise stop with an "
-        "error, keeping finished shards, so a rerun retries just the failures.",
-    )
-    quality_warn_above: float = unkeyed(
-        0.5,
-        ge=0.0,
-        le=1.0,
-        description="Warn (in the manifest and on the run's summary line) when the share of frames with an "
-        "empty caption, or whose answer only repeated the prompt, is above this.",
-    )
-    heuristic: HeuristicCaptionConfig = Field(default_factory=HeuristicCaptionConfig)
-    transformers: HFCaptionConfig = Field(default_factory=HFCaptionConfig)
-    openai: OpenAICaptionConfig = Field(default_factory=OpenAICaptionConfig)
-    vllm: VLLMCaptionConfig = Field(default_factory=VLLMCaptionConfig)
+#: the caption backends, one row each; a new backend is its module (settings class, backend class) plus a row here
+CAPTION_BACKENDS: tuple[BackendSpec, ...] = (
+    BackendSpec(
+        "heuristic", HeuristicCaptionConfig, "stages.caption.backends.heuristic:HeuristicCaptioner",
+        per_recording="stages.caption.backends.heuristic:decide_footage",
+    ),
+    BackendSpec("transformers", HFCaptionConfig, "stages.caption.backends.hf:HFCaptioner", keyed_model=True),
+    BackendSpec("openai", OpenAICaptionConfig, "stages.caption.backends.openai_compat:OpenAICaptioner"),
+    BackendSpec("vllm", VLLMCaptionConfig, "stages.caption.backends.vllm:VLLMCaptioner", keyed_model=True, distributed=False),
+)  # fmt: skip
+
+#: ``[stages.caption]``: the shared LLM-batch settings, ``backend`` and one table per row of CAPTION_BACKENDS
+CaptionConfig = LLMBatchConfig.with_backends(
+    "CaptionConfig", __name__, CAPTION_BACKENDS, "heuristic",
+    "heuristic (offline default), transformers, openai, or vllm (vLLM via ray.data.llm).",
+)  # fmt: skip

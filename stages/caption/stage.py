@@ -9,10 +9,8 @@
   frames failed, the stage stops with an error instead of committing; the
   journal keeps everything, and a rerun retries only the failed frames.
 
-The stage follows the per-batch contract of :mod:`pipeline.batch`: the
-driver finds the distinct frames still to caption and cuts them into shards;
-``process`` captions one shard (on whichever executor runs it); ``finish``
-journals each shard as it comes back and writes the rows.
+The per-batch contract and the journal are those of every LLM-batch stage
+(:mod:`stages.llm_client.batch_stage`); the items here are distinct frames.
 
 The manifest records the backend, model id/revision (resolved commit for a
 hub model, a fingerprint for a local folder) and prompt, plus counters:
@@ -31,7 +29,7 @@ from typing import Any
 
 import pyarrow as pa
 
-from pipeline.batch import BatchJob, BatchResults, BatchStage
+from pipeline.batch import BatchJob, BatchResults
 from pipeline.errors import BackendError
 from pipeline.stage import InputTable, StageContext
 from schemas.captions import CAPTIONS
@@ -39,8 +37,9 @@ from schemas.frame_ref import FRAME_REF_COLUMNS
 from stages.caption.backends.base import CaptionBackend
 from stages.caption.config import CaptionConfig
 from stages.caption.quality import SHARES, caption_quality
+from stages.llm_client.batch_stage import LLMBatchStage
 from stages.llm_client.prompt_echo import PromptEcho
-from stages.llm_client.resumable import KeyedWork, configured_info
+from stages.llm_client.resumable import KeyedWork
 
 #: what one journal row holds
 SHARD_SCHEMA = pa.schema(
@@ -57,7 +56,6 @@ WORK_SCHEMA = pa.schema(
     [pa.field("image_sha256", pa.string(), nullable=False), pa.field("image", pa.binary(), nullable=False)]
 )
 READ_BATCH = 256
-WRITE_BATCH = 4096
 
 
 @dataclass
@@ -77,40 +75,19 @@ class _Plan:
     work: KeyedWork
 
 
-class CaptionStage(BatchStage[CaptionConfig]):
+class CaptionStage(LLMBatchStage[CaptionConfig]):
     name = "caption"
     version = "2"
     config_model = CaptionConfig
     inputs = ("decode",)
     output = CAPTIONS
     packages = ("opencv-python-headless", "numpy", "torch", "transformers")
-
-    @classmethod
-    def scene_summary(cls, reports: list[dict[str, Any]]) -> str | None:
-        return SHARES.summary(reports)
-
-    def key_extras(self, config: CaptionConfig) -> dict[str, Any]:
-        if config.backend not in ("transformers", "vllm"):
-            return {}
-        from stages.llm_client.hf import local_model_extras
-
-        return local_model_extras(config.active.model)
-
-    def make_backend(self, config: CaptionConfig) -> CaptionBackend:
-        """The backend the config selects (tests override this to count calls)."""
-        from stages.caption.backends import make_backend
-
-        return make_backend(config)
+    shard_schema = SHARD_SCHEMA
+    item_key = "image_sha256"
+    shares = SHARES
+    computed_counter = "captioned"
 
     # ---- driver side --------------------------------------------------------
-    def chunk_rows(self, config: CaptionConfig, requested: int | None) -> int:
-        if config.backend == "vllm":  # one ray.data.llm job (one engine start) per shard
-            return config.vllm.job_size
-        return requested or config.shard_size
-
-    def distributed(self, config: CaptionConfig) -> bool:
-        return config.backend != "vllm"
-
     def prepare(self, ctx: StageContext[CaptionConfig], chunk_rows: int) -> BatchJob:
         frames = ctx.inputs["decode"]
         report = ctx.report
@@ -122,28 +99,14 @@ class CaptionStage(BatchStage[CaptionConfig]):
                 refs[c].extend(batch.column(c).to_pylist())
             digests.extend(hashlib.sha256(b).hexdigest() for b in batch.column("image").to_pylist())
         distinct = len(set(digests))
-        work = KeyedWork(ctx.shards, SHARD_SCHEMA, key="image_sha256", ok="ok")
+        work = self.journal(ctx)
         todo = {d for d in digests if work.needs(d)}
         report.count("frames", len(digests))
         report.count("distinct_images", distinct)
         report.count("duplicate_frames", len(digests) - distinct)
         report.count("resumed", distinct - len(todo))
         ctx.progress.set_total(len(todo))
-        params: dict[str, Any] = {}
-        if ctx.config.backend == "heuristic":
-            platform = frames.stats.get("info", {}).get("platform") or {}
-            decided = ctx.config.heuristic.for_footage(bool(platform), platform.get("scene_structure"))
-            footage = decided.footage
-            params["footage"] = footage
-            params["scene_structure"] = decided.scene_structure
-            report.info["footage"] = footage
-            report.info["scene_structure"] = decided.scene_structure
-            if footage == "other":
-                report.warn(
-                    "caption: the heuristic backend describes colour regions only on footage that is not the "
-                    "simulator's (no platform metadata): no object names, no depth. For scene graphs of real objects "
-                    "set caption.backend = \"transformers\" or \"openai\" (a vision-language model)"
-                )
+        params = self.per_recording(ctx, frames.stats.get("info", {}))
         return BatchJob(
             chunks=self._chunks(self._pending(frames, digests, todo), chunk_rows),
             result_schema=SHARD_SCHEMA,
@@ -165,49 +128,31 @@ class CaptionStage(BatchStage[CaptionConfig]):
             yield pa.RecordBatch.from_pydict({"image_sha256": keys, "image": images}, schema=WORK_SCHEMA)
 
     def finish(self, ctx: StageContext[CaptionConfig], job: BatchJob, results: BatchResults) -> Iterator[pa.RecordBatch]:
-        cfg = ctx.config
         report = ctx.report
         plan: _Plan = job.state
         work, digests, distinct = plan.work, plan.digests, plan.distinct
-        for shard in results:
-            work.commit(shard.to_pylist())  # journalled at once: a crash keeps it
-            ctx.progress.advance(shard.num_rows)
-        # backend, model and prompt from the workers; as configured when the journal held everything
-        report.info.update(results.info or configured_info(cfg))
-        report.count("captioned", work.computed)
-        failed = len(work.failed)
-        rejected = sum(1 for r in work.failed.values() if r.get("rejected"))
-        report.count("failed", failed)
-        report.count("rejected", rejected)
+        failed, rejected = self.collect(ctx, work, results)
         if failed:
-            share = failed / max(distinct, 1)
             last = report.info.get("last_error", "")
             msg = f"caption: {failed} of {distinct} distinct frames failed" + (f" (last error: {last})" if last else "")
             if rejected:
                 msg += f"; {rejected} of them because the model answered with its own prompt"
-            if share > cfg.max_failed_fraction:
-                raise BackendError(
-                    f"{msg}, more than stages.caption.max_failed_fraction = {cfg.max_failed_fraction:g}; finished "
-                    "captions are kept, so rerunning retries only the failed frames (or raise the limit to accept them)"
-                )
-            report.warn(f"{msg}; stored with ok = false and an empty caption")
+            self.judge_failures(ctx, failed, distinct, msg, "with ok = false and an empty caption")
 
-        for warning in caption_quality(digests, work, report, cfg.quality_warn_above):
+        for warning in caption_quality(digests, work, report, ctx.config.quality_warn_above):
             report.warn(warning)
         refs = plan.refs
-        n = len(digests)
-        for start in range(0, n, WRITE_BATCH):
-            stop = min(n, start + WRITE_BATCH)
+
+        def columns(start: int, stop: int) -> dict[str, Any]:
             rows = [work.done.get(d) or work.failed[d] for d in digests[start:stop]]
-            yield pa.RecordBatch.from_pydict(
-                {
-                    **{c: refs[c][start:stop] for c in FRAME_REF_COLUMNS},
-                    "image_sha256": digests[start:stop],
-                    "caption": [r["caption"] for r in rows],
-                    "ok": [r["ok"] for r in rows],
-                },
-                schema=CAPTIONS.arrow,
-            )
+            return {
+                **{c: refs[c][start:stop] for c in FRAME_REF_COLUMNS},
+                "image_sha256": digests[start:stop],
+                "caption": [r["caption"] for r in rows],
+                "ok": [r["ok"] for r in rows],
+            }
+
+        yield from self.write_rows(len(digests), CAPTIONS.arrow, columns)
 
     @staticmethod
     def _pending(frames: InputTable, digests: list[str], todo: set[str]) -> Iterator[tuple[str, bytes]]:
@@ -228,10 +173,7 @@ class CaptionStage(BatchStage[CaptionConfig]):
 
     # ---- worker side --------------------------------------------------------
     def setup(self, config: CaptionConfig, params: dict[str, Any]) -> _Worker:
-        decided = {k: params[k] for k in ("footage", "scene_structure") if k in params}
-        if decided:  # 'auto' decided per recording in prepare
-            heuristic = config.heuristic.model_copy(update=decided)
-            config = config.model_copy(update={"heuristic": heuristic})
+        config = self.decided(config, params)  # e.g. the heuristic's 'auto' footage, decided per recording
         prompt = getattr(config.active, "prompt", None)
         return _Worker(self.make_backend(config), PromptEcho(prompt) if prompt else None)
 

@@ -1,12 +1,45 @@
-"""A stage config that picks one of several backends, each with its own sub-table."""
+"""A stage config that picks one of several backends, each with its own sub-table, from one table of backends."""
 
 from __future__ import annotations
 
-from typing import Any, ClassVar
+import importlib
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from typing import Any, ClassVar, Literal
 
-from pydantic import model_serializer
+from pydantic import Field, create_model, model_serializer
 
 from pipeline.stage import StageConfig
+
+
+@dataclass(frozen=True)
+class BackendSpec:
+    """One backend of a stage family: everything the config and the stage need to know about it.
+
+    Callables are named by "module:attribute" strings and imported only when
+    the backend is selected, so the offline defaults never import torch or
+    open a socket.
+    """
+
+    #: the ``backend`` value, and the name of its ``[stages.<stage>.<name>]`` table
+    name: str
+    #: that table's settings
+    config: type[StageConfig]
+    #: "module:attribute" of the backend class, called with the selected table (and the stage's own arguments)
+    factory: str
+    #: its ``model`` setting names a model folder or hub id whose fingerprint enters the key
+    #: (:func:`stages.llm_client.hf.local_model_extras`)
+    keyed_model: bool = False
+    #: False for a backend that runs its own cluster (vLLM inside ``ray.data.llm``): the pipeline's executor
+    #: must not spread it, and each shard is one such job of its table's ``job_size`` rows
+    distributed: bool = True
+    #: "module:attribute" of ``(settings, input_info, report) -> {field: value}``: the settings the backend
+    #: decides per recording from its input's manifest info (sent to the workers as batch params); None: none
+    per_recording: str | None = None
+
+    def load(self, attribute: str | None = None) -> Callable[..., Any]:
+        module, _, name = (attribute or self.factory).partition(":")
+        return getattr(importlib.import_module(module), name)
 
 
 class BackendChoice(StageConfig):
@@ -15,22 +48,42 @@ class BackendChoice(StageConfig):
     Every backend table is validated (a typo is an error even in a backend
     that is not selected), but only the selected one is part of the resolved
     config: it alone is dumped, enters the entry key and the manifest.
+    Concrete configs are made by :meth:`with_backends` from their table.
     """
 
-    BACKENDS: ClassVar[tuple[str, ...]] = ()
+    BACKEND_SPECS: ClassVar[dict[str, BackendSpec]] = {}
     backend: str
+
+    @classmethod
+    def with_backends(
+        cls, name: str, module: str, backends: Sequence[BackendSpec], default: str | None = None, description: str = ""
+    ) -> type[BackendChoice]:
+        """This config with ``backends`` added: a ``backend`` choice among all of them and one table field each."""
+        table = {**cls.BACKEND_SPECS, **{b.name: b for b in backends}}
+        previous = cls.model_fields.get("backend")
+        default = default if default is not None else previous.default if previous is not None else None
+        description = description or (previous.description or "" if previous is not None else "")
+        model = create_model(  # type: ignore[call-overload]
+            name,
+            __base__=cls,
+            __module__=module,
+            backend=(Literal[tuple(table)], Field(default, description=description)),
+            **{b.name: (b.config, Field(default_factory=b.config)) for b in backends},
+        )
+        model.BACKEND_SPECS = table
+        return model  # type: ignore[no-any-return]
 
     @model_serializer(mode="wrap")
     def _selected_backend_only(self, handler: Any) -> dict[str, Any]:
         data = handler(self)
-        for name in self.BACKENDS:
+        for name in self.BACKEND_SPECS:
             if name != self.backend:
                 data.pop(name, None)
         return data
 
     def keyed_dump(self) -> dict[str, Any]:
         data = super().keyed_dump()
-        for name in self.BACKENDS:
+        for name in self.BACKEND_SPECS:
             if name != self.backend:
                 data.pop(name, None)
         return data
@@ -39,3 +92,8 @@ class BackendChoice(StageConfig):
     def active(self) -> Any:
         """The selected backend's settings."""
         return getattr(self, self.backend)
+
+    @property
+    def spec(self) -> BackendSpec:
+        """The selected backend's table row."""
+        return self.BACKEND_SPECS[self.backend]

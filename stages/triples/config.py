@@ -16,19 +16,17 @@ config (and so of the key).
 
 from __future__ import annotations
 
-from typing import Any, Literal
+from typing import Any
 
 from pydantic import Field, field_validator
 
 from pipeline.stage import StageConfig, unkeyed
+from stages.llm_client.batch_config import LLMBatchConfig
 from stages.llm_client.hf import HFModelConfig
 from stages.llm_client.openai_client import OpenAIEndpointConfig
 from stages.llm_client.ray_vllm import VLLMEngineConfig
-from stages.llm_client.selection import BackendChoice
+from stages.llm_client.selection import BackendSpec
 from stages.triples.answer_schema import PromptStructured, Structured
-
-Backend = Literal["rules", "transformers", "openai", "vllm"]
-BACKENDS: tuple[str, ...] = ("rules", "transformers", "openai", "vllm")
 
 DEFAULT_LLM = "Qwen/Qwen3-8B"
 CAPTION_SLOT = "{caption}"
@@ -104,32 +102,27 @@ class VLLMTriplesConfig(VLLMEngineConfig, TriplePrompts):
     )
 
 
-class TriplesConfig(BackendChoice):
-    BACKENDS = BACKENDS
-    backend: Backend = Field(
-        "rules", description="rules (offline default), transformers, openai, or vllm (vLLM via ray.data.llm)."
-    )
+class TriplesSettings(LLMBatchConfig):
+    """``[stages.triples]`` less its backends. Unparsable answers are results (``parsed = false``), not failures:
+    only no answer, or answers that only echo the prompt or its placeholders, count against max_failed_fraction."""
+
     max_triples: int = Field(64, ge=1, le=10_000, description="Triples kept per frame (first ones win).")
+    # captions are short and repeat: larger shards than caption's
     shard_size: int = unkeyed(
         1024, ge=1, le=1_000_000, description="Distinct captions per journal shard: work lost at most on a crash."
     )
-    max_failed_fraction: float = unkeyed(
-        0.01,
-        ge=0.0,
-        le=1.0,
-        description="Commit only when at most this fraction of distinct captions failed: no answer from the "
-        "backend, or answers that only echoed the prompt or its placeholders (unparsable answers are results, "
-        "flagged parsed = false).",
-    )
-    quality_warn_above: float = unkeyed(
-        0.5,
-        ge=0.0,
-        le=1.0,
-        description="Warn (in the manifest and on the run's summary line) when the share of empty answers, of "
-        "answers rejected as echoes/placeholders, or of stored triples with a predicate outside the vocabulary "
-        "is above this.",
-    )
-    rules: RulesConfig = Field(default_factory=RulesConfig)
-    transformers: HFTriplesConfig = Field(default_factory=HFTriplesConfig)
-    openai: OpenAITriplesConfig = Field(default_factory=OpenAITriplesConfig)
-    vllm: VLLMTriplesConfig = Field(default_factory=VLLMTriplesConfig)
+
+
+#: the triple backends, one row each; a new backend is its module (settings class, backend class) plus a row here
+TRIPLE_BACKENDS: tuple[BackendSpec, ...] = (
+    BackendSpec("rules", RulesConfig, "stages.triples.backends.base:RulesBackend"),
+    BackendSpec("transformers", HFTriplesConfig, "stages.triples.backends.hf:HFTripleBackend", keyed_model=True),
+    BackendSpec("openai", OpenAITriplesConfig, "stages.triples.backends.openai_compat:OpenAITripleBackend"),
+    BackendSpec("vllm", VLLMTriplesConfig, "stages.triples.backends.vllm:VLLMTripleBackend", keyed_model=True, distributed=False),
+)  # fmt: skip
+
+#: ``[stages.triples]``: TriplesSettings, ``backend`` and one table per row of TRIPLE_BACKENDS
+TriplesConfig = TriplesSettings.with_backends(
+    "TriplesConfig", __name__, TRIPLE_BACKENDS, "rules",
+    "rules (offline default), transformers, openai, or vllm (vLLM via ray.data.llm).",
+)  # fmt: skip

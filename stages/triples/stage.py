@@ -20,9 +20,8 @@ triples), and the quality counters of :mod:`stages.triples.quality`
 (``unknown_predicates``: stored triples outside the vocabulary, kept as
 written).
 
-Per-batch contract (:mod:`pipeline.batch`): the driver deduplicates and
-shards the captions, ``process`` answers one shard on whichever executor
-runs it, ``finish`` journals the shards and writes the rows.
+The per-batch contract and the journal are those of every LLM-batch stage
+(:mod:`stages.llm_client.batch_stage`); the items here are distinct captions.
 """
 
 from __future__ import annotations
@@ -34,12 +33,13 @@ from typing import Any
 
 import pyarrow as pa
 
-from pipeline.batch import BatchJob, BatchResults, BatchStage
+from pipeline.batch import BatchJob, BatchResults
 from pipeline.errors import BackendError
 from pipeline.stage import StageContext
 from schemas.frame_ref import FRAME_REF_COLUMNS
 from schemas.triples import TRIPLE, TRIPLES
-from stages.llm_client.resumable import KeyedWork, configured_info
+from stages.llm_client.batch_stage import LLMBatchStage
+from stages.llm_client.resumable import KeyedWork
 from stages.triples.backends.base import TripleBackend
 from stages.triples.config import TriplesConfig
 from stages.triples.quality import SHARES, answer_quality
@@ -58,7 +58,6 @@ WORK_SCHEMA = pa.schema(
     [pa.field("caption_sha256", pa.string(), nullable=False), pa.field("caption", pa.string(), nullable=False)]
 )
 _NO_CAPTION = ""  # key of frames whose caption failed upstream
-WRITE_BATCH = 4096
 
 
 @dataclass
@@ -69,39 +68,22 @@ class _Plan:
     work: KeyedWork
 
 
-class TriplesStage(BatchStage[TriplesConfig]):
+class TriplesStage(LLMBatchStage[TriplesConfig]):
     name = "triples"
     version = "2"
     config_model = TriplesConfig
     inputs = ("caption",)
     output = TRIPLES
     packages = ("torch", "transformers")
+    shard_schema = SHARD_SCHEMA
+    item_key = "caption_sha256"
+    shares = SHARES
+    computed_counter = "computed"
 
-    def key_extras(self, config: TriplesConfig) -> dict[str, Any]:
-        if config.backend not in ("transformers", "vllm"):
-            return {}
-        from stages.llm_client.hf import local_model_extras
-
-        return local_model_extras(config.active.model)
-
-    def make_backend(self, config: TriplesConfig) -> TripleBackend:
-        from stages.triples.backends import make_backend
-
-        return make_backend(config)
-
-    @classmethod
-    def scene_summary(cls, reports: list[dict[str, Any]]) -> str | None:
-        return SHARES.summary(reports)
+    def backend_args(self, config: TriplesConfig) -> tuple[Any, ...]:
+        return (config.active, config.max_triples)
 
     # ---- driver side --------------------------------------------------------
-    def chunk_rows(self, config: TriplesConfig, requested: int | None) -> int:
-        if config.backend == "vllm":  # one ray.data.llm job (one engine start) per shard
-            return config.vllm.job_size
-        return requested or config.shard_size
-
-    def distributed(self, config: TriplesConfig) -> bool:
-        return config.backend != "vllm"
-
     def prepare(self, ctx: StageContext[TriplesConfig], chunk_rows: int) -> BatchJob:
         report = ctx.report
         table = ctx.inputs["caption"].read([*FRAME_REF_COLUMNS, "caption", "ok"])
@@ -110,7 +92,7 @@ class TriplesStage(BatchStage[TriplesConfig]):
         oks = table.column("ok").to_pylist()
         keys = [hashlib.sha256(c.encode()).hexdigest() if ok else _NO_CAPTION for c, ok in zip(captions, oks)]
         text_of = {k: c for k, c in zip(keys, captions) if k}
-        work = KeyedWork(ctx.shards, SHARD_SCHEMA, key="caption_sha256", ok="ok")
+        work = self.journal(ctx)
         todo = [k for k in text_of if work.needs(k)]
         report.count("frames", len(keys))
         report.count("distinct_captions", len(text_of))
@@ -131,16 +113,7 @@ class TriplesStage(BatchStage[TriplesConfig]):
         report = ctx.report
         plan: _Plan = job.state
         work, keys = plan.work, plan.keys
-        for shard in results:
-            work.commit(shard.to_pylist())  # journalled at once: a crash keeps it
-            ctx.progress.advance(shard.num_rows)
-        report.info.update(results.info or configured_info(cfg))  # as configured when the journal held everything
-        report.count("computed", work.computed)
-
-        failed = len(work.failed)
-        rejected = sum(1 for r in work.failed.values() if r.get("rejected"))
-        report.count("failed", failed)
-        report.count("rejected", rejected)
+        failed, rejected = self.collect(ctx, work, results)
         if failed:
             what = f"{failed - rejected} got no answer from the backend" if failed > rejected else ""
             if rejected:
@@ -148,18 +121,13 @@ class TriplesStage(BatchStage[TriplesConfig]):
             msg = f"triples: of {plan.distinct} distinct captions, {what}"
             last = report.info.get("last_error")
             msg += f" (last error: {last})" if last and failed > rejected else ""
-            if failed / max(plan.distinct, 1) > cfg.max_failed_fraction:
-                hint = (
-                    "; the model repeats the prompt: use an instruction-tuned model, a chat template, or a structured "
-                    "request (stages.triples.openai.structured)"
-                    if rejected
-                    else ""
-                )
-                raise BackendError(
-                    f"{msg}: more than stages.triples.max_failed_fraction = {cfg.max_failed_fraction:g} failed{hint}; "
-                    "finished work is kept, so rerunning retries only those (or raise the limit to accept them)"
-                )
-            report.warn(f"{msg}; stored with no triples and parsed = false")
+            hint = (
+                "; the model repeats the prompt: use an instruction-tuned model, a chat template, or a structured "
+                "request (stages.triples.openai.structured)"
+                if rejected
+                else ""
+            )
+            self.judge_failures(ctx, failed, plan.distinct, msg, "with no triples and parsed = false", hint)
         dropped = report.info.get("schema_dropped")
         if dropped:
             report.warn(
@@ -174,18 +142,16 @@ class TriplesStage(BatchStage[TriplesConfig]):
         report.count("triples", sum(len(r["triples"]) for r in rows))
         for warning in answer_quality(keys, rows, report, cfg.quality_warn_above):
             report.warn(warning)
-        n = len(keys)
-        for start in range(0, n, WRITE_BATCH):
-            stop = min(n, start + WRITE_BATCH)
+
+        def columns(start: int, stop: int) -> dict[str, Any]:
             part = rows[start:stop]
-            yield pa.RecordBatch.from_pydict(
-                {
-                    **{c: plan.ref_arrays[c].slice(start, stop - start) for c in FRAME_REF_COLUMNS},
-                    "triples": [r["triples"] for r in part],
-                    "parsed": [r["parsed"] for r in part],
-                },
-                schema=TRIPLES.arrow,
-            )
+            return {
+                **{c: plan.ref_arrays[c].slice(start, stop - start) for c in FRAME_REF_COLUMNS},
+                "triples": [r["triples"] for r in part],
+                "parsed": [r["parsed"] for r in part],
+            }
+
+        yield from self.write_rows(len(keys), TRIPLES.arrow, columns)
 
     # ---- worker side --------------------------------------------------------
     def setup(self, config: TriplesConfig, params: dict[str, Any]) -> TripleBackend:

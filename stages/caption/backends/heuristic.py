@@ -59,6 +59,7 @@ from typing import Any
 
 import numpy as np
 
+from pipeline.stage import StageReport
 from stages.caption.config import HeuristicCaptionConfig
 
 #: generic colour words by hue (degrees), for regions no palette entry claims
@@ -153,6 +154,21 @@ class Description:
             out += [(self.regions[i].entity, "in", self.room) for i in sorted(top - placed)]
             out.append((self.room, "part of", self.area))
         return out
+
+
+def decide_footage(settings: HeuristicCaptionConfig, frames_info: dict[str, Any], report: StageReport) -> dict[str, Any]:
+    """'auto' footage and scene structure decided for one recording from its decode entry's platform metadata."""
+    platform = frames_info.get("platform") or {}
+    decided = settings.for_footage(bool(platform), platform.get("scene_structure"))
+    report.info["footage"] = decided.footage
+    report.info["scene_structure"] = decided.scene_structure
+    if decided.footage == "other":
+        report.warn(
+            "caption: the heuristic backend describes colour regions only on footage that is not the "
+            "simulator's (no platform metadata): no object names, no depth. For scene graphs of real objects "
+            "set caption.backend = \"transformers\" or \"openai\" (a vision-language model)"
+        )
+    return {"footage": decided.footage, "scene_structure": decided.scene_structure}
 
 
 class HeuristicCaptioner:

@@ -1,0 +1,120 @@
+"""What the caption and triples stages share: deduplicated inputs, answered shard by shard by a backend
+from the config's table, journalled as they come back.
+
+Both follow the per-batch contract of :mod:`pipeline.batch`. The driver finds
+the distinct inputs still to answer (a frame's image digest, a caption's
+digest) and cuts them into shards; ``process`` answers one shard on whichever
+executor runs it; ``finish`` journals each shard as it comes back
+(:class:`~stages.llm_client.resumable.KeyedWork`, so a crash keeps it), stops
+with an error when more than ``max_failed_fraction`` of the distinct inputs
+failed, and writes the rows. A stage adds what it answers and how its rows
+look; the backend table (:class:`~stages.llm_client.selection.BackendSpec`)
+says which backend builds, whose model enters the key and which runs its own
+cluster.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+from typing import Any, ClassVar
+
+import pyarrow as pa
+
+from pipeline.batch import BatchResults, BatchStage
+from pipeline.errors import BackendError
+from pipeline.stage import ConfigT, StageContext
+from stages.llm_client.quality_shares import QualityShares
+from stages.llm_client.resumable import KeyedWork, configured_info
+
+WRITE_BATCH = 4096
+
+
+class LLMBatchStage(BatchStage[ConfigT]):
+    """Base of a stage whose config is an :class:`~stages.llm_client.batch_config.LLMBatchConfig`."""
+
+    #: what one journal row holds, and its column naming the input it answers
+    shard_schema: ClassVar[pa.Schema]
+    item_key: ClassVar[str]
+    #: the entry's quality shares (one summary line per scene)
+    shares: ClassVar[QualityShares]
+    #: the counter of inputs this run answered
+    computed_counter: ClassVar[str]
+
+    @classmethod
+    def scene_summary(cls, reports: list[dict[str, Any]]) -> str | None:
+        return cls.shares.summary(reports)
+
+    def key_extras(self, config: Any) -> dict[str, Any]:
+        if not config.spec.keyed_model:
+            return {}
+        from stages.llm_client.hf import local_model_extras
+
+        return local_model_extras(config.active.model)
+
+    def make_backend(self, config: Any) -> Any:
+        """The backend the config selects (tests override this to count calls)."""
+        return config.spec.load()(*self.backend_args(config))
+
+    def backend_args(self, config: Any) -> tuple[Any, ...]:
+        """What the selected backend's class is called with: its table, and whatever the stage adds."""
+        return (config.active,)
+
+    # ---- driver side --------------------------------------------------------
+    def chunk_rows(self, config: Any, requested: int | None) -> int:
+        if not config.spec.distributed:  # one ray.data.llm job (one engine start) per shard
+            return int(config.active.job_size)
+        return requested or config.shard_size
+
+    def distributed(self, config: Any) -> bool:
+        return bool(config.spec.distributed)
+
+    def journal(self, ctx: StageContext[Any]) -> KeyedWork:
+        """The entry's journal: what earlier runs of this key answered."""
+        return KeyedWork(ctx.shards, self.shard_schema, key=self.item_key, ok="ok")
+
+    def per_recording(self, ctx: StageContext[Any], input_info: dict[str, Any]) -> dict[str, Any]:
+        """The selected backend's settings decided from its input's manifest info (the workers' batch params)."""
+        spec = ctx.config.spec
+        if spec.per_recording is None:
+            return {}
+        decided: dict[str, Any] = spec.load(spec.per_recording)(ctx.config.active, input_info, ctx.report)
+        return decided
+
+    def collect(self, ctx: StageContext[Any], work: KeyedWork, results: BatchResults) -> tuple[int, int]:
+        """Journal the shards as they come back and count them; (failed, rejected) distinct inputs."""
+        report = ctx.report
+        for shard in results:
+            work.commit(shard.to_pylist())  # journalled at once: a crash keeps it
+            ctx.progress.advance(shard.num_rows)
+        # backend, model and prompt from the workers; as configured when the journal held everything
+        report.info.update(results.info or configured_info(ctx.config))
+        report.count(self.computed_counter, work.computed)
+        failed = len(work.failed)
+        rejected = sum(1 for r in work.failed.values() if r.get("rejected"))
+        report.count("failed", failed)
+        report.count("rejected", rejected)
+        return failed, rejected
+
+    def judge_failures(self, ctx: StageContext[Any], failed: int, distinct: int, msg: str, stored: str, hint: str = "") -> None:
+        """Stop when more than ``max_failed_fraction`` of the ``distinct`` inputs failed, else warn with ``msg``."""
+        limit = ctx.config.max_failed_fraction
+        if failed / max(distinct, 1) > limit:
+            raise BackendError(
+                f"{msg}: more than stages.{self.name}.max_failed_fraction = {limit:g} of them failed{hint}; finished "
+                "work is kept, so rerunning retries only the failures (or raise the limit to accept them)"
+            )
+        ctx.report.warn(f"{msg}; stored {stored}")
+
+    @staticmethod
+    def write_rows(n: int, schema: pa.Schema, columns: Any) -> Iterator[pa.RecordBatch]:
+        """The entry's ``n`` rows in batches; ``columns(start, stop)`` gives one batch's columns."""
+        for start in range(0, n, WRITE_BATCH):
+            yield pa.RecordBatch.from_pydict(columns(start, min(n, start + WRITE_BATCH)), schema=schema)
+
+    # ---- worker side --------------------------------------------------------
+    @staticmethod
+    def decided(config: Any, params: dict[str, Any]) -> Any:
+        """``config`` with the selected backend's settings that ``per_recording`` decided."""
+        if not params:
+            return config
+        return config.model_copy(update={config.backend: config.active.model_copy(update=params)})
