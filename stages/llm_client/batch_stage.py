@@ -25,6 +25,7 @@ from pipeline.errors import BackendError
 from pipeline.stage import ConfigT, StageContext
 from stages.llm_client.quality_shares import QualityShares
 from stages.llm_client.resumable import KeyedWork, configured_info
+from stages.llm_client.selection import BackendSpec
 
 WRITE_BATCH = 4096
 
@@ -43,6 +44,13 @@ class LLMBatchStage(BatchStage[ConfigT]):
     @classmethod
     def scene_summary(cls, reports: list[dict[str, Any]]) -> str | None:
         return cls.shares.summary(reports)
+
+    @classmethod
+    def with_backends(cls, *backends: BackendSpec) -> type[LLMBatchStage[Any]]:
+        """This stage with ``backends`` added to its config's table: what a project plugin registers
+        (``STAGE_SPECS``) to bring its own backend without editing this package."""
+        config = cls.config_model.with_backends(cls.config_model.__name__, cls.__module__, backends)
+        return type(cls.__name__, (cls,), {"config_model": config, "__module__": cls.__module__})
 
     def key_extras(self, config: Any) -> dict[str, Any]:
         if not config.spec.keyed_model:
