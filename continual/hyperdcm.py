@@ -1,6 +1,6 @@
 """HyperDCM and its ablations: replay from the dynamic cluster memory.
 
-One class, one subclass per embedding source and geometry (paper, section IV-G):
+One class, configured by geometry and embedding source (paper, section IV-G):
 
 ========== ================== =========== =======================================
 method     embedding           geometry    what it isolates

@@ -63,6 +63,4 @@ def _open(path: Path, config: DecodeConfig, report: StageReport) -> ExtrecReader
     return ExtrecReader(path, report, config.processed_rate_hz)
 
 
-FORMAT = RecordingFormat(
-    "extrec", "extrec files", _open, lambda path, head: head is not None and head.startswith(MAGIC), suffixes=(".extrec",)
-)
+FORMAT = RecordingFormat("extrec files", _open, lambda path, head: head is not None and head.startswith(MAGIC), suffixes=(".extrec",))

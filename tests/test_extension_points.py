@@ -61,11 +61,11 @@ def test_a_caption_backend_is_its_module_and_one_line() -> None:
 
 
 def test_a_recording_format_is_its_module_and_one_line(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
-    from stages.decode.sources.formats import FORMATS
+    from stages.decode.sources import FORMATS
     from tests import ext_recording_format as extrec
     from tests.fixtures.decode_run import decode
 
-    monkeypatch.setitem(FORMATS, extrec.FORMAT.name, extrec.FORMAT)  # the registration line
+    monkeypatch.setitem(FORMATS, "extrec", "tests.ext_recording_format")  # the registration line
 
     # a robot driving 0.25 m per frame along x, one frame per 0.25 s
     frames = [(0.25 * i, 0.0, 0.0, jpeg(synthetic_scene(i))) for i in range(12)]

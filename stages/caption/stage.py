@@ -82,7 +82,6 @@ class CaptionStage(LLMBatchStage[CaptionConfig]):
     inputs = ("decode",)
     output = CAPTIONS
     packages = ("opencv-python-headless", "numpy", "torch", "transformers")
-    shard_schema = SHARD_SCHEMA
     item_key = "image_sha256"
     shares = SHARES
     computed_counter = "captioned"
@@ -99,7 +98,7 @@ class CaptionStage(LLMBatchStage[CaptionConfig]):
                 refs[c].extend(batch.column(c).to_pylist())
             digests.extend(hashlib.sha256(b).hexdigest() for b in batch.column("image").to_pylist())
         distinct = len(set(digests))
-        work = self.journal(ctx)
+        work = self.journal(ctx, SHARD_SCHEMA)
         todo = {d for d in digests if work.needs(d)}
         report.count("frames", len(digests))
         report.count("distinct_images", distinct)

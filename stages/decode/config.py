@@ -71,7 +71,7 @@ class DecodeConfig(StageConfig):
     # --- which reader ------------------------------------------------------
     format: str = Field(
         "auto",
-        description="Reader to use: a name in stages.decode.sources.formats.FORMATS (mcap, rosbag, lerobot, processed, "
+        description="Reader to use: a name in stages.decode.sources.FORMATS (mcap, rosbag, lerobot, processed, "
         "recon), or 'auto', which looks at the file's magic bytes / folder layout.",
     )
     image_topic: str | None = Field(None, description="Image topic; None = the only image topic in the recording.")
@@ -220,8 +220,8 @@ class DecodeConfig(StageConfig):
     @field_validator("format")
     @classmethod
     def _known_format(cls, value: str) -> str:
-        # the reader table imports this module (readers take a DecodeConfig), hence the late import
-        from stages.decode.sources.formats import FORMATS
+        # the format table imports this module (readers take a DecodeConfig), hence the late import
+        from stages.decode.sources import FORMATS
 
         if value != "auto" and value not in FORMATS:
             raise ValueError(f"unknown format {value!r}; choose 'auto' or one of: {', '.join(FORMATS)}")

@@ -41,7 +41,7 @@ from stages.decode.messages import CorruptImageError, OversizedImageError, Unsup
 from stages.decode.motion_check import check_motion
 from stages.decode.pose_frames import to_base_frame
 from stages.decode.sampling import FramePlan, Images, Poses, clean_images, clean_poses, plan_frames
-from stages.decode.sources.formats import open_reader
+from stages.decode.sources import open_reader
 from stages.decode.sources.base import (
     IMAGE_TYPES,
     POSE_TYPES,

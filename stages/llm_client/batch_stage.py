@@ -15,10 +15,8 @@ cluster.
 
 from __future__ import annotations
 
-from collections.abc import Iterator
-from typing import Any, ClassVar
-
-import pyarrow as pa
+from collections.abc import Callable, Iterator
+from typing import TYPE_CHECKING, Any, ClassVar
 
 from pipeline.batch import BatchResults, BatchStage
 from pipeline.errors import BackendError
@@ -27,14 +25,16 @@ from stages.llm_client.quality_shares import QualityShares
 from stages.llm_client.resumable import KeyedWork, configured_info
 from stages.llm_client.selection import BackendSpec
 
+if TYPE_CHECKING:
+    import pyarrow as pa
+
 WRITE_BATCH = 4096
 
 
 class LLMBatchStage(BatchStage[ConfigT]):
     """Base of a stage whose config is an :class:`~stages.llm_client.batch_config.LLMBatchConfig`."""
 
-    #: what one journal row holds, and its column naming the input it answers
-    shard_schema: ClassVar[pa.Schema]
+    #: the journal rows' column naming the input they answer
     item_key: ClassVar[str]
     #: the entry's quality shares (one summary line per scene)
     shares: ClassVar[QualityShares]
@@ -76,9 +76,9 @@ class LLMBatchStage(BatchStage[ConfigT]):
     def distributed(self, config: Any) -> bool:
         return bool(config.spec.distributed)
 
-    def journal(self, ctx: StageContext[Any]) -> KeyedWork:
-        """The entry's journal: what earlier runs of this key answered."""
-        return KeyedWork(ctx.shards, self.shard_schema, key=self.item_key, ok="ok")
+    def journal(self, ctx: StageContext[Any], schema: pa.Schema) -> KeyedWork:
+        """The entry's journal of rows of ``schema``: what earlier runs of this key answered."""
+        return KeyedWork(ctx.shards, schema, key=self.item_key, ok="ok")
 
     def per_recording(self, ctx: StageContext[Any], input_info: dict[str, Any]) -> dict[str, Any]:
         """The selected backend's settings decided from its input's manifest info (the workers' batch params)."""
@@ -114,8 +114,10 @@ class LLMBatchStage(BatchStage[ConfigT]):
         ctx.report.warn(f"{msg}; stored {stored}")
 
     @staticmethod
-    def write_rows(n: int, schema: pa.Schema, columns: Any) -> Iterator[pa.RecordBatch]:
+    def write_rows(n: int, schema: pa.Schema, columns: Callable[[int, int], dict[str, Any]]) -> Iterator[pa.RecordBatch]:
         """The entry's ``n`` rows in batches; ``columns(start, stop)`` gives one batch's columns."""
+        import pyarrow as pa
+
         for start in range(0, n, WRITE_BATCH):
             yield pa.RecordBatch.from_pydict(columns(start, min(n, start + WRITE_BATCH)), schema=schema)
 

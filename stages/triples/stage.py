@@ -75,7 +75,6 @@ class TriplesStage(LLMBatchStage[TriplesConfig]):
     inputs = ("caption",)
     output = TRIPLES
     packages = ("torch", "transformers")
-    shard_schema = SHARD_SCHEMA
     item_key = "caption_sha256"
     shares = SHARES
     computed_counter = "computed"
@@ -92,7 +91,7 @@ class TriplesStage(LLMBatchStage[TriplesConfig]):
         oks = table.column("ok").to_pylist()
         keys = [hashlib.sha256(c.encode()).hexdigest() if ok else _NO_CAPTION for c, ok in zip(captions, oks)]
         text_of = {k: c for k, c in zip(keys, captions) if k}
-        work = self.journal(ctx)
+        work = self.journal(ctx, SHARD_SCHEMA)
         todo = [k for k in text_of if work.needs(k)]
         report.count("frames", len(keys))
         report.count("distinct_captions", len(text_of))

@@ -193,11 +193,9 @@ class RecordingReader(ABC):
 
 @dataclass(frozen=True)
 class RecordingFormat:
-    """A recording format as ``decode.format`` names it: declared in its reader's module, listed in
-    :data:`stages.decode.sources.formats.FORMATS`."""
+    """A recording format: declared in its reader's module as ``FORMAT``, listed under its
+    ``decode.format`` name in :data:`stages.decode.sources.FORMATS`."""
 
-    #: the ``decode.format`` value
-    name: str
     #: how "decode reads ..." lists it in error messages, e.g. "RECON HDF5"
     reads: str
     #: the reader of one recording with a decode config

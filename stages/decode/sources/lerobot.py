@@ -382,6 +382,6 @@ def _open(path: Path, config: DecodeConfig, report: StageReport) -> LeRobotReade
 
 
 FORMAT = RecordingFormat(
-    "lerobot", "LeRobot dataset folders", _open, lambda path, head: head is None and is_lerobot_dataset(path),
+    "LeRobot dataset folders", _open, lambda path, head: head is None and is_lerobot_dataset(path),
     folder=f"a LeRobot dataset ({INFO})",
 )  # fmt: skip

@@ -306,5 +306,5 @@ def _open(path: Path, config: DecodeConfig, report: StageReport) -> McapReader:
 
 
 FORMAT = RecordingFormat(
-    "mcap", "MCAP", _open, lambda path, head: head is not None and head.startswith(MAGIC), suffixes=(".mcap",)
+    "MCAP", _open, lambda path, head: head is not None and head.startswith(MAGIC), suffixes=(".mcap",)
 )

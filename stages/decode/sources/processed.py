@@ -180,6 +180,6 @@ def _open(path: Path, config: DecodeConfig, report: StageReport) -> ProcessedRea
 
 
 FORMAT = RecordingFormat(
-    "processed", "NoMaD processed folders", _open, lambda path, head: head is None and bool(trajectory_dirs(path)),
+    "NoMaD processed folders", _open, lambda path, head: head is None and bool(trajectory_dirs(path)),
     folder=f"a NoMaD processed folder (<traj>/{TRAJ_FILE})",
 )  # fmt: skip

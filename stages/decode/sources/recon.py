@@ -334,4 +334,4 @@ def _open(path: Path, config: DecodeConfig, report: StageReport) -> ReconReader:
     )  # fmt: skip
 
 
-FORMAT = RecordingFormat("recon", "RECON HDF5", _open, _is_hdf5, suffixes=(".h5", ".hdf5"))
+FORMAT = RecordingFormat("RECON HDF5", _open, _is_hdf5, suffixes=(".h5", ".hdf5"))

@@ -408,6 +408,6 @@ def _open(path: Path, config: DecodeConfig, report: StageReport) -> RosbagReader
 
 
 FORMAT = RecordingFormat(
-    "rosbag", "ROS 1 .bag, ROS 2 .db3 / bag folders", _open, _is_rosbag,
+    "ROS 1 .bag, ROS 2 .db3 / bag folders", _open, _is_rosbag,
     suffixes=(".bag", ".db3"), folder="a ROS 2 bag (metadata.yaml)",
 )  # fmt: skip
