@@ -30,6 +30,7 @@ def run_pipeline(workdir: Path, scenes: str, seed: int, small: bool) -> tuple[di
     from pipeline.config import load_config
     from pipeline.registry import StageRegistry
     from pipeline.runner import make_runner
+    from pipeline.store import open_store
     from sim.config import SimConfig
     from sim.generate import generate_dataset
     from stages import default_registry
@@ -47,7 +48,8 @@ def run_pipeline(workdir: Path, scenes: str, seed: int, small: bool) -> tuple[di
     base = default_registry()
     # registered here in case the project's registry does not list them yet
     registry = StageRegistry(specs={**base.specs, "caption": CaptionStage, "triples": TriplesStage})
-    runner = make_runner(load_config(workdir / "hyperdcm.toml", (), registry.names), registry, artifacts=workdir / "artifacts")
+    cfg = load_config(workdir / "hyperdcm.toml", (), registry.names)
+    runner = make_runner(cfg, registry, open_store(cfg.config.store, cfg.base_dir, workdir / "artifacts"))
     plan = runner.plan(["decode", "caption", "triples"], force=True)  # measure every stage, even when cached
     runner.run(plan)
     return {"plan": plan, "recordings": recordings}, t_gen

@@ -51,6 +51,7 @@ def main() -> None:
     from pipeline.config import load_config
     from pipeline.executors import make_executor
     from pipeline.runner import make_runner
+    from pipeline.store import open_store
     from sim.config import SimConfig
     from sim.generate import generate_dataset
     from stages import default_registry
@@ -68,7 +69,7 @@ def main() -> None:
 
         def runner(overrides: list[str] = []):  # type: ignore[no-untyped-def]  # noqa: B006
             cfg = load_config(work / "hyperdcm.toml", overrides, registry.names)
-            return make_runner(cfg, registry, artifacts=work / "artifacts")
+            return make_runner(cfg, registry, open_store(cfg.config.store, cfg.base_dir, work / "artifacts"))
 
         r = runner()
         r.run(r.plan("decode"))  # untimed, shared by every run

@@ -72,6 +72,7 @@ def run_pipeline(
     from pipeline.config import load_config
     from pipeline.registry import StageRegistry
     from pipeline.runner import make_runner
+    from pipeline.store import open_store
     from sim.generate import generate_dataset
     from stages import default_registry
 
@@ -84,7 +85,8 @@ def run_pipeline(
     (root / "hyperdcm.toml").write_text(toml)
     base = default_registry()
     registry = StageRegistry(specs=dict(base.specs))
-    runner = make_runner(load_config(root / "hyperdcm.toml", overrides, registry.names), registry, artifacts=workdir / "artifacts")
+    cfg = load_config(root / "hyperdcm.toml", overrides, registry.names)
+    runner = make_runner(cfg, registry, open_store(cfg.config.store, cfg.base_dir, workdir / "artifacts"))
     plan = runner.plan(["graph", "project"])
     runner.run(plan)
     out: dict[str, dict[str, list]] = {}

@@ -159,7 +159,7 @@ def run(
         summary = runner.run(plan, events, executor=ex)
     typer.echo(
         f"{len(summary.computed)} built, {len(summary.reused)} reused from another process, "
-        f"{len(summary.hits)} cached; store {runner.store.root}"
+        f"{len(summary.hits)} cached; store {runner.store.location}"
     )
     for line in runner.scene_summaries(plan):  # one per scene, so printed under -q too
         typer.echo(f"WARNING {line}", err=True)
@@ -210,7 +210,7 @@ def config_show(
 
     runner = _session(ctx, set_).runner()
     cfg = runner.config.config.model_dump(mode="json", exclude={"stages"})
-    cfg["store"]["path"] = str(runner.store.root)
+    cfg["store"]["path"] = runner.store.location
     cfg["stages"] = runner.resolved_configs()
     typer.echo(json.dumps(cfg, indent=2) if fmt == "json" else tomli_w.dumps(_drop_none(cfg)))
 

@@ -25,22 +25,23 @@ if TYPE_CHECKING:
 
 
 def _store_of(ctx: typer.Context) -> ArtifactStore | None:
-    """The session's store, if it is one (has STORE.json); None otherwise."""
+    """The session's store, if it has been created; None otherwise."""
     session = ctx.obj
     if session is None:
         return None
     store = session.store()
-    return store if (store.root / "STORE.json").is_file() else None
+    return store if store.exists() else None
 
 
 def _store_around(paths: list[Path]) -> ArtifactStore | None:
-    """The store a run directory sits in: ``<store>/runs/<id>`` (or ``<store>/runs`` itself)."""
-    from pipeline.store import ArtifactStore
+    """The store a run directory was written into (its runs work area holds it, or is it)."""
+    from pipeline.store import store_holding
+    from training.run_dir import RUNS_DIR
 
     for p in paths:
-        for root in (p.parent.parent, p.parent):
-            if (root / "STORE.json").is_file():
-                return ArtifactStore(root)
+        store = store_holding(p, RUNS_DIR)
+        if store is not None:
+            return store
     return None
 
 

@@ -51,16 +51,12 @@ class Session:
             )
         return load_config(path, self.overrides, self.registry.names)
 
+    def _open_store(self, loaded: LoadedConfig) -> ArtifactStore:
+        return open_store(loaded.config.store, loaded.base_dir, self.artifacts_root(loaded))
+
     def runner(self) -> Runner:
         loaded = self.load()
-        root = self.artifacts_root(loaded)
-        remote = uri_scheme(root if root is not None else loaded.config.store.path) is not None
-        runner = make_runner(loaded, self.registry, root if isinstance(root, Path) else None)
-        if remote:  # s3:// or file://: make_runner knows directories only, so the store is opened here
-            runner.store = open_store(loaded.config.store, loaded.base_dir, root)
-        else:
-            runner.store.lease_ttl_s = loaded.config.store.lease_ttl_s
-        return runner
+        return make_runner(loaded, self.registry, self._open_store(loaded))
 
     def store(self) -> ArtifactStore:
         """The store, from the config when there is one (cache commands work without)."""
@@ -71,4 +67,4 @@ class Session:
             from pipeline.config import StoreSettings
 
             return open_store(StoreSettings(), Path.cwd(), root)
-        return self.runner().store
+        return self._open_store(self.load())

@@ -218,12 +218,12 @@ class SceneProvenance:
 
 def _scene_decode_entries(run: RunDir, spec: RunSpec, scene: str) -> list[Any]:
     """The committed decode entries the run read for ``scene`` (empty when the store is not at hand)."""
-    from pipeline.store import ArtifactStore
+    from pipeline.store import store_holding
     from training.run_dir import RUNS_DIR
 
-    if run.path.resolve().parent.name != RUNS_DIR:
+    store = store_holding(run.path, RUNS_DIR)
+    if store is None:
         return []
-    store = ArtifactStore(run.path.resolve().parent.parent)
     out = []
     for key in spec.inputs.get(scene, []):
         try:

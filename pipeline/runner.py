@@ -24,7 +24,7 @@ from pipeline.filehash import FileDigests
 from pipeline.keys import entry_key
 from pipeline.registry import StageRegistry
 from pipeline.stage import NullProgress, Progress, SourceFile, StageConfig, StageContext, StageReport, Unit
-from pipeline.store import ArtifactStore, Entry, RebuildMark
+from pipeline.store import ArtifactStore, Entry, RebuildMark, open_store
 
 Status = Literal["HIT", "MISS"]
 
@@ -358,13 +358,13 @@ class Runner:
 def make_runner(
     config: LoadedConfig,
     registry: StageRegistry,
-    artifacts: Path | None = None,
+    store: ArtifactStore | None = None,
     digests: FileDigests | None = None,
     executor: Executor | None = None,
 ) -> Runner:
-    s = config.config.store
-    root = artifacts if artifacts is not None else config.base_dir / s.path
-    store = ArtifactStore(root, lock_mode=s.lock, lock_timeout_s=s.lock_timeout_s, stale_after_s=s.soft_lock_stale_after_s)
+    """A runner over ``store`` (opened with :func:`pipeline.store.open_store`); default: the store the config names."""
+    if store is None:
+        store = open_store(config.config.store, config.base_dir)
     return Runner(config, store, registry, digests, executor=executor)
 
 

@@ -10,7 +10,9 @@ entries lie is known only here and by the backends in :mod:`pipeline.storage`:
 
 Either way a reader sees a whole entry or none, two writers of one key
 publish one entry, and ``cache gc`` keeps what a live lease names
-(:meth:`ArtifactStore.lease`).
+(:meth:`ArtifactStore.lease`). Work that is not an entry (training runs)
+lives in a named local work area, :meth:`ArtifactStore.workdir`, so callers
+never build a path from the store's root.
 """
 
 from __future__ import annotations
@@ -19,7 +21,7 @@ import json
 from collections.abc import Iterable, Iterator, Mapping
 from dataclasses import dataclass
 from pathlib import Path, PurePosixPath
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from pipeline.errors import CorruptEntryError, StoreError
 from pipeline.locks import KeyLock, LockMode
@@ -36,6 +38,9 @@ from pipeline.storage.entry import (
 from pipeline.storage.leases import DEFAULT_TTL_S, Lease, LeaseKind, LeaseRecord, live_leases, prune_dead_leases
 from schemas.table import TableSchema
 
+if TYPE_CHECKING:
+    from pipeline.config import StoreSettings
+
 __all__ = [
     "LAYOUT_VERSION",
     "MANIFEST",
@@ -47,6 +52,7 @@ __all__ = [
     "RebuildMark",
     "open_store",
     "package_versions",
+    "store_holding",
 ]
 
 
@@ -82,7 +88,6 @@ class ArtifactStore:
         backend: Any = None,
     ) -> None:
         self.backend = backend or open_backend(root, lock_mode, lock_timeout_s, stale_after_s, s3_endpoint, s3_region)
-        self.root: Path | str = self.backend.root
         self.lock_mode: LockMode = lock_mode
         self.lock_timeout_s = lock_timeout_s
         self.stale_after_s = stale_after_s
@@ -107,6 +112,19 @@ class ArtifactStore:
     # ---- layout -------------------------------------------------------
     def _ensure(self) -> None:
         self.backend.ensure()
+
+    def exists(self) -> bool:
+        """True once the store has been created (something was written to it); reading never creates it."""
+        return bool(self.backend.exists())
+
+    def workdir(self, name: str) -> Path:
+        """The local directory of the work area ``name`` (e.g. ``"runs"``), moved and shared with the store.
+
+        Not created here. An object store has no local directories: StoreError, saying to use a directory store.
+        """
+        if not name or name.startswith(".") or any(sep in name for sep in "/\\"):
+            raise StoreError(f"work area {name!r}: give a plain folder name (no '/', not starting with '.')")
+        return Path(self.backend.workdir(name))
 
     def entry_dir(self, stage: str, key: str) -> Path | PurePosixPath:
         return self.backend.entry_dir(stage, key)
@@ -298,7 +316,18 @@ class ArtifactStore:
         return prune_dead_leases(self.backend, min_age_s)
 
 
-def open_store(settings: Any, base_dir: Path, override: Path | str | None = None) -> ArtifactStore:
+def store_holding(path: Path, area: str) -> ArtifactStore | None:
+    """The directory store whose work area ``area`` is ``path`` or holds it directly; None when there is none.
+
+    ``store_holding(run_dir, "runs")`` finds the store a training run directory was written into.
+    """
+    from pipeline.storage.local import root_holding
+
+    root = root_holding(Path(path).resolve(), area)
+    return ArtifactStore(root) if root is not None else None
+
+
+def open_store(settings: StoreSettings, base_dir: Path, override: Path | str | None = None) -> ArtifactStore:
     """The store a project config names (``[store]`` settings), or ``override`` (``--artifacts``).
 
     A relative directory is relative to ``base_dir``; a URI (``s3://...``) is taken as it is.
@@ -315,7 +344,7 @@ def open_store(settings: Any, base_dir: Path, override: Path | str | None = None
         lock_mode=settings.lock,
         lock_timeout_s=settings.lock_timeout_s,
         stale_after_s=settings.soft_lock_stale_after_s,
-        s3_endpoint=getattr(settings, "s3_endpoint", None),
-        s3_region=getattr(settings, "s3_region", None),
-        lease_ttl_s=getattr(settings, "lease_ttl_s", DEFAULT_TTL_S),
+        s3_endpoint=settings.s3_endpoint,
+        s3_region=settings.s3_region,
+        lease_ttl_s=settings.lease_ttl_s,
     )

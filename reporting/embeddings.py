@@ -143,7 +143,7 @@ def load_embeddings(store: ArtifactStore, study: Study, max_points: int = 300, s
         notes += extra_notes
     if not keys:
         raise HyperdcmError(
-            f"the store {store.root} has no project entries for the runs' scenes; build them with "
+            f"the store {store.location} has no project entries for the runs' scenes; build them with "
             f"`hyperdcm-pipe run project --scene {','.join(study.scenes)}`"
         )
     rng = np.random.default_rng(seed)

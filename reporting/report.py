@@ -385,7 +385,7 @@ def _provenance_blocks(study: Study, out_dir: Path, provenance: Mapping[str, Any
         ["generated", started],
         ["report generation", f"{seconds:.1f} s"],
         ["output", str(out_dir)],
-        ["artifact store", str(store.root) if store is not None else "none given"],
+        ["artifact store", store.location if store is not None else "none given"],
     ]
     blocks += [Heading("Report", 3), Table(["Key", "Value"], info, align=["l", "l"])]
     blocks += [Heading("Machine", 3), Table(["Key", "Value"], [[k, str(v)] for k, v in machine().items()], align=["l", "l"])]

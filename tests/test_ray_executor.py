@@ -77,10 +77,12 @@ def committed(root: Path, store: str) -> dict[str, Any]:
     """{stage: plan node (HIT, with its entry)} of `extract` for scene B in ``store``."""
     from pipeline.config import load_config
     from pipeline.runner import make_runner
+    from pipeline.store import open_store
     from stages import default_registry
 
     registry = default_registry()
-    runner = make_runner(load_config(root / "hyperdcm.toml", (), registry.names), registry, artifacts=root / store)
+    cfg = load_config(root / "hyperdcm.toml", (), registry.names)
+    runner = make_runner(cfg, registry, open_store(cfg.config.store, cfg.base_dir, root / store))
     plan = runner.plan("extract", ["B"])
     assert [n.status for n in plan.nodes] == ["HIT"] * len(plan.nodes), [(n.stage, n.status) for n in plan.nodes]
     return {n.stage: n for n in plan.nodes}
@@ -192,6 +194,7 @@ def test_ray_extract_gives_the_local_keys_and_rows(sim_project: Path, ray_local:
 def test_user_error_on_a_ray_worker_is_one_line(sim_project: Path, ray_local: Any, compute: str) -> None:
     from pipeline.config import load_config
     from pipeline.runner import make_runner
+    from pipeline.store import open_store
     from stages import default_registry
 
     registry = default_registry()
@@ -201,7 +204,7 @@ def test_user_error_on_a_ray_worker_is_one_line(sim_project: Path, ray_local: An
         registry.names,
     )
     assert cfg.config.executor.ray.stages["embed"].compute == compute
-    runner = make_runner(cfg, registry, artifacts=sim_project / "err")  # upstream of embed: built once
+    runner = make_runner(cfg, registry, open_store(cfg.config.store, cfg.base_dir, sim_project / "err"))  # upstream of embed: built once
     executor = make_executor("ray", cfg.config.executor, registry.names)
     with pytest.raises(ConfigError) as err:  # raised by setup() on the worker, re-raised here as itself
         runner.run(runner.plan("embed", ["B"]), executor=executor)

@@ -171,7 +171,7 @@ def study(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
     base = tmp_path_factory.mktemp("study")
     store = ArtifactStore(base / "store")
     emb_keys = _write_embeddings(store)
-    runs_root = store.root / "runs"
+    runs_root = store.workdir("runs")
     runs: dict[tuple[str, int], Path] = {}
     for m in METHODS:
         for seed in SEEDS:

@@ -267,3 +267,22 @@ def test_layout_1_store_reads_old_entries_and_writes_new_ones_under_data(tmp_pat
     (root / "STORE.json").write_text(json.dumps({"layout": 9}))
     with pytest.raises(StoreError, match="store layout 9, this hyperdcm-pipe reads layouts 1, 2"):
         ArtifactStore(root).new_staging("cc" + "5" * 62)
+
+
+def test_a_work_area_is_a_named_local_folder_the_store_is_found_from(tmp_path: Path) -> None:
+    from pipeline.store import store_holding
+
+    store = ArtifactStore(tmp_path / "s")
+    assert not store.exists() and store.workdir("runs") == tmp_path / "s" / "runs"  # naming it creates nothing
+    assert not (tmp_path / "s").exists() and store_holding(tmp_path / "s" / "runs" / "r1", "runs") is None
+    _commit(store, "cd" + "6" * 62, [_batch(0, 2)])
+    run = store.workdir("runs") / "r1"
+    run.mkdir(parents=True)
+    assert store.exists() and {e.key for e in store.iter_entries()} == {"cd" + "6" * 62}  # not read as a stage
+    for path in (run, run.parent):
+        found = store_holding(path, "runs")
+        assert found is not None and found.location == str(tmp_path / "s")
+    assert store_holding(run, "other") is None
+    for bad in ("", ".pins", "a/b"):
+        with pytest.raises(StoreError, match="plain folder name"):
+            store.workdir(bad)

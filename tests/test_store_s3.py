@@ -289,6 +289,17 @@ def test_an_interrupted_sharded_stage_resumes_from_its_journal_on_s3(toy_project
     assert entry["rows"] == 100
 
 
+def test_an_object_store_has_no_work_area_and_says_what_to_use(s3) -> None:  # type: ignore[no-untyped-def]
+    from pipeline.errors import StoreError
+
+    store = s3.store()
+    assert not store.exists()
+    store.backend.ensure()
+    assert store.exists()
+    with pytest.raises(StoreError, match=r"holds pipeline entries only, not the work area 'runs'.*--artifacts DIR"):
+        store.workdir("runs")
+
+
 def test_an_s3_entry_pickles_for_worker_processes(s3) -> None:  # type: ignore[no-untyped-def]
     import pickle
 

@@ -8,8 +8,8 @@ finds the same directory and resumes it; changing anything -- a setting, a
 scene's frames, the code version -- starts a new run instead of silently
 mixing two.
 
-Layout, inside the artifact store (so a store moved or shared carries its
-runs along)::
+Layout, in the artifact store's work area ``runs`` (``ArtifactStore.workdir``,
+so a store moved or shared carries its runs along)::
 
     <store>/runs/<run-id>/run.json          the spec (inputs, configs) and the run id
     <store>/runs/<run-id>/checkpoints/      latest.pt (atomic) + stage-NN-<scene>.pt
@@ -140,7 +140,8 @@ class RunDir:
 
 
 def runs_root(store: ArtifactStore) -> Path:
-    return store.root / RUNS_DIR
+    """The store's work area of training runs (StoreError for an object store: runs need a directory)."""
+    return store.workdir(RUNS_DIR)
 
 
 def run_dir_for(store: ArtifactStore, spec: RunSpec) -> RunDir:

@@ -14,6 +14,8 @@ Layout (only this module and :mod:`pipeline.store` know it)::
     <root>/.trash/                            entries on their way out (gc, quarantine)
     <root>/.pins/<name>.json                  key sets that gc must keep (e.g. training runs)
     <root>/.rebuild/<key>.json                sound entries built from a damaged one: `run` rebuilds them
+    <root>/<area>/                            a named work area (``ArtifactStore.workdir``), e.g. runs/
+                                              for training runs; never a stage's name
 
 A layout-1 store (its STORE.json says ``"layout": 1``) has its parts beside the
 manifest; it is read and written as it is: each manifest names its parts by
@@ -63,6 +65,20 @@ from schemas.table import TableSchema
 
 
 INTERNAL_DIRS = (".staging", ".partial", ".locks", ".leases", ".trash", ".pins", ".rebuild")
+MARKER = "STORE.json"
+
+
+def is_store_root(path: Path) -> bool:
+    """True when ``path`` is the root of a created directory store (its layout marker is there)."""
+    return (path / MARKER).is_file()
+
+
+def root_holding(path: Path, area: str) -> Path | None:
+    """The store root whose work area ``area`` is ``path`` or holds it directly (``<root>/<area>/<name>``)."""
+    for candidate, name in ((path.parent, path.name), (path.parent.parent, path.parent.name)):
+        if name == area and is_store_root(candidate):
+            return candidate
+    return None
 
 
 def _remove_tree(path: Path) -> None:
@@ -100,7 +116,7 @@ class LocalBackend:
 
     # ---- layout -------------------------------------------------------
     def ensure(self) -> None:
-        marker = self.root / "STORE.json"
+        marker = self.root / MARKER
         if marker.exists():
             try:
                 layout = json.loads(marker.read_text()).get("layout")
@@ -135,6 +151,12 @@ class LocalBackend:
                     "Replace it with a real directory (or remove it) and rerun"
                 )
         return path
+
+    def exists(self) -> bool:
+        return is_store_root(self.root)
+
+    def workdir(self, name: str) -> Path:
+        return self.inside(self.root / name)
 
     def entry_dir(self, stage: str, key: str) -> Path:
         return self.root / stage / key[:2] / key

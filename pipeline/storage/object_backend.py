@@ -206,17 +206,6 @@ class ObjectShardJournal:
         self.client.delete([o.key for o in self.client.list(self.prefix)])
 
 
-class RemoteRoot(str):
-    """``ArtifactStore.root`` of an object store: its URI. Joining a local path to it is an error
-    that says so, since training run directories and reports still need a directory store."""
-
-    def __truediv__(self, other: object) -> None:
-        raise StoreError(
-            f"{self}: an object store holds pipeline entries only; training runs, reports and evaluation "
-            "need a directory store (--artifacts DIR, which may be on NFS)"
-        )
-
-
 class ObjectBackend:
     remote = True
 
@@ -228,7 +217,7 @@ class ObjectBackend:
         staging_dir: Path | None = None,
     ) -> None:
         self.client = client
-        self.root = RemoteRoot(client.uri())
+        self.root = client.uri()
         self.lock_timeout_s = lock_timeout_s
         self.stale_after_s = stale_after_s
         store_id = hashlib.sha256(self.root.encode()).hexdigest()[:12]
@@ -257,6 +246,16 @@ class ObjectBackend:
         return factory if factory is not None else self.client.fs
 
     # ---- layout -------------------------------------------------------
+    def exists(self) -> bool:
+        return self.client.get("STORE.json") is not None
+
+    def workdir(self, name: str) -> Path:
+        raise StoreError(
+            f"{self.root}: an object store holds pipeline entries only, not the work area {name!r} "
+            "(training runs, reports and evaluation need local directories); "
+            "use a directory store (--artifacts DIR, which may be on NFS)"
+        )
+
     def ensure(self) -> None:
         if self._ensured:
             return
