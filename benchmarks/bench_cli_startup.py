@@ -5,9 +5,12 @@ Prints figures, asserts nothing. Each command runs ``--repeat`` times
 median and the minimum wall time are printed, with ``python -c pass`` and
 ``python -c "import typer"`` as the floor. ``status --format json`` and a
 cached ``run`` are timed in a throw-away project of the test suite's toy
-stages (``tests.conftest.TOY_CONFIG``: two scenes, three stages), built once before timing.
+stages (``tests.conftest.TOY_CONFIG``: two scenes, three stages), built once before timing,
+and, unless ``--toy-only``, ``status`` and a fully cached ``run extract --scene B`` in a
+throw-away demo project (``init --demo``, one simulated recording of scene B, all seven
+stages built once before timing, about 15 s).
 
-    .venv/bin/python benchmarks/bench_cli_startup.py [--repeat 5]
+    .venv/bin/python benchmarks/bench_cli_startup.py [--repeat 5] [--toy-only]
 """
 
 from __future__ import annotations
@@ -26,6 +29,7 @@ sys.path.insert(0, str(REPO))
 
 from tests.conftest import TOY_CONFIG  # noqa: E402  (the test suite's toy project: the same stages and scenes)
 
+CLI = [sys.executable, "-m", "cli.app"]
 COMMANDS: dict[str, list[str]] = {
     "python -c pass (floor)": [sys.executable, "-c", "pass"],
     'python -c "import typer" (floor)': [sys.executable, "-c", "import typer"],
@@ -34,11 +38,27 @@ COMMANDS: dict[str, list[str]] = {
     "status --format json": [sys.executable, "-m", "cli.app", "status", "--format", "json"],
     "run toy (all cached)": [sys.executable, "-m", "cli.app", "-q", "run", "toy"],
 }
+DEMO_COMMANDS: dict[str, list[str]] = {
+    "demo: status": [*CLI, "status"],
+    "demo: run extract --scene B (cached)": [*CLI, "-q", "run", "extract", "--scene", "B"],
+}
+
+
+def build_demo(root: Path, env: dict[str, str]) -> None:
+    """A demo project with scene B's one short recording built through every stage of `extract`."""
+    root.mkdir()
+    for cmd in (
+        ["init", "--demo"],
+        ["sim", "generate", "--out", "data/sim", "--scenes", "B", "--trajectories", "2", "--recordings", "1"],
+        ["-q", "run", "extract", "--scene", "B"],
+    ):
+        subprocess.run([*CLI, *cmd], cwd=root, env=env, check=True, capture_output=True)
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--repeat", type=int, default=5)
+    ap.add_argument("--toy-only", action="store_true", help="skip the demo project (its build takes about 15 s)")
     args = ap.parse_args()
     env = dict(os.environ, PYTHONPATH=str(REPO) + os.pathsep + os.environ.get("PYTHONPATH", ""))
     with tempfile.TemporaryDirectory() as tmp:
@@ -49,17 +69,22 @@ def main() -> None:
         (root / "hyperdcm.toml").write_text(TOY_CONFIG)
         env["HYPERDCM_STATE_DIR"] = str(root / "state")
         subprocess.run([sys.executable, "-m", "cli.app", "-q", "run", "toy"], cwd=root, env=env, check=True, capture_output=True)
-        times: dict[str, list[float]] = {name: [] for name in COMMANDS}
+        where = {name: root for name in COMMANDS}
+        if not args.toy_only:
+            build_demo(root / "demo", env)
+            where.update({name: root / "demo" for name in DEMO_COMMANDS})
+        commands = {**COMMANDS, **(DEMO_COMMANDS if not args.toy_only else {})}
+        times: dict[str, list[float]] = {name: [] for name in commands}
         for round_ in range(args.repeat + 1):  # round 0 warms the caches and is not counted
-            for name, cmd in COMMANDS.items():
+            for name, cmd in commands.items():
                 t0 = time.perf_counter()
-                subprocess.run(cmd, cwd=root, env=env, check=True, capture_output=True)
+                subprocess.run(cmd, cwd=where[name], env=env, check=True, capture_output=True)
                 if round_:
                     times[name].append(time.perf_counter() - t0)
     load = os.getloadavg()[0]
     print(f"{args.repeat} runs each, load average {load:.1f}, {os.cpu_count()} cores")
     for name, ts in times.items():
-        print(f"  {name:34s} median {statistics.median(ts) * 1000:6.0f} ms   min {min(ts) * 1000:6.0f} ms")
+        print(f"  {name:40s} median {statistics.median(ts) * 1000:6.0f} ms   min {min(ts) * 1000:6.0f} ms")
 
 
 if __name__ == "__main__":

@@ -30,12 +30,13 @@ import time
 from abc import abstractmethod
 from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass, field
-from typing import Any
-
-import pyarrow as pa
+from typing import TYPE_CHECKING, Any
 
 from pipeline.errors import StageError
 from pipeline.stage import ConfigT, Stage, StageContext
+
+if TYPE_CHECKING:
+    import pyarrow as pa
 
 #: extra columns the Ray executor adds to chunks and results (never stored)
 CHUNK_COLUMN = "__hyperdcm_chunk__"
@@ -56,7 +57,7 @@ class BatchJob:
     state: Any = None
 
 
-class BatchResults(Iterable[pa.RecordBatch]):
+class BatchResults(Iterable["pa.RecordBatch"]):
     """One result batch per non-empty chunk, in chunk order. ``info`` and
     ``seconds`` (time spent in ``process``, summed over workers) are complete
     once the iteration is."""
@@ -184,6 +185,8 @@ class BatchWorker:
 
 def conform(data: pa.RecordBatch | pa.Table, schema: pa.Schema, what: str) -> pa.RecordBatch:
     """``data`` as one record batch of exactly ``schema`` (column order and types)."""
+    import pyarrow as pa
+
     table = pa.Table.from_batches([data]) if isinstance(data, pa.RecordBatch) else data
     missing = [n for n in schema.names if n not in table.column_names]
     if missing:
@@ -198,6 +201,8 @@ def conform(data: pa.RecordBatch | pa.Table, schema: pa.Schema, what: str) -> pa
 
 def rechunk(batches: Iterable[pa.RecordBatch], rows: int) -> Iterator[pa.RecordBatch]:
     """Batches of exactly ``rows`` rows (the last one shorter), whatever the input's sizes."""
+    import pyarrow as pa
+
     pending: list[pa.RecordBatch] = []
     have = 0
     for b in batches:

@@ -12,9 +12,10 @@ import os
 import shutil
 import uuid
 from pathlib import Path
+from typing import TYPE_CHECKING
 
-import pyarrow as pa
-import pyarrow.parquet as pq
+if TYPE_CHECKING:
+    import pyarrow as pa
 
 
 class ShardJournal:
@@ -30,6 +31,8 @@ class ShardJournal:
         return {int(p.stem.split("-")[1]) for p in self.root.glob("shard-*.parquet")}
 
     def write(self, index: int, table: pa.Table) -> None:
+        import pyarrow.parquet as pq
+
         self.root.mkdir(parents=True, exist_ok=True)
         tmp = self.root / f".tmp-{uuid.uuid4().hex}"
         pq.write_table(table, tmp, compression="zstd")
@@ -38,6 +41,8 @@ class ShardJournal:
         os.replace(tmp, self._path(index))  # a shard is there whole or not at all
 
     def read(self, index: int) -> pa.Table:
+        import pyarrow.parquet as pq
+
         return pq.read_table(self._path(index))
 
     def clear(self) -> None:

@@ -16,7 +16,6 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, ClassVar, Generic, Protocol, TypeVar
 
-import pyarrow as pa
 from pydantic import BaseModel, ConfigDict, Field
 
 from pipeline.plain import count_value, plain
@@ -24,6 +23,8 @@ from pipeline.strict import StrictModel
 from schemas.table import TableSchema
 
 if TYPE_CHECKING:
+    import pyarrow as pa
+
     from pipeline.shards import ShardJournal
 
 

@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import pyarrow as pa
-
 from schemas.frame_ref import FRAME_REF_FIELDS
 from schemas.table import TableSchema, column
 
@@ -11,13 +9,11 @@ CAPTIONS = TableSchema(
     name="captions",
     # 2: scene column, field descriptions
     version=2,
-    arrow=pa.schema(
-        [
-            *FRAME_REF_FIELDS,
-            column("image_sha256", pa.string(), "sha256 hex of the frame's JPEG bytes; identical frames share one caption"),
-            column("caption", pa.string(), "natural-language caption from the configured VLM backend"),
-            column("ok", pa.bool_(), "false when the backend failed for this frame after its retries (caption is empty)"),
-        ]
-    ),
+    columns=[
+        *FRAME_REF_FIELDS,
+        column("image_sha256", "string", "sha256 hex of the frame's JPEG bytes; identical frames share one caption"),
+        column("caption", "string", "natural-language caption from the configured VLM backend"),
+        column("ok", "bool", "false when the backend failed for this frame after its retries (caption is empty)"),
+    ],
     doc="One natural-language caption per frame, from the configured VLM backend.",
 )

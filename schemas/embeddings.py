@@ -11,49 +11,44 @@ from __future__ import annotations
 
 from typing import TYPE_CHECKING
 
-import pyarrow as pa
-
 from schemas.frame_ref import FRAME_REF_FIELDS
-from schemas.table import TableSchema, column, vector_column
+from schemas.table import Column, TableSchema, column, vector_column
 
 if TYPE_CHECKING:
     import numpy as np
-
-VECTOR = pa.list_(pa.float32())
+    import pyarrow as pa
 
 EMBEDDINGS = TableSchema(
     name="embeddings",
     # 2: scene column, z as fixed_size_list<float32, D>, field descriptions
     version=2,
-    arrow=pa.schema(
-        [
-            *FRAME_REF_FIELDS,
-            vector_column("z", "R-GCN graph embedding in R^D, global mean pool over nodes; zeros for an empty graph"),
-            column("empty", pa.bool_(), "true when the frame's graph had no nodes (z is then the zero vector)"),
-            column("num_nodes", pa.int32(), "nodes of the frame's scene graph"),
-            column("num_edges", pa.int32(), "edges of the frame's scene graph"),
-        ]
-    ),
+    columns=[
+        *FRAME_REF_FIELDS,
+        vector_column("z", "R-GCN graph embedding in R^D, global mean pool over nodes; zeros for an empty graph"),
+        column("empty", "bool", "true when the frame's graph had no nodes (z is then the zero vector)"),
+        column("num_nodes", "int32", "nodes of the frame's scene graph"),
+        column("num_edges", "int32", "edges of the frame's scene graph"),
+    ],
     doc="Per-frame scene-graph embedding z in R^D from a fixed, seeded R-GCN.",
 )
 
-_BALL_FIELDS: list[pa.Field] = [
+_BALL_FIELDS: list[Column] = [
     *FRAME_REF_FIELDS,
     vector_column("z", "the Euclidean embedding as its producer wrote it, unscaled (HyperDCM-Euc uses it)"),
     vector_column(
         "ball", "phi(scale * z), a point of the Poincare ball of curvature c (computed in float64, stored float32)"
     ),
-    column("ball_norm", pa.float64(), "Euclidean norm |ball| of the stored float32 point; < 1/sqrt(c)"),
-    column("radius", pa.float64(), "hyperbolic distance d_H(0, ball) = (2/sqrt c) artanh(sqrt c |ball|)", "1 (curvature units)"),
-    column("clipped", pa.bool_(), "the scaled z was longer than max_radius/2 and was shortened to it before projection"),
-    column("empty", pa.bool_(), "no content to embed (empty scene graph); z and ball are zero vectors"),
+    column("ball_norm", "float64", "Euclidean norm |ball| of the stored float32 point; < 1/sqrt(c)"),
+    column("radius", "float64", "hyperbolic distance d_H(0, ball) = (2/sqrt c) artanh(sqrt c |ball|)", "1 (curvature units)"),
+    column("clipped", "bool", "the scaled z was longer than max_radius/2 and was shortened to it before projection"),
+    column("empty", "bool", "no content to embed (empty scene graph); z and ball are zero vectors"),
 ]
 
 BALL = TableSchema(
     name="ball_embeddings",
     # 2: scene column, z and ball as fixed_size_list<float32, D>, field descriptions
     version=2,
-    arrow=pa.schema(_BALL_FIELDS),
+    columns=_BALL_FIELDS,
     doc="Per-frame scene-graph embedding: z and its Poincare-ball point phi(scale * z).",
 )
 
@@ -61,7 +56,7 @@ VISFEAT = TableSchema(
     name="visfeat_embeddings",
     # 2: scene column, z and ball as fixed_size_list<float32, D>, field descriptions
     version=2,
-    arrow=pa.schema(_BALL_FIELDS),
+    columns=_BALL_FIELDS,
     doc="Per-frame visual embedding (image encoder) and its Poincare-ball point, same projection as BALL.",
 )
 
@@ -69,6 +64,7 @@ VISFEAT = TableSchema(
 def vectors(table: pa.Table | pa.RecordBatch, column: str) -> np.ndarray:
     """The vector column ``column`` (fixed-size or plain list<float32>) as a float32 (N, D) array."""
     import numpy as np
+    import pyarrow as pa
 
     col = table.column(column)
     if isinstance(col, pa.ChunkedArray):
@@ -93,6 +89,7 @@ def vectors(table: pa.Table | pa.RecordBatch, column: str) -> np.ndarray:
 def vector_array(values: np.ndarray) -> pa.ListArray:
     """A float32 (N, D) array as a list<float32> Arrow column, without copying row by row."""
     import numpy as np
+    import pyarrow as pa
 
     values = np.ascontiguousarray(values, dtype=np.float32)
     n, d = values.shape

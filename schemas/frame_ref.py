@@ -9,14 +9,12 @@ names is one recording); ``trajectory`` and ``frame`` count from 0.
 
 from __future__ import annotations
 
-import pyarrow as pa
+from schemas.table import Column, column
 
-from schemas.table import column
-
-FRAME_REF_FIELDS: list[pa.Field] = [
-    column("scene", pa.string(), "scene id from the project config ([scenes.<id>])"),
-    column("recording", pa.string(), "first 16 hex digits of the recording's sha256 content digest"),
-    column("trajectory", pa.int32(), "trajectory index within the recording, 0-based, in time order"),
-    column("frame", pa.int32(), "frame index within the trajectory, 0-based, in time order"),
-]
+FRAME_REF_FIELDS: tuple[Column, ...] = (
+    column("scene", "string", "scene id from the project config ([scenes.<id>])"),
+    column("recording", "string", "first 16 hex digits of the recording's sha256 content digest"),
+    column("trajectory", "int32", "trajectory index within the recording, 0-based, in time order"),
+    column("frame", "int32", "frame index within the trajectory, 0-based, in time order"),
+)
 FRAME_REF_COLUMNS: list[str] = [f.name for f in FRAME_REF_FIELDS]

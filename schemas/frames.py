@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import pyarrow as pa
-
 from schemas.frame_ref import FRAME_REF_FIELDS
 from schemas.table import TableSchema, column
 
@@ -11,20 +9,18 @@ FRAMES = TableSchema(
     name="frames",
     # 2: scene column, field descriptions and units
     version=2,
-    arrow=pa.schema(
-        [
-            *FRAME_REF_FIELDS,
-            column("timestamp_ns", pa.int64(), "the frame's capture time in the recording's clock", "ns"),
-            column("image", pa.binary(), "JPEG bytes after the decode stage's crop and resize", "image/jpeg"),
-            column("width", pa.int32(), "width of the stored image", "px"),
-            column("height", pa.int32(), "height of the stored image", "px"),
-            column("orig_width", pa.int32(), "width of the image in the recording", "px"),
-            column("orig_height", pa.int32(), "height of the image in the recording", "px"),
-            column("x", pa.float64(), "robot position in the recording's fixed world (odometry) frame", "m"),
-            column("y", pa.float64(), "robot position in the recording's fixed world (odometry) frame", "m"),
-            column("yaw", pa.float64(), "robot heading in the world frame, counter-clockwise from +x, in (-pi, pi]", "rad"),
-            column("split", pa.string(), "per-trajectory split: train or test"),
-        ]
-    ),
+    columns=[
+        *FRAME_REF_FIELDS,
+        column("timestamp_ns", "int64", "the frame's capture time in the recording's clock", "ns"),
+        column("image", "binary", "JPEG bytes after the decode stage's crop and resize", "image/jpeg"),
+        column("width", "int32", "width of the stored image", "px"),
+        column("height", "int32", "height of the stored image", "px"),
+        column("orig_width", "int32", "width of the image in the recording", "px"),
+        column("orig_height", "int32", "height of the image in the recording", "px"),
+        column("x", "float64", "robot position in the recording's fixed world (odometry) frame", "m"),
+        column("y", "float64", "robot position in the recording's fixed world (odometry) frame", "m"),
+        column("yaw", "float64", "robot heading in the world frame, counter-clockwise from +x, in (-pi, pi]", "rad"),
+        column("split", "string", "per-trajectory split: train or test"),
+    ],
     doc="Decoded, resampled frames with poses and a per-trajectory train/test split.",
 )

@@ -9,28 +9,65 @@ its Arrow field metadata, so a part file explains itself to pyarrow, polars or
 HF datasets without this code. Vector columns (:func:`vector_column`) are
 declared as ``list<float32>`` and written as ``fixed_size_list<float32, D>``,
 D being fixed per entry by the producer's config (see :meth:`TableSchema.resolved`).
+
+Columns are declared by name and type name (:class:`Column`) and become Arrow
+fields only when a schema's :attr:`~TableSchema.arrow` is first read: planning
+reads names and versions only, so it runs without importing pyarrow.
 """
 
 from __future__ import annotations
 
-from collections.abc import Mapping
-from dataclasses import dataclass
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass, field
+from functools import cached_property
+from typing import TYPE_CHECKING, Union
 
-import pyarrow as pa
+if TYPE_CHECKING:
+    import pyarrow as pa
 
 #: field-metadata key marking a vector column whose width D each entry fixes
 FIXED_WIDTH = b"fixed_width"
 
-
-def column(name: str, type_: pa.DataType, description: str, unit: str | None = None, **extra: str) -> pa.Field:
-    """A non-nullable field whose metadata says what it holds (and in which unit)."""
-    meta = {"description": description, **({"unit": unit} if unit else {}), **extra}
-    return pa.field(name, type_, nullable=False, metadata=meta)
+#: an Arrow type by its pyarrow alias ("int32", "string", "list<float32>"), or a function that builds it
+TypeSpec = Union[str, Callable[[], "pa.DataType"]]
 
 
-def vector_column(name: str, description: str, unit: str = "1") -> pa.Field:
+def arrow_type(spec: TypeSpec) -> pa.DataType:
+    """The Arrow type ``spec`` names; ``list<T>`` nests."""
+    import pyarrow as pa
+
+    if callable(spec):
+        return spec()
+    if spec.startswith("list<") and spec.endswith(">"):
+        return pa.list_(arrow_type(spec[len("list<") : -1]))
+    return pa.type_for_alias(spec)
+
+
+@dataclass(frozen=True)
+class Column:
+    """A column whose metadata says what it holds (and in which unit); artifact columns are never null."""
+
+    name: str
+    type: TypeSpec
+    description: str = ""
+    unit: str | None = None
+    extra: tuple[tuple[str, str], ...] = ()
+    nullable: bool = False
+
+    def field(self) -> pa.Field:
+        import pyarrow as pa
+
+        meta = {"description": self.description, "unit": self.unit or "", **dict(self.extra)}
+        return pa.field(self.name, arrow_type(self.type), nullable=self.nullable, metadata={k: v for k, v in meta.items() if v} or None)
+
+
+def column(name: str, type_: TypeSpec, description: str, unit: str | None = None, **extra: str) -> Column:
+    return Column(name, type_, description, unit, tuple(extra.items()))
+
+
+def vector_column(name: str, description: str, unit: str = "1") -> Column:
     """A float32 vector column of width D, the same D for every row of an entry."""
-    return column(name, pa.list_(pa.float32()), description, unit, fixed_width="per entry (the producing stage's dim)")
+    return column(name, "list<float32>", description, unit, fixed_width="per entry (the producing stage's dim)")
 
 
 def with_field_metadata(schema: pa.Schema, name: str, extra: Mapping[str, str]) -> pa.Schema:
@@ -45,11 +82,26 @@ def with_field_metadata(schema: pa.Schema, name: str, extra: Mapping[str, str]) 
 class TableSchema:
     name: str
     version: int
-    arrow: pa.Schema
+    #: the declared columns, or an Arrow schema as it is (ad-hoc stages, tests)
+    columns: Sequence[Column] | pa.Schema = field(default=())
     doc: str = ""
+
+    def __post_init__(self) -> None:
+        if isinstance(self.columns, list):  # frozen and hashable like the rest
+            object.__setattr__(self, "columns", tuple(self.columns))
+
+    @cached_property
+    def arrow(self) -> pa.Schema:
+        if isinstance(self.columns, tuple):
+            import pyarrow as pa
+
+            return pa.schema([c.field() for c in self.columns])
+        return self.columns
 
     @property
     def column_names(self) -> list[str]:
+        if isinstance(self.columns, tuple):
+            return [c.name for c in self.columns]
         return self.arrow.names
 
     @property
@@ -62,6 +114,8 @@ class TableSchema:
         D is read from ``table`` (the entry's first rows); a later batch with
         another width then fails the writer's cast, naming the schema.
         """
+        import pyarrow as pa
+
         out = self.arrow
         for name in self.vector_columns:
             col = table.column(name)

@@ -2,29 +2,36 @@
 
 from __future__ import annotations
 
-import pyarrow as pa
+from typing import TYPE_CHECKING
 
 from schemas.frame_ref import FRAME_REF_FIELDS
 from schemas.table import TableSchema, column
 
-TRIPLE = pa.struct(
-    [
-        pa.field("subject", pa.string(), nullable=False),
-        pa.field("predicate", pa.string(), nullable=False),
-        pa.field("object", pa.string(), nullable=False),
-    ]
-)
+if TYPE_CHECKING:
+    import pyarrow as pa
+
+
+def triple_type() -> pa.StructType:
+    """One (subject, predicate, object) triple."""
+    import pyarrow as pa
+
+    return pa.struct([pa.field(name, pa.string(), nullable=False) for name in ("subject", "predicate", "object")])
+
+
+def triple_list_type() -> pa.ListType:
+    import pyarrow as pa
+
+    return pa.list_(triple_type())
+
 
 TRIPLES = TableSchema(
     name="triples",
     # 2: scene column, field descriptions
     version=2,
-    arrow=pa.schema(
-        [
-            *FRAME_REF_FIELDS,
-            column("triples", pa.list_(TRIPLE), "(subject, predicate, object) triples parsed from the frame's caption"),
-            column("parsed", pa.bool_(), "false when the backend's output could not be parsed even after a retry"),
-        ]
-    ),
+    columns=[
+        *FRAME_REF_FIELDS,
+        column("triples", triple_list_type, "(subject, predicate, object) triples parsed from the frame's caption"),
+        column("parsed", "bool", "false when the backend's output could not be parsed even after a retry"),
+    ],
     doc="Scene-graph triples per frame, parsed from its caption.",
 )

@@ -191,11 +191,12 @@ def test_artifacts_flag_and_env_choose_the_store(toy_project: Path, tmp_path: Pa
 
 @pytest.mark.parametrize("args", [["--help"], ["--version"], ["status"], ["status", "--format", "json"], ["cache", "ls"], ["cache", "ls", "--current", "--paths"], ["run", "toy", "--scene", "A"]])
 def test_light_commands_import_no_torch(toy_project: Path, args: list[str]) -> None:
+    """Nor pyarrow: planning reads manifests (JSON) and keys, so a cached run and status never build an Arrow schema."""
     run_cli(["run", "toy", "--scene", "A"], toy_project, check=True)
     probe = (
         "import sys, runpy; sys.argv = ['hyperdcm-pipe', *sys.argv[1:]]\n"
         "try:\n    runpy.run_module('cli.app', run_name='__main__')\nexcept SystemExit:\n    pass\n"
-        "heavy = [m for m in ('torch', 'transformers', 'torch_geometric', 'diffusers', 'cv2') if m in sys.modules]\n"
+        "heavy = [m for m in ('torch', 'transformers', 'torch_geometric', 'diffusers', 'cv2', 'pyarrow') if m in sys.modules]\n"
         "print('HEAVY', heavy, file=sys.stderr)\n"
     )
     import subprocess

@@ -15,14 +15,23 @@ import time
 from collections.abc import Iterator
 from pathlib import Path
 
-import pyarrow as pa
+from typing import TYPE_CHECKING
 
 from pipeline.stage import Stage, StageConfig, StageContext, unkeyed
-from schemas.table import TableSchema
+from schemas.table import Column, TableSchema
 
-NUMBERS = TableSchema("numbers", 1, pa.schema([("i", pa.int64()), ("value", pa.int64())]))
-SQUARES = TableSchema("squares", 1, pa.schema([("i", pa.int64()), ("sq", pa.int64())]))
-TOTAL = TableSchema("total", 1, pa.schema([("rows", pa.int64()), ("total", pa.int64())]))
+if TYPE_CHECKING:
+    import pyarrow as pa
+
+
+def _int64s(*names: str) -> list[Column]:
+    # plain nullable columns without metadata, like pa.schema([(name, pa.int64())]): planning never builds them
+    return [Column(n, "int64", nullable=True) for n in names]
+
+
+NUMBERS = TableSchema("numbers", 1, _int64s("i", "value"))
+SQUARES = TableSchema("squares", 1, _int64s("i", "sq"))
+TOTAL = TableSchema("total", 1, _int64s("rows", "total"))
 
 
 def _log_call(stage: str, ctx: StageContext) -> None:
@@ -45,6 +54,8 @@ class NumbersStage(Stage[NumbersConfig]):
     output = NUMBERS
 
     def run(self, ctx: StageContext[NumbersConfig]) -> Iterator[pa.RecordBatch]:
+        import pyarrow as pa
+
         _log_call(self.name, ctx)
         assert ctx.source is not None
         values = [int(x) * ctx.config.scale for x in Path(ctx.source.path).read_text().split()]
@@ -78,6 +89,8 @@ class SquaresStage(Stage[SquaresConfig]):
     output = SQUARES
 
     def run(self, ctx: StageContext[SquaresConfig]) -> Iterator[pa.RecordBatch]:
+        import pyarrow as pa
+
         _log_call(self.name, ctx)
         for b in ctx.inputs["numbers"].iter_batches():
             v = [x + ctx.config.offset for x in b.column("value").to_pylist()]
@@ -96,6 +109,8 @@ class TotalStage(Stage[TotalConfig]):
     output = TOTAL
 
     def run(self, ctx: StageContext[TotalConfig]) -> Iterator[pa.RecordBatch]:
+        import pyarrow as pa
+
         _log_call(self.name, ctx)
         t = ctx.inputs["squares"].read(["sq"])
         yield pa.RecordBatch.from_pydict({"rows": [t.num_rows], "total": [sum(t.column("sq").to_pylist())]}, schema=TOTAL.arrow)
@@ -116,6 +131,8 @@ class ChunkedStage(Stage[ChunkedConfig]):
     output = NUMBERS
 
     def run(self, ctx: StageContext[ChunkedConfig]) -> Iterator[pa.RecordBatch]:
+        import pyarrow as pa
+
         assert ctx.shards is not None
         table = ctx.inputs["numbers"].read()
         n = ctx.config.shard_rows

@@ -19,15 +19,16 @@ from dataclasses import dataclass, field
 from datetime import datetime, timezone
 from importlib import metadata
 from pathlib import Path, PurePosixPath
-from typing import Any
-
-import pyarrow as pa
-import pyarrow.parquet as pq
+from typing import TYPE_CHECKING, Any
 
 from pipeline.errors import CorruptEntryError, StageError
 from pipeline.filehash import sha256_file
 from pipeline.plain import plain
 from schemas.table import TableSchema
+
+if TYPE_CHECKING:
+    import pyarrow as pa
+    import pyarrow.parquet as pq
 
 # 2: an entry's part files live in its data/ folder, so that folder reads as one dataset in
 # pandas, polars, duckdb and HF datasets; layout-1 entries (parts beside the manifest) still read,
@@ -159,6 +160,8 @@ class Entry:
         Local parts are hashed from disk (once per process, see ``_VERIFIED_PARTS``) and
         opened by path; an object store's part is fetched once, hashed, and parsed from memory.
         """
+        import pyarrow as pa
+
         for spec in self.manifest["files"]:
             part = self.path / spec["name"]
             if self.fs is None:
@@ -183,6 +186,9 @@ class Entry:
                 yield pa.BufferReader(data)
 
     def _parquet(self, source: Any) -> pq.ParquetFile:
+        import pyarrow as pa
+        import pyarrow.parquet as pq
+
         try:
             return pq.ParquetFile(source)
         except (pa.ArrowException, OSError) as exc:  # sound digest but unreadable: written by a broken writer
@@ -218,6 +224,8 @@ class Entry:
             yield from pf.iter_batches(batch_size=batch_size, columns=columns)
 
     def read(self, columns: list[str] | None = None) -> pa.Table:
+        import pyarrow as pa
+
         tables = [pf.read(columns=columns) for pf in self._sound_files()]
         if not tables:
             raise CorruptEntryError(f"{self.location}: entry lists no part files")
@@ -228,6 +236,9 @@ class Entry:
 
         For ``cache verify``, after it has hashed the parts: only the footers are read.
         """
+        import pyarrow as pa
+        import pyarrow.parquet as pq
+
         fs = self.filesystem()
         try:
             rows = sum(pq.read_metadata(str(self.path / f["name"]), filesystem=fs).num_rows for f in self.manifest["files"])
@@ -285,6 +296,8 @@ class EntryWriter:
         self._part_rows = 0
 
     def _conform(self, batch: pa.RecordBatch | pa.Table, stage: str) -> pa.Table:
+        import pyarrow as pa
+
         table = pa.Table.from_batches([batch]) if isinstance(batch, pa.RecordBatch) else batch
         want = self.schema.arrow
         missing = [n for n in want.names if n not in table.column_names]
@@ -316,6 +329,8 @@ class EntryWriter:
             self._flush()
 
     def _flush(self) -> None:
+        import pyarrow as pa
+
         if not self._buffer:
             return
         if self._writer is None:
@@ -337,6 +352,8 @@ class EntryWriter:
         return (self._want or self.schema.arrow).with_metadata(self._meta)
 
     def _open_part(self) -> None:
+        import pyarrow.parquet as pq
+
         (self.staging / PARTS_DIR).mkdir(exist_ok=True)
         self._writer = pq.ParquetWriter(self.staging / self._part_name(), self._arrow(), compression="zstd")
 

@@ -27,9 +27,8 @@ from __future__ import annotations
 import hashlib
 from collections.abc import Iterator
 from dataclasses import dataclass
-from typing import Any
-
-import pyarrow as pa
+from functools import cache
+from typing import TYPE_CHECKING, Any
 
 from pipeline.batch import BatchJob, BatchResults, BatchStage
 from pipeline.errors import BackendError
@@ -42,20 +41,33 @@ from stages.caption.quality import SHARES, caption_quality
 from stages.llm_client.prompt_echo import PromptEcho
 from stages.llm_client.resumable import KeyedWork, configured_info
 
-#: what one journal row holds
-SHARD_SCHEMA = pa.schema(
-    [
-        pa.field("image_sha256", pa.string(), nullable=False),
-        pa.field("caption", pa.string(), nullable=False),
-        pa.field("ok", pa.bool_(), nullable=False),
-        # the model answered with its own prompt: a failure (ok = False), retried by a rerun
-        pa.field("rejected", pa.bool_(), nullable=False),
-    ]
-)
-#: what the driver sends a worker: the distinct frames of one shard
-WORK_SCHEMA = pa.schema(
-    [pa.field("image_sha256", pa.string(), nullable=False), pa.field("image", pa.binary(), nullable=False)]
-)
+if TYPE_CHECKING:
+    import pyarrow as pa
+
+
+@cache
+def shard_schema() -> pa.Schema:
+    """What one journal row holds."""
+    import pyarrow as pa
+
+    return pa.schema(
+        [
+            pa.field("image_sha256", pa.string(), nullable=False),
+            pa.field("caption", pa.string(), nullable=False),
+            pa.field("ok", pa.bool_(), nullable=False),
+            # the model answered with its own prompt: a failure (ok = False), retried by a rerun
+            pa.field("rejected", pa.bool_(), nullable=False),
+        ]
+    )
+
+
+@cache
+def work_schema() -> pa.Schema:
+    """What the driver sends a worker: the distinct frames of one shard."""
+    import pyarrow as pa
+
+    return pa.schema([pa.field("image_sha256", pa.string(), nullable=False), pa.field("image", pa.binary(), nullable=False)])
+
 READ_BATCH = 256
 WRITE_BATCH = 4096
 
@@ -122,7 +134,7 @@ class CaptionStage(BatchStage[CaptionConfig]):
                 refs[c].extend(batch.column(c).to_pylist())
             digests.extend(hashlib.sha256(b).hexdigest() for b in batch.column("image").to_pylist())
         distinct = len(set(digests))
-        work = KeyedWork(ctx.shards, SHARD_SCHEMA, key="image_sha256", ok="ok")
+        work = KeyedWork(ctx.shards, shard_schema(), key="image_sha256", ok="ok")
         todo = {d for d in digests if work.needs(d)}
         report.count("frames", len(digests))
         report.count("distinct_images", distinct)
@@ -146,25 +158,29 @@ class CaptionStage(BatchStage[CaptionConfig]):
                 )
         return BatchJob(
             chunks=self._chunks(self._pending(frames, digests, todo), chunk_rows),
-            result_schema=SHARD_SCHEMA,
+            result_schema=shard_schema(),
             params=params,
             state=_Plan(refs, digests, distinct, work),
         )
 
     @staticmethod
     def _chunks(pending: Iterator[tuple[str, bytes]], rows: int) -> Iterator[pa.RecordBatch]:
+        import pyarrow as pa
+
         keys: list[str] = []
         images: list[bytes] = []
         for k, image in pending:
             keys.append(k)
             images.append(image)
             if len(keys) >= rows:
-                yield pa.RecordBatch.from_pydict({"image_sha256": keys, "image": images}, schema=WORK_SCHEMA)
+                yield pa.RecordBatch.from_pydict({"image_sha256": keys, "image": images}, schema=work_schema())
                 keys, images = [], []
         if keys:
-            yield pa.RecordBatch.from_pydict({"image_sha256": keys, "image": images}, schema=WORK_SCHEMA)
+            yield pa.RecordBatch.from_pydict({"image_sha256": keys, "image": images}, schema=work_schema())
 
     def finish(self, ctx: StageContext[CaptionConfig], job: BatchJob, results: BatchResults) -> Iterator[pa.RecordBatch]:
+        import pyarrow as pa
+
         cfg = ctx.config
         report = ctx.report
         plan: _Plan = job.state
@@ -236,6 +252,8 @@ class CaptionStage(BatchStage[CaptionConfig]):
         return _Worker(self.make_backend(config), PromptEcho(prompt) if prompt else None)
 
     def process(self, state: _Worker, batch: pa.RecordBatch) -> pa.RecordBatch:
+        import pyarrow as pa
+
         images = batch.column("image").to_pylist()
         backend = state.backend
         captions = backend.caption_batch(images)
@@ -250,7 +268,7 @@ class CaptionStage(BatchStage[CaptionConfig]):
                 "ok": [c is not None and not e for c, e in zip(captions, echoed)],
                 "rejected": echoed,
             },
-            schema=SHARD_SCHEMA,
+            schema=shard_schema(),
         )
 
     def batch_info(self, state: _Worker) -> dict[str, Any]:

@@ -9,11 +9,12 @@ from __future__ import annotations
 
 import math
 import struct
-from typing import Any
-
-import numpy as np
+from typing import TYPE_CHECKING, Any
 
 from stages.decode.sources.base import CorruptImage, EncodedImage, ImagePayload, RawImage
+
+if TYPE_CHECKING:
+    import numpy as np
 
 _CHANNELS = {
     "rgb8": 3,
@@ -66,6 +67,8 @@ def checked_yaw(x: float, y: float, z: float, w: float) -> float:
 
 def wrap_angle(a: np.ndarray | float) -> Any:
     """Wrap to [-pi, pi)."""
+    import numpy as np
+
     return (np.asarray(a) + np.pi) % (2.0 * np.pi) - np.pi
 
 
@@ -119,6 +122,8 @@ def image_payload_from_message(msgtype: str, msg: Any) -> ImagePayload:
 
 
 def _as_buffer(data: Any) -> bytes | memoryview:
+    import numpy as np
+
     if isinstance(data, (bytes, bytearray, memoryview)):
         return data
     if isinstance(data, np.ndarray):
@@ -188,6 +193,8 @@ def cdr_pose(msgtype: str, data: bytes | memoryview) -> PoseReading:
 
 def raw_to_array(img: RawImage) -> np.ndarray:
     """A view (no copy where possible) of a raw image as HxWxC uint8/uint16 in its own channel order."""
+    import numpy as np
+
     enc = img.encoding.lower()
     channels = _CHANNELS.get(enc)
     if channels is None:
@@ -216,6 +223,8 @@ def raw_to_array(img: RawImage) -> np.ndarray:
 
 def raw_to_bgr(img: RawImage, crop: tuple[int, int, int, int] | None = None) -> np.ndarray:
     """A raw image as BGR uint8, cropped first (x0, y0, w, h) so conversion touches fewer pixels."""
+    import numpy as np
+
     import cv2
 
     arr = raw_to_array(img)

@@ -13,11 +13,14 @@ a high pose rate does not count as motion.
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
 from dataclasses import dataclass
 
-import numpy as np
-
 from stages.decode.sampling import sample_at_rate
+
+if TYPE_CHECKING:
+    import numpy as np
 
 STEP_S = 0.25
 MIN_PATH_M = 1.0  # below this, too little motion to judge
@@ -47,6 +50,8 @@ def check_motion(
     ``conventions_apply``: the poses came from pose messages (so ``decode.pose_frame`` can fix them);
     already-sampled formats carry x, y, yaw only and are pointed at ``decode.yaw_offset``.
     """
+    import numpy as np
+
     if len(t_ns) < 3:
         return None
     idx = sample_at_rate(np.asarray(t_ns, dtype=np.int64), int(STEP_S * 1e9))

@@ -34,13 +34,16 @@ Steps (each counts what it drops in the report):
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
-import numpy as np
+from dataclasses import dataclass
 
 from pipeline.stage import StageReport
 from stages.decode.messages import wrap_angle
 from stages.decode.split import assign_splits, content_key, ratio_fraction
+
+if TYPE_CHECKING:
+    import numpy as np
 
 FORWARD_EPS_M = 1e-5  # NoMaD's threshold for "moved backwards"
 
@@ -99,6 +102,8 @@ class FramePlan:
 
 def _order_and_dedupe(t: np.ndarray, report: StageReport, what: str) -> np.ndarray:
     """Indices that sort ``t`` (stable) with duplicate timestamps removed, counting both."""
+    import numpy as np
+
     if len(t) == 0:
         return np.zeros(0, dtype=np.int64)
     running_max = np.maximum.accumulate(t)
@@ -120,6 +125,8 @@ def _order_and_dedupe(t: np.ndarray, report: StageReport, what: str) -> np.ndarr
 def clean_poses(
     t_ns: object, x: object, y: object, yaw: object, report: StageReport, what: str = "poses", z: object | None = None
 ) -> Poses:
+    import numpy as np
+
     t_arr, valid_t = _times(t_ns)
     xa, ya, yawa = (np.asarray(v, dtype=np.float64) for v in (x, y, yaw))
     finite = np.isfinite(xa) & np.isfinite(ya) & np.isfinite(yawa)
@@ -145,6 +152,8 @@ def clean_images(
     report: StageReport,
     what: str = "images",
 ) -> Images:
+    import numpy as np
+
     t_arr, valid_t = _times(t_ns)
     bad_t = int(np.count_nonzero(~valid_t))
     if bad_t:
@@ -172,6 +181,8 @@ def clean_images(
 
 def _times(t_ns: object) -> tuple[np.ndarray, np.ndarray]:
     """int64 times and a validity mask; None or negative entries (the readers' "no time") are invalid."""
+    import numpy as np
+
     if isinstance(t_ns, np.ndarray):
         t_arr = t_ns.astype(np.int64, copy=False)
     else:
@@ -192,6 +203,8 @@ def sample_at_rate(t_ns: np.ndarray, period_ns: int) -> np.ndarray:
     nothing. Works on the images, never on a tick array, so a bogus far-future
     timestamp costs nothing.
     """
+    import numpy as np
+
     n = len(t_ns)
     if n == 0:
         return np.zeros(0, dtype=np.int64)
@@ -206,6 +219,8 @@ def sample_at_rate(t_ns: np.ndarray, period_ns: int) -> np.ndarray:
 
 def sample_images(images: Images, rate_hz: float | None) -> Images:
     """Rate-sample each reader segment on its own grid."""
+    import numpy as np
+
     if rate_hz is None or len(images) == 0:
         return images
     period = int(round(1e9 / rate_hz))
@@ -223,6 +238,8 @@ def sample_images(images: Images, rate_hz: float | None) -> Images:
 
 def pair_poses(t_ns: np.ndarray, poses: Poses, mode: str, max_gap_ns: int) -> tuple[np.ndarray, np.ndarray]:
     """Poses ``[N, 3]`` for image times and a mask of images that got one."""
+    import numpy as np
+
     n, m = len(t_ns), len(poses)
     out = np.full((n, 3), np.nan)
     if n == 0 or m == 0:
@@ -253,6 +270,8 @@ def pair_poses(t_ns: np.ndarray, poses: Poses, mode: str, max_gap_ns: int) -> tu
 
 def nearest_gap_ns(t_ns: np.ndarray, pose_t: np.ndarray) -> np.ndarray:
     """Time from each image to its nearest pose (``pose_t`` sorted, not empty)."""
+    import numpy as np
+
     if len(pose_t) == 1:
         return np.abs(t_ns - pose_t[0])
     right = np.searchsorted(pose_t, t_ns).clip(1, len(pose_t) - 1)
@@ -277,6 +296,8 @@ def cut_trajectories(
     report: StageReport,
 ) -> np.ndarray:
     """Trajectory id per frame (0-based, in time order), -1 for dropped frames."""
+    import numpy as np
+
     n = len(t_ns)
     traj = np.full(n, -1, dtype=np.int64)
     if n == 0:
@@ -331,6 +352,8 @@ def segment_trajectories(
     than ``min_segment_frames``. Segments keep time order, so ids stay
     non-decreasing.
     """
+    import numpy as np
+
     kept = traj[traj >= 0]
     if len(kept) == 0 or segment_frames == "off":
         return traj
@@ -383,6 +406,8 @@ def plan_frames(
     segment_frames: int | str = "auto",
     min_segment_frames: int = 32,
 ) -> FramePlan:
+    import numpy as np
+
     sampled = sample_images(images, rate_hz)
     report.count("frames_sampled", len(sampled))
     if sampled.pose is not None:
@@ -435,6 +460,8 @@ def _frame_gap_ns(t_ns: np.ndarray, rate_hz: float | None, max_frame_gap_s: floa
     Default: 1.5 times the larger of the sampling period and the median
     interval between kept frames (images slower than ``rate_hz`` are not gaps).
     """
+    import numpy as np
+
     if max_frame_gap_s is not None:
         return int(round(max_frame_gap_s * 1e9))
     period = 1e9 / rate_hz if rate_hz is not None else 0.0

@@ -23,10 +23,14 @@ Scheme (exact for any prefix that ends on a block boundary):
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
 import hashlib
 from fractions import Fraction
 
-import numpy as np
+if TYPE_CHECKING:
+    import numpy as np
+
 
 MAX_BLOCK = 20
 
@@ -42,6 +46,8 @@ def content_key(t_ns: np.ndarray, trajectory: np.ndarray, x: np.ndarray, y: np.n
     folders, still get a key of their own) and everything is hashed as
     integers, so the key is the same on every machine and numpy build.
     """
+    import numpy as np
+
     h = hashlib.sha256()
     for a in (t_ns, trajectory, np.round(np.asarray(x) * 1e4), np.round(np.asarray(y) * 1e4)):
         h.update(np.ascontiguousarray(a, dtype="<i8").tobytes())
@@ -61,6 +67,8 @@ def assign_splits(n_trajectories: int, ratio: float, seed: int, recording: str) 
 
     ``recording`` keys the recording's random stream: its :func:`content_key`.
     """
+    import numpy as np
+
     frac = ratio_fraction(ratio)
     k, block = frac.numerator, frac.denominator
     train = np.zeros(n_trajectories, dtype=bool)

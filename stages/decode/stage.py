@@ -30,18 +30,13 @@ from collections.abc import Iterator
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-import numpy as np
-import pyarrow as pa
-
 from pipeline.errors import ConfigError, SourceError
 from pipeline.stage import Stage, StageContext, StageReport
 from schemas.frames import FRAMES
 from stages.decode.config import DecodeConfig
 from stages.decode.messages import CorruptImageError, OversizedImageError, UnsupportedEncodingError, wrap_angle
 from stages.decode.motion_check import check_motion
-from stages.decode.pose_frames import to_base_frame
 from stages.decode.sampling import FramePlan, Images, Poses, clean_images, clean_poses, plan_frames
-from stages.decode.sources import open_reader
 from stages.decode.sources.base import (
     IMAGE_TYPES,
     POSE_TYPES,
@@ -51,7 +46,10 @@ from stages.decode.sources.base import (
 )
 from stages.decode.split import ratio_fraction
 
-if TYPE_CHECKING:  # cv2 is imported only when a stage actually runs
+# the readers, cv2, numpy and pyarrow are imported only when the stage runs: planning imports this module
+if TYPE_CHECKING:
+    import numpy as np
+    import pyarrow as pa
     from stages.decode.imaging import ProcessedImage
 
 _NO_TIME = -1
@@ -94,6 +92,8 @@ class DecodeStage(Stage[DecodeConfig]):
         )
 
     def run(self, ctx: StageContext[DecodeConfig]) -> Iterator[pa.RecordBatch]:
+        from stages.decode.sources import open_reader
+
         cfg = ctx.config
         if ctx.source is None:
             raise SourceError("decode reads a recording, but no source file was given to it")
@@ -201,6 +201,8 @@ class _PoseColumns:
         self.pose = array("d")  # x, y, z, qx, qy, qz, qw per pose, as recorded
 
     def poses(self) -> np.ndarray:
+        import numpy as np
+
         return np.frombuffer(self.pose, dtype=np.float64).reshape(-1, 7)
 
 
@@ -249,6 +251,10 @@ def _plan(
     poses: dict[str, _PoseColumns],
     report: StageReport,
 ) -> FramePlan:
+    import numpy as np
+
+    from stages.decode.pose_frames import to_base_frame
+
     info = report.info
     info["image_topic"] = image_topic
     table = reader.topics()
@@ -353,6 +359,8 @@ def _plan(
 
 def _extrinsic(cfg: DecodeConfig, path: Path, pose_topic: str, report: StageReport) -> np.ndarray | None:
     """The sensor's 4x4 pose in the base frame for pose_frame = 'extrinsic' (config, else /tf_static)."""
+    import numpy as np
+
     if cfg.pose_frame != "extrinsic":
         return None
     if cfg.extrinsic is not None:
@@ -387,6 +395,8 @@ def _check_motion(cfg: DecodeConfig, path: Path, img: Images, poses: Poses | Non
 
 def _pairing(cfg: DecodeConfig, poses: Poses | None, info: dict[str, Any]) -> str:
     """'nearest' or 'interpolate'; 'auto' interpolates sparse poses (and says so in the manifest)."""
+    import numpy as np
+
     if cfg.pose_pairing != "auto" or poses is None:
         return "nearest" if cfg.pose_pairing == "auto" else cfg.pose_pairing
     interval = float(np.median(np.diff(poses.t_ns))) / 1e9 if len(poses) > 1 else 0.0
@@ -483,6 +493,8 @@ class _Writer:
         self.piece_len = 0
 
     def batch(self) -> pa.RecordBatch:
+        import pyarrow as pa
+
         arrays = [pa.array(self.cols[f.name], type=f.type) for f in FRAMES.arrow]
         for v in self.cols.values():
             v.clear()

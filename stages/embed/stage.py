@@ -17,10 +17,7 @@ from __future__ import annotations
 
 from collections.abc import Iterator
 from contextlib import contextmanager
-from typing import Any
-
-import numpy as np
-import pyarrow as pa
+from typing import TYPE_CHECKING, Any
 
 from pipeline.batch import BatchJob, BatchResults, BatchStage
 from pipeline.errors import ConfigError, StageError
@@ -29,6 +26,10 @@ from schemas.embeddings import EMBEDDINGS, vector_array, vectors
 from schemas.frame_ref import FRAME_REF_COLUMNS
 from stages.embed.config import EmbedConfig
 from stages.project.core import percentiles
+
+if TYPE_CHECKING:
+    import numpy as np
+    import pyarrow as pa
 
 GRAPH_COLUMNS = [*FRAME_REF_COLUMNS, "nodes", "edge_src", "edge_dst", "edge_type", "num_nodes", "num_edges"]
 
@@ -85,6 +86,8 @@ class GraphEmbedder:
 
     def embed(self, table: pa.Table) -> np.ndarray:
         """(rows, D) float32; zeros for graphs without nodes."""
+        import numpy as np
+
         import torch
 
         from stages.embed.model import collate
@@ -110,9 +113,6 @@ class GraphEmbedder:
             z = self.model(batch.x, batch.edge_index, batch.edge_type, batch.batch, batch.num_graphs)
         out[keep] = z.numpy()
         return out
-
-
-RESULT_SCHEMA = EMBEDDINGS.arrow
 
 
 class EmbedStage(BatchStage[EmbedConfig]):
@@ -142,9 +142,11 @@ class EmbedStage(BatchStage[EmbedConfig]):
             table.slice(start, chunk_rows).combine_chunks().to_batches()[0]
             for start in range(0, table.num_rows, chunk_rows)
         )
-        return BatchJob(chunks=chunks, result_schema=RESULT_SCHEMA, params={"relations": relations}, state=table.num_rows)
+        return BatchJob(chunks=chunks, result_schema=EMBEDDINGS.arrow, params={"relations": relations}, state=table.num_rows)
 
     def finish(self, ctx: StageContext[EmbedConfig], job: BatchJob, results: BatchResults) -> Iterator[pa.RecordBatch]:
+        import numpy as np
+
         cfg = ctx.config
         norms: list[np.ndarray] = []
         for out in results:
@@ -167,9 +169,11 @@ class EmbedStage(BatchStage[EmbedConfig]):
         return GraphEmbedder(config, list(params["relations"]))
 
     def process(self, state: GraphEmbedder, batch: pa.RecordBatch) -> pa.RecordBatch:
+        import pyarrow as pa
+
         part = pa.Table.from_batches([batch])
         z = state.embed(part)
         empty = batch.column("num_nodes").to_numpy() == 0
         data = {c: batch.column(c) for c in FRAME_REF_COLUMNS}
         data.update(z=vector_array(z), empty=pa.array(empty), num_nodes=batch.column("num_nodes"), num_edges=batch.column("num_edges"))
-        return pa.RecordBatch.from_pydict(data, schema=RESULT_SCHEMA)
+        return pa.RecordBatch.from_pydict(data, schema=EMBEDDINGS.arrow)

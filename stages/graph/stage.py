@@ -14,9 +14,7 @@ from __future__ import annotations
 import json
 from collections import Counter
 from collections.abc import Iterator
-from typing import Any
-
-import pyarrow as pa
+from typing import TYPE_CHECKING, Any
 
 from pipeline.stage import Stage, StageContext
 from schemas.frame_ref import FRAME_REF_COLUMNS
@@ -24,6 +22,9 @@ from schemas.graphs import EDGE_TYPE_NAMES, GRAPHS
 from schemas.table import TableSchema
 from stages.graph.config import GraphConfig
 from stages.graph.vocab import RelationVocabulary, normalize_entity, normalize_text
+
+if TYPE_CHECKING:
+    import pyarrow as pa
 
 
 class FrameGraph:
@@ -116,6 +117,8 @@ class GraphStage(Stage[GraphConfig]):
         return f"{empty_share(empty, frames)}: {EMPTY_GRAPHS_FIX}"
 
     def run(self, ctx: StageContext[GraphConfig]) -> Iterator[pa.RecordBatch]:
+        import pyarrow as pa
+
         cfg = ctx.config
         vocab = cfg.vocabulary()
         ignored = sorted(p for p, t in cfg.synonyms.items() if normalize_text(t) not in vocab.relations)

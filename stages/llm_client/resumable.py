@@ -15,12 +15,13 @@ counted as done, so a rerun retries exactly those.
 from __future__ import annotations
 
 from collections.abc import Callable, Iterable, Sequence
-from typing import Any, TypeVar
-
-import pyarrow as pa
+from typing import TYPE_CHECKING, Any, TypeVar
 
 from pipeline.shards import ShardJournal
 from pipeline.stage import Progress
+
+if TYPE_CHECKING:
+    import pyarrow as pa
 
 P = TypeVar("P")
 
@@ -62,6 +63,8 @@ class KeyedWork:
         return key not in self.done
 
     def commit(self, rows: Sequence[dict[str, Any]]) -> None:
+        import pyarrow as pa
+
         if not rows:
             return
         if self.journal is not None:

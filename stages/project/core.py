@@ -22,12 +22,16 @@ float32 and ``ball_norm``/``radius`` are computed from the stored values.
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
 import math
 
-import numpy as np
 from pydantic import Field, model_validator
 
 from pipeline.stage import StageConfig
+
+if TYPE_CHECKING:
+    import numpy as np
 
 
 class ProjectionConfig(StageConfig):
@@ -65,6 +69,8 @@ DEFAULT_SCALED_RADIUS = 5.0
 
 def project(z: np.ndarray, cfg: ProjectionConfig) -> dict[str, np.ndarray]:
     """Ball points of the rows of ``z`` (N, D) by the rule above."""
+    import numpy as np
+
     from hyperbolic.ball import PoincareBall
 
     ball = PoincareBall(cfg.curvature, eps=cfg.eps)
@@ -83,6 +89,8 @@ def project(z: np.ndarray, cfg: ProjectionConfig) -> dict[str, np.ndarray]:
 
 def projection_report(z: np.ndarray, out: dict[str, np.ndarray], empty: np.ndarray, cfg: ProjectionConfig) -> dict[str, object]:
     """What goes into ``ctx.report.info``: the norm distributions and a scale suggestion."""
+    import numpy as np
+
     keep = ~empty
     zn = np.linalg.norm(np.asarray(z, dtype=np.float64)[keep], axis=1) if keep.any() else np.zeros(0)
     info: dict[str, object] = {
@@ -104,6 +112,8 @@ def projection_report(z: np.ndarray, out: dict[str, np.ndarray], empty: np.ndarr
 
 def percentiles(values: np.ndarray) -> dict[str, float]:
     """min, p5, p50, p95, max of ``values`` (empty dict for no values)."""
+    import numpy as np
+
     if values.size == 0:
         return {}
     q = np.percentile(values, [0, 5, 50, 95, 100])
@@ -111,6 +121,8 @@ def percentiles(values: np.ndarray) -> dict[str, float]:
 
 
 def _histogram(values: np.ndarray, top: float, bins: int = 10) -> dict[str, list]:
+    import numpy as np
+
     counts, edges = np.histogram(values, bins=bins, range=(0.0, top))
     return {"edges": [round(float(e), 4) for e in edges], "counts": [int(c) for c in counts]}
 

@@ -10,10 +10,10 @@ scale that would put the 95th-percentile radius at ``target_p95_radius``.
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
 from collections.abc import Iterator
 
-import numpy as np
-import pyarrow as pa
 from pydantic import Field
 
 from pipeline.stage import Stage, StageContext
@@ -21,6 +21,10 @@ from schemas.embeddings import BALL, vector_array, vectors
 from schemas.table import TableSchema
 from schemas.frame_ref import FRAME_REF_COLUMNS
 from stages.project.core import ProjectionConfig, project, projection_report, projection_warnings
+
+if TYPE_CHECKING:
+    import numpy as np
+    import pyarrow as pa
 
 
 class ProjectConfig(ProjectionConfig):
@@ -34,6 +38,8 @@ def ball_batches(
 ) -> Iterator[pa.RecordBatch]:
     """Project ``z`` and yield rows of ``schema`` (BALL's columns); fills the report.
     ``advance``: count the rows on ``ctx.progress`` (False when the caller already did)."""
+    import pyarrow as pa
+
     out = project(z, cfg)
     # an empty frame is the centre whatever the scale: keep it exactly zero
     out["ball"][empty] = 0.0
@@ -70,6 +76,8 @@ class ProjectStage(Stage[ProjectConfig]):
     packages = ("torch", "geoopt")
 
     def run(self, ctx: StageContext[ProjectConfig]) -> Iterator[pa.RecordBatch]:
+        import numpy as np
+
         table = ctx.inputs["embed"].read([*FRAME_REF_COLUMNS, "z", "empty"])
         ctx.progress.set_total(table.num_rows)
         z = vectors(table, "z")

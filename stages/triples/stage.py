@@ -30,33 +30,48 @@ from __future__ import annotations
 import hashlib
 from collections.abc import Iterator
 from dataclasses import dataclass
-from typing import Any
-
-import pyarrow as pa
+from functools import cache
+from typing import TYPE_CHECKING, Any
 
 from pipeline.batch import BatchJob, BatchResults, BatchStage
 from pipeline.errors import BackendError
 from pipeline.stage import StageContext
 from schemas.frame_ref import FRAME_REF_COLUMNS
-from schemas.triples import TRIPLE, TRIPLES
+from schemas.triples import TRIPLES, triple_list_type
 from stages.llm_client.resumable import KeyedWork, configured_info
 from stages.triples.backends.base import TripleBackend
 from stages.triples.config import TriplesConfig
 from stages.triples.quality import SHARES, answer_quality
 
-SHARD_SCHEMA = pa.schema(
-    [
-        pa.field("caption_sha256", pa.string(), nullable=False),
-        pa.field("triples", pa.list_(TRIPLE), nullable=False),
-        pa.field("parsed", pa.bool_(), nullable=False),
-        pa.field("ok", pa.bool_(), nullable=False),
-        # the answers only echoed the prompt or its placeholders: a failure like no answer (ok = False)
-        pa.field("rejected", pa.bool_(), nullable=False),
-    ]
-)
-WORK_SCHEMA = pa.schema(
-    [pa.field("caption_sha256", pa.string(), nullable=False), pa.field("caption", pa.string(), nullable=False)]
-)
+if TYPE_CHECKING:
+    import pyarrow as pa
+
+
+@cache
+def shard_schema() -> pa.Schema:
+    """What one journal row holds."""
+    import pyarrow as pa
+
+    return pa.schema(
+        [
+            pa.field("caption_sha256", pa.string(), nullable=False),
+            pa.field("triples", triple_list_type(), nullable=False),
+            pa.field("parsed", pa.bool_(), nullable=False),
+            pa.field("ok", pa.bool_(), nullable=False),
+            # the answers only echoed the prompt or its placeholders: a failure like no answer (ok = False)
+            pa.field("rejected", pa.bool_(), nullable=False),
+        ]
+    )
+
+
+@cache
+def work_schema() -> pa.Schema:
+    """What the driver sends a worker: the distinct captions of one shard."""
+    import pyarrow as pa
+
+    return pa.schema([pa.field("caption_sha256", pa.string(), nullable=False), pa.field("caption", pa.string(), nullable=False)])
+
+
 _NO_CAPTION = ""  # key of frames whose caption failed upstream
 WRITE_BATCH = 4096
 
@@ -103,6 +118,8 @@ class TriplesStage(BatchStage[TriplesConfig]):
         return config.backend != "vllm"
 
     def prepare(self, ctx: StageContext[TriplesConfig], chunk_rows: int) -> BatchJob:
+        import pyarrow as pa
+
         report = ctx.report
         table = ctx.inputs["caption"].read([*FRAME_REF_COLUMNS, "caption", "ok"])
         ref_arrays = {c: table.column(c).combine_chunks() for c in FRAME_REF_COLUMNS}
@@ -110,7 +127,7 @@ class TriplesStage(BatchStage[TriplesConfig]):
         oks = table.column("ok").to_pylist()
         keys = [hashlib.sha256(c.encode()).hexdigest() if ok else _NO_CAPTION for c, ok in zip(captions, oks)]
         text_of = {k: c for k, c in zip(keys, captions) if k}
-        work = KeyedWork(ctx.shards, SHARD_SCHEMA, key="caption_sha256", ok="ok")
+        work = KeyedWork(ctx.shards, shard_schema(), key="caption_sha256", ok="ok")
         todo = [k for k in text_of if work.needs(k)]
         report.count("frames", len(keys))
         report.count("distinct_captions", len(text_of))
@@ -120,13 +137,15 @@ class TriplesStage(BatchStage[TriplesConfig]):
         chunks = (
             pa.RecordBatch.from_pydict(
                 {"caption_sha256": todo[i : i + chunk_rows], "caption": [text_of[k] for k in todo[i : i + chunk_rows]]},
-                schema=WORK_SCHEMA,
+                schema=work_schema(),
             )
             for i in range(0, len(todo), chunk_rows)
         )
-        return BatchJob(chunks=chunks, result_schema=SHARD_SCHEMA, state=_Plan(ref_arrays, keys, len(text_of), work))
+        return BatchJob(chunks=chunks, result_schema=shard_schema(), state=_Plan(ref_arrays, keys, len(text_of), work))
 
     def finish(self, ctx: StageContext[TriplesConfig], job: BatchJob, results: BatchResults) -> Iterator[pa.RecordBatch]:
+        import pyarrow as pa
+
         cfg = ctx.config
         report = ctx.report
         plan: _Plan = job.state
@@ -192,6 +211,8 @@ class TriplesStage(BatchStage[TriplesConfig]):
         return self.make_backend(config)
 
     def process(self, state: TripleBackend, batch: pa.RecordBatch) -> pa.RecordBatch:
+        import pyarrow as pa
+
         texts = batch.column("caption").to_pylist()
         results = state.triples_batch(texts)
         if len(results) != len(texts):
@@ -204,7 +225,7 @@ class TriplesStage(BatchStage[TriplesConfig]):
                 "ok": [r.ok for r in results],
                 "rejected": [r.rejected for r in results],
             },
-            schema=SHARD_SCHEMA,
+            schema=shard_schema(),
         )
 
     def batch_info(self, state: TripleBackend) -> dict[str, Any]:

@@ -14,18 +14,20 @@ executor; the projection runs in ``finish`` over the whole entry.
 from __future__ import annotations
 
 from collections.abc import Iterator
-from typing import Any, Literal
+from functools import cache
+from typing import TYPE_CHECKING, Any, Literal
 
-import numpy as np
-import pyarrow as pa
 from pydantic import Field, model_validator
 
 from pipeline.batch import BatchJob, BatchResults, BatchStage, rechunk
 from pipeline.errors import ConfigError
 from pipeline.stage import StageContext, unkeyed
-from schemas.embeddings import VECTOR, VISFEAT, vector_array, vectors
+from schemas.embeddings import VISFEAT, vector_array, vectors
 from schemas.frame_ref import FRAME_REF_COLUMNS, FRAME_REF_FIELDS
 from stages.project.core import ProjectionConfig
+
+if TYPE_CHECKING:
+    import pyarrow as pa
 
 
 class VisfeatConfig(ProjectionConfig):
@@ -56,8 +58,12 @@ class VisfeatConfig(ProjectionConfig):
         return self
 
 
-#: what ``process`` returns: the frame and its encoder feature
-RESULT_SCHEMA = pa.schema([*FRAME_REF_FIELDS, pa.field("z", VECTOR, nullable=False)])
+@cache
+def result_schema() -> pa.Schema:
+    """What ``process`` returns: the frame and its encoder feature."""
+    import pyarrow as pa
+
+    return pa.schema([*(c.field() for c in FRAME_REF_FIELDS), pa.field("z", pa.list_(pa.float32()), nullable=False)])
 
 
 class VisfeatStage(BatchStage[VisfeatConfig]):
@@ -84,9 +90,12 @@ class VisfeatStage(BatchStage[VisfeatConfig]):
         ctx.progress.set_total(frames.num_rows)
         # encode in fixed chunks of batch_size whatever the reader's batch sizes
         batches = frames.iter_batches(columns=[*FRAME_REF_COLUMNS, "image"], batch_size=chunk_rows)
-        return BatchJob(chunks=rechunk(batches, chunk_rows), result_schema=RESULT_SCHEMA)
+        return BatchJob(chunks=rechunk(batches, chunk_rows), result_schema=result_schema())
 
     def finish(self, ctx: StageContext[VisfeatConfig], job: BatchJob, results: BatchResults) -> Iterator[pa.RecordBatch]:
+        import numpy as np
+        import pyarrow as pa
+
         from stages.project.stage import ball_batches
 
         cfg = ctx.config
@@ -94,7 +103,7 @@ class VisfeatStage(BatchStage[VisfeatConfig]):
         for out in results:
             parts.append(out)
             ctx.progress.advance(out.num_rows)
-        table = pa.Table.from_batches(parts, schema=RESULT_SCHEMA)
+        table = pa.Table.from_batches(parts, schema=result_schema())
         out_dim = cfg.dim or 1280
         z = np.concatenate([vectors(p, "z") for p in parts]) if parts else np.zeros((0, out_dim), dtype=np.float32)
         ctx.report.info["frames_per_s"] = round(len(z) / results.seconds, 1) if results.seconds > 0 else None
@@ -112,7 +121,9 @@ class VisfeatStage(BatchStage[VisfeatConfig]):
             return VisualEncoder(cfg.input_size, cfg.seed, cfg.dim, cfg.norm, cfg.weights_path, cfg.weights_sha256, cfg.weights_prefix)
 
     def process(self, state: Any, batch: pa.RecordBatch) -> pa.RecordBatch:
+        import pyarrow as pa
+
         z = state.encode(batch.column("image").to_pylist())
         data = {c: batch.column(c) for c in FRAME_REF_COLUMNS}
         data["z"] = vector_array(z)
-        return pa.RecordBatch.from_pydict(data, schema=RESULT_SCHEMA)
+        return pa.RecordBatch.from_pydict(data, schema=result_schema())
