@@ -2,7 +2,8 @@
 
 Prints figures, asserts nothing. Each command runs ``--repeat`` times
 (interleaved, after one warm-up round, so disk caches are warm for all); the
-median and the minimum wall time are printed, with ``python -c pass`` and
+median and the minimum wall time are printed, and the median CPU time (user +
+system) of the process, which other jobs on the machine inflate far less, with ``python -c pass`` and
 ``python -c "import typer"`` as the floor. ``status --format json`` and a
 cached ``run`` are timed in a throw-away project of the test suite's toy
 stages (``tests.conftest.TOY_CONFIG``: two scenes, three stages), built once before timing,
@@ -17,6 +18,7 @@ from __future__ import annotations
 
 import argparse
 import os
+import resource
 import statistics
 import subprocess
 import sys
@@ -52,7 +54,9 @@ def build_demo(root: Path, env: dict[str, str]) -> None:
         ["sim", "generate", "--out", "data/sim", "--scenes", "B", "--trajectories", "2", "--recordings", "1"],
         ["-q", "run", "extract", "--scene", "B"],
     ):
-        subprocess.run([*CLI, *cmd], cwd=root, env=env, check=True, capture_output=True)
+        done = subprocess.run([*CLI, *cmd], cwd=root, env=env, capture_output=True, text=True)
+        if done.returncode:
+            raise SystemExit(f"building the demo project: `hyperdcm-pipe {' '.join(cmd)}` failed:\n{done.stderr}")
 
 
 def main() -> None:
@@ -61,7 +65,7 @@ def main() -> None:
     ap.add_argument("--toy-only", action="store_true", help="skip the demo project (its build takes about 15 s)")
     args = ap.parse_args()
     env = dict(os.environ, PYTHONPATH=str(REPO) + os.pathsep + os.environ.get("PYTHONPATH", ""))
-    with tempfile.TemporaryDirectory() as tmp:
+    with tempfile.TemporaryDirectory() as tmp, tempfile.TemporaryDirectory() as demo_tmp:
         root = Path(tmp)
         (root / "data").mkdir()
         for name, n in (("a", 100), ("b1", 7), ("b2", 9)):
@@ -71,20 +75,29 @@ def main() -> None:
         subprocess.run([sys.executable, "-m", "cli.app", "-q", "run", "toy"], cwd=root, env=env, check=True, capture_output=True)
         where = {name: root for name in COMMANDS}
         if not args.toy_only:
-            build_demo(root / "demo", env)
-            where.update({name: root / "demo" for name in DEMO_COMMANDS})
+            demo = Path(demo_tmp) / "demo"  # not below the toy project, whose config `init` would read
+            build_demo(demo, env)
+            where.update({name: demo for name in DEMO_COMMANDS})
         commands = {**COMMANDS, **(DEMO_COMMANDS if not args.toy_only else {})}
         times: dict[str, list[float]] = {name: [] for name in commands}
+        cpu: dict[str, list[float]] = {name: [] for name in commands}
         for round_ in range(args.repeat + 1):  # round 0 warms the caches and is not counted
             for name, cmd in commands.items():
+                before = resource.getrusage(resource.RUSAGE_CHILDREN)
                 t0 = time.perf_counter()
                 subprocess.run(cmd, cwd=where[name], env=env, check=True, capture_output=True)
+                wall = time.perf_counter() - t0
+                after = resource.getrusage(resource.RUSAGE_CHILDREN)
                 if round_:
-                    times[name].append(time.perf_counter() - t0)
+                    times[name].append(wall)
+                    cpu[name].append(after.ru_utime + after.ru_stime - before.ru_utime - before.ru_stime)
     load = os.getloadavg()[0]
     print(f"{args.repeat} runs each, load average {load:.1f}, {os.cpu_count()} cores")
     for name, ts in times.items():
-        print(f"  {name:40s} median {statistics.median(ts) * 1000:6.0f} ms   min {min(ts) * 1000:6.0f} ms")
+        print(
+            f"  {name:40s} median {statistics.median(ts) * 1000:6.0f} ms   min {min(ts) * 1000:6.0f} ms"
+            f"   cpu {statistics.median(cpu[name]) * 1000:6.0f} ms"
+        )
 
 
 if __name__ == "__main__":

@@ -66,10 +66,13 @@ def timed_run(root: Path, nproc: int, method: str, epochs: int) -> tuple[float, 
     """(training steps/s, command wall seconds, steps) of one fresh run."""
     import pyarrow.parquet as pq
 
+    from pipeline.store import ArtifactStore
+    from training.run_dir import runs_root
+
     args = ["train", "--method", method, "--scenes", ",".join(SCENES), "--preset", "cpu", "--epochs-per-scene", str(epochs), "--threads", "1", "-q"]
     if nproc > 1:
         args += ["--nproc", str(nproc)]
-    runs = root / "artifacts" / "runs"
+    runs = runs_root(ArtifactStore(root / "artifacts"))
     for d in runs.glob(f"{method}-*") if runs.exists() else []:
         shutil.rmtree(d)
     t0 = time.perf_counter()

@@ -136,8 +136,6 @@ def run(
     fmt: FormatOpt = "table",
 ) -> None:
     """Build TARGET for the scenes, and whatever upstream it needs that is missing."""
-    from cli.render import plan_json, print_plan, print_plan_lines
-    from cli.progress import RichEvents
     from cli.verbosity import Verbosity
     from pipeline.executors import executor_for_run
 
@@ -148,22 +146,32 @@ def run(
     ex = executor_for_run(runner.config, runner.registry.names, executor, ray_address)
     plan = runner.plan(target, scene, force=force)
     if dry_run:
+        from cli.render import plan_json, print_plan
+
         if fmt == "json":
             typer.echo(json.dumps(plan_json(plan, runner.store.location), indent=2))
         else:
             print_plan(plan)
         return
-    with ex, RichEvents(verbosity=session.verbosity) as events:
-        if session.verbosity >= Verbosity.VERBOSE:
-            print_plan_lines(plan, events.console)
-        summary = runner.run(plan, events, executor=ex)
+    hidden = ""
+    if not plan.misses() and session.verbosity < Verbosity.VERBOSE:
+        with ex:  # nothing to build or draw: the progress display (and rich) is never loaded
+            summary = runner.run(plan, executor=ex)
+    else:
+        from cli.progress import RichEvents
+        from cli.render import print_plan_lines
+
+        with ex, RichEvents(verbosity=session.verbosity) as events:
+            if session.verbosity >= Verbosity.VERBOSE:
+                print_plan_lines(plan, events.console)
+            summary = runner.run(plan, events, executor=ex)
+        hidden = events.hidden_warnings_note()
     typer.echo(
         f"{len(summary.computed)} built, {len(summary.reused)} reused from another process, "
         f"{len(summary.hits)} cached; store {runner.store.location}"
     )
     for line in runner.scene_summaries(plan):  # one per scene, so printed under -q too
         typer.echo(f"WARNING {line}", err=True)
-    hidden = events.hidden_warnings_note()
     if hidden:
         typer.echo(hidden, err=True)
 
