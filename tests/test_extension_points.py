@@ -41,7 +41,7 @@ def test_a_method_is_its_module_and_one_line(tmp_path: Path, monkeypatch: pytest
 
 
 def test_a_caption_backend_is_its_module_and_one_line() -> None:
-    from stages.caption.stage import CaptionStage, WORK_SCHEMA
+    from stages.caption.stage import CaptionStage, work_schema
     from tests.ext_caption_backend import BACKEND
 
     stage = CaptionStage.with_backends(BACKEND)()  # the registration line (a project plugin's STAGE_SPECS names such a class)
@@ -51,7 +51,7 @@ def test_a_caption_backend_is_its_module_and_one_line() -> None:
     assert stage.key_extras(config) == {} and stage.distributed(config) and stage.chunk_rows(config, None) == config.shard_size
     state = stage.setup(config, {})
     frame = jpeg(synthetic_scene(0))
-    out = stage.process(state, pa.RecordBatch.from_pydict({"image_sha256": ["d0"], "image": [frame]}, schema=WORK_SCHEMA))
+    out = stage.process(state, pa.RecordBatch.from_pydict({"image_sha256": ["d0"], "image": [frame]}, schema=work_schema()))
     stage.teardown(state)
     assert out.to_pylist() == [{"image_sha256": "d0", "caption": "a lime plant is on a table.", "ok": True, "rejected": False}]
     # the built-in backends are untouched

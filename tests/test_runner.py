@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import re
 import signal
 import subprocess
 import time
@@ -105,7 +106,9 @@ def test_two_processes_build_an_entry_once(toy_project: Path, tmp_path: Path) ->
     stages = [line.split()[0] for line in _calls(log)]
     assert sorted(stages) == ["numbers", "squares", "total"], "each entry must be computed exactly once"
     summaries = " ".join(o[0] for o in outs)
-    assert "3 built" in summaries and "reused from another process" in summaries
+    # which process builds which entry depends on scheduling; together they build each once, and one waits
+    built = [int(n) for n in re.findall(r"(\d+) built", summaries)]
+    assert sum(built) == 3 and "reused from another process" in summaries, summaries
     entries = list((toy_project / "artifacts").rglob("manifest.json"))
     assert len(entries) == 3
     verify = run_cli(["cache", "verify"], toy_project, check=True)
