@@ -60,11 +60,13 @@ def bench_overhead(runner, scene: str, rounds: int, steps: int) -> float:
     rng = np.random.default_rng(0)
     samples = draw_train_samples(frames, cfg, rng)
     b = cfg.batch_size
-    batches = [asm.assemble(samples[i * b : (i + 1) * b], rng.random(b) < 0.5) for i in range(len(samples) // b)]
+    # the trainer's batches of one epoch, the last one partial as in the trainer: a bare loop of full
+    # batches only would do more work per step and flatter the trainer
+    batches = [asm.assemble(samples[i : i + b], rng.random(len(samples[i : i + b])) < 0.5) for i in range(0, len(samples), b)]
     diff = NomadDiffusion(cfg)
 
     epochs = max(1, round(steps / max(1, len(batches))))
-    n_steps = epochs * len(batches)  # the trainer's step count (ceil; the last batch is partial)
+    n_steps = epochs * len(batches)  # the trainer's step count
 
     def bare() -> float:
         torch.manual_seed(0)
