@@ -11,6 +11,12 @@ and, unless ``--toy-only``, ``status`` and a fully cached ``run extract --scene 
 throw-away demo project (``init --demo``, one simulated recording of scene B, all seven
 stages built once before timing, about 15 s).
 
+``status`` and a cached ``run`` are timed twice: as a user meets them when
+they repeat a command (answered from the record of its last answer,
+:mod:`pipeline.rerun_memo`; the warm-up round writes it) and planned in
+full (``HYPERDCM_NO_RERUN_MEMO=1``), what the first cached rerun after any
+change costs.
+
     .venv/bin/python benchmarks/bench_cli_startup.py [--repeat 5] [--toy-only]
 """
 
@@ -31,18 +37,24 @@ sys.path.insert(0, str(REPO))
 
 from tests.conftest import TOY_CONFIG  # noqa: E402  (the test suite's toy project: the same stages and scenes)
 
-CLI = [sys.executable, "-m", "cli.app"]
-COMMANDS: dict[str, list[str]] = {
-    "python -c pass (floor)": [sys.executable, "-c", "pass"],
-    'python -c "import typer" (floor)': [sys.executable, "-c", "import typer"],
-    "--version": [sys.executable, "-m", "cli.app", "--version"],
-    "--help": [sys.executable, "-m", "cli.app", "--help"],
-    "status --format json": [sys.executable, "-m", "cli.app", "status", "--format", "json"],
-    "run toy (all cached)": [sys.executable, "-m", "cli.app", "-q", "run", "toy"],
+CLI = [sys.executable, "-m", "cli"]  # the console script's entry (cli.entry), without the script's shim
+FULL = {"HYPERDCM_NO_RERUN_MEMO": "1"}  # plan in full every time (pipeline.rerun_memo off)
+#: name -> (command, extra environment)
+COMMANDS: dict[str, tuple[list[str], dict[str, str]]] = {
+    "python -c pass (floor)": ([sys.executable, "-c", "pass"], {}),
+    'python -c "import typer" (floor)': ([sys.executable, "-c", "import typer"], {}),
+    "--version": ([*CLI, "--version"], {}),
+    "--help": ([*CLI, "--help"], {}),
+    "status --format json": ([*CLI, "status", "--format", "json"], {}),
+    "status --format json (planned in full)": ([*CLI, "status", "--format", "json"], FULL),
+    "run toy (all cached)": ([*CLI, "-q", "run", "toy"], {}),
+    "run toy (all cached, planned in full)": ([*CLI, "-q", "run", "toy"], FULL),
 }
-DEMO_COMMANDS: dict[str, list[str]] = {
-    "demo: status": [*CLI, "status"],
-    "demo: run extract --scene B (cached)": [*CLI, "-q", "run", "extract", "--scene", "B"],
+DEMO_COMMANDS: dict[str, tuple[list[str], dict[str, str]]] = {
+    "demo: status": ([*CLI, "status"], {}),
+    "demo: status (planned in full)": ([*CLI, "status"], FULL),
+    "demo: run extract --scene B (cached)": ([*CLI, "-q", "run", "extract", "--scene", "B"], {}),
+    "demo: run extract --scene B (cached, planned in full)": ([*CLI, "-q", "run", "extract", "--scene", "B"], FULL),
 }
 
 
@@ -72,7 +84,7 @@ def main() -> None:
             (root / "data" / f"{name}.txt").write_text("\n".join(map(str, range(n))))
         (root / "hyperdcm.toml").write_text(TOY_CONFIG)
         env["HYPERDCM_STATE_DIR"] = str(root / "state")
-        subprocess.run([sys.executable, "-m", "cli.app", "-q", "run", "toy"], cwd=root, env=env, check=True, capture_output=True)
+        subprocess.run([*CLI, "-q", "run", "toy"], cwd=root, env=env, check=True, capture_output=True)
         where = {name: root for name in COMMANDS}
         if not args.toy_only:
             demo = Path(demo_tmp) / "demo"  # not below the toy project, whose config `init` would read
@@ -81,11 +93,12 @@ def main() -> None:
         commands = {**COMMANDS, **(DEMO_COMMANDS if not args.toy_only else {})}
         times: dict[str, list[float]] = {name: [] for name in commands}
         cpu: dict[str, list[float]] = {name: [] for name in commands}
-        for round_ in range(args.repeat + 1):  # round 0 warms the caches and is not counted
-            for name, cmd in commands.items():
+        # round 0 warms the disk caches and writes the rerun records; it is not counted
+        for round_ in range(args.repeat + 1):
+            for name, (cmd, extra) in commands.items():
                 before = resource.getrusage(resource.RUSAGE_CHILDREN)
                 t0 = time.perf_counter()
-                subprocess.run(cmd, cwd=where[name], env=env, check=True, capture_output=True)
+                subprocess.run(cmd, cwd=where[name], env={**env, **extra}, check=True, capture_output=True)
                 wall = time.perf_counter() - t0
                 after = resource.getrusage(resource.RUSAGE_CHILDREN)
                 if round_:
@@ -95,7 +108,7 @@ def main() -> None:
     print(f"{args.repeat} runs each, load average {load:.1f}, {os.cpu_count()} cores")
     for name, ts in times.items():
         print(
-            f"  {name:40s} median {statistics.median(ts) * 1000:6.0f} ms   min {min(ts) * 1000:6.0f} ms"
+            f"  {name:55s} median {statistics.median(ts) * 1000:6.0f} ms   min {min(ts) * 1000:6.0f} ms"
             f"   cpu {statistics.median(cpu[name]) * 1000:6.0f} ms"
         )
 

@@ -19,6 +19,8 @@ from pipeline.errors import HyperdcmError, environment_failure
 
 if TYPE_CHECKING:
     from cli.session import Session
+    from pipeline.plan_reads import PlanReads
+    from pipeline.runner import Runner
 
 app = typer.Typer(
     name="hyperdcm-pipe",
@@ -139,12 +141,15 @@ def run(
     from cli.verbosity import Verbosity
     from pipeline.executors import executor_for_run
 
+    from pipeline.plan_reads import recording
+
     if _check_format(fmt) == "json" and not dry_run:
         raise typer.BadParameter("json is for --dry-run (the plan); a build reports on stdout in one summary line", param_hint="--format")
     session = _session(ctx, set_)
-    runner = session.runner()
-    ex = executor_for_run(runner.config, runner.registry.names, executor, ray_address)
-    plan = runner.plan(target, scene, force=force)
+    with recording() as reads:  # what a fully cached rerun depends on (pipeline.rerun_memo)
+        runner = session.runner()
+        ex = executor_for_run(runner.config, runner.registry.names, executor, ray_address)
+        plan = runner.plan(target, scene, force=force)
     if dry_run:
         from cli.render import plan_json, print_plan
 
@@ -154,7 +159,8 @@ def run(
             print_plan(plan)
         return
     hidden = ""
-    if not plan.misses() and session.verbosity < Verbosity.VERBOSE:
+    all_cached = not plan.misses()
+    if all_cached and session.verbosity < Verbosity.VERBOSE:
         with ex:  # nothing to build or draw: the progress display (and rich) is never loaded
             summary = runner.run(plan, executor=ex)
     else:
@@ -166,27 +172,51 @@ def run(
                 print_plan_lines(plan, events.console)
             summary = runner.run(plan, events, executor=ex)
         hidden = events.hidden_warnings_note()
-    typer.echo(
+    out = (
         f"{len(summary.computed)} built, {len(summary.reused)} reused from another process, "
-        f"{len(summary.hits)} cached; store {runner.store.location}"
+        f"{len(summary.hits)} cached; store {runner.store.location}\n"
     )
-    for line in runner.scene_summaries(plan):  # one per scene, so printed under -q too
-        typer.echo(f"WARNING {line}", err=True)
-    if hidden:
-        typer.echo(hidden, err=True)
+    # one per scene, so printed under -q too
+    err = "".join(f"WARNING {line}\n" for line in runner.scene_summaries(plan)) + (f"{hidden}\n" if hidden else "")
+    typer.echo(out, nl=False)
+    typer.echo(err, nl=False, err=True)
+    if all_cached and not force and session.verbosity < Verbosity.VERBOSE:
+        _remember(session, runner, reads, out, err)
 
 
 @app.command()
 def status(ctx: typer.Context, set_: SetOpt = None, fmt: FormatOpt = "table") -> None:
     """Table of stages x scenes: how many recordings each stage has built."""
-    from cli.render import print_status, status_grid, status_json
+    from cli.render import console, print_status, status_grid, status_json
+    from pipeline.plan_reads import recording
 
     _check_format(fmt)
-    grid = status_grid(_session(ctx, set_).runner())
+    session = _session(ctx, set_)
+    with recording() as reads:
+        runner = session.runner()
+        grid = status_grid(runner)
     if fmt == "json":
-        typer.echo(json.dumps(status_json(grid), indent=2))
+        out = json.dumps(status_json(grid), indent=2) + "\n"
     else:
-        print_status(grid)
+        with console.capture() as drawn:  # drawn for this terminal, as printing would
+            print_status(grid)
+        out = drawn.get()
+    typer.echo(out, nl=False)
+    _remember(session, runner, reads, out)  # a scene's error too is a function of what planning read
+
+
+#: the arguments of the process's own command line, set by :func:`main` (None under typer's test runner)
+_INVOCATION: list[str] | None = None
+
+
+def _remember(session: Session, runner: Runner, reads: PlanReads, out: str, err: str = "") -> None:
+    """Keep this answer for an identical rerun (pipeline.rerun_memo), where one can vouch for it."""
+    if _INVOCATION is None or runner.store.remote:  # an object store's entries are no files to stat here
+        return
+    from pipeline.rerun_memo import remember
+
+    reads.add_files(session.plugin_sources())
+    remember(_INVOCATION, reads, out, err)
 
 
 @app.command()
@@ -282,6 +312,8 @@ def main() -> None:
         from typer.completion import completion_init
 
         completion_init()  # registers typer's bash/zsh/fish/powershell completers with click
+    global _INVOCATION
+    _INVOCATION = sys.argv[1:]
     try:
         app(prog_name="hyperdcm-pipe")
     except HyperdcmError as exc:

@@ -26,14 +26,30 @@ class Session:
     @property
     def registry(self) -> StageRegistry:
         if self._registry is None:
-            from pipeline.config import read_toml
             from pipeline.registry import load_registry
             from stages import default_registry
 
-            path = self.config_path or find_config()
-            plugins = read_toml(path).get("project", {}).get("plugins", []) if path and path.exists() else []
-            self._registry = load_registry(default_registry(), plugins)
+            self._registry = load_registry(default_registry(), self._plugins())
         return self._registry
+
+    def plugin_sources(self) -> list[Path]:
+        """The source files of the plugins' top-level packages: the code a record of an answer also depends on."""
+        import importlib.util
+
+        files: list[Path] = []
+        for name in self._plugins():
+            spec = importlib.util.find_spec(name.split(".")[0])
+            if spec is None or spec.origin is None:
+                continue
+            roots = [Path(p) for p in spec.submodule_search_locations or []]
+            files += sorted(f for r in roots for f in r.rglob("*.py")) if roots else [Path(spec.origin)]
+        return files
+
+    def _plugins(self) -> list[str]:
+        from pipeline.config import read_toml
+
+        path = self.config_path or find_config()
+        return list(read_toml(path).get("project", {}).get("plugins", [])) if path and path.exists() else []
 
     def artifacts_root(self, loaded: LoadedConfig | None) -> Path | str | None:
         """--artifacts / HYPERDCM_ARTIFACTS (a Path, or the URI string of an object store), else None."""

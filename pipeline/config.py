@@ -19,6 +19,7 @@ from typing import Any, Literal, Optional
 from pydantic import Field, ValidationError, field_validator
 
 from pipeline.errors import ConfigError, UnknownSceneError
+from pipeline.plan_reads import saw_file, saw_glob
 from pipeline.executors.settings import ExecutorSettings
 from pipeline.strict import StrictModel
 from pipeline.train_settings import TrainSettings
@@ -151,12 +152,14 @@ def find_config(start: Path | None = None) -> Path | None:
         return Path(env)
     here = (start or Path.cwd()).resolve()
     for d in (here, *here.parents):
+        saw_file(d / CONFIG_NAME)  # a config written nearer later is found instead
         if (d / CONFIG_NAME).is_file():
             return d / CONFIG_NAME
     return None
 
 
 def read_toml(path: Path) -> dict[str, Any]:
+    saw_file(path)
     try:
         with open(path, "rb") as f:
             return tomllib.load(f)
@@ -213,6 +216,7 @@ class LoadedConfig:
             full = p if p.is_absolute() else self.base_dir / p
             if glob.has_magic(item):
                 matches = sorted(glob.glob(str(full)))
+                saw_glob(str(full), matches)
                 if not matches:
                     raise ConfigError(
                         f"{self.where}: scenes.{scene}.recordings: pattern '{item}' matches no file; "

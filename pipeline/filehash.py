@@ -17,6 +17,7 @@ import warnings
 from pathlib import Path
 
 from pipeline.errors import SourceError
+from pipeline.plan_reads import saw_file, saw_tree
 
 _CHUNK = 8 << 20  # 8 MiB reads keep hashlib (which releases the GIL) near disk speed
 _SETUP_WAIT_S = 30.0
@@ -115,6 +116,7 @@ class FileDigests:
 
     def digest(self, path: Path) -> tuple[str, int]:
         """Return (sha256 hex, size) of ``path``."""
+        saw_file(path)
         try:
             st = path.stat()
         except FileNotFoundError:
@@ -137,6 +139,7 @@ class FileDigests:
             raise SourceError(f"{root}: is not a directory")
         h = hashlib.sha256()
         total = 0
+        saw_tree(root)
         files = sorted(p for p in root.rglob("*") if p.is_file())
         if not files:
             raise SourceError(f"{root}: directory is empty; point the scene at a folder with recordings")

@@ -61,6 +61,7 @@ from pipeline.storage.entry import (
     complete_manifest,
     new_staging_dir,
 )
+from pipeline.plan_reads import saw_file, saw_listing
 from schemas.table import TableSchema
 
 
@@ -174,6 +175,7 @@ class LocalBackend:
     def get(self, stage: str, key: str, quick_check: bool = True) -> Entry | None:
         path = self.inside(self.entry_dir(stage, key))
         mpath = path / MANIFEST
+        saw_file(mpath)
         if not mpath.exists():
             return None
         try:
@@ -186,6 +188,7 @@ class LocalBackend:
         if quick_check:
             for f in files:
                 p = path / f["name"]
+                saw_file(p)
                 try:
                     size = p.stat().st_size
                 except FileNotFoundError:
@@ -394,7 +397,9 @@ class LocalBackend:
     def read_rebuild_marks(self) -> dict[str, bytes]:
         d = self._marks_dir()
         out: dict[str, bytes] = {}
+        saw_listing(d)
         for p in sorted(d.glob("*.json")) if d.exists() else []:
+            saw_file(p)
             try:
                 out[p.stem] = p.read_bytes()
             except FileNotFoundError:  # cleared while we looked

@@ -22,6 +22,7 @@ from typing import Any, Literal
 from pydantic import Field
 
 from pipeline.errors import ConfigError
+from pipeline.plan_reads import saw_file, saw_listing
 from pipeline.stage import StageConfig, unkeyed
 from stages.llm_client.answer_length import too_long
 
@@ -127,6 +128,7 @@ def local_model_extras(model: str) -> dict[str, str]:
     replacing the weights in place rebuilds the entries made with them. Hub
     ids need none: their revision is in the config."""
     path = Path(model).expanduser()
+    saw_file(path / "config.json")  # a folder that appears (or goes) where a hub id was read changes the key
     if path.is_dir() and (path / "config.json").is_file():
         return {"model_fingerprint": folder_fingerprint(str(path))}
     return {}
@@ -138,10 +140,12 @@ def folder_fingerprint(path: str) -> str:
     h = hashlib.sha256()
     root = Path(path)
     cfg = root / "config.json"
+    saw_listing(root)
     if cfg.is_file():
         h.update(cfg.read_bytes())
     for p in sorted(root.iterdir()):
         if p.suffix in (".safetensors", ".bin", ".json", ".model", ".jinja") and p.is_file():
+            saw_file(p)
             h.update(f"{p.name}:{p.stat().st_size}\n".encode())
     return h.hexdigest()[:16]
 

@@ -1,0 +1,5 @@
+"""``python -m cli``: the same as the ``hyperdcm-pipe`` console script."""
+
+from cli.entry import main
+
+main()
