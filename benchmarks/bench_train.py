@@ -8,7 +8,10 @@ Prints three things:
    PyTorch loop (forward, backward, AdamW step) over the same model size and
    the same, pre-assembled batches. Rounds run the two in ABBA order so
    machine load affects both alike; the median overhead over rounds is
-   reported with its quartiles and range.
+   reported with its quartiles and range. Both loops are timed by the
+   process's CPU time (``--clock cpu``, the default: one thread, so other
+   processes on the machine inflate it far less than wall time) or by wall
+   time (``--clock wall``); the trainer's own timer reads the same clock.
 2. **Memory cost per step**: insertion of the current batch into the cluster
    memory (hyp settings, real ``project`` embeddings; its centre refresh
    apart) and the replay draw, per step (median over five passes), against
@@ -40,7 +43,7 @@ def _load() -> str:
         return "n/a"
 
 
-def bench_overhead(runner, scene: str, rounds: int, steps: int) -> float:
+def bench_overhead(runner, scene: str, rounds: int, steps: int, clock=time.perf_counter) -> float:
     import numpy as np
     import torch
 
@@ -73,13 +76,13 @@ def bench_overhead(runner, scene: str, rounds: int, steps: int) -> float:
         model = NomadPolicy(cfg).train()
         opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
         gen = torch.Generator().manual_seed(0)
-        t0 = time.perf_counter()  # first steps included, as in the trainer's stage time
+        t0 = clock()  # first steps included, as in the trainer's stage time
         for k in range(n_steps):
             out = diff.loss(model, batches[k % len(batches)], gen)
             opt.zero_grad(set_to_none=True)
             out.total.backward()
             opt.step()
-        return n_steps / (time.perf_counter() - t0)
+        return n_steps / (clock() - t0)
 
     def pipeline() -> float:
         import tempfile
@@ -94,10 +97,16 @@ def bench_overhead(runner, scene: str, rounds: int, steps: int) -> float:
             rd.checkpoints.mkdir(parents=True)
             mcfg = ContinualConfig()
             tr = SequentialTrainer(spec, rd, inputs, cfg, TrainConfig(epochs_per_scene=epochs, checkpoint_every_epochs=0, eval_cases=1), mcfg, make_method("none", mcfg, 0))
-            row = tr.run()[0]
+            real_clock = time.perf_counter
+            time.perf_counter = clock  # the trainer's stage timer reads the bare loop's clock
+            try:
+                row = tr.run()[0]
+            finally:
+                time.perf_counter = real_clock
             # the whole training loop of the stage: epoch set-up, steps, hooks (no eval, no checkpoint write)
             return row["stage_steps"] / row["stage_seconds"]
 
+    bare(), pipeline()  # warm-up, not counted: the first loop of a process runs slow (allocator, caches)
     bare_rates, pipe_rates, overheads = [], [], []
     for r in range(rounds):
         # ABBA order: a load change during a round weighs on both loops alike over two rounds
@@ -222,6 +231,7 @@ def main() -> None:
     ap.add_argument("--rounds", type=int, default=9)
     ap.add_argument("--steps", type=int, default=100)
     ap.add_argument("--skip-stages", action="store_true")
+    ap.add_argument("--clock", choices=("cpu", "wall"), default="cpu", help="time the loops by process CPU time or wall time")
     a = ap.parse_args()
     import torch
 
@@ -231,7 +241,9 @@ def main() -> None:
     runner = Session().runner()
     scenes = a.scenes.split(",")
     print(f"load average {_load()} (other processes on this machine slow every number alike)")
-    step_s = bench_overhead(runner, scenes[0], a.rounds, a.steps)
+    clock = time.process_time if a.clock == "cpu" else time.perf_counter
+    print(f"clock: {a.clock}")
+    step_s = bench_overhead(runner, scenes[0], a.rounds, a.steps, clock)
     bench_memory(runner, scenes[0], step_s)
     if not a.skip_stages:
         bench_stages(runner, scenes, a.epochs)
