@@ -14,7 +14,6 @@ import os
 import platform
 import sys
 from datetime import datetime, timezone
-from importlib import metadata
 from typing import Any
 
 from reporting.collect import RunRecord
@@ -26,13 +25,9 @@ PACKAGES = (
 
 
 def package_versions(names: tuple[str, ...] = PACKAGES) -> dict[str, str]:
-    out = {}
-    for n in names:
-        try:
-            out[n] = metadata.version(n)
-        except metadata.PackageNotFoundError:
-            out[n] = "not installed"
-    return out
+    from pipeline.storage.entry import installed_versions
+
+    return installed_versions(names)
 
 
 def machine() -> dict[str, Any]:

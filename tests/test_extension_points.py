@@ -48,6 +48,8 @@ def test_a_caption_backend_is_its_module_and_one_line() -> None:
 
     config = stage.config_model.model_validate({"backend": "constant", "constant": {"sentence": "a lime plant is on a table."}})
     assert config.keyed_dump() == {"backend": "constant", "constant": {"sentence": "a lime plant is on a table."}}
+    # `config show` and the docs describe the choice from the table: the new row is in its help
+    assert stage.config_model.model_fields["backend"].description.endswith(", vllm (vLLM via ray.data.llm), or constant.")
     assert stage.key_extras(config) == {} and stage.distributed(config) and stage.chunk_rows(config, None) == config.shard_size
     state = stage.setup(config, {})
     frame = jpeg(synthetic_scene(0))

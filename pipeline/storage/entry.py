@@ -70,8 +70,14 @@ def new_staging_dir(root: Path, key: str) -> Path:
 
 
 def package_versions(extra: Iterable[str] = ()) -> dict[str, str]:
+    """The installed versions of the packages every entry records, and of ``extra``."""
+    return installed_versions((*_BASE_PACKAGES, *extra))
+
+
+def installed_versions(names: Iterable[str]) -> dict[str, str]:
+    """Each distribution's installed version, or "not installed"."""
     out: dict[str, str] = {}
-    for name in (*_BASE_PACKAGES, *extra):
+    for name in names:
         try:
             out[name] = metadata.version(name)
         except metadata.PackageNotFoundError:

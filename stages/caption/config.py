@@ -227,15 +227,15 @@ class VLLMCaptionConfig(VLLMEngineConfig):
 CAPTION_BACKENDS: tuple[BackendSpec, ...] = (
     BackendSpec(
         "heuristic", HeuristicCaptionConfig, "stages.caption.backends.heuristic:HeuristicCaptioner",
-        per_recording="stages.caption.backends.heuristic:decide_footage",
+        per_recording="stages.caption.backends.heuristic:decide_footage", note="offline default",
     ),
     BackendSpec("transformers", HFCaptionConfig, "stages.caption.backends.hf:HFCaptioner", keyed_model=True),
     BackendSpec("openai", OpenAICaptionConfig, "stages.caption.backends.openai_compat:OpenAICaptioner"),
-    BackendSpec("vllm", VLLMCaptionConfig, "stages.caption.backends.vllm:VLLMCaptioner", keyed_model=True, distributed=False),
+    BackendSpec(
+        "vllm", VLLMCaptionConfig, "stages.caption.backends.vllm:VLLMCaptioner", keyed_model=True, distributed=False,
+        note="vLLM via ray.data.llm",
+    ),
 )  # fmt: skip
 
 #: ``[stages.caption]``: the shared LLM-batch settings, ``backend`` and one table per row of CAPTION_BACKENDS
-CaptionConfig = LLMBatchConfig.with_backends(
-    "CaptionConfig", __name__, CAPTION_BACKENDS, "heuristic",
-    "heuristic (offline default), transformers, openai, or vllm (vLLM via ray.data.llm).",
-)  # fmt: skip
+CaptionConfig = LLMBatchConfig.with_backends("CaptionConfig", __name__, CAPTION_BACKENDS, "heuristic")

@@ -36,10 +36,18 @@ class BackendSpec:
     #: "module:attribute" of ``(settings, input_info, report) -> {field: value}``: the settings the backend
     #: decides per recording from its input's manifest info (sent to the workers as batch params); None: none
     per_recording: str | None = None
+    #: a few words for the ``backend`` setting's help, e.g. "offline default"
+    note: str = ""
 
     def load(self, attribute: str | None = None) -> Callable[..., Any]:
         module, _, name = (attribute or self.factory).partition(":")
         return getattr(importlib.import_module(module), name)
+
+
+def _choices(specs: Sequence[BackendSpec] | Any) -> str:
+    """The ``backend`` setting's help, from the table: "a (its note), b, or c."."""
+    names = [f"{s.name} ({s.note})" if s.note else s.name for s in specs]
+    return (", ".join(names[:-1]) + ", or " + names[-1] if len(names) > 1 else "".join(names)) + "."
 
 
 class BackendChoice(StageConfig):
@@ -55,19 +63,16 @@ class BackendChoice(StageConfig):
     backend: str
 
     @classmethod
-    def with_backends(
-        cls, name: str, module: str, backends: Sequence[BackendSpec], default: str | None = None, description: str = ""
-    ) -> type[BackendChoice]:
+    def with_backends(cls, name: str, module: str, backends: Sequence[BackendSpec], default: str | None = None) -> type[BackendChoice]:
         """This config with ``backends`` added: a ``backend`` choice among all of them and one table field each."""
         table = {**cls.BACKEND_SPECS, **{b.name: b for b in backends}}
         previous = cls.model_fields.get("backend")
         default = default if default is not None else previous.default if previous is not None else None
-        description = description or (previous.description or "" if previous is not None else "")
         model = create_model(  # type: ignore[call-overload]
             name,
             __base__=cls,
             __module__=module,
-            backend=(Literal[tuple(table)], Field(default, description=description)),
+            backend=(Literal[tuple(table)], Field(default, description=_choices(table.values()))),
             **{b.name: (b.config, Field(default_factory=b.config)) for b in backends},
         )
         model.BACKEND_SPECS = table

@@ -115,14 +115,14 @@ class TriplesSettings(LLMBatchConfig):
 
 #: the triple backends, one row each; a new backend is its module (settings class, backend class) plus a row here
 TRIPLE_BACKENDS: tuple[BackendSpec, ...] = (
-    BackendSpec("rules", RulesConfig, "stages.triples.backends.base:RulesBackend"),
+    BackendSpec("rules", RulesConfig, "stages.triples.backends.base:RulesBackend", note="offline default"),
     BackendSpec("transformers", HFTriplesConfig, "stages.triples.backends.hf:HFTripleBackend", keyed_model=True),
     BackendSpec("openai", OpenAITriplesConfig, "stages.triples.backends.openai_compat:OpenAITripleBackend"),
-    BackendSpec("vllm", VLLMTriplesConfig, "stages.triples.backends.vllm:VLLMTripleBackend", keyed_model=True, distributed=False),
+    BackendSpec(
+        "vllm", VLLMTriplesConfig, "stages.triples.backends.vllm:VLLMTripleBackend", keyed_model=True, distributed=False,
+        note="vLLM via ray.data.llm",
+    ),
 )  # fmt: skip
 
 #: ``[stages.triples]``: TriplesSettings, ``backend`` and one table per row of TRIPLE_BACKENDS
-TriplesConfig = TriplesSettings.with_backends(
-    "TriplesConfig", __name__, TRIPLE_BACKENDS, "rules",
-    "rules (offline default), transformers, openai, or vllm (vLLM via ray.data.llm).",
-)  # fmt: skip
+TriplesConfig = TriplesSettings.with_backends("TriplesConfig", __name__, TRIPLE_BACKENDS, "rules")
