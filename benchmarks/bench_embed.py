@@ -101,7 +101,7 @@ def bench_synthetic(scenes: int, frames: int, vis_frames: int) -> None:
     from stages.embed.stage import GraphEmbedder, EmbedStage
     from stages.graph.config import GraphConfig
     from stages.graph.stage import GraphStage
-    from stages.project.stage import ProjectConfig, ProjectStage
+    from stages.project.stage import ProjectStageConfig, ProjectStage
     from stages.visfeat.stage import VisfeatConfig, VisfeatStage
 
     n = scenes * frames
@@ -111,7 +111,7 @@ def bench_synthetic(scenes: int, frames: int, vis_frames: int) -> None:
     print(f"graph    {n / dt:10.0f} frames/s  ({dt:.2f} s; {grep.counters['edges']} edges, {grep.counters['empty_graphs']} empty)")
     e, erep, dt = run(EmbedStage(), EmbedConfig(), graph=Mem(g, grep.as_dict()))
     print(f"embed    {n / dt:10.0f} frames/s  ({dt:.2f} s incl. model build; R-GCN forward alone {erep.info['graphs_per_s']:.0f} graphs/s)")
-    p, prep, dt = run(ProjectStage(), ProjectConfig(), embed=Mem(e))
+    p, prep, dt = run(ProjectStage(), ProjectStageConfig(), embed=Mem(e))
     print(f"project  {n / dt:10.0f} frames/s  ({dt:.2f} s)")
     print("   |z|      ", json.dumps(prep.info["z_norm"]))
     print("   |ball|   ", json.dumps(prep.info["ball_norm"]))

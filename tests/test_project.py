@@ -12,7 +12,7 @@ from pydantic import ValidationError
 from hyperbolic import float32_safe_norm
 from schemas.embeddings import BALL, EMBEDDINGS, vector_array, vectors
 from stages.project.core import ProjectionConfig
-from stages.project.stage import ProjectConfig, ProjectStage
+from stages.project.stage import ProjectStageConfig, ProjectStage
 from tests.test_graph import MemoryInput, run_stage
 
 
@@ -44,7 +44,7 @@ def _phi(z: np.ndarray, c: float, eps: float) -> np.ndarray:
 def test_projection_matches_the_closed_form(c: float, scale: float) -> None:
     rng = np.random.default_rng(0)
     z = (rng.normal(size=(50, 16)) * rng.uniform(0.01, 0.3, size=(50, 1))).astype(np.float32)
-    cfg = ProjectConfig(curvature=c, scale=scale)
+    cfg = ProjectStageConfig(curvature=c, scale=scale)
     table, report = run_stage(ProjectStage(), cfg, embed=_embed_input(z))
     assert table.schema.equals(BALL.arrow)
     ball = vectors(table, "ball").astype(np.float64)
@@ -67,7 +67,7 @@ def test_projection_matches_the_closed_form(c: float, scale: float) -> None:
 def test_pairwise_distances_of_stored_points_follow_the_arcosh_formula() -> None:
     rng = np.random.default_rng(3)
     z = rng.normal(size=(20, 128)).astype(np.float32) * 0.2
-    table, _ = run_stage(ProjectStage(), ProjectConfig(curvature=1.0, scale=0.6), embed=_embed_input(z))
+    table, _ = run_stage(ProjectStage(), ProjectStageConfig(curvature=1.0, scale=0.6), embed=_embed_input(z))
     x = vectors(table, "ball").astype(np.float64)
     from hyperbolic import PoincareBall
 
@@ -83,7 +83,7 @@ def test_long_embeddings_are_clipped_to_max_radius_and_stay_float32_safe() -> No
     z[0, 0] = 100.0  # raw: tanh(60) == 1.0 in float32, the point would sit on the boundary
     z[1, :] = 0.1
     z[3, 3] = 4.0
-    cfg = ProjectConfig(scale=0.6)  # max_radius None = 5 / sqrt(c)
+    cfg = ProjectStageConfig(scale=0.6)  # max_radius None = 5 / sqrt(c)
     table, report = run_stage(ProjectStage(), cfg, embed=_embed_input(z, [False, False, True, False]))
     rows = table.to_pylist()
     assert [r["clipped"] for r in rows] == [True, False, False, False]
@@ -105,7 +105,7 @@ def test_long_embeddings_are_clipped_to_max_radius_and_stay_float32_safe() -> No
 def test_report_describes_the_norms_and_suggests_a_scale() -> None:
     rng = np.random.default_rng(1)
     z = rng.normal(size=(400, 32)).astype(np.float32) * rng.uniform(0.05, 0.5, size=(400, 1)).astype(np.float32)
-    _, report = run_stage(ProjectStage(), ProjectConfig(scale=0.02), embed=_embed_input(z))
+    _, report = run_stage(ProjectStage(), ProjectStageConfig(scale=0.02), embed=_embed_input(z))
     info = report.info
     zn = np.linalg.norm(z.astype(np.float64), axis=1)
     assert info["z_norm"]["p95"] == pytest.approx(np.percentile(zn, 95), rel=1e-5)
@@ -113,6 +113,6 @@ def test_report_describes_the_norms_and_suggests_a_scale() -> None:
     assert sum(info["ball_norm_histogram"]["counts"]) == 400
     assert any("near the centre" in w for w in report.warnings)  # p95 radius < 0.2
     # the suggested scale puts the p95 radius where the config asks for it
-    again, rep2 = run_stage(ProjectStage(), ProjectConfig(scale=info["suggested_scale"], target_p95_radius=3.0), embed=_embed_input(z))
+    again, rep2 = run_stage(ProjectStage(), ProjectStageConfig(scale=info["suggested_scale"], target_p95_radius=3.0), embed=_embed_input(z))
     assert rep2.info["radius"]["p95"] == pytest.approx(3.0, rel=1e-3)
     assert not rep2.warnings

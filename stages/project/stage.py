@@ -27,7 +27,7 @@ if TYPE_CHECKING:
     import pyarrow as pa
 
 
-class ProjectConfig(ProjectionConfig):
+class ProjectStageConfig(ProjectionConfig):
     # the median of the suggested scales (p95 radius 3) of the demo scenes, default graph and embed configs
     scale: float = Field(0.9, gt=0, description="z_s = scale * z before projection (a fixed constant; see the stage report).")
 
@@ -67,15 +67,15 @@ def ball_batches(
             ctx.progress.advance(len(out["ball_norm"][sl]))
 
 
-class ProjectStage(Stage[ProjectConfig]):
+class ProjectStage(Stage[ProjectStageConfig]):
     name = "project"
     version = "1"
-    config_model = ProjectConfig
+    config_model = ProjectStageConfig
     inputs = ("embed",)
     output = BALL
     packages = ("torch", "geoopt")
 
-    def run(self, ctx: StageContext[ProjectConfig]) -> Iterator[pa.RecordBatch]:
+    def run(self, ctx: StageContext[ProjectStageConfig]) -> Iterator[pa.RecordBatch]:
         import numpy as np
 
         table = ctx.inputs["embed"].read([*FRAME_REF_COLUMNS, "z", "empty"])
