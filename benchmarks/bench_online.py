@@ -21,7 +21,10 @@ NoMaD policy through the same adapter a trained run gets
 DDPM sampler, spacing and odometry rotation); nothing is trained. It
 reports seconds per episode, per env step and per policy call (one call
 steers every running episode of the scene), and how the time splits into
-preprocessing, sampling and the rest (engine + rendering). An untrained
+preprocessing, sampling and the rest (engine + rendering); then the same
+episodes with all scenes in one lockstep batch (one
+:class:`~evaluation.learned_policy.MultiScenePolicy`, one model forward per
+control step for all scenes, as ``evaluate_run_online`` runs them). An untrained
 policy rarely reaches a goal, so most episodes run to their step limit:
 the per-episode figure is the pessimistic one to size a demo with.
 """
@@ -38,7 +41,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from evaluation.episodes import EpisodeConfig, make_episodes  # noqa: E402
-from evaluation.online import OnlineConfig, run_episode_set  # noqa: E402
+from evaluation.online import OnlineConfig, run_episode_set, run_scenes  # noqa: E402
 from evaluation.policy_api import OraclePolicy, StandStillPolicy  # noqa: E402
 from sim.generate import parse_scene_ids  # noqa: E402
 
@@ -49,7 +52,8 @@ def bench_learned(scenes: list[str], episodes: int, preset: str, threads: int) -
 
     import torch
 
-    from evaluation.learned_policy import FramePreprocessor, NomadSampler, noise_seed
+    from evaluation.learned_policy import FramePreprocessor, MultiScenePolicy, NomadSampler, SceneSampling, noise_seed
+    from policies.nomad.diffusion import NomadDiffusion
     from evaluation.policy_api import SpacingUnitsPolicy
     from policies.nomad.config import preset as make_preset
     from policies.nomad.model import NomadPolicy, count_parameters
@@ -86,6 +90,24 @@ def bench_learned(scenes: list[str], episodes: int, preset: str, threads: int) -
         f"  all {sec / n:6.2f} s/episode  {1e3 * sec / st:6.1f} ms/env step  {1e3 * sec / calls:6.1f} ms/call  "
         f"sampling {100 * tot['sample'] / sec:4.1f} %  preprocessing {100 * tot['pre'] / sec:4.1f} %  "
         f"rest (engine, rendering) {100 * (sec - tot['sample'] - tot['pre']) / sec:4.1f} %  ({n} episodes, {st} steps, {sec:.1f} s)"
+    )
+    # the same episodes, all scenes in one lockstep batch: one model forward per control step
+    gens = {}
+    for s in scenes:
+        gens[s] = torch.Generator()
+        gens[s].manual_seed(noise_seed(0, s))
+    sets = [make_episodes(s, ecfg) for s in scenes]
+    parts = {
+        es.scene: SceneSampling(FramePreprocessor(cfg), es.world.theme.platform.metric_waypoint_spacing, math.radians(es.world.theme.platform.odom_yaw_offset_deg), gens[es.scene])
+        for es in sets
+    }
+    multi = MultiScenePolicy(model, cfg, NomadDiffusion(cfg), parts, "random")
+    per_scene = run_scenes(sets, dict.fromkeys(parts, multi), cfg_online)
+    st, sec = sum(r.env_steps for r in per_scene.values()), sum(r.seconds for r in per_scene.values())
+    print(
+        f"  one batch over {','.join(scenes)}: {sec / n:6.2f} s/episode  {1e3 * sec / st:6.1f} ms/env step  {1e3 * sec / multi.calls:6.1f} ms/call "
+        f"(mean {st / multi.calls:4.1f} robots)  sampling {100 * multi.seconds['sample'] / sec:4.1f} %  ({multi.calls} calls, {sec:.1f} s, "
+        f"{tot['seconds'] / sec:.2f}x the per-scene batches)"
     )
     # the sampler alone against the batch size: what lockstep batching buys
     es = make_episodes(scenes[0], EpisodeConfig(episodes_per_scene=1))

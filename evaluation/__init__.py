@@ -36,6 +36,7 @@ _EXPORTS = {
     "OnlineResults": "evaluation.online",
     "evaluate_online": "evaluation.online",
     "run_episode_set": "evaluation.online",
+    "run_scenes": "evaluation.online",
     "spl": "evaluation.metrics",
     "success_rate": "evaluation.metrics",
     "collisions_per_metre": "evaluation.metrics",

@@ -38,11 +38,21 @@ platform's ``metric_waypoint_spacing``, speed / 4 Hz) and rotates by the
 odometry yaw offset the labels carry: the platform's
 ``odom_yaw_offset_deg`` plus decode's ``yaw_offset``.
 
-Noise and reproducibility: the sampler's generator is seeded by
-(``policy_seed``, scene), so a rerun draws the same noise. The noise rows
-follow the engine's batch (episodes still running), so for a learned policy
-the number of episodes and ``OnlineConfig.batch_size`` change the draws; both
-are part of the stored settings.
+One batch for all scenes: :meth:`RunEvaluation.run_episodes` drives every
+scene's episodes in one lockstep batch with a :class:`MultiScenePolicy`,
+which runs the vision encoder and each DDPM step of the noise network once
+per control step over all running episodes (the small network's cost is
+per call, hardly per row), while each scene keeps its own preprocessing,
+spacing, odometry rotation and noise stream.
+
+Noise and reproducibility: each scene's generator is seeded by
+(``policy_seed``, scene), so a rerun draws the same noise, and it draws
+only for that scene's running episodes (in slot order, initial noise and
+each scheduler step's variance noise: :meth:`NomadDiffusion.sample_groups`),
+so a scene's draws do not depend on the scenes evaluated with it. The noise
+rows follow the engine's batch (episodes still running), so the number of
+episodes and ``OnlineConfig.batch_size`` (a batch of that many slots may
+span scenes) change the draws; both are part of the stored settings.
 
 Results and reuse: :func:`evaluate_run_online` writes
 ``online_episodes.parquet`` and ``online_summary.json`` into
@@ -64,9 +74,9 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from evaluation.episodes import EpisodeConfig, EpisodeSet, make_episodes
-from evaluation.online import ENGINE_VERSION, OnlineConfig, OnlineResults, run_episode_set
+from evaluation.online import ENGINE_VERSION, OnlineConfig, OnlineResults, run_scenes
 from evaluation.online_files import ONLINE_DIR
-from evaluation.policy_api import SpacingUnitsPolicy
+from evaluation.policy_api import SpacingUnitsPolicy, odom_to_base
 from pipeline.errors import ConfigError, HyperdcmError
 from pipeline.filehash import sha256_file
 
@@ -411,6 +421,110 @@ class NomadSampler:
         return wp.cpu().numpy()
 
 
+@dataclass
+class SceneSampling:
+    """One scene's share of a :class:`MultiScenePolicy`: its preprocessing, output units and noise stream."""
+
+    preprocess: FramePreprocessor
+    spacing_m: float
+    odom_yaw_offset_rad: float
+    generator: torch.Generator
+
+
+class MultiScenePolicy:
+    """A learned policy over the episode slots of several scenes: one model forward per control step.
+
+    Each scene gets what :class:`NomadSampler` inside a
+    :class:`~evaluation.policy_api.SpacingUnitsPolicy` gives it alone -- its
+    preprocessing, spacing, odometry rotation and own noise generator -- but
+    the encoder and the noise network run once over the rows of all scenes.
+    The engine names each slot's scene through :meth:`begin_scenes`. Time
+    spent is accumulated in :attr:`seconds` (``preprocess``, ``sample``) and
+    calls in :attr:`calls`, as :class:`NomadSampler` does.
+    """
+
+    uses_images = True
+
+    def __init__(
+        self, model: NomadPolicy, cfg: NomadConfig, diffusion: NomadDiffusion, scenes: Mapping[str, SceneSampling], name: str = "learned"
+    ) -> None:
+        self.model = model.eval()
+        self.cfg = cfg
+        self.diffusion = diffusion
+        self.scenes = dict(scenes)
+        self.name = name
+        self.device = next(model.parameters()).device
+        self._goals: np.ndarray | None = None
+        self._slot_scene = np.zeros(0, dtype=object)
+        self.seconds = {"preprocess": 0.0, "sample": 0.0}
+        self.calls = 0
+
+    def reset(self, goal_images: np.ndarray) -> None:
+        self._goals = np.array(goal_images)  # a copy: set_goals writes into it
+
+    def begin_scenes(self, scenes: Sequence[str]) -> None:
+        unknown = sorted(set(scenes) - set(self.scenes))
+        if unknown:
+            raise LearnedPolicyError(f"policy {self.name!r} was set up for scenes {sorted(self.scenes)}, the engine gave it {unknown}")
+        self._slot_scene = np.asarray(list(scenes), dtype=object)
+
+    def set_goals(self, goal_images: np.ndarray, index: np.ndarray) -> None:
+        assert self._goals is not None, "reset() first"
+        self._goals[np.asarray(index)] = goal_images
+
+    def _groups(self, index: np.ndarray) -> list[tuple[str, np.ndarray]]:
+        """(scene, rows of ``index`` in that scene), scenes in order of first appearance, rows in slot order."""
+        of_row = self._slot_scene[index]
+        return [(str(s), np.flatnonzero(of_row == s)) for s in dict.fromkeys(of_row)]
+
+    def _inputs(self, context: np.ndarray, index: np.ndarray, groups: list[tuple[str, np.ndarray]]) -> tuple[torch.Tensor, torch.Tensor]:
+        """Normalised obs (n, K, 3, h, w) and goal (n, 3, h, w) of the rows in group order, each through its scene's preprocessing."""
+        import torch
+
+        assert self._goals is not None, "reset() first"
+        k = context.shape[1]
+        h, w = self.cfg.image_size
+        obs, goal = [], []
+        for scene, rows in groups:
+            m = len(rows)
+            frames = self.scenes[scene].preprocess(np.concatenate([context[rows].reshape(m * k, *context.shape[2:]), self._goals[index[rows]]]))
+            obs.append(frames[: m * k].view(m, k, 3, h, w))
+            goal.append(frames[m * k :])
+        return torch.cat(obs).to(self.device), torch.cat(goal).to(self.device)
+
+    def act(self, context: np.ndarray | None, index: np.ndarray) -> np.ndarray:
+        import time
+
+        import torch
+
+        assert context is not None, "this policy needs images"
+        t0 = time.perf_counter()
+        index = np.asarray(index)
+        if context.shape[1] != self.cfg.num_context_frames:
+            raise LearnedPolicyError(
+                f"the policy takes {self.cfg.num_context_frames} context frames, the engine gave {context.shape[1]}; "
+                f"set OnlineConfig.context_frames = {self.cfg.num_context_frames}"
+            )
+        groups = self._groups(index)
+        obs, goal = self._inputs(context, index, groups)
+        t1 = time.perf_counter()
+        with torch.no_grad():
+            cond = self.model.encode(obs, goal, torch.zeros(obs.shape[0], dtype=torch.bool, device=obs.device))
+            streams = [(len(rows), self.scenes[scene].generator) for scene, rows in groups]
+            wp = self.diffusion.sample_groups(self.model, cond, streams).cpu().numpy()
+        out = np.empty((len(index), wp.shape[1], 2))
+        start = 0
+        for scene, rows in groups:  # back to metres in the base frame, scene by scene
+            sc = self.scenes[scene]
+            part = np.asarray(wp[start : start + len(rows)], dtype=np.float64)
+            out[rows] = odom_to_base(part, sc.odom_yaw_offset_rad) * sc.spacing_m
+            start += len(rows)
+        self.seconds["preprocess"] += t1 - t0
+        self.seconds["sample"] += time.perf_counter() - t1
+        self.calls += 1
+        return out
+
+
 # ---------------------------------------------------------------------------------------------
 # a loaded run -> per-scene policies
 
@@ -479,6 +593,18 @@ class LoadedRun:
         pre = FramePreprocessor(self.cfg, setup.provenance.decode_config(), setup.provenance.camera_jpeg_quality)
         sampler = NomadSampler(self.model, self.cfg, pre, noise_seed(policy_seed, setup.scene), self.diffusion)
         return SpacingUnitsPolicy(sampler, setup.spacing_m, name=self.spec.method, odom_yaw_offset_rad=math.radians(setup.odom_yaw_offset_deg))
+
+    def scenes_policy(self, setups: Sequence[SceneSetup], policy_seed: int = 0) -> MultiScenePolicy:
+        """One policy for all ``setups``' scenes, each as :meth:`policy` would deploy it (same noise seed)."""
+        import torch
+
+        parts = {}
+        for setup in setups:
+            gen = torch.Generator()
+            gen.manual_seed(noise_seed(policy_seed, setup.scene))
+            pre = FramePreprocessor(self.cfg, setup.provenance.decode_config(), setup.provenance.camera_jpeg_quality)
+            parts[setup.scene] = SceneSampling(pre, setup.spacing_m, math.radians(setup.odom_yaw_offset_deg), gen)
+        return MultiScenePolicy(self.model, self.cfg, self.diffusion, parts, name=self.spec.method)
 
 
 def load_run_model(run_dir: Path, stage: int | None = None, device: str = "cpu") -> LoadedRun:
@@ -570,14 +696,24 @@ class RunEvaluation:
             )
         first = self.scenes[0]
         out = OnlineResults(config={"engine": self.config.to_dict(), "episodes": self.episode_configs[first].to_dict(), "learned": self.settings})
-        for scene in self.scenes:
-            es = (episode_sets or {}).get(scene) or make_episodes(scene, self.episode_configs[scene])
-            policy = loaded.policy(self.setups[scene], self.policy_seed)
-            res = run_episode_set(es, policy, self.config, self.spec.method)
+        sets = [(episode_sets or {}).get(scene) or make_episodes(scene, self.episode_configs[scene]) for scene in self.scenes]
+        per_scene = run_scenes(sets, self._policies(loaded, sets), self.config, self.spec.method)
+        for scene, es in zip(self.scenes, sets):
             if progress is not None:
-                progress(scene, res)
-            out.extend(res)
+                progress(scene, per_scene[es.scene])
+            out.extend(per_scene[es.scene])
         out.write(self.out_dir)
+        return out
+
+    def _policies(self, loaded: LoadedRun, sets: Sequence[EpisodeSet]) -> dict[str, MultiScenePolicy]:
+        """Scene -> policy: one policy object for all scenes of a camera size (a policy's context is one array)."""
+        by_size: dict[tuple[int, int], list[EpisodeSet]] = {}
+        for es in sets:
+            by_size.setdefault((es.world.camera.width, es.world.camera.height), []).append(es)
+        out: dict[str, MultiScenePolicy] = {}
+        for group in by_size.values():
+            policy = loaded.scenes_policy([self.setups[es.scene] for es in group], self.policy_seed)
+            out.update(dict.fromkeys([es.scene for es in group], policy))
         return out
 
 
@@ -670,7 +806,8 @@ def evaluate_run_online(
     See :func:`plan_run_evaluation` for the arguments; ``episode_sets``
     reuses already drawn episodes (their configs then define the episodes).
     ``force`` recomputes even when stored results match. ``progress(scene,
-    results)`` is called after each computed scene (not for reused results).
+    results)`` is called with each computed scene's results, in scene order,
+    once the batch of all scenes has run (not for reused results).
     """
     fixed = {s: es.config for s, es in episode_sets.items()} if episode_sets else None
     plan = plan_run_evaluation(

@@ -3,8 +3,15 @@
 The Table II analog of the paper (online SR, SPL, collisions per metre), in
 the built-in simulator instead of Habitat.
 
-Episode loop (all episodes of a scene, or ``batch_size`` of them, run in
-lockstep in one shared :class:`~sim.world.World`):
+Episode loop: the episodes of all evaluated scenes (or ``batch_size`` of
+them at a time, in scene order, then episode order) run in lockstep in one
+batch. Each slot lives in its own scene's :class:`~sim.world.World` (its
+views, obstacles, platform limits and step limit), and each policy object
+is called once per control step for all running slots it steers: a learned
+policy that serves every scene (``begin_scenes``,
+:mod:`evaluation.policy_api`) makes one model forward per control step for
+the whole batch, because a small network's cost is per call, not per robot;
+a scripted policy steers one scene's slots. Per control step:
 
 1. **Observe.** The context is the camera image at the robot's pose at the
    last 4 control steps, oldest first (padded with the first frame at the
@@ -92,7 +99,7 @@ EPISODE_COLUMNS: tuple[str, ...] = (
 )
 
 #: Bump when the same inputs would now give different numbers.
-ENGINE_VERSION = "2"
+ENGINE_VERSION = "3"
 
 
 @dataclass(frozen=True)
@@ -109,7 +116,7 @@ class OnlineConfig:
     turn_in_place_deg: float = 60.0
     max_substep_m: float = 0.05
     context_frames: int = 4
-    #: Episodes run in lockstep per policy call (0: all episodes of a scene).
+    #: Episodes (of all scenes) run in lockstep per batch (0: all of them in one batch).
     batch_size: int = 0
     #: Keep every episode's (steps + 1, 3) pose sequence in OnlineResults.trajectories.
     record_trajectories: bool = False
@@ -315,8 +322,45 @@ class _Motion:
 
 
 @dataclass
+class _Scene:
+    """One scene's share of a batch, slots ``start:stop``: its world, controller constants, policy and context frames."""
+
+    world: World
+    motion: _Motion
+    policy: OnlinePolicy
+    start: int
+    stop: int
+    #: (stop - start, context_frames, H, W, 3) context of its slots, when its policy takes images
+    frames: np.ndarray | None = None
+
+    def rows(self, index: np.ndarray) -> np.ndarray:
+        """The slots of ``index`` that are this scene's (order kept)."""
+        return index[(index >= self.start) & (index < self.stop)]
+
+
+@dataclass
+class _PolicySlots:
+    """The slots one policy object steers, possibly in several scenes; its ``index`` i is batch slot ``slots[i]``."""
+
+    policy: OnlinePolicy
+    scenes: list[_Scene]
+
+    @property
+    def slots(self) -> np.ndarray:
+        return np.concatenate([np.arange(sc.start, sc.stop) for sc in self.scenes])
+
+    def rows(self, index: np.ndarray) -> np.ndarray:
+        """The slots of ``index`` (ascending) that this policy steers."""
+        return np.concatenate([sc.rows(index) for sc in self.scenes])
+
+    def local(self, rows: np.ndarray) -> np.ndarray:
+        """The policy's own indices of the batch slots ``rows``."""
+        return np.searchsorted(self.slots, rows)
+
+
+@dataclass
 class _Batch:
-    """Per-slot state of episodes driven in lockstep."""
+    """Per-slot state of episodes driven in lockstep (slots of one scene are contiguous)."""
 
     episodes: Sequence[Episode]
     pose: np.ndarray  # (B, 3)
@@ -331,7 +375,8 @@ class _Batch:
     coll: np.ndarray
     success: np.ndarray
     active: np.ndarray
-    frames: np.ndarray | None = None
+    scenes: list[_Scene] = field(default_factory=list)
+    policies: list[_PolicySlots] = field(default_factory=list)
     traj: list[list[np.ndarray]] = field(default_factory=list)
     env_steps: int = 0
 
@@ -339,8 +384,13 @@ class _Batch:
         return np.stack([self.episodes[i].subgoal_images[self.subgoal[i]] for i in index])
 
 
-def _start_batch(world: World, episodes: Sequence[Episode], cfg: OnlineConfig) -> _Batch:
-    """The batch's initial state; a start inside the success radius is a ConfigError."""
+#: One scene's part of a batch: its world, the episodes (slots, in order) and the policy steering them.
+ScenePart = tuple[World, Sequence[Episode], OnlinePolicy]
+
+
+def _start_batch(scenes: Sequence[tuple[World, Sequence[Episode]]], cfg: OnlineConfig) -> _Batch:
+    """The initial state of the episodes of ``scenes`` (slots in that order); a start inside the success radius is a ConfigError."""
+    episodes = [ep for _world, eps in scenes for ep in eps]
     B = len(episodes)
     pose = np.array([ep.start for ep in episodes], dtype=np.float64).reshape(B, 3)
     goal = np.array([ep.goal[:2] for ep in episodes], dtype=np.float64).reshape(B, 2)
@@ -352,14 +402,15 @@ def _start_batch(world: World, episodes: Sequence[Episode], cfg: OnlineConfig) -
                 f"scene {ep.scene} episode {ep.index} starts {d:.2f} m from its goal, inside the success radius "
                 f"{cfg.success_radius_m} m: lower the radius or raise the episodes' min_goal_distance_m"
             )
-    speed = world.theme.platform.speed_mps
+    # each scene's own platform sets its episodes' step limits
+    limits = [step_limit(ep.shortest_path_m, world.theme.platform.speed_mps, cfg) for world, eps in scenes for ep in eps]
     batch = _Batch(
         episodes=episodes,
         pose=pose,
         goal=goal,
         shortest=shortest,
         start_dist=start_dist,
-        max_steps=np.array([step_limit(l, speed, cfg) for l in shortest], dtype=np.int64),
+        max_steps=np.array(limits, dtype=np.int64).reshape(B),
         subgoal=np.zeros(B, dtype=np.int64),
         steps=np.zeros(B, dtype=np.int64),
         path=np.zeros(B),
@@ -372,24 +423,59 @@ def _start_batch(world: World, episodes: Sequence[Episode], cfg: OnlineConfig) -
     return batch
 
 
-def _start_policy(world: World, batch: _Batch, policy: OnlinePolicy, cfg: OnlineConfig) -> None:
-    """Reset the policy on each slot's current subgoal image, hand a privileged one the ground truth, render the first context."""
-    episodes = batch.episodes
-    chains = any(len(ep.subgoals) > 1 for ep in episodes)
-    if chains and not callable(getattr(policy, "set_goals", None)):
-        name = getattr(policy, "name", type(policy).__name__)
-        raise ConfigError(
-            f"policy {name!r} has no set_goals(goal_images, index), which the subgoal chain needs to hand it the next "
-            "subgoal image: implement it (evaluation.policy_api) or draw episodes with subgoal_spacing_s = 0"
-        )
-    policy.reset(batch.goal_images(np.arange(len(episodes))))
-    if isinstance(policy, PrivilegedPolicy):
-        policy.begin(world, episodes)
-    if uses_images(policy):
-        H, W = world.camera.height, world.camera.width
-        batch.frames = np.empty((len(episodes), cfg.context_frames, H, W, 3), dtype=np.uint8)
-        for i in range(len(episodes)):
-            batch.frames[i, :] = view(world, *batch.pose[i])[None]
+def _policy_name(policy: OnlinePolicy) -> str:
+    return getattr(policy, "name", type(policy).__name__)
+
+
+def _assign(batch: _Batch, parts: Sequence[ScenePart], cfg: OnlineConfig) -> None:
+    """Lay the scenes out on the batch's slots and group them by policy object; check a shared policy can serve them."""
+    start = 0
+    for world, episodes, policy in parts:
+        batch.scenes.append(_Scene(world, _Motion.of(world, cfg), policy, start, start + len(episodes)))
+        start += len(episodes)
+    groups: dict[int, _PolicySlots] = {}
+    for sc in batch.scenes:
+        groups.setdefault(id(sc.policy), _PolicySlots(sc.policy, [])).scenes.append(sc)
+    batch.policies = list(groups.values())
+    for g in batch.policies:
+        if len(g.scenes) == 1:
+            continue
+        name = _policy_name(g.policy)
+        if isinstance(g.policy, PrivilegedPolicy) or not callable(getattr(g.policy, "begin_scenes", None)):
+            raise ConfigError(
+                f"policy {name!r} is given the episodes of several scenes but has no begin_scenes(scenes) to tell them "
+                "apart (a scripted policy sees one world): give each scene its own policy object"
+            )
+        sizes = {(sc.world.camera.width, sc.world.camera.height) for sc in g.scenes}
+        if uses_images(g.policy) and len(sizes) > 1:
+            raise ConfigError(
+                f"policy {name!r} serves scenes with different camera sizes {sorted(sizes)}; its context must be one array: "
+                "give the scenes of each camera size their own policy object"
+            )
+
+
+def _start_policies(batch: _Batch, cfg: OnlineConfig) -> None:
+    """Reset each policy on its slots' current subgoal images, tell it their scenes or ground truth, render the first context."""
+    for g in batch.policies:
+        policy, slots = g.policy, g.slots
+        episodes = [batch.episodes[i] for i in slots]
+        if any(len(ep.subgoals) > 1 for ep in episodes) and not callable(getattr(policy, "set_goals", None)):
+            raise ConfigError(
+                f"policy {_policy_name(policy)!r} has no set_goals(goal_images, index), which the subgoal chain needs to hand it the next "
+                "subgoal image: implement it (evaluation.policy_api) or draw episodes with subgoal_spacing_s = 0"
+            )
+        policy.reset(batch.goal_images(slots))
+        if isinstance(policy, PrivilegedPolicy):
+            policy.begin(g.scenes[0].world, episodes)  # _assign allows a privileged policy one scene only
+        if callable(getattr(policy, "begin_scenes", None)):
+            policy.begin_scenes([ep.scene for ep in episodes])  # type: ignore[attr-defined]
+        if not uses_images(policy):
+            continue
+        for sc in g.scenes:
+            H, W = sc.world.camera.height, sc.world.camera.width
+            sc.frames = np.empty((sc.stop - sc.start, cfg.context_frames, H, W, 3), dtype=np.uint8)
+            for i in range(sc.start, sc.stop):
+                sc.frames[i - sc.start, :] = view(sc.world, *batch.pose[i])[None]
 
 
 def _drive(world: World, motion: _Motion, pose: np.ndarray, v: np.ndarray, w: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -437,18 +523,40 @@ def advance_subgoals(batch: _Batch, index: np.ndarray, radius_m: float) -> np.nd
     return np.array(changed, dtype=np.int64)
 
 
-def _control_step(world: World, batch: _Batch, policy: OnlinePolicy, motion: _Motion, cfg: OnlineConfig) -> None:
+def _context(g: _PolicySlots, rows: np.ndarray) -> np.ndarray | None:
+    """The context frames of the slots ``rows`` (all steered by ``g``), or None for a policy without images."""
+    parts = [sc.frames[sc.rows(rows) - sc.start] for sc in g.scenes if sc.frames is not None]
+    return np.concatenate(parts) if parts else None
+
+
+def _targets(batch: _Batch, idx: np.ndarray, k: int) -> np.ndarray:
+    """Waypoint ``k`` (robot frame, metres) of every running slot ``idx``: one ``act`` per policy object."""
+    target = np.zeros((len(batch.episodes), 2))
+    for g in batch.policies:
+        rows = g.rows(idx)
+        if rows.size == 0:
+            continue
+        local = g.local(rows)
+        if isinstance(g.policy, PrivilegedPolicy):
+            g.policy.observe_poses(batch.pose[rows].copy(), local)
+        wp = check_waypoints(g.policy, g.policy.act(_context(g, rows), local), len(rows), k + 1)
+        target[rows] = wp[:, k]
+    return target
+
+
+def _control_step(batch: _Batch, cfg: OnlineConfig) -> None:
     """One control step of every running slot: observe, act, control, integrate, advance the chain, terminate."""
     idx = np.flatnonzero(batch.active)
-    if isinstance(policy, PrivilegedPolicy):
-        policy.observe_poses(batch.pose[idx].copy(), idx)
-    ctx = batch.frames[idx] if batch.frames is not None else None
-    k = motion.target_waypoint
-    wp = check_waypoints(policy, policy.act(ctx, idx), len(idx), k + 1)
-    v, w = unicycle_command(wp[:, k], motion.t_ahead, motion.speed, motion.max_yaw_rate, motion.turn_rad, motion.period)
-    batch.pose[idx], blocked, driven = _drive(world, motion, batch.pose[idx], v, w)
-    batch.path[idx] += driven
-    batch.coll[idx] += blocked
+    target = _targets(batch, idx, cfg.target_waypoint)
+    for sc in batch.scenes:  # each scene with its own platform limits and obstacles
+        rows = sc.rows(idx)
+        if rows.size == 0:
+            continue
+        m = sc.motion
+        v, w = unicycle_command(target[rows], m.t_ahead, m.speed, m.max_yaw_rate, m.turn_rad, m.period)
+        batch.pose[rows], blocked, driven = _drive(sc.world, m, batch.pose[rows], v, w)
+        batch.path[rows] += driven
+        batch.coll[rows] += blocked
     batch.steps[idx] += 1
     batch.env_steps += len(idx)
     if cfg.record_trajectories:
@@ -461,21 +569,33 @@ def _control_step(world: World, batch: _Batch, policy: OnlinePolicy, motion: _Mo
     batch.active[idx[done]] = False
     running = idx[~done]
     moved_on = advance_subgoals(batch, running, cfg.subgoal_radius_m)
-    if moved_on.size:
-        policy.set_goals(batch.goal_images(moved_on), moved_on)  # type: ignore[attr-defined]
-    if batch.frames is not None:
-        for i in running:
-            batch.frames[i, :-1] = batch.frames[i, 1:]
-            batch.frames[i, -1] = view(world, *batch.pose[i])
+    for g in batch.policies:
+        rows = g.rows(moved_on)
+        if rows.size:
+            g.policy.set_goals(batch.goal_images(rows), g.local(rows))  # type: ignore[attr-defined]
+    for sc in batch.scenes:
+        if sc.frames is None:
+            continue
+        for i in sc.rows(running):
+            f = sc.frames[i - sc.start]
+            f[:-1] = f[1:]
+            f[-1] = view(sc.world, *batch.pose[i])
 
 
-def _results(batch: _Batch, method: str, cfg: OnlineConfig, seconds: float) -> OnlineResults:
-    """One row per episode (:data:`EPISODE_COLUMNS`), the episodes' descriptions, trajectories when recorded."""
+def _results(batch: _Batch, method: str, cfg: OnlineConfig, seconds: float) -> dict[str, OnlineResults]:
+    """Per scene: one row per episode (:data:`EPISODE_COLUMNS`), the episodes' descriptions, trajectories when recorded.
+
+    The batch's wall time is shared out by env steps (the scenes ran together).
+    """
     final = np.hypot(batch.goal[:, 0] - batch.pose[:, 0], batch.goal[:, 1] - batch.pose[:, 1])
-    out = OnlineResults(seconds=seconds, env_steps=batch.env_steps)
+    total = max(batch.env_steps, 1)
+    out: dict[str, OnlineResults] = {}
     for i, ep in enumerate(batch.episodes):
+        res = out.setdefault(ep.scene, OnlineResults())
+        res.env_steps += int(batch.steps[i])
+        res.seconds += seconds * float(batch.steps[i]) / total
         ok = bool(batch.success[i])
-        out.rows.append(
+        res.rows.append(
             {
                 "method": method,
                 "scene": ep.scene,
@@ -493,33 +613,82 @@ def _results(batch: _Batch, method: str, cfg: OnlineConfig, seconds: float) -> O
                 "subgoals_reached": int(batch.subgoal[i]) + int(ok),
             }
         )
-        out.episodes.append(ep.describe())
+        res.episodes.append(ep.describe())
         if cfg.record_trajectories:
-            out.trajectories[(method, ep.scene, int(ep.index))] = np.array(batch.traj[i])
+            res.trajectories[(method, ep.scene, int(ep.index))] = np.array(batch.traj[i])
+    return out
+
+
+def _run_parts(parts: Sequence[ScenePart], config: OnlineConfig, method: str) -> dict[str, OnlineResults]:
+    """Drive the episodes of ``parts`` (each in its own world) in one lockstep batch; results per scene."""
+    t0 = time.perf_counter()
+    batch = _start_batch([(world, eps) for world, eps, _policy in parts], config)
+    _assign(batch, parts, config)
+    _start_policies(batch, config)
+    while batch.active.any():
+        _control_step(batch, config)
+    return _results(batch, method, config, time.perf_counter() - t0)
+
+
+def _merged(per_scene: Mapping[str, OnlineResults]) -> OnlineResults:
+    out = OnlineResults()
+    for res in per_scene.values():
+        out.extend(res)
     return out
 
 
 def run_batch(world: World, episodes: Sequence[Episode], policy: OnlinePolicy, config: OnlineConfig, method: str) -> OnlineResults:
     """Drive ``policy`` through ``episodes`` (all in ``world``) in lockstep."""
-    t0 = time.perf_counter()
-    motion = _Motion.of(world, config)
-    batch = _start_batch(world, episodes, config)
-    _start_policy(world, batch, policy, config)
-    while batch.active.any():
-        _control_step(world, batch, policy, motion, config)
-    return _results(batch, method, config, time.perf_counter() - t0)
+    return _merged(_run_parts([(world, episodes, policy)], config, method))
+
+
+def run_scenes(
+    episode_sets: Sequence[EpisodeSet],
+    policies: Mapping[str, OnlinePolicy],
+    config: OnlineConfig | None = None,
+    method: str | None = None,
+) -> dict[str, OnlineResults]:
+    """All episodes of all ``episode_sets`` in lockstep batches of ``config.batch_size`` slots (0: one batch).
+
+    ``policies[scene]`` steers that scene's episodes. One policy object may
+    serve several scenes if it has ``begin_scenes`` (see
+    :mod:`evaluation.policy_api`): it is then called once per control step
+    for all of them. Slots follow scene order, then episode order, and a
+    batch of ``batch_size`` slots may span scenes. Returns the results per
+    scene, in scene order.
+    """
+    cfg = config or OnlineConfig()
+    names = [es.scene for es in episode_sets]
+    if len(set(names)) != len(names):
+        raise ConfigError(f"episode sets of the same scene given twice: {names}")
+    missing = [s for s in names if s not in policies]
+    if missing:
+        raise ConfigError(f"no policy for scene(s) {', '.join(missing)}")
+    label = method or (_policy_name(policies[names[0]]) if names else "")
+    out = {s: OnlineResults() for s in names}
+    slots = [(es, ep) for es in episode_sets for ep in es.episodes]
+    bs = cfg.batch_size or max(len(slots), 1)
+    for lo in range(0, len(slots), bs):
+        chunk = slots[lo : lo + bs]
+        parts = [(es.world, [ep for _es, ep in group], policies[es.scene]) for es, group in _by_set(chunk)]
+        for scene, res in _run_parts(parts, cfg, label).items():
+            out[scene].extend(res)
+    return out
+
+
+def _by_set(chunk: Sequence[tuple[EpisodeSet, Episode]]) -> list[tuple[EpisodeSet, list[tuple[EpisodeSet, Episode]]]]:
+    """Consecutive slots of the same episode set, grouped (the chunk is in scene order)."""
+    groups: list[tuple[EpisodeSet, list[tuple[EpisodeSet, Episode]]]] = []
+    for es, ep in chunk:
+        if not groups or groups[-1][0] is not es:
+            groups.append((es, []))
+        groups[-1][1].append((es, ep))
+    return groups
 
 
 def run_episode_set(episode_set: EpisodeSet, policy: OnlinePolicy, config: OnlineConfig | None = None, method: str | None = None) -> OnlineResults:
     """All episodes of one scene, ``config.batch_size`` at a time (0: all at once)."""
-    cfg = config or OnlineConfig()
-    label = method or getattr(policy, "name", type(policy).__name__)
-    eps = episode_set.episodes
-    bs = cfg.batch_size or len(eps)
-    out = OnlineResults()
-    for i in range(0, len(eps), bs):
-        out.extend(run_batch(episode_set.world, eps[i : i + bs], policy, cfg, label))
-    return out
+    return run_scenes([episode_set], {episode_set.scene: policy}, config, method)[episode_set.scene]
 
 
 def evaluate_online(
@@ -533,21 +702,25 @@ def evaluate_online(
 ) -> OnlineResults:
     """Evaluate one method on ``scenes``: ``policy_factory(scene)`` gives its policy for a scene.
 
+    All scenes' episodes run in one lockstep batch (:func:`run_scenes`).
     Pass ``episode_sets`` (from :func:`make_episodes`) to reuse the same
     episodes and worlds across several methods; otherwise they are drawn
     from ``episodes`` (default :class:`EpisodeConfig`). ``progress`` is
-    called after each scene with that scene's results.
+    called with each scene's results, in scene order, once all have run.
     """
     cfg = config or OnlineConfig()
     ecfg = episodes or EpisodeConfig()
     out = OnlineResults(config={"engine": cfg.to_dict(), "episodes": ecfg.to_dict()})
+    sets = []
     for scene in scenes:
         es = episode_sets[scene] if episode_sets is not None and scene in episode_sets else make_episodes(scene, ecfg)
         if episode_sets is not None:
             out.config["episodes"] = es.config.to_dict()
-        policy = policy_factory(scene)
-        res = run_episode_set(es, policy, cfg, method)
+        sets.append(es)
+    policies = {es.scene: policy_factory(scene) for scene, es in zip(scenes, sets)}
+    per_scene = run_scenes(sets, policies, cfg, method)
+    for scene, es in zip(scenes, sets):
         if progress is not None:
-            progress(scene, res)
-        out.extend(res)
+            progress(scene, per_scene[es.scene])
+        out.extend(per_scene[es.scene])
     return out

@@ -2,10 +2,11 @@
 
 The protocol
 ------------
-A policy steers a *batch* of ``B`` episodes of one scene in lockstep (``B``
-may be 1). The engine calls::
+A policy steers a *batch* of ``B`` episodes in lockstep (``B`` may be 1),
+of one scene unless it implements ``begin_scenes``. The engine calls::
 
     policy.reset(goal_images)        # (B, H, W, 3) uint8, one goal per episode slot
+    policy.begin_scenes(scenes)      # optional: the scene of each slot, (B,) str
     wp = policy.act(context, index)  # every control step, for the slots still running
     policy.set_goals(images, index)  # when slots ``index`` move on to their next subgoal
 
@@ -24,6 +25,13 @@ may be 1). The engine calls::
   waypoint spacing (``speed / 4 Hz``), in the platform's (possibly turned)
   odometry frame: multiply by the spacing and rotate by the odometry yaw
   offset, as :class:`SpacingUnitsPolicy` does.
+
+``begin_scenes`` is what lets one policy object serve the episodes of
+several scenes in one batch (and so run its network once per control step
+for all of them); the engine calls it, when present, right after
+``reset``. A policy without it is given one scene's episodes per batch.
+All scenes of such a policy must share the camera size (``context`` is one
+array).
 
 ``set_goals`` replaces the goal images of some slots (an episode with a
 subgoal chain, :mod:`evaluation.episodes`); a policy without it can only

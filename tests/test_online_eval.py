@@ -16,7 +16,7 @@ import pytest
 
 from evaluation.episodes import EPISODE_STREAM, EpisodeConfig, make_episode, make_episodes
 from evaluation.metrics import aggregate, collisions_per_metre, episode_spl, spl, success_rate
-from evaluation.online import EPISODE_COLUMNS, OnlineConfig, evaluate_online, run_batch, run_episode_set, step_limit
+from evaluation.online import EPISODE_COLUMNS, OnlineConfig, evaluate_online, run_batch, run_episode_set, run_scenes, step_limit
 from evaluation.policy_api import (
     OraclePolicy,
     PolicyOutputError,
@@ -241,6 +241,74 @@ def test_robot_frame_and_batching_do_not_change_results(sets: dict) -> None:
     assert a == b
 
 
+@pytest.mark.parametrize("name", ["oracle", "straight"])
+@pytest.mark.parametrize("batch_size", [0, 4])
+def test_a_multi_scene_batch_gives_each_scene_its_results_alone(sets: dict, name: str, batch_size: int) -> None:
+    """All scenes in one lockstep batch (or batches of 4 slots spanning scenes) == each scene run by itself, exactly."""
+    from evaluation.policy_api import scripted_policy
+
+    cfg = OnlineConfig(batch_size=batch_size, record_trajectories=True)
+    together = run_scenes([sets[s] for s in SCENE_IDS], {s: scripted_policy(name) for s in SCENE_IDS}, cfg, name)
+    assert list(together) == list(SCENE_IDS)
+    for s in SCENE_IDS:
+        alone = run_episode_set(sets[s], scripted_policy(name), cfg, name)
+        assert together[s].rows == alone.rows and together[s].env_steps == alone.env_steps
+        for key, traj in alone.trajectories.items():
+            np.testing.assert_array_equal(together[s].trajectories[key], traj)
+    if name == "straight":  # the scenes' own obstacles and step limits were used: walls were hit
+        assert sum(r["collisions"] for res in together.values() for r in res.rows) > 0
+
+
+def test_evaluate_online_batches_all_scenes_and_keeps_row_order(sets: dict) -> None:
+    """One policy call per control step for every scene it serves; rows by scene, then episode; timing filled."""
+
+    class Shared(OraclePolicy):
+        """One scripted object given two scenes: it sees one world, so the engine refuses."""
+
+    calls: list[int] = []
+
+    class Counting(StraightAheadPolicy):
+        def act(self, context, index):
+            calls.append(len(index))
+            return super().act(context, index)
+
+    seen: list[str] = []
+    res = evaluate_online(lambda s: Counting(), SCENE_IDS, episode_sets=sets, progress=lambda s, r: seen.append(s))
+    assert seen == list(SCENE_IDS)
+    assert [(r["scene"], r["episode"]) for r in res.rows] == [(s, e.index) for s in SCENE_IDS for e in sets[s].episodes]
+    assert res.seconds > 0 and res.env_steps == sum(r["steps"] for r in res.rows) == sum(calls)
+
+    class MultiScene:
+        """A non-privileged policy steering slots of several scenes: it is called once per control step for all."""
+
+        name = "multi"
+        uses_images = False
+
+        def __init__(self) -> None:
+            self.calls = 0
+            self.scenes: list[str] = []
+
+        def reset(self, goal_images):
+            pass
+
+        def begin_scenes(self, scenes):
+            self.scenes = list(scenes)
+
+        def set_goals(self, goal_images, index):
+            pass
+
+        def act(self, context, index):
+            self.calls += 1
+            return np.zeros((len(index), 8, 2))
+
+    pol = MultiScene()
+    per_scene = run_scenes([sets[s] for s in SCENE_IDS], dict.fromkeys(SCENE_IDS, pol), OnlineConfig(), "multi")
+    assert pol.scenes == [s for s in SCENE_IDS for _ in sets[s].episodes]
+    assert pol.calls == max(r["steps"] for res in per_scene.values() for r in res.rows)  # one call per control step
+    with pytest.raises(ConfigError, match="begin_scenes"):  # a scripted policy sees one world
+        run_scenes([sets["A"], sets["B"]], dict.fromkeys(["A", "B"], Shared()))
+
+
 # -------------------------------------------------------------------- CLI
 
 
@@ -367,7 +435,7 @@ def test_advance_skips_every_subgoal_in_reach_but_never_the_goal() -> None:
             class platform:
                 speed_mps = 1.0
 
-    batch = _start_batch(_W(), [ep], OnlineConfig(subgoal_radius_m=0.5))
+    batch = _start_batch([(_W(), [ep])], OnlineConfig(subgoal_radius_m=0.5))
     assert batch.subgoal[0] == 0  # 1 m from the first subgoal: not yet
     batch.pose[0] = (0.9, 0.0, 0.0)
     assert list(advance_subgoals(batch, np.array([0]), 0.5)) == [0] and batch.subgoal[0] == 2  # both in reach: past the farther

@@ -15,7 +15,10 @@ scene with a tiny cpu preset, in process. Against it:
 (d) the CLI evaluates the run, writes <run>/online/, reuses it, recomputes
     on a changed setting;
 (e) clear errors for a directory that is not a run, a missing path, a run
-    without checkpoints and an unfinished run.
+    without checkpoints and an unfinished run;
+(f) all scenes' episodes in one lockstep batch: per scene what the scene's
+    own policy gives alone (waypoints to 1e-5), each scene's noise stream
+    independent of the others, one model forward per control step.
 """
 
 from __future__ import annotations
@@ -281,6 +284,115 @@ def test_spacing_comes_from_training_and_falls_back_for_scenes_it_never_saw(proj
     unseen = scene_setup(loaded.run, loaded.spec, "C")
     assert not unseen.trained_on and unseen.spacing_source == "platform"
     assert unseen.spacing_m == theme("C").platform.metric_waypoint_spacing
+
+
+# --------------------------------------------------------------------------------- (f)
+
+
+class _Recording:
+    """Forwards to a policy and keeps every ``act``'s (index, waypoints)."""
+
+    def __init__(self, policy) -> None:
+        self.policy = policy
+        self.outputs: list[tuple[np.ndarray, np.ndarray]] = []
+
+    def __getattr__(self, name: str):
+        return getattr(self.policy, name)
+
+    def act(self, context, index):
+        out = self.policy.act(context, index)
+        self.outputs.append((np.array(index), np.array(out)))
+        return out
+
+
+def test_one_batch_over_all_scenes_matches_each_scene_alone_with_one_model_call_per_step(project: dict, monkeypatch: pytest.MonkeyPatch) -> None:
+    """(f) A and B in one lockstep batch: each scene's episodes and waypoints as with its own per-scene policy,
+    and the encoder and each of the DDPM steps run once per control step for both scenes."""
+    from evaluation.episodes import make_episodes
+    from evaluation.online import run_episode_set, run_scenes
+
+    loaded = load_run_model(project["run"])
+    cfg = OnlineConfig(step_limit_factor=0.5)
+    plan = plan_run_evaluation(project["run"], SCENES, 2, cfg)
+    sets = {s: make_episodes(s, plan.episode_configs[s]) for s in SCENES}
+    alone = {}
+    for s in SCENES:
+        rec = _Recording(loaded.policy(plan.setups[s]))
+        alone[s] = (run_episode_set(sets[s], rec, cfg).rows, rec.outputs)
+
+    calls = {"encode": 0, "noise": 0}
+    encode, predict_noise = loaded.model.encode, loaded.model.predict_noise
+
+    def counted(key, fn):
+        def call(*args, **kwargs):
+            calls[key] += 1
+            return fn(*args, **kwargs)
+
+        return call
+
+    monkeypatch.setattr(loaded.model, "encode", counted("encode", encode))
+    monkeypatch.setattr(loaded.model, "predict_noise", counted("noise", predict_noise))
+    multi = loaded.scenes_policy([plan.setups[s] for s in SCENES])
+    rec = _Recording(multi)
+    together = run_scenes([sets[s] for s in SCENES], dict.fromkeys(SCENES, rec), cfg)
+    for s in SCENES:
+        got, ref = together[s].rows, alone[s][0]
+        assert [(r["episode"], r["success"], r["steps"], r["collisions"]) for r in got] == [(r["episode"], r["success"], r["steps"], r["collisions"]) for r in ref]
+        np.testing.assert_allclose([r["path_length"] for r in got], [r["path_length"] for r in ref], atol=1e-3)
+    n_a = len(sets["A"])
+    for s, lo, hi in (("A", 0, n_a), ("B", n_a, n_a + len(sets["B"]))):
+        mine = [(index[(index >= lo) & (index < hi)] - lo, out[(index >= lo) & (index < hi)]) for index, out in rec.outputs]
+        mine = [(i, o) for i, o in mine if i.size]
+        assert len(mine) == len(alone[s][1])
+        np.testing.assert_allclose(mine[0][1], alone[s][1][0][1], rtol=0, atol=1e-5)  # same views: float32 batched convolutions
+        for (i, o), (ri, ro) in zip(mine, alone[s][1]):
+            np.testing.assert_array_equal(i, ri)
+            # later steps see views from poses that differ by those ~1e-6 m, so a few waypoints move up to ~5e-5 m
+            np.testing.assert_allclose(o, ro, rtol=0, atol=1e-4)
+    steps = max(r["steps"] for res in together.values() for r in res.rows)
+    assert multi.calls == steps == calls["encode"]
+    assert calls["noise"] == loaded.cfg.num_diffusion_iters * steps  # 10 per control step, not 10 x scenes
+    assert sum(res.env_steps for res in together.values()) > steps  # several robots per call
+
+
+def test_a_scenes_noise_draws_do_not_depend_on_the_other_scenes(project: dict) -> None:
+    """sample_groups: a group's waypoints and its generator's stream are those of sampling it alone, whatever else is batched."""
+    loaded = load_run_model(project["run"])
+    model, diffusion, cfg = loaded.model, loaded.diffusion, loaded.cfg
+    h, w = cfg.image_size
+    torch.manual_seed(0)
+    obs, goal = torch.randn(7, cfg.num_context_frames, 3, h, w), torch.randn(7, 3, h, w)
+    with torch.no_grad():
+        cond = model.encode(obs, goal, torch.zeros(7, dtype=torch.bool))
+
+    def gen(seed: int) -> torch.Generator:
+        return torch.Generator().manual_seed(seed)
+
+    g_alone = gen(5)
+    alone = diffusion.sample(model, cond[:3], g_alone)
+    single = gen(5)
+    assert torch.equal(diffusion.sample_groups(model, cond[:3], [(3, single)]), alone)  # one group is sample() itself
+    for others, first in ((1, True), (4, True), (4, False)):
+        g_a, g_b = gen(5), gen(9)
+        other = cond[3 : 3 + others]
+        if first:
+            out = diffusion.sample_groups(model, torch.cat([cond[:3], other]), [(3, g_a), (others, g_b)])[:3]
+        else:
+            out = diffusion.sample_groups(model, torch.cat([other, cond[:3]]), [(others, g_b), (3, g_a)])[others:]
+        torch.testing.assert_close(out, alone, atol=1e-4, rtol=1e-4)  # float32 batched network, 10 steps
+        assert torch.equal(g_a.get_state(), g_alone.get_state())  # drew exactly what A alone draws
+
+    class RowWise:
+        """A noise network whose rows cannot see each other: the draws alone decide the samples, bit for bit."""
+
+        @staticmethod
+        def predict_noise(x, t, c):
+            return 0.1 * x + c[:, :1, None]
+
+    ref = diffusion.sample(RowWise(), cond[:3], gen(5))
+    for others in (1, 4):
+        out = diffusion.sample_groups(RowWise(), torch.cat([cond[3 : 3 + others], cond[:3]]), [(others, gen(9)), (3, gen(5))])
+        assert torch.equal(out[others:], ref)
 
 
 # --------------------------------------------------------------------------------- (d)

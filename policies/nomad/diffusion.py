@@ -25,7 +25,9 @@ cost of the update it replaces on the cpu preset; see benchmarks/bench_train.py)
 from __future__ import annotations
 
 import copy
+from collections.abc import Sequence
 from dataclasses import dataclass
+from itertools import accumulate
 
 import torch
 import torch.nn.functional as F
@@ -190,6 +192,29 @@ class NomadDiffusion:
         for t in self.sample_scheduler.timesteps:
             eps = policy.predict_noise(x, t.to(cond.device), cond)
             x = self.sample_scheduler.step(eps, t, x, generator=generator).prev_sample
+        return self.normalizer.to_waypoints(x)
+
+    @torch.no_grad()
+    def sample_groups(self, policy: NomadPolicy, cond: Tensor, groups: Sequence[tuple[int, torch.Generator]]) -> Tensor:
+        """:meth:`sample` for consecutive row groups with a noise stream each: ``groups`` is (rows, generator) in row order.
+
+        The noise network runs once per DDPM step over all rows (its cost is
+        per call, hardly per row); each group's generator draws that group's
+        initial noise and its scheduler steps' variance noise, exactly as
+        :meth:`sample` would for those rows alone, so a group's draws do not
+        depend on the other groups.
+        """
+        sizes = [int(n) for n, _g in groups]
+        if sum(sizes) != cond.shape[0]:
+            raise ValueError(f"groups cover {sum(sizes)} rows, cond has {cond.shape[0]}")
+        bounds = [0, *accumulate(sizes)]
+        spans = [(a, b, g) for a, b, (_n, g) in zip(bounds[:-1], bounds[1:], groups)]
+        shape = (self.cfg.len_traj_pred, 2)
+        x = torch.cat([torch.randn((b - a, *shape), generator=g) for a, b, g in spans]).to(cond.device)
+        for t in self.sample_scheduler.timesteps:
+            eps = policy.predict_noise(x, t.to(cond.device), cond)
+            # the scheduler step is elementwise: per group, so each draws its variance noise from its own generator
+            x = torch.cat([self.sample_scheduler.step(eps[a:b], t, x[a:b], generator=g).prev_sample for a, b, g in spans])
         return self.normalizer.to_waypoints(x)
 
 
