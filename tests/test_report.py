@@ -10,6 +10,7 @@ REPORT.md is checked against means and stds computed here independently.
 from __future__ import annotations
 
 import json
+import os
 import re
 import statistics
 import subprocess
@@ -244,9 +245,10 @@ def test_table_one_numbers_and_no_bold_from_two_seeds(study: dict[str, Any]) -> 
 def test_paper_numbers_match_the_tex_table() -> None:
     from reporting.paper import PAPER_METHODS, PAPER_TABLE_I, PAPER_TABLE_II
 
-    tex = Path("/work/shared/paper/HyperDCM.tex")
-    if not tex.exists():
-        pytest.skip("paper source not available")
+    # the transcription checked against the paper's LaTeX source, where a developer has it
+    tex = Path(os.environ.get("HYPERDCM_PAPER_TEX", "HyperDCM.tex"))
+    if not tex.is_file():
+        pytest.skip("the paper's LaTeX source is not here: set HYPERDCM_PAPER_TEX to its path to check reporting/paper.py against it")
     text = tex.read_text()
     table1 = text.split(r"\label{tab:performance_comparison}")[0].rsplit(r"\begin{tabular}", 1)[1]
     table2 = text.split(r"\label{tab:habitat_metrics}")[0].rsplit(r"\begin{tabular}", 1)[1]
