@@ -53,51 +53,13 @@ from collections.abc import Sequence
 from concurrent.futures import ThreadPoolExecutor
 from typing import Any
 
-from pydantic import Field, field_validator
-
 from pipeline.errors import ConfigError
-from pipeline.stage import StageConfig, unkeyed
 from stages.llm_client.answer_length import too_long
+from stages.llm_client.openai_settings import OpenAIEndpointConfig
 
 Message = dict[str, Any]
 _RETRYABLE_STATUS = {408, 409, 425, 429, 500, 502, 503, 504}
 _MAX_RETRY_AFTER_S = 60.0
-
-
-class OpenAIEndpointConfig(StageConfig):
-    """Where the server is and how to talk to it (shared by caption and triples)."""
-
-    base_url: str = unkeyed(
-        "http://localhost:8000/v1",
-        description="Server root including the API version, e.g. http://localhost:8000/v1 (vLLM), "
-        "http://localhost:11434/v1 (Ollama). Not in the key: where a model is served does not change it.",
-    )
-    model: str = Field(description="Model name as the server knows it.")
-    api_key_env: str = unkeyed(
-        "OPENAI_API_KEY",
-        description="Environment variable holding the API key; unset = send no Authorization header.",
-    )
-    max_tokens: int = Field(256, ge=1, le=32768)
-    temperature: float = Field(0.0, ge=0.0, le=2.0)
-    extra_body: dict[str, Any] = Field(
-        default_factory=dict,
-        description="Extra request fields, e.g. {chat_template_kwargs = {enable_thinking = false}} for vLLM.",
-    )
-    concurrency: int = unkeyed(8, ge=1, le=256, description="Requests in flight at once.")
-    timeout_s: float = unkeyed(120.0, gt=0, description="Deadline of one attempt: connect, headers and the whole answer.")
-    max_answer_bytes: int = unkeyed(
-        2 << 20, ge=1024, le=1 << 30, description="Longest HTTP answer accepted; a longer one is a failed attempt."
-    )
-    max_retries: int = unkeyed(3, ge=0, le=20, description="Retries of a timed-out or 5xx request.")
-    backoff_s: float = unkeyed(1.0, ge=0, le=600, description="First retry delay; doubles per retry.")
-
-    @field_validator("base_url")
-    @classmethod
-    def _http_url(cls, value: str) -> str:
-        v = value.strip().rstrip("/")
-        if not (v.startswith("http://") or v.startswith("https://")):
-            raise ValueError("must start with http:// or https://, e.g. http://localhost:8000/v1")
-        return v
 
 
 class RequestFailed(Exception):

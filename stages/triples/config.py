@@ -23,7 +23,7 @@ from pydantic import Field, field_validator
 from pipeline.stage import StageConfig, unkeyed
 from stages.llm_client.batch_config import LLMBatchConfig
 from stages.llm_client.hf import HFModelConfig
-from stages.llm_client.openai_client import OpenAIEndpointConfig
+from stages.llm_client.openai_settings import OpenAIEndpointConfig
 from stages.llm_client.ray_vllm import VLLMEngineConfig
 from stages.llm_client.selection import BackendSpec
 from stages.triples.answer_schema import PromptStructured, Structured
