@@ -169,8 +169,7 @@ def bench_memory(runner, scene: str, step_seconds: float) -> None:
         for k in range(len(samples) // b):
             sl = slice(k * b, (k + 1) * b)
             t0 = time.perf_counter()
-            for xi, ref in zip(x[sl], samples[sl]):  # insert_many, its two parts timed apart
-                trial.insert(xi, ref, defer_refresh=True)
+            trial._insert_batch(x[sl], samples[sl])  # insert_many(refresh="batch"), its two parts timed apart
             t1 = time.perf_counter()
             trial.refresh_pending()
             t2 = time.perf_counter()

@@ -53,9 +53,20 @@ which go through :class:`hyperbolic.PoincareBall`'s NumPy entry points.
 
 Every member's d_S to its centre is cached and recomputed with the centre,
 so the rule costs one distance per insertion; the refresh is the only
-O(M * D * iterations) part. Each cluster has room for all B items (a
-cluster's members are kept contiguous in its row); checkpoints store only
-the occupied slots.
+O(M * D * iterations) part. In batch mode (the trainer's) the centres do not
+move within a batch except where a new cluster opens, so
+:meth:`ClusterMemory.insert_many` measures the whole batch at once: d_E of
+every item to every centre and d_S of every item to its nearest centre in
+one call each, one more column per cluster opened mid-batch, then the rule
+item by item on plain Python ints. The distances are the per-item
+expressions reduced along the same axis, so the decisions, slots and values
+are those of the per-item :meth:`ClusterMemory.insert`, bit for bit (checked
+on random streams in tests/test_cluster_memory.py). On the demo
+(``benchmarks/bench_train.py``, 32 items a step, 128-d, C = 10) a batch
+then costs about 0.2 ms of decisions and 0.6 ms of centre refresh, about 1 %
+of a training step; the refresh of all ten clusters of a full memory about
+2 ms. Each cluster has room for all B items (a cluster's members are kept
+contiguous in its row); checkpoints store only the occupied slots.
 """
 
 from __future__ import annotations
@@ -172,7 +183,10 @@ class ClusterMemory:
         members = np.concatenate([self.emb[k, :n] for k, n in zip(clusters, sizes)])
         centres = self.centres_of(members, sizes)
         self.centres[clusters] = centres
-        dist = self.structural_distance(members, np.repeat(centres, sizes, axis=0))
+        if self._ball is not None:
+            dist = self._ball.dist_array_grouped(members, centres, sizes)  # == structural_distance(members, np.repeat(centres, ...))
+        else:
+            dist = self.structural_distance(members, np.repeat(centres, sizes, axis=0))
         for k, n, start in zip(clusters, sizes, np.cumsum(sizes) - sizes):
             self.centre_dist[k, :n] = dist[start : start + n]
 
@@ -269,11 +283,140 @@ class ClusterMemory:
         start (new clusters excepted), which changes a decision only when two
         items of one mini-batch fall into the same cluster, and costs at most C
         Karcher means per step instead of one per item (see benchmarks/bench_train.py).
+        Its decisions are those of ``insert(x, r, defer_refresh=True)`` item by item,
+        measured for the whole batch at once (:meth:`_insert_batch`); a row that
+        :meth:`insert` would refuse makes it raise before any row is inserted.
         """
         if refresh == "item":
             return [self.insert(x, r) for x, r in zip(xs, refs)]
-        out = [self.insert(x, r, defer_refresh=True) for x, r in zip(xs, refs)]
+        out = self._insert_batch(xs, refs)
         self.refresh_pending()
+        return out
+
+    def _check_rows(self, xs: np.ndarray) -> np.ndarray:
+        """:meth:`_check` of every row at once, before any row is inserted (a bad row inserts nothing)."""
+        x = np.asarray(xs, dtype=np.float64)
+        x = x.reshape(len(x), -1)
+        if self.dim is None:
+            self._allocate(x.shape[1])
+        if x.shape[1] != self.dim:
+            raise ValueError(f"embedding has {x.shape[1]} values, the memory holds {self.dim}-d points")
+        if self._ball is not None:
+            # the row sums may round differently from _check's dot product: rows near the boundary
+            # are judged again by _check's own formula, so the same rows are refused
+            r = self.curvature * (x * x).sum(axis=1)
+            for i in np.flatnonzero(r >= 1.0 - 1e-9).tolist():
+                if self.curvature * float(x[i] @ x[i]) >= 1.0:
+                    raise ValueError("embedding lies on or outside the Poincare ball; project it first")
+        return x
+
+    def _insert_batch(self, xs: np.ndarray, refs: Any) -> list[Insertion]:
+        """``[self.insert(x, r, defer_refresh=True) for x, r in zip(xs, refs)]``, the same decisions and slots, faster.
+
+        With the refresh deferred, the centres stay fixed during a batch except the
+        ones a new cluster sets, so d_E of every item to every centre is one
+        (N, n, D) call, and a new cluster adds one column for the items after it;
+        d_S of each item to its nearest centre is one call too (again per item only
+        where a new cluster became its nearest). The expressions are the ones
+        :meth:`nearest` and :meth:`structural_distance` evaluate per item, reduced
+        along the same axis, so argmin ties and comparisons resolve alike.
+        """
+        refs = refs if hasattr(refs, "__len__") else list(refs)
+        x = np.asarray(xs, dtype=np.float64)
+        x = x[: min(len(x), len(refs))]
+        if len(x) == 0:
+            return []
+        x = self._check_rows(x)
+        n_items = len(x)
+        self.offered += n_items
+        nc = self.num_clusters
+        if nc:
+            d_e = np.linalg.norm(self.centres[None, :nc] - x[:, None, :], axis=2)  # (N, n): nearest()'s formula per row
+            near = np.argmin(d_e, axis=1)
+            d_near = d_e[np.arange(n_items), near]
+            d_s = self.structural_distance(x, self.centres[near])  # d_S to the nearest centre, row by row
+        else:
+            near = np.full(n_items, -1)
+            d_near = np.full(n_items, np.inf)
+            d_s = np.zeros(n_items)
+        near_l: list[int] = near.tolist()  # plain ints and floats: per-item numpy scalars cost more than the rule
+        d_near_l: list[float] = d_near.tolist()
+        d_s_l: list[float | None] = d_s.tolist()
+        sizes: list[int] = self.sizes.tolist()
+        total = sum(sizes)
+        budget, tau, cap_c = self.budget, self.tau, self.max_clusters
+        counts, pending = self.counts, self._pending
+        emb, ref_rows, centres, centre_dist = self.emb, self.refs, self.centres, self.centre_dist
+        out: list[Insertion] = []
+
+        def give_up_slot() -> None:
+            # _give_up_slot on the plain-int sizes: the fullest (lowest index among ties) drops its member
+            # closest to its centre, its last member fills the hole
+            d = max(range(nc), key=sizes.__getitem__)
+            last = sizes[d] - 1
+            j = int(np.argmin(centre_dist[d, : last + 1]))
+            emb[d, j] = emb[d, last]
+            ref_rows[d, j] = ref_rows[d, last]
+            centre_dist[d, j] = centre_dist[d, last]
+            sizes[d] = last
+            pending.add(d)
+
+        try:
+            for i in range(n_items):
+                xi, ref = x[i], refs[i]
+                full = total >= budget
+                k = near_l[i]
+                if k < 0 or (d_near_l[i] > tau and nc < cap_c):
+                    if full:
+                        give_up_slot()
+                    else:
+                        total += 1
+                    k = nc
+                    nc += 1
+                    emb[k, 0] = xi
+                    ref_rows[k, 0] = ref
+                    sizes[k] = 1
+                    centres[k] = xi
+                    centre_dist[k, 0] = 0.0
+                    counts["created"] += 1
+                    out.append(Insertion("created", k, 0))
+                    if i + 1 < n_items:
+                        # the new centre's column for the items still to come; argmin keeps the lower index on
+                        # ties, so the new (highest) index wins only when strictly nearer
+                        col = np.linalg.norm(xi[None, :] - x[i + 1 :], axis=1)
+                        for j in np.flatnonzero(col < d_near[i + 1 :]).tolist():
+                            near_l[i + 1 + j] = k
+                            d_near_l[i + 1 + j] = d_near[i + 1 + j] = col[j]
+                            d_s_l[i + 1 + j] = None  # d_S to the new centre, measured if needed
+                    continue
+                n = sizes[k]
+                d_new = d_s_l[i]
+                if d_new is None:
+                    d_new = float(self.structural_distance(xi[None, :], centres[k])[0])
+                outcome: Outcome
+                if not full or n < budget // max(nc, 1):
+                    if full:
+                        give_up_slot()  # never cluster k: it is below F, the fullest is above
+                    else:
+                        total += 1
+                    slot, outcome = n, "appended" if not full else "reclaimed"
+                    sizes[k] = n + 1
+                else:
+                    j = int(np.argmin(centre_dist[k, :n]))
+                    if not d_new > centre_dist[k, j]:
+                        counts["rejected"] += 1
+                        out.append(Insertion("rejected", k, None))
+                        continue
+                    slot, outcome = j, "replaced"
+                emb[k, slot] = xi
+                ref_rows[k, slot] = ref
+                centre_dist[k, slot] = d_new
+                counts[outcome] += 1
+                pending.add(k)
+                out.append(Insertion(outcome, k, slot))
+        finally:  # the plain-int state goes back even if a write fails, as insert() leaves it after each item
+            self.num_clusters = nc
+            self.sizes[:] = sizes
         return out
 
     # ---- replay ----------------------------------------------------------------------

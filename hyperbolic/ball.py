@@ -12,11 +12,14 @@ centres) and computes them in float64:
   Frechet mean"), which needs no learning rate and converges in a few
   dozen iterations even for spread-out or near-boundary points.
 
-Everything returns float64 tensors. ``dist_array`` and ``karcher_mean``
+Everything returns float64 tensors. ``dist_array`` (``dist_array_grouped``
+for rows against their group's point) and ``karcher_mean``
 (``karcher_mean_array``, ``karcher_means_array`` for several groups at once)
 compute in NumPy float64: the cluster memory calls them on about a thousand
 points per training step, where torch's per-operation overhead was most of
-the cost (measured in ``benchmarks/bench_train.py``).
+the cost (measured in ``benchmarks/bench_train.py``). At that size NumPy's
+own per-call cost (a few microseconds) still outweighs the arithmetic, so
+these keep the number of calls per Lou iteration low.
 ``dist`` stays in torch, differentiable. Callers that store float32 should keep
 points well inside ``float32_safe_norm(c)``: geoopt clamps float32 points at
 norm (1 - 4e-3)/sqrt(c), where every distance saturates near 6.2/sqrt(c).
@@ -98,6 +101,24 @@ class PoincareBall:
         """:meth:`dist` in NumPy (no autograd, no per-op overhead)."""
         return np.asarray(_dist(_a64(u), _a64(v), self.c, np))
 
+    def dist_array_grouped(self, u: Any, v: Any, sizes: Any) -> np.ndarray:
+        """``dist_array(u, np.repeat(v, sizes, axis=0))`` bit for bit: d_H of each row of ``u`` (N, D) to the row of ``v`` (G, D) of its group.
+
+        ``sizes`` (G,) counts the consecutive rows of each group. The same expression, with the
+        (N, D) copy of ``v`` and its squared norms per row left out: the cluster memory measures
+        every member of the refreshed clusters to its new centre each training step.
+        """
+        u, v = _a64(u), _a64(v)
+        c = self.c
+        diff = np.empty_like(u)
+        a = 0
+        for i, n in enumerate(np.asarray(sizes).tolist()):
+            np.subtract(u[a : a + n], v[i], out=diff[a : a + n])
+            a += n
+        num = 2.0 * c * np.add.reduce(np.square(diff, out=diff), axis=-1)  # x**2 is np.square, .sum np.add.reduce
+        den = (1.0 - c * np.add.reduce(np.square(u), axis=-1)) * (1.0 - c * np.add.reduce(np.square(v), axis=-1)).repeat(sizes)
+        return _arcosh1p(num / den, np) / math.sqrt(c)  # _dist's d_H, term by term
+
     def pairwise_dist(self, x: Any, y: Any | None = None) -> Tensor:
         """(N, M) matrix of d_H between the rows of ``x`` (N, D) and ``y`` (M, D)."""
         x = _f64(x)
@@ -142,42 +163,78 @@ class PoincareBall:
         """
         x = _a64(x)
         sizes = np.asarray(sizes, dtype=np.int64)
-        if x.ndim != 2 or x.shape[0] == 0 or sizes.ndim != 1 or bool((sizes < 1).any()) or int(sizes.sum()) != x.shape[0]:
+        if x.ndim != 2 or x.shape[0] == 0 or sizes.ndim != 1 or len(sizes) == 0 or int(sizes.min()) < 1 or int(sizes.sum()) != x.shape[0]:
             raise ValueError(f"karcher_means needs a non-empty (N, D) array and group sizes >= 1 summing to N, got {tuple(x.shape)} and {sizes.tolist()}")
-        w = np.ones(x.shape[0]) if weights is None else _a64(weights)
         starts = np.cumsum(sizes) - sizes
-        if w.shape != (x.shape[0],) or bool((w < 0).any()) or not bool((np.add.reduceat(w, starts) > 0).all()):
-            raise ValueError("weights must be (N,), non-negative, with a positive sum in every group")
+        if weights is None:
+            w = np.ones(x.shape[0])
+            w_sum = sizes.astype(np.float64)  # a sum of ones is exact
+        else:
+            w = _a64(weights)
+            w_sum = np.add.reduceat(w, starts) if w.shape == (x.shape[0],) else np.zeros(0)
+            if w.shape != (x.shape[0],) or bool((w < 0).any()) or not bool((w_sum > 0).all()):
+                raise ValueError("weights must be (N,), non-negative, with a positive sum in every group")
         sc = math.sqrt(self.c)
         p = x * sc if sc != 1.0 else x  # points of the unit ball
-        p_sq = (p**2).sum(-1)
-        if bool((p_sq >= 1.0).any()):
+        p_sq = np.add.reduce(np.square(p), axis=-1)  # (p**2).sum(-1)
+        if np.count_nonzero(p_sq >= 1.0):
             raise ValueError("karcher_mean: a point lies on or outside the ball's boundary")
-        spans = [slice(a, a + n) for a, n in zip(starts.tolist(), sizes.tolist())]
-        mu = np.stack([w[g] @ p[g] for g in spans]) / np.add.reduceat(w, starts)[:, None]  # Euclidean means: inside the ball, a good start
-        w_in = w / (1.0 - p_sq)  # the part of Lou's weight that does not move with mu
+        # the loop is dominated by the per-call cost of NumPy on a few hundred rows, not by the arithmetic:
+        # per-group products go into preallocated rows, what does not move with mu is computed once, and
+        # ufunc reductions stand in for the ndarray methods (.sum is np.add.reduce, x**2 is np.square) and
+        # for .all/.any (np.count_nonzero), which cost several microseconds a call
+        spans = list(enumerate(slice(a, a + n) for a, n in zip(starts.tolist(), sizes.tolist())))
+        groups = [p[g] for _, g in spans]  # views made once, not per iteration
+        n_groups = len(sizes)
+        mu = np.empty((n_groups, x.shape[1]))
+        for i, g in spans:
+            np.matmul(w[g], groups[i], out=mu[i])
+        mu /= w_sum[:, None]  # Euclidean means: inside the ball, a good start
+        one_minus_p_sq = 1.0 - p_sq
+        w_in = w / one_minus_p_sq  # the part of Lou's weight that does not move with mu
         lift = 1.0 + p_sq
         pm = np.empty(x.shape[0])
-        iterations = np.zeros(len(sizes), dtype=np.int64)
-        active = np.ones(len(sizes), dtype=bool)
+        pm_groups = [pm[g] for _, g in spans]
+        b = np.empty_like(mu)
+        iterations = np.zeros(n_groups, dtype=np.int64)
+        active = np.ones(n_groups, dtype=bool)
+        all_active = True
         for it in range(1, max_iter + 1):
-            for g, m in zip(spans, mu):
-                pm[g] = p[g] @ m
-            mu_sq = np.repeat((mu**2).sum(-1), sizes)
+            for i, g in spans:
+                np.matmul(groups[i], mu[i], out=pm_groups[i])
+            mu_sq = np.add.reduce(np.square(mu), axis=-1).repeat(sizes)  # the method: np.repeat's wrapper costs more than the copy
             # |p - mu|^2 expanded: a matrix-vector product instead of an (N, D) difference; its rounding
             # moves the mean by ~1e-16
-            y = np.maximum(p_sq - 2.0 * pm + mu_sq, 0.0) / ((1.0 - p_sq) * (1.0 - mu_sq))
+            y = np.maximum(p_sq - 2.0 * pm + mu_sq, 0.0) / (one_minus_p_sq * (1.0 - mu_sq))
             alpha = w_in * _lou_g(y)
-            b = np.stack([alpha[g] @ p[g] for g in spans])
+            for i, g in spans:
+                np.matmul(alpha[g], groups[i], out=b[i])
             s = np.add.reduceat(alpha * lift, starts)
             # Lou et al. (2020), Frechet mean in the ball: mu = (s - sqrt(s^2 - 4|b|^2)) / (2|b|^2) * b,
             # written as 2 b / (s + sqrt(s^2 - 4|b|^2)) so that |b| -> 0 stays exact.
-            new = 2.0 * b / (s + np.sqrt(np.maximum(s * s - 4.0 * (b**2).sum(-1), 0.0)))[:, None]
-            step = np.linalg.norm(new - mu, axis=-1)
-            mu[active] = new[active]
+            new = 2.0 * b / (s + np.sqrt(np.maximum(s * s - 4.0 * np.add.reduce(np.square(b), axis=-1), 0.0)))[:, None]
+            # a group whose step falls below tol keeps its mean and its count from then on
+            if all_active:
+                iterations[:] = it
+                if it == max_iter:  # the last step's size decides nothing
+                    mu = new
+                    break
+                diff = new - mu
+                step = np.sqrt(np.add.reduce(np.square(diff), axis=-1))  # np.linalg.norm(new - mu, axis=-1)
+                mu = new
+                done = step < tol
+                if np.count_nonzero(done):
+                    active = ~done
+                    all_active = False
+                    if not np.count_nonzero(active):
+                        break
+                continue
             iterations[active] = it
+            diff = new - mu
+            step = np.sqrt(np.add.reduce(np.square(diff), axis=-1))
+            mu[active] = new[active]
             active &= ~(step < tol)
-            if not active.any():
+            if not np.count_nonzero(active):
                 break
         return mu / sc, iterations
 
@@ -201,7 +258,10 @@ class PoincareBall:
 def _lou_g(y: np.ndarray) -> np.ndarray:
     """g(y) = 2 arcosh(1 + 2y) / sqrt(y^2 + y), with its limit g(0) = 4."""
     s = np.sqrt(y * y + y)
+    far = y > 1e-12
+    if np.count_nonzero(far) == len(y):  # the common case: no point at its centre, so neither the guard nor the series is needed
+        return 2.0 * np.log1p(2.0 * (y + s)) / s  # 2y + 2s exactly: doubling rounds nothing
     safe = np.where(s > 0, s, 1.0)
     # arcosh(1+2y) = log1p(2y + 2 sqrt(y^2+y)); for y < 1e-12 the series 4 - 8y/3 is exact to float64
     g = 2.0 * np.log1p(2.0 * y + 2.0 * s) / safe
-    return np.where(y > 1e-12, g, 4.0 - 8.0 * y / 3.0)
+    return np.where(far, g, 4.0 - 8.0 * y / 3.0)

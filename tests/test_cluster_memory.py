@@ -303,3 +303,73 @@ def test_batched_centre_refresh_agrees_with_each_clusters_own_karcher_mean() -> 
             np.testing.assert_allclose(mem.centre_dist[k, : len(members)], ball.dist_array(members, mem.centres[k][None]), rtol=0, atol=0)
     assert mem.num_clusters == 10 and len(mem) == 1280 and mem.counts["replaced"] > 0
     assert worst <= 1e-6, worst
+
+
+def _reference_insert_many(mem: ClusterMemory, xs: np.ndarray, rs: np.ndarray) -> list:
+    """insert_many's batch mode as it was: the per-item rule with the refresh deferred, then one refresh."""
+    out = [mem.insert(x, r, defer_refresh=True) for x, r in zip(xs, rs)]
+    mem.refresh_pending()
+    return out
+
+
+def _ball_stream(rng: np.random.Generator, n: int, dim: int, modes: int, spread: float, geometry: str) -> np.ndarray:
+    """Points around a few modes, some repeated exactly (argmin and comparison ties), inside the ball."""
+    centres = rng.normal(size=(modes, dim)) * (0.5 / math.sqrt(dim))
+    pts = centres[rng.integers(0, modes, size=n)] + rng.normal(scale=spread / math.sqrt(dim), size=(n, dim))
+    repeat = rng.random(n) < 0.1
+    pts[repeat] = pts[rng.integers(0, n, size=int(repeat.sum()))]
+    if geometry == "poincare":
+        norm = np.linalg.norm(pts, axis=1, keepdims=True)
+        pts = np.where(norm > 0.9, pts * (0.9 / np.maximum(norm, 1e-300)), pts)
+    return pts
+
+
+@pytest.mark.parametrize("geometry", ["poincare", "euclidean"])
+@pytest.mark.parametrize(
+    ("seed", "clusters", "capacity", "budget", "tau", "dim", "batch"),
+    [
+        (0, 10, 8, None, 0.3, 16, 32),  # many creations, then full clusters: replacement and rejection
+        (1, 4, 6, 30, 0.05, 8, 17),  # tau small: C reached at once, budget != C x M
+        (2, 6, 5, 13, 5.0, 4, 9),  # tau large: one cluster holds everything until the budget is used up
+        (3, 5, 40, 37, 0.45, 128, 48),  # the trainer's shape of batch, 128-d, reclaiming as clusters open late
+        (4, 3, 2, 5, 0.2, 2, 1),  # batches of one
+    ],
+)
+def test_batch_insert_makes_the_per_item_loops_decisions_exactly(
+    geometry: str, seed: int, clusters: int, capacity: int, budget: int | None, tau: float, dim: int, batch: int
+) -> None:
+    rng = np.random.default_rng(seed)
+    fast = ClusterMemory(clusters, capacity, tau, geometry, curvature=1.0 if seed % 2 else 2.0, budget=budget)
+    ref = ClusterMemory(clusters, capacity, tau, geometry, curvature=1.0 if seed % 2 else 2.0, budget=budget)
+    # modes appear over time, as scenes do: clusters open late and reclaim slots
+    pts = np.concatenate([_ball_stream(rng, 120, dim, m, 0.3, geometry) for m in (2, 4, 8)]) / (1.0 if seed % 2 else math.sqrt(2.0))
+    seen: dict[str, int] = {}
+    start = 0
+    while start < len(pts):
+        size = int(rng.integers(1, 2 * batch + 1)) if batch > 1 else 1
+        sl = slice(start, start + size)
+        rs = refs(list(range(start, start + len(pts[sl]))), scene=start % 3)
+        got, want = fast.insert_many(pts[sl], rs), _reference_insert_many(ref, pts[sl], rs)
+        assert got == want, start
+        for o in got:
+            seen[o.outcome] = seen.get(o.outcome, 0) + 1
+        start += size
+    assert fast.counts == ref.counts and fast.offered == ref.offered and fast.num_clusters == ref.num_clusters
+    np.testing.assert_array_equal(fast.sizes, ref.sizes)
+    np.testing.assert_array_equal(fast.refs, ref.refs)  # every slot, the vacated ones too
+    np.testing.assert_array_equal(fast.emb, ref.emb)
+    np.testing.assert_array_equal(fast.centre_dist, ref.centre_dist)
+    np.testing.assert_allclose(fast.centres, ref.centres, rtol=0, atol=1e-12)
+    assert seen.get("created", 0) >= (1 if tau > 1 else min(clusters, 2)) and seen.get("appended", 0) > 0
+    assert seen.get("replaced", 0) > 0 and seen.get("rejected", 0) > 0
+    if seed in (0, 1, 3):
+        assert seen.get("reclaimed", 0) > 0
+
+
+def test_batch_insert_refuses_a_bad_row_before_inserting_any() -> None:
+    mem = ClusterMemory(2, 2, 0.1, "poincare", curvature=4.0)
+    with pytest.raises(ValueError, match="outside the Poincare ball"):
+        mem.insert_many(np.array([[0.1, 0.0], [0.5, 0.0]]), refs([0, 1]))  # c|x|^2 = 1 in row 1
+    assert len(mem) == 0 and mem.offered == 0
+    with pytest.raises(ValueError, match="3 values"):
+        mem.insert_many(np.zeros((2, 3)), refs([0, 1]))

@@ -183,3 +183,61 @@ def test_karcher_mean_special_cases() -> None:
         ball.karcher_mean(torch.tensor([[1.0, 0.0]], dtype=torch.float64))
     with pytest.raises(ValueError):
         ball.karcher_mean(torch.zeros(0, 2))
+
+
+def _lou_direct(x: np.ndarray, w: np.ndarray, max_iter: int, tol: float) -> tuple[np.ndarray, int]:
+    """Lou et al.'s iteration for one group of unit-ball points, written out directly: |x - mu|^2 as a difference, plain loops."""
+    p_sq = (x**2).sum(-1)
+    mu = w @ x / w.sum()
+    used = 0
+    for it in range(1, max_iter + 1):
+        y = np.maximum(((x - mu) ** 2).sum(-1), 0.0) / ((1 - p_sq) * (1 - mu @ mu))
+        g = np.array([4 - 8 * v / 3 if v <= 1e-12 else 2 * math.acosh(1 + 2 * v) / math.sqrt(v * v + v) for v in y])
+        alpha = w * g / (1 - p_sq)
+        b, s = alpha @ x, alpha.sum() + alpha @ p_sq
+        new = 2 * b / (s + math.sqrt(max(s * s - 4 * (b @ b), 0.0)))
+        step, mu, used = float(np.linalg.norm(new - mu)), new, it
+        if step < tol:
+            break
+    return mu, used
+
+
+@pytest.mark.parametrize("c", [1.0, 2.0])
+def test_batched_karcher_means_are_each_groups_own_lou_iteration(c: float) -> None:
+    """Groups of every kind in one call (lone points, coincident points, weights, groups that converge early and late):
+    each group's mean is its own Lou iteration to 1e-12, with its own iteration count."""
+    rng = np.random.default_rng(11)
+    ball = PoincareBall(c)
+    for trial in range(6):
+        sizes = rng.integers(1, 60, size=int(rng.integers(1, 9)))
+        sizes[0] = 1
+        dim = [2, 16, 128][trial % 3]
+        x = rng.normal(size=(int(sizes.sum()), dim))
+        x *= rng.uniform(0.0, 0.9, size=(len(x), 1)) / np.linalg.norm(x, axis=1, keepdims=True)
+        starts = np.cumsum(sizes) - sizes
+        if len(sizes) > 1:
+            x[starts[1] : starts[1] + sizes[1]] = x[starts[1]]  # coincident points: y = 0, the series branch
+        if len(sizes) > 2:
+            x[starts[2] : starts[2] + sizes[2]] *= 1e-3  # a tight group: converges in a few iterations
+        w = rng.uniform(0.2, 3.0, size=len(x)) if trial % 2 else np.ones(len(x))
+        x /= math.sqrt(c)
+        for max_iter in (5, 200):
+            means, its = ball.karcher_means_array(x, sizes, None if trial % 2 == 0 else w, max_iter=max_iter)
+            for k, (a, n) in enumerate(zip(starts, sizes)):
+                expected, used = _lou_direct(x[a : a + n] * math.sqrt(c), w[a : a + n], max_iter, 1e-12)
+                np.testing.assert_allclose(means[k], expected / math.sqrt(c), rtol=0, atol=1e-12)
+                # the stopping step is ~1e-12, where the two formulas' rounding may disagree by one iteration
+                assert abs(int(its[k]) - used) <= (1 if max_iter == 200 else 0), (trial, k, its[k], used)
+
+
+def test_grouped_distance_is_dist_array_against_the_repeated_rows_bit_for_bit() -> None:
+    rng = np.random.default_rng(5)
+    for c in (1.0, 0.5, 3.0):
+        ball = PoincareBall(c)
+        sizes = np.array([1, 7, 30, 2])
+        u = rng.normal(size=(int(sizes.sum()), 128)) * (0.04 / math.sqrt(c))
+        v = rng.normal(size=(4, 128)) * (0.04 / math.sqrt(c))
+        v[1] = u[1]  # a member at its centre: distance 0
+        got = ball.dist_array_grouped(u, v, sizes)
+        np.testing.assert_array_equal(got, ball.dist_array(u, np.repeat(v, sizes, axis=0)))
+        assert got[1] == 0.0
