@@ -62,11 +62,14 @@ item by item on plain Python ints. The distances are the per-item
 expressions reduced along the same axis, so the decisions, slots and values
 are those of the per-item :meth:`ClusterMemory.insert`, bit for bit (checked
 on random streams in tests/test_cluster_memory.py). On the demo
-(``benchmarks/bench_train.py``, 32 items a step, 128-d, C = 10) a batch
-then costs about 0.2 ms of decisions and 0.6 ms of centre refresh, about 1 %
-of a training step; the refresh of all ten clusters of a full memory about
-2 ms. Each cluster has room for all B items (a cluster's members are kept
-contiguous in its row); checkpoints store only the occupied slots.
+(``benchmarks/bench_train.py``: 32 items a step, 128-d, C = 10, three
+clusters open) a batch then costs about 0.25 ms of decisions and 0.6 ms of
+centre refresh (2.5 ms in all when each item was measured on its own), with
+the replay draw about 1 % of a ~90 ms training step; a batch into a full
+memory whose ten clusters all change costs about 2 ms (3.7 ms before), most
+of it the ten Karcher means. Each cluster has room for all B items (a
+cluster's members are kept contiguous in its row); checkpoints store only
+the occupied slots.
 """
 
 from __future__ import annotations
