@@ -50,7 +50,7 @@ def bench_overhead(runner, scene: str, rounds: int, steps: int, clock=time.perf_
     from continual.base import ContinualConfig
     from continual.registry import make_method
     from policies.nomad.config import preset
-    from policies.nomad.diffusion import NomadDiffusion
+    from policies.nomad.diffusion import NomadDiffusion, nomad_optimizer
     from policies.nomad.model import NomadPolicy
     from training.data import BatchAssembler, load_scene, resolve_inputs
     from training.samples import draw_train_samples
@@ -74,7 +74,7 @@ def bench_overhead(runner, scene: str, rounds: int, steps: int, clock=time.perf_
     def bare() -> float:
         torch.manual_seed(0)
         model = NomadPolicy(cfg).train()
-        opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+        opt = nomad_optimizer(model, cfg)  # the trainer's optimizer
         gen = torch.Generator().manual_seed(0)
         t0 = clock()  # first steps included, as in the trainer's stage time
         for k in range(n_steps):

@@ -237,6 +237,26 @@ def test_ema_lerp_update_gives_diffusers_weights() -> None:
         assert float((a - b).abs().max()) <= 1e-6
 
 
+def test_the_multi_tensor_adamw_gives_the_per_tensor_loops_weights() -> None:
+    """The trainer's AdamW (foreach) against torch's default CPU path, on the cpu preset's model: the same bits,
+    so results trained before the switch are reproduced."""
+    from policies.nomad.diffusion import nomad_optimizer
+
+    cfg = preset("cpu")
+    weights = []
+    for make in (nomad_optimizer, lambda m, c: torch.optim.AdamW(m.parameters(), lr=c.lr, weight_decay=c.weight_decay, foreach=False)):
+        torch.manual_seed(0)
+        model = NomadPolicy(cfg)
+        opt = make(model, cfg)
+        grads = torch.Generator().manual_seed(1)
+        for _ in range(5):
+            for p in model.parameters():
+                p.grad = torch.randn(p.shape, generator=grads)
+            opt.step()
+        weights.append([p.detach().clone() for p in model.parameters()])
+    assert all(torch.equal(a, b) for a, b in zip(*weights))
+
+
 # ---- presets ------------------------------------------------------------------------------------
 def test_paper_preset_has_nomads_sizes() -> None:
     cfg = preset("paper")

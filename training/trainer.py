@@ -61,7 +61,7 @@ from continual.base import ContinualConfig, ContinualMethod
 from continual.hooks import StepInfo, TrainContext
 from pipeline.errors import HyperdcmError
 from policies.nomad.config import NomadConfig
-from policies.nomad.diffusion import EmaWeights, NomadDiffusion
+from policies.nomad.diffusion import EmaWeights, NomadDiffusion, nomad_optimizer
 from policies.nomad.model import NomadPolicy
 from training.checkpoint import (
     Position,
@@ -212,7 +212,7 @@ class SequentialTrainer:
         torch.manual_seed(derive_seed(self.seed, 0xA11))
         self.model = NomadPolicy(policy).to(self.device)
         self.model.train()
-        self.optimizer = torch.optim.AdamW(self.model.parameters(), lr=policy.lr, weight_decay=policy.weight_decay)
+        self.optimizer = nomad_optimizer(self.model, policy)
         self.ema = EmaWeights(self.model, policy.ema_power, policy.ema_max_decay)
         self.generator = torch.Generator()
         self.results = ResultsTable(run_dir.results_parquet, run_dir.results_json)

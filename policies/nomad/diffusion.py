@@ -218,6 +218,16 @@ class NomadDiffusion:
         return self.normalizer.to_waypoints(x)
 
 
+def nomad_optimizer(model: nn.Module, cfg: NomadConfig) -> torch.optim.AdamW:
+    """NoMaD's AdamW (its learning rate and weight decay), updating all parameters in one multi-tensor pass.
+
+    On CPU torch defaults to a loop over the tensors; ``foreach=True`` gives
+    the same bits (tests/test_policy.py) in about 60 % of the time on the cpu
+    preset's 214 tensors.
+    """
+    return torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay, foreach=True)
+
+
 class EmaWeights:
     """NoMaD's EMA (power 0.75 warm-up) on the current diffusers ``EMAModel`` API."""
 
