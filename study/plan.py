@@ -8,8 +8,8 @@ episode per scene. Its numbers only show that every part runs; they are not
 a result. ``study`` (:func:`study_plan`, ``hyperdcm-pipe study``) is the
 benchmark that is meant to decide: 5 paired seeds, 288 test cases per scene
 (one scene's binomial std at most 100 * sqrt(0.25 / 288) = 2.95 points, at SR
-50 %; 22 legs per scene so the test splits hold that many, 3 epochs per scene,
-cut from 8 so that the study with its sweep fits about 2 hours on 2 cores),
+50 %; 22 legs per scene so the test splits hold that many, 8 epochs per scene:
+at 3 the first scene stayed untrained, so Drop measured learning, not forgetting),
 optionally the capacity sweep (:data:`CAPACITY_SWEEP` items for
 the four replay methods, 3 seeds, no closed loop), on hierarchical or flat
 scenes, with or without the platforms' yaw offsets. Each combination writes
@@ -120,9 +120,10 @@ STUDY_EVAL_CASES = 288
 #: legs per scene in the study: the demo's 14 leave only 214-359 eligible test cases per scene
 #: (demo scenes A..E: 216, 359, 214, 248, 253), 22 give about 22/14 of that
 STUDY_TRAJECTORIES = 22
-#: epochs per scene in the study: 3 x 22 legs, 39 % of the demo's 12 x 14; cut (from 8, the demo's training
-#: work) so that the Table I runs and the capacity sweep fit about 2 hours on 2 cores
-STUDY_EPOCHS = 3
+#: epochs per scene in the study: 8 x 22 legs, about the demo's training work (12 x 14). At 3 (tried to fit the
+#: capacity sweep into 2 hours on 2 cores) scene A stayed untrained (SR(1~A) 2-6 %); at 8 it reaches 34.6-37.2 % and
+#: then is forgotten, which is what the benchmark measures
+STUDY_EPOCHS = 8
 
 
 def memory_size_of(sets: tuple[str, ...]) -> int:
