@@ -1,30 +1,119 @@
 """Where does a trained run fail in the closed loop? Its policy per scene under variants of the deployment transform.
 
-    .venv/bin/python benchmarks/diagnose_deployment.py RUN_DIR [--scenes B,D] [--seed 0]
+    .venv/bin/python benchmarks/diagnose_deployment.py RUN_DIR [--scenes B,D] [--seed 0] [--no-probe]
 
 For each scene, the study's closed-loop protocol (:class:`study.plan.OnlineProtocol`)
-on episode set ``--seed``, with the run's policy deployed four ways: as
-:func:`evaluation.learned_policy.scene_setup` deploys it, with the odometry yaw
-offset negated, with it zeroed, and with half the waypoint spacing. Printed:
-SR and the blocked control steps (collisions) of each. A transform that is
-right should not do worse than its variants; a big change in collisions
-under a variant points at the frame or the scale the policy's waypoints are
-read in. Writes nothing.
+on episode set ``--seed``:
+
+* the **label oracle** (:class:`evaluation.policy_api.LabelOraclePolicy`):
+  the reference route's training labels (recorded-odometry frame, spacing
+  units) read through the deployment transform with the scene's deployed
+  spacing and offset. It must reach ~100 %; if it does not, the transform or
+  the engine is wrong, not the policy;
+* the run's policy deployed four ways: as
+  :func:`evaluation.learned_policy.scene_setup` deploys it, with the odometry
+  yaw offset negated, with it zeroed, and with half the waypoint spacing.
+
+Printed: SR, blocked control steps (collisions) and metres driven of each.
+Fewer collisions under a variant is no evidence for its frame on its own: a
+target turned past ``turn_in_place_deg`` makes the robot turn on the spot
+(few metres, few collisions); compare the label oracle's rows.
+
+The probe (default on) then asks what the policy does where it fails: with
+the scripted oracle driving (contexts on the route), the policy's waypoint
+(``target_waypoint``) against the label oracle's (median angle and distance
+in spacings: small means the deployed transform reads the policy right), and
+how far that waypoint moves when the goal image is replaced by the current
+view (near zero: the policy ignores its goal and extrapolates the motion its
+context shows); with the policy driving, the same angle over the first
+steps (its drift). Writes nothing.
 """
 
 from __future__ import annotations
 
 import argparse
 import dataclasses
+import math
 import sys
 from pathlib import Path
+from typing import TYPE_CHECKING
+
+import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from evaluation.episodes import make_episodes  # noqa: E402
 from evaluation.learned_policy import load_run_model, scene_setup  # noqa: E402
 from evaluation.online import run_episode_set  # noqa: E402
+from evaluation.policy_api import LabelOraclePolicy, OraclePolicy  # noqa: E402
 from study.plan import OnlineProtocol  # noqa: E402
+
+if TYPE_CHECKING:
+    from collections.abc import Sequence
+
+    from evaluation.episodes import Episode, EpisodeSet
+    from evaluation.learned_policy import LoadedRun, SceneSetup
+    from evaluation.online import OnlineConfig
+    from evaluation.policy_api import SpacingUnitsPolicy
+    from sim.world import World
+
+
+class _Probe(OraclePolicy):
+    """Logs the label oracle's, the policy's and the goal-blinded policy's waypoints; drives with the oracle or the policy."""
+
+    name = "probe"
+
+    def __init__(self, policy: SpacingUnitsPolicy, blind: SpacingUnitsPolicy, setup: SceneSetup, drive_policy: bool) -> None:
+        super().__init__(uses_images=True)
+        self.policy, self.blind, self.drive_policy = policy, blind, drive_policy
+        self.labels = LabelOraclePolicy(setup.spacing_m, math.radians(setup.odom_yaw_offset_deg))
+        self.log: list[tuple[int, np.ndarray, np.ndarray, np.ndarray]] = []
+
+    def begin(self, world: World, episodes: Sequence[Episode]) -> None:
+        super().begin(world, episodes)
+        self.labels.begin(world, episodes)
+
+    def reset(self, goal_images: np.ndarray) -> None:
+        self.policy.reset(goal_images)
+        self.blind.reset(goal_images)
+
+    def set_goals(self, goal_images: np.ndarray, index: np.ndarray) -> None:
+        self.policy.set_goals(goal_images, index)
+
+    def act(self, context: np.ndarray | None, index: np.ndarray) -> np.ndarray:
+        self.labels.observe_poses(self.poses, index)
+        ref = self.labels.act(context, index)
+        wp = self.policy.act(context, index)
+        assert context is not None and self.blind._goals is not None
+        self.blind._goals[index] = context[:, -1]  # the goal: what the robot sees now
+        blind = self.blind.act(context, index)
+        self.log.append((len(self.log), ref, wp, blind))
+        return wp if self.drive_policy else ref
+
+
+def _angle(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    d = np.degrees(np.arctan2(a[:, 1], a[:, 0]) - np.arctan2(b[:, 1], b[:, 0]))
+    return (d + 180.0) % 360.0 - 180.0
+
+
+def _probe(loaded: LoadedRun, setup: SceneSetup, episodes: EpisodeSet, cfg: OnlineConfig, seed: int) -> None:
+    k, sp = cfg.target_waypoint, setup.spacing_m
+    for drive_policy in (False, True):
+        pr = _Probe(loaded.policy(setup, seed), loaded.policy(setup, seed), setup, drive_policy)
+        run_episode_set(episodes, pr, cfg)
+        ref = np.concatenate([r[:, k] for _t, r, _w, _b in pr.log])
+        wp = np.concatenate([w[:, k] for _t, _r, w, _b in pr.log])
+        blind = np.concatenate([b[:, k] for _t, _r, _w, b in pr.log])
+        if not drive_policy:
+            print(
+                f"{setup.scene} probe, oracle drives: policy vs labels {np.median(_angle(wp, ref)):+.1f} deg median "
+                f"(|.| {np.median(np.abs(_angle(wp, ref))):.1f}), {np.median(np.hypot(*(wp - ref).T)) / sp:.2f} spacings; "
+                f"goal -> current view moves it {np.median(np.hypot(*(wp - blind).T)) / sp:.2f} spacings",
+                flush=True,
+            )
+        else:
+            early = [np.median(np.abs(_angle(w[:, k], r[:, k]))) for _t, r, w, _b in pr.log[:12:3]]
+            print(f"{setup.scene} probe, policy drives: |angle to the route's labels| at steps 0,3,6,9: " + ", ".join(f"{a:.0f}" for a in early) + " deg", flush=True)
 
 
 def main() -> None:
@@ -32,11 +121,13 @@ def main() -> None:
     ap.add_argument("run", type=Path, help="a training run directory (<store>/runs/<method>-<hash>)")
     ap.add_argument("--scenes", default="A,B,C,D,E")
     ap.add_argument("--seed", type=int, default=0, help="episode set and diffusion-noise seed")
+    ap.add_argument("--no-probe", action="store_true", help="skip the probe of the policy's waypoints")
     args = ap.parse_args()
     import torch
 
     torch.set_num_threads(1)
     protocol = OnlineProtocol()
+    cfg = protocol.engine_config()
     loaded = load_run_model(args.run)
     for scene in args.scenes.split(","):
         base = scene_setup(loaded.run, loaded.spec, scene)
@@ -47,14 +138,18 @@ def main() -> None:
             "offset zero": dataclasses.replace(base, odom_yaw_offset_deg=0.0),
             "half spacing": dataclasses.replace(base, spacing_m=base.spacing_m / 2),
         }
-        for label, setup in variants.items():
-            rows = run_episode_set(episodes, loaded.policy(setup, args.seed), protocol.engine_config(), loaded.spec.method).rows
+        runs = {"label oracle": (base, LabelOraclePolicy(base.spacing_m, math.radians(base.odom_yaw_offset_deg)))}
+        runs.update({label: (setup, loaded.policy(setup, args.seed)) for label, setup in variants.items()})
+        for label, (setup, policy) in runs.items():
+            rows = run_episode_set(episodes, policy, cfg, loaded.spec.method).rows
             sr = 100.0 * sum(r["success"] for r in rows) / len(rows)
             print(
                 f"{scene} {label:15s} offset {setup.odom_yaw_offset_deg:6.1f} deg  spacing {setup.spacing_m:.3f} m  "
-                f"SR {sr:5.1f} %  collisions {sum(r['collisions'] for r in rows)}",
+                f"SR {sr:5.1f} %  collisions {sum(r['collisions'] for r in rows):4d}  driven {sum(r['path_length'] for r in rows):6.1f} m",
                 flush=True,
             )
+        if not args.no_probe:
+            _probe(loaded, base, episodes, cfg, args.seed)
 
 
 if __name__ == "__main__":

@@ -76,7 +76,7 @@ import numpy as np
 from evaluation.episodes import EpisodeConfig, EpisodeSet, make_episodes
 from evaluation.online import ENGINE_VERSION, OnlineConfig, OnlineResults, run_scenes
 from evaluation.online_files import ONLINE_DIR
-from evaluation.policy_api import SpacingUnitsPolicy, odom_to_base
+from evaluation.policy_api import SpacingUnitsPolicy, spacing_units_to_base
 from pipeline.errors import ConfigError, HyperdcmError
 from pipeline.filehash import sha256_file
 
@@ -517,7 +517,7 @@ class MultiScenePolicy:
         for scene, rows in groups:  # back to metres in the base frame, scene by scene
             sc = self.scenes[scene]
             part = np.asarray(wp[start : start + len(rows)], dtype=np.float64)
-            out[rows] = odom_to_base(part, sc.odom_yaw_offset_rad) * sc.spacing_m
+            out[rows] = spacing_units_to_base(part, sc.spacing_m, sc.odom_yaw_offset_rad)
             start += len(rows)
         self.seconds["preprocess"] += t1 - t0
         self.seconds["sample"] += time.perf_counter() - t1

@@ -161,7 +161,17 @@ class SpacingUnitsPolicy:
     def act(self, context: np.ndarray | None, index: np.ndarray) -> np.ndarray:
         assert self._goals is not None and context is not None, "reset() first; this policy needs images"
         out = np.asarray(self.sampler(context, self._goals[index]), dtype=np.float64)
-        return odom_to_base(out, self.odom_yaw_offset_rad) * self.spacing_m
+        return spacing_units_to_base(out, self.spacing_m, self.odom_yaw_offset_rad)
+
+
+def spacing_units_to_base(points: np.ndarray, spacing_m: float, odom_yaw_offset_rad: float) -> np.ndarray:
+    """A NoMaD output (..., 2) in spacing units, recorded-odometry frame -> metres in the base frame.
+
+    The one place both deployments (:class:`SpacingUnitsPolicy`,
+    :class:`evaluation.learned_policy.MultiScenePolicy`) read waypoints, so
+    :class:`LabelOraclePolicy` checks the transform they share.
+    """
+    return odom_to_base(points, odom_yaw_offset_rad) * spacing_m
 
 
 def odom_to_base(points: np.ndarray, odom_yaw_offset_rad: float) -> np.ndarray:
@@ -268,7 +278,8 @@ class OraclePolicy(PrivilegedPolicy):
             self._arc.append(np.concatenate([[0.0], np.cumsum(seg)]))
         self._progress = np.zeros(len(self.episodes))
 
-    def act(self, context: np.ndarray | None, index: np.ndarray) -> np.ndarray:
+    def route_ahead(self, index: np.ndarray) -> np.ndarray:
+        """World points (n, K, 2) on each slot's path 1..K nominal spacings past the robot's projection, clamped at the goal."""
         out = np.zeros((len(index), NUM_WAYPOINTS, 2))
         steps = np.arange(1, NUM_WAYPOINTS + 1, dtype=np.float64) * self.spacing_m
         for row, i in enumerate(np.asarray(index)):
@@ -281,9 +292,69 @@ class OraclePolicy(PrivilegedPolicy):
             s = max(s0, float(arc[win[int(np.argmin(d))]]))
             self._progress[i] = s
             q = np.minimum(s + steps, arc[-1])
-            pts = np.stack([np.interp(q, arc, path[:, 0]), np.interp(q, arc, path[:, 1])], axis=1)
-            out[row] = to_robot_frame(pts[None], self.poses[row : row + 1])[0]
+            out[row] = np.stack([np.interp(q, arc, path[:, 0]), np.interp(q, arc, path[:, 1])], axis=1)
         return out
+
+    def act(self, context: np.ndarray | None, index: np.ndarray) -> np.ndarray:
+        return to_robot_frame(self.route_ahead(index), self.poses)
+
+
+class LabelOraclePolicy(OraclePolicy):
+    """The reference route's *training labels*, read back through a learned policy's deployment transform.
+
+    Why it exists: a learned policy's closed loop can only be blamed on the
+    policy once the transform that reads its output is known to be right.
+    At every control step this policy builds what decode and
+    :func:`training.samples.future_waypoints` would have labelled a
+    recording of the reference route with -- the route points 1..8 nominal
+    spacings ahead, in the frame of the *recorded* heading (the true heading
+    plus the platform's odometry yaw offset, as :mod:`sim.recorder` writes
+    it), divided by the spacing -- and returns them through a
+    :class:`SpacingUnitsPolicy` built with the *deployment's* spacing and
+    odometry offset (``spacing_m``, ``odom_yaw_offset_rad``; None: the
+    platform's, what training measures on its recordings). With a right
+    transform it drives like :class:`OraclePolicy` (SR ~100 %, on every
+    platform); a wrong sign, frame or scale shows as failures.
+
+    It takes images because the adapter it feeds is the image policy's (it
+    refuses a call without context): the engine renders the context as for a
+    learned policy, and the labels ignore it.
+    """
+
+    name = "label-oracle"
+
+    def __init__(self, spacing_m: float | None = None, odom_yaw_offset_rad: float | None = None) -> None:
+        super().__init__(uses_images=True)
+        self.deploy_spacing_m = spacing_m
+        self.deploy_odom_yaw_offset_rad = odom_yaw_offset_rad
+        self._adapter: SpacingUnitsPolicy | None = None
+        self._labels = np.zeros((0, NUM_WAYPOINTS, 2))
+
+    def begin(self, world: World, episodes: Sequence[Episode]) -> None:
+        super().begin(world, episodes)
+        pl = world.theme.platform
+        spacing = self.deploy_spacing_m if self.deploy_spacing_m is not None else self.spacing_m
+        offset = self.deploy_odom_yaw_offset_rad if self.deploy_odom_yaw_offset_rad is not None else math.radians(pl.odom_yaw_offset_deg)
+        self._adapter = SpacingUnitsPolicy(lambda context, goals: self._labels, spacing, self.name, offset)
+        self._adapter.reset(np.zeros((len(episodes), 1, 1, 3), dtype=np.uint8))
+
+    def labels(self, index: np.ndarray) -> np.ndarray:
+        """(n, K, 2) training labels of the route ahead: spacing units, recorded-odometry frame (see the class docstring)."""
+        from training.samples import future_waypoints
+
+        ahead = self.route_ahead(index)
+        recorded_yaw = self.poses[:, 2] + math.radians(self.world.theme.platform.odom_yaw_offset_deg)  # type: ignore[union-attr]
+        out = np.zeros((len(index), NUM_WAYPOINTS, 2))
+        for row in range(len(index)):
+            xy = np.concatenate([self.poses[row : row + 1, :2], ahead[row]])
+            yaw = np.full(len(xy), recorded_yaw[row])
+            out[row] = future_waypoints(xy, yaw, 0, NUM_WAYPOINTS, self.spacing_m)
+        return out
+
+    def act(self, context: np.ndarray | None, index: np.ndarray) -> np.ndarray:
+        assert self._adapter is not None, "begin() first"
+        self._labels = self.labels(index)
+        return self._adapter.act(context, index)
 
 
 SCRIPTED_POLICIES: dict[str, type[PrivilegedPolicy]] = {

@@ -18,6 +18,7 @@ from evaluation.episodes import EPISODE_STREAM, EpisodeConfig, make_episode, mak
 from evaluation.metrics import aggregate, collisions_per_metre, episode_spl, spl, success_rate
 from evaluation.online import EPISODE_COLUMNS, OnlineConfig, evaluate_online, run_batch, run_episode_set, run_scenes, step_limit
 from evaluation.policy_api import (
+    LabelOraclePolicy,
     OraclePolicy,
     PolicyOutputError,
     SpacingUnitsPolicy,
@@ -477,6 +478,45 @@ def test_study_protocol_brackets_oracle_and_standing_still(chain_sets: dict) -> 
     assert all(r["subgoals_reached"] == 0 for r in still.rows)
     summary = oracle.summary()
     assert summary["config"]["episodes"]["subgoal_spacing_s"] == OnlineProtocol().subgoal_spacing_s
+
+
+@pytest.mark.parametrize("scene", ["B", "D"])
+def test_training_labels_read_through_the_deployment_transform_reach_the_goal(chain_sets: dict, scene: str) -> None:
+    """The label oracle: what training would label the reference route with, read as a learned policy's output is read.
+
+    B and D are the fast platforms with odometry yaw offsets (+40, +25 deg).
+    Read as deployed the labels drive the robot to the goal like the
+    scripted oracle, at its pace; read with the offset negated they do not,
+    so the check sees the frame and the scale the waypoints are read in.
+    """
+    import math
+
+    from sim.themes import theme
+    from study.plan import OnlineProtocol
+    from training.samples import future_waypoints
+
+    cfg = OnlineProtocol().engine_config()
+    es = chain_sets[scene]
+    offset = math.radians(theme(scene).platform.odom_yaw_offset_deg)
+    deployed = run_episode_set(es, LabelOraclePolicy(), cfg).rows
+    assert all(r["success"] for r in deployed) and sum(r["collisions"] for r in deployed) == 0
+    # at the oracle's pace: a waypoint scale off by a factor would change the steps taken
+    oracle = run_episode_set(es, OraclePolicy(), cfg).rows
+    assert [abs(a["steps"] - b["steps"]) <= 1 for a, b in zip(deployed, oracle)] == [True] * len(oracle)
+    negated = run_episode_set(es, LabelOraclePolicy(odom_yaw_offset_rad=-offset), cfg).rows
+    assert not any(r["success"] for r in negated)
+
+    # its labels are training's: future_waypoints over the recorded (offset) heading, in spacing units
+    pol = LabelOraclePolicy()
+    pol.begin(es.world, es.episodes[:1])
+    ep = es.episodes[0]
+    pol.observe_poses(np.array([ep.start]), np.array([0]))
+    lab = pol.labels(np.array([0]))[0]
+    spacing = es.world.theme.platform.metric_waypoint_spacing
+    ahead = pol.route_ahead(np.array([0]))[0]  # progress is monotone: the same projection again
+    xy = np.concatenate([[ep.start[:2]], ahead])
+    np.testing.assert_allclose(lab, future_waypoints(xy, np.full(len(xy), ep.start[2] + offset), 0, 8, spacing), atol=1e-6)
+    assert abs(math.degrees(math.atan2(lab[0, 1], lab[0, 0])) + theme(scene).platform.odom_yaw_offset_deg) < 10
 
 
 def test_chain_episodes_are_deterministic_per_seed(chain_sets: dict, sets: dict) -> None:
