@@ -221,9 +221,10 @@ class NomadDiffusion:
 def nomad_optimizer(model: nn.Module, cfg: NomadConfig) -> torch.optim.AdamW:
     """NoMaD's AdamW (its learning rate and weight decay), updating all parameters in one multi-tensor pass.
 
-    On CPU torch defaults to a loop over the tensors; ``foreach=True`` gives
-    the same bits (tests/test_policy.py) in about 60 % of the time on the cpu
-    preset's 214 tensors.
+    On CPU torch defaults to a Python loop over the tensors; ``foreach=True``
+    updates the cpu preset's 214 tensors in a few grouped kernels instead and
+    gives the same bits (tests/test_policy.py). benchmarks/bench_train.py
+    times the whole step it is part of.
     """
     return torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay, foreach=True)
 
