@@ -43,7 +43,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from evaluation.episodes import make_episodes  # noqa: E402
-from evaluation.learned_policy import load_run_model, scene_setup  # noqa: E402
+from evaluation.learned_policy import load_run_model, scene_setup, world_settings  # noqa: E402
 from evaluation.online import run_episode_set  # noqa: E402
 from evaluation.policy_api import LabelOraclePolicy, OraclePolicy  # noqa: E402
 from study.plan import OnlineProtocol  # noqa: E402
@@ -131,14 +131,21 @@ def main() -> None:
     loaded = load_run_model(args.run)
     for scene in args.scenes.split(","):
         base = scene_setup(loaded.run, loaded.spec, scene)
-        episodes = make_episodes(scene, dataclasses.replace(protocol.episode_config(), episode_seed=args.seed))
+        prov = base.provenance  # the recordings' world: seed, camera size, camera mount, structure
+        w, h = prov.camera_size or (160, 120)
+        ecfg = dataclasses.replace(
+            protocol.episode_config(), seed=prov.sim_seed or 0, episode_seed=args.seed, image_width=w, image_height=h,
+            **world_settings(scene, prov),
+        )
+        episodes = make_episodes(scene, ecfg)
         variants = {
             "as deployed": base,
             "offset negated": dataclasses.replace(base, odom_yaw_offset_deg=-base.odom_yaw_offset_deg),
             "offset zero": dataclasses.replace(base, odom_yaw_offset_deg=0.0),
             "half spacing": dataclasses.replace(base, spacing_m=base.spacing_m / 2),
         }
-        runs = {"label oracle": (base, LabelOraclePolicy(base.spacing_m, math.radians(base.odom_yaw_offset_deg)))}
+        recorded = None if prov.odom_yaw_offset_deg is None else math.radians(prov.odom_yaw_offset_deg)
+        runs = {"label oracle": (base, LabelOraclePolicy(base.spacing_m, math.radians(base.odom_yaw_offset_deg), recorded))}
         runs.update({label: (setup, loaded.policy(setup, args.seed)) for label, setup in variants.items()})
         for label, (setup, policy) in runs.items():
             rows = run_episode_set(episodes, policy, cfg, loaded.spec.method).rows

@@ -39,7 +39,7 @@ def study(
     seeds: Annotated[int, typer.Option("--seeds", help="Paired seeds per method (5: the study; the sweep uses the first 3).")] = 5,
     sweep: Annotated[Optional[str], typer.Option("--sweep", help="'capacity': also train tiny-er, visfeat, euc, hyp at 64, 160, 320, 640, 1280 memory items.")] = None,
     scenes: Annotated[str, typer.Option("--scenes", help="Simulator worlds: hierarchical (area > room > furniture > objects) or flat (the same worlds without containment).")] = "hierarchical",
-    yaw_offsets: Annotated[str, typer.Option("--yaw-offsets", help="on: each platform's camera and odometry yaw offsets (conflicting action labels); off: scenes differ in content only (no closed loop then).")] = "on",
+    yaw_offsets: Annotated[str, typer.Option("--yaw-offsets", help="on: each platform's camera and odometry yaw offsets (conflicting action labels); off: scenes differ in content only.")] = "on",
     closed_loop: Annotated[bool, typer.Option("--closed-loop/--no-closed-loop", help="Evaluate every Table I run in the closed loop (the costliest part after training).")] = True,
     quick: Annotated[bool, typer.Option("--quick", help="The quick plan's sizes (small scenes, 2 epochs, 24 test cases, sweep on seed 0): a smoke look, not a result.")] = False,
     workers: Annotated[int, typer.Option("--workers", "-j", help="Training processes in parallel, one torch thread each (0: one per core).")] = 0,
@@ -68,8 +68,6 @@ def study(
         config.write_text(project_template(demo=True, registry=session.registry))
         typer.echo(f"wrote {config}")
     session.config_path = config
-    if yaw_offsets == "off":
-        typer.echo("yaw offsets off: the closed loop is skipped (the online engine mounts the themes' cameras with their offsets)")
     n_main, n_sweep = len(plan.main_jobs()), len(plan.sweep_jobs())
     typer.echo(f"study {plan.name}: {n_main} Table I runs" + (f" + {n_sweep} capacity-sweep runs" if n_sweep else ""))
     report_dir = out or Path(f"report-{plan.name}")

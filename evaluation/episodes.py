@@ -20,8 +20,9 @@ between them), with three differences:
 Poses: the start heading is the reference path's heading 0.3 m after the
 start (recordings turn on the spot toward the path before driving); the
 goal heading is the path's heading over its last 0.3 m, and the goal image
-is the camera view at the goal pose (platform camera offsets applied by
-:meth:`sim.world.World.render`).
+is the camera view at the goal pose (the platform's camera yaw offset
+applied by :meth:`sim.world.World.render` unless ``EpisodeConfig.yaw_offsets``
+is off, as for recordings made with ``SimConfig.yaw_offsets = False``).
 
 Shortest path ``l`` (for SPL): the length of the metric shortest grid path
 (Dijkstra without the planner's soft obstacle cost, then string-pulled),
@@ -50,6 +51,7 @@ from dataclasses import asdict, dataclass, field, replace
 import numpy as np
 
 from pipeline.errors import ConfigError
+from sim.config import SCENE_STRUCTURES
 from sim.layout import build_world, scene_rng
 from sim.planner import OccupancyGrid, PlannerConfig, cell_path, geodesic_tree, plan_path, shortcut
 from sim.world import World
@@ -67,7 +69,11 @@ class EpisodeConfig:
     ``seed`` is the simulator seed (it fixes the world: use the recordings'
     seed); ``episode_seed`` picks another set of episodes in the same world.
     ``image_width``/``image_height`` size the goal image (and, in the engine,
-    the context frames); the recordings' default is 160x120.
+    the context frames); the recordings' default is 160x120. ``yaw_offsets``
+    and ``structure`` build the world as the recordings' simulator did
+    (``SimConfig.yaw_offsets``: the platform's camera mounted turned or
+    straight; ``SimConfig.scene_structure``); the engine renders every view
+    from this same world (:attr:`EpisodeSet.world`).
     """
 
     episodes_per_scene: int = 10
@@ -80,6 +86,10 @@ class EpisodeConfig:
     subgoal_spacing_s: float = 0.0
     image_width: int = 160
     image_height: int = 120
+    #: The camera mounted with the platform's yaw offset (False: straight), as SimConfig.yaw_offsets.
+    yaw_offsets: bool = True
+    #: The world's relations, as SimConfig.scene_structure ("hierarchical" | "flat").
+    structure: str = "hierarchical"
 
     def __post_init__(self) -> None:
         problems = []
@@ -95,11 +105,28 @@ class EpisodeConfig:
             problems.append(f"subgoal_spacing_s must be in 0..leg_max_s ({self.leg_max_s}), got {self.subgoal_spacing_s}")
         if not (32 <= self.image_width <= 1024 and 32 <= self.image_height <= 1024):
             problems.append(f"image size {self.image_width}x{self.image_height} outside 32..1024")
+        if not isinstance(self.yaw_offsets, bool):
+            problems.append(f"yaw_offsets must be true or false, got {self.yaw_offsets!r}")
+        if self.structure not in SCENE_STRUCTURES:
+            problems.append(f"structure {self.structure!r}: use one of {', '.join(SCENE_STRUCTURES)}")
         if problems:
             raise ConfigError("episode config: " + "; ".join(problems))
 
-    def to_dict(self) -> dict[str, float | int]:
-        return asdict(self)
+    def to_dict(self) -> dict[str, float | int | bool | str]:
+        """The settings; the world settings only where they are not the defaults, so stored keys of default worlds keep their value."""
+        d = asdict(self)
+        for k, default in _WORLD_DEFAULTS.items():
+            if d[k] == default:
+                del d[k]
+        return d
+
+    def world_settings(self) -> dict[str, bool | str]:
+        """``build_world`` keywords of this config's world (besides scene, seed and size)."""
+        return {"structure": self.structure, "yaw_offsets": self.yaw_offsets}
+
+
+#: World settings of EpisodeConfig left out of its to_dict when at these values (the worlds before they were settings).
+_WORLD_DEFAULTS: dict[str, bool | str] = {"yaw_offsets": True, "structure": "hierarchical"}
 
 
 @dataclass(eq=False)
@@ -311,17 +338,29 @@ def _draw_episode(world: World, grid: OccupancyGrid, scene: str, index: int, cfg
     raise RuntimeError(f"scene {scene}: could not draw evaluation episode {index} (seed {cfg.seed})")
 
 
+def check_world(world: World, scene: str, cfg: EpisodeConfig) -> None:
+    """A ConfigError unless ``world`` is the one ``make_episodes`` would build for ``scene`` under ``cfg``."""
+    from sim.themes import platform_of
+
+    want = platform_of(scene, cfg.yaw_offsets).camera_yaw_offset_deg
+    have = {"scene": world.scene, "seed": world.seed, "structure": world.structure, "camera_yaw_offset_deg": world.camera.yaw_offset_deg}
+    need = {"scene": scene, "seed": cfg.seed, "structure": cfg.structure, "camera_yaw_offset_deg": want}
+    if have != need:
+        raise ConfigError(f"a world with {have} passed for episodes that need {need}: build it from the episode config or pass none")
+
+
 def make_episodes(scene: str, config: EpisodeConfig | None = None, world: World | None = None) -> EpisodeSet:
     """The seeded episode set of ``scene`` (episodes 0..episodes_per_scene-1).
 
-    ``world`` may be passed to reuse one already built for ``(scene,
-    config.seed)`` at the configured image size.
+    The world is built from ``config``: scene, seed, image size, camera yaw
+    offsets and structure. ``world`` may be passed to reuse one already built
+    with those settings.
     """
     cfg = config or EpisodeConfig()
     if world is None:
-        world = build_world(scene, cfg.seed, cfg.image_width, cfg.image_height)
-    elif world.scene != scene or world.seed != cfg.seed:
-        raise ConfigError(f"world of scene {world.scene} seed {world.seed} passed for scene {scene} seed {cfg.seed}")
+        world = build_world(scene, cfg.seed, cfg.image_width, cfg.image_height, **cfg.world_settings())
+    else:
+        check_world(world, scene, cfg)
     grid = OccupancyGrid(world, world.robot_radius, PlannerConfig())
     episodes = [_draw_episode(world, grid, scene, j, cfg) for j in range(cfg.episodes_per_scene)]
     return EpisodeSet(scene=scene, config=cfg, world=world, grid=grid, episodes=episodes)

@@ -35,8 +35,16 @@ by the spacing the trainer normalised that scene's actions with (the
 ``waypoint_spacing_m`` of its rows in results.parquet; for a scene the run
 never trained on, ``train.waypoint_spacing[scene]`` when set, else the
 platform's ``metric_waypoint_spacing``, speed / 4 Hz) and rotates by the
-odometry yaw offset the labels carry: the platform's
-``odom_yaw_offset_deg`` plus decode's ``yaw_offset``.
+odometry yaw offset the labels carry: the recordings' ``odom_yaw_offset_deg``
+(their simulator metadata; the platform's where unknown) plus decode's
+``yaw_offset``.
+
+Where the policy drives must be where the recordings were made: each
+scene's episodes run in the world of the recordings' simulator seed, camera
+size, camera mount (with or without the platform's yaw offset,
+``SimConfig.yaw_offsets``) and scene structure, read from their metadata
+(:func:`world_settings`; the defaults where unknown), and the engine renders
+every view from that world.
 
 One batch for all scenes: :meth:`RunEvaluation.run_episodes` drives every
 scene's episodes in one lockstep batch with a :class:`MultiScenePolicy`,
@@ -217,6 +225,14 @@ class SceneProvenance:
     camera_jpeg_quality: int | None = None
     #: (width, height) of the recordings' camera images, None when unknown
     camera_size: tuple[int, int] | None = None
+    #: odometry yaw offset (deg) the recordings were made with (their metadata), None when unknown
+    odom_yaw_offset_deg: float | None = None
+    #: camera yaw offset (deg) the recordings were made with, None when unknown
+    camera_yaw_offset_deg: float | None = None
+    #: the recordings' scene structure ("hierarchical" | "flat"), None when unknown
+    scene_structure: str | None = None
+    #: the recordings whose metadata gave the above
+    recordings: tuple[str, ...] = ()
 
     def decode_config(self) -> DecodeConfig:
         from stages.decode.config import DecodeConfig
@@ -244,8 +260,28 @@ def _scene_decode_entries(run: RunDir, spec: RunSpec, scene: str) -> list[Any]:
     return out
 
 
+def _world_facts(md: Mapping[str, str]) -> tuple[float | None, float | None, str | None] | None:
+    """(odometry offset, camera offset, structure) of one recording's metadata, each None where older metadata lacks it."""
+
+    def num(key: str) -> float | None:
+        try:
+            return float(md[key])
+        except (KeyError, ValueError):
+            return None
+
+    out = (num("odom_yaw_offset_deg"), num("camera_yaw_offset_deg"), md.get("scene_structure") or None)
+    return None if out == (None, None, None) else out
+
+
 def scene_provenance(run: RunDir, spec: RunSpec, scene: str) -> SceneProvenance:
-    """Decode settings and recording metadata of ``scene`` (another trained scene's decode settings if unseen)."""
+    """Decode settings and recording metadata of ``scene`` (another trained scene's decode settings if unseen).
+
+    Seed, JPEG quality and image size come from the first of the scene's
+    recordings whose simulator metadata is readable; the yaw offsets and the
+    scene structure from all recordings that state them, which must agree
+    (a ConfigError naming the files otherwise: one deployment cannot match
+    recordings made two ways).
+    """
     from sim.recorder import read_metadata
 
     entries = _scene_decode_entries(run, spec, scene)
@@ -258,18 +294,69 @@ def scene_provenance(run: RunDir, spec: RunSpec, scene: str) -> SceneProvenance:
                 break
     seed = quality = None
     size = None
+    facts: dict[tuple[float | None, float | None, str | None], list[str]] = {}
     for e in entries:
         src = e.manifest.get("source", {}).get("path")
         md = read_metadata(Path(src)) if src and Path(src).exists() else None
         if md is None or md.get("scene") != scene:
             continue
+        world = _world_facts(md)
+        if world is not None:
+            facts.setdefault(world, []).append(str(src))
+        if seed is not None:
+            continue
         try:
             seed, quality = int(md["seed"]), int(md["jpeg_quality"])
             size = (int(md["image_width"]), int(md["image_height"]))
         except (KeyError, ValueError):
-            continue
-        break
-    return SceneProvenance(decode or {}, "run inputs" if decode is not None else "defaults", seed, quality, size)
+            seed = quality = size = None
+    if len(facts) > 1:
+        ways = "; ".join(
+            f"odometry yaw offset {_deg(o)}, camera yaw offset {_deg(c)}, structure {st or 'unknown'}: {', '.join(files)}"
+            for (o, c, st), files in facts.items()
+        )
+        raise ConfigError(
+            f"run {spec.run_id}: the recordings of scene {scene} were generated in different ways ({ways}); "
+            "the closed loop can deploy in one of them only: train on recordings generated with one simulator config"
+        )
+    odom = camera = structure = None
+    files: tuple[str, ...] = ()
+    if facts:
+        ((odom, camera, structure), found), = facts.items()
+        files = tuple(found)
+    return SceneProvenance(
+        decode or {}, "run inputs" if decode is not None else "defaults", seed, quality, size, odom, camera, structure, files,
+    )
+
+
+def _deg(v: float | None) -> str:
+    return "unknown" if v is None else f"{v:g} deg"
+
+
+def world_settings(scene: str, provenance: SceneProvenance) -> dict[str, Any]:
+    """``EpisodeConfig`` world settings (``yaw_offsets``, ``structure``) that rebuild the world ``provenance``'s recordings show.
+
+    Unknown (real recordings, older simulator metadata): the defaults, the
+    platform's camera mount and the hierarchical structure. A recorded camera
+    offset of 0 where the platform's is not means recordings made without
+    yaw offsets; any other offset that is not the platform's cannot be
+    rebuilt and is a ConfigError.
+    """
+    from sim.themes import platform_of
+
+    out: dict[str, Any] = {"yaw_offsets": True, "structure": provenance.scene_structure or "hierarchical"}
+    cam = provenance.camera_yaw_offset_deg
+    if cam is None:
+        return out
+    if math.isclose(cam, platform_of(scene, True).camera_yaw_offset_deg, abs_tol=1e-9):
+        return out
+    if math.isclose(cam, 0.0, abs_tol=1e-9):
+        return {**out, "yaw_offsets": False}
+    raise ConfigError(
+        f"scene {scene}: the recordings ({', '.join(provenance.recordings)}) were made with a camera yaw offset of {cam:g} deg; "
+        f"this simulator mounts scene {scene}'s camera at {platform_of(scene, True).camera_yaw_offset_deg:g} deg or straight, "
+        "so the closed loop cannot rebuild their world: regenerate the recordings with this version and retrain"
+    )
 
 
 # ---------------------------------------------------------------------------------------------
@@ -537,8 +624,10 @@ class SceneSetup:
     trained_on: bool
     spacing_m: float
     spacing_source: str  # "trained" (results.parquet), "train.waypoint_spacing" or "platform"
-    odom_yaw_offset_deg: float  # platform offset + decode's yaw_offset
+    odom_yaw_offset_deg: float  # the recordings' (else the platform's) odometry offset + decode's yaw_offset
     provenance: SceneProvenance
+    #: where the odometry offset comes from: "recordings" (their metadata) or "platform" (unknown there)
+    odom_yaw_source: str = "platform"
 
     def to_dict(self) -> dict[str, Any]:
         p = self.provenance
@@ -548,6 +637,7 @@ class SceneSetup:
             "spacing_m": self.spacing_m,
             "spacing_source": self.spacing_source,
             "odom_yaw_offset_deg": self.odom_yaw_offset_deg,
+            "odom_yaw_source": self.odom_yaw_source,
             "preprocessing": {
                 "source": p.source,
                 "decode": {k: d.get(k) for k in ("crop_aspect", "image_width", "image_height", "jpeg_quality", "jpeg_passthrough", "fast_jpeg_downscale", "yaw_offset")},
@@ -572,8 +662,12 @@ def scene_setup(run: RunDir, spec: RunSpec, scene: str) -> SceneSetup:
     else:
         spacing, source = float(pl.metric_waypoint_spacing), "platform"
     decode_offset_rad = float(prov.decode.get("yaw_offset", 0.0) or 0.0)
-    offset_deg = float(pl.odom_yaw_offset_deg) + math.degrees(decode_offset_rad)
-    return SceneSetup(scene, scene in spec.scenes, spacing, source, offset_deg, prov)
+    if prov.odom_yaw_offset_deg is not None:  # what the labels were recorded with (e.g. 0 with SimConfig.yaw_offsets off)
+        odom_deg, odom_source = float(prov.odom_yaw_offset_deg), "recordings"
+    else:
+        odom_deg, odom_source = float(pl.odom_yaw_offset_deg), "platform"
+    offset_deg = odom_deg + math.degrees(decode_offset_rad)
+    return SceneSetup(scene, scene in spec.scenes, spacing, source, offset_deg, prov, odom_source)
 
 
 @dataclass
@@ -737,10 +831,11 @@ def plan_run_evaluation(
     are allowed and marked ``trained_on: false`` in the settings.
     ``seed`` is the simulator seed of the worlds; None takes each scene's
     recordings' seed from their metadata (0 when unknown), so episodes run in
-    the worlds the run was trained in. ``episode_configs`` fixes the episode
+    the worlds the run was trained in; the worlds' camera mount and structure
+    also follow the recordings (:func:`world_settings`). ``episode_configs`` fixes the episode
     config of some scenes outright (callers sharing episode sets across runs);
     ``episode_config`` is the template of the others (leg durations, goal
-    distance; its seed, size and count are filled in here).
+    distance; its seed, size, world settings and count are filled in here).
     """
     run, spec = open_run(run_dir)
     path, st = select_checkpoint(run, spec, stage)
@@ -756,13 +851,21 @@ def plan_run_evaluation(
     known_seeds = [p.provenance.sim_seed for p in setups.values() if p.provenance.sim_seed is not None]
     ecfgs: dict[str, EpisodeConfig] = {}
     for s in names:
+        prov = setups[s].provenance
         if episode_configs is not None and s in episode_configs:
             ecfgs[s] = episode_configs[s]
+            fixed, own = ecfgs[s].world_settings(), world_settings(s, prov)
+            if (prov.camera_yaw_offset_deg is not None or prov.scene_structure is not None) and fixed != own:
+                raise ConfigError(
+                    f"run {spec.run_id}: scene {s}'s episodes are fixed in a world with {fixed}, but the run's recordings "
+                    f"were made in one with {own}: evaluate runs trained on differently generated recordings separately"
+                )
             continue
-        prov = setups[s].provenance
         scene_seed = seed if seed is not None else (prov.sim_seed if prov.sim_seed is not None else (known_seeds[0] if known_seeds else 0))
         w, h = prov.camera_size or (base.image_width, base.image_height)
-        ecfgs[s] = replace(base, seed=int(scene_seed), episode_seed=int(episode_seed), image_width=w, image_height=h)
+        ecfgs[s] = replace(
+            base, seed=int(scene_seed), episode_seed=int(episode_seed), image_width=w, image_height=h, **world_settings(s, prov),
+        )
     settings: dict[str, Any] = {
         "version": LEARNED_EVAL_VERSION,
         "engine_version": ENGINE_VERSION,
@@ -781,8 +884,25 @@ def plan_run_evaluation(
     }
     from pipeline.keys import content_key
 
-    settings["key"] = content_key({k: v for k, v in settings.items() if k != "key"})
+    settings["key"] = content_key(_key_content(settings))
     return RunEvaluation(run, spec, path, st, names, setups, ecfgs, cfg, int(policy_seed), settings, settings["key"], device)
+
+
+#: per-scene settings that only say where a value came from (the value itself is keyed)
+_DESCRIPTIVE = ("odom_yaw_source",)
+
+
+def _key_content(settings: Mapping[str, Any]) -> dict[str, Any]:
+    """What the results key hashes: the settings without the key and the descriptive per-scene fields.
+
+    Leaving those out keeps the key of results computed before they existed
+    (same numbers, same key); a run whose deployment changes with them
+    (recordings without yaw offsets: another odometry offset, another world)
+    gets a new key through the changed values.
+    """
+    out = {k: v for k, v in settings.items() if k != "key"}
+    out["per_scene"] = {s: {k: v for k, v in d.items() if k not in _DESCRIPTIVE} for s, d in settings["per_scene"].items()}
+    return out
 
 
 def evaluate_run_online(

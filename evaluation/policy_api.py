@@ -312,7 +312,10 @@ class LabelOraclePolicy(OraclePolicy):
     it), divided by the spacing -- and returns them through a
     :class:`SpacingUnitsPolicy` built with the *deployment's* spacing and
     odometry offset (``spacing_m``, ``odom_yaw_offset_rad``; None: the
-    platform's, what training measures on its recordings). With a right
+    platform's, what training measures on its recordings).
+    ``recorded_odom_yaw_offset_rad`` is the offset the labels are made with
+    (None: the platform's; 0 for recordings made with
+    ``SimConfig.yaw_offsets`` off). With a right
     transform it drives like :class:`OraclePolicy` (SR ~100 %, on every
     platform); a wrong sign, frame or scale shows as failures.
 
@@ -323,10 +326,13 @@ class LabelOraclePolicy(OraclePolicy):
 
     name = "label-oracle"
 
-    def __init__(self, spacing_m: float | None = None, odom_yaw_offset_rad: float | None = None) -> None:
+    def __init__(
+        self, spacing_m: float | None = None, odom_yaw_offset_rad: float | None = None, recorded_odom_yaw_offset_rad: float | None = None,
+    ) -> None:
         super().__init__(uses_images=True)
         self.deploy_spacing_m = spacing_m
         self.deploy_odom_yaw_offset_rad = odom_yaw_offset_rad
+        self.recorded_odom_yaw_offset_rad = recorded_odom_yaw_offset_rad
         self._adapter: SpacingUnitsPolicy | None = None
         self._labels = np.zeros((0, NUM_WAYPOINTS, 2))
 
@@ -343,7 +349,10 @@ class LabelOraclePolicy(OraclePolicy):
         from training.samples import future_waypoints
 
         ahead = self.route_ahead(index)
-        recorded_yaw = self.poses[:, 2] + math.radians(self.world.theme.platform.odom_yaw_offset_deg)  # type: ignore[union-attr]
+        offset = self.recorded_odom_yaw_offset_rad
+        if offset is None:
+            offset = math.radians(self.world.theme.platform.odom_yaw_offset_deg)  # type: ignore[union-attr]
+        recorded_yaw = self.poses[:, 2] + offset
         out = np.zeros((len(index), NUM_WAYPOINTS, 2))
         for row in range(len(index)):
             xy = np.concatenate([self.poses[row : row + 1, :2], ahead[row]])

@@ -215,10 +215,9 @@ def study_plan(
 ) -> StudyPlan:
     """The benchmark of ``hyperdcm-pipe study`` (see the module docstring); ``quick``: the quick plan's sizes.
 
-    With the yaw offsets off the closed loop is skipped: the online engine
-    renders and rotates with the themes' platforms, offsets included
-    (evaluation.learned_policy.scene_setup), which would not match recordings
-    made without them.
+    The closed loop runs with the yaw offsets on or off alike: it deploys each
+    run in the world and with the odometry offset its recordings' metadata
+    state (evaluation.learned_policy.scene_setup, world_settings).
     """
     tag = f"{structure}-yaw-{'on' if yaw_offsets else 'off'}"
     base = quick_plan() if quick else demo_plan()
@@ -228,7 +227,7 @@ def study_plan(
     if not quick:
         sim = replace(sim, trajectories_per_scene=STUDY_TRAJECTORIES)
     train_sets = base.train_sets if quick else (*base.train_sets, f"train.eval_cases={STUDY_EVAL_CASES}")
-    online = base.online if yaw_offsets and closed_loop else replace(base.online, episodes_per_scene=0)
+    online = base.online if closed_loop else replace(base.online, episodes_per_scene=0)
     return StudyPlan(
         name=name,
         data_dir=data_dir,

@@ -97,6 +97,29 @@ def test_episodes_are_seeded_valid_and_not_training_legs(sets: dict) -> None:
         EpisodeConfig(episodes_per_scene=0)
 
 
+def test_episodes_are_drawn_in_the_world_of_their_world_settings(sets: dict) -> None:
+    """EpisodeConfig.yaw_offsets / structure build the world as SimConfig does; the default world keeps its old settings dict."""
+    from sim.layout import build_world
+
+    assert "yaw_offsets" not in EpisodeConfig().to_dict() and "structure" not in EpisodeConfig().to_dict()
+    cfg = EpisodeConfig(episodes_per_scene=1, yaw_offsets=False, structure="flat")
+    assert cfg.to_dict()["yaw_offsets"] is False and cfg.to_dict()["structure"] == "flat"
+    straight = make_episodes("B", cfg)
+    assert straight.world.camera.yaw_offset_deg == 0.0 and straight.world.structure == "flat"
+    assert sets["B"].world.camera.yaw_offset_deg == 12.0 and sets["B"].world.structure == "hierarchical"
+    want = build_world("B", 0, 160, 120, "flat", yaw_offsets=False)
+    ep = straight.episodes[0]
+    np.testing.assert_array_equal(ep.goal_image, want.render(*ep.goal))  # the goal image is the straight camera's
+    assert not np.array_equal(ep.goal_image, sets["B"].world.render(*ep.goal))
+    # a world built another way is refused rather than silently used
+    with pytest.raises(ConfigError, match="camera_yaw_offset_deg"):
+        make_episodes("B", cfg, world=sets["B"].world)
+    assert make_episodes("B", cfg, world=want).world is want
+    for bad in ({"structure": "tree"}, {"yaw_offsets": "no"}):
+        with pytest.raises(ConfigError, match="episode config"):
+            EpisodeConfig(**bad)  # type: ignore[arg-type]
+
+
 # ----------------------------------------------------------------- engine
 
 

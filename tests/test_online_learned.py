@@ -18,7 +18,12 @@ scene with a tiny cpu preset, in process. Against it:
     without checkpoints and an unfinished run;
 (f) all scenes' episodes in one lockstep batch: per scene what the scene's
     own policy gives alone (waypoints to 1e-5), each scene's noise stream
-    independent of the others, one model forward per control step.
+    independent of the others, one model forward per control step;
+(g) deployment follows the recordings' metadata: recordings made with the
+    yaw offsets off give odometry offset 0 and a straight-camera world (the
+    engine's view at a recorded pose is the recorded frame); recordings of
+    one scene made two ways are a ConfigError; without the metadata keys
+    the platform's offsets are used and the settings say so.
 """
 
 from __future__ import annotations
@@ -26,6 +31,7 @@ from __future__ import annotations
 import json
 import math
 import shutil
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -477,3 +483,164 @@ def test_clear_errors_for_what_is_not_an_evaluable_run(project: dict, tmp_path: 
     assert info.value.exit_code == 4
     with pytest.raises(LearnedPolicyError, match="not a simulator scene"):
         plan_run_evaluation(project["run"], ["Z"])
+
+
+# --------------------------------------------------------------------------------- (g)
+
+
+@pytest.fixture(scope="module")
+def straight_b(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """One short recording of scene B made with SimConfig.yaw_offsets off (straight camera, aligned odometry)."""
+    from sim.config import SimConfig
+    from sim.generate import generate_dataset
+
+    root = tmp_path_factory.mktemp("yaw_off")
+    paths = generate_dataset(root, ["B"], seed=SIM_SEED, config=SimConfig(trajectories_per_scene=1, recordings_per_scene=1, workers=1, yaw_offsets=False))
+    return paths["B"][0]
+
+
+def _recordings_of(monkeypatch: pytest.MonkeyPatch, project: dict, sources: dict[str, list[Path]]) -> None:
+    """Make the run's decode entries of ``sources``' scenes read those recordings (decode settings as the run's)."""
+    from types import SimpleNamespace
+
+    import evaluation.learned_policy as lp
+
+    real = lp._scene_decode_entries
+    decode = dict(project["frames"]["B"].manifest["config"])
+
+    def entries(run, spec, scene):
+        if scene in sources:
+            return [SimpleNamespace(manifest={"config": decode, "source": {"path": str(p)}}) for p in sources[scene]]
+        return real(run, spec, scene)
+
+    monkeypatch.setattr(lp, "_scene_decode_entries", entries)
+
+
+def _mcap_frames(path: Path, n_max: int) -> list[tuple[dict, bytes]]:
+    """(true robot pose, recorded camera JPEG) of a recording's first ``n_max`` camera frames."""
+    from mcap.reader import make_reader
+    from mcap_ros2.decoder import DecoderFactory
+
+    from sim.recorder import TOPIC_GROUND_TRUTH, TOPIC_IMAGE
+
+    gt: dict[int, dict] = {}
+    camera: list[tuple[int, bytes]] = []
+    with open(path, "rb") as f:
+        for _s, ch, msg, ros in make_reader(f, decoder_factories=[DecoderFactory()]).iter_decoded_messages(topics=[TOPIC_GROUND_TRUTH, TOPIC_IMAGE]):
+            if ch.topic == TOPIC_GROUND_TRUTH:
+                gt[msg.log_time] = json.loads(ros.data)["robot"]
+            elif len(camera) < n_max:
+                camera.append((msg.log_time, bytes(ros.data)))
+    return [(gt[t], jpg) for t, jpg in camera if t in gt]
+
+
+def _differs(view: np.ndarray, recorded_jpeg: bytes, quality: int = 90) -> float:
+    """Mean absolute difference (levels) of ``view`` through the recorder's JPEG and the recorded frame."""
+    import cv2
+
+    def decoded(jpg: bytes) -> np.ndarray:
+        return cv2.imdecode(np.frombuffer(jpg, np.uint8), cv2.IMREAD_COLOR).astype(np.int16)
+
+    mine = cv2.imencode(".jpg", cv2.cvtColor(view, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, quality])[1].tobytes()
+    return float(np.abs(decoded(mine) - decoded(recorded_jpeg)).mean())
+
+
+def test_a_run_on_recordings_without_yaw_offsets_deploys_without_them(project: dict, straight_b: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """Scene B recorded with yaw offsets off: odometry offset 0 (not B's 40 deg), and the engine drives in a straight-camera world."""
+    from evaluation.episodes import make_episode, make_episodes, view
+    from evaluation.online import run_episode_set
+    from sim.layout import build_world
+    from sim.themes import theme
+
+    run = project["run"]
+    before = plan_run_evaluation(run, ["A", "B"], 1)
+    _recordings_of(monkeypatch, project, {"B": [straight_b]})
+    loaded = load_run_model(run)
+    setup = scene_setup(loaded.run, loaded.spec, "B")
+    prov = setup.provenance
+    assert (prov.odom_yaw_offset_deg, prov.camera_yaw_offset_deg, prov.scene_structure) == (0.0, 0.0, "hierarchical")
+    assert theme("B").platform.odom_yaw_offset_deg == 40.0  # what the deployment used to rotate by
+    assert setup.odom_yaw_offset_deg == 0.0 and setup.odom_yaw_source == "recordings"
+    assert setup.to_dict()["odom_yaw_source"] == "recordings"
+
+    plan = plan_run_evaluation(run, ["A", "B"], 1)
+    ecfg = plan.episode_configs["B"]
+    assert not ecfg.yaw_offsets and ecfg.structure == "hierarchical" and ecfg.seed == SIM_SEED
+    assert plan.episode_configs["A"].yaw_offsets  # A's recordings were made with offsets (A's are 0 anyway)
+    assert plan.settings["per_scene"]["B"]["odom_yaw_offset_deg"] == 0.0 and plan.settings["episodes"]["B"]["yaw_offsets"] is False
+    assert plan.key != before.key  # results of the old deployment are not reused
+    assert before.settings["per_scene"]["B"]["odom_yaw_source"] == "recordings"  # the project's own recordings state B's 40 deg
+
+    # the engine's world is the recordings' world: its view at a recorded pose is the recorded frame
+    es = make_episodes("B", replace(ecfg, episodes_per_scene=1))
+    assert es.world.camera.yaw_offset_deg == 0.0
+    frames = _mcap_frames(straight_b, 40)
+    offset_world = build_world("B", SIM_SEED, 160, 120)  # what make_episodes built before: B's camera turned 12 deg
+    # ground truth keeps poses rounded to 1e-4, so a re-render may differ by a level here and there (not by a scene)
+    here = [_differs(view(es.world, r["x"], r["y"], r["yaw"]), jpg) for r, jpg in frames]
+    there = [_differs(view(offset_world, r["x"], r["y"], r["yaw"]), jpg) for r, jpg in frames]
+    assert len(frames) == 40 and max(here) < 0.3 and min(there) > 5.0, (max(here), min(there))
+    r, jpg = frames[30]  # driving
+    far = max((es.episodes[0].start, es.episodes[0].goal), key=lambda q: math.hypot(q[0] - r["x"], q[1] - r["y"]))
+    goal = (far[0], far[1])
+    ep = make_episode(es.world, es.grid, "B", 0, (r["x"], r["y"]), goal, start_yaw=r["yaw"])
+    assert ep is not None
+
+    class Context:
+        uses_images = True
+
+        def reset(self, goal_images):
+            self.seen = []
+
+        def act(self, context, index):
+            self.seen.append(context.copy())
+            return np.zeros((len(index), 8, 2))
+
+    policy = Context()
+    run_episode_set(es.__class__(es.scene, es.config, es.world, es.grid, [ep]), policy, OnlineConfig(min_step_limit=1, step_limit_factor=1e-3))
+    seen = policy.seen[0][0, -1]  # the context frame the policy got at the recorded pose
+    np.testing.assert_array_equal(seen, view(es.world, r["x"], r["y"], r["yaw"]))
+    assert _differs(seen, jpg) < 0.3
+
+
+def test_recordings_of_one_scene_made_two_ways_are_a_config_error(project: dict, straight_b: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    from pipeline.errors import ConfigError
+
+    offset_b = Path(project["frames"]["B"].manifest["source"]["path"])
+    _recordings_of(monkeypatch, project, {"B": [offset_b, straight_b]})
+    loaded = load_run_model(project["run"])
+    with pytest.raises(ConfigError, match="generated in different ways") as info:
+        scene_setup(loaded.run, loaded.spec, "B")
+    assert str(offset_b) in str(info.value) and str(straight_b) in str(info.value)
+    assert "odometry yaw offset 40 deg" in str(info.value) and "odometry yaw offset 0 deg" in str(info.value)
+
+
+def test_without_recorded_offsets_the_platforms_are_used_and_said(project: dict, monkeypatch: pytest.MonkeyPatch) -> None:
+    """Metadata without the keys (older simulator) or no metadata at all: the platform's offsets, the default world."""
+    import sim.recorder
+    from evaluation.learned_policy import world_settings
+
+    real = sim.recorder.read_metadata
+
+    def old_metadata(path):
+        md = real(path)
+        for k in ("odom_yaw_offset_deg", "camera_yaw_offset_deg", "scene_structure"):
+            md.pop(k, None)
+        return md
+
+    monkeypatch.setattr(sim.recorder, "read_metadata", old_metadata)
+    loaded = load_run_model(project["run"])
+    setup = scene_setup(loaded.run, loaded.spec, "B")
+    p = setup.provenance
+    assert (p.odom_yaw_offset_deg, p.camera_yaw_offset_deg, p.scene_structure) == (None, None, None) and p.sim_seed == SIM_SEED
+    assert setup.odom_yaw_offset_deg == 40.0 and setup.odom_yaw_source == "platform" and setup.to_dict()["odom_yaw_source"] == "platform"
+    assert world_settings("B", p) == {"yaw_offsets": True, "structure": "hierarchical"}
+    unseen = scene_setup(loaded.run, loaded.spec, "C")  # no recordings at all
+    assert unseen.odom_yaw_source == "platform" and unseen.provenance.camera_yaw_offset_deg is None
+    # the key hashes the values, not where they came from: same numbers, same stored results
+    monkeypatch.setattr(sim.recorder, "read_metadata", real)
+    recorded = plan_run_evaluation(project["run"], ["B"], 1)
+    monkeypatch.setattr(sim.recorder, "read_metadata", old_metadata)
+    assumed = plan_run_evaluation(project["run"], ["B"], 1)
+    assert recorded.settings["per_scene"]["B"]["odom_yaw_source"] == "recordings" and assumed.settings["per_scene"]["B"]["odom_yaw_source"] == "platform"
+    assert recorded.key == assumed.key

@@ -38,7 +38,8 @@ def test_variants_have_their_own_recordings_and_simulator_settings() -> None:
     flat = study_plan(structure="flat", yaw_offsets=True)
     assert len({on.data_dir, off.data_dir, flat.data_dir}) == 3
     assert on.sim.yaw_offsets and not off.sim.yaw_offsets and flat.sim.scene_structure == "flat"
-    assert on.online.episodes_per_scene > 0 and off.online.episodes_per_scene == 0
+    # the closed loop deploys in the recordings' world, so it runs without the yaw offsets too
+    assert on.online == off.online and off.online.episodes_per_scene > 0
     assert study_plan(closed_loop=False).online.episodes_per_scene == 0
     assert all(on.data_dir.as_posix() in s for s in on.project_sets)
     quick = study_plan(seeds=2, sweep=True, quick=True)
