@@ -44,8 +44,11 @@ $(STAMP): pyproject.toml $(LOCKFILE)
 	touch $(STAMP)
 endif
 
+# Whole test files go to one worker per core, longest first (tests/conftest.py):
+# a file's module fixtures are built once, and the suite takes about half the time.
+TEST_WORKERS ?= 2
 test: $(STAMP)
-	$(PY) -m pytest
+	$(PY) -m pytest -n $(TEST_WORKERS) --dist loadfile
 
 # The suite against the newest releases pyproject.toml admits (no lock), in a venv
 # made anew each time; torch stays the CPU build TORCH_SPEC names.
@@ -60,10 +63,13 @@ bench: $(STAMP)
 	$(PY) benchmarks/bench_store.py
 
 # Refresh the lock on purpose: resolve the extras anew to the newest releases.
+# `make lock LOCK_UPGRADE=` only adds what pyproject.toml newly asks for and keeps
+# every other pin.
+LOCK_UPGRADE ?= --upgrade
 lock:
 	test -x .venv-lock/bin/pip-compile || ($(PYTHON) -m venv .venv-lock && \
 		.venv-lock/bin/pip install --quiet "pip==$(PIP_VERSION)" "pip-tools==$(PIP_TOOLS_VERSION)")
-	.venv-lock/bin/pip-compile --quiet --upgrade --strip-extras --allow-unsafe \
+	.venv-lock/bin/pip-compile --quiet $(LOCK_UPGRADE) --strip-extras --allow-unsafe \
 		--no-emit-index-url --no-emit-find-links --extra $(subst $(comma), --extra ,$(EXTRAS)) \
 		--output-file $(LOCKFILE) pyproject.toml requirements/pins.in
 

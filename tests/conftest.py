@@ -12,6 +12,25 @@ REPO = Path(__file__).resolve().parents[1]
 CLI = [sys.executable, "-m", "cli.app"]
 
 
+#: Test files that take a minute or more. `make test` hands whole files to its
+#: workers in collection order (pytest-xdist's loadfile), so these start first and
+#: no worker begins one while the other sits idle at the end.
+LONGEST_FILES = (
+    "test_study_demo.py",
+    "test_ddp.py",
+    "test_training_integration.py",
+    "test_ray_executor.py",
+    "test_store_s3.py",
+    "test_online_learned.py",
+    "test_experiment_logging.py",
+)
+
+
+def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
+    rank = {name: i for i, name in enumerate(LONGEST_FILES)}
+    items.sort(key=lambda item: rank.get(item.path.name, len(rank)))  # stable: other files keep their order
+
+
 @pytest.fixture(autouse=True)
 def _isolated_state(tmp_path_factory: pytest.TempPathFactory, monkeypatch: pytest.MonkeyPatch) -> None:
     # The digest state table and any env-selected store must never leak between tests.
