@@ -13,7 +13,7 @@ from policies.nomad.batch import NomadBatch
 from policies.nomad.config import NomadConfig, preset
 from policies.nomad.diffusion import ActionNormalizer, EmaWeights, NomadDiffusion
 from policies.nomad.model import NomadPolicy, count_parameters
-from training.evaluate import successes, trajectory_cosine, waypoint_cosine
+from training.evaluate import constant_path_scores, successes, trajectory_cosine, waypoint_cosine
 from training.samples import (
     SceneFrames,
     build_anchors,
@@ -294,6 +294,26 @@ def test_success_needs_more_than_90_percent_of_waypoints_within_delta() -> None:
     pred[2, :] = torch.tensor([0.6, 0.8])  # every waypoint at distance exactly 1.0: within
     assert successes(pred, truth, delta=1.0, fraction=0.9).tolist() == [True, False, True]
     assert successes(pred, truth, delta=1.0, fraction=0.8).tolist() == [True, True, True]
+
+
+def test_a_constant_path_scores_the_cases_it_is_within_delta_of() -> None:
+    # four cases symmetric about ``base``, so their mean path is ``base`` exactly:
+    # two shifted by 0.5 at every waypoint, two with only waypoint 3 off by 1.5
+    base = torch.stack([torch.arange(1.0, 9.0), torch.zeros(8)], dim=1)
+    truth = base.repeat(4, 1, 1)
+    truth[0, :, 0] += 0.5
+    truth[1, :, 0] -= 0.5
+    truth[2, 3, 1] += 1.5
+    truth[3, 3, 1] -= 1.5
+    mean = truth.mean(dim=0)
+    assert torch.equal(mean, base)
+    mse = (2 * 8 * 0.5**2 + 2 * 1.5**2) / 16 / 4  # per-case mean over the 8 x 2 coordinates, then over the 4 cases
+    assert constant_path_scores(mean, truth, delta=2.0, fraction=0.9) == (100.0, pytest.approx(mse))
+    assert constant_path_scores(mean, truth, delta=1.0, fraction=0.9)[0] == 50.0  # 7 of 8 within is not > 90 %
+    assert constant_path_scores(mean, truth, delta=1.0, fraction=0.8)[0] == 100.0
+    assert constant_path_scores(mean, truth, delta=0.5, fraction=0.9)[0] == 50.0  # at exactly delta is within
+    assert constant_path_scores(mean, truth, delta=0.4, fraction=0.9)[0] == 0.0
+    assert constant_path_scores(mean, truth[:0], delta=2.0, fraction=0.9) == (None, None)
 
 
 def test_cosine_metrics() -> None:

@@ -68,6 +68,25 @@ def successes(pred: Tensor, truth: Tensor, delta: float, fraction: float) -> Ten
     return within.float().mean(dim=1) > fraction
 
 
+def constant_path_scores(path: Tensor, truth: Tensor, delta: float, fraction: float) -> tuple[float | None, float | None]:
+    """SR (%) and action MSE of predicting the one ``path`` (T, 2) for every case of ``truth`` (B, T, 2).
+
+    Why: an input-free predictor (a scene's mean training path, one path for
+    all scenes) sets the floor a learned policy's offline SR has to be read
+    against; at delta 2.0 the scene's mean path already scores most of what
+    the trained policies do. The criterion is :func:`successes` and the error
+    is ``gc_action_mse``'s, so the numbers compare one for one with
+    :func:`evaluate_cases` on the same cases (``benchmarks/offline_references.py``).
+    None for both when there is no case, as :class:`SceneMetrics` has it.
+    """
+    if len(truth) == 0:
+        return None, None
+    pred = path.to(truth.dtype).expand_as(truth)
+    sr = 100.0 * float(successes(pred, truth, delta, fraction).float().mean())
+    mse = float(((pred - truth) ** 2).mean(dim=(1, 2)).mean())
+    return sr, mse
+
+
 def waypoint_cosine(pred: Tensor, truth: Tensor) -> Tensor:
     """(B,) mean over waypoints of cos(pred_i, truth_i)."""
     return F.cosine_similarity(pred, truth, dim=-1, eps=1e-8).mean(dim=1)
