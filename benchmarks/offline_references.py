@@ -46,11 +46,10 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from evaluation.offline_references import REFERENCES, case_settings, compute_references, draw_run_cases, load_run_scenes  # noqa: E402
+
 if TYPE_CHECKING:
-    from pipeline.store import ArtifactStore
-    from policies.nomad.config import NomadConfig
     from training.run_dir import RunDir, RunSpec
-    from training.samples import SceneFrames
 
 
 @dataclass(frozen=True)
@@ -105,44 +104,6 @@ def preview_matches(run: RunDir, stage: int | None, scene: str, cases: np.ndarra
     return ok, len(rows)
 
 
-def decode_keys(store: ArtifactStore, spec: RunSpec, scene: str) -> list[str]:
-    """The run's decode entries of ``scene`` (its inputs also list embedding entries)."""
-    return [k for k in spec.inputs.get(scene, []) if store.get("decode", k) is not None]
-
-
-def case_settings(store: ArtifactStore, spec: RunSpec) -> dict[str, Any]:
-    """What the test cases and their labels depend on: two runs alike here evaluate the same cases."""
-    t = spec.train
-    return {
-        "scenes": tuple(spec.scenes),
-        "policy": spec.policy,
-        "eval": (t.get("eval_cases"), t.get("eval_seed"), t.get("success_fraction"), t.get("waypoint_spacing")),
-        "decode": {s: decode_keys(store, spec, s) for s in spec.scenes},
-    }
-
-
-def loss_weights(max_offset: np.ndarray, cfg: NomadConfig) -> np.ndarray:
-    """Per train anchor, the chance that a drawn goal offset supervises its action (see draw_train_samples)."""
-    lo, hi = cfg.min_action_distance + 1, cfg.max_action_distance - 1
-    k = np.arange(cfg.min_dist_cat, int(max_offset.max(initial=0)) + 1)
-    supervised = ((k >= lo) & (k <= hi) & (k != 0))[None, :] & (k[None, :] <= max_offset[:, None])
-    return supervised.sum(1) / (max_offset - cfg.min_dist_cat + 1)
-
-
-def reference_paths(scenes: dict[str, SceneFrames]) -> dict[str, dict[str, np.ndarray]]:
-    """Per scene, the constant (T, 2) paths of the three references."""
-    labels = {name: sc.anchors["train"].actions.astype(np.float64) for name, sc in scenes.items()}  # type: ignore[index]
-    pooled = np.concatenate(list(labels.values())).mean(0)
-    out = {}
-    for name, a in labels.items():
-        t = a.shape[1]
-        steps = np.linalg.norm(np.diff(np.concatenate([np.zeros_like(a[:, :1]), a], axis=1), axis=1), axis=-1)
-        speed = float(steps.mean())
-        straight = np.stack([speed * np.arange(1, t + 1), np.zeros(t)], axis=1)
-        out[name] = {"scene": a.mean(0), "all": pooled, "straight": straight}
-    return out
-
-
 def fmt(v: float | None, spec: str = "5.1f") -> str:
     return "    -" if v is None else format(v, spec)
 
@@ -160,17 +121,14 @@ def main(argv: Sequence[str] | None = None) -> None:
     from pipeline.store import open_store
     from policies.nomad.config import NomadConfig
     from training.config import TrainConfig
-    from training.data import SceneInputs, load_scene
-    from training.evaluate import constant_path_scores
-    from training.samples import draw_test_cases
 
     torch.set_num_threads(1)
     opened = [open_run(p) for p in args.runs]
     spec = opened[0][1]
     store = open_store(StoreSettings(), Path.cwd(), str(args.runs[0].resolve().parent.parent))
-    want = case_settings(store, spec)
+    want = case_settings(spec, store)
     for run, other in opened[1:]:
-        if case_settings(store, other) != want:
+        if case_settings(other, store) != want:
             sys.exit(f"{run.path}: its scenes, policy config, eval settings or decode entries differ from {opened[0][0].path.name}'s: "
                      "it evaluates other cases; give it on its own")
     summaries = [read_run(run, s) for run, s in opened]
@@ -179,12 +137,9 @@ def main(argv: Sequence[str] | None = None) -> None:
     deltas = [float(d) for d in args.delta.split(",")] if args.delta else [tc.success_delta]
     shown = args.scenes.split(",") if args.scenes else list(spec.scenes)
 
-    scenes: dict[str, SceneFrames] = {}
-    for index, name in enumerate(spec.scenes):  # all of them: the pooled mean path needs every scene's labels
-        frames = [e for e in (store.get("decode", k) for k in spec.inputs[name]) if e is not None]
-        scenes[name], _ = load_scene(SceneInputs(name, frames), index, cfg, tc.waypoint_spacing)
-    paths = reference_paths(scenes)
-    refs = ["scene", "all", "straight"]
+    scenes = load_run_scenes(store, spec)
+    refs_out = compute_references(store, spec, opened[0][0].path.name, deltas, scenes=scenes)
+    refs = list(REFERENCES)
 
     print(f"cases: draw_test_cases(eval_cases={tc.eval_cases}, eval_seed={tc.eval_seed}), success when > {tc.success_fraction:.0%} "
           f"of {cfg.len_traj_pred} waypoints within delta (spacings)")
@@ -196,26 +151,17 @@ def main(argv: Sequence[str] | None = None) -> None:
     print(head)
     notes = []
     for name in shown:
-        sc = scenes[name]
-        cases = draw_test_cases(sc, cfg, tc.eval_cases, tc.eval_seed)
-        truth = torch.from_numpy(sc.anchors["test"].actions[cases["anchor"]])  # type: ignore[index]  # = BatchAssembler's labels
-        line = f"{name:5} {len(cases):5d} "
-        cells, mses = [], {}
-        for d in deltas:
-            for r in refs:
-                sr, mses[r] = constant_path_scores(torch.from_numpy(paths[name][r]), truth, d, tc.success_fraction)
-                cells.append(f"{fmt(sr):>14}")
-        line += " ".join(cells) + " " + " ".join(f"{fmt(mses[r], '.3f'):>13}" for r in refs)
+        sr = refs_out.scene(name)
+        line = f"{name:5} {sr.n_cases:5d} "
+        cells = [f"{fmt(sr.scores[d][r].sr):>14}" for d in deltas for r in refs]
+        line += " ".join(cells) + " " + " ".join(f"{fmt(sr.scores[deltas[-1]][r].mse, '.3f'):>13}" for r in refs)
         line += "".join(f" | {fmt(s.sr.get(name)):>12} {fmt(s.mse.get(name), '.3f'):>6}" for s in summaries)
         print(line, flush=True)
-        ok, stored = preview_matches(opened[0][0], summaries[0].stage, name, cases, truth.numpy())
-        train = sc.anchors["train"]  # type: ignore[index]
-        w = loss_weights(train.max_offset, cfg)
-        weighted = (train.actions.astype(np.float64) * w[:, None, None]).sum(0) / w.sum()
-        end = paths[name]["scene"][-1]
-        notes.append(f"{name}: loss-weighted mean path is {np.linalg.norm(weighted - paths[name]['scene'], axis=1).max():.3f} spacings "
-                     f"from the scene mean at most; spacing {sc.spacing:.3f} m, mean step {paths[name]['straight'][0, 0]:.3f}, "
-                     f"scene mean path ends {np.degrees(np.arctan2(end[1], end[0])):+.0f} deg from straight ahead; "
+        cases, truth = draw_run_cases(scenes[name], spec)
+        ok, stored = preview_matches(opened[0][0], summaries[0].stage, name, cases, truth)
+        notes.append(f"{name}: loss-weighted mean path is {sr.weighted_gap:.3f} spacings "
+                     f"from the scene mean at most; spacing {sr.spacing:.3f} m, mean step {sr.paths['straight'][0][0]:.3f}, "
+                     f"scene mean path ends {sr.end_heading_deg:+.0f} deg from straight ahead; "
                      f"{ok} of the {stored} cases {opened[0][0].path.name} previews match these")
     print("\n".join(notes))
 

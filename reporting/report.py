@@ -26,6 +26,7 @@ from reporting.document import Bullets, Code, Details, Document, Figure, Heading
 from reporting.paper import PAPER_METHODS, PAPER_TABLE_I, PAPER_TABLE_I_COLUMNS, PAPER_TABLE_II, TABLE_I_SOURCE, TABLE_II_SOURCE
 from reporting.provenance import caller_value, machine, now_utc, package_versions, run_config
 from reporting.occupancy import occupancy
+from reporting.offline_floor import floor_blocks, offline_references
 from reporting.render import render_html, render_markdown, write_atomic
 from reporting.style import DEFAULT_FIGURE_FORMATS, FIGURE_FORMATS
 from reporting.statistics import BOOTSTRAP_SEED, EQUIVALENCE_MARGIN, LEVEL, MIN_PAIRS, RESAMPLES, binomial_std
@@ -450,6 +451,7 @@ def write_report(
         noise = ", ".join(f"{binomial_std(n):.1f} points with {n} test cases" for n in n_cases)
         doc.add(Paragraph(f"Sampling noise for scale: one scene's SR has a binomial std of up to {noise} per scene (at SR 50 %)."))
     doc.add(*_table_one_blocks(study, t1))
+    doc.add(*floor_blocks(study, offline_references(study, out_dir, store)))
     doc.add(*_forgetting_blocks(study, tf, rel))
     doc.add(*_occupancy_blocks(study))
     t2, no_online = table_two(study)

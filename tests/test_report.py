@@ -599,3 +599,68 @@ def test_help_imports_neither_matplotlib_nor_torch(tmp_path: Path) -> None:
         proc = subprocess.run([sys.executable, "-c", probe, *args], cwd=tmp_path, env=cli_env(), capture_output=True, text=True)
         assert "HEAVY []" in proc.stderr, proc.stderr
     assert "report" in proc.stdout or "report" in run_cli(["--help"], tmp_path).stdout
+
+
+def _seed_floor_cache(study: dict[str, Any], out: Path, scene_sr: dict[str, float], pooled_sr: dict[str, float]) -> None:
+    """Known references for the study's joint seed-0 run, written as the report's cache (so nothing is computed)."""
+    from evaluation.offline_references import OfflineReferences, ReferenceScore, SceneReferences, fingerprint
+    from reporting.collect import load_run
+
+    run = load_run(study["runs"]["joint", 0])
+    scores = lambda s: {2.0: {"scene": ReferenceScore(scene_sr[s], 0.5), "all": ReferenceScore(pooled_sr[s], 2.0), "straight": ReferenceScore(1.0, 3.0)}}  # noqa: E731
+    refs = OfflineReferences(run.run_id, fingerprint(run.spec), 2.0, 0.9, 96, 0, [SceneReferences(s, 96, scores(s)) for s in SCENES])
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "offline_references.json").write_text(json.dumps(refs.to_json()))
+
+
+def _floor_section(study: dict[str, Any], out: Path) -> tuple[str, list[list[str]]]:
+    from reporting.collect import load_study
+    from reporting.document import Document
+    from reporting.offline_floor import floor_blocks, offline_references
+    from reporting.render import render_markdown
+
+    runs = load_study([study["runs"][m, s] for m in METHODS for s in SEEDS])
+    refs = offline_references(runs, out, None)
+    assert not isinstance(refs, str), refs  # read from the cache, not computed
+    text = render_markdown(Document("t", floor_blocks(runs, refs)))
+    return text, _table_rows(text, "## Offline floor: input-free paths")
+
+
+def test_offline_floor_cleared(study: dict[str, Any], tmp_path: Path) -> None:
+    _seed_floor_cache(study, tmp_path, {"A": 50.0, "B": 55.0, "C": 50.0}, {"A": 10.0, "B": 20.0, "C": 30.0})
+    text, rows = _floor_section(study, tmp_path)
+    assert rows[0] == ["Scene", "Cases", "Scene mean path", "Pooled mean path", "`joint` final SR"]
+    # joint's final SR per scene, mean over its seeds: seed 0 57/60/63, seed 1 adds 3
+    assert rows[1:] == [["A", "96", "50.0", "10.0", "58.5"], ["B", "96", "55.0", "20.0", "61.5"], ["C", "96", "50.0", "30.0", "64.5"], ["mean", "", "51.7", "20.0", "61.5"]]
+    # spread: stdev of the seeds' scene means 60 and 63
+    assert "gets 51.7 % on average over the 3 scenes, the pooled mean path 20.0 %" in text
+    assert "final SR is 61.5 % (+9.8 points; spread 2.1, sample std over 2 seeds)" in text
+    assert "clears the floor by more than its spread" in text and "does not clear" not in text
+
+
+def test_offline_floor_not_cleared_and_cache_kept(study: dict[str, Any], tmp_path: Path) -> None:
+    _seed_floor_cache(study, tmp_path, {"A": 60.0, "B": 62.0, "C": 62.0}, {"A": 0.0, "B": 1.0, "C": 2.0})
+    text, rows = _floor_section(study, tmp_path)
+    assert rows[-1] == ["mean", "", "61.3", "1.0", "61.5"]
+    assert "final SR is 61.5 % (+0.2 points; spread 2.1" in text
+    assert "does not clear the floor by more than its spread, and no run's final SR clears it" in text
+    assert "measures little beyond each scene's average motion" in text
+    cached = json.loads((tmp_path / "offline_references.json").read_text())
+    assert cached["scenes"][0]["scores"]["2"]["scene"]["sr"] == 60.0
+
+
+def test_offline_floor_stale_cache_and_missing_store_give_a_note(study: dict[str, Any], tmp_path: Path) -> None:
+    # the fixture's runs read decode keys the store does not hold: the report says why, it does not fail
+    assert "## Offline floor: input-free paths" in study["text"]
+    note = study["text"].split("## Offline floor: input-free paths", 1)[1].split("##", 1)[0]
+    assert "offline floor not computed: LookupError: scene A" in note
+    assert study["text"].index("## Offline floor") > study["text"].index("## Table I analog")
+    from reporting.collect import load_study
+    from reporting.offline_floor import offline_references
+
+    _seed_floor_cache(study, tmp_path, {s: 1.0 for s in SCENES}, {s: 1.0 for s in SCENES})
+    cache = tmp_path / "offline_references.json"
+    d = json.loads(cache.read_text())
+    cache.write_text(json.dumps({**d, "fingerprint": "0" * 16}))  # the runs changed: computed again (and fails here)
+    refs = offline_references(load_study([study["runs"]["joint", 0]]), tmp_path, study["store"])
+    assert isinstance(refs, str) and refs.startswith("LookupError")
