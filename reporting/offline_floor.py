@@ -46,14 +46,14 @@ def reference_run(study: Study) -> RunRecord | None:
 
 
 def _open_run_store(run: RunRecord) -> ArtifactStore:
-    """The store a run directory lies in (``<store>/runs/<run>``), as ``benchmarks/offline_references.py`` takes it."""
-    from pipeline.config import StoreSettings
-    from pipeline.store import open_store
+    """The store the run directory was written into."""
+    from pipeline.store import store_holding
+    from training.run_dir import RUNS_DIR
 
-    root = run.path.resolve().parent.parent
-    if run.path.resolve().parent.name != "runs":
-        raise LookupError(f"{run.path} does not lie in <store>/runs/ and no artifact store was given")
-    return open_store(StoreSettings(), Path.cwd(), str(root))
+    store = store_holding(run.path, RUNS_DIR)
+    if store is None:
+        raise LookupError(f"{run.path} lies in no artifact store's runs area and no store was given")
+    return store
 
 
 def offline_references(study: Study, out_dir: Path, store: ArtifactStore | None) -> OfflineReferences | str:
