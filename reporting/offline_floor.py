@@ -147,7 +147,10 @@ def floor_blocks(study: Study, refs: OfflineReferences | str) -> list[Any]:
     blocks: list[Any] = [Heading("Offline floor: input-free paths")]
     if isinstance(refs, str):
         return [*blocks, Paragraph(f"offline floor not computed: {refs}")]
-    scenes = [s.scene for s in refs.scenes]
+    # floor and runs are averaged over the same scenes: those with test cases (a scene without any has no SR)
+    scenes = [s.scene for s in refs.scenes if s.sr("scene", refs.delta) is not None]
+    if not scenes:
+        return [*blocks, Paragraph("offline floor not computed: no scene of the reference run has test cases")]
     n_cases = max((s.n_cases for s in refs.scenes), default=0)
     d = refs.delta
     finals = [f for g in study.groups if (f := group_final(g, scenes, n_cases)) is not None]
@@ -159,7 +162,7 @@ def floor_blocks(study: Study, refs: OfflineReferences | str) -> list[Any]:
         rows.append([s.scene, str(s.n_cases), fmt(s.sr("scene", d)), fmt(s.sr("all", d)), fmt(ref_group.per_scene.get(s.scene) if ref_group else None)])
     scene_srs = [v for s in refs.scenes if (v := s.sr("scene", d)) is not None]
     pooled_srs = [v for s in refs.scenes if (v := s.sr("all", d)) is not None]
-    floor = statistics.fmean(scene_srs) if scene_srs else float("nan")
+    floor = statistics.fmean(scene_srs)
     pooled = statistics.fmean(pooled_srs) if pooled_srs else float("nan")
     rows.append(["mean", "", fmt(floor), fmt(pooled), fmt(ref_group.mean if ref_group else None)])
     explain = Paragraph(
