@@ -17,7 +17,11 @@ labels around their mean (the error of a policy that always predicts the
 mean path). It also prints how much the condition vector varies across
 cases relative to its mean (``cond spread``): near zero means the encoder
 collapsed to a constant and the policy drives the scene's mean path whatever
-its goal. The store is the run directory's grandparent; nothing is written.
+its goal. Whether training did that is the last line per scene: the spread
+of the image encoders' features across the cases (std over cases / RMS,
+current view and goal pair) for the trained weights and for a fresh
+initialisation of the same config (seed 0). The store is the run directory's
+grandparent; nothing is written.
 """
 
 from __future__ import annotations
@@ -25,6 +29,7 @@ from __future__ import annotations
 import argparse
 import sys
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -44,11 +49,14 @@ def main() -> None:
     from pipeline.config import StoreSettings
     from pipeline.store import open_store
     from training.data import BatchAssembler, SceneInputs, load_scene
+    from policies.nomad.model import NomadPolicy
     from training.samples import draw_test_cases
 
     torch.set_num_threads(1)
     loaded = load_run_model(args.run, args.stage)
     model, cfg, diffusion, spec = loaded.model.eval(), loaded.cfg, loaded.diffusion, loaded.spec
+    torch.manual_seed(0)
+    fresh = NomadPolicy(cfg).eval()
     store = open_store(StoreSettings(), Path.cwd(), str(args.run.resolve().parent.parent))
     spacing = dict(spec.train.get("waypoint_spacing") or {})
     scenes = args.scenes.split(",") if args.scenes else list(spec.scenes)
@@ -89,6 +97,23 @@ def main() -> None:
                 f"label spread {label_spread:.3f}",
                 flush=True,
             )
+        print(f"  encoder features' spread across cases, trained vs fresh init: {_feature_spreads(model, b)} vs {_feature_spreads(fresh, b)}")
+
+
+def _relative_spread(x: Any) -> float:
+    """Mean over features of their std across rows, over the RMS of all values."""
+    x = x.reshape(len(x), -1)
+    return float(x.std(0).mean() / x.pow(2).mean().sqrt())
+
+
+def _feature_spreads(model: Any, b: Any) -> str:
+    import torch
+
+    enc = model.vision_encoder
+    with torch.no_grad():
+        obs = _relative_spread(enc.obs_encoder(b.obs[:, -1]))
+        goal = _relative_spread(enc.goal_encoder(torch.cat([b.obs[:, -1], b.goal], dim=1)))
+    return f"view {100 * obs:.1f} %, goal {100 * goal:.1f} %"
 
 
 if __name__ == "__main__":

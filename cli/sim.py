@@ -10,7 +10,7 @@ from __future__ import annotations
 import time
 from pathlib import Path
 from collections.abc import Callable
-from typing import TYPE_CHECKING, Annotated, Optional
+from typing import TYPE_CHECKING, Annotated, Any, Optional
 
 import typer
 
@@ -52,6 +52,7 @@ def generate(
     trajectories: Annotated[Optional[int], typer.Option("--trajectories", "-t", help="Trajectories (stop-to-stop legs) per scene (default 14).")] = None,
     recordings: Annotated[Optional[int], typer.Option("--recordings", "-r", help="MCAP files per scene (default 2).")] = None,
     workers: Annotated[int, typer.Option("--workers", "-j", help="Parallel processes (0: one per core).")] = 0,
+    detour: Annotated[float, typer.Option("--detour", help="Largest sideways excursion off the route, in m, each followed by a return onto it (off-route states with corrective labels; 0: none).")] = 0.0,
 ) -> None:
     """Simulate the scenes and write their recordings; files already up to date are kept."""
     from pipeline.errors import ConfigError
@@ -62,7 +63,7 @@ def generate(
     if seed < 0:
         raise ConfigError(f"--seed must be >= 0, got {seed}")
     base = SimConfig()
-    kwargs: dict[str, int] = {"workers": workers}
+    kwargs: dict[str, Any] = {"workers": workers, "detour_m": detour}
     if trajectories is not None:
         if trajectories < 1:
             raise ConfigError(f"--trajectories must be >= 1, got {trajectories}")

@@ -46,6 +46,10 @@ class SimConfig:
     #: truth and the recordings' metadata (so the offline captioner states them); "flat": the same
     #: worlds and images, no containment relations (the control).
     scene_structure: str = "hierarchical"
+    #: Largest sideways excursion off the planned route, in metres (0: none). Every 4-8 m the
+    #: robot swerves 0.5-1 x this far off its route and returns to it over 3 m, so the
+    #: recordings hold off-route states whose recorded future leads back (DART-style).
+    detour_m: float = 0.0
     #: Parallel processes (0: one per CPU core, at most one per recording).
     workers: int = 0
 
@@ -76,6 +80,8 @@ class SimConfig:
             problems.append("odometry noise must be >= 0")
         if self.scene_structure not in SCENE_STRUCTURES:
             problems.append(f"scene_structure {self.scene_structure!r}: use one of {', '.join(SCENE_STRUCTURES)}")
+        if not 0 <= self.detour_m <= 2.0:
+            problems.append(f"detour_m {self.detour_m} outside 0..2 m")
         if self.workers < 0:
             problems.append("workers must be >= 0")
         if not isinstance(self.yaw_offsets, bool):
@@ -89,9 +95,15 @@ class SimConfig:
         return base + (1 if recording < extra else 0)
 
     def content_dict(self) -> dict[str, Any]:
-        """Every field that changes file content (all but ``workers``)."""
+        """Every field that changes file content (all but ``workers``); ``detour_m`` only when set.
+
+        Recordings made before detours existed keep their generation keys (and so
+        stay up to date), since a detour of 0 changes nothing in them.
+        """
         d = asdict(self)
         d.pop("workers")
+        if not d["detour_m"]:
+            d.pop("detour_m")
         return d
 
     @classmethod

@@ -187,6 +187,8 @@ def _metadata(scene: str, index: int, seed: int, config: SimConfig, key: str, ex
         "frame_base": FRAME_BASE,
         "frame_camera": FRAME_CAMERA,
     }
+    if config.detour_m:
+        md["detour_m"] = repr(config.detour_m)
     md.update(extra)
     return md
 
@@ -204,6 +206,7 @@ def _generate_one(out_dir: str, scene: str, index: int, seed: int, config: SimCo
         odom_noise_xy_per_m=config.odom_noise_xy_per_m,
         odom_noise_yaw_per_m=config.odom_noise_yaw_per_m,
         odom_yaw_offset_rad=math.radians(platform_of(scene, config.yaw_offsets).odom_yaw_offset_deg),
+        detour_m=config.detour_m,
     )
     timeline = drive_recording(world, scene_rng(seed, scene, _STREAM_TRAJECTORY, index), motion)
     rec = RecorderConfig(

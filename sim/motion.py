@@ -19,7 +19,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from sim.planner import OccupancyGrid, PlannerConfig, geodesic_tree, plan_path
+from sim.planner import OccupancyGrid, PlannerConfig, draw_detours, geodesic_tree, plan_path
 from sim.themes import Platform
 from sim.world import World
 
@@ -42,6 +42,8 @@ class MotionConfig:
     odom_noise_yaw_per_m: float = 0.0
     #: constant yaw of the odometry frame relative to the driving direction (radians)
     odom_yaw_offset_rad: float = 0.0
+    #: largest sideways excursion off the planned route (m; 0 = none): see sim.planner.draw_detours
+    detour_m: float = 0.0
 
     def __post_init__(self) -> None:
         if self.stop_s < 1.5:
@@ -50,6 +52,8 @@ class MotionConfig:
             raise ValueError(f"leg duration range ({self.leg_min_s}, {self.leg_max_s}) is empty")
         if self.legs < 1:
             raise ValueError("legs must be >= 1")
+        if self.detour_m < 0:
+            raise ValueError(f"detour_m {self.detour_m} < 0")
 
 
 @dataclass
@@ -244,7 +248,8 @@ def drive_recording(world: World, rng: np.random.Generator, config: MotionConfig
         for _try in range(12):
             goal = int(cands[int(rng.integers(cands.size))])
             phase = float(rng.uniform(0, 2 * np.pi))
-            path = plan_path(grid, parent, goal, pl.smoothing_m, pl.weave_amplitude_m, pl.weave_period_m, phase, (x, y))
+            detours = draw_detours(rng, config.detour_m, hi_m * 1.5)  # the longest path a leg may take; the leg keeps those that fit
+            path = plan_path(grid, parent, goal, pl.smoothing_m, pl.weave_amplitude_m, pl.weave_period_m, phase, (x, y), detours)
             if path is None:
                 continue
             t, v, heading = velocity_profile(path.xy, pl)

@@ -249,14 +249,77 @@ def add_weave(dense: np.ndarray, amplitude: float, period: float, phase: float) 
     """Superimpose a side-to-side sway, zero at both ends."""
     if amplitude <= 0 or len(dense) < 5:
         return dense
-    d = np.gradient(dense, axis=0)
-    nrm = np.stack([-d[:, 1], d[:, 0]], axis=1)
-    nrm /= np.maximum(np.hypot(nrm[:, 0], nrm[:, 1]), 1e-12)[:, None]
-    s = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(dense, axis=0).T))])
+    nrm = _left_normals(dense)
+    s = _arc_length(dense)
     total = max(float(s[-1]), 1e-9)
     taper = np.sin(np.pi * np.clip(s / total, 0, 1)) ** 2
     off = amplitude * taper * np.sin(2 * np.pi * s / period + phase)
     return dense + nrm * off[:, None]
+
+
+#: A detour's shape along the route (metres of arc length): a quick swerve off the route, then a
+#: slower return onto it; events start at least this far from either end of the leg.
+DETOUR_SWERVE_M = 0.6
+DETOUR_RETURN_M = 3.0
+DETOUR_MARGIN_M = 1.0
+
+
+@dataclass(frozen=True)
+class Detour:
+    """One excursion off the planned route: ``start_m`` along it, ``offset_m`` to the left (< 0: right)."""
+
+    start_m: float
+    offset_m: float
+
+
+def draw_detours(rng: np.random.Generator, max_offset_m: float, length_m: float, every_m: tuple[float, float] = (4.0, 8.0)) -> list[Detour]:
+    """Detours for a route of ``length_m``: the first 1-2.5 m in, then one every ``every_m`` metres (uniform), offsets of 0.5-1 x ``max_offset_m``, either side.
+
+    The recorded future of a state inside a detour's return leads back onto the
+    route: off-route states with corrective labels, as DART (Laskey et al.
+    2017) collects them by perturbing the expert. No draws when
+    ``max_offset_m`` is 0, so recordings without detours stay as they were.
+    """
+    if max_offset_m <= 0:
+        return []
+    out: list[Detour] = []
+    s = DETOUR_MARGIN_M + float(rng.uniform(0.0, 1.5))  # early, so that a short leg holds one too
+    while s + DETOUR_SWERVE_M + DETOUR_RETURN_M + DETOUR_MARGIN_M <= length_m:
+        side = 1.0 if rng.random() < 0.5 else -1.0
+        out.append(Detour(s, side * max_offset_m * float(rng.uniform(0.5, 1.0))))
+        s += DETOUR_SWERVE_M + DETOUR_RETURN_M + float(rng.uniform(*every_m))
+    return out
+
+
+def detour_offsets(s: np.ndarray, detours: list[Detour]) -> np.ndarray:
+    """Lateral offset (m, left > 0) at arc lengths ``s``: per detour a half-cosine up over the swerve, down over the return."""
+    off = np.zeros_like(s)
+    for d in detours:
+        u = s - d.start_m
+        up = (u >= 0) & (u < DETOUR_SWERVE_M)
+        down = (u >= DETOUR_SWERVE_M) & (u < DETOUR_SWERVE_M + DETOUR_RETURN_M)
+        off[up] += d.offset_m * 0.5 * (1 - np.cos(np.pi * u[up] / DETOUR_SWERVE_M))
+        off[down] += d.offset_m * 0.5 * (1 + np.cos(np.pi * (u[down] - DETOUR_SWERVE_M) / DETOUR_RETURN_M))
+    return off
+
+
+def _arc_length(dense: np.ndarray) -> np.ndarray:
+    return np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(dense, axis=0).T))])
+
+
+def _left_normals(dense: np.ndarray) -> np.ndarray:
+    d = np.gradient(dense, axis=0)
+    nrm = np.stack([-d[:, 1], d[:, 0]], axis=1)
+    return nrm / np.maximum(np.hypot(nrm[:, 0], nrm[:, 1]), 1e-12)[:, None]
+
+
+def add_detours(dense: np.ndarray, detours: list[Detour], scale: float = 1.0) -> np.ndarray:
+    """The path moved sideways by :func:`detour_offsets` (times ``scale``); detours that would not end ``DETOUR_MARGIN_M`` before the path's end are left out."""
+    if not detours or scale <= 0 or len(dense) < 5:
+        return dense
+    s = _arc_length(dense)
+    fit = [d for d in detours if d.start_m + DETOUR_SWERVE_M + DETOUR_RETURN_M + DETOUR_MARGIN_M <= s[-1]]
+    return dense + _left_normals(dense) * (scale * detour_offsets(s, fit))[:, None]
 
 
 @dataclass
@@ -267,6 +330,7 @@ class PlannedPath:
     grid_length: float
     sigma_m: float
     weave_m: float
+    detour_scale: float = 0.0  # the share of the drawn detours' offsets the path kept (1: all, 0: none)
 
 
 def plan_path(
@@ -278,11 +342,14 @@ def plan_path(
     weave_period: float = 6.0,
     phase: float = 0.0,
     start_xy: tuple[float, float] | None = None,
+    detours: list[Detour] | None = None,
 ) -> PlannedPath | None:
-    """Path from the tree's root to ``goal``: shortcut, smoothed, woven, checked.
+    """Path from the tree's root to ``goal``: shortcut, smoothed, woven, detoured, checked.
 
-    Returns None when even the least-smoothed version fails the exact check
-    (the caller then picks another goal).
+    Where a version scrapes something, the detours shrink (to half, then none)
+    before the weave and the smoothing do. Returns None when even the
+    least-smoothed version fails the exact check (the caller then picks
+    another goal).
     """
     cfg = grid.cfg
     world = grid.world
@@ -297,8 +364,9 @@ def plan_path(
     for sigma in (smoothing_m, smoothing_m * 0.5, smoothing_m * 0.25, 0.1):
         sm = gaussian_smooth(dense, sigma, cfg.path_ds_m)
         for amp in ((weave_amplitude, weave_amplitude * 0.5, 0.0) if weave_amplitude > 0 else (0.0,)):
-            cand = add_weave(sm, amp, weave_period, phase)
-            cand = resample(cand, cfg.path_ds_m)
-            if world.clearance(cand[:, 0], cand[:, 1]).min() >= need:
-                return PlannedPath(xy=cand, grid_length=length, sigma_m=sigma, weave_m=amp)
+            woven = add_weave(sm, amp, weave_period, phase)
+            for scale in (1.0, 0.5, 0.0) if detours else (0.0,):
+                cand = resample(add_detours(woven, detours or [], scale), cfg.path_ds_m)
+                if world.clearance(cand[:, 0], cand[:, 1]).min() >= need:
+                    return PlannedPath(xy=cand, grid_length=length, sigma_m=sigma, weave_m=amp, detour_scale=scale)
     return None

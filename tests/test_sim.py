@@ -451,9 +451,49 @@ def test_cli_generate_and_clean_errors(tmp_path: Path) -> None:
     assert "wrote" in ok.output and (tmp_path / "E" / "rec_00.mcap").is_file()
     again = runner.invoke(sim_app, ["generate", "--out", str(tmp_path), "--scenes", "E", "--trajectories", "1", "--seed", "2"])
     assert again.exit_code == 0 and "up to date" in again.output
+    far = runner.invoke(sim_app, ["generate", "--out", str(tmp_path), "--scenes", "E", "--detour", "5"])
+    assert isinstance(far.exception, ConfigError) and "detour_m 5.0 outside 0..2 m" in str(far.exception)
 
 
 def test_import_sim_is_light() -> None:
     code = "import sys, sim; import sim.world, sim.render, sim.layout; assert 'torch' not in sys.modules; assert 'mcap' not in sys.modules; print('ok')"
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=Path(__file__).resolve().parents[1])
     assert out.returncode == 0, out.stderr
+
+
+def test_detours_swerve_off_the_route_and_return_onto_it() -> None:
+    from sim.planner import DETOUR_RETURN_M, DETOUR_SWERVE_M, Detour, detour_offsets, draw_detours
+
+    d = Detour(start_m=2.0, offset_m=-0.4)
+    s = np.array([0.0, 2.0, 2.0 + DETOUR_SWERVE_M / 2, 2.0 + DETOUR_SWERVE_M, 2.0 + DETOUR_SWERVE_M + DETOUR_RETURN_M / 2, 2.0 + DETOUR_SWERVE_M + DETOUR_RETURN_M, 20.0])
+    # half-cosines: halfway up after half the swerve, fully off at its end, halfway back after half the return
+    np.testing.assert_allclose(detour_offsets(s, [d]), [0.0, 0.0, -0.2, -0.4, -0.2, 0.0, 0.0], atol=1e-12)
+    ret = np.linspace(2.0 + DETOUR_SWERVE_M, 2.0 + DETOUR_SWERVE_M + DETOUR_RETURN_M, 50)
+    assert np.all(np.diff(np.abs(detour_offsets(ret, [d]))) < 0)  # the return only ever closes on the route
+    drawn = draw_detours(np.random.default_rng(0), 0.6, 40.0)
+    assert drawn and all(0.3 <= abs(x.offset_m) <= 0.6 for x in drawn)
+    assert {np.sign(x.offset_m) for x in draw_detours(np.random.default_rng(1), 0.6, 400.0)} == {-1.0, 1.0}
+    assert draw_detours(np.random.default_rng(0), 0.0, 40.0) == []
+
+
+def test_detoured_legs_leave_the_route_stay_collision_free_and_only_a_set_detour_changes_the_key() -> None:
+    from sim.generate import generation_key, generation_params
+
+    for scene in ("A", "B"):
+        world = build_world(scene, 0)
+        plain = drive_recording(world, scene_rng(0, scene, 2, 0), MotionConfig(legs=2))
+        detoured = drive_recording(world, scene_rng(0, scene, 2, 0), MotionConfig(legs=2, detour_m=0.6))
+        s = detoured.sample(np.arange(0.0, detoured.duration, 0.05))
+        assert world.clearance(s["x"], s["y"]).min() >= world.robot_radius, scene
+        # the same first goal, reached by another path: somewhere off the plain route by more than its weave
+        leg0, leg0_plain = detoured.legs[0], plain.legs[0]
+        np.testing.assert_allclose(leg0.xy[-1], leg0_plain.xy[-1], atol=1e-9)
+        gap = np.min(np.hypot(leg0.xy[:, None, 0] - leg0_plain.xy[None, :, 0], leg0.xy[:, None, 1] - leg0_plain.xy[None, :, 1]), axis=1)
+        assert gap.max() > 0.2, (scene, gap.max())
+    # recordings made before detours existed keep their keys; a set detour is new content
+    assert "detour_m" not in SimConfig().content_dict()
+    base = generation_key(generation_params("B", 0, 0, SimConfig()))
+    assert generation_key(generation_params("B", 0, 0, SimConfig(detour_m=0.0))) == base
+    assert generation_key(generation_params("B", 0, 0, SimConfig(detour_m=0.6))) != base
+    with pytest.raises(ConfigError, match="detour_m"):
+        SimConfig(detour_m=3.0)
