@@ -12,6 +12,12 @@ Prints three things:
    process's CPU time (``--clock cpu``, the default: one thread, so other
    processes on the machine inflate it far less than wall time) or by wall
    time (``--clock wall``); the trainer's own timer reads the same clock.
+   A second figure needs no second loop: within each trainer run, the time
+   spent outside the bare loop's calls (the model's loss, backward,
+   ``zero_grad`` and the AdamW step, timed where the trainer makes them) over
+   the time inside them. Both shares come from the same seconds, so a
+   machine that runs slower for a while slows them alike; on a shared VM the
+   two-loop figure's rounds scatter by tens of percent, this one's far less.
 2. **Memory cost per step**: insertion of the current batch into the cluster
    memory (hyp settings, real ``project`` embeddings; its centre refresh
    apart) and the replay draw, per step (median over five passes), against
@@ -31,6 +37,7 @@ import os
 import statistics
 import sys
 import time
+import types
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
@@ -97,16 +104,35 @@ def bench_overhead(runner, scene: str, rounds: int, steps: int, clock=time.perf_
             rd.checkpoints.mkdir(parents=True)
             mcfg = ContinualConfig()
             tr = SequentialTrainer(spec, rd, inputs, cfg, TrainConfig(epochs_per_scene=epochs, checkpoint_every_epochs=0, eval_cases=1), mcfg, make_method("none", mcfg, 0))
-            real_clock = time.perf_counter
+            # the bare loop's work inside the trainer, timed where it happens: loss, backward, zero_grad, AdamW step
+            core = [0.0]
+
+            def timed(f):
+                def call(*a, **k):
+                    t0 = clock()
+                    try:
+                        return f(*a, **k)
+                    finally:
+                        core[0] += clock() - t0
+                return call
+
+            tr.diffusion.loss = timed(tr.diffusion.loss)
+            for name in ("step", "zero_grad"):  # bound methods still: the LR scheduler wraps step through __func__
+                setattr(tr.optimizer, name, types.MethodType(timed(getattr(type(tr.optimizer), name)), tr.optimizer))
+            real_clock, real_backward = time.perf_counter, torch.Tensor.backward
             time.perf_counter = clock  # the trainer's stage timer reads the bare loop's clock
+            torch.Tensor.backward = timed(real_backward)
             try:
                 row = tr.run()[0]
             finally:
-                time.perf_counter = real_clock
+                time.perf_counter, torch.Tensor.backward = real_clock, real_backward
             # the whole training loop of the stage: epoch set-up, steps, hooks (no eval, no checkpoint write)
+            within.append(row["stage_seconds"] / core[0] - 1)
             return row["stage_steps"] / row["stage_seconds"]
 
+    within: list[float] = []  # per trainer run: its time outside the bare loop's calls, over the time inside them
     bare(), pipeline()  # warm-up, not counted: the first loop of a process runs slow (allocator, caches)
+    within.clear()
     bare_rates, pipe_rates, overheads = [], [], []
     for r in range(rounds):
         # ABBA order: a load change during a round weighs on both loops alike over two rounds
@@ -124,6 +150,10 @@ def bench_overhead(runner, scene: str, rounds: int, steps: int, clock=time.perf_
     print(f"cpu preset, batch {b}, 1 thread: bare loop {bm:.2f} steps/s, trainer loop {pm:.2f} steps/s, "
           f"overhead median over {rounds} rounds {100 * statistics.median(overheads):.1f}% "
           f"(quartiles {100 * q1:.1f}-{100 * q3:.1f}%, range {100 * min(overheads):.1f}-{100 * max(overheads):.1f}%)")
+    w1, wm, w3 = statistics.quantiles(within, n=4) if len(within) > 1 else (within[0],) * 3
+    print(f"  within the trainer's runs (its time outside loss, backward, zero_grad and AdamW step, over the time inside them; "
+          f"both in the same seconds, so machine load cancels): median {100 * statistics.median(within):.1f}% "
+          f"(quartiles {100 * w1:.1f}-{100 * w3:.1f}%, range {100 * min(within):.1f}-{100 * max(within):.1f}%)")
     # where the trainer's extra time goes, measured directly
     model = NomadPolicy(cfg)
     from policies.nomad.diffusion import EmaWeights

@@ -40,12 +40,14 @@ a sample reference plus its embedding (no pixels). For each new embedding x:
    of Riemannian gradient steps within the affected cluster"), or the
    arithmetic mean for ``euclidean``. A rejected x changes nothing. The
    clusters a batch changed iterate together, in one
-   :meth:`hyperbolic.PoincareBall.karcher_means_array` call. Starting from
-   the previous centre instead does not pay: Lou's iteration gains about a
-   digit per step and a batch's replacements move a centre by about 1e-2, so
-   on the demo's streams it then needs 7.6 iterations on average to move less
-   than 1e-8, more than the 5 from the Euclidean mean, which end a median
-   1e-8 (at most 8e-5) from the converged mean.
+   :meth:`hyperbolic.PoincareBall.karcher_means_array` call. Other starts
+   do not pay (``benchmarks/bench_karcher_starts.py``, scene A's stream, 138
+   refreshes): Lou's iteration gains about a digit per step whatever the
+   start, and a batch moves a centre by a median 1e-2 (up to 0.4), so from
+   the previous centre 5 iterations end at most 3e-4 from the converged mean
+   against 7e-6 from the Euclidean mean (medians 3e-8 and 5e-8), and even 7
+   leave 2e-5; the Einstein midpoint starts 15x closer than the Euclidean
+   mean but after 5 iterations is no closer (at most 1.6e-5).
 
 Replay draws n items uniformly without replacement from the union of all
 clusters. Everything is float64 NumPy except the two hyperbolic calls,

@@ -152,14 +152,16 @@ class PoincareBall:
         return means[0], int(iterations[0])
 
     def karcher_means_array(
-        self, x: Any, sizes: Any, weights: Any | None = None, max_iter: int = 200, tol: float = 1e-12
+        self, x: Any, sizes: Any, weights: Any | None = None, max_iter: int = 200, tol: float = 1e-12, start: Any | None = None
     ) -> tuple[np.ndarray, np.ndarray]:
         """The Karcher means of groups of consecutive rows of ``x`` (N, D): (G, D) means, (G,) iterations used.
 
         ``sizes`` (G,) are the groups' row counts, each >= 1, summing to N. All groups
         iterate together, each until its own step is below ``tol``: the cluster memory
         refreshes several clusters per training step, and the per-group NumPy calls
-        cost more than the arithmetic (see benchmarks/bench_train.py).
+        cost more than the arithmetic (see benchmarks/bench_train.py). The iteration
+        starts from the groups' weighted Euclidean means, or from ``start`` (G, D)
+        points inside the ball (benchmarks/bench_karcher_starts.py compares starts).
         """
         x = _a64(x)
         sizes = np.asarray(sizes, dtype=np.int64)
@@ -186,10 +188,15 @@ class PoincareBall:
         spans = list(enumerate(slice(a, a + n) for a, n in zip(starts.tolist(), sizes.tolist())))
         groups = [p[g] for _, g in spans]  # views made once, not per iteration
         n_groups = len(sizes)
-        mu = np.empty((n_groups, x.shape[1]))
-        for i, g in spans:
-            np.matmul(w[g], groups[i], out=mu[i])
-        mu /= w_sum[:, None]  # Euclidean means: inside the ball, a good start
+        if start is None:
+            mu = np.empty((n_groups, x.shape[1]))
+            for i, g in spans:
+                np.matmul(w[g], groups[i], out=mu[i])
+            mu /= w_sum[:, None]  # Euclidean means: inside the ball, a good start
+        else:
+            mu = _a64(start).reshape(n_groups, x.shape[1]) * sc
+            if np.count_nonzero(np.add.reduce(np.square(mu), axis=-1) >= 1.0):
+                raise ValueError("karcher_means: a start point lies on or outside the ball's boundary")
         one_minus_p_sq = 1.0 - p_sq
         w_in = w / one_minus_p_sq  # the part of Lou's weight that does not move with mu
         lift = 1.0 + p_sq

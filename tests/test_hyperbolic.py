@@ -185,10 +185,10 @@ def test_karcher_mean_special_cases() -> None:
         ball.karcher_mean(torch.zeros(0, 2))
 
 
-def _lou_direct(x: np.ndarray, w: np.ndarray, max_iter: int, tol: float) -> tuple[np.ndarray, int]:
+def _lou_direct(x: np.ndarray, w: np.ndarray, max_iter: int, tol: float, start: np.ndarray | None = None) -> tuple[np.ndarray, int]:
     """Lou et al.'s iteration for one group of unit-ball points, written out directly: |x - mu|^2 as a difference, plain loops."""
     p_sq = (x**2).sum(-1)
-    mu = w @ x / w.sum()
+    mu = w @ x / w.sum() if start is None else start
     used = 0
     for it in range(1, max_iter + 1):
         y = np.maximum(((x - mu) ** 2).sum(-1), 0.0) / ((1 - p_sq) * (1 - mu @ mu))
@@ -228,6 +228,33 @@ def test_batched_karcher_means_are_each_groups_own_lou_iteration(c: float) -> No
                 np.testing.assert_allclose(means[k], expected / math.sqrt(c), rtol=0, atol=1e-12)
                 # the stopping step is ~1e-12, where the two formulas' rounding may disagree by one iteration
                 assert abs(int(its[k]) - used) <= (1 if max_iter == 200 else 0), (trial, k, its[k], used)
+
+
+@pytest.mark.parametrize("c", [1.0, 2.0])
+def test_karcher_means_from_a_given_start_run_the_same_iteration_from_there(c: float) -> None:
+    """``start`` replaces the Euclidean means as the first iterate: the same Lou steps follow, a fixed point stays put."""
+    rng = np.random.default_rng(3)
+    ball = PoincareBall(c)
+    sizes = np.array([5, 40, 12])
+    x = rng.normal(size=(int(sizes.sum()), 16))
+    x *= rng.uniform(0.1, 0.8, size=(len(x), 1)) / np.linalg.norm(x, axis=1, keepdims=True) / math.sqrt(c)
+    converged, _ = ball.karcher_means_array(x, sizes, max_iter=500, tol=1e-15)
+    far = rng.normal(size=(3, 16))
+    far *= 0.5 / np.linalg.norm(far, axis=1, keepdims=True) / math.sqrt(c)
+    starts = np.cumsum(sizes) - sizes
+    for k_iter in (1, 4):
+        means, its = ball.karcher_means_array(x, sizes, max_iter=k_iter, tol=0.0, start=far)
+        assert its.tolist() == [k_iter] * 3
+        for g, (a, n) in enumerate(zip(starts, sizes)):
+            expected, _ = _lou_direct(x[a : a + n] * math.sqrt(c), np.ones(n), k_iter, 0.0, start=far[g] * math.sqrt(c))
+            np.testing.assert_allclose(means[g], expected / math.sqrt(c), rtol=0, atol=1e-12)
+    kept, _ = ball.karcher_means_array(x, sizes, max_iter=3, tol=0.0, start=converged)
+    np.testing.assert_allclose(kept, converged, rtol=0, atol=1e-13)
+    # today's start, given explicitly, gives today's result (to rounding: BLAS and np.mean sum in other orders)
+    euclid = np.stack([x[a : a + n].mean(0) for a, n in zip(starts, sizes)])
+    np.testing.assert_allclose(ball.karcher_means_array(x, sizes, max_iter=5, start=euclid)[0], ball.karcher_means_array(x, sizes, max_iter=5)[0], rtol=0, atol=1e-14)
+    with pytest.raises(ValueError, match="start point"):
+        ball.karcher_means_array(x, sizes, start=np.full((3, 16), 1.0 / math.sqrt(c)))
 
 
 def test_grouped_distance_is_dist_array_against_the_repeated_rows_bit_for_bit() -> None:

@@ -322,3 +322,32 @@ def test_cosine_metrics() -> None:
     assert waypoint_cosine(pred, truth).item() == pytest.approx(0.5)  # (0 + 1) / 2
     # flattened (0, 1, 4, 0) . (1, 0, 2, 0) = 8; norms sqrt(17), sqrt(5)
     assert trajectory_cosine(pred, truth).item() == pytest.approx(8 / math.sqrt(17 * 5))
+
+
+def test_batch_assembly_gathers_each_samples_own_frames_across_scenes() -> None:
+    """Every row of a mixed two-scene batch holds its own context frames, goal and labels, normalised as one image is."""
+    from training.data import BatchAssembler
+
+    cfg = preset("cpu", **TINY)
+    rng = np.random.default_rng(4)
+    asm = BatchAssembler(cfg)
+    scenes = []
+    for index, lengths in enumerate(([30, 25], [40])):
+        scene = straight_scene(lengths)
+        scene = SceneFrames(**{**scene.__dict__, "index": index, "images": rng.integers(0, 256, (scene.num_frames, 3, 16, 16), dtype=np.uint8)})
+        build_anchors(scene, cfg)
+        asm.add_scene(scene)
+        scenes.append(scene)
+    samples = np.concatenate([draw_train_samples(s, cfg, np.random.default_rng(s.index)) for s in scenes])
+    samples = samples[rng.permutation(len(samples))[:24]]
+    assert len(np.unique(samples["scene"])) == 2
+    mask = rng.random(len(samples)) < 0.5
+    batch = asm.assemble(samples, mask)
+    for i, smp in enumerate(samples):
+        scene = scenes[int(smp["scene"])]
+        anchors = scene.anchors["train"]
+        for j, row in enumerate(anchors.context[smp["anchor"]]):
+            assert torch.equal(batch.obs[i, j], asm.normalise(torch.from_numpy(scene.images[row : row + 1]))[0])
+        assert torch.equal(batch.goal[i], asm.normalise(torch.from_numpy(scene.images[smp["goal"] : smp["goal"] + 1]))[0])
+        np.testing.assert_array_equal(batch.actions[i].numpy(), anchors.actions[smp["anchor"]])
+    assert batch.obs.dtype == torch.float32 and batch.goal_mask.tolist() == mask.tolist()

@@ -176,13 +176,13 @@ class BatchAssembler:
         self.cfg = cfg
         self.device = torch.device(device)
         self.scenes: dict[int, SceneFrames] = {}
-        self._images: dict[int, torch.Tensor] = {}
+        self._images: dict[int, np.ndarray] = {}
         self._mean = torch.tensor(cfg.image_mean, dtype=torch.float32).view(1, 3, 1, 1) * 255.0
         self._std = torch.tensor(cfg.image_std, dtype=torch.float32).view(1, 3, 1, 1) * 255.0
 
     def add_scene(self, scene: SceneFrames) -> None:
         self.scenes[scene.index] = scene
-        self._images[scene.index] = torch.from_numpy(scene.images)
+        self._images[scene.index] = np.ascontiguousarray(scene.images)
 
     def normalise(self, images: torch.Tensor) -> torch.Tensor:
         """(N, 3, H, W) uint8 RGB -> ImageNet-normalised float on the device.
@@ -198,8 +198,10 @@ class BatchAssembler:
         k = self.cfg.num_context_frames
         h, w = self.cfg.image_size
         b = len(samples)
-        obs = torch.empty((b, k, 3, h, w), dtype=torch.uint8)
-        goal = torch.empty((b, 3, h, w), dtype=torch.uint8)
+        # uint8 rows gathered in NumPy: torch's advanced indexing and index_put on uint8 took
+        # 25-30x longer for the same copies (about 1 ms of a 100 ms step; benchmarks/bench_train.py)
+        obs = np.empty((b, k, 3, h, w), dtype=np.uint8)
+        goal = np.empty((b, 3, h, w), dtype=np.uint8)
         actions = np.empty((b, self.cfg.len_traj_pred, 2), dtype=np.float32)
         for s in np.unique(samples["scene"]):
             sel = np.flatnonzero(samples["scene"] == s)
@@ -208,12 +210,12 @@ class BatchAssembler:
             anchors = scene.anchors[split]
             idx = samples["anchor"][sel]
             images = self._images[int(s)]
-            obs[torch.from_numpy(sel)] = images[torch.from_numpy(anchors.context[idx].reshape(-1).astype(np.int64))].view(len(sel), k, 3, h, w)
-            goal[torch.from_numpy(sel)] = images[torch.from_numpy(samples["goal"][sel].astype(np.int64))]
+            obs[sel] = images[anchors.context[idx].reshape(-1)].reshape(len(sel), k, 3, h, w)
+            goal[sel] = images[samples["goal"][sel]]
             actions[sel] = anchors.actions[idx]
         return NomadBatch(
-            obs=self.normalise(obs.view(b * k, 3, h, w)).view(b, k, 3, h, w),
-            goal=self.normalise(goal),
+            obs=self.normalise(torch.from_numpy(obs).view(b * k, 3, h, w)).view(b, k, 3, h, w),
+            goal=self.normalise(torch.from_numpy(goal)),
             actions=torch.from_numpy(actions).to(self.device),
             distance=torch.from_numpy(samples["distance"].astype(np.float32)).to(self.device),
             action_mask=torch.from_numpy(samples["action_mask"].astype(np.float32)).to(self.device),
