@@ -13,9 +13,11 @@ per-seed difference d_s = a_s - b_s.
   positive with probability 1/2, so p = min(1, 2 * sum_{i <= min(k, m-k)}
   C(m, i) / 2^m) with m non-zero differences of which k are positive;
 * the decision, read off the interval only: "better" or "worse" when it
-  excludes 0, "no difference within ±margin" when it lies inside
-  [-margin, +margin], otherwise "inconclusive"; and "cannot be decided"
-  with fewer than ``min_pairs`` paired seeds.
+  excludes 0 (with ", by less than margin points" when it also lies inside
+  the margin: separated, but smaller than a difference that counts), "no
+  difference within ±margin" when it lies inside [-margin, +margin],
+  otherwise "inconclusive"; and "cannot be decided" with fewer than
+  ``min_pairs`` paired seeds.
 
 Why ``min_pairs`` = 5 by default: the percentile bootstrap of n <= 4 values
 is close to their range (with n = 3 the smallest value is the whole resample
@@ -90,8 +92,15 @@ class Comparison:
     def separated(self) -> bool:
         return self.decision in ("better", "worse")
 
+    @property
+    def within_margin(self) -> bool:
+        """Separated, yet the whole CI inside ±margin: a difference smaller than the one that counts."""
+        return self.separated and self.ci is not None and -self.margin <= self.ci[0] and self.ci[1] <= self.margin
+
     def words(self) -> str:
         """The decision as the report prints it."""
+        if self.within_margin:
+            return f"{self.decision}, by less than {self.margin:g} points"
         if self.decision == "equivalent":
             return f"no difference within ±{self.margin:g} points"
         if self.decision == "undecided":

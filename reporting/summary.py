@@ -43,10 +43,9 @@ def _evidence(c: Comparison) -> str:
 
 
 def _verdict(c: Comparison, a: TableRow) -> str:
-    if c.decision == "better":
-        return f"{_name(a)} is better"
-    if c.decision == "worse":
-        return f"{_name(a)} is worse"
+    if c.separated:
+        small = f", by less than {c.margin:g} points" if c.within_margin else ""
+        return f"{_name(a)} is {c.decision}{small}"
     return c.words()
 
 
@@ -74,8 +73,13 @@ def _hyp_sentence(table: ResultTable, key: str, col: str, what: str) -> str | No
         shown = c.ci is not None and c.decision != "undecided"
         evidence = f" ({c.interval()}{note})" if shown else (f" ({note[2:]})" if note else "")
         by_words.setdefault(c.words(), []).append(f"{_name(other)}{evidence}")
-    preposition = {"better": "better than", "worse": "worse than"}
-    parts = [f"{preposition.get(w, w + ' against')} {', '.join(names)}" for w, names in by_words.items()]
+    parts = []
+    for w, names in by_words.items():
+        decision, _, small = w.partition(", ")  # "better, by less than 2 points" -> better than X (by less than 2 points)
+        if decision in ("better", "worse"):
+            parts.append(f"{decision} than {', '.join(names)}" + (f" ({small})" if small else ""))
+        else:
+            parts.append(f"{w} against {', '.join(names)}")
     return f"{_name(hyp)} on {what}, hyp minus the other: " + "; ".join(parts) + "."
 
 

@@ -106,6 +106,13 @@ def test_decisions_better_worse_equivalent_inconclusive_undecided() -> None:
     assert few.n == 3 and few.decision == "undecided"
     apart = compare({0: 1.0, 1: 2.0}, {2: 1.0, 3: 2.0}, higher_is_better=True)
     assert apart.n == 0 and apart.words() == "cannot be decided (no seed in common)"
+    # separated, but the whole CI inside the margin: still better (the bolding rule), said to be small
+    slight = {s: 51.0 + (-1) ** s * 0.2 for s in seeds}
+    sl = compare(slight, base, higher_is_better=True)
+    assert sl.decision == "better" and sl.separated and sl.within_margin and sl.ci[1] < 2
+    assert sl.words() == "better, by less than 2 points"
+    assert compare(slight, base, higher_is_better=False).words() == "worse, by less than 2 points"
+    assert not c.within_margin and not e.within_margin
 
 
 def test_pairs_only_seeds_with_values_on_both_sides() -> None:
