@@ -75,9 +75,9 @@ def _hyp_sentence(table: ResultTable, key: str, col: str, what: str) -> str | No
         by_words.setdefault(c.words(), []).append(f"{_name(other)}{evidence}")
     parts = []
     for w, names in by_words.items():
-        decision, _, small = w.partition(", ")  # "better, by less than 2 points" -> better than X (by less than 2 points)
+        decision, _, small = w.partition(", ")  # "better, by less than 2 points" -> better than X by less than 2 points
         if decision in ("better", "worse"):
-            parts.append(f"{decision} than {', '.join(names)}" + (f" ({small})" if small else ""))
+            parts.append(f"{decision} than {', '.join(names)}" + (f" {small}" if small else ""))
         else:
             parts.append(f"{w} against {', '.join(names)}")
     return f"{_name(hyp)} on {what}, hyp minus the other: " + "; ".join(parts) + "."
