@@ -97,10 +97,15 @@ class Comparison:
         """Separated, yet the whole CI inside ±margin: a difference smaller than the one that counts."""
         return self.separated and self.ci is not None and -self.margin <= self.ci[0] and self.ci[1] <= self.margin
 
+    @property
+    def size_note(self) -> str:
+        """"by less than 2 points" when :attr:`within_margin`, else empty."""
+        return f"by less than {self.margin:g} points" if self.within_margin else ""
+
     def words(self) -> str:
         """The decision as the report prints it."""
         if self.within_margin:
-            return f"{self.decision}, by less than {self.margin:g} points"
+            return f"{self.decision}, {self.size_note}"
         if self.decision == "equivalent":
             return f"no difference within ±{self.margin:g} points"
         if self.decision == "undecided":

@@ -44,8 +44,7 @@ def _evidence(c: Comparison) -> str:
 
 def _verdict(c: Comparison, a: TableRow) -> str:
     if c.separated:
-        small = f", by less than {c.margin:g} points" if c.within_margin else ""
-        return f"{_name(a)} is {c.decision}{small}"
+        return f"{_name(a)} is {c.decision}" + (f", {c.size_note}" if c.size_note else "")
     return c.words()
 
 
@@ -67,17 +66,19 @@ def _hyp_sentence(table: ResultTable, key: str, col: str, what: str) -> str | No
     if hyp is None or not found:
         return None
     by_words: dict[str, list[str]] = {}
+    decisions: dict[str, Comparison] = {}  # a comparison behind each wording, to phrase it
     for other, c in found:
         diff = settings_diff([hyp.group, other.group])
         note = f"; trained with different {', '.join(diff[:3])}" if diff else ""
         shown = c.ci is not None and c.decision != "undecided"
         evidence = f" ({c.interval()}{note})" if shown else (f" ({note[2:]})" if note else "")
         by_words.setdefault(c.words(), []).append(f"{_name(other)}{evidence}")
+        decisions.setdefault(c.words(), c)
     parts = []
     for w, names in by_words.items():
-        decision, _, small = w.partition(", ")  # "better, by less than 2 points" -> better than X by less than 2 points
-        if decision in ("better", "worse"):
-            parts.append(f"{decision} than {', '.join(names)}" + (f" {small}" if small else ""))
+        c = decisions[w]
+        if c.separated:
+            parts.append(f"{c.decision} than {', '.join(names)}" + (f" {c.size_note}" if c.size_note else ""))
         else:
             parts.append(f"{w} against {', '.join(names)}")
     return f"{_name(hyp)} on {what}, hyp minus the other: " + "; ".join(parts) + "."

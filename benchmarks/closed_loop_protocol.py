@@ -1,0 +1,51 @@
+"""A run's closed-loop SR under the study's protocol, on several episode sets, for runs trained outside a study.
+
+    .venv/bin/python benchmarks/closed_loop_protocol.py RUN_DIR [RUN_DIR ...] [--scenes B] [--episodes 16] [--episode-sets 0,1]
+
+``hyperdcm-pipe eval online`` draws its routes with :class:`evaluation.episodes.EpisodeConfig`'s
+defaults (10-25 s legs); the study drives 6-10 s routes through a chain of subgoal
+images (:class:`study.plan.OnlineProtocol`). This evaluates each run with exactly
+that protocol, on episode set s with diffusion-noise seed s for each ``--episode-sets``
+value, and prints SR, SPL and collisions per metre per scene. Results are cached in
+the run's ``online/`` like any closed-loop evaluation (a rerun reads them back). The
+README's detour pilot was measured with it.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from dataclasses import replace
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("runs", type=Path, nargs="+", help="training run directories (<store>/runs/<method>-<hash>)")
+    ap.add_argument("--scenes", default=None, help="comma-separated (default: each run's training scenes)")
+    ap.add_argument("--episodes", type=int, default=16, help="episodes per scene and episode set")
+    ap.add_argument("--episode-sets", default="0,1", help="comma-separated episode-set (and policy-noise) seeds")
+    args = ap.parse_args()
+    import torch
+
+    from evaluation.learned_policy import evaluate_run_online
+    from study.plan import OnlineProtocol
+
+    torch.set_num_threads(1)
+    protocol = replace(OnlineProtocol(), episodes_per_scene=args.episodes)
+    scenes = args.scenes.split(",") if args.scenes else None
+    print(f"protocol: {protocol}")
+    for run in args.runs:
+        for s in (int(v) for v in args.episode_sets.split(",")):
+            results = evaluate_run_online(
+                run, scenes=scenes, config=protocol.engine_config(), episode_config=protocol.episode_config(), episode_seed=s, policy_seed=s
+            )
+            for row in results.per_scene():
+                print(f"{run.name} episode set {s} scene {row['scene']}: {row['episodes']} episodes, SR {row['sr']:.1f} %, "
+                      f"SPL {row['spl']:.1f}, collisions {row['collisions_per_m']:.2f}/m", flush=True)
+
+
+if __name__ == "__main__":
+    main()
