@@ -38,6 +38,7 @@ def study(
     ctx: typer.Context,
     seeds: Annotated[int, typer.Option("--seeds", help="Paired seeds per method (5: the study; the sweep uses the first 3).")] = 5,
     sweep: Annotated[Optional[str], typer.Option("--sweep", help="'capacity': also train tiny-er, visfeat, euc, hyp at 64, 160, 320, 640, 1280 memory items.")] = None,
+    sweep_methods: Annotated[Optional[str], typer.Option("--sweep-methods", help="Comma-separated replay methods the sweep trains (default: all four), e.g. euc,hyp for the flat control.")] = None,
     scenes: Annotated[str, typer.Option("--scenes", help="Simulator worlds: hierarchical (area > room > furniture > objects) or flat (the same worlds without containment).")] = "hierarchical",
     yaw_offsets: Annotated[str, typer.Option("--yaw-offsets", help="on: each platform's camera and odometry yaw offsets (conflicting action labels); off: scenes differ in content only.")] = "on",
     closed_loop: Annotated[bool, typer.Option("--closed-loop/--no-closed-loop", help="Evaluate every Table I run in the closed loop (the costliest part after training).")] = True,
@@ -61,7 +62,10 @@ def study(
         raise ConfigError(f"--scenes {scenes!r}: choose {' or '.join(SCENE_STRUCTURES)}")
     if yaw_offsets not in ("on", "off"):
         raise ConfigError(f"--yaw-offsets {yaw_offsets!r}: choose on or off")
-    plan = study_plan(seeds, sweep == "capacity", scenes, yaw_offsets == "on", data, quick, closed_loop)
+    if sweep_methods is not None and sweep is None:
+        raise ConfigError("--sweep-methods needs --sweep capacity")
+    chosen = tuple(m.strip() for m in sweep_methods.split(",") if m.strip()) if sweep_methods is not None else None
+    plan = study_plan(seeds, sweep == "capacity", scenes, yaw_offsets == "on", data, quick, closed_loop, chosen)
     session = ctx.obj
     config = session.config_path or Path(CONFIG_NAME)
     if not config.exists():

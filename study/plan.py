@@ -28,6 +28,7 @@ from pathlib import Path
 from typing import Any
 
 from continual.registry import replay_methods, table_i_methods
+from pipeline.errors import ConfigError
 from pipeline.template import DEMO_SCENES
 from sim.config import SimConfig
 
@@ -212,13 +213,22 @@ def study_plan(
     data_root: Path = Path("data"),
     quick: bool = False,
     closed_loop: bool = True,
+    sweep_methods: tuple[str, ...] | None = None,
 ) -> StudyPlan:
     """The benchmark of ``hyperdcm-pipe study`` (see the module docstring); ``quick``: the quick plan's sizes.
+
+    ``sweep_methods``: the replay methods the capacity sweep trains (default: all of them). The flat
+    control renders the same images as the hierarchical worlds, so only the methods that read the
+    scene graphs (``euc``, ``hyp``) can differ there; sweeping those alone halves its compute.
 
     The closed loop runs with the yaw offsets on or off alike: it deploys each
     run in the world and with the odometry offset its recordings' metadata
     state (evaluation.learned_policy.scene_setup, world_settings).
     """
+    replaying = replay_methods()
+    unknown = sorted(set(sweep_methods or ()) - set(replaying))
+    if unknown or sweep_methods == ():
+        raise ConfigError(f"sweep methods {', '.join(unknown) or '(none)'}: choose among the replay methods {', '.join(replaying)}")
     tag = f"{structure}-yaw-{'on' if yaw_offsets else 'off'}"
     base = quick_plan() if quick else demo_plan()
     name = f"study{'-quick' if quick else ''}-{tag}"
@@ -238,5 +248,6 @@ def study_plan(
         online=online,
         project_sets=tuple(f'scenes.{s}.recordings=["{(data_dir / s).as_posix()}/*.mcap"]' for s in base.scenes),
         sweep_capacities=CAPACITY_SWEEP if sweep else (),
+        sweep_methods=tuple(m for m in replaying if m in sweep_methods) if sweep_methods else replaying,
         sweep_seeds=tuple(range(min(3, seeds))) if not quick else (0,),
     )

@@ -8,6 +8,7 @@ from pathlib import Path
 import pytest
 
 from continual.registry import replay_methods, table_i_methods
+from pipeline.errors import ConfigError
 from reporting.statistics import binomial_std
 from study.plan import CAPACITY_SWEEP, memory_size_of, study_plan
 from tests.conftest import run_cli
@@ -46,10 +47,25 @@ def test_variants_have_their_own_recordings_and_simulator_settings() -> None:
     assert quick.epochs_per_scene == 2 and {j.seed for j in quick.sweep_jobs()} == {0}
 
 
+def test_sweep_methods_choose_which_replay_methods_the_sweep_trains() -> None:
+    # the flat control's images are the hierarchical ones: only the graph-reading methods need sweeping there
+    plan = study_plan(seeds=5, sweep=True, structure="flat", sweep_methods=("hyp", "euc"))
+    assert plan.sweep_methods == ("euc", "hyp")  # Table I order, whatever order was asked
+    sweep = plan.sweep_jobs()
+    assert Counter(j.method for j in sweep) == {"euc": 3 * (len(CAPACITY_SWEEP) - 1), "hyp": 3 * (len(CAPACITY_SWEEP) - 1)}
+    assert len(plan.main_jobs()) == 45  # Table I keeps every method
+    with pytest.raises(ConfigError, match="sweep methods ewc: choose among the replay methods"):
+        study_plan(sweep=True, sweep_methods=("hyp", "ewc"))
+    with pytest.raises(ConfigError, match=r"\(none\)"):
+        study_plan(sweep=True, sweep_methods=())
+
+
 @pytest.mark.parametrize(
     "args, message",
     [(["--sweep", "tau"], "--sweep 'tau': choose capacity"), (["--scenes", "tree"], "choose hierarchical or flat"),
-     (["--yaw-offsets", "maybe"], "choose on or off"), (["--seeds", "0"], "--seeds must be >= 1")],
+     (["--yaw-offsets", "maybe"], "choose on or off"), (["--seeds", "0"], "--seeds must be >= 1"),
+     (["--sweep-methods", "hyp"], "--sweep-methods needs --sweep capacity"),
+     (["--sweep", "capacity", "--sweep-methods", "hyp,none"], "sweep methods none: choose among")],
 )  # fmt: skip
 def test_bad_study_options_are_config_errors(tmp_path: Path, args: list[str], message: str) -> None:
     proc = run_cli(["study", *args], tmp_path)
