@@ -87,11 +87,11 @@ from evaluation.online_files import ONLINE_DIR
 from evaluation.policy_api import SpacingUnitsPolicy, spacing_units_to_base
 from pipeline.errors import ConfigError, HyperdcmError
 from pipeline.filehash import sha256_file
+from policies.nomad.config import NomadConfig
 
 if TYPE_CHECKING:
     import torch
 
-    from policies.nomad.config import NomadConfig
     from policies.nomad.diffusion import NomadDiffusion
     from policies.nomad.model import NomadPolicy
     from stages.decode.config import DecodeConfig
@@ -180,7 +180,6 @@ def load_ema_policy(path: Path, spec: RunSpec, device: str = "cpu") -> tuple[Nom
     """The checkpoint's EMA weights in a fresh :class:`NomadPolicy` (eval mode), as the trainer evaluates."""
     import torch
 
-    from policies.nomad.config import NomadConfig
     from policies.nomad.diffusion import EmaWeights
     from policies.nomad.model import NomadPolicy
     from training.checkpoint import load_checkpoint
@@ -786,7 +785,7 @@ class RunEvaluation:
         if self.config.context_frames != loaded.cfg.num_context_frames:
             raise ConfigError(
                 f"OnlineConfig.context_frames is {self.config.context_frames}, the run's policy takes "
-                f"{loaded.cfg.num_context_frames} frames: leave it at the default"
+                f"{loaded.cfg.num_context_frames} frames: plan the evaluation with plan_run_evaluation, which sets it from the run"
             )
         first = self.scenes[0]
         out = OnlineResults(config={"engine": self.config.to_dict(), "episodes": self.episode_configs[first].to_dict(), "learned": self.settings})
@@ -840,6 +839,11 @@ def plan_run_evaluation(
     run, spec = open_run(run_dir)
     path, st = select_checkpoint(run, spec, stage)
     cfg = config or OnlineConfig()
+    frames = NomadConfig.from_dict(spec.policy).num_context_frames
+    if cfg.context_frames != frames:
+        # the window is the policy's, not a deployment choice: a run trained with another context_size
+        # (policy.context_size=0: the current view alone) is driven with its own
+        cfg = replace(cfg, context_frames=frames)
     names = [check_sim_scene(s, run) for s in (scenes if scenes is not None else spec.scenes)]
     names = list(dict.fromkeys(names))
     if not names:

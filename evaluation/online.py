@@ -115,6 +115,7 @@ class OnlineConfig:
     target_waypoint: int = 1
     turn_in_place_deg: float = 60.0
     max_substep_m: float = 0.05
+    #: frames a policy sees (oldest first, the current one last); a learned run's evaluation sets its policy's own
     context_frames: int = 4
     #: Episodes (of all scenes) run in lockstep per batch (0: all of them in one batch).
     batch_size: int = 0

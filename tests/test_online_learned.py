@@ -451,6 +451,24 @@ def test_cli_evaluates_a_run_writes_and_reuses_its_results(project: dict) -> Non
     assert plan_run_evaluation(run, ["A"], 2, OnlineConfig(step_limit_factor=0.2)).cached() is not None
 
 
+def test_a_run_trained_without_context_frames_is_driven_with_its_own_window(project: dict) -> None:
+    """policy.context_size=0 (the current view alone) is a valid run; the closed loop gives it one frame, not four."""
+    from cli.session import Session
+    from training.launch import prepare, split_overrides
+
+    runner = Session(config_path=project["root"] / "hyperdcm.toml").runner()
+    over, _ = split_overrides([*TINY, "policy.context_size=0"])
+    prepared = prepare(runner, "none", ["A"], "cpu", 1, 0, over)
+    prepared.trainer.run()
+    run = prepared.run_dir.path
+    plan = plan_run_evaluation(run, ["A"], 1, OnlineConfig(step_limit_factor=0.2))
+    assert plan.config.context_frames == 1 and plan.settings["engine"]["context_frames"] == 1
+    # the four-frame run's plan keeps the default window, so its results keep their key
+    assert plan_run_evaluation(project["run"], ["A"], 1).settings["engine"]["context_frames"] == 4
+    results = evaluate_run_online(run, scenes=["A"], episodes_per_scene=1, config=OnlineConfig(step_limit_factor=0.2))
+    assert len(results.rows) == 1 and results.rows[0]["steps"] >= 1
+
+
 # --------------------------------------------------------------------------------- (e)
 
 
