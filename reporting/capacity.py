@@ -6,9 +6,16 @@ Value per run: Forgetting (:mod:`reporting.metrics`: mean over the earlier
 scenes of best minus final SR) and Drop beside it. The interval is the
 Student t interval of the mean over the seeds, mean ± t(0.975, n - 1) *
 s / sqrt(n), not a paired comparison: it says how well a point is pinned
-down, and two lines are separated at a size only where their intervals do
-not overlap (a conservative reading). Points with fewer than 2 seeds have no
-interval.
+down. Points with fewer than 2 seeds have no interval.
+
+Whether two methods differ at a size is read from the paired difference
+(:func:`sweep_differences`): seeds are paired across methods as in the
+study, so the unit of evidence is d_s = Forgetting(a, s) - Forgetting(b, s)
+and its 95 % paired t interval, mean(d) ± t(0.975, n - 1) * sd(d) / sqrt(n).
+That removes the seed-to-seed spread both methods share, which the two
+unpaired intervals count twice. The sweep has 3 seeds, where the percentile
+bootstrap of :mod:`reporting.statistics` is close to the range of the three
+differences; the t interval is the honest one there (wide, with t = 4.30).
 """
 
 from __future__ import annotations
@@ -49,10 +56,11 @@ class Interval:
         half = t975(n - 1) * sd / math.sqrt(n)
         return cls(mean, mean - half, mean + half, n)
 
-    def text(self, digits: int = 1) -> str:
+    def text(self, digits: int = 1, signed: bool = False) -> str:
+        f = f"{'+' if signed else ''}.{digits}f"
         if self.low is None or self.high is None:
-            return f"{self.mean:.{digits}f} (n = {self.n})"
-        return f"{self.mean:.{digits}f} [{self.low:.{digits}f}, {self.high:.{digits}f}]"
+            return f"{self.mean:{f}} (n = {self.n})"
+        return f"{self.mean:{f}} [{self.low:{f}}, {self.high:{f}}]"
 
 
 @dataclass(frozen=True)
@@ -62,6 +70,24 @@ class SweepPoint:
     seeds: tuple[int, ...]
     forgetting: Interval
     drop: Interval
+    forgetting_by_seed: tuple[float, ...]  #: in ``seeds`` order, for the paired differences
+
+
+@dataclass(frozen=True)
+class SweepDifference:
+    """``method`` minus ``other`` at one memory size, paired by seed (Forgetting: negative favours ``method``)."""
+
+    method: str
+    other: str
+    capacity: int
+    seeds: tuple[int, ...]
+    forgetting: Interval
+
+    @property
+    def apart(self) -> bool:
+        """The paired interval excludes 0."""
+        lo, hi = self.forgetting.low, self.forgetting.high
+        return lo is not None and hi is not None and (lo > 0 or hi < 0)
 
 
 def memory_size(run: RunRecord) -> int | None:
@@ -89,6 +115,22 @@ def sweep_points(runs: Sequence[RunRecord], methods: Sequence[str]) -> list[Swee
             SweepPoint(
                 method, cap, seeds,
                 Interval.of([by_seed[s][0] for s in seeds]), Interval.of([by_seed[s][1] for s in seeds]),
+                tuple(by_seed[s][0] for s in seeds),
             )
         )  # fmt: skip
+    return out
+
+
+def sweep_differences(points: Sequence[SweepPoint], method: str) -> list[SweepDifference]:
+    """``method`` against every other method at every size both have, over their common seeds (by other, then size)."""
+    mine = {p.capacity: p for p in points if p.method == method}
+    out = []
+    for p in points:
+        ref = mine.get(p.capacity)
+        if p.method == method or ref is None:
+            continue
+        a, b = dict(zip(ref.seeds, ref.forgetting_by_seed)), dict(zip(p.seeds, p.forgetting_by_seed))
+        seeds = tuple(sorted(set(a) & set(b)))
+        if seeds:
+            out.append(SweepDifference(method, p.method, p.capacity, seeds, Interval.of([a[s] - b[s] for s in seeds])))
     return out

@@ -20,7 +20,7 @@ from typing import Any
 from continual.registry import replay_methods
 from pipeline.errors import HyperdcmError
 from pipeline.store import ArtifactStore
-from reporting.capacity import SweepPoint, sweep_points
+from reporting.capacity import SweepPoint, sweep_differences, sweep_points
 from reporting.collect import ONLINE_DIR, RunRecord, Study, expand_paths, load_run, load_study, memory_summary, settings_diff
 from reporting.document import Bullets, Code, Details, Document, Figure, Heading, Paragraph, Table
 from reporting.paper import PAPER_METHODS, PAPER_TABLE_I, PAPER_TABLE_I_COLUMNS, PAPER_TABLE_II, TABLE_I_SOURCE, TABLE_II_SOURCE
@@ -246,19 +246,67 @@ def _capacity_blocks(points: list[SweepPoint], study: Study) -> list[Any]:
 
     header = ["Method", "id", *[str(c) for c in caps]]
     seeds = sorted({len(p.seeds) for p in points})
-    explain = Paragraph(
+    explain = (
         "Forgetting (mean over the earlier scenes of best minus final SR; lower is better) and Drop of the replay "
         "methods at each replay memory size (items), from the runs whose `method.memory_size` is that size: mean "
         f"over {'/'.join(map(str, seeds))} seeds and, in brackets, the 95 % Student t interval of the mean "
-        "(`reporting.capacity`). Two methods are apart at a size only where their intervals do not overlap. "
-        "Every other setting is the study's."
+        "(`reporting.capacity`). Whether two methods differ is read from their paired differences below, not "
+        "from these intervals. Every other setting is the study's."
     )
-    return [
+    single = [m for m in methods if len({p.capacity for p in points if p.method == m}) == 1]
+    if single and len(caps) > 1:
+        explain += (
+            f" {_listing(single)} {'has' if len(single) == 1 else 'have'} a point at one size only: not swept in "
+            "this study (`study --sweep-methods`), so the row shows the runs at that size and dashes elsewhere."
+        )
+    blocks: list[Any] = [
         Heading("Capacity sweep: forgetting against memory size"),
-        explain,
+        Paragraph(explain),
         Table(header, [row(m, "forgetting") for m in methods], caption="Forgetting (SR points) by memory size.", align=["l", "l", *["r"] * len(caps)]),
         Table(header, [row(m, "drop") for m in methods], caption="Drop (SR points) by memory size.", align=["l", "l", *["r"] * len(caps)]),
     ]
+    return blocks + _capacity_difference_blocks(points, caps, "hyp")
+
+
+def _capacity_difference_blocks(points: list[SweepPoint], caps: list[int], method: str) -> list[Any]:
+    from reporting.paper import paper_method
+
+    diffs = sweep_differences(points, method)
+    if not diffs:
+        return []
+    cell = {(d.other, d.capacity): d for d in diffs}
+    others = list(dict.fromkeys(d.other for d in diffs))
+
+    def text(d: Any) -> str:
+        return f"**{d.forgetting.text(signed=True)}**" if d.apart else d.forgetting.text(signed=True)
+
+    rows = [[paper_method(o).label, f"`{o}`", *[text(cell[o, c]) if (o, c) in cell else "–" for c in caps]] for o in others]
+    apart = [d for d in diffs if d.apart]
+    pairs = sorted({len(d.seeds) for d in diffs})
+    if apart:
+        verdict = "The interval excludes 0 at: " + "; ".join(
+            f"`{d.other}` at {d.capacity} ({'less' if d.forgetting.mean < 0 else 'more'} forgetting for `{method}`)" for d in apart
+        ) + f". Everywhere else the paired seeds cannot tell `{method}` from the other method."
+    else:
+        verdict = f"No interval excludes 0: at no memory size can the paired seeds tell `{method}` from another replay method."
+    return [
+        Paragraph(
+            f"`{method}` minus each other replay method, paired by seed: the mean of the per-seed differences in "
+            f"Forgetting (negative: `{method}` forgets less) and, in brackets, its 95 % paired Student t interval over "
+            f"the {'/'.join(map(str, pairs))} seeds both have (`reporting.capacity.sweep_differences`; the bootstrap of "
+            "the paired tables above is close to the range of 3 values, so the sweep uses t). Bold: the interval "
+            "excludes 0. " + verdict
+        ),
+        Table(
+            ["Other method", "id", *[str(c) for c in caps]], rows,
+            caption=f"Forgetting, `{method}` − other (SR points), paired by seed, by memory size.", align=["l", "l", *["r"] * len(caps)],
+        ),  # fmt: skip
+    ]
+
+
+def _listing(methods: Sequence[str]) -> str:
+    ids = [f"`{m}`" for m in methods]
+    return ids[0] if len(ids) == 1 else ", ".join(ids[:-1]) + " and " + ids[-1]
 
 
 def _protocol_sentence(study: Study) -> str:

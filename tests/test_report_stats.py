@@ -422,7 +422,10 @@ def test_capacity_sweep_table_and_figure(tmp_path: Path) -> None:
     def matrix(f: float) -> Any:
         return lambda t, j: 60.0 if t < 3 or j == "C" else 60.0 - f
 
-    forgetting = {("tiny-er", 64): [20.0, 24.0, 22.0], ("tiny-er", 1280): [10.0, 12.0, 14.0], ("hyp", 64): [12.0, 13.0, 14.0], ("hyp", 1280): [8.0, 8.0, 8.0]}
+    forgetting = {
+        ("tiny-er", 64): [20.0, 24.0, 22.0], ("tiny-er", 1280): [10.0, 12.0, 14.0], ("euc", 1280): [9.0, 10.0, 11.0],
+        ("hyp", 64): [12.0, 13.0, 14.0], ("hyp", 1280): [8.0, 8.0, 8.0],
+    }  # fmt: skip
     root = tmp_path / "runs"
     main, sweep = [write_run(root, "joint", s) for s in range(3)], []
     for (method, cap), values in forgetting.items():
@@ -432,15 +435,23 @@ def test_capacity_sweep_table_and_figure(tmp_path: Path) -> None:
     md = write_report(main, tmp_path / "out", sweep_runs=sweep).read_text()
     rows = _md_table(md, "## Capacity sweep")
     assert rows[0] == ["Method", "id", "64", "1280"]
-    got = {r[1].strip("`"): r for r in rows[1:3]}
+    got = {r[1].strip("`"): r for r in rows[1:4]}
     # tiny-er at 64: mean 22, s = 2, t(0.975, 2) = 4.303: 22 +- 4.303 * 2 / sqrt(3) = 22 +- 4.97
     assert got["tiny-er"][2] == "22.0 [17.0, 27.0]"
     assert got["tiny-er"][3] == "12.0 [7.0, 17.0]"
     assert got["hyp"][2] == "13.0 [10.5, 15.5]" and got["hyp"][3] == "8.0 [8.0, 8.0]"
+    # euc was not swept: its one point, dashes elsewhere, and the report says why
+    assert got["euc"][2:] == ["–", "10.0 [7.5, 12.5]"]
+    assert "`euc` has a point at one size only: not swept" in md
+    # paired by seed, hyp - tiny-er: at 64 d = (-8, -11, -8), mean -9, s = sqrt(3): -9 +- 4.303 (apart, bold);
+    # at 1280 d = (-2, -4, -6), mean -4, s = 2: -4 +- 4.97 (not apart); hyp - euc at 1280: d = (-1, -2, -3): -2 +- 2.48
+    diff = {r[1].strip("`"): r[2:] for r in _md_table(md, "Forgetting (negative")[1:]}
+    assert diff == {"tiny-er": ["**-9.0 [-13.3, -4.7]**", "-4.0 [-9.0, +1.0]"], "euc": ["–", "-2.0 [-4.5, +0.5]"]}
+    assert "The interval excludes 0 at: `tiny-er` at 64 (less forgetting for `hyp`)." in md
     assert (tmp_path / "out" / "figures" / "capacity.png").stat().st_size > 1000
     # the sweep runs at 64 items enter no other table: Table I has one tiny-er row and one hyp row
     t1 = _md_table(md, "## Table I analog")
-    assert [r[1] for r in t1[1:]].count("`tiny-er`") == 1 and [r[1] for r in t1[1:]].count("`hyp`") == 1
+    assert all([r[1] for r in t1[1:]].count(f"`{m}`") == 1 for m in ("tiny-er", "hyp", "euc"))
 
 
 def test_table_one_marks_the_sr_and_drop_cells_computed_without_an_evaluation(tmp_path: Path) -> None:
