@@ -1,4 +1,4 @@
-"""Progress of a study: which job is at which stage, and an ETA from the training work done so far."""
+"""Progress of a study: which job is at which stage, and ETAs from the training and closed-loop work done so far."""
 
 from __future__ import annotations
 
@@ -7,6 +7,9 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 
 from study.plan import TrainJob
+
+#: a closed-loop evaluation shorter than this found its results cached
+ONLINE_CACHED_S = 0.05
 
 
 def _duration(seconds: float) -> str:
@@ -21,11 +24,18 @@ class StudyProgress:
 
     The ETA assumes the remaining work trains at the rate measured so far;
     methods whose steps cost more (EWC, SI) make it optimistic while they run.
+    Closed-loop evaluations get their own ETA (a rerun over trained runs does
+    only those): the unfinished jobs that evaluate online, times the mean
+    evaluation time measured so far, over ``workers`` processes. It assumes
+    none of them is cached, so it errs long.
     """
 
     jobs: list[TrainJob]
     echo: Callable[[str], None]
     every_s: float = 20.0
+    workers: int = 1
+    #: seconds of each closed-loop evaluation that did work (cached ones take ~0 s and stay out)
+    online_seconds: list[float] = field(default_factory=list)
     started: float = field(default_factory=time.perf_counter)
     done_units: dict[str, float] = field(default_factory=dict)
     finished: set[str] = field(default_factory=set)
@@ -43,11 +53,21 @@ class StudyProgress:
         return next(j.units() for j in self.jobs if j.label == label)
 
     def eta(self) -> str:
+        return f"{self._training_eta()}{self._online_eta()}"
+
+    def _training_eta(self) -> str:
         done = sum(self.done_units.values())
         if done <= 0 or self._first_epoch_at is None:
             return "training ETA: measuring"
         rate = done / max(time.perf_counter() - self._first_epoch_at, 1e-6)
         return f"training ETA ~{_duration((self.total_units - done) / rate)}"
+
+    def _online_eta(self) -> str:
+        left = sum(1 for j in self.jobs if j.online.episodes_per_scene > 0 and j.label not in self.finished)
+        if not left or not self.online_seconds:
+            return ""
+        mean = sum(self.online_seconds) / len(self.online_seconds)
+        return f", closed loop ~{_duration(left * mean / max(self.workers, 1))} ({left} to evaluate)"
 
     def status_line(self) -> str:
         elapsed = _duration(time.perf_counter() - self.started)
@@ -72,8 +92,10 @@ class StudyProgress:
             self.where[label] = "closed-loop evaluation"
         self.tick()
 
-    def job_done(self, label: str, note: str, trained: bool = True) -> None:
+    def job_done(self, label: str, note: str, trained: bool = True, online_seconds: float = 0.0) -> None:
         self.finished.add(label)
+        if online_seconds > ONLINE_CACHED_S:
+            self.online_seconds.append(online_seconds)
         if trained:
             self.done_units[label] = self._units_of(label)
         else:

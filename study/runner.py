@@ -25,7 +25,7 @@ from pipeline.errors import HyperdcmError
 from study.frontend import Echo, StudyFrontend, StudySession
 from study.jobs import JobOutcome, SessionArgs, run_job
 from study.plan import StudyPlan, TrainJob
-from study.progress import StudyProgress
+from study.progress import ONLINE_CACHED_S, StudyProgress
 
 
 class StudyError(HyperdcmError):
@@ -68,7 +68,7 @@ def extract(session: StudySession, frontend: StudyFrontend) -> float:
 
 def train_all(jobs: list[TrainJob], args: SessionArgs, workers: int, echo: Echo) -> tuple[list[JobOutcome], dict[str, str]]:
     """Run the jobs on ``workers`` spawned processes, showing progress; returns outcomes and failures."""
-    progress = StudyProgress(jobs, echo)
+    progress = StudyProgress(jobs, echo, workers=workers)
     ctx = multiprocessing.get_context("spawn")
     outcomes: list[JobOutcome] = []
     failed: dict[str, str] = {}
@@ -91,9 +91,9 @@ def train_all(jobs: list[TrainJob], args: SessionArgs, workers: int, echo: Echo)
                             continue
                         outcomes.append(out)
                         note = f"trained in {out.train_seconds:.0f}s" if out.trained else "already trained (cached)"
-                        if out.online_seconds > 0.05:
+                        if out.online_seconds > ONLINE_CACHED_S:
                             note += f", online evaluation {out.online_seconds:.0f}s"
-                        progress.job_done(job.label, note, trained=out.trained)
+                        progress.job_done(job.label, note, trained=out.trained, online_seconds=out.online_seconds)
                     progress.tick()
             except KeyboardInterrupt:
                 for fut in pending:

@@ -21,3 +21,19 @@ def test_grid_jobs_have_their_own_labels_and_are_each_counted() -> None:
     progress.job_done(jobs[1].label, "already trained (cached)", trained=False)
     assert progress.status_line().startswith("[2/3 runs done"), progress.status_line()
     assert progress.total_units == jobs[0].units() + jobs[2].units()
+
+
+def test_a_rerun_over_trained_runs_shows_a_closed_loop_eta() -> None:
+    """Training cached, closed loop to do: the ETA is the unfinished online jobs x the mean evaluation / workers."""
+    jobs = [TrainJob("hyp", s, ("A", "B"), "cpu", 2, (), OnlineProtocol(episodes_per_scene=8)) for s in range(5)]
+    jobs.append(_job("hyp", 9))  # no closed loop: never counted
+    progress = StudyProgress(jobs, [].append, workers=2)
+    assert progress.eta() == "training ETA: measuring"
+    progress.job_done(jobs[0].label, "cached", trained=False, online_seconds=0.0)  # its online results were cached too
+    assert "closed loop" not in progress.eta()
+    progress.job_done(jobs[1].label, "cached", trained=False, online_seconds=40.0)
+    progress.job_done(jobs[2].label, "cached", trained=False, online_seconds=60.0)
+    # 2 online jobs left (seeds 3, 4), 50 s each, 2 workers: 50 s
+    assert progress.eta() == "training ETA: measuring, closed loop ~50s (2 to evaluate)"
+    progress.job_done(jobs[5].label, "cached", trained=False)
+    assert progress.eta().endswith("(2 to evaluate)")
