@@ -182,9 +182,10 @@ def _forgetting_blocks(study: Study, tf: ResultTable, rel: ResultTable | None) -
 def _paired_blocks(wanted: Sequence[tuple[ResultTable | None, list[str]]], key: str) -> list[Any]:
     """``key`` against every other method on the ``wanted`` columns of the tables (None: a table not drawn), paired by seed."""
     names = {"mean": "SR / joint's (%)", "SR %": "closed-loop SR %"}
-    rows = []
+    rows, most_pairs = [], 0
     for table, cols in wanted:
         for other, col, c in comparisons(table, key, cols) if table is not None else []:
+            most_pairs = max(most_pairs, c.n)
             ci = f"[{c.ci[0]:+.1f}, {c.ci[1]:+.1f}]" if c.ci else "–"
             p = f"{c.p:.2g}" if c.p is not None else "–"
             diff = f"{c.diff:+.1f}" if c.diff is not None else "–"
@@ -200,10 +201,23 @@ def _paired_blocks(wanted: Sequence[tuple[ResultTable | None, list[str]]], key: 
         f"direction or against it), **no difference within ±{EQUIVALENCE_MARGIN:g} points** when it lies inside that "
         f"equivalence margin, otherwise **inconclusive**; with fewer than {MIN_PAIRS} paired seeds the comparison "
         "cannot be decided (a percentile bootstrap of so few values is about their range)."
+        + _few_pairs_caution(most_pairs)
     )
     header = ["Other method", "id", "Metric", "n", f"{key} − other", "95% CI", "sign test p", "Decision"]
     table = Table(header, rows, caption=f"Paired comparisons of `{key}` with every other method.", align=["l", "l", "l", "r", "r", "r", "r", "l"])
     return [Heading(f"Paired comparisons: `{key}` against every other method"), explain, table]
+
+
+def _few_pairs_caution(pairs: int) -> str:
+    """With few pairs the sign test cannot reach 5 % and the bootstrap runs narrow: say so where it applies."""
+    floor = 2.0 / 2**pairs if pairs else 1.0
+    if pairs < MIN_PAIRS or floor <= 1.0 - LEVEL:
+        return ""
+    return (
+        f" Caution: with {pairs} pairs the exact sign test cannot go below p = {floor:.4g}, and the percentile bootstrap "
+        "of so few differences is narrower than a t interval (it leaves out the uncertainty of their spread), so a "
+        "CI that only just excludes 0 is weaker evidence than its 95 % suggests."
+    )
 
 
 def _occupancy_blocks(study: Study) -> list[Any]:
@@ -284,18 +298,20 @@ def _capacity_difference_blocks(points: list[SweepPoint], caps: list[int], metho
     apart = [d for d in diffs if d.apart]
     pairs = sorted({len(d.seeds) for d in diffs})
     if apart:
-        verdict = "The interval excludes 0 at: " + "; ".join(
+        verdict = "The paired t interval excludes 0 at: " + "; ".join(
             f"`{d.other}` at {d.capacity} ({'less' if d.forgetting.mean < 0 else 'more'} forgetting for `{method}`)" for d in apart
         ) + f". Everywhere else the paired seeds cannot tell `{method}` from the other method."
     else:
-        verdict = f"No interval excludes 0: at no memory size can the paired seeds tell `{method}` from another replay method."
+        verdict = f"No paired t interval excludes 0: at no memory size can it tell `{method}` from another replay method."
     return [
         Paragraph(
             f"`{method}` minus each other replay method, paired by seed: the mean of the per-seed differences in "
             f"Forgetting (negative: `{method}` forgets less) and, in brackets, its 95 % paired Student t interval over "
             f"the {'/'.join(map(str, pairs))} seeds both have (`reporting.capacity.sweep_differences`; the bootstrap of "
             "the paired tables above is close to the range of 3 values, so the sweep uses t). Bold: the interval "
-            "excludes 0. " + verdict
+            "excludes 0. " + verdict + " Where a size has 5 or more paired seeds (the Table I runs), the paired "
+            "comparisons above use the percentile bootstrap, narrower than t at 5 pairs, and may decide where this "
+            "interval does not; read them with the caution stated there."
         ),
         Table(
             ["Other method", "id", *[str(c) for c in caps]], rows,

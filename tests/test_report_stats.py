@@ -447,7 +447,7 @@ def test_capacity_sweep_table_and_figure(tmp_path: Path) -> None:
     # at 1280 d = (-2, -4, -6), mean -4, s = 2: -4 +- 4.97 (not apart); hyp - euc at 1280: d = (-1, -2, -3): -2 +- 2.48
     diff = {r[1].strip("`"): r[2:] for r in _md_table(md, "Forgetting (negative")[1:]}
     assert diff == {"tiny-er": ["**-9.0 [-13.3, -4.7]**", "-4.0 [-9.0, +1.0]"], "euc": ["–", "-2.0 [-4.5, +0.5]"]}
-    assert "The interval excludes 0 at: `tiny-er` at 64 (less forgetting for `hyp`)." in md
+    assert "The paired t interval excludes 0 at: `tiny-er` at 64 (less forgetting for `hyp`)." in md
     assert (tmp_path / "out" / "figures" / "capacity.png").stat().st_size > 1000
     # the sweep runs at 64 items enter no other table: Table I has one tiny-er row and one hyp row
     t1 = _md_table(md, "## Table I analog")
@@ -482,3 +482,15 @@ def test_table_one_marks_the_sr_and_drop_cells_computed_without_an_evaluation(tm
     table_one_text = md.split("## Table I analog", 1)[1].split("## Forgetting metrics", 1)[0]
     assert "†: averaged without an evaluation that has no SR" in table_one_text
     assert "stage 3 on B" in md.split("## Forgetting metrics", 1)[1]
+
+
+def test_the_paired_section_warns_where_the_sign_test_cannot_reach_five_percent(
+    runs: dict[tuple[str, int], Path], report: str, tmp_path: Path
+) -> None:
+    """5 pairs: the smallest two-sided sign-test p is 2 / 2^5 = 0.0625, and the report says so; with 6 (0.031) it does not."""
+    from reporting import write_report
+
+    five = write_report([runs[m, s] for m in ("none", "hyp") for s in SEEDS[:5]], tmp_path / "five").read_text()
+    paired = five.split("## Paired comparisons", 1)[1].split("\n## ", 1)[0]
+    assert "Caution: with 5 pairs the exact sign test cannot go below p = 0.0625" in paired
+    assert "Caution: with" not in report.split("## Paired comparisons", 1)[1].split("\n## ", 1)[0]
