@@ -44,6 +44,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from evaluation.episodes import make_episodes  # noqa: E402
 from evaluation.learned_policy import load_run_model, scene_setup, world_settings  # noqa: E402
+from evaluation.metrics import episodes_line  # noqa: E402
 from evaluation.online import run_episode_set  # noqa: E402
 from evaluation.policy_api import LabelOraclePolicy, OraclePolicy  # noqa: E402
 from study.plan import OnlineProtocol  # noqa: E402
@@ -149,10 +150,8 @@ def main() -> None:
         runs.update({label: (setup, loaded.policy(setup, args.seed)) for label, setup in variants.items()})
         for label, (setup, policy) in runs.items():
             rows = run_episode_set(episodes, policy, cfg, loaded.spec.method).rows
-            sr = 100.0 * sum(r["success"] for r in rows) / len(rows)
             print(
-                f"{scene} {label:15s} offset {setup.odom_yaw_offset_deg:6.1f} deg  spacing {setup.spacing_m:.3f} m  "
-                f"SR {sr:5.1f} %  collisions {sum(r['collisions'] for r in rows):4d}  driven {sum(r['path_length'] for r in rows):6.1f} m",
+                f"{scene} {label:15s} offset {setup.odom_yaw_offset_deg:6.1f} deg  spacing {setup.spacing_m:.3f} m  {episodes_line(rows)}",
                 flush=True,
             )
         if not args.no_probe:

@@ -60,6 +60,15 @@ def collisions_per_metre(collisions: Sequence[int] | np.ndarray, path_m: Sequenc
     return 0.0 if c == 0 else None
 
 
+def episodes_line(rows: Sequence[Mapping[str, Any]]) -> str:
+    """One evaluation's episodes in a line, as the diagnostic scripts print them: SR, collisions, metres driven."""
+    sr = 100.0 * success_rate([bool(r["success"]) for r in rows]) if rows else float("nan")
+    return (
+        f"SR {sr:5.1f} % ({len(rows)} episodes)  collisions {sum(int(r['collisions']) for r in rows):4d}  "
+        f"driven {sum(float(r['path_length']) for r in rows):6.1f} m"
+    )
+
+
 def aggregate(rows: Iterable[Mapping[str, Any]], by: Sequence[str] = ("method",)) -> list[dict[str, Any]]:
     """Table II rows: one per distinct value of ``by`` (in first-seen order).
 

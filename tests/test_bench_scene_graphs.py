@@ -3,9 +3,7 @@ ground-truth join and the pretrained-R-GCN overrides (hand-made inputs, no gener
 
 from __future__ import annotations
 
-import importlib.util
 import json
-import sys
 from pathlib import Path
 from types import ModuleType
 
@@ -13,18 +11,11 @@ import pyarrow as pa
 import pytest
 
 from pipeline.config import parse_override
-
-REPO = Path(__file__).resolve().parents[1]
-
+from tests.conftest import load_benchmark
 
 @pytest.fixture(scope="module")
 def bench() -> ModuleType:
-    spec = importlib.util.spec_from_file_location("bench_scene_graphs", REPO / "benchmarks" / "bench_scene_graphs.py")
-    assert spec is not None and spec.loader is not None
-    mod = importlib.util.module_from_spec(spec)
-    sys.modules["bench_scene_graphs"] = mod
-    spec.loader.exec_module(mod)
-    return mod
+    return load_benchmark("bench_scene_graphs")
 
 
 def _truth(objects: list[tuple[str, str]], relations: list[tuple[str, str, str]]) -> dict:

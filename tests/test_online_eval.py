@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 
 from evaluation.episodes import EPISODE_STREAM, EpisodeConfig, make_episode, make_episodes
-from evaluation.metrics import aggregate, collisions_per_metre, episode_spl, spl, success_rate
+from evaluation.metrics import aggregate, collisions_per_metre, episode_spl, episodes_line, spl, success_rate
 from evaluation.online import EPISODE_COLUMNS, OnlineConfig, evaluate_online, run_batch, run_episode_set, run_scenes, step_limit
 from evaluation.policy_api import (
     LabelOraclePolicy,
@@ -53,6 +53,8 @@ def test_spl_on_hand_made_numbers() -> None:
     assert collisions_per_metre([2, 1], [1.0, 2.0]) == pytest.approx(1.0)
     assert collisions_per_metre([0, 0], [0.0, 0.0]) == 0.0
     assert collisions_per_metre([1], [0.0]) is None
+    rows = [{"success": True, "collisions": 3, "path_length": 2.5}, {"success": False, "collisions": 1, "path_length": 1.25}]
+    assert episodes_line(rows) == "SR  50.0 % (2 episodes)  collisions    4  driven    3.8 m"
 
 
 def test_aggregate_groups_and_percentages() -> None:
