@@ -24,10 +24,12 @@ class StudyProgress:
 
     The ETA assumes the remaining work trains at the rate measured so far;
     methods whose steps cost more (EWC, SI) make it optimistic while they run.
-    Closed-loop evaluations get their own ETA (a rerun over trained runs does
-    only those): the unfinished jobs that evaluate online, times the mean
-    evaluation time measured so far, over ``workers`` processes. It assumes
-    none of them is cached, so it errs long.
+    Closed-loop evaluations get their own ETA once no training is left (a
+    rerun over trained runs does only those): the unfinished jobs that
+    evaluate online, times the mean evaluation time measured so far, over
+    ``workers`` processes. It assumes none of them is cached, so it errs
+    long. While runs still train, the training ETA covers both, its rate
+    being measured over wall time that includes the evaluations.
     """
 
     jobs: list[TrainJob]
@@ -55,6 +57,9 @@ class StudyProgress:
     def eta(self) -> str:
         return f"{self._training_eta()}{self._online_eta()}"
 
+    def _training_left(self) -> bool:
+        return self._first_epoch_at is not None and sum(self.done_units.values()) < self.total_units
+
     def _training_eta(self) -> str:
         done = sum(self.done_units.values())
         if done <= 0 or self._first_epoch_at is None:
@@ -64,8 +69,8 @@ class StudyProgress:
 
     def _online_eta(self) -> str:
         left = sum(1 for j in self.jobs if j.online.episodes_per_scene > 0 and j.label not in self.finished)
-        if not left or not self.online_seconds:
-            return ""
+        if not left or not self.online_seconds or self._training_left():
+            return ""  # while runs train, the training rate is measured over wall time that includes their evaluations
         mean = sum(self.online_seconds) / len(self.online_seconds)
         return f", closed loop ~{_duration(left * mean / max(self.workers, 1))} ({left} to evaluate)"
 

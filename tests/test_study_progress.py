@@ -37,3 +37,16 @@ def test_a_rerun_over_trained_runs_shows_a_closed_loop_eta() -> None:
     assert progress.eta() == "training ETA: measuring, closed loop ~50s (2 to evaluate)"
     progress.job_done(jobs[5].label, "cached", trained=False)
     assert progress.eta().endswith("(2 to evaluate)")
+
+
+def test_while_runs_train_the_training_eta_alone_covers_the_evaluations() -> None:
+    """Its rate is measured over wall time that includes the evaluations: a second ETA would count them twice."""
+    jobs = [TrainJob("hyp", s, ("A", "B"), "cpu", 2, (), OnlineProtocol(episodes_per_scene=8)) for s in range(3)]
+    progress = StudyProgress(jobs, [].append, workers=1)
+    progress.handle(("epoch", jobs[0].label, 0, 1, 2, 1))
+    progress.job_done(jobs[0].label, "trained", online_seconds=30.0)
+    assert progress.eta().startswith("training ETA ~") and "closed loop" not in progress.eta()
+    for j in jobs[1:]:  # the other two finish training; seed 2's evaluation is still running
+        progress.handle(("epoch", j.label, 1, 2, 2, 4))
+    progress.job_done(jobs[1].label, "trained", online_seconds=50.0)
+    assert progress.eta().endswith("closed loop ~40s (1 to evaluate)"), progress.eta()
