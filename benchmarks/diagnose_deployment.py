@@ -35,6 +35,7 @@ import argparse
 import dataclasses
 import math
 import sys
+from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING
 
@@ -59,7 +60,7 @@ if TYPE_CHECKING:
     from sim.world import World
 
 
-class _Probe(OraclePolicy):
+class WaypointProbe(OraclePolicy):
     """Logs the label oracle's, the policy's and the goal-blinded policy's waypoints; drives with the oracle or the policy."""
 
     name = "probe"
@@ -92,29 +93,49 @@ class _Probe(OraclePolicy):
         return wp if self.drive_policy else ref
 
 
-def _angle(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+def angle_deg(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     d = np.degrees(np.arctan2(a[:, 1], a[:, 0]) - np.arctan2(b[:, 1], b[:, 0]))
     return (d + 180.0) % 360.0 - 180.0
 
 
-def _probe(loaded: LoadedRun, setup: SceneSetup, episodes: EpisodeSet, cfg: OnlineConfig, seed: int) -> None:
+@dataclass(frozen=True)
+class OnRoute:
+    """The policy's target waypoint against the route's labels while the scripted oracle drives."""
+
+    angle_median_deg: float  #: signed
+    abs_angle_median_deg: float
+    abs_angle_p90_deg: float
+    distance_spacings: float  #: median
+    goal_swap_spacings: float  #: median move when the goal is replaced by the current view
+
+
+def on_route(policy: SpacingUnitsPolicy, blind: SpacingUnitsPolicy, setup: SceneSetup, episodes: EpisodeSet, cfg: OnlineConfig) -> OnRoute:
+    """Drive ``episodes`` with the oracle, logging ``policy``'s waypoints and ``blind``'s (its goal: the current view)."""
     k, sp = cfg.target_waypoint, setup.spacing_m
-    for drive_policy in (False, True):
-        pr = _Probe(loaded.policy(setup, seed), loaded.policy(setup, seed), setup, drive_policy)
-        run_episode_set(episodes, pr, cfg)
-        ref = np.concatenate([r[:, k] for _t, r, _w, _b in pr.log])
-        wp = np.concatenate([w[:, k] for _t, _r, w, _b in pr.log])
-        blind = np.concatenate([b[:, k] for _t, _r, _w, b in pr.log])
-        if not drive_policy:
-            print(
-                f"{setup.scene} probe, oracle drives: policy vs labels {np.median(_angle(wp, ref)):+.1f} deg median "
-                f"(|.| {np.median(np.abs(_angle(wp, ref))):.1f}), {np.median(np.hypot(*(wp - ref).T)) / sp:.2f} spacings; "
-                f"goal -> current view moves it {np.median(np.hypot(*(wp - blind).T)) / sp:.2f} spacings",
-                flush=True,
-            )
-        else:
-            early = [np.median(np.abs(_angle(w[:, k], r[:, k]))) for _t, r, w, _b in pr.log[:12:3]]
-            print(f"{setup.scene} probe, policy drives: |angle to the route's labels| at steps 0,3,6,9: " + ", ".join(f"{a:.0f}" for a in early) + " deg", flush=True)
+    pr = WaypointProbe(policy, blind, setup, drive_policy=False)
+    run_episode_set(episodes, pr, cfg)
+    ref = np.concatenate([r[:, k] for _t, r, _w, _b in pr.log])
+    wp = np.concatenate([w[:, k] for _t, _r, w, _b in pr.log])
+    blind_wp = np.concatenate([b[:, k] for _t, _r, _w, b in pr.log])
+    ang = angle_deg(wp, ref)
+    return OnRoute(
+        float(np.median(ang)), float(np.median(np.abs(ang))), float(np.percentile(np.abs(ang), 90)),
+        float(np.median(np.hypot(*(wp - ref).T)) / sp), float(np.median(np.hypot(*(wp - blind_wp).T)) / sp),
+    )  # fmt: skip
+
+
+def _probe(loaded: LoadedRun, setup: SceneSetup, episodes: EpisodeSet, cfg: OnlineConfig, seed: int) -> None:
+    o = on_route(loaded.policy(setup, seed), loaded.policy(setup, seed), setup, episodes, cfg)
+    print(
+        f"{setup.scene} probe, oracle drives: policy vs labels {o.angle_median_deg:+.1f} deg median "
+        f"(|.| {o.abs_angle_median_deg:.1f}), {o.distance_spacings:.2f} spacings; goal -> current view moves it {o.goal_swap_spacings:.2f} spacings",
+        flush=True,
+    )
+    k = cfg.target_waypoint
+    pr = WaypointProbe(loaded.policy(setup, seed), loaded.policy(setup, seed), setup, drive_policy=True)
+    run_episode_set(episodes, pr, cfg)
+    early = [np.median(np.abs(angle_deg(w[:, k], r[:, k]))) for _t, r, w, _b in pr.log[:12:3]]
+    print(f"{setup.scene} probe, policy drives: |angle to the route's labels| at steps 0,3,6,9: " + ", ".join(f"{a:.0f}" for a in early) + " deg", flush=True)
 
 
 def main() -> None:

@@ -1,6 +1,6 @@
 """Do the policy's images carry what driving needs? A nearest-neighbour policy over a run's own training frames, driven closed loop.
 
-    .venv/bin/python benchmarks/retrieval_policy.py RUN_DIR [--scenes A,B] [--episodes 16] [--episode-sets 0,1] [--image-size 64]
+    .venv/bin/python benchmarks/retrieval_policy.py RUN_DIR [--scenes A,B] [--episodes 16] [--episode-sets 0,1] [--image-size 64] [--probe]
 
 The learned policies reach the goal in the study's closed loop far less
 often than their offline SR suggests, and their waypoints hardly depend on
@@ -29,7 +29,15 @@ units, recorded-odometry frame), deployed through the same transform as the
 policy's waypoints (:class:`evaluation.policy_api.SpacingUnitsPolicy`). If
 retrieval drives well where the policy does not, the images suffice and the
 learning is what fails; if retrieval fails too, the benchmark's images are
-what must change. Writes nothing.
+what must change.
+
+``--probe`` then asks where each reads the route right: with the scripted
+oracle driving (on the route), the median angle and distance of retrieval's
+and the policy's target waypoint to the route's labels, and how far it moves
+when the goal is replaced by the current view
+(``benchmarks/diagnose_deployment.py``'s probe). Small angles on the route
+with failure when driving mean the views are read right on the route and
+nothing brings a robot back once off it. Writes nothing.
 """
 
 from __future__ import annotations
@@ -43,6 +51,7 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+sys.path.insert(0, str(Path(__file__).resolve().parent))  # the sibling diagnose_deployment.py, for --probe
 
 from evaluation.episodes import make_episodes  # noqa: E402
 from evaluation.learned_policy import FramePreprocessor, load_run_model, scene_setup, world_settings  # noqa: E402
@@ -92,6 +101,7 @@ def main() -> None:
     ap.add_argument("--episodes", type=int, default=16, help="episodes per scene and episode set")
     ap.add_argument("--episode-sets", default="0,1", help="comma-separated episode-set (and policy-noise) seeds")
     ap.add_argument("--image-size", type=int, default=None, help="retrieval compares N x N images (default: the policy's size)")
+    ap.add_argument("--probe", action="store_true", help="also: waypoints against the labels with the scripted oracle driving")
     args = ap.parse_args()
     import torch
 
@@ -130,6 +140,20 @@ def main() -> None:
             for label, policy in policies.items():
                 rows = run_episode_set(episodes, policy, cfg, loaded.spec.method).rows
                 print(f"{scene} episode set {s} {label:22s} {episodes_line(rows)}", flush=True)
+            if args.probe:
+                from diagnose_deployment import on_route
+
+                def retrieval() -> SpacingUnitsPolicy:
+                    return SpacingUnitsPolicy(RetrievalSampler(frames[scene], pre, True), setup.spacing_m, "retrieval", offset)
+
+                for label, pair in (("retrieval view+goal", (retrieval(), retrieval())), ("policy", (loaded.policy(setup, s), loaded.policy(setup, s)))):
+                    o = on_route(*pair, setup, episodes, cfg)
+                    print(
+                        f"{scene} episode set {s} {label:22s} oracle drives: |angle to labels| median {o.abs_angle_median_deg:.1f} deg "
+                        f"(90th percentile {o.abs_angle_p90_deg:.1f}), {o.distance_spacings:.2f} spacings; goal -> current view "
+                        f"moves it {o.goal_swap_spacings:.2f}",
+                        flush=True,
+                    )
 
 
 if __name__ == "__main__":
