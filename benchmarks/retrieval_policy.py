@@ -68,14 +68,15 @@ class RetrievalSampler:
     def __init__(self, scene: SceneFrames, pre: FramePreprocessor, use_goal: bool) -> None:
         assert scene.anchors is not None
         train = scene.anchors["train"]
+        if len(train) == 0:
+            raise SystemExit(f"scene {scene.name}: no train-split anchor to retrieve from (every trajectory is too short or in the test split)")
         self.pre, self.use_goal, self.actions = pre, use_goal, train.actions
-        flat = scene.images.reshape(scene.num_frames, -1).astype(np.float32)
-        self.views = flat[train.rows]
-        self.frames = flat
+        self.frames = scene.images.reshape(scene.num_frames, -1).astype(np.float32)
+        self.views = self.frames[train.rows]
         offsets = np.arange(1, int(train.max_offset.max()) + 1)
-        self.goal_rows = train.rows[:, None] + offsets[None, :]  # (A, O)
-        self.valid = offsets[None, :] <= train.max_offset[:, None]
-        self.goal_rows = np.where(self.valid, self.goal_rows, train.rows[:, None])
+        self.valid = offsets[None, :] <= train.max_offset[:, None]  # (A, O): the goal offsets training draws
+        # offsets past an anchor's largest point at the anchor itself: never chosen (scored inf), always in range
+        self.goal_rows = train.rows[:, None] + np.where(self.valid, offsets[None, :], 0)
 
     @staticmethod
     def _sq_dist(q: np.ndarray, x: np.ndarray) -> np.ndarray:
