@@ -21,7 +21,9 @@ Prints three things:
 2. **Memory cost per step**: insertion of the current batch into the cluster
    memory (hyp settings, real ``project`` embeddings; its centre refresh
    apart) and the replay draw, per step (median over five passes), against
-   the measured step time; also the reservoir's.
+   the measured step time; then the insertion between real training steps,
+   as the trainer pays it (colder caches), beside the option of a centre
+   refresh on a second thread; also the reservoir's.
 3. **Per-stage wall time, hyp vs joint**: the trainer's ``stage_seconds`` per
    stage (runs are cached in the store: a finished run is read back, not retrained).
 
@@ -50,15 +52,11 @@ def _load() -> str:
         return "n/a"
 
 
-def bench_overhead(runner, scene: str, rounds: int, steps: int, clock=time.perf_counter) -> float:
+def _epoch_batches(runner, scene: str):
+    """(inputs, samples, assembler, one epoch of the trainer's batches) of ``scene``, cpu preset."""
     import numpy as np
-    import torch
 
-    from continual.base import ContinualConfig
-    from continual.registry import make_method
     from policies.nomad.config import preset
-    from policies.nomad.diffusion import NomadDiffusion, nomad_optimizer
-    from policies.nomad.model import NomadPolicy
     from training.data import BatchAssembler, load_scene, resolve_inputs
     from training.samples import draw_train_samples
 
@@ -73,22 +71,53 @@ def bench_overhead(runner, scene: str, rounds: int, steps: int, clock=time.perf_
     # the trainer's batches of one epoch, the last one partial as in the trainer: a bare loop of full
     # batches only would do more work per step and flatter the trainer
     batches = [asm.assemble(samples[i : i + b], rng.random(len(samples[i : i + b])) < 0.5) for i in range(0, len(samples), b)]
+    return inputs, samples, asm, batches
+
+
+def _bare_step(cfg):
+    """A fresh seeded model and the bare loop's step on it (forward, loss, backward, AdamW)."""
+    import torch
+
+    from policies.nomad.diffusion import NomadDiffusion, nomad_optimizer
+    from policies.nomad.model import NomadPolicy
+
+    torch.manual_seed(0)
+    model = NomadPolicy(cfg).train()
+    opt = nomad_optimizer(model, cfg)  # the trainer's optimizer
+    gen = torch.Generator().manual_seed(0)
     diff = NomadDiffusion(cfg)
+
+    def step(batch) -> None:
+        out = diff.loss(model, batch, gen)
+        opt.zero_grad(set_to_none=True)
+        out.total.backward()
+        opt.step()
+
+    return step
+
+
+def bench_overhead(runner, scene: str, rounds: int, steps: int, clock=time.perf_counter) -> float:
+    import numpy as np
+    import torch
+
+    from continual.base import ContinualConfig
+    from continual.registry import make_method
+    from policies.nomad.config import preset
+    from policies.nomad.model import NomadPolicy
+
+    cfg = preset("cpu")
+    inputs, samples, asm, batches = _epoch_batches(runner, scene)
+    rng = np.random.default_rng(0)
+    b = cfg.batch_size
 
     epochs = max(1, round(steps / max(1, len(batches))))
     n_steps = epochs * len(batches)  # the trainer's step count
 
     def bare() -> float:
-        torch.manual_seed(0)
-        model = NomadPolicy(cfg).train()
-        opt = nomad_optimizer(model, cfg)  # the trainer's optimizer
-        gen = torch.Generator().manual_seed(0)
+        step = _bare_step(cfg)
         t0 = clock()  # first steps included, as in the trainer's stage time
         for k in range(n_steps):
-            out = diff.loss(model, batches[k % len(batches)], gen)
-            opt.zero_grad(set_to_none=True)
-            out.total.backward()
-            opt.step()
+            step(batches[k % len(batches)])
         return n_steps / (clock() - t0)
 
     def pipeline() -> float:
@@ -235,7 +264,71 @@ def bench_memory(runner, scene: str, step_seconds: float) -> None:
     print(f"  insert {i_m * ms:.2f} ms (of which the centre refresh {statistics.median(refresh) * ms:.2f} ms), replay draw {d_m * ms:.3f} ms; step {step_seconds * ms:.0f} ms")
     print(f"  first epoch (insert + draw): {100 * (i_m + d_m) / step_seconds:.2f}% of a step; later epochs (draw): {100 * d_m / step_seconds:.3f}%; "
           f"averaged over {epochs} epochs: {100 * (i_m / epochs + d_m) / step_seconds:.2f}%")
+    bench_memory_in_steps(runner, scene, mem, x, samples)
     print(f"reservoir: insert {statistics.median(rins) * ms:.3f} ms, draw {statistics.median(rdraw) * ms:.3f} ms per step")
+
+
+def bench_memory_in_steps(runner, scene: str, full_memory, x, samples, pairs: int = 60) -> None:
+    """The memory's insertion between real training steps, where the trainer calls it; and the refresh on a thread.
+
+    Each step is the bare loop's (forward, loss, backward, AdamW; one torch thread, as the
+    trainer runs) followed by the insertion of its batch into the full memory, as the trainer's
+    hook does in a stage's first epoch. The step has just swept the model's tens of MiB through
+    the caches, so the memory's arrays are colder than in :func:`bench_memory`'s back-to-back
+    insertions: this is the figure a training run pays.
+
+    The option measured beside it (not what the trainer does): the decisions on the step's
+    thread, the centre refresh on a second thread while the next step runs. Its cost is the
+    decisions plus what the step beside the refresh takes longer than a step without it (the
+    threads share Python's GIL). Steps come in pairs, one of each, in alternating order, so that
+    load drifting over seconds on a shared VM weighs on both alike.
+    """
+    import copy
+    from concurrent.futures import ThreadPoolExecutor
+
+    import numpy as np
+
+    from policies.nomad.config import preset
+
+    cfg = preset("cpu")
+    _, _, _, batches = _epoch_batches(runner, scene)
+    b = cfg.batch_size
+    per_epoch = min(len(batches), len(samples) // b)
+    step = _bare_step(cfg)
+    mem = copy.deepcopy(full_memory)
+    thread = ThreadPoolExecutor(max_workers=1)
+    insert, decisions, step_after, step_beside = [], [], [], []
+    k = 0
+    step(batches[0])  # warm-up
+    for p in range(pairs):
+        for threaded in (False, True) if p % 2 == 0 else (True, False):
+            rows = slice((k % per_epoch) * b, (k % per_epoch + 1) * b)
+            t0 = time.perf_counter()
+            if threaded:
+                mem._insert_batch(x[rows], samples[rows])
+                refresh = thread.submit(mem.refresh_pending)
+            else:
+                mem.insert_many(x[rows], samples[rows])  # the trainer's call: decisions, then the refresh
+            t1 = time.perf_counter()
+            step(batches[k % per_epoch])
+            t2 = time.perf_counter()
+            if threaded:
+                refresh.result()
+            (decisions if threaded else insert).append(t1 - t0)
+            (step_beside if threaded else step_after).append(t2 - t1)
+            k += 1
+    thread.shutdown()
+    st = statistics.median(step_after)
+    q1, med, q3 = statistics.quantiles(insert, n=4)
+    print(f"  between real training steps ({pairs} steps of {st * 1000:.1f} ms): insert {med * 1000:.2f} ms "
+          f"(quartiles {q1 * 1000:.2f}-{q3 * 1000:.2f}) = {100 * med / st:.2f}% of a step")
+    beside = np.array(step_beside) - np.array(step_after)
+    cost = np.array(decisions) + beside
+    rng = np.random.default_rng(0)
+    lo, hi = np.percentile([np.median(rng.choice(cost, len(cost))) for _ in range(2000)], [2.5, 97.5])
+    print(f"  the refresh on a second thread instead (not adopted): decisions {np.median(decisions) * 1000:.2f} ms, the step beside "
+          f"the refresh {np.median(beside) * 1000:+.2f} ms; together {np.median(cost) * 1000:.2f} ms = {100 * np.median(cost) / st:.2f}% "
+          f"of a step (95% bootstrap CI of the median {100 * lo / st:.2f}-{100 * hi / st:.2f}%)")
 
 
 def bench_stages(runner, scenes: list[str], epochs: int) -> None:
