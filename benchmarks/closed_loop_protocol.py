@@ -1,12 +1,14 @@
 """A run's closed-loop SR under the study's protocol, on several episode sets, for runs trained outside a study.
 
     .venv/bin/python benchmarks/closed_loop_protocol.py RUN_DIR [RUN_DIR ...] [--scenes B] [--episodes 16] [--episode-sets 0,1]
+        [--protocol FIELD=VALUE ...]
 
 ``hyperdcm-pipe eval online`` draws its routes with :class:`evaluation.episodes.EpisodeConfig`'s
 defaults (10-25 s legs); the study drives 6-10 s routes through a chain of subgoal
 images (:class:`study.plan.OnlineProtocol`). This evaluates each run with exactly
 that protocol, on episode set s with diffusion-noise seed s for each ``--episode-sets``
-value, and prints SR, SPL and collisions per metre per scene. Results are cached in
+value, and prints SR, SPL and collisions per metre per scene. ``--protocol FIELD=VALUE`` changes
+one of the protocol's settings (e.g. ``success_radius_m=1.0``) to ask what a looser one would give. Results are cached in
 the run's ``online/`` like any closed-loop evaluation (a rerun reads them back). The
 README's detour pilot was measured with it.
 """
@@ -15,7 +17,6 @@ from __future__ import annotations
 
 import argparse
 import sys
-from dataclasses import replace
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
@@ -27,6 +28,8 @@ def main() -> None:
     ap.add_argument("--scenes", default=None, help="comma-separated (default: each run's training scenes)")
     ap.add_argument("--episodes", type=int, default=16, help="episodes per scene and episode set")
     ap.add_argument("--episode-sets", default="0,1", help="comma-separated episode-set (and policy-noise) seeds")
+    ap.add_argument("--protocol", action="append", default=[], metavar="FIELD=VALUE",
+                    help="change one of the study protocol's settings (study.plan.OnlineProtocol), e.g. success_radius_m=1.0; repeatable")
     args = ap.parse_args()
     import torch
 
@@ -34,7 +37,7 @@ def main() -> None:
     from study.plan import OnlineProtocol
 
     torch.set_num_threads(1)
-    protocol = replace(OnlineProtocol(), episodes_per_scene=args.episodes)
+    protocol = OnlineProtocol().with_settings([f"episodes_per_scene={args.episodes}", *args.protocol])
     scenes = args.scenes.split(",") if args.scenes else None
     print(f"protocol: {protocol}")
     for run in args.runs:

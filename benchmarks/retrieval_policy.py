@@ -1,6 +1,7 @@
 """Do the policy's images carry what driving needs? A nearest-neighbour policy over a run's own training frames, driven closed loop.
 
     .venv/bin/python benchmarks/retrieval_policy.py RUN_DIR [--scenes A,B] [--episodes 16] [--episode-sets 0,1] [--image-size 64] [--probe]
+        [--protocol success_radius_m=1.0 ...]
 
 The learned policies reach the goal in the study's closed loop far less
 often than their offline SR suggests, and their waypoints hardly depend on
@@ -37,7 +38,8 @@ and the policy's target waypoint to the route's labels, and how far it moves
 when the goal is replaced by the current view
 (``benchmarks/diagnose_deployment.py``'s probe). Small angles on the route
 with failure when driving mean the views are read right on the route and
-nothing brings a robot back once off it. Writes nothing.
+nothing brings a robot back once off it. ``--protocol FIELD=VALUE`` changes one of the
+protocol's settings (e.g. ``success_radius_m=1.0``). Writes nothing.
 """
 
 from __future__ import annotations
@@ -101,6 +103,8 @@ def main() -> None:
     ap.add_argument("--scenes", default=None, help="comma-separated (default: the run's scenes)")
     ap.add_argument("--episodes", type=int, default=16, help="episodes per scene and episode set")
     ap.add_argument("--episode-sets", default="0,1", help="comma-separated episode-set (and policy-noise) seeds")
+    ap.add_argument("--protocol", action="append", default=[], metavar="FIELD=VALUE",
+                    help="change one of the study protocol's settings (study.plan.OnlineProtocol), e.g. success_radius_m=1.0; repeatable")
     ap.add_argument("--image-size", type=int, default=None, help="retrieval compares N x N images (default: the policy's size)")
     ap.add_argument("--probe", action="store_true", help="also: waypoints against the labels with the scripted oracle driving")
     args = ap.parse_args()
@@ -111,7 +115,7 @@ def main() -> None:
     from pipeline.store import open_store
 
     torch.set_num_threads(1)
-    protocol = dataclasses.replace(OnlineProtocol(), episodes_per_scene=args.episodes)
+    protocol = OnlineProtocol().with_settings([f"episodes_per_scene={args.episodes}", *args.protocol])
     cfg = protocol.engine_config()
     loaded = load_run_model(args.run)
     store = open_store(StoreSettings(), Path.cwd(), str(args.run.resolve().parent.parent))

@@ -23,7 +23,7 @@ the same initial weights and the same stream of current-scene batches.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
 from typing import Any
 
@@ -65,6 +65,22 @@ class OnlineProtocol:
     subgoal_spacing_s: float = 2.0
     subgoal_radius_m: float = 0.5
     success_radius_m: float = 0.5
+
+    def with_settings(self, settings: list[str] | tuple[str, ...]) -> OnlineProtocol:
+        """This protocol with ``field=value`` strings applied (the benchmarks' ``--protocol``), e.g. ``success_radius_m=1.0``."""
+        names = {f.name: f for f in fields(self)}
+        changes: dict[str, Any] = {}
+        for setting in settings:
+            name, sep, value = setting.partition("=")
+            name = name.strip()
+            if not sep or name not in names:
+                raise ConfigError(f"protocol setting {setting!r}: write FIELD=VALUE with FIELD one of {', '.join(names)}")
+            kind = int if names[name].type in (int, "int") else float
+            try:
+                changes[name] = kind(value)
+            except ValueError:
+                raise ConfigError(f"protocol setting {setting!r}: {name} takes {'an integer' if kind is int else 'a number'}") from None
+        return replace(self, **changes)
 
     def episode_config(self) -> Any:
         from evaluation.episodes import EpisodeConfig

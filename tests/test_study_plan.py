@@ -71,3 +71,19 @@ def test_bad_study_options_are_config_errors(tmp_path: Path, args: list[str], me
     proc = run_cli(["study", *args], tmp_path)
     assert proc.returncode == 2 and message in proc.stderr
     assert not (tmp_path / "data").exists()  # nothing was simulated
+
+
+def test_protocol_settings_change_named_fields_and_refuse_unknown_or_mistyped_ones() -> None:
+    from study.plan import OnlineProtocol
+
+    base = OnlineProtocol()
+    changed = base.with_settings(["success_radius_m=1.25", "episodes_per_scene=3"])
+    assert (changed.success_radius_m, changed.episodes_per_scene) == (1.25, 3)
+    assert changed.engine_config().success_radius_m == 1.25 and changed.episode_config().episodes_per_scene == 3
+    assert base.with_settings([]) == base and changed.subgoal_radius_m == base.subgoal_radius_m
+    with pytest.raises(ConfigError, match="FIELD one of episodes_per_scene"):
+        base.with_settings(["radius=1"])
+    with pytest.raises(ConfigError, match="episodes_per_scene takes an integer"):
+        base.with_settings(["episodes_per_scene=1.5"])
+    with pytest.raises(ConfigError, match="FIELD=VALUE"):
+        base.with_settings(["success_radius_m"])
