@@ -52,7 +52,7 @@ def _load() -> str:
         return "n/a"
 
 
-def _epoch_batches(runner, scene: str):
+def epoch_batches(runner, scene: str):
     """(inputs, samples, assembler, one epoch of the trainer's batches) of ``scene``, cpu preset."""
     import numpy as np
 
@@ -74,7 +74,7 @@ def _epoch_batches(runner, scene: str):
     return inputs, samples, asm, batches
 
 
-def _bare_step(cfg):
+def bare_step(cfg):
     """A fresh seeded model and the bare loop's step on it (forward, loss, backward, AdamW)."""
     import torch
 
@@ -106,7 +106,7 @@ def bench_overhead(runner, scene: str, rounds: int, steps: int, clock=time.perf_
     from policies.nomad.model import NomadPolicy
 
     cfg = preset("cpu")
-    inputs, samples, asm, batches = _epoch_batches(runner, scene)
+    inputs, samples, asm, batches = epoch_batches(runner, scene)
     rng = np.random.default_rng(0)
     b = cfg.batch_size
 
@@ -114,7 +114,7 @@ def bench_overhead(runner, scene: str, rounds: int, steps: int, clock=time.perf_
     n_steps = epochs * len(batches)  # the trainer's step count
 
     def bare() -> float:
-        step = _bare_step(cfg)
+        step = bare_step(cfg)
         t0 = clock()  # first steps included, as in the trainer's stage time
         for k in range(n_steps):
             step(batches[k % len(batches)])
@@ -204,14 +204,16 @@ def bench_overhead(runner, scene: str, rounds: int, steps: int, clock=time.perf_
     return 1.0 / pm
 
 
-def bench_memory(runner, scene: str, step_seconds: float) -> None:
-    import copy
+def full_memory(runner, scene: str):
+    """(the hyp method's cluster memory filled with 3 passes over ``scene``'s first-epoch batches, their embeddings, their samples).
 
+    Three scenes' worth, so the clusters are full as in later stages; real ``project`` embeddings, the
+    method's defaults (C = 10, M = 128, 5 Karcher iterations).
+    """
     import numpy as np
 
     from continual.base import ContinualConfig
     from continual.cluster_memory import ClusterMemory
-    from continual.reservoir import ReservoirBuffer
     from policies.nomad.config import preset
     from training.data import load_scene, resolve_inputs
     from training.samples import draw_train_samples
@@ -223,14 +225,28 @@ def bench_memory(runner, scene: str, step_seconds: float) -> None:
     assert emb is not None and frames.anchors is not None
     samples = draw_train_samples(frames, cfg, np.random.default_rng(0))
     x = emb[frames.anchors["train"].rows[samples["anchor"]]]
-    b = cfg.batch_size
-    n_replay = round(mcfg.replay_ratio * b)
     curv = float(inputs[scene].embeddings[0].manifest.get("config", {}).get("curvature", 1.0))
     mem = ClusterMemory(mcfg.clusters, mcfg.memory_size // mcfg.clusters, mcfg.tau_hyp, "poincare", curv, mcfg.karcher_iters)
-    rng = np.random.default_rng(0)
-    # pre-fill with 3 scenes' worth so clusters are full, as in later stages
-    for rep in range(3):
+    for _ in range(3):
         mem.insert_many(x + 0.0, samples)
+    return mem, x, samples
+
+
+def bench_memory(runner, scene: str, step_seconds: float) -> None:
+    import copy
+
+    import numpy as np
+
+    from continual.base import ContinualConfig
+    from continual.reservoir import ReservoirBuffer
+    from policies.nomad.config import preset
+
+    cfg = preset("cpu")
+    mcfg = ContinualConfig()
+    mem, x, samples = full_memory(runner, scene)
+    b = cfg.batch_size
+    n_replay = round(mcfg.replay_ratio * b)
+    rng = np.random.default_rng(0)
     ins, refresh, draw = [], [], []
     for _ in range(5):  # the same batches five times over, on fresh copies of the full memory: medians
         trial = copy.deepcopy(mem)
@@ -291,10 +307,10 @@ def bench_memory_in_steps(runner, scene: str, full_memory, x, samples, pairs: in
     from policies.nomad.config import preset
 
     cfg = preset("cpu")
-    _, _, _, batches = _epoch_batches(runner, scene)
+    _, _, _, batches = epoch_batches(runner, scene)
     b = cfg.batch_size
     per_epoch = min(len(batches), len(samples) // b)
-    step = _bare_step(cfg)
+    step = bare_step(cfg)
     mem = copy.deepcopy(full_memory)
     thread = ThreadPoolExecutor(max_workers=1)
     insert, decisions, step_after, step_beside = [], [], [], []

@@ -1,0 +1,141 @@
+"""What would a centre refresh in a second process buy? The cluster memory's refresh beside the next training step, without the GIL.
+
+    .venv/bin/python benchmarks/bench_refresh_process.py [--scene A] [--pairs 80]    # in a demo project
+
+The memory's insertion costs about 2 % of a training step in a stage's first
+epoch, most of it the centre refresh (``benchmarks/bench_train.py``). On a
+second thread the refresh gains nothing: both threads need Python's GIL. This
+measures the option the README names next, which the trainer does not use: the
+decisions on the step's thread, then the refresh in a separate process that
+shares the memory's arrays (``multiprocessing.shared_memory``) and runs
+:meth:`continual.cluster_memory.ClusterMemory._refresh` on them while the next
+step runs; the trainer's process waits for its answer before the next insertion.
+
+Steps come in pairs, in alternating order, on one model: one after the
+trainer's in-step insertion, one after the decisions and the hand-over to the
+other process. The option's cost is its time on the step's thread (decisions,
+the send, any wait) plus what the step beside the refresh takes longer than
+its pair (the two processes share caches and memory bandwidth). Printed: the
+medians, a 95 % bootstrap interval for the option's, and whether the memory
+refreshed by the other process equals an in-process reference fed the same
+batches, bit for bit.
+"""
+
+from __future__ import annotations
+
+import argparse
+import copy
+import statistics
+import sys
+import time
+from multiprocessing import get_context, shared_memory
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+sys.path.insert(0, str(Path(__file__).resolve().parent))  # the sibling bench_train.py
+
+ARRAYS = ("emb", "sizes", "centres", "centre_dist")  # what the refresh reads and writes
+
+
+def refresh_worker(conn, names: list[str], layouts: list[tuple], params: tuple) -> None:
+    """The other process: the memory's refresh on the shared arrays, one cluster list per message (None ends it)."""
+    from continual.cluster_memory import ClusterMemory
+
+    blocks = [shared_memory.SharedMemory(name=n) for n in names]
+    mem = ClusterMemory(*params)
+    for name, block, (shape, dtype) in zip(ARRAYS, blocks, layouts):
+        setattr(mem, name, np.ndarray(shape, dtype=dtype, buffer=block.buf))
+    mem.dim = mem.emb.shape[2]
+    while (clusters := conn.recv()) is not None:
+        mem._refresh(clusters)
+        conn.send(None)
+    for block in blocks:
+        block.close()
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--scene", default="A")
+    ap.add_argument("--pairs", type=int, default=80)
+    args = ap.parse_args()
+    import torch
+
+    torch.set_num_threads(1)
+    from bench_train import bare_step, epoch_batches, full_memory
+
+    from cli.session import Session
+    from policies.nomad.config import preset
+
+    runner = Session().runner()
+    cfg = preset("cpu")
+    mem, x, samples = full_memory(runner, args.scene)
+    reference = copy.deepcopy(mem)
+    blocks = []
+    for name in ARRAYS:
+        a = getattr(mem, name)
+        block = shared_memory.SharedMemory(create=True, size=a.nbytes)
+        shared = np.ndarray(a.shape, dtype=a.dtype, buffer=block.buf)
+        shared[...] = a
+        setattr(mem, name, shared)
+        blocks.append(block)
+    params = (mem.max_clusters, mem.capacity, mem.tau, mem.geometry, mem.curvature, mem.karcher_iters, mem.budget)
+    ctx = get_context("spawn")
+    here, there = ctx.Pipe()
+    worker = ctx.Process(target=refresh_worker, args=(there, [b.name for b in blocks], [(getattr(mem, n).shape, getattr(mem, n).dtype) for n in ARRAYS], params), daemon=True)
+    worker.start()
+    try:
+        _, _, _, batches = epoch_batches(runner, args.scene)
+        b = cfg.batch_size
+        per_epoch = min(len(batches), len(samples) // b)
+        step = bare_step(cfg)
+        step(batches[0])  # warm-up
+        in_step, handed, step_after, step_beside = [], [], [], []
+        k = 0
+        for p in range(args.pairs):
+            for other_process in (True, False) if p % 2 == 0 else (False, True):
+                rows = slice((k % per_epoch) * b, (k % per_epoch + 1) * b)
+                t0 = time.perf_counter()
+                if other_process:
+                    mem._insert_batch(x[rows], samples[rows])
+                    pending = sorted(mem._pending)
+                    mem._pending.clear()
+                    here.send(pending)
+                else:
+                    mem.insert_many(x[rows], samples[rows])  # the trainer's call
+                t1 = time.perf_counter()
+                step(batches[k % per_epoch])
+                t2 = time.perf_counter()
+                if other_process:
+                    here.recv()  # done long before: the wait the next insertion would make
+                    t3 = time.perf_counter()
+                    handed.append(t1 - t0 + t3 - t2)
+                    step_beside.append(t2 - t1)
+                else:
+                    in_step.append(t1 - t0)
+                    step_after.append(t2 - t1)
+                reference.insert_many(x[rows], samples[rows])
+                k += 1
+        same = all(np.array_equal(getattr(mem, n), getattr(reference, n)) for n in ARRAYS)
+        here.send(None)
+        worker.join(10)
+    finally:
+        for block in blocks:
+            block.close()
+            block.unlink()
+    st = statistics.median(step_after)
+    beside = np.array(step_beside) - np.array(step_after)
+    cost = np.array(handed) + beside
+    rng = np.random.default_rng(0)
+    lo, hi = np.percentile([np.median(rng.choice(cost, len(cost))) for _ in range(2000)], [2.5, 97.5])
+    print(f"scene {args.scene}, {args.pairs} pairs of steps, a step {st * 1000:.1f} ms (wall time)")
+    print(f"  in the step (the trainer's): insert {statistics.median(in_step) * 1000:.2f} ms = {100 * statistics.median(in_step) / st:.2f}% of a step")
+    print(f"  refresh in a second process: on the step's thread {np.median(handed) * 1000:.2f} ms, the step beside the refresh "
+          f"{np.median(beside) * 1000:+.2f} ms; together {np.median(cost) * 1000:.2f} ms = {100 * np.median(cost) / st:.2f}% of a step "
+          f"(95% bootstrap CI of the median {100 * lo / st:.2f}-{100 * hi / st:.2f}%)")
+    print(f"  the other process's centres and distances equal the in-process reference's bit for bit: {same}")
+
+
+if __name__ == "__main__":
+    main()
