@@ -49,8 +49,12 @@ def refresh_worker(conn, names: list[str], layouts: list[tuple], params: tuple) 
         setattr(mem, name, np.ndarray(shape, dtype=dtype, buffer=block.buf))
     mem.dim = mem.emb.shape[2]
     while (clusters := conn.recv()) is not None:
-        mem._refresh(clusters)
-        conn.send(None)
+        try:
+            mem._refresh(clusters)
+        except Exception as exc:  # reported to the trainer's process, which raises it
+            conn.send(f"{type(exc).__name__}: {exc}")
+        else:
+            conn.send(None)
     for block in blocks:
         block.close()
 
@@ -85,6 +89,13 @@ def main() -> None:
     here, there = ctx.Pipe()
     worker = ctx.Process(target=refresh_worker, args=(there, [b.name for b in blocks], [(getattr(mem, n).shape, getattr(mem, n).dtype) for n in ARRAYS], params), daemon=True)
     worker.start()
+    there.close()  # the worker's end: a dead worker then ends recv() with EOFError instead of a hang
+
+    def answer() -> None:
+        problem = here.recv()
+        if problem is not None:
+            raise RuntimeError(f"the refresh process failed: {problem}")
+
     try:
         _, _, _, batches = epoch_batches(runner, args.scene)
         b = cfg.batch_size
@@ -99,16 +110,18 @@ def main() -> None:
                 t0 = time.perf_counter()
                 if other_process:
                     mem._insert_batch(x[rows], samples[rows])
-                    pending = sorted(mem._pending)
+                    pending = sorted(mem._pending)  # empty when the batch changed nothing (all rejected)
                     mem._pending.clear()
-                    here.send(pending)
+                    if pending:
+                        here.send(pending)
                 else:
                     mem.insert_many(x[rows], samples[rows])  # the trainer's call
                 t1 = time.perf_counter()
                 step(batches[k % per_epoch])
                 t2 = time.perf_counter()
                 if other_process:
-                    here.recv()  # done long before: the wait the next insertion would make
+                    if pending:
+                        answer()  # done long before: the wait the next insertion would make
                     t3 = time.perf_counter()
                     handed.append(t1 - t0 + t3 - t2)
                     step_beside.append(t2 - t1)
