@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import argparse
 import sys
+from dataclasses import replace
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
@@ -30,6 +31,7 @@ def main() -> None:
     ap.add_argument("--episode-sets", default="0,1", help="comma-separated episode-set (and policy-noise) seeds")
     ap.add_argument("--protocol", action="append", default=[], metavar="FIELD=VALUE",
                     help="change one of the study protocol's settings (study.plan.OnlineProtocol), e.g. success_radius_m=1.0; repeatable")
+    ap.add_argument("--slide", action="store_true", help="a robot that meets an obstacle slides along it (OnlineConfig.slide_on_collision)")
     args = ap.parse_args()
     import torch
 
@@ -43,7 +45,7 @@ def main() -> None:
     for run in args.runs:
         for s in (int(v) for v in args.episode_sets.split(",")):
             results = evaluate_run_online(
-                run, scenes=scenes, config=protocol.engine_config(), episode_config=protocol.episode_config(), episode_seed=s, policy_seed=s
+                run, scenes=scenes, config=replace(protocol.engine_config(), slide_on_collision=args.slide), episode_config=protocol.episode_config(), episode_seed=s, policy_seed=s
             )
             for row in results.per_scene():
                 print(f"{run.name} episode set {s} scene {row['scene']}: {row['episodes']} episodes, SR {row['sr']:.1f} %, "

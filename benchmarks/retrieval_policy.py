@@ -105,6 +105,7 @@ def main() -> None:
     ap.add_argument("--episode-sets", default="0,1", help="comma-separated episode-set (and policy-noise) seeds")
     ap.add_argument("--protocol", action="append", default=[], metavar="FIELD=VALUE",
                     help="change one of the study protocol's settings (study.plan.OnlineProtocol), e.g. success_radius_m=1.0; repeatable")
+    ap.add_argument("--slide", action="store_true", help="a robot that meets an obstacle slides along it (OnlineConfig.slide_on_collision)")
     ap.add_argument("--image-size", type=int, default=None, help="retrieval compares N x N images (default: the policy's size)")
     ap.add_argument("--probe", action="store_true", help="also: waypoints against the labels with the scripted oracle driving")
     args = ap.parse_args()
@@ -116,7 +117,7 @@ def main() -> None:
 
     torch.set_num_threads(1)
     protocol = OnlineProtocol().with_settings([f"episodes_per_scene={args.episodes}", *args.protocol])
-    cfg = protocol.engine_config()
+    cfg = dataclasses.replace(protocol.engine_config(), slide_on_collision=args.slide)
     loaded = load_run_model(args.run)
     store = open_store(StoreSettings(), Path.cwd(), str(args.run.resolve().parent.parent))
     retrieval_cfg, spec = loaded.cfg, loaded.spec

@@ -33,8 +33,12 @@ a scripted policy steers one scene's slots. Per control step:
    the platform's radius; :meth:`sim.world.World.is_free_many`) is
    **blocked**: the robot stays where it is for the rest of that control
    step (it still turns; turning a disc cannot collide) and the step counts
-   as **one collision event**. No sliding along the obstacle. The path
-   length ``p`` is the distance actually driven.
+   as **one collision event**. No sliding along the obstacle, unless
+   ``slide_on_collision`` (off by default; Habitat's navmesh slides): a
+   blocked substep then keeps whichever of its two axis components is free,
+   the longer one where both are, and the robot goes on; each control step
+   with a blocked substep still counts one collision. The path length ``p``
+   is the distance actually driven.
 5. **Terminate.** After each control step the episode ends with success
    when the robot is within ``success_radius_m`` (default 1.0 m, Habitat's
    ImageNav success distance) of the goal position (there is no stop action;
@@ -121,6 +125,8 @@ class OnlineConfig:
     batch_size: int = 0
     #: Keep every episode's (steps + 1, 3) pose sequence in OnlineResults.trajectories.
     record_trajectories: bool = False
+    #: A blocked substep keeps its free axis component instead of stopping the robot (step 4).
+    slide_on_collision: bool = False
 
     def __post_init__(self) -> None:
         problems = []
@@ -151,6 +157,8 @@ class OnlineConfig:
         d = asdict(self)
         d.pop("record_trajectories")
         d.pop("batch_size")  # does not change results
+        if not d["slide_on_collision"]:
+            d.pop("slide_on_collision")  # results from before the option keep their settings (and cache) unchanged
         return d
 
 
@@ -309,13 +317,14 @@ class _Motion:
     substeps: int
     target_waypoint: int
     turn_rad: float
+    slide: bool = False
 
     @classmethod
     def of(cls, world: World, cfg: OnlineConfig) -> _Motion:
         pl = world.theme.platform
         period = 1.0 / cfg.control_rate_hz
         substeps = max(1, int(math.ceil(pl.speed_mps * period / cfg.max_substep_m)))
-        return cls(pl.speed_mps, pl.max_yaw_rate_rps, period, substeps, cfg.target_waypoint, math.radians(cfg.turn_in_place_deg))
+        return cls(pl.speed_mps, pl.max_yaw_rate_rps, period, substeps, cfg.target_waypoint, math.radians(cfg.turn_in_place_deg), cfg.slide_on_collision)
 
     @property
     def t_ahead(self) -> float:
@@ -480,10 +489,11 @@ def _start_policies(batch: _Batch, cfg: OnlineConfig) -> None:
 
 
 def _drive(world: World, motion: _Motion, pose: np.ndarray, v: np.ndarray, w: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Integrate one control step from ``pose`` (n, 3): (new poses, blocked, metres driven); see step 4."""
+    """Integrate one control step from ``pose`` (n, 3): (new poses, collided, metres driven); see step 4."""
     x, y, yaw = pose[:, 0].copy(), pose[:, 1].copy(), pose[:, 2].copy()
     n = len(pose)
-    blocked = np.zeros(n, dtype=bool)
+    blocked = np.zeros(n, dtype=bool)  # stopped for the rest of the control step
+    collided = np.zeros(n, dtype=bool)  # a substep hit an obstacle (blocked, or slid along it)
     driven = np.zeros(n)
     dt = motion.period / motion.substeps
     for _ in range(motion.substeps):
@@ -496,11 +506,34 @@ def _drive(world: World, motion: _Motion, pose: np.ndarray, v: np.ndarray, w: np
             ok[mv] = free
             hit = mv.copy()
             hit[mv] = ~free
+            collided |= hit
+            if motion.slide and hit.any():
+                slides = _slide(world, x, y, nx, ny, hit)  # nx, ny of the rows that slide become their free component
+                ok |= slides
+                hit &= ~slides
             driven[ok] += np.hypot(nx[ok] - x[ok], ny[ok] - y[ok])
             x[ok], y[ok] = nx[ok], ny[ok]
             blocked |= hit
         yaw = yaw + w * dt
-    return np.stack([x, y, wrap_angle(yaw)], axis=1), blocked, driven
+    return np.stack([x, y, wrap_angle(yaw)], axis=1), collided, driven
+
+
+def _slide(world: World, x: np.ndarray, y: np.ndarray, nx: np.ndarray, ny: np.ndarray, hit: np.ndarray) -> np.ndarray:
+    """For the ``hit`` rows, write into ``nx``, ``ny`` the free axis component of the move (the longer one if both are free).
+
+    Returns the rows that slide; a row with neither component free stays blocked (``nx``, ``ny`` untouched).
+    """
+    rows = np.flatnonzero(hit)
+    dx, dy = nx[rows] - x[rows], ny[rows] - y[rows]
+    x_free = world.is_free_many(nx[rows], y[rows])
+    y_free = world.is_free_many(x[rows], ny[rows])
+    take_x = x_free & (~y_free | (np.abs(dx) >= np.abs(dy)))
+    take_y = y_free & ~take_x
+    ny[rows[take_x]] = y[rows[take_x]]
+    nx[rows[take_y]] = x[rows[take_y]]
+    slides = np.zeros(len(hit), dtype=bool)
+    slides[rows[take_x | take_y]] = True
+    return slides
 
 
 def advance_subgoals(batch: _Batch, index: np.ndarray, radius_m: float) -> np.ndarray:

@@ -156,12 +156,17 @@ def test_standing_still_never_succeeds(sets: dict) -> None:
         assert r["max_steps"] == step_limit(r["shortest_path"], speed, OnlineConfig())
 
 
-def _facing_wall(es):
-    """An episode whose start has an obstacle 0.8..3 m ahead in some heading: (episode, heading, distance)."""
+def _facing_wall(es, oblique: bool = False):
+    """An episode whose start has an obstacle 0.8..3 m ahead in some heading: (episode, heading, distance).
+
+    ``oblique``: only headings 30-60 degrees off the axes (the worlds' walls are axis-aligned).
+    """
     world = es.world
     for ep in es:
         x, y = ep.start[:2]
         for yaw in np.linspace(-math.pi, math.pi, 72, endpoint=False):
+            if oblique and not 30 <= math.degrees(yaw) % 90 <= 60:
+                continue
             d = np.arange(0.0, 6.0, 0.005)
             free = world.is_free_many(x + d * math.cos(yaw), y + d * math.sin(yaw))
             hit = float(d[np.argmin(free)]) if not free.all() else math.inf
@@ -188,6 +193,22 @@ def test_driving_into_a_wall_registers_collisions(sets: dict) -> None:
     assert r["collisions"] >= r["steps"] - math.ceil(hit / spacing) - 1
     traj = res.trajectories[("straight", "A", 99)]
     assert es.world.is_free_many(traj[:, 0], traj[:, 1]).all()
+
+
+def test_sliding_keeps_the_free_component_of_a_blocked_move_and_still_counts_the_collision(sets: dict) -> None:
+    es = sets["A"]
+    base, yaw, hit = _facing_wall(es, oblique=True)
+    ep = make_episode(es.world, es.grid, "A", 99, base.start[:2], base.goal[:2], start_yaw=yaw)
+    rows, trajs = {}, {}
+    for slide in (False, True):
+        res = run_batch(es.world, [ep], StraightAheadPolicy(), OnlineConfig(record_trajectories=True, slide_on_collision=slide), "straight")
+        (rows[slide],) = res.rows
+        trajs[slide] = res.trajectories[("straight", "A", 99)]
+    assert rows[False]["path_length"] <= hit + 1e-6 < rows[True]["path_length"]  # it went on along the wall
+    assert rows[True]["collisions"] > 0  # every control step that met the wall still counts
+    assert es.world.is_free_many(trajs[True][:, 0], trajs[True][:, 1]).all()  # and never entered it
+    # the setting is part of the results' settings only when on: results from before it keep their key
+    assert "slide_on_collision" not in OnlineConfig().to_dict() and OnlineConfig(slide_on_collision=True).to_dict()["slide_on_collision"]
 
 
 def test_context_frames_and_goal_image_reach_the_policy(sets: dict) -> None:
