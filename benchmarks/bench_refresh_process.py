@@ -25,9 +25,7 @@ from __future__ import annotations
 
 import argparse
 import copy
-import statistics
 import sys
-import time
 from multiprocessing import get_context, shared_memory
 from pathlib import Path
 
@@ -67,13 +65,11 @@ def main() -> None:
     import torch
 
     torch.set_num_threads(1)
-    from bench_train import bare_step, epoch_batches, full_memory
+    from bench_train import full_memory, paired_offload_steps, print_offload
 
     from cli.session import Session
-    from policies.nomad.config import preset
 
     runner = Session().runner()
-    cfg = preset("cpu")
     mem, x, samples = full_memory(runner, args.scene)
     reference = copy.deepcopy(mem)
     blocks = []
@@ -91,45 +87,23 @@ def main() -> None:
     worker.start()
     there.close()  # the worker's end: a dead worker then ends recv() with EOFError instead of a hang
 
-    def answer() -> None:
-        problem = here.recv()
+    def hand_over(memory) -> bool:
+        pending = sorted(memory._pending)  # empty when the batch changed nothing (all rejected)
+        memory._pending.clear()
+        if pending:
+            here.send(pending)
+        return bool(pending)
+
+    def wait(sent: bool) -> None:
+        problem = here.recv() if sent else None  # done long before: the wait the next insertion would make
         if problem is not None:
             raise RuntimeError(f"the refresh process failed: {problem}")
 
     try:
-        _, _, _, batches = epoch_batches(runner, args.scene)
-        b = cfg.batch_size
-        per_epoch = min(len(batches), len(samples) // b)
-        step = bare_step(cfg)
-        step(batches[0])  # warm-up
-        in_step, handed, step_after, step_beside = [], [], [], []
-        k = 0
-        for p in range(args.pairs):
-            for other_process in (True, False) if p % 2 == 0 else (False, True):
-                rows = slice((k % per_epoch) * b, (k % per_epoch + 1) * b)
-                t0 = time.perf_counter()
-                if other_process:
-                    mem._insert_batch(x[rows], samples[rows])
-                    pending = sorted(mem._pending)  # empty when the batch changed nothing (all rejected)
-                    mem._pending.clear()
-                    if pending:
-                        here.send(pending)
-                else:
-                    mem.insert_many(x[rows], samples[rows])  # the trainer's call
-                t1 = time.perf_counter()
-                step(batches[k % per_epoch])
-                t2 = time.perf_counter()
-                if other_process:
-                    if pending:
-                        answer()  # done long before: the wait the next insertion would make
-                    t3 = time.perf_counter()
-                    handed.append(t1 - t0 + t3 - t2)
-                    step_beside.append(t2 - t1)
-                else:
-                    in_step.append(t1 - t0)
-                    step_after.append(t2 - t1)
-                reference.insert_many(x[rows], samples[rows])
-                k += 1
+        times = paired_offload_steps(
+            runner, args.scene, mem, x, samples, args.pairs, hand_over, wait,
+            after=lambda rows: reference.insert_many(x[rows], samples[rows]),
+        )
         same = all(np.array_equal(getattr(mem, n), getattr(reference, n)) for n in ARRAYS)
         here.send(None)
         worker.join(10)
@@ -137,16 +111,8 @@ def main() -> None:
         for block in blocks:
             block.close()
             block.unlink()
-    st = statistics.median(step_after)
-    beside = np.array(step_beside) - np.array(step_after)
-    cost = np.array(handed) + beside
-    rng = np.random.default_rng(0)
-    lo, hi = np.percentile([np.median(rng.choice(cost, len(cost))) for _ in range(2000)], [2.5, 97.5])
-    print(f"scene {args.scene}, {args.pairs} pairs of steps, a step {st * 1000:.1f} ms (wall time)")
-    print(f"  in the step (the trainer's): insert {statistics.median(in_step) * 1000:.2f} ms = {100 * statistics.median(in_step) / st:.2f}% of a step")
-    print(f"  refresh in a second process: on the step's thread {np.median(handed) * 1000:.2f} ms, the step beside the refresh "
-          f"{np.median(beside) * 1000:+.2f} ms; together {np.median(cost) * 1000:.2f} ms = {100 * np.median(cost) / st:.2f}% of a step "
-          f"(95% bootstrap CI of the median {100 * lo / st:.2f}-{100 * hi / st:.2f}%)")
+    print(f"scene {args.scene}, {args.pairs} pairs of steps (wall time)")
+    print_offload("refresh in a second process", times)
     print(f"  the other process's centres and distances equal the in-process reference's bit for bit: {same}")
 
 

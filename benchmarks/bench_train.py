@@ -284,26 +284,20 @@ def bench_memory(runner, scene: str, step_seconds: float) -> None:
     print(f"reservoir: insert {statistics.median(rins) * ms:.3f} ms, draw {statistics.median(rdraw) * ms:.3f} ms per step")
 
 
-def bench_memory_in_steps(runner, scene: str, full_memory, x, samples, pairs: int = 60) -> None:
-    """The memory's insertion between real training steps, where the trainer calls it; and the refresh on a thread.
+def paired_offload_steps(runner, scene: str, mem, x, samples, pairs: int, hand_over, wait, after=None) -> dict[str, list[float]]:
+    """Pairs of real training steps, one after the trainer's in-step insertion and one with the centre refresh handed off.
 
     Each step is the bare loop's (forward, loss, backward, AdamW; one torch thread, as the
-    trainer runs) followed by the insertion of its batch into the full memory, as the trainer's
-    hook does in a stage's first epoch. The step has just swept the model's tens of MiB through
-    the caches, so the memory's arrays are colder than in :func:`bench_memory`'s back-to-back
-    insertions: this is the figure a training run pays.
-
-    The option measured beside it (not what the trainer does): the decisions on the step's
-    thread, the centre refresh on a second thread while the next step runs. Its cost is the
-    decisions plus what the step beside the refresh takes longer than a step without it (the
-    threads share Python's GIL). Steps come in pairs, one of each, in alternating order, so that
-    load drifting over seconds on a shared VM weighs on both alike.
+    trainer runs) after the insertion of a batch into ``mem``, as the trainer's hook does in a
+    stage's first epoch; the step has just swept the model's tens of MiB through the caches, so
+    the memory's arrays are as cold as in a training run. In the handed-off step the decisions run
+    on the step's thread, then ``hand_over(mem)`` starts the refresh elsewhere and returns a token
+    that ``wait(token)`` waits on after the step (timed: the wait the next insertion would make).
+    ``after(rows)``, if given, is called after each step with the batch's rows. The pair's two
+    steps alternate in order, so that load drifting over seconds on a shared VM weighs on both
+    alike. Returns the seconds: ``in_step`` (the insertion), ``handed`` (decisions, hand-over and
+    wait), ``step_after`` and ``step_beside`` (the step beside the handed-off refresh).
     """
-    import copy
-    from concurrent.futures import ThreadPoolExecutor
-
-    import numpy as np
-
     from policies.nomad.config import preset
 
     cfg = preset("cpu")
@@ -311,40 +305,66 @@ def bench_memory_in_steps(runner, scene: str, full_memory, x, samples, pairs: in
     b = cfg.batch_size
     per_epoch = min(len(batches), len(samples) // b)
     step = bare_step(cfg)
-    mem = copy.deepcopy(full_memory)
-    thread = ThreadPoolExecutor(max_workers=1)
-    insert, decisions, step_after, step_beside = [], [], [], []
-    k = 0
+    times: dict[str, list[float]] = {"in_step": [], "handed": [], "step_after": [], "step_beside": []}
     step(batches[0])  # warm-up
+    k = 0
     for p in range(pairs):
-        for threaded in (False, True) if p % 2 == 0 else (True, False):
+        for handed in (False, True) if p % 2 == 0 else (True, False):
             rows = slice((k % per_epoch) * b, (k % per_epoch + 1) * b)
             t0 = time.perf_counter()
-            if threaded:
+            if handed:
                 mem._insert_batch(x[rows], samples[rows])
-                refresh = thread.submit(mem.refresh_pending)
+                token = hand_over(mem)
             else:
                 mem.insert_many(x[rows], samples[rows])  # the trainer's call: decisions, then the refresh
             t1 = time.perf_counter()
             step(batches[k % per_epoch])
             t2 = time.perf_counter()
-            if threaded:
-                refresh.result()
-            (decisions if threaded else insert).append(t1 - t0)
-            (step_beside if threaded else step_after).append(t2 - t1)
+            if handed:
+                wait(token)
+                times["handed"].append(t1 - t0 + time.perf_counter() - t2)
+                times["step_beside"].append(t2 - t1)
+            else:
+                times["in_step"].append(t1 - t0)
+                times["step_after"].append(t2 - t1)
+            if after is not None:
+                after(rows)
             k += 1
-    thread.shutdown()
-    st = statistics.median(step_after)
-    q1, med, q3 = statistics.quantiles(insert, n=4)
-    print(f"  between real training steps ({pairs} steps of {st * 1000:.1f} ms): insert {med * 1000:.2f} ms "
+    return times
+
+
+def print_offload(label: str, times: dict[str, list[float]]) -> None:
+    """The in-step insertion and the handed-off refresh's cost (its thread's time + the step beside it), % of a step."""
+    import numpy as np
+
+    st = statistics.median(times["step_after"])
+    q1, med, q3 = statistics.quantiles(times["in_step"], n=4)
+    print(f"  between real training steps ({len(times['in_step'])} steps of {st * 1000:.1f} ms): insert {med * 1000:.2f} ms "
           f"(quartiles {q1 * 1000:.2f}-{q3 * 1000:.2f}) = {100 * med / st:.2f}% of a step")
-    beside = np.array(step_beside) - np.array(step_after)
-    cost = np.array(decisions) + beside
+    beside = np.array(times["step_beside"]) - np.array(times["step_after"])
+    cost = np.array(times["handed"]) + beside
     rng = np.random.default_rng(0)
     lo, hi = np.percentile([np.median(rng.choice(cost, len(cost))) for _ in range(2000)], [2.5, 97.5])
-    print(f"  the refresh on a second thread instead (not adopted): decisions {np.median(decisions) * 1000:.2f} ms, the step beside "
+    print(f"  {label} (not adopted): on the step's thread {np.median(times['handed']) * 1000:.2f} ms, the step beside "
           f"the refresh {np.median(beside) * 1000:+.2f} ms; together {np.median(cost) * 1000:.2f} ms = {100 * np.median(cost) / st:.2f}% "
           f"of a step (95% bootstrap CI of the median {100 * lo / st:.2f}-{100 * hi / st:.2f}%)")
+
+
+def bench_memory_in_steps(runner, scene: str, full_memory, x, samples, pairs: int = 60) -> None:
+    """The insertion between real training steps, and the refresh on a second thread beside the next step instead.
+
+    See :func:`paired_offload_steps`. The thread's cost includes what the step beside the
+    refresh takes longer than its pair: the threads share Python's GIL.
+    """
+    import copy
+    from concurrent.futures import ThreadPoolExecutor
+
+    with ThreadPoolExecutor(max_workers=1) as thread:
+        times = paired_offload_steps(
+            runner, scene, copy.deepcopy(full_memory), x, samples, pairs,
+            hand_over=lambda mem: thread.submit(mem.refresh_pending), wait=lambda future: future.result(),
+        )
+    print_offload("the refresh on a second thread instead", times)
 
 
 def bench_stages(runner, scenes: list[str], epochs: int) -> None:
