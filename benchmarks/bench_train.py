@@ -185,7 +185,7 @@ def bench_overhead(runner, scene: str, rounds: int, steps: int, clock=time.perf_
           f"(quartiles {100 * w1:.1f}-{100 * w3:.1f}%, range {100 * min(within):.1f}-{100 * max(within):.1f}%)")
     # where the trainer's extra time goes, measured directly
     model = NomadPolicy(cfg)
-    from policies.nomad.diffusion import EmaWeights
+    from policies.nomad.ema import EmaWeights
 
     ema = EmaWeights(model, cfg.ema_power, cfg.ema_max_decay)
 

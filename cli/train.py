@@ -61,35 +61,28 @@ def train(
     if n > 1 and env is not None:  # torchrun started this process as one rank
         distributed.run_torchrun_rank(train_rank, request, device, env)
         return
-    if n > 1:  # spawn the ranks here; this process only checks, names the run and reports
-        runner = session.runner()
-        _backends(runner, request.log_to)  # an unknown logger stops here, before any process starts
-        plan = plan_run(runner, method, scenes, preset, epochs_per_scene, seed, train_over)
-        plan.run_dir.initialise(plan.spec, runner.store)
-        results = ResultsTable(plan.run_dir.results_parquet, plan.run_dir.results_json)
-        if len(results.stages_done()) == len(plan.spec.scenes):
-            typer.echo(f"run {plan.spec.run_id} is complete; results in {plan.run_dir.path}")
-        else:
-            backend = "nccl" if torch.device(device).type == "cuda" else "gloo"
-            typer.echo(f"run {plan.spec.run_id} in {plan.run_dir.path} ({n} processes, {backend})")
-            distributed.launch(train_rank, n, request, device)
-            results = ResultsTable(plan.run_dir.results_parquet, plan.run_dir.results_json)
-        typer.echo(format_summary(results.rows))
-        typer.echo(f"results: {plan.run_dir.results_parquet}")
-        return
     runner = session.runner()
-    _backends(runner, request.log_to)  # a wrong --log is an error even for a finished run
-    torch.set_num_threads(max(1, threads))
-    log = (lambda s: None) if quiet else (lambda s: typer.echo(s))
-    prepared = prepare(runner, method, scenes, preset, epochs_per_scene, seed, train_over, device=device, log=log)
-    done = prepared.trainer.results.stages_done()
-    if len(done) == len(prepared.spec.scenes):
-        typer.echo(f"run {prepared.spec.run_id} is complete; results in {prepared.run_dir.path}")
+    _backends(runner, request.log_to)  # a wrong --log is an error even for a finished run; one stops here before any process starts
+    # a finished run is answered from its results, before a rank or a model is built
+    plan = plan_run(runner, method, scenes, preset, epochs_per_scene, seed, train_over)
+    plan.run_dir.initialise(plan.spec, runner.store)
+    results = ResultsTable(plan.run_dir.results_parquet, plan.run_dir.results_json)
+    if len(results.stages_done()) == len(plan.spec.scenes):
+        typer.echo(f"run {plan.spec.run_id} is complete; results in {plan.run_dir.path}")
+    elif n > 1:  # spawn the ranks here; this process only checks, names the run and reports
+        backend = "nccl" if torch.device(device).type == "cuda" else "gloo"
+        typer.echo(f"run {plan.spec.run_id} in {plan.run_dir.path} ({n} processes, {backend})")
+        distributed.launch(train_rank, n, request, device)
+        results = ResultsTable(plan.run_dir.results_parquet, plan.run_dir.results_json)
     else:
+        torch.set_num_threads(max(1, threads))
+        log = (lambda s: None) if quiet else (lambda s: typer.echo(s))
+        prepared = prepare(runner, method, scenes, preset, epochs_per_scene, seed, train_over, device=device, log=log)
         typer.echo(f"run {prepared.spec.run_id} in {prepared.run_dir.path}")
         _run_tracked(prepared, runner, request.log_to)
-    typer.echo(format_summary(prepared.trainer.results.rows))
-    typer.echo(f"results: {prepared.run_dir.results_parquet}")
+        results = prepared.trainer.results
+    typer.echo(format_summary(results.rows))
+    typer.echo(f"results: {plan.run_dir.results_parquet}")
 
 
 @dataclass(frozen=True)

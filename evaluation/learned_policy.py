@@ -180,7 +180,7 @@ def load_ema_policy(path: Path, spec: RunSpec, device: str = "cpu") -> tuple[Nom
     """The checkpoint's EMA weights in a fresh :class:`NomadPolicy` (eval mode), as the trainer evaluates."""
     import torch
 
-    from policies.nomad.diffusion import EmaWeights
+    from policies.nomad.ema import EmaWeights
     from policies.nomad.model import NomadPolicy
     from training.checkpoint import load_checkpoint
 

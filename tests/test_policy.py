@@ -11,7 +11,8 @@ import torch
 from pipeline.errors import ConfigError
 from policies.nomad.batch import NomadBatch
 from policies.nomad.config import NomadConfig, preset
-from policies.nomad.diffusion import ActionNormalizer, EmaWeights, NomadDiffusion
+from policies.nomad.diffusion import ActionNormalizer, NomadDiffusion
+from policies.nomad.ema import EmaWeights
 from policies.nomad.model import NomadPolicy, count_parameters
 from training.evaluate import constant_path_scores, successes, trajectory_cosine, waypoint_cosine
 from training.samples import (
@@ -212,29 +213,72 @@ def test_ema_uses_nomads_power_schedule_on_the_new_diffusers_api() -> None:
 
 
 
-def test_ema_lerp_update_gives_diffusers_weights() -> None:
-    """EmaWeights.step's foreach lerp against diffusers' EMAModel.step, warm-up included (bit-identical on x86)."""
+def test_ema_steps_give_diffusers_weights_and_checkpoints_load_either_way() -> None:
+    """EmaWeights against diffusers' EMAModel (NoMaD's settings, foreach) step by step, warm-up and frozen parameters included."""
     from diffusers.training_utils import EMAModel
 
     torch.manual_seed(0)
     net = torch.nn.Sequential(torch.nn.Linear(7, 13), torch.nn.GELU(), torch.nn.Linear(13, 3))  # odd sizes: vector tails
     ref = EMAModel(net.parameters(), decay=0.9999, min_decay=0.0, update_after_step=0, use_ema_warmup=True, inv_gamma=1.0, power=0.75, foreach=True)
     ema = EmaWeights(net, power=0.75, max_decay=0.9999)
+
+    def same_as_diffusers() -> None:
+        assert ema.steps == ref.optimization_step and ema.cur_decay == ref.cur_decay_value
+        assert ema.decay(ema.steps + 1) == ref.get_decay(ref.optimization_step + 1)
+        for a, b in zip(ref.shadow_params, ema.shadow):
+            assert float((a - b).abs().max()) <= 1e-6
+
     for _ in range(40):
         with torch.no_grad():
             for p in net.parameters():
                 p.add_(torch.randn_like(p))
         ref.step(net.parameters())
         ema.step(net)
-        assert ema.steps == ref.optimization_step and ema.ema.cur_decay_value == ref.cur_decay_value
-        for a, b in zip(ref.shadow_params, ema.ema.shadow_params):
-            assert float((a - b).abs().max()) <= 1e-6
-    net[0].bias.requires_grad_(False)  # frozen parameters: diffusers' path, which copies them
+        same_as_diffusers()
+    net[0].bias.requires_grad_(False)  # frozen parameters: copied, as diffusers does
     ref.step(net.parameters())
     ema.step(net)
-    torch.testing.assert_close(ema.ema.shadow_params[1], net[0].bias, rtol=0, atol=0)
-    for a, b in zip(ref.shadow_params, ema.ema.shadow_params):
-        assert float((a - b).abs().max()) <= 1e-6
+    torch.testing.assert_close(ema.shadow[1], net[0].bias, rtol=0, atol=0)
+    same_as_diffusers()
+    net[0].bias.requires_grad_(True)
+
+    # a checkpoint written by either loads into the other and goes on identically
+    theirs = EmaWeights(net, 0.75, 0.9999)
+    theirs.load_state_dict(ref.state_dict())
+    back = EMAModel(net.parameters(), decay=0.9999, min_decay=0.0, update_after_step=0, use_ema_warmup=True, inv_gamma=1.0, power=0.75, foreach=True)
+    back.load_state_dict(ema.state_dict())
+    assert set(ema.state_dict()) == set(ref.state_dict())
+    for _ in range(3):
+        with torch.no_grad():
+            for p in net.parameters():
+                p.add_(torch.randn_like(p))
+        for e in (ema, theirs):
+            e.step(net)
+        for r in (ref, back):
+            r.step(net.parameters())
+    for a, b, c, d in zip(ema.shadow, theirs.shadow, ref.shadow_params, back.shadow_params):
+        torch.testing.assert_close(a, b, rtol=0, atol=0)
+        torch.testing.assert_close(c, d, rtol=0, atol=0)
+        assert float((a - c).abs().max()) <= 1e-6
+    averaged = ema.averaged(net)
+    assert not averaged.training and all(torch.equal(p, s) for p, s in zip(averaged.parameters(), ema.shadow))
+
+
+def test_an_ema_state_of_the_wrong_kind_or_shape_is_a_value_error() -> None:
+    net = torch.nn.Linear(3, 2)
+    ema = EmaWeights(net, 0.75, 0.9999)
+    good = ema.state_dict()
+    for bad, words in (
+        ({**good, "shadow_params": [torch.zeros(2, 3)]}, "do not match"),
+        ({**good, "shadow_params": [torch.zeros(3, 2), torch.zeros(2)]}, "do not match"),
+        ({**good, "shadow_params": "weights"}, "not a list of tensors"),
+        ({**good, "optimization_step": "two"}, "not a count"),
+        ({**good, "power": 0.5}, "power is 0.5"),
+        ([1, 2, 3], "not a dict"),
+    ):
+        with pytest.raises(ValueError, match=words):
+            ema.load_state_dict(bad)  # type: ignore[arg-type]
+    assert ema.steps == 0 and torch.equal(ema.shadow[0], net.weight)  # refused states change nothing
 
 
 def test_the_multi_tensor_adamw_gives_the_per_tensor_loops_weights() -> None:

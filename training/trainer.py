@@ -61,7 +61,8 @@ from continual.base import ContinualConfig, ContinualMethod
 from continual.hooks import StepInfo, TrainContext
 from pipeline.errors import HyperdcmError
 from policies.nomad.config import NomadConfig
-from policies.nomad.diffusion import EmaWeights, NomadDiffusion, nomad_optimizer
+from policies.nomad.diffusion import NomadDiffusion, nomad_optimizer
+from policies.nomad.ema import EmaWeights
 from policies.nomad.model import NomadPolicy
 from training.checkpoint import (
     Position,

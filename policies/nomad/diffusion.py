@@ -1,30 +1,12 @@
-"""Diffusion around the NoMaD networks: action normalisation, loss, sampling, EMA.
+"""Diffusion around the NoMaD networks: action normalisation, loss, sampling.
 
 Uses diffusers' ``DDPMScheduler`` (10 train steps, squaredcos_cap_v2,
-clip_sample, epsilon prediction) and ``EMAModel``.
-
-The EMA trap: NoMaD was written against the old diffusers
-API, ``EMAModel(model, power=0.75)`` / ``ema.step(model)`` /
-``ema.averaged_model``. Current diffusers takes *parameters*, has no
-``averaged_model``, and -- the silent part -- ignores ``power`` unless
-``use_ema_warmup=True``: without it the decay is (1 + step) / (10 + step), not
-NoMaD's 1 - (1 + step)^-0.75. :class:`EmaWeights` therefore passes
-``use_ema_warmup=True, inv_gamma=1, power=0.75`` and caps the decay at 0.9999
-(the old default), copies the averaged weights into an evaluation module with
-``copy_to``, and checkpoints through ``state_dict`` (which includes the step
-count the decay depends on). ``foreach=True`` updates all tensors in one
-fused call; the per-parameter path re-checks for DeepSpeed on every tensor,
-which on a small CPU model costs more than the averaging itself. Once the
-averaging weight 1 - decay is below 0.5 (from the third step on),
-:meth:`EmaWeights.step` does diffusers' update s - w (s - p) as one
-``torch._foreach_lerp_`` (s + w (p - s)): the same fused multiply-add, so the
-same bits, without diffusers' temporary copy of every weight (a fifth of the
-cost of the update it replaces on the cpu preset; see benchmarks/bench_train.py).
+clip_sample, epsilon prediction). The weights' moving average is
+:mod:`policies.nomad.ema`.
 """
 
 from __future__ import annotations
 
-import copy
 from collections.abc import Sequence
 from dataclasses import dataclass
 from itertools import accumulate
@@ -227,58 +209,3 @@ def nomad_optimizer(model: nn.Module, cfg: NomadConfig) -> torch.optim.AdamW:
     times the whole step it is part of.
     """
     return torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay, foreach=True)
-
-
-class EmaWeights:
-    """NoMaD's EMA (power 0.75 warm-up) on the current diffusers ``EMAModel`` API."""
-
-    def __init__(self, module: nn.Module, power: float, max_decay: float) -> None:
-        from diffusers.training_utils import EMAModel
-
-        self.ema = EMAModel(
-            module.parameters(),
-            decay=max_decay,
-            min_decay=0.0,
-            update_after_step=0,
-            use_ema_warmup=True,  # without it diffusers ignores `power` (see module docstring)
-            inv_gamma=1.0,
-            power=power,
-            foreach=True,
-        )
-        self._module: nn.Module | None = None
-        self._params: list[nn.Parameter] = []
-
-    @property
-    def steps(self) -> int:
-        return int(self.ema.optimization_step)
-
-    def decay(self, step: int) -> float:
-        return float(self.ema.get_decay(step))
-
-    def step(self, module: nn.Module) -> None:
-        ema = self.ema
-        if module is not self._module:  # walking the module tree costs as much as the update itself
-            self._module, self._params = module, list(module.parameters())
-        params = self._params
-        decay = ema.get_decay(ema.optimization_step + 1)
-        weight = 1.0 - decay
-        # lerp computes weights >= 0.5 as p - (1 - w)(p - s), which rounds differently
-        if weight >= 0.5 or not all(p.requires_grad for p in params):
-            ema.step(params)
-            return
-        ema.optimization_step += 1
-        ema.cur_decay_value = decay
-        with torch.no_grad():
-            torch._foreach_lerp_(ema.shadow_params, params, weight)
-
-    def averaged(self, module: nn.Module) -> nn.Module:
-        """A copy of ``module`` holding the averaged weights, in eval mode."""
-        out = copy.deepcopy(module)
-        self.ema.copy_to(out.parameters())
-        return out.eval()
-
-    def state_dict(self) -> dict:
-        return self.ema.state_dict()
-
-    def load_state_dict(self, state: dict) -> None:
-        self.ema.load_state_dict(state)
