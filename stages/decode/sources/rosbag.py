@@ -44,6 +44,15 @@ if TYPE_CHECKING:
     from stages.decode.config import DecodeConfig
 
 
+def _role(msgtype: str, topic: str, image_topics: Collection[str] | None, pose_topics: Collection[str] | None) -> str | None:
+    """"image" or "pose" for a topic of (normalised) ``msgtype`` that the decode reads, else None (None: every topic of its kind)."""
+    if msgtype in IMAGE_TYPES and (image_topics is None or topic in image_topics):
+        return "image"
+    if msgtype in POSE_TYPES and (pose_topics is None or topic in pose_topics):
+        return "pose"
+    return None
+
+
 def _is_ros1(path: Path) -> bool:
     if path.is_dir():
         return False
@@ -149,14 +158,7 @@ class RosbagReader(RecordingReader):
 
     # -- helpers -----------------------------------------------------------------
     def _selected(self, image_topics: Collection[str] | None, pose_topics: Collection[str] | None) -> list[Any]:
-        out = []
-        for conn in self._any.connections:
-            t = normalise_type(conn.msgtype)
-            if t in IMAGE_TYPES and (image_topics is None or conn.topic in image_topics):
-                out.append(conn)
-            elif t in POSE_TYPES and (pose_topics is None or conn.topic in pose_topics):
-                out.append(conn)
-        return out
+        return [c for c in self._any.connections if _role(normalise_type(c.msgtype), c.topic, image_topics, pose_topics)]
 
     def _stamp(self, raw: Any) -> int | None:
         return ros1_header_stamp(raw) if self.ros1 else cdr_header_stamp(raw)
@@ -206,13 +208,8 @@ class RosbagReader(RecordingReader):
                     k = ordinal.get(conn.topic, 0)
                     ordinal[conn.topic] = k + 1
                     yield ImageStamp(conn.topic, k, self._stamp(raw) if self.header_stamps else t)
-                else:
-                    try:
-                        *pose, stamp = pose_from_message(msgtype, self._deserialize(raw, conn.msgtype))
-                    except Exception:  # noqa: BLE001
-                        bad_pose[conn.topic] = bad_pose.get(conn.topic, 0) + 1
-                        continue
-                    yield PoseStamp(conn.topic, stamp if self.header_stamps else t, *pose)
+                elif (event := self._pose_event(conn.topic, msgtype, raw, conn.msgtype, t, bad_pose)) is not None:
+                    yield event
         except Exception as err:  # noqa: BLE001 - a damaged container: keep what was read
             total_read = sum(read.values())
             lost = max(0, sum(expected.values()) - total_read)
@@ -230,13 +227,14 @@ class RosbagReader(RecordingReader):
             self.report.count("corrupt_poses", n)
             self.report.warn(f"{self.path.name}: {n} messages on {topic} do not deserialise and were skipped")
 
-    def _linear_role(self, conn: Any, image_topics: Collection[str] | None, pose_topics: Collection[str] | None) -> str | None:
-        msgtype = normalise_type(conn.msgtype)
-        if msgtype in IMAGE_TYPES and (image_topics is None or conn.topic in image_topics):
-            return "image"
-        if msgtype in POSE_TYPES and (pose_topics is None or conn.topic in pose_topics):
-            return "pose"
-        return None
+    def _pose_event(self, topic: str, msgtype: str, raw: Any, wire_type: str, t: int, bad_pose: dict[str, int]) -> PoseStamp | None:
+        """The pose in ``raw`` (ROS type ``msgtype``), or None counted in ``bad_pose`` when it does not deserialise."""
+        try:
+            *pose, stamp = pose_from_message(msgtype, self._deserialize(raw, wire_type))
+        except Exception:  # noqa: BLE001 - any damage to one message: counted, reported once per topic
+            bad_pose[topic] = bad_pose.get(topic, 0) + 1
+            return None
+        return PoseStamp(topic, stamp if self.header_stamps else t, *pose)
 
     def _scan_linear(self, image_topics: Collection[str] | None, pose_topics: Collection[str] | None) -> Iterator[ScanEvent]:
         records = Ros1Records(self.path, self.report)
@@ -250,7 +248,7 @@ class RosbagReader(RecordingReader):
                 if conn.conn not in roles:
                     msgtype = normalise_type(conn.msgtype)
                     self._register_linear_types(msgtype, conn.msgdef)
-                    roles[conn.conn] = (conn.topic, msgtype, self._linear_role(conn, image_topics, pose_topics))
+                    roles[conn.conn] = (conn.topic, msgtype, _role(msgtype, conn.topic, image_topics, pose_topics))
                     self._table.add(conn.topic, msgtype)
                 continue
             _, cid, t, data = item
@@ -263,13 +261,8 @@ class RosbagReader(RecordingReader):
                 k = ordinal.get(topic, 0)
                 ordinal[topic] = k + 1
                 yield ImageStamp(topic, k, ros1_header_stamp(data) if self.header_stamps else t)
-            else:
-                try:
-                    *pose, stamp = pose_from_message(msgtype, self._deserialize(bytes(data), msgtype))
-                except Exception:  # noqa: BLE001
-                    bad_pose[topic] = bad_pose.get(topic, 0) + 1
-                    continue
-                yield PoseStamp(topic, stamp if self.header_stamps else t, *pose)
+            elif (event := self._pose_event(topic, msgtype, bytes(data), msgtype, t, bad_pose)) is not None:
+                yield event
         for cid, n in counts.items():
             if cid in roles:
                 self._table.add(roles[cid][0], roles[cid][1], n)
@@ -288,10 +281,8 @@ class RosbagReader(RecordingReader):
         roles: dict[int, tuple[str, str, str]] = {}
         for tid, (topic, msgtype) in self._db3.topics.items():
             t = normalise_type(msgtype)
-            if t in IMAGE_TYPES and (image_topics is None or topic in image_topics):
-                roles[tid] = (topic, t, "image")
-            elif t in POSE_TYPES and (pose_topics is None or topic in pose_topics):
-                roles[tid] = (topic, t, "pose")
+            if kind := _role(t, topic, image_topics, pose_topics):
+                roles[tid] = (topic, t, kind)
         need_data = {tid for tid, r in roles.items() if r[2] == "pose" or self.header_stamps}
         bad_pose: dict[str, int] = {}
         counts: dict[int, int] = {}
@@ -303,13 +294,8 @@ class RosbagReader(RecordingReader):
             topic, msgtype, kind = role
             if kind == "image":
                 yield ImageStamp(topic, rid, cdr_header_stamp(data) if self.header_stamps and data else t)
-            else:
-                try:
-                    *pose, stamp = pose_from_message(msgtype, self._deserialize(data, msgtype))
-                except Exception:  # noqa: BLE001
-                    bad_pose[topic] = bad_pose.get(topic, 0) + 1
-                    continue
-                yield PoseStamp(topic, stamp if self.header_stamps else t, *pose)
+            elif (event := self._pose_event(topic, msgtype, data, msgtype, t, bad_pose)) is not None:
+                yield event
         for tid, n in counts.items():
             topic, msgtype = self._db3.topics[tid]
             self._table.add(topic, normalise_type(msgtype), n)
