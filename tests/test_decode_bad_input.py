@@ -553,3 +553,34 @@ def test_image_bombs_are_refused_from_the_header(base: tuple[Path, Decoded], tmp
     assert decode(root, trajectory_split="none", max_image_megapixels=0.02).counters["images_too_large"] == 3
     with pytest.raises(SourceError, match=r"proc: none of the \d+ kept images .* decodes \(the image declares 160x120 pixels"):
         decode(root, trajectory_split="none", max_image_megapixels=0.019)
+
+
+# --------------------------------------------------------------------------- damaged messages
+
+
+def test_poses_that_do_not_deserialise_are_counted_warned_and_skipped_in_every_ros_format(
+    base: tuple[Path, Decoded], scene: Scene, tmp_path: Path
+) -> None:
+    """One odometry message in ten cut short: the frames still decode, and the report says how many poses were lost where."""
+    from tests.fixtures.recordings import POSE_TOPIC, damage_messages
+
+    path, ref = base
+    damaged = tmp_path / "damaged.mcap"
+    cut = damage_messages(path, damaged, POSE_TOPIC, every=10)
+    assert cut == len(range(5, len(scene.pose_t), 10)) and cut > 3
+    sources = {
+        "mcap": damaged,
+        "db3": mcap_to_db3(damaged, tmp_path / "bag2"),
+        "ros1": mcap_to_ros1(damaged, tmp_path / "scene.bag"),
+        "ros1 lz4": mcap_to_ros1(damaged, tmp_path / "lz4.bag", "lz4"),
+    }
+    for name, source in sources.items():
+        out = decode(source)
+        assert out.counters["corrupt_poses"] == cut, name
+        assert out.counters["poses_read"] == ref.counters["poses_read"] - cut, name
+        warned = [w for w in out.warnings if POSE_TOPIC in w]
+        assert len(warned) == 1 and f"{cut} messages on {POSE_TOPIC} do not deserialise and were skipped" in warned[0], (name, out.warnings)
+        # the images are untouched and every frame still has a pose from its neighbours
+        assert out.counters["images_read"] == ref.counters["images_read"], name
+        assert abs(out.table.num_rows - ref.table.num_rows) <= 2, name
+        assert np.allclose(out.col("x")[:20], ref.col("x")[:20], atol=0.02), name
