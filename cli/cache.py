@@ -159,7 +159,7 @@ def gc(
     ctx: typer.Context,
     dry_run: Annotated[bool, typer.Option("--dry-run", "-n", help="List what would be removed.")] = False,
     keep_latest: Annotated[int, typer.Option("--keep-latest", help="Also keep the N newest entries of each stage and recording.")] = 0,
-    grace_s: Annotated[float, typer.Option("--grace", help="Never remove entries or staging dirs younger than this (seconds).")] = 3600.0,
+    grace_s: Annotated[float, typer.Option("--grace", min=0.0, help="Never remove entries or staging dirs younger than this (seconds).")] = 3600.0,
     yes: Annotated[bool, typer.Option("--yes", "-y", help="Do not ask for confirmation.")] = False,
 ) -> None:
     """Remove entries the project config no longer reaches (data and manifest together),

@@ -836,6 +836,8 @@ def plan_run_evaluation(
     ``episode_config`` is the template of the others (leg durations, goal
     distance; its seed, size, world settings and count are filled in here).
     """
+    if policy_seed < 0:
+        raise ConfigError(f"--policy-seed must be >= 0, got {policy_seed} (it seeds NumPy's SeedSequence, which takes non-negative integers)")
     run, spec = open_run(run_dir)
     path, st = select_checkpoint(run, spec, stage)
     cfg = config or OnlineConfig()

@@ -130,12 +130,12 @@ class OnlineConfig:
 
     def __post_init__(self) -> None:
         problems = []
-        if not self.success_radius_m > 0:
-            problems.append(f"success_radius_m must be > 0, got {self.success_radius_m}")
-        if not self.subgoal_radius_m > 0:
-            problems.append(f"subgoal_radius_m must be > 0, got {self.subgoal_radius_m}")
-        if not self.step_limit_factor > 0:
-            problems.append(f"step_limit_factor must be > 0, got {self.step_limit_factor}")
+        if not 0 < self.success_radius_m < math.inf:
+            problems.append(f"success_radius_m must be a finite number > 0, got {self.success_radius_m}")
+        if not 0 < self.subgoal_radius_m < math.inf:
+            problems.append(f"subgoal_radius_m must be a finite number > 0, got {self.subgoal_radius_m}")
+        if not 0 < self.step_limit_factor < math.inf:
+            problems.append(f"step_limit_factor must be a finite number > 0, got {self.step_limit_factor}")
         if self.min_step_limit < 1:
             problems.append("min_step_limit must be >= 1")
         if not 0.5 <= self.control_rate_hz <= 60:
@@ -144,8 +144,8 @@ class OnlineConfig:
             problems.append(f"target_waypoint {self.target_waypoint} outside 0..7")
         if not 0 < self.turn_in_place_deg <= 180:
             problems.append(f"turn_in_place_deg {self.turn_in_place_deg} outside (0, 180]")
-        if not self.max_substep_m > 0:
-            problems.append("max_substep_m must be > 0")
+        if not 0 < self.max_substep_m < math.inf:
+            problems.append("max_substep_m must be a finite number > 0")
         if self.context_frames < 1:
             problems.append("context_frames must be >= 1")
         if self.batch_size < 0:

@@ -18,6 +18,7 @@ gives the others.
 from __future__ import annotations
 
 import dataclasses
+import math
 import types
 import typing
 from typing import Any, TypeVar
@@ -33,6 +34,8 @@ def _convert(section: str, name: str, value: Any, hint: Any) -> Any:
     if hint is float:
         if isinstance(value, bool) or not isinstance(value, (int, float)):
             raise ConfigError(f"--set {where}: expected a number")
+        if not math.isfinite(value):  # every comparison with nan is False: no range check would catch it
+            raise ConfigError(f"--set {where}: expected a finite number")
         return float(value)
     if hint is int:
         if isinstance(value, float) and value.is_integer():

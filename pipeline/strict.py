@@ -49,7 +49,8 @@ def _booleans_for_numbers(annotation: Any, value: Any) -> bool:
 
 
 class StrictModel(BaseModel):
-    model_config = ConfigDict(extra="forbid")
+    # allow_inf_nan: nan passes every range constraint (its comparisons are all False)
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
 
     @field_validator("*", mode="before")
     @classmethod

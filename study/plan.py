@@ -23,6 +23,8 @@ the same initial weights and the same stream of current-scene batches.
 
 from __future__ import annotations
 
+import math
+
 from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
 from typing import Any
@@ -80,6 +82,8 @@ class OnlineProtocol:
                 changes[name] = kind(value)
             except ValueError:
                 raise ConfigError(f"protocol setting {setting!r}: {name} takes {'an integer' if kind is int else 'a number'}") from None
+            if not math.isfinite(changes[name]):
+                raise ConfigError(f"protocol setting {setting!r}: {name} takes a finite number")
         return replace(self, **changes)
 
     def episode_config(self) -> Any:

@@ -140,6 +140,10 @@ def test_gc_removes_unreachable_entries_with_their_manifests(toy_project: Path) 
     assert "0 entries" in keep.stdout  # the offset=7 entries are the newest of their stage
     refused = run_cli(["cache", "gc", "--grace", "0"], toy_project)
     assert refused.returncode == 2 and "--yes" in refused.stderr
+    for grace in ("nan", "-5"):  # age < nan is never true: a nan grace would protect no writer's staging dir
+        bad = run_cli(["cache", "gc", "--grace", grace, "--yes"], toy_project)
+        assert bad.returncode == 2 and "'--grace'" in bad.stderr, bad.stderr
+    assert len(list((toy_project / "artifacts").rglob("manifest.json"))) == 5
     run_cli(["cache", "gc", "--grace", "0", "--yes"], toy_project, check=True)
     left = list((toy_project / "artifacts").rglob("manifest.json"))
     assert len(left) == 3 and not any((toy_project / "artifacts" / ".trash").iterdir())

@@ -167,3 +167,16 @@ def test_every_exit_code_means_one_thing() -> None:
                             declared.setdefault(stmt.value.value, []).append(f"{path.relative_to(REPO)}:{node.name}")
     assert declared[10] == ["pipeline/errors.py:BackendError"] and 5 in declared and 6 in declared
     assert {code: where for code, where in declared.items() if len(where) > 1} == {}
+
+
+def test_a_negative_seed_is_a_one_line_config_error(toy_project: Path, tmp_path: Path) -> None:
+    # seeds feed NumPy's SeedSequence, which refuses negative integers from deep inside its C code
+    proc = run_cli(["train", "--method", "hyp", "--seed", "-1"], toy_project)
+    assert proc.returncode == 2 and proc.stderr.strip() == (
+        "error: --seed must be >= 0, got -1 (it seeds NumPy's SeedSequence and torch, which take non-negative integers)"
+    ), proc.stderr
+    from evaluation.learned_policy import plan_run_evaluation
+    from pipeline.errors import ConfigError
+
+    with pytest.raises(ConfigError, match="--policy-seed must be >= 0, got -3"):
+        plan_run_evaluation(tmp_path / "no-run", policy_seed=-3)

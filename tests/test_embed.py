@@ -371,3 +371,11 @@ def test_plot_and_pretrain_commands_read_committed_entries(tmp_path: Path) -> No
     plan = tuned.plan("embed", ["A"])
     assert [n.status for n in plan.nodes if n.stage == "embed"] == ["MISS"]
     tuned.run(plan)
+
+
+@pytest.mark.parametrize(("lr", "seed"), [(float("nan"), 0), (0.0, 0), (float("inf"), 0), (0.05, -1)])
+def test_pretrain_refuses_a_learning_rate_that_is_not_finite_and_positive_or_a_negative_seed(lr: float, seed: int) -> None:
+    from stages.embed.distmult import pretrain
+
+    with pytest.raises(ConfigError, match=r"embed pretrain: --lr must be a finite number > 0 and --seed >= 0"):
+        pretrain([], [], EmbedConfig(), lr=lr, seed=seed)

@@ -627,3 +627,11 @@ def test_report_states_the_chain_protocol() -> None:
     assert f"within {p.subgoal_radius_m} m of the current one" in text and f"success within {p.success_radius_m:g} m of the goal" in text
     single = {"engine": OnlineConfig().to_dict(), "episodes": EpisodeConfig().to_dict()}
     assert "goal image alone" in OnlineRecord([], source=None, protocol=single).protocol_text()  # type: ignore[arg-type]
+
+
+@pytest.mark.parametrize("field", ["success_radius_m", "subgoal_radius_m", "step_limit_factor"])
+@pytest.mark.parametrize("value", [0.0, -1.0, math.nan, math.inf])
+def test_radii_and_the_step_limit_must_be_finite_and_positive(field: str, value: float) -> None:
+    # an infinite radius would call every episode a success, nan would slip past a plain > 0 test
+    with pytest.raises(ConfigError, match=rf"online eval config: {field} must be a finite number > 0, got {value}"):
+        OnlineConfig(**{field: value})

@@ -49,6 +49,9 @@ def test_values_take_the_declared_types() -> None:
         (lambda: preset("cpu").replace(image_size=[32]), r"policy\.image_size=\[32\]: expected a list of 2 values"),
         (lambda: preset("cpu").replace(clip_sample="yes"), r"policy\.clip_sample='yes': expected true or false"),
         (lambda: ContinualConfig().replace(ewc_lamda=1.0), r"unknown method setting\(s\) ewc_lamda; known: .*ewc_lambda"),
+        # nan passes every range check (its comparisons are all False), so it is refused as such
+        (lambda: preset("cpu").replace(lr=float("nan")), r"policy\.lr=nan: expected a finite number"),
+        (lambda: ContinualConfig().replace(si_lambda=float("-inf")), r"method\.si_lambda=-inf: expected a finite number"),
     ],
 )
 def test_wrong_values_name_the_field(make, message: str) -> None:  # type: ignore[no-untyped-def]

@@ -33,3 +33,10 @@ def test_numbers_booleans_and_choices_where_they_belong_are_kept() -> None:
     s = Settings(rate_hz=2, weights=[1, 2.5], segment_frames=32, extrinsic=[[1.0]], enabled=True, names=["x"])
     assert (s.rate_hz, s.weights, s.segment_frames, s.extrinsic, s.enabled) == (2.0, [1.0, 2.5], 32, [[1.0]], True)
     assert Settings(segment_frames="auto").segment_frames == "auto"
+
+
+@pytest.mark.parametrize("given", [{"rate_hz": float("nan")}, {"weights": [1.0, float("inf")]}, {"per_scene": {"A": float("-inf")}}])
+def test_a_number_that_is_not_finite_is_refused_naming_the_field(given: dict) -> None:
+    # nan slips past every range constraint (all its comparisons are False)
+    with pytest.raises(pydantic.ValidationError, match=rf"{next(iter(given))}.*\n.*finite number"):
+        Settings(**given)

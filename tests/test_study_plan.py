@@ -87,3 +87,5 @@ def test_protocol_settings_change_named_fields_and_refuse_unknown_or_mistyped_on
         base.with_settings(["episodes_per_scene=1.5"])
     with pytest.raises(ConfigError, match="FIELD=VALUE"):
         base.with_settings(["success_radius_m"])
+    with pytest.raises(ConfigError, match="success_radius_m takes a finite number"):
+        base.with_settings(["success_radius_m=inf"])

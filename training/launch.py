@@ -94,6 +94,8 @@ def plan_run(
     overrides: dict[str, dict[str, Any]] | None = None,
 ) -> RunPlan:
     """Resolve configs and inputs (a missing artifact is an error here) and name the run; writes nothing."""
+    if seed < 0:
+        raise ConfigError(f"--seed must be >= 0, got {seed} (it seeds NumPy's SeedSequence and torch, which take non-negative integers)")
     overrides = overrides or {s: {} for s in SECTIONS}
     policy: NomadConfig = make_preset(preset, **overrides.get("policy", {}))
     train_over = dict(overrides.get("train", {}))

@@ -18,6 +18,7 @@ shape match.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
@@ -54,6 +55,8 @@ def pretrain(
     log: Callable[[str], None] | None = None,
 ) -> dict[str, Any]:
     """Train on the graphs of ``tables`` (graph-stage rows); returns the weights payload."""
+    if not 0 < lr < math.inf or seed < 0:
+        raise ConfigError(f"embed pretrain: --lr must be a finite number > 0 and --seed >= 0, got lr {lr}, seed {seed}")
     from stages.embed.model import RGCNEncoder, collate, seeded_init_
     from stages.embed.text import make_text_encoder
 
