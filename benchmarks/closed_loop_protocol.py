@@ -1,14 +1,15 @@
 """A run's closed-loop SR under the study's protocol, on several episode sets, for runs trained outside a study.
 
     .venv/bin/python benchmarks/closed_loop_protocol.py RUN_DIR [RUN_DIR ...] [--scenes B] [--episodes 16] [--episode-sets 0,1]
-        [--protocol FIELD=VALUE ...]
+        [--protocol FIELD=VALUE ...] [--engine FIELD=VALUE ...] [--slide]
 
 ``hyperdcm-pipe eval online`` draws its routes with :class:`evaluation.episodes.EpisodeConfig`'s
 defaults (10-25 s legs); the study drives 6-10 s routes through a chain of subgoal
 images (:class:`study.plan.OnlineProtocol`). This evaluates each run with exactly
 that protocol, on episode set s with diffusion-noise seed s for each ``--episode-sets``
 value, and prints SR, SPL and collisions per metre per scene. ``--protocol FIELD=VALUE`` changes
-one of the protocol's settings (e.g. ``success_radius_m=1.0``) to ask what a looser one would give. Results are cached in
+one of the protocol's settings (e.g. ``success_radius_m=1.0``) to ask what a looser one would give; ``--engine FIELD=VALUE``
+one of the closed-loop engine's (:class:`evaluation.online.OnlineConfig`, e.g. ``target_waypoint=2``). Results are cached in
 the run's ``online/`` like any closed-loop evaluation (a rerun reads them back). The
 README's detour pilot was measured with it.
 """
@@ -17,7 +18,6 @@ from __future__ import annotations
 
 import argparse
 import sys
-from dataclasses import replace
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
@@ -31,7 +31,9 @@ def main() -> None:
     ap.add_argument("--episode-sets", default="0,1", help="comma-separated episode-set (and policy-noise) seeds")
     ap.add_argument("--protocol", action="append", default=[], metavar="FIELD=VALUE",
                     help="change one of the study protocol's settings (study.plan.OnlineProtocol), e.g. success_radius_m=1.0; repeatable")
-    ap.add_argument("--slide", action="store_true", help="a robot that meets an obstacle slides along it (OnlineConfig.slide_on_collision)")
+    ap.add_argument("--engine", action="append", default=[], metavar="FIELD=VALUE",
+                    help="change one of the closed-loop engine's settings (evaluation.online.OnlineConfig), e.g. target_waypoint=2; repeatable")
+    ap.add_argument("--slide", action="store_true", help="a robot that meets an obstacle slides along it (--engine slide_on_collision=true)")
     args = ap.parse_args()
     import torch
 
@@ -41,11 +43,13 @@ def main() -> None:
     torch.set_num_threads(1)
     protocol = OnlineProtocol().with_settings([f"episodes_per_scene={args.episodes}", *args.protocol])
     scenes = args.scenes.split(",") if args.scenes else None
+    engine = protocol.engine_config([*args.engine, *(["slide_on_collision=true"] if args.slide else [])])
     print(f"protocol: {protocol}")
+    print(f"engine: {engine}")
     for run in args.runs:
         for s in (int(v) for v in args.episode_sets.split(",")):
             results = evaluate_run_online(
-                run, scenes=scenes, config=replace(protocol.engine_config(), slide_on_collision=args.slide), episode_config=protocol.episode_config(), episode_seed=s, policy_seed=s
+                run, scenes=scenes, config=engine, episode_config=protocol.episode_config(), episode_seed=s, policy_seed=s
             )
             for row in results.per_scene():
                 print(f"{run.name} episode set {s} scene {row['scene']}: {row['episodes']} episodes, SR {row['sr']:.1f} %, "

@@ -1,7 +1,7 @@
 """Do the policy's images carry what driving needs? A nearest-neighbour policy over a run's own training frames, driven closed loop.
 
     .venv/bin/python benchmarks/retrieval_policy.py RUN_DIR [--scenes A,B] [--episodes 16] [--episode-sets 0,1] [--image-size 64] [--probe]
-        [--protocol success_radius_m=1.0 ...]
+        [--protocol success_radius_m=1.0 ...] [--engine target_waypoint=2 ...]
 
 The learned policies reach the goal in the study's closed loop far less
 often than their offline SR suggests, and their waypoints hardly depend on
@@ -39,7 +39,8 @@ when the goal is replaced by the current view
 (``benchmarks/diagnose_deployment.py``'s probe). Small angles on the route
 with failure when driving mean the views are read right on the route and
 nothing brings a robot back once off it. ``--protocol FIELD=VALUE`` changes one of the
-protocol's settings (e.g. ``success_radius_m=1.0``). Writes nothing.
+protocol's settings (e.g. ``success_radius_m=1.0``), ``--engine FIELD=VALUE`` one of the closed-loop
+engine's (:class:`evaluation.online.OnlineConfig`, e.g. ``target_waypoint=2``). Writes nothing.
 """
 
 from __future__ import annotations
@@ -105,7 +106,9 @@ def main() -> None:
     ap.add_argument("--episode-sets", default="0,1", help="comma-separated episode-set (and policy-noise) seeds")
     ap.add_argument("--protocol", action="append", default=[], metavar="FIELD=VALUE",
                     help="change one of the study protocol's settings (study.plan.OnlineProtocol), e.g. success_radius_m=1.0; repeatable")
-    ap.add_argument("--slide", action="store_true", help="a robot that meets an obstacle slides along it (OnlineConfig.slide_on_collision)")
+    ap.add_argument("--engine", action="append", default=[], metavar="FIELD=VALUE",
+                    help="change one of the closed-loop engine's settings (evaluation.online.OnlineConfig), e.g. target_waypoint=2; repeatable")
+    ap.add_argument("--slide", action="store_true", help="a robot that meets an obstacle slides along it (--engine slide_on_collision=true)")
     ap.add_argument("--image-size", type=int, default=None, help="retrieval compares N x N images (default: the policy's size)")
     ap.add_argument("--probe", action="store_true", help="also: waypoints against the labels with the scripted oracle driving")
     args = ap.parse_args()
@@ -117,7 +120,7 @@ def main() -> None:
 
     torch.set_num_threads(1)
     protocol = OnlineProtocol().with_settings([f"episodes_per_scene={args.episodes}", *args.protocol])
-    cfg = dataclasses.replace(protocol.engine_config(), slide_on_collision=args.slide)
+    cfg = protocol.engine_config([*args.engine, *(["slide_on_collision=true"] if args.slide else [])])
     loaded = load_run_model(args.run)
     store = open_store(StoreSettings(), Path.cwd(), str(args.run.resolve().parent.parent))
     retrieval_cfg, spec = loaded.cfg, loaded.spec

@@ -24,7 +24,7 @@ the same initial weights and the same stream of current-scene batches.
 from __future__ import annotations
 
 import math
-
+from collections.abc import Sequence
 from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
 from typing import Any
@@ -94,10 +94,18 @@ class OnlineProtocol:
             min_goal_distance_m=self.min_goal_distance_m, subgoal_spacing_s=self.subgoal_spacing_s,
         )
 
-    def engine_config(self) -> Any:
+    def engine_config(self, settings: Sequence[str] = ()) -> Any:
+        """The closed-loop engine's config, with ``FIELD=VALUE`` strings (the benchmarks' ``--engine``) applied, e.g. ``target_waypoint=2``."""
         from evaluation.online import OnlineConfig
+        from pipeline.config import parse_override
+        from pipeline.overrides import replace_fields
 
-        return OnlineConfig(success_radius_m=self.success_radius_m, subgoal_radius_m=self.subgoal_radius_m)
+        changes = {}
+        for setting in settings:
+            key, value = parse_override(setting)
+            changes[".".join(key)] = value
+        engine = OnlineConfig(success_radius_m=self.success_radius_m, subgoal_radius_m=self.subgoal_radius_m)
+        return replace_fields(engine, "engine", changes)
 
     @staticmethod
     def seeds(seed: int) -> dict[str, int]:

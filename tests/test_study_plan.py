@@ -89,3 +89,11 @@ def test_protocol_settings_change_named_fields_and_refuse_unknown_or_mistyped_on
         base.with_settings(["success_radius_m"])
     with pytest.raises(ConfigError, match="success_radius_m takes a finite number"):
         base.with_settings(["success_radius_m=inf"])
+    # the engine's own settings (the benchmarks' --engine), typed as --set values are
+    engine = changed.engine_config(["target_waypoint=2", "slide_on_collision=true"])
+    assert (engine.target_waypoint, engine.slide_on_collision, engine.success_radius_m) == (2, True, 1.25)
+    assert base.engine_config() == base.engine_config([])
+    with pytest.raises(ConfigError, match="unknown engine setting"):
+        base.engine_config(["target_waypont=2"])
+    with pytest.raises(ConfigError, match="target_waypoint 9 outside 0..7"):
+        base.engine_config(["target_waypoint=9"])
