@@ -94,6 +94,7 @@ def online(
     step_factor: Annotated[float, typer.Option("--step-factor", help="Step limit: this many times the shortest path's duration at top speed.")] = 3.0,
     subgoal_spacing: Annotated[float, typer.Option("--subgoal-spacing", min=0.0, help="Seconds of driving between subgoal images along the route (the study's protocol: 2); 0: the goal image alone.")] = 0.0,
     subgoal_radius: Annotated[float, typer.Option("--subgoal-radius", min=0.0, help="The next subgoal image is handed over within this distance (m) of the current one.")] = 0.5,
+    waypoint: Annotated[int, typer.Option("--waypoint", "-w", min=0, max=7, help="Index of the predicted waypoint the controller drives to (NoMaD's deployment: 2).")] = 1,
     stage: Annotated[Optional[int], typer.Option("--stage", help="Evaluate the runs' checkpoint after this stage (1-based; default: the final stage).", show_default=False)] = None,
     policy_seed: Annotated[int, typer.Option("--policy-seed", help="Seed of the learned policies' diffusion noise.")] = 0,
     force: Annotated[bool, typer.Option("--force", help="Recompute runs' results even when <run>/online/ holds them for these settings.")] = False,
@@ -118,7 +119,7 @@ def online(
     run_args = list(runs or [])
     if not names and not run_args:
         raise ConfigError("nothing to evaluate: give training runs (RUN ...: directories or run ids) or --policy oracle|still|straight")
-    cfg = OnlineConfig(success_radius_m=success_radius, step_limit_factor=step_factor, subgoal_radius_m=subgoal_radius)
+    cfg = OnlineConfig(success_radius_m=success_radius, step_limit_factor=step_factor, subgoal_radius_m=subgoal_radius, target_waypoint=waypoint)
     template = EpisodeConfig(subgoal_spacing_s=subgoal_spacing)  # the routes' other settings stay the defaults
     say = (lambda m: None) if fmt == "json" else (lambda m: typer.echo(m, err=True))
     dirs = [resolve_run(ctx, r).path for r in run_args]

@@ -635,3 +635,14 @@ def test_radii_and_the_step_limit_must_be_finite_and_positive(field: str, value:
     # an infinite radius would call every episode a success, nan would slip past a plain > 0 test
     with pytest.raises(ConfigError, match=rf"online eval config: {field} must be a finite number > 0, got {value}"):
         OnlineConfig(**{field: value})
+
+
+def test_eval_online_waypoint_option_reaches_the_engine_and_its_settings(tmp_path) -> None:  # type: ignore[no-untyped-def]
+    from tests.conftest import run_cli
+
+    out = tmp_path / "out"
+    done = run_cli(["eval", "online", "--policy", "straight", "--scenes", "A", "--episodes", "1", "--waypoint", "2", "--out", str(out)], tmp_path)
+    assert done.returncode == 0, done.stderr
+    assert json.loads((out / "online_summary.json").read_text())["config"]["engine"]["target_waypoint"] == 2
+    refused = run_cli(["eval", "online", "--policy", "straight", "--waypoint", "8"], tmp_path)
+    assert refused.returncode == 2 and "'--waypoint'" in refused.stderr
