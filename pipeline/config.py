@@ -209,7 +209,12 @@ class LoadedConfig:
         return out
 
     def recordings(self, scene: str) -> list[tuple[str, Path]]:
-        """(label as written, resolved path) for each recording of ``scene``."""
+        """(label as written, resolved path) for each recording of ``scene``, each file once.
+
+        Patterns may overlap (``data/*.mcap`` and ``data/a.mcap``): a file they both name is
+        one recording, under its first label; counted twice, its frames would be trained and
+        tested on twice.
+        """
         out: list[tuple[str, Path]] = []
         for item in self.config.scenes[scene].recordings:
             p = Path(item).expanduser()
@@ -227,7 +232,14 @@ class LoadedConfig:
                     out.append((mp.relative_to(self.base_dir).as_posix() if mp.is_relative_to(self.base_dir) else m, mp))
             else:
                 out.append((item, full))
-        return out
+        seen: set[str] = set()
+        unique = []
+        for label, path in out:
+            where = os.path.realpath(path)
+            if where not in seen:
+                seen.add(where)
+                unique.append((label, path))
+        return unique
 
     def stage_settings(self, stage: str, scene: str | None = None, recording: str | None = None) -> dict[str, Any]:
         """``[stages.<stage>]``, with the scene's and the matching per-recording tables layered on top."""

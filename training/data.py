@@ -20,7 +20,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
-from pipeline.errors import HyperdcmError, UnknownStageError
+from pipeline.errors import ConfigError, HyperdcmError, UnknownStageError
 from pipeline.runner import Runner
 from pipeline.store import Entry
 from policies.nomad.batch import NomadBatch
@@ -67,12 +67,22 @@ def resolve_inputs(runner: Runner, scenes: Sequence[str], embedding_stage: str |
         ) from None
     out = {s: SceneInputs(s, []) for s in scenes}
     missing: dict[str, list[str]] = {}
+    first: dict[tuple[str, str], str] = {}  # (scene, frames key) -> the recording that gave it
     for node in plan.nodes:
         if node.stage not in stages:
             continue
         if node.status != "HIT" or node.entry is None:
             missing.setdefault(node.unit.scene, []).append(f"{node.stage}[{node.unit.recording}]")
             continue
+        if node.stage == "decode":
+            # entries are keyed by content: two recordings with one key are one recording under two names
+            twin = first.setdefault((node.unit.scene, node.entry.key), node.unit.recording)
+            if twin != node.unit.recording:
+                raise ConfigError(
+                    f"scene {node.unit.scene}: recordings {twin} and {node.unit.recording} hold the same content "
+                    f"(frames entry {node.entry.key[:12]}), so training would read their frames twice; "
+                    f"remove one of them from scenes.{node.unit.scene}.recordings"
+                )
         inputs = out[node.unit.scene]
         (inputs.frames if node.stage == "decode" else inputs.embeddings).append(node.entry)
     if missing:
