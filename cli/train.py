@@ -77,7 +77,7 @@ def train(
     else:
         torch.set_num_threads(max(1, threads))
         log = (lambda s: None) if quiet else (lambda s: typer.echo(s))
-        prepared = prepare(runner, method, scenes, preset, epochs_per_scene, seed, train_over, device=device, log=log)
+        prepared = prepare(runner, method, scenes, preset, epochs_per_scene, seed, train_over, device=device, log=log, plan=plan)
         typer.echo(f"run {prepared.spec.run_id} in {prepared.run_dir.path}")
         _run_tracked(prepared, runner, request.log_to)
         results = prepared.trainer.results

@@ -571,8 +571,8 @@ def test_poses_that_do_not_deserialise_are_counted_warned_and_skipped_in_every_r
     sources = {
         "mcap": damaged,
         "db3": mcap_to_db3(damaged, tmp_path / "bag2"),
-        "ros1": mcap_to_ros1(damaged, tmp_path / "scene.bag"),
-        "ros1 lz4": mcap_to_ros1(damaged, tmp_path / "lz4.bag", "lz4"),
+        "ros1": mcap_to_ros1(damaged, tmp_path / "scene.bag", keep_undecodable=True),
+        "ros1 lz4": mcap_to_ros1(damaged, tmp_path / "lz4.bag", "lz4", keep_undecodable=True),
     }
     for name, source in sources.items():
         out = decode(source)

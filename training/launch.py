@@ -133,8 +133,9 @@ def prepare(
     on_epoch: Callable[[EpochDone], None] | None = None,
     dist: Dist | None = None,
     initialise: bool = True,
+    plan: RunPlan | None = None,
 ) -> PreparedRun:
-    """:func:`plan_run`, then create the run directory (unless ``initialise`` is False) and the trainer.
+    """:func:`plan_run` (or the ``plan`` the caller already made), then create the run directory (unless ``initialise`` is False) and the trainer.
 
     ``dist``: this process's rank in a data-parallel run (:mod:`training.distributed`);
     only one process (the launcher, or rank 0) should initialise the directory.
@@ -142,7 +143,7 @@ def prepare(
     # A lease keeps a concurrent `cache gc` off the inputs between finding them and pinning them
     # (RunDir.initialise); entries are looked up again once the lease names them.
     with runner.store.lease([], holder=f"train {method} seed {seed}") as lease:
-        plan = plan_run(runner, method, scenes, preset, epochs_per_scene, seed, overrides)
+        plan = plan or plan_run(runner, method, scenes, preset, epochs_per_scene, seed, overrides)
         lease.add([k for s in plan.inputs.values() for k in s.keys])
         gone = [e.key[:12] for s in plan.inputs.values() for e in (*s.frames, *s.embeddings) if runner.store.get(e.stage, e.key) is None]
         if gone:
