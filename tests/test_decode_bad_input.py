@@ -336,12 +336,27 @@ def test_header_timestamps_out_of_order_and_unset(tmp_path: Path) -> None:
 
 
 def test_images_without_a_near_pose(tmp_path: Path) -> None:
+    # poses for the first half only: the rest is dropped, counted and warned about
+    half = make_scene(phases=(("move", 6.0),))
+    half.pose_t = half.pose_t[: len(half.pose_t) // 2]
+    out = decode(write_mcap(tmp_path / "halfpose.mcap", half))
+    last_pose = int(half.pose_t[-1])
+    t = np.array(out.col("timestamp_ns"))
+    assert out.table.num_rows > 0 and t.max() <= last_pose + 100_000_000
+    sampled = out.counters["frames_sampled"]
+    assert out.counters["images_without_pose"] == sampled - out.table.num_rows
+    assert any("no pose within max_pose_gap_s" in w for w in out.warnings)
+    # 2 Hz poses, 4 Hz frames: every other frame has no pose within 0.1 s. The frames left are 0.5 s
+    # apart, and joining them would pass a 2 Hz trajectory off as 4 Hz, so each is cut off alone
     short = make_scene(phases=(("move", 6.0),), pose_hz=2.0)
     path = write_mcap(tmp_path / "slowpose.mcap", short)
-    out = decode(path)
-    assert out.counters["images_without_pose"] > 0
-    assert any("no pose within max_pose_gap_s" in w for w in out.warnings)
-    assert decode(path, max_pose_gap_s=0.5).counters.get("images_without_pose", 0) == 0
+    with pytest.raises(SourceError, match=r"0 usable frames: .* \d+ had no pose within max_pose_gap_s=0\.1 s \(raise decode\.max_pose_gap_s"):
+        decode(path)
+    bridged = decode(path, max_pose_gap_s=0.5)
+    assert bridged.counters.get("images_without_pose", 0) == 0
+    t, traj = np.array(bridged.col("timestamp_ns")), np.array(bridged.col("trajectory"))
+    steps = np.diff(t)[traj[1:] == traj[:-1]]
+    assert len(steps) > 10 and np.allclose(steps, 250_000_000, atol=50_000_000)  # 4 Hz ticks on 10 Hz images
     far = make_scene(phases=(("move", 6.0),))
     far.pose_t = far.pose_t + 60_000_000_000
     with pytest.raises(SourceError, match=r"none of the \d+ sampled images .* has a pose on /odom within max_pose_gap_s"):

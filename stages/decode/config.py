@@ -146,6 +146,17 @@ class DecodeConfig(StageConfig):
         description="Cut a trajectory where consecutive kept frames are further apart than this; "
         "None = 1.5 sampling periods.",
     )
+    pose_jump_m: float = Field(
+        0.5,
+        gt=0,
+        le=1000,
+        description="Cut a trajectory where the pose moves further than this between two consecutive frames and "
+        "more than pose_jump_factor times the median of the 8 steps around it: a localiser's jump (a "
+        "relocalisation, a reset odometry), not motion; the labels across it would be the jump (counted).",
+    )
+    pose_jump_factor: float = Field(
+        5.0, ge=1, le=1e6, description="See pose_jump_m; a large value turns the jump cut off."
+    )
 
     # --- images -----------------------------------------------------------
     crop_aspect: float | None = Field(

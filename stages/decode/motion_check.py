@@ -9,6 +9,11 @@ path once, before any frame is dropped, and names the setting to change.
 
 Steps are taken between poses about :data:`STEP_S` apart, so sensor noise at
 a high pose rate does not count as motion.
+
+The orientation is checked too: a ground robot's base stands upright. A
+quaternion written in (w, x, y, z) order into the message's (x, y, z, w)
+fields reads as a base rolled over (and with a yaw of 0 whatever the
+heading), which the path alone shows only when the robot heads far from 0.
 """
 
 from __future__ import annotations
@@ -27,6 +32,8 @@ MIN_PATH_M = 1.0  # below this, too little motion to judge
 VERTICAL_RATIO = 1.0  # a ground robot's path is never more vertical than horizontal
 SIDEWAYS_FRACTION = 0.5  # more than this share of moving steps off the heading is implausible
 HEADING_COS = 0.5  # a step more than 60 degrees off the heading counts as sideways/backwards
+TILTED_COS = 0.5  # a base more than 60 degrees from upright is tilted (no ground robot drives so)
+TILTED_FRACTION = 0.5  # more than this share of tilted poses is implausible
 
 
 @dataclass(frozen=True)
@@ -44,11 +51,13 @@ def check_motion(
     z: np.ndarray | None,
     stop_speed_mps: float,
     conventions_apply: bool,
+    up: np.ndarray | None = None,
 ) -> MotionFinding | None:
     """None when the motion looks like a ground robot driving forwards, else what is wrong.
 
     ``conventions_apply``: the poses came from pose messages (so ``decode.pose_frame`` can fix them);
     already-sampled formats carry x, y, yaw only and are pointed at ``decode.yaw_offset``.
+    ``up``: per pose, the cosine of the base's tilt from upright (None: not known).
     """
     import numpy as np
 
@@ -77,7 +86,7 @@ def check_motion(
     moving = horizontal > np.maximum(stop_speed_mps * dt, 1e-3)
     path = float(horizontal[moving].sum())
     if path < MIN_PATH_M or not moving.any():
-        return None
+        return _tilt(up, fix, silence)
     heading = np.asarray(yaw)[idx][:-1]
     along = (dx * np.cos(heading) + dy * np.sin(heading))[moving]
     off = along < HEADING_COS * horizontal[moving]
@@ -89,4 +98,20 @@ def check_motion(
             f"({100 * backwards:.0f} % backwards) over a path of {path:.2f} m: the pose's x axis is not the "
             f"robot's forward axis; {fix}{silence}"
         )
-    return None
+    return _tilt(up, fix, silence)
+
+
+def _tilt(up: np.ndarray | None, fix: str, silence: str) -> MotionFinding | None:
+    import numpy as np
+
+    if up is None or len(up) < 3:
+        return None
+    tilted = float(np.count_nonzero(np.asarray(up) < TILTED_COS)) / len(up)
+    if tilted <= TILTED_FRACTION:
+        return None
+    median = float(np.degrees(np.arccos(np.clip(np.median(up), -1.0, 1.0))))
+    return MotionFinding(
+        f"{100 * tilted:.0f} % of the poses have the base tilted more than 60 degrees from upright (median "
+        f"{median:.0f} degrees): a ground robot's z axis points up. Quaternions written in (w, x, y, z) order "
+        f"into the (x, y, z, w) fields read like this (fix the recorder); otherwise {fix}{silence}"
+    )

@@ -71,7 +71,11 @@ def check_rigid(matrix: np.ndarray, what: str) -> str | None:
 def to_base_frame(
     position: np.ndarray, quaternion: np.ndarray, pose_frame: str, extrinsic: np.ndarray | None = None
 ) -> np.ndarray:
-    """``[N, 4]`` base poses (x, y, z, yaw) from recorded positions ``[N, 3]`` and quaternions ``[N, 4]``."""
+    """``[N, 5]`` base poses (x, y, z, yaw, up) from recorded positions ``[N, 3]`` and quaternions ``[N, 4]``.
+
+    ``up`` is the world z component of the base's z axis (the cosine of its tilt): 1 for a level robot,
+    kept so :mod:`stages.decode.motion_check` can tell an upright base from a misread orientation.
+    """
     p = np.asarray(position, dtype=np.float64).reshape(-1, 3)
     r = rotations(quaternion)
     if pose_frame == "base":
@@ -88,7 +92,8 @@ def to_base_frame(
         t_wb = p - r_wb @ t_bs
     else:
         raise ValueError(f"unknown pose_frame {pose_frame!r}")
-    out = np.empty((len(p), 4))
+    out = np.empty((len(p), 5))
     out[:, :3] = t_wb
     out[:, 3] = np.arctan2(r_wb[:, 1, 0], r_wb[:, 0, 0])
+    out[:, 4] = r_wb[:, 2, 2]
     return out

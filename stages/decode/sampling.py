@@ -55,6 +55,7 @@ class Poses:
     y: np.ndarray
     yaw: np.ndarray
     z: np.ndarray | None = None  # height, kept for the plausibility check (stages.decode.motion_check)
+    up: np.ndarray | None = None  # cosine of the base's tilt, for the same check
 
     def __len__(self) -> int:
         return len(self.t_ns)
@@ -122,8 +123,40 @@ def _order_and_dedupe(t: np.ndarray, report: StageReport, what: str) -> np.ndarr
     return order[keep]
 
 
+#: a topic whose timestamps go back further than this (in read order) had its clock reset, not a late message
+CLOCK_JUMP_NS = 1_000_000_000
+
+
+def clock_jump(t_ns: np.ndarray) -> tuple[int, int] | None:
+    """(read index, ns) of the largest step back in time of one topic's stamps in read order, if beyond
+    :data:`CLOCK_JUMP_NS`; stamps below 0 (no time) are ignored.
+
+    Late messages are sorted into place, but after a clock reset (a restarted simulation, a bag replayed
+    in a loop with sim time, a clock set back) two stretches of the recording share the same times and
+    sorting interleaves them: images would get poses from the other stretch.
+    """
+    import numpy as np
+
+    idx = np.flatnonzero(np.asarray(t_ns) >= 0)
+    if len(idx) < 2:
+        return None
+    t = np.asarray(t_ns, dtype=np.int64)[idx]
+    back = np.maximum.accumulate(t)[:-1] - t[1:]
+    k = int(np.argmax(back))
+    if back[k] <= CLOCK_JUMP_NS:
+        return None
+    return int(idx[k + 1]), int(back[k])
+
+
 def clean_poses(
-    t_ns: object, x: object, y: object, yaw: object, report: StageReport, what: str = "poses", z: object | None = None
+    t_ns: object,
+    x: object,
+    y: object,
+    yaw: object,
+    report: StageReport,
+    what: str = "poses",
+    z: object | None = None,
+    up: object | None = None,
 ) -> Poses:
     import numpy as np
 
@@ -137,11 +170,15 @@ def clean_poses(
     nan = int(np.count_nonzero(valid_t & ~finite))
     if nan:
         report.count("nan_poses_dropped", nan)
-        report.warn(f"{nan} {what} have a NaN/inf position or orientation and were dropped")
+        report.warn(
+            f"{nan} {what} have a NaN/inf position or an orientation that is not a rotation (a NaN or zero "
+            f"quaternion) and were dropped"
+        )
     ok = np.flatnonzero(valid_t & finite)
     idx = ok[_order_and_dedupe(t_arr[ok], report, what)]
     za = None if z is None else np.asarray(z, dtype=np.float64)[idx]
-    return Poses(t_arr[idx], xa[idx], ya[idx], yawa[idx], za)
+    upa = None if up is None else np.asarray(up, dtype=np.float64)[idx]
+    return Poses(t_arr[idx], xa[idx], ya[idx], yawa[idx], za, upa)
 
 
 def clean_images(
@@ -282,6 +319,29 @@ def nearest_gap_ns(t_ns: np.ndarray, pose_t: np.ndarray) -> np.ndarray:
 # 4. trajectories
 
 
+#: steps on each side of a step that set the local pace a pose jump is judged against
+JUMP_NEIGHBOURS = 4
+
+
+def pose_jumps(x: np.ndarray, y: np.ndarray, min_m: float, factor: float) -> np.ndarray:
+    """Per step between consecutive frames: longer than ``min_m`` and than ``factor`` times the median of the
+    :data:`JUMP_NEIGHBOURS` steps on either side (the step itself left out).
+
+    The local median, not the recording's: a robot that drives slowly and then fast has long steps that
+    are motion; a jump is one step far longer than the steps just before and after it.
+    """
+    import numpy as np
+
+    step = np.hypot(np.diff(x), np.diff(y))
+    if len(step) < 2:
+        return np.zeros(len(step), dtype=bool)
+    k = JUMP_NEIGHBOURS
+    padded = np.concatenate([np.full(k, np.nan), step, np.full(k, np.nan)])
+    around = np.delete(np.lib.stride_tricks.sliding_window_view(padded, 2 * k + 1), k, axis=1)
+    local = np.nanmedian(around, axis=1)  # never all NaN: every step has a neighbour
+    return (step > min_m) & (step > factor * local)
+
+
 def cut_trajectories(
     t_ns: np.ndarray,
     x: np.ndarray,
@@ -294,6 +354,8 @@ def cut_trajectories(
     max_gap_ns: int,
     min_frames: int,
     report: StageReport,
+    jump_m: float = float("inf"),
+    jump_factor: float = 5.0,
 ) -> np.ndarray:
     """Trajectory id per frame (0-based, in time order), -1 for dropped frames."""
     import numpy as np
@@ -308,6 +370,17 @@ def cut_trajectories(
     if n > 1:
         dt = np.diff(t_ns)
         cut[1:] = (segment[1:] != segment[:-1]) | (dt > max_gap_ns)
+        jumps = pose_jumps(x, y, jump_m, jump_factor) & ~cut[1:]
+        if jumps.any():
+            where = np.flatnonzero(jumps)
+            longest = float(np.hypot(np.diff(x), np.diff(y))[where].max())
+            report.count("pose_jumps", len(where))
+            report.warn(
+                f"{len(where)} pose jumps (a step longer than {jump_m:g} m and {jump_factor:g}x the steps around it, "
+                f"up to {longest:.2f} m) cut their trajectories: a localiser that jumped or odometry that was reset "
+                f"(decode.pose_jump_m / pose_jump_factor)"
+            )
+            cut[1:] |= jumps
         if motion:
             dx, dy = np.diff(x), np.diff(y)
             forward = dx * np.cos(yaw[:-1]) + dy * np.sin(yaw[:-1])
@@ -405,6 +478,8 @@ def plan_frames(
     report: StageReport,
     segment_frames: int | str = "auto",
     min_segment_frames: int = 32,
+    pose_jump_m: float = float("inf"),
+    pose_jump_factor: float = 5.0,
 ) -> FramePlan:
     import numpy as np
 
@@ -425,7 +500,9 @@ def plan_frames(
     kept = sampled.take(np.flatnonzero(has))
     pose_xyz = pose_xyz[has]
     yaw = wrap_angle(pose_xyz[:, 2] + yaw_offset) if len(kept) else pose_xyz[:, 2]
-    gap_ns = _frame_gap_ns(kept.t_ns, rate_hz, max_frame_gap_s)
+    # the gap is judged on the sampled images: frames dropped for want of a pose then cut the trajectory
+    # (as a corrupt image does) instead of setting a slower median that would join across them
+    gap_ns = _frame_gap_ns(sampled.t_ns, rate_hz, max_frame_gap_s)
     traj = cut_trajectories(
         kept.t_ns,
         pose_xyz[:, 0],
@@ -437,6 +514,8 @@ def plan_frames(
         max_gap_ns=gap_ns,
         min_frames=min_trajectory_frames,
         report=report,
+        jump_m=pose_jump_m,
+        jump_factor=pose_jump_factor,
     )
     traj = segment_trajectories(traj, segment_frames, min_segment_frames, ratio_fraction(split_train_ratio).denominator, report)
     sel = np.flatnonzero(traj >= 0)
@@ -458,7 +537,7 @@ def _frame_gap_ns(t_ns: np.ndarray, rate_hz: float | None, max_frame_gap_s: floa
     """Consecutive frames further apart than this are cut apart.
 
     Default: 1.5 times the larger of the sampling period and the median
-    interval between kept frames (images slower than ``rate_hz`` are not gaps).
+    interval between sampled frames (images slower than ``rate_hz`` are not gaps).
     """
     import numpy as np
 

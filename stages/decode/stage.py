@@ -36,7 +36,7 @@ from schemas.frames import FRAMES
 from stages.decode.config import DecodeConfig
 from stages.decode.messages import CorruptImageError, OversizedImageError, UnsupportedEncodingError, wrap_angle
 from stages.decode.motion_check import check_motion
-from stages.decode.sampling import FramePlan, Images, Poses, clean_images, clean_poses, plan_frames
+from stages.decode.sampling import FramePlan, Images, Poses, clean_images, clean_poses, clock_jump, plan_frames
 from stages.decode.sources.base import (
     IMAGE_TYPES,
     POSE_TYPES,
@@ -61,7 +61,9 @@ class DecodeStage(Stage[DecodeConfig]):
     name = "decode"
     # 2: the train/test split is seeded by the recording's content, not its file digest
     # 3: poses through decode.pose_frame; long trajectories cut into segments before the split
-    version = "3"
+    # 4: a missing image of a processed folder, and frames dropped for want of a pose, cut the trajectory;
+    #    clock resets and upside-down (w-first) quaternions are refused; pose jumps cut the trajectory
+    version = "4"
     config_model = DecodeConfig
     inputs = ()
     output = FRAMES
@@ -170,13 +172,23 @@ def _pick(table: TopicTable, wanted: str | None, types: tuple[str, ...], what: s
     if not candidates:
         raise SourceError(
             f"{path}: no {what} topic in the recording; decode reads {what}s from {', '.join(types)} "
-            f"messages, and the recording has: {table.describe()}"
+            f"messages, and the recording has: {table.describe()}" + _tf_hint(table, what)
         )
     if len(candidates) > 1:
         raise ConfigError(
             f"{path}: {len(candidates)} {what} topics: {_list(candidates)}; set {key} to the one to decode"
         )
     return candidates[0].topic
+
+
+def _tf_hint(table: TopicTable, what: str) -> str:
+    # many robots publish odometry only as the odom -> base_link transform; say so rather than leave users guessing
+    if what != "pose" or not table.of_types(("tf2_msgs/msg/TFMessage", "tf/msg/tfMessage")):
+        return ""
+    return (
+        "; decode does not read poses from /tf: record the odometry or localisation topic itself "
+        "(nav_msgs/Odometry or PoseStamped, e.g. /odom) alongside the camera"
+    )
 
 
 # ---------------------------------------------------------------------------
@@ -266,6 +278,8 @@ def _plan(
             raise SourceError(f"{path}: the recording contains no frames")
         raise SourceError(f"{path}: image topic {image_topic} has no readable messages; topics: {table.describe()}")
     report.count("images_read", len(cols.key))
+    if not reader.presampled:  # their times are frame indices, never reset
+        _refuse_clock_jump(cfg, path, image_topic, np.frombuffer(cols.t, dtype=np.int64), "images")
     img = clean_images(
         np.frombuffer(cols.key, dtype=np.int64),
         np.frombuffer(cols.t, dtype=np.int64),
@@ -288,6 +302,7 @@ def _plan(
                 f"{path}: pose topic {pose_topic} has no readable messages; topics: {table.describe()}"
             )
         report.count("poses_read", len(pc.t))
+        _refuse_clock_jump(cfg, path, pose_topic, np.frombuffer(pc.t, dtype=np.int64), "poses")
         raw = pc.poses()
         base = to_base_frame(raw[:, :3], raw[:, 3:], cfg.pose_frame, _extrinsic(cfg, path, pose_topic, report))
         info["pose_frame"] = cfg.pose_frame
@@ -299,9 +314,13 @@ def _plan(
             report,
             what=f"poses on {pose_topic}",
             z=base[:, 2],
+            up=base[:, 4],
         )
         if len(pose_data) == 0:
-            raise SourceError(f"{path}: none of the {len(pc.t)} poses on {pose_topic} is usable (all NaN or without time)")
+            raise SourceError(
+                f"{path}: none of the {len(pc.t)} poses on {pose_topic} is usable (each has a NaN position, a NaN or "
+                f"zero quaternion, or no timestamp; see the warnings)"
+            )
     _check_motion(cfg, path, img, pose_data, report)
     pairing = _pairing(cfg, pose_data, info)
     motion = cfg.motion_split_for(reader.format)
@@ -320,6 +339,8 @@ def _plan(
         split_seed=cfg.split_seed,
         segment_frames=cfg.segment_frames,
         min_segment_frames=cfg.min_segment_frames,
+        pose_jump_m=cfg.pose_jump_m,
+        pose_jump_factor=cfg.pose_jump_factor,
         report=report,
     )
     sampled = report.counters.get("frames_sampled", 0)
@@ -357,6 +378,22 @@ def _plan(
     return plan
 
 
+def _refuse_clock_jump(cfg: DecodeConfig, path: Path, topic: str, t_ns: np.ndarray, what: str) -> None:
+    found = clock_jump(t_ns)
+    if found is None:
+        return
+    at, back = found
+    other = "header" if cfg.timestamp_source == "log" else "log"
+    clock = "log times" if cfg.timestamp_source == "log" else "header stamps"
+    raise SourceError(
+        f"{path}: the {clock} of the {what} on {topic} jump back by {back / 1e9:.3f} s at message {at} of the topic (to "
+        f"{int(t_ns[at])} ns): the clock was reset (a restarted simulation, a bag replayed in a loop with sim time, "
+        f"a system clock set back), so two stretches of the recording share the same times and their images and "
+        f"poses cannot be paired; cut the recording at the jump into two files, or try "
+        f"decode.timestamp_source = \"{other}\" if that clock did not jump"
+    )
+
+
 def _extrinsic(cfg: DecodeConfig, path: Path, pose_topic: str, report: StageReport) -> np.ndarray | None:
     """The sensor's 4x4 pose in the base frame for pose_frame = 'extrinsic' (config, else /tf_static)."""
     import numpy as np
@@ -379,7 +416,8 @@ def _check_motion(cfg: DecodeConfig, path: Path, img: Images, poses: Poses | Non
         return
     if poses is not None:
         finding = check_motion(
-            poses.t_ns, poses.x, poses.y, wrap_angle(poses.yaw + cfg.yaw_offset), poses.z, cfg.stop_speed_mps, True
+            poses.t_ns, poses.x, poses.y, wrap_angle(poses.yaw + cfg.yaw_offset), poses.z, cfg.stop_speed_mps, True,
+            up=poses.up,
         )
     else:
         assert img.pose is not None
@@ -422,6 +460,12 @@ def _why_empty(cfg: DecodeConfig, report: StageReport, motion: bool) -> str:
         parts.append(
             f"{short} lay in trajectories shorter than min_trajectory_frames={cfg.min_trajectory_frames} "
             f"(lower decode.min_trajectory_frames; the recording may simply be too short)"
+        )
+    no_pose = c.get("images_without_pose", 0)
+    if no_pose:
+        parts.append(
+            f"{no_pose} had no pose within max_pose_gap_s={cfg.max_pose_gap_s} s (raise decode.max_pose_gap_s for "
+            f"sparse poses; interpolation bridges it)"
         )
     if c.get("implausible_motion"):
         parts.append("and the motion check found implausible motion (see the warning; decode.pose_frame)")

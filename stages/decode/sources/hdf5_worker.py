@@ -168,8 +168,9 @@ class _Session:
 
     def poses(self, req: dict[str, Any], out: IO[bytes]) -> None:
         try:
-            pos = np.ascontiguousarray(self.f[self.keys["position"]][()], dtype=np.float64)
-            yaw = np.ascontiguousarray(self.f[self.keys["yaw"]][()], dtype=np.float64)
+            # np.array, not np.ascontiguousarray: that turns a scalar dataset into shape (1,), hiding the bad shape
+            pos = np.array(self.f[self.keys["position"]][()], dtype=np.float64, order="C")
+            yaw = np.array(self.f[self.keys["yaw"]][()], dtype=np.float64, order="C")
             n_img = int(self.f[self.keys["image"]].shape[0])
         except Exception as err:  # noqa: BLE001 - h5py raises OSError/KeyError/ValueError on damage
             raise SourceError(f"{self.path}: the pose datasets cannot be read ({err}); the file may be truncated") from None

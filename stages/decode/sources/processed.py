@@ -3,8 +3,12 @@
 The recording is either one trajectory folder (it holds ``traj_data.pkl``)
 or a dataset folder whose sub-folders are trajectories (natural name order:
 ``t2`` before ``t10``). Each trajectory is its own reader segment, so
-trajectories are never joined. Frames get timestamps ``i / processed_rate_hz``
-counted across the whole recording.
+trajectories are never joined. Frame ``i`` gets the timestamp
+``i / processed_rate_hz`` counted across the whole recording by pose index,
+so a missing image leaves a time gap and the trajectory is cut there like
+at any other gap (consumers assume consecutive frames are one period apart).
+Images are ``<i>.jpg`` as NoMaD writes them; ``<i>.jpeg``, ``<i>.png`` and
+``<i>.webp`` are read too (the bytes decide the format, not the name).
 
 ``traj_data.pkl`` is unpickled with an allow-list (numpy arrays, dicts,
 lists and numbers only), so a pickle from elsewhere cannot run code.
@@ -42,6 +46,8 @@ if TYPE_CHECKING:
 
 TRAJ_FILE = "traj_data.pkl"
 TOPIC = "frames"
+#: image file endings, in the order preferred when one frame has several
+IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png", ".webp")
 
 _ALLOWED = {
     ("numpy", "ndarray"),
@@ -89,6 +95,20 @@ def load_traj_data(path: Path) -> tuple[np.ndarray, np.ndarray]:
     return pos[:, :2], yaw
 
 
+def _frame_images(folder: Path) -> dict[int, int]:
+    """Frame index -> IMAGE_SUFFIXES index of the images ``<i>.<suffix>`` in a trajectory folder."""
+    found: dict[int, int] = {}
+    for p in folder.iterdir():
+        # the name is rebuilt from (i, suffix) when the image is read, so only names that round-trip count
+        if p.suffix not in IMAGE_SUFFIXES or not p.stem.isdecimal() or str(int(p.stem)) != p.stem or not p.is_file():
+            continue
+        rank = IMAGE_SUFFIXES.index(p.suffix)
+        i = int(p.stem)
+        if rank < found.get(i, len(IMAGE_SUFFIXES)):
+            found[i] = rank
+    return found
+
+
 def _natural_key(name: str) -> list[Any]:
     return [int(p) if p.isdigit() else p for p in re.split(r"(\d+)", name)]
 
@@ -115,9 +135,10 @@ class ProcessedReader(RecordingReader):
                 f"<traj>/0.jpg..T.jpg + <traj>/{TRAJ_FILE}"
             )
         self.period_ns = int(round(1e9 / rate_hz))
-        # key -> (trajectory folder index, image index), 8 bytes per frame
+        # key -> (trajectory folder index, image index, IMAGE_SUFFIXES index), 9 bytes per frame
         self._seg = array("i")
         self._idx = array("i")
+        self._suffix = array("b")
         self._table = TopicTable()
 
     def known_topics(self) -> TopicTable:
@@ -130,7 +151,9 @@ class ProcessedReader(RecordingReader):
 
     def scan(self, image_topics: Collection[str] | None, pose_topics: Collection[str] | None) -> Iterator[ScanEvent]:
         key = 0
+        first = 0  # index of this trajectory's frame 0 in the recording's time line
         unreadable = 0
+        missing_total = 0
         for seg, d in enumerate(self.dirs):
             try:
                 pos, yaw = load_traj_data(d / TRAJ_FILE)
@@ -143,30 +166,45 @@ class ProcessedReader(RecordingReader):
                 self.report.warn(
                     f"{d / TRAJ_FILE}: {len(pos)} positions but {len(yaw)} yaws; the first {n} frames are used"
                 )
+            files = _frame_images(d)
             missing = 0
             for i in range(n):
-                if not (d / f"{i}.jpg").is_file():
+                suffix = files.get(i)
+                if suffix is None:
                     missing += 1
                     continue
                 self._seg.append(seg)
                 self._idx.append(i)
-                yield ImageStamp(TOPIC, key, key * self.period_ns, seg, (float(pos[i, 0]), float(pos[i, 1]), float(yaw[i])))
+                self._suffix.append(suffix)
+                t = (first + i) * self.period_ns
+                yield ImageStamp(TOPIC, key, t, seg, (float(pos[i, 0]), float(pos[i, 1]), float(yaw[i])))
                 key += 1
+            first += n
             if missing:
+                missing_total += missing
                 self.report.count("images_missing", missing)
-                self.report.warn(f"{d}: {missing} of {n} images (<i>.jpg) are missing; those frames are skipped")
-            extra = sum(1 for p in d.glob("*.jpg") if p.stem.isdigit() and int(p.stem) >= n)
+                self.report.warn(
+                    f"{d}: {missing} of {n} images (<i>.jpg) are missing; those frames are skipped and the "
+                    f"trajectory is cut there"
+                )
+            extra = sum(1 for i in files if i >= n)
             if extra:
                 self.report.warn(f"{d}: {extra} images have no pose in {TRAJ_FILE} and were ignored")
         if unreadable:
             self.report.count("trajectories_unreadable", unreadable)
         self._table = TopicTable()
         self._table.add(TOPIC, "processed frames", key)
+        if key == 0:
+            raise SourceError(
+                f"{self.path}: no frame to read: {len(self.dirs)} trajectory folders, {unreadable} with an unreadable "
+                f"{TRAJ_FILE}, {missing_total} poses without an image; each pose i needs an image <i>.jpg (or "
+                f"{', '.join(IMAGE_SUFFIXES[1:])}) next to {TRAJ_FILE} (see the warnings)"
+            )
 
     def read_images(self, topic: str, keys: Collection[int]) -> Iterator[tuple[int, ImagePayload]]:
         for key in sorted(keys):
             seg, i = self._seg[key], self._idx[key]
-            path = self.dirs[seg] / f"{i}.jpg"
+            path = self.dirs[seg] / f"{i}{IMAGE_SUFFIXES[self._suffix[key]]}"
             try:
                 data = path.read_bytes()
             except OSError as err:
