@@ -67,7 +67,7 @@ def comparison_scenes(run_dirs: Sequence[Path], scenes: str | None) -> list[str]
     from sim.generate import parse_scene_ids
 
     if scenes is not None or not run_dirs:
-        return parse_scene_ids(scenes or ALL_SCENES)
+        return parse_scene_ids(ALL_SCENES if scenes is None else scenes)  # an empty --scenes is an error, not every scene
     from evaluation.learned_policy import open_run
     from sim.themes import SCENE_IDS
 

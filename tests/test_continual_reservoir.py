@@ -77,3 +77,15 @@ def test_tiny_er_inserts_only_during_the_first_epoch() -> None:
     assert er.buffer.seen == 6
     got = er.replay_draw(4, None)  # type: ignore[arg-type]
     assert got is not None and len(got) == 4
+
+
+def test_a_buffer_of_one_item_survives_a_checkpoint(tmp_path) -> None:  # type: ignore[no-untyped-def]
+    """One stored record: NumPy calls its field views contiguous with the record's stride, which torch refused."""
+    import torch
+
+    buf = ReservoirBuffer(1, seed=0)
+    buf.add(stream(7))
+    torch.save(buf.state_dict(), tmp_path / "ck.pt")
+    back = ReservoirBuffer(1, seed=0)
+    back.load_state_dict(torch.load(tmp_path / "ck.pt", weights_only=True))
+    assert back.stored().tolist() == buf.stored().tolist() and len(back) == 1 and back.seen == 7

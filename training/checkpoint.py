@@ -180,6 +180,19 @@ def stage_checkpoints(directory: Path) -> list[Path]:
     return sorted(directory.glob("stage-*.pt"))
 
 
+def resume_checkpoint(directory: Path) -> Path | None:
+    """``latest.pt``, else the last stage's checkpoint: what a run resumes from.
+
+    Why the fallback: a damaged ``latest.pt`` is refused with the advice to move it away, and the
+    run should then go on from the last finished stage rather than train every stage again.
+    """
+    latest = latest_checkpoint(directory)
+    if latest is not None:
+        return latest
+    numbered = [(int(n), p) for p in stage_checkpoints(directory) if (n := p.name.split("-")[1]).isdigit()]
+    return max(numbered)[1] if numbered else None
+
+
 def rng_state(generator: torch.Generator) -> dict[str, Any]:
     return {"torch": torch.get_rng_state(), "generator": generator.get_state()}
 

@@ -84,6 +84,40 @@ def run_scene_order(scenes: Sequence[str] | None, runner: Runner) -> list[str]:
     return names
 
 
+def check_replay_share(method: str, cl: ContinualMethod, method_cfg: ContinualConfig, policy: NomadConfig) -> None:
+    """A replay method asked to replay (ratio > 0) replays at least one sample per step.
+
+    Why: the trainer appends round(replay_ratio * batch_size) samples, which is 0 for a batch of 1
+    at the default 0.5; the run would then train exactly as `none` under the replay method's name.
+    """
+    if not cl.uses_replay or method_cfg.replay_ratio <= 0:
+        return
+    if round(method_cfg.replay_ratio * policy.batch_size) == 0:
+        raise ConfigError(
+            f"method.replay_ratio={method_cfg.replay_ratio:g} x policy.batch_size={policy.batch_size} rounds to 0 replayed "
+            f"samples per step, so {method} would train exactly as `none`; raise method.replay_ratio above "
+            f"{0.5 / policy.batch_size:.3g} (Python rounds half to even) or policy.batch_size, or set method.replay_ratio=0 "
+            "for no replay on purpose"
+        )
+
+
+def check_spacing_scenes(train: TrainConfig, runner: Runner) -> None:
+    """Every scene ``train.waypoint_spacing`` names is declared in the project.
+
+    Why: a spacing for a scene that does not exist (a typo, ``{a = 0.1}`` for A) would be silently
+    unused -- the scene falls back to its median step -- while still naming a new run.
+    Undeclared scenes only, not scenes outside this run's order: closed-loop evaluation uses the
+    spacing of a scene the run never trained on.
+    """
+    declared = runner.config.scene_ids()
+    unknown = sorted(set(train.waypoint_spacing) - set(declared))
+    if unknown:
+        raise ConfigError(
+            f"train.waypoint_spacing names scene(s) {', '.join(unknown)} that {runner.config.where} does not declare "
+            f"(declared: {', '.join(declared) or 'none'}); use the scene ids of [scenes.X]"
+        )
+
+
 def plan_run(
     runner: Runner,
     method: str,
@@ -105,7 +139,9 @@ def plan_run(
     train = TrainConfig().replace(**train_over)
     method_cfg = ContinualConfig().replace(**overrides.get("method", {}))
     cl = make_method(method, method_cfg, seed)
+    check_replay_share(method, cl, method_cfg, policy)
     names = run_scene_order(scenes, runner)
+    check_spacing_scenes(train, runner)
     inputs = resolve_inputs(runner, names, cl.embedding[0] if cl.embedding else None)
     spec = RunSpec(
         method=method,

@@ -20,6 +20,8 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
+from training.results import read_run_table
+
 if TYPE_CHECKING:  # readers of the table need no torch
     from training.evaluate import CasePreview
 
@@ -66,7 +68,7 @@ class PredictionsTable:
 
     def __init__(self, path: Path) -> None:
         self.path = path
-        self.rows: list[dict[str, Any]] = pq.read_table(path).to_pylist() if path.exists() else []
+        self.rows: list[dict[str, Any]] = read_run_table(path)
 
     def add_stage(self, stage: int, rows: list[dict[str, Any]]) -> None:
         self.rows = [r for r in self.rows if int(r["stage"]) != stage] + rows

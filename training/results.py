@@ -36,6 +36,7 @@ from typing import Any
 import pyarrow as pa
 import pyarrow.parquet as pq
 
+from pipeline.errors import StoreError, environment_failure
 from pipeline.plain import plain
 
 RESULT_FIELDS: list[tuple[str, pa.DataType]] = [
@@ -73,15 +74,36 @@ RESULT_FIELDS: list[tuple[str, pa.DataType]] = [
 RESULT_SCHEMA = pa.schema([pa.field(n, t) for n, t in RESULT_FIELDS])
 
 
+class ResultsFileError(StoreError):
+    """A run's results.parquet or predictions.parquet cannot be read (torn, truncated, not Parquet)."""
+
+
+#: how a run's result files come back: the trainer evaluates the finished stages that lack rows again
+REEVALUATE = (
+    "move results.parquet, results.json and predictions.parquet out of the run directory and rerun the same "
+    "`hyperdcm-pipe train` command: it evaluates the finished stages again from their checkpoints"
+)
+
+
+def read_run_table(path: Path) -> list[dict[str, Any]]:
+    """The rows of one of a run's Parquet files ([] when absent); a damaged one is a :class:`ResultsFileError`."""
+    if not path.exists():
+        return []
+    try:
+        return pq.read_table(path).to_pylist()
+    except (OSError, pa.ArrowException) as exc:  # a torn file: ArrowInvalid, or a bare OSError from the footer's thrift
+        if isinstance(exc, OSError) and environment_failure(exc) is not None:
+            raise  # permissions, a full disk: the CLI names the fix for those
+        raise ResultsFileError(f"{path}: unreadable ({type(exc).__name__}: {str(exc)[:200]}); {REEVALUATE}") from None
+
+
 class ResultsTable:
     """Rows of one run, persisted next to its checkpoints."""
 
     def __init__(self, parquet: Path, json_path: Path) -> None:
         self.parquet = parquet
         self.json_path = json_path
-        self.rows: list[dict[str, Any]] = []
-        if parquet.exists():
-            self.rows = pq.read_table(parquet).to_pylist()
+        self.rows: list[dict[str, Any]] = read_run_table(parquet)
 
     def waypoint_spacing(self) -> dict[str, float]:
         """Eval scene -> the waypoint spacing (m) the run trained it with, where recorded."""

@@ -30,7 +30,9 @@ def samples_to_state(samples: np.ndarray) -> dict[str, object]:
     """A SAMPLE_DTYPE array as a dict of torch tensors (checkpoints load with ``weights_only=True``)."""
     import torch
 
-    return {name: torch.from_numpy(np.ascontiguousarray(samples[name])) for name in SAMPLE_DTYPE.names or ()}
+    # a copy, not np.ascontiguousarray: NumPy calls a one-element field view contiguous and returns it
+    # with the record's stride, which torch.from_numpy refuses (a memory of capacity 1)
+    return {name: torch.from_numpy(samples[name].copy()) for name in SAMPLE_DTYPE.names or ()}
 
 
 def samples_from_state(state: Mapping[str, object]) -> np.ndarray:

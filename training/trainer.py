@@ -48,10 +48,12 @@ counts the time up to the last checkpoint plus the resumed part.
 
 from __future__ import annotations
 
+import copy
 import math
 import time
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
@@ -67,10 +69,10 @@ from policies.nomad.model import NomadPolicy
 from training.checkpoint import (
     Position,
     keep_stage_copy,
-    latest_checkpoint,
     load_checkpoint,
     reading_checkpoint,
     restore_rng,
+    resume_checkpoint,
     rng_state,
     save_checkpoint,
     stage_checkpoint_path,
@@ -288,13 +290,17 @@ class SequentialTrainer:
             "rng": rng_state(self.generator),
         }
 
-    def _resume(self) -> tuple[Position, dict[str, Any] | None]:
-        path = latest_checkpoint(self.run_dir.checkpoints)
-        if path is None:
-            return Position(), None
+    def _own_checkpoint(self, path: Path) -> dict[str, Any]:
         state = load_checkpoint(path)
         if state.get("run_id") != self.spec.run_id:
             raise HyperdcmError(f"{path} belongs to run {state.get('run_id')}, not {self.spec.run_id}; move it away")
+        return state
+
+    def _resume(self) -> tuple[Position, dict[str, Any] | None]:
+        path = resume_checkpoint(self.run_dir.checkpoints)
+        if path is None:
+            return Position(), None
+        state = self._own_checkpoint(path)
         with reading_checkpoint(path):
             pos = Position.from_dict(state["position"])
             if not 0 <= pos.stage < len(self.scene_names):
@@ -316,7 +322,48 @@ class SequentialTrainer:
         return pos, state
 
     # ---- the loop -----------------------------------------------------------------------
+    def _evaluate_missing_stages(self) -> None:
+        """Evaluate again, from their stage checkpoints, the finished stages whose rows results.parquet lacks.
+
+        Why: the loop in :meth:`run` evaluates only from the stage it resumes at, so rows lost
+        earlier (a deleted table, or a damaged one moved away) would otherwise stay lost, and the
+        run would report SR(1~X) and Drop without its first stages. The evaluation is seeded by
+        (eval seed, run seed, stage, scene), so the rows come back as they were.
+        """
+        path = resume_checkpoint(self.run_dir.checkpoints)
+        if path is None:
+            return
+        with reading_checkpoint(path):
+            resume_stage = int(self._own_checkpoint(path)["position"]["stage"])
+        done = self.results.stages_done()
+        missing = [s for s in range(min(resume_stage, len(self.scene_names))) if s + 1 not in done]
+        if not missing:
+            return
+        method = copy.deepcopy(self.method)  # a stage's method state must not leak into the resumed run's
+        for stage in missing:
+            name = self.scene_names[stage]
+            stage_path = stage_checkpoint_path(self.run_dir.checkpoints, stage, name)
+            if not stage_path.exists():
+                raise HyperdcmError(
+                    f"{self.results.parquet} lacks the rows of stage {stage + 1} ({name}) and its checkpoint {stage_path} "
+                    "is gone, so they cannot be evaluated again; restore either file, or move the run directory "
+                    f"{self.run_dir.path} away to train the run again from the start"
+                )
+            state = self._own_checkpoint(stage_path)
+            with reading_checkpoint(stage_path):
+                pos = Position.from_dict(state["position"])
+                self.model.load_state_dict(state["model"])
+                self.ema.load_state_dict(state["ema"])
+            self._ensure_scenes(stage)
+            with reading_checkpoint(stage_path):
+                method.load_state_dict(state["method"], self.context(stage))
+            self.results.add_stage(self._evaluate(stage, pos, method))
+            self.log(f"stage {stage + 1} ({name}) had no results rows: evaluated again from {stage_path.name}")
+            self.log(self._stage_line(stage))
+
     def run(self) -> list[dict[str, Any]]:
+        if self.dist.is_main:
+            self._evaluate_missing_stages()
         pos, state = self._resume()
         self.train_model = self.dist.wrap(self.model)
         n_stages = len(self.scene_names)
@@ -511,14 +558,15 @@ class SequentialTrainer:
                 self.method.load_state_dict(shared, ctx)
 
     # ---- evaluation ---------------------------------------------------------------------
-    def _evaluate(self, stage: int, pos: Position) -> list[dict[str, Any]]:
+    def _evaluate(self, stage: int, pos: Position, method: ContinualMethod | None = None) -> list[dict[str, Any]]:
+        """The results rows of ``stage``: the EMA weights on every scene seen so far; ``method``: whose memory to record (default: the run's)."""
         t0 = time.perf_counter()
         ema_model = self.ema.averaged(self.model)
         tc = self.train_cfg
         rows = []
         previews: list[dict[str, Any]] = []
         last = pos.epoch_losses[-1] if pos.epoch_losses else {"loss": float("nan"), "diffusion": float("nan"), "extra": float("nan")}
-        summary = self.method.memory_summary()
+        summary = (method or self.method).memory_summary()
         occupancy = memory_occupancy(summary)
         for i in range(stage + 1):
             m, preview = evaluate_cases(

@@ -1,0 +1,110 @@
+"""A run whose result files were damaged or lost: refused in one line, then rebuilt from the stage checkpoints.
+
+results.parquet and predictions.parquet are derived from the stage checkpoints
+(the evaluation is seeded), so a rerun of `train` evaluates a finished stage
+that lacks rows again and gets the rows it had; a lost latest.pt resumes from
+the last stage checkpoint instead of training every stage again.
+"""
+
+from __future__ import annotations
+
+import shutil
+from pathlib import Path
+from typing import Any
+
+import pyarrow.parquet as pq
+import pytest
+
+from tests.conftest import TINY_POLICY, run_cli
+from tests.fixtures.recordings import make_scene, write_mcap
+
+SCENES = ("A", "B")
+#: columns that are wall-clock times: the only ones allowed to differ after an evaluation is repeated
+TIMES = {"eval_seconds"}
+
+
+def train_args(*extra: str) -> list[str]:
+    args = ["train", "--method", "none", "--scenes", ",".join(SCENES), "--epochs-per-scene", "1", "--set", "train.eval_cases=6"]
+    for s in TINY_POLICY:
+        args += ["--set", s]
+    return [*args, *extra]
+
+
+def rows_without_times(path: Path) -> list[dict[str, Any]]:
+    return [{k: v for k, v in r.items() if k not in TIMES} for r in pq.read_table(path).to_pylist()]
+
+
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path, Path]:
+    """(project, its finished run, a pristine copy of that run)."""
+    root = tmp_path_factory.mktemp("recovery")
+    for i, s in enumerate(SCENES):
+        write_mcap(root / "data" / f"{s}.mcap", make_scene(phases=(("move", 30.0 + 5 * i), ("stop", 2.0), ("move", 25.0)), width=64, height=48))
+    scenes = "".join(f'[scenes.{s}]\nrecordings = ["data/{s}.mcap"]\n' for s in SCENES)
+    (root / "hyperdcm.toml").write_text(f'[project]\nname = "t"\n[store]\npath = "artifacts"\n{scenes}[stages.decode]\nsegment_frames = 40\n')
+    run_cli(["run", "decode", "--scene", ",".join(SCENES)], root, check=True)
+    run_cli(train_args(), root, check=True)
+    run = next((root / "artifacts" / "runs").iterdir())
+    table = pq.read_table(run / "results.parquet").to_pylist()
+    assert {r["stage"] for r in table} == {1, 2} and all(r["n_cases"] > 0 for r in table)  # the fixture tests what it should
+    pristine = root / "pristine"
+    shutil.copytree(run, pristine)
+    return root, run, pristine
+
+
+@pytest.fixture
+def run(trained: tuple[Path, Path, Path]) -> Path:
+    """The finished run, restored before each test."""
+    _, path, pristine = trained
+    shutil.rmtree(path)
+    shutil.copytree(pristine, path)
+    return path
+
+
+def test_a_damaged_results_table_is_one_line_for_train_and_report(trained: tuple[Path, Path, Path], run: Path) -> None:
+    project = trained[0]
+    good = (run / "results.parquet").read_bytes()
+    (run / "results.parquet").write_bytes(good[: len(good) // 2])
+    proc = run_cli(train_args(), project)
+    lines = proc.stderr.strip().splitlines()
+    assert proc.returncode == 4 and len(lines) == 1 and "Traceback" not in proc.stderr, proc.stderr
+    assert lines[0].startswith(f"error: {run / 'results.parquet'}: unreadable") and "move results.parquet" in lines[0]
+    report = run_cli(["report", str(run), "--out", str(project / "report")], project)
+    assert report.returncode != 0 and "Traceback" not in report.stderr
+    assert "move results.parquet, results.json and predictions.parquet out of the run directory" in report.stderr
+
+
+def test_lost_results_are_evaluated_again_from_the_stage_checkpoints(trained: tuple[Path, Path, Path], run: Path) -> None:
+    project, _, pristine = trained
+    for name in ("results.parquet", "results.json", "predictions.parquet"):
+        (run / name).unlink()
+    proc = run_cli(train_args(), project, check=True)
+    assert "stage 1 (A) had no results rows: evaluated again from stage-01-A.pt" in proc.stdout
+    assert "epoch" not in proc.stdout  # nothing was trained again
+    assert "Drop = SR(1~A) - SR(1~B)" in proc.stdout
+    assert rows_without_times(run / "results.parquet") == rows_without_times(pristine / "results.parquet")
+    assert pq.read_table(run / "predictions.parquet").equals(pq.read_table(pristine / "predictions.parquet"))
+
+
+def test_lost_results_without_their_stage_checkpoint_are_an_error(trained: tuple[Path, Path, Path], run: Path) -> None:
+    (run / "results.parquet").unlink()
+    (run / "checkpoints" / "stage-01-A.pt").unlink()
+    proc = run_cli(train_args(), trained[0])
+    assert proc.returncode == 1 and "Traceback" not in proc.stderr, proc.stderr
+    assert "lacks the rows of stage 1 (A)" in proc.stderr and "stage-01-A.pt is gone" in proc.stderr
+    assert not (run / "results.parquet").exists()  # nothing was reported as if stage 1 had no rows
+
+
+def test_a_lost_latest_checkpoint_resumes_from_the_last_stage_checkpoint(trained: tuple[Path, Path, Path], run: Path) -> None:
+    project, _, pristine = trained
+    (run / "checkpoints" / "latest.pt").unlink()
+    (run / "results.parquet").unlink()  # stage 2's rows are then evaluated from stage-02-B.pt, stage 1's before it
+    proc = run_cli(train_args(), project, check=True)
+    assert "from stage-02-B.pt: stage 2 (B) finished" in proc.stdout and "epoch" not in proc.stdout
+    assert rows_without_times(run / "results.parquet") == rows_without_times(pristine / "results.parquet")
+
+
+def test_a_waypoint_spacing_for_an_undeclared_scene_is_refused(trained: tuple[Path, Path, Path]) -> None:
+    proc = run_cli(train_args("--set", "train.waypoint_spacing={a=0.1}"), trained[0])
+    assert proc.returncode == 2 and "Traceback" not in proc.stderr, proc.stderr
+    assert "train.waypoint_spacing names scene(s) a" in proc.stderr and "declared: A, B" in proc.stderr
