@@ -24,7 +24,8 @@ import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 
-from reporting.collect import RunRecord
+from reporting.collect import RunRecord, how_runs_differ
+from reporting.errors import ReportError
 from reporting.metrics import SRMatrix, run_metrics
 from training.results import summarise
 
@@ -98,16 +99,27 @@ def memory_size(run: RunRecord) -> int | None:
 def sweep_points(runs: Sequence[RunRecord], methods: Sequence[str]) -> list[SweepPoint]:
     """The sweep's points, by method (in ``methods`` order) then size; runs without a value are skipped."""
     cells: dict[tuple[str, int], dict[int, tuple[float, float]]] = {}
+    taken: dict[tuple[str, int, int], RunRecord] = {}
     for run in runs:
         cap = memory_size(run)
         if run.method not in methods or cap is None or not run.complete:
             continue
+        first = taken.setdefault((run.method, cap, run.seed), run)
+        if first.run_id == run.run_id and first is not run:
+            continue  # the same run given twice (a study folder and the sweep's runs overlap)
+        if first is not run:
+            # another run of one method, size and seed is not a replicate: keeping either would be a silent choice
+            mine, theirs = how_runs_differ(first.spec, run.spec)
+            raise ReportError(
+                f"the capacity sweep has two runs of {run.method} with memory_size {cap} and seed {run.seed}: "
+                f"{first.path} ({mine or 'same settings'}) and {run.path} ({theirs or 'same settings'}); "
+                "pass the runs of one setting only (move the others out of the folders given)"
+            )
         forgetting = run_metrics(SRMatrix.from_rows(run.rows, run.spec.scenes))["Forgetting"]
         drop = summarise(run.rows)["drop"]
         if forgetting is None or drop is None:
             continue
-        # one run per seed: a second run of the same seed and size (other settings) would not be a replicate
-        cells.setdefault((run.method, cap), {}).setdefault(run.seed, (float(forgetting), float(drop)))
+        cells.setdefault((run.method, cap), {})[run.seed] = (float(forgetting), float(drop))
     out = []
     for (method, cap), by_seed in sorted(cells.items(), key=lambda kv: (list(methods).index(kv[0][0]), kv[0][1])):
         seeds = tuple(sorted(by_seed))

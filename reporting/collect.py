@@ -34,6 +34,7 @@ from evaluation.online_files import EPISODES_FILE, ONLINE_DIR, SUMMARY_FILE
 from pipeline.keys import content_key
 from reporting.errors import ReportError
 from reporting.paper import method_rank, paper_method
+from training.results import REEVALUATE
 from training.run_dir import RunDir, RunSpec
 
 #: results.parquet columns the report needs
@@ -202,6 +203,34 @@ class Study:
     def stage_labels(self) -> list[str]:
         return [f"1~{s}" for s in self.scenes]
 
+    @property
+    def seeds(self) -> list[int]:
+        """Every seed some complete run has."""
+        return sorted({s for g in self.groups for s in g.seeds})
+
+    def missing_seeds(self) -> list[tuple[MethodGroup, list[int]]]:
+        """(variant, the study's seeds it has no complete run of), for every variant that lacks one.
+
+        Why: a row's mean is over its own seeds, so two rows with different seed sets differ in
+        more than the method, and the report has to say so beside the numbers.
+        """
+        every = self.seeds
+        gaps = [(g, [s for s in every if s not in g.seeds]) for g in self.groups]
+        return [(g, lacking) for g, lacking in gaps if lacking]
+
+    def missing_seeds_text(self) -> str:
+        """One sentence naming the variants without every seed ("" when all have all)."""
+        gaps = self.missing_seeds()
+        if not gaps:
+            return ""
+        listed = "; ".join(f"`{g.key}` lacks seed{'s' if len(m) > 1 else ''} {', '.join(map(str, m))}" for g, m in gaps)
+        return (
+            f"Caution: not every method has a complete run of every seed ({', '.join(map(str, self.seeds))}): {listed}. "
+            "Those rows' means are over other seeds than the rest, so they differ in more than the method; paired "
+            "comparisons use only the seeds both sides have (their n). Train or finish the missing seeds, or report "
+            "runs of the same seeds only."
+        )
+
 
 def expand_paths(paths: Sequence[Path]) -> list[Path]:
     """Run directories from the arguments: a run dir itself, or every run dir directly inside a folder."""
@@ -231,11 +260,11 @@ def expand_paths(paths: Sequence[Path]) -> list[Path]:
     return unique
 
 
-def _read_parquet_rows(path: Path, what: str) -> list[dict[str, Any]]:
+def _read_parquet_rows(path: Path, what: str, fix: str = REEVALUATE) -> list[dict[str, Any]]:
     try:
         return pq.read_table(path).to_pylist()
     except Exception as exc:  # pyarrow raises several types for damaged files
-        raise ReportError(f"{path}: unreadable {what} ({exc}); rerun the training command to rewrite it, or leave this run out") from None
+        raise ReportError(f"{path}: unreadable {what} ({exc}); {fix}, or leave this run out") from None
 
 
 def _load_online(path: Path, spec: RunSpec, run_id: str) -> tuple[OnlineRecord | None, str | None]:
@@ -246,7 +275,7 @@ def _load_online(path: Path, spec: RunSpec, run_id: str) -> tuple[OnlineRecord |
     rows: list[dict[str, Any]] | None = None
     source = pq_path
     if pq_path.is_file():
-        rows = _read_parquet_rows(pq_path, "online episodes table")
+        rows = _read_parquet_rows(pq_path, "online episodes table", f"rerun `hyperdcm-pipe eval online {path} --force` with the run's settings")
     elif js_path.is_file():
         return None, f"{js_path} has aggregates only; {EPISODES_FILE} is needed to average per run"
     if rows is None:
@@ -321,6 +350,12 @@ def _variant_labels(signatures: list[dict[str, Any]]) -> list[str]:
             parts.append(f"+{len(differ) - 3} more")
         labels.append(", ".join(parts))
     return labels
+
+
+def how_runs_differ(a: RunSpec, b: RunSpec) -> tuple[str, str]:
+    """The settings that tell two runs of one method apart, as the report labels its variants."""
+    la, lb = _variant_labels([_config_signature(a), _config_signature(b)])
+    return la, lb
 
 
 def settings_diff(groups: Sequence[MethodGroup]) -> list[str]:

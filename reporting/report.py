@@ -109,6 +109,8 @@ def _table_one_blocks(study: Study, t1: ResultTable) -> list[Any]:
     paper_rows = [[m.label, *[_paper(v) for v in PAPER_TABLE_I[m.method]]] for m in PAPER_METHODS]
     paper = Table(["Method (paper)", *PAPER_TABLE_I_COLUMNS[:-1], "Drop ↓"], paper_rows, caption=f"The paper's numbers, for orientation: {TABLE_I_SOURCE}. Not comparable with ours: other data, robots and scale.")
     blocks: list[Any] = [Heading("Table I analog: offline success rate and forgetting"), explain, ours, _bold_note(t1)]
+    if gaps := study.missing_seeds_text():
+        blocks.append(Paragraph(gaps))
     without = sorted({str(row["eval_scene"]) for r in runs for row in r.rows if row.get("sr") is None})
     if without:
         blocks.append(

@@ -115,12 +115,13 @@ def summary_paragraph(study: Study, t1: ResultTable, tf: ResultTable) -> str:
             f"Only the upper bound {_name(ref)} was run (Drop {ref.cells[drop].fmt(1)}, SR({last}) {ref.cells[final].fmt(1)}); "
             "there is no continual-learning method to rank."
         )
-    seeds = sorted({s for g in study.groups for s in g.seeds})
     out = [
-        f"Every comparison is paired by seed (seeds {', '.join(map(str, seeds))}) and stated as the mean difference with its "
+        f"Every comparison is paired by seed (seeds {', '.join(map(str, study.seeds))}) and stated as the mean difference with its "
         f"{100 * LEVEL:g} % bootstrap CI ({RESAMPLES:,} resamples) and an exact sign test; a decision needs at least "
         f"{MIN_PAIRS} paired seeds, and \"no difference\" means the CI lies within ±{EQUIVALENCE_MARGIN:g} points."
     ]
+    if gaps := study.missing_seeds_text():
+        out.append(gaps)
     tables = {"one": t1, "forgetting": tf}
     out += [s for key, col, what in _SPOKEN if (s := _best_sentence(tables[key], col, what))]
     for hyp in study.groups_of("hyp"):

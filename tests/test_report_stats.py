@@ -454,6 +454,28 @@ def test_capacity_sweep_table_and_figure(tmp_path: Path) -> None:
     assert all([r[1] for r in t1[1:]].count(f"`{m}`") == 1 for m in ("tiny-er", "hyp", "euc"))
 
 
+def test_capacity_sweep_refuses_two_settings_at_one_size_and_seed_and_takes_a_run_given_twice_once(
+    tmp_path: Path,
+) -> None:
+    """A second run of one method, size and seed is another setting, not a replicate: picking either would be silent."""
+    from reporting import write_report
+    from reporting.errors import ReportError
+
+    root = tmp_path / "runs"
+    main = [write_run(root, "joint", s) for s in range(2)]
+    sweep = [write_run(root, "tiny-er", s, method_config={"memory_size": 64, "replay_ratio": 0.5}) for s in range(2)]
+    # the same runs passed twice (a study folder and the sweep's runs overlap) are one point of 2 seeds
+    md = write_report(main + sweep, tmp_path / "out", sweep_runs=sweep).read_text()
+    rows = {r[1].strip("`"): r for r in _md_table(md, "## Capacity sweep")[1:]}
+    assert rows["tiny-er"][2].count("[") == 1, "two seeds give an interval"
+    other = write_run(root, "tiny-er", 1, method_config={"memory_size": 64, "replay_ratio": 0.25})
+    with pytest.raises(ReportError) as err:
+        write_report(main, tmp_path / "out2", sweep_runs=[*sweep, other])
+    text = str(err.value)
+    assert "memory_size 64 and seed 1" in text and str(other) in text and str(sweep[1]) in text
+    assert "replay_ratio=0.5" in text and "replay_ratio=0.25" in text
+
+
 def test_table_one_marks_the_sr_and_drop_cells_computed_without_an_evaluation(tmp_path: Path) -> None:
     """hyp seed 1 has no SR on B after stage 3: SR(1~C) and Drop (and the Drop beside Forgetting) get †, 1~A and 1~B do not."""
     from reporting import write_report
@@ -494,3 +516,20 @@ def test_the_paired_section_warns_where_the_sign_test_cannot_reach_five_percent(
     paired = five.split("## Paired comparisons", 1)[1].split("\n## ", 1)[0]
     assert "Caution: with 5 pairs the exact sign test cannot go below p = 0.0625" in paired
     assert "Caution: with" not in report.split("## Paired comparisons", 1)[1].split("\n## ", 1)[0]
+
+
+def test_methods_without_every_seed_are_named_beside_their_means(runs: dict[tuple[str, int], Path], report: str, tmp_path: Path) -> None:
+    """A row averaged over fewer seeds than the others differs in more than the method: Table I and the summary say which seeds it lacks."""
+    from reporting import write_report
+
+    given = {"hyp": SEEDS, "euc": SEEDS[:3], "none": SEEDS[-1:]}
+    md = write_report([runs[m, s] for m, seeds in given.items() for s in seeds], tmp_path / "gaps").read_text()
+    lacking = {m: [s for s in SEEDS if s not in seeds] for m, seeds in given.items() if len(seeds) < len(SEEDS)}
+    expected = "; ".join(f"`{m}` lacks seeds {', '.join(map(str, lacking[m]))}" for m in ("none", "euc"))  # the report's row order
+    caution = f"Caution: not every method has a complete run of every seed ({', '.join(map(str, SEEDS))}): {expected}."
+    summary = md.split("## Summary", 1)[1].split("\n## ", 1)[0]
+    table_one_text = md.split("## Table I analog", 1)[1].split("## Forgetting metrics", 1)[0]
+    assert caution in summary and caution in table_one_text
+    rows = _md_table(md, "## Table I analog")
+    assert {r[1].strip("`"): int(r[2]) for r in rows if r[1].strip("`") in given} == {m: len(s) for m, s in given.items()}  # n per row
+    assert "Caution: not every method" not in report  # every method of the shared report has all six seeds
