@@ -246,6 +246,8 @@ def config_show(
     """Print the resolved config: the file, overrides applied, every default filled in."""
     import tomli_w
 
+    if fmt not in ("toml", "json"):
+        raise typer.BadParameter(f"'{fmt}' is not one of toml, json", param_hint="--format")
     runner = _session(ctx, set_).runner()
     cfg = runner.config.config.model_dump(mode="json", exclude={"stages"})
     cfg["store"]["path"] = runner.store.location

@@ -33,6 +33,10 @@ def ls(
         from pipeline.errors import UnknownStageError
 
         raise UnknownStageError(f"--stage {stage!r}: unknown stage; known: {', '.join(ctx.obj.registry.names)}")
+    if fmt not in ("table", "json"):  # else a typo would print the table to a script expecting JSON
+        raise typer.BadParameter(f"'{fmt}' is not one of table, json", param_hint="--format")
+    if paths and fmt == "json":
+        raise typer.BadParameter("--paths prints folders, --format json a document; give one of them", param_hint="--paths")
     if (scene or set_) and not current:
         raise typer.BadParameter("--scene and --set choose the config of --current; add --current", param_hint="--scene/--set")
     rows = []

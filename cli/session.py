@@ -46,10 +46,10 @@ class Session:
         return files
 
     def _plugins(self) -> list[str]:
-        from pipeline.config import read_toml
+        from pipeline.config import plugin_names, read_toml
 
         path = self.config_path or find_config()
-        return list(read_toml(path).get("project", {}).get("plugins", [])) if path and path.exists() else []
+        return plugin_names(read_toml(path), path) if path and path.exists() else []
 
     def artifacts_root(self, loaded: LoadedConfig | None) -> Path | str | None:
         """--artifacts / HYPERDCM_ARTIFACTS (a Path, or the URI string of an object store), else None."""
@@ -72,7 +72,10 @@ class Session:
 
     def runner(self) -> Runner:
         loaded = self.load()
-        return make_runner(loaded, self.registry, self._open_store(loaded))
+        runner = make_runner(loaded, self.registry, self._open_store(loaded))
+        for name in loaded.overridden_stages:  # a --set for a stage this command does not plan is never ignored silently
+            runner.stage_config(name)
+        return runner
 
     def store(self) -> ArtifactStore:
         """The store, from the config when there is one (cache commands work without)."""

@@ -114,9 +114,11 @@ def parse_override(text: str) -> tuple[list[str], Any]:
     if "=" not in text:
         raise ConfigError(f"--set {text!r}: expected key=value, e.g. --set stages.decode.rate_hz=2")
     key, raw = text.split("=", 1)
-    parts = [p for p in key.strip().split(".") if p]
-    if not parts:
+    parts = [p.strip() for p in key.strip().split(".")]
+    if not any(parts):
         raise ConfigError(f"--set {text!r}: empty key")
+    if not all(parts):  # "a..b" or ".x": dropping the gap would set a field the user did not name
+        raise ConfigError(f"--set {text!r}: the key has an empty part; write it as section.field, e.g. stages.decode.rate_hz=2")
     try:
         value = tomllib.loads(f"v = {raw}")["v"]
     except tomllib.TOMLDecodeError:
@@ -175,15 +177,35 @@ def read_toml(path: Path) -> dict[str, Any]:
         raise ConfigError(f"{path}: not valid TOML ({exc})") from None
     except ValueError as exc:  # tomllib lets some out, e.g. an integer of more digits than Python converts
         raise ConfigError(f"{path}: a value cannot be read ({exc})") from None
+    except RecursionError:  # tomllib recurses once per level of nested arrays or inline tables
+        raise ConfigError(f"{path}: arrays or tables nested too deep to read; flatten them") from None
+
+
+def plugin_names(raw: Mapping[str, Any], path: Path) -> list[str]:
+    """``[project] plugins`` of a config file not validated yet: the stages they add are what it is validated against."""
+    project = raw.get("project", {})
+    plugins = project.get("plugins", []) if isinstance(project, dict) else []
+    # a bare string would be taken letter by letter, "" and ".x" are no module names importlib takes
+    if not isinstance(plugins, list) or not all(
+        isinstance(p, str) and p and all(part.isidentifier() for part in p.split(".")) for p in plugins
+    ):
+        raise ConfigError(
+            f"{path}: 'project.plugins': expected a list of module names, e.g. plugins = [\"mypackage.mystages\"] (got {plugins!r})"
+        )
+    return list(plugins)
 
 
 class LoadedConfig:
     """A validated project config plus where it came from."""
 
-    def __init__(self, config: ProjectConfig, path: Path | None, raw: dict[str, Any]) -> None:
+    def __init__(
+        self, config: ProjectConfig, path: Path | None, raw: dict[str, Any], overridden_stages: Sequence[str] = ()
+    ) -> None:
         self.config = config
         self.path = path
         self.raw = raw
+        #: stages whose ``[stages.X]`` table a ``--set`` changed: validated even when the command does not plan them
+        self.overridden_stages = list(overridden_stages)
 
     @property
     def base_dir(self) -> Path:
@@ -254,16 +276,21 @@ class LoadedConfig:
                     out.update(table.stages.get(stage, {}))
         return out
 
-    def settings_origin(self, stage: str, scene: str, recording: str | None = None) -> str:
-        """Where a unit's settings of ``stage`` come from, for error messages."""
+    def settings_origin(self, stage: str, scene: str, recording: str | None = None, key: str | None = None) -> str:
+        """The table a unit's setting ``key`` of ``stage`` comes from (the last layer that sets it), for error
+        messages: ``scenes.A.per_recording[0].stages.decode``; without ``key``, every layer that applies."""
         sc = self.config.scenes[scene]
-        parts = [f"stages.{stage}"]
+        layers = [(f"stages.{stage}", self.config.stages.get(stage, {}))]
         if stage in sc.stages:
-            parts.append(f"scenes.{scene}.stages.{stage}")
+            layers.append((f"scenes.{scene}.stages.{stage}", sc.stages[stage]))
         for i, table in enumerate(sc.per_recording):
             if recording is not None and stage in table.stages and recording_matches(table.match, recording):
-                parts.append(f"scenes.{scene}.per_recording[{i}] (match = {table.match!r})")
-        return " + ".join(parts)
+                layers.append((f"scenes.{scene}.per_recording[{i}].stages.{stage}", table.stages[stage]))
+        if key is not None:
+            setting = [name for name, table in layers if key in table]
+            if setting:  # a dotted path the user can find in the file; a missing key has no layer
+                return setting[-1]
+        return " + ".join(name for name, _ in layers)
 
 
 def recording_matches(pattern: str, recording: str) -> bool:
@@ -292,4 +319,10 @@ def load_config(path: Path | None, overrides: Sequence[str] = (), stage_names: S
             bad = [s for s in table if stage_names and s not in stage_names]
             if bad:
                 raise ConfigError(f"{where}: unknown stage '{prefix}.{bad[0]}'; known stages: {', '.join(stage_names)}")
-    return LoadedConfig(cfg, path, data)
+    touched = []
+    for text in overrides:
+        parts, _ = parse_override(text)
+        parts = ["stages", *parts] if parts[0] in stage_names else parts
+        if parts[0] == "stages" and len(parts) > 1 and parts[1] not in touched:
+            touched.append(parts[1])
+    return LoadedConfig(cfg, path, data, touched)

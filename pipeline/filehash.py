@@ -1,8 +1,10 @@
 """Content digests of source files, with a state table to skip re-hashing.
 
 Recordings are often many GB. Like DVC's state table, we remember
-(device, inode, size, mtime_ns) -> sha256 per machine, so an unchanged file
-is hashed once. The table lives on local disk (``HYPERDCM_STATE_DIR`` or the
+(device, inode, size, mtime_ns, ctime_ns) -> sha256 per machine, so an
+unchanged file is hashed once. The ctime is there because a tool can write a
+file in place and set its mtime back (``touch -r``, rsync's ``--times``), but
+nothing can set the ctime back: every write or ``utime`` moves it. The table lives on local disk (``HYPERDCM_STATE_DIR`` or the
 user cache dir), not in the shared store: device and inode numbers mean
 nothing on another machine, and SQLite locking is unreliable over NFS.
 """
@@ -42,7 +44,7 @@ def sha256_file(path: Path) -> str:
 
 
 class FileDigests:
-    """sha256 of files, memoised by (st_dev, st_ino, st_size, st_mtime_ns).
+    """sha256 of files, memoised by (st_dev, st_ino, st_size, st_mtime_ns, st_ctime_ns).
 
     The table is only a memo: when it cannot be used (a damaged file, a disk
     that refuses locks) files are hashed every time, with one warning, and the
@@ -64,9 +66,10 @@ class FileDigests:
         while True:
             try:
                 db.execute("PRAGMA journal_mode=WAL")
+                # digests2: the identity gained the ctime; rows of the old table (without it) are never read
                 db.execute(
-                    "CREATE TABLE IF NOT EXISTS digests (dev INTEGER, ino INTEGER, size INTEGER,"
-                    " mtime_ns INTEGER, sha256 TEXT NOT NULL, PRIMARY KEY (dev, ino, size, mtime_ns))"
+                    "CREATE TABLE IF NOT EXISTS digests2 (dev INTEGER, ino INTEGER, size INTEGER, mtime_ns INTEGER,"
+                    " ctime_ns INTEGER, sha256 TEXT NOT NULL, PRIMARY KEY (dev, ino, size, mtime_ns, ctime_ns))"
                 )
                 return db
             except sqlite3.OperationalError as exc:
@@ -94,23 +97,25 @@ class FileDigests:
             stacklevel=3,
         )
 
-    def _recall(self, ident: tuple[int, int, int, int]) -> str | None:
+    def _recall(self, ident: tuple[int, int, int, int, int]) -> str | None:
         db = self._table()
         if db is None:
             return None
         try:
-            row = db.execute("SELECT sha256 FROM digests WHERE dev=? AND ino=? AND size=? AND mtime_ns=?", ident).fetchone()
+            row = db.execute(
+                "SELECT sha256 FROM digests2 WHERE dev=? AND ino=? AND size=? AND mtime_ns=? AND ctime_ns=?", ident
+            ).fetchone()
         except sqlite3.Error as exc:
             self._give_up(exc)
             return None
         return row[0] if row else None
 
-    def _remember(self, ident: tuple[int, int, int, int], digest: str) -> None:
+    def _remember(self, ident: tuple[int, int, int, int, int], digest: str) -> None:
         db = self._table()
         if db is None:
             return
         try:
-            db.execute("INSERT OR REPLACE INTO digests VALUES (?,?,?,?,?)", (*ident, digest))
+            db.execute("INSERT OR REPLACE INTO digests2 VALUES (?,?,?,?,?,?)", (*ident, digest))
         except sqlite3.Error as exc:
             self._give_up(exc)
 
@@ -123,13 +128,14 @@ class FileDigests:
             raise SourceError(f"{path}: recording not found; fix its path in hyperdcm.toml") from None
         if not path.is_file():
             raise SourceError(f"{path}: is not a file; recordings are files (a NoMaD processed folder is keyed by its files)")
-        ident = (st.st_dev, st.st_ino, st.st_size, st.st_mtime_ns)
+        ident = (st.st_dev, st.st_ino, st.st_size, st.st_mtime_ns, st.st_ctime_ns)
         known = self._recall(ident)
         if known is not None:
             return known, st.st_size
         digest = sha256_file(path)
         # A file modified while we hashed it would be recorded under a stale identity.
-        if path.stat().st_mtime_ns == st.st_mtime_ns:
+        after = path.stat()
+        if (after.st_mtime_ns, after.st_ctime_ns) == (st.st_mtime_ns, st.st_ctime_ns):
             self._remember(ident, digest)
         return digest, st.st_size
 

@@ -128,7 +128,8 @@ class Runner:
             try:
                 cfg = stage.config_model.model_validate(settings)
             except ValidationError as exc:
-                where = f"stages.{name}" if scene is None else self.config.settings_origin(name, scene, recording)
+                field = str(exc.errors()[0]["loc"][0]) if exc.errors() and exc.errors()[0]["loc"] else None
+                where = f"stages.{name}" if scene is None else self.config.settings_origin(name, scene, recording, field)
                 raise ConfigError(format_validation_error(exc, self.config.where, where)) from None
             self._configs[cache_key] = (cfg, cfg.keyed_dump())
         return self._configs[cache_key]

@@ -14,6 +14,8 @@ import uuid
 from pathlib import Path
 from typing import TYPE_CHECKING
 
+from pipeline.errors import StoreError
+
 if TYPE_CHECKING:
     import pyarrow as pa
 
@@ -26,9 +28,27 @@ class ShardJournal:
         return self.root / f"shard-{index:06d}.parquet"
 
     def completed(self) -> set[int]:
+        """The shards on disk that can be read back; a damaged one is removed, so it is computed again.
+
+        A shard is written whole (fsync, then rename), but a lost mount, a full disk on NFS or a
+        hand edit can still leave one that is not Parquet; kept, it would fail every rerun of the
+        entry the same way, and the work would never resume.
+        """
+        import pyarrow as pa
+        import pyarrow.parquet as pq
+
         if not self.root.exists():
             return set()
-        return {int(p.stem.split("-")[1]) for p in self.root.glob("shard-*.parquet")}
+        done = set()
+        for p in self.root.glob("shard-*.parquet"):
+            try:
+                index = int(p.stem.split("-")[1])
+                pq.read_metadata(p)
+            except (ValueError, OSError, pa.ArrowException):  # ArrowInvalid is a ValueError too
+                p.unlink(missing_ok=True)
+                continue
+            done.add(index)
+        return done
 
     def write(self, index: int, table: pa.Table) -> None:
         import pyarrow.parquet as pq
@@ -41,9 +61,19 @@ class ShardJournal:
         os.replace(tmp, self._path(index))  # a shard is there whole or not at all
 
     def read(self, index: int) -> pa.Table:
+        import pyarrow as pa
         import pyarrow.parquet as pq
 
-        return pq.read_table(self._path(index))
+        path = self._path(index)
+        try:
+            return pq.read_table(path)
+        except (OSError, pa.ArrowException) as exc:  # a footer that reads but pages that do not
+            path.unlink(missing_ok=True)  # so the rerun computes this shard again instead of failing here forever
+            why = " ".join(str(exc).split())  # pyarrow's messages span lines; ours is one
+            raise StoreError(
+                f"{path}: a finished shard of an interrupted entry is damaged ({why}); it was removed, "
+                "rerun to compute it again (the other shards are kept)"
+            ) from None
 
     def clear(self) -> None:
         shutil.rmtree(self.root, ignore_errors=True)

@@ -154,15 +154,19 @@ class ArtifactStore:
         if len(key_prefix) < 4:
             raise StoreError(f"key prefix {key_prefix!r} is too short; give at least 4 hex digits")
         hits: list[Entry] = []
+        damaged: list[CorruptEntryError] = []
         for stage, key in self.backend.list_keys():
             if not key.startswith(key_prefix):
                 continue
             try:
                 entry = self.get(stage, key, quick_check=False)
-            except CorruptEntryError:
+            except CorruptEntryError as exc:
+                damaged.append(exc)
                 continue
             if entry is not None:
                 hits.append(entry)
+        if not hits and damaged:  # there, but unreadable: "no entry" would send the user looking elsewhere
+            raise CorruptEntryError(f"{damaged[0]}; run `hyperdcm-pipe cache verify` to move it out, then rerun to rebuild it")
         if not hits:
             raise StoreError(f"no committed entry with key {key_prefix}... in {self.location}; see `hyperdcm-pipe cache ls`")
         if len(hits) > 1:

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import hashlib
 import multiprocessing as mp
+import os
 import sqlite3
 import warnings
 from pathlib import Path
@@ -36,6 +37,18 @@ def test_digest_is_sha256_and_is_remembered(tmp_path: Path, recording: Path, mon
     assert FileDigests(tmp_path / "state").digest(recording)[0] == "x", "a changed file must be hashed again"
 
 
+def test_a_file_rewritten_in_place_with_its_mtime_put_back_is_hashed_again(tmp_path: Path, recording: Path) -> None:
+    """Same size, same inode, mtime restored (``touch -r``, rsync --times): only the ctime tells, and it must."""
+    st = recording.stat()
+    assert FileDigests(tmp_path / "state").digest(recording)[0] == _truth(recording)
+    with open(recording, "r+b") as f:  # in place: the inode stays
+        f.write(b"\xff" * 16)
+    os.utime(recording, ns=(st.st_atime_ns, st.st_mtime_ns))
+    after = recording.stat()
+    assert (after.st_ino, after.st_size, after.st_mtime_ns) == (st.st_ino, st.st_size, st.st_mtime_ns)
+    assert FileDigests(tmp_path / "state").digest(recording)[0] == _truth(recording), "the stale digest was served"
+
+
 def test_a_locked_new_table_is_waited_for(tmp_path: Path, recording: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     """Processes starting together race to switch a new table to WAL; the losers get 'database is locked' at once."""
     real_connect = sqlite3.connect
@@ -62,7 +75,7 @@ def test_a_locked_new_table_is_waited_for(tmp_path: Path, recording: Path, monke
     assert refusals["left"] == 0
     d.close()
     monkeypatch.setattr(filehash.sqlite3, "connect", real_connect)
-    rows = real_connect(tmp_path / "state" / "filehash.sqlite").execute("SELECT sha256 FROM digests").fetchall()
+    rows = real_connect(tmp_path / "state" / "filehash.sqlite").execute("SELECT sha256 FROM digests2").fetchall()
     assert rows == [(_truth(recording),)], "the digest was not remembered after the wait"
 
 

@@ -73,6 +73,7 @@ def test_a_manifest_row_count_that_disagrees_with_the_parts_is_refused(tmp_path:
     mpath = Path(entry.path) / "manifest.json"
     manifest = json.loads(mpath.read_text())
     manifest["rows"] = held + delta
+    manifest["files"][-1]["rows"] += delta  # a consistent edit: only the footers can tell
     mpath.write_text(json.dumps(manifest))
     edited = store.get("t", key)
     assert edited is not None and edited.num_rows == held + delta

@@ -21,7 +21,7 @@ from importlib import metadata
 from pathlib import Path, PurePosixPath
 from typing import TYPE_CHECKING, Any
 
-from pipeline.errors import CorruptEntryError, StageError
+from pipeline.errors import CorruptEntryError, StageError, StoreError
 from pipeline.filehash import sha256_file
 from pipeline.plain import plain
 from schemas.table import TableSchema
@@ -83,6 +83,110 @@ def installed_versions(names: Iterable[str]) -> dict[str, str]:
         except metadata.PackageNotFoundError:
             out[name] = "not installed"
     return out
+
+
+_SHA256_HEX = frozenset("0123456789abcdef")
+# fields the runner, `cache ls/gc` and the stages' scene summaries read as tables
+_TABLE_FIELDS = ("config", "inputs", "extras", "unit", "report", "schema", "settings", "packages")
+
+
+def _count(value: Any) -> bool:
+    return isinstance(value, int) and not isinstance(value, bool) and value >= 0
+
+
+def _part_problem(spec: Any, i: int) -> str | None:
+    if not isinstance(spec, dict):
+        return f"files[{i}] is not a JSON object"
+    name = spec.get("name")
+    if not isinstance(name, str) or not name:
+        return f"files[{i}] has no part name"
+    # a part lies inside its entry: a name that climbs out (or is absolute) would read another entry's file
+    if PurePosixPath(name).is_absolute() or ".." in PurePosixPath(name).parts or "\\" in name:
+        return f"part {name!r} names a file outside the entry"
+    if not _count(spec.get("size")):
+        return f"part {name} has no byte size"
+    digest = spec.get("sha256")
+    if not isinstance(digest, str) or len(digest) != 64 or not set(digest) <= _SHA256_HEX:
+        return f"part {name} has no sha256"
+    if "rows" in spec and not _count(spec["rows"]):
+        return f"part {name} has no row count"
+    return None
+
+
+def manifest_problem(manifest: Any, stage: str, key: str) -> str | None:
+    """Why a parsed ``manifest.json`` cannot be the manifest of ``stage``/``key`` (None: its shape is sound).
+
+    Every manifest is written by :func:`complete_manifest`, so any other shape is damage or a
+    hand edit. Checked once, where an entry is read, so that no command meets a wrong-typed field
+    later as a library traceback (``cache ls`` summing sizes, ``gc`` parsing the creation time,
+    ``verify`` following inputs) and ``cache verify`` can move such an entry out like any other.
+    """
+    if not isinstance(manifest, dict):
+        return "not a JSON object"
+    if manifest.get("key") != key:
+        return "manifest names another key"
+    if manifest.get("stage") != stage:
+        return f"manifest names stage {manifest.get('stage')!r}, but the entry lies under {stage!r}"
+    if not _count(manifest.get("rows")):
+        return "'rows' is not a row count"
+    files = manifest.get("files")
+    if not isinstance(files, list) or not files:  # even a zero-row entry has one part
+        return "'files' lists no part files"
+    for i, spec in enumerate(files):
+        problem = _part_problem(spec, i)
+        if problem:
+            return problem
+    # the writer records each part's rows: an edited total is caught here, before any part is opened
+    if all("rows" in f for f in files) and sum(f["rows"] for f in files) != manifest["rows"]:
+        return f"'rows' says {manifest['rows']}, its parts list {sum(f['rows'] for f in files)}"
+    for name in _TABLE_FIELDS:
+        if name in manifest and not isinstance(manifest[name], dict):
+            return f"'{name}' is not a JSON object"
+    if not all(isinstance(v, str) for v in manifest.get("inputs", {}).values()):
+        return "'inputs' names an input by something other than its key"
+    if not all(isinstance(v, str) for v in manifest.get("unit", {}).values()):
+        return "'unit' has a scene or recording that is not a string"
+    source = manifest.get("source")
+    if source is not None and not isinstance(source, dict):
+        return "'source' is not a JSON object"
+    report = manifest.get("report", {})
+    if not isinstance(report.get("counters", {}), dict) or not isinstance(report.get("info", {}), dict):
+        return "'report' counters or info is not a JSON object"
+    counters = report.get("counters", {}).values()
+    if not all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in counters):
+        return "'report.counters' holds a value that is not a number"
+    warnings = report.get("warnings", [])
+    if not isinstance(warnings, list) or not all(isinstance(w, str) for w in warnings):
+        return "'report.warnings' is not a list of strings"
+    if "layout" in manifest and not (isinstance(manifest["layout"], int) and not isinstance(manifest["layout"], bool)):
+        return "'layout' is not a whole number"
+    if "created" in manifest:
+        created = manifest["created"]
+        try:
+            aware = isinstance(created, str) and datetime.fromisoformat(created).tzinfo is not None
+        except ValueError:
+            aware = False
+        if not aware:
+            return f"'created' is not a time with its zone ({created!r})"
+    return None
+
+
+def read_pin(name: str, raw: bytes, where: str) -> list[str]:
+    """The keys a pin file names (a JSON list of keys, as ``pin`` writes it, atomically).
+
+    Anything else is a StoreError rather than an empty pin: `cache gc` would delete the entries
+    the pin keeps (a training run's inputs) on the strength of a file it could not read.
+    """
+    try:
+        keys = json.loads(raw)
+    except (UnicodeDecodeError, ValueError):
+        keys = None
+    if not isinstance(keys, list) or not all(isinstance(k, str) for k in keys):
+        raise StoreError(
+            f"{where}: pin {name} is not a list of entry keys; restore it, or delete it to let "
+            "`cache gc` remove the entries it kept"
+        )
+    return keys
 
 
 def complete_manifest(manifest: Mapping[str, Any], writer: EntryWriter, files: list[dict[str, Any]], packages: Iterable[str] = ()) -> dict[str, Any]:

@@ -59,7 +59,9 @@ from pipeline.storage.entry import (
     EntryWriter,
     _fsync_dir,
     complete_manifest,
+    manifest_problem,
     new_staging_dir,
+    read_pin,
 )
 from pipeline.plan_reads import saw_file, saw_listing
 from schemas.table import TableSchema
@@ -107,9 +109,34 @@ class LocalBackend:
         self._check_layout()
 
     def _check_layout(self) -> None:
-        """Refuse a store whose own folders are links, before any command reads or removes through one."""
+        """Refuse a store this version cannot read, or whose own folders are links or files, before any
+        command reads or removes anything in it (`status` and `cache gc` as well as `run`)."""
+        if self.root.exists() and not self.root.is_dir():
+            raise StoreError(
+                f"{self.root}: is a file, not an artifact store directory; move it away or point --artifacts at a directory"
+            )
+        self._check_marker()
         for name in INTERNAL_DIRS:
-            self.inside(self.root / name)
+            folder = self.inside(self.root / name)
+            if folder.exists() and not folder.is_dir():
+                raise StoreError(f"{folder}: is a file where the store keeps a folder; move it away and rerun")
+
+    def _check_marker(self) -> None:
+        """The layout STORE.json declares must be one this version reads: a newer version's store is never
+        read (its entries would be misjudged as damaged) nor cleaned by gc."""
+        marker = self.root / MARKER
+        saw_file(marker)
+        if not marker.exists():
+            return
+        try:
+            layout = json.loads(marker.read_text()).get("layout")
+        except (IsADirectoryError, UnicodeDecodeError, ValueError, AttributeError):  # a folder, binary, not JSON, not an object
+            raise StoreError(f"{marker}: unreadable; restore it or point --artifacts at another directory") from None
+        if layout not in READABLE_LAYOUTS:
+            raise StoreError(
+                f"{self.root}: store layout {layout}, this hyperdcm-pipe reads layouts "
+                f"{', '.join(map(str, READABLE_LAYOUTS))}; use a new --artifacts directory or a matching hyperdcm-pipe version"
+            )
 
     @property
     def location(self) -> str:
@@ -118,20 +145,19 @@ class LocalBackend:
     # ---- layout -------------------------------------------------------
     def ensure(self) -> None:
         marker = self.root / MARKER
-        if marker.exists():
-            try:
-                layout = json.loads(marker.read_text()).get("layout")
-            except json.JSONDecodeError:
-                raise StoreError(f"{marker}: unreadable; restore it or point --artifacts at another directory") from None
-            if layout not in READABLE_LAYOUTS:
-                raise StoreError(
-                    f"{self.root}: store layout {layout}, this hyperdcm-pipe reads layouts "
-                    f"{', '.join(map(str, READABLE_LAYOUTS))}; use a new --artifacts directory or a matching hyperdcm-pipe version"
-                )
+        if marker.exists() or marker.is_symlink():
             self._check_layout()
             return
         try:
             self.root.mkdir(parents=True, exist_ok=True)
+        except FileExistsError:
+            raise StoreError(
+                f"{self.root}: is a file, not an artifact store directory; move it away or point --artifacts at a directory"
+            ) from None
+        except NotADirectoryError:
+            raise StoreError(
+                f"{self.root}: a parent of it is a file, so the store cannot be created there; point --artifacts at a directory"
+            ) from None
         except OSError as exc:
             raise StoreError(f"{self.root}: cannot create the artifact store ({exc.strerror})") from None
         tmp = marker.with_name(f".STORE.{uuid.uuid4().hex}")
@@ -144,13 +170,15 @@ class LocalBackend:
         if any(name in ("..", ".") for name in rel.parts):
             raise StoreError(f"{path}: names a place outside the store's layout; stage names and keys have no '..'")
         here = self.root
-        for name in rel.parts:
+        for i, name in enumerate(rel.parts):
             here = here / name
             if here.is_symlink():
                 raise StoreError(
                     f"{here}: is a symbolic link (to {os.readlink(here)}); the store never follows links out of itself. "
                     "Replace it with a real directory (or remove it) and rerun"
                 )
+            if i < len(rel.parts) - 1 and here.exists() and not here.is_dir():  # else a deep NotADirectoryError
+                raise StoreError(f"{here}: is a file where the store keeps a folder; move it away and rerun")
         return path
 
     def exists(self) -> bool:
@@ -176,15 +204,18 @@ class LocalBackend:
         path = self.inside(self.entry_dir(stage, key))
         mpath = path / MANIFEST
         saw_file(mpath)
+        if path.exists() and not path.is_dir():  # quarantined like any damage, so `run` can rebuild the key
+            raise CorruptEntryError(f"{path}: is a file, not an entry folder")
         if not mpath.exists():
             return None
         try:
             manifest = json.loads(mpath.read_text())
-            files = manifest["files"]
-            if manifest.get("key") != key:
-                raise ValueError("manifest names another key")
-        except (json.JSONDecodeError, KeyError, ValueError, TypeError) as exc:
+        except (IsADirectoryError, json.JSONDecodeError, UnicodeDecodeError) as exc:
             raise CorruptEntryError(f"{path}: manifest.json is unreadable ({exc})") from None
+        problem = manifest_problem(manifest, stage, key)
+        if problem:
+            raise CorruptEntryError(f"{path}: manifest.json is unreadable ({problem})")
+        files = manifest["files"]
         if quick_check:
             for f in files:
                 p = path / f["name"]
@@ -377,10 +408,7 @@ class LocalBackend:
         out: set[str] = set()
         if pins.exists():
             for p in pins.glob("*.json"):
-                try:
-                    out.update(json.loads(p.read_text()))
-                except json.JSONDecodeError:
-                    continue
+                out.update(read_pin(p.name, p.read_bytes(), str(p)))
         return out
 
     # ---- rebuild marks ------------------------------------------------

@@ -60,7 +60,9 @@ from pipeline.storage.entry import (
     Entry,
     EntryWriter,
     complete_manifest,
+    manifest_problem,
     new_staging_dir,
+    read_pin,
 )
 from pipeline.storage.objects import ObjectClient, ObjInfo, PreconditionFailed
 from schemas.table import TableSchema
@@ -68,13 +70,11 @@ from schemas.table import TableSchema
 _PARALLEL = 16
 
 
-def _parse_manifest(raw: bytes, key: str) -> dict[str, Any]:
+def _parse_manifest(raw: bytes, stage: str, key: str) -> dict[str, Any]:
     manifest = json.loads(raw)
-    if not isinstance(manifest, dict):
-        raise ValueError("not a JSON object")
-    manifest["files"]  # noqa: B018 - must be there
-    if manifest.get("key") != key:
-        raise ValueError("manifest names another key")
+    problem = manifest_problem(manifest, stage, key)
+    if problem:
+        raise ValueError(problem)
     return manifest
 
 
@@ -270,7 +270,7 @@ class ObjectBackend:
             got = self.client.get("STORE.json")
         try:
             layout = json.loads(got[0]).get("layout") if got else None
-        except json.JSONDecodeError:
+        except (UnicodeDecodeError, ValueError, AttributeError):  # not JSON, or not an object
             raise StoreError(f"{self.client.uri('STORE.json')}: unreadable; restore it or use another prefix") from None
         if layout not in READABLE_LAYOUTS:
             raise StoreError(
@@ -311,7 +311,7 @@ class ObjectBackend:
         if got is None:
             return None
         try:
-            manifest = _parse_manifest(got[0], key)
+            manifest = _parse_manifest(got[0], stage, key)
         except (json.JSONDecodeError, KeyError, ValueError, TypeError) as exc:
             raise CorruptEntryError(f"{self.client.uri(prefix.rstrip('/'))}: manifest.json is unreadable ({exc})") from None
         if quick_check:
@@ -435,9 +435,10 @@ class ObjectBackend:
     def _trash_prefix(self, key: str, why: str) -> str:
         return f".trash/{key}.{why}.{int(time.time())}.{uuid.uuid4().hex[:6]}/"
 
-    def _referenced(self, prefix: str, raw: bytes, key: str) -> list[str] | None:
+    def _referenced(self, stage: str, key: str, raw: bytes) -> list[str] | None:
+        prefix = self._prefix(stage, key)
         try:
-            return [prefix + f["name"] for f in _parse_manifest(raw, key)["files"]]
+            return [prefix + f["name"] for f in _parse_manifest(raw, stage, key)["files"]]
         except (json.JSONDecodeError, KeyError, ValueError, TypeError):
             return None
 
@@ -446,7 +447,7 @@ class ObjectBackend:
         got = self.client.get(prefix + MANIFEST)
         if got is None:
             return
-        parts = self._referenced(prefix, got[0], key)
+        parts = self._referenced(stage, key, got[0])
         self.client.delete([prefix + MANIFEST])  # the entry leaves the index here, in one step
         self.client.delete(parts if parts is not None else [o.key for o in self.client.list(prefix)])
         self._manifests.pop(key, None)
@@ -456,7 +457,7 @@ class ObjectBackend:
         got = self.client.get(prefix + MANIFEST)
         if got is None:
             return False
-        parts = self._referenced(prefix, got[0], key) or []
+        parts = self._referenced(stage, key, got[0]) or []
         keep = self._trash_prefix(key, "gc") + MANIFEST
         self.client.put(keep, got[0])  # to put back if a lease shows up
         self.client.delete([prefix + MANIFEST])
@@ -476,7 +477,7 @@ class ObjectBackend:
         got = self.client.get(prefix + MANIFEST)
         if got is None:
             return None
-        parts = self._referenced(prefix, got[0], key)
+        parts = self._referenced(stage, key, got[0])
         if parts is None:  # unreadable manifest: take everything under the entry's prefix along
             parts = [o.key for o in self.client.list(prefix) if not o.key.endswith("/" + MANIFEST)]
         dest = self._trash_prefix(key, "corrupt")
@@ -597,13 +598,10 @@ class ObjectBackend:
 
     def pinned_keys(self) -> set[str]:
         out: set[str] = set()
-        for _, raw in self._read_many([o.key for o in self.client.list(".pins/") if o.key.endswith(".json")]):
+        for name, raw in self._read_many([o.key for o in self.client.list(".pins/") if o.key.endswith(".json")]):
             if raw is None:
                 continue
-            try:
-                out.update(json.loads(raw))
-            except json.JSONDecodeError:
-                continue
+            out.update(read_pin(name.rsplit("/", 1)[-1], raw, self.client.uri(name)))
         return out
 
     # ---- rebuild marks ------------------------------------------------

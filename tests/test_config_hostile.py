@@ -1,0 +1,80 @@
+"""Odd project configs and --set overrides: one-line errors naming the field, never an override that is silently dropped."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+
+from pipeline.config import load_config, parse_override
+from pipeline.errors import ConfigError
+from tests.conftest import TOY_CONFIG, run_cli
+
+
+def _one_line_error(proc, *needles: str, code: int = 2) -> None:  # type: ignore[no-untyped-def]
+    assert proc.returncode == code, (proc.returncode, proc.stdout, proc.stderr)
+    err = proc.stderr.strip()
+    assert "Traceback" not in proc.stderr and len(err.splitlines()) == 1, proc.stderr
+    for n in needles:
+        assert n in err, err
+
+
+@pytest.mark.parametrize("plugins", ['"tests.toy_stages"', "[1]", '[""]', '[".relative"]', '["a..b"]'])
+def test_plugins_that_are_no_list_of_module_names_are_a_config_error(toy_project: Path, plugins: str) -> None:
+    cfg = toy_project / "hyperdcm.toml"
+    cfg.write_text(TOY_CONFIG.replace('plugins = ["tests.toy_stages"]', f"plugins = {plugins}"))
+    for args in (["status"], ["run", "toy"], ["cache", "ls"]):
+        _one_line_error(run_cli(args, toy_project), "hyperdcm.toml", "project.plugins", "list of module names")
+
+
+def test_a_project_that_is_not_a_table_is_a_config_error(toy_project: Path) -> None:
+    (toy_project / "hyperdcm.toml").write_text('project = 5\n[scenes.A]\nrecordings = ["data/a.txt"]\n')
+    _one_line_error(run_cli(["status"], toy_project), "'project'", "valid dictionary")
+
+
+def test_arrays_nested_too_deep_are_a_config_error(tmp_path: Path) -> None:
+    cfg = tmp_path / "hyperdcm.toml"
+    cfg.write_text("x = " + "[" * 5000 + "]" * 5000 + "\n")
+    with pytest.raises(ConfigError, match="nested too deep"):
+        load_config(cfg)
+
+
+@pytest.mark.parametrize("text", [".x=1", "squares..offset=2", "squares.offset.=2", "squares. .offset=2"])
+def test_an_override_key_with_an_empty_part_is_refused(text: str) -> None:
+    with pytest.raises(ConfigError, match="empty part"):
+        parse_override(text)
+
+
+def test_an_override_of_a_stage_the_command_does_not_plan_is_still_validated(toy_project: Path) -> None:
+    # `run toy` never plans decode or chunked: their overrides were accepted and dropped
+    _one_line_error(run_cli(["run", "toy", "--set", "chunked.shard_rows=lots"], toy_project), "stages.chunked.shard_rows")
+    _one_line_error(run_cli(["run", "toy", "-n", "--set", "decode.nosuch=1"], toy_project), "stages.decode.nosuch", "unknown key")
+    ok = run_cli(["run", "toy", "-n", "--format", "json", "--set", "chunked.shard_rows=5"], toy_project, check=True)
+    assert json.loads(ok.stdout)["misses"] > 0
+
+
+def test_a_bad_setting_in_a_scene_or_recording_table_names_that_table(toy_project: Path) -> None:
+    cfg = toy_project / "hyperdcm.toml"
+    cfg.write_text(TOY_CONFIG + '\n[scenes.A.stages.numbers]\nscael = 2\n')
+    _one_line_error(run_cli(["run", "toy", "-n"], toy_project), "unknown key 'scenes.A.stages.numbers.scael'")
+    cfg.write_text(TOY_CONFIG + '\n[[scenes.B.per_recording]]\nmatch = "b2.txt"\nstages = {numbers = {scale = "x"}}\n')
+    _one_line_error(run_cli(["run", "toy", "-n"], toy_project), "'scenes.B.per_recording[0].stages.numbers.scale'")
+
+
+def test_format_typos_are_refused_not_answered_with_a_table(toy_project: Path) -> None:
+    for args, option in (
+        (["cache", "ls", "--format", "jsno"], "--format"),
+        (["config", "show", "--format", "yaml"], "--format"),
+        (["cache", "ls", "--paths", "--format", "json"], "--paths"),
+    ):
+        proc = run_cli(args, toy_project)
+        assert proc.returncode == 2 and proc.stdout == "" and option in proc.stderr, proc
+
+
+def test_a_store_of_a_newer_version_is_refused_by_read_only_commands(toy_project: Path) -> None:
+    run_cli(["run", "toy", "--scene", "A"], toy_project, check=True)
+    (toy_project / "artifacts" / "STORE.json").write_text(json.dumps({"layout": 99}))
+    for args in (["status"], ["cache", "ls", "--format", "json"], ["cache", "verify"], ["cache", "gc", "--grace", "0", "-y"], ["run", "toy"]):
+        _one_line_error(run_cli(args, toy_project), "store layout 99", code=4)
+    assert len(list((toy_project / "artifacts").glob("*/*/*/manifest.json"))) > 0  # gc removed nothing
