@@ -236,3 +236,21 @@ def test_driving_slowly_then_fast_is_not_a_jump() -> None:
     # the fast stretch with one teleport of 6 m: that one step, and only it
     x2 = np.r_[0.0, np.cumsum(np.r_[np.full(40, 1.0), 6.0, np.full(40, 1.0)])]
     assert np.flatnonzero(pose_jumps(x2, np.zeros_like(x2), 0.5, 5.0)).tolist() == [40]
+
+
+def test_processed_folder_length_mismatches_are_counted(ref: Decoded, tmp_path: Path) -> None:
+    import pickle
+
+    root = write_processed(tmp_path / "proc", ref.table)
+    good = decode(root)
+    folder = root / "scene_0"
+    data = pickle.loads((folder / "traj_data.pkl").read_bytes())
+    n = len(data["yaw"])
+    cut = 3  # three yaws lost: the last three positions have no heading, so their frames go
+    data["yaw"] = data["yaw"][: n - cut]
+    (folder / "traj_data.pkl").write_bytes(pickle.dumps(data))
+    out = decode(root)
+    assert out.counters["frames_truncated"] == cut
+    # those frames' images are now beyond the poses, counted as such
+    assert out.counters["images_beyond_poses"] == cut
+    assert out.table.num_rows == good.table.num_rows - cut

@@ -131,6 +131,12 @@ def test_raw_image_encodings_decode_alike(scene: Scene, tmp_path: Path) -> None:
     for enc in ("rgb8", "rgba8", "bgra8"):
         assert outs[enc].col("image") == outs["bgr8"].col("image"), enc
     assert outs["mono16"].col("image") == outs["mono8"].col("image")
+    assert "depth_encoded_images" not in outs["mono16"].counters
+    # 16UC1 is what ROS names depth images: decoded as mono16 would be, and said so, counted per image
+    depth = decode(write_mcap(tmp_path / "depth.mcap", short, image_kind="raw", encoding="16UC1"), jpeg_quality=95)
+    assert depth.col("image") == outs["mono16"].col("image")
+    assert depth.counters["depth_encoded_images"] == depth.report.info["images_decoded"] == depth.table.num_rows
+    assert any("16UC1" in w and "set decode.image_topic to the colour camera" in w for w in depth.warnings)
     # pixels: the raw path sees the exact source image
     img_index = {int(v): i for i, v in enumerate(short.image_t)}
     for row in (0, 8, 16):

@@ -76,6 +76,8 @@ class ImageProcessor:
         self.max_pixels = int(config.max_image_megapixels * 1e6)
         #: images actually decoded to pixels (for tests and the benchmark)
         self.decoded = 0
+        #: raw images in 16UC1, the encoding ROS gives depth images (REP 118), decoded as grey
+        self.depth_encoded = 0
 
     # -- public --------------------------------------------------------------
     def process(self, payload: ImagePayload) -> ProcessedImage:
@@ -117,6 +119,8 @@ class ImageProcessor:
         self._refuse_oversized(w, h)
         box = crop_box(w, h, self.aspect)
         self.decoded += 1
+        if payload.encoding.lower() == "16uc1":
+            self.depth_encoded += 1
         img = raw_to_bgr(payload, crop=box)
         return self._finish(img, w, h, cropped=True)
 

@@ -642,6 +642,14 @@ def _emit(
     report.count("train_trajectories", train)
     report.count("test_trajectories", len(writer.trajectories) - train)
     report.info["images_decoded"] = processor.decoded
+    if processor.depth_encoded:
+        # depth in millimetres scaled as 16-bit grey is nearly black: a policy would see almost nothing
+        report.count("depth_encoded_images", processor.depth_encoded)
+        report.warn(
+            f"{path.name}: {processor.depth_encoded} images on {image_topic} are 16UC1, the encoding ROS uses for "
+            f"depth images; they were decoded as grey scaled over 0..65535 (depth in mm comes out nearly black). "
+            f"If {image_topic} is a depth camera, set decode.image_topic to the colour camera"
+        )
     if writer.written == 0 and corrupt and corrupt >= n:
         if unsupported:
             raise SourceError(f"{path}: no image on {image_topic} can be decoded: {sorted(unsupported)[0]}")

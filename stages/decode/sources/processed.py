@@ -163,6 +163,7 @@ class ProcessedReader(RecordingReader):
                 continue
             n = min(len(pos), len(yaw))
             if len(pos) != len(yaw):
+                self.report.count("frames_truncated", max(len(pos), len(yaw)) - n)
                 self.report.warn(
                     f"{d / TRAJ_FILE}: {len(pos)} positions but {len(yaw)} yaws; the first {n} frames are used"
                 )
@@ -189,6 +190,7 @@ class ProcessedReader(RecordingReader):
                 )
             extra = sum(1 for i in files if i >= n)
             if extra:
+                self.report.count("images_beyond_poses", extra)
                 self.report.warn(f"{d}: {extra} images have no pose in {TRAJ_FILE} and were ignored")
         if unreadable:
             self.report.count("trajectories_unreadable", unreadable)

@@ -272,6 +272,7 @@ class ReconReader(RecordingReader):
             raise SourceError(f"{self.path}: {self.keys['yaw']} has shape {yaw.shape}, expected [T] or [T, 1]")
         n = min(len(pos), len(yaw), n_img)
         if not (len(pos) == len(yaw) == n_img):
+            self.report.count("frames_truncated", max(len(pos), len(yaw), n_img) - n)
             self.report.warn(
                 f"{self.path.name}: {len(pos)} positions, {len(yaw)} yaws and {n_img} images; the first {n} frames are used"
             )
