@@ -100,3 +100,13 @@ def test_an_answer_longer_than_max_new_tokens_can_give_is_a_failure_never_a_capt
     assert err.value.exit_code == 10
     caption = next(n for n in plan.nodes if n.stage == "caption")
     assert r.store.get("caption", caption.key) is None
+
+
+def test_damaged_weights_are_a_config_error_not_a_safetensors_traceback(vlm: Path, tmp_path: Path) -> None:
+    import shutil
+
+    cut = shutil.copytree(vlm, tmp_path / "cut")
+    weights = next(cut.glob("*.safetensors"))
+    weights.write_bytes(b"\0" * 64)  # overwritten: no safetensors header
+    with pytest.raises(ConfigError, match=r"stages\.caption\.transformers\.model: the weights in .* cannot be read"):
+        HFCaptioner(HFCaptionConfig(model=str(cut), device="cpu"))

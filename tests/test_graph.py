@@ -159,3 +159,14 @@ def test_vocabulary_is_validated_and_part_of_the_key() -> None:
     assert key(GraphConfig(catch_all="misc")) != base
     # TOML lists validate to the same config (and key) as tuples
     assert key(GraphConfig.model_validate({"relations": list(GraphConfig().relations)})) == base
+
+
+def test_accented_and_non_latin_entities_are_nodes_not_dropped_or_mangled() -> None:
+    # an ASCII-only normaliser made "café" the node "caf" (another node than "cafe") and dropped "стул" and "椅子"
+    frames = [[("Café", "left of", "cafe"), ("стул", "on", "стол"), ("椅子", "next to", "桌子"), ("कुर्सी", "near", "Ｃｈａｉｒ")]]
+    table, report = run_stage(GraphStage(), GraphConfig(), triples=MemoryInput(triples_table(frames)))
+    row = table.to_pylist()[0]
+    assert row["nodes"] == ["cafe", "стул", "стол", "椅子", "桌子", "कुर्सी", "chair"]
+    assert row["num_edges"] == len(frames[0]) and report.counters["dropped_empty_entity"] == 0
+    assert report.counters["self_loops"] == 1  # "Café" and "cafe" are one category
+    assert normalize_entity("The Façade") == "facade" and normalize_entity("…") == ""

@@ -2,11 +2,14 @@
 
 from __future__ import annotations
 
+import json
+
 import pytest
 
 from stages.triples.backends.base import LLMExtractor
 from stages.triples.config import TriplePrompts
 from stages.triples.llm_output import ParseStats, parse_llm_triples
+from stages.triples.rules import parse_caption
 
 CT = [("chair", "left of", "table")]
 
@@ -79,5 +82,23 @@ def test_extractor_retries_unreadable_answers_once_with_the_answer_shown() -> No
     assert len(calls[1][2]) == 1  # a failed request is asked again as it was
     assert ex.info() == {
         "retried": 3, "unparsed": 1, "no_answer": 1, "rejected": 0, "echoed_answers": 0, "placeholder_triples": 0,
-        "unknown_predicates": 0,
+        "capped_answers": 0, "capped_triples": 0, "unknown_predicates": 0,
     }  # fmt: skip
+
+
+def test_answers_over_max_triples_are_cut_and_counted_not_silently() -> None:
+    from stages.triples.backends.base import RulesBackend
+    from stages.triples.config import RulesConfig
+
+    many = [[f"thing{i}", "near", f"post{i}"] for i in range(7)]
+    answer = json.dumps(many)
+    ex = LLMExtractor(TriplePrompts(), lambda convs: [answer] * len(convs), max_triples=3)
+    (res,) = ex.triples_batch(["a street of things and posts"])
+    assert res.triples == [tuple(t) for t in many[:3]] and res.parsed
+    assert ex.info()["capped_answers"] == 1 and ex.info()["capped_triples"] == len(many) - 3
+    caption = "a chair is left of a table. a lamp is on the table. a bin is near the door."
+    rules = RulesBackend(RulesConfig(), max_triples=2)
+    (cut,) = rules.triples_batch([caption])
+    assert cut.triples == parse_caption(caption)[:2] and rules.describe_info()["capped_answers"] == 1
+    (whole,) = RulesBackend(RulesConfig(), max_triples=len(parse_caption(caption))).triples_batch([caption])
+    assert whole.triples == parse_caption(caption)

@@ -80,3 +80,14 @@ def test_singular_and_canonical_predicates() -> None:
     assert canonical_predicate("is located next_to") == ("next to", True)
     assert canonical_predicate("by") == ("near", True)
     assert canonical_predicate("holding") == ("holding", False)
+
+
+def test_accents_fold_and_other_scripts_stay_words() -> None:
+    from stages.triples.llm_output import parse_llm_triples
+    from stages.triples.rules import tokens
+
+    # the ASCII-only tokeniser read "façade" as "ade" and "crème brûlée" as "e", and dropped Cyrillic altogether
+    assert parse_caption("A café chair is left of the façade.") == [("chair", "left of", "facade")]
+    got = parse_llm_triples('[["crème brûlée", "on", "table"], ["стул", "next to", "стол"]]')
+    assert got == [("brulee", "on", "table"), ("стул", "next to", "стол")]
+    assert tokens("कुर्सी is on मेज़") == ["कुर्सी", "is", "on", "मेज़"]  # vowel signs belong to their word

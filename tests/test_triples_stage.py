@@ -86,3 +86,14 @@ def test_failed_captions_give_unparsed_rows(tmp_path: Path) -> None:
     assert [r["parsed"] for r in rows] == [b != bad for b in IMAGES]
     assert all(r["triples"] == [{"subject": "chair", "predicate": "on", "object": "floor"}] for r in rows if r["parsed"])
     assert built["triples"].manifest["report"]["counters"]["caption_failed"] == 2
+
+
+def test_captions_with_more_triples_than_max_triples_are_a_counted_warning(tmp_path: Path) -> None:
+    built = build(project(tmp_path, IMAGES), overrides=["triples.max_triples=1"])
+    caps = {c["caption"] for c in built["caption"].rows}
+    over = sum(1 for c in caps if len(parse_caption(c, max_triples=10_000)) > 1)
+    assert over, "the synthetic scenes should give some captions with two or more relations"
+    rep = built["triples"].manifest["report"]
+    assert rep["counters"]["capped_answers"] == over
+    assert any(f"{over} answers held more than stages.triples.max_triples = 1" in w for w in rep["warnings"])
+    assert all(len(t["triples"]) <= 1 for t in built["triples"].rows)

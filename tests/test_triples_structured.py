@@ -194,7 +194,7 @@ def test_a_low_quality_threshold_warns_on_the_rules_backend(tmp_path: Path) -> N
     built = build(root)
     rep = built["triples"].manifest["report"]
     q = rep["info"]["quality"]
-    assert set(q) == {"empty_fraction", "placeholder_fraction", "unknown_predicate_fraction", "warn_above"}
+    assert set(q) == {"empty_fraction", "placeholder_fraction", "unknown_predicate_fraction", "unparsed_fraction", "warn_above"}
     assert q["empty_fraction"] > 0 and q["placeholder_fraction"] == 0.0 and q["warn_above"] == 0.0
     assert any("answers with no triple, more than quality_warn_above = 0" in w for w in rep["warnings"])
     assert rep["counters"]["empty_answers"] == sum(1 for r in built["triples"].rows if not r["triples"])

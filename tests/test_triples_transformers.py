@@ -84,3 +84,30 @@ def test_an_answer_longer_than_max_new_tokens_can_give_is_no_answer(tmp_path: Pa
     assert info["last_error"] == (
         "the answer has 800 characters, more than stages.triples.transformers.max_new_tokens = 4 tokens can give (32 characters each)"
     )
+
+
+def test_a_model_whose_answers_never_parse_is_a_warning_of_the_stage(lm: Path, tmp_path: Path) -> None:
+    images = [jpeg(synthetic_scene(i)) for i in range(3)]
+    toml = f'\n[stages.triples]\nbackend = "transformers"\n[stages.triples.transformers]\nmodel = "{lm}"\nmax_new_tokens = 5\ndevice = "cpu"\n'
+    built = build(project(tmp_path, images, toml), "triples")
+    rows = built["triples"].rows
+    rep = built["triples"].manifest["report"]
+    unread = sum(1 for r in rows if not r["parsed"])
+    assert unread == len(rows) and rep["counters"]["unparsed"] == unread  # the random model never answers triples
+    assert rep["info"]["quality"]["unparsed_fraction"] == 1.0
+    assert any(f"{unread} of {unread} (100%) answers that could not be read as triples" in w for w in rep["warnings"])
+
+
+def test_a_folder_without_tokenizer_files_or_with_damaged_weights_is_a_config_error(lm: Path, tmp_path: Path) -> None:
+    import shutil
+
+    bare = shutil.copytree(lm, tmp_path / "no-tokenizer")
+    for p in bare.glob("tokenizer*"):
+        p.unlink()  # transformers then builds an empty tokenizer that turns every prompt into zero tokens
+    with pytest.raises(ConfigError, match=r"stages\.triples\.transformers\.model: .* has no usable tokenizer"):
+        HFTripleBackend(HFTriplesConfig(model=str(bare), device="cpu"), 8)
+    cut = shutil.copytree(lm, tmp_path / "cut-weights")
+    weights = next(cut.glob("*.safetensors"))
+    weights.write_bytes(weights.read_bytes()[: weights.stat().st_size // 2])  # an interrupted copy
+    with pytest.raises(ConfigError, match=r"stages\.triples\.transformers\.model: the weights in .* cannot be read"):
+        HFTripleBackend(HFTriplesConfig(model=str(cut), device="cpu"), 8)

@@ -39,7 +39,9 @@ def _graphs(tables: Sequence[pa.Table]) -> list[tuple[list[str], list[int], list
     out = []
     for t in tables:
         cols = [t.column(c).to_pylist() for c in ("nodes", "edge_src", "edge_dst", "edge_type")]
-        out += [g for g in zip(*cols) if g[1]]  # graphs with at least one edge
+        # an edge, and a second node to corrupt it with: in a one-node graph (a self-loop, 'tree left of tree')
+        # every corruption is the positive itself, labelled both true and false
+        out += [g for g in zip(*cols) if g[1] and len(g[0]) > 1]
     return out
 
 
@@ -62,7 +64,7 @@ def pretrain(
 
     graphs = _graphs(tables)
     if not graphs:
-        raise ConfigError("embed pretrain: the chosen scenes have no graph with an edge to learn from")
+        raise ConfigError("embed pretrain: the chosen scenes have no graph with an edge between two nodes to learn from")
     R = len(relations)
     encoder = make_text_encoder(cfg.text_encoder, cfg.hash_dim, cfg.ngram_min, cfg.ngram_max)
     feats = [encoder.encode(g[0]) for g in graphs]
@@ -111,11 +113,22 @@ def pretrain(
                     with torch.no_grad():
                         hits += int((pos.repeat_interleave(k) > neg).sum())
                         total += len(neg)
+                if not math.isfinite(loss_sum):
+                    # the weights are NaN from here on: the file would embed every graph as NaN
+                    raise ConfigError(
+                        f"embed pretrain: training diverged (loss {loss_sum / steps} in epoch {epoch + 1}) at --lr {lr}; "
+                        "lower --lr (0.05 is the default); no weights file was written"
+                    )
                 history.append({"epoch": epoch + 1, "loss": loss_sum / steps, "pos_beats_neg": hits / max(total, 1)})
                 if log:
                     log(f"epoch {epoch + 1}/{epochs}: loss {loss_sum / steps:.4f}, positives outscore negatives {hits / max(total, 1):.1%}")
         finally:
             torch.use_deterministic_algorithms(was)
+    if not all(bool(torch.isfinite(v).all()) for v in [*model.state_dict().values(), rel]):
+        raise ConfigError(
+            f"embed pretrain: training diverged (its last step left non-finite weights) at --lr {lr}; lower --lr "
+            "(0.05 is the default); no weights file was written"
+        )
     return {
         "format": FORMAT,
         "state_dict": {k: v.detach().clone() for k, v in model.state_dict().items()},

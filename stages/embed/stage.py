@@ -111,7 +111,19 @@ class GraphEmbedder:
         batch = collate(feats, [(src[i], dst[i], typ[i]) for i in keep], self.num_base, self.cfg.add_inverse)
         with deterministic_torch(), torch.inference_mode():
             z = self.model(batch.x, batch.edge_index, batch.edge_type, batch.batch, batch.num_graphs)
-        out[keep] = z.numpy()
+        z_np = z.numpy()
+        finite = np.isfinite(z_np).all(axis=1)
+        if not finite.all():
+            # downstream, NaN has no norm to clip by: every distance to such a frame would be NaN
+            bad = int((~finite).sum())
+            if self.cfg.weights_path:
+                raise ConfigError(
+                    f"stages.embed.weights_path: {self.cfg.weights_path} gives non-finite z (NaN or inf) for {bad} of "
+                    f"{len(keep)} graphs in this batch; the pretraining diverged: run `hyperdcm-pipe embed pretrain` "
+                    "again with a lower --lr"
+                )
+            raise StageError(f"embed: the R-GCN gave non-finite z (NaN or inf) for {bad} of {len(keep)} graphs in this batch")
+        out[keep] = z_np
         return out
 
 

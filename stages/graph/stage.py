@@ -95,7 +95,8 @@ def empty_share(empty: int, frames: int) -> str:
 
 class GraphStage(Stage[GraphConfig]):
     name = "graph"
-    version = "2"
+    # 3: accented Latin entities fold to plain letters ("café" is "cafe"), names in other scripts are kept
+    version = "3"
     config_model = GraphConfig
     inputs = ("triples",)
     output = GRAPHS

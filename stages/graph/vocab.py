@@ -1,7 +1,7 @@
 """Text normalisation of entities and predicates, and the canonical relations.
 
-Entities: NFKC, lower case, anything but letters and digits becomes a
-space, runs of spaces collapse, leading determiners ("a", "the", ...) go.
+Entities: NFKC with Latin accents folded ("café" is "cafe"), lower case,
+anything but letters and digits (of any script) becomes a space, runs of spaces collapse, leading determiners ("a", "the", ...) go.
 "The  Red-Chair." and "red chair" are the same node.
 
 Predicates: normalised the same way, then looked up, in order,
@@ -102,10 +102,30 @@ DEFAULT_FILLERS: tuple[str, ...] = (
 )
 
 
+def fold_accents(text: str) -> str:
+    """``text`` in NFKC with the accents of Latin letters removed ("café" -> "cafe", "Ｃｈａｉｒ" -> "Chair"),
+    so an accented and a plain spelling name one thing. Marks on other scripts stay: there they are
+    letters' parts (Devanagari vowel signs), not accents."""
+    out: list[str] = []
+    for ch in unicodedata.normalize("NFKD", text):
+        if unicodedata.combining(ch) and out and out[-1].isascii() and out[-1].isalpha():
+            continue
+        out.append(ch)
+    return unicodedata.normalize("NFKC", "".join(out))
+
+
+def word_chars(text: str) -> str:
+    """``text`` with everything but letters, digits and their combining marks (of any script) turned into
+    spaces: an ASCII-only rule would turn "стул" into nothing, and a plain ``\\w`` splits "कुर्सी" at its
+    vowel signs."""
+    if text.isascii():
+        return _NON_WORD.sub(" ", text.lower())
+    return "".join(ch if ch.isalnum() or unicodedata.category(ch)[0] == "M" else " " for ch in text)
+
+
 def normalize_text(text: str) -> str:
-    """NFKC, lower case, non-alphanumerics to spaces, spaces collapsed."""
-    t = unicodedata.normalize("NFKC", text).casefold()
-    return " ".join(_NON_WORD.sub(" ", t).split())
+    """Accents folded, lower case, anything but letters and digits to spaces, spaces collapsed."""
+    return " ".join(word_chars(fold_accents(text).casefold()).split())
 
 
 def normalize_entity(text: str, determiners: Sequence[str] = DEFAULT_DETERMINERS, aliases: Mapping[str, str] | None = None) -> str:

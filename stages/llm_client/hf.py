@@ -240,6 +240,21 @@ def load_model(cfg: HFModelConfig, kind: Kind, where: str, example: str) -> Load
         ) from None
     except ValueError as exc:
         raise ConfigError(f"{where}.model: transformers cannot load '{cfg.model}' as {kind}: {exc}") from None
+    except Exception as exc:
+        # a truncated or overwritten weights file: safetensors' own error type derives from Exception alone
+        if type(exc).__name__ != "SafetensorError":
+            raise
+        raise ConfigError(
+            f"{where}.model: the weights in '{src}' cannot be read ({exc}); the file is damaged or incomplete: "
+            "download or save the model again"
+        ) from None
+    if not tokenizer("a chair", add_special_tokens=False)["input_ids"]:
+        # transformers builds an empty tokenizer from the config alone when the folder has no tokenizer
+        # files; every prompt would then be zero tokens and generate() fail deep inside the model
+        raise ConfigError(
+            f"{where}.model: '{cfg.model}' has no usable tokenizer (it turns text into no tokens); the folder "
+            "lacks tokenizer.json / tokenizer_config.json: save the tokenizer (or processor) into it with save_pretrained"
+        )
 
     tokenizer.padding_side = "left"  # decoder-only batched generation pads on the left
     if tokenizer.pad_token_id is None:

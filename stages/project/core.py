@@ -106,7 +106,8 @@ def projection_report(z: np.ndarray, out: dict[str, np.ndarray], empty: np.ndarr
     }
     if zn.size and np.percentile(zn, 95) > 0:
         # radius = 2 * scale * |z| (below the clip), so this scale puts the p95 radius on target
-        info["suggested_scale"] = round(float(cfg.target_p95_radius / (2.0 * np.percentile(zn, 95))), 6)
+        # significant digits, not decimals: a scale for huge |z| rounds to 0.0 (no valid scale) at 6 decimals
+        info["suggested_scale"] = float(f"{cfg.target_p95_radius / (2.0 * np.percentile(zn, 95)):.6g}")
     return info
 
 

@@ -16,6 +16,7 @@ from collections.abc import Iterator
 
 from pydantic import Field
 
+from pipeline.errors import StageError
 from pipeline.stage import Stage, StageContext
 from schemas.embeddings import BALL, vector_array, vectors
 from schemas.table import TableSchema
@@ -38,8 +39,18 @@ def ball_batches(
 ) -> Iterator[pa.RecordBatch]:
     """Project ``z`` and yield rows of ``schema`` (BALL's columns); fills the report.
     ``advance``: count the rows on ``ctx.progress`` (False when the caller already did)."""
+    import numpy as np
     import pyarrow as pa
 
+    bad = ~np.isfinite(z).all(axis=1) if z.size else np.zeros(len(z), dtype=bool)
+    if bad.any():
+        # NaN has no norm to clip by and inf * 0 is NaN: such rows would be stored as NaN ball points
+        first = int(np.flatnonzero(bad)[0])
+        raise StageError(
+            f"{ctx.unit.scene}/{ctx.unit.recording}: {int(bad.sum())} of {len(z)} input embeddings are not finite "
+            f"(NaN or inf; the first at row {first}), so they have no point in the ball; rebuild the embeddings with "
+            "weights that give finite values (a diverged weights_path, most likely)"
+        )
     out = project(z, cfg)
     # an empty frame is the centre whatever the scale: keep it exactly zero
     out["ball"][empty] = 0.0

@@ -5,6 +5,8 @@ Over the frames whose caption was made (``frames_with_caption``):
 * ``empty_answers``: the answer was read and held no triple;
 * ``rejected_frames``: the answers only echoed the prompt or its placeholders
   (stored as failures, see :mod:`stages.triples.answer_checks`);
+* ``unparsed``: the answers could not be read as triples even after the retry
+  (``parsed = false``; counted by the stage);
 
 and over the stored triples, ``unknown_predicates``: predicates outside
 :data:`stages.triples.vocab.PREDICATES` (kept as written). Their shares go in
@@ -28,6 +30,8 @@ SHARES = QualityShares(
         Share("empty_answers", "frames_with_caption", "empty_fraction", "answers with no triple"),
         Share("rejected_frames", "frames_with_caption", "placeholder_fraction", "answers that only echo the prompt or placeholders"),
         Share("unknown_predicates", "triples", "unknown_predicate_fraction", "triples with a predicate outside the vocabulary"),
+        # counted by the stage before these: answers that were no triples even after the retry (parsed = false)
+        Share("unparsed", "frames_with_caption", "unparsed_fraction", "answers that could not be read as triples"),
     ),
     fix="check the model and prompt (stages.triples.<backend>.prompt, .structured), or set stages.triples.quality_warn_above",
 )

@@ -37,11 +37,14 @@ from __future__ import annotations
 import re
 from collections.abc import Sequence
 
+from stages.graph.vocab import fold_accents, word_chars
 from stages.triples.vocab import CONTAINMENT, PREDICATE_PHRASES
 
 Triple = tuple[str, str, str]
 
 _TOKEN = re.compile(r"[a-z0-9]+(?:['\-][a-z0-9]+)*|[,;]")
+# the same on text of other scripts, once word_chars has made everything else a space
+_TOKEN_ANY = re.compile(r"[^\s',;\-]+(?:['\-][^\s',;\-]+)*|[,;]")
 _SENTENCE = re.compile(r"[.!?\n]+")
 
 _DETERMINERS = frozenset(
@@ -128,7 +131,12 @@ def singular(word: str) -> str:
 
 
 def tokens(text: str) -> list[str]:
-    return _TOKEN.findall(text.lower().replace("’", "'"))
+    # accents folded ("façade" is "facade", not "ade"), and words of any script kept ("стул" was dropped)
+    text = fold_accents(text).lower().replace("’", "'")
+    if text.isascii():
+        return _TOKEN.findall(text)
+    kept = "".join(ch if ch in "',;-" else w for ch, w in zip(text, word_chars(text)))
+    return _TOKEN_ANY.findall(kept)
 
 
 def entity(words: Sequence[str], keep_modifiers: bool = False) -> str | None:

@@ -85,7 +85,8 @@ class _Plan:
 
 class TriplesStage(LLMBatchStage[TriplesConfig]):
     name = "triples"
-    version = "2"
+    # 3: the rules parser and LLM answers fold accents ("façade" was "ade") and keep words of other scripts
+    version = "3"
     config_model = TriplesConfig
     inputs = ("caption",)
     output = TRIPLES
@@ -154,6 +155,16 @@ class TriplesStage(LLMBatchStage[TriplesConfig]):
                 "stages.triples.openai.structured = \"guided\" for vLLM, or \"off\" to stop sending it"
             )
 
+        capped = report.info.get("capped_answers")
+        if capped:
+            # the graph would silently miss these relations: say so, with the setting that keeps them
+            dropped = report.info.get("capped_triples")
+            report.count("capped_answers", int(capped))
+            report.warn(
+                f"triples: {capped} answers held more than stages.triples.max_triples = {cfg.max_triples} triples"
+                + (f"; {dropped} triples beyond it were dropped" if dropped else "; the rest were dropped")
+                + " (raise max_triples to keep them)"
+            )
         empty = {"triples": [], "parsed": False}
         rows = [(work.done.get(k) or work.failed.get(k) or empty) if k else empty for k in keys]
         report.count("unparsed", sum(1 for k, r in zip(keys, rows) if k and not r["parsed"] and r.get("ok", True)))

@@ -43,13 +43,20 @@ class RulesBackend:
     def __init__(self, config: RulesConfig, max_triples: int) -> None:
         self.cfg = config
         self.max_triples = max_triples
+        #: captions that held more than max_triples triples (the rest was dropped)
+        self.capped = 0
 
     def triples_batch(self, captions: list[str]) -> list[TripleResult]:
         keep = self.cfg.keep_modifiers
-        return [TripleResult(parse_caption(c, keep, self.max_triples), True) for c in captions]
+        out = []
+        for c in captions:
+            got = parse_caption(c, keep, self.max_triples + 1)  # one more: tells a full caption from a cut one
+            self.capped += len(got) > self.max_triples
+            out.append(TripleResult(got[: self.max_triples], True))
+        return out
 
     def describe_info(self) -> dict[str, Any]:
-        return {"backend": self.name, "model": "sentence-rules"}
+        return {"backend": self.name, "model": "sentence-rules", "capped_answers": self.capped}
 
     def close(self) -> None:
         pass
@@ -91,6 +98,9 @@ class LLMExtractor:
         #: placeholder and echoed-example triples dropped from answers (both turns)
         self.placeholder_triples = 0
         self.echoed_answers = 0
+        #: answers with more than max_triples triples, and the triples dropped from them
+        self.capped_answers = 0
+        self.capped_triples = 0
 
     def _first(self, caption: str) -> list[Message]:
         return [{"role": "user", "content": self.prompt.replace(CAPTION_SLOT, caption)}]
@@ -107,6 +117,9 @@ class LLMExtractor:
         self.placeholder_triples += dropped
         if got and not kept:
             return "rejected", []
+        if len(kept) > self.max_triples:
+            self.capped_answers += 1
+            self.capped_triples += len(kept) - self.max_triples
         return "ok", kept[: self.max_triples]
 
     def triples_batch(self, captions: list[str]) -> list[TripleResult]:
@@ -157,5 +170,7 @@ class LLMExtractor:
             "rejected": self.rejected,
             "echoed_answers": self.echoed_answers,
             "placeholder_triples": self.placeholder_triples,
+            "capped_answers": self.capped_answers,
+            "capped_triples": self.capped_triples,
             "unknown_predicates": self.stats.unknown_predicates,
         }
