@@ -17,7 +17,7 @@ def export(
     out: Annotated[Path, typer.Option("--out", help="A new or empty folder to write the dataset into.")] = Path("export"),
     set_: Annotated[Optional[list[str]], typer.Option("--set", help="Config overrides, as for run: export the entries that configuration reaches.")] = None,
     waypoints: Annotated[int, typer.Option("--waypoints", min=1, max=64, help="lerobot: future poses per action (dx, dy, dyaw each).")] = 1,
-    force: Annotated[bool, typer.Option("--force", help="Replace what is in a non-empty --out.")] = False,
+    force: Annotated[bool, typer.Option("--force", help="Replace an earlier export in --out (a folder holding export.json).")] = False,
 ) -> None:
     """Write SCENE's artifacts of the current config (never entries another config left in the store) as one dataset.
 
@@ -28,7 +28,7 @@ def export(
 
     from pipeline.current import scene_entries
     from exporting.frame_table import FRAMES_STAGE, joinable_stages, require_frames
-    from exporting.output import prepare, write_receipt
+    from exporting.output import discard, prepare, publish, unwritable, write_receipt
 
     if fmt not in FORMATS:
         raise typer.BadParameter(f"'{fmt}' is not one of {', '.join(FORMATS)}", param_hint="--format")
@@ -52,19 +52,25 @@ def export(
             if recordings and stage in runner.registry.names and stage != FRAMES_STAGE:
                 typer.echo(f"note: {stage} not exported: not built for {len(recordings)} recording(s) of scene {scene} "
                            f"under this config (`hyperdcm-pipe run {stage} --scene {scene}`)", err=True)
-    prepare(out, force)
-    if fmt == "parquet":
-        from exporting.parquet import write_parquet
+    staging = prepare(out, force)
+    try:
+        if fmt == "parquet":
+            from exporting.parquet import write_parquet
 
-        rows = write_parquet(entries, stages, out)
-    elif fmt == "hf":
-        from exporting.hf import write_hf
+            rows = write_parquet(entries, stages, staging)
+        elif fmt == "hf":
+            from exporting.hf import write_hf
 
-        rows = write_hf(entries, stages, out)
-    else:
-        from exporting.lerobot import write_lerobot
+            rows = write_hf(entries, stages, staging)
+        else:
+            from exporting.lerobot import write_lerobot
 
-        rows = int(write_lerobot(entries, out, waypoints)["total_frames"])
-    write_receipt(out, fmt, entries, [FRAMES_STAGE, *(s for s in stages if s != FRAMES_STAGE)])
+            rows = int(write_lerobot(entries, staging, waypoints)["total_frames"])
+        write_receipt(staging, fmt, entries, [FRAMES_STAGE, *(s for s in stages if s != FRAMES_STAGE)])
+        publish(staging, out)
+    except OSError as exc:  # a full disk or quota while writing: one line, and no half export left behind
+        raise unwritable(out, exc) from None
+    finally:
+        discard(staging)  # gone already once published
     typer.echo(f"exported scene {scene}: {rows} frames, stages {', '.join([FRAMES_STAGE, *(s for s in stages if s != FRAMES_STAGE)])} "
                f"as {fmt} to {out} in {time.perf_counter() - t0:.1f} s")

@@ -213,3 +213,47 @@ def test_a_lerobot_export_decodes_back_into_the_same_frames(demo: Path, tmp_path
     # every exported episode is one trajectory again, in the same order
     lengths = [len(list(g)) for _, g in itertools.groupby(back.col("trajectory"))]
     assert lengths == [ep["length"] for ep in pq.read_table(out / "meta" / "episodes" / "chunk-000" / "file-000.parquet").to_pylist()]
+
+
+def test_a_killed_export_never_leaves_out_looking_complete_and_a_rerun_finishes_it(demo: Path, tmp_path: Path) -> None:
+    """SIGKILL while the dataset is written: --out is absent (never a folder with some of the parts); the rerun cleans up."""
+    import os
+    import signal
+    import subprocess
+    import time
+
+    from tests.conftest import CLI, cli_env
+
+    out = tmp_path / "pq"
+    proc = subprocess.Popen([*CLI, "export", "--scene", "B", "--format", "parquet", "--out", str(out)], cwd=demo,
+                            env=cli_env(), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    deadline = time.monotonic() + 120
+    while proc.poll() is None and not any(tmp_path.glob("*pq*/data")):  # killed once it writes, wherever it writes
+        assert time.monotonic() < deadline
+        time.sleep(0.002)
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.wait()
+    # killed before the end: nothing at --out; finished first (a fast machine): the whole export
+    assert not out.exists() or (out / "export.json").is_file(), sorted(p.name for p in out.iterdir())
+    run_cli(["export", "--scene", "B", "--format", "parquet", "--out", str(out), "--force"], demo, check=True)
+    assert [p.name for p in tmp_path.iterdir() if p.name.startswith(".pq.")] == [], "the killed export's folder is left"
+    assert pq.read_table(out / "data").num_rows == _frames_rows(demo)
+
+
+def test_export_refuses_targets_it_must_not_write_in_one_line(demo: Path, tmp_path: Path) -> None:
+    mine = tmp_path / "mine"
+    mine.mkdir()
+    (mine / "notes.txt").write_text("keep me")
+    forced = run_cli(["export", "--scene", "B", "--out", str(mine), "--force"], demo, HYPERDCM_DEBUG="0")
+    assert forced.returncode == 2 and "holds no export.json" in forced.stderr, forced.stderr
+    assert (mine / "notes.txt").read_text() == "keep me", "--force deleted a folder that was not an export"
+    (tmp_path / "afile").write_text("x")
+    for out, says in ((tmp_path / "afile", "is a file"), (tmp_path / "afile" / "x", "a folder above it is a file")):
+        proc = run_cli(["export", "--scene", "B", "--out", str(out)], demo, HYPERDCM_DEBUG="0")
+        assert proc.returncode == 2 and says in proc.stderr and "Traceback" not in proc.stderr, proc.stderr
+    # --force over an earlier export replaces it whole
+    out = tmp_path / "lr"
+    run_cli(["export", "--scene", "B", "--format", "lerobot", "--out", str(out)], demo, check=True)
+    run_cli(["export", "--scene", "B", "--format", "hf", "--out", str(out), "--force"], demo, check=True)
+    assert json.loads((out / "export.json").read_text())["format"] == "hf" and not (out / "meta").exists()
+    assert [p.name for p in tmp_path.iterdir() if p.name.startswith(".lr.")] == []

@@ -224,6 +224,12 @@ class ObjectBackend:
         self.staging_root = staging_dir or (default_state_dir() / "object-staging" / store_id)
         self._ensured = False
         self._manifests: dict[str, dict[str, Any]] = {}  # key -> manifest read by this process (gc's orphan scan)
+        # as the local store does on every open: a newer version's store (or a damaged STORE.json) is
+        # refused before `cache ls/verify/gc` or `status` read or remove anything, not only once a write
+        # comes; one GET per open
+        got = self.client.get("STORE.json")
+        if got is not None:
+            self._check_marker(got[0])
 
     @property
     def location(self) -> str:
@@ -268,8 +274,14 @@ class ObjectBackend:
             except PreconditionFailed:  # another process created the store at the same moment
                 pass
             got = self.client.get("STORE.json")
+        if got is None:
+            raise StoreError(f"{self.client.uri('STORE.json')}: vanished right after it was created; retry")
+        self._check_marker(got[0])
+        self._ensured = True
+
+    def _check_marker(self, raw: bytes) -> None:
         try:
-            layout = json.loads(got[0]).get("layout") if got else None
+            layout = json.loads(raw).get("layout")
         except (UnicodeDecodeError, ValueError, AttributeError):  # not JSON, or not an object
             raise StoreError(f"{self.client.uri('STORE.json')}: unreadable; restore it or use another prefix") from None
         if layout not in READABLE_LAYOUTS:
@@ -277,7 +289,6 @@ class ObjectBackend:
                 f"{self.root}: store layout {layout}, this hyperdcm-pipe reads layouts {', '.join(map(str, READABLE_LAYOUTS))}; "
                 "use a new prefix or a matching hyperdcm-pipe version"
             )
-        self._ensured = True
 
     def _probe_conditional_put(self) -> None:
         """Refuse a server that ignores If-None-Match: on it two writers could both publish."""
