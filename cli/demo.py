@@ -41,14 +41,16 @@ def demo(
     session = ctx.obj
     if seeds < 1:
         raise ConfigError("--seeds must be >= 1")
+    if workers < 0:
+        raise ConfigError(f"--workers {workers}: give a number of processes >= 1, or 0 for one per core")
     plan = quick_plan(data) if quick and data else quick_plan() if quick else demo_plan(data) if data else demo_plan()
     plan = plan.with_seeds(seeds)
-    if methods:
+    if methods is not None:
         chosen = tuple(m.strip() for m in methods.split(",") if m.strip())
         rows = table_i_methods()
         unknown = [m for m in chosen if m not in rows]
-        if unknown:
-            raise ConfigError(f"--methods: unknown {', '.join(unknown)}; choose from {', '.join(rows)}")
+        if unknown or not chosen:  # an empty list would silently mean all nine, or no run at all
+            raise ConfigError(f"--methods: {'unknown ' + ', '.join(unknown) if unknown else 'no method given'}; choose from {', '.join(rows)}")
         plan = replace(plan, methods=tuple(m for m in rows if m in chosen))
     if online_episodes is not None:
         if online_episodes < 0:

@@ -56,6 +56,8 @@ def study(
 
     if seeds < 1:
         raise ConfigError("--seeds must be >= 1")
+    if workers < 0:
+        raise ConfigError(f"--workers {workers}: give a number of processes >= 1, or 0 for one per core")
     if sweep is not None and sweep not in SWEEPS:
         raise ConfigError(f"--sweep {sweep!r}: choose {', '.join(SWEEPS)}")
     if scenes not in SCENE_STRUCTURES:

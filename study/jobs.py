@@ -1,13 +1,19 @@
-"""One study job, run in a worker process: train a method (or find it trained), then evaluate it online.
+"""One study job, run in its own process: train a method (or find it trained), then evaluate it online.
 
-Workers are spawned processes with one torch thread each: on a 2-core
-laptop two single-threaded trainings beat one two-threaded one. A worker
-sends :class:`JobEvent` tuples through a queue so the parent can show
-progress; it returns a :class:`JobOutcome`.
+Each job is a spawned process with one torch thread: on a 2-core laptop two
+single-threaded trainings beat one two-threaded one. A job sends event
+tuples through a queue so the parent can show progress, and ends with a
+``("result", label, JobOutcome)`` or ``("error", label, message)`` event; its
+stdout and stderr (warnings, the traceback of a failure, a crash's fault
+dump) go to its log file. A job holds its run directory's lock while it
+trains, so two studies on one store never train one run at once: the second
+waits, then finds the run complete.
 """
 
 from __future__ import annotations
 
+import math
+import os
 import time
 from dataclasses import dataclass, replace
 from pathlib import Path
@@ -40,13 +46,23 @@ def _session(args: SessionArgs) -> StudySession:
     return args.make_session(config_path=args.config_path, artifacts=args.artifacts, overrides=list(args.overrides))
 
 
-def prepare_job(job: TrainJob, args: SessionArgs, on_epoch: Any = None) -> Any:
-    """The job's :class:`training.launch.PreparedRun` (cheap: builds the model, trains nothing)."""
-    from training.launch import prepare, split_overrides
+#: the lock file a job holds in its run directory while it trains and evaluates
+RUN_LOCK = ".study.lock"
+
+
+def _runner_and_overrides(job: TrainJob, args: SessionArgs) -> tuple[Any, dict[str, dict[str, Any]]]:
+    from training.launch import split_overrides
 
     train_over, project_over = split_overrides(list(job.sets))
     session = _session(replace(args, overrides=args.overrides + tuple(project_over)))
-    runner = session.runner()
+    return session.runner(), train_over
+
+
+def prepare_job(job: TrainJob, args: SessionArgs, on_epoch: Any = None) -> Any:
+    """The job's :class:`training.launch.PreparedRun` (cheap: builds the model, trains nothing)."""
+    from training.launch import prepare
+
+    runner, train_over = _runner_and_overrides(job, args)
     return prepare(runner, job.method, list(job.scenes), job.preset, job.epochs_per_scene, job.seed, train_over, on_epoch=on_epoch)
 
 
@@ -58,25 +74,82 @@ def run_job(job: TrainJob, args: SessionArgs, queue: Any) -> JobOutcome:
     """Train ``job`` to completion (resuming a partial run), then its online evaluation."""
     import torch
 
+    from pipeline.locks import make_lock
+    from training.launch import plan_run, prepare
+
     torch.set_num_threads(1)
 
     def on_epoch(e: Any) -> None:
         queue.put(("epoch", job.label, e.stage, e.epoch, e.epochs, e.scenes_trained))
 
-    prepared = prepare_job(job, args, on_epoch)
-    queue.put(("start", job.label, str(prepared.run_dir.path)))
-    t0 = time.perf_counter()
-    trained = not is_complete(prepared)
-    if trained:
-        prepared.trainer.run()
-    train_s = time.perf_counter() - t0
-    t1 = time.perf_counter()
-    if job.online.episodes_per_scene > 0:
-        from evaluation.learned_policy import evaluate_run_online
+    runner, train_over = _runner_and_overrides(job, args)
+    plan = plan_run(runner, job.method, list(job.scenes), job.preset, job.epochs_per_scene, job.seed, train_over)
+    # Without the lock a second study on this store (or a rerun while an orphaned job still runs) would train
+    # the same run twice at once, each resuming from the other's checkpoints. The trainer's state is read
+    # inside the lock, so a job that waited finds the run as the other left it (usually complete).
+    lock = make_lock(runner.store.lock_mode, plan.run_dir.path / RUN_LOCK, timeout_s=math.inf)
+    if lock.held_by_other():
+        queue.put(("waiting", job.label, str(plan.run_dir.path)))
+    with lock:
+        prepared = prepare(runner, job.method, list(job.scenes), job.preset, job.epochs_per_scene, job.seed, train_over, on_epoch=on_epoch, plan=plan)
+        queue.put(("start", job.label, str(prepared.run_dir.path)))
+        t0 = time.perf_counter()
+        trained = not is_complete(prepared)
+        if trained:
+            prepared.trainer.run()
+        train_s = time.perf_counter() - t0
+        t1 = time.perf_counter()
+        if job.online.episodes_per_scene > 0:
+            from evaluation.learned_policy import evaluate_run_online
 
-        queue.put(("online", job.label))
-        evaluate_run_online(
-            prepared.run_dir.path, scenes=list(job.scenes), config=job.online.engine_config(),
-            episode_config=job.online.episode_config(), **job.online.seeds(job.seed),
-        )
+            queue.put(("online", job.label))
+            evaluate_run_online(
+                prepared.run_dir.path, scenes=list(job.scenes), config=job.online.engine_config(),
+                episode_config=job.online.episode_config(), **job.online.seeds(job.seed),
+            )
     return JobOutcome(job, prepared.run_dir.path, trained, train_s, time.perf_counter() - t1)
+
+
+def _die_with_parent() -> None:
+    """Have the kernel end this process when the study's process dies (Linux; elsewhere a no-op).
+
+    Why: a parent killed with SIGKILL (or an out-of-memory kill) runs no cleanup, and an orphaned job would go
+    on training for hours beside the rerun the user starts.
+    """
+    import ctypes
+    import signal
+
+    try:
+        libc = ctypes.CDLL(None, use_errno=True)
+        libc.prctl(1, int(signal.SIGTERM))  # PR_SET_PDEATHSIG
+    except (OSError, AttributeError):
+        pass
+
+
+def job_process(job: TrainJob, args: SessionArgs, queue: Any, log: str, parent: int) -> None:
+    """A job process's entry point: run ``job`` with its output in ``log``; the last event says how it ended."""
+    import faulthandler
+    import signal
+    import sys
+    import traceback
+
+    _die_with_parent()
+    if os.getppid() != parent:  # the parent died before the line above took effect
+        return
+    # A terminal's Ctrl-C reaches every process of the group: the parent stops the jobs itself, so a job that
+    # raised KeyboardInterrupt here would only report a failure nobody caused.
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    with open(log, "w", buffering=1) as out:
+        os.dup2(out.fileno(), 1)
+        os.dup2(out.fileno(), 2)
+        faulthandler.enable(out)  # a segfault in torch or a native library leaves its stack here
+        print(f"study job {job.label} (pid {os.getpid()})", flush=True)
+        try:
+            outcome = run_job(job, args, queue)
+        except Exception as exc:
+            traceback.print_exc()
+            sys.stderr.flush()
+            queue.put(("error", job.label, f"{type(exc).__name__}: {exc}"))
+            return
+        print(f"done: {'trained' if outcome.trained else 'found trained'} in {outcome.train_seconds:.0f}s", flush=True)
+        queue.put(("result", job.label, outcome))

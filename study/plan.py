@@ -138,6 +138,15 @@ class TrainJob:
         n = len(self.scenes)
         return float(epochs * (n * (n + 1) / 2 if self.method == "joint" else n))
 
+    def units_before(self, stage: int, epoch: int) -> float:
+        """The units of the stages before ``stage`` (0-based) and of ``epoch`` epochs into it: what a resumed run had done."""
+        epochs = self.epochs_per_scene or _CPU_EPOCHS
+
+        def weight(s: int) -> int:  # scenes a stage trains on
+            return s + 1 if self.method == "joint" else 1
+
+        return float(sum(epochs * weight(s) for s in range(stage)) + epoch * weight(stage))
+
 
 #: memory sizes (items) of the capacity sweep; the paper's 1280 is the largest
 CAPACITY_SWEEP: tuple[int, ...] = (64, 160, 320, 640, 1280)

@@ -43,16 +43,23 @@ class StudyProgress:
     finished: set[str] = field(default_factory=set)
     #: jobs found complete in the store: no work, so they leave the ETA's totals
     cached: set[str] = field(default_factory=set)
+    #: units a resumed job had trained before this study started: neither work left nor work measured
+    resumed: dict[str, float] = field(default_factory=dict)
+    #: jobs that ended without a result: finished, but not "done"
+    failed: set[str] = field(default_factory=set)
     where: dict[str, str] = field(default_factory=dict)
     _last_line: float = 0.0
     _first_epoch_at: float | None = None
 
     @property
     def total_units(self) -> float:
-        return sum(j.units() for j in self.jobs if j.label not in self.cached)
+        return sum(j.units() - self.resumed.get(j.label, 0.0) for j in self.jobs if j.label not in self.cached)
+
+    def _job(self, label: str) -> TrainJob:
+        return next(j for j in self.jobs if j.label == label)
 
     def _units_of(self, label: str) -> float:
-        return next(j.units() for j in self.jobs if j.label == label)
+        return self._job(label).units() - self.resumed.get(label, 0.0)
 
     def eta(self) -> str:
         return f"{self._training_eta()}{self._online_eta()}"
@@ -77,7 +84,8 @@ class StudyProgress:
     def status_line(self) -> str:
         elapsed = _duration(time.perf_counter() - self.started)
         running = ", ".join(f"{k} {v}" for k, v in sorted(self.where.items()) if k not in self.finished)
-        return f"[{len(self.finished)}/{len(self.jobs)} runs done, {elapsed}, {self.eta()}] {running}"
+        bad = f", {len(self.failed)} failed" if self.failed else ""
+        return f"[{len(self.finished) - len(self.failed)}/{len(self.jobs)} runs done{bad}, {elapsed}, {self.eta()}] {running}"
 
     def handle(self, event: tuple) -> None:
         kind, label = event[0], event[1]
@@ -88,6 +96,8 @@ class StudyProgress:
             _, _, stage, epoch, epochs, scenes_trained = event
             if self._first_epoch_at is None:
                 self._first_epoch_at = time.perf_counter()
+            if label not in self.done_units:  # its first epoch here: a resumed run has the epochs before it behind it
+                self.resumed[label] = self._job(label).units_before(stage, epoch - 1)
             self.done_units[label] = self.done_units.get(label, 0.0) + scenes_trained
             self.where[label] = f"stage {stage + 1} epoch {epoch}/{epochs}"
             if epoch == epochs:
@@ -95,10 +105,14 @@ class StudyProgress:
                 self._last_line = time.perf_counter()
         elif kind == "online":
             self.where[label] = "closed-loop evaluation"
+        elif kind == "waiting":
+            self.where[label] = "waiting for the run's lock"
         self.tick()
 
-    def job_done(self, label: str, note: str, trained: bool = True, online_seconds: float = 0.0) -> None:
+    def job_done(self, label: str, note: str, trained: bool = True, online_seconds: float = 0.0, failed: bool = False) -> None:
         self.finished.add(label)
+        if failed:
+            self.failed.add(label)
         if online_seconds > ONLINE_CACHED_S:
             self.online_seconds.append(online_seconds)
         if trained:
@@ -106,6 +120,7 @@ class StudyProgress:
         else:
             self.cached.add(label)
             self.done_units.pop(label, None)
+            self.resumed.pop(label, None)
         self.where.pop(label, None)
         self.echo(f"{label}: {note}  {self.status_line()}")
         self._last_line = time.perf_counter()

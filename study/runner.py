@@ -1,11 +1,12 @@
-"""Run a :class:`study.plan.StudyPlan`: simulate, extract, train every job in a process pool, evaluate, report.
+"""Run a :class:`study.plan.StudyPlan`: simulate, extract, train every job in its own process, evaluate, report.
 
 Every step is cached: recordings that are up to date are kept, extraction
 reuses its store entries, a complete training run is read back (a partial
 one resumes from its last checkpoint), online results are reused when their
 settings match, so a second run of the same study only re-renders the
-report. A job that fails does not stop the others; the report covers the
-finished runs and the study then raises an error naming the failed ones.
+report. A job that fails (or whose process dies) does not stop the others;
+the report covers the finished runs and names the failed ones, and the study
+then raises an error naming each with its log (``<report>/logs/``).
 """
 
 from __future__ import annotations
@@ -13,17 +14,18 @@ from __future__ import annotations
 import multiprocessing
 import os
 import platform
+import re
+import signal
 import sys
 import time
-from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from queue import Empty
 from typing import Any
 
-from pipeline.errors import HyperdcmError
+from pipeline.errors import ConfigError, HyperdcmError
 from study.frontend import Echo, StudyFrontend, StudySession
-from study.jobs import JobOutcome, SessionArgs, run_job
+from study.jobs import JobOutcome, SessionArgs, job_process
 from study.plan import StudyPlan, TrainJob
 from study.progress import ONLINE_CACHED_S, StudyProgress
 
@@ -66,49 +68,129 @@ def extract(session: StudySession, frontend: StudyFrontend) -> float:
     return time.perf_counter() - t0
 
 
-def train_all(jobs: list[TrainJob], args: SessionArgs, workers: int, echo: Echo) -> tuple[list[JobOutcome], dict[str, str]]:
-    """Run the jobs on ``workers`` spawned processes, showing progress; returns outcomes and failures."""
+@dataclass
+class _Running:
+    job: TrainJob
+    process: Any  # multiprocessing.process.BaseProcess
+    log: Path
+    run_dir: str | None = None
+    #: when the process was seen dead without a last event: its queued events may still be in the pipe
+    dead_since: float | None = None
+
+
+#: how long after a job's process ended its last event may still arrive through the queue
+_LAST_EVENT_GRACE_S = 2.0
+
+
+def job_log(log_dir: Path, label: str) -> Path:
+    """Where the job ``label`` (``ewc[ewc_lambda=1e6]/seed0``) writes its output: one file name per label."""
+    return log_dir / (re.sub(r"[^A-Za-z0-9_.=+-]+", "_", label.replace("/", "-")) + ".log")
+
+
+def _died(process: Any) -> str:
+    code = process.exitcode
+    if code is not None and code < 0:
+        try:
+            name = signal.Signals(-code).name
+        except ValueError:
+            name = f"signal {-code}"
+        hint = " (out of memory, or killed by hand?)" if -code == signal.SIGKILL else ""
+        return f"its process was killed by {name}{hint}"
+    return f"its process exited with code {code} without a result"
+
+
+def train_all(
+    jobs: list[TrainJob], args: SessionArgs, workers: int, echo: Echo, log_dir: Path = Path("study-logs"), target: Any = None
+) -> tuple[list[JobOutcome], dict[str, str]]:
+    """Run the jobs, at most ``workers`` at a time, each in its own spawned process; returns outcomes and failures.
+
+    A process per job, not a pool: a pool that loses one worker (an out-of-memory kill) fails every job it
+    holds, and its shutdown waits for running jobs, so Ctrl-C would wait for them to finish. Here a dead
+    process fails its own job only, with its exit status and log (``log_dir``), and an interrupt stops every
+    job at once (their checkpoints are written atomically, so a rerun resumes them). ``target``: the job
+    processes' entry point (default :func:`study.jobs.job_process`; tests pass a stand-in).
+    """
+    target = target or job_process
+    if workers < 1:
+        raise ConfigError(f"workers must be >= 1, got {workers}")
     progress = StudyProgress(jobs, echo, workers=workers)
     ctx = multiprocessing.get_context("spawn")
+    queue = ctx.Queue()
+    log_dir.mkdir(parents=True, exist_ok=True)
+    waiting = list(jobs)
+    running: dict[str, _Running] = {}
     outcomes: list[JobOutcome] = []
     failed: dict[str, str] = {}
-    with ctx.Manager() as manager:
-        queue = manager.Queue()
-        with ProcessPoolExecutor(max_workers=workers, mp_context=ctx) as pool:
-            futures: dict[Future[JobOutcome], TrainJob] = {pool.submit(run_job, j, args, queue): j for j in jobs}
-            pending = set(futures)
+
+    def fail(r: _Running, why: str) -> None:
+        where = f"; run {r.run_dir}" if r.run_dir else ""
+        failed[r.job.label] = f"{why} (log {r.log}{where})"
+        progress.job_done(r.job.label, f"FAILED: {failed[r.job.label]}", trained=False, failed=True)
+
+    def finish(label: str) -> _Running:
+        r = running.pop(label)
+        r.process.join(timeout=30)
+        return r
+
+    try:
+        while waiting or running:
+            while waiting and len(running) < workers:
+                job = waiting.pop(0)
+                log = job_log(log_dir, job.label)
+                proc = ctx.Process(target=target, args=(job, args, queue, str(log), os.getpid()), name=f"study {job.label}")
+                proc.start()
+                running[job.label] = _Running(job, proc, log)
             try:
-                while pending:
-                    done, pending = wait(pending, timeout=0.5, return_when=FIRST_COMPLETED)
-                    _drain(queue, progress)
-                    for fut in done:
-                        job = futures[fut]
-                        try:
-                            out = fut.result()
-                        except Exception as exc:  # a failed run must not stop the others
-                            failed[job.label] = f"{type(exc).__name__}: {exc}"
-                            progress.job_done(job.label, f"FAILED ({failed[job.label]})", trained=False)
-                            continue
-                        outcomes.append(out)
-                        note = f"trained in {out.train_seconds:.0f}s" if out.trained else "already trained (cached)"
-                        if out.online_seconds > ONLINE_CACHED_S:
-                            note += f", online evaluation {out.online_seconds:.0f}s"
-                        progress.job_done(job.label, note, trained=out.trained, online_seconds=out.online_seconds)
-                    progress.tick()
-            except KeyboardInterrupt:
-                for fut in pending:
-                    fut.cancel()
-                raise
-            _drain(queue, progress)
+                event = queue.get(timeout=0.5)
+            except Empty:
+                event = None
+            if event is not None:
+                kind, label = event[0], event[1]
+                if kind in ("result", "error") and label not in running:
+                    pass  # it came after its process had been given up as dead, and that was reported
+                elif kind == "result":
+                    finish(label)
+                    out = event[2]
+                    outcomes.append(out)
+                    note = f"trained in {out.train_seconds:.0f}s" if out.trained else "already trained (cached)"
+                    if out.online_seconds > ONLINE_CACHED_S:
+                        note += f", online evaluation {out.online_seconds:.0f}s"
+                    progress.job_done(label, note, trained=out.trained, online_seconds=out.online_seconds)
+                elif kind == "error":
+                    fail(finish(label), event[2])
+                else:
+                    if kind == "start" and label in running:
+                        running[label].run_dir = event[2]
+                    elif kind == "waiting":
+                        echo(f"{label}: waiting for another process that trains {event[2]} (another study on this store?)")
+                    progress.handle(event)
+            now = time.monotonic()
+            for label, r in list(running.items()):
+                if r.process.is_alive():
+                    continue
+                if r.dead_since is None:
+                    r.dead_since = now
+                elif now - r.dead_since > _LAST_EVENT_GRACE_S:
+                    fail(finish(label), _died(r.process))
+            progress.tick()
+    except BaseException:
+        _stop(running.values())
+        raise
     return outcomes, failed
 
 
-def _drain(queue: Any, progress: StudyProgress) -> None:
-    while True:
-        try:
-            progress.handle(queue.get_nowait())
-        except Empty:
-            return
+def _stop(running: Any) -> None:
+    """End the jobs still running (SIGTERM, then SIGKILL for one that does not stop)."""
+    procs = [r.process for r in running]
+    for p in procs:
+        if p.is_alive():
+            p.terminate()
+    deadline = time.monotonic() + 10
+    for p in procs:
+        p.join(timeout=max(0.0, deadline - time.monotonic()))
+        if p.is_alive():
+            p.kill()
+            p.join(timeout=5)
 
 
 def provenance(plan: StudyPlan, seconds: dict[str, float], workers: int) -> dict[str, Any]:
@@ -137,7 +219,12 @@ def run_study(session: StudySession, plan: StudyPlan, report_dir: Path, frontend
     from reporting import write_report
 
     echo = frontend.echo
+    if workers is not None and workers < 0:
+        raise ConfigError(f"--workers {workers}: give a number of processes >= 1, or 0 for one per core")
     workers = workers or default_workers()
+    jobs = plan.jobs()
+    if not jobs:
+        raise ConfigError(f"study {plan.name} has no runs to train (methods: {', '.join(plan.methods) or 'none'}); choose at least one method")
     t_all = time.perf_counter()
     seconds: dict[str, float] = {}
     session.overrides = list(session.overrides) + list(plan.project_sets)
@@ -146,10 +233,9 @@ def run_study(session: StudySession, plan: StudyPlan, report_dir: Path, frontend
     config = session.config_path.resolve()
     artifacts = session.artifacts_root(session.load())
     args = SessionArgs(config, artifacts.resolve() if artifacts else None, tuple(session.overrides), frontend.make_session)
-    jobs = plan.jobs()
     echo(f"training {len(jobs)} runs ({', '.join(plan.methods)}; seeds {', '.join(map(str, plan.seeds))}) on {workers} worker process(es)")
     t0 = time.perf_counter()
-    outcomes, failed = train_all(jobs, args, min(workers, len(jobs)), echo)
+    outcomes, failed = train_all(jobs, args, min(workers, len(jobs)), echo, log_dir=report_dir / "logs")
     seconds["train_and_online"] = time.perf_counter() - t0
     methods = [*plan.methods, *(m for m in plan.sweep_methods if m not in plan.methods)]
     order = {j.label: i for i, j in enumerate(sorted(jobs, key=lambda j: (j.seed, methods.index(j.method), j.label)))}
@@ -161,13 +247,22 @@ def run_study(session: StudySession, plan: StudyPlan, report_dir: Path, frontend
     if main:
         t1 = time.perf_counter()
         seconds["total"] = time.perf_counter() - t_all
-        report = write_report(main, report_dir, store=session.store(), provenance=provenance(plan, seconds, workers), sweep_runs=sweep)
+        about = provenance(plan, seconds, workers)
+        if failed:  # the tables hold only the finished runs: say which of the plan's runs they lack
+            about["failed runs (not in any table)"] = "; ".join(f"{k}: {v}" for k, v in failed.items())
+        report = write_report(main, report_dir, store=session.store(), provenance=about, sweep_runs=sweep)
         seconds["report"] = time.perf_counter() - t1
         echo(f"report: {report}")
     result = StudyResult(report, outcomes, failed, seconds)
     if failed:
+        covered = (
+            f"the report ({report}) covers the other {len(main)} Table I run(s) and lists the failed ones under Provenance"
+            if report is not None
+            else "no Table I run finished, so no report was written"
+        )
+        lines = "".join(f"\n  {k}: {v}" for k, v in failed.items())
         raise StudyError(
-            f"{len(failed)} of {len(jobs)} runs failed ({'; '.join(f'{k}: {v}' for k, v in failed.items())}); "
-            "the report covers the others; rerun the same command to retry (finished runs are reused)"
+            f"{len(failed)} of {len(jobs)} runs failed:{lines}\n{covered}; fix what the logs name and rerun the same "
+            "command (finished runs are reused, interrupted ones resume)"
         )
     return result

@@ -65,12 +65,25 @@ def test_sweep_methods_choose_which_replay_methods_the_sweep_trains() -> None:
     [(["--sweep", "tau"], "--sweep 'tau': choose capacity"), (["--scenes", "tree"], "choose hierarchical or flat"),
      (["--yaw-offsets", "maybe"], "choose on or off"), (["--seeds", "0"], "--seeds must be >= 1"),
      (["--sweep-methods", "hyp"], "--sweep-methods needs --sweep capacity"),
-     (["--sweep", "capacity", "--sweep-methods", "hyp,none"], "sweep methods none: choose among")],
+     (["--sweep", "capacity", "--sweep-methods", "hyp,none"], "sweep methods none: choose among"),
+     (["--workers", "-1"], "--workers -1: give a number of processes >= 1")],
 )  # fmt: skip
 def test_bad_study_options_are_config_errors(tmp_path: Path, args: list[str], message: str) -> None:
     proc = run_cli(["study", *args], tmp_path)
     assert proc.returncode == 2 and message in proc.stderr
     assert not (tmp_path / "data").exists()  # nothing was simulated
+
+
+@pytest.mark.parametrize(
+    "args, message",
+    [(["--methods", ","], "--methods: no method given"), (["--methods", ""], "--methods: no method given"),
+     (["--methods", "hyp,bogus"], "--methods: unknown bogus"), (["--workers", "-2"], "--workers -2: give a number"),
+     (["--seeds", "-1"], "--seeds must be >= 1")],
+)  # fmt: skip
+def test_bad_demo_options_are_one_line_errors_before_anything_is_written(tmp_path: Path, args: list[str], message: str) -> None:
+    proc = run_cli(["demo", "--quick", *args], tmp_path)
+    assert proc.returncode == 2 and message in proc.stderr and len(proc.stderr.strip().splitlines()) == 1, proc.stderr
+    assert list(tmp_path.iterdir()) == []  # no config, no recordings
 
 
 def test_protocol_settings_change_named_fields_and_refuse_unknown_or_mistyped_ones() -> None:

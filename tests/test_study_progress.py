@@ -16,7 +16,7 @@ def test_grid_jobs_have_their_own_labels_and_are_each_counted() -> None:
     assert _job("hyp", 1, ("train.eval_cases=24",)).label == "hyp/seed1", "train settings are shared by a whole study"
     lines: list[str] = []
     progress = StudyProgress(jobs, lines.append)
-    progress.handle(("epoch", jobs[0].label, 0, 2, 2, 1))
+    progress.handle(("epoch", jobs[0].label, 0, 1, 2, 1))
     progress.job_done(jobs[0].label, "trained")
     progress.job_done(jobs[1].label, "already trained (cached)", trained=False)
     assert progress.status_line().startswith("[2/3 runs done"), progress.status_line()
@@ -50,3 +50,21 @@ def test_while_runs_train_the_training_eta_alone_covers_the_evaluations() -> Non
         progress.handle(("epoch", j.label, 1, 2, 2, 4))
     progress.job_done(jobs[1].label, "trained", online_seconds=50.0)
     assert progress.eta().endswith("closed loop ~40s (1 to evaluate)"), progress.eta()
+
+
+def test_a_resumed_run_counts_only_the_epochs_left_and_a_failed_one_is_not_done() -> None:
+    """A rerun after an interruption: the epochs trained before it are neither work left nor work measured."""
+    jobs = [_job("none", 0), _job("joint", 0), _job("hyp", 0)]
+    progress = StudyProgress(jobs, [].append)
+    full = sum(j.units() for j in jobs)
+    epochs = jobs[0].epochs_per_scene or 0
+    # none resumes in stage 2 (its first epoch here is the last one); joint resumes 1 epoch into stage 2
+    progress.handle(("epoch", jobs[0].label, 1, epochs, epochs, 1))
+    progress.handle(("epoch", jobs[1].label, 1, 2, epochs, 2))
+    behind = jobs[0].units_before(1, epochs - 1) + jobs[1].units_before(1, 1)
+    assert behind == (epochs + epochs - 1) + (epochs + 2)  # joint's stage 2 trains on both scenes
+    assert progress.total_units == full - behind
+    progress.job_done(jobs[0].label, "trained")
+    assert progress.done_units[jobs[0].label] == jobs[0].units() - jobs[0].units_before(1, epochs - 1)
+    progress.job_done(jobs[2].label, "FAILED: its process was killed by SIGKILL", trained=False, failed=True)
+    assert progress.status_line().startswith(f"[1/{len(jobs)} runs done, 1 failed"), progress.status_line()
