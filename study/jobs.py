@@ -1,7 +1,7 @@
-"""One study job, run in its own process: train a method (or find it trained), then evaluate it online.
+"""One study job, run on a worker process: train a method (or find it trained), then evaluate it online.
 
-Each job is a spawned process with one torch thread: on a 2-core laptop two
-single-threaded trainings beat one two-threaded one. A job sends event
+Workers are spawned processes (:func:`study.runner.slot_loop`) running one job at a time with one torch
+thread: on a 2-core laptop two single-threaded trainings beat one two-threaded one. A job sends event
 tuples through a queue so the parent can show progress, and ends with a
 ``("result", label, JobOutcome)`` or ``("error", label, message)`` event; its
 stdout and stderr (warnings, the traceback of a failure, a crash's fault
@@ -110,7 +110,7 @@ def run_job(job: TrainJob, args: SessionArgs, queue: Any) -> JobOutcome:
     return JobOutcome(job, prepared.run_dir.path, trained, train_s, time.perf_counter() - t1)
 
 
-def _die_with_parent() -> None:
+def die_with_parent() -> None:
     """Have the kernel end this process when the study's process dies (Linux; elsewhere a no-op).
 
     Why: a parent killed with SIGKILL (or an out-of-memory kill) runs no cleanup, and an orphaned job would go
@@ -127,13 +127,13 @@ def _die_with_parent() -> None:
 
 
 def job_process(job: TrainJob, args: SessionArgs, queue: Any, log: str, parent: int) -> None:
-    """A job process's entry point: run ``job`` with its output in ``log``; the last event says how it ended."""
+    """Run one job on a worker process: ``job`` with its output in ``log``; the last event says how it ended."""
     import faulthandler
     import signal
     import sys
     import traceback
 
-    _die_with_parent()
+    die_with_parent()
     if os.getppid() != parent:  # the parent died before the line above took effect
         return
     # A terminal's Ctrl-C reaches every process of the group: the parent stops the jobs itself, so a job that

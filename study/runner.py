@@ -1,4 +1,4 @@
-"""Run a :class:`study.plan.StudyPlan`: simulate, extract, train every job in its own process, evaluate, report.
+"""Run a :class:`study.plan.StudyPlan`: simulate, extract, train the jobs on worker processes, evaluate, report.
 
 Every step is cached: recordings that are up to date are kept, extraction
 reuses its store entries, a complete training run is read back (a partial
@@ -25,7 +25,7 @@ from typing import Any
 
 from pipeline.errors import ConfigError, HyperdcmError
 from study.frontend import Echo, StudyFrontend, StudySession
-from study.jobs import JobOutcome, SessionArgs, job_process
+from study.jobs import JobOutcome, SessionArgs, die_with_parent, job_process
 from study.plan import StudyPlan, TrainJob
 from study.progress import ONLINE_CACHED_S, StudyProgress
 
@@ -69,9 +69,18 @@ def extract(session: StudySession, frontend: StudyFrontend) -> float:
 
 
 @dataclass
+class _Slot:
+    """One worker process, reused job after job (torch's import is paid once per slot, not per job)."""
+
+    process: Any  # multiprocessing.process.BaseProcess
+    inbox: Any  # multiprocessing.Queue of (TrainJob, log path), None to stop
+    job: _Running | None = None
+
+
+@dataclass
 class _Running:
     job: TrainJob
-    process: Any  # multiprocessing.process.BaseProcess
+    slot: _Slot
     log: Path
     run_dir: str | None = None
     #: when the process was seen dead without a last event: its queued events may still be in the pipe
@@ -80,6 +89,16 @@ class _Running:
 
 #: how long after a job's process ended its last event may still arrive through the queue
 _LAST_EVENT_GRACE_S = 2.0
+
+
+def slot_loop(inbox: Any, target: Any, args: SessionArgs, queue: Any, parent: int) -> None:
+    """A worker process: run the jobs its inbox hands it, one after another, until it gets None."""
+    die_with_parent()
+    # a terminal's Ctrl-C reaches every process of the group; the parent stops the workers itself
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    while (item := inbox.get()) is not None:
+        job, log = item
+        target(job, args, queue, log, parent)
 
 
 def job_log(log_dir: Path, label: str) -> Path:
@@ -102,13 +121,15 @@ def _died(process: Any) -> str:
 def train_all(
     jobs: list[TrainJob], args: SessionArgs, workers: int, echo: Echo, log_dir: Path = Path("study-logs"), target: Any = None
 ) -> tuple[list[JobOutcome], dict[str, str]]:
-    """Run the jobs, at most ``workers`` at a time, each in its own spawned process; returns outcomes and failures.
+    """Run the jobs on at most ``workers`` spawned worker processes; returns outcomes and failures.
 
-    A process per job, not a pool: a pool that loses one worker (an out-of-memory kill) fails every job it
-    holds, and its shutdown waits for running jobs, so Ctrl-C would wait for them to finish. Here a dead
-    process fails its own job only, with its exit status and log (``log_dir``), and an interrupt stops every
-    job at once (their checkpoints are written atomically, so a rerun resumes them). ``target``: the job
-    processes' entry point (default :func:`study.jobs.job_process`; tests pass a stand-in).
+    Not a ``ProcessPoolExecutor``: a pool that loses one worker (an out-of-memory kill) fails every job it
+    holds, and its shutdown waits for running jobs, so Ctrl-C would wait for them to finish. Here each worker
+    (:func:`slot_loop`) takes one job at a time from its own inbox; a worker that dies fails its current job
+    only, with its exit status and log (``log_dir``), and a new worker takes its place. An interrupt stops
+    every worker at once (checkpoints are written atomically, so a rerun resumes). A worker runs job after
+    job, so torch's import (seconds) is paid once per worker, not per job. ``target``: what a worker runs
+    for one job (default :func:`study.jobs.job_process`; tests pass a stand-in).
     """
     target = target or job_process
     if workers < 1:
@@ -118,9 +139,22 @@ def train_all(
     queue = ctx.Queue()
     log_dir.mkdir(parents=True, exist_ok=True)
     waiting = list(jobs)
+    slots: list[_Slot] = []
     running: dict[str, _Running] = {}
     outcomes: list[JobOutcome] = []
     failed: dict[str, str] = {}
+
+    def idle_slot() -> _Slot | None:
+        for slot in slots:
+            if slot.job is None and slot.process.is_alive():
+                return slot
+        if len(slots) < workers:
+            inbox = ctx.Queue()
+            proc = ctx.Process(target=slot_loop, args=(inbox, target, args, queue, os.getpid()), name=f"study worker {len(slots)}")
+            proc.start()
+            slots.append(_Slot(proc, inbox))
+            return slots[-1]
+        return None
 
     def fail(r: _Running, why: str) -> None:
         where = f"; run {r.run_dir}" if r.run_dir else ""
@@ -129,17 +163,16 @@ def train_all(
 
     def finish(label: str) -> _Running:
         r = running.pop(label)
-        r.process.join(timeout=30)
+        r.slot.job = None
         return r
 
     try:
         while waiting or running:
-            while waiting and len(running) < workers:
+            while waiting and (slot := idle_slot()) is not None:
                 job = waiting.pop(0)
                 log = job_log(log_dir, job.label)
-                proc = ctx.Process(target=target, args=(job, args, queue, str(log), os.getpid()), name=f"study {job.label}")
-                proc.start()
-                running[job.label] = _Running(job, proc, log)
+                slot.job = running[job.label] = _Running(job, slot, log)
+                slot.inbox.put((job, str(log)))
             try:
                 event = queue.get(timeout=0.5)
             except Empty:
@@ -165,23 +198,31 @@ def train_all(
                         echo(f"{label}: waiting for another process that trains {event[2]} (another study on this store?)")
                     progress.handle(event)
             now = time.monotonic()
-            for label, r in list(running.items()):
-                if r.process.is_alive():
+            for slot in list(slots):
+                if slot.process.is_alive():
                     continue
-                if r.dead_since is None:
+                r = slot.job
+                if r is None:  # died between jobs: a new slot takes its place when one is needed
+                    slots.remove(slot)
+                elif r.dead_since is None:
                     r.dead_since = now
                 elif now - r.dead_since > _LAST_EVENT_GRACE_S:
-                    fail(finish(label), _died(r.process))
+                    fail(finish(r.job.label), _died(slot.process))
+                    slots.remove(slot)
             progress.tick()
+        for slot in slots:
+            slot.inbox.put(None)
+        for slot in slots:
+            slot.process.join(timeout=30)
     except BaseException:
-        _stop(running.values())
+        _stop(slots)
         raise
     return outcomes, failed
 
 
-def _stop(running: Any) -> None:
-    """End the jobs still running (SIGTERM, then SIGKILL for one that does not stop)."""
-    procs = [r.process for r in running]
+def _stop(slots: list[_Slot]) -> None:
+    """End the worker processes and the jobs they run (SIGTERM, then SIGKILL for one that does not stop)."""
+    procs = [slot.process for slot in slots]
     for p in procs:
         if p.is_alive():
             p.terminate()

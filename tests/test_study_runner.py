@@ -139,3 +139,15 @@ def test_an_interrupt_stops_every_running_job_at_once(tmp_path: Path) -> None:
     assert time.monotonic() - t0 < 60, "the interrupt waited for the jobs"
     pids = [int(job_log(tmp_path, j.label).read_text().split()[1]) for j in jobs]
     assert not any(pid_alive(p) for p in pids), "a job process outlived the interrupted study"
+
+
+def test_workers_run_job_after_job_and_a_dead_one_is_replaced(tmp_path: Path) -> None:
+    """torch's import is paid per worker, not per job: 2 workers run all jobs; a killed worker's place is taken."""
+    jobs = _jobs(("ok",), seeds=4) + _jobs(("die",)) + _jobs(("ok",), seeds=6)[4:]
+    outcomes, failed = train_all(jobs, _args(tmp_path), 2, lambda line: None, log_dir=tmp_path, target=stub_job)
+    assert sorted(o.job.label for o in outcomes) == sorted(j.label for j in jobs if j.method == "ok")
+    assert list(failed) == ["die/seed0"] and "killed by SIGKILL" in failed["die/seed0"]
+    pids = {j.label: int(job_log(tmp_path, j.label).read_text().split()[1]) for j in jobs}
+    dead = pids["die/seed0"]
+    assert len(set(pids.values())) <= 3, "a process per job: each paid the imports again"
+    assert not pid_alive(dead)
