@@ -40,10 +40,8 @@ def train(
     quiet: Annotated[bool, typer.Option("--quiet", "-q", help="Only the final table.")] = False,
 ) -> None:
     """Train a policy scene after scene with a continual-learning METHOD; rerun the same command to resume."""
-    import torch
-
     from training import distributed
-    from training.launch import plan_run, prepare, split_overrides
+    from training.launch import plan_run, split_overrides
     from training.results import ResultsTable, format_summary
 
     env = distributed.torchrun_env()
@@ -69,20 +67,42 @@ def train(
     results = ResultsTable(plan.run_dir.results_parquet, plan.run_dir.results_json)
     if len(results.stages_done()) == len(plan.spec.scenes):
         typer.echo(f"run {plan.spec.run_id} is complete; results in {plan.run_dir.path}")
-    elif n > 1:  # spawn the ranks here; this process only checks, names the run and reports
-        backend = "nccl" if torch.device(device).type == "cuda" else "gloo"
-        typer.echo(f"run {plan.spec.run_id} in {plan.run_dir.path} ({n} processes, {backend})")
-        distributed.launch(train_rank, n, request, device)
-        results = ResultsTable(plan.run_dir.results_parquet, plan.run_dir.results_json)
     else:
-        torch.set_num_threads(max(1, threads))
-        log = (lambda s: None) if quiet else (lambda s: typer.echo(s))
-        prepared = prepare(runner, method, scenes, preset, epochs_per_scene, seed, train_over, device=device, log=log, plan=plan)
-        typer.echo(f"run {prepared.spec.run_id} in {prepared.run_dir.path}")
-        _run_tracked(prepared, runner, request.log_to)
-        results = prepared.trainer.results
+        results = _train_locked(plan, runner, request, n)
     typer.echo(format_summary(results.rows))
     typer.echo(f"results: {plan.run_dir.results_parquet}")
+
+
+def _train_locked(plan: Any, runner: Any, request: TrainRequest, n: int) -> Any:
+    """Train (``n`` ranks) holding the run's training lock; returns the results table."""
+    import torch
+
+    from training import distributed
+    from training.launch import prepare
+    from training.results import ResultsTable
+
+    lock = plan.run_dir.training_lock(runner.store.lock_mode)
+    if lock.held_by_other():
+        typer.echo(
+            f"run {plan.spec.run_id}: another process is training it (a study, or another `train`); waiting for it",
+            err=True,
+        )
+    device, threads, log_to = request.device, request.threads, request.log_to
+    with lock:
+        if n > 1:  # spawn the ranks here; this process only checks, names the run and reports
+            backend = "nccl" if torch.device(device).type == "cuda" else "gloo"
+            typer.echo(f"run {plan.spec.run_id} in {plan.run_dir.path} ({n} processes, {backend})")
+            distributed.launch(train_rank, n, request, device)
+            return ResultsTable(plan.run_dir.results_parquet, plan.run_dir.results_json)
+        torch.set_num_threads(max(1, threads))
+        log = (lambda s: None) if request.quiet else (lambda s: typer.echo(s))
+        prepared = prepare(
+            runner, request.method, list(request.scenes) if request.scenes else None, request.preset,
+            request.epochs_per_scene, request.seed, request.train_overrides, device=device, log=log, plan=plan,
+        )  # fmt: skip
+        typer.echo(f"run {prepared.spec.run_id} in {prepared.run_dir.path}")
+        _run_tracked(prepared, runner, log_to)
+        return prepared.trainer.results
 
 
 @dataclass(frozen=True)

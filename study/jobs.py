@@ -12,7 +12,6 @@ waits, then finds the run complete.
 
 from __future__ import annotations
 
-import math
 import os
 import time
 from dataclasses import dataclass, replace
@@ -46,10 +45,6 @@ def _session(args: SessionArgs) -> StudySession:
     return args.make_session(config_path=args.config_path, artifacts=args.artifacts, overrides=list(args.overrides))
 
 
-#: the lock file a job holds in its run directory while it trains and evaluates
-RUN_LOCK = ".study.lock"
-
-
 def _runner_and_overrides(job: TrainJob, args: SessionArgs) -> tuple[Any, dict[str, dict[str, Any]]]:
     from training.launch import split_overrides
 
@@ -74,7 +69,6 @@ def run_job(job: TrainJob, args: SessionArgs, queue: Any) -> JobOutcome:
     """Train ``job`` to completion (resuming a partial run), then its online evaluation."""
     import torch
 
-    from pipeline.locks import make_lock
     from training.launch import plan_run, prepare
 
     torch.set_num_threads(1)
@@ -84,10 +78,9 @@ def run_job(job: TrainJob, args: SessionArgs, queue: Any) -> JobOutcome:
 
     runner, train_over = _runner_and_overrides(job, args)
     plan = plan_run(runner, job.method, list(job.scenes), job.preset, job.epochs_per_scene, job.seed, train_over)
-    # Without the lock a second study on this store (or a rerun while an orphaned job still runs) would train
-    # the same run twice at once, each resuming from the other's checkpoints. The trainer's state is read
-    # inside the lock, so a job that waited finds the run as the other left it (usually complete).
-    lock = make_lock(runner.store.lock_mode, plan.run_dir.path / RUN_LOCK, timeout_s=math.inf)
+    # a second study on this store, a `train` of the same run, or an orphaned job would otherwise train it at
+    # once; the trainer's state is read inside the lock
+    lock = plan.run_dir.training_lock(runner.store.lock_mode)
     if lock.held_by_other():
         queue.put(("waiting", job.label, str(plan.run_dir.path)))
     with lock:

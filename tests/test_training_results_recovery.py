@@ -108,3 +108,30 @@ def test_a_waypoint_spacing_for_an_undeclared_scene_is_refused(trained: tuple[Pa
     proc = run_cli(train_args("--set", "train.waypoint_spacing={a=0.1}"), trained[0])
     assert proc.returncode == 2 and "Traceback" not in proc.stderr, proc.stderr
     assert "train.waypoint_spacing names scene(s) a" in proc.stderr and "declared: A, B" in proc.stderr
+
+
+def test_train_waits_while_another_process_trains_the_run(trained: tuple[Path, Path, Path], run: Path) -> None:
+    """A study's job or another `train` holds the run's training lock: a second `train` waits, says so, then goes on."""
+    import subprocess
+    import time
+
+    from tests.conftest import CLI, cli_env
+    from training.run_dir import RunDir
+
+    project = trained[0]
+    (run / "results.parquet").unlink()  # not complete: this train must take the lock (stage rows to evaluate again)
+    lock = RunDir(run).training_lock("flock")
+    with lock:
+        proc = subprocess.Popen([*CLI, *train_args()], cwd=project, env=cli_env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        assert proc.stderr is not None
+        said = ""
+        while "waiting for it" not in said:  # until train reaches the lock (its imports take seconds)
+            line = proc.stderr.readline()
+            assert line, f"train ended without waiting: {said}"
+            said += line
+        assert "another process is training it" in said
+        time.sleep(1)
+        assert proc.poll() is None and not (run / "results.parquet").exists(), "train went on while the lock was held"
+    out, err = proc.communicate(timeout=300)
+    assert proc.returncode == 0, said + err
+    assert rows_without_times(run / "results.parquet") == rows_without_times(trained[2] / "results.parquet")

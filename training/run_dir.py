@@ -31,6 +31,7 @@ from typing import Any
 
 from pipeline.errors import HyperdcmError
 from pipeline.keys import content_key
+from pipeline.locks import KeyLock, LockMode
 from pipeline.plain import plain
 from pipeline.store import ArtifactStore
 from training.temporaries import remove_dead_writers_temporaries
@@ -123,6 +124,20 @@ class RunDir:
     @property
     def run_id(self) -> str:
         return self.path.name
+
+    @property
+    def training_lock_path(self) -> Path:
+        return self.path / ".training.lock"
+
+    def training_lock(self, mode: LockMode) -> KeyLock:
+        """The lock whoever trains this run holds (`train`, a study's job): without it two processes would
+        train the run at once, each resuming from the other's checkpoints. It waits as long as the other
+        trains; whoever waited then finds the run as the other left it (usually complete)."""
+        import math
+
+        from pipeline.locks import make_lock
+
+        return make_lock(mode, self.training_lock_path, timeout_s=math.inf)
 
     def spec(self) -> RunSpec:
         try:
