@@ -25,6 +25,7 @@ LONGEST_FILES = (
     "test_store_s3.py",
     "test_online_learned.py",
     "test_experiment_logging.py",
+    "test_training_results_recovery.py",
 )
 
 

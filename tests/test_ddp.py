@@ -47,6 +47,7 @@ import pytest
 import torch
 
 from tests.conftest import TINY_POLICY, cli_env, kill_cli_when
+from training.run_dir import RunDir
 
 SCENES = ["A", "B"]
 LR = 1e-4
@@ -186,7 +187,9 @@ def assert_weights_match(got: Path, ref: Path, steps: int) -> None:
 
 
 def run_files(run: Path) -> set[str]:
-    return {str(p.relative_to(run)) for p in run.rglob("*") if p.is_file()}
+    """The run's files, less the training lock (it stays, empty: removing a flock file on release races)."""
+    lock = RunDir(run).training_lock_path
+    return {str(p.relative_to(run)) for p in run.rglob("*") if p.is_file() and p != lock}
 
 
 def kill_during(args: list[str], cwd: Path, marker: str) -> str:
