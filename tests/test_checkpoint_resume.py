@@ -35,7 +35,7 @@ def test_an_error_loading_scenes_is_not_reported_as_a_damaged_checkpoint(tmp_pat
 
     monkeypatch.setattr(trainer, "_ensure_scenes", broken)
     with pytest.raises(ValueError, match="a bug in scene loading") as info:
-        trainer._resume()
+        trainer._resume(*trainer._resume_state())
     assert not isinstance(info.value, CheckpointError)
 
 
@@ -47,7 +47,7 @@ def test_bad_position_contents_are_a_damaged_checkpoint(tmp_path: Path, position
     trainer = _resumable(tmp_path, **position)
     latest = trainer.run_dir.checkpoints / "latest.pt"
     with pytest.raises(CheckpointError, match=rf"{latest}: not a checkpoint this version can use \(\w+Error: {why}\)"):
-        trainer._resume()
+        trainer._resume(*trainer._resume_state())
 
 
 def _memory_checkpoint(tmp_path: Path) -> tuple[dict[str, Any], Any, Path]:

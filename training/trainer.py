@@ -296,11 +296,10 @@ class SequentialTrainer:
             raise HyperdcmError(f"{path} belongs to run {state.get('run_id')}, not {self.spec.run_id}; move it away")
         return state
 
-    def _resume(self) -> tuple[Position, dict[str, Any] | None]:
-        path = resume_checkpoint(self.run_dir.checkpoints)
-        if path is None:
+    def _resume(self, path: Path | None, state: dict[str, Any] | None) -> tuple[Position, dict[str, Any] | None]:
+        """Restore the run from ``state``, the checkpoint at ``path`` (:meth:`_resume_state`); a fresh run without one."""
+        if path is None or state is None:
             return Position(), None
-        state = self._own_checkpoint(path)
         with reading_checkpoint(path):
             pos = Position.from_dict(state["position"])
             if not 0 <= pos.stage < len(self.scene_names):
@@ -322,7 +321,12 @@ class SequentialTrainer:
         return pos, state
 
     # ---- the loop -----------------------------------------------------------------------
-    def _evaluate_missing_stages(self) -> None:
+    def _resume_state(self) -> tuple[Path | None, dict[str, Any] | None]:
+        """The checkpoint a run resumes from and its state, read once (both steps of :meth:`run` use it)."""
+        path = resume_checkpoint(self.run_dir.checkpoints)
+        return (path, self._own_checkpoint(path)) if path is not None else (None, None)
+
+    def _evaluate_missing_stages(self, path: Path, state: dict[str, Any]) -> None:
         """Evaluate again, from their stage checkpoints, the finished stages whose rows results.parquet lacks.
 
         Why: the loop in :meth:`run` evaluates only from the stage it resumes at, so rows lost
@@ -330,11 +334,8 @@ class SequentialTrainer:
         run would report SR(1~X) and Drop without its first stages. The evaluation is seeded by
         (eval seed, run seed, stage, scene), so the rows come back as they were.
         """
-        path = resume_checkpoint(self.run_dir.checkpoints)
-        if path is None:
-            return
         with reading_checkpoint(path):
-            resume_stage = int(self._own_checkpoint(path)["position"]["stage"])
+            resume_stage = int(state["position"]["stage"])
         done = self.results.stages_done()
         missing = [s for s in range(min(resume_stage, len(self.scene_names))) if s + 1 not in done]
         if not missing:
@@ -362,9 +363,10 @@ class SequentialTrainer:
             self.log(self._stage_line(stage))
 
     def run(self) -> list[dict[str, Any]]:
-        if self.dist.is_main:
-            self._evaluate_missing_stages()
-        pos, state = self._resume()
+        path, saved = self._resume_state()
+        if self.dist.is_main and path is not None and saved is not None:
+            self._evaluate_missing_stages(path, saved)
+        pos, state = self._resume(path, saved)
         self.train_model = self.dist.wrap(self.model)
         n_stages = len(self.scene_names)
         stage = pos.stage

@@ -171,6 +171,21 @@ def manifest_problem(manifest: Any, stage: str, key: str) -> str | None:
     return None
 
 
+def check_store_marker(raw: bytes, marker: str, root: str, elsewhere: str, fresh: str) -> None:
+    """The layout ``STORE.json`` declares must be one this version reads: a newer version's store is never
+    read (its entries would be misjudged as damaged) nor cleaned by gc. ``elsewhere`` / ``fresh``: how the
+    backend's user points at another store ("point --artifacts at another directory", "a new prefix")."""
+    try:
+        layout = json.loads(raw).get("layout")
+    except (UnicodeDecodeError, ValueError, AttributeError):  # binary, not JSON, not an object
+        raise StoreError(f"{marker}: unreadable; restore it or {elsewhere}") from None
+    if layout not in READABLE_LAYOUTS:
+        raise StoreError(
+            f"{root}: store layout {layout}, this hyperdcm-pipe reads layouts "
+            f"{', '.join(map(str, READABLE_LAYOUTS))}; use {fresh} or a matching hyperdcm-pipe version"
+        )
+
+
 def read_pin(name: str, raw: bytes, where: str) -> list[str]:
     """The keys a pin file names (a JSON list of keys, as ``pin`` writes it, atomically).
 

@@ -53,11 +53,11 @@ from pipeline.storage.entry import (
     LAYOUT_VERSION,
     MANIFEST,
     PARTS_DIR,
-    READABLE_LAYOUTS,
     DamagedEntry,
     Entry,
     EntryWriter,
     _fsync_dir,
+    check_store_marker,
     complete_manifest,
     manifest_problem,
     new_staging_dir,
@@ -128,15 +128,12 @@ class LocalBackend:
         saw_file(marker)
         if not marker.exists():
             return
+        elsewhere = "point --artifacts at another directory"
         try:
-            layout = json.loads(marker.read_text()).get("layout")
-        except (IsADirectoryError, UnicodeDecodeError, ValueError, AttributeError):  # a folder, binary, not JSON, not an object
-            raise StoreError(f"{marker}: unreadable; restore it or point --artifacts at another directory") from None
-        if layout not in READABLE_LAYOUTS:
-            raise StoreError(
-                f"{self.root}: store layout {layout}, this hyperdcm-pipe reads layouts "
-                f"{', '.join(map(str, READABLE_LAYOUTS))}; use a new --artifacts directory or a matching hyperdcm-pipe version"
-            )
+            raw = marker.read_bytes()
+        except IsADirectoryError:
+            raise StoreError(f"{marker}: unreadable; restore it or {elsewhere}") from None
+        check_store_marker(raw, str(marker), str(self.root), elsewhere, "a new --artifacts directory")
 
     @property
     def location(self) -> str:

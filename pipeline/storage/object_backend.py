@@ -55,10 +55,10 @@ from pipeline.locks import holder_dead, node_id
 from pipeline.storage.entry import (
     LAYOUT_VERSION,
     MANIFEST,
-    READABLE_LAYOUTS,
     DamagedEntry,
     Entry,
     EntryWriter,
+    check_store_marker,
     complete_manifest,
     manifest_problem,
     new_staging_dir,
@@ -230,6 +230,7 @@ class ObjectBackend:
         got = self.client.get("STORE.json")
         if got is not None:
             self._check_marker(got[0])
+            self._ensured = True  # ensure() would only read and check it again
 
     @property
     def location(self) -> str:
@@ -280,15 +281,7 @@ class ObjectBackend:
         self._ensured = True
 
     def _check_marker(self, raw: bytes) -> None:
-        try:
-            layout = json.loads(raw).get("layout")
-        except (UnicodeDecodeError, ValueError, AttributeError):  # not JSON, or not an object
-            raise StoreError(f"{self.client.uri('STORE.json')}: unreadable; restore it or use another prefix") from None
-        if layout not in READABLE_LAYOUTS:
-            raise StoreError(
-                f"{self.root}: store layout {layout}, this hyperdcm-pipe reads layouts {', '.join(map(str, READABLE_LAYOUTS))}; "
-                "use a new prefix or a matching hyperdcm-pipe version"
-            )
+        check_store_marker(raw, self.client.uri("STORE.json"), str(self.root), "use another prefix", "a new prefix")
 
     def _probe_conditional_put(self) -> None:
         """Refuse a server that ignores If-None-Match: on it two writers could both publish."""
