@@ -275,6 +275,49 @@ def test_gc_on_s3_keeps_leased_entries_and_removes_orphans(toy_project: Path, s3
     assert "3 HIT, 0 MISS" in run_cli([*art, "run", "toy", "--scene", "A", "--dry-run"], toy_project, check=True).stdout
 
 
+def test_gc_on_s3_aborts_unfinished_multipart_uploads_of_writers_that_are_gone(toy_project: Path, s3) -> None:  # type: ignore[no-untyped-def]
+    art = ["--artifacts", s3.uri]
+    run_cli([*art, "run", "toy", "--scene", "A"], toy_project, check=True)
+
+    def begin(key: str) -> str:  # what upload_file leaves behind when its process is killed between parts
+        upload = s3.client.create_multipart_upload(Bucket=s3.bucket, Key=f"store/{key}")["UploadId"]
+        s3.client.upload_part(Bucket=s3.bucket, Key=f"store/{key}", UploadId=upload, PartNumber=1, Body=b"z" * 1024)
+        return str(upload)
+
+    def unfinished() -> set[str]:
+        return {u["Key"] for u in s3.client.list_multipart_uploads(Bucket=s3.bucket, Prefix="store/").get("Uploads", [])}
+
+    gone, busy = "ab" * 32, "cd" * 32
+    begin(f"numbers/ab/{gone}/data/part-00000.0123456789ab.parquet")
+    begin(f".partial/{gone}/shard-000001.parquet")
+    begin(f"numbers/cd/{busy}/data/part-00000.0123456789ab.parquet")
+    # outside the store's prefix: another tenant's upload in the same bucket is not ours to abort
+    s3.client.create_multipart_upload(Bucket=s3.bucket, Key="elsewhere/big.bin")
+    assert len(unfinished()) == 3
+
+    store = s3.store()
+    with store.lock(busy):  # a live writer of that key, still uploading
+        dry = run_cli([*art, "cache", "gc", "--grace", "0", "--dry-run"], toy_project, check=True).stdout
+        assert dry.count("would remove staging leftover") == 2, dry
+        assert len(unfinished()) == 3, "a dry run aborted an upload"
+        run_cli([*art, "cache", "gc", "--grace", "0", "--yes"], toy_project, check=True)
+        assert unfinished() == {f"store/numbers/cd/{busy}/data/part-00000.0123456789ab.parquet"}
+    # moto reports every upload as begun in 2010, so --grace is checked against a start of now
+    from pipeline.storage.objects import UploadInfo
+
+    client = store.backend.client
+    listed = list(client.list_uploads(""))
+    young = [UploadInfo(u.key, u.upload_id, time.time()) for u in listed]
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(client, "list_uploads", lambda prefix: iter(young))
+        assert store.stale_staging(3600) == [] and len(store.stale_staging(0)) == 1
+    run_cli([*art, "cache", "gc", "--grace", "0", "--yes"], toy_project, check=True)
+    assert unfinished() == set()
+    others = s3.client.list_multipart_uploads(Bucket=s3.bucket, Prefix="elsewhere/").get("Uploads", [])
+    assert len(others) == 1
+    assert " 0 MISS" in run_cli([*art, "run", "toy", "--scene", "A", "--dry-run"], toy_project, check=True).stdout
+
+
 def test_an_interrupted_sharded_stage_resumes_from_its_journal_on_s3(toy_project: Path, s3, tmp_path: Path) -> None:  # type: ignore[no-untyped-def]
     log = tmp_path / "calls.log"
     art = ["--artifacts", s3.uri]

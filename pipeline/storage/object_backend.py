@@ -20,7 +20,9 @@ put succeeds; the other deletes its parts and returns the winner's entry. A
 reader only trusts a manifest, and a manifest only names parts that were
 uploaded before it, so a reader sees a whole entry or none. Parts nobody's
 manifest names (a writer killed between upload and publish) are removed by
-``cache gc`` once older than ``--grace`` and not locked or leased.
+``cache gc`` once older than ``--grace`` and not locked or leased, and so are
+multipart uploads it began and never finished (parts the server keeps, and
+bills, without any object to show them).
 
 The per-key lock is a lock *object* (``.locks/<key>.json``) created with the
 same create-only put and renewed with ``If-Match`` puts; one whose heartbeat
@@ -68,6 +70,8 @@ from pipeline.storage.objects import ObjectClient, ObjInfo, PreconditionFailed
 from schemas.table import TableSchema
 
 _PARALLEL = 16
+# how stale_staging names an unfinished multipart upload; no object key starts with it
+_UPLOADS = ".uploads"
 
 
 def _parse_manifest(raw: bytes, stage: str, key: str) -> dict[str, Any]:
@@ -507,7 +511,8 @@ class ObjectBackend:
         return len(dirs)
 
     def stale_staging(self, grace_s: float, leased: set[str] | None = None) -> list[Path | PurePosixPath]:
-        """Leftovers of writers that are gone: local staging dirs, remote partial journals, unreferenced parts.
+        """Leftovers of writers that are gone: local staging dirs, remote partial journals, unreferenced parts,
+        unfinished multipart uploads (as ``.uploads/<upload id>/<object key>``).
 
         Each is older than ``grace_s``, its key is neither locked nor leased.
         Remote ones come back as paths relative to the store's root.
@@ -555,11 +560,19 @@ class ObjectBackend:
             for name, o in sorted(names.items()):
                 if name not in referenced and now - o.mtime >= grace_s and not busy(key):
                     out.append(PurePosixPath(o.key))
+        for u in self.client.list_uploads(""):
+            parts = u.key.split("/")
+            # an entry's part (<stage>/<fan>/<key>/[data/]<name>) or a journal's shard (.partial/<key>/<name>)
+            key = parts[1] if parts[0] == ".partial" else parts[2] if len(parts) >= 4 and not parts[0].startswith(".") else ""
+            if key and now - u.initiated >= grace_s and not busy(key):
+                out.append(PurePosixPath(_UPLOADS, u.upload_id, u.key))
         return out
 
     def remove_leftover(self, path: Path | PurePosixPath) -> None:
         if isinstance(path, Path):
             shutil.rmtree(path, ignore_errors=True)
+        elif path.parts[0] == _UPLOADS:
+            self.client.abort_upload("/".join(path.parts[2:]), path.parts[1])
         elif path.parts[0] == ".partial":
             self.client.delete([o.key for o in self.client.list(f"{path.as_posix()}/")])
         else:

@@ -37,6 +37,15 @@ class ObjInfo:
     etag: str | None = None
 
 
+@dataclass(frozen=True)
+class UploadInfo:
+    """A multipart upload begun and neither completed nor aborted: its parts are stored and billed, but no object shows them."""
+
+    key: str  # relative to the store root
+    upload_id: str
+    initiated: float  # epoch seconds
+
+
 class ObjectClient(Protocol):
     #: the pyarrow filesystem entries' parts are read through, and how the root is spelled on it
     fs: pafs.FileSystem
@@ -65,6 +74,12 @@ class ObjectClient(Protocol):
         ...
 
     def delete(self, keys: list[str]) -> None: ...
+
+    def list_uploads(self, prefix: str) -> Iterator[UploadInfo]:
+        """Unfinished multipart uploads under ``prefix`` (none where the filesystem has no multipart uploads)."""
+        ...
+
+    def abort_upload(self, key: str, upload_id: str) -> None: ...
 
     def read_chunks(self, key: str) -> Iterator[bytes]: ...
 
@@ -161,6 +176,12 @@ class FsObjectClient:
                 self.fs.delete_file(self.fs_path(k))
             except FileNotFoundError:
                 pass
+
+    def list_uploads(self, prefix: str) -> Iterator[UploadInfo]:
+        return iter(())  # a pyarrow filesystem writes a file whole or not at all, as far as listing shows
+
+    def abort_upload(self, key: str, upload_id: str) -> None:
+        pass
 
     def read_chunks(self, key: str) -> Iterator[bytes]:
         with self.fs.open_input_stream(self.fs_path(key)) as f:

@@ -32,7 +32,7 @@ from typing import Any
 from urllib.parse import urlparse
 
 from pipeline.errors import StoreError
-from pipeline.storage.objects import ObjInfo, PreconditionFailed
+from pipeline.storage.objects import ObjInfo, PreconditionFailed, UploadInfo
 
 
 @dataclass(frozen=True)
@@ -210,6 +210,26 @@ class S3ObjectClient:
                 )
             except self._ClientError as exc:
                 raise self._wrap(exc, "deleting") from None
+
+    def list_uploads(self, prefix: str) -> Iterator[UploadInfo]:
+        # a writer killed in the middle of upload_file's multipart upload leaves its parts on the
+        # server, stored and billed, reachable only through this listing
+        cut = len(self.prefix) + 1 if self.prefix else 0
+        kw: dict[str, Any] = {"Bucket": self.bucket, "Prefix": self._k(prefix) if prefix else (f"{self.prefix}/" if self.prefix else "")}
+        try:
+            for page in self.s3.get_paginator("list_multipart_uploads").paginate(**kw):
+                for u in page.get("Uploads", []):
+                    started: datetime = u["Initiated"]
+                    yield UploadInfo(u["Key"][cut:], u["UploadId"], started.timestamp())
+        except self._ClientError as exc:
+            raise self._wrap(exc, "listing unfinished uploads") from None
+
+    def abort_upload(self, key: str, upload_id: str) -> None:
+        try:
+            self.s3.abort_multipart_upload(Bucket=self.bucket, Key=self._k(key), UploadId=upload_id)
+        except self._ClientError as exc:
+            if self._code(exc) != "NoSuchUpload":  # finished or aborted since the listing
+                raise self._wrap(exc, f"aborting the upload of {key}") from None
 
     def read_chunks(self, key: str) -> Iterator[bytes]:
         try:
