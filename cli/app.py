@@ -67,13 +67,13 @@ _mount_subcommands()
 SceneOpt = Annotated[Optional[list[str]], typer.Option("--scene", "-s", help="Scene id(s), repeat or comma-separate; default all.")]
 SetOpt = Annotated[Optional[list[str]], typer.Option("--set", help="Override a config value: stages.decode.rate_hz=2 (or decode.rate_hz=2).")]
 FORMATS = ("table", "json")
-FormatOpt = Annotated[str, typer.Option("--format", help="table (for people) or json (for scripts: stable keys, nothing else on stdout; see the README).")]
+FormatOpt = Annotated[str, typer.Option("--format", help="table (for people) or json (for scripts: one document with stable keys, nothing else on stdout; on an error stdout stays empty and the exit code is not 0; see the README).")]
 
 
 def _check_format(fmt: str) -> str:
-    if fmt not in FORMATS:
-        raise typer.BadParameter(f"'{fmt}' is not one of {', '.join(FORMATS)}", param_hint="--format")
-    return fmt
+    from cli.choices import one_of
+
+    return one_of(fmt, FORMATS)
 
 
 class Shell(str, Enum):
@@ -231,9 +231,18 @@ def init(
 
     s = ctx.obj
     path = s.config_path or Path("hyperdcm.toml")
+    named = f"--config {path}" if s.config_path else str(path)
+    if path.is_dir():  # --force would not help: it replaces a file, never a folder
+        raise ConfigError(f"{named}: is a directory; name the config file to write, e.g. {path / 'hyperdcm.toml'}")
     if path.exists() and not force:
         raise ConfigError(f"{path} exists; pass --force to overwrite it")
-    path.write_text(project_template(demo=demo, registry=s.registry))
+    if not path.parent.is_dir():
+        raise ConfigError(f"{named}: its folder {path.parent} does not exist; create it first, or name a config in an existing folder")
+    text = project_template(demo=demo, registry=s.registry)
+    try:
+        path.write_text(text, encoding="utf-8")
+    except OSError as exc:  # a read-only project folder, a full disk: the store's advice would not fit
+        raise ConfigError(f"{path}: cannot write the config ({exc.strerror or exc}); run init in a folder you can write to, or pass --config PATH") from None
     typer.echo(f"wrote {path}")
 
 
@@ -246,8 +255,9 @@ def config_show(
     """Print the resolved config: the file, overrides applied, every default filled in."""
     import tomli_w
 
-    if fmt not in ("toml", "json"):
-        raise typer.BadParameter(f"'{fmt}' is not one of toml, json", param_hint="--format")
+    from cli.choices import one_of
+
+    one_of(fmt, ("toml", "json"))
     runner = _session(ctx, set_).runner()
     cfg = runner.config.config.model_dump(mode="json", exclude={"stages"})
     cfg["store"]["path"] = runner.store.location

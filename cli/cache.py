@@ -16,25 +16,27 @@ cache_app = typer.Typer(help="Inspect, verify and clean the artifact store.", no
 def ls(
     ctx: typer.Context,
     stage: Annotated[Optional[str], typer.Option("--stage", help="Only this stage.")] = None,
-    fmt: Annotated[str, typer.Option("--format", help="table or json")] = "table",
+    fmt: Annotated[str, typer.Option("--format", help="table, or json (one document; on an error stdout stays empty; see the README).")] = "table",
     current: Annotated[bool, typer.Option("--current", help="Only the entries the current config reaches (what `export` reads); others may be superseded.")] = False,
     paths: Annotated[bool, typer.Option("--paths", help="Print each entry's data folder, one per line (a dataset for pandas, polars, duckdb, HF datasets).")] = False,
     scene: Annotated[Optional[list[str]], typer.Option("--scene", "-s", help="With --current: only these scenes.")] = None,
     set_: Annotated[Optional[list[str]], typer.Option("--set", help="With --current: config overrides, as for run.")] = None,
 ) -> None:
     """Every committed entry with its size, rows and what it was built from."""
-    from rich.console import Console
+    from rich.markup import escape
     from rich.table import Table
 
     from cli.progress import human_bytes
+    from cli.render import stdout_console
     from pipeline.store import Entry
 
     if stage is not None and stage not in ctx.obj.registry.names:  # a typo, or a path such as ../..
         from pipeline.errors import UnknownStageError
 
         raise UnknownStageError(f"--stage {stage!r}: unknown stage; known: {', '.join(ctx.obj.registry.names)}")
-    if fmt not in ("table", "json"):  # else a typo would print the table to a script expecting JSON
-        raise typer.BadParameter(f"'{fmt}' is not one of table, json", param_hint="--format")
+    from cli.choices import one_of
+
+    one_of(fmt, ("table", "json"))
     if paths and fmt == "json":
         raise typer.BadParameter("--paths prints folders, --format json a document; give one of them", param_hint="--paths")
     if (scene or set_) and not current:
@@ -78,16 +80,18 @@ def ls(
         for r in rows:
             typer.echo(r["data"])
         return
-    table = Table(title=f"artifact store {store.location}" + (" (current config)" if current else ""))
+    # names and paths are the user's and printed as they are: "run[1].mcap" is no markup for rich to eat
+    table = Table(title=f"artifact store {escape(store.location)}" + (" (current config)" if current else ""))
     for col in ("stage", "key", "scene", "recording", "rows", "size", "created"):
-        table.add_column(col, justify="right" if col in ("rows", "size") else "left")
+        # on a narrow terminal a cell wraps or folds onto more lines, never cut to "…"
+        table.add_column(col, justify="right" if col in ("rows", "size") else "left", overflow="fold")
     for r in rows:
-        table.add_row(r["stage"], r["key"][:12], r["scene"], r["recording"], str(r["rows"]), human_bytes(r["bytes"]), r["created"][:19])
-    console = Console()
+        table.add_row(r["stage"], r["key"][:12], r["scene"], escape(r["recording"]), str(r["rows"]), human_bytes(r["bytes"]), escape(r["created"][:19]))
+    console = stdout_console()
     console.print(table)
     console.print(f"{len(rows)} entries, {human_bytes(sum(r['bytes'] for r in rows))}")
     for d in damaged:
-        console.print(f"[red]damaged[/] {d}")
+        console.print(f"[red]damaged[/] {escape(d)}")
 
 
 @cache_app.command("show")
@@ -106,30 +110,40 @@ def verify(
     """Re-hash every part file against its manifest. Damaged entries are taken out
     of the store (moved to .trash); entries built from them keep their sound bytes
     and are marked, so the next `run` rebuilds both."""
+    from pipeline.errors import CorruptEntryError
     from pipeline.store import Entry
 
     store = ctx.obj.store()
     if keys:
-        targets: list = [store.find(k) for k in keys]
+        targets: list = []
+        for k in keys:
+            try:
+                targets.append(store.find(k))
+            except CorruptEntryError:
+                # its manifest is unreadable: find's advice is to run verify, which is this command,
+                # so the damaged entry itself is the target (reported, moved out, traced like any other)
+                unreadable = [e for e in store.iter_entries() if not isinstance(e, Entry) and e.key.startswith(k)]
+                if len(unreadable) != 1:
+                    raise
+                targets.append(unreadable[0])
     else:
         targets = list(store.iter_entries())
     from rich.console import Console
     from rich.progress import track
 
     bad: list[str] = []
+    damaged: list[tuple[str, str]] = []  # (stage, key), moved out only once everything built from them is marked
     for e in track(targets, description="verifying", console=Console(stderr=True), transient=True):
         if not isinstance(e, Entry):  # manifest itself unreadable
             bad.append(e.key)
+            damaged.append((e.stage, e.key))
             typer.echo(f"DAMAGED {e}")
-            if not keep:
-                store.quarantine(e.stage, e.key)
             continue
         problems = store.verify(e)
         if problems:
             bad.append(e.key)
+            damaged.append((e.stage, e.key))
             typer.echo(f"DAMAGED {e.stage}/{e.key}: " + "; ".join(problems))
-            if not keep:
-                store.quarantine(e.stage, e.key)
         elif ctx.obj.verbosity >= 0:  # -q: damaged entries and the summary only
             typer.echo(f"ok      {e.stage}/{e.key[:12]} ({len(e.manifest['files'])} files)")
     # Entries built from a damaged one keep their own (sound) bytes: they are marked, not moved, and
@@ -138,7 +152,12 @@ def verify(
     for e, source in downstream:
         typer.echo(f"REBUILD {e.stage}/{e.key}: built from damaged {source[:12]}")
     if not keep:
+        # Marks first, moves second: a verify stopped in between (Ctrl-C, a crash) leaves the damaged
+        # entries in place for the next verify to find again. Moved out first, the next verify would
+        # find nothing to trace the marks from, and the entries built from the damage would stay hits.
         store.mark_for_rebuild(downstream)
+        for stage_name, key in damaged:
+            store.quarantine(stage_name, key)
     rebuild = {e.key for e, _ in downstream}
     target_keys = {e.key for e in targets}
     for mark in store.rebuild_marks().values():  # marked by an earlier verify, not rebuilt yet
@@ -162,7 +181,7 @@ def verify(
 def gc(
     ctx: typer.Context,
     dry_run: Annotated[bool, typer.Option("--dry-run", "-n", help="List what would be removed.")] = False,
-    keep_latest: Annotated[int, typer.Option("--keep-latest", help="Also keep the N newest entries of each stage and recording.")] = 0,
+    keep_latest: Annotated[int, typer.Option("--keep-latest", min=0, help="Also keep the N newest entries of each stage and recording.")] = 0,
     grace_s: Annotated[float, typer.Option("--grace", min=0.0, help="Never remove entries or staging dirs younger than this (seconds).")] = 3600.0,
     yes: Annotated[bool, typer.Option("--yes", "-y", help="Do not ask for confirmation.")] = False,
 ) -> None:
@@ -188,7 +207,16 @@ def gc(
             # which entries are live would be a guess, and a wrong guess deletes paid-for work
             raise
         except HyperdcmError as exc:
-            typer.echo(f"note: scene {scene} not planned ({exc}); its entries fall to --keep-latest/--grace", err=True)
+            # e.g. a recording missing because its disk is not mounted: the scene's entries would all
+            # look unreachable and be deleted, captions and embeddings included. Nothing is removed
+            # until every scene plans; a recording that is gone for good is dropped from the config.
+            refusal = HyperdcmError(
+                f"cache gc: scene {scene} cannot be planned ({exc}), so gc cannot tell which of its entries "
+                "the config still reaches and removes nothing; make its recordings readable, or remove them "
+                "(or the scene) from the project config if their entries should go, then rerun gc"
+            )
+            refusal.exit_code = exc.exit_code  # a missing recording still exits 3
+            raise refusal from None
     by_unit: dict[tuple, list[Entry]] = defaultdict(list)
     entries = [e for e in store.iter_entries() if isinstance(e, Entry)]
     for e in entries:
@@ -232,7 +260,7 @@ def gc(
         if not sys.stdin.isatty():
             typer.echo("error: refusing to delete without confirmation; pass --yes (or --dry-run to look)", err=True)
             sys.exit(2)
-        typer.confirm("remove them?", abort=True)
+        typer.confirm("remove them?", abort=True, err=True)  # the question on stderr: stdout may be piped to a log
     for e in doomed:
         if not store.remove_unless_leased(e.stage, e.key):
             typer.echo(f"kept {e.stage}/{e.key[:12]}: a lease on it appeared while gc ran")

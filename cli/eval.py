@@ -113,8 +113,9 @@ def online(
     from evaluation.episodes import EpisodeConfig
     from evaluation.online import OnlineConfig
 
-    if fmt not in ("table", "json"):
-        raise ConfigError(f"--format must be table or json, got {fmt!r}")
+    from cli.choices import one_of
+
+    one_of(fmt, ("table", "json"))
     names = _scripted_names(policy)
     run_args = list(runs or [])
     if not names and not run_args:

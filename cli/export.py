@@ -30,8 +30,9 @@ def export(
     from exporting.frame_table import FRAMES_STAGE, joinable_stages, require_frames
     from exporting.output import discard, prepare, publish, unwritable, write_receipt
 
-    if fmt not in FORMATS:
-        raise typer.BadParameter(f"'{fmt}' is not one of {', '.join(FORMATS)}", param_hint="--format")
+    from cli.choices import one_of
+
+    one_of(fmt, FORMATS)
     session = ctx.obj
     session.overrides = list(set_ or [])
     runner = session.runner()

@@ -5,6 +5,7 @@ from __future__ import annotations
 from types import TracebackType
 
 from rich.console import Console
+from rich.markup import escape
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, SpinnerColumn, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 
 from cli.verbosity import Verbosity
@@ -61,7 +62,7 @@ class RichEvents:
         self._progress.stop()
 
     def stage_started(self, node: PlanNode) -> _Task:
-        tid = self._progress.add_task(node.label, total=None)
+        tid = self._progress.add_task(escape(node.label), total=None)  # the description is markup too
         self._tasks[node.key] = tid
         return _Task(self._progress, tid)
 
@@ -73,14 +74,14 @@ class RichEvents:
             return
         how = "reused (built by another process)" if reused else f"built in {seconds:.1f}s"
         self._progress.console.print(
-            f"[green]✓[/] {node.label} {entry.num_rows} rows, {human_bytes(entry.size_bytes)}, {how}  [dim]{node.key[:12]}[/]"
+            f"[green]✓[/] {escape(node.label)} {entry.num_rows} rows, {human_bytes(entry.size_bytes)}, {how}  [dim]{node.key[:12]}[/]"
         )
 
     def warning(self, node: PlanNode, message: str) -> None:
         if self.quiet:
             self.hidden[node.key] = self.hidden.get(node.key, 0) + 1
             return
-        self._progress.console.print(f"[yellow]warning[/] {node.label}: {message}")
+        self._progress.console.print(f"[yellow]warning[/] {escape(node.label)}: {escape(message)}")  # text, not markup
 
     def hidden_warnings_note(self) -> str:
         """One line for the warnings -q kept off the terminal ('' when none): never silently dropped."""

@@ -8,16 +8,34 @@ are not renamed or removed.
 
 from __future__ import annotations
 
+import os
+import sys
 from dataclasses import dataclass, field
 from typing import Any
 
 from rich.console import Console
+from rich.markup import escape
 from rich.table import Table
 
 from pipeline.errors import HyperdcmError
 from pipeline.runner import Plan, Runner
 
-console = Console()
+#: the width of a table written to a file or a pipe: wide enough that no cell is cut or wrapped
+_UNBOUNDED = 100_000
+
+
+def stdout_console() -> Console:
+    """A console for tables on stdout: the terminal's width on a terminal; into a pipe or a file, as wide as the rows.
+
+    rich draws for 80 columns when stdout is no terminal, and a table that does
+    not fit cuts its cells ("data/sim/B/rec_…", "2026-12-24…"): `cache ls > file`
+    or `| grep` would lose what the table is for. ``COLUMNS`` still sets a width.
+    """
+    wide = not sys.stdout.isatty() and not os.environ.get("COLUMNS")
+    return Console(width=_UNBOUNDED if wide else None)
+
+
+console = stdout_console()
 
 
 def plan_json(plan: Plan, store_location: str) -> dict[str, Any]:
@@ -43,7 +61,8 @@ def print_plan(plan: Plan) -> None:
         table.add_column(col, overflow="fold")
     for n in plan.nodes:
         status = "[green]HIT[/]" if n.status == "HIT" else "[yellow]MISS[/]"
-        table.add_row(n.stage, n.unit.scene, n.unit.recording, n.key[:12], status, n.reason)
+        # recording names and reasons (config diffs such as "[8, 16] -> [4]") are text, never rich markup
+        table.add_row(n.stage, n.unit.scene, escape(n.unit.recording), n.key[:12], status, escape(n.reason))
     console.print(table)
     misses = len(plan.misses())
     console.print(f"{len(plan.nodes) - misses} HIT, {misses} MISS")
@@ -53,9 +72,9 @@ def print_plan_lines(plan: Plan, out: Console) -> None:
     """``run -v``: one line per entry before building, cached or why it is built."""
     for n in plan.nodes:
         if n.status == "HIT":
-            out.print(f"[dim]cached[/] {n.label} [dim]{n.key[:12]}[/]")
+            out.print(f"[dim]cached[/] {escape(n.label)} [dim]{n.key[:12]}[/]")
         else:
-            out.print(f"[yellow]build[/]  {n.label} [dim]{n.key[:12]}[/]: {n.reason}")
+            out.print(f"[yellow]build[/]  {escape(n.label)} [dim]{n.key[:12]}[/]: {escape(n.reason)}")
 
 
 @dataclass
@@ -99,8 +118,8 @@ def status_json(grid: StatusGrid) -> dict[str, Any]:
 
 def print_status(grid: StatusGrid) -> None:
     for scene, error in grid.errors.items():
-        console.print(f"[red]scene {scene}[/]: {error}")
-    table = Table(title=f"built recordings per stage and scene  (store {grid.store})")
+        console.print(f"[red]scene {scene}[/]: {escape(error)}")
+    table = Table(title=f"built recordings per stage and scene  (store {escape(grid.store)})")
     table.add_column("stage")
     for scene in grid.scenes:
         table.add_column(scene, justify="center")

@@ -54,9 +54,14 @@ class Session:
     def artifacts_root(self, loaded: LoadedConfig | None) -> Path | str | None:
         """--artifacts / HYPERDCM_ARTIFACTS (a Path, or the URI string of an object store), else None."""
         given = self.artifacts if self.artifacts is not None else os.environ.get("HYPERDCM_ARTIFACTS") or None
+        # a relative directory is the working directory's, made absolute here so that every `store`,
+        # `path` and `data` a command prints (JSON included) names the same folder from anywhere,
+        # as the config's own [store] path (relative to the config file) always did
         if given is not None:
-            return given if isinstance(given, Path) or uri_scheme(given) else Path(given)
-        return None if loaded is not None else Path("artifacts")
+            if isinstance(given, str) and uri_scheme(given):
+                return given
+            return Path(given).absolute()
+        return None if loaded is not None else Path("artifacts").absolute()
 
     def load(self, required: bool = True) -> LoadedConfig:
         path = self.config_path or find_config()

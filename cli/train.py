@@ -5,7 +5,8 @@ Mounted by :mod:`cli.app`. Both read the global ``--config`` / ``--artifacts`` o
 imports (torch, diffusers) happen inside the command bodies.
 
 ``train --nproc N`` spawns N ranks (:func:`training.distributed.launch`), each
-running :func:`train_rank`; under torchrun the command itself is one rank.
+running :func:`train_rank`; under torchrun the command itself is one rank, and
+rank 0 takes the run's training lock that the launcher holds otherwise.
 """
 
 from __future__ import annotations
@@ -181,27 +182,64 @@ def train_rank(dist: Any, request: TrainRequest) -> None:
     import torch
 
     from cli.session import Session
-    from training.launch import prepare
+    from training.launch import plan_run, prepare
     from training.results import format_summary
 
     torch.set_num_threads(max(1, request.threads))
     session = Session(config_path=request.config_path, artifacts=request.artifacts, overrides=list(request.project_overrides))
     speak = dist.is_main and not request.launched  # under torchrun rank 0 reports what the launcher would
     log = (lambda s: typer.echo(s)) if dist.is_main and not request.quiet else (lambda s: None)
-    prepared = prepare(
-        session.runner(), request.method, list(request.scenes) if request.scenes else None, request.preset,
-        request.epochs_per_scene, request.seed, request.train_overrides, device=str(dist.device), log=log, dist=dist,
-        initialise=speak,
-    )
-    if speak:
-        typer.echo(f"run {prepared.spec.run_id} in {prepared.run_dir.path} (rank 0 of {dist.world})")
-    if dist.is_main:
-        _run_tracked(prepared, session.runner(), request.log_to)
-    else:
-        prepared.trainer.run()
+    runner = session.runner()
+    scenes = list(request.scenes) if request.scenes else None
+    plan = plan_run(runner, request.method, scenes, request.preset, request.epochs_per_scene, request.seed, request.train_overrides)
+    # before anything of the run directory is read, as `train --nproc` has it before spawning the ranks
+    lock = None if request.launched else _take_training_lock(plan, runner, dist)
+    try:
+        prepared = prepare(
+            runner, request.method, scenes, request.preset, request.epochs_per_scene, request.seed, request.train_overrides,
+            device=str(dist.device), log=log, dist=dist, initialise=speak, plan=plan,
+        )  # fmt: skip
+        if speak:
+            typer.echo(f"run {prepared.spec.run_id} in {prepared.run_dir.path} (rank 0 of {dist.world})")
+        if dist.is_main:
+            _run_tracked(prepared, runner, request.log_to)
+        else:
+            prepared.trainer.run()
+    finally:
+        if lock is not None:
+            lock.__exit__(None, None, None)
     if speak:
         typer.echo(format_summary(prepared.trainer.results.rows))
         typer.echo(f"results: {prepared.run_dir.results_parquet}")
+
+
+def _take_training_lock(plan: Any, runner: Any, dist: Any) -> Any:
+    """Under torchrun: rank 0 takes the run's training lock, without waiting; the held lock (rank 0) or None.
+
+    Why: `train --nproc` takes it in the launcher, but torchrun starts the ranks
+    itself, and without it a second job, a `train` or a study's job would train
+    the run at the same time, each resuming from the other's checkpoints.
+    Rank 0 does not wait for it (its peers would sit in a collective until
+    it times out), and every rank learns the outcome before it reads a
+    checkpoint, so either all of them train or all stop.
+    """
+    from pipeline.errors import HyperdcmError, LockTimeoutError
+    from pipeline.locks import make_lock
+
+    lock = None
+    busy = False
+    if dist.is_main:
+        lock = make_lock(runner.store.lock_mode, plan.run_dir.training_lock_path, timeout_s=0)
+        try:
+            lock.__enter__()
+        except LockTimeoutError:
+            lock, busy = None, True
+    if dist.broadcast_object(busy):
+        raise HyperdcmError(
+            f"run {plan.spec.run_id}: another process is training it (a study, a `train` or another torchrun job; "
+            f"lock {plan.run_dir.training_lock_path}); start this job again once it has finished"
+        )
+    return lock
 
 
 @memory_app.command("show")
@@ -212,11 +250,13 @@ def memory_show(
     fmt: Annotated[str, typer.Option("--format", help="text or json")] = "text",
 ) -> None:
     """Clusters, their sizes, the scenes each holds and the centre norms of a run's memory."""
+    from cli.choices import one_of
     from pipeline.errors import HyperdcmError
     from training.checkpoint import latest_checkpoint, load_checkpoint, stage_checkpoints
     from training.memory_view import memory_from_checkpoint, render_memory
     from training.run_dir import find_run
 
+    one_of(fmt, ("text", "json"))
     session = ctx.obj
     run_dir = find_run(session.store(), run)
     spec = run_dir.spec()

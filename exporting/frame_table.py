@@ -14,7 +14,7 @@ from collections.abc import Iterator
 import pyarrow as pa
 
 from pipeline.current import SceneEntries
-from pipeline.errors import StageError, StoreError
+from pipeline.errors import MissingArtifactsError, StageError
 from schemas.frame_ref import FRAME_REF_COLUMNS
 
 FRAMES_STAGE = "decode"
@@ -39,7 +39,7 @@ def joinable_stages(entries: SceneEntries) -> list[str]:
 def require_frames(entries: SceneEntries) -> list:  # type: ignore[type-arg]
     if not entries.complete(FRAMES_STAGE):
         missing = entries.missing.get(FRAMES_STAGE, [])
-        raise StoreError(
+        raise MissingArtifactsError(
             f"scene {entries.scene}: decode is not built for the current config"
             + (f" ({len(missing)} recording(s), e.g. {missing[0]})" if missing else "")
             + f"; run `hyperdcm-pipe run decode --scene {entries.scene}` (with the same --set overrides) first"

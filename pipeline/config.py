@@ -16,7 +16,7 @@ from collections.abc import Mapping, Sequence
 from pathlib import Path, PurePosixPath
 from typing import Any, Literal, Optional
 
-from pydantic import Field, ValidationError, field_validator
+from pydantic import BaseModel, Field, ValidationError, field_validator
 
 from pipeline.errors import ConfigError, UnknownSceneError
 from pipeline.plan_reads import saw_file, saw_glob
@@ -164,7 +164,9 @@ def read_toml(path: Path) -> dict[str, Any]:
     saw_file(path)
     try:
         with open(path, "rb") as f:
-            return tomllib.load(f)
+            # utf-8-sig: Windows editors (Notepad) start UTF-8 files with a byte-order mark, which tomllib
+            # refuses as "Invalid statement (at line 1, column 1)" although the text is fine
+            return tomllib.loads(f.read().decode("utf-8-sig"))
     except FileNotFoundError:
         raise ConfigError(f"{path}: config file not found; run `hyperdcm-pipe init` to write one") from None
     except IsADirectoryError:
@@ -241,7 +243,8 @@ class LoadedConfig:
         for item in self.config.scenes[scene].recordings:
             p = Path(item).expanduser()
             full = p if p.is_absolute() else self.base_dir / p
-            if glob.has_magic(item):
+            # a file named with brackets ("run [final].mcap") is that file, not a pattern that matches none
+            if glob.has_magic(item) and not full.exists():
                 matches = sorted(glob.glob(str(full)))
                 saw_glob(str(full), matches)
                 if not matches:
@@ -263,17 +266,26 @@ class LoadedConfig:
                 unique.append((label, path))
         return unique
 
-    def stage_settings(self, stage: str, scene: str | None = None, recording: str | None = None) -> dict[str, Any]:
-        """``[stages.<stage>]``, with the scene's and the matching per-recording tables layered on top."""
+    def stage_settings(
+        self, stage: str, scene: str | None = None, recording: str | None = None, model: type[BaseModel] | None = None
+    ) -> dict[str, Any]:
+        """``[stages.<stage>]``, with the scene's and the matching per-recording tables layered on top.
+
+        ``model``: the stage's config model. Its nested tables (``[stages.caption.transformers]``,
+        ``[stages.decode.lerobot]``) are then layered key by key too, so a scene that sets one key of
+        such a table keeps the others from below; without it a scene's table replaced the whole table
+        below, and a project-wide ``model`` fell back to the default for that scene without a word.
+        A setting whose value is a table of its own (``synonyms``, ``palette``) is replaced whole.
+        """
         out = dict(self.config.stages.get(stage, {}))
         if scene is None:
             return out
         sc = self.config.scenes[scene]
-        out.update(sc.stages.get(stage, {}))
+        out = _layer(out, sc.stages.get(stage, {}), model)
         if recording is not None:
             for table in sc.per_recording:
                 if recording_matches(table.match, recording):
-                    out.update(table.stages.get(stage, {}))
+                    out = _layer(out, table.stages.get(stage, {}), model)
         return out
 
     def settings_origin(self, stage: str, scene: str, recording: str | None = None, key: str | None = None) -> str:
@@ -291,6 +303,22 @@ class LoadedConfig:
             if setting:  # a dotted path the user can find in the file; a missing key has no layer
                 return setting[-1]
         return " + ".join(name for name, _ in layers)
+
+
+def _layer(below: Mapping[str, Any], above: Mapping[str, Any], model: type[BaseModel] | None) -> dict[str, Any]:
+    """``above`` over ``below``: a key of ``above`` wins, except that a nested table of ``model`` is layered
+    key by key (recursively)."""
+    out = dict(below)
+    fields = model.model_fields if model is not None else {}
+    for key, value in above.items():
+        info = fields.get(key)
+        sub = info.annotation if info is not None else None
+        nested = isinstance(sub, type) and issubclass(sub, BaseModel)
+        if nested and isinstance(value, Mapping) and isinstance(out.get(key), Mapping):
+            out[key] = _layer(out[key], value, sub)
+        else:
+            out[key] = value
+    return out
 
 
 def recording_matches(pattern: str, recording: str) -> bool:

@@ -56,11 +56,18 @@ class BackendError(HyperdcmError):
     Its own exit code, so a script can tell "the backend answered but kept failing; fix the
     model or retry later" from a stage that broke its output contract (5); a server that cannot
     be reached at all is a ConfigError (2: the URL is wrong). Rerunning resumes from the
-    finished work. (6-9 are taken: training/data.py, evaluation/policy_api.py,
+    finished work. (6-9 are taken: MissingArtifactsError below, evaluation/policy_api.py,
     study/runner.py, evaluation/learned_policy.py.)
     """
 
     exit_code = 10
+
+
+class MissingArtifactsError(HyperdcmError):
+    """An artifact a consumer (training, evaluation, export) needs has not been built; the message has the
+    command that builds it."""
+
+    exit_code = 6
 
 
 class StageError(HyperdcmError):

@@ -43,6 +43,50 @@ def sha256_file(path: Path) -> str:
     return h.hexdigest()
 
 
+def tree_files(root: Path) -> tuple[list[Path], list[Path]]:
+    """The files under ``root`` (as ``root / relative path``) and the folders walked, symbolic links to
+    folders followed.
+
+    A recording folder is often assembled from links (``ln -s /data/run7 scene/run7``), and the
+    readers follow them (``Path.is_dir`` does), so a digest that stopped at a link would miss frames
+    decode reads: a changed linked trajectory kept its key, and two folders differing only there
+    shared one entry. ``Path.rglob`` before Python 3.13 does not descend into links, hence this walk.
+    A link back up the tree (a loop) is not followed; unreadable folders are skipped, as ``rglob``
+    skips them (the readers cannot see into them either). Without links to folders the result is
+    exactly ``rglob``'s (links to files were always followed), so such folders keep their digests.
+    """
+    files: list[Path] = []
+    folders: list[Path] = []
+    try:
+        st = root.stat()
+    except OSError:
+        return files, folders
+    # (folder, identities of it and its ancestors): only a link back up the tree is a loop; two links
+    # to one folder are two trajectories to the readers, so both are walked
+    pending: list[tuple[Path, frozenset[tuple[int, int]]]] = [(root, frozenset({(st.st_dev, st.st_ino)}))]
+    while pending:
+        folder, above = pending.pop()
+        try:
+            entries = list(os.scandir(folder))
+        except OSError:
+            continue
+        for entry in entries:
+            path = folder / entry.name
+            try:
+                if entry.is_dir():  # follows a link, as the readers do
+                    st = entry.stat()
+                    ident = (st.st_dev, st.st_ino)
+                    if ident in above:
+                        continue
+                    folders.append(path)
+                    pending.append((path, above | {ident}))
+                elif entry.is_file():
+                    files.append(path)
+            except OSError:
+                continue
+    return files, folders
+
+
 class FileDigests:
     """sha256 of files, memoised by (st_dev, st_ino, st_size, st_mtime_ns, st_ctime_ns).
 
@@ -140,13 +184,17 @@ class FileDigests:
         return digest, st.st_size
 
     def tree_digest(self, root: Path) -> tuple[str, int]:
-        """Digest of a directory: sha256 over sorted (relative path, file digest) pairs."""
+        """Digest of a directory: sha256 over sorted (relative path, file digest) pairs.
+
+        Linked sub-folders are followed (see :func:`tree_files`): the readers follow them.
+        """
         if not root.is_dir():
             raise SourceError(f"{root}: is not a directory")
         h = hashlib.sha256()
         total = 0
-        saw_tree(root)
-        files = sorted(p for p in root.rglob("*") if p.is_file())
+        found, folders = tree_files(root)
+        saw_tree(root, folders)
+        files = sorted(found)
         if not files:
             raise SourceError(f"{root}: directory is empty; point the scene at a folder with recordings")
         for p in files:

@@ -98,11 +98,15 @@ def saw_listing(directory: str | os.PathLike[str]) -> None:
             reads.listings[key] = names
 
 
-def saw_tree(root: Path) -> None:
-    """Every directory under ``root`` was walked (a file added anywhere below changes the answer)."""
+def saw_tree(root: Path, folders: Iterable[Path] | None = None) -> None:
+    """Every directory under ``root`` was walked (a file added anywhere below changes the answer).
+
+    ``folders``: the ones walked, when the walk followed links (:func:`pipeline.filehash.tree_files`);
+    default every real sub-folder.
+    """
     if _open:
         saw_listing(root)
-        for d in (p for p in root.rglob("*") if p.is_dir()):
+        for d in folders if folders is not None else (p for p in root.rglob("*") if p.is_dir()):
             saw_listing(d)
 
 

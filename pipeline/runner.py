@@ -121,17 +121,17 @@ class Runner:
         self, name: str, scene: str | None = None, recording: str | None = None
     ) -> tuple[StageConfig, dict[str, Any]]:
         """A stage's validated config: the project's, or one unit's with its scene/recording tables on top."""
-        settings = self.config.stage_settings(name, scene, recording)
+        stage = self.registry.stage(name)
+        settings = self.config.stage_settings(name, scene, recording, stage.config_model)
         cache_key = (name, repr(sorted(settings.items())))
         if cache_key not in self._configs:
-            stage = self.registry.stage(name)
             try:
                 cfg = stage.config_model.model_validate(settings)
             except ValidationError as exc:
                 field = str(exc.errors()[0]["loc"][0]) if exc.errors() and exc.errors()[0]["loc"] else None
                 where = f"stages.{name}" if scene is None else self.config.settings_origin(name, scene, recording, field)
                 raise ConfigError(format_validation_error(exc, self.config.where, where)) from None
-            self._configs[cache_key] = (cfg, cfg.keyed_dump())
+            self._configs[cache_key] = (stage.at_project(cfg, self.config.base_dir), cfg.keyed_dump())
         return self._configs[cache_key]
 
     def resolved_configs(self) -> dict[str, dict[str, Any]]:

@@ -171,6 +171,13 @@ class Stage(ABC, Generic[ConfigT]):
         keep them cheap, they are computed at every plan."""
         return {}
 
+    def at_project(self, config: ConfigT, base_dir: Path) -> ConfigT:
+        """``config`` as this project's machine reads it, e.g. a relative model folder resolved
+        against ``base_dir`` (the config file's folder), as recordings are. Called after the key
+        is computed: the key keeps the path as written, so it is the same from any working
+        directory and on any machine that holds the project."""
+        return config
+
     def output_schema(self, config: ConfigT) -> TableSchema:
         """:attr:`output` as this config writes it; override to put config facts into field metadata
         (e.g. what the values of a coded column mean), which then travel with every part file."""

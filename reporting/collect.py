@@ -15,6 +15,9 @@ Rules, checked here so every later step can rely on them:
 * a run is *complete* when its results hold every stage 1..len(scenes);
   only complete runs enter tables and figures, the others are listed;
   with no complete run at all there is nothing to report (an error);
+* an evaluation metric that has no value (NaN, or any number beside
+  ``n_cases`` = 0) is None, as the trainer writes it, so every average skips
+  it the same way (:func:`undefined_as_none`);
 * runs of one method with different settings (say two EWC lambdas) are
   separate *variants*, labelled by the settings that differ, never averaged
   together; two runs of one variant with the same seed are an error.
@@ -23,6 +26,7 @@ Rules, checked here so every later step can rely on them:
 from __future__ import annotations
 
 import json
+import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -39,6 +43,31 @@ from training.run_dir import RunDir, RunSpec
 
 #: results.parquet columns the report needs
 RESULT_COLUMNS = ("stage", "stage_scene", "eval_scene", "sr", "gc_waypoint_cos", "stage_seconds", "stage_steps")
+#: the per-case evaluation metrics of a results row: undefined (None) for an evaluation over zero test cases
+EVAL_METRICS = ("sr", "gc_waypoint_cos", "gc_trajectory_cos", "gc_action_mse", "uc_waypoint_cos", "uc_action_mse", "dist_mse")
+
+
+def undefined_as_none(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """The rows with every evaluation metric that has no value spelled None, the one way the report skips it.
+
+    Why: the trainer stores an evaluation over zero test cases as null, and every
+    average downstream (``training.results.summarise``, :mod:`reporting.metrics`)
+    skips None. A NaN (a table written by other code) would instead make a
+    seed's whole SR(1~X) and Drop NaN, which the tables then drop with the seed
+    (averaged over fewer seeds, while the † note says fewer scenes), and a
+    number beside ``n_cases`` = 0 (say SR 0.0) would be averaged in as if
+    measured. Both become None here, so they are skipped, marked † and listed.
+    """
+    out = []
+    for r in rows:
+        no_cases = r.get("n_cases") is not None and int(r["n_cases"]) == 0
+        fixed = dict(r)
+        for key in EVAL_METRICS:
+            v = fixed.get(key)
+            if v is not None and (no_cases or not math.isfinite(float(v))):
+                fixed[key] = None
+        out.append(fixed)
+    return out
 
 
 @dataclass
@@ -309,6 +338,7 @@ def load_run(path: Path) -> RunRecord:
         missing = [c for c in RESULT_COLUMNS if c not in rows[0]]
         if missing:
             raise ReportError(f"{run_dir.results_parquet}: columns {', '.join(missing)} missing; was it written by this version's trainer?")
+        rows = undefined_as_none(rows)
     preds = _read_parquet_rows(run_dir.predictions_parquet, "predictions table") if run_dir.predictions_parquet.is_file() else []
     online, note = _load_online(run_dir.path, spec, run_dir.run_id)
     return RunRecord(path=run_dir.path, run_id=run_dir.run_id, spec=spec, rows=rows, predictions=preds, online=online, online_note=note)

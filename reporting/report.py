@@ -58,16 +58,23 @@ def _bold_note(table: ResultTable) -> Paragraph:
     withheld, undecided = [], []
     for j, sep in sorted(table.separation.items()):
         c, name = sep.comparison, table.columns[j].name
+        best, second = table.rows[sep.best].group.key, table.rows[sep.runner_up].group.key
         if c.decision == "undecided":
             undecided.append(name)
         elif c.decision != "better":
-            best, second = table.rows[sep.best].group.key, table.rows[sep.runner_up].group.key
             withheld.append(f"{name} (`{best}` against `{second}`: {c.interval(table.columns[j].digits)}, {c.words()})")
+        elif sep.unseparated is not None:
+            k, oc = sep.unseparated
+            withheld.append(
+                f"{name} (`{best}` is separated from the runner-up `{second}` but not from "
+                f"`{table.rows[k].group.key}`: {oc.interval(table.columns[j].digits)}, {oc.words()})"
+            )
     if undecided:
         withheld.append(f"{', '.join(undecided)} (fewer than {MIN_PAIRS} paired seeds: cannot be decided)")
     rule = (
         "**Bold** marks the best continual-learning mean of a column only where its paired "
-        f"{100 * LEVEL:g} % bootstrap CI against the runner-up (the second-best mean) excludes 0."
+        f"{100 * LEVEL:g} % bootstrap CI against the runner-up (the second-best mean), and against every other "
+        "ranked method, excludes 0."
     )
     if not table.separation:
         return Paragraph(f"{rule} Fewer than two continual-learning methods have values here, so no column has a best.")
@@ -184,10 +191,12 @@ def _forgetting_blocks(study: Study, tf: ResultTable, rel: ResultTable | None) -
 def _paired_blocks(wanted: Sequence[tuple[ResultTable | None, list[str]]], key: str) -> list[Any]:
     """``key`` against every other method on the ``wanted`` columns of the tables (None: a table not drawn), paired by seed."""
     names = {"mean": "SR / joint's (%)", "SR %": "closed-loop SR %"}
-    rows, most_pairs = [], 0
+    # the fewest pairs any decided row has: a row of 5 pairs beside rows of 6 still cannot reach p < 5 %
+    rows, fewest_decided = [], 0
     for table, cols in wanted:
         for other, col, c in comparisons(table, key, cols) if table is not None else []:
-            most_pairs = max(most_pairs, c.n)
+            if c.n >= MIN_PAIRS:
+                fewest_decided = min(fewest_decided, c.n) if fewest_decided else c.n
             ci = f"[{c.ci[0]:+.1f}, {c.ci[1]:+.1f}]" if c.ci else "–"
             p = f"{c.p:.2g}" if c.p is not None else "–"
             diff = f"{c.diff:+.1f}" if c.diff is not None else "–"
@@ -203,7 +212,7 @@ def _paired_blocks(wanted: Sequence[tuple[ResultTable | None, list[str]]], key: 
         f"direction or against it), **no difference within ±{EQUIVALENCE_MARGIN:g} points** when it lies inside that "
         f"equivalence margin, otherwise **inconclusive**; with fewer than {MIN_PAIRS} paired seeds the comparison "
         "cannot be decided (a percentile bootstrap of so few values is about their range)."
-        + _few_pairs_caution(most_pairs)
+        + _few_pairs_caution(fewest_decided)
     )
     header = ["Other method", "id", "Metric", "n", f"{key} − other", "95% CI", "sign test p", "Decision"]
     table = Table(header, rows, caption=f"Paired comparisons of `{key}` with every other method.", align=["l", "l", "l", "r", "r", "r", "r", "l"])

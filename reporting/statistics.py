@@ -41,6 +41,13 @@ MIN_PAIRS = 5
 RESAMPLES = 10_000
 BOOTSTRAP_SEED = 0
 LEVEL = 0.95
+#: a per-seed difference or CI end closer to 0 than this is 0: float noise, far below any SR or rate resolution
+ZERO_TOLERANCE = 1e-9
+
+
+def _snap(x: float) -> float:
+    """``x``, or 0.0 (never -0.0) when it is within :data:`ZERO_TOLERANCE` of 0."""
+    return 0.0 if abs(x) < ZERO_TOLERANCE else x
 
 
 def binomial_std(n_cases: int, p: float = 0.5) -> float:
@@ -49,9 +56,20 @@ def binomial_std(n_cases: int, p: float = 0.5) -> float:
 
 
 def paired_differences(a: Mapping[int, float | None], b: Mapping[int, float | None]) -> dict[int, float]:
-    """Seed -> a_s - b_s over the seeds both have a finite value for."""
+    """Seed -> a_s - b_s over the seeds both have a finite value for (within :data:`ZERO_TOLERANCE` of 0: 0).
+
+    Why snapped to 0: the values are means (of scenes, of episodes) and the same
+    numbers summed in another order differ in the last bit (two methods with
+    the same final SRs on permuted scenes: 7e-15 apart). Unrounded, five such
+    "differences" of one sign give a CI of [+7e-15, +1.4e-14] that excludes 0,
+    and the report would call one method better and bold it.
+    """
     ok = lambda v: v is not None and math.isfinite(v)  # noqa: E731
-    return {s: float(a[s]) - float(b[s]) for s in sorted(set(a) & set(b)) if ok(a[s]) and ok(b[s])}  # type: ignore[arg-type]
+    return {
+        s: _snap(float(a[s]) - float(b[s]))
+        for s in sorted(set(a) & set(b))
+        if ok(a[s]) and ok(b[s])  # type: ignore[arg-type]
+    }
 
 
 def bootstrap_ci(diffs: np.ndarray, level: float = LEVEL, resamples: int = RESAMPLES, seed: int = BOOTSTRAP_SEED) -> tuple[float, float]:
@@ -60,7 +78,9 @@ def bootstrap_ci(diffs: np.ndarray, level: float = LEVEL, resamples: int = RESAM
     means = diffs[rng.integers(0, len(diffs), size=(resamples, len(diffs)))].mean(axis=1)
     tail = 100.0 * (1.0 - level) / 2.0
     lo, hi = np.percentile(means, [tail, 100.0 - tail])
-    return float(lo), float(hi)
+    # a resampled mean that is 0 in exact arithmetic (0.1 + 0.2 - 0.3) is 5e-17 in floats: the CI end that
+    # decides must read 0 there, not "excludes 0"
+    return _snap(float(lo)), _snap(float(hi))
 
 
 def sign_test_p(diffs: np.ndarray) -> float:
@@ -107,7 +127,8 @@ class Comparison:
         if self.within_margin:
             return f"{self.decision}, {self.size_note}"
         if self.decision == "equivalent":
-            return f"no difference within ±{self.margin:g} points"
+            # margin 0 (a rate, not points): only identical values on every seed get here
+            return f"no difference within ±{self.margin:g} points" if self.margin else "no difference"
         if self.decision == "undecided":
             if self.n == 0:
                 return "cannot be decided (no seed in common)"
@@ -136,7 +157,7 @@ def compare(
     if len(d) == 0:
         return Comparison(seeds, None, None, None, "undecided", margin, min_pairs)
     if len(d) < 2:
-        return Comparison(seeds, float(d.mean()), None, None, "undecided", margin, min_pairs)
+        return Comparison(seeds, _snap(float(d.mean())), None, None, "undecided", margin, min_pairs)
     lo, hi = bootstrap_ci(d)
     if len(d) < min_pairs:
         decision = "undecided"
@@ -146,4 +167,4 @@ def compare(
         decision = "equivalent"
     else:
         decision = "inconclusive"
-    return Comparison(seeds, float(d.mean()), (lo, hi), sign_test_p(d), decision, margin, min_pairs)
+    return Comparison(seeds, _snap(float(d.mean())), (lo, hi), sign_test_p(d), decision, margin, min_pairs)

@@ -54,10 +54,15 @@ def _best_sentence(table: ResultTable, col: str, what: str) -> str | None:
     if sep is None:
         return None
     best, second, c = table.rows[sep.best], table.rows[sep.runner_up], sep.comparison
-    return (
+    text = (
         f"Best mean {what}: {_name(best)} ({best.cells[j].fmt(1)}); against the runner-up {_name(second)} "
-        f"({second.cells[j].fmt(1)}), {_evidence(c)}: {_verdict(c, best)}."
+        f"({second.cells[j].fmt(1)}), {_evidence(c)}: {_verdict(c, best)}"
     )
+    if sep.unseparated is not None:  # separated from the runner-up, not from a row ranked below it
+        k, oc = sep.unseparated
+        other = table.rows[k]
+        text += f"; but against {_name(other)} ({other.cells[j].fmt(1)}), {_evidence(oc)}: {oc.words()}, so it is not the best"
+    return text + "."
 
 
 def _hyp_sentence(table: ResultTable, key: str, col: str, what: str) -> str | None:
@@ -96,7 +101,8 @@ def _none_sentence(study: Study, t1: ResultTable) -> list[str]:
         meaning = {"worse": "training without replay forgets more than joint retraining", "better": "training without replay forgets less than joint retraining"}
         out.append(
             f"{_name(none)} against {_name(joint)} on Drop ({none.cells[drop].fmt(1)} against {joint.cells[drop].fmt(1)}), "
-            f"{_evidence(c)}: {meaning.get(c.decision, c.words())}."
+            # a separated difference inside the margin keeps its "by less than 2 points", as every other sentence does
+            f"{_evidence(c)}: {meaning.get(c.decision, c.words())}{', ' + c.size_note if c.separated and c.size_note else ''}."
         )
     return out
 

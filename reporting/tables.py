@@ -15,7 +15,8 @@ paired by seed (:func:`reporting.statistics.compare`). The std is the sample
 standard deviation (ddof = 1) over seeds, shown only with two or more seeds.
 **Bold**: in each column, the continual-learning method with the best mean,
 and only when its paired 95 % CI against the runner-up (the second-best
-mean) excludes 0; otherwise the column has no bold. The upper-bound row
+mean), and against every other ranked row, excludes 0 in its favour;
+otherwise the column has no bold. The upper-bound row
 (Joint) is shown but not ranked, as in the paper, where Joint's lower Drop is
 not the bold one.
 """
@@ -92,11 +93,18 @@ class TableRow:
 
 @dataclass(frozen=True)
 class Separation:
-    """A column's best and runner-up rows, and the paired comparison of the two."""
+    """A column's best and runner-up rows, the paired comparison of the two, and the first other row
+    (in rank order) the best is not separated from although it is from the runner-up, if any."""
 
     best: int
     runner_up: int
     comparison: Comparison
+    #: (row, best against it): a lower-ranked row the best's CI does not exclude, which withholds the bold
+    unseparated: tuple[int, Comparison] | None = None
+
+    @property
+    def bold(self) -> bool:
+        return self.comparison.decision == "better" and self.unseparated is None
 
 
 @dataclass
@@ -116,11 +124,22 @@ class ResultTable:
                 continue
             ranked.sort(key=lambda ir: ir[1].cells[j].mean, reverse=col.higher_is_better)  # type: ignore[arg-type,return-value]
             (i, best), (k, second) = ranked[:2]
-            self.separation[j] = Separation(i, k, compare(best.values[j], second.values[j], col.higher_is_better, col.margin))
+            c = compare(best.values[j], second.values[j], col.higher_is_better, col.margin)
+            unseparated = None
+            if c.decision == "better":
+                # Why every row and not only the runner-up: paired CIs are not transitive. A third row with a
+                # slightly worse mean but noisy per-seed differences (or fewer shared seeds) can be inside the
+                # best's CI, and "best" would then claim more than the data show.
+                for other_i, other in ranked[2:]:
+                    oc = compare(best.values[j], other.values[j], col.higher_is_better, col.margin)
+                    if oc.decision != "better":
+                        unseparated = (other_i, oc)
+                        break
+            self.separation[j] = Separation(i, k, c, unseparated)
 
     def is_best(self, row: int, col: int) -> bool:
         sep = self.separation.get(col)
-        return sep is not None and sep.best == row and sep.comparison.decision == "better"
+        return sep is not None and sep.best == row and sep.bold
 
     def row_of(self, key: str) -> TableRow | None:
         for r in self.rows:

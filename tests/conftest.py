@@ -21,11 +21,18 @@ LONGEST_FILES = (
     "test_study_demo.py",
     "test_ddp.py",
     "test_training_integration.py",
+    "test_ray_worker_deaths.py",
     "test_ray_executor.py",
     "test_store_s3.py",
     "test_online_learned.py",
+    "test_ddp_robustness.py",
     "test_experiment_logging.py",
     "test_training_results_recovery.py",
+    "test_zero_test_cases.py",
+    "test_determinism_threads.py",
+    "test_export.py",
+    "test_report.py",
+    "test_cli_hostile.py",
 )
 
 
@@ -91,6 +98,20 @@ def run_cli(args: list[str], cwd: Path, check: bool = False, **env: str) -> subp
     if check and proc.returncode != 0:
         raise AssertionError(f"{args} exited {proc.returncode}\nstdout:\n{proc.stdout}\nstderr:\n{proc.stderr}")
     return proc
+
+
+def decoded_project(root: Path, scenes: tuple[str, ...], first_move_s: float, last_move_s: float) -> Path:
+    """A project of one small synthetic MCAP per scene (scene i drives ``first_move_s + 5 i`` s, stops, drives
+    ``last_move_s`` s), decoded: what a training test needs and nothing more."""
+    from tests.fixtures.recordings import make_scene, write_mcap
+
+    for i, s in enumerate(scenes):
+        phases = (("move", first_move_s + 5 * i), ("stop", 2.0), ("move", last_move_s))
+        write_mcap(root / "data" / f"{s}.mcap", make_scene(phases=phases, width=64, height=48))
+    tables = "".join(f'[scenes.{s}]\nrecordings = ["data/{s}.mcap"]\n' for s in scenes)
+    (root / "hyperdcm.toml").write_text(f'[project]\nname = "t"\n[store]\npath = "artifacts"\n{tables}[stages.decode]\nsegment_frames = 40\n')
+    run_cli(["run", "decode", "--scene", ",".join(scenes)], root, check=True)
+    return root
 
 
 TOY_CONFIG = """\

@@ -67,6 +67,10 @@ def test_format_typos_are_refused_not_answered_with_a_table(toy_project: Path) -
         (["cache", "ls", "--format", "jsno"], "--format"),
         (["config", "show", "--format", "yaml"], "--format"),
         (["cache", "ls", "--paths", "--format", "json"], "--paths"),
+        # checked before the run is looked for: no such run here, and still the option is what is named
+        (["memory", "show", "no-such-run", "--format", "yaml"], "--format"),
+        (["eval", "online", "--policy", "still", "--format", "yaml"], "--format"),
+        (["export", "--scene", "A", "--format", "csv", "--out", "x"], "--format"),
     ):
         proc = run_cli(args, toy_project)
         assert proc.returncode == 2 and proc.stdout == "" and option in proc.stderr, proc
@@ -78,3 +82,24 @@ def test_a_store_of_a_newer_version_is_refused_by_read_only_commands(toy_project
     for args in (["status"], ["cache", "ls", "--format", "json"], ["cache", "verify"], ["cache", "gc", "--grace", "0", "-y"], ["run", "toy"]):
         _one_line_error(run_cli(args, toy_project), "store layout 99", code=4)
     assert len(list((toy_project / "artifacts").glob("*/*/*/manifest.json"))) > 0  # gc removed nothing
+
+
+def test_a_config_saved_with_a_byte_order_mark_reads_as_without(toy_project: Path) -> None:
+    # what Notepad writes as "UTF-8": the same settings, three bytes in front
+    cfg = toy_project / "hyperdcm.toml"
+    plain = load_config(cfg)
+    cfg.write_bytes(b"\xef\xbb\xbf" + cfg.read_bytes().replace(b"\n", b"\r\n"))
+    marked = load_config(cfg)
+    assert marked.scene_ids() == plain.scene_ids() and marked.raw == plain.raw
+    assert run_cli(["--config", str(cfg), "run", "toy", "--scene", "A", "--dry-run"], toy_project).returncode == 0
+
+
+def test_a_recording_named_with_brackets_is_that_file_not_a_pattern(tmp_path: Path) -> None:
+    (tmp_path / "data").mkdir()
+    (tmp_path / "data" / "run [final].mcap").write_bytes(b"x")
+    (tmp_path / "data" / "other.mcap").write_bytes(b"y")
+    cfg = tmp_path / "hyperdcm.toml"
+    cfg.write_text('[scenes.A]\nrecordings = ["data/run [final].mcap"]\n[scenes.B]\nrecordings = ["data/[o]ther.mcap"]\n')
+    loaded = load_config(cfg)
+    assert loaded.recordings("A") == [("data/run [final].mcap", tmp_path / "data" / "run [final].mcap")]
+    assert [label for label, _ in loaded.recordings("B")] == ["data/other.mcap"]  # a pattern still globs

@@ -412,7 +412,8 @@ def test_ewc_on_two_ranks_matches_single_process_and_only_rank0_writes(project: 
         "0 checkpoint latest 0 1", "0 checkpoint latest 0 2", "0 checkpoint A 0 3", "0 predictions 1", "0 results [1]",
         "0 checkpoint latest 1 1", "0 checkpoint latest 1 2", "0 checkpoint B 1 3", "0 predictions 2", "0 results [1, 2]",
     ]
-    assert not [p for p in run.rglob("*") if p.name.startswith(".")]
+    # no half-written temporaries; the training lock rank 0 took (as under torchrun) stays, empty, as after `train`
+    assert not [p for p in run.rglob("*") if p.name.startswith(".") and p != RunDir(run).training_lock_path]
     shutil.rmtree(run)
 
 

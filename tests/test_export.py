@@ -257,3 +257,11 @@ def test_export_refuses_targets_it_must_not_write_in_one_line(demo: Path, tmp_pa
     run_cli(["export", "--scene", "B", "--format", "hf", "--out", str(out), "--force"], demo, check=True)
     assert json.loads((out / "export.json").read_text())["format"] == "hf" and not (out / "meta").exists()
     assert [p.name for p in tmp_path.iterdir() if p.name.startswith(".lr.")] == []
+
+
+def test_export_of_a_config_whose_frames_are_not_built_is_exit_6_with_the_command(demo: Path, tmp_path: Path) -> None:
+    # a decode setting never built: the same "not built" failure as train's, with the command that builds it
+    proc = run_cli(["export", "--scene", "B", "--out", str(tmp_path / "out"), "--set", "decode.rate_hz=3.0"], demo)
+    assert proc.returncode == 6 and proc.stdout == "", proc
+    assert "scene B: decode is not built for the current config" in proc.stderr
+    assert "hyperdcm-pipe run decode --scene B" in proc.stderr and not (tmp_path / "out").exists()

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import logging
 import re
+import socket
 import subprocess
 import sys
 from pathlib import Path
@@ -332,3 +333,102 @@ def test_vllm_backends_go_through_ray_data_llm(tmp_path: Path, ray_local: Any, m
     assert nodes["caption"].entry.manifest["config"]["vllm"]["dtype"] == "auto"
     assert nodes["caption"].entry.manifest["extras"]
     assert "engine_kwargs" not in json.dumps(nodes["triples"].entry.manifest["config"])
+
+
+@needs_ray
+def test_an_unreachable_cluster_address_is_one_line_not_a_hang(tmp_path: Path) -> None:
+    """`ray.init(address="host:port")` with nothing listening retries forever (and ignores SIGTERM)."""
+    import socket
+
+    with socket.socket() as s:  # a port nothing listens on
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    probe = (
+        "from pipeline.errors import ConfigError\n"
+        "from pipeline.executors.ray_executor import RayExecutor\n"
+        "from pipeline.executors.settings import RaySettings\n"
+        f"try:\n    RayExecutor(RaySettings(address='127.0.0.1:{port}')).start()\n"
+        "except ConfigError as e:\n    print('ERROR', e)\nelse:\n    print('JOINED')\n"
+    )
+    from tests.conftest import REPO, cli_env
+
+    try:
+        proc = subprocess.run([sys.executable, "-c", probe], cwd=REPO, env=cli_env(), capture_output=True, text=True, timeout=60)
+    except subprocess.TimeoutExpired:
+        pytest.fail("ray.init kept retrying an address nothing listens on")
+    assert proc.stdout.strip().startswith(f"ERROR executor.ray.address = '127.0.0.1:{port}': no Ray cluster answers at 127.0.0.1:{port}"), proc.stdout + proc.stderr
+    assert f"ray start --head --port {port}" in proc.stdout
+
+    from pipeline.executors.ray_executor import check_reachable
+
+    with pytest.raises(ConfigError, match="is not a number"):
+        check_reachable("headnode:63i9")
+    for left_to_ray in ("auto", "local", "ray://127.0.0.1:1"):
+        check_reachable(left_to_ray)  # no probe: Ray answers these itself
+
+
+@pytest.mark.parametrize("stage", ["caption", "triples"])
+def test_vllm_engine_kwargs_cannot_override_keyed_settings(tmp_path: Path, stage: str) -> None:
+    """engine_kwargs is not keyed and was passed to the engine after dtype/seed/revision: a dtype
+    there changed the answers of an entry whose key said dtype = "auto"."""
+    from tests.caption_plugin import jpeg, project, runner, synthetic_scene
+
+    root = project(tmp_path, [jpeg(synthetic_scene(0))])
+    base = [f"{stage}.backend=vllm", f"{stage}.vllm.model='some/model'"]
+    runner(root, [*base, f"{stage}.vllm.engine_kwargs={{max_model_len=4096}}"]).plan(stage)  # sizing stays allowed
+    with pytest.raises(ConfigError) as err:
+        runner(root, [*base, f"{stage}.vllm.engine_kwargs={{dtype='float16', seed=3}}"]).plan(stage)
+    msg = str(err.value)
+    assert f"{stage}.vllm.engine_kwargs" in msg and "dtype, seed must not be set in engine_kwargs" in msg, msg
+    assert "keyed fields dtype, seed" in msg, msg
+
+
+@needs_ray
+def test_vllm_rows_lost_by_the_processor_count_as_failed(monkeypatch: pytest.MonkeyPatch) -> None:
+    """Before: a row ray.data.llm never returned became None (a failure) without being counted in vllm_failed."""
+    import ray.data
+
+    import stages.llm_client.ray_vllm as ray_vllm
+
+    monkeypatch.setattr(ray_vllm, "vllm_available", lambda: True)
+    monkeypatch.setattr(ray.data, "from_items", lambda items: items)  # no Ray instance: the "dataset" is the list
+
+    class Answers:
+        def __init__(self, rows: list[dict[str, Any]]) -> None:
+            self.rows = rows
+
+        def iter_rows(self) -> Any:
+            return iter(self.rows)
+
+    def processor(self: Any) -> Any:
+        def run(items: list[dict[str, Any]]) -> Answers:
+            rows = [{"idx": r["idx"], "generated_text": f"answer {r['idx']}"} for r in items if r["idx"] != 1]  # row 1 lost
+            return Answers(rows + rows[:1])  # and row 0 twice
+        return run
+
+    monkeypatch.setattr(ray_vllm.RayVLLMClient, "_processor", processor)
+    client = ray_vllm.RayVLLMClient(ray_vllm.VLLMEngineConfig(model="m"), "stages.triples.vllm", max_tokens=8)
+    convs = [[{"role": "user", "content": str(i)}] for i in range(3)]
+    assert client.complete_many(convs) == ["answer 0", None, "answer 2"]
+    info = client.info()
+    assert (info["vllm_jobs"], info["vllm_failed"]) == (1, 1)
+    assert info["last_error"] == "1 of 3 rows came back from ray.data.llm without an answer"
+
+
+def test_ray_address_in_the_environment_with_local_sizes_is_one_line() -> None:
+    # ray.init joins RAY_ADDRESS's cluster and answers num_cpus with a ValueError traceback; an unreachable one it
+    # retries forever
+    # (init_kwargs, not RayExecutor.start: another test of this file may have started Ray in this process already)
+    from pipeline.executors.ray_executor import init_kwargs
+    from pipeline.executors.settings import RaySettings
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    env = {"RAY_ADDRESS": f"127.0.0.1:{port}"}
+    with pytest.raises(ConfigError, match=r"RAY_ADDRESS='127\.0\.0\.1:\d+' joins a running Ray cluster.*executor\.ray\.num_cpus"):
+        init_kwargs(RaySettings(num_cpus=2), env)
+    with pytest.raises(ConfigError, match=r"RAY_ADDRESS = '127\.0\.0\.1:\d+': no Ray cluster answers.*fix RAY_ADDRESS"):
+        init_kwargs(RaySettings(), env)
+    assert init_kwargs(RaySettings(num_cpus=2), {})["num_cpus"] == 2  # no address: a local instance of that size
+

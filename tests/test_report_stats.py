@@ -218,31 +218,33 @@ def expected(method: str, seed: int) -> dict[str, float]:
 def write_run(
     root: Path, method: str, seed: int, memory: dict[int, dict[str, Any]] | None = None,
     method_config: dict[str, Any] | None = None, sr_of: Any = None,
+    n_cases: Any = lambda t, j: 96, scenes: tuple[str, ...] = SCENES,
 ) -> Path:
     """One run's results; ``memory``: stage -> its memory columns (memory_size, memory_capacity, ...);
-    ``sr_of(stage, scene)``: the SR matrix (default: this file's ``sr``)."""
+    ``sr_of(stage, scene)``: the SR matrix (default: this file's ``sr``); ``n_cases(stage, scene)``:
+    the test cases of each evaluation."""
     from training.results import ResultsTable
     from training.run_dir import RunDir, RunSpec, write_json_atomic
 
     spec = RunSpec(
-        method=method, scenes=SCENES, preset="cpu", seed=seed, policy={"lr": 0.003}, train={"eval_cases": 96},
-        method_config=method_config or {}, inputs={s: ["0" * 64] for s in SCENES},
+        method=method, scenes=scenes, preset="cpu", seed=seed, policy={"lr": 0.003}, train={"eval_cases": 96},
+        method_config=method_config or {}, inputs={s: ["0" * 64] for s in scenes},
     )  # fmt: skip
     value = sr_of or (lambda t, j: sr(method, seed, t, j))
     run = RunDir(root / spec.run_id)
     run.checkpoints.mkdir(parents=True)
     write_json_atomic(run.spec_path, {"run_id": spec.run_id, "spec": spec.to_dict()})
     results = ResultsTable(run.results_parquet, run.results_json)
-    for t in range(1, len(SCENES) + 1):
+    for t in range(1, len(scenes) + 1):
         results.add_stage(
             [
                 {
-                    "run_id": spec.run_id, "method": method, "seed": seed, "stage": t, "stage_scene": SCENES[t - 1],
-                    "eval_scene": j, "sr": value(t, j), "n_cases": 96, "gc_waypoint_cos": 0.9,
+                    "run_id": spec.run_id, "method": method, "seed": seed, "stage": t, "stage_scene": scenes[t - 1],
+                    "eval_scene": j, "sr": value(t, j), "n_cases": n_cases(t, j), "gc_waypoint_cos": 0.9,
                     "gc_action_mse": 1.0, "train_loss": 0.1, "stage_seconds": 1.0, "stage_steps": 10, "eval_seconds": 0.1,
                     **(memory or {}).get(t, {}),
                 }
-                for j in SCENES[:t]
+                for j in scenes[:t]
             ]
         )  # fmt: skip
     return run.path

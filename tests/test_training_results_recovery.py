@@ -15,8 +15,7 @@ from typing import Any
 import pyarrow.parquet as pq
 import pytest
 
-from tests.conftest import TINY_POLICY, run_cli
-from tests.fixtures.recordings import make_scene, write_mcap
+from tests.conftest import TINY_POLICY, decoded_project, run_cli
 
 SCENES = ("A", "B")
 #: columns that are wall-clock times: the only ones allowed to differ after an evaluation is repeated
@@ -37,12 +36,7 @@ def rows_without_times(path: Path) -> list[dict[str, Any]]:
 @pytest.fixture(scope="module")
 def trained(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path, Path]:
     """(project, its finished run, a pristine copy of that run)."""
-    root = tmp_path_factory.mktemp("recovery")
-    for i, s in enumerate(SCENES):
-        write_mcap(root / "data" / f"{s}.mcap", make_scene(phases=(("move", 30.0 + 5 * i), ("stop", 2.0), ("move", 25.0)), width=64, height=48))
-    scenes = "".join(f'[scenes.{s}]\nrecordings = ["data/{s}.mcap"]\n' for s in SCENES)
-    (root / "hyperdcm.toml").write_text(f'[project]\nname = "t"\n[store]\npath = "artifacts"\n{scenes}[stages.decode]\nsegment_frames = 40\n')
-    run_cli(["run", "decode", "--scene", ",".join(SCENES)], root, check=True)
+    root = decoded_project(tmp_path_factory.mktemp("recovery"), SCENES, first_move_s=30.0, last_move_s=25.0)
     run_cli(train_args(), root, check=True)
     run = next((root / "artifacts" / "runs").iterdir())
     table = pq.read_table(run / "results.parquet").to_pylist()

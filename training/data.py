@@ -20,7 +20,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
-from pipeline.errors import ConfigError, HyperdcmError, UnknownStageError
+from pipeline.errors import ConfigError, HyperdcmError, MissingArtifactsError, UnknownStageError
 from pipeline.runner import Runner
 from pipeline.store import Entry
 from policies.nomad.batch import NomadBatch
@@ -29,12 +29,6 @@ from training.samples import SceneFrames, build_anchors, resolve_spacing
 
 #: the columns of a decode entry that training reads
 TRAINING_FRAME_COLUMNS = ["recording", "trajectory", "frame", "image", "x", "y", "yaw", "split"]
-
-
-class MissingArtifactsError(HyperdcmError):
-    """An artifact training needs has not been built; the message has the command to build it."""
-
-    exit_code = 6
 
 
 @dataclass

@@ -34,7 +34,7 @@ so a multi-node run would need the store on a shared filesystem (untested).
 What does not match a single process
 ------------------------------------
 Float summation order (per-rank batch shapes, the all-reduce), so weights
-agree to about 1e-5 relative after dozens of steps rather than bit for bit,
+agree to about 1e-4 relative after dozens of steps rather than bit for bit,
 and an evaluation case near the success radius can flip. Dropout
 (``policy.mha_dropout``) masks are drawn per rank for its own batch shape and
 cannot match the single-process masks; results then agree only
@@ -47,7 +47,10 @@ Errors
 :func:`launch` spawns the ranks; a rank that fails records its error, the
 others are stopped, and the caller gets one :class:`RankFailedError` naming
 the first rank that failed (its traceback is printed once when the error is
-not a :class:`pipeline.errors.HyperdcmError`).
+not a :class:`pipeline.errors.HyperdcmError`). A spawned rank ends itself when
+its launcher is gone (:func:`_exit_with_launcher`). Under torchrun, RANK,
+WORLD_SIZE and LOCAL_RANK set only in part, or MASTER_ADDR/MASTER_PORT
+missing, is a one-line ConfigError (:func:`torchrun_env`).
 
 Debugging: with ``HYPERDCM_TRAIN_TRACE=DIR`` every rank (and a single
 process) appends one JSON line per step to ``DIR/rank-R.jsonl``: the global
@@ -62,6 +65,7 @@ import logging
 import os
 import sys
 import tempfile
+import threading
 import time
 import traceback
 from collections.abc import Callable, Sequence
@@ -213,13 +217,38 @@ class TorchrunEnv:
 
 
 def torchrun_env() -> TorchrunEnv | None:
-    """The rank torchrun (or another env:// launcher) gave this process, or None."""
-    if not all(v in os.environ for v in _TORCHRUN_VARS):
+    """The rank torchrun (or another env:// launcher) gave this process, or None when it has none.
+
+    Some of the variables without the others is an error, not a single process: every process a
+    launcher started without, say, WORLD_SIZE would otherwise train the whole run by itself.
+    """
+    present = [v for v in _TORCHRUN_VARS if v in os.environ]
+    if not present:
         return None
+    if len(present) < len(_TORCHRUN_VARS):
+        missing = [v for v in _TORCHRUN_VARS if v not in os.environ]
+        raise ConfigError(
+            f"{', '.join(f'{v}={os.environ[v]}' for v in present)} is set but not {', '.join(missing)}: a data-parallel "
+            f"launcher (torchrun) sets all of {', '.join(_TORCHRUN_VARS)}; set the others, or unset {', '.join(present)} "
+            "to train in one process (or with --nproc N)"
+        )
     try:
-        return TorchrunEnv(*(int(os.environ[v]) for v in _TORCHRUN_VARS))
+        env = TorchrunEnv(*(int(os.environ[v]) for v in _TORCHRUN_VARS))
     except ValueError:
         raise ConfigError(f"{', '.join(_TORCHRUN_VARS)} must be integers, got " + ", ".join(os.environ[v] for v in _TORCHRUN_VARS)) from None
+    if env.world < 1 or not 0 <= env.rank < env.world or env.local_rank < 0:
+        raise ConfigError(
+            f"RANK={env.rank}, WORLD_SIZE={env.world}, LOCAL_RANK={env.local_rank}: need WORLD_SIZE >= 1, "
+            "0 <= RANK < WORLD_SIZE and LOCAL_RANK >= 0"
+        )
+    if env.world > 1:  # the env:// rendezvous reads them; torch's own error is a traceback
+        unset = [v for v in ("MASTER_ADDR", "MASTER_PORT") if not os.environ.get(v)]
+        if unset:
+            raise ConfigError(
+                f"WORLD_SIZE={env.world} but {' and '.join(unset)} {'is' if len(unset) == 1 else 'are'} not set: the ranks meet at MASTER_ADDR:MASTER_PORT "
+                "(rank 0's host and a free port); start the command with torchrun, which sets them, or set them"
+            )
+    return env
 
 
 def check_request(nproc: int | None, device: str, env: TorchrunEnv | None = None) -> int:
@@ -291,7 +320,7 @@ def launch(fn: RankFn, nproc: int, payload: Any, device: str) -> None:
 
     with tempfile.TemporaryDirectory(prefix="hyperdcm-ddp-") as tmp:
         ctx = mp.start_processes(
-            _rank_entry, args=(fn, payload, nproc, device, tmp), nprocs=nproc, join=False, start_method="spawn"
+            _rank_entry, args=(fn, payload, nproc, device, tmp, os.getpid()), nprocs=nproc, join=False, start_method="spawn"
         )
         spawn_log = logging.getLogger("torch.multiprocessing.spawn")
         level = spawn_log.level
@@ -310,8 +339,34 @@ def launch(fn: RankFn, nproc: int, payload: Any, device: str) -> None:
             spawn_log.setLevel(level)
 
 
-def _rank_entry(rank: int, fn: RankFn, payload: Any, world: int, device: str, tmp: str) -> None:
+#: how often a spawned rank checks that its launcher is still there
+LAUNCHER_POLL_S = 0.5
+
+
+def _exit_with_launcher(launcher_pid: int) -> None:
+    """End this rank once the launcher that spawned it is gone.
+
+    Why: a launcher killed by SIGKILL or SIGTERM (a scheduler's time limit,
+    ``timeout``, an OOM kill) runs no ``finally``, and torch's own
+    parent-death signal for its children is SIGINT, which a process started
+    in the background of a script (``train --nproc 2 &``) ignores. The
+    orphaned ranks would go on writing checkpoints and results after the
+    run's training lock went with the launcher, while the rerun that resumes
+    the run trains it too.
+    """
+
+    def watch() -> None:
+        while os.getppid() == launcher_pid:
+            time.sleep(LAUNCHER_POLL_S)
+        os._exit(1)  # nobody reads the code; interpreter teardown could hang in a collective
+
+    threading.Thread(target=watch, name="hyperdcm-launcher-watch", daemon=True).start()
+
+
+def _rank_entry(rank: int, fn: RankFn, payload: Any, world: int, device: str, tmp: str, launcher_pid: int | None = None) -> None:
     d: Dist | None = None
+    if launcher_pid is not None:
+        _exit_with_launcher(launcher_pid)
     try:
         d = init_process(rank, world, rank, device, f"file://{tmp}/rendezvous")
         fn(d, payload)

@@ -31,6 +31,10 @@ Ray is imported and started on the first stage that needs it: a fully cached
 ``run --executor ray`` never imports it. A Ray instance this executor starts
 is stopped by :meth:`RayExecutor.close`; one that was already running (a
 cluster joined with ``address``, or a caller's ``ray.init``) is left alone.
+A ``host:port`` address nothing answers at is a one-line ConfigError
+(:func:`check_reachable`) rather than ``ray.init`` retrying it forever, and a
+batch whose worker dies more than ``max_retries`` times (killed for memory, a
+crash) is one StageError rather than Ray Data's endless retries.
 """
 
 from __future__ import annotations
@@ -38,9 +42,12 @@ from __future__ import annotations
 import json
 import logging
 import math
+import os
+import socket
 import time
+import warnings
 from collections import OrderedDict
-from collections.abc import Iterator
+from collections.abc import Iterator, Mapping
 from typing import Any
 
 import numpy as np
@@ -176,6 +183,24 @@ def _raise_remote(cell: str | None) -> None:
         raise cls(rec["message"])
 
 
+def _remote_option(map_batches: Any, name: str, value: Any) -> dict[str, Any]:
+    """``{name: value}`` for ``map_batches``, as a named parameter or one of its ``**ray_remote_args``.
+
+    Ray Data deprecates the ``**ray_remote_args`` catch-all (a warning on every
+    entry) but names no retry parameter; a Ray without either gets nothing, and
+    its own retry default.
+    """
+    import inspect
+
+    params = inspect.signature(map_batches).parameters
+    if name in params:
+        return {name: value}
+    if any(p.kind is inspect.Parameter.VAR_KEYWORD for p in params.values()):
+        warnings.filterwarnings("ignore", message="`ray_remote_args` is deprecated")
+        return {name: value}
+    return {}
+
+
 class RayResults(BatchResults):
     def __init__(
         self,
@@ -256,6 +281,7 @@ class RayResults(BatchResults):
                 run_chunks_task,
                 fn_kwargs={"stage": self.stage, "config": self.config, "params": self.job.params},
                 compute=ray.data.TaskPoolStrategy(size=hi),
+                **_remote_option(data.map_batches, "max_retries", s.max_retries),
                 **common,
             )
         else:
@@ -266,12 +292,14 @@ class RayResults(BatchResults):
                 RayBatchWorker,
                 fn_constructor_args=(self.stage, self.config, self.job.params),
                 compute=ray.data.ActorPoolStrategy(**pool_kw),
+                # the pool's dead actors are restarted; a batch is retried this often
+                **_remote_option(data.map_batches, "max_task_retries", s.max_retries),
                 **common,
             )
         pieces: dict[int, list[pa.Table]] = {}
         got = [0] * len(chunks)
         next_chunk = 0
-        for block in ds.iter_batches(batch_size=None, batch_format="pyarrow"):
+        for block in self._blocks(ds):
             for cell in block.column(INFO_COLUMN).to_pylist():
                 _raise_remote(cell)
             for start, stop, chunk in _runs(block.column(CHUNK_COLUMN).to_numpy()):
@@ -285,6 +313,23 @@ class RayResults(BatchResults):
         if next_chunk != len(chunks):
             raise StageError(f"{self.stage.name}: Ray returned results for {next_chunk} of {len(chunks)} chunks")
         self.report.info["executor"]["process_s"] = round(self.seconds, 3)  # in process(), summed over workers
+
+    def _blocks(self, ds: Any) -> Iterator[pa.Table]:
+        """The result blocks; a worker dying on a batch more than ``max_retries`` times is one StageError."""
+        from ray import exceptions as rex
+
+        died = (rex.WorkerCrashedError, rex.RayActorError, rex.OutOfMemoryError, rex.NodeDiedError)
+        try:
+            yield from ds.iter_batches(batch_size=None, batch_format="pyarrow")
+        except died as exc:
+            name, retries = self.stage.name, self.settings.max_retries
+            first = (str(exc).strip().splitlines() or [""])[0][:200]
+            raise StageError(
+                f"{name}: a Ray worker died running a batch, also on its {retries} retries "
+                f"(executor.ray.stages.{name}.max_retries), so it was killed for memory or crashed ({type(exc).__name__}: "
+                f"{first}); give executor.ray.stages.{name} more memory_mb or a smaller batch_size, or see the worker "
+                "logs (/tmp/ray/session_latest/logs)"
+            ) from None
 
     def _assemble(self, parts: list[pa.Table]) -> pa.RecordBatch:
         table = pa.concat_tables(parts)
@@ -323,21 +368,7 @@ class RayExecutor:
             logging.getLogger("ray.data").setLevel(logging.WARNING)
         if not ray.is_initialized():
             t0 = time.perf_counter()
-            kwargs: dict[str, Any] = {
-                "include_dashboard": False,
-                "logging_level": logging.INFO if s.progress_bars else logging.WARNING,
-                "log_to_driver": s.progress_bars,
-            }
-            if s.runtime_env:
-                kwargs["runtime_env"] = s.runtime_env
-            if s.address:
-                kwargs["address"] = s.address
-            else:
-                for name in ("num_cpus", "num_gpus"):
-                    if getattr(s, name) is not None:
-                        kwargs[name] = getattr(s, name)
-                if s.object_store_memory_mb:
-                    kwargs["object_store_memory"] = s.object_store_memory_mb * 1024 * 1024
+            kwargs = init_kwargs(s, os.environ)
             try:
                 ray.init(**kwargs)
             except ConnectionError as exc:
@@ -373,6 +404,71 @@ class RayExecutor:
             return RayResults(self, st, config, job, settings, ctx.report)
 
         return run_batches(stage, ctx, mapper, requested_rows=settings.batch_size)
+
+
+#: seconds to wait for a TCP connection to a cluster's GCS address before calling it unreachable
+REACH_TIMEOUT_S = 10.0
+
+
+def init_kwargs(s: RaySettings, environ: Mapping[str, str]) -> dict[str, Any]:
+    """``ray.init``'s arguments for these settings, or a ConfigError for what Ray would hang on or answer with a traceback.
+
+    An address (the settings', else ``RAY_ADDRESS``, which ``ray.init`` reads itself) is
+    checked first (:func:`check_reachable`); sizes are for a local instance only, and
+    ``ray.init`` refuses them beside ``RAY_ADDRESS`` with a ValueError.
+    """
+    kwargs: dict[str, Any] = {
+        "include_dashboard": False,
+        "logging_level": logging.INFO if s.progress_bars else logging.WARNING,
+        "log_to_driver": s.progress_bars,
+    }
+    if s.runtime_env:
+        kwargs["runtime_env"] = s.runtime_env
+    if s.address:
+        check_reachable(s.address)
+        kwargs["address"] = s.address
+        return kwargs
+    joined = environ.get("RAY_ADDRESS", "")
+    if joined:
+        sizes = [f"executor.ray.{n}" for n in ("num_cpus", "num_gpus", "object_store_memory_mb") if getattr(s, n)]
+        if sizes:
+            raise ConfigError(
+                f"RAY_ADDRESS={joined!r} joins a running Ray cluster, which has its own size, and {', '.join(sizes)} "
+                "sizes a local one; unset those settings, or unset RAY_ADDRESS to start a local instance"
+            )
+        check_reachable(joined, "RAY_ADDRESS")
+        return kwargs
+    for name in ("num_cpus", "num_gpus"):
+        if getattr(s, name) is not None:
+            kwargs[name] = getattr(s, name)
+    if s.object_store_memory_mb:
+        kwargs["object_store_memory"] = s.object_store_memory_mb * 1024 * 1024
+    return kwargs
+
+
+def check_reachable(address: str, where: str = "executor.ray.address") -> None:
+    """A ConfigError when nothing accepts a connection at a ``host:port`` GCS address.
+
+    Why: ``ray.init`` retries such an address forever, printing a warning
+    every few seconds, and ignores SIGTERM meanwhile. ``auto``, ``local``
+    and ``ray://`` client addresses are left to Ray, which answers them
+    with an error of its own.
+    """
+    if "://" in address or ":" not in address:
+        return
+    host, _, port_text = address.rpartition(":")
+    host = host.strip("[]")
+    try:
+        port = int(port_text)
+    except ValueError:
+        raise ConfigError(f"{where} = {address!r}: the port {port_text!r} is not a number; write host:port, auto or ray://host:10001") from None
+    try:
+        socket.create_connection((host, port), timeout=REACH_TIMEOUT_S).close()
+    except OSError as exc:
+        raise ConfigError(
+            f"{where} = {address!r}: no Ray cluster answers at {host}:{port} ({exc.strerror or exc}); start one "
+            f"there (`ray start --head --port {port}`), or fix {'RAY_ADDRESS' if where == 'RAY_ADDRESS' else '[executor.ray] address / --ray-address'}"
+        ) from None
 
 
 def default_pool_size(cpus: float, gpus: float, num_cpus: float, num_gpus: float, chunks: int) -> int:

@@ -53,6 +53,12 @@ class RayStageSettings(StrictModel):
     num_gpus: float = Field(0.0, ge=0, description="GPUs per actor; fractions share a GPU.")
     memory_mb: int | None = Field(None, ge=1, description="Heap memory reserved per actor.")
     max_tasks_in_flight_per_actor: int | None = Field(None, ge=1, description="Batches queued per actor.")
+    max_retries: int = Field(
+        3,
+        ge=0,
+        description="Times a batch is run again after its worker died (killed for memory, a crash) before the stage "
+        "fails; Ray Data's default retries forever, so a batch that kills every worker would hang the run.",
+    )
 
     @field_validator("concurrency")
     @classmethod

@@ -29,6 +29,7 @@ from stages.decode.config import DecodeConfig
 from stages.decode.messages import (
     CorruptImageError,
     OversizedImageError,
+    UnsupportedEncodingError,
     encoded_kind,
     jpeg_info,
     png_size,
@@ -157,6 +158,12 @@ class ImageProcessor:
                         self.decoded += 1
                         return self._finish(img, w, h)
         if kind == "unknown":  # only formats whose header size is checked above are decoded
+            if "compresseddepth" in payload.format:
+                # image_transport's depth codec: a 12-byte quantisation header, then PNG or RVL of depth values
+                raise UnsupportedEncodingError(
+                    f"the images are {payload.format!r}, image_transport's depth-camera codec, not a camera "
+                    f"image; set decode.image_topic to the colour camera's topic"
+                )
             raise CorruptImageError(f"{payload.format or 'image'} data is not JPEG, PNG or WebP")
         img = cv2.imdecode(buf, _COLOR)
         if img is None:

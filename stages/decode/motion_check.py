@@ -7,6 +7,9 @@ way the motion split then calls every step stopped or backwards and nothing
 is kept, or worse, wrong actions are learned. This check looks at the whole
 path once, before any frame is dropped, and names the setting to change.
 
+A path faster than :data:`MAX_SPEED_MPS` is in the wrong unit (centimetres
+or millimetres read as metres give actions 100x or 1000x too long).
+
 Steps are taken between poses about :data:`STEP_S` apart, so sensor noise at
 a high pose rate does not count as motion.
 
@@ -34,6 +37,8 @@ SIDEWAYS_FRACTION = 0.5  # more than this share of moving steps off the heading 
 HEADING_COS = 0.5  # a step more than 60 degrees off the heading counts as sideways/backwards
 TILTED_COS = 0.5  # a base more than 60 degrees from upright is tilted (no ground robot drives so)
 TILTED_FRACTION = 0.5  # more than this share of tilted poses is implausible
+# faster than a car on a motorway as the median while moving: positions in cm or mm, not metres
+MAX_SPEED_MPS = 40.0
 
 
 @dataclass(frozen=True)
@@ -87,6 +92,14 @@ def check_motion(
     path = float(horizontal[moving].sum())
     if path < MIN_PATH_M or not moving.any():
         return _tilt(up, fix, silence)
+    speed = float(np.median(horizontal[moving] / np.maximum(dt[moving], 1e-9)))
+    if speed > MAX_SPEED_MPS:
+        return MotionFinding(
+            f"the poses move at a median {speed:.0f} m/s while moving, over a path of {path:.0f} m: no ground robot "
+            f"drives faster than {MAX_SPEED_MPS:.0f} m/s, so the positions are not in metres (centimetres or "
+            f"millimetres?); "
+            f"REP-103 poses are in metres: convert them in the recording{silence}"
+        )
     heading = np.asarray(yaw)[idx][:-1]
     along = (dx * np.cos(heading) + dy * np.sin(heading))[moving]
     off = along < HEADING_COS * horizontal[moving]

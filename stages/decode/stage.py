@@ -63,7 +63,10 @@ class DecodeStage(Stage[DecodeConfig]):
     # 3: poses through decode.pose_frame; long trajectories cut into segments before the split
     # 4: a missing image of a processed folder, and frames dropped for want of a pose, cut the trajectory;
     #    clock resets and upside-down (w-first) quaternions are refused; pose jumps cut the trajectory
-    version = "4"
+    # 5: clock resets seen in ROS 1 / ROS 2 bags' recorded order; LeRobot timestamps checked for their unit and
+    #    video frames placed by the video's own fps; poses in cm or mm are implausible motion. A recording that
+    #    decoded soundly before gives the same rows: the bump rebuilds the entries of those that did not
+    version = "5"
     config_model = DecodeConfig
     inputs = ()
     output = FRAMES
@@ -279,7 +282,7 @@ def _plan(
         raise SourceError(f"{path}: image topic {image_topic} has no readable messages; topics: {table.describe()}")
     report.count("images_read", len(cols.key))
     if not reader.presampled:  # their times are frame indices, never reset
-        _refuse_clock_jump(cfg, path, image_topic, np.frombuffer(cols.t, dtype=np.int64), "images")
+        _refuse_clock_jump(cfg, path, image_topic, _recorded_order(reader, image_topic, cols.t), "images")
     img = clean_images(
         np.frombuffer(cols.key, dtype=np.int64),
         np.frombuffer(cols.t, dtype=np.int64),
@@ -302,7 +305,7 @@ def _plan(
                 f"{path}: pose topic {pose_topic} has no readable messages; topics: {table.describe()}"
             )
         report.count("poses_read", len(pc.t))
-        _refuse_clock_jump(cfg, path, pose_topic, np.frombuffer(pc.t, dtype=np.int64), "poses")
+        _refuse_clock_jump(cfg, path, pose_topic, _recorded_order(reader, pose_topic, pc.t), "poses")
         raw = pc.poses()
         base = to_base_frame(raw[:, :3], raw[:, 3:], cfg.pose_frame, _extrinsic(cfg, path, pose_topic, report))
         info["pose_frame"] = cfg.pose_frame
@@ -376,6 +379,18 @@ def _plan(
     )
     info["trajectory_split"] = "motion" if motion else "gaps only"
     return plan
+
+
+def _recorded_order(reader: RecordingReader, topic: str, scanned: array) -> np.ndarray:
+    """The topic's scanned times in the order they were recorded (readers that yield them in another order,
+    rosbags' sorted by log time, say what the recorded order was)."""
+    import numpy as np
+
+    t = np.frombuffer(scanned, dtype=np.int64)
+    rank = reader.recorded_order(topic)
+    if rank is None or len(rank) != len(t):
+        return t
+    return t[np.argsort(rank, kind="stable")]
 
 
 def _refuse_clock_jump(cfg: DecodeConfig, path: Path, topic: str, t_ns: np.ndarray, what: str) -> None:

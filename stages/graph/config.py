@@ -1,10 +1,11 @@
-"""Config of the ``graph`` stage; every field is part of the entry key."""
+"""Config of the ``graph`` stage; every field is part of the entry key but ``quality_warn_above``, which only
+decides when the entry is warned about."""
 
 from __future__ import annotations
 
 from pydantic import Field, model_validator
 
-from pipeline.stage import StageConfig
+from pipeline.stage import StageConfig, unkeyed
 from stages.graph.vocab import DEFAULT_DETERMINERS, DEFAULT_FILLERS, DEFAULT_RELATIONS, DEFAULT_SYNONYMS, RelationVocabulary
 
 
@@ -33,6 +34,14 @@ class GraphConfig(StageConfig):
         "so 'tree left of tree' is two trees, a self-loop edge of that type (counted as self_loops).",
     )
     dedupe: bool = Field(True, description="Keep one edge per (subject, relation, object) in a frame.")
+    # not keyed: it decides a warning, never a row (as the triples stage's own quality_warn_above)
+    quality_warn_above: float = unkeyed(
+        0.1,
+        ge=0.0,
+        le=1.0,
+        description="Warn (in the manifest and on the run's summary line) when more than this share of the "
+        "triples is dropped because its subject or object is empty once normalised (counted as dropped_empty_entity).",
+    )
 
     @model_validator(mode="after")
     def _check_vocabulary(self) -> GraphConfig:

@@ -22,6 +22,7 @@ from schemas.graphs import EDGE_TYPE_NAMES, GRAPHS
 from schemas.table import TableSchema
 from stages.graph.config import GraphConfig
 from stages.graph.vocab import RelationVocabulary, normalize_entity, normalize_text
+from stages.llm_client.quality_shares import QualityShares, Share
 
 if TYPE_CHECKING:
     import pyarrow as pa
@@ -89,6 +90,21 @@ EMPTY_GRAPHS_FIX = (
 )
 
 
+#: triples lost before they became edges, as a share of all triples; the graph rows stay as they are, but a
+#: high share is silent damage (names that are only determiners or punctuation, a determiner list that swallows names)
+SHARES = QualityShares(
+    stage="graph",
+    shares=(
+        Share(
+            "dropped_empty_entity", "triples", "empty_entity_fraction",
+            "triples dropped because their subject or object is empty once normalised",
+        ),
+    ),
+    fix="look at the triples entry's answers (the backend's prompt, stages.triples.<backend>.prompt) and at "
+    "stages.graph.determiners and entity_aliases, or set stages.graph.quality_warn_above",
+)  # fmt: skip
+
+
 def empty_share(empty: int, frames: int) -> str:
     return f"{empty} of {frames} scene graphs ({100 * empty / frames:.0f} %) are empty, so their embeddings are z = 0"
 
@@ -113,9 +129,13 @@ class GraphStage(Stage[GraphConfig]):
     def scene_summary(cls, reports: list[dict[str, Any]]) -> str | None:
         frames = sum(r.get("counters", {}).get("frames", 0) for r in reports)
         empty = sum(r.get("counters", {}).get("empty_graphs", 0) for r in reports)
-        if not frames or empty <= cls.MOSTLY_EMPTY * frames:
-            return None
-        return f"{empty_share(empty, frames)}: {EMPTY_GRAPHS_FIX}"
+        lines = []
+        if frames and empty > cls.MOSTLY_EMPTY * frames:
+            lines.append(f"{empty_share(empty, frames)}: {EMPTY_GRAPHS_FIX}")
+        dropped = SHARES.summary(reports)  # None for entries made before the share was recorded
+        if dropped:
+            lines.append(dropped)
+        return "; ".join(lines) or None
 
     def run(self, ctx: StageContext[GraphConfig]) -> Iterator[pa.RecordBatch]:
         import pyarrow as pa
@@ -158,6 +178,9 @@ class GraphStage(Stage[GraphConfig]):
         if counts["frames"] and counts["empty_graphs"] > self.MOSTLY_EMPTY * counts["frames"]:
             ctx.report.count("mostly_empty", 1)
             ctx.report.warn(f"graph: {empty_share(counts['empty_graphs'], counts['frames'])}: {EMPTY_GRAPHS_FIX}")
+        for warning in SHARES.record(ctx.report.info, ctx.report.counters, cfg.quality_warn_above):
+            ctx.report.count("many_empty_entities", 1)
+            ctx.report.warn(warning)
         if counts["triples"] and counts["unknown_predicates"]:
             share = counts["unknown_predicates"] / counts["triples"]
             if share > 0.2:

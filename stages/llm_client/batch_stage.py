@@ -16,6 +16,7 @@ cluster.
 from __future__ import annotations
 
 from collections.abc import Callable, Iterator
+from pathlib import Path
 from typing import TYPE_CHECKING, Any, ClassVar
 
 from pipeline.batch import BatchResults, BatchStage
@@ -51,6 +52,17 @@ class LLMBatchStage(BatchStage[ConfigT]):
         (``STAGE_SPECS``) to bring its own backend without editing this package."""
         config = cls.config_model.with_backends(cls.config_model.__name__, cls.__module__, backends)
         return type(cls.__name__, (cls,), {"config_model": config, "__module__": cls.__module__})
+
+    def at_project(self, config: Any, base_dir: Path) -> Any:
+        """A relative local model folder, resolved against the project (a hub id stays as it is)."""
+        model = getattr(config.active, "model", None)
+        if not config.spec.keyed_model or not isinstance(model, str) or not model or Path(model).expanduser().is_absolute():
+            return config
+        folder = base_dir / model
+        if not (folder / "config.json").is_file():
+            return config
+        active = config.active.model_copy(update={"model": str(folder)})
+        return config.model_copy(update={config.backend: active})
 
     def key_extras(self, config: Any) -> dict[str, Any]:
         if not config.spec.keyed_model:

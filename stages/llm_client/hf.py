@@ -134,19 +134,33 @@ def local_model_extras(model: str) -> dict[str, str]:
     return {}
 
 
+# the files of a model folder that decide what it generates: config and generation settings, weights,
+# tokenizer (vocab, merges, sentencepiece, tiktoken), chat template, remote code. A README or
+# .gitattributes beside them changes nothing.
+_MODEL_FILE_SUFFIXES = (".safetensors", ".bin", ".pt", ".pth", ".json", ".model", ".jinja", ".txt", ".py", ".tiktoken")
+
+
 def folder_fingerprint(path: str) -> str:
-    """sha256 over config.json and the names and sizes of the weight files:
-    cheap, and it changes when a folder's model is replaced."""
+    """sha256 over the names and contents of a model folder's files.
+
+    Contents, not sizes: weights fine-tuned from the same model and saved over the
+    same folder keep every size. Each file is read once per version of it (the
+    :class:`pipeline.filehash.FileDigests` memo, as for recordings), so only the
+    first plan after new weights pays for hashing them.
+    """
+    from pipeline.filehash import FileDigests
+
     h = hashlib.sha256()
     root = Path(path)
-    cfg = root / "config.json"
     saw_listing(root)
-    if cfg.is_file():
-        h.update(cfg.read_bytes())
-    for p in sorted(root.iterdir()):
-        if p.suffix in (".safetensors", ".bin", ".json", ".model", ".jinja") and p.is_file():
-            saw_file(p)
-            h.update(f"{p.name}:{p.stat().st_size}\n".encode())
+    digests = FileDigests()
+    try:
+        for p in sorted(root.iterdir()):
+            if p.suffix in _MODEL_FILE_SUFFIXES and p.is_file():
+                digest, _ = digests.digest(p)  # registers the file with the rerun record too
+                h.update(f"{p.name}:{digest}\n".encode())
+    finally:
+        digests.close()
     return h.hexdigest()[:16]
 
 

@@ -28,7 +28,7 @@ import importlib.util
 import json
 from typing import Any
 
-from pydantic import Field
+from pydantic import Field, field_validator
 
 from pipeline.errors import ConfigError
 from pipeline.stage import StageConfig, unkeyed
@@ -56,6 +56,23 @@ class VLLMEngineConfig(StageConfig):
     job_size: int = unkeyed(
         100_000, ge=1, le=1 << 30, description="Distinct items per Ray Data job: one model load, one journal shard."
     )
+
+    @field_validator("engine_kwargs")
+    @classmethod
+    def _no_keyed_settings(cls, v: dict[str, Any]) -> dict[str, Any]:
+        # engine_kwargs is not keyed but is passed last to the engine: a dtype (seed, revision,
+        # model) there would change the answers of an entry whose key records the field's value
+        shadowed = sorted(set(v) & _KEYED_ENGINE_FIELDS)
+        if shadowed:
+            raise ValueError(
+                f"{', '.join(shadowed)} must not be set in engine_kwargs (which is not part of the entry key): set the "
+                f"keyed field{'s' if len(shadowed) > 1 else ''} {', '.join(shadowed)} of this table instead"
+            )
+        return v
+
+
+#: engine arguments the keyed fields above set
+_KEYED_ENGINE_FIELDS = frozenset({"model", "dtype", "seed", "revision"})
 
 
 def vllm_available() -> bool:
@@ -137,14 +154,22 @@ class RayVLLMClient:
 
         ds = ray.data.from_items([{"idx": i, "conversation": json.dumps(c)} for i, c in enumerate(conversations)])
         out: list[str | None] = [None] * len(conversations)
+        seen = [False] * len(conversations)
         for row in self._processor()(ds).iter_rows():
             i = int(row["idx"])
+            if seen[i]:  # a retried block's copy
+                continue
+            seen[i] = True
             err = row.get("__inference_error__")
             if err:
                 self.failed += 1
                 self.last_error = str(err)
                 continue
             out[i] = str(row.get("generated_text") or "")
+        lost = seen.count(False)
+        if lost:  # None as for a failed row; counted, or vllm_failed would understate the failures
+            self.failed += lost
+            self.last_error = f"{lost} of {len(conversations)} rows came back from ray.data.llm without an answer"
         self.jobs += 1
         return out
 

@@ -30,6 +30,8 @@ from typing import TYPE_CHECKING, NamedTuple, Union
 from pipeline.stage import StageReport
 
 if TYPE_CHECKING:
+    import numpy as np
+
     from stages.decode.config import DecodeConfig
 
 # Message types decode understands, by the names readers report (ROS 2 style;
@@ -175,6 +177,16 @@ class RecordingReader(ABC):
     @abstractmethod
     def read_images(self, topic: str, keys: Collection[int]) -> Iterator[tuple[int, ImagePayload]]:
         """Yield ``(key, payload)`` for the wanted keys, in read order; missing keys are simply absent."""
+
+    def recorded_order(self, topic: str) -> np.ndarray | None:
+        """For a reader whose :meth:`scan` does not yield ``topic`` in the order it was recorded: one sort key
+        (int64) per stamp the scan yielded on the topic, in the scan's order, that sorts them into the
+        recorded order; None: the scan's order is the recorded order.
+
+        The stage looks for a clock reset in the recorded order: a library that hands messages over sorted by
+        log time (rosbags) hides one, and sorting interleaves the two stretches that share the same times.
+        """
+        return None
 
     def platform(self) -> dict[str, str] | None:
         """The recording platform's own description, when the file carries one (the built-in simulator's

@@ -208,6 +208,7 @@ class LeRobotReader(RecordingReader):
         self._file = array("i")
         self._row = array("q")
         self._videos: list[Path] = []
+        self._video_t = array("d")  # a video frame's time in its file (s), by self._row
         self._table = TopicTable()
         self._table.add(self.camera, f"lerobot {features[self.camera]['dtype']}")
 
@@ -229,8 +230,11 @@ class LeRobotReader(RecordingReader):
         for meta in _parquet_files(self.path, _EPISODES_GLOB, "the episodes table, which places episodes in the videos"):
             t = _read_table(meta, cols, f"where episodes of video feature {self.camera!r} start").to_pydict()
             for ep, chunk, fidx, start in zip(*(t[c] for c in cols)):
-                if None in (ep, chunk, fidx, start):
-                    raise SourceError(f"{meta}: episode {ep} has no video position for {self.camera!r} (a null in {cols[1:]})")
+                if not all(_finite(v) for v in (ep, chunk, fidx, start)):
+                    raise SourceError(
+                        f"{meta}: episode {ep} has no video position for {self.camera!r} (a null or NaN in {cols}); "
+                        f"the episodes table is damaged"
+                    )
                 loc = (int(chunk), int(fidx))
                 if loc not in files:
                     try:
@@ -245,22 +249,61 @@ class LeRobotReader(RecordingReader):
                 out[int(ep)] = (files[loc], float(start))
         return out
 
+    def _check_time_unit(self, rows: list[tuple[int, int, float, int, int, tuple[float, float, float]]]) -> None:
+        """Refuse a ``timestamp`` column that is not in seconds: frames 1000x too far apart are each kept by
+        the rate sampling (no resampling at all), and nanoseconds overflow into frames without a time."""
+        ep = np.fromiter((r[0] for r in rows), dtype=np.int64, count=len(rows))
+        ts = np.fromiter((r[2] for r in rows), dtype=np.float64, count=len(rows))
+        same = ep[1:] == ep[:-1]
+        if not same.any():
+            return  # one frame per episode: nothing to compare
+        step = float(np.median(np.diff(ts)[same]))
+        where = f"{self.path}: column 'timestamp' of {', '.join(p.name for p in self.data_files)}"
+        if step <= 0:
+            raise SourceError(
+                f"{where} does not advance within an episode (median step {step:g}); LeRobot's timestamp is the "
+                f"frame's time in seconds from its episode's start (frame_index / fps)"
+            )
+        ratio = step * self.fps
+        for unit, scale in (("nanoseconds", 1e9), ("microseconds", 1e6), ("milliseconds", 1e3)):
+            if scale / 3 <= ratio <= scale * 3:
+                raise SourceError(
+                    f"{where} steps by {step:g} per frame at fps {self.fps:g} (meta/info.json): {unit}, not "
+                    f"seconds; LeRobot's timestamp is seconds from the episode's start: divide the column by "
+                    f"{scale:g} (or fix 'fps' in meta/info.json if that is what is wrong)"
+                )
+
     def scan(self, image_topics: Collection[str] | None, pose_topics: Collection[str] | None) -> Iterator[ScanEvent]:
+        import pyarrow as pa
         import pyarrow.compute as pc
 
         videos = self._episode_videos() if self.video else {}
         columns = [*_FRAME_COLUMNS, self.state_key]
         rows: list[tuple[int, int, float, int, int, tuple[float, float, float]]] = []
         bad_state = 0
+        no_time: dict[Path, int] = {}
         for file_no, data in enumerate(self.data_files):
             t = _read_table(data, columns, "a LeRobot frame table has them")
-            ep = t.column("episode_index").to_numpy(zero_copy_only=False)
-            fr = t.column("frame_index").to_numpy(zero_copy_only=False)
-            ts = pc.cast(t.column("timestamp"), "float64").to_numpy(zero_copy_only=False)
+            try:
+                ep, fr, ts = (
+                    pc.cast(t.column(c), "float64").to_numpy(zero_copy_only=False) for c in _FRAME_COLUMNS
+                )
+            except (pa.ArrowException, ValueError) as err:
+                raise SourceError(
+                    f"{data}: the columns {', '.join(_FRAME_COLUMNS)} must be numbers ({err}); the frame table is damaged"
+                ) from None
+            # a null (NaN here) or infinite index or time cannot place its frame: skipped and counted, not a crash
+            placed = np.isfinite(ep) & np.isfinite(fr) & np.isfinite(ts)
+            if not placed.all():
+                no_time[data] = int(np.count_nonzero(~placed))
             state = t.column(self.state_key).to_pylist()
             for r in range(t.num_rows):
+                if not placed[r]:
+                    continue
                 vec = state[r]
                 try:
+                    if isinstance(vec, (str, bytes)):  # its characters would index as entries: "123"[0] is 1.0
+                        raise TypeError("a string, not a vector")
                     pose = tuple(float(vec[i]) for i in self.pose_index)
                 except (TypeError, IndexError, ValueError):
                     bad_state += 1
@@ -271,9 +314,24 @@ class LeRobotReader(RecordingReader):
             self.report.warn(
                 f"{self.path.name}: {bad_state} frames have no {self.state_key!r} entries {self.pose_index}; they are skipped"
             )
+        for data, n in no_time.items():
+            self.report.count("frames_without_time", n)
+            self.report.warn(
+                f"{data}: {n} frames have a null or non-finite {'/'.join(_FRAME_COLUMNS)}; they are skipped"
+            )
+        if not rows and (bad_state or no_time):
+            raise SourceError(
+                f"{self.path}: none of the {bad_state + sum(no_time.values())} frames of "
+                f"{', '.join(p.name for p in self.data_files)} can be used: "
+                + (f"{bad_state} have no numeric {self.state_key!r} entries {self.pose_index} "
+                   f"(decode.lerobot.state_key / pose)" if bad_state else "")
+                + ("; " if bad_state and no_time else "")
+                + (f"{sum(no_time.values())} have no {'/'.join(_FRAME_COLUMNS)}" if no_time else "")
+            )
         if not rows:
             raise SourceError(f"{self.path}: the frame table ({', '.join(p.name for p in self.data_files)}) has no rows")
         rows.sort(key=lambda r: (r[0], r[1]))
+        self._check_time_unit(rows)
         period = 1.0 / self.fps
         start = 0.0
         key = 0
@@ -292,7 +350,8 @@ class LeRobotReader(RecordingReader):
                     raise SourceError(f"{self.path}: episode {ep_i} is not in meta/episodes, so its video frames cannot be found")
                 vfile, vstart = videos[ep_i]
                 self._file.append(vfile)
-                self._row.append(int(round((vstart + ts) * self.fps)))
+                self._row.append(len(self._video_t))
+                self._video_t.append(vstart + ts)  # seconds into the file; the frame number needs the video's fps
             else:
                 self._file.append(file_no)
                 self._row.append(r)
@@ -312,7 +371,7 @@ class LeRobotReader(RecordingReader):
             wanted.setdefault(self._file[k], {})[self._row[k]] = k
         for file_no in sorted(wanted):
             if self.video:
-                yield from self._video_frames(self._videos[file_no], wanted[file_no])
+                yield from self._video_frames(self._videos[file_no], [(self._video_t[i], k) for i, k in wanted[file_no].items()])
             else:
                 yield from self._table_images(self.data_files[file_no], wanted[file_no])
 
@@ -352,13 +411,34 @@ class LeRobotReader(RecordingReader):
                 return CorruptImage(f"{data} row {row}: image file {file} cannot be read ({err.strerror})")
         return CorruptImage(f"{data} row {row}: {self.camera!r} has neither bytes nor a path")
 
-    def _video_frames(self, video: Path, frames: dict[int, int]) -> Iterator[tuple[int, ImagePayload]]:
+    def _video_fps(self, video: Path, cap: Any) -> float:
+        """The frame rate the video was encoded at (frames are placed by it, as LeRobot places them by their
+        time); the dataset's fps where the container does not say, with a counted warning where they differ."""
+        import cv2
+
+        fps = float(cap.get(cv2.CAP_PROP_FPS) or 0.0)
+        if not math.isfinite(fps) or fps <= 0:
+            return self.fps
+        if abs(fps / self.fps - 1.0) > 0.01:
+            self.report.count("video_fps_mismatches", 1)
+            self.report.warn(
+                f"{video}: encoded at {fps:g} fps, but meta/info.json says fps {self.fps:g}; frames are taken at "
+                f"the table's timestamps by the video's own rate"
+            )
+            return fps
+        return self.fps
+
+    def _video_frames(self, video: Path, times: list[tuple[float, int]]) -> Iterator[tuple[int, ImagePayload]]:
         import cv2
 
         cap = cv2.VideoCapture(str(video))
         if not cap.isOpened():
             raise SourceError(f"{video}: opencv cannot open the video; the file is damaged or its codec is not built in")
         try:
+            fps = self._video_fps(video, cap)
+            frames: dict[int, list[int]] = {}
+            for t_s, k in times:
+                frames.setdefault(int(round(t_s * fps)), []).append(k)
             todo = sorted(frames)
             pos = 0
             for n in todo:
@@ -367,14 +447,24 @@ class LeRobotReader(RecordingReader):
                     pos += 1
                 ok, img = cap.read() if pos == n else (False, None)
                 if not ok or img is None:
-                    yield frames[n], CorruptImage(f"{video}: frame {n} cannot be decoded (the video ends at frame {pos})")
+                    # one reason for all of them (one warning, not one per frame): the video is shorter than the table
+                    lost = CorruptImage(f"{video}: the video ends at frame {pos}, before frames the table places in it")
+                    for k in frames[n]:
+                        yield k, lost
                     continue
                 pos += 1
                 img = np.ascontiguousarray(img)
                 h, w = img.shape[:2]
-                yield frames[n], RawImage(w, h, "bgr8", w * 3, False, img.tobytes())
+                raw = RawImage(w, h, "bgr8", w * 3, False, img.tobytes())
+                for k in frames[n]:
+                    yield k, raw
         finally:
             cap.release()
+
+
+def _finite(v: Any) -> bool:
+    """A cell that is a finite number (not a null, NaN or a string)."""
+    return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
 
 
 def _open(path: Path, config: DecodeConfig, report: StageReport) -> LeRobotReader:

@@ -84,8 +84,11 @@ def load_traj_data(path: Path) -> tuple[np.ndarray, np.ndarray]:
     if not isinstance(data, dict) or "position" not in data or "yaw" not in data:
         keys = sorted(data) if isinstance(data, dict) else type(data).__name__
         raise ValueError(f"needs keys 'position' and 'yaw', has {keys}")
-    pos = np.asarray(data["position"], dtype=np.float64)
-    yaw = np.asarray(data["yaw"], dtype=np.float64)
+    try:
+        pos = np.asarray(data["position"], dtype=np.float64)
+        yaw = np.asarray(data["yaw"], dtype=np.float64)
+    except (TypeError, ValueError) as err:  # a dict, complex numbers, ragged lists: not numbers in rows
+        raise ValueError(f"'position' and 'yaw' must be arrays of numbers ({type(err).__name__}: {err})") from None
     if pos.ndim != 2 or pos.shape[1] < 2:
         raise ValueError(f"position has shape {pos.shape}, expected [T, 2]")
     if yaw.ndim == 2 and yaw.shape[1] == 1:

@@ -11,7 +11,9 @@ message count minus those read.
 
 from __future__ import annotations
 
-from collections.abc import Collection, Iterator
+import struct
+from array import array
+from collections.abc import Callable, Collection, Iterator
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -41,6 +43,8 @@ from stages.decode.sources.ros1_records import MAGIC as ROS1_MAGIC
 from stages.decode.sources.ros1_records import Ros1Records
 
 if TYPE_CHECKING:
+    import numpy as np
+
     from stages.decode.config import DecodeConfig
 
 
@@ -51,6 +55,14 @@ def _role(msgtype: str, topic: str, image_topics: Collection[str] | None, pose_t
     if msgtype in POSE_TYPES and (pose_topics is None or topic in pose_topics):
         return "pose"
     return None
+
+
+def _head(path: Path) -> bytes:
+    try:
+        with open(path, "rb") as f:
+            return f.read(16)
+    except OSError:
+        return b""
 
 
 def _is_ros1(path: Path) -> bool:
@@ -75,6 +87,8 @@ class RosbagReader(RecordingReader):
         self._typestore: Any = None
         self._table = TopicTable()
         self._db3: Db3Recovery | None = None
+        # per topic, the recorded position of each message the rosbags scan yielded (see recorded_order)
+        self._positions: dict[str, array] | None = None
         self._open()
 
     # -- opening ---------------------------------------------------------------
@@ -86,6 +100,12 @@ class RosbagReader(RecordingReader):
         if path.is_file() and path.stat().st_size == 0:
             raise SourceError(f"{path}: the recording is empty (0 bytes)")
         if not self.ros1 and path.is_file() and path.suffix not in (".db3", ".mcap"):
+            if _head(path).startswith(_SQLITE_MAGIC):
+                # rosbags picks a ROS 2 bag's storage by the file name; decode.format cannot change that
+                raise SourceError(
+                    f"{path}: an SQLite file (a ROS 2 .db3 bag) whose name ends in {path.suffix or 'no suffix'!r}; "
+                    f"rename it to end in .db3"
+                )
             raise SourceError(
                 f"{path}: not a ROS 1 bag (no '#ROSBAG V2.0' magic) and not a ROS 2 .db3 file; "
                 f"set decode.format or check the file"
@@ -156,6 +176,96 @@ class RosbagReader(RecordingReader):
     def topics(self) -> TopicTable:
         return self._table
 
+    def recorded_order(self, topic: str) -> np.ndarray | None:
+        if self._positions is None:
+            return None
+        import numpy as np
+
+        return np.frombuffer(self._positions.get(topic, array("q")), dtype=np.int64)
+
+    def _file_positions(self, conns: list[Any]) -> Callable[[Any, int, int], int | None] | None:
+        """For the rosbags scan over ``conns``: a function of (connection, log time, the message's ordinal on its
+        topic) giving the message's position in the order it was recorded, or None where that order cannot be
+        read (then the scan's order is all the clock check sees, and the manifest says so).
+
+        rosbags yields an intact bag's messages sorted by log time (a ROS 1 bag through its index, a .db3 with
+        "ORDER BY timestamp"), which hides a log clock that was reset. The recorded order is a ROS 1 index
+        entry's place in the file (chunk, offset), a .db3 row's id and an MCAP message index entry's place
+        (chunk, offset), file by file in a bag folder.
+        """
+        try:
+            return self._ros1_positions(conns) if self.ros1 else self._ros2_positions(conns)
+        except Exception as err:  # noqa: BLE001 - rosbags internals or a storage plain SQL cannot read
+            self._no_recorded_order(f"{type(err).__name__}: {err}")
+            return None
+
+    def _no_recorded_order(self, why: str) -> None:
+        self._positions = None
+        self.report.info["clock_reset_check"] = (
+            f"read order only: the order the messages were recorded in cannot be read ({why}), so a clock reset "
+            f"can go unnoticed"
+        )
+        # a warning, not only a manifest note: the check that stops interleaved poses did not run (a storage
+        # plain SQL cannot read, or a rosbags release whose internals moved)
+        self.report.count("clock_check_skipped", 1)
+        self.report.warn(
+            f"{self.path.name}: the order the messages were recorded in cannot be read ({why}); a reset log clock "
+            "would go unnoticed. If the recording may hold one, set decode.timestamp_source = \"header\""
+        )
+
+    def _ros1_positions(self, conns: list[Any]) -> Callable[[Any, int, int], int | None]:
+        import heapq
+
+        (bag,) = self._any.readers
+        chunk = {pos: i for i, pos in enumerate(sorted(c.pos for c in bag.chunk_infos))}
+        # the same merge of the per-connection (time-sorted) indexes that rosbags' messages() walks, so the
+        # n-th entry is the n-th message it yields
+        entries = heapq.merge(*[bag.indexes[c.id] for c in conns])
+
+        def position(conn: Any, t: int, ordinal: int) -> int | None:
+            e = next(entries, None)
+            if e is None or e.time != t:
+                return None
+            return (chunk[e.chunk_pos] << 32) | e.offset
+
+        return position
+
+    def _ros2_positions(self, conns: list[Any]) -> Callable[[Any, int, int], int | None] | None:
+        import numpy as np
+
+        parts: list[Any] = []
+        for reader in self._any.readers:
+            storage = reader.storage
+            # a bag folder holds one storage per file, in the order they were recorded (metadata.yaml)
+            parts += getattr(storage, "storages", None) or [storage]
+        topics = {c.topic for c in conns}
+        t: dict[str, list[np.ndarray]] = {topic: [] for topic in topics}
+        rank: dict[str, list[np.ndarray]] = {topic: [] for topic in topics}
+        for i, part in enumerate(parts):
+            found = _part_file_order(part, topics)
+            if found is None:
+                self._no_recorded_order(f"{getattr(part, 'path', 'a storage file')} has no message index to read it from")
+                return None
+            for topic, (ti, ri) in found.items():
+                t[topic].append(ti)
+                rank[topic].append((i << 40) | ri)
+        by_topic: dict[str, tuple[np.ndarray, np.ndarray]] = {}
+        for topic in topics:
+            ta = np.concatenate(t[topic]) if t[topic] else np.zeros(0, dtype=np.int64)
+            ra = np.concatenate(rank[topic]) if rank[topic] else np.zeros(0, dtype=np.int64)
+            # the topic's k-th message in rosbags' time order; among equal log times the file order is a guess,
+            # which cannot matter: they were logged at the same instant
+            order = np.lexsort((ra, ta))
+            by_topic[topic] = (ta[order], ra[order])
+
+        def position(conn: Any, t: int, ordinal: int) -> int | None:
+            ta, ra = by_topic[conn.topic]
+            if ordinal >= len(ta) or ta[ordinal] != t:
+                return None
+            return int(ra[ordinal])
+
+        return position
+
     # -- helpers -----------------------------------------------------------------
     def _selected(self, image_topics: Collection[str] | None, pose_topics: Collection[str] | None) -> list[Any]:
         return [c for c in self._any.connections if _role(normalise_type(c.msgtype), c.topic, image_topics, pose_topics)]
@@ -199,16 +309,32 @@ class RosbagReader(RecordingReader):
         ordinal: dict[str, int] = {}
         bad_pose: dict[str, int] = {}
         last_t = None
+        self._positions = {c.topic: array("q") for c in conns}
+        position = self._file_positions(conns)
         try:
             for conn, t, raw in self._any.messages(connections=conns):
-                read[conn.topic] += 1
+                n = read[conn.topic]
+                read[conn.topic] = n + 1
                 last_t = t
+                pos = None
+                if position is not None:
+                    try:
+                        pos = position(conn, t, n)
+                    except Exception:  # noqa: BLE001 - an index that disagrees with itself: no recorded order
+                        pos = None
+                    if pos is None:
+                        position = None
+                        self._no_recorded_order(f"message {n} of {conn.topic} is not where the index says")
                 msgtype = normalise_type(conn.msgtype)
                 if msgtype in IMAGE_TYPES:
                     k = ordinal.get(conn.topic, 0)
                     ordinal[conn.topic] = k + 1
-                    yield ImageStamp(conn.topic, k, self._stamp(raw) if self.header_stamps else t)
-                elif (event := self._pose_event(conn.topic, msgtype, raw, conn.msgtype, t, bad_pose)) is not None:
+                    event: ScanEvent | None = ImageStamp(conn.topic, k, self._stamp(raw) if self.header_stamps else t)
+                else:
+                    event = self._pose_event(conn.topic, msgtype, raw, conn.msgtype, t, bad_pose)
+                if event is not None:
+                    if self._positions is not None:
+                        self._positions[conn.topic].append(pos or 0)
                     yield event
         except Exception as err:  # noqa: BLE001 - a damaged container: keep what was read
             total_read = sum(read.values())
@@ -381,6 +507,74 @@ class RosbagReader(RecordingReader):
 
 
 _SQLITE_MAGIC = b"SQLite format 3\x00"
+_MCAP_INDEX_HEAD = struct.Struct("<BQHI")  # opcode, record length, channel id, entries' byte length
+_MCAP_INDEX_ENTRY = struct.Struct("<QQ")  # log time, offset in the chunk's records
+
+
+def _part_file_order(part: Any, topics: Collection[str]) -> dict[str, tuple[np.ndarray, np.ndarray]] | None:
+    """Per topic, (log times, positions in the file) of its messages in one storage file of a ROS 2 bag (a
+    rosbags storage reader), or None where the file does not say where its messages are."""
+    import numpy as np
+
+    db = getattr(part, "dbconn", None)
+    if db is not None:  # SQLite: rows are inserted as the messages arrive; one scan of the table for all topics
+        names = sorted(topics)
+        rows = list(
+            db.execute(
+                "SELECT topics.name, messages.timestamp, messages.id FROM messages JOIN topics ON "
+                f"messages.topic_id = topics.id WHERE topics.name IN ({','.join('?' * len(names))})",
+                names,
+            )
+        )
+        out: dict[str, tuple[np.ndarray, np.ndarray]] = {}
+        for name in names:
+            arr = np.asarray([(ts, rid) for n, ts, rid in rows if n == name], dtype=np.int64).reshape(-1, 2)
+            out[name] = (arr[:, 0].copy(), arr[:, 1].copy())
+        return out
+    path = getattr(part, "path", None)
+    if path is None or Path(str(path)).suffix != ".mcap":
+        return None
+    found: dict[str, tuple[np.ndarray, np.ndarray]] = {}
+    for topic in topics:
+        one = _mcap_file_order(Path(str(path)), topic)
+        if one is None:
+            return None
+        found[topic] = one
+    return found
+
+
+def _mcap_file_order(path: Path, topic: str) -> tuple[np.ndarray, np.ndarray] | None:
+    """From the summary's chunk indexes and each chunk's message index records (no chunk is decompressed)."""
+    import numpy as np
+    from mcap.reader import make_reader
+
+    with open(path, "rb") as f:
+        summary = make_reader(f).get_summary()
+        if summary is None or not summary.chunk_indexes:
+            return None
+        ids = {cid for cid, ch in summary.channels.items() if ch.topic == topic}
+        times: list[int] = []
+        chunk_no: list[int] = []
+        offsets: list[int] = []
+        for n, chunk in enumerate(sorted(summary.chunk_indexes, key=lambda c: c.chunk_start_offset)):
+            for cid in ids:
+                at = chunk.message_index_offsets.get(cid)
+                if at is None:
+                    continue
+                f.seek(at)
+                op, _length, got, size = _MCAP_INDEX_HEAD.unpack(f.read(_MCAP_INDEX_HEAD.size))
+                if op != 0x07 or got != cid:
+                    return None
+                for t, off in _MCAP_INDEX_ENTRY.iter_unpack(f.read(size)):
+                    times.append(t)
+                    chunk_no.append(n)
+                    offsets.append(off)
+    if not times:
+        return np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64)
+    order = np.lexsort((np.asarray(offsets), np.asarray(chunk_no)))
+    rank = np.empty(len(order), dtype=np.int64)
+    rank[order] = np.arange(len(order))
+    return np.asarray(times, dtype=np.int64), rank
 
 
 def _is_rosbag(path: Path, head: bytes | None) -> bool:
