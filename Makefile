@@ -46,9 +46,11 @@ endif
 
 # Whole test files go to one worker per core, longest first (tests/conftest.py):
 # a file's module fixtures are built once, and the suite takes about half the time.
+# --no-loadscope-reorder keeps that order: pytest-xdist otherwise hands out the files
+# with the most tests first, and the few long end-to-end files came last, one worker idle.
 TEST_WORKERS ?= 2
 test: $(STAMP)
-	$(PY) -m pytest -n $(TEST_WORKERS) --dist loadfile
+	$(PY) -m pytest -n $(TEST_WORKERS) --dist loadfile --no-loadscope-reorder
 
 # The suite against the newest releases pyproject.toml admits (no lock), in a venv
 # made anew each time; torch stays the CPU build TORCH_SPEC names.
