@@ -22,7 +22,7 @@ TORCH_SPEC ?= torch==2.13.0
 TORCH_PIP_ARGS ?=
 STAMP := $(VENV)/.installed
 
-.PHONY: venv test test-latest demo bench lock clean-venv
+.PHONY: venv test test-slow test-all test-latest demo bench lock clean-venv
 
 venv: $(STAMP)
 
@@ -48,9 +48,19 @@ endif
 # a file's module fixtures are built once, and the suite takes about half the time.
 # --no-loadscope-reorder keeps that order: pytest-xdist otherwise hands out the files
 # with the most tests first, and the few long end-to-end files came last, one worker idle.
+# `make test` leaves out the tests marked slow (the quick demo end to end, DDP against one
+# process, kill-and-resume of a whole run, Ray worker deaths), which keeps it within the
+# 15 minutes CI allows on 2 cores; `make test-slow` runs those, `make test-all` everything.
 TEST_WORKERS ?= 2
+PYTEST_XDIST := -n $(TEST_WORKERS) --dist loadfile --no-loadscope-reorder
 test: $(STAMP)
-	$(PY) -m pytest -n $(TEST_WORKERS) --dist loadfile --no-loadscope-reorder
+	$(PY) -m pytest $(PYTEST_XDIST) -m "not slow"
+
+test-slow: $(STAMP)
+	$(PY) -m pytest $(PYTEST_XDIST) -m slow
+
+test-all: $(STAMP)
+	$(PY) -m pytest $(PYTEST_XDIST)
 
 # The suite against the newest releases pyproject.toml admits (no lock), in a venv
 # made anew each time; torch stays the CPU build TORCH_SPEC names.

@@ -46,6 +46,7 @@ def _alive(pid: int) -> bool:
 
 
 @pytest.mark.skipif(not Path("/proc").is_dir(), reason="reads /proc to see the ranks")
+@pytest.mark.slow
 @pytest.mark.parametrize("sig", [signal.SIGKILL, signal.SIGTERM])
 def test_ranks_end_with_a_killed_launcher(tmp_path: Path, sig: signal.Signals) -> None:
     script = (
@@ -193,6 +194,7 @@ def _torchrun(root: Path, world: int = 2) -> list[subprocess.CompletedProcess[st
     return done
 
 
+@pytest.mark.slow
 def test_torchrun_ranks_refuse_a_run_another_process_trains(decoded: Path) -> None:
     """Before: the torchrun ranks took no training lock and trained the run next to its holder."""
     run_dir = _run_dir(decoded)

@@ -24,6 +24,7 @@ from pipeline.errors import StageError
 from pipeline.executors import make_executor, ray_available
 
 pytestmark = [
+    pytest.mark.slow,
     pytest.mark.skipif(not ray_available(), reason="ray is not installed (pip install 'hyperdcm-pipe[ray]')"),
     pytest.mark.filterwarnings("ignore::DeprecationWarning:ray"),
 ]
@@ -54,8 +55,10 @@ class Hang(Exception):
 def test_a_batch_that_kills_every_worker_fails_the_stage(tmp_path: Path, crashing_workers: Any, compute: str) -> None:
     from tests.caption_plugin import jpeg, project, runner, synthetic_scene
 
-    images = [jpeg(synthetic_scene(i)) for i in range(6)]
-    extra = f"\n[stages.caption]\nshard_size = 3\n[executor.ray.stages.caption]\ncompute = '{compute}'\nmax_retries = 1\n"
+    # one chunk and no retry: one worker death each, so the test costs one Ray worker start, not four. Ray's own
+    # default retries without end, so the run still hangs (the old behaviour) unless the setting reaches Ray
+    images = [jpeg(synthetic_scene(i)) for i in range(3)]
+    extra = f"\n[stages.caption]\nshard_size = 3\n[executor.ray.stages.caption]\ncompute = '{compute}'\nmax_retries = 0\n"
     root = project(tmp_path, images, extra)
     r = runner(root)
     plan = r.plan("caption")
@@ -74,7 +77,7 @@ def test_a_batch_that_kills_every_worker_fails_the_stage(tmp_path: Path, crashin
         signal.alarm(0)
         signal.signal(signal.SIGALRM, old)
     msg = str(err.value)
-    assert msg.startswith("caption: a Ray worker died running a batch, also on its 1 retries (executor.ray.stages.caption.max_retries)"), msg
+    assert msg.startswith("caption: a Ray worker died running a batch, also on its 0 retries (executor.ray.stages.caption.max_retries)"), msg
     assert "\n" not in msg
     after = runner(root).plan("caption")
     assert after.nodes[-1].status != "HIT"  # nothing committed: a rerun builds the entry

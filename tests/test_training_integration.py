@@ -128,6 +128,7 @@ def project(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return root
 
 
+@pytest.mark.slow
 def test_train_hyp_checkpoints_results_and_resume(project: Path) -> None:
     # ---- errors first: bad method, then missing embeddings name the exact command
     bad = cli(["train", "--method", "hyperbolic"], project)
