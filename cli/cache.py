@@ -131,21 +131,19 @@ def verify(
     from rich.console import Console
     from rich.progress import track
 
-    bad: list[str] = []
     damaged: list[tuple[str, str]] = []  # (stage, key), moved out only once everything built from them is marked
     for e in track(targets, description="verifying", console=Console(stderr=True), transient=True):
         if not isinstance(e, Entry):  # manifest itself unreadable
-            bad.append(e.key)
             damaged.append((e.stage, e.key))
             typer.echo(f"DAMAGED {e}")
             continue
         problems = store.verify(e)
         if problems:
-            bad.append(e.key)
             damaged.append((e.stage, e.key))
             typer.echo(f"DAMAGED {e.stage}/{e.key}: " + "; ".join(problems))
         elif ctx.obj.verbosity >= 0:  # -q: damaged entries and the summary only
             typer.echo(f"ok      {e.stage}/{e.key[:12]} ({len(e.manifest['files'])} files)")
+    bad = [key for _, key in damaged]
     # Entries built from a damaged one keep their own (sound) bytes: they are marked, not moved, and
     # `run` rebuilds them in place from the rebuilt inputs; until then they stay readable.
     downstream = store.built_from(bad) if bad else []

@@ -13,6 +13,7 @@ torch and transformers are imported inside the functions.
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import os
 from dataclasses import dataclass, field
@@ -148,17 +149,31 @@ def folder_fingerprint(path: str) -> str:
     :class:`pipeline.filehash.FileDigests` memo, as for recordings), so only the
     first plan after new weights pays for hashing them.
     """
+    root = Path(path)
+    saw_listing(root)
+    files = [p for p in sorted(root.iterdir()) if p.suffix in _MODEL_FILE_SUFFIXES and p.is_file()]
+    for p in files:
+        saw_file(p)  # the rerun record sees every file, also when the fingerprint comes from _contents_digest's cache
+    # every plan asks once per recording and stage: by the files' identities, the digest memo is opened once
+    idents = tuple((p.name, *_identity(p.stat())) for p in files)
+    return _contents_digest(str(root), idents)
+
+
+def _identity(st: os.stat_result) -> tuple[int, int, int, int, int]:
+    return (st.st_dev, st.st_ino, st.st_size, st.st_mtime_ns, st.st_ctime_ns)
+
+
+@functools.lru_cache(maxsize=32)
+def _contents_digest(root: str, idents: tuple[tuple[Any, ...], ...]) -> str:
+    """The fingerprint of the files ``idents`` names (name, then FileDigests' identity of the file)."""
     from pipeline.filehash import FileDigests
 
     h = hashlib.sha256()
-    root = Path(path)
-    saw_listing(root)
     digests = FileDigests()
     try:
-        for p in sorted(root.iterdir()):
-            if p.suffix in _MODEL_FILE_SUFFIXES and p.is_file():
-                digest, _ = digests.digest(p)  # registers the file with the rerun record too
-                h.update(f"{p.name}:{digest}\n".encode())
+        for name, *_ in idents:
+            digest, _ = digests.digest(Path(root) / name)
+            h.update(f"{name}:{digest}\n".encode())
     finally:
         digests.close()
     return h.hexdigest()[:16]
