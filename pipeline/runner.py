@@ -131,7 +131,8 @@ class Runner:
                 field = str(exc.errors()[0]["loc"][0]) if exc.errors() and exc.errors()[0]["loc"] else None
                 where = f"stages.{name}" if scene is None else self.config.settings_origin(name, scene, recording, field)
                 raise ConfigError(format_validation_error(exc, self.config.where, where)) from None
-            self._configs[cache_key] = (stage.at_project(cfg, self.config.base_dir), cfg.keyed_dump())
+            resolved = stage.at_project(cfg, self.config.base_dir)
+            self._configs[cache_key] = (resolved, stage.keyed_config(resolved, cfg.keyed_dump()))
         return self._configs[cache_key]
 
     def resolved_configs(self) -> dict[str, dict[str, Any]]:

@@ -178,6 +178,13 @@ class Stage(ABC, Generic[ConfigT]):
         directory and on any machine that holds the project."""
         return config
 
+    def keyed_config(self, config: ConfigT, keyed: dict[str, Any]) -> dict[str, Any]:
+        """``keyed`` (the config's :meth:`StageConfig.keyed_dump`) as it enters the key, given ``config`` as
+        :meth:`at_project` resolved it. Override to drop a value the key already holds in another form, as a
+        local model folder's path, which differs from machine to machine while its files'
+        fingerprint (:meth:`key_extras`) says what it computes."""
+        return keyed
+
     def output_schema(self, config: ConfigT) -> TableSchema:
         """:attr:`output` as this config writes it; override to put config facts into field metadata
         (e.g. what the values of a coded column mean), which then travel with every part file."""

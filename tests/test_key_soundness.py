@@ -492,6 +492,27 @@ def test_a_relative_local_model_folder_gives_one_key_from_any_directory(tmp_path
     assert key() == here
 
 
+def test_one_model_folder_at_two_absolute_paths_gives_one_key(tmp_path: Path) -> None:
+    """A store machines share: the same weights under /home/a/vlm and /data/vlm are one entry (the
+    fingerprint keys them), and the manifest still says where this machine read them."""
+    from tests.caption_plugin import jpeg, project, runner, synthetic_scene
+
+    def model_at(folder: Path, weights: bytes) -> Path:
+        folder.mkdir(parents=True)
+        (folder / "config.json").write_text(json.dumps({"model_type": "llava", "hidden_size": 8}))
+        (folder / "model.safetensors").write_bytes(weights)
+        return folder
+
+    def key(model: Path) -> str:
+        extra = f'\n[stages.caption]\nbackend = "transformers"\n[stages.caption.transformers]\nmodel = "{model}"\n'
+        root = project(tmp_path / f"proj-{model.parent.name}", [jpeg(synthetic_scene(0))], extra)
+        return next(n.key for n in runner(root).plan("caption").nodes if n.stage == "caption")
+
+    alice = key(model_at(tmp_path / "alice" / "vlm", b"\0" * 64))
+    assert key(model_at(tmp_path / "bob" / "weights-copy", b"\0" * 64)) == alice
+    assert key(model_at(tmp_path / "carol" / "vlm", b"\1" * 64)) != alice
+
+
 def test_canonical_json_is_the_same_for_equal_values() -> None:
     # what `--set` and TOML can spell differently: int/float, dict order, tuples and lists, sets
     assert canonical_json({"a": 1, "b": (1.0, 2), "c": {3, 1, 2}}) == canonical_json({"c": [1, 2, 3], "b": [1, 2], "a": 1.0})

@@ -24,6 +24,9 @@ from pipeline.errors import BackendError
 from pipeline.stage import ConfigT, StageContext
 from stages.llm_client.quality_shares import QualityShares
 from stages.llm_client.resumable import KeyedWork, configured_info
+
+#: what a local model folder's path reads as in the key; its files' fingerprint stands beside it
+LOCAL_MODEL_IN_KEY = "<local model folder: see model_fingerprint>"
 from stages.llm_client.selection import BackendSpec
 
 if TYPE_CHECKING:
@@ -63,6 +66,18 @@ class LLMBatchStage(BatchStage[ConfigT]):
             return config
         active = config.active.model_copy(update={"model": str(folder)})
         return config.model_copy(update={config.backend: active})
+
+    def keyed_config(self, config: Any, keyed: dict[str, Any]) -> dict[str, Any]:
+        """A local model folder enters the key by its files' fingerprint (:meth:`key_extras`), not its path:
+        the same weights at /home/a/vlm and /data/vlm are one entry in a store the machines share."""
+        if not config.spec.keyed_model:
+            return keyed
+        from stages.llm_client.hf import is_model_folder
+
+        if not is_model_folder(config.active.model):
+            return keyed
+        backend = dict(keyed[config.backend], model=LOCAL_MODEL_IN_KEY)
+        return {**keyed, config.backend: backend}
 
     def key_extras(self, config: Any) -> dict[str, Any]:
         if not config.spec.keyed_model:

@@ -130,9 +130,15 @@ def local_model_extras(model: str) -> dict[str, str]:
     ids need none: their revision is in the config."""
     path = Path(model).expanduser()
     saw_file(path / "config.json")  # a folder that appears (or goes) where a hub id was read changes the key
-    if path.is_dir() and (path / "config.json").is_file():
+    if is_model_folder(model):
         return {"model_fingerprint": folder_fingerprint(str(path))}
     return {}
+
+
+def is_model_folder(model: str) -> bool:
+    """``model`` names a local folder written by save_pretrained (else a hub id, or a path that is missing)."""
+    path = Path(model).expanduser()
+    return path.is_dir() and (path / "config.json").is_file()
 
 
 # the files of a model folder that decide what it generates: config and generation settings, weights,
