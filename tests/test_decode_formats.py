@@ -148,6 +148,25 @@ def test_raw_image_encodings_decode_alike(scene: Scene, tmp_path: Path) -> None:
         assert np.abs(gray.astype(int) - want).mean() < 3
 
 
+def test_packed_yuv422_from_usb_cameras_decodes_to_the_colours(tmp_path: Path) -> None:
+    """usb_cam / v4l2_camera publish "yuv422" (UYVY) and "yuv422_yuy2" (YUYV); they were unsupported encodings."""
+    short = make_scene(phases=(("move", 4.0),), width=160, height=120)
+    bgr = decode(write_mcap(tmp_path / "bgr8.mcap", short, image_kind="raw", encoding="bgr8"), jpeg_quality=95)
+    pixels = lambda out: [cv2.imdecode(np.frombuffer(b, np.uint8), cv2.IMREAD_COLOR).astype(int) for b in out.col("image")]  # noqa: E731
+    want = pixels(bgr)
+    for enc in ("yuv422", "uyvy", "yuv422_yuy2", "yuyv"):
+        out = decode(write_mcap(tmp_path / f"{enc}.mcap", short, image_kind="raw", encoding=enc), jpeg_quality=95)
+        assert out.col("timestamp_ns") == bgr.col("timestamp_ns"), enc
+        got = pixels(out)
+        # chroma shared by each pixel pair and 8-bit Y'CbCr: a few levels; UYVY read as YUYV is off by ~12
+        assert max(np.abs(g - w).mean() for g, w in zip(got, want)) < 4, enc
+    from stages.decode.messages import CorruptImageError, raw_to_bgr
+    from stages.decode.sources.base import RawImage
+
+    with pytest.raises(CorruptImageError, match="packs pixels in pairs, but the image is 161 pixels wide"):
+        raw_to_bgr(RawImage(161, 2, "yuv422", 322, False, bytes(644)))
+
+
 def test_png_and_pose_message_types(tmp_path: Path) -> None:
     short = make_scene(phases=(("move", 4.0),))
     ref = decode(write_mcap(tmp_path / "odom.mcap", short))
@@ -232,7 +251,8 @@ def test_split_is_exact_per_block_of_trajectories(tmp_path: Path) -> None:
     assert ratio.counters["train_trajectories"] == 8
 
 
-def _foxglove_mcap(path: Path, sc: Scene) -> Path:
+def _foxglove_mcap(path: Path, sc: Scene, replace_image: dict[int, bytes] | None = None) -> Path:
+    """``sc`` as Foxglove JSON messages; ``replace_image`` {frame index: message bytes} writes those instead."""
     from mcap.writer import Writer
 
     with open(path, "wb") as f:
@@ -247,7 +267,8 @@ def _foxglove_mcap(path: Path, sc: Scene) -> Path:
             ts = {"sec": t // 10**9, "nsec": t % 10**9}
             if kind == 0:
                 msg = {"timestamp": ts, "frame_id": "cam", "format": "jpeg", "data": base64.b64encode(sc.jpeg(i)).decode()}
-                w.add_message(img_c, log_time=t, data=json.dumps(msg).encode(), publish_time=t)
+                data = (replace_image or {}).get(i, json.dumps(msg).encode())
+                w.add_message(img_c, log_time=t, data=data, publish_time=t)
             else:
                 msg = {
                     "timestamp": ts,

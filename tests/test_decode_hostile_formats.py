@@ -325,3 +325,53 @@ def test_a_processed_trajectory_whose_positions_are_not_numbers_is_skipped_with_
     out = decode(root)
     assert out.counters["trajectories_unreadable"] == 1 and out.table.num_rows < good.table.num_rows
     assert any("traj_data.pkl: 'position' and 'yaw' must be arrays of numbers" in w for w in out.warnings)
+
+
+def test_a_foxglove_image_nested_too_deep_to_parse_is_a_counted_bad_frame(tmp_path: Path) -> None:
+    """JSON nested 100 000 deep makes the parser recurse out of its stack: that frame is corrupt, not a crash."""
+    from tests.test_decode_formats import _foxglove_mcap
+
+    short = make_scene(phases=(("move", 4.0),))
+    ref = decode(_foxglove_mcap(tmp_path / "fox.mcap", short))
+    deep = b'{"timestamp": ' + b"[" * 100_000 + b"]" * 100_000 + b', "data": ' + b"[" * 100_000 + b"]" * 100_000 + b"}"
+    poisoned = range(0, len(short.image_t), 3)
+    deep_mcap = _foxglove_mcap(tmp_path / "deep.mcap", short, replace_image={i: deep for i in poisoned})
+    out = decode(deep_mcap)
+    assert out.counters["corrupt_images"] >= 1  # the sampler decodes only the images it keeps
+    assert out.table.num_rows == ref.table.num_rows - out.counters["corrupt_images"]
+    # the header clock parses every image message while it reads the file: those have no time, counted
+    out = decode(deep_mcap, timestamp_source="header")
+    assert out.counters["invalid_timestamps_dropped"] == len(poisoned)
+    assert out.table.num_rows > 0
+
+
+def test_a_lerobot_video_opencv_opens_but_cannot_decode_names_its_codec(
+    lerobot_ref: Decoded, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """LeRobot's default AV1: an opencv without an AV1 decoder opens the file and reads no frame. That was
+    "the video ends at frame 0" for every frame (a truncated file, it seemed), then 0 frames."""
+    root = write_lerobot(tmp_path / "av1", lerobot_ref.table, video=True)
+    real_capture = cv2.VideoCapture
+
+    class OpensButDecodesNothing:
+        def __init__(self, path: str) -> None:
+            self.real = real_capture(path)
+
+        def isOpened(self) -> bool:  # noqa: N802 - opencv's name
+            return True
+
+        def get(self, prop: int) -> float:
+            return float(cv2.VideoWriter_fourcc(*"av01")) if prop == cv2.CAP_PROP_FOURCC else self.real.get(prop)
+
+        def grab(self) -> bool:
+            return False
+
+        def read(self) -> tuple[bool, None]:
+            return False, None
+
+        def release(self) -> None:
+            self.real.release()
+
+    monkeypatch.setattr(cv2, "VideoCapture", OpensButDecodesNothing)
+    with pytest.raises(SourceError, match=r"file-000\.mp4: opencv opens the video \(codec 'av01'\) but decodes no frame .*libx264"):
+        decode(root)

@@ -31,8 +31,18 @@ _CHANNELS = {
     "bayer_bggr8": 1,
     "bayer_gbrg8": 1,
     "bayer_grbg8": 1,
+    # packed 4:2:2, two bytes a pixel (U Y0 V Y1 or Y0 U Y1 V for each pair): what USB cameras send through
+    # usb_cam and v4l2_camera. ROS's "yuv422" is UYVY and "yuv422_yuy2" YUYV, as cv_bridge converts them
+    "uyvy": 2,
+    "yuv422": 2,
+    "yuyv": 2,
+    "yuv422_yuy2": 2,
 }
-RAW_ENCODINGS = ("rgb8", "bgr8", "rgba8", "bgra8", "mono8", "mono16", "bayer_rggb8", "bayer_bggr8", "bayer_gbrg8", "bayer_grbg8")
+RAW_ENCODINGS = (
+    "rgb8", "bgr8", "rgba8", "bgra8", "mono8", "mono16", "bayer_rggb8", "bayer_bggr8", "bayer_gbrg8", "bayer_grbg8",
+    "yuv422", "uyvy", "yuv422_yuy2", "yuyv",
+)  # fmt: skip
+_PACKED_YUV_TO_BGR = {"uyvy": "COLOR_YUV2BGR_UYVY", "yuv422": "COLOR_YUV2BGR_UYVY", "yuyv": "COLOR_YUV2BGR_YUYV", "yuv422_yuy2": "COLOR_YUV2BGR_YUYV"}
 # ROS names a Bayer pattern by its first row, OpenCV by its second (cv_bridge's mapping)
 _BAYER_TO_BGR = {"bayer_rggb8": "COLOR_BayerBG2BGR", "bayer_bggr8": "COLOR_BayerRG2BGR", "bayer_gbrg8": "COLOR_BayerGR2BGR", "bayer_grbg8": "COLOR_BayerGB2BGR"}
 
@@ -205,6 +215,8 @@ def raw_to_array(img: RawImage) -> np.ndarray:
     w, h, step = img.width, img.height, img.step
     if w <= 0 or h <= 0:
         raise CorruptImageError(f"image size {w}x{h} is empty")
+    if enc in _PACKED_YUV_TO_BGR and w % 2:
+        raise CorruptImageError(f"{enc} packs pixels in pairs, but the image is {w} pixels wide (an odd width)")
     row = w * channels * depth
     if step < row:
         raise CorruptImageError(f"step {step} is shorter than a {w}-pixel {enc} row ({row} bytes)")
@@ -229,8 +241,13 @@ def raw_to_bgr(img: RawImage, crop: tuple[int, int, int, int] | None = None) -> 
 
     arr = raw_to_array(img)
     enc = img.encoding.lower()
-    if enc in _BAYER_TO_BGR:  # demosaic the whole mosaic: a crop at an odd offset would shift the pattern
-        bgr = cv2.cvtColor(arr.reshape(arr.shape[0], arr.shape[1]), getattr(cv2, _BAYER_TO_BGR[enc]))
+    # demosaic the whole mosaic, unpack the whole 4:2:2 image: a crop at an odd offset would shift the pattern
+    # or split a pixel pair
+    if enc in _BAYER_TO_BGR or enc in _PACKED_YUV_TO_BGR:
+        if enc in _BAYER_TO_BGR:
+            bgr = cv2.cvtColor(arr.reshape(arr.shape[0], arr.shape[1]), getattr(cv2, _BAYER_TO_BGR[enc]))
+        else:
+            bgr = cv2.cvtColor(np.ascontiguousarray(arr), getattr(cv2, _PACKED_YUV_TO_BGR[enc]))
         if crop is not None:
             x0, y0, cw, ch = crop
             bgr = bgr[y0 : y0 + ch, x0 : x0 + cw]

@@ -37,10 +37,14 @@ def _time_ns(obj: Any) -> int | None:
     return sec * 1_000_000_000 + nsec
 
 
+# RecursionError: JSON nested deeper than the parser's stack (hostile or damaged bytes) is a bad message too
+_UNPARSED = (ValueError, TypeError, AttributeError, RecursionError)
+
+
 def image_header_stamp(data: bytes | memoryview) -> int | None:
     try:
         return _time_ns(json.loads(bytes(data)).get("timestamp"))
-    except (ValueError, AttributeError):
+    except _UNPARSED:
         return None
 
 
@@ -48,7 +52,7 @@ def image_payload(schema: str, data: bytes | memoryview) -> ImagePayload:
     try:
         msg = json.loads(bytes(data))
         pixels = base64.b64decode(msg.get("data", ""), validate=True)
-    except (ValueError, TypeError, AttributeError) as err:
+    except _UNPARSED as err:
         return CorruptImage(f"{schema} JSON does not parse ({err})")
     if schema == "foxglove.CompressedImage":
         return EncodedImage(pixels, str(msg.get("format", "")).lower())

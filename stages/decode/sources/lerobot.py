@@ -446,6 +446,8 @@ class LeRobotReader(RecordingReader):
                 while pos < n and cap.grab():
                     pos += 1
                 ok, img = cap.read() if pos == n else (False, None)
+                if (not ok or img is None) and pos == 0:
+                    raise SourceError(_no_frame_decodes(video, cap))
                 if not ok or img is None:
                     # one reason for all of them (one warning, not one per frame): the video is shorter than the table
                     lost = CorruptImage(f"{video}: the video ends at frame {pos}, before frames the table places in it")
@@ -460,6 +462,20 @@ class LeRobotReader(RecordingReader):
                     yield k, raw
         finally:
             cap.release()
+
+
+def _no_frame_decodes(video: Path, cap: Any) -> str:
+    """Why a video that opens gives not one frame: most often a codec this opencv build lacks (LeRobot
+    writes AV1 by default, which needs an FFmpeg built with dav1d or libaom), else a damaged stream."""
+    import cv2
+
+    code = int(cap.get(cv2.CAP_PROP_FOURCC))
+    fourcc = "".join(chr((code >> (8 * i)) & 0xFF) for i in range(4)).strip("\0 ") if code > 0 else "unknown"
+    return (
+        f"{video}: opencv opens the video (codec {fourcc!r}) but decodes no frame from it: this opencv build "
+        "cannot decode that codec, or the stream is damaged. Re-encode it to H.264 (ffmpeg -i IN -c:v libx264 "
+        "-pix_fmt yuv420p OUT) or MPEG-4 Part 2 (-c:v mpeg4 -q:v 2), or install an opencv whose FFmpeg decodes it"
+    )
 
 
 def _finite(v: Any) -> bool:
