@@ -327,6 +327,9 @@ def recording_matches(pattern: str, recording: str) -> bool:
 
 
 def load_config(path: Path | None, overrides: Sequence[str] = (), stage_names: Sequence[str] = ()) -> LoadedConfig:
+    # absolute (not resolved: a linked project keeps its name): the store, recordings and every path printed
+    # are found from the config's folder, and `-c h.toml` must print /abs/artifacts as the search would
+    path = Path(os.path.abspath(path)) if path else None
     raw = read_toml(path) if path else {}
     data = apply_overrides(raw, overrides, stage_names)
     where = str(path) if path else CONFIG_NAME

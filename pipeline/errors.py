@@ -21,6 +21,11 @@ class ConfigError(HyperdcmError):
     exit_code = 2
 
 
+class KeyArgumentError(ConfigError):
+    """A key or prefix given to a command that names no single entry: the argument is wrong (a usage
+    error, exit 2), the store is fine."""
+
+
 class UnknownSceneError(ConfigError):
     """A scene id on the command line is not declared in the project config."""
 

@@ -250,6 +250,22 @@ class Runner:
             line = self.registry.stage(stage).scene_summary(reports)
             if line:
                 lines.append(f"scene {scene}: {stage}: {line}")
+        return self._same_content(plan) + lines
+
+    @staticmethod
+    def _same_content(plan: Plan) -> list[str]:
+        """A line per recording whose bytes another recording of its scene already has: one recording under two names."""
+        first: dict[tuple[str, str], str] = {}
+        lines = []
+        for node in plan.nodes:
+            if node.source is None:
+                continue
+            twin = first.setdefault((node.unit.scene, node.source.digest), node.unit.recording)
+            if twin != node.unit.recording:
+                lines.append(
+                    f"scene {node.unit.scene}: recordings {twin} and {node.unit.recording} hold the same content: "
+                    f"their entries are one, and `train` refuses the scene; remove one from scenes.{node.unit.scene}.recordings"
+                )
         return lines
 
     # ---- running --------------------------------------------------------
@@ -264,13 +280,18 @@ class Runner:
         # The lease keeps a concurrent `cache gc` (another config, --grace 0) off every entry this run
         # reads or writes; entries planned as HIT are looked up again once it names them.
         with self.store.lease([n.key for n in plan.nodes], holder=f"run {','.join(plan.targets)}", kind="write"):
+            done: dict[str, PlanNode] = {}  # two recordings of one content share their keys: built once here
             for node in plan.nodes:
                 if node.status == "HIT" and self._gone(node):
                     node.status, node.reason, node.entry = "MISS", "removed while planning (cache gc)", None
+                twin = done.get(node.key)
+                if node.status != "HIT" and twin is not None and twin.entry is not None and not node.replace:
+                    node.entry, node.status, node.reason = twin.entry, "HIT", f"same content as {twin.label}"
                 if node.status == "HIT":
                     summary.hits.append(node)
-                    continue
-                self._build(node, events, summary, executor)
+                else:
+                    self._build(node, events, summary, executor)
+                done.setdefault(node.key, node)
         return summary
 
     def _gone(self, node: PlanNode) -> bool:

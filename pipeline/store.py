@@ -23,7 +23,7 @@ from dataclasses import dataclass
 from pathlib import Path, PurePosixPath
 from typing import TYPE_CHECKING, Any
 
-from pipeline.errors import CorruptEntryError, StoreError
+from pipeline.errors import CorruptEntryError, KeyArgumentError, StoreError
 from pipeline.locks import KeyLock, LockMode
 from pipeline.shards import ShardJournal
 from pipeline.storage import open_backend, uri_scheme
@@ -152,7 +152,7 @@ class ArtifactStore:
     def find(self, key_prefix: str) -> Entry:
         """The entry whose key starts with ``key_prefix`` (at least 4 hex digits)."""
         if len(key_prefix) < 4:
-            raise StoreError(f"key prefix {key_prefix!r} is too short; give at least 4 hex digits")
+            raise KeyArgumentError(f"key prefix {key_prefix!r} is too short; give at least 4 hex digits")
         hits: list[Entry] = []
         damaged: list[CorruptEntryError] = []
         for stage, key in self.backend.list_keys():
@@ -168,10 +168,10 @@ class ArtifactStore:
         if not hits and damaged:  # there, but unreadable: "no entry" would send the user looking elsewhere
             raise CorruptEntryError(f"{damaged[0]}; run `hyperdcm-pipe cache verify` to move it out, then rerun to rebuild it")
         if not hits:
-            raise StoreError(f"no committed entry with key {key_prefix}... in {self.location}; see `hyperdcm-pipe cache ls`")
+            raise KeyArgumentError(f"no committed entry with key {key_prefix}... in {self.location}; see `hyperdcm-pipe cache ls`")
         if len(hits) > 1:
             names = ", ".join(f"{e.stage}/{e.key[:12]}" for e in hits[:5])
-            raise StoreError(f"key prefix {key_prefix} is ambiguous ({names}); give more digits")
+            raise KeyArgumentError(f"key prefix {key_prefix} is ambiguous ({names}); give more digits")
         return hits[0]
 
     # ---- writing ------------------------------------------------------

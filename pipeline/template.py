@@ -65,7 +65,7 @@ def project_template(demo: bool, registry: StageRegistry) -> str:
             'recordings = ["data/B/*.mcap"]',
             "",
         ]
-    lines.append("# Stage settings, shown at their defaults; `hyperdcm-pipe config show` lists every one.")
+    lines.append("# Stage settings, shown at their defaults; `hyperdcm-pipe config show` lists those of the selected backends.")
     for name in registry.names:
         model = registry.stage(name).config_model
         lines.append(f"[stages.{name}]")
@@ -83,7 +83,9 @@ def project_template(demo: bool, registry: StageRegistry) -> str:
         for field in nested:
             if not demo and (name, field) in REAL_DATA_TABLES:
                 continue
-            lines.append(f"# [stages.{name}.{field}]   (settings of {field}: see `config show`)")
+            # `config show` prints only the selected backend's table: name the --set that shows another's
+            shown_by = f"config show --set {name}.backend={field}" if field in getattr(model, "BACKEND_SPECS", {}) else "config show"
+            lines.append(f"# [stages.{name}.{field}]   (settings of {field}: see `{shown_by}`)")
         lines.append("")
     if not demo:
         for (name, field), (why, values) in REAL_DATA_TABLES.items():

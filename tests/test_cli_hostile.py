@@ -219,3 +219,26 @@ def test_verify_by_key_takes_an_entry_whose_manifest_is_unreadable(toy_project: 
         assert f"REBUILD {stage}/{by_stage[stage]['key']}" in proc.stdout
     assert not Path(numbers["path"]).exists()  # moved out
     assert "3 built" in run_cli(["run", "toy", "--scene", "A"], toy_project, check=True).stdout
+
+
+def test_a_relative_config_path_prints_absolute_paths(toy_project: Path) -> None:
+    """`-c hyperdcm.toml` (or HYPERDCM_CONFIG=hyperdcm.toml) found the store as `artifacts`, relative, unlike the search."""
+    run_cli(["run", "toy", "--scene", "A"], toy_project, check=True)
+    for args, env in ((["-c", "hyperdcm.toml"], {}), ([], {"HYPERDCM_CONFIG": "hyperdcm.toml"})):
+        status = json.loads(run_cli([*args, "status", "--format", "json"], toy_project, check=True, **env).stdout)
+        assert status["store"] == str(toy_project / "artifacts"), (args, env)
+        doc = json.loads(run_cli([*args, "cache", "ls", "--format", "json"], toy_project, check=True, **env).stdout)
+        assert doc["entries"] and all(Path(e["path"]).is_absolute() and Path(e["data"]).is_absolute() for e in doc["entries"])
+
+
+def test_a_key_that_names_no_single_entry_is_a_usage_error_not_a_store_problem(toy_project: Path) -> None:
+    """Exit 4 says the store is damaged; a short, unknown or ambiguous key is the argument's fault (exit 2)."""
+    run_cli(["run", "toy"], toy_project, check=True)
+    keys = sorted(_manifests(toy_project))
+    shared = next((a[:4] for a, b in zip(keys, keys[1:]) if a[:4] == b[:4]), None)
+    cases = [(["cache", "show", "f3f"], "too short"), (["cache", "show", "zzzz"], "no committed entry"), (["cache", "verify", "zzzz"], "no committed entry")]
+    if shared:  # two of this run's keys happen to share 4 digits
+        cases.append((["cache", "show", shared], "is ambiguous"))
+    for args, needle in cases:
+        _one_line(run_cli(args, toy_project), 2, needle)
+    assert json.loads(run_cli(["cache", "show", keys[0][:8]], toy_project, check=True).stdout)["key"] == keys[0]

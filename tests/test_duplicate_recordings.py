@@ -33,3 +33,14 @@ def test_two_recordings_of_one_content_stop_training_naming_both(tmp_path: Path)
     assert proc.stderr.strip().startswith("error: scene A: recordings data/a.mcap and data/copy.mcap hold the same content"), proc.stderr
     assert "remove one of them from scenes.A.recordings" in proc.stderr
     assert not (root / "artifacts" / "runs").exists() or not any((root / "artifacts" / "runs").iterdir())  # no run was started
+
+
+def test_run_builds_one_content_once_and_says_the_two_names_are_one_recording(tmp_path: Path) -> None:
+    """It said "1 built, 1 reused from another process" (there was no other process) and nothing of the twin."""
+    root = _project(tmp_path, '["data/a.mcap", "data/copy.mcap"]')
+    shutil.copy(root / "data" / "a.mcap", root / "data" / "copy.mcap")
+    proc = run_cli(["run", "decode", "--scene", "A"], root, check=True)
+    assert proc.stdout.startswith("1 built, 0 reused from another process, 1 cached"), proc.stdout
+    assert "WARNING scene A: recordings data/a.mcap and data/copy.mcap hold the same content" in proc.stderr, proc.stderr
+    assert "remove one from scenes.A.recordings" in proc.stderr
+    assert len(list((root / "artifacts").rglob("manifest.json"))) == 1

@@ -176,7 +176,7 @@ def test_strict_modes_read_json_only() -> None:
 # ---- the checks themselves ------------------------------------------------------------------------
 def test_checks_keep_real_readings_and_drop_echoes() -> None:
     checks = AnswerChecks(DEFAULT_PROMPT, CAPTION_SLOT, parse_llm_triples(DEFAULT_PROMPT.replace(CAPTION_SLOT, " ")) or [])
-    assert checks.examples == {("chair", "left of", "table"), ("plant", "on", "table")}
+    assert checks.examples == {("chair", "left of", "table"), ("plant", "on", "table"), ("table", "in", "kitchen")}
     # the example is a fine answer where the caption says it
     assert checks.keep([("chair", "left of", "table")], "two chairs are left of a table.") == ([("chair", "left of", "table")], 0)
     assert checks.keep([("chair", "left of", "table")], "a lamp is near the door.") == ([], 1)
@@ -223,3 +223,18 @@ def test_a_vlm_answering_with_its_prompt_gives_failed_captions(tmp_path: Path) -
     assert any("2 of 8 (25%) captions that only repeat the prompt" in w for w in rep["warnings"])
     summary = runner(root).scene_summaries(runner(root).plan("caption"))
     assert any(s.startswith("scene A: caption: 2 of 8 (25%) captions that only repeat") for s in summary), summary
+
+
+def test_the_default_prompt_asks_for_what_the_schema_takes() -> None:
+    """A backend that sends no schema (structured = "off", vLLM) has only the prompt: it asked for a JSON array
+    over 7 predicates, so a model was never told of 'in' and 'part of', the containment the scene graphs keep."""
+    from stages.triples.answer_schema import answer_schema
+    from stages.triples.vocab import CONTAINMENT, PREDICATES
+
+    assert all(p in DEFAULT_PROMPT for p in PREDICATES) and CONTAINMENT <= set(PREDICATES)
+    example = parse_llm_triples(DEFAULT_PROMPT.replace(CAPTION_SLOT, " "))
+    assert example and {p for _, p, _ in example} & CONTAINMENT  # the example shows containment
+    shape = answer_schema()
+    start = DEFAULT_PROMPT.index('{"triples"')
+    answer, _ = json.JSONDecoder().raw_decode(DEFAULT_PROMPT[start:])
+    assert set(answer) == set(shape["required"]) and all(set(t) == set(shape["properties"]["triples"]["items"]["required"]) for t in answer["triples"])

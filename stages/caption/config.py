@@ -41,8 +41,9 @@ DEFAULT_PROMPT = (
     "Describe this robot camera image for a scene graph. Name every distinct object you can see together with "
     "its colour, and say where objects are relative to each other, one short sentence per relation, for "
     "example: 'a red chair is left of an orange table.', 'a lime plant is on an orange table.', "
-    "'a blue car is in front of a green tree.' Use only these relations: left of, right of, in front of, "
-    "behind, next to, on, near. Answer with the sentences only."
+    "'a blue car is in front of a green tree.', 'a white cup is on a brown table in the kitchen.' Use only "
+    "these relations: left of, right of, in front of, behind, next to, on, near, in (inside a room, area or "
+    "piece of furniture), part of. Answer with the sentences only."
 )
 
 

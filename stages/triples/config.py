@@ -27,22 +27,32 @@ from stages.llm_client.openai_settings import OpenAIEndpointConfig
 from stages.llm_client.ray_vllm import VLLMEngineConfig
 from stages.llm_client.selection import BackendSpec
 from stages.triples.answer_schema import PromptStructured, Structured
+from stages.triples.vocab import PREDICATES
 
 DEFAULT_LLM = "Qwen/Qwen3-8B"
 CAPTION_SLOT = "{caption}"
 
+_EXAMPLE_ANSWER = (
+    '{"triples": [{"subject": "chair", "predicate": "left of", "object": "table"}, '
+    '{"subject": "plant", "predicate": "on", "object": "table"}, '
+    '{"subject": "table", "predicate": "in", "object": "kitchen"}]}'
+)
+# the answer's shape and predicates as answer_schema() states them, so a backend that sends no schema
+# (structured = "off", vLLM offline) asks for what a schema-constrained one gets, containment included
 DEFAULT_PROMPT = (
-    "Extract the spatial relations stated in this image caption as (subject, predicate, object) triples. "
-    "Subjects and objects are short object names (one noun, e.g. chair, table, floor). The predicate is one "
-    "of: left of, right of, in front of, behind, next to, on, near. Answer with a JSON array only, for "
-    'example [["chair", "left of", "table"], ["plant", "on", "table"]], or [] when the caption states no '
-    "relation.\n\nCaption: " + CAPTION_SLOT
+    "Extract the spatial relations stated in this image caption as subject, predicate, object triples. "
+    "Subjects and objects are short object, room or area names (one noun, e.g. chair, table, floor, kitchen). "
+    f"The predicate is one of: {', '.join(PREDICATES)} ('in': the subject is inside the object, a room, area "
+    "or piece of furniture; 'part of': the subject is a part of the object). Answer with one JSON object only, "
+    "for example "
+    + _EXAMPLE_ANSWER
+    + ', or {"triples": []} when the caption states no relation.\n\nCaption: '
+    + CAPTION_SLOT
 )
 DEFAULT_RETRY_PROMPT = (
-    "That answer could not be read. Reply with only a JSON array of [subject, predicate, object] arrays, "
-    "or [] if the caption states no relation."
+    'That answer could not be read. Reply with only a JSON object {"triples": [...]} of '
+    '{"subject", "predicate", "object"} objects, or {"triples": []} if the caption states no relation.'
 )
-
 
 class RulesConfig(StageConfig):
     keep_modifiers: bool = Field(

@@ -163,10 +163,15 @@ def decide_footage(settings: HeuristicCaptionConfig, frames_info: dict[str, Any]
     report.info["footage"] = decided.footage
     report.info["scene_structure"] = decided.scene_structure
     if decided.footage == "other":
+        # the reason as it is: the config may say "other" for simulator recordings too (init's real-data template)
+        why = (
+            "caption.heuristic.footage = \"other\"" if settings.footage == "other"
+            else "footage that is not the simulator's (no platform metadata)"
+        )
         report.warn(
-            "caption: the heuristic backend describes colour regions only on footage that is not the "
-            "simulator's (no platform metadata): no object names, no depth. For scene graphs of real objects "
-            "set caption.backend = \"transformers\" or \"openai\" (a vision-language model)"
+            f"caption: the heuristic backend describes colour regions only with {why}: no object names, no "
+            "depth. For scene graphs of real objects set caption.backend = \"transformers\" or \"openai\" "
+            "(a vision-language model)"
         )
     return {"footage": decided.footage, "scene_structure": decided.scene_structure}
 
