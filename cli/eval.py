@@ -19,6 +19,7 @@ from typing import TYPE_CHECKING, Annotated, Optional
 
 import typer
 
+from evaluation.online_files import EPISODES_FILE, ONLINE_DIR, SUMMARY_FILE
 from pipeline.errors import ConfigError
 
 if TYPE_CHECKING:
@@ -61,6 +62,7 @@ def _fmt(v: float | None, digits: int) -> str:
 def print_table(results: OnlineResults, per_scene: bool = False) -> None:
     """The Table II analog as a rich table (and, optionally, per scene)."""
     from rich.console import Console
+    from rich.markup import escape
     from rich.table import Table
 
     console = Console()
@@ -70,14 +72,14 @@ def print_table(results: OnlineResults, per_scene: bool = False) -> None:
     for col, just in (("Method", "left"), ("SR % ↑", "right"), ("SPL % ↑", "right"), ("Collision/m ↓", "right"), ("Episodes", "right")):
         t.add_column(col, justify=just)  # type: ignore[arg-type]
     for r in results.table():
-        t.add_row(str(r["method"]), _fmt(r["sr"], 1), _fmt(r["spl"], 1), _fmt(r["collisions_per_m"], 2), str(r["episodes"]))
+        t.add_row(escape(str(r["method"])), _fmt(r["sr"], 1), _fmt(r["spl"], 1), _fmt(r["collisions_per_m"], 2), str(r["episodes"]))
     console.print(t)
     if per_scene:
         s = Table(title="per scene")
         for col in ("Method", "Scene", "SR %", "SPL %", "Collision/m", "Episodes"):
             s.add_column(col)
         for r in results.per_scene():
-            s.add_row(str(r["method"]), str(r["scene"]), _fmt(r["sr"], 1), _fmt(r["spl"], 1), _fmt(r["collisions_per_m"], 2), str(r["episodes"]))
+            s.add_row(escape(str(r["method"])), escape(str(r["scene"])), _fmt(r["sr"], 1), _fmt(r["spl"], 1), _fmt(r["collisions_per_m"], 2), str(r["episodes"]))
         console.print(s)
 
 
@@ -120,15 +122,25 @@ def online(
     run_args = list(runs or [])
     if not names and not run_args:
         raise ConfigError("nothing to evaluate: give training runs (RUN ...: directories or run ids) or --policy oracle|still|straight")
+    if stage is not None and not run_args:
+        raise ConfigError(f"--stage {stage} picks a training run's checkpoint, and no RUN is given; drop --stage or name the runs")
+    if out is not None:
+        _check_out(out)
     cfg = OnlineConfig(success_radius_m=success_radius, step_limit_factor=step_factor, subgoal_radius_m=subgoal_radius, target_waypoint=waypoint)
     template = EpisodeConfig(subgoal_spacing_s=subgoal_spacing)  # the routes' other settings stay the defaults
     say = (lambda m: None) if fmt == "json" else (lambda m: typer.echo(m, err=True))
-    dirs = [resolve_run(ctx, r).path for r in run_args]
+    dirs = _distinct_runs([(r, resolve_run(ctx, r).path) for r in run_args])
+    if out is not None and any(_same_path(out, d / ONLINE_DIR) for d in dirs):
+        raise ConfigError(
+            f"--out {out} is a run's own {ONLINE_DIR}/ folder, which holds that run's results alone (and their reuse key); "
+            "pass another --out"
+        )
     plan = plan_comparison(
         dirs, names, comparison_scenes(dirs, scenes), episodes, cfg, template,
         stage=stage, seed=seed, episode_seed=episode_seed, policy_seed=policy_seed, device=device,
     )
-    done = run_comparison(plan, force=force, threads=threads, say=say)
+    # warnings go to stderr in either format: JSON on stdout stays parseable, and is not silently trusted
+    done = run_comparison(plan, force=force, threads=threads, say=say, warn=lambda m: typer.echo(m, err=True))
     _show(done.results, done.reused, fmt, per_scene, out)
 
 
@@ -140,7 +152,41 @@ def _scripted_names(policy: list[str] | None) -> list[str]:
     for n in names:
         if n not in SCRIPTED_POLICIES:
             raise ConfigError(f"--policy {n!r}: choose one of {', '.join(SCRIPTED_POLICIES)}")
-    return names
+    distinct = list(dict.fromkeys(names))
+    if len(distinct) < len(names):
+        # driven twice under one label, its rows would count every episode twice in the table
+        twice = sorted({n for n in names if names.count(n) > 1})
+        typer.echo(f"warning: --policy {', '.join(twice)} given more than once: evaluated once", err=True)
+    return distinct
+
+
+def _same_path(a: Path, b: Path) -> bool:
+    return a.expanduser().resolve() == b.expanduser().resolve()
+
+
+def _distinct_runs(resolved: list[tuple[str, Path]]) -> list[Path]:
+    """The run directories, each once: a run named twice (a path and its id) would fill the table with its episodes twice."""
+    out: list[Path] = []
+    first: dict[Path, str] = {}
+    for name, path in resolved:
+        real = path.expanduser().resolve()
+        if real in first:
+            typer.echo(f"warning: RUN {name} is the same run as {first[real]}: evaluated once", err=True)
+            continue
+        first[real] = name
+        out.append(path)
+    return out
+
+
+def _check_out(out: Path) -> None:
+    """ConfigError now, before the episodes are driven, unless ``--out`` is (or can become) a directory."""
+    if out.exists() and not out.is_dir():
+        raise ConfigError(f"--out {out} is a file; it names the directory that gets {EPISODES_FILE} and {SUMMARY_FILE}: pass a directory")
+    for parent in out.absolute().parents:
+        if parent.exists():
+            if not parent.is_dir():
+                raise ConfigError(f"--out {out}: {parent} is a file, not a directory; pass another --out")
+            break
 
 
 def _show(results: OnlineResults, reused: int, fmt: str, per_scene: bool, out: Path | None) -> None:
@@ -150,7 +196,9 @@ def _show(results: OnlineResults, reused: int, fmt: str, per_scene: bool, out: P
     else:
         print_table(results, per_scene)
         note = f"; {reused} of them reused from the runs' online/ results, with their stored timing" if reused else ""
-        typer.echo(f"{len(results.rows)} episodes in {results.seconds:.1f} s ({results.episodes_per_second:.1f} episodes/s){note}")
+        # no measured time (stored results without timing): a rate would print as nan
+        rate = f" ({results.episodes_per_second:.1f} episodes/s)" if results.seconds > 0 else ""
+        typer.echo(f"{len(results.rows)} episodes in {results.seconds:.1f} s{rate}{note}")
     if out is not None:
         paths = results.write(out)
         if fmt != "json":

@@ -75,7 +75,13 @@ def generate(
     n_rec = kwargs.get("recordings_per_scene", base.recordings_per_scene)
     n_traj = kwargs.get("trajectories_per_scene", base.trajectories_per_scene)
     if n_traj < n_rec:
-        # fewer trajectories than files: use one file per trajectory
+        if recordings is not None:
+            # an explicit file count is honoured or refused, never quietly cut to fewer files
+            raise ConfigError(
+                f"--recordings {recordings} is more than the {n_traj} trajectories per scene, and every recording holds at "
+                f"least one: raise --trajectories to {recordings} or more, or lower --recordings"
+            )
+        # fewer trajectories than the default file count: one file per trajectory
         kwargs["recordings_per_scene"] = n_traj
     config = SimConfig(**kwargs)  # type: ignore[arg-type]
 

@@ -7,7 +7,9 @@ What makes the methods of one comparison comparable:
   trained on (marked unseen in its results);
 * the episodes: the first run's episode settings (its recordings' simulator
   seed, the route template) are handed to every other run, and each scene's
-  episode set is drawn once and driven by every method;
+  episode set is drawn once and driven by every method (a run whose
+  recordings came from another simulator seed is warned about: it drives
+  worlds it was not trained in);
 * the labels: two runs of one method, or a run named like a scripted
   policy, are labelled by their run ids.
 
@@ -113,14 +115,23 @@ def plan_comparison(
     return ComparisonPlan(scenes, ecfgs, list(scripted), plans, config)
 
 
-def run_comparison(plan: ComparisonPlan, *, force: bool = False, threads: int = 1, say: Say = lambda m: None) -> ComparisonResults:
-    """Drive the scripted policies, then each run (reusing its stored results unless ``force``); ``say`` narrates."""
+def run_comparison(
+    plan: ComparisonPlan, *, force: bool = False, threads: int = 1, say: Say = lambda m: None, warn: Say | None = None,
+) -> ComparisonResults:
+    """Drive the scripted policies, then each run (reusing its stored results unless ``force``); ``say`` narrates.
+
+    ``warn`` (default: ``say``) gets what a reader of the table must know: a run driven in a
+    world assumed because its recordings could not be read back.
+    """
+    warn = warn or say
     results = OnlineResults()
     for name in plan.scripted:
         results.extend(evaluate_online(lambda scene, n=name: scripted_policy(n), plan.scenes, method=name, config=plan.config, episode_sets=plan.episode_sets()))
     methods = [r.spec.method for r in plan.runs]
     reused = 0
     for run in plan.runs:
+        for line in run.warnings():
+            warn(f"warning: {line}")
         res = None if force else run.cached()
         if res is not None:
             say(f"{run.spec.run_id}: reusing {run.out_dir} (same settings; --force recomputes)")

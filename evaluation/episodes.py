@@ -97,10 +97,10 @@ class EpisodeConfig:
             problems.append(f"episodes_per_scene must be >= 1, got {self.episodes_per_scene}")
         if self.seed < 0 or self.episode_seed < 0:
             problems.append("seed and episode_seed must be >= 0")
-        if not 0 < self.leg_min_s < self.leg_max_s:
-            problems.append(f"leg duration range {self.leg_min_s}..{self.leg_max_s} s is empty")
-        if self.min_goal_distance_m < 0:
-            problems.append("min_goal_distance_m must be >= 0")
+        if not 0 < self.leg_min_s < self.leg_max_s < math.inf:
+            problems.append(f"leg duration range {self.leg_min_s}..{self.leg_max_s} s is empty or unbounded")
+        if not 0 <= self.min_goal_distance_m < math.inf:  # NaN too: it made every goal "too close" and the draw fail
+            problems.append(f"min_goal_distance_m must be a finite number >= 0, got {self.min_goal_distance_m}")
         if not 0 <= self.subgoal_spacing_s <= self.leg_max_s:
             problems.append(f"subgoal_spacing_s must be in 0..leg_max_s ({self.leg_max_s}), got {self.subgoal_spacing_s}")
         if not (32 <= self.image_width <= 1024 and 32 <= self.image_height <= 1024):

@@ -131,6 +131,12 @@ def open_run(run_dir: Path) -> tuple[RunDir, RunSpec]:
         )
     try:
         spec = run.spec()
+    except (TypeError, ValueError, AttributeError) as exc:
+        # valid JSON of the wrong shape (a list, a spec missing fields) gets past RunDir.spec's own checks
+        raise LearnedPolicyError(
+            f"{run.spec_path}: not a readable run spec ({type(exc).__name__}: {str(exc)[:200]}); the run directory is "
+            "damaged: retrain with the same `hyperdcm-pipe train` command"
+        ) from None
     except HyperdcmError as exc:
         raise LearnedPolicyError(f"{exc}; the run directory is damaged: retrain with the same `hyperdcm-pipe train` command") from None
     return run, spec
@@ -183,7 +189,10 @@ def load_ema_policy(path: Path, spec: RunSpec, device: str = "cpu") -> tuple[Nom
     from policies.nomad.ema import EmaWeights
     from policies.nomad.model import NomadPolicy
     from training.checkpoint import load_checkpoint
+    from training.distributed import check_request
 
+    # `--device gpu` or cuda on a CPU-only torch: training's one-line ConfigError, not torch's RuntimeError
+    check_request(1, device)
     cfg = NomadConfig.from_dict(spec.policy)
     state = load_checkpoint(path)  # a torn or foreign file is a CheckpointError (exit 4)
     if state.get("run_id") != spec.run_id:
@@ -754,6 +763,17 @@ class RunEvaluation:
     settings: dict[str, Any] = field(default_factory=dict)
     key: str = ""
     device: str = "cpu"
+    #: scene -> what could not be read back of how its training recordings were made, and was assumed
+    #: (kept out of the settings, so the results' key and the stored results stay as they were)
+    guesses: dict[str, list[str]] = field(default_factory=dict)
+
+    def warnings(self) -> list[str]:
+        """One line per assumption, naming its scenes: a world or preprocessing assumed rather than read from the run's inputs."""
+        by_reason: dict[str, list[str]] = {}
+        for scene, reasons in self.guesses.items():
+            for why in reasons:
+                by_reason.setdefault(why, []).append(scene)
+        return [f"{self.spec.run_id} scene {','.join(scenes)}: {why}" for why, scenes in by_reason.items()]
 
     @property
     def out_dir(self) -> Path:
@@ -840,6 +860,10 @@ def plan_run_evaluation(
         raise ConfigError(f"--policy-seed must be >= 0, got {policy_seed} (it seeds NumPy's SeedSequence, which takes non-negative integers)")
     run, spec = open_run(run_dir)
     path, st = select_checkpoint(run, spec, stage)
+    results_dir = run.path / ONLINE_DIR
+    if results_dir.exists() and not results_dir.is_dir():
+        # found now, not when the results are written after every episode has been driven
+        raise LearnedPolicyError(f"{results_dir} is a file, where the run's online results go: move it away, then rerun")
     cfg = config or OnlineConfig()
     frames = NomadConfig.from_dict(spec.policy).num_context_frames
     if cfg.context_frames != frames:
@@ -856,6 +880,7 @@ def plan_run_evaluation(
         base = replace(base, episodes_per_scene=int(episodes_per_scene))
     known_seeds = [p.provenance.sim_seed for p in setups.values() if p.provenance.sim_seed is not None]
     ecfgs: dict[str, EpisodeConfig] = {}
+    guesses: dict[str, list[str]] = {}
     for s in names:
         prov = setups[s].provenance
         if episode_configs is not None and s in episode_configs:
@@ -866,8 +891,25 @@ def plan_run_evaluation(
                     f"run {spec.run_id}: scene {s}'s episodes are fixed in a world with {fixed}, but the run's recordings "
                     f"were made in one with {own}: evaluate runs trained on differently generated recordings separately"
                 )
+            if seed is None and prov.sim_seed is not None and prov.sim_seed != ecfgs[s].seed:
+                guesses.setdefault(s, []).append(
+                    f"its recordings were generated with simulator seed {prov.sim_seed}, and it drives the episodes shared "
+                    f"with the first run, in the worlds of seed {ecfgs[s].seed}: worlds it was not trained in; evaluate it "
+                    "on its own to drive it in its own worlds"
+                )
             continue
         scene_seed = seed if seed is not None else (prov.sim_seed if prov.sim_seed is not None else (known_seeds[0] if known_seeds else 0))
+        if seed is None and prov.sim_seed is None and not known_seeds:
+            guesses.setdefault(s, []).append(
+                "the simulator seed of the training recordings is unreadable (recordings moved or deleted, or the run is "
+                "outside its store), so the episodes run in the worlds of seed 0, which may not be the ones trained in: "
+                "pass --seed with the seed `sim generate` was given"
+            )
+        if prov.source == "defaults":
+            guesses.setdefault(s, []).append(
+                "the decode settings of the training frames are unreadable (the run is outside its store, or its entries "
+                "were removed), so the policy sees frames preprocessed with decode's defaults"
+            )
         w, h = prov.camera_size or (base.image_width, base.image_height)
         ecfgs[s] = replace(
             base, seed=int(scene_seed), episode_seed=int(episode_seed), image_width=w, image_height=h, **world_settings(s, prov),
@@ -891,7 +933,7 @@ def plan_run_evaluation(
     from pipeline.keys import content_key
 
     settings["key"] = content_key(_key_content(settings))
-    return RunEvaluation(run, spec, path, st, names, setups, ecfgs, cfg, int(policy_seed), settings, settings["key"], device)
+    return RunEvaluation(run, spec, path, st, names, setups, ecfgs, cfg, int(policy_seed), settings, settings["key"], device, guesses)
 
 
 #: per-scene settings that only say where a value came from (the value itself is keyed)

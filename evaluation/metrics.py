@@ -62,9 +62,10 @@ def collisions_per_metre(collisions: Sequence[int] | np.ndarray, path_m: Sequenc
 
 def episodes_line(rows: Sequence[Mapping[str, Any]]) -> str:
     """One evaluation's episodes in a line, as the diagnostic scripts print them: SR, collisions, metres driven."""
-    sr = 100.0 * success_rate([bool(r["success"]) for r in rows]) if rows else float("nan")
+    # no episodes has no success rate: "n/a", where a nan would pass for a measured number in a log
+    sr = f"{100.0 * success_rate([bool(r['success']) for r in rows]):5.1f}" if rows else "  n/a"
     return (
-        f"SR {sr:5.1f} % ({len(rows)} episodes)  collisions {sum(int(r['collisions']) for r in rows):4d}  "
+        f"SR {sr} % ({len(rows)} episodes)  collisions {sum(int(r['collisions']) for r in rows):4d}  "
         f"driven {sum(float(r['path_length']) for r in rows):6.1f} m"
     )
 

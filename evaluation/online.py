@@ -274,6 +274,9 @@ class OnlineResults:
         pq_path, js_path = out_dir / EPISODES_FILE, out_dir / SUMMARY_FILE
         tmp = out_dir / f".{pq_path.name}.{os.getpid()}.tmp"
         pq.write_table(self.arrow_table(), tmp, compression="zstd")
+        # the old summary goes first: stopped before the new one lands, the folder holds no
+        # summary rather than one that describes other episodes than the parquet's
+        js_path.unlink(missing_ok=True)
         os.replace(tmp, pq_path)
         tmp = out_dir / f".{js_path.name}.{os.getpid()}.tmp"
         tmp.write_text(json.dumps(self.summary(), indent=2, sort_keys=False))
@@ -292,19 +295,41 @@ class OnlineResults:
         pq_path, js_path = out_dir / EPISODES_FILE, out_dir / SUMMARY_FILE
         try:
             summary = json.loads(js_path.read_text())
-            rows = pq.read_table(pq_path).to_pylist()
+            table = pq.read_table(pq_path)
+            rows = table.to_pylist()
+            stamp = json.loads((table.schema.metadata or {}).get(b"hyperdcm.online", b"null"))
         except (OSError, ValueError):
             return None
-        if summary.get("engine_version") != ENGINE_VERSION or any(set(r) != set(EPISODE_COLUMNS) for r in rows):
+        if not isinstance(summary, dict) or summary.get("engine_version") != ENGINE_VERSION:
             return None
-        timing = summary.get("timing", {})
-        return cls(
-            rows=rows,
-            config=summary.get("config", {}),
-            episodes=summary.get("episodes", []),
-            seconds=float(timing.get("seconds", 0.0)),
-            env_steps=int(timing.get("env_steps", 0)),
-        )
+        config, episodes, timing = summary.get("config"), summary.get("episodes", []), summary.get("timing")
+        if not (isinstance(config, dict) and isinstance(episodes, list) and isinstance(timing, dict)):
+            return None
+        # The two files are replaced one after the other: a writer stopped between them leaves
+        # one evaluation's episodes beside another's settings. The parquet carries its own
+        # settings, so such a pair (or one put together by hand) is recomputed, never reused.
+        if not isinstance(stamp, dict) or stamp.get("config") != config or timing.get("episodes") != len(rows):
+            return None
+        if not rows or any(set(r) != set(EPISODE_COLUMNS) or not _row_is_sound(r) for r in rows):
+            return None
+        try:
+            seconds, env_steps = float(timing.get("seconds", 0.0)), int(timing.get("env_steps", 0))
+        except (TypeError, ValueError):
+            return None
+        return cls(rows=rows, config=config, episodes=episodes, seconds=seconds, env_steps=env_steps)
+
+
+#: Columns of an episode row that the engine always fills with a finite number.
+_FINITE_COLUMNS: tuple[str, ...] = ("spl", "path_length", "shortest_path", "final_distance", "start_distance")
+
+
+def _row_is_sound(row: Mapping[str, Any]) -> bool:
+    """Whether a stored episode row could have come from the engine (no nulls, no NaN, l > 0)."""
+    if any(row[c] is None for c in EPISODE_COLUMNS):
+        return False
+    if not all(math.isfinite(float(row[c])) for c in _FINITE_COLUMNS):
+        return False
+    return float(row["shortest_path"]) > 0 and float(row["path_length"]) >= 0 and int(row["collisions"]) >= 0
 
 
 @dataclass(frozen=True)

@@ -7,6 +7,7 @@ fast it is made and is therefore left out of the key.
 
 from __future__ import annotations
 
+import math
 from dataclasses import asdict, dataclass, fields
 from typing import Any
 
@@ -70,14 +71,15 @@ class SimConfig:
                 f"trajectories_per_scene ({self.trajectories_per_scene}) must be >= recordings_per_scene "
                 f"({self.recordings_per_scene}): every recording holds at least one trajectory"
             )
-        if not 0 < self.leg_min_s < self.leg_max_s:
-            problems.append(f"leg duration range {self.leg_min_s}..{self.leg_max_s} s is empty")
-        if self.stop_s < 1.5:
+        if not 0 < self.leg_min_s < self.leg_max_s < math.inf:
+            problems.append(f"leg duration range {self.leg_min_s}..{self.leg_max_s} s is empty or unbounded")
+        # written as "not >=" so that NaN, which compares false with everything, is refused too
+        if not self.stop_s >= 1.5 or not math.isfinite(self.stop_s):
             problems.append(f"stop_s {self.stop_s} is below 1.5 s, too short for the preprocessor to split trajectories")
         if not 10 <= self.jpeg_quality <= 100:
             problems.append(f"jpeg_quality {self.jpeg_quality} outside 10..100")
-        if self.odom_noise_xy_per_m < 0 or self.odom_noise_yaw_per_m < 0:
-            problems.append("odometry noise must be >= 0")
+        if not all(0 <= v < math.inf for v in (self.odom_noise_xy_per_m, self.odom_noise_yaw_per_m)):
+            problems.append(f"odometry noise must be finite and >= 0, got {self.odom_noise_xy_per_m}, {self.odom_noise_yaw_per_m}")
         if self.scene_structure not in SCENE_STRUCTURES:
             problems.append(f"scene_structure {self.scene_structure!r}: use one of {', '.join(SCENE_STRUCTURES)}")
         if not 0 <= self.detour_m <= 2.0:

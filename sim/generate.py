@@ -51,6 +51,7 @@ from sim.recorder import (
     write_recording,
 )
 from sim.themes import SAMPLE_RATE_HZ, SCENE_IDS, platform_of, theme
+from training.temporaries import remove_dead_writers_temporaries, temporary_beside
 
 #: Bump when the same key would now produce different bytes.
 SIM_VERSION = "4"
@@ -228,7 +229,7 @@ def _generate_one(out_dir: str, scene: str, index: int, seed: int, config: SimCo
     md = _metadata(scene, index, seed, config, key, extra)
     final = Path(out_dir) / scene / f"{recording_name(index)}.mcap"
     final.parent.mkdir(parents=True, exist_ok=True)
-    tmp = final.parent / f".{final.name}.{os.getpid()}.tmp"
+    tmp = temporary_beside(final)
     try:
         with open(tmp, "wb") as f:
             stats = write_recording(
@@ -250,6 +251,48 @@ def _is_current(path: Path, key: str) -> bool:
     return md is not None and md.get("generation_key") == key
 
 
+#: How many leading bytes of a file are searched for the simulator's MCAP header.
+_HEADER_PROBE_BYTES = 4096
+
+
+def _is_replaceable(path: Path) -> bool:
+    """Whether generation may overwrite ``path``: absent, empty, or a recording (whole or torn) of this simulator.
+
+    Anything else at ``<scene>/rec_NN.mcap`` -- a robot's own recording
+    copied into the folder, another tool's MCAP -- is the user's data, and
+    regenerating over it would destroy it without a word. A torn file of
+    ours still starts with the MCAP header naming the simulator.
+    """
+    if path.is_dir():
+        return False
+    try:
+        if path.stat().st_size == 0:
+            return True
+        with open(path, "rb") as f:
+            head = f.read(_HEADER_PROBE_BYTES)
+    except FileNotFoundError:
+        return True
+    if b"hyperdcm-pipe sim" in head:
+        return True
+    md = read_metadata(path)
+    return md is not None and str(md.get("generator", "")).startswith("hyperdcm-pipe sim")
+
+
+def _check_output(out_dir: Path, scene_ids: Sequence[str]) -> None:
+    """ConfigError unless ``out_dir`` (and each scene folder in it) can hold recordings: checked before any work."""
+    for d in [out_dir, *(out_dir / s for s in scene_ids)]:
+        if d.exists() and not d.is_dir():
+            raise ConfigError(f"--out {out_dir}: {d} is a file, not a directory; remove it or pass another --out")
+    for parent in out_dir.parents:
+        if parent.exists():
+            if not parent.is_dir():
+                raise ConfigError(f"--out {out_dir}: {parent} is a file, not a directory; pass another --out")
+            break
+    report = out_dir / GENERATION_REPORT
+    if report.exists() and not report.is_file():
+        raise ConfigError(f"--out {out_dir}: {report} is not a file; remove it (the generator writes its report there)")
+
+
 def generate_dataset(
     out_dir: Path,
     scenes: str | Sequence[str] = "ABCDE",
@@ -269,6 +312,7 @@ def generate_dataset(
     if not isinstance(seed, int) or seed < 0:
         raise ConfigError(f"seed must be a non-negative integer, got {seed!r}")
     out_dir = Path(out_dir)
+    _check_output(out_dir, scene_ids)
     jobs: list[tuple[str, int, str, Path]] = []
     result: dict[str, list[Path]] = {}
     for s in scene_ids:
@@ -281,6 +325,11 @@ def generate_dataset(
         result[s] = paths
     total = len(jobs)
     done = 0
+    # a generation killed outright (SIGKILL, power loss) leaves its half-written recordings under
+    # hidden temporary names, one per worker, each up to a full recording's size
+    for d in [out_dir, *(out_dir / s for s in scene_ids)]:
+        if d.is_dir():
+            remove_dead_writers_temporaries(d)
 
     def emit(ev: GenerationEvent) -> None:
         if progress is not None:
@@ -293,6 +342,13 @@ def generate_dataset(
             emit(GenerationEvent(s, recording_name(i), path, "skipped", done=done, total=total))
         else:
             todo.append((s, i, key, path))
+    foreign = [path for _s, _i, _key, path in todo if not _is_replaceable(path)]
+    if foreign:
+        raise ConfigError(
+            f"{', '.join(str(p) for p in foreign)}: not written by the simulator, and generation would overwrite "
+            f"{'it' if len(foreign) == 1 else 'them'}; move {'it' if len(foreign) == 1 else 'them'} elsewhere "
+            "or pass another --out (nothing was written)"
+        )
     for s in scene_ids:
         expected = {p.name for p in result[s]}
         d = out_dir / s
@@ -340,7 +396,7 @@ def _write_report(out_dir: Path, seed: int, files: list[tuple[str, int, str, Pat
             entry = {"generation_key": key, "seed": int(seed), "libraries": libraries if written else None}
         recordings[name] = entry
     body = {"generator": SIM_LIBRARY, "sim_version": SIM_VERSION, "recordings": dict(sorted(recordings.items()))}
-    tmp = report_path.parent / f".{report_path.name}.{os.getpid()}.tmp"
+    tmp = temporary_beside(report_path)
     out_dir.mkdir(parents=True, exist_ok=True)
     tmp.write_text(json.dumps(body, indent=1, sort_keys=True) + "\n")
     os.replace(tmp, report_path)
