@@ -51,7 +51,7 @@ from sim.recorder import (
     write_recording,
 )
 from sim.themes import SAMPLE_RATE_HZ, SCENE_IDS, platform_of, theme
-from training.temporaries import remove_dead_writers_temporaries, temporary_beside
+from pipeline.temporaries import remove_dead_writers_temporaries, temporary_beside
 
 #: Bump when the same key would now produce different bytes.
 SIM_VERSION = "4"

@@ -6,7 +6,7 @@ import os
 import socket
 from pathlib import Path
 
-from training.temporaries import remove_dead_writers_temporaries, temporary_beside
+from pipeline.temporaries import remove_dead_writers_temporaries, temporary_beside
 
 
 def test_only_dead_writers_temporaries_on_this_host_are_removed(tmp_path: Path) -> None:

@@ -30,7 +30,7 @@ from typing import Any
 import torch
 
 from pipeline.errors import StoreError
-from training.temporaries import temporary_beside
+from pipeline.temporaries import temporary_beside
 
 CHECKPOINT_FORMAT = 1
 LATEST = "latest.pt"

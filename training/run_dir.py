@@ -34,7 +34,7 @@ from pipeline.keys import content_key
 from pipeline.locks import KeyLock, LockMode
 from pipeline.plain import plain
 from pipeline.store import ArtifactStore
-from training.temporaries import remove_dead_writers_temporaries
+from pipeline.temporaries import remove_dead_writers_temporaries
 
 #: bump when the trainer would produce different results from the same spec
 TRAINER_VERSION = "2"  # 2: SI integrates the task gradient; cluster memories share an exact budget

@@ -1,6 +1,6 @@
-"""Writer-unique temporary files beside a run's checkpoints, and the removal of a dead writer's.
+"""Writer-unique temporary files (beside a run's checkpoints, a simulator recording), and the removal of a dead writer's.
 
-A checkpoint is written to a temporary name and renamed into place, so a
+A file is written to a temporary name and renamed into place, so a
 reader never sees a torn file. A writer killed with SIGKILL cannot remove
 its temporary; the name carries the host and pid so that the next run on
 that host can tell a dead writer's leftover from a live writer's file.
@@ -13,19 +13,11 @@ import socket
 import uuid
 from pathlib import Path
 
+from pipeline.locks import pid_alive
+
 
 def temporary_beside(path: Path) -> Path:
     return path.with_name(f".{path.name}.{socket.gethostname()}.{os.getpid()}.{uuid.uuid4().hex[:8]}.tmp")
-
-
-def _alive(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:  # another user's process
-        return True
-    return True
 
 
 def remove_dead_writers_temporaries(directory: Path) -> int:
@@ -34,7 +26,7 @@ def remove_dead_writers_temporaries(directory: Path) -> int:
     removed = 0
     for tmp in directory.glob(".*.tmp"):
         parts = tmp.name.rsplit(".", 3)  # [".<name>.<host>", pid, hex, "tmp"]
-        if len(parts) != 4 or not (parts[0].endswith(f".{host}") and parts[1].isdigit()) or _alive(int(parts[1])):
+        if len(parts) != 4 or not (parts[0].endswith(f".{host}") and parts[1].isdigit()) or pid_alive(int(parts[1])):
             continue  # another host's, an unknown name, or a live writer's
         tmp.unlink(missing_ok=True)
         removed += 1
