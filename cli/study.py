@@ -66,6 +66,10 @@ def study(
         raise ConfigError(f"--yaw-offsets {yaw_offsets!r}: choose on or off")
     if sweep_methods is not None and sweep is None:
         raise ConfigError("--sweep-methods needs --sweep capacity")
+    # the simulator names its own option (--out) when the recordings folder cannot be made, which is not this one
+    blocked = next((p for p in (data, *data.parents) if p.exists() and not p.is_dir()), None)
+    if blocked is not None:
+        raise ConfigError(f"--data {data}: {blocked} is a file; name a folder for the recordings")
     chosen = tuple(m.strip() for m in sweep_methods.split(",") if m.strip()) if sweep_methods is not None else None
     plan = study_plan(seeds, sweep == "capacity", scenes, yaw_offsets == "on", data, quick, closed_loop, chosen)
     session = ctx.obj

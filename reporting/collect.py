@@ -9,9 +9,16 @@ to read.
 Rules, checked here so every later step can rely on them:
 
 * every path is a run directory (has ``run.json``) or a folder of them such
-  as ``<store>/runs`` (expanded);
+  as ``<store>/runs`` (expanded; a folder in it that holds results but no
+  ``run.json`` is an error, not skipped);
 * all runs share one scene order: Table I's columns are 1~first .. 1~last,
   and runs trained in another order cannot share them;
+* all runs were written by one trainer version (run.json's ``trainer_version``):
+  it changes when one spec would give other results;
+* all complete runs were trained on one set of recordings: in every scene their
+  input entries (run.json's ``inputs``) overlap;
+* run.json is a spec and results.parquet's stage, scene and metric columns hold
+  scene ids and numbers (else an error naming the file, row and column);
 * a run is *complete* when its results hold every stage 1..len(scenes);
   only complete runs enter tables and figures, the others are listed;
   with no complete run at all there is nothing to report (an error);
@@ -39,8 +46,10 @@ from pipeline.keys import content_key
 from reporting.errors import ReportError
 from reporting.paper import method_rank, paper_method
 from training.results import REEVALUATE
-from training.run_dir import RunDir, RunSpec
+from training.run_dir import TRAINER_VERSION, RunDir, RunSpec
 
+#: the trainer version of a run.json written before specs recorded it
+UNKNOWN_VERSION = "?"
 #: results.parquet columns the report needs
 RESULT_COLUMNS = ("stage", "stage_scene", "eval_scene", "sr", "gc_waypoint_cos", "stage_seconds", "stage_steps")
 #: the per-case evaluation metrics of a results row: undefined (None) for an evaluation over zero test cases
@@ -68,6 +77,31 @@ def undefined_as_none(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
                 fixed[key] = None
         out.append(fixed)
     return out
+
+
+def _check_types(rows: list[dict[str, Any]], path: Path) -> None:
+    """A :class:`ReportError` for a column whose values are not numbers where the report computes with them.
+
+    Why: a table written by other code (a spreadsheet round trip, a hand edit) may hold text or nulls
+    there, and the first ``float()`` deep in the metrics would end the report with a traceback.
+    """
+    integral = ("stage", "n_cases", "stage_steps")
+    for i, r in enumerate(rows):
+        for key in ("stage", *EVAL_METRICS, "n_cases", "stage_seconds", "eval_seconds", "stage_steps"):
+            v = r.get(key)
+            if v is None and key != "stage":
+                continue
+            ok = isinstance(v, (int, float)) and not isinstance(v, bool)
+            if ok and key in integral:
+                ok = math.isfinite(float(v)) and float(v) == int(v) and (key != "stage" or int(v) >= 1)
+            if not ok:
+                raise ReportError(
+                    f"{path}: row {i} has {key} = {v!r}, not {'a whole number' if key in integral else 'a number'}; "
+                    f"the table was not written by this trainer or was edited: {REEVALUATE}, or leave this run out"
+                )
+        for key in ("stage_scene", "eval_scene"):
+            if not isinstance(r.get(key), str):
+                raise ReportError(f"{path}: row {i} has {key} = {r.get(key)!r}, not a scene id; {REEVALUATE}, or leave this run out")
 
 
 @dataclass
@@ -118,6 +152,8 @@ class RunRecord:
     predictions: list[dict[str, Any]] = field(default_factory=list)
     online: OnlineRecord | None = None
     online_note: str | None = None
+    #: run.json's trainer_version: results of two versions differ for one spec, so they never share a table
+    trainer_version: str = TRAINER_VERSION
 
     @property
     def method(self) -> str:
@@ -271,6 +307,15 @@ def expand_paths(paths: Sequence[Path]) -> list[Path]:
             continue
         if p.is_dir():
             children = sorted(c for c in p.iterdir() if (c / "run.json").is_file())
+            # a folder with results but no spec is a run that lost its run.json: skipping it would drop its seed
+            # from every table without a word
+            lost = sorted(c.name for c in p.iterdir() if c.is_dir() and not (c / "run.json").is_file() and any((c / f).is_file() for f in ("results.parquet", "results.json")))
+            if lost:
+                raise ReportError(
+                    f"{p}: {', '.join(lost[:4])}{f' and {len(lost) - 4} more' if len(lost) > 4 else ''} hold training results but "
+                    "no run.json, so the report cannot tell their method and settings; restore run.json (or rerun the run's "
+                    "`hyperdcm-pipe train` command, which writes it), or move those folders out"
+                )
             if children:
                 out += children
                 continue
@@ -318,6 +363,7 @@ def _load_online(path: Path, spec: RunSpec, run_id: str) -> tuple[OnlineRecord |
         rows = picked
     if not rows:
         return None, f"{pq_path} has no episodes"
+    _check_episodes(rows, pq_path, path)
     protocol: dict[str, Any] = {}
     if js_path.is_file():
         try:
@@ -327,21 +373,68 @@ def _load_online(path: Path, spec: RunSpec, run_id: str) -> tuple[OnlineRecord |
     return OnlineRecord(rows, source, protocol), None
 
 
+#: episode columns Table II computes with, and what each must hold
+_EPISODE_NUMBERS = ("shortest_path", "path_length", "collisions", "steps")
+
+
+def _check_episodes(rows: list[dict[str, Any]], pq_path: Path, run: Path) -> None:
+    """A :class:`ReportError` for an episode row that the closed-loop engine cannot have written.
+
+    Why: Table II reads ``success`` as a truth value and divides by path lengths, so a null success
+    would count as a failure, a NaN length would make the run's SPL NaN, and a missing column would end
+    the report in a KeyError; each would look like a measured number or a bug, not damaged input.
+    """
+    fix = f"rerun `hyperdcm-pipe eval online {run} --force` with the run's settings, or leave this run out"
+    missing = [c for c in ("success", *_EPISODE_NUMBERS) if c not in rows[0]]
+    if missing:
+        raise ReportError(f"{pq_path}: columns {', '.join(missing)} missing; {fix}")
+    for i, r in enumerate(rows):
+        bad = [] if isinstance(r["success"], bool) else ["success"]
+        for c in _EPISODE_NUMBERS:
+            v = r[c]
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v < 0:
+                bad.append(c)
+        if not bad and r["shortest_path"] <= 0:
+            bad.append("shortest_path")
+        if bad:
+            shown = ", ".join(f"{c} = {r[c]!r}" for c in bad)
+            raise ReportError(f"{pq_path}: episode row {i} has {shown}, which the closed-loop engine never writes; {fix}")
+
+
 def load_run(path: Path) -> RunRecord:
     """One run directory: its spec, result rows, predictions and online episodes (whichever exist)."""
     run_dir = RunDir(path)
     if not run_dir.spec_path.is_file():
         raise ReportError(f"{path}: not a training run directory (no run.json); pass directories under <store>/runs/")
-    spec = run_dir.spec()
+    spec, version = _read_spec(run_dir)
     rows = _read_parquet_rows(run_dir.results_parquet, "results table") if run_dir.results_parquet.is_file() else []
     if rows:
         missing = [c for c in RESULT_COLUMNS if c not in rows[0]]
         if missing:
             raise ReportError(f"{run_dir.results_parquet}: columns {', '.join(missing)} missing; was it written by this version's trainer?")
+        _check_types(rows, run_dir.results_parquet)
         rows = undefined_as_none(rows)
     preds = _read_parquet_rows(run_dir.predictions_parquet, "predictions table") if run_dir.predictions_parquet.is_file() else []
     online, note = _load_online(run_dir.path, spec, run_dir.run_id)
-    return RunRecord(path=run_dir.path, run_id=run_dir.run_id, spec=spec, rows=rows, predictions=preds, online=online, online_note=note)
+    return RunRecord(
+        path=run_dir.path, run_id=run_dir.run_id, spec=spec, rows=rows, predictions=preds, online=online, online_note=note,
+        trainer_version=version,
+    )
+
+
+def _read_spec(run_dir: RunDir) -> tuple[RunSpec, str]:
+    """The run's spec and the trainer version that wrote it (``?`` when run.json predates the field)."""
+    try:
+        spec = run_dir.spec()  # its own error for a file that is no JSON or lacks a key
+        raw = json.loads(run_dir.spec_path.read_text())
+        version = raw["spec"].get("trainer_version", UNKNOWN_VERSION)
+    except (AttributeError, TypeError, KeyError, ValueError) as exc:
+        raise ReportError(f"{run_dir.spec_path}: not a run spec ({type(exc).__name__}: {exc}); leave this run out, or retrain it") from None
+    if not isinstance(spec.scenes, tuple) or not spec.scenes or not all(isinstance(x, str) for x in spec.scenes):
+        raise ReportError(f"{run_dir.spec_path}: spec.scenes is {list(spec.scenes)!r}, not a list of scene ids; leave this run out, or retrain it")
+    if not isinstance(spec.method, str) or not all(isinstance(x, dict) for x in (spec.policy, spec.train, spec.method_config)):
+        raise ReportError(f"{run_dir.spec_path}: spec.method, policy, train or method_config has the wrong type; leave this run out, or retrain it")
+    return spec, str(version)
 
 
 def _config_signature(spec: RunSpec) -> dict[str, Any]:
@@ -395,6 +488,59 @@ def settings_diff(groups: Sequence[MethodGroup]) -> list[str]:
     return [k for k in keys if len({json.dumps(f.get(k), sort_keys=True) for f in flats}) > 1]
 
 
+def check_one_trainer_version(records: Sequence[RunRecord]) -> None:
+    """A :class:`ReportError` when ``records`` were written by more than one trainer version.
+
+    Why: TRAINER_VERSION is bumped when the same spec would give other results, so averaging or pairing
+    runs across it compares code versions, not methods.
+    """
+    versions: dict[str, list[str]] = {}
+    for r in records:
+        versions.setdefault(r.trainer_version, []).append(r.run_id)
+    if len(versions) > 1:
+        desc = "; ".join(f"version {v}: {', '.join(ids[:4])}{f' and {len(ids) - 4} more' if len(ids) > 4 else ''}" for v, ids in sorted(versions.items()))
+        raise ReportError(
+            f"runs were written by different trainer versions, whose numbers are not comparable ({desc}); pass the run "
+            f"directories of one version only (this code writes version {TRAINER_VERSION}: rerun the older runs' "
+            "`hyperdcm-pipe train` commands to train them with it)"
+        )
+
+
+def _same_data(a: RunRecord, b: RunRecord) -> bool:
+    """Whether two runs read the same recordings: in every scene their input entries overlap.
+
+    Every run reads its scenes' frames entries (content keys of the recordings under the decode settings);
+    a method with embeddings reads those entries too, and more. A scene a run recorded no inputs for
+    (a run.json older than the field) is taken to agree.
+    """
+    for scene in a.spec.scenes:
+        mine, theirs = set(a.spec.inputs.get(scene, ())), set(b.spec.inputs.get(scene, ()))
+        if mine and theirs and not mine & theirs:
+            return False
+    return True
+
+
+def check_one_data_set(records: Sequence[RunRecord]) -> None:
+    """A :class:`ReportError` when ``records`` were trained on different recordings (or decode settings).
+
+    Why: two study variants (say hierarchical and flat scenes) share one store and one set of scene names,
+    so a report of the whole store would rank and pair a method on one set of worlds against another
+    method on the other, each row labelled by nothing but a hash.
+    """
+    sets: list[list[RunRecord]] = []
+    for r in records:
+        joined = [g for g in sets if any(_same_data(r, o) for o in g)]
+        sets = [g for g in sets if all(g is not j for j in joined)] + [[r, *(x for g in joined for x in g)]]
+    if len(sets) > 1:
+        desc = "; ".join(
+            f"set {i}: {', '.join(r.run_id for r in g[:3])}{f' and {len(g) - 3} more' if len(g) > 3 else ''}" for i, g in enumerate(sets, 1)
+        )
+        raise ReportError(
+            f"runs were trained on different recordings (in some scene their input entries share nothing), so their "
+            f"numbers are not comparable ({desc}); report each set separately by passing its run directories"
+        )
+
+
 def build_study(records: Sequence[RunRecord]) -> Study:
     """Check the rules of the module docstring and group the complete runs."""
     if not records:
@@ -406,8 +552,10 @@ def build_study(records: Sequence[RunRecord]) -> Study:
         desc = "; ".join(f"{','.join(o)}: {', '.join(ids)}" for o, ids in orders.items())
         raise ReportError(f"runs were trained in different scene orders and cannot share a table ({desc}); report each order separately")
     scenes = next(iter(orders))
+    check_one_trainer_version(records)
     complete = [r for r in records if r.complete]
     incomplete = [r for r in records if not r.complete]
+    check_one_data_set(complete)  # an unfinished run of other data only lands in the list of incomplete runs
     if not complete:
         desc = ", ".join(f"{r.run_id} ({len(r.stages_done)}/{len(scenes)} stages)" for r in records)
         raise ReportError(

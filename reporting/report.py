@@ -1,27 +1,35 @@
 """``write_report``: the study report (REPORT.md, a self-contained REPORT.html, figures as PNG plus SVG/PDF) from result files.
 
 Order of work: load and validate the runs (:mod:`reporting.collect`, which
-raises before anything is written), compute the tables, draw the figures
-into ``<out>/figures/`` (each file atomically), then write REPORT.html and
-last REPORT.md, both atomically. A rerun overwrites all of them and removes
-a figure of a previous report that this one no longer draws (say the
-embedding map when no store is given, or an SVG when only PDFs are asked
-for now), so the folder never shows a stale figure as current.
+raises before anything is written) and ``--out``, compute the tables, draw
+the figures into a hidden folder in ``<out>``, render both pages, then move
+the figures into ``<out>/figures/`` and write REPORT.html and last REPORT.md,
+both atomically: an interrupted report leaves the earlier one as it was. A
+rerun overwrites all of them and removes a figure of a previous report that
+this one no longer draws (say the embedding map when no store is given, or
+an SVG when only PDFs are asked for now), so the folder never shows a stale
+figure as current.
 """
 
 from __future__ import annotations
 
 import importlib.util
+import os
+import shutil
+import socket
 import time
+import uuid
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
 from continual.registry import replay_methods
 from pipeline.errors import HyperdcmError
+from pipeline.locks import pid_alive
 from pipeline.store import ArtifactStore
 from reporting.capacity import SweepPoint, sweep_differences, sweep_points
-from reporting.collect import ONLINE_DIR, RunRecord, Study, expand_paths, load_run, load_study, memory_summary, settings_diff
+from reporting.collect import ONLINE_DIR, RunRecord, Study, check_one_trainer_version, expand_paths, load_run, load_study, memory_summary, settings_diff
+from reporting.errors import ReportError
 from reporting.document import Bullets, Code, Details, Document, Figure, Heading, Paragraph, Table
 from reporting.paper import PAPER_METHODS, PAPER_TABLE_I, PAPER_TABLE_I_COLUMNS, PAPER_TABLE_II, TABLE_I_SOURCE, TABLE_II_SOURCE
 from reporting.provenance import caller_value, machine, now_utc, package_versions, run_config
@@ -336,13 +344,30 @@ def _listing(methods: Sequence[str]) -> str:
     return ids[0] if len(ids) == 1 else ", ".join(ids[:-1]) + " and " + ids[-1]
 
 
+#: what a run's closed-loop protocol reads as when its online_summary.json (the settings) is missing
+UNRECORDED_PROTOCOL = f"not recorded (no engine settings in {ONLINE_DIR}/online_summary.json)"
+
+
+def _online_protocols(study: Study) -> list[str]:
+    """The distinct closed-loop protocols of the runs with online results (an unrecorded one counts as one)."""
+    return sorted({run.online.protocol_text() or UNRECORDED_PROTOCOL for run in study.runs if run.online is not None})
+
+
+def _protocols_mixed(study: Study) -> bool:
+    return len(_online_protocols(study)) > 1
+
+
 def _protocol_sentence(study: Study) -> str:
-    texts = sorted({t for run in study.runs if run.online is not None for t in [run.online.protocol_text()] if t})
-    if not texts:
+    texts = _online_protocols(study)
+    if not texts or texts == [UNRECORDED_PROTOCOL]:
         return ""
     if len(texts) == 1:
         return f" Protocol: {texts[0]}."
-    return " Caution: the runs were evaluated under different protocols (" + " | ".join(texts) + "); their rows are not comparable."
+    return (
+        " Caution: the runs were evaluated under different protocols (" + " | ".join(texts) + "); their rows are not "
+        "comparable, so no column is bold and no closed-loop comparison is decided. Evaluate every run with one "
+        "protocol (`hyperdcm-pipe eval online RUN --force`) and report again."
+    )
 
 
 def _table_two_blocks(study: Study, t2: ResultTable | None, missing: list[RunRecord]) -> list[Any]:
@@ -369,7 +394,8 @@ def _table_two_blocks(study: Study, t2: ResultTable | None, missing: list[RunRec
                  _paper(p[0] if p else None), _paper(p[1] if p else None), _paper(p[2] if p else None, 2)]
             )  # fmt: skip
         blocks.append(Table(header, rows, caption="Table II analog: closed-loop SR, SPL and collisions per metre (Episodes: all runs together).", align=["l", "l", *["r"] * 8]))
-        blocks.append(_bold_note(t2))
+        if not _protocols_mixed(study):  # else the caution above says why nothing is bold
+            blocks.append(_bold_note(t2))
     if missing:
         items = [f"`{r.run_id}` ({r.method}, seed {r.seed}): {r.online_note or 'no online results'}" for r in missing]
         blocks += [Paragraph(f"Runs without online results ({len(missing)}), left out of this table:"), Bullets(items)]
@@ -502,13 +528,53 @@ def write_report(
     runs at other memory sizes (with ``runs``' replay runs they give the
     sweep's table and figure; they enter no other table). Raises
     :class:`reporting.errors.ReportError` (before writing anything) for paths
-    that are not runs, mixed scene orders, or when no run is complete.
+    that are not runs, damaged run files, mixed scene orders or trainer
+    versions, when no run is complete, or an ``out_dir`` that cannot hold a
+    report (and, while writing, when it fills up).
     """
     t0 = time.perf_counter()
     started = now_utc()
     study = load_study(runs)
+    out_dir = prepare_out_dir(out_dir)
+    try:
+        return _write(study, out_dir, store, provenance, figure_formats, sweep_runs, t0, started)
+    except OSError as exc:  # a full disk, a quota, a folder made read-only meanwhile: one line, not a traceback
+        if not _inside(exc.filename, out_dir):
+            raise  # reading an input failed: not a problem of --out
+        raise ReportError(f"--out {out_dir}: cannot write the report there ({exc.strerror or exc}); free space or name a writable folder") from None
+
+
+def _inside(filename: Any, folder: Path) -> bool:
+    if not isinstance(filename, (str, os.PathLike)):
+        return False
+    path, root = Path(filename).resolve(), folder.resolve()
+    return path == root or root in path.parents
+
+
+def prepare_out_dir(out_dir: Path) -> Path:
+    """``out_dir``, created; a :class:`ReportError` naming it when it cannot hold a report.
+
+    Why a check of its own: the study calls it before hours of training, so that an ``--out`` that names
+    a file fails at once rather than after the last run.
+    """
     out_dir = Path(out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
+    if out_dir.exists() and not out_dir.is_dir():
+        raise ReportError(f"--out {out_dir}: is a file; name a new folder, or the folder of an earlier report")
+    try:
+        out_dir.mkdir(parents=True, exist_ok=True)
+    except (FileExistsError, NotADirectoryError):
+        raise ReportError(f"--out {out_dir}: a folder above it is a file; name a folder whose parents are folders") from None
+    except OSError as exc:
+        raise ReportError(f"--out {out_dir}: cannot create it ({exc.strerror or exc}); name a folder on a writable filesystem") from None
+    if not os.access(out_dir, os.W_OK | os.X_OK):
+        raise ReportError(f"--out {out_dir}: not writable; name a folder you can write to")
+    return out_dir
+
+
+def _write(
+    study: Study, out_dir: Path, store: ArtifactStore | None, provenance: dict | None,
+    figure_formats: Sequence[str], sweep_runs: Sequence[Path], t0: float, started: str,
+) -> Path:
     t1, tf, rel = table_one(study), table_forgetting(study), table_relative(study)
     n_cases = sorted({int(row["n_cases"]) for r in study.runs for row in r.rows if row.get("n_cases")})
     doc = Document("HyperDCM study report")
@@ -530,26 +596,61 @@ def write_report(
     doc.add(*_forgetting_blocks(study, tf, rel))
     doc.add(*_occupancy_blocks(study))
     t2, no_online = table_two(study)
+    if t2 is not None and _protocols_mixed(study):
+        # a difference between two protocols' rows measures the protocols as much as the methods
+        t2.separation = {}
+    paired_t2 = None if _protocols_mixed(study) else t2
     hyps = study.groups_of("hyp")
     for g in hyps:
-        doc.add(*_paired_blocks([(t1, ["Drop"]), (tf, ["Final SR", "Forgetting", "BWT"]), (rel, ["mean"]), (t2, ["SR %"])], g.key))
+        doc.add(*_paired_blocks([(t1, ["Drop"]), (tf, ["Final SR", "Forgetting", "BWT"]), (rel, ["mean"]), (paired_t2, ["SR %"])], g.key))
     if not hyps:
         doc.add(Paragraph("No complete `hyp` run, so there are no paired comparisons of it."))
     doc.add(*_table_two_blocks(study, t2, no_online))
     sweep = None
     if sweep_runs:
         extra = [load_run(p) for p in expand_paths(sweep_runs)]
+        check_one_trainer_version([*study.runs, *study.incomplete, *extra])
         sweep = sweep_points([*study.runs, *extra], replay_methods())
         doc.add(*_capacity_blocks(sweep, study))
-    fig_blocks, written = _figure_blocks(study, out_dir, store, figure_formats, sweep)
-    doc.add(*fig_blocks)
-    doc.add(*_incomplete_blocks(study))
-    doc.add(*_provenance_blocks(study, out_dir, provenance, started, time.perf_counter() - t0, store))
-    for stem in FIGURE_STEMS:
-        for fmt in FIGURE_FORMATS:
-            if f"{stem}.{fmt}" not in written:
-                (out_dir / FIG_DIR / f"{stem}.{fmt}").unlink(missing_ok=True)
-    write_atomic(out_dir / REPORT_HTML, render_html(doc, out_dir))
-    md = out_dir / REPORT_MD
-    write_atomic(md, render_markdown(doc))
+    # The figures are drawn into a hidden folder and moved beside REPORT.md only once the pages are rendered:
+    # drawn in place, an interrupted rerun (Ctrl-C, a kill, a full disk) left the earlier REPORT.md showing
+    # this run's figures beside its own numbers.
+    _remove_abandoned_staging(out_dir)
+    staging = out_dir / f"{_STAGING}{socket.gethostname()}-{os.getpid()}-{uuid.uuid4().hex[:8]}"
+    try:
+        fig_blocks, written = _figure_blocks(study, staging, store, figure_formats, sweep)
+        doc.add(*fig_blocks)
+        doc.add(*_incomplete_blocks(study))
+        doc.add(*_provenance_blocks(study, out_dir, provenance, started, time.perf_counter() - t0, store))
+        html, markdown = render_html(doc, staging), render_markdown(doc)
+        fig_dir = out_dir / FIG_DIR
+        fig_dir.mkdir(exist_ok=True)
+        for name in sorted(written):
+            os.replace(staging / FIG_DIR / name, fig_dir / name)
+        for stem in FIGURE_STEMS:
+            for fmt in FIGURE_FORMATS:
+                if f"{stem}.{fmt}" not in written:
+                    (fig_dir / f"{stem}.{fmt}").unlink(missing_ok=True)
+        write_atomic(out_dir / REPORT_HTML, html)
+        md = out_dir / REPORT_MD
+        write_atomic(md, markdown)
+    finally:
+        shutil.rmtree(staging, ignore_errors=True)
     return md
+
+
+#: prefix of the hidden folder a report draws its figures into (``.figures.partial-<host>-<pid>-<rand>``)
+_STAGING = ".figures.partial-"
+
+
+def _remove_abandoned_staging(out_dir: Path) -> None:
+    """Figure folders that a report killed on this host left in ``out_dir`` (a live one's, or another host's, are kept)."""
+    host = socket.gethostname()
+    for p in out_dir.glob(f"{_STAGING}*"):
+        try:
+            owner, pid, _ = p.name[len(_STAGING) :].rsplit("-", 2)
+            dead = owner == host and not pid_alive(int(pid))
+        except ValueError:  # not a name this module writes
+            continue
+        if dead and p.is_dir() and not p.is_symlink():
+            shutil.rmtree(p, ignore_errors=True)

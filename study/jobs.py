@@ -132,11 +132,14 @@ def job_process(job: TrainJob, args: SessionArgs, queue: Any, log: str, parent: 
     # A terminal's Ctrl-C reaches every process of the group: the parent stops the jobs itself, so a job that
     # raised KeyboardInterrupt here would only report a failure nobody caused.
     signal.signal(signal.SIGINT, signal.SIG_IGN)
-    with open(log, "w", buffering=1) as out:
+    # Appended to, never truncated: a second study on this store and report folder runs the same job (it waits
+    # for the run's lock), and truncating would wipe the log of the job still training; a rerun keeps the
+    # traceback of the failure it follows.
+    with open(log, "a", buffering=1) as out:
         os.dup2(out.fileno(), 1)
         os.dup2(out.fileno(), 2)
         faulthandler.enable(out)  # a segfault in torch or a native library leaves its stack here
-        print(f"study job {job.label} (pid {os.getpid()})", flush=True)
+        print(f"\n=== study job {job.label} (pid {os.getpid()}, {time.strftime('%Y-%m-%d %H:%M:%S')}) ===", flush=True)
         try:
             outcome = run_job(job, args, queue)
         except Exception as exc:

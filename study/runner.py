@@ -266,6 +266,9 @@ def run_study(session: StudySession, plan: StudyPlan, report_dir: Path, frontend
     jobs = plan.jobs()
     if not jobs:
         raise ConfigError(f"study {plan.name} has no runs to train (methods: {', '.join(plan.methods) or 'none'}); choose at least one method")
+    from reporting.report import prepare_out_dir
+
+    prepare_out_dir(report_dir)  # before simulation and training: an --out that names a file fails now, not hours later
     t_all = time.perf_counter()
     seconds: dict[str, float] = {}
     session.overrides = list(session.overrides) + list(plan.project_sets)

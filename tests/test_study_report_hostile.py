@@ -1,0 +1,269 @@
+"""The report and the study given hostile inputs: an --out or --data that cannot be written, damaged or foreign
+run files, a run that lost its run.json, runs of two trainer versions or two sets of recordings, closed-loop
+results of two protocols, a rerun interrupted while drawing, two studies writing one job's log. Each must fail
+in one line naming the file and the fix (or keep the data), never end in a traceback or in a table that mixes,
+ranks or pairs what cannot be compared.
+
+Runs are written by :func:`tests.test_report_stats.write_run`: nothing trains.
+"""
+
+from __future__ import annotations
+
+import json
+import multiprocessing
+from pathlib import Path
+from typing import Any
+
+import pyarrow as pa
+import pyarrow.parquet as pq
+import pytest
+
+from reporting.collect import load_study
+from reporting.errors import ReportError
+from tests.conftest import run_cli
+from tests.test_report_stats import write_run
+
+
+@pytest.fixture()
+def runs(tmp_path: Path) -> Path:
+    root = tmp_path / "runs"
+    for m in ("joint", "hyp", "euc"):
+        for s in (0, 1):
+            write_run(root, m, s)
+    return root
+
+
+def _one(runs: Path, method: str) -> Path:
+    return sorted(runs.glob(f"{method}-*"))[0]
+
+
+def _one_line_error(proc: Any) -> str:
+    assert proc.returncode not in (0, 70), proc.stderr  # 70: the CLI's "unexpected error" (a traceback on file)
+    assert "Traceback" not in proc.stderr and "unexpected" not in proc.stderr, proc.stderr
+    return proc.stderr
+
+
+@pytest.mark.parametrize("where", ["a_file", "a_file/below"])
+def test_report_out_that_is_or_lies_under_a_file_is_refused_in_one_line(runs: Path, tmp_path: Path, where: str) -> None:
+    (tmp_path / "a_file").write_text("mine\n")
+    proc = run_cli(["report", str(runs), "--out", str(tmp_path / where), "--no-store"], tmp_path)
+    err = _one_line_error(proc)
+    assert f"--out {tmp_path / where}" in err and "file" in err
+    assert (tmp_path / "a_file").read_text() == "mine\n"
+
+
+def test_study_checks_its_report_folder_before_simulating(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    import study.runner as runner
+    from tests.test_study_runner import _Session, _frontend, _study
+
+    plan, _, _ = _study(tmp_path, monkeypatch, ("ok",), 1)
+    simulated: list[bool] = []
+    monkeypatch.setattr(runner, "simulate", lambda plan, frontend: simulated.append(True) or 0.0)
+    (tmp_path / "report-file").write_text("")
+    with pytest.raises(ReportError, match="is a file"):
+        runner.run_study(_Session(tmp_path / "hyperdcm.toml"), plan, tmp_path / "report-file", _frontend([]), workers=1)
+    assert not simulated
+
+
+@pytest.mark.parametrize("body", ["[1, 2]", '{"run_id": "x", "spec": [1]}', '{"spec": {"method": "hyp", "scenes": "not json"'])
+def test_a_run_json_that_is_no_spec_is_a_report_error(runs: Path, body: str) -> None:
+    (_one(runs, "hyp") / "run.json").write_text(body)
+    with pytest.raises(Exception) as info:
+        load_study([runs])
+    from pipeline.errors import HyperdcmError
+
+    assert isinstance(info.value, HyperdcmError) and "run.json" in str(info.value)
+
+
+@pytest.mark.parametrize(("column", "value"), [("sr", "66.0"), ("stage", None), ("stage", 1.5), ("eval_scene", None)])
+def test_a_results_column_that_holds_no_numbers_is_named(runs: Path, column: str, value: Any) -> None:
+    path = _one(runs, "euc") / "results.parquet"
+    table = pq.read_table(path)
+    i = table.schema.get_field_index(column)
+    kind = pa.string() if isinstance(value, str) or value is None else pa.float64()
+    table = table.set_column(i, column, pa.array([value] * table.num_rows, kind))
+    pq.write_table(table, path)
+    with pytest.raises(ReportError, match=rf"results\.parquet: row 0 has {column} = "):
+        load_study([runs])
+
+
+def _as_older_trainer(run: Path, version: str | None) -> None:
+    body = json.loads((run / "run.json").read_text())
+    if version is None:
+        body["spec"].pop("trainer_version")
+    else:
+        body["spec"]["trainer_version"] = version
+    (run / "run.json").write_text(json.dumps(body))
+
+
+@pytest.mark.parametrize("version", ["1", None])
+def test_runs_of_two_trainer_versions_never_share_a_table(runs: Path, version: str | None) -> None:
+    # an older euc seed beside current ones: before, it was averaged into euc's row and paired with hyp's seed
+    old = _one(runs, "euc")
+    _as_older_trainer(old, version)
+    with pytest.raises(ReportError, match="different trainer versions") as info:
+        load_study([runs])
+    assert old.name in str(info.value)
+    study = load_study([p for p in sorted(runs.iterdir()) if p != old])  # one version: reported as before
+    assert sorted(g.method for g in study.groups) == ["euc", "hyp", "joint"]
+
+
+def _failing_run_job(*args: Any, **kw: Any) -> Any:
+    raise ValueError("second attempt failed")
+
+
+def _job_process_as_a_worker(*args: Any) -> None:
+    """``job_process`` with stdout and stderr on file descriptors 1 and 2, as in a spawned worker (pytest's
+    capture replaces them in the forked child)."""
+    import os
+    import sys
+
+    import study.jobs as jobs
+
+    sys.stdout = os.fdopen(1, "w", buffering=1, closefd=False)
+    sys.stderr = os.fdopen(2, "w", buffering=1, closefd=False)
+    jobs.job_process(*args)
+
+
+def test_a_job_appends_to_its_log_so_a_second_study_never_wipes_it(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    import os
+
+    import study.jobs as jobs
+    from study.plan import OnlineProtocol, TrainJob
+
+    log = tmp_path / "hyp-seed0.log"
+    log.write_text("study job hyp/seed0 (pid 1)\nepoch 7 of the job that still trains\n")
+    monkeypatch.setattr(jobs, "run_job", _failing_run_job)
+    job = TrainJob("hyp", 0, ("A",), "cpu", 1, (), OnlineProtocol(episodes_per_scene=0))
+    ctx = multiprocessing.get_context("fork")  # the patched run_job travels with the fork
+    queue = ctx.Queue()
+    proc = ctx.Process(target=_job_process_as_a_worker, args=(job, None, queue, str(log), os.getpid()))
+    proc.start()
+    proc.join(timeout=60)
+    assert queue.get(timeout=10) == ("error", "hyp/seed0", "ValueError: second attempt failed")
+    text = log.read_text()
+    assert "epoch 7 of the job that still trains" in text and "ValueError: second attempt failed" in text
+
+
+def test_an_interrupted_rerun_leaves_the_earlier_report_and_its_figures_as_they_were(runs: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    from reporting import figures, write_report
+
+    pytest.importorskip("matplotlib")
+    out = tmp_path / "report"
+    write_report([runs], out, figure_formats=("png",))
+    before = {p.relative_to(out): p.read_bytes() for p in out.rglob("*") if p.is_file()}
+    assert (out / "figures" / "forgetting.png").is_file()
+    write_run(runs, "none", 0)  # the rerun has another method, so every figure differs
+    save = figures.save
+    calls: list[int] = []
+
+    def save_then_interrupt(*args: Any, **kw: Any) -> Any:
+        calls.append(1)
+        if len(calls) == 3:
+            raise KeyboardInterrupt
+        return save(*args, **kw)
+
+    monkeypatch.setattr(figures, "save", save_then_interrupt)
+    with pytest.raises(KeyboardInterrupt):
+        write_report([runs], out, figure_formats=("png",))
+    after = {p.relative_to(out): p.read_bytes() for p in out.rglob("*") if p.is_file()}
+    assert after == before  # nothing half-new: the old REPORT.md still shows its own figures, no staging is left
+    monkeypatch.setattr(figures, "save", save)
+    import socket
+
+    killed = out / f".figures.partial-{socket.gethostname()}-999999999-0badf00d"  # what a kill -9 leaves: no such pid
+    (killed / "figures").mkdir(parents=True)
+    write_report([runs], out, figure_formats=("png",))
+    assert not killed.exists()
+    assert (out / "figures" / "forgetting.png").read_bytes() != before[Path("figures/forgetting.png")]
+    assert "`none`" in (out / "REPORT.md").read_text()
+
+
+def test_study_data_that_is_a_file_names_the_data_option(tmp_path: Path) -> None:
+    (tmp_path / "afile").write_text("")
+    proc = run_cli(["study", "--quick", "--data", "afile/below"], tmp_path)
+    err = _one_line_error(proc)
+    assert "--data afile/below: afile is a file" in err and "simulating" not in proc.stdout
+
+
+def _write_online(run: Path, successes: int, config: dict[str, Any] | None, **changes: Any) -> Path:
+    """Ten closed-loop episodes of ``run``, ``successes`` of them reached; ``changes``: columns to overwrite."""
+    from evaluation.online import OnlineResults
+
+    rows = [
+        {
+            "method": run.name, "scene": "ABC"[e % 3], "episode": e, "success": e < successes, "spl": 0.5, "path_length": 10.0,
+            "shortest_path": 8.0, "collisions": 0, "steps": 40, "max_steps": 100, "final_distance": 1.0, "start_distance": 8.0,
+            "subgoals": 3, "subgoals_reached": 3,
+        }
+        for e in range(10)
+    ]  # fmt: skip
+    OnlineResults(rows=rows, config=config or {"engine": {}}).write(run / "online")
+    path = run / "online" / "online_episodes.parquet"
+    if changes:
+        table = pq.read_table(path)
+        for column, value in changes.items():
+            i = table.schema.get_field_index(column)
+            table = table.set_column(i, column, pa.array([value] * table.num_rows, table.schema.field(i).type))
+        pq.write_table(table, path)
+    return path
+
+
+@pytest.mark.parametrize(("changes", "named"), [({"success": None}, "success = None"), ({"path_length": float("nan")}, "path_length = nan")])
+def test_a_damaged_online_episode_is_named_never_counted(runs: Path, changes: dict[str, Any], named: str) -> None:
+    # a null success counted as a failure, a NaN path made SPL NaN: both looked measured
+    path = _write_online(_one(runs, "hyp"), 6, None, **changes)
+    with pytest.raises(ReportError, match="episode row 0 has " + named.replace("(", r"\(")) as info:
+        load_study([runs])
+    assert str(path) in str(info.value) and "eval online" in str(info.value)
+
+
+def test_closed_loop_rows_of_two_protocols_get_no_bold_and_no_decision(tmp_path: Path) -> None:
+    from reporting import write_report
+
+    root = tmp_path / "runs"
+    engine = {"success_radius_m": 0.5, "subgoal_radius_m": 0.5}
+    for s in range(6):
+        write_run(root, "joint", s)
+        for method, reached in (("hyp", 9), ("euc", 2)):
+            run = write_run(root, method, s)
+            # seed 5 of hyp was evaluated with a goal twice as wide: its SR is not the same measure
+            radius = {"success_radius_m": 1.0} if (method, s) == ("hyp", 5) else {}
+            _write_online(run, reached, {"engine": {**engine, **radius}, "episodes": {}})
+    md = write_report([root], tmp_path / "report", figure_formats=("png",)).read_text()
+    section = md[md.index("## Table II analog") : md.index("## Figures")]
+    assert "different protocols" in section and "no column is bold" in section
+    cells = [line for line in section.splitlines() if line.startswith("| HyperDCM") and "| 60 |" in line]
+    assert len(cells) == 2 and not any("**" in line for line in cells)  # with one protocol, hyp's 90 % vs 20 % is bold
+    paired = md[md.index("## Paired comparisons") : md.index("## Table II analog")]
+    assert "closed-loop SR" not in paired
+
+
+def test_runs_of_two_sets_of_recordings_never_share_a_table(runs: Path) -> None:
+    # two study variants (hierarchical and flat worlds) in one store: same scene names, other frames entries
+    flat = [p for p in sorted(runs.iterdir()) if p.name.startswith(("euc-", "joint-"))][:2]
+    for run in flat:
+        body = json.loads((run / "run.json").read_text())
+        body["spec"]["inputs"] = {s: ["f" * 64] for s in body["spec"]["inputs"]}
+        (run / "run.json").write_text(json.dumps(body))
+    with pytest.raises(ReportError, match="different recordings") as info:
+        load_study([runs])
+    assert all(run.name in str(info.value) for run in flat)
+    # an embedding method reads the frames entries and more: it shares them with the methods that read frames only
+    body = json.loads((flat[0] / "run.json").read_text())
+    body["spec"]["inputs"] = {s: ["0" * 64, "e" * 64] for s in body["spec"]["inputs"]}
+    (flat[0] / "run.json").write_text(json.dumps(body))
+    (flat[1] / "run.json").write_text(json.dumps({**body, "spec": {**json.loads((flat[1] / "run.json").read_text())["spec"], "inputs": {}}}))
+    assert len(load_study([runs]).runs) == 6
+
+
+def test_a_run_folder_that_lost_its_run_json_is_named_not_skipped(runs: Path) -> None:
+    # before, <store>/runs was expanded to the folders with a run.json, and this seed vanished from every table
+    lost = _one(runs, "hyp")
+    (lost / "run.json").unlink()
+    with pytest.raises(ReportError, match="no run.json") as info:
+        load_study([runs])
+    assert lost.name in str(info.value)
+    (runs / "killed-before-its-spec" / "checkpoints").mkdir(parents=True)  # what a kill in the first second leaves
+    lost.rename(runs.parent / lost.name)
+    assert len(load_study([runs]).runs) == 5
