@@ -64,6 +64,36 @@ def expand_scenes(items: list[str] | None, declared: list[str]) -> list[str] | N
     return list(dict.fromkeys(out))
 
 
+def check_writable(out: Path, option: str = "--out") -> None:
+    """Stop before any work when ``out`` cannot be written (its folder is a file, read-only, missing on a read-only mount).
+
+    Why first: ``pretrain`` trains for minutes and ``plot`` reads every entry before writing, and a
+    failed write at the end would lose that work behind a traceback from torch or matplotlib.
+    """
+    import os
+    import uuid
+
+    from pipeline.errors import ConfigError
+
+    if out.is_dir():
+        raise ConfigError(f"{option} {out} is a directory; give a file name")
+    folder = next((p for p in out.parents if p.exists()), None)
+    if folder is not None and not folder.is_dir():
+        raise ConfigError(f"{option} {out}: {folder} is a file, not a folder; choose another path")
+    probe = out.parent / f".{out.name}.{uuid.uuid4().hex[:8]}.probe"
+    try:
+        out.parent.mkdir(parents=True, exist_ok=True)
+        probe.write_bytes(b"")
+        probe.unlink()
+        if out.exists() and not os.access(out, os.W_OK):
+            raise PermissionError(13, "Permission denied", str(out))
+    except OSError as exc:
+        raise ConfigError(
+            f"{option} {out}: cannot write there ({exc.strerror or exc}); make {out.parent} a writable folder "
+            "(free space if it is full) or choose another path"
+        ) from None
+
+
 def load_points(ctx: typer.Context, source: str, scenes: list[str] | None, overrides: list[str] | None) -> tuple[dict[str, dict[str, Any]], float]:
     """Per scene: z, ball (float32 arrays) of the non-empty frames; and the curvature."""
     import numpy as np
@@ -110,8 +140,8 @@ def plot(
     scenes: ScenesOpt = None,
     source: Annotated[str, typer.Option("--source", help="project (scene graphs) or visfeat (image features).")] = "project",
     out: Annotated[Path, typer.Option("--out", "-o", help="Figure to write (.png, .svg or .pdf).")] = Path("embeddings.png"),
-    max_points: Annotated[int, typer.Option("--max-points", help="At most this many frames per scene (random, seeded).")] = 400,
-    seed: Annotated[int, typer.Option(help="Seed of the subsampling.")] = 0,
+    max_points: Annotated[int, typer.Option("--max-points", min=1, help="At most this many frames per scene (random, seeded).")] = 400,
+    seed: Annotated[int, typer.Option(min=0, help="Seed of the subsampling.")] = 0,
     set_: SetOpt = None,
 ) -> None:
     """Euclidean vs Poincare embeddings of SCENES and the |ball| histogram, as a figure (PNG by default)."""
@@ -126,6 +156,7 @@ def plot(
     fmt = out.suffix.lstrip(".").lower() or "png"
     if fmt not in FIGURE_FORMATS:
         raise typer.BadParameter(f"--out {out}: end it in one of .{', .'.join(FIGURE_FORMATS)}")
+    check_writable(out)
     data, c = load_points(ctx, source, scenes, set_)
     rng = np.random.default_rng(seed)
     points = {}
@@ -135,10 +166,18 @@ def plot(
     emb = EmbeddingSet(points, c, notes=[])
     layout = embedding_layout(emb)
     written = save(embedding_map(emb, layout, z_units=Z_UNITS[source], norms=True), out.with_suffix(""), formats=(fmt,))
-    typer.echo(
-        f"wrote {written[0]}: {len(layout.labels)} frames of scenes {','.join(points)}; "
-        f"separation Euclidean {layout.separation_euclidean:.3f}, Poincare {layout.separation_poincare:.3f}"
-    )
+    seps = (layout.separation_euclidean, layout.separation_poincare)
+    # the layout holds NaN where the ratio has no value; printed as a number it would pass for a measurement
+    if all(np.isfinite(seps)):
+        separation = f"separation Euclidean {seps[0]:.3f}, Poincare {seps[1]:.3f}"
+    elif len(points) < 2:
+        separation = "separation undefined (it compares scenes: plot two or more)"
+    else:
+        separation = (
+            "separation undefined (no two frames of one scene are apart: every scene has one frame, or all its "
+            "frames share one embedding -- empty scene graphs?)"
+        )
+    typer.echo(f"wrote {written[0]}: {len(layout.labels)} frames of scenes {','.join(points)}; {separation}")
 
 
 @embed_app.command("pretrain")
@@ -158,12 +197,15 @@ def pretrain_cmd(
     from stages.embed.distmult import pretrain, save_weights
     from stages.embed.stage import graph_relations
 
+    check_writable(out)
     session = ctx.obj
     session.overrides = list(set_ or [])
     runner = session.runner()
     wanted = expand_scenes(scenes, runner.config.scene_ids())
     plan = runner.plan("graph", wanted)
     nodes = [n for n in plan.nodes if n.stage == "graph"]
+    if not nodes:
+        raise HyperdcmError("no scenes to pre-train on: declare [scenes.X] in hyperdcm.toml or pass --scenes")
     missing = sorted({n.unit.scene for n in nodes if n.entry is None})
     if missing:
         raise HyperdcmError(f"graph is not built for scene(s) {', '.join(missing)}; run `hyperdcm-pipe run graph --scene {','.join(missing)}` first")

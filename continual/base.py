@@ -147,6 +147,17 @@ class ContinualConfig:
             raise ConfigError(f"method config: replay_ratio {self.replay_ratio} outside 0..4")
         if min(self.ewc_lambda, self.si_lambda, self.lwf_lambda, self.si_xi) < 0 or not 0 <= self.ewc_gamma <= 1:
             raise ConfigError("method config: strengths must be >= 0 and ewc_gamma in [0, 1]")
+        # Checked here, not where they are used: the cluster memory is built at a stage's first step and
+        # the Fisher at its end, so a bad value would stop the run after a stage of training; and
+        # ewc_fisher_batches = 0 gives a zero Fisher, which trains exactly as `none` under EWC's name.
+        taus = {"tau_hyp": self.tau_hyp, "tau_euc": self.tau_euc, "tau_visfeat": self.tau_visfeat}
+        negative = [f"{k}={v:g}" for k, v in taus.items() if v < 0]
+        if negative:
+            raise ConfigError(f"method config: {', '.join(negative)}; tau is a distance threshold and must be >= 0")
+        if self.karcher_iters < 1 or self.ewc_fisher_batches < 1:
+            raise ConfigError(
+                f"method config: karcher_iters={self.karcher_iters} and ewc_fisher_batches={self.ewc_fisher_batches} must be >= 1"
+            )
 
     def replace(self, **changes: Any) -> ContinualConfig:
         from pipeline.overrides import replace_fields

@@ -30,7 +30,7 @@ from typing import Any
 import torch
 
 from pipeline.errors import StoreError
-from pipeline.temporaries import temporary_beside
+from pipeline.temporaries import temporary_beside, write_atomic
 
 CHECKPOINT_FORMAT = 1
 LATEST = "latest.pt"
@@ -90,16 +90,7 @@ def _fsync_dir(path: Path) -> None:
 
 
 def save_atomic(obj: dict[str, Any], path: Path) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = temporary_beside(path)
-    try:
-        with open(tmp, "wb") as f:
-            torch.save(obj, f)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    finally:
-        tmp.unlink(missing_ok=True)
+    write_atomic(path, lambda f: torch.save(obj, f))
     _fsync_dir(path.parent)
 
 

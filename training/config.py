@@ -39,6 +39,8 @@ class TrainConfig:
             problems.append("epochs_per_scene must be >= 1")
         if self.eval_cases < 1:
             problems.append("eval_cases must be >= 1")
+        if self.eval_seed < 0:  # NumPy's SeedSequence refuses it, but only once the scenes are loaded
+            problems.append("eval_seed must be >= 0")
         if self.success_delta <= 0 or not 0 <= self.success_fraction < 1:
             problems.append("success_delta must be > 0 and success_fraction in [0, 1)")
         if self.checkpoint_every_epochs < 0:

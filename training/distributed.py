@@ -274,8 +274,19 @@ def check_request(nproc: int | None, device: str, env: TorchrunEnv | None = None
         needed = env.local_rank + 1 if env is not None else nproc
         if needed > count:
             raise ConfigError(f"--nproc {nproc} --device cuda needs {needed} GPUs on this machine, it has {count}")
+        if dev.index is not None and dev.index >= count:  # else "invalid device ordinal" once the model moves there
+            raise ConfigError(f"--device {device}: this machine has {count} GPU(s), cuda:0 to cuda:{count - 1}")
     elif dev.type != "cpu" and nproc > 1:
         raise ConfigError(f"--nproc {nproc}: data-parallel training runs on cpu (gloo) or cuda (nccl), not {dev.type}")
+    elif dev.type == "meta":  # tensors without data: the first step would fail
+        raise ConfigError(f"--device {device}: the meta device holds no data and cannot train; use cpu or cuda")
+    elif dev.type != "cpu":
+        # mps, xpu...: torch names them on every build, but a build without one fails only when
+        # the model is moved there, as a RuntimeError from deep inside torch
+        try:
+            torch.empty(0, device=dev)
+        except (RuntimeError, AssertionError) as exc:
+            raise ConfigError(f"--device {device}: not usable with this torch {torch.__version__} ({str(exc)[:120]}); use --device cpu") from None
     return nproc
 
 

@@ -130,10 +130,17 @@ def plan_run(
     """Resolve configs and inputs (a missing artifact is an error here) and name the run; writes nothing."""
     if seed < 0:
         raise ConfigError(f"--seed must be >= 0, got {seed} (it seeds NumPy's SeedSequence and torch, which take non-negative integers)")
+    if seed >= 2**63:  # the results tables store it as int64: a larger one failed after the first stage had trained
+        raise ConfigError(f"--seed must be below 2**63 = {2**63}, got {seed}")
     overrides = overrides or {s: {} for s in SECTIONS}
     policy: NomadConfig = make_preset(preset, **overrides.get("policy", {}))
     train_over = dict(overrides.get("train", {}))
     if epochs_per_scene is not None:
+        given = train_over.get("epochs_per_scene", epochs_per_scene)
+        if given != epochs_per_scene:  # one of the two would be silently ignored
+            raise ConfigError(
+                f"--epochs-per-scene {epochs_per_scene} and --set train.epochs_per_scene={given} disagree; give only one of them"
+            )
         train_over["epochs_per_scene"] = epochs_per_scene
     train_over.setdefault("epochs_per_scene", DEFAULT_EPOCHS[preset])
     train = TrainConfig().replace(**train_over)

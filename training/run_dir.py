@@ -142,7 +142,8 @@ class RunDir:
     def spec(self) -> RunSpec:
         try:
             return RunSpec.from_dict(json.loads(self.spec_path.read_text())["spec"])
-        except (OSError, KeyError, json.JSONDecodeError) as exc:
+        # TypeError, AttributeError, ValueError: valid JSON of the wrong shape (a list, "scenes": 3, "seed": "x")
+        except (OSError, KeyError, TypeError, AttributeError, ValueError) as exc:
             raise HyperdcmError(f"{self.spec_path}: not a readable run spec ({exc})") from None
 
     def initialise(self, spec: RunSpec, store: ArtifactStore) -> None:

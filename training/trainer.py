@@ -93,6 +93,10 @@ if TYPE_CHECKING:  # tracking backends are imported only when a run asks for one
 Log = Callable[[str], None]
 
 
+class TrainingDivergedError(HyperdcmError):
+    """The training loss became NaN or infinite: the run's settings make it diverge."""
+
+
 @dataclass(frozen=True)
 class EpochDone:
     """Reported to ``on_epoch`` after every finished epoch (progress bars, ETAs)."""
@@ -117,6 +121,24 @@ _S_GOALS, _S_PERM, _S_MASK, _S_TORCH, _S_NOISE = range(5)
 def derive_seed(*parts: int) -> int:
     """A 63-bit seed from integers (NumPy's SeedSequence mixing)."""
     return int(np.random.SeedSequence(list(parts)).generate_state(2, dtype=np.uint64)[0] >> np.uint64(1))
+
+
+def same_embedding_warning(scene: str, train_embeddings: np.ndarray, method: str, source: tuple[str, str] | None) -> str | None:
+    """A warning when every training frame of ``scene`` has one and the same embedding (None otherwise).
+
+    Why: frames whose scene graphs are all empty project to the ball's origin, and a memory that
+    clusters by embedding then holds the whole scene in one cluster -- it still trains, but it is
+    no longer the method its name says, and nothing else in the run would show it.
+    """
+    if len(train_embeddings) < 2 or not (train_embeddings == train_embeddings[0]).all():
+        return None
+    where = "the origin" if not train_embeddings[0].any() else "one point"
+    stage, column = source or ("?", "?")
+    return (
+        f"WARNING scene {scene}: all {len(train_embeddings)} training frames have the same {stage}.{column} embedding "
+        f"({where}: empty scene graphs?), so {method} cannot tell them apart and keeps them as one cluster; check the "
+        f"scene's graph entries (`hyperdcm-pipe cache ls`) before comparing this run with others"
+    )
 
 
 @dataclass
@@ -251,6 +273,9 @@ class SequentialTrainer:
             self.scenes[i] = scene
             if emb is not None:
                 self.embeddings[i] = emb
+                warning = same_embedding_warning(name, emb[scene.anchors["train"].rows], self.spec.method, self.method.embedding)
+                if warning:
+                    self.log(warning)
             self.assembler.add_scene(scene)
             self.test_cases[i] = draw_test_cases(scene, self.cfg, self.train_cfg.eval_cases, self.train_cfg.eval_seed)
             if len(self.test_cases[i]) == 0:
@@ -304,6 +329,9 @@ class SequentialTrainer:
             pos = Position.from_dict(state["position"])
             if not 0 <= pos.stage < len(self.scene_names):
                 raise IndexError(f"its stage {pos.stage} is not one of the run's {len(self.scene_names)} scenes")
+            if not pos.stage_done and pos.epoch > 0 and state.get("lr_scheduler") is None:
+                # without it the stage would start its schedule over on top of the mid-stage weights: a silent mix
+                raise KeyError(f"lr_scheduler: it stops inside stage {pos.stage + 1} (epoch {pos.epoch}) but holds no LR schedule")
             self.model.load_state_dict(state["model"])
             self.ema.load_state_dict(state["ema"])
             self.optimizer.load_state_dict(state["optimizer"])
@@ -402,6 +430,7 @@ class SequentialTrainer:
         for epoch in range(pos.epoch, plan.epochs):
             with _Timer(pos, "stage_seconds"):
                 sums = self._train_epoch(plan, epoch, pos, times)
+            self._check_finite(plan, epoch, sums)
             pos.epoch = epoch + 1
             pos.hook_seconds = times.hook_seconds + hook_base
             pos.epoch_losses.append({k: v / max(plan.steps_per_epoch, 1) for k, v in sums.items()})
@@ -414,6 +443,27 @@ class SequentialTrainer:
         self.hook_times.per_stage.append(times.stage_row(stage))
         if self.dist.is_main:
             save_checkpoint(self.run_dir.checkpoints, self._payload(pos, None), stage_name=self.scene_names[stage])
+
+    def _check_finite(self, plan: _StagePlan, epoch: int, sums: dict[str, float]) -> None:
+        """Stop a run whose loss is no longer finite, before the epoch is checkpointed.
+
+        Why: NaN weights still evaluate, to SR 0 and NaN cosines that the results table and the
+        summary show as if they were measured, and every later stage would go on from them. The
+        summed loss is averaged over ranks first, so in data-parallel training every rank stops.
+        """
+        bad = {k: v for k, v in sums.items() if not math.isfinite(v)}
+        if not bad:
+            return
+        name = self.scene_names[plan.stage]
+        if "extra" in bad and "diffusion" not in bad:  # only the method's term: its penalty or distillation blew up
+            fix = f"lower the strength of {self.spec.method} (its method.*_lambda setting)"
+        else:
+            fix = f"lower policy.lr (now {self.cfg.lr:g}) or set policy.grad_clip_norm (now {self.cfg.grad_clip_norm})"
+        raise TrainingDivergedError(
+            f"run {self.spec.run_id}: the training loss became {', '.join(f'{k} {v}' for k, v in bad.items())} in stage "
+            f"{plan.stage + 1} ({name}) epoch {epoch + 1}: the weights diverged, so this epoch was not checkpointed and "
+            f"nothing was evaluated; {fix} -- a changed setting names a new run"
+        )
 
     def _plan_stage(self, stage: int, resume_scheduler: dict[str, Any] | None) -> _StagePlan:
         """The stage's scenes, step counts and LR schedule (restored mid-stage from ``resume_scheduler``)."""

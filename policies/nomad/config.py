@@ -43,6 +43,8 @@ from dataclasses import dataclass
 from typing import Any, Literal
 
 EncoderKind = Literal["efficientnet-b0", "conv"]
+#: the schedules diffusers' DDPMScheduler implements
+BETA_SCHEDULES = ("linear", "scaled_linear", "squaredcos_cap_v2", "laplace", "sigmoid")
 
 
 @dataclass(frozen=True)
@@ -128,9 +130,9 @@ class NomadConfig:
             problems.append("goal_mask_prob must lie in [0, 1]")
         if any(lo >= hi for lo, hi in zip(self.action_min, self.action_max)):
             problems.append("action_min must be below action_max in every coordinate")
-        if self.encoding_size % self.mha_num_heads:
+        if self.mha_num_heads > 0 and self.encoding_size % self.mha_num_heads:  # a 0 is reported below
             problems.append(f"encoding_size {self.encoding_size} is not divisible by mha_num_heads {self.mha_num_heads}")
-        if any(d % self.n_groups for d in self.down_dims):
+        if self.n_groups > 0 and any(d % self.n_groups for d in self.down_dims):
             problems.append(f"every down_dims entry must be divisible by n_groups {self.n_groups}")
         if self.len_traj_pred % (2 ** (len(self.down_dims) - 1)):
             problems.append(f"len_traj_pred {self.len_traj_pred} must be divisible by 2^(len(down_dims)-1) for the U-Net")
@@ -138,6 +140,35 @@ class NomadConfig:
             problems.append("num_diffusion_iters, batch_size and lr must be positive")
         if min(self.image_size) < 16:
             problems.append(f"image_size {self.image_size} is below 16 pixels")
+        # Below: values torch or diffusers refuse only while the model is built (a traceback), or
+        # accept and train nonsense without a sign (a negative alpha maximises the distance loss,
+        # a zero clip norm or image_std stops learning or gives NaN inputs).
+        if self.min_action_distance >= self.max_action_distance:
+            problems.append("min_action_distance must be below max_action_distance (no action would be supervised)")
+        if min(self.image_std) <= 0:
+            problems.append("image_std must be > 0 in every channel")
+        sizes = {"encoding_size": self.encoding_size, "mha_num_layers": self.mha_num_layers, "mha_num_heads": self.mha_num_heads,
+                 "mha_ff_dim": self.mha_ff_dim, "kernel_size": self.kernel_size, "n_groups": self.n_groups,
+                 "diffusion_step_embed_dim": self.diffusion_step_embed_dim}  # fmt: skip
+        small = [f"{k}={v}" for k, v in sizes.items() if v < 1]
+        if small:
+            problems.append(f"{', '.join(small)} must be >= 1")
+        if not self.down_dims:  # conv_channels and dist_hidden may be empty: no conv stage, a linear head
+            problems.append("down_dims must list at least one width")
+        layers = {"down_dims": self.down_dims, "conv_channels": self.conv_channels, "dist_hidden": self.dist_hidden}
+        bad_layers = [k for k, v in layers.items() if v and min(v) < 1]
+        if bad_layers:
+            problems.append(f"every width in {', '.join(bad_layers)} must be >= 1")
+        if not 0.0 <= self.mha_dropout < 1.0 or not 0.0 <= self.alpha <= 1.0:
+            problems.append("mha_dropout must lie in [0, 1) and alpha in [0, 1]")
+        if self.weight_decay < 0 or self.warmup_epochs < 0 or self.ema_power <= 0 or not 0.0 <= self.ema_max_decay < 1.0:
+            problems.append("weight_decay and warmup_epochs must be >= 0, ema_power > 0 and ema_max_decay in [0, 1)")
+        if self.grad_clip_norm is not None and self.grad_clip_norm <= 0:
+            problems.append("grad_clip_norm must be > 0 (or unset for no clipping)")
+        if self.beta_schedule not in BETA_SCHEDULES:
+            problems.append(f"beta_schedule {self.beta_schedule!r} is not one of {', '.join(BETA_SCHEDULES)}")
+        if self.prediction_type != "epsilon":  # the loss regresses the noise; a sampler told otherwise misreads it
+            problems.append(f"prediction_type {self.prediction_type!r}: only 'epsilon' is trained")
         if problems:
             raise ConfigError("policy config: " + "; ".join(problems))
 

@@ -159,10 +159,11 @@ def _positives(graphs: Sequence[tuple]) -> tuple[np.ndarray, np.ndarray, np.ndar
 
 def save_weights(payload: dict[str, Any], path: Path) -> str:
     """Write the payload; returns the file's sha256 (for ``weights_sha256``)."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_suffix(path.suffix + ".tmp")
-    torch.save(payload, tmp)
-    tmp.replace(path)
+    from pipeline.temporaries import write_atomic
+
+    # a name of its own: two pretrains writing one path must not tear each other's file, and a
+    # failed write must not leave a half file behind (the config pins the file's sha256)
+    write_atomic(path, lambda f: torch.save(payload, f))
     return sha256_file(path)
 
 

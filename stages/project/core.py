@@ -37,7 +37,11 @@ if TYPE_CHECKING:
 class ProjectionConfig(StageConfig):
     """The projection's settings: the ``project`` stage's config; ``visfeat``'s extends it."""
 
-    curvature: float = Field(1.0, gt=0, description="c of the Poincare ball (curvature -c), the same for every scene.")
+    # at most 1e6: beyond, the ball's radius 1/sqrt(c) shrinks towards float32's smallest numbers and geoopt's
+    # 1e-15 norm clamp; at c = 1e300 every stored ball point was exactly 0, under a warning that asked for another scale
+    curvature: float = Field(
+        1.0, gt=0, le=1e6, description="c of the Poincare ball (curvature -c), the same for every scene; at most 1e6."
+    )
     scale: float = Field(1.0, gt=0, description="z_s = scale * z before projection (a fixed constant; see the stage report).")
     max_radius: float | None = Field(
         None, gt=0,
