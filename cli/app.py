@@ -64,7 +64,7 @@ def _mount_subcommands() -> None:
 
 _mount_subcommands()
 
-SceneOpt = Annotated[Optional[list[str]], typer.Option("--scene", "-s", help="Scene id(s), repeat or comma-separate; default all.")]
+SceneOpt = Annotated[Optional[list[str]], typer.Option("--scene", "-s", help="Scene id(s): repeat, comma-separate, or A..C (a range in the config's order); default all.")]
 SetOpt = Annotated[Optional[list[str]], typer.Option("--set", help="Override a config value: stages.decode.rate_hz=2 (or decode.rate_hz=2).")]
 FORMATS = ("table", "json")
 FormatOpt = Annotated[str, typer.Option("--format", help="table (for people) or json (for scripts: one document with stable keys, nothing else on stdout; on an error stdout stays empty and the exit code is not 0; see the README).")]

@@ -23,9 +23,12 @@ the commands.
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Annotated, Any, Optional
+from typing import TYPE_CHECKING, Annotated, Any, Optional
 
 import typer
+
+if TYPE_CHECKING:
+    from pipeline.config import LoadedConfig
 
 embed_app = typer.Typer(help="Plot the scene embeddings; pre-train the R-GCN.", no_args_is_help=True)
 
@@ -39,29 +42,9 @@ SetOpt = Annotated[Optional[list[str]], typer.Option("--set", help="Override a c
 Z_UNITS = {"project": "R-GCN embedding units", "visfeat": "image-feature units"}
 
 
-def expand_scenes(items: list[str] | None, declared: list[str]) -> list[str] | None:
-    """``["A..C", "E"]`` -> ``["A", "B", "C", "E"]`` in the config's scene order."""
-    if not items:
-        return None
-    from pipeline.errors import UnknownSceneError
-
-    out: list[str] = []
-    for item in items:
-        for part in (p.strip() for p in item.split(",")):
-            if not part:
-                continue
-            if ".." in part:
-                lo, _, hi = part.partition("..")
-                for end in (lo, hi):
-                    if end not in declared:
-                        raise UnknownSceneError(f"scene '{end}' in '{part}' is not declared (declared: {', '.join(declared)})")
-                i, j = declared.index(lo), declared.index(hi)
-                if i > j:
-                    raise UnknownSceneError(f"scene range '{part}' runs backwards in the config's order ({', '.join(declared)})")
-                out += declared[i : j + 1]
-            else:
-                out.append(part)
-    return list(dict.fromkeys(out))
+def expand_scenes(items: list[str] | None, runner_config: LoadedConfig) -> list[str] | None:
+    """The scenes ``--scenes`` names (ranges as every command reads them), each once; None for all."""
+    return list(dict.fromkeys(runner_config.scene_ids(items))) if items else None
 
 
 def check_writable(out: Path, option: str = "--out") -> None:
@@ -104,7 +87,7 @@ def load_points(ctx: typer.Context, source: str, scenes: list[str] | None, overr
     session = ctx.obj
     session.overrides = list(overrides or [])
     runner = session.runner()
-    wanted = expand_scenes(scenes, runner.config.scene_ids())
+    wanted = expand_scenes(scenes, runner.config)
     plan = runner.plan(source, wanted)
     nodes = [n for n in plan.nodes if n.stage == source]
     missing = sorted({n.unit.scene for n in nodes if n.entry is None})
@@ -201,7 +184,7 @@ def pretrain_cmd(
     session = ctx.obj
     session.overrides = list(set_ or [])
     runner = session.runner()
-    wanted = expand_scenes(scenes, runner.config.scene_ids())
+    wanted = expand_scenes(scenes, runner.config)
     plan = runner.plan("graph", wanted)
     nodes = [n for n in plan.nodes if n.stage == "graph"]
     if not nodes:

@@ -29,7 +29,7 @@ def _memory() -> None:
 def train(
     ctx: typer.Context,
     method: Annotated[str, typer.Option("--method", "-m", help="none, ewc, si, lwf, tiny-er, visfeat, euc, hyp or joint.")],
-    scenes: Annotated[Optional[list[str]], typer.Option("--scenes", "-s", help="Scene order, comma-separated (default: as declared in hyperdcm.toml).")] = None,
+    scenes: Annotated[Optional[list[str]], typer.Option("--scenes", "-s", help="Scene order: A,B,C, repeated, or A..C (a range in the config's order); default: as declared in hyperdcm.toml.")] = None,
     preset: Annotated[str, typer.Option("--preset", help="Policy sizes: 'cpu' (2-core demo) or 'paper' (NoMaD's, for GPUs).")] = "cpu",
     epochs_per_scene: Annotated[Optional[int], typer.Option("--epochs-per-scene", help="Epochs per scene (default: 12 for cpu, 20 for paper).")] = None,
     seed: Annotated[int, typer.Option("--seed", help="Seed of initialisation, sampling and replay.")] = 0,
@@ -252,7 +252,7 @@ def memory_show(
     """Clusters, their sizes, the scenes each holds and the centre norms of a run's memory."""
     from cli.choices import one_of
     from pipeline.errors import HyperdcmError
-    from training.checkpoint import latest_checkpoint, load_checkpoint, stage_checkpoints
+    from training.checkpoint import load_checkpoint, resume_checkpoint, stage_checkpoints
     from training.memory_view import memory_from_checkpoint, render_memory
     from training.run_dir import find_run
 
@@ -263,10 +263,12 @@ def memory_show(
     if stage is not None:
         paths = [p for p in stage_checkpoints(run_dir.checkpoints) if p.name.startswith(f"stage-{stage:02d}-")]
         if not paths:
-            raise HyperdcmError(f"run {run_dir.run_id} has no checkpoint for stage {stage}")
+            have = ", ".join(p.name for p in stage_checkpoints(run_dir.checkpoints)) or "none"
+            raise HyperdcmError(f"run {run_dir.run_id} has no checkpoint for stage {stage} (it has: {have})")
         path = paths[0]
     else:
-        path = latest_checkpoint(run_dir.checkpoints)
+        # what the run itself would resume from: latest.pt, else (moved away) its newest stage checkpoint
+        path = resume_checkpoint(run_dir.checkpoints)
         if path is None:
             raise HyperdcmError(f"run {run_dir.run_id} has no checkpoint yet")
     summary = memory_from_checkpoint(load_checkpoint(path), spec, path)

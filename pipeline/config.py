@@ -201,13 +201,21 @@ class LoadedConfig:
     """A validated project config plus where it came from."""
 
     def __init__(
-        self, config: ProjectConfig, path: Path | None, raw: dict[str, Any], overridden_stages: Sequence[str] = ()
+        self,
+        config: ProjectConfig,
+        path: Path | None,
+        raw: dict[str, Any],
+        overridden_stages: Sequence[str] = (),
+        stage_overrides: Sequence[str] = (),
     ) -> None:
         self.config = config
         self.path = path
         self.raw = raw
         #: stages whose ``[stages.X]`` table a ``--set`` changed: validated even when the command does not plan them
         self.overridden_stages = list(overridden_stages)
+        #: those ``--set`` texts as given: a command this one tells the user to run must repeat them, or it
+        #: builds the entries of another config
+        self.stage_overrides = tuple(stage_overrides)
 
     @property
     def base_dir(self) -> Path:
@@ -218,18 +226,29 @@ class LoadedConfig:
         return str(self.path) if self.path else CONFIG_NAME
 
     def scene_ids(self, wanted: Sequence[str] | None = None) -> list[str]:
+        """The scenes ``wanted`` names (``A,C``, repeated options, or ``A..C``, a range in the config's
+        order), in the order given; every declared scene when none."""
         declared = list(self.config.scenes)
         if not wanted:
             return declared
+        have = ", ".join(declared) or "none"
         out = []
         for item in wanted:
             for s in (p.strip() for p in item.split(",")):
                 if not s:
                     continue
-                if s not in self.config.scenes:
-                    have = ", ".join(declared) or "none"
-                    raise UnknownSceneError(f"scene '{s}' is not declared in {self.where} (declared: {have})")
-                out.append(s)
+                lo, dots, hi = s.partition("..")
+                for end in (lo, hi) if dots else (s,):
+                    if end not in self.config.scenes:
+                        part = f" in '{s}'" if dots else ""
+                        raise UnknownSceneError(f"scene '{end}'{part} is not declared in {self.where} (declared: {have})")
+                if not dots:
+                    out.append(s)
+                    continue
+                i, j = declared.index(lo), declared.index(hi)
+                if i > j:
+                    raise UnknownSceneError(f"scene range '{s}' runs backwards in the config's order ({have})")
+                out += declared[i : j + 1]
         return out
 
     def recordings(self, scene: str) -> list[tuple[str, Path]]:
@@ -351,9 +370,12 @@ def load_config(path: Path | None, overrides: Sequence[str] = (), stage_names: S
             if bad:
                 raise ConfigError(f"{where}: unknown stage '{prefix}.{bad[0]}'; known stages: {', '.join(stage_names)}")
     touched = []
+    stage_texts = []
     for text in overrides:
         parts, _ = parse_override(text)
         parts = ["stages", *parts] if parts[0] in stage_names else parts
-        if parts[0] == "stages" and len(parts) > 1 and parts[1] not in touched:
-            touched.append(parts[1])
-    return LoadedConfig(cfg, path, data, touched)
+        if parts[0] == "stages" and len(parts) > 1:
+            stage_texts.append(text)
+            if parts[1] not in touched:
+                touched.append(parts[1])
+    return LoadedConfig(cfg, path, data, touched, stage_texts)

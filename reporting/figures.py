@@ -274,6 +274,11 @@ def embedding_layout(emb: EmbeddingSet) -> EmbeddingLayout:
     return EmbeddingLayout(lab, pca2(z), tangent_pca_disk(ball, c)[0], sep_e, sep_h)
 
 
+def _ratio(value: float) -> str:
+    """A separation as the title prints it: one scene (nothing across) or one point (nothing within) has none."""
+    return f"{value:.3f}" if math.isfinite(value) else "undefined (one scene or one point)"
+
+
 def embedding_map(emb: EmbeddingSet, layout: EmbeddingLayout | None = None, *, z_units: str = "R-GCN embedding units", norms: bool = False) -> Drawn:
     """Fig. 2 analog: Euclidean z by PCA beside the Poincaré points by tangent PCA at the Karcher mean.
 
@@ -297,8 +302,8 @@ def embedding_map(emb: EmbeddingSet, layout: EmbeddingLayout | None = None, *, z
         axes[1].set_ylim(-1.05 * r, 1.05 * r)
         axes[0].set_aspect("equal", adjustable="datalim")
         axes[1].set_aspect("equal")
-        axes[0].set_title(f"Euclidean z (PCA)\nseparation across/within = {sep_e:.3f}")
-        axes[1].set_title(f"Poincaré ball (c = {c:g}), tangent PCA\nseparation across/within (d_H) = {sep_h:.3f}")
+        axes[0].set_title(f"Euclidean z (PCA)\nseparation across/within = {_ratio(sep_e)}")
+        axes[1].set_title(f"Poincaré ball (c = {c:g}), tangent PCA\nseparation across/within (d_H) = {_ratio(sep_h)}")
         axes[0].set_xlabel(f"PC 1 of z ({z_units})")
         axes[0].set_ylabel(f"PC 2 of z ({z_units})")
         axes[1].set_xlabel("disk coordinate 1 (ball units, |x| < 1/√c)")

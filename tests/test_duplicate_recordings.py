@@ -27,7 +27,11 @@ def test_overlapping_patterns_name_each_file_once(tmp_path: Path) -> None:
 def test_two_recordings_of_one_content_stop_training_naming_both(tmp_path: Path) -> None:
     root = _project(tmp_path, '["data/a.mcap", "data/copy.mcap"]')
     shutil.copy(root / "data" / "a.mcap", root / "data" / "copy.mcap")
-    run_cli(["run", "decode", "--scene", "A"], root, check=True)
+    # said before anything is built: it used to send the user to `run extract` first, and refuse after
+    for _built in (False, True):
+        proc = run_cli(["train", "--method", "none", "--epochs-per-scene", "1"], root)
+        assert proc.returncode == 2 and "hold the same content" in proc.stderr, (proc.stdout, proc.stderr)
+        run_cli(["run", "decode", "--scene", "A"], root, check=True)
     proc = run_cli(["train", "--method", "none", "--epochs-per-scene", "1"], root)
     assert proc.returncode == 2, (proc.stdout, proc.stderr)
     assert proc.stderr.strip().startswith("error: scene A: recordings data/a.mcap and data/copy.mcap hold the same content"), proc.stderr

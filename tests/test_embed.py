@@ -312,18 +312,23 @@ def _scene_frames(rng: np.random.Generator, names: list[str], n: int) -> list:
     return [[[str(rng.choice(names)), str(rng.choice(preds)), str(rng.choice(names))] for _ in range(rng.integers(1, 5))] for _ in range(n)]
 
 
-def test_expand_scenes() -> None:
+def test_scene_ranges_read_alike_in_every_command(tmp_path: Path) -> None:
+    """`A..C` was read by `embed` alone; `train --scenes A..B` was "scene 'A..B' is not declared"."""
     from cli.embed import expand_scenes
+    from pipeline.config import load_config
     from pipeline.errors import UnknownSceneError
 
+    (tmp_path / "hyperdcm.toml").write_text("".join(f'[scenes.{s}]\nrecordings = ["{s}.mcap"]\n' for s in "ABCDE"))
+    config = load_config(tmp_path / "hyperdcm.toml")
     declared = ["A", "B", "C", "D", "E"]
-    assert expand_scenes(["A..E"], declared) == declared
-    assert expand_scenes(["B..C", "E", "A,B"], declared) == ["B", "C", "E", "A"]
-    assert expand_scenes(None, declared) is None
-    with pytest.raises(UnknownSceneError):
-        expand_scenes(["A..F"], declared)
-    with pytest.raises(UnknownSceneError):
-        expand_scenes(["C..A"], declared)
+    assert config.scene_ids(["A..E"]) == declared
+    assert config.scene_ids(["B..C", "E", "A,B"]) == ["B", "C", "E", "A", "B"]  # train refuses the repeat itself
+    assert expand_scenes(["B..C", "E", "A,B"], config) == ["B", "C", "E", "A"]
+    assert expand_scenes(None, config) is None
+    with pytest.raises(UnknownSceneError, match="scene 'F' in 'A..F' is not declared"):
+        config.scene_ids(["A..F"])
+    with pytest.raises(UnknownSceneError, match="runs backwards"):
+        config.scene_ids(["C..A"])
 
 
 def test_plot_and_pretrain_commands_read_committed_entries(tmp_path: Path) -> None:

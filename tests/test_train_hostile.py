@@ -175,3 +175,48 @@ def test_a_mid_stage_checkpoint_without_its_schedule_is_refused_not_restarted(tm
     assert line.startswith(f"error: {latest}: not a checkpoint this version can use") and "holds no LR schedule" in line, line
     if (run / "results.parquet").exists():  # stage 1's rows come back from its stage checkpoint before the refusal
         assert set(pq.read_table(run / "results.parquet").column("stage").to_pylist()) == {1}
+
+
+def test_memory_show_without_latest_pt_reads_the_newest_stage_checkpoint(tmp_path: Path) -> None:
+    """A latest.pt moved away (the advice for a damaged one): train resumed from the stage checkpoints,
+    while `memory show` said "no checkpoint yet"."""
+    project = decoded_project(tmp_path, ("A", "B"), first_move_s=20.0, last_move_s=15.0)
+    args = ["train", "--method", "tiny-er", "--scenes", "A,B", "--epochs-per-scene", "1", "--set", "train.eval_cases=4"]
+    for s in TINY_POLICY:
+        args += ["--set", s]
+    run_cli(args, project, check=True)
+    (run,) = (project / "artifacts" / "runs").iterdir()
+    with_latest = json.loads(run_cli(["memory", "show", run.name, "--format", "json"], project, check=True).stdout)
+    (run / "checkpoints" / "latest.pt").rename(tmp_path / "latest.pt")
+    proc = run_cli(["memory", "show", run.name], project, check=True)
+    assert "checkpoint stage-02-B.pt" in proc.stdout, proc.stdout
+    assert json.loads(run_cli(["memory", "show", run.name, "--format", "json"], project, check=True).stdout) == with_latest
+    line = one_error_line(run_cli(["memory", "show", run.name, "--stage", "3"], project), 1)
+    assert "no checkpoint for stage 3 (it has: stage-01-A.pt, stage-02-B.pt)" in line, line
+
+
+def test_the_build_command_train_asks_for_repeats_its_stage_overrides(tiny_project: Path) -> None:
+    """`train --set decode.rate_hz=2` said to run `run extract --scene A,B`, which builds the default config's
+    entries: the same two stayed missing however often the user ran it."""
+    args = ["train", "--method", "none", "--scenes", "A", "--epochs-per-scene", "1", "--set", "decode.rate_hz=2"]
+    proc = run_cli(args, tiny_project)
+    line = one_error_line(proc, 6)
+    command = line[line.index("`") + 1 : line.rindex("`")]
+    assert command == "hyperdcm-pipe run extract --scene A --set decode.rate_hz=2", line
+    run_cli(command.split()[1:], tiny_project, check=True)
+    again = run_cli(["run", "decode", "--scene", "A", "--set", "decode.rate_hz=2", "--dry-run", "--format", "json"], tiny_project, check=True)
+    assert json.loads(again.stdout)["misses"] == 0, again.stdout
+
+
+def test_the_embedding_figure_of_one_scene_titles_its_separation_undefined() -> None:
+    import numpy as np
+
+    from reporting.embeddings import EmbeddingSet, ScenePoints
+    from reporting.figures import embedding_map
+
+    rng = np.random.default_rng(0)
+    z = rng.normal(size=(20, 8))
+    ball = 0.3 * z / np.linalg.norm(z, axis=1, keepdims=True)
+    drawn = embedding_map(EmbeddingSet({"A": ScenePoints("A", z, ball, 0)}, 1.0, []))
+    titles = [ax.get_title() for ax in drawn.fig.axes[:2]]
+    assert all("undefined (one scene or one point)" in t and "nan" not in t for t in titles), titles

@@ -44,8 +44,12 @@ class SceneInputs:
         return [e.key for e in (*self.frames, *self.embeddings)]
 
 
-def extract_command(scenes: Sequence[str]) -> str:
-    return f"hyperdcm-pipe run extract --scene {','.join(scenes)}"
+def extract_command(scenes: Sequence[str], stage_overrides: Sequence[str] = ()) -> str:
+    """The command that builds what training reads, with the stage ``--set`` overrides the train command was given."""
+    import shlex
+
+    sets = "".join(f" --set {shlex.quote(text)}" for text in stage_overrides)
+    return f"hyperdcm-pipe run extract --scene {','.join(scenes)}{sets}"
 
 
 def resolve_inputs(runner: Runner, scenes: Sequence[str], embedding_stage: str | None) -> dict[str, SceneInputs]:
@@ -57,7 +61,7 @@ def resolve_inputs(runner: Runner, scenes: Sequence[str], embedding_stage: str |
         raise MissingArtifactsError(
             f"this method reads the '{embedding_stage}' stage, which is not registered in this installation; "
             "add it to stages.STAGE_SPECS (or a [project] plugin) and run "
-            f"`{extract_command(scenes)}`"
+            f"`{extract_command(scenes, runner.config.stage_overrides)}`"
         ) from None
     out = {s: SceneInputs(s, []) for s in scenes}
     missing: dict[str, list[str]] = {}
@@ -65,18 +69,19 @@ def resolve_inputs(runner: Runner, scenes: Sequence[str], embedding_stage: str |
     for node in plan.nodes:
         if node.stage not in stages:
             continue
-        if node.status != "HIT" or node.entry is None:
-            missing.setdefault(node.unit.scene, []).append(f"{node.stage}[{node.unit.recording}]")
-            continue
         if node.stage == "decode":
-            # entries are keyed by content: two recordings with one key are one recording under two names
-            twin = first.setdefault((node.unit.scene, node.entry.key), node.unit.recording)
+            # entries are keyed by content: two recordings with one key are one recording under two names,
+            # known from the plan, so said before "missing" sends the user to build them first
+            twin = first.setdefault((node.unit.scene, node.key), node.unit.recording)
             if twin != node.unit.recording:
                 raise ConfigError(
                     f"scene {node.unit.scene}: recordings {twin} and {node.unit.recording} hold the same content "
-                    f"(frames entry {node.entry.key[:12]}), so training would read their frames twice; "
+                    f"(frames entry {node.key[:12]}), so training would read their frames twice; "
                     f"remove one of them from scenes.{node.unit.scene}.recordings"
                 )
+        if node.status != "HIT" or node.entry is None:
+            missing.setdefault(node.unit.scene, []).append(f"{node.stage}[{node.unit.recording}]")
+            continue
         inputs = out[node.unit.scene]
         (inputs.frames if node.stage == "decode" else inputs.embeddings).append(node.entry)
     if missing:
@@ -85,7 +90,7 @@ def resolve_inputs(runner: Runner, scenes: Sequence[str], embedding_stage: str |
         raise MissingArtifactsError(
             "training reads artifacts and builds none; "
             + "; ".join(lines)
-            + f". Build them with `{extract_command(need)}`, then rerun the same train command"
+            + f". Build them with `{extract_command(need, runner.config.stage_overrides)}`, then rerun the same train command"
         )
     return out
 

@@ -144,7 +144,11 @@ class RunDir:
             return RunSpec.from_dict(json.loads(self.spec_path.read_text())["spec"])
         # TypeError, AttributeError, ValueError: valid JSON of the wrong shape (a list, "scenes": 3, "seed": "x")
         except (OSError, KeyError, TypeError, AttributeError, ValueError) as exc:
-            raise HyperdcmError(f"{self.spec_path}: not a readable run spec ({exc})") from None
+            why = f"no field {exc.args[0]!r}" if isinstance(exc, KeyError) and exc.args else str(exc)
+            raise HyperdcmError(
+                f"{self.spec_path}: not a readable run spec ({why}); it was edited or written by another version: "
+                "move the run folder out of the store's runs/ (a train command with the same arguments starts it again)"
+            ) from None
 
     def initialise(self, spec: RunSpec, store: ArtifactStore) -> None:
         """Create the directory, write run.json (once), pin the artifact keys, drop a killed writer's temporaries."""
