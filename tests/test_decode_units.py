@@ -148,7 +148,9 @@ def test_raw_big_endian_mono16_and_bad_buffers() -> None:
         raw_to_bgr(RawImage(3, 2, "rgb8", 9, False, b"\0" * 10))
     with pytest.raises(CorruptImageError, match="step"):
         raw_to_bgr(RawImage(3, 2, "rgb8", 4, False, b"\0" * 100))
-    with pytest.raises(UnsupportedEncodingError, match="yuv422"):
+    with pytest.raises(UnsupportedEncodingError, match="nv21"):
+        raw_to_bgr(RawImage(3, 2, "nv21", 6, False, b"\0" * 100))
+    with pytest.raises(CorruptImageError, match="odd width"):  # yuv422 packs pixel pairs
         raw_to_bgr(RawImage(3, 2, "yuv422", 6, False, b"\0" * 100))
 
 

@@ -1,4 +1,4 @@
-"""The sensor's mounting transform from a recording's ``/tf_static``.
+"""The sensor's mounting transform from a recording's ``/tf_static`` (or its one ``/<ns>/tf_static``).
 
 Used when ``decode.pose_frame = "extrinsic"`` and no ``decode.extrinsic`` is
 configured: the transform from ``decode.base_frame`` to the frame the poses
@@ -43,9 +43,23 @@ def _matrix(transform: Any) -> np.ndarray:
     return m
 
 
-def static_edges(reader: Any) -> dict[tuple[str, str], np.ndarray]:
-    """(parent, child) -> 4x4 pose of the child in the parent, from every /tf_static message."""
-    conns = [c for c in reader.connections if c.topic == TF_STATIC]
+def static_topic(path: Path, topics: list[str]) -> str | None:
+    """The recording's static transform topic: ``/tf_static``, else the one namespaced
+    ``/<robot>/tf_static`` that multi-robot launch files (``<group ns=...>``) record."""
+    if TF_STATIC in topics:
+        return TF_STATIC
+    namespaced = sorted({t for t in topics if t.endswith(TF_STATIC)})
+    if len(namespaced) > 1:
+        raise SourceError(
+            f"{path}: {len(namespaced)} static transform topics ({', '.join(namespaced)}) and no {TF_STATIC}; "
+            f"which robot's mounting to use is ambiguous: set decode.extrinsic to the sensor's 4x4 pose in the base frame"
+        )
+    return namespaced[0] if namespaced else None
+
+
+def static_edges(reader: Any, topic: str | None = TF_STATIC) -> dict[tuple[str, str], np.ndarray]:
+    """(parent, child) -> 4x4 pose of the child in the parent, from every message on the static transform topic."""
+    conns = [c for c in reader.connections if c.topic == topic]
     edges: dict[tuple[str, str], np.ndarray] = {}
     if conns:
         for conn, _t, raw in reader.messages(connections=conns):
@@ -93,7 +107,12 @@ def sensor_in_base(path: Path, pose_topic: str, base_frame: str, child_frame: st
             f"sensor's 4x4 pose in the base frame instead"
         ) from None
     try:
-        edges = static_edges(reader)
+        topic = static_topic(path, [c.topic for c in reader.connections])
+    except SourceError:
+        reader.close()
+        raise
+    try:
+        edges = static_edges(reader, topic)
         child = child_frame or first_child_frame(reader, pose_topic)
     except Exception as err:  # noqa: BLE001 - a damaged message fails inside the deserialiser
         raise SourceError(
@@ -110,13 +129,14 @@ def sensor_in_base(path: Path, pose_topic: str, base_frame: str, child_frame: st
     if not edges:
         raise SourceError(
             f"{path}: decode.pose_frame = 'extrinsic' without decode.extrinsic, and the recording has no "
-            f"{TF_STATIC} messages; set decode.extrinsic to the 4x4 pose of {child!r} in {base_frame!r}"
+            f"{TF_STATIC} messages; set decode.extrinsic to the 4x4 pose of {child!r} in {base_frame!r} (a bag "
+            f"split into several files records {TF_STATIC} in its first file only; transforms on /tf are not read)"
         )
     found = chain(edges, base_frame, child)
     if found is None:
         frames = sorted({f for e in edges for f in e})
         raise SourceError(
-            f"{path}: {TF_STATIC} links no chain from {base_frame!r} to {child!r} (frames in it: "
+            f"{path}: {topic} links no chain from {base_frame!r} to {child!r} (frames in it: "
             f"{', '.join(frames)}); set decode.base_frame / decode.pose_child_frame, or decode.extrinsic"
         )
     # a NaN or zero quaternion in /tf_static would otherwise surface later as "every pose is NaN"

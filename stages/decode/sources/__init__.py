@@ -48,6 +48,7 @@ def detect_format(path: Path) -> str:
         folders = [f.folder for f in formats.values() if f.folder is not None]
         raise SourceError(
             f"{path}: a folder that is neither {' nor '.join(folders)}; point the project config at a recording"
+            + _files_inside_hint(path, formats)
         )
     size = path.stat().st_size
     if size == 0:
@@ -68,6 +69,19 @@ def detect_format(path: Path) -> str:
         f"{path}: unknown recording type (first bytes {head[:8]!r}); decode reads {', '.join(others)} and {last}; "
         f"set decode.format if it is one of them"
     )
+
+
+def _files_inside_hint(folder: Path, formats: dict[str, RecordingFormat]) -> str:
+    """Where a folder holds recording files (a bag split into ``run_0.bag, run_1.bag``), the glob that lists them:
+    a folder is read as one recording only in the layouts above, never as the files in it."""
+    suffixes = {s for f in formats.values() for s in f.suffixes}
+    try:
+        found = sorted({p.suffix.lower() for p in folder.iterdir() if p.suffix.lower() in suffixes and p.is_file()})
+    except OSError:
+        return ""
+    if not found:
+        return ""
+    return f" (it holds {', '.join(found)} files: list them, e.g. \"{folder}/*{found[0]}\", each file is a recording)"
 
 
 def open_reader(path: Path, config: DecodeConfig, report: StageReport) -> RecordingReader:

@@ -1,4 +1,4 @@
-"""LeRobot datasets (the v3.0 layout) as recordings.
+"""LeRobot datasets (the v3.0 layout, and v2.0 / v2.1) as recordings.
 
 A dataset folder holds ``meta/info.json`` (``codebase_version`` "v3.0",
 ``fps``, ``features`` with each feature's dtype, shape and names, the
@@ -9,7 +9,10 @@ A dataset folder holds ``meta/info.json`` (``codebase_version`` "v3.0",
 vector features, and image features as ``{bytes, path}`` structs). Video
 features live in ``videos/<key>/chunk-*/file-*.mp4``, several episodes per
 file; an episode starts at ``videos/<key>/from_timestamp`` of the episodes
-table.
+table. Versions 2.0 and 2.1 keep one episode per file instead:
+``data/chunk-*/episode_*.parquet`` (the same columns) and
+``videos/chunk-*/<key>/episode_*.mp4``, each video starting at the episode's
+first frame; their ``meta/episodes.jsonl`` is not needed to place frames.
 
 Episodes are reader segments (never joined), so a dataset decodes into its
 episodes as trajectories. The pose is three entries of a vector feature
@@ -53,11 +56,15 @@ if TYPE_CHECKING:
 
 
 INFO = Path("meta") / "info.json"
-SUPPORTED_VERSIONS = ("v3.0",)
+SUPPORTED_VERSIONS = ("v2.0", "v2.1", "v3.0")
 CAMERA_DTYPES = ("image", "video")
 _FRAME_COLUMNS = ("episode_index", "frame_index", "timestamp")
 _EPISODES_GLOB = "meta/episodes/chunk-*/file-*.parquet"
 _DATA_GLOB = "data/chunk-*/file-*.parquet"
+# v2.x: one Parquet file and one video per episode, each video starting at the episode's first frame
+_V2_DATA_GLOB = "data/chunk-*/episode_*.parquet"
+_V2_VIDEO_PATH = "videos/chunk-{episode_chunk:03d}/{video_key}/episode_{episode_index:06d}.mp4"
+_V2_CHUNKS_SIZE = 1000
 _DEFAULT_VIDEO_PATH = "videos/{video_key}/chunk-{chunk_index:03d}/file-{file_index:03d}.mp4"
 
 
@@ -81,7 +88,7 @@ def _read_info(root: Path) -> dict[str, Any]:
     if version not in SUPPORTED_VERSIONS:
         raise SourceError(
             f"{info_path}: codebase_version {version!r}; decode reads LeRobot datasets of version "
-            f"{', '.join(SUPPORTED_VERSIONS)} (convert older ones with lerobot's v3.0 conversion script)"
+            f"{', '.join(SUPPORTED_VERSIONS)} (convert older ones with lerobot's conversion scripts)"
         )
     fps = info.get("fps")
     if isinstance(fps, bool) or not isinstance(fps, (int, float)) or not math.isfinite(fps) or fps <= 0:
@@ -133,11 +140,24 @@ def _pose_indices(info_path: Path, cfg: LeRobotDecodeConfig, feature: dict[str, 
     return out
 
 
-def _parquet_files(root: Path, pattern: str, what: str) -> list[Path]:
+def _parquet_files(root: Path, pattern: str, what: str, version: str = "v3.0") -> list[Path]:
     files = sorted(root.glob(pattern))
     if not files:
-        raise SourceError(f"{root}: no {pattern} ({what}); the folder is not a complete LeRobot v3.0 dataset")
+        raise SourceError(f"{root}: no {pattern} ({what}); the folder is not a complete LeRobot {version} dataset")
     return files
+
+
+def _v2_data_files(root: Path, version: str) -> list[Path]:
+    files = sorted(root.glob(_V2_DATA_GLOB))
+    if files:
+        return files
+    if any(root.glob(_DATA_GLOB)):
+        # a v3.0 folder whose info.json was edited or mislabelled: reading it as v2 would find no frame
+        raise SourceError(
+            f"{root / INFO}: codebase_version {version!r}, but the frames are in {_DATA_GLOB} (the v3.0 layout), "
+            f"not {_V2_DATA_GLOB}; fix codebase_version in meta/info.json"
+        )
+    return _parquet_files(root, _V2_DATA_GLOB, "the frame table, one file per episode", version)
 
 
 def _read_table(path: Path, columns: list[str] | None, needed_by: str) -> Any:
@@ -203,7 +223,11 @@ class LeRobotReader(RecordingReader):
             )
         self.state_key = cfg.state_key
         self.pose_index = _pose_indices(info_path, cfg, state)
-        self.data_files = _parquet_files(path, _DATA_GLOB, "the frame table")
+        self.version = str(self.info["codebase_version"])
+        self.v2 = self.version.startswith("v2.")
+        self.data_files = (
+            _v2_data_files(path, self.version) if self.v2 else _parquet_files(path, _DATA_GLOB, "the frame table")
+        )
         # key -> (data file, row in that file) for images in the table; (video file, frame number) for videos
         self._file = array("i")
         self._row = array("q")
@@ -249,6 +273,23 @@ class LeRobotReader(RecordingReader):
                 out[int(ep)] = (files[loc], float(start))
         return out
 
+    def _v2_episode_video(self, ep: int) -> tuple[int, float]:
+        """(video file number, start in it) of a v2.x episode: its own file, from its first frame."""
+        template = self.info.get("video_path") or _V2_VIDEO_PATH
+        chunks = self.info.get("chunks_size")
+        chunks = chunks if isinstance(chunks, int) and not isinstance(chunks, bool) and chunks > 0 else _V2_CHUNKS_SIZE
+        try:
+            rel = template.format(video_key=self.camera, episode_chunk=ep // chunks, episode_index=ep)
+        except (KeyError, IndexError, ValueError) as err:
+            raise SourceError(f"{self.path / INFO}: field 'video_path' {template!r} cannot be filled ({err})") from None
+        video = self.path / rel
+        if not video.is_file():
+            raise SourceError(
+                f"{video}: missing; it holds episode {ep} of {self.camera!r} (video_path in {self.path / INFO})"
+            )
+        self._videos.append(video)
+        return len(self._videos) - 1, 0.0
+
     def _check_time_unit(self, rows: list[tuple[int, int, float, int, int, tuple[float, float, float]]]) -> None:
         """Refuse a ``timestamp`` column that is not in seconds: frames 1000x too far apart are each kept by
         the rate sampling (no resampling at all), and nanoseconds overflow into frames without a time."""
@@ -277,7 +318,7 @@ class LeRobotReader(RecordingReader):
         import pyarrow as pa
         import pyarrow.compute as pc
 
-        videos = self._episode_videos() if self.video else {}
+        videos = self._episode_videos() if self.video and not self.v2 else {}
         columns = [*_FRAME_COLUMNS, self.state_key]
         rows: list[tuple[int, int, float, int, int, tuple[float, float, float]]] = []
         bad_state = 0
@@ -346,6 +387,8 @@ class LeRobotReader(RecordingReader):
                 episodes_seen += 1
                 first_ts = ts
             if self.video:
+                if self.v2 and ep_i not in videos:
+                    videos[ep_i] = self._v2_episode_video(ep_i)
                 if ep_i not in videos:
                     raise SourceError(f"{self.path}: episode {ep_i} is not in meta/episodes, so its video frames cannot be found")
                 vfile, vstart = videos[ep_i]

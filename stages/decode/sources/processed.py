@@ -1,9 +1,11 @@
 """NoMaD "processed" folders: ``<traj>/0.jpg .. T-1.jpg`` + ``traj_data.pkl``.
 
-The recording is either one trajectory folder (it holds ``traj_data.pkl``)
-or a dataset folder whose sub-folders are trajectories (natural name order:
-``t2`` before ``t10``). Each trajectory is its own reader segment, so
-trajectories are never joined. Frame ``i`` gets the timestamp
+The recording is either one trajectory folder (it holds ``traj_data.pkl``),
+a dataset folder whose sub-folders are trajectories, or a folder of such
+data sets (``datasets/recon/<traj>``): the trajectories are the folders with
+``traj_data.pkl`` at the shallowest depth that has any, in natural order
+(``t2`` before ``t10``); any deeper ones are named in a counted warning.
+Each trajectory is its own reader segment, so trajectories are never joined. Frame ``i`` gets the timestamp
 ``i / processed_rate_hz`` counted across the whole recording by pose index,
 so a missing image leaves a time gap and the trajectory is cut there like
 at any other gap (consumers assume consecutive frames are one period apart).
@@ -18,10 +20,11 @@ from __future__ import annotations
 
 import importlib
 import io
+import os
 import pickle
 import re
 from array import array
-from collections.abc import Collection, Iterator
+from collections.abc import Callable, Collection, Iterator
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -48,6 +51,8 @@ TRAJ_FILE = "traj_data.pkl"
 TOPIC = "frames"
 #: image file endings, in the order preferred when one frame has several
 IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png", ".webp")
+#: how many folder levels below the recording are searched for trajectories (datasets/<set>/<traj> is 2)
+MAX_DEPTH = 3
 
 _ALLOWED = {
     ("numpy", "ndarray"),
@@ -116,11 +121,50 @@ def _natural_key(name: str) -> list[Any]:
     return [int(p) if p.isdigit() else p for p in re.split(r"(\d+)", name)]
 
 
+def _subdirs(folders: list[Path]) -> list[Path]:
+    out: list[Path] = []
+    for folder in folders:
+        try:
+            # scandir's entry types come with the listing: a trajectory's thousands of images cost no stat each
+            with os.scandir(folder) as entries:
+                out.extend(Path(e.path) for e in entries if e.is_dir())
+        except OSError:  # an unreadable folder holds no trajectory decode could read anyway
+            continue
+    return out
+
+
+def _path_key(root: Path) -> Callable[[Path], list[list[Any]]]:
+    return lambda p: [_natural_key(part) for part in p.relative_to(root).parts]
+
+
 def trajectory_dirs(root: Path) -> list[Path]:
-    if (root / TRAJ_FILE).is_file():
-        return [root]
-    subs = [p for p in root.iterdir() if p.is_dir() and (p / TRAJ_FILE).is_file()]
-    return sorted(subs, key=lambda p: _natural_key(p.name))
+    """The trajectory folders of a recording: those holding ``traj_data.pkl`` at the shallowest depth
+    that has any (the folder itself, its sub-folders, or deeper, as a folder of several processed data
+    sets is laid out: ``datasets/recon/<traj>``), in natural order of their relative paths."""
+    level = [root]
+    for _depth in range(MAX_DEPTH + 1):
+        found = [d for d in level if (d / TRAJ_FILE).is_file()]
+        if found:
+            return sorted(found, key=_path_key(root))
+        level = _subdirs(level)
+        if not level:
+            break
+    return []
+
+
+def deeper_trajectory_dirs(root: Path, chosen: list[Path]) -> list[Path]:
+    """Folders with ``traj_data.pkl`` below the depth :func:`trajectory_dirs` read, which it leaves out."""
+    depth = len(chosen[0].relative_to(root).parts) if chosen else 0
+    level = [root]
+    for _ in range(depth):
+        level = _subdirs(level)
+    out: list[Path] = []
+    for _ in range(depth, MAX_DEPTH):
+        level = _subdirs(level)
+        if not level:
+            break
+        out.extend(d for d in level if (d / TRAJ_FILE).is_file())
+    return sorted(out, key=_path_key(root))
 
 
 class ProcessedReader(RecordingReader):
@@ -134,7 +178,7 @@ class ProcessedReader(RecordingReader):
         self.dirs = trajectory_dirs(path)
         if not self.dirs:
             raise SourceError(
-                f"{path}: no {TRAJ_FILE} in the folder or its sub-folders; a NoMaD processed recording is "
+                f"{path}: no {TRAJ_FILE} in the folder or the {MAX_DEPTH} levels below it; a NoMaD processed recording is "
                 f"<traj>/0.jpg..T.jpg + <traj>/{TRAJ_FILE}"
             )
         self.period_ns = int(round(1e9 / rate_hz))
@@ -153,6 +197,17 @@ class ProcessedReader(RecordingReader):
         return self._table
 
     def scan(self, image_topics: Collection[str] | None, pose_topics: Collection[str] | None) -> Iterator[ScanEvent]:
+        deeper = deeper_trajectory_dirs(self.path, self.dirs)
+        if deeper:
+            # read at one depth only: reading these too would change the frames of folders decode already
+            # read before (their cached frames would disagree), so they are named instead of silently left out
+            parents = sorted({str(d.parent) for d in deeper})
+            self.report.count("nested_trajectories_skipped", len(deeper))
+            self.report.warn(
+                f"{self.path}: {len(deeper)} trajectory folders ({TRAJ_FILE}) lie deeper than the {len(self.dirs)} read "
+                f"(e.g. {deeper[0]}) and are not read; list {parents[0]}"
+                f"{f' (and {len(parents) - 1} more)' if len(parents) > 1 else ''} as a recording of its own"
+            )
         key = 0
         first = 0  # index of this trajectory's frame 0 in the recording's time line
         unreadable = 0
