@@ -17,7 +17,10 @@ hub model, a fingerprint for a local folder) and prompt, plus counters:
 ``frames``, ``distinct_images``, ``duplicate_frames``, ``resumed`` (distinct
 frames found in the journal), ``captioned`` (computed by this run),
 ``failed``, ``rejected`` (answers that repeated the prompt: failures), and
-the quality counters of :mod:`stages.caption.quality`.
+the quality counters of :mod:`stages.caption.quality`; with a model backend
+also ``same_answer`` (distinct frames given the most common caption: a stuck
+server gives them all one, :mod:`stages.llm_client.same_answer`) and
+``served_model_changes``.
 """
 
 from __future__ import annotations
@@ -39,6 +42,7 @@ from stages.caption.quality import SHARES, caption_quality
 from stages.llm_client.batch_stage import LLMBatchStage
 from stages.llm_client.prompt_echo import PromptEcho
 from stages.llm_client.resumable import KeyedWork
+from stages.llm_client.same_answer import same_answer
 
 if TYPE_CHECKING:
     import pyarrow as pa
@@ -154,6 +158,15 @@ class CaptionStage(LLMBatchStage[CaptionConfig]):
 
         for warning in caption_quality(digests, work, report, ctx.config.quality_warn_above):
             report.warn(warning)
+        if getattr(ctx.config.active, "prompt", None) is not None:  # a model answered; the heuristic repeats by design
+            answers = [work.done[d]["caption"] for d in dict.fromkeys(digests) if d in work.done]
+            fix = (
+                f"check the server or model (stages.caption.{ctx.config.backend}) and rebuild with "
+                "`hyperdcm-pipe run caption --force`"
+            )
+            stuck = same_answer("caption", answers, "frames", fix, report)
+            if stuck:
+                report.warn(stuck)
         refs = plan.refs
 
         def columns(start: int, stop: int) -> dict[str, Any]:

@@ -22,6 +22,7 @@ from typing import TYPE_CHECKING, Any, ClassVar
 from pipeline.batch import BatchResults, BatchStage
 from pipeline.errors import BackendError
 from pipeline.stage import ConfigT, StageContext
+from stages.llm_client.prompt_echo import is_short
 from stages.llm_client.quality_shares import QualityShares
 from stages.llm_client.resumable import KeyedWork, configured_info
 
@@ -44,6 +45,8 @@ class LLMBatchStage(BatchStage[ConfigT]):
     shares: ClassVar[QualityShares]
     #: the counter of inputs this run answered
     computed_counter: ClassVar[str]
+    #: placeholders of the prompt filled per request (not instructions a model could echo)
+    prompt_slots: ClassVar[tuple[str, ...]] = ()
 
     @classmethod
     def scene_summary(cls, reports: list[dict[str, Any]]) -> str | None:
@@ -80,11 +83,22 @@ class LLMBatchStage(BatchStage[ConfigT]):
         return {**keyed, config.backend: backend}
 
     def key_extras(self, config: Any) -> dict[str, Any]:
+        extras = self._echo_extras(config)
+        if config.spec.version > 1:
+            extras["backend_version"] = config.spec.version
         if not config.spec.keyed_model:
-            return {}
+            return extras
         from stages.llm_client.hf import local_model_extras
 
-        return local_model_extras(config.active.model)
+        return {**local_model_extras(config.active.model), **extras}
+
+    def _echo_extras(self, config: Any) -> dict[str, Any]:
+        """A prompt shorter than the echo test's run was never tested before (its echoes were stored as
+        answers); only its entries get a new key, so every other entry stays valid instead of a version bump."""
+        prompt = getattr(config.active, "prompt", None)
+        if isinstance(prompt, str) and is_short(prompt, self.prompt_slots):
+            return {"short_prompt_echo_test": 1}
+        return {}
 
     def make_backend(self, config: Any) -> Any:
         """The backend the config selects (tests override this to count calls)."""
@@ -128,7 +142,24 @@ class LLMBatchStage(BatchStage[ConfigT]):
         rejected = sum(1 for r in work.failed.values() if r.get("rejected"))
         report.count("failed", failed)
         report.count("rejected", rejected)
+        self._served_changes(ctx)
         return failed, rejected
+
+    def _served_changes(self, ctx: StageContext[Any]) -> None:
+        """Warn (counted) when the server named another model part-way through: the entry's key names one
+        model, its rows would hold two models' answers with nothing to tell them apart."""
+        report = ctx.report
+        changes = report.info.get("served_model_changes")
+        if not changes:
+            return
+        report.count("served_model_changes", int(changes))
+        first = report.info.get("served", {}).get("model", "?")
+        report.warn(
+            f"{self.name}: {changes} answers came from model '{report.info.get('served_other_model', '?')}' after the "
+            f"server had answered as '{first}': it changed models mid-run, so this entry mixes two models' answers; "
+            f"serve one model (stages.{self.name}.{ctx.config.backend}.model) and rebuild it with "
+            f"`hyperdcm-pipe run {self.name} --force`"
+        )
 
     def judge_failures(self, ctx: StageContext[Any], failed: int, distinct: int, msg: str, stored: str, hint: str = "") -> None:
         """Stop when more than ``max_failed_fraction`` of the ``distinct`` inputs failed, else warn with ``msg``."""

@@ -210,6 +210,10 @@ class OpenAIChatClient:
         self.last_error = ""
         #: what the server said it ran (``model``, ``system_fingerprint``) on its first answer
         self.served: dict[str, str] = {}
+        #: answers that named another model than the first answer did, and the last such name: a server
+        #: swapped mid-run would mix two models' answers under one entry key
+        self.served_changes = 0
+        self.served_other = ""
 
     # -- one request -------------------------------------------------------
     def _post(self, body: bytes) -> dict[str, Any]:
@@ -239,6 +243,8 @@ class OpenAIChatClient:
             data = json.loads(raw)
         except ValueError:
             raise RequestFailed(f"the server answered with something that is not JSON: {raw[:120]!r}") from None
+        except RecursionError:  # json's own error for "[[[[..." a thousand deep: a broken answer, not a crash
+            raise RequestFailed(f"the server answered JSON nested too deep to read: {raw[:60]!r}") from None
         if not isinstance(data, dict):
             raise RequestFailed(f"the server answered JSON that is not an object: {raw[:120]!r}")
         return data
@@ -319,6 +325,9 @@ class OpenAIChatClient:
                         self.served = {
                             k: str(data[k]) for k in ("model", "system_fingerprint") if data.get(k) is not None
                         }
+                    elif data.get("model") is not None and str(data["model"]) != self.served.get("model", str(data["model"])):
+                        self.served_changes += 1
+                        self.served_other = str(data["model"])
                 return text
             except urllib.error.HTTPError as exc:
                 if 300 <= exc.code < 400:

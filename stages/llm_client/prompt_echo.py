@@ -1,7 +1,8 @@
 """Whether a model's answer repeats its own prompt (a failure mode of small or base models).
 
 The prompt's instructions are cut into runs of :data:`ECHO_WORDS` consecutive
-words; an answer holding any one of them echoes the prompt. Bracketed spans
+words; an answer holding any one of them echoes the prompt. A prompt of fewer
+words is matched whole (see :data:`SHORT_RUN`). Bracketed spans
 and quoted spans of the prompt (examples such as ``[["chair", "left of",
 "table"]]`` or ``'a red chair is left of an orange table.'``) and the
 slots filled per request are left out, so a correct answer that happens to
@@ -34,13 +35,30 @@ def _instructions(prompt: str, slots: Iterable[str]) -> str:
         text = stripped
 
 
+#: a prompt of fewer words than ECHO_WORDS ("Describe this image.") has no run to find, so it is matched
+#: whole: inside an answer when it has at least this many words, else only as the whole answer (a caption
+#: may well start "Caption:" or contain "the image")
+SHORT_RUN = 4
+
+
+def is_short(prompt: str, slots: Iterable[str] = ()) -> bool:
+    """Whether ``prompt`` has fewer instruction words than :data:`ECHO_WORDS` (tested whole, see :data:`SHORT_RUN`)."""
+    return 0 < len(_words(_instructions(prompt, slots))) < ECHO_WORDS
+
+
 class PromptEcho:
     """The echo test for one prompt template; build once per backend."""
 
     def __init__(self, prompt: str, slots: Iterable[str] = ()) -> None:
         words = _words(_instructions(prompt, slots))
-        self._runs = {tuple(words[i : i + ECHO_WORDS]) for i in range(len(words) - ECHO_WORDS + 1)}
+        self._width = min(ECHO_WORDS, len(words))
+        self._whole = tuple(words) if 0 < len(words) < SHORT_RUN else None
+        width = self._width if self._width >= SHORT_RUN else 0
+        self._runs = {tuple(words[i : i + width]) for i in range(len(words) - width + 1)} if width else set()
 
     def __call__(self, answer: str) -> bool:
         words = _words(answer)
-        return any(tuple(words[i : i + ECHO_WORDS]) in self._runs for i in range(len(words) - ECHO_WORDS + 1))
+        if self._whole is not None:
+            return tuple(words) == self._whole
+        n = self._width
+        return bool(self._runs) and any(tuple(words[i : i + n]) in self._runs for i in range(len(words) - n + 1))

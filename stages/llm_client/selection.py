@@ -38,6 +38,9 @@ class BackendSpec:
     per_recording: str | None = None
     #: a few words for the ``backend`` setting's help, e.g. "offline default"
     note: str = ""
+    #: bump when this backend's rows change for an unchanged config (how its answers are read, say); above 1 it
+    #: enters the key, so only the entries of this backend rebuild, not those of the stage's other backends
+    version: int = 1
 
     def load(self, attribute: str | None = None) -> Callable[..., Any]:
         module, _, name = (attribute or self.factory).partition(":")

@@ -10,7 +10,8 @@ prompt that was sent:
   instructions (:mod:`stages.llm_client.prompt_echo`);
 * a **placeholder triple**: its predicate is a field name ("predicate",
   "relation"), or both its entities are field names or fillers ("subject",
-  "object", "entity", "...");
+  "object", "entity", "..."), or an entity is a one-word relation
+  ("on", "near", "behind": ``[["on", "on", "near"]]`` is the format, not a scene);
 * an **echoed example**: a triple of the prompt's own example whose two
   entities the caption does not mention.
 
@@ -25,6 +26,7 @@ from collections.abc import Iterable
 
 from stages.llm_client.prompt_echo import PromptEcho
 from stages.triples.rules import singular, tokens
+from stages.triples.vocab import LLM_ONLY_PHRASES, PREDICATE_PHRASES, PREDICATES
 
 Triple = tuple[str, str, str]
 
@@ -38,6 +40,11 @@ PLACEHOLDER_ENTITIES = frozenset(
 )  # fmt: skip
 
 
+#: one-word relations ("on", "near", "behind"; a longer phrase never survives entity normalisation),
+#: never a thing a scene holds
+RELATION_WORDS = frozenset({w for w in (*PREDICATES, *PREDICATE_PHRASES, *LLM_ONLY_PHRASES) if " " not in w} | {"to", "of"})
+
+
 class AnswerChecks:
     """The checks for one prompt template; build once per backend."""
 
@@ -48,7 +55,12 @@ class AnswerChecks:
     @staticmethod
     def is_placeholder(t: Triple) -> bool:
         s, p, o = t
-        return p in PLACEHOLDER_PREDICATES or (s in PLACEHOLDER_ENTITIES and o in PLACEHOLDER_ENTITIES)
+        return (
+            p in PLACEHOLDER_PREDICATES
+            or (s in PLACEHOLDER_ENTITIES and o in PLACEHOLDER_ENTITIES)
+            or s in RELATION_WORDS
+            or o in RELATION_WORDS
+        )
 
     def is_echoed_example(self, t: Triple, caption: str) -> bool:
         if t not in self.examples:

@@ -123,14 +123,20 @@ class TriplesSettings(LLMBatchConfig):
     )
 
 
+#: How LLM answers are read (stages/triples/llm_output.py, answer_checks.py); the rules backend does not read them.
+#: 2: a relation word named as a thing ("on" on "near") is a placeholder, a prompt under eight words is
+#: echo-tested (both were stored as readings), and an instance label is its category ("chair 2" is "chair",
+#: where the whole triple was dropped)
+LLM_ANSWERS_VERSION = 2
+
 #: the triple backends, one row each; a new backend is its module (settings class, backend class) plus a row here
 TRIPLE_BACKENDS: tuple[BackendSpec, ...] = (
     BackendSpec("rules", RulesConfig, "stages.triples.backends.base:RulesBackend", note="offline default"),
-    BackendSpec("transformers", HFTriplesConfig, "stages.triples.backends.hf:HFTripleBackend", keyed_model=True),
-    BackendSpec("openai", OpenAITriplesConfig, "stages.triples.backends.openai_compat:OpenAITripleBackend"),
+    BackendSpec("transformers", HFTriplesConfig, "stages.triples.backends.hf:HFTripleBackend", keyed_model=True, version=LLM_ANSWERS_VERSION),
+    BackendSpec("openai", OpenAITriplesConfig, "stages.triples.backends.openai_compat:OpenAITripleBackend", version=LLM_ANSWERS_VERSION),
     BackendSpec(
         "vllm", VLLMTriplesConfig, "stages.triples.backends.vllm:VLLMTripleBackend", keyed_model=True, distributed=False,
-        note="vLLM via ray.data.llm",
+        note="vLLM via ray.data.llm", version=LLM_ANSWERS_VERSION,
     ),
 )  # fmt: skip
 

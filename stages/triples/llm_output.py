@@ -42,6 +42,10 @@ _TRAILING_COMMA = re.compile(r",\s*([\]}])")
 _S_KEYS = ("subject", "s", "head", "source", "from", "entity1", "subj")
 _P_KEYS = ("predicate", "p", "relation", "rel", "relationship", "r", "edge", "pred")
 _O_KEYS = ("object", "o", "tail", "target", "to", "entity2", "obj")
+#: deeper than any triples answer nests ({"triples": [{"subject": ...}]} is 3); past it a span is not
+#: triples, and scanning on would cost time quadratic in the answer's length on "[[[[..." garbage
+_MAX_DEPTH = 32
+
 _LIST_KEYS = ("triples", "relations", "relationships", "edges", "scene_graph", "graph", "result", "results", "data")
 
 
@@ -59,9 +63,11 @@ def _clean(text: str) -> str:
 def _norm_entity(text: Any) -> str | None:
     if not isinstance(text, (str, int, float)):
         return None
-    raw = _clean(str(text)).lower()
-    e = entity(tokens(raw))
-    return e
+    words = tokens(_clean(str(text)).lower())
+    # "chair 2" is an instance label of a chair (names are category-level), not a thing called "2"
+    while len(words) > 1 and words[-1].isdigit():
+        words.pop()
+    return entity(words)
 
 
 def make_triple(s: Any, p: Any, o: Any, stats: ParseStats | None = None) -> Triple | None:
@@ -117,14 +123,15 @@ def _from_json(value: Any, stats: ParseStats | None) -> list[Triple] | None:
 
 
 def _load_loose(text: str) -> Any:
+    # json raises RecursionError, not ValueError, on arrays nested a thousand deep: unreadable, not a crash
     try:
         return json.loads(text)
-    except ValueError:
+    except (ValueError, RecursionError):
         pass
     fixed = _TRAILING_COMMA.sub(r"\1", text)
     try:
         return json.loads(fixed)
-    except ValueError:
+    except (ValueError, RecursionError):
         pass
     try:
         return ast.literal_eval(fixed)
@@ -139,7 +146,7 @@ def _balanced_spans(text: str) -> list[str]:
     while i < n:
         ch = text[i]
         if ch in "[{":
-            depth, j, quote = 0, i, ""
+            depth, j, quote, closed = 0, i, "", False
             while j < n:
                 c = text[j]
                 if quote:
@@ -153,13 +160,16 @@ def _balanced_spans(text: str) -> list[str]:
                         quote = c
                 elif c in "[{":
                     depth += 1
+                    if depth > _MAX_DEPTH:
+                        break
                 elif c in "]}":
                     depth -= 1
                     if depth == 0:
                         spans.append(text[i : j + 1])
+                        closed = True
                         break
                 j += 1
-            i = j + 1 if j < n else i + 1
+            i = j + 1 if closed else i + 1
         else:
             i += 1
     return spans

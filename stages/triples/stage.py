@@ -18,7 +18,9 @@ Counters: ``frames``, ``distinct_captions``, ``resumed``, ``computed``,
 backend), ``rejected`` (of those, echoes), ``triples`` (total rows'
 triples), and the quality counters of :mod:`stages.triples.quality`
 (``unknown_predicates``: stored triples outside the vocabulary, kept as
-written).
+written; ``unfounded_answers``: answers naming nothing their caption says),
+and ``served_model_changes`` (answers a server gave as another model than
+its first, see :class:`~stages.llm_client.batch_stage.LLMBatchStage`).
 
 The per-batch contract and the journal are those of every LLM-batch stage
 (:mod:`stages.llm_client.batch_stage`); the items here are distinct captions.
@@ -40,7 +42,7 @@ from schemas.triples import TRIPLES, triple_list_type
 from stages.llm_client.batch_stage import LLMBatchStage
 from stages.llm_client.resumable import KeyedWork
 from stages.triples.backends.base import TripleBackend
-from stages.triples.config import TriplesConfig
+from stages.triples.config import CAPTION_SLOT, TriplesConfig
 from stages.triples.quality import SHARES, answer_quality
 
 if TYPE_CHECKING:
@@ -81,11 +83,14 @@ class _Plan:
     keys: list[str]
     distinct: int
     work: KeyedWork
+    #: each caption key's text, for the quality counters that compare an answer with its caption
+    texts: dict[str, str]
 
 
 class TriplesStage(LLMBatchStage[TriplesConfig]):
     name = "triples"
     # 3: the rules parser and LLM answers fold accents ("façade" was "ade") and keep words of other scripts
+    # (how LLM answers are read is versioned per backend: BackendSpec.version in stages/triples/config.py)
     version = "3"
     config_model = TriplesConfig
     inputs = ("caption",)
@@ -94,6 +99,7 @@ class TriplesStage(LLMBatchStage[TriplesConfig]):
     item_key = "caption_sha256"
     shares = SHARES
     computed_counter = "computed"
+    prompt_slots = (CAPTION_SLOT,)
 
     def backend_args(self, config: TriplesConfig) -> tuple[Any, ...]:
         return (config.active, config.max_triples)
@@ -123,7 +129,7 @@ class TriplesStage(LLMBatchStage[TriplesConfig]):
             )
             for i in range(0, len(todo), chunk_rows)
         )
-        return BatchJob(chunks=chunks, result_schema=shard_schema(), state=_Plan(ref_arrays, keys, len(text_of), work))
+        return BatchJob(chunks=chunks, result_schema=shard_schema(), state=_Plan(ref_arrays, keys, len(text_of), work, text_of))
 
     def finish(self, ctx: StageContext[TriplesConfig], job: BatchJob, results: BatchResults) -> Iterator[pa.RecordBatch]:
         import pyarrow as pa
@@ -169,7 +175,7 @@ class TriplesStage(LLMBatchStage[TriplesConfig]):
         rows = [(work.done.get(k) or work.failed.get(k) or empty) if k else empty for k in keys]
         report.count("unparsed", sum(1 for k, r in zip(keys, rows) if k and not r["parsed"] and r.get("ok", True)))
         report.count("triples", sum(len(r["triples"]) for r in rows))
-        for warning in answer_quality(keys, rows, report, cfg.quality_warn_above):
+        for warning in answer_quality(keys, rows, report, cfg.quality_warn_above, plan.texts):
             report.warn(warning)
 
         def columns(start: int, stop: int) -> dict[str, Any]:

@@ -28,6 +28,9 @@ class OpenAICaptioner:
         }
         if self.client.served:
             info["served"] = dict(self.client.served)
+        info["served_model_changes"] = self.client.served_changes
+        if self.client.served_other:
+            info["served_other_model"] = self.client.served_other
         info["http_attempts"] = self.client.attempts
         if self.client.last_error:
             info["last_error"] = self.client.last_error
