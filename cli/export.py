@@ -3,9 +3,14 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Annotated, Optional
+from contextlib import AbstractContextManager
+from typing import TYPE_CHECKING, Annotated, Optional
 
 import typer
+
+if TYPE_CHECKING:
+    from pipeline.current import SceneEntries
+    from pipeline.store import ArtifactStore, Lease
 
 FORMATS = ("parquet", "hf", "lerobot")
 
@@ -28,8 +33,6 @@ def export(
 
     from pipeline.current import scene_entries
     from exporting.frame_table import FRAMES_STAGE, joinable_stages, require_frames
-    from exporting.output import discard, prepare, publish, unwritable, write_receipt
-
     from cli.choices import one_of
 
     one_of(fmt, FORMATS)
@@ -53,6 +56,54 @@ def export(
             if recordings and stage in runner.registry.names and stage != FRAMES_STAGE:
                 typer.echo(f"note: {stage} not exported: not built for {len(recordings)} recording(s) of scene {scene} "
                            f"under this config (`hyperdcm-pipe run {stage} --scene {scene}`)", err=True)
+    with _read_lease(runner.store, entries, scene):
+        # planned before the lease was taken: a `cache gc` in between (under another config, which does not
+        # reach these entries) may have removed one, and then the scene is planned again under the lease
+        if any(runner.store.get(e.stage, e.key) is None for built in entries.built.values() for e in built):
+            entries = scene_entries(runner, scene)
+            require_frames(entries)
+            stages = [s for s in stages if s == FRAMES_STAGE or entries.complete(s)]
+        rows = _write(fmt, entries, stages, out, force, waypoints)
+    typer.echo(f"exported scene {scene}: {rows} frames, stages {', '.join([FRAMES_STAGE, *(s for s in stages if s != FRAMES_STAGE)])} "
+               f"as {fmt} to {out} in {time.perf_counter() - t0:.1f} s")
+
+
+def _read_lease(store: ArtifactStore, entries: SceneEntries, scene: str) -> AbstractContextManager[object]:
+    """A read lease on the entries being exported, so a `cache gc` meanwhile keeps them.
+
+    A store this user may only read (a read-only mount, a bucket without write access) still exports,
+    unprotected, with a note: refusing would take away the one thing such a store is for.
+    """
+    from contextlib import nullcontext
+
+    from pipeline.errors import StoreError
+
+    lease = store.lease([e.key for built in entries.built.values() for e in built], holder=f"export {scene}")
+    try:
+        lease.__enter__()
+    except (OSError, StoreError) as exc:
+        typer.echo(f"note: no lease taken on {store.location} ({getattr(exc, 'strerror', None) or exc}); "
+                   "a `cache gc` running meanwhile could remove entries this export reads", err=True)
+        return nullcontext()
+    return _Held(lease)
+
+
+class _Held:
+    def __init__(self, lease: Lease) -> None:
+        self.lease = lease
+
+    def __enter__(self) -> Lease:
+        return self.lease
+
+    def __exit__(self, *exc: object) -> None:
+        self.lease.release()
+
+
+def _write(fmt: str, entries: SceneEntries, stages: list[str], out: Path, force: bool, waypoints: int) -> int:
+    """Write the export beside ``out`` and move it into place; returns the frames written."""
+    from exporting.frame_table import FRAMES_STAGE
+    from exporting.output import discard, prepare, publish, unwritable, write_receipt
+
     staging = prepare(out, force)
     try:
         if fmt == "parquet":
@@ -73,5 +124,4 @@ def export(
         raise unwritable(out, exc) from None
     finally:
         discard(staging)  # gone already once published
-    typer.echo(f"exported scene {scene}: {rows} frames, stages {', '.join([FRAMES_STAGE, *(s for s in stages if s != FRAMES_STAGE)])} "
-               f"as {fmt} to {out} in {time.perf_counter() - t0:.1f} s")
+    return rows

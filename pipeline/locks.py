@@ -18,6 +18,7 @@ Two modes:
 
 from __future__ import annotations
 
+import errno
 import fcntl
 import json
 import os
@@ -28,9 +29,9 @@ import time
 import uuid
 from pathlib import Path
 from types import TracebackType
-from typing import Literal, Protocol
+from typing import Any, Literal, Protocol
 
-from pipeline.errors import LockTimeoutError
+from pipeline.errors import LockTimeoutError, StoreError
 
 LockMode = Literal["flock", "soft"]
 _POLL_S = 0.05
@@ -90,6 +91,25 @@ class KeyLock(Protocol):
         ...
 
 
+#: what flock(2) says on a filesystem (some NFS mounts, CIFS, FUSE) that has no locks at all
+_NO_FLOCK = {errno.ENOLCK, errno.EOPNOTSUPP, errno.ENOTSUP, errno.ENOSYS, errno.EINVAL}
+
+
+def _flock(fd: int, op: int, path: Path) -> None:
+    """``fcntl.flock``; a filesystem without locks is a StoreError that says to use soft locks, not an OSError."""
+    try:
+        fcntl.flock(fd, op)
+    except BlockingIOError:
+        raise
+    except OSError as exc:
+        if exc.errno not in _NO_FLOCK:
+            raise
+        raise StoreError(
+            f"{path}: the filesystem under the store does not support flock ({exc.strerror}); "
+            'set lock = "soft" in the [store] table of the project config (or pass --set store.lock=soft) and rerun'
+        ) from None
+
+
 class FlockLock:
     def __init__(self, path: Path, timeout_s: float) -> None:
         self.path = path
@@ -102,8 +122,11 @@ class FlockLock:
         deadline = time.monotonic() + self.timeout_s
         while True:
             try:
-                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+                _flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB, self.path)
                 break
+            except StoreError:
+                os.close(fd)
+                raise
             except BlockingIOError:
                 if time.monotonic() > deadline:
                     os.close(fd)
@@ -126,7 +149,7 @@ class FlockLock:
             return False
         fd = os.open(self.path, os.O_RDWR)
         try:
-            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            _flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB, self.path)
         except BlockingIOError:
             return True
         else:
@@ -160,12 +183,16 @@ class SoftLock:
         )
         return True
 
-    def _owner_dead(self) -> bool:
+    def _read_owner(self, where: Path | None = None) -> dict[str, Any] | None:
         try:
-            owner = json.loads(self._owner.read_text())
-        except (FileNotFoundError, json.JSONDecodeError):
-            return False
-        return isinstance(owner, dict) and holder_dead(owner)
+            owner = json.loads(((where or self.path) / "owner.json").read_text())
+        except (FileNotFoundError, NotADirectoryError, json.JSONDecodeError, UnicodeDecodeError):
+            return None
+        return owner if isinstance(owner, dict) else None
+
+    def _owner_dead(self) -> bool:
+        owner = self._read_owner()
+        return owner is not None and holder_dead(owner)
 
     def _heartbeat_age(self) -> float | None:
         try:
@@ -176,21 +203,36 @@ class SoftLock:
             except FileNotFoundError:
                 return None
 
-    def _break_stale(self) -> None:
+    def _break_stale(self, judged: str | None) -> None:
+        """Rename the lock aside and delete it, unless it turns out not to be the one judged stale.
+
+        ``judged`` is the token of the owner found stale (None: no owner file yet). Two waiters can judge
+        one dead lock stale at once; the first breaks it and takes a fresh one before the second
+        renames, so the second's rename moves the *live* lock aside. It sees another token there and
+        puts the lock back, instead of taking it too.
+        """
         aside = self.path.with_name(f"{self.path.name}.broken-{uuid.uuid4().hex}")
         try:
             os.rename(self.path, aside)
         except FileNotFoundError:
             return
+        found = self._read_owner(aside)
+        if found is not None and found.get("token") != judged:
+            try:
+                os.rename(aside, self.path)
+                return
+            except OSError:  # taken again meanwhile: the one we moved has lost it, as a stale holder does
+                pass
         shutil.rmtree(aside, ignore_errors=True)
 
     def __enter__(self) -> SoftLock:
         self.path.parent.mkdir(parents=True, exist_ok=True)
         deadline = time.monotonic() + self.timeout_s
         while not self._try_take():
+            owner = self._read_owner()
             age = self._heartbeat_age()
-            if age is not None and (age > self.stale_after_s or self._owner_dead()):
-                self._break_stale()
+            if age is not None and (age > self.stale_after_s or (owner is not None and holder_dead(owner))):
+                self._break_stale(owner.get("token") if owner is not None else None)
                 continue
             if time.monotonic() > deadline:
                 raise LockTimeoutError(
@@ -220,7 +262,7 @@ class SoftLock:
         except (FileNotFoundError, json.JSONDecodeError):
             return
         if owner.get("token") == self._token:  # never release a lock someone else took over
-            self._break_stale()
+            self._break_stale(self._token)
 
     def held_by_other(self) -> bool:
         age = self._heartbeat_age()

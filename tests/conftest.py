@@ -21,6 +21,7 @@ LONGEST_FILES = (
     "test_study_demo.py",
     "test_ddp.py",
     "test_training_integration.py",
+    "test_train_hostile.py",
     "test_ray_worker_deaths.py",
     "test_ray_executor.py",
     "test_store_s3.py",
@@ -32,6 +33,7 @@ LONGEST_FILES = (
     "test_determinism_threads.py",
     "test_export.py",
     "test_report.py",
+    "test_study_report_hostile.py",
     "test_cli_hostile.py",
 )
 

@@ -16,8 +16,14 @@ One record per holder rather than one per key keeps a long reader (a training
 run over hundreds of entries) at one small write per heartbeat, and gc at one
 read per holder.
 
-Expiry is judged against the reading machine's clock: hosts sharing a store
-need clocks within a small fraction of ``ttl_s`` (NTP does this).
+Expiry is judged two ways, and a lease lapses only when both say so: by the
+``expires`` the holder wrote (the holder's clock against the reader's), and by
+the age of the record as the storage stamped it (the file server's or object
+store's clock against the reader's) against the ``ttl`` the record carries. A
+holder whose clock runs behind by more than ``ttl_s`` would otherwise have its
+lease ignored at once, and gc would delete the entries it is reading; with
+the storage's stamp only a reader whose own clock is off by more than
+``ttl_s`` misjudges it (NTP keeps all of them well within that).
 """
 
 from __future__ import annotations
@@ -60,9 +66,13 @@ class LeaseRecord:
     created: float
     expires: float
     node: str = ""
+    #: the holder's ttl (0: a record from a version that did not write it) and the record's age by the
+    #: storage's timestamp, so expiry does not rest on the holder's clock alone
+    ttl: float = 0.0
+    age: float = float("inf")
 
     @classmethod
-    def parse(cls, lease_id: str, data: dict[str, Any]) -> LeaseRecord:
+    def parse(cls, lease_id: str, data: dict[str, Any], age: float = float("inf")) -> LeaseRecord:
         return cls(
             id=lease_id,
             holder=str(data.get("holder", "")),
@@ -73,25 +83,31 @@ class LeaseRecord:
             created=float(data.get("created", 0.0)),
             expires=float(data.get("expires", 0.0)),
             node=str(data.get("node", "")),
+            ttl=float(data.get("ttl", 0.0) or 0.0),
+            age=float(age),
         )
 
     def dead_here(self) -> bool:
         """Written by a process of this node (host, boot, pid namespace) that has exited."""
         return bool(self.node) and self.node == node_id() and not pid_alive(self.pid)
 
+    def unexpired(self, now: float, slack_s: float = 0.0) -> bool:
+        """Not yet ``slack_s`` past its expiry by the holder's clock or by the storage's timestamp."""
+        return now < self.expires + slack_s or (self.ttl > 0 and self.age < self.ttl + slack_s)
+
     def live(self, now: float | None = None) -> bool:
         now = time.time() if now is None else now
-        return now < self.expires and not self.dead_here()
+        return self.unexpired(now) and not self.dead_here()
 
 
 def live_leases(backend: LeaseBackend) -> list[LeaseRecord]:
     now = time.time()
     out = []
-    for lease_id, data, _age in backend.read_leases():
+    for lease_id, data, age in backend.read_leases():
         if data is None:
             continue
         try:
-            rec = LeaseRecord.parse(lease_id, data)
+            rec = LeaseRecord.parse(lease_id, data, age)
         except (TypeError, ValueError):
             continue
         if rec.live(now):
@@ -110,10 +126,10 @@ def prune_dead_leases(backend: LeaseBackend, min_age_s: float = 0.0) -> int:
                 n += 1
             continue
         try:
-            rec = LeaseRecord.parse(lease_id, data)
+            rec = LeaseRecord.parse(lease_id, data, age)
         except (TypeError, ValueError):
             continue
-        if rec.dead_here() or (now >= rec.expires and now - rec.expires >= min_age_s):
+        if rec.dead_here() or not rec.unexpired(now, min_age_s):
             backend.delete_lease(lease_id)
             n += 1
     return n
@@ -167,6 +183,7 @@ class Lease:
                 "keys": sorted(self.keys),
                 "created": self.created,
                 "expires": time.time() + self.ttl_s,
+                "ttl": self.ttl_s,
             },
             sort_keys=True,
         ).encode()

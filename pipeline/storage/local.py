@@ -295,6 +295,11 @@ class LocalBackend:
         _fsync_dir(staging)
         final = self.inside(self.entry_dir(stage, key))
         final.parent.mkdir(parents=True, exist_ok=True)
+        if final.exists() and not (final / MANIFEST).exists():
+            # no manifest, so never committed (the manifest is the commit point): a copy of the store from
+            # another machine caught halfway, or a manifest deleted by hand. Readers already treat the key
+            # as absent; left in place it would block every commit of the key.
+            self._to_trash(final, "incomplete")
         if final.exists():
             if not replace:  # committed by someone who did not honour the lock: theirs stands
                 shutil.rmtree(staging, ignore_errors=True)

@@ -28,8 +28,10 @@ The per-key lock is a lock *object* (``.locks/<key>.json``) created with the
 same create-only put and renewed with ``If-Match`` puts; one whose heartbeat
 is older than the stale time (or whose holder ran on this node and has
 exited) is taken over by an ``If-Match`` put, so of two breakers only one
-succeeds. Staleness compares the holder's clock with the waiter's. It only saves duplicate work: correctness rests
-on the manifest's create-only put alone.
+succeeds. Staleness is judged by the waiter watching the object stop changing
+(its own monotonic clock), the holder's ``beat`` only shortening that wait, so
+a holder whose clock runs behind is not broken while it beats. It only saves
+duplicate work: correctness rests on the manifest's create-only put alone.
 """
 
 from __future__ import annotations
@@ -116,6 +118,7 @@ class ObjectLock:
         deadline = time.monotonic() + self.timeout_s
         since = time.time()
         poll = 0.05
+        seen: tuple[str, float] | None = None  # the holder's etag and when (our monotonic clock) we first saw it
         while True:
             try:
                 self._etag = self.client.put(self.key, self._body(since), if_none_match=True)
@@ -126,8 +129,9 @@ class ObjectLock:
             if st is None:
                 continue  # released meanwhile: try again at once
             data, etag = st
-            beat = float(data.get("beat", 0.0) or 0.0)
-            if time.time() - beat > self.stale_after_s or holder_dead(data):
+            if seen is None or seen[0] != etag:
+                seen = (etag, time.monotonic())
+            if self._stale(data, time.monotonic() - seen[1]) or holder_dead(data):
                 try:  # take over a dead holder's lock; of two breakers only one If-Match put succeeds
                     self._etag = self.client.put(self.key, self._body(since), if_match=etag)
                     break
@@ -144,6 +148,20 @@ class ObjectLock:
         self._thread = threading.Thread(target=self._beat, args=(since,), name="objectlock-heartbeat", daemon=True)
         self._thread.start()
         return self
+
+    def _stale(self, data: dict[str, Any], unchanged_s: float) -> bool:
+        """Whether the holder has stopped beating, given how long this waiter has watched its object unchanged.
+
+        The ``beat`` it wrote is its own clock's: a live holder whose clock runs behind looks stale by it
+        alone, one whose clock runs ahead never does. Every beat rewrites the object, so an object that
+        does not change while we watch is the sign that holds on any clock: an old ``beat`` counts once
+        we have seen a couple of heartbeats go missing, and an object unchanged for ``stale_after_s``
+        counts whatever its ``beat`` says.
+        """
+        beat = float(data.get("beat", 0.0) or 0.0)
+        if unchanged_s > self.stale_after_s:
+            return True
+        return time.time() - beat > self.stale_after_s and unchanged_s > 2.0 * self.heartbeat_s
 
     def _beat(self, since: float) -> None:
         while not self._stop.wait(self.heartbeat_s):
