@@ -29,6 +29,8 @@ from __future__ import annotations
 
 import json
 import math
+import re
+import string
 from array import array
 from collections.abc import Collection, Iterator
 from pathlib import Path
@@ -68,6 +70,38 @@ _V2_CHUNKS_SIZE = 1000
 _DEFAULT_VIDEO_PATH = "videos/{video_key}/chunk-{chunk_index:03d}/file-{file_index:03d}.mp4"
 
 
+# a template field's format spec: zero-padded widths as LeRobot writes them ({file_index:03d}); a spec such
+# as {chunk_index:999999999} would pad to gigabytes, and {video_key.__class__} reaches Python internals
+_TEMPLATE_SPEC = re.compile(r"0?[0-9]{0,2}d?")
+
+
+def _fill_template(root: Path, field: str, template: Any, values: dict[str, Any]) -> Path:
+    """The file a ``meta/info.json`` path template names, refused unless it stays inside the dataset."""
+    where = f"{root / INFO}: field {field!r} {template!r}"
+    if not isinstance(template, str):
+        raise SourceError(f"{where} is not a string; it must be a path template relative to the dataset folder")
+    try:
+        parts = list(string.Formatter().parse(template))
+    except ValueError as err:
+        raise SourceError(f"{where} cannot be filled ({err})") from None
+    for _text, name, spec, conversion in parts:
+        if name is None:
+            continue
+        if name not in values or conversion is not None or not _TEMPLATE_SPEC.fullmatch(spec or ""):
+            raise SourceError(
+                f"{where} cannot be filled: field {{{name}{'!' + conversion if conversion else ''}"
+                f"{':' + spec if spec else ''}}}; a template uses only {', '.join('{' + k + '}' for k in values)} "
+                f"with a zero-padded width such as :03d"
+            )
+    rel = template.format(**values)
+    # a downloaded dataset must not make decode read files elsewhere on the machine
+    if Path(rel).is_absolute() or ".." in Path(rel).parts or "\0" in rel:
+        raise SourceError(
+            f"{where} names {rel!r}, outside the dataset folder; a template is a path relative to {root}"
+        )
+    return root / rel
+
+
 def is_lerobot_dataset(path: Path) -> bool:
     return (path / INFO).is_file()
 
@@ -82,6 +116,8 @@ def _read_info(root: Path) -> dict[str, Any]:
         info = json.loads(info_path.read_text(encoding="utf-8"))
     except (OSError, UnicodeDecodeError, json.JSONDecodeError) as err:
         raise SourceError(f"{info_path}: not readable JSON ({err}); the dataset's metadata is damaged") from None
+    except RecursionError:  # '[[[[...' nested past Python's stack: no real info.json is
+        raise SourceError(f"{info_path}: JSON nested too deep to read; the dataset's metadata is damaged") from None
     if not isinstance(info, dict):
         raise SourceError(f"{info_path}: holds a {type(info).__name__}, not a JSON object")
     version = info.get("codebase_version")
@@ -261,11 +297,10 @@ class LeRobotReader(RecordingReader):
                     )
                 loc = (int(chunk), int(fidx))
                 if loc not in files:
-                    try:
-                        rel = template.format(video_key=self.camera, chunk_index=loc[0], file_index=loc[1])
-                    except (KeyError, IndexError, ValueError) as err:
-                        raise SourceError(f"{self.path / INFO}: field 'video_path' {template!r} cannot be filled ({err})") from None
-                    video = self.path / rel
+                    video = _fill_template(
+                        self.path, "video_path", template,
+                        {"video_key": self.camera, "chunk_index": loc[0], "file_index": loc[1]},
+                    )  # fmt: skip
                     if not video.is_file():
                         raise SourceError(f"{video}: missing; {meta} places episode {ep} of {self.camera!r} in it")
                     files[loc] = len(self._videos)
@@ -278,11 +313,10 @@ class LeRobotReader(RecordingReader):
         template = self.info.get("video_path") or _V2_VIDEO_PATH
         chunks = self.info.get("chunks_size")
         chunks = chunks if isinstance(chunks, int) and not isinstance(chunks, bool) and chunks > 0 else _V2_CHUNKS_SIZE
-        try:
-            rel = template.format(video_key=self.camera, episode_chunk=ep // chunks, episode_index=ep)
-        except (KeyError, IndexError, ValueError) as err:
-            raise SourceError(f"{self.path / INFO}: field 'video_path' {template!r} cannot be filled ({err})") from None
-        video = self.path / rel
+        video = _fill_template(
+            self.path, "video_path", template,
+            {"video_key": self.camera, "episode_chunk": ep // chunks, "episode_index": ep},
+        )  # fmt: skip
         if not video.is_file():
             raise SourceError(
                 f"{video}: missing; it holds episode {ep} of {self.camera!r} (video_path in {self.path / INFO})"

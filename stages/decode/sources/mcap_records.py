@@ -134,21 +134,33 @@ def _resync(f, start: int, size: int) -> int | None:  # noqa: ANN001
     return None
 
 
+#: the most one chunk may decompress to. Writers cut chunks at a few MB (one large message at most), while a
+#: zstd frame of a few kB can state any content size and expand to gigabytes: a bomb is refused at this size.
+MAX_CHUNK_BYTES = 1 << 30
+
+
 def _decompress(compression: str, data: memoryview, size: int, partial: bool) -> bytes | memoryview:
+    """At most ``size`` bytes (the chunk header's uncompressed_size, never the frame's own claim)."""
     if compression == "":
         return data
+    if size > MAX_CHUNK_BYTES:
+        raise ValueError(f"the chunk declares {size} bytes uncompressed, more than decode reads ({MAX_CHUNK_BYTES})")
+    # one byte past the declared size is enough to tell a chunk that expands further (its length check fails)
+    limit = size if partial else size + 1
     if compression == "zstd":
         import zstandard
 
-        if partial:
-            return zstandard.ZstdDecompressor().decompressobj().decompress(bytes(data))
-        return zstandard.ZstdDecompressor().decompress(data, max_output_size=size)
+        # decompress() trusts the frame's content size over max_output_size; a stream read stops at `limit`
+        with zstandard.ZstdDecompressor().stream_reader(bytes(data), read_across_frames=True) as reader:
+            return reader.read(limit)
     if compression == "lz4":
         import lz4.frame
 
-        if partial:
-            return lz4.frame.LZ4FrameDecompressor().decompress(bytes(data))
-        return lz4.frame.decompress(bytes(data))
+        out = lz4.frame.LZ4FrameDecompressor()
+        got = out.decompress(bytes(data), max_length=limit)
+        if not partial and not out.eof and len(got) < limit:
+            raise ValueError("the lz4 frame ends early")
+        return got
     raise ValueError(f"unsupported chunk compression {compression!r}")
 
 

@@ -73,19 +73,87 @@ _ALLOWED = {
 }
 
 
+#: bytes an array may take beyond the pickle's own size (numpy's own pickles never need more than the file)
+_SLACK_BYTES = 1 << 20
+
+
+def _nbytes(shape: Any, dtype: Any) -> int:
+    dims = (shape,) if isinstance(shape, int) else tuple(shape)
+    n = int(np.dtype(dtype if dtype is not None else float).itemsize)
+    for d in dims:
+        n *= max(int(d), 0)
+    return n
+
+
+def _bounded_ndarray(*args: Any, **kwargs: Any) -> np.ndarray:
+    """np.ndarray for pickles; a direct call allocates the shape it is asked for, so only small ones pass."""
+    shape = args[0] if args else kwargs.get("shape", ())
+    dtype = args[1] if len(args) > 1 else kwargs.get("dtype")
+    if _nbytes(shape, dtype) > _SLACK_BYTES:
+        raise pickle.UnpicklingError(f"an array of shape {shape} is larger than a {TRAJ_FILE} array built this way")
+    return np.ndarray(*args, **kwargs)
+
+
 class _SafeUnpickler(pickle.Unpickler):
+    def __init__(self, raw: bytes) -> None:
+        super().__init__(io.BytesIO(raw))
+        self.max_bytes = len(raw) + _SLACK_BYTES
+
     def find_class(self, module: str, name: str) -> Any:
         if (module, name) not in _ALLOWED:
             raise pickle.UnpicklingError(f"{module}.{name} is not allowed in {TRAJ_FILE}")
-        return getattr(importlib.import_module(module), name)
+        found = getattr(importlib.import_module(module), name)
+        if name == "ndarray":
+            return _bounded_ndarray
+        if name != "_reconstruct":
+            return found
+        limit = self.max_bytes
+
+        # a few bytes of pickle can ask for _reconstruct(ndarray, (10**6, 10**6), ...): refused before numpy allocates it
+        def bounded(subtype: Any, shape: Any, dtype: Any) -> Any:
+            if subtype is _bounded_ndarray:
+                subtype = np.ndarray  # the subtype numpy's pickles pass is the class find_class replaced
+            if _nbytes(shape, dtype.decode("latin-1") if isinstance(dtype, bytes) else dtype) > limit:
+                raise pickle.UnpicklingError(f"an array of shape {shape} is larger than the {TRAJ_FILE} holding it")
+            return found(subtype, shape, dtype)
+
+        return bounded
+
+
+def _expanded_size(data: Any, limit: int) -> int:
+    """The numbers ``data`` holds counting every reference: the pickle memo lets one list be referenced a
+    million times for two bytes each, which np.asarray would copy into a matrix far larger than memory."""
+    total = 0
+    stack = [data]
+    while stack:
+        obj = stack.pop()
+        if isinstance(obj, np.ndarray):
+            total += obj.size
+            if obj.dtype == object:
+                stack.extend(obj.ravel().tolist())
+        elif isinstance(obj, (list, tuple)):
+            total += len(obj)
+            stack.extend(o for o in obj if isinstance(o, (list, tuple, np.ndarray)))
+        if total > limit:
+            break
+    return total
 
 
 def load_traj_data(path: Path) -> tuple[np.ndarray, np.ndarray]:
     """(position [T, 2], yaw [T]) of one ``traj_data.pkl``; ValueError with the reason otherwise."""
     try:
-        data = _SafeUnpickler(io.BytesIO(path.read_bytes())).load()
+        raw = path.read_bytes()
+        data = _SafeUnpickler(raw).load()
     except Exception as err:  # noqa: BLE001 - truncated / hostile / not a pickle
         raise ValueError(f"does not unpickle ({type(err).__name__}: {err})") from None
+    limit = len(raw) + _SLACK_BYTES
+    if isinstance(data, dict):
+        for key in ("position", "yaw"):
+            if _expanded_size(data.get(key), limit) > limit:
+                raise ValueError(
+                    f"{key!r} refers to the same values over and over: it would expand to more numbers than "
+                    f"the file's {len(raw)} bytes can hold (a decompression bomb, not a trajectory)"
+                )
     if not isinstance(data, dict) or "position" not in data or "yaw" not in data:
         keys = sorted(data) if isinstance(data, dict) else type(data).__name__
         raise ValueError(f"needs keys 'position' and 'yaw', has {keys}")

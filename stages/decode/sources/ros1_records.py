@@ -12,9 +12,10 @@ from __future__ import annotations
 
 import bz2
 import struct
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import BinaryIO
 
 from pipeline.errors import SourceError
 from pipeline.stage import StageReport
@@ -67,20 +68,58 @@ def _fields(buf: memoryview) -> dict[str, memoryview]:
     return out
 
 
-def _decompress(compression: str, data: memoryview, partial: bool) -> bytes | memoryview:
+#: the most one chunk may decompress to: bag writers cut chunks at 768 kB (one large message at most),
+#: while a bz2 stream of a few kB expands to gigabytes
+MAX_CHUNK_BYTES = 1 << 30
+#: a chunk record's header holds two short fields (compression, size)
+_MAX_HEADER_BYTES = 1 << 16
+
+
+def _decompress(compression: str, data: memoryview, size: int, partial: bool) -> bytes | memoryview:
+    """At most the chunk header's ``size`` bytes, whatever the stream itself expands to."""
     if compression == "none":
         return data
+    if size > MAX_CHUNK_BYTES:
+        raise ValueError(f"the chunk declares {size} bytes uncompressed, more than decode reads ({MAX_CHUNK_BYTES})")
+    limit = size if partial else size + 1  # one byte more tells a stream that expands past its header
     if compression == "bz2":
-        if partial:
-            return bz2.BZ2Decompressor().decompress(bytes(data))
-        return bz2.decompress(data)
-    if compression == "lz4":
+        out = bz2.BZ2Decompressor()
+        got = out.decompress(bytes(data), max_length=limit)
+    elif compression == "lz4":
         import lz4.frame
 
-        if partial:
-            return lz4.frame.LZ4FrameDecompressor().decompress(bytes(data))
-        return lz4.frame.decompress(bytes(data))
-    raise ValueError(f"unsupported chunk compression {compression!r}")
+        out = lz4.frame.LZ4FrameDecompressor()
+        got = out.decompress(bytes(data), max_length=limit)
+    else:
+        raise ValueError(f"unsupported chunk compression {compression!r}")
+    if len(got) > size:
+        raise ValueError(f"decompresses to more than the {size} bytes its header says")
+    return got
+
+
+def bounded_chunk_decompressor(f: BinaryIO, pos: int) -> Callable[[bytes], bytes] | None:
+    """For the chunk record at ``pos`` of an open bag: a function expanding its data to at most the
+    uncompressed size its header declares (ValueError past it); None for an uncompressed chunk."""
+    f.seek(pos)
+    head = f.read(4)
+    if len(head) < 4:
+        raise ValueError(f"the chunk at byte {pos} is cut short")
+    (hlen,) = _U32.unpack(head)
+    if hlen > _MAX_HEADER_BYTES:
+        raise ValueError(f"the chunk at byte {pos} has a {hlen}-byte header")
+    header = _fields(memoryview(f.read(hlen)))
+    compression = bytes(header.get("compression", b"none")).decode("ascii", "replace")
+    if compression == "none":
+        return None
+    (size,) = _U32.unpack(header["size"])
+
+    def expand(data: bytes) -> bytes:
+        try:
+            return bytes(_decompress(compression, memoryview(data), size, partial=False))
+        except ValueError as err:
+            raise ValueError(f"the chunk at byte {pos} does not decompress: {err}") from None
+
+    return expand
 
 
 class Ros1Records:
@@ -206,7 +245,7 @@ class Ros1Records:
         try:
             compression = bytes(header["compression"]).decode()
             usize = _U32.unpack(header["size"])[0]
-            raw = _decompress(compression, data, partial)
+            raw = _decompress(compression, data, usize, partial)
         except Exception as err:  # noqa: BLE001
             self._problem(f"the chunk at byte {pos} does not decompress ({err}); its messages are lost")
             self._lost_chunk_pending = True

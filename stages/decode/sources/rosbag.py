@@ -40,7 +40,7 @@ from stages.decode.sources.base import (
 )
 from stages.decode.sources.db3_records import Db3Recovery
 from stages.decode.sources.ros1_records import MAGIC as ROS1_MAGIC
-from stages.decode.sources.ros1_records import Ros1Records
+from stages.decode.sources.ros1_records import Ros1Records, bounded_chunk_decompressor
 
 if TYPE_CHECKING:
     import numpy as np
@@ -120,6 +120,8 @@ class RosbagReader(RecordingReader):
         try:
             reader = AnyReader([path], default_typestore=default)
             reader.open()
+            if self.ros1:
+                _bound_ros1_chunks(path, reader)
         except Exception as err:  # noqa: BLE001 - rosbags raises several types
             if self.ros1:
                 self.report.warn(
@@ -575,6 +577,20 @@ def _mcap_file_order(path: Path, topic: str) -> tuple[np.ndarray, np.ndarray] | 
     rank = np.empty(len(order), dtype=np.int64)
     rank[order] = np.arange(len(order))
     return np.asarray(times, dtype=np.int64), rank
+
+
+def _bound_ros1_chunks(path: Path, reader: Any) -> None:
+    """Give each chunk rosbags indexed a decompressor that stops at the size its header declares: rosbags
+    expands a chunk whole (bz2 reaches ~100000:1, so a few kB of bag can ask for gigabytes)."""
+    for part in getattr(reader, "readers", ()):
+        chunks = getattr(part, "chunks", None)
+        if not isinstance(chunks, dict):
+            continue  # a rosbags version that keeps chunks otherwise: its own decompression stands
+        with open(path, "rb") as f:
+            for pos, chunk in chunks.items():
+                bounded = bounded_chunk_decompressor(f, pos)
+                if bounded is not None and hasattr(chunk, "_replace"):
+                    chunks[pos] = chunk._replace(decompressor=bounded)
 
 
 def _is_rosbag(path: Path, head: bytes | None) -> bool:
