@@ -62,6 +62,9 @@ def shard_schema() -> pa.Schema:
             pa.field("ok", pa.bool_(), nullable=False),
             # the answers only echoed the prompt or its placeholders: a failure like no answer (ok = False)
             pa.field("rejected", pa.bool_(), nullable=False),
+            # triples dropped beyond max_triples (null: some, uncounted): kept with the row so that a resumed
+            # entry counts and warns about the answers capped before the interruption, not only after it
+            pa.field("capped", pa.int32(), nullable=True),
         ]
     )
 
@@ -161,11 +164,15 @@ class TriplesStage(LLMBatchStage[TriplesConfig]):
                 "stages.triples.openai.structured = \"guided\" for vLLM, or \"off\" to stop sending it"
             )
 
-        capped = report.info.get("capped_answers")
+        capped, dropped = _capped(work, keys)
+        if not capped and report.info.get("capped_answers"):  # a plugin backend that counts only in its info
+            capped, dropped = int(report.info["capped_answers"]), report.info.get("capped_triples")
         if capped:
             # the graph would silently miss these relations: say so, with the setting that keeps them
-            dropped = report.info.get("capped_triples")
-            report.count("capped_answers", int(capped))
+            report.info["capped_answers"] = capped
+            if dropped is not None:
+                report.info["capped_triples"] = dropped
+            report.count("capped_answers", capped)
             report.warn(
                 f"triples: {capped} answers held more than stages.triples.max_triples = {cfg.max_triples} triples"
                 + (f"; {dropped} triples beyond it were dropped" if dropped else "; the rest were dropped")
@@ -206,6 +213,7 @@ class TriplesStage(LLMBatchStage[TriplesConfig]):
                 "parsed": [r.parsed for r in results],
                 "ok": [r.ok for r in results],
                 "rejected": [r.rejected for r in results],
+                "capped": [r.capped for r in results],
             },
             schema=shard_schema(),
         )
@@ -215,3 +223,19 @@ class TriplesStage(LLMBatchStage[TriplesConfig]):
 
     def teardown(self, state: TripleBackend) -> None:
         state.close()
+
+
+def _capped(work: KeyedWork, keys: list[str]) -> tuple[int, int | None]:
+    """(distinct captions whose answer was cut at max_triples, triples dropped from them; None when a backend
+    did not count them), from the journal rows: the same whether the entry was built in one run or resumed."""
+    answers, dropped, counted = 0, 0, True
+    for k in dict.fromkeys(keys):
+        row = work.done.get(k) if k else None
+        if row is None:
+            continue
+        n = row.get("capped", 0)
+        if n is None:
+            answers, counted = answers + 1, False
+        elif n > 0:
+            answers, dropped = answers + 1, dropped + n
+    return answers, dropped if counted else None

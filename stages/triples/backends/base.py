@@ -25,6 +25,9 @@ class TripleResult:
     ok: bool = True
     #: True when the answers only repeated the prompt or its placeholders (a failure, ``ok`` False)
     rejected: bool = False
+    #: triples beyond max_triples that were dropped (0: none); None when some were dropped but not counted.
+    #: Journalled with the row, so a resumed entry counts the answers capped before the interruption too.
+    capped: int | None = 0
 
 
 class TripleBackend(Protocol):
@@ -51,8 +54,10 @@ class RulesBackend:
         out = []
         for c in captions:
             got = parse_caption(c, keep, self.max_triples + 1)  # one more: tells a full caption from a cut one
-            self.capped += len(got) > self.max_triples
-            out.append(TripleResult(got[: self.max_triples], True))
+            cut = len(got) > self.max_triples
+            self.capped += cut
+            # reading stopped one past the limit, so how many were dropped is not known
+            out.append(TripleResult(got[: self.max_triples], True, capped=None if cut else 0))
         return out
 
     def describe_info(self) -> dict[str, Any]:
@@ -105,22 +110,23 @@ class LLMExtractor:
     def _first(self, caption: str) -> list[Message]:
         return [{"role": "user", "content": self.prompt.replace(CAPTION_SLOT, caption)}]
 
-    def _read(self, caption: str, answer: str) -> tuple[str, list[Triple]]:
-        """("ok" | "unread" | "rejected", triples)."""
+    def _read(self, caption: str, answer: str) -> tuple[str, list[Triple], int]:
+        """("ok" | "unread" | "rejected", triples, triples dropped beyond max_triples)."""
         if self.checks.echoes_prompt(without_thinking(answer)):
             self.echoed_answers += 1
-            return "rejected", []
+            return "rejected", [], 0
         got = parse_llm_triples(answer, self.stats, strict=self.strict())
         if got is None:
-            return "unread", []
+            return "unread", [], 0
         kept, dropped = self.checks.keep(got, caption)
         self.placeholder_triples += dropped
         if got and not kept:
-            return "rejected", []
-        if len(kept) > self.max_triples:
+            return "rejected", [], 0
+        capped = max(0, len(kept) - self.max_triples)
+        if capped:
             self.capped_answers += 1
-            self.capped_triples += len(kept) - self.max_triples
-        return "ok", kept[: self.max_triples]
+            self.capped_triples += capped
+        return "ok", kept[: self.max_triples], capped
 
     def triples_batch(self, captions: list[str]) -> list[TripleResult]:
         results: list[TripleResult | None] = [None] * len(captions)
@@ -137,9 +143,9 @@ class LLMExtractor:
             if answer is None:
                 again.append((i, conv))  # the request failed: the same question once more
                 continue
-            kind, got = self._read(captions[i], answer)
+            kind, got, capped = self._read(captions[i], answer)
             if kind == "ok":
-                results[i] = TripleResult(got, True)
+                results[i] = TripleResult(got, True, capped=capped)
             else:
                 again.append(
                     (i, [*conv, {"role": "assistant", "content": answer}, {"role": "user", "content": self.prompts.retry_prompt}])
@@ -151,9 +157,9 @@ class LLMExtractor:
                 self.no_answer += 1
                 results[i] = TripleResult([], False, ok=False)
                 continue
-            kind, got = self._read(captions[i], answer)
+            kind, got, capped = self._read(captions[i], answer)
             if kind == "ok":
-                results[i] = TripleResult(got, True)
+                results[i] = TripleResult(got, True, capped=capped)
             elif kind == "rejected":  # a failure, like no answer: never stored as a reading
                 self.rejected += 1
                 results[i] = TripleResult([], False, ok=False, rejected=True)
