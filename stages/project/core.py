@@ -72,7 +72,11 @@ DEFAULT_SCALED_RADIUS = 5.0
 
 
 def project(z: np.ndarray, cfg: ProjectionConfig) -> dict[str, np.ndarray]:
-    """Ball points of the rows of ``z`` (N, D) by the rule above."""
+    """Ball points of the rows of ``z`` (N, D) by the rule above.
+
+    The project and visfeat stages both write what this returns: a change to the rows it gives
+    needs both stages' versions bumped, or visfeat entries keep rows of the old rule under their keys.
+    """
     import numpy as np
 
     from hyperbolic.ball import PoincareBall
