@@ -153,15 +153,21 @@ def test_a_curvature_whose_ball_float32_cannot_hold_is_refused(bare_project: Pat
     assert "'stages.project.curvature': Input should be less than or equal to 1000000" in line, line
 
 
-def test_a_mid_stage_checkpoint_without_its_schedule_is_refused_not_restarted(tmp_path: Path) -> None:
-    import torch
-
+def _one_tiny_run(tmp_path: Path, method: str) -> tuple[Path, Path, list[str]]:
+    """A two-scene project, one epoch a scene of a tiny policy trained with ``method``: (project, run folder, train args)."""
     project = decoded_project(tmp_path, ("A", "B"), first_move_s=20.0, last_move_s=15.0)
-    args = ["train", "--method", "none", "--scenes", "A,B", "--epochs-per-scene", "1", "--set", "train.eval_cases=4"]
+    args = ["train", "--method", method, "--scenes", "A,B", "--epochs-per-scene", "1", "--set", "train.eval_cases=4"]
     for s in TINY_POLICY:
         args += ["--set", s]
     run_cli(args, project, check=True)
     (run,) = (project / "artifacts" / "runs").iterdir()
+    return project, run, args
+
+
+def test_a_mid_stage_checkpoint_without_its_schedule_is_refused_not_restarted(tmp_path: Path) -> None:
+    import torch
+
+    project, run, args = _one_tiny_run(tmp_path, "none")
     latest = run / "checkpoints" / "latest.pt"
     state = torch.load(latest, weights_only=True)
     # what an older or hand-edited checkpoint looks like: inside stage 2, its LR schedule missing
@@ -180,12 +186,7 @@ def test_a_mid_stage_checkpoint_without_its_schedule_is_refused_not_restarted(tm
 def test_memory_show_without_latest_pt_reads_the_newest_stage_checkpoint(tmp_path: Path) -> None:
     """A latest.pt moved away (the advice for a damaged one): train resumed from the stage checkpoints,
     while `memory show` said "no checkpoint yet"."""
-    project = decoded_project(tmp_path, ("A", "B"), first_move_s=20.0, last_move_s=15.0)
-    args = ["train", "--method", "tiny-er", "--scenes", "A,B", "--epochs-per-scene", "1", "--set", "train.eval_cases=4"]
-    for s in TINY_POLICY:
-        args += ["--set", s]
-    run_cli(args, project, check=True)
-    (run,) = (project / "artifacts" / "runs").iterdir()
+    project, run, args = _one_tiny_run(tmp_path, "tiny-er")
     with_latest = json.loads(run_cli(["memory", "show", run.name, "--format", "json"], project, check=True).stdout)
     (run / "checkpoints" / "latest.pt").rename(tmp_path / "latest.pt")
     proc = run_cli(["memory", "show", run.name], project, check=True)
