@@ -49,7 +49,8 @@ endif
 # --no-loadscope-reorder keeps that order: pytest-xdist otherwise hands out the files
 # with the most tests first, and the few long end-to-end files came last, one worker idle.
 # `make test` leaves out the tests marked slow (the quick demo end to end, DDP against one
-# process, kill-and-resume of a whole run, Ray worker deaths), which keeps it within the
+# process, kill-and-resume of a whole run, Ray worker deaths, the longest hostile-input training runs),
+# which keeps it within the
 # 15 minutes CI allows on 2 cores; `make test-slow` runs those, `make test-all` everything.
 TEST_WORKERS ?= 2
 PYTEST_XDIST := -n $(TEST_WORKERS) --dist loadfile --no-loadscope-reorder

@@ -114,6 +114,7 @@ def test_a_scene_whose_embeddings_are_all_one_point_is_warned_about() -> None:
     assert same_embedding_warning("A", origin[:1], "hyp", ("project", "ball")) is None  # one frame: nothing to tell apart
 
 
+@pytest.mark.slow
 def test_embed_plot_of_one_scene_does_not_print_nan_as_its_separation(tiny_project: Path, tmp_path: Path) -> None:
     run_cli(["run", "project", "--scene", "A"], tiny_project, check=True)
     proc = run_cli(["embed", "plot", "--scenes", "A", "--out", str(tmp_path / "map.png")], tiny_project, check=True)
@@ -164,6 +165,7 @@ def _one_tiny_run(tmp_path: Path, method: str) -> tuple[Path, Path, list[str]]:
     return project, run, args
 
 
+@pytest.mark.slow
 def test_a_mid_stage_checkpoint_without_its_schedule_is_refused_not_restarted(tmp_path: Path) -> None:
     import torch
 
@@ -183,6 +185,7 @@ def test_a_mid_stage_checkpoint_without_its_schedule_is_refused_not_restarted(tm
         assert set(pq.read_table(run / "results.parquet").column("stage").to_pylist()) == {1}
 
 
+@pytest.mark.slow
 def test_memory_show_without_latest_pt_reads_the_newest_stage_checkpoint(tmp_path: Path) -> None:
     """A latest.pt moved away (the advice for a damaged one): train resumed from the stage checkpoints,
     while `memory show` said "no checkpoint yet"."""
