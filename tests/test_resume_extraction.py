@@ -85,3 +85,88 @@ def test_triples_resumed_wholly_from_the_journal_still_warn_about_capped_answers
     assert got["counters"]["capped_answers"] == want["counters"]["capped_answers"]
     assert got["warnings"] == want["warnings"]
     assert resumed["triples"].rows == whole["triples"].rows
+
+
+def _caption_toml(base_url: str) -> str:
+    return (
+        f'\n[stages.caption]\nbackend = "openai"\nshard_size = 2\n[stages.caption.openai]\nbase_url = "{base_url}"\n'
+        'model = "served-name"\nconcurrency = 1\n'
+    )
+
+
+def _interrupt_captions_after(monkeypatch: pytest.MonkeyPatch, calls: int) -> None:
+    from stages.caption.backends.openai_compat import OpenAICaptioner
+
+    real = OpenAICaptioner.caption_batch
+    seen = {"n": 0}
+
+    def interrupted(self: OpenAICaptioner, images: list[bytes]) -> Any:
+        seen["n"] += 1
+        if seen["n"] > calls:
+            raise KeyboardInterrupt
+        return real(self, images)
+
+    monkeypatch.setattr(OpenAICaptioner, "caption_batch", interrupted)
+
+
+def test_a_rerun_resumed_against_a_server_serving_another_model_is_a_counted_warning(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    from tests.openai_stub import OpenAIStub
+
+    images = IMAGES[:6]
+    with OpenAIStub() as stub:  # answers "caption <digest>" as the model the request names
+        root = project(tmp_path, images, _caption_toml(stub.base_url))
+        with monkeypatch.context() as m:
+            _interrupt_captions_after(m, 1)
+            with pytest.raises(KeyboardInterrupt):
+                build(root, "caption")
+
+        def restarted(body: dict) -> str:  # the server came back with other weights, answering as their name
+            body["model"] = "other-weights"
+            return f"a chair is next to a table {len(stub.requests)}."
+
+        stub.responder = restarted
+        resumed = build(root, "caption")
+    report = resumed["caption"].manifest["report"]
+    assert report["counters"]["resumed"] == 2  # the first shard of two distinct frames came from the journal
+    assert report["counters"]["mixed_model_answers"] == 2
+    warning = next(w for w in report["warnings"] if "served models" in w)
+    assert "came from 2 served models: 'other-weights' (4), 'served-name' (2)" in warning
+    assert "`hyperdcm-pipe run caption --force`" in warning
+
+
+def test_one_served_model_across_a_resume_gives_no_mixed_model_warning(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    from tests.openai_stub import OpenAIStub
+
+    with OpenAIStub() as stub:
+        root = project(tmp_path, IMAGES[:6], _caption_toml(stub.base_url))
+        with monkeypatch.context() as m:
+            _interrupt_captions_after(m, 1)
+            with pytest.raises(KeyboardInterrupt):
+                build(root, "caption")
+        resumed = build(root, "caption")
+    report = resumed["caption"].manifest["report"]
+    assert report["counters"]["resumed"] == 2
+    assert "mixed_model_answers" not in report["counters"]
+    assert not any("served models" in w for w in report["warnings"])
+
+
+def test_a_journal_from_before_a_nullable_column_is_resumed_not_recomputed(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    import pyarrow.parquet as pq
+
+    from stages.triples.stage import shard_schema
+
+    root = project(tmp_path, IMAGES)
+    with monkeypatch.context() as m:
+        _interrupt_after(m, 2)
+        with pytest.raises(KeyboardInterrupt):
+            build(root, overrides=OVERRIDES)
+    # rewrite the journal as the code before `served_model` wrote it
+    shards = [p for p in (root / "artifacts").rglob("*.parquet") if "served_model" in pq.read_schema(p).names]
+    assert len(shards) == 2, shards
+    for p in shards:
+        pq.write_table(pq.read_table(p).drop_columns(["served_model"]), p)
+    assert "served_model" in shard_schema().names
+    resumed = build(root, overrides=OVERRIDES)
+    assert _report(resumed)["counters"]["resumed"] == 8

@@ -20,7 +20,8 @@ frames found in the journal), ``captioned`` (computed by this run),
 the quality counters of :mod:`stages.caption.quality`; with a model backend
 also ``same_answer`` (distinct frames given the most common caption: a stuck
 server gives them all one, :mod:`stages.llm_client.same_answer`) and
-``served_model_changes``.
+``served_model_changes``; ``mixed_model_answers`` when a resumed entry's journal holds
+answers of more than one served model (the count outside the most common one).
 """
 
 from __future__ import annotations
@@ -39,7 +40,7 @@ from schemas.frame_ref import FRAME_REF_COLUMNS
 from stages.caption.backends.base import CaptionBackend
 from stages.caption.config import CaptionConfig
 from stages.caption.quality import SHARES, caption_quality
-from stages.llm_client.batch_stage import LLMBatchStage
+from stages.llm_client.batch_stage import LLMBatchStage, served_model
 from stages.llm_client.prompt_echo import PromptEcho
 from stages.llm_client.resumable import KeyedWork
 from stages.llm_client.same_answer import same_answer
@@ -60,6 +61,9 @@ def shard_schema() -> pa.Schema:
             pa.field("ok", pa.bool_(), nullable=False),
             # the model answered with its own prompt: a failure (ok = False), retried by a rerun
             pa.field("rejected", pa.bool_(), nullable=False),
+            # the model the server said answered (null: a backend without a server, or a journal from before
+            # this column): a rerun that resumes against another model is then told apart
+            pa.field("served_model", pa.string(), nullable=True),
         ]
     )
 
@@ -219,6 +223,7 @@ class CaptionStage(LLMBatchStage[CaptionConfig]):
                 "caption": ["" if e else (c or "") for c, e in zip(captions, echoed)],
                 "ok": [c is not None and not e for c, e in zip(captions, echoed)],
                 "rejected": echoed,
+                "served_model": [served_model(backend.describe_info())] * len(images),
             },
             schema=shard_schema(),
         )

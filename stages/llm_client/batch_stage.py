@@ -26,14 +26,20 @@ from stages.llm_client.prompt_echo import is_short
 from stages.llm_client.quality_shares import QualityShares
 from stages.llm_client.resumable import KeyedWork, configured_info
 
-#: what a local model folder's path reads as in the key; its files' fingerprint stands beside it
-LOCAL_MODEL_IN_KEY = "<local model folder: see model_fingerprint>"
 from stages.llm_client.selection import BackendSpec
 
 if TYPE_CHECKING:
     import pyarrow as pa
 
+#: what a local model folder's path reads as in the key; its files' fingerprint stands beside it
+LOCAL_MODEL_IN_KEY = "<local model folder: see model_fingerprint>"
 WRITE_BATCH = 4096
+
+
+def served_model(info: dict[str, Any]) -> str | None:
+    """The model a backend's server said it answered as (``describe_info()["served"]``); None without a server."""
+    model = info.get("served", {}).get("model")
+    return None if model is None else str(model)
 
 
 class LLMBatchStage(BatchStage[ConfigT]):
@@ -143,7 +149,28 @@ class LLMBatchStage(BatchStage[ConfigT]):
         report.count("failed", failed)
         report.count("rejected", rejected)
         self._served_changes(ctx)
+        self._mixed_models(ctx, work)
         return failed, rejected
+
+    def _mixed_models(self, ctx: StageContext[Any], work: KeyedWork) -> None:
+        """Warn (counted) when the journal's answers name more than one served model: a run resumed after the
+        server was restarted with another model under the same configured name would otherwise store both
+        models' answers under a key that names one."""
+        models: dict[str, int] = {}
+        for row in work.done.values():
+            m = row.get("served_model")
+            if m is not None:
+                models[m] = models.get(m, 0) + 1
+        if len(models) < 2:
+            return
+        ranked = sorted(models.items(), key=lambda kv: (-kv[1], kv[0]))
+        ctx.report.count("mixed_model_answers", sum(n for _, n in ranked[1:]))
+        listed = ", ".join(f"'{m}' ({n})" for m, n in ranked)
+        ctx.report.warn(
+            f"{self.name}: the entry's answers came from {len(ranked)} served models: {listed}; an interrupted run "
+            f"was resumed against a server serving another model. Serve one model (stages.{self.name}."
+            f"{ctx.config.backend}.model) and rebuild with `hyperdcm-pipe run {self.name} --force`"
+        )
 
     def _served_changes(self, ctx: StageContext[Any]) -> None:
         """Warn (counted) when the server named another model part-way through: the entry's key names one

@@ -41,8 +41,8 @@ class KeyedWork:
         if journal is not None:
             for index in sorted(journal.completed()):
                 self.next_index = index + 1
-                table = journal.read(index)
-                if table.schema.names != schema.names:
+                table = _as_schema(journal.read(index), schema)
+                if table is None:
                     continue  # written by other code under the same key: recompute those items
                 self.resumed_shards += 1
                 for row in table.to_pylist():
@@ -109,6 +109,26 @@ class KeyedWork:
                 flush()
         if keys:
             flush()
+
+
+def _as_schema(table: pa.Table, schema: pa.Schema) -> pa.Table | None:
+    """``table`` with ``schema``'s columns, the nullable ones it lacks as nulls; None when it differs otherwise.
+
+    A journal written before a nullable column was added (e.g. ``served_model``) stays usable: its answers
+    are the same answers, only that record is unknown for them.
+    """
+    import pyarrow as pa
+
+    names = table.schema.names
+    if names == schema.names:
+        return table
+    if [n for n in names if n in schema.names] != names:
+        return None
+    missing = [f for f in schema if f.name not in names]
+    if not all(f.nullable for f in missing):
+        return None
+    columns = {f.name: table.column(f.name) if f.name in names else pa.nulls(table.num_rows, f.type) for f in schema}
+    return pa.table(columns)
 
 
 def configured_info(config: Any) -> dict[str, Any]:

@@ -20,7 +20,8 @@ triples), and the quality counters of :mod:`stages.triples.quality`
 (``unknown_predicates``: stored triples outside the vocabulary, kept as
 written; ``unfounded_answers``: answers naming nothing their caption says),
 and ``served_model_changes`` (answers a server gave as another model than
-its first, see :class:`~stages.llm_client.batch_stage.LLMBatchStage`).
+its first, see :class:`~stages.llm_client.batch_stage.LLMBatchStage`), and
+``mixed_model_answers`` (a resumed entry's answers outside its most common served model).
 
 The per-batch contract and the journal are those of every LLM-batch stage
 (:mod:`stages.llm_client.batch_stage`); the items here are distinct captions.
@@ -39,7 +40,7 @@ from pipeline.errors import BackendError
 from pipeline.stage import StageContext
 from schemas.frame_ref import FRAME_REF_COLUMNS
 from schemas.triples import TRIPLES, triple_list_type
-from stages.llm_client.batch_stage import LLMBatchStage
+from stages.llm_client.batch_stage import LLMBatchStage, served_model
 from stages.llm_client.resumable import KeyedWork
 from stages.triples.backends.base import TripleBackend
 from stages.triples.config import CAPTION_SLOT, TriplesConfig
@@ -65,6 +66,8 @@ def shard_schema() -> pa.Schema:
             # triples dropped beyond max_triples (null: some, uncounted): kept with the row so that a resumed
             # entry counts and warns about the answers capped before the interruption, not only after it
             pa.field("capped", pa.int32(), nullable=True),
+            # the model the server said answered (null: no server, or a journal from before this column)
+            pa.field("served_model", pa.string(), nullable=True),
         ]
     )
 
@@ -214,6 +217,7 @@ class TriplesStage(LLMBatchStage[TriplesConfig]):
                 "ok": [r.ok for r in results],
                 "rejected": [r.rejected for r in results],
                 "capped": [r.capped for r in results],
+                "served_model": [served_model(state.describe_info())] * len(texts),
             },
             schema=shard_schema(),
         )
