@@ -131,6 +131,7 @@ def test_a_rerun_resumed_against_a_server_serving_another_model_is_a_counted_war
     report = resumed["caption"].manifest["report"]
     assert report["counters"]["resumed"] == 2  # the first shard of two distinct frames came from the journal
     assert report["counters"]["mixed_model_answers"] == 2
+    assert report["info"]["backend_counts_cover"] == "this run's 4 answers; 2 came from the journal"
     warning = next(w for w in report["warnings"] if "served models" in w)
     assert "came from 2 served models: 'other-weights' (4), 'served-name' (2)" in warning
     assert "`hyperdcm-pipe run caption --force`" in warning

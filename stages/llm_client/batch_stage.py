@@ -143,6 +143,9 @@ class LLMBatchStage(BatchStage[ConfigT]):
             ctx.progress.advance(shard.num_rows)
         # backend, model and prompt from the workers; as configured when the journal held everything
         report.info.update(results.info or configured_info(ctx.config))
+        if work.resumed:
+            # http_attempts, retried, schema_dropped and the like were counted by this run's backend only
+            report.info["backend_counts_cover"] = f"this run's {work.computed} answers; {work.resumed} came from the journal"
         report.count(self.computed_counter, work.computed)
         failed = len(work.failed)
         rejected = sum(1 for r in work.failed.values() if r.get("rejected"))
