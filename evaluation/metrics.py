@@ -18,6 +18,7 @@ paper's Table II does.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Iterable, Mapping, Sequence
 from typing import Any
 
@@ -28,8 +29,8 @@ def episode_spl(success: bool, shortest_m: float, path_m: float) -> float:
     """S * l / max(p, l) for one episode; l must be > 0 (Anderson et al. exclude l = 0)."""
     if not shortest_m > 0:
         raise ValueError(f"shortest path length must be > 0, got {shortest_m}")
-    if path_m < 0:
-        raise ValueError(f"driven path length must be >= 0, got {path_m}")
+    if not (math.isfinite(path_m) and path_m >= 0):
+        raise ValueError(f"driven path length must be finite and >= 0, got {path_m}")
     return float(shortest_m / max(path_m, shortest_m)) if success else 0.0
 
 
@@ -53,8 +54,12 @@ def spl(successes: Sequence[bool] | np.ndarray, shortest_m: Sequence[float] | np
 
 def collisions_per_metre(collisions: Sequence[int] | np.ndarray, path_m: Sequence[float] | np.ndarray) -> float | None:
     """Total collisions / total metres driven (0 with no driving and no collisions, None if undefined)."""
+    lengths = np.asarray(path_m, dtype=np.float64)
+    # a NaN total fails `p > 0` and would read as "nothing driven": 0.0, a perfect score that measured nothing
+    if not bool(np.all(np.isfinite(lengths) & (lengths >= 0))):
+        raise ValueError(f"driven path length must be finite and >= 0 in every episode, got {lengths[~(np.isfinite(lengths) & (lengths >= 0))][:3].tolist()}")
     c = float(np.sum(np.asarray(collisions, dtype=np.float64)))
-    p = float(np.sum(np.asarray(path_m, dtype=np.float64)))
+    p = float(np.sum(lengths))
     if p > 0:
         return c / p
     return 0.0 if c == 0 else None

@@ -47,6 +47,12 @@ def float32_safe_norm(c: float) -> float:
 
 def _arcosh1p(delta: Any, xp: Any = np) -> Any:
     """arcosh(1 + delta) without the cancellation of acosh near 1 (``xp``: numpy or torch)."""
+    if xp is torch and delta.requires_grad:
+        # sqrt's derivative is infinite at 0, so d(u, u) would back-propagate NaN (0 * inf) even into d^2,
+        # whose gradient there is 0; the same values, with delta = 0 kept out of the sqrt
+        zero = delta == 0
+        safe = torch.where(zero, torch.ones_like(delta), delta)
+        return torch.where(zero, torch.zeros_like(delta), torch.log1p(safe + torch.sqrt(safe * (safe + 2.0))))
     return xp.log1p(delta + xp.sqrt(delta * (delta + 2.0)))
 
 

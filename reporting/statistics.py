@@ -84,7 +84,13 @@ def bootstrap_ci(diffs: np.ndarray, level: float = LEVEL, resamples: int = RESAM
 
 
 def sign_test_p(diffs: np.ndarray) -> float:
-    """Exact two-sided sign test (zero differences dropped); 1.0 when none is left."""
+    """Exact two-sided sign test (zero differences dropped); 1.0 when none is left.
+
+    ValueError on a NaN or infinite difference: NaN is "nonzero" and not "> 0", so it would count as a negative.
+    """
+    diffs = np.asarray(diffs, dtype=float)
+    if not bool(np.isfinite(diffs).all()):
+        raise ValueError(f"sign test needs finite differences, got {diffs.tolist()}; pair with paired_differences, which drops them")
     m, k = int(np.count_nonzero(diffs)), int(np.sum(diffs > 0))
     if m == 0:
         return 1.0

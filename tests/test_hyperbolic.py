@@ -268,3 +268,23 @@ def test_grouped_distance_is_dist_array_against_the_repeated_rows_bit_for_bit() 
         got = ball.dist_array_grouped(u, v, sizes)
         np.testing.assert_array_equal(got, ball.dist_array(u, np.repeat(v, sizes, axis=0)))
         assert got[1] == 0.0
+
+
+def test_distance_of_a_point_to_itself_back_propagates_zero_not_nan() -> None:
+    ball = PoincareBall(1.0)
+    u = torch.tensor([0.3, 0.1], dtype=torch.float64, requires_grad=True)
+    v = torch.tensor([0.3, 0.1], dtype=torch.float64)
+    d = ball.dist(u, v)
+    (d**2).backward()
+    assert float(d) == 0.0
+    assert u.grad is not None and torch.equal(u.grad, torch.zeros(2, dtype=torch.float64))
+    # away from u = v the values and gradients are geoopt's
+    w = torch.tensor([[0.3, 0.1], [-0.2, 0.5]], dtype=torch.float64, requires_grad=True)
+    x = torch.tensor([[0.1, -0.4], [0.6, 0.2]], dtype=torch.float64)
+    ours = ball.dist(w, x)
+    ref = ball.manifold.dist(w.detach().requires_grad_(), x)
+    torch.testing.assert_close(ours, ref.detach(), rtol=1e-12, atol=0)
+    (g_ours,) = torch.autograd.grad(ours.sum(), w)
+    w2 = w.detach().clone().requires_grad_()
+    (g_ref,) = torch.autograd.grad(ball.manifold.dist(w2, x).sum(), w2)
+    torch.testing.assert_close(g_ours, g_ref, rtol=1e-9, atol=1e-12)
