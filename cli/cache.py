@@ -182,11 +182,14 @@ def gc(
     keep_latest: Annotated[int, typer.Option("--keep-latest", min=0, help="Also keep the N newest entries of each stage and recording.")] = 0,
     grace_s: Annotated[float, typer.Option("--grace", min=0.0, help="Never remove entries or staging dirs younger than this (seconds).")] = 3600.0,
     yes: Annotated[bool, typer.Option("--yes", "-y", help="Do not ask for confirmation.")] = False,
+    ignore_other_projects: Annotated[
+        bool, typer.Option("--ignore-other-projects", help="Do not keep what other projects sharing the store last ran.")
+    ] = False,
 ) -> None:
     """Remove entries the project config no longer reaches (data and manifest together),
-    dead writers' staging dirs and the trash. Pinned keys (training runs), entries a live
-    lease names (a reader or writer in another process or machine) and entries younger
-    than --grace are kept."""
+    dead writers' staging dirs and the trash. Pinned keys (training runs, and the entries
+    other projects sharing the store last ran), entries a live lease names (a reader or
+    writer in another process or machine) and entries younger than --grace are kept."""
     from datetime import datetime, timezone
 
     from cli.progress import human_bytes
@@ -196,10 +199,14 @@ def gc(
     runner = ctx.obj.runner()
     store = runner.store
     registry = runner.registry
-    live: set[str] = set(store.pinned_keys())
+    # this project's own run pins are left out (its current config decides), other projects' are kept
+    live: set[str] = set(store.pinned_keys(exclude_prefix="project-" if ignore_other_projects else runner.project_pin_prefix))
+    others = live - store.pinned_keys(exclude_prefix="project-")
+    planned_keys: set[str] = set()
     for scene in runner.config.scene_ids():
         try:
-            live.update(n.key for n in runner.plan(registry.names, [scene]).nodes)
+            planned = runner.plan(registry.names, [scene]).nodes
+            planned_keys.update(n.key for n in planned)
         except (StoreError, ConfigError):
             # an unusable store, or a config typo (e.g. in one scene's [scenes.X.stages] table):
             # which entries are live would be a guess, and a wrong guess deletes paid-for work
@@ -220,6 +227,8 @@ def gc(
     for e in entries:
         u = e.manifest.get("unit") or {}
         by_unit[(e.stage, u.get("scene"), u.get("recording"))].append(e)
+    live |= planned_keys
+    others -= planned_keys
     for group in by_unit.values():
         group.sort(key=lambda e: e.manifest.get("created", ""), reverse=True)
         live.update(e.key for e in group[:keep_latest])
@@ -245,6 +254,9 @@ def gc(
     for p in staging:
         typer.echo(f"{'would remove' if dry_run else 'remove'} staging leftover {p.name}")
     note = f" ({held} unreachable ones kept: leased or being written by {len(leases)} live holder(s))" if held else ""
+    shared = sum(1 for e in entries if e.key in others)
+    if shared:
+        note += f" ({shared} kept because other projects sharing this store ran them; --ignore-other-projects removes them)"
     typer.echo(
         f"{len(doomed)} entries ({human_bytes(size)}) and {len(staging)} staging dirs; "
         f"{len(entries) - len(doomed)} entries kept{note}"

@@ -60,7 +60,7 @@ class Session:
         if given is not None:
             if isinstance(given, str) and uri_scheme(given):
                 return given
-            return Path(given).absolute()
+            return Path(given).expanduser().absolute()  # HYPERDCM_ARTIFACTS='~/store': no shell expanded it
         return None if loaded is not None else Path("artifacts").absolute()
 
     def load(self, required: bool = True) -> LoadedConfig:

@@ -110,6 +110,22 @@ def _flock(fd: int, op: int, path: Path) -> None:
         ) from None
 
 
+def _open_lock_file(path: Path) -> int:
+    """The lock file's descriptor, created if missing.
+
+    Mode 0o666 lets the umask decide, as for every other file the store writes: in a group store
+    (umask 002, setgid folders) another member must be able to lock the same key. A lock file this
+    user may not write (created by an older version, 0644) is opened read-only: flock does not
+    need write access.
+    """
+    try:
+        return os.open(path, os.O_RDWR | os.O_CREAT, 0o666)
+    except PermissionError:
+        if not path.exists():
+            raise
+        return os.open(path, os.O_RDONLY)
+
+
 class FlockLock:
     def __init__(self, path: Path, timeout_s: float) -> None:
         self.path = path
@@ -118,7 +134,7 @@ class FlockLock:
 
     def __enter__(self) -> FlockLock:
         self.path.parent.mkdir(parents=True, exist_ok=True)
-        fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o644)
+        fd = _open_lock_file(self.path)
         deadline = time.monotonic() + self.timeout_s
         while True:
             try:
@@ -147,9 +163,11 @@ class FlockLock:
     def held_by_other(self) -> bool:
         if not self.path.exists():
             return False
-        fd = os.open(self.path, os.O_RDWR)
+        # read-only and shared: asking needs no write access (`cache gc --dry-run` on a read-only store),
+        # and a shared probe still fails while a writer holds the lock exclusively
+        fd = os.open(self.path, os.O_RDONLY)
         try:
-            _flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB, self.path)
+            _flock(fd, fcntl.LOCK_SH | fcntl.LOCK_NB, self.path)
         except BlockingIOError:
             return True
         else:

@@ -49,17 +49,17 @@ def code_fingerprint() -> str:
 
     An edited stage, a bumped schema version or a ``pip install`` changes it.
     """
-    h = hashlib.sha256(f"{sys.version}\0{sys.executable}\n".encode())
+    h = hashlib.sha256(f"{sys.version}\0{sys.executable}\n".encode("utf-8", "surrogateescape"))
     for pkg in _packages():
         for folder, dirs, files in os.walk(pkg):
             dirs[:] = sorted(d for d in dirs if d != "__pycache__")
             for name in sorted(files):
                 if name.endswith(".py"):
                     st = os.stat(os.path.join(folder, name))
-                    h.update(f"{folder}/{name}\0{st.st_size}\0{st.st_mtime_ns}\n".encode())
+                    h.update(f"{folder}/{name}\0{st.st_size}\0{st.st_mtime_ns}\n".encode("utf-8", "surrogateescape"))
     for entry in sys.path:  # site-packages: installing or removing a distribution changes its listing
         try:
-            h.update(f"{entry}\0{os.stat(entry).st_mtime_ns}\n".encode())
+            h.update(f"{entry}\0{os.stat(entry).st_mtime_ns}\n".encode("utf-8", "surrogateescape"))
         except OSError:
             continue
     return h.hexdigest()

@@ -8,6 +8,7 @@ executes the MISS nodes in dependency order under the store's per-key locks.
 
 from __future__ import annotations
 
+import hashlib
 import shutil
 import time
 from collections.abc import Callable, Sequence
@@ -18,7 +19,7 @@ from typing import Any, Literal, Protocol
 from pydantic import ValidationError
 
 from pipeline.config import LoadedConfig, format_validation_error
-from pipeline.errors import ConfigError, CorruptEntryError, SourceError
+from pipeline.errors import ConfigError, CorruptEntryError, SourceError, StoreError
 from pipeline.executors import Executor, LocalExecutor
 from pipeline.filehash import FileDigests
 from pipeline.keys import entry_key
@@ -274,6 +275,7 @@ class Runner:
         events = events or QuietEvents()
         executor = executor or self.executor
         summary = RunSummary()
+        self._pin_project(plan)
         if not plan.misses():  # nothing will be read: no lease (and a read-only store serves a cached run)
             summary.hits.extend(plan.nodes)
             return summary
@@ -293,6 +295,29 @@ class Runner:
                     self._build(node, events, summary, executor)
                 done.setdefault(node.key, node)
         return summary
+
+    @property
+    def project_pin_prefix(self) -> str:
+        """What the names of the pins this project's runs write start with (one project: one config file).
+
+        Two projects may share a store: each `run` pins its plan's keys under the project's name, so
+        that `cache gc` from another project keeps them; gc from this project leaves these pins out and
+        keeps what its current config reaches.
+        """
+        where = str((self.config.path or Path.cwd() / "hyperdcm.toml").absolute())
+        return f"project-{hashlib.sha256(where.encode('utf-8', 'surrogateescape')).hexdigest()[:16]}-"
+
+    def _pin_project(self, plan: Plan) -> None:
+        """Pin the plan's keys per scene and ``--set`` overrides (each override set keeps its own entries)."""
+        overrides = hashlib.sha256("\n".join(self.config.stage_overrides).encode()).hexdigest()[:8]
+        by_scene: dict[str, set[str]] = {}
+        for node in plan.nodes:
+            by_scene.setdefault(node.unit.scene or "project", set()).add(node.key)
+        for scene, keys in by_scene.items():
+            try:
+                self.store.pin(f"{self.project_pin_prefix}{overrides}-{scene}", keys)
+            except (OSError, StoreError):
+                pass  # a reader without write access: it builds nothing and cannot collect either
 
     def _gone(self, node: PlanNode) -> bool:
         try:

@@ -43,7 +43,8 @@ class ShardJournal:
         for p in self.root.glob("shard-*.parquet"):
             try:
                 index = int(p.stem.split("-")[1])
-                pq.read_metadata(p)
+                with open(p, "rb") as f:  # file objects: pyarrow takes names as UTF-8 only, a store's folders need not be
+                    pq.read_metadata(f)
             except (ValueError, OSError, pa.ArrowException):  # ArrowInvalid is a ValueError too
                 p.unlink(missing_ok=True)
                 continue
@@ -55,8 +56,9 @@ class ShardJournal:
 
         self.root.mkdir(parents=True, exist_ok=True)
         tmp = self.root / f".tmp-{uuid.uuid4().hex}"
-        pq.write_table(table, tmp, compression="zstd")
-        with open(tmp, "rb+") as f:
+        with open(tmp, "wb") as f:
+            pq.write_table(table, f, compression="zstd")
+            f.flush()
             os.fsync(f.fileno())
         os.replace(tmp, self._path(index))  # a shard is there whole or not at all
 
@@ -66,7 +68,8 @@ class ShardJournal:
 
         path = self._path(index)
         try:
-            return pq.read_table(path)
+            with open(path, "rb") as f:
+                return pq.read_table(f)
         except (OSError, pa.ArrowException) as exc:  # a footer that reads but pages that do not
             path.unlink(missing_ok=True)  # so the rerun computes this shard again instead of failing here forever
             why = " ".join(str(exc).split())  # pyarrow's messages span lines; ours is one

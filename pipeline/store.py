@@ -286,8 +286,9 @@ class ArtifactStore:
     def pin(self, name: str, keys: Iterable[str]) -> None:
         self.backend.pin(name, keys)
 
-    def pinned_keys(self) -> set[str]:
-        return self.backend.pinned_keys()
+    def pinned_keys(self, exclude_prefix: str = "") -> set[str]:
+        """The keys every pin names, leaving out the pins whose name starts with ``exclude_prefix`` (if any)."""
+        return self.backend.pinned_keys(exclude_prefix)
 
     # ---- leases -------------------------------------------------------
     def lease(
@@ -334,15 +335,18 @@ def store_holding(path: Path, area: str) -> ArtifactStore | None:
 def open_store(settings: StoreSettings, base_dir: Path, override: Path | str | None = None) -> ArtifactStore:
     """The store a project config names (``[store]`` settings), or ``override`` (``--artifacts``).
 
-    A relative directory is relative to ``base_dir``; a URI (``s3://...``) is taken as it is.
+    A relative directory is relative to ``base_dir``, ``~`` is the home directory; a URI (``s3://...``)
+    is taken as it is.
     """
     root: Path | str
+    # "~/store" as the shell would read it: a literal "~" folder in the project would be a second, empty
+    # store (every entry rebuilt), and a folder named "~" invites a fatal `rm -rf ~`
     if override is not None:
-        root = override if isinstance(override, Path) or uri_scheme(override) else Path(override)
+        root = override if uri_scheme(str(override)) else Path(override).expanduser()
     elif uri_scheme(settings.path):
         root = settings.path
     else:
-        root = base_dir / settings.path
+        root = base_dir / Path(settings.path).expanduser()
     return ArtifactStore(
         root,
         lock_mode=settings.lock,

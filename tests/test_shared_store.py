@@ -310,3 +310,48 @@ def test_extraction_leases_its_inputs_and_rebuilds_one_removed_after_planning(to
     summary = again.run(plan)
     assert {n.stage for n in summary.computed} == {"numbers", "squares", "total"}
     assert again.store.get("numbers", numbers.key) is not None
+
+
+def _entry_keys(store: Path) -> set[str]:
+    return {m.parent.name for m in store.rglob("manifest.json")}
+
+
+def test_gc_from_one_project_keeps_what_another_project_on_the_store_last_ran(toy_project: Path, tmp_path: Path) -> None:
+    store = tmp_path / "shared"
+    other = tmp_path / "other"
+    other.mkdir()
+    (other / "hyperdcm.toml").write_text((toy_project / "hyperdcm.toml").read_text().replace("offset = 1", "offset = 3").replace('"data/', '"../data/'))
+    run_cli(["--artifacts", str(store), "run", "squares", "--scene", "A"], toy_project, check=True)
+    mine = _entry_keys(store)
+    run_cli(["--artifacts", str(store), "run", "squares", "--scene", "A"], other, check=True)
+    theirs = _entry_keys(store) - mine
+    assert theirs, "the other project's offset gives other entries"
+
+    gc = run_cli(["--artifacts", str(store), "cache", "gc", "--grace", "0", "--yes"], toy_project, check=True)
+    assert _entry_keys(store) == mine | theirs, gc.stdout
+    assert f"{len(theirs)} kept because other projects sharing this store ran them" in gc.stdout
+
+    # a project's own earlier runs are no reason to keep anything its current config no longer reaches
+    run_cli(["--artifacts", str(store), "run", "squares", "--scene", "A", "--set", "squares.offset=9"], toy_project, check=True)
+    extra = _entry_keys(store) - mine - theirs
+    assert extra
+    run_cli(["--artifacts", str(store), "cache", "gc", "--grace", "0", "--yes"], toy_project, check=True)
+    assert _entry_keys(store) == mine | theirs
+
+    gc = run_cli(["--artifacts", str(store), "cache", "gc", "--grace", "0", "--yes", "--ignore-other-projects"], toy_project, check=True)
+    assert _entry_keys(store) == mine, gc.stdout
+    # the other project finds its entries gone and rebuilds them: nothing it reads was half removed
+    rerun = run_cli(["--artifacts", str(store), "run", "squares", "--scene", "A"], other, check=True)
+    assert _entry_keys(store) == mine | theirs, rerun.stdout
+
+
+def test_a_store_path_under_the_home_directory_is_the_home_directorys(toy_project: Path, tmp_path: Path) -> None:
+    home = tmp_path / "home"
+    home.mkdir()
+    config = toy_project / "hyperdcm.toml"
+    config.write_text(config.read_text() + '\n[store]\npath = "~/lab-store"\n')
+    run_cli(["run", "numbers", "--scene", "A"], toy_project, check=True, HOME=str(home))
+    assert _entry_keys(home / "lab-store") and not (toy_project / "~").exists()
+    # the environment's override, quoted so that no shell expanded it
+    run_cli(["run", "numbers", "--scene", "A"], toy_project, check=True, HOME=str(home), HYPERDCM_ARTIFACTS="~/other-store")
+    assert _entry_keys(home / "other-store") and not (toy_project / "~").exists()

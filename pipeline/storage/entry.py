@@ -50,6 +50,17 @@ _VERIFIED_PARTS: set[tuple[str, int, int, int, int, int]] = set()
 _RACY_NS = 2_000_000_000
 
 
+def arrow_can_name(path: Path | PurePosixPath) -> bool:
+    """Whether pyarrow can open ``path`` by its name: it takes names as UTF-8, so a store below a folder
+    whose name is other bytes (a Latin-1 name on an old share, kept by Python as surrogates) is read
+    and written through Python file objects instead."""
+    try:
+        str(path).encode("utf-8")
+    except UnicodeEncodeError:
+        return False
+    return True
+
+
 def _fsync_dir(path: Path) -> None:
     fd = os.open(path, os.O_RDONLY)
     try:
@@ -336,11 +347,16 @@ class Entry:
         """
         rows = 0
         for source in self._sound_parts():
-            pf = self._parquet(source)
-            rows += pf.metadata.num_rows
-            if rows > self.num_rows:
-                raise self._row_mismatch(f"at least {rows}")
-            yield pf
+            handle = open(source, "rb") if isinstance(source, Path) and not arrow_can_name(source) else None
+            try:
+                pf = self._parquet(handle or source)
+                rows += pf.metadata.num_rows
+                if rows > self.num_rows:
+                    raise self._row_mismatch(f"at least {rows}")
+                yield pf  # read by the caller before the loop resumes and the handle closes
+            finally:
+                if handle is not None:
+                    handle.close()
         if rows != self.num_rows:
             raise self._row_mismatch(str(rows))
 
@@ -365,8 +381,15 @@ class Entry:
         import pyarrow.parquet as pq
 
         fs = self.filesystem()
+
+        def part_rows(part: Path | PurePosixPath) -> int:
+            if fs is None and not arrow_can_name(part):
+                with open(part, "rb") as f:
+                    return pq.read_metadata(f).num_rows
+            return pq.read_metadata(str(part), filesystem=fs).num_rows
+
         try:
-            rows = sum(pq.read_metadata(str(self.path / f["name"]), filesystem=fs).num_rows for f in self.manifest["files"])
+            rows = sum(part_rows(self.path / f["name"]) for f in self.manifest["files"])
         except (pa.ArrowException, OSError) as exc:  # sound digest but unreadable: written by a broken writer
             return f"a part file is not readable Parquet ({exc})"
         return None if rows == self.num_rows else f"the parts hold {rows} rows, the manifest says {self.num_rows}"
@@ -414,6 +437,7 @@ class EntryWriter:
         self._buffer_rows = 0
         self._buffer_bytes = 0
         self._writer: pq.ParquetWriter | None = None
+        self._sink: Any = None  # the open part file, where pyarrow cannot open the path itself
         self._part_index = 0
         self._part_written = 0
         self.rows = 0
@@ -480,12 +504,18 @@ class EntryWriter:
         import pyarrow.parquet as pq
 
         (self.staging / PARTS_DIR).mkdir(exist_ok=True)
-        self._writer = pq.ParquetWriter(self.staging / self._part_name(), self._arrow(), compression="zstd")
+        path = self.staging / self._part_name()
+        if not arrow_can_name(path):
+            self._sink = open(path, "wb")
+        self._writer = pq.ParquetWriter(self._sink or path, self._arrow(), compression="zstd")
 
     def _close_part(self) -> None:
         if self._writer is None:
             return
         self._writer.close()
+        if self._sink is not None:
+            self._sink.close()
+            self._sink = None
         name = self._part_name()
         path = self.staging / name
         with open(path, "rb+") as f:

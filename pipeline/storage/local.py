@@ -84,6 +84,21 @@ def root_holding(path: Path, area: str) -> Path | None:
     return None
 
 
+def dangling_link(path: Path) -> Path | None:
+    """The symbolic link on the way to ``path`` (``path`` itself or a folder above it) whose target is
+    missing; None when there is none.
+
+    A store reached through such a link (its disk not mounted, a relative link that a move or copy
+    of the project broke) would otherwise read as an empty store: every entry "not built yet".
+    """
+    for p in (path, *path.parents):
+        if p.is_symlink() and not p.exists():
+            return p
+        if p.exists():
+            return None
+    return None
+
+
 def _remove_tree(path: Path) -> None:
     """Delete ``path``; a link is unlinked, never followed."""
     if path.is_symlink() or not path.is_dir():
@@ -111,6 +126,13 @@ class LocalBackend:
     def _check_layout(self) -> None:
         """Refuse a store this version cannot read, or whose own folders are links or files, before any
         command reads or removes anything in it (`status` and `cache gc` as well as `run`)."""
+        link = dangling_link(self.root)
+        if link is not None:
+            raise StoreError(
+                f"{link}: is a symbolic link to {os.readlink(link)}, which does not exist, so the store "
+                f"{self.root} cannot be read; mount the disk it points at, or point the link (or --artifacts) "
+                "at the store (or create its target, for a new store), then rerun"
+            )
         if self.root.exists() and not self.root.is_dir():
             raise StoreError(
                 f"{self.root}: is a file, not an artifact store directory; move it away or point --artifacts at a directory"
@@ -142,8 +164,8 @@ class LocalBackend:
     # ---- layout -------------------------------------------------------
     def ensure(self) -> None:
         marker = self.root / MARKER
-        if marker.exists() or marker.is_symlink():
-            self._check_layout()
+        if marker.exists() or marker.is_symlink() or dangling_link(self.root) is not None:
+            self._check_layout()  # refuses a dangling link rather than mkdir failing on it as on a file
             return
         try:
             self.root.mkdir(parents=True, exist_ok=True)
@@ -400,16 +422,25 @@ class LocalBackend:
     # ---- pins ---------------------------------------------------------
     def pin(self, name: str, keys: Iterable[str]) -> None:
         pins = self.inside(self.root / ".pins")
+        wanted = sorted(set(keys))
+        path = pins / f"{name}.json"
+        try:
+            if read_pin(path.name, path.read_bytes(), str(path)) == wanted:
+                return  # pinned already (a finished run asked again): a reader without write access can ask
+        except (OSError, StoreError):
+            pass
         pins.mkdir(parents=True, exist_ok=True)
         tmp = pins / f".{name}.{uuid.uuid4().hex}"
-        tmp.write_text(json.dumps(sorted(set(keys))))
-        os.replace(tmp, pins / f"{name}.json")
+        tmp.write_text(json.dumps(wanted))
+        os.replace(tmp, path)
 
-    def pinned_keys(self) -> set[str]:
+    def pinned_keys(self, exclude_prefix: str = "") -> set[str]:
         pins = self.inside(self.root / ".pins")
         out: set[str] = set()
         if pins.exists():
             for p in pins.glob("*.json"):
+                if exclude_prefix and p.name.startswith(exclude_prefix):
+                    continue
                 out.update(read_pin(p.name, p.read_bytes(), str(p)))
         return out
 

@@ -619,7 +619,15 @@ class ObjectBackend:
 
     # ---- pins ---------------------------------------------------------
     def pin(self, name: str, keys: Iterable[str]) -> None:
-        self.client.put(f".pins/{name}.json", json.dumps(sorted(set(keys))).encode())
+        wanted = sorted(set(keys))
+        got = self.client.get(f".pins/{name}.json")
+        if got is not None:
+            try:
+                if read_pin(name, got[0], self.client.uri(f".pins/{name}.json")) == wanted:
+                    return  # pinned already: a fully cached rerun writes nothing (read-only credentials serve it)
+            except StoreError:
+                pass
+        self.client.put(f".pins/{name}.json", json.dumps(wanted).encode())
 
     def _read_many(self, keys: list[str]) -> list[tuple[str, bytes | None]]:
         def one(k: str) -> tuple[str, bytes | None]:
@@ -631,9 +639,11 @@ class ObjectBackend:
         with ThreadPoolExecutor(max_workers=min(_PARALLEL, len(keys))) as pool:
             return list(pool.map(one, keys))
 
-    def pinned_keys(self) -> set[str]:
+    def pinned_keys(self, exclude_prefix: str = "") -> set[str]:
         out: set[str] = set()
-        for name, raw in self._read_many([o.key for o in self.client.list(".pins/") if o.key.endswith(".json")]):
+        names = [o.key for o in self.client.list(".pins/") if o.key.endswith(".json")]
+        names = [n for n in names if not (exclude_prefix and n.rsplit("/", 1)[-1].startswith(exclude_prefix))]
+        for name, raw in self._read_many(names):
             if raw is None:
                 continue
             out.update(read_pin(name.rsplit("/", 1)[-1], raw, self.client.uri(name)))
