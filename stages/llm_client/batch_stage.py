@@ -15,6 +15,7 @@ cluster.
 
 from __future__ import annotations
 
+import re
 from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, ClassVar
@@ -34,6 +35,8 @@ if TYPE_CHECKING:
 #: what a local model folder's path reads as in the key; its files' fingerprint stands beside it
 LOCAL_MODEL_IN_KEY = "<local model folder: see model_fingerprint>"
 WRITE_BATCH = 4096
+#: a hub revision that names one commit (a branch or tag can move)
+_COMMIT = re.compile(r"[0-9a-f]{40}")
 
 
 def served_model(info: dict[str, Any]) -> str | None:
@@ -153,7 +156,29 @@ class LLMBatchStage(BatchStage[ConfigT]):
         report.count("rejected", rejected)
         self._served_changes(ctx)
         self._mixed_models(ctx, work)
+        self._unpinned_hub_model(ctx)
         return failed, rejected
+
+    def _unpinned_hub_model(self, ctx: StageContext[Any]) -> None:
+        """Warn when a hub id is not pinned to a commit: the key holds the id and revision as written, so
+        new weights pushed (or downloaded) under that name would be served from these entries."""
+        config = ctx.config
+        model = getattr(config.active, "model", None)
+        if not config.spec.keyed_model or not isinstance(model, str) or not model:
+            return
+        from stages.llm_client.hf import is_model_folder
+
+        revision = getattr(config.active, "revision", None)
+        if is_model_folder(model) or (isinstance(revision, str) and _COMMIT.fullmatch(revision)):
+            return
+        resolved = ctx.report.info.get("resolved_revision")
+        pin = f" = \"{resolved}\"" if resolved else " to the commit it should use"
+        ctx.report.count("unpinned_hub_model", 1)
+        ctx.report.warn(
+            f"{self.name}: stages.{self.name}.{config.backend}.model '{model}' is a hub id at revision "
+            f"'{revision or 'main'}', not a commit: the entry's key would not change if other weights came under "
+            f"that name, and they would be served these answers; pin stages.{self.name}.{config.backend}.revision{pin}"
+        )
 
     def _mixed_models(self, ctx: StageContext[Any], work: KeyedWork) -> None:
         """Warn (counted) when the journal's answers name more than one served model: a run resumed after the

@@ -194,7 +194,8 @@ def _hub_error(where: str, model: str, revision: str | None, exc: BaseException)
     return ConfigError(
         f"{where}.model: cannot load '{model}'{rev} from the Hugging Face hub{offline}: {reason}. "
         f"Download it on a machine with network (`hf download {model}`), copy the folder here and set "
-        f"{where}.model to its path"
+        f"{where}.model to its path (if '{model}' was meant as a local folder: there is none, relative paths are "
+        "read from the project's folder)"
     )
 
 
@@ -209,13 +210,84 @@ def _check_kind(config: Any, kind: Kind, where: str, model: str, example: str) -
         if kind == "image-text-to-text"
         else modeling_auto.MODEL_FOR_CAUSAL_LM_MAPPING_NAMES
     )
+    other = (
+        modeling_auto.MODEL_FOR_CAUSAL_LM_MAPPING_NAMES
+        if kind == "image-text-to-text"
+        else modeling_auto.MODEL_FOR_IMAGE_TEXT_TO_TEXT_MAPPING_NAMES
+    )
     model_type = getattr(config, "model_type", None)
     if model_type is not None and model_type not in names and not getattr(config, "auto_map", None):
         what = "an image-text-to-text (vision-language)" if kind == "image-text-to-text" else "a causal language"
+        # a model given to the other backend: say where it does fit
+        belongs = ""
+        if model_type in other:
+            belongs = (
+                " (it is a text-only language model: it can extract triples, stages.triples.transformers.model)"
+                if kind == "image-text-to-text"
+                else " (it is a vision-language model: it can caption frames, stages.caption.transformers.model)"
+            )
         raise ConfigError(
             f"{where}.model: '{model}' is a '{model_type}' model, which transformers cannot load as {what} "
-            f"model; choose one that is, e.g. {example}"
+            f"model{belongs}; choose one that is, e.g. {example}"
         )
+
+
+def _one_line(exc: BaseException, limit: int = 400) -> str:
+    """An exception's message on one line (transformers' span several), cut to ``limit`` characters."""
+    reason = " ".join(str(exc).split())
+    return reason if len(reason) <= limit else reason[:limit] + "..."
+
+
+def _cached_commit(repo_id: str, revision: str | None) -> str | None:
+    """The commit of the hub cache snapshot a hub id was loaded from (transformers leaves the config's
+    commit unset when it loads offline): the manifest then still says which weights made the entry."""
+    try:
+        from huggingface_hub import try_to_load_from_cache
+    except ImportError:  # pragma: no cover - transformers depends on it
+        return None
+    try:
+        found = try_to_load_from_cache(repo_id, "config.json", revision=revision)
+    except Exception:  # an id huggingface_hub refuses: nothing to report, loading already succeeded
+        return None
+    if not isinstance(found, str):
+        return None
+    snapshot = Path(found).parent
+    return snapshot.name if snapshot.parent.name == "snapshots" else None
+
+
+def _remote_code_error(where: str, model: str, src: str, local: bool) -> ConfigError:
+    code = sorted(p.name for p in Path(src).glob("*.py")) if local else []
+    shipped = f" ({', '.join(code)})" if code else ""
+    return ConfigError(
+        f"{where}.model: '{model}' needs its own Python model code{shipped}, which is not run unless you allow it; "
+        f"read that code, then set {where}.trust_remote_code = true if you trust it, or choose a model that "
+        "transformers supports natively"
+    )
+
+
+def _check_weights(loading: dict[str, Any], where: str, model: str, unrun_code: bool) -> None:
+    """Refuse a checkpoint whose weights do not cover the architecture its config names.
+
+    transformers fills the parameters it finds no weights for with fresh random values and only
+    prints a table: the answers would be noise, and different noise on every load, while the
+    entries they go into are keyed as this model's."""
+    missing = sorted(loading.get("missing_keys") or ())
+    mismatched = sorted(str(m[0]) if isinstance(m, tuple) else str(m) for m in loading.get("mismatched_keys") or ())
+    if not missing and not mismatched:
+        return
+    bad = missing or mismatched
+    what = "has no weights for" if missing else "has weights of the wrong shape for"
+    fix = "download or save the model again (save_pretrained writes config and weights together)"
+    if unrun_code:
+        # transformers' own class of that name was used instead of the folder's code, whose weights it lacks
+        fix = (
+            "the folder ships its own model code (auto_map in config.json), which was not run: set "
+            f"{where}.trust_remote_code = true if you trust that code, or {fix}"
+        )
+    raise ConfigError(
+        f"{where}.model: '{model}' {what} {len(bad)} of the model's parameters (e.g. {', '.join(bad[:3])}), so "
+        f"they would be random: the weights are incomplete or belong to another architecture than config.json names; {fix}"
+    )
 
 
 def load_model(cfg: HFModelConfig, kind: Kind, where: str, example: str) -> LoadedModel:
@@ -240,7 +312,9 @@ def load_model(cfg: HFModelConfig, kind: Kind, where: str, example: str) -> Load
             raise ConfigError(f"{where}.model: cannot read the model config in '{src}': {exc}") from None
         raise _hub_error(where, cfg.model, rev, exc) from None
     except ValueError as exc:
-        raise ConfigError(f"{where}.model: transformers does not know the model in '{cfg.model}': {exc}") from None
+        if "trust_remote_code" in str(exc):
+            raise _remote_code_error(where, cfg.model, src, local) from None
+        raise ConfigError(f"{where}.model: transformers does not know the model in '{cfg.model}': {_one_line(exc)}") from None
     _check_kind(config, kind, where, cfg.model, example)
 
     device = resolve_device(cfg.device, where)
@@ -256,12 +330,16 @@ def load_model(cfg: HFModelConfig, kind: Kind, where: str, example: str) -> Load
                     f"{where}.model: '{cfg.model}' ships no image processor, so it cannot read images; "
                     f"choose a vision-language model such as {example}"
                 )
-            model = AutoModelForImageTextToText.from_pretrained(src, **common, **_transformers_kwargs_dtype(dtype))
+            model, loading = AutoModelForImageTextToText.from_pretrained(
+                src, **common, **_transformers_kwargs_dtype(dtype), output_loading_info=True
+            )
         else:
             from transformers import AutoModelForCausalLM, AutoTokenizer
 
             processor = tokenizer = AutoTokenizer.from_pretrained(src, **common)
-            model = AutoModelForCausalLM.from_pretrained(src, **common, **_transformers_kwargs_dtype(dtype))
+            model, loading = AutoModelForCausalLM.from_pretrained(
+                src, **common, **_transformers_kwargs_dtype(dtype), output_loading_info=True
+            )
     except ConfigError:
         raise
     except OSError as exc:
@@ -270,11 +348,13 @@ def load_model(cfg: HFModelConfig, kind: Kind, where: str, example: str) -> Load
         raise _hub_error(where, cfg.model, rev, exc) from None
     except ImportError as exc:
         raise ConfigError(
-            f"{where}.model: loading '{cfg.model}' needs a package that is not installed ({exc}); install it "
+            f"{where}.model: loading '{cfg.model}' needs a package that is not installed ({_one_line(exc)}); install it "
             "(Qwen2-VL-family processors need torchvision) and rerun"
         ) from None
     except ValueError as exc:
-        raise ConfigError(f"{where}.model: transformers cannot load '{cfg.model}' as {kind}: {exc}") from None
+        if "trust_remote_code" in str(exc):
+            raise _remote_code_error(where, cfg.model, src, local) from None
+        raise ConfigError(f"{where}.model: transformers cannot load '{cfg.model}' as {kind}: {_one_line(exc)}") from None
     except Exception as exc:
         # a truncated or overwritten weights file: safetensors' own error type derives from Exception alone
         if type(exc).__name__ != "SafetensorError":
@@ -283,6 +363,7 @@ def load_model(cfg: HFModelConfig, kind: Kind, where: str, example: str) -> Load
             f"{where}.model: the weights in '{src}' cannot be read ({exc}); the file is damaged or incomplete: "
             "download or save the model again"
         ) from None
+    _check_weights(loading, where, cfg.model, bool(getattr(config, "auto_map", None)) and not cfg.trust_remote_code)
     if not tokenizer("a chair", add_special_tokens=False)["input_ids"]:
         # transformers builds an empty tokenizer from the config alone when the folder has no tokenizer
         # files; every prompt would then be zero tokens and generate() fail deep inside the model
@@ -304,12 +385,43 @@ def load_model(cfg: HFModelConfig, kind: Kind, where: str, example: str) -> Load
         "device": device,
         "transformers": transformers.__version__,
     }
-    commit = getattr(config, "_commit_hash", None)
+    commit = getattr(config, "_commit_hash", None) or (None if local else _cached_commit(cfg.model, rev))
     if commit and not local:
         info["resolved_revision"] = commit
     if local:
         info["local_fingerprint"] = folder_fingerprint(src)
     return LoadedModel(model=model, processor=processor, tokenizer=tokenizer, device=device, dtype=dtype, info=info)
+
+
+#: generation_config.json settings that would make generate() other than one greedy answer per prompt,
+#: and what greedy decoding needs instead. Settings that keep it greedy (eos ids, repetition penalty,
+#: suppressed tokens) stay: they are the checkpoint's and are keyed by its files.
+_GREEDY_OVERRIDES: dict[str, Any] = {
+    # sampling parameters: ignored by greedy decoding, they only draw warnings
+    **dict.fromkeys(("temperature", "top_p", "top_k", "min_p", "typical_p", "top_h", "epsilon_cutoff", "eta_cutoff")),
+    # more rows than prompts: the answers would no longer line up with their prompts
+    "num_return_sequences": 1,
+    # a GenerateOutput instead of the token tensor the answers are cut from
+    "return_dict_in_generate": False,
+    "output_scores": False,
+    "output_logits": False,
+    "output_attentions": False,
+    "output_hidden_states": False,
+    # a wall-clock limit: where it stops would vary from run to run, and the cache assumes it does not
+    "max_time": None,
+    # other decoding strategies (contrastive search, DoLa, group beam search, constraints)
+    "penalty_alpha": None,
+    "dola_layers": None,
+    "num_beam_groups": None,
+    "diversity_penalty": None,
+    "constraints": None,
+    "force_words_ids": None,
+    # rewrites the prompt's last tokens: the answer could no longer be cut off after the prompt
+    "token_healing": False,
+    # speculative decoding from the prompt or early layers: one prompt per call only
+    "prompt_lookup_num_tokens": None,
+    "assistant_early_exit": None,
+}
 
 
 def generate_greedy(loaded: LoadedModel, inputs: Any, max_new_tokens: int, where: str) -> list[str | None]:
@@ -325,12 +437,14 @@ def generate_greedy(loaded: LoadedModel, inputs: Any, max_new_tokens: int, where
     tok = loaded.tokenizer
     gen_cfg = loaded.model.generation_config
     kwargs: dict[str, Any] = {"max_new_tokens": max_new_tokens, "do_sample": False, "num_beams": 1}
-    # a checkpoint's sampling defaults would only draw warnings under greedy decoding
-    for name in ("temperature", "top_p", "top_k", "min_p", "typical_p"):
-        if getattr(gen_cfg, name, None) is not None:
-            kwargs[name] = None
+    for name, greedy in _GREEDY_OVERRIDES.items():
+        value = getattr(gen_cfg, name, None)
+        if value is not None and value != greedy:  # only what the checkpoint sets: older versions lack some
+            kwargs[name] = greedy
     if gen_cfg.pad_token_id is None:
         kwargs["pad_token_id"] = tok.pad_token_id
+    if getattr(gen_cfg, "stop_strings", None):
+        kwargs["tokenizer"] = tok  # generate() needs it to find a checkpoint's stop strings in the text
     try:
         with torch.inference_mode():
             out = loaded.model.generate(**inputs, **kwargs)
@@ -338,6 +452,18 @@ def generate_greedy(loaded: LoadedModel, inputs: Any, max_new_tokens: int, where
         raise ConfigError(
             f"{where}.batch_size: {loaded.device} ran out of memory generating a batch of {len(inputs['input_ids'])}; "
             "lower batch_size (or max_new_tokens, or use a smaller dtype)"
+        ) from None
+    except IndexError:
+        # a model with learned absolute positions (GPT-2, OPT, BLOOM-style) indexes past its table when
+        # prompt and answer are longer than its context; rotary models only degrade there
+        prompt_len = int(inputs["input_ids"].shape[1])
+        limit = _context_length(loaded.model.config)
+        if limit is None or prompt_len + max_new_tokens <= limit:
+            raise
+        raise ConfigError(
+            f"{where}.model: '{loaded.info.get('model')}' has a context of {limit} tokens, but the prompt takes "
+            f"{prompt_len} and {where}.max_new_tokens = {max_new_tokens} more; shorten {where}.prompt, lower "
+            "max_new_tokens or choose a model with a longer context"
         ) from None
     new = out[:, inputs["input_ids"].shape[1] :]
     texts = tok.batch_decode(new, skip_special_tokens=True, clean_up_tokenization_spaces=False)
@@ -349,6 +475,16 @@ def generate_greedy(loaded: LoadedModel, inputs: Any, max_new_tokens: int, where
             loaded.last_error = overlong
         out.append(None if overlong else text.strip())
     return out
+
+
+def _context_length(config: Any) -> int | None:
+    """The most positions the (text) model has, from whichever name its config gives it."""
+    text = config.get_text_config() if hasattr(config, "get_text_config") else config
+    for name in ("max_position_embeddings", "n_positions", "max_sequence_length", "seq_length"):
+        value = getattr(text, name, None)
+        if isinstance(value, int) and value > 0:
+            return value
+    return None
 
 
 def refused_info(loaded: LoadedModel) -> dict[str, Any]:
