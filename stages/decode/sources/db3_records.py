@@ -7,11 +7,14 @@ bytes into a temporary file (whole pages only), marks the header's page
 count as stale (SQLite then takes the size from the file), and reads the
 ``topics`` and ``messages`` tables with plain SQL, row by row where a page
 is missing, until the rows run out. The temporary copy is removed on close;
-it costs disk space the size of the damaged file, once.
+it costs disk space the size of the damaged file, once, in the temporary
+folder (``TMPDIR``): a bag of tens of GB does not fit everywhere, so the free
+space is checked before the copy starts, and a full disk is said to be one.
 """
 
 from __future__ import annotations
 
+import errno
 import shutil
 import sqlite3
 import struct
@@ -20,9 +23,12 @@ from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from pipeline.errors import SourceError
+from pipeline.errors import SourceError, StoreError
 
 _BATCH = 512
+#: free space the copy leaves in the temporary folder, so that it never fills the disk other writers share
+SPARE_BYTES = 64 << 20
+_FULL = (errno.ENOSPC, errno.EDQUOT, errno.EFBIG)
 
 
 @dataclass
@@ -47,6 +53,9 @@ class Db3Recovery:
             self.topics: dict[int, tuple[str, str]] = {
                 int(i): (str(name), str(typ)) for i, name, typ in self.db.execute("SELECT id, name, type FROM topics")
             }
+        except StoreError:
+            self.close()
+            raise
         except (sqlite3.DatabaseError, OSError, struct.error) as err:
             self.close()
             raise SourceError(
@@ -63,19 +72,34 @@ class Db3Recovery:
             page = 65536 if page == 1 else page
             size = src.seek(0, 2)
             whole = (size // page) * page
+            free = shutil.disk_usage(self._dir).free
+            if whole + SPARE_BYTES > free:
+                raise self._no_room(whole, f"{free / 2**20:.0f} MiB are free there")
             src.seek(0)
-            with open(self.copy, "wb") as dst:
-                remaining = whole
-                while remaining > 0:
-                    buf = src.read(min(remaining, 8 << 20))
-                    if not buf:
-                        break
-                    dst.write(buf)
-                    remaining -= len(buf)
-                # "version-valid-for" != change counter: the header page count is not trusted
-                (counter,) = struct.unpack(">I", head[24:28])
-                dst.seek(92)
-                dst.write(struct.pack(">I", (counter + 1) & 0xFFFFFFFF))
+            try:
+                with open(self.copy, "wb") as dst:
+                    remaining = whole
+                    while remaining > 0:
+                        buf = src.read(min(remaining, 8 << 20))
+                        if not buf:
+                            break
+                        dst.write(buf)
+                        remaining -= len(buf)
+                    # "version-valid-for" != change counter: the header page count is not trusted
+                    (counter,) = struct.unpack(">I", head[24:28])
+                    dst.seek(92)
+                    dst.write(struct.pack(">I", (counter + 1) & 0xFFFFFFFF))
+            except OSError as err:
+                if err.errno in _FULL:  # another writer took the space meanwhile
+                    raise self._no_room(whole, err.strerror or "the disk is full") from None
+                raise
+
+    def _no_room(self, need: int, why: str) -> StoreError:
+        return StoreError(
+            f"{self.path}: reading this damaged ROS 2 bag needs a temporary copy of its readable "
+            f"{need / 2**20:.0f} MiB (plus {SPARE_BYTES >> 20} MiB to spare) in {Path(self._dir).parent}, and {why}; "
+            f"free space there or set TMPDIR to a folder on a disk with room, then rerun"
+        )
 
     def close(self) -> None:
         db = getattr(self, "db", None)

@@ -34,7 +34,7 @@ import string
 from array import array
 from collections.abc import Collection, Iterator
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, NamedTuple
 
 import numpy as np
 
@@ -324,11 +324,10 @@ class LeRobotReader(RecordingReader):
         self._videos.append(video)
         return len(self._videos) - 1, 0.0
 
-    def _check_time_unit(self, rows: list[tuple[int, int, float, int, int, tuple[float, float, float]]]) -> None:
+    def _check_time_unit(self, ep: np.ndarray, ts: np.ndarray) -> None:
         """Refuse a ``timestamp`` column that is not in seconds: frames 1000x too far apart are each kept by
-        the rate sampling (no resampling at all), and nanoseconds overflow into frames without a time."""
-        ep = np.fromiter((r[0] for r in rows), dtype=np.int64, count=len(rows))
-        ts = np.fromiter((r[2] for r in rows), dtype=np.float64, count=len(rows))
+        the rate sampling (no resampling at all), and nanoseconds overflow into frames without a time.
+        ``ep`` and ``ts`` are the frames' episodes and times in (episode, frame) order."""
         same = ep[1:] == ep[:-1]
         if not same.any():
             return  # one frame per episode: nothing to compare
@@ -348,42 +347,52 @@ class LeRobotReader(RecordingReader):
                     f"{scale:g} (or fix 'fps' in meta/info.json if that is what is wrong)"
                 )
 
-    def scan(self, image_topics: Collection[str] | None, pose_topics: Collection[str] | None) -> Iterator[ScanEvent]:
+    def _frame_columns(self, data: Path) -> _Frames:
+        """One data file's placed frames with a usable pose, as arrays (a few dozen bytes a frame: a dataset
+        of millions of frames must not become millions of Python objects); counts what it leaves out."""
         import pyarrow as pa
         import pyarrow.compute as pc
 
+        t = _read_table(data, [*_FRAME_COLUMNS, self.state_key], "a LeRobot frame table has them")
+        try:
+            ep, fr, ts = (pc.cast(t.column(c), "float64").to_numpy(zero_copy_only=False) for c in _FRAME_COLUMNS)
+        except (pa.ArrowException, ValueError) as err:
+            raise SourceError(
+                f"{data}: the columns {', '.join(_FRAME_COLUMNS)} must be numbers ({err}); the frame table is damaged"
+            ) from None
+        # a null (NaN here) or infinite index or time cannot place its frame: skipped and counted, not a crash
+        placed = np.isfinite(ep) & np.isfinite(fr) & np.isfinite(ts)
+        pose, has_pose = _state_poses(t.column(self.state_key), self.pose_index)
+        del t
+        keep = np.flatnonzero(placed & has_pose)
+        for name, v in (("episode_index", ep), ("frame_index", fr)):
+            if keep.size and float(np.abs(v[keep]).max()) >= 2.0**63:
+                raise SourceError(f"{data}: column {name!r} holds values beyond 2**63; the frame table is damaged")
+        return _Frames(
+            np.trunc(ep[keep]).astype(np.int64),  # int(), as the episode ids and the order of frames are integers
+            np.trunc(fr[keep]).astype(np.int64),
+            ts[keep],
+            keep.astype(np.int64),
+            pose[keep],
+            int(np.count_nonzero(~placed)),
+            int(np.count_nonzero(placed & ~has_pose)),
+        )
+
+    def scan(self, image_topics: Collection[str] | None, pose_topics: Collection[str] | None) -> Iterator[ScanEvent]:
         videos = self._episode_videos() if self.video and not self.v2 else {}
-        columns = [*_FRAME_COLUMNS, self.state_key]
-        rows: list[tuple[int, int, float, int, int, tuple[float, float, float]]] = []
+        pieces: dict[str, list[np.ndarray]] = {name: [] for name in ("ep", "fr", "ts", "row", "pose", "file_no")}
         bad_state = 0
         no_time: dict[Path, int] = {}
         for file_no, data in enumerate(self.data_files):
-            t = _read_table(data, columns, "a LeRobot frame table has them")
-            try:
-                ep, fr, ts = (
-                    pc.cast(t.column(c), "float64").to_numpy(zero_copy_only=False) for c in _FRAME_COLUMNS
-                )
-            except (pa.ArrowException, ValueError) as err:
-                raise SourceError(
-                    f"{data}: the columns {', '.join(_FRAME_COLUMNS)} must be numbers ({err}); the frame table is damaged"
-                ) from None
-            # a null (NaN here) or infinite index or time cannot place its frame: skipped and counted, not a crash
-            placed = np.isfinite(ep) & np.isfinite(fr) & np.isfinite(ts)
-            if not placed.all():
-                no_time[data] = int(np.count_nonzero(~placed))
-            state = t.column(self.state_key).to_pylist()
-            for r in range(t.num_rows):
-                if not placed[r]:
-                    continue
-                vec = state[r]
-                try:
-                    if isinstance(vec, (str, bytes)):  # its characters would index as entries: "123"[0] is 1.0
-                        raise TypeError("a string, not a vector")
-                    pose = tuple(float(vec[i]) for i in self.pose_index)
-                except (TypeError, IndexError, ValueError):
-                    bad_state += 1
-                    continue
-                rows.append((int(ep[r]), int(fr[r]), float(ts[r]), file_no, r, pose))  # type: ignore[arg-type]
+            part = self._frame_columns(data)
+            if part.unplaced:
+                no_time[data] = part.unplaced
+            bad_state += part.bad_state
+            for name in ("ep", "fr", "ts", "row", "pose"):
+                pieces[name].append(getattr(part, name))
+            pieces["file_no"].append(np.full(len(part.ep), file_no, dtype=np.int64))
+            del part
+        n_rows = sum(len(e) for e in pieces["ep"])
         if bad_state:
             self.report.count("frames_without_state", bad_state)
             self.report.warn(
@@ -394,7 +403,7 @@ class LeRobotReader(RecordingReader):
             self.report.warn(
                 f"{data}: {n} frames have a null or non-finite {'/'.join(_FRAME_COLUMNS)}; they are skipped"
             )
-        if not rows and (bad_state or no_time):
+        if not n_rows and (bad_state or no_time):
             raise SourceError(
                 f"{self.path}: none of the {bad_state + sum(no_time.values())} frames of "
                 f"{', '.join(p.name for p in self.data_files)} can be used: "
@@ -403,40 +412,48 @@ class LeRobotReader(RecordingReader):
                 + ("; " if bad_state and no_time else "")
                 + (f"{sum(no_time.values())} have no {'/'.join(_FRAME_COLUMNS)}" if no_time else "")
             )
-        if not rows:
+        if not n_rows:
             raise SourceError(f"{self.path}: the frame table ({', '.join(p.name for p in self.data_files)}) has no rows")
-        rows.sort(key=lambda r: (r[0], r[1]))
-        self._check_time_unit(rows)
+        # one column at a time, each file's piece let go once joined, so at most one column is held twice
+        columns = {name: np.concatenate(pieces.pop(name)) for name in list(pieces)}
+        # by episode, then frame; stable, so equal (episode, frame) pairs keep the files' order
+        order = np.argsort(columns["fr"], kind="stable")
+        order = order[np.argsort(columns["ep"][order], kind="stable")]
+        for name in columns:
+            columns[name] = columns[name][order]
+        del order
+        ep, ts, row, file_no, pose = (columns.pop(name) for name in ("ep", "ts", "row", "file_no", "pose"))
+        del columns
+        self._check_time_unit(ep, ts)
         period = 1.0 / self.fps
         start = 0.0
-        key = 0
-        episodes_seen = 0
-        last_ep: int | None = None
         end = 0.0
-        for ep_i, _frame, ts, file_no, r, pose in rows:
-            if ep_i != last_ep:
-                if last_ep is not None:
-                    start = end + period
-                last_ep = ep_i
-                episodes_seen += 1
-                first_ts = ts
+        key = 0
+        bounds = np.flatnonzero(np.r_[True, ep[1:] != ep[:-1], True])
+        for a, b in zip(bounds[:-1].tolist(), bounds[1:].tolist()):
+            ep_i = int(ep[a])
+            if a:
+                start = end + period
+            seg_ts = ts[a:b]
+            t_s = start + (seg_ts - seg_ts[0])
+            end = max(end, float(t_s.max()))
             if self.video:
                 if self.v2 and ep_i not in videos:
                     videos[ep_i] = self._v2_episode_video(ep_i)
                 if ep_i not in videos:
                     raise SourceError(f"{self.path}: episode {ep_i} is not in meta/episodes, so its video frames cannot be found")
                 vfile, vstart = videos[ep_i]
-                self._file.append(vfile)
-                self._row.append(len(self._video_t))
-                self._video_t.append(vstart + ts)  # seconds into the file; the frame number needs the video's fps
+                self._file.frombytes(np.full(b - a, vfile, dtype=np.intc).tobytes())
+                self._row.frombytes(np.arange(len(self._video_t), len(self._video_t) + b - a, dtype=np.int64).tobytes())
+                self._video_t.frombytes((vstart + seg_ts).astype(np.float64).tobytes())  # seconds into the file
             else:
-                self._file.append(file_no)
-                self._row.append(r)
-            t_s = start + (ts - first_ts)
-            end = max(end, t_s)
-            yield ImageStamp(self.camera, key, int(round(t_s * 1e9)), ep_i, pose)
-            key += 1
-        self.report.info["lerobot_episodes"] = episodes_seen
+                self._file.frombytes(file_no[a:b].astype(np.intc).tobytes())
+                self._row.frombytes(row[a:b].tobytes())
+            t_ns = np.round(t_s * 1e9).astype(np.int64).tolist()
+            for t, p in zip(t_ns, pose[a:b].tolist()):
+                yield ImageStamp(self.camera, key, t, ep_i, (p[0], p[1], p[2]))
+                key += 1
+        self.report.info["lerobot_episodes"] = len(bounds) - 1
         self._table = TopicTable()
         self._table.add(self.camera, f"lerobot {'video' if self.video else 'image'}", key)
 
@@ -446,7 +463,10 @@ class LeRobotReader(RecordingReader):
         wanted: dict[int, dict[int, int]] = {}  # file -> row (or video frame) -> key
         for k in keys:
             wanted.setdefault(self._file[k], {})[self._row[k]] = k
-        for file_no in sorted(wanted):
+        # files in the order of the first frame each holds: the stage buffers what arrives ahead of its turn, and
+        # a dataset whose later episodes sit in its first file (datasets merged in another order) would have it
+        # hold most of the recording's images
+        for file_no in sorted(wanted, key=lambda f: (min(wanted[f].values()), f)):
             if self.video:
                 yield from self._video_frames(self._videos[file_no], [(self._video_t[i], k) for i, k in wanted[file_no].items()])
             else:
@@ -539,6 +559,65 @@ class LeRobotReader(RecordingReader):
                     yield k, raw
         finally:
             cap.release()
+
+
+class _Frames(NamedTuple):
+    """The frames of one data file that have a time and a pose, in the file's order."""
+
+    ep: np.ndarray  # int64
+    fr: np.ndarray  # int64
+    ts: np.ndarray  # float64, s from the episode's start
+    row: np.ndarray  # int64, row in the file
+    pose: np.ndarray  # float64 [n, 3]
+    unplaced: int  # rows without a finite episode, frame or time
+    bad_state: int  # placed rows whose state has no number at one of the pose entries
+
+
+def _state_poses(column: Any, index: list[int]) -> tuple[np.ndarray, np.ndarray]:
+    """(poses [n, 3] float64, mask of rows that have one) from a state column: the entries ``index`` of each
+    row's vector. Lists of numbers are read as arrays; any other type goes row by row, where a cell that is
+    null, text, too short or holds a null at one of the entries has no pose."""
+    import pyarrow as pa
+    import pyarrow.compute as pc
+
+    n = len(column)
+    arr = column.combine_chunks() if isinstance(column, pa.ChunkedArray) else column
+    if pa.types.is_fixed_size_list(arr.type):
+        arr = arr.cast(pa.list_(arr.type.value_type))
+    numeric = (pa.types.is_list(arr.type) or pa.types.is_large_list(arr.type)) and (
+        pa.types.is_integer(arr.type.value_type) or pa.types.is_float32(arr.type.value_type) or pa.types.is_float64(arr.type.value_type)
+    )
+    if not numeric:
+        return _state_poses_by_row(arr.to_pylist(), index)
+    offsets = arr.offsets.to_numpy(zero_copy_only=False).astype(np.int64)
+    values = arr.values
+    valid_values = ~np.asarray(values.is_null().to_numpy(zero_copy_only=False), dtype=bool)
+    # numpy's conversion, not Arrow's cast: an integer above 2**53 rounds to the nearest float as float() does
+    numbers = np.asarray(pc.fill_null(values, 0).to_numpy(zero_copy_only=False)).astype(np.float64)
+    lengths = offsets[1:] - offsets[:-1]
+    has = ~np.asarray(arr.is_null().to_numpy(zero_copy_only=False), dtype=bool) & (lengths > max(index))
+    pose = np.full((n, 3), np.nan)
+    rows = np.flatnonzero(has)
+    for axis, i in enumerate(index):
+        at = offsets[rows] + i
+        ok = valid_values[at]
+        pose[rows, axis] = numbers[at]
+        has[rows[~ok]] = False
+    return pose, has
+
+
+def _state_poses_by_row(state: list[Any], index: list[int]) -> tuple[np.ndarray, np.ndarray]:
+    pose = np.full((len(state), 3), np.nan)
+    has = np.zeros(len(state), dtype=bool)
+    for r, vec in enumerate(state):
+        try:
+            if isinstance(vec, (str, bytes)):  # its characters would index as entries: "123"[0] is 1.0
+                raise TypeError("a string, not a vector")
+            pose[r] = tuple(float(vec[i]) for i in index)
+        except (TypeError, IndexError, ValueError):
+            continue
+        has[r] = True
+    return pose, has
 
 
 def _no_frame_decodes(video: Path, cap: Any) -> str:

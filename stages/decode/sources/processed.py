@@ -174,14 +174,18 @@ def load_traj_data(path: Path) -> tuple[np.ndarray, np.ndarray]:
 def _frame_images(folder: Path) -> dict[int, int]:
     """Frame index -> IMAGE_SUFFIXES index of the images ``<i>.<suffix>`` in a trajectory folder."""
     found: dict[int, int] = {}
-    for p in folder.iterdir():
-        # the name is rebuilt from (i, suffix) when the image is read, so only names that round-trip count
-        if p.suffix not in IMAGE_SUFFIXES or not p.stem.isdecimal() or str(int(p.stem)) != p.stem or not p.is_file():
-            continue
-        rank = IMAGE_SUFFIXES.index(p.suffix)
-        i = int(p.stem)
-        if rank < found.get(i, len(IMAGE_SUFFIXES)):
-            found[i] = rank
+    # scandir, not iterdir + is_file: the entry's type comes with the listing, where a stat per image costs
+    # seconds over a data set of hundreds of thousands of frames (a symlink is still followed, as is_file does)
+    with os.scandir(folder) as entries:
+        for e in entries:
+            stem, suffix = os.path.splitext(e.name)
+            # the name is rebuilt from (i, suffix) when the image is read, so only names that round-trip count
+            if suffix not in IMAGE_SUFFIXES or not stem.isdecimal() or str(int(stem)) != stem or not e.is_file():
+                continue
+            rank = IMAGE_SUFFIXES.index(suffix)
+            i = int(stem)
+            if rank < found.get(i, len(IMAGE_SUFFIXES)):
+                found[i] = rank
     return found
 
 

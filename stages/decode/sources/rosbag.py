@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import struct
 from array import array
-from collections.abc import Callable, Collection, Iterator
+from collections.abc import Callable, Collection, Iterable, Iterator
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -521,13 +521,15 @@ def _part_file_order(part: Any, topics: Collection[str]) -> dict[str, tuple[np.n
     db = getattr(part, "dbconn", None)
     if db is not None:  # SQLite: rows are inserted as the messages arrive; one scan of the table for all topics
         names = sorted(topics)
-        rows = list(
-            db.execute(
-                "SELECT topics.name, messages.timestamp, messages.id FROM messages JOIN topics ON "
-                f"messages.topic_id = topics.id WHERE topics.name IN ({','.join('?' * len(names))})",
-                names,
-            )
+        query = (
+            "SELECT topics.name, messages.timestamp, messages.id FROM messages JOIN topics ON "
+            f"messages.topic_id = topics.id WHERE topics.name IN ({','.join('?' * len(names))})"
         )
+        try:
+            return _db3_file_order(db.execute(query, names), names)
+        except (TypeError, OverflowError, KeyError):
+            pass  # a column that is not an integer in some row: numpy's conversion below decides, as it always did
+        rows = list(db.execute(query, names))
         out: dict[str, tuple[np.ndarray, np.ndarray]] = {}
         for name in names:
             arr = np.asarray([(ts, rid) for n, ts, rid in rows if n == name], dtype=np.int64).reshape(-1, 2)
@@ -543,6 +545,24 @@ def _part_file_order(part: Any, topics: Collection[str]) -> dict[str, tuple[np.n
             return None
         found[topic] = one
     return found
+
+
+def _db3_file_order(rows: Iterable[tuple[Any, Any, Any]], names: list[str]) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+    """Per topic, (log times, row ids) of the rows ``(topic name, timestamp, id)``, gathered 16 bytes a message:
+    a list of the rows would hold hundreds of bytes a message, gigabytes for a day-long bag."""
+    import numpy as np
+
+    times = {name: array("q") for name in names}
+    ids = {name: array("q") for name in names}
+    for name, ts, rid in rows:
+        if type(ts) is not int or type(rid) is not int:
+            raise TypeError("not an integer")
+        times[name].append(ts)
+        ids[name].append(rid)
+    return {
+        name: (np.frombuffer(times[name], dtype=np.int64).copy(), np.frombuffer(ids[name], dtype=np.int64).copy())
+        for name in names
+    }
 
 
 def _mcap_file_order(path: Path, topic: str) -> tuple[np.ndarray, np.ndarray] | None:
