@@ -83,12 +83,37 @@ class StageError(HyperdcmError):
 
 # Failures of the machine rather than of hyperdcm-pipe, by what the user can do about them.
 _WRITE = ("cannot write", "free space, lift the file-size limit or make the store writable")
-_ACCESS = ("access denied", "give this user read and write access to the path")
+_ACCESS = ("access denied", "its owner (or an admin) must give this user read and write access to it (in a group store: chmod -R g+rwX)")
 _FILES = ("too many open files", "raise the open-files limit (ulimit -n)")
 _ENVIRONMENT_ERRNOS = {
     "EROFS": _WRITE, "ENOSPC": _WRITE, "EFBIG": _WRITE, "EDQUOT": _WRITE,
     "EACCES": _ACCESS, "EPERM": _ACCESS, "EMFILE": _FILES, "ENFILE": _FILES,
 }
+
+
+def _ownership(path: str) -> str:
+    """", owned by USER:GROUP, mode 0644" of ``path`` (or of the nearest folder above it that exists):
+    who can grant the access, and what it is now; empty when even that cannot be read."""
+    import grp
+    import os
+    import pwd
+    from pathlib import Path
+
+    for p in (Path(path), *Path(path).parents):
+        try:
+            st = os.stat(p)
+        except OSError:
+            continue
+        try:
+            user = pwd.getpwuid(st.st_uid).pw_name
+        except KeyError:
+            user = str(st.st_uid)
+        try:
+            group = grp.getgrgid(st.st_gid).gr_name
+        except KeyError:
+            group = str(st.st_gid)
+        return f"; {'it' if p == Path(path) else p} is owned by {user}:{group}, mode {st.st_mode & 0o7777:04o}"
+    return ""
 
 
 def environment_failure(exc: OSError) -> StoreError | None:
@@ -109,6 +134,8 @@ def environment_failure(exc: OSError) -> StoreError | None:
     where = f"{exc.filename}: " if exc.filename else ""
     what = exc.strerror or str(exc)
     failed, fix = fixes[code]
+    if code in (errno.EACCES, errno.EPERM) and exc.filename:
+        what += _ownership(os.fsdecode(exc.filename))
     return StoreError(
         f"{where}{failed} ({what}); {fix} (or point --artifacts at another directory), then rerun: finished entries are kept"
     )

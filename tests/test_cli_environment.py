@@ -168,3 +168,23 @@ def test_an_unreadable_recording_is_a_source_error(toy_project: Path, monkeypatc
     with pytest.raises(SourceError, match=r"a\.txt: cannot read the recording \(Permission denied\)") as info:
         toy_runner().plan("toy", scenes=["A"])
     assert info.value.exit_code == 3
+
+
+def test_access_denied_names_who_owns_the_path_and_its_mode(tmp_path: Path) -> None:
+    import grp
+    import os
+    import pwd
+
+    part = tmp_path / "store" / "t" / "part-00000.parquet"
+    part.parent.mkdir(parents=True)
+    part.write_bytes(b"x")
+    part.chmod(0o640)
+    st = part.stat()
+    owner = f"{pwd.getpwuid(st.st_uid).pw_name}:{grp.getgrgid(st.st_gid).gr_name}"
+    err = environment_failure(PermissionError(errno.EACCES, os.strerror(errno.EACCES), str(part)))
+    assert err is not None and f"; it is owned by {owner}, mode 0640)" in str(err)
+    assert "its owner (or an admin) must give this user read and write access" in str(err)
+    # a file that is not there yet: the folder that refused it
+    missing = part.parent / "new.json"
+    err = environment_failure(PermissionError(errno.EACCES, os.strerror(errno.EACCES), str(missing)))
+    assert err is not None and f"; {part.parent} is owned by {owner}, mode " in str(err)
