@@ -531,3 +531,13 @@ def test_a_hub_id_not_pinned_to_a_commit_is_a_counted_warning(lm: Path, stage_na
     assert not pinned.counters and not pinned.warnings
     folder = warned(model=str(lm))  # a local folder is keyed by its files
     assert not folder.counters and not folder.warnings
+
+
+def test_loading_a_model_draws_no_progress_bar_into_the_stages_output(lm: Path, capfd: pytest.CaptureFixture[str]) -> None:
+    from transformers.utils import logging as transformers_logging
+
+    transformers_logging.enable_progress_bar()  # as a fresh process starts
+    capfd.readouterr()
+    assert answers(lm)
+    err = capfd.readouterr().err
+    assert "Loading" not in err and "it/s" not in err, err

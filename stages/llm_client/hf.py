@@ -301,7 +301,11 @@ def load_model(cfg: HFModelConfig, kind: Kind, where: str, example: str) -> Load
             "install the ml extra: pip install -e '.[ml]'"
         ) from None
     from transformers import AutoConfig
+    from transformers.utils import logging as transformers_logging
 
+    # its "Loading weights" bars would break into the stage's own progress line; a hub download's
+    # bars are huggingface_hub's and stay
+    transformers_logging.disable_progress_bar()
     src, local = model_source(cfg.model, where, example)
     rev = None if local else cfg.revision
     common: dict[str, Any] = {"revision": rev, "trust_remote_code": cfg.trust_remote_code}
