@@ -191,6 +191,37 @@ class _Built:
 
 
 # ------------------------------------------------------- tiny HF models
+def tiny_text_config(tok: Any, **overrides: Any) -> dict[str, Any]:
+    """A two-layer 32-d decoder's settings over ``tok`` (ChatML's end and pad tokens), shared by the tiny models."""
+    return {
+        "vocab_size": len(tok),
+        "hidden_size": 32,
+        "intermediate_size": 64,
+        "num_hidden_layers": 2,
+        "num_attention_heads": 2,
+        "num_key_value_heads": 1,
+        "max_position_embeddings": 4096,
+        "eos_token_id": tok.convert_tokens_to_ids("<|im_end|>"),
+        "pad_token_id": tok.convert_tokens_to_ids("<|endoftext|>"),
+        "bos_token_id": None,
+        "initializer_range": 0.3,
+        **overrides,
+    }
+
+
+def tiny_vision_config(**extra: Any) -> dict[str, Any]:
+    """A one-layer 32x32 vision tower's settings, shared by the tiny VLMs the tests build."""
+    return {
+        "hidden_size": 32,
+        "intermediate_size": 64,
+        "num_hidden_layers": 1,
+        "num_attention_heads": 2,
+        "image_size": 32,
+        "patch_size": 8,
+        **extra,
+    }
+
+
 WORDS = (
     "a an the red orange yellow lime green blue cyan violet magenta rose azure chair table lamp plant tree bench "
     "bin shelf car sofa door crate is are left right of on in front behind next to near view shows wall floor "
@@ -263,31 +294,9 @@ def save_tiny_llava(path: Path, seed: int = 0, first_tokens: Sequence[str] = (),
         num_additional_image_tokens=1,
     )
     config = LlavaConfig(
-        text_config={
-            "model_type": "llama",
-            "vocab_size": len(tok),
-            "hidden_size": 32,
-            "intermediate_size": 64,
-            "num_hidden_layers": 2,
-            "num_attention_heads": 2,
-            "num_key_value_heads": 1,
-            "max_position_embeddings": 256,
-            "eos_token_id": ids["<|im_end|>"],
-            "pad_token_id": ids["<|endoftext|>"],
-            "bos_token_id": None,
-            "initializer_range": 0.3,  # large random weights: the image visibly steers the output
-        },
-        vision_config={
-            "model_type": "clip_vision_model",
-            "hidden_size": 32,
-            "intermediate_size": 64,
-            "num_hidden_layers": 1,
-            "num_attention_heads": 2,
-            "image_size": 32,
-            "patch_size": 8,
-            "projection_dim": 32,
-            "initializer_range": 0.3,
-        },
+        # large random weights (initializer_range 0.3): the image visibly steers the output
+        text_config=tiny_text_config(tok, model_type="llama", max_position_embeddings=256),
+        vision_config=tiny_vision_config(model_type="clip_vision_model", projection_dim=32, initializer_range=0.3),
         image_token_id=ids["<image>"],
         vision_feature_layer=-1,
     )

@@ -142,19 +142,26 @@ def _cut_db3(tmp_path: Path) -> Path:
     return cut
 
 
-def test_a_damaged_db3_too_large_for_the_temporary_folder_is_refused_before_the_copy(
-    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
-) -> None:
-    import shutil
+def _cut_db3_and_temp(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> tuple[Path, Path]:
+    """A damaged db3 and the empty temporary folder its recovered copy goes to."""
     import tempfile
-    from collections import namedtuple
-
-    from stages.decode.sources import db3_records
 
     cut = _cut_db3(tmp_path)
     temp = tmp_path / "tmp"
     temp.mkdir()
     monkeypatch.setattr(tempfile, "tempdir", str(temp))
+    return cut, temp
+
+
+def test_a_damaged_db3_too_large_for_the_temporary_folder_is_refused_before_the_copy(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    import shutil
+    from collections import namedtuple
+
+    from stages.decode.sources import db3_records
+
+    cut, temp = _cut_db3_and_temp(tmp_path, monkeypatch)
     usage = namedtuple("usage", "total used free")
     # room for half the bag: the copy would fill the disk and fail part-way
     monkeypatch.setattr(shutil, "disk_usage", lambda _p: usage(10 * cut.stat().st_size, 0, cut.stat().st_size // 2))
@@ -172,14 +179,10 @@ def test_a_disk_that_fills_during_the_db3_copy_is_named_as_full_not_as_a_damaged
 ) -> None:
     import builtins
     import errno
-    import tempfile
 
     from stages.decode.sources import db3_records
 
-    cut = _cut_db3(tmp_path)
-    temp = tmp_path / "tmp"
-    temp.mkdir()
-    monkeypatch.setattr(tempfile, "tempdir", str(temp))
+    cut, temp = _cut_db3_and_temp(tmp_path, monkeypatch)
 
     class _Full:
         def __enter__(self) -> _Full:

@@ -24,31 +24,13 @@ from stages.caption.config import HFCaptionConfig  # noqa: E402
 from stages.llm_client.hf import folder_fingerprint  # noqa: E402
 from stages.triples.backends.hf import HFTripleBackend  # noqa: E402
 from stages.triples.config import HFTriplesConfig  # noqa: E402
-from tests.caption_plugin import build, jpeg, project, save_tiny_llava, save_tiny_lm, synthetic_scene, tiny_tokenizer  # noqa: E402
+from tests.caption_plugin import build, jpeg, project, save_tiny_llava, save_tiny_lm, synthetic_scene, tiny_text_config, tiny_tokenizer, tiny_vision_config  # noqa: E402
 
 CAPTIONS = ["a red chair is left of an orange table.", "a lamp is near the door.", "a car"]
 IMAGES = [jpeg(synthetic_scene(i, 160, 120)) for i in range(3)]
 
 
 # ------------------------------------------------------------ builders
-def _text_config(tok: Any, **overrides: Any) -> dict[str, Any]:
-    cfg = {
-        "vocab_size": len(tok),
-        "hidden_size": 32,
-        "intermediate_size": 64,
-        "num_hidden_layers": 2,
-        "num_attention_heads": 2,
-        "num_key_value_heads": 1,
-        "max_position_embeddings": 4096,
-        "eos_token_id": tok.convert_tokens_to_ids("<|im_end|>"),
-        "pad_token_id": tok.convert_tokens_to_ids("<|endoftext|>"),
-        "bos_token_id": None,
-        "initializer_range": 0.3,
-    }
-    cfg.update(overrides)
-    return cfg
-
-
 def save_lm(path: Path, arch: str, chat_template: bool = True) -> Path:
     """A tiny causal LM of architecture ``arch`` (a transformers model_type) with the tiny tokenizer."""
     import torch
@@ -58,7 +40,7 @@ def save_lm(path: Path, arch: str, chat_template: bool = True) -> Path:
     if not chat_template:
         tok.chat_template = None  # a base model
     overrides: dict[str, Any] = {"gemma": {"head_dim": 16}}.get(arch, {})
-    config = AutoConfig.for_model(arch, **_text_config(tok, **overrides))
+    config = AutoConfig.for_model(arch, **tiny_text_config(tok, **overrides))
     torch.manual_seed(0)
     AutoModelForCausalLM.from_config(config).save_pretrained(path)
     tok.save_pretrained(path)
@@ -83,16 +65,8 @@ def save_idefics3(path: Path) -> Path:
     images = Idefics3ImageProcessor(do_image_splitting=False, size={"longest_edge": 32}, max_image_size={"longest_edge": 32})
     proc = Idefics3Processor(image_processor=images, tokenizer=tok, chat_template=IDEFICS_TEMPLATE, image_seq_len=4)
     config = Idefics3Config(
-        text_config=_text_config(tok, model_type="llama"),
-        vision_config={
-            "hidden_size": 32,
-            "intermediate_size": 64,
-            "num_hidden_layers": 1,
-            "num_attention_heads": 2,
-            "image_size": 32,
-            "patch_size": 8,
-            "initializer_range": 0.3,
-        },
+        text_config=tiny_text_config(tok, model_type="llama"),
+        vision_config=tiny_vision_config(initializer_range=0.3),
         scale_factor=2,
         image_token_id=tok.convert_tokens_to_ids("<image>"),
     )
@@ -111,17 +85,8 @@ def save_paligemma(path: Path) -> Path:
     tok.chat_template = None
     proc = PaliGemmaProcessor(image_processor=SiglipImageProcessor(size={"height": 32, "width": 32}), tokenizer=tok)
     config = PaliGemmaConfig(
-        text_config=_text_config(tok, model_type="gemma", head_dim=16),
-        vision_config={
-            "model_type": "siglip_vision_model",
-            "hidden_size": 32,
-            "intermediate_size": 64,
-            "num_hidden_layers": 1,
-            "num_attention_heads": 2,
-            "image_size": 32,
-            "patch_size": 8,
-            "projection_dim": 32,
-        },
+        text_config=tiny_text_config(tok, model_type="gemma", head_dim=16),
+        vision_config=tiny_vision_config(model_type="siglip_vision_model", projection_dim=32),
         image_token_id=tok.convert_tokens_to_ids("<image>"),
         projection_dim=32,
     )
