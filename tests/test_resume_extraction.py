@@ -16,18 +16,18 @@ IMAGES = [jpeg(synthetic_scene(i)) for i in range(24)]
 OVERRIDES = ["triples.max_triples=1", "triples.shard_size=4"]
 
 
-def _interrupt_after(monkeypatch: pytest.MonkeyPatch, calls: int) -> None:
-    """Ctrl-C in the rules backend once ``calls`` shards are answered (and journalled)."""
-    real = RulesBackend.triples_batch
+def _interrupt_after(monkeypatch: pytest.MonkeyPatch, calls: int, backend: type = RulesBackend, method: str = "triples_batch") -> None:
+    """Ctrl-C in ``backend.method`` (default: the rules backend) once ``calls`` shards are answered (and journalled)."""
+    real = getattr(backend, method)
     seen = {"n": 0}
 
-    def interrupted(self: RulesBackend, captions: list[str]) -> Any:
+    def interrupted(self: Any, batch: list[Any]) -> Any:
         seen["n"] += 1
         if seen["n"] > calls:
             raise KeyboardInterrupt
-        return real(self, captions)
+        return real(self, batch)
 
-    monkeypatch.setattr(RulesBackend, "triples_batch", interrupted)
+    monkeypatch.setattr(backend, method, interrupted)
 
 
 def _report(built: dict[str, Any]) -> dict[str, Any]:
@@ -97,16 +97,7 @@ def _caption_toml(base_url: str) -> str:
 def _interrupt_captions_after(monkeypatch: pytest.MonkeyPatch, calls: int) -> None:
     from stages.caption.backends.openai_compat import OpenAICaptioner
 
-    real = OpenAICaptioner.caption_batch
-    seen = {"n": 0}
-
-    def interrupted(self: OpenAICaptioner, images: list[bytes]) -> Any:
-        seen["n"] += 1
-        if seen["n"] > calls:
-            raise KeyboardInterrupt
-        return real(self, images)
-
-    monkeypatch.setattr(OpenAICaptioner, "caption_batch", interrupted)
+    _interrupt_after(monkeypatch, calls, OpenAICaptioner, "caption_batch")
 
 
 def test_a_rerun_resumed_against_a_server_serving_another_model_is_a_counted_warning(
