@@ -420,7 +420,11 @@ def test_ewc_on_two_ranks_matches_single_process_and_only_rank0_writes(project: 
 # ---- (e) errors ----------------------------------------------------------------------------------------------
 
 
-def test_clear_errors_for_bad_nproc_and_missing_cuda(project: Path) -> None:
+def test_clear_errors_for_bad_nproc_and_missing_cuda(tmp_path: Path) -> None:
+    # both are refused before any recording is read: a project whose recordings are not even there will do
+    project = tmp_path
+    scenes = "".join(f'[scenes.{s}]\nrecordings = ["data/{s}/*.mcap"]\n\n' for s in SCENES)
+    (project / "hyperdcm.toml").write_text(f'[project]\nname = "ddp"\n\n[store]\npath = "artifacts"\n\n{scenes}')
     zero = cli(["train", "--method", "hyp", "--nproc", "0"], project)
     assert zero.returncode == 2
     assert zero.stderr.strip() == "error: --nproc must be >= 1 (the number of data-parallel training processes), got 0"

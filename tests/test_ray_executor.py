@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import logging
 import re
+import shutil
 import socket
 import subprocess
 import sys
@@ -205,7 +206,10 @@ def test_user_error_on_a_ray_worker_is_one_line(sim_project: Path, ray_local: An
         registry.names,
     )
     assert cfg.config.executor.ray.stages["embed"].compute == compute
-    runner = make_runner(cfg, registry, open_store(cfg.config.store, cfg.base_dir, sim_project / "err"))  # upstream of embed: built once
+    err = sim_project / "err"
+    if not err.exists() and (sim_project / "local").exists():
+        shutil.copytree(sim_project / "local", err)  # upstream of embed as the local run built it: not built again
+    runner = make_runner(cfg, registry, open_store(cfg.config.store, cfg.base_dir, err))  # upstream of embed: built once
     executor = make_executor("ray", cfg.config.executor, registry.names)
     with pytest.raises(ConfigError) as err:  # raised by setup() on the worker, re-raised here as itself
         runner.run(runner.plan("embed", ["B"]), executor=executor)
