@@ -158,7 +158,7 @@ def plot(
     else:
         separation = (
             "separation undefined (no two frames of one scene are apart: every scene has one frame, or all its "
-            "frames share one embedding -- empty scene graphs?)"
+            + ("frames share one embedding -- images all alike?)" if source == "visfeat" else "frames share one embedding -- empty scene graphs?)")
         )
     typer.echo(f"wrote {written[0]}: {len(layout.labels)} frames of scenes {','.join(points)}; {separation}")
 

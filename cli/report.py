@@ -68,7 +68,7 @@ def report(
     ctx: typer.Context,
     runs: Annotated[Optional[list[str]], typer.Argument(help="Run directories, <store>/runs, or run ids; default: every run in the store.", show_default=False)] = None,
     out: Annotated[Path, typer.Option("--out", "-o", help="Folder for REPORT.md, REPORT.html and figures/.")] = Path("report"),
-    no_store: Annotated[bool, typer.Option("--no-store", help="Do not read the artifact store (no embedding map).")] = False,
+    no_store: Annotated[bool, typer.Option("--no-store", help="Do not read the artifact store's entries (no embedding map); its runs are still found.")] = False,
     figure_format: Annotated[str, typer.Option("--figure-format", help="Comma-separated: png, svg, pdf. PNG is always written (the pages show it); SVG/PDF for papers and slides.")] = "png,svg",
 ) -> None:
     """Write the study report (Table I/II analogs, figures, provenance) from training runs' result files."""
@@ -84,9 +84,13 @@ def report(
         raise typer.BadParameter(str(exc), param_hint="--figure-format") from None
     t0 = time.perf_counter()
     names = list(runs or [])
-    store = None if no_store else _store_of(ctx)
+    # the store still names the runs (ids, or all of them when none are given); --no-store only keeps
+    # the report from reading its entries (the embedding map)
+    store = _store_of(ctx) if not (no_store and names) else None
     paths = resolve_runs(names, store)
     if store is None and not no_store:
         store = _store_around(paths)
+    if no_store:
+        store = None
     md = write_report(paths, out, store=store, provenance={"command": " ".join(["hyperdcm-pipe", *sys.argv[1:]])}, figure_formats=formats)
     typer.echo(f"wrote {md} and {md.with_name('REPORT.html')} ({time.perf_counter() - t0:.1f} s)")

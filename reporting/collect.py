@@ -546,7 +546,10 @@ def build_study(records: Sequence[RunRecord]) -> Study:
     if not records:
         raise ReportError("no runs given; pass run directories under <store>/runs/ (or <store>/runs itself)")
     orders: dict[tuple[str, ...], list[str]] = {}
-    for r in records:
+    # a run that stopped before finishing (e.g. refused before its first stage) goes to the list of
+    # incomplete runs whatever its order: only runs whose numbers share a table must share an order
+    finished = [r for r in records if r.complete] or list(records)
+    for r in finished:
         orders.setdefault(tuple(r.spec.scenes), []).append(r.run_id)
     if len(orders) > 1:
         desc = "; ".join(f"{','.join(o)}: {', '.join(ids)}" for o, ids in orders.items())

@@ -25,6 +25,13 @@ from tests.fixtures.recordings import (
     write_recon,
 )
 
+#: what decode says of the reference scene's 10 Hz camera sampled at 4 Hz
+UNEVEN_10HZ = (
+    "decode: the camera runs at 10 Hz, which is not a multiple of rate_hz = 4: the frames kept are 0.2-0.3 s apart "
+    "instead of 0.25 s, so steps and waypoint labels are uneven; set decode.rate_hz to a divisor of the camera's rate "
+    "(5 or 3.333)"
+)
+
 
 @pytest.fixture(scope="module")
 def scene() -> Scene:
@@ -79,7 +86,8 @@ def test_mcap_reference_frames(base: tuple[Path, Decoded], scene: Scene) -> None
     # only kept images were decoded, in batches of at most 256 rows
     assert ref.report.info["images_decoded"] == t.num_rows
     assert ref.progress.total == t.num_rows and ref.progress.advanced == t.num_rows
-    assert ref.warnings == []
+    # the scene's 10 Hz camera is no multiple of rate_hz 4: the frames above lie 0.2 and 0.3 s apart, and decode says so
+    assert ref.warnings == [UNEVEN_10HZ] and ref.counters["uneven_sampling"] == 1
 
 
 # --------------------------------------------------------------------------- cross-format
@@ -92,7 +100,7 @@ def test_ros2_db3_and_ros1_bag_give_identical_frames(base: tuple[Path, Decoded],
         out = decode(source, pose_pairing="nearest")
         assert out.report.info["format"] == "rosbag"
         assert out.table.equals(ref.table), source
-        assert out.warnings == []
+        assert out.warnings == [UNEVEN_10HZ]
 
 
 def test_processed_folder_and_recon_hdf5_give_the_same_frames(base: tuple[Path, Decoded], tmp_path: Path) -> None:

@@ -516,12 +516,18 @@ def test_invalid_inputs_are_errors(study: dict[str, Any], tmp_path: Path) -> Non
     assert not (tmp_path / "o1" / "REPORT.md").exists()
     # a run trained in another scene order cannot share the table
     other = tmp_path / "runs" / "none-reordered"
-    other.mkdir(parents=True)
+    __import__("shutil").copytree(runs["none", 0], other)
     spec = json.loads((runs["none", 0] / "run.json").read_text())
     spec["spec"]["scenes"] = ["B", "A", "C"]
     write_json_atomic(other / "run.json", spec)
     with pytest.raises(ReportError, match=r"different scene orders.*B,A,C: none-reordered"):
         write_report([runs["none", 0], other], tmp_path / "o2")
+    # ... but one that never finished a stage (refused before its first, say) is only listed as incomplete
+    stopped = tmp_path / "runs" / "none-stopped"
+    stopped.mkdir(parents=True)
+    write_json_atomic(stopped / "run.json", spec)
+    md = write_report([runs["none", 0], stopped], tmp_path / "o2b")
+    assert "none-stopped" in md.read_text()
     # the same method, settings and seed twice
     dup = tmp_path / "runs" / "dup"
     shutil_copy = __import__("shutil").copytree

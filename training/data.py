@@ -111,6 +111,21 @@ def decode_images(jpegs: Sequence[bytes], size: tuple[int, int]) -> np.ndarray:
     return out
 
 
+def split_lengths(inputs: SceneInputs) -> tuple[list[int], list[int]]:
+    """Frame counts of the scene's (train, test) trajectories, read from the frame tables without their images:
+    enough to tell, before any training, that a scene can give no sample."""
+    train: list[int] = []
+    test: list[int] = []
+    for e in inputs.frames:
+        t = e.read(["trajectory", "split"])
+        traj = t.column("trajectory").to_numpy().astype(np.int64)
+        is_train = np.asarray(t.column("split").to_pylist(), dtype=object) == "train"
+        for target, mask in ((train, is_train), (test, ~is_train)):
+            if mask.any():
+                target.extend(np.unique(traj[mask], return_counts=True)[1].tolist())
+    return train, test
+
+
 def load_scene(
     inputs: SceneInputs,
     index: int,

@@ -65,6 +65,27 @@ def memory_from_checkpoint(state: dict[str, Any], spec: RunSpec, path: Path) -> 
     return {**head, "kind": "none", "size": 0, "clusters": []}
 
 
+def one_cluster_warning(summary: dict[str, Any] | None, method: str) -> str | None:
+    """A warning when a cluster memory holds several scenes in one cluster (None otherwise).
+
+    Why: it then keeps whatever the fair-share rule leaves, as a reservoir would, and compares in a
+    table as a method it no longer is; it happens when every embedding lies within tau of the first
+    (tau set for other data, or empty scene graphs all at the origin).
+    """
+    if not summary or summary.get("kind") != "clusters" or int(summary.get("max_clusters", 1)) < 2:
+        return None
+    clusters = summary.get("clusters") or []
+    if len(clusters) != 1 or len(clusters[0].get("scenes", {})) < 2:
+        return None
+    held = clusters[0]
+    return (
+        f"WARNING memory: {method} holds all {held['size']} items of {len(held['scenes'])} scenes in one cluster "
+        f"(every embedding lies within tau = {summary.get('tau')} of its centre), so it selects as reservoir "
+        f"sampling does, not by structure; lower tau (method.tau_{method} = ...) for these embeddings, or check "
+        "that the scenes' graphs are not empty, before comparing it with other methods"
+    )
+
+
 def render_memory(summary: dict[str, Any], run_id: str, checkpoint: str) -> str:
     lines = [
         f"run {run_id}  method {summary['method']}  checkpoint {checkpoint}  "
@@ -93,4 +114,7 @@ def render_memory(summary: dict[str, Any], run_id: str, checkpoint: str) -> str:
         radius = f"{cl['centre_radius']:.3f}" if "centre_radius" in cl else "-"
         spread = f"{cl['mean_dist_to_centre']:.3f}" if "mean_dist_to_centre" in cl else "-"
         lines.append(f"{cl['id']:>7} {cl['size']:>5} {norm:>9} {radius:>9} {spread:>7}  {scenes}")
+    warning = one_cluster_warning(summary, str(summary.get("method")))
+    if warning:
+        lines.append(warning)
     return "\n".join(lines)

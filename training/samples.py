@@ -128,22 +128,32 @@ def _split_lengths(scene: SceneFrames, train: bool) -> list[int]:
 
 
 def _cause(scene: SceneFrames, cfg: NomadConfig, split: str, need: int) -> str:
-    lengths = _split_lengths(scene, split == "train")
+    return short_trajectories_cause(_split_lengths(scene, split == "train"), len(_split_lengths(scene, split != "train")), split, need)
+
+
+def short_trajectories_cause(lengths: list[int], others: int, split: str, need: int) -> str:
+    """Why trajectories of these ``lengths`` (frames; ``others`` in the other split) hold no sample of ``need`` frames."""
     if not lengths:
-        other = len(_split_lengths(scene, split != "train"))
         return (
-            f"no trajectory is in the {split} split (all {other} are in the other one); cut long trajectories into "
+            f"no trajectory is in the {split} split (all {others} are in the other one); cut long trajectories into "
             f"segments (decode.segment_frames, decode.min_segment_frames) or add recordings"
         )
     return (
         f"all {len(lengths)} {split} trajectories are shorter than the {need} frames a sample needs "
-        f"(longest {max(lengths)}); lower decode.min_segment_frames / raise decode.rate_hz, or add recordings"
+        f"(longest {max(lengths)}); if decode cut them into segments, raise decode.segment_frames / "
+        "decode.min_segment_frames (or set segment_frames = \"off\"); raise decode.rate_hz; a gap between frames longer "
+        "than decode.max_frame_gap_s cuts a trajectory too (the decode entries count trajectories); or add recordings"
     )
+
+
+def train_sample_frames(cfg: NomadConfig) -> int:
+    """The frames one training sample spans: its context, the current frame and the predicted waypoints."""
+    return cfg.context_size + cfg.len_traj_pred + 1
 
 
 def no_train_cause(scene: SceneFrames, cfg: NomadConfig) -> str:
     """Why a scene has no train anchor, in words that point at the setting."""
-    return _cause(scene, cfg, "train", cfg.context_size + cfg.len_traj_pred + 1)
+    return _cause(scene, cfg, "train", train_sample_frames(cfg))
 
 
 def no_test_cause(scene: SceneFrames, cfg: NomadConfig) -> str:

@@ -78,14 +78,23 @@ from training.checkpoint import (
     stage_checkpoint_path,
 )
 from training.config import TrainConfig
-from training.data import BatchAssembler, SceneInputs, load_scene
+from training.data import BatchAssembler, SceneInputs, load_scene, split_lengths
 from training.distributed import SINGLE, Dist, StepTrace
 from training.evaluate import evaluate_cases
+from training.memory_view import one_cluster_warning
 from training.predictions import PredictionsTable, preview_rows
 from training.results import NO_CASES, ResultsTable, defined_mean
 from training.run_dir import RunDir, RunSpec
 from training.sample_records import SAMPLE_DTYPE
-from training.samples import SceneFrames, draw_test_cases, draw_train_samples, no_test_cause, no_train_cause
+from training.samples import (
+    SceneFrames,
+    draw_test_cases,
+    draw_train_samples,
+    no_test_cause,
+    no_train_cause,
+    short_trajectories_cause,
+    train_sample_frames,
+)
 
 if TYPE_CHECKING:  # tracking backends are imported only when a run asks for one
     from training.tracking.base import RunLoggers
@@ -118,6 +127,10 @@ _TRACKED_METRICS = ("sr", "gc_waypoint_cos", "gc_trajectory_cos", "gc_action_mse
 _S_GOALS, _S_PERM, _S_MASK, _S_TORCH, _S_NOISE = range(5)
 
 
+#: a scene with fewer test cases than this (and than train.eval_cases asks for) is warned about
+FEW_TEST_CASES = 25
+
+
 def derive_seed(*parts: int) -> int:
     """A 63-bit seed from integers (NumPy's SeedSequence mixing)."""
     return int(np.random.SeedSequence(list(parts)).generate_state(2, dtype=np.uint64)[0] >> np.uint64(1))
@@ -134,10 +147,14 @@ def same_embedding_warning(scene: str, train_embeddings: np.ndarray, method: str
         return None
     where = "the origin" if not train_embeddings[0].any() else "one point"
     stage, column = source or ("?", "?")
+    if stage == "visfeat":  # visual features read the images: the graphs play no part
+        cause, check = "its images are all alike", "the scene's recordings (one camera view, a covered or frozen camera?)"
+    else:
+        cause, check = "empty scene graphs?", "the scene's graph entries (`hyperdcm-pipe cache ls`)"
     return (
         f"WARNING scene {scene}: all {len(train_embeddings)} training frames have the same {stage}.{column} embedding "
-        f"({where}: empty scene graphs?), so {method} cannot tell them apart and keeps them as one cluster; check the "
-        f"scene's graph entries (`hyperdcm-pipe cache ls`) before comparing this run with others"
+        f"({where}: {cause}), so {method} cannot tell them apart and keeps them as one cluster; check "
+        f"{check} before comparing this run with others"
     )
 
 
@@ -261,6 +278,18 @@ class SequentialTrainer:
             )
         return values.pop() if values else 1.0
 
+    def _check_scenes_can_train(self, first: int) -> None:
+        """Refuse, before the first step, a later scene that can give no training sample: found only when its
+        stage started, it stopped the run after the earlier scenes had been trained."""
+        need = train_sample_frames(self.cfg)
+        for i in range(first, len(self.scene_names)):
+            if i in self.scenes:
+                continue
+            train, test = split_lengths(self.inputs[self.scene_names[i]])
+            if not train or max(train) < need:
+                cause = short_trajectories_cause(train, len(test), "train", need)
+                raise HyperdcmError(f"scene {self.scene_names[i]} has no training sample: {cause}")
+
     def _ensure_scenes(self, upto: int) -> None:
         column = self.method.embedding[1] if self.method.embedding else None
         for i in range(upto + 1):
@@ -278,8 +307,16 @@ class SequentialTrainer:
                     self.log(warning)
             self.assembler.add_scene(scene)
             self.test_cases[i] = draw_test_cases(scene, self.cfg, self.train_cfg.eval_cases, self.train_cfg.eval_seed)
-            if len(self.test_cases[i]) == 0:
+            cases = len(self.test_cases[i])
+            if cases == 0:
                 self.log(f"WARNING scene {name}: 0 test cases, its SR is {NO_CASES}: {no_test_cause(scene, self.cfg)}")
+            elif cases < min(FEW_TEST_CASES, self.train_cfg.eval_cases):
+                # fewer than asked for, and too few to read: one case moves the SR by 100 / cases points
+                self.log(
+                    f"WARNING scene {name}: only {cases} test cases (train.eval_cases = {self.train_cfg.eval_cases} asked "
+                    f"for more), so its SR has a binomial std of up to {50 / math.sqrt(cases):.0f} points and counts "
+                    "as much as any other scene's in SR(1~X); record more test trajectories for it"
+                )
             self.log(
                 f"scene {name}: {scene.num_frames} frames, {len(scene.anchors['train'])} train / "
                 f"{len(scene.anchors['test'])} test anchors, {len(self.test_cases[i])} test cases, "
@@ -395,6 +432,7 @@ class SequentialTrainer:
         if self.dist.is_main and path is not None and saved is not None:
             self._evaluate_missing_stages(path, saved)
         pos, state = self._resume(path, saved)
+        self._check_scenes_can_train(pos.stage)
         self.train_model = self.dist.wrap(self.model)
         n_stages = len(self.scene_names)
         stage = pos.stage
@@ -620,6 +658,9 @@ class SequentialTrainer:
         last = pos.epoch_losses[-1] if pos.epoch_losses else {"loss": float("nan"), "diffusion": float("nan"), "extra": float("nan")}
         summary = (method or self.method).memory_summary()
         occupancy = memory_occupancy(summary)
+        lumped = one_cluster_warning(summary, self.spec.method)
+        if lumped and self.dist.is_main:
+            self.log(lumped)
         for i in range(stage + 1):
             m, preview = evaluate_cases(
                 ema_model, self.diffusion, self.assembler, self.test_cases[i], tc.success_delta, tc.success_fraction,

@@ -485,6 +485,10 @@ def plan_frames(
 
     sampled = sample_images(images, rate_hz)
     report.count("frames_sampled", len(sampled))
+    uneven = uneven_rate_warning(images.t_ns, rate_hz)
+    if uneven:
+        report.count("uneven_sampling", 1)
+        report.warn(uneven)
     if sampled.pose is not None:
         pose_xyz = sampled.pose
         has = np.ones(len(sampled), dtype=bool)
@@ -530,6 +534,48 @@ def plan_frames(
         yaw=np.asarray(yaw)[sel],
         trajectory=traj[sel],
         train=assign_splits(n_traj, split_train_ratio, split_seed, split_key),
+    )
+
+
+#: how far (a fraction of the period) the kept frames' spacing may stray before decode warns about it
+UNEVEN_STEP_TOLERANCE = 0.1
+
+
+def uneven_rate_warning(t_ns: np.ndarray, rate_hz: float | None) -> str | None:
+    """A warning when the camera's rate is not a multiple of ``rate_hz`` (None otherwise).
+
+    Each tick keeps its nearest image, so a 10 Hz camera sampled at 4 Hz keeps frames 0.2 and 0.3 s apart
+    in turn: steps (and the waypoint labels and spacing made of them) are uneven, and with a 5 Hz camera
+    every fourth gap (0.4 s) is longer than the default frame-gap limit (1.5 periods) and cuts the
+    trajectory. A rate that divides the camera's keeps every step alike.
+    """
+    import numpy as np
+
+    if rate_hz is None or len(t_ns) < 3:
+        return None
+    step = np.diff(np.asarray(t_ns, dtype=np.int64))
+    step = step[step > 0]
+    if not len(step):
+        return None
+    camera_hz = 1e9 / float(np.median(step))
+    ratio = camera_hz / rate_hz
+    if ratio < 1.0 or abs(ratio - round(ratio)) < 0.05:
+        return None  # slower than rate_hz (every image kept), or a multiple: even steps
+    lo, hi = int(np.floor(ratio)), int(np.ceil(ratio))
+    period = 1.0 / rate_hz
+    shortest, longest = lo / camera_hz, hi / camera_hz
+    if max(period - shortest, longest - period) <= UNEVEN_STEP_TOLERANCE * period:
+        return None  # a fast camera: the kept frames are within a few percent of the period (30 Hz at 4 Hz: 7 %)
+    cuts = (
+        ", and every gap of {:.3g} s is over the default max_frame_gap_s (1.5 periods) and cuts the trajectory".format(longest)
+        if longest > 1.5 * period
+        else ""
+    )
+    rates = " or ".join(f"{camera_hz / k:.4g}" for k in (lo, hi))
+    return (
+        f"decode: the camera runs at {camera_hz:.4g} Hz, which is not a multiple of rate_hz = {rate_hz:g}: the frames "
+        f"kept are {shortest:.3g}-{longest:.3g} s apart instead of {period:.3g} s, so steps and waypoint labels are "
+        f"uneven{cuts}; set decode.rate_hz to a divisor of the camera's rate ({rates})"
     )
 
 
