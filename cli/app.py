@@ -146,10 +146,15 @@ def run(
     if _check_format(fmt) == "json" and not dry_run:
         raise typer.BadParameter("json is for --dry-run (the plan); a build reports on stdout in one summary line", param_hint="--format")
     session = _session(ctx, set_)
+    summary = None
     with recording() as reads:  # what a fully cached rerun depends on (pipeline.rerun_memo)
         runner = session.runner()
         ex = executor_for_run(runner.config, runner.registry.names, executor, ray_address)
         plan = runner.plan(target, scene, force=force)
+        all_cached = not plan.misses()
+        if not dry_run and all_cached and session.verbosity < Verbosity.VERBOSE:
+            with ex:  # nothing to build or draw: the progress display (and rich) is never loaded
+                summary = runner.run(plan, executor=ex)  # its pins are reads too: a replay must find them as left
     if dry_run:
         from cli.render import plan_json, print_plan
 
@@ -159,11 +164,7 @@ def run(
             print_plan(plan)
         return
     hidden = ""
-    all_cached = not plan.misses()
-    if all_cached and session.verbosity < Verbosity.VERBOSE:
-        with ex:  # nothing to build or draw: the progress display (and rich) is never loaded
-            summary = runner.run(plan, executor=ex)
-    else:
+    if summary is None:
         from cli.progress import RichEvents
         from cli.render import print_plan_lines
 

@@ -7,9 +7,16 @@ here (:func:`saw_file`, :func:`saw_glob`, :func:`saw_listing`) while a
 A :class:`PlanReads` is then the complete list of the plan's inputs on
 disk, the way ninja's deps log or Bazel's action cache list an action's
 inputs: :func:`unchanged` re-stats every file (device, inode, size,
-mtime_ns: the identity the file-digest table already trusts), re-runs
-every glob and re-lists every directory, and answers True only when all
-of it is exactly as recorded. A file that was absent must still be absent.
+mtime_ns, ctime_ns: the identity the file-digest table already trusts),
+re-runs every glob and re-lists every directory, and answers True only when
+all of it is exactly as recorded. A file that was absent must still be absent.
+
+A stat cannot see a change made within the clock tick of the stat itself
+(Git's "racily clean" files): a same-size rewrite in that tick keeps every
+time. A tick is a second on ext3, HFS+, FAT and many NFS servers. The
+record keeps a file whose ctime was that close to the command's start (or
+later) as never matching (:meth:`PlanReads.mark_racy`), so the next call
+plans in full and records it settled.
 
 Recording more than the output depends on only costs a replay; recording
 less would replay a stale answer, so a new place that reads a file while
@@ -25,6 +32,21 @@ from collections.abc import Iterable, Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
+
+#: how close to its stat a change can fall and leave no trace: two ticks of a kernel clock (HZ >= 100) ...
+_FINE_TICK_NS = 20_000_000
+#: ... or, where the filesystem keeps whole seconds (ns part 0), FAT's two
+_COARSE_TICK_NS = 2_000_000_000
+#: the last element of a recorded identity that no stat returns: it was looked at within its tick
+RACY = "racy"
+
+
+def racy(ctime_ns: int, at_ns: int) -> bool:
+    """True when a change made after ``at_ns`` could show ``ctime_ns`` (its tick had not ended, or the file
+    is newer: changed later, or stamped by a clock ahead of ours, as an NFS server's may be)."""
+    tick = _COARSE_TICK_NS if ctime_ns % 1_000_000_000 == 0 else _FINE_TICK_NS
+    return at_ns - ctime_ns < tick
+
 
 def file_identity(path: str | os.PathLike[str]) -> list[int] | None:
     """(st_dev, st_ino, st_size, st_mtime_ns, st_ctime_ns), or None for a path that does not exist."""
@@ -46,13 +68,21 @@ def _listing(directory: str | os.PathLike[str]) -> list[str] | None:
 class PlanReads:
     """Files (with their identity), glob patterns (with their matches) and directories (with their names) read."""
 
-    files: dict[str, list[int] | None] = field(default_factory=dict)
+    files: dict[str, list[int | str] | None] = field(default_factory=dict)
     globs: dict[str, list[str]] = field(default_factory=dict)
     listings: dict[str, list[str] | None] = field(default_factory=dict)
 
     def add_files(self, paths: Iterable[str | os.PathLike[str]]) -> None:
         for p in paths:
-            self.files[os.path.abspath(p)] = file_identity(p)
+            self.files[os.path.abspath(p)] = file_identity(p)  # type: ignore[assignment]
+
+    def mark_racy(self, since_ns: int) -> None:
+        """Make every file that changed after ``since_ns`` (or within a clock tick before it) never match a
+        stat again: it was looked at after ``since_ns``, maybe in the tick of a change a stat cannot tell
+        from the next one."""
+        for path, ident in self.files.items():
+            if ident is not None and ident[-1] != RACY and racy(int(ident[4]), since_ns):
+                self.files[path] = [*ident, RACY]
 
     def to_dict(self) -> dict[str, object]:
         return {"files": self.files, "globs": self.globs, "listings": self.listings}
@@ -83,18 +113,30 @@ def saw_file(path: str | os.PathLike[str]) -> None:
 
 
 def saw_glob(pattern: str, matches: Iterable[str]) -> None:
-    """``glob.glob(pattern)`` gave ``matches``: a new or removed match changes the answer."""
+    """``glob.glob(pattern)`` gave ``matches``: a new or removed match changes the answer.
+
+    The file the pattern names literally is looked at too: a reader that takes an existing file named
+    with brackets as that file (``run [1].mcap``, :meth:`pipeline.config.LoadedConfig.recordings`)
+    answers differently once one appears, and ``glob`` never matches it.
+    """
     if _open:
         found = sorted(str(m) for m in matches)
         for reads in _open:
             reads.globs[pattern] = found
+            reads.add_files([pattern])
 
 
 def saw_listing(directory: str | os.PathLike[str]) -> None:
-    """The names in ``directory`` (or its absence) entered the answer."""
+    """The names in ``directory`` (or its absence) entered the answer.
+
+    The folder's identity is kept too: a caller may list after it walked (:func:`saw_tree`), and a name
+    that arrived in between is in the listing but not in the answer; its arrival moved the folder's
+    ctime past the command's start, which :meth:`PlanReads.mark_racy` never vouches for.
+    """
     if _open:
         key, names = os.path.abspath(directory), _listing(directory)
         for reads in _open:
+            reads.add_files([directory])
             reads.listings[key] = names
 
 

@@ -5,12 +5,22 @@ read: the config, the recordings' identities, glob matches and store
 entries (:mod:`pipeline.plan_reads`), the code, and the command line. When
 such a command succeeds, the CLI stores its output together with those
 reads, keyed by the invocation (arguments, working directory, the
-environment variables that steer it, whether stdout is a terminal and its
-width). The next identical invocation re-stats the reads and, when nothing
-changed and the code is the same, prints the stored output and exits, in
-a fraction of the time it takes to import the config models and plan.
-Anything changed, missing or unreadable falls through to the full command,
-which writes a fresh record.
+environment variables that steer it, whether stdout is a terminal, its
+width and its encoding). The next identical invocation re-stats the reads
+and, when nothing changed and the code is the same, prints the stored output
+and exits, in a fraction of the time it takes to import the config models
+and plan. Anything changed, missing or unreadable falls through to the full
+command, which writes a fresh record.
+
+The code is fingerprinted when the process starts (:func:`replay`), before
+any of it is imported, and a record is only kept by such a process: code
+saved while the command ran is then newer than its fingerprint. The modules
+the command loaded from outside the interpreter's folders (plugins, the
+modules they import, namespace packages) are recorded as reads too, and a
+command that loaded one saved after it started keeps no record. A read file
+that changed after the start, or within a clock tick before it, is kept as
+never matching (:meth:`PlanReads.mark_racy`): a stat cannot tell a change
+within its own tick.
 
 Records live in the state directory beside the file-digest table (stat
 identities mean nothing on another machine), one JSON file per
@@ -25,23 +35,39 @@ import json
 import os
 import shutil
 import sys
+import time
 from collections.abc import Sequence
 from pathlib import Path
 
 from pipeline.filehash import default_state_dir
-from pipeline.plan_reads import PlanReads, unchanged
+from pipeline.plan_reads import PlanReads, racy, unchanged
 
 #: bump when the record's layout or the meaning of its fields changes
-MEMO_FORMAT = 1
+MEMO_FORMAT = 2
 DISABLE_ENV = "HYPERDCM_NO_RERUN_MEMO"
 #: beyond HYPERDCM_*: what changes which code runs, where files are, or how output is drawn
-_STEERING_ENV = ("HOME", "XDG_CACHE_HOME", "PYTHONPATH", "NO_COLOR", "FORCE_COLOR", "TERM", "COLUMNS", "LINES")
+_STEERING_ENV = (
+    "HOME", "XDG_CACHE_HOME", "PYTHONPATH", "NO_COLOR", "FORCE_COLOR", "TERM", "COLUMNS", "LINES",
+    "COLORTERM", "TTY_COMPATIBLE",  # rich reads both when it decides how a table is drawn
+)
 #: the project's own packages: their sources are the stages, schemas and keys a record was made with
 _PROJECT_ROOT = Path(__file__).resolve().parents[1]
 
 
+#: the distribution's top-level packages (pyproject's [tool.setuptools.packages.find] include)
+_OWN_PACKAGES = (
+    "cli", "continual", "evaluation", "exporting", "hyperbolic", "pipeline", "policies", "reporting",
+    "schemas", "sim", "stages", "study", "training",
+)
+
+
 def _packages() -> list[Path]:
-    return sorted(p for p in _PROJECT_ROOT.iterdir() if (p / "__init__.py").is_file())
+    """The project's package folders: in a checkout every package in it (the tests' toy stages too);
+    installed, only its own, since the root is then site-packages, whose 25 000 files of other
+    distributions made the fingerprint slower than planning (the sys.path listings cover them)."""
+    if _PROJECT_ROOT.name not in ("site-packages", "dist-packages"):
+        return sorted(p for p in _PROJECT_ROOT.iterdir() if (p / "__init__.py").is_file())
+    return [p for p in (_PROJECT_ROOT / name for name in _OWN_PACKAGES) if (p / "__init__.py").is_file()]
 
 
 def code_fingerprint() -> str:
@@ -55,8 +81,12 @@ def code_fingerprint() -> str:
             dirs[:] = sorted(d for d in dirs if d != "__pycache__")
             for name in sorted(files):
                 if name.endswith(".py"):
-                    st = os.stat(os.path.join(folder, name))
-                    h.update(f"{folder}/{name}\0{st.st_size}\0{st.st_mtime_ns}\n".encode("utf-8", "surrogateescape"))
+                    try:  # the whole identity: an in-place edit whose mtime was set back still moves the ctime
+                        st = os.stat(os.path.join(folder, name))
+                        ident = f"{st.st_dev}\0{st.st_ino}\0{st.st_size}\0{st.st_mtime_ns}\0{st.st_ctime_ns}"
+                    except OSError:  # gone while walked, or a dangling link (Emacs' lock ".#stage.py")
+                        ident = "missing"
+                    h.update(f"{folder}/{name}\0{ident}\n".encode("utf-8", "surrogateescape"))
     for entry in sys.path:  # site-packages: installing or removing a distribution changes its listing
         try:
             h.update(f"{entry}\0{os.stat(entry).st_mtime_ns}\n".encode("utf-8", "surrogateescape"))
@@ -65,13 +95,67 @@ def code_fingerprint() -> str:
     return h.hexdigest()
 
 
+#: the code's fingerprint as this process started, and when (taken by the first :func:`replay`)
+_code_at_start: str | None = None
+_started_ns = 0
+
+
+def _start_fingerprint() -> str:
+    global _code_at_start, _started_ns
+    if _code_at_start is None:
+        _started_ns = time.time_ns()
+        _code_at_start = code_fingerprint()
+    return _code_at_start
+
+
+def _interpreter_dirs() -> tuple[str, ...]:
+    """The standard library's folders and site-packages: the Python version and the fingerprint's sys.path
+    listings stand for them. Not the whole prefix: a project may live below ``/usr/local`` or a conda root."""
+    import sysconfig  # only the full command keeps a record: a replay never pays for this import
+
+    paths = sysconfig.get_paths()
+    return tuple(os.path.join(os.path.realpath(paths[k]), "") for k in ("stdlib", "platstdlib", "purelib", "platlib") if k in paths)
+
+
+def _loaded_sources() -> tuple[list[str], list[str]]:
+    """Files of the modules loaded now, outside the interpreter's folders: (all of them, those the project's
+    packages do not hold: plugins, what they import, namespace packages, which no ``__init__.py`` finds)."""
+    interpreter = _interpreter_dirs()
+    project = tuple(os.path.join(os.path.realpath(p), "") for p in _packages())
+    loaded, outside = set(), set()
+    for module in list(sys.modules.values()):
+        name = getattr(module, "__file__", None)
+        if not isinstance(name, str) or not os.path.isabs(name):
+            continue
+        real = os.path.realpath(name)
+        if not real.startswith(interpreter):
+            loaded.add(name)
+            if not real.startswith(project):  # the project's are in the code fingerprint
+                outside.add(name)
+    return sorted(loaded), sorted(outside)
+
+
+def _saved_since_start(paths: Sequence[str]) -> bool:
+    """True when one of ``paths`` changed after (or within a clock tick of) the start's fingerprint."""
+    for p in paths:
+        try:
+            ctime = os.stat(p).st_ctime_ns
+        except OSError:
+            continue  # gone: recorded as missing, which the next call notices if it comes back
+        if racy(ctime, _started_ns):  # after the start, or too close before it to tell
+            return True
+    return False
+
+
 def invocation_key(argv: Sequence[str]) -> str:
     """One invocation: its arguments, where it runs, the environment that steers it, how stdout is drawn."""
     env = {k: v for k, v in os.environ.items() if k.startswith("HYPERDCM_") or k in _STEERING_ENV}
     tty = sys.stdout.isatty()
     width = shutil.get_terminal_size().columns if tty else 0
+    # a table drawn for UTF-8 does not encode to ASCII or Latin-1 (PYTHONIOENCODING, LANG), where rich draws another
+    encoding = [str(getattr(sys.stdout, "encoding", "")).lower(), str(getattr(sys.stdout, "errors", ""))]
     body = json.dumps(
-        {"format": MEMO_FORMAT, "argv": list(argv), "cwd": os.getcwd(), "env": env, "tty": tty, "width": width},
+        {"format": MEMO_FORMAT, "argv": list(argv), "cwd": os.getcwd(), "env": env, "tty": tty, "width": width, "encoding": encoding},
         sort_keys=True,
     )
     return hashlib.sha256(body.encode()).hexdigest()
@@ -86,18 +170,29 @@ def enabled() -> bool:
 
 
 def remember(argv: Sequence[str], reads: PlanReads, stdout: str, stderr: str = "") -> None:
-    """Store an invocation's output with what it read (best effort: a record that cannot be written is skipped)."""
-    if not enabled():
+    """Store an invocation's output with what it read (best effort: a record that cannot be written is skipped).
+
+    Only a process whose code was fingerprinted at its start (by :func:`replay`) keeps one.
+    """
+    if not enabled() or _code_at_start is None:
         return
-    path = _record_path(invocation_key(argv))
-    record = {"format": MEMO_FORMAT, "code": code_fingerprint(), "reads": reads.to_dict(), "stdout": stdout, "stderr": stderr}
-    tmp = path.with_name(f".{path.name}.{os.getpid()}")
+    tmp: Path | None = None
     try:
+        loaded, plugins = _loaded_sources()
+        if _saved_since_start(loaded):
+            return  # what ran may be the older code: a record would vouch for the newer
+        reads.add_files(plugins)
+        reads.mark_racy(_started_ns)  # every read came after the start
+        path = _record_path(invocation_key(argv))
+        record = {"format": MEMO_FORMAT, "code": _code_at_start, "reads": reads.to_dict(), "stdout": stdout, "stderr": stderr}
+        # a token of its own: processes on two machines sharing a home folder can have one pid
+        tmp = path.with_name(f".{path.name}.{os.getpid()}.{os.urandom(6).hex()}")
         path.parent.mkdir(parents=True, exist_ok=True)
         tmp.write_text(json.dumps(record))
         os.replace(tmp, path)  # a concurrent reader sees the old record or the new one, never half
     except OSError:
-        tmp.unlink(missing_ok=True)
+        if tmp is not None:
+            tmp.unlink(missing_ok=True)
 
 
 def replay(argv: Sequence[str]) -> bool:
@@ -105,8 +200,9 @@ def replay(argv: Sequence[str]) -> bool:
     if not enabled():
         return False
     try:
+        code = _start_fingerprint()
         record = json.loads(_record_path(invocation_key(argv)).read_text())
-        if record.get("format") != MEMO_FORMAT or record.get("code") != code_fingerprint():
+        if record.get("format") != MEMO_FORMAT or record.get("code") != code:
             return False
         if not unchanged(PlanReads.from_dict(record["reads"])):
             return False

@@ -308,14 +308,16 @@ class Runner:
         return f"project-{hashlib.sha256(where.encode('utf-8', 'surrogateescape')).hexdigest()[:16]}-"
 
     def _pin_project(self, plan: Plan) -> None:
-        """Pin the plan's keys per scene and ``--set`` overrides (each override set keeps its own entries)."""
-        overrides = hashlib.sha256("\n".join(self.config.stage_overrides).encode()).hexdigest()[:8]
+        """Pin the plan's keys per scene, targets and ``--set`` overrides (each keeps its own entries)."""
+        # one pin per target too: `run numbers` after `run total` must not release what only total reads
+        what = "\n".join([*self.config.stage_overrides, "--", *sorted(plan.targets)])
+        variant = hashlib.sha256(what.encode("utf-8", "surrogateescape")).hexdigest()[:8]
         by_scene: dict[str, set[str]] = {}
         for node in plan.nodes:
             by_scene.setdefault(node.unit.scene or "project", set()).add(node.key)
         for scene, keys in by_scene.items():
             try:
-                self.store.pin(f"{self.project_pin_prefix}{overrides}-{scene}", keys)
+                self.store.pin(f"{self.project_pin_prefix}{variant}-{scene}", keys)
             except (OSError, StoreError):
                 pass  # a reader without write access: it builds nothing and cannot collect either
 

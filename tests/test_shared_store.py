@@ -355,3 +355,4 @@ def test_a_store_path_under_the_home_directory_is_the_home_directorys(toy_projec
     # the environment's override, quoted so that no shell expanded it
     run_cli(["run", "numbers", "--scene", "A"], toy_project, check=True, HOME=str(home), HYPERDCM_ARTIFACTS="~/other-store")
     assert _entry_keys(home / "other-store") and not (toy_project / "~").exists()
+

@@ -426,6 +426,7 @@ class LocalBackend:
         path = pins / f"{name}.json"
         try:
             if read_pin(path.name, path.read_bytes(), str(path)) == wanted:
+                saw_file(path)  # a replayed `run` vouches for the pin as it is: removed or rewritten, it pins again
                 return  # pinned already (a finished run asked again): a reader without write access can ask
         except (OSError, StoreError):
             pass
@@ -433,6 +434,7 @@ class LocalBackend:
         tmp = pins / f".{name}.{uuid.uuid4().hex}"
         tmp.write_text(json.dumps(wanted))
         os.replace(tmp, path)
+        saw_file(path)
 
     def pinned_keys(self, exclude_prefix: str = "") -> set[str]:
         pins = self.inside(self.root / ".pins")
