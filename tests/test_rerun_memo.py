@@ -35,6 +35,18 @@ def _cli(cwd: Path, *args: str, **env: str) -> tuple[subprocess.CompletedProcess
     return proc, modules
 
 
+def one_module_project(root: Path, monkeypatch: pytest.MonkeyPatch, text: str) -> Path:
+    """A project of one package holding one module of ``text``, as the code fingerprint sees it; the module."""
+    import pipeline.rerun_memo as memo
+
+    (root / "pkg").mkdir()
+    (root / "pkg" / "__init__.py").write_text("")
+    mod = root / "pkg" / "stage.py"
+    mod.write_text(text)
+    monkeypatch.setattr(memo, "_PROJECT_ROOT", root)
+    return mod
+
+
 def _replayed(modules: set[str]) -> bool:
     return not any(m in modules for m in HEAVY)
 
@@ -180,11 +192,7 @@ def test_plan_reads_notice_changed_added_and_removed_files(tmp_path: Path) -> No
 def test_the_code_fingerprint_follows_the_sources(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     import pipeline.rerun_memo as memo
 
-    (tmp_path / "pkg").mkdir()
-    (tmp_path / "pkg" / "__init__.py").write_text("")
-    mod = tmp_path / "pkg" / "stage.py"
-    mod.write_text("VERSION = 1\n")
-    monkeypatch.setattr(memo, "_PROJECT_ROOT", tmp_path)
+    mod = one_module_project(tmp_path, monkeypatch, "VERSION = 1\n")
     before = memo.code_fingerprint()
     assert memo.code_fingerprint() == before
     mod.write_text("VERSION = 2\n")

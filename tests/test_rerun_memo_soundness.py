@@ -16,7 +16,7 @@ import pytest
 import pipeline.rerun_memo as memo
 from pipeline.plan_reads import recording, saw_file, unchanged
 from tests.conftest import toy_project  # noqa: F401  (fixture)
-from tests.test_rerun_memo import _cli, _plugin_project, _replayed, project  # noqa: F401  (fixture)
+from tests.test_rerun_memo import _cli, _plugin_project, _replayed, one_module_project, project  # noqa: F401  (fixture)
 
 
 def _built(stdout: str) -> int:
@@ -91,11 +91,7 @@ def test_an_edited_plugin_in_a_namespace_package_is_planned_in_full(project: tup
 def test_the_code_fingerprint_sees_an_in_place_edit_whose_mtime_was_set_back(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    (tmp_path / "pkg").mkdir()
-    (tmp_path / "pkg" / "__init__.py").write_text("")
-    mod = tmp_path / "pkg" / "stage.py"
-    mod.write_text('version = "1"\n')
-    monkeypatch.setattr(memo, "_PROJECT_ROOT", tmp_path)
+    mod = one_module_project(tmp_path, monkeypatch, 'version = "1"\n')
     before_st = mod.stat()
     before = memo.code_fingerprint()
     time.sleep(0.01)
