@@ -55,7 +55,7 @@ def test_a_caption_backend_is_its_module_and_one_line() -> None:
     frame = jpeg(synthetic_scene(0))
     out = stage.process(state, pa.RecordBatch.from_pydict({"image_sha256": ["d0"], "image": [frame]}, schema=work_schema()))
     stage.teardown(state)
-    assert out.to_pylist() == [{"image_sha256": "d0", "caption": "a lime plant is on a table.", "ok": True, "rejected": False}]
+    assert out.to_pylist() == [{"image_sha256": "d0", "caption": "a lime plant is on a table.", "ok": True, "rejected": False, "served_model": None}]  # no server: no served model
     # the built-in backends are untouched
     assert CaptionStage.config_model.model_validate({}).backend == "heuristic"
     with pytest.raises(ValueError, match="constant"):
