@@ -91,3 +91,11 @@ def test_accents_fold_and_other_scripts_stay_words() -> None:
     got = parse_llm_triples('[["crème brûlée", "on", "table"], ["стул", "next to", "стол"]]')
     assert got == [("brulee", "on", "table"), ("стул", "next to", "стол")]
     assert tokens("कुर्सी is on मेज़") == ["कुर्सी", "is", "on", "मेज़"]  # vowel signs belong to their word
+
+
+def test_the_quality_warning_points_a_rules_user_at_the_captions() -> None:
+    from stages.triples.quality import SHARES
+
+    (line,) = SHARES.record({}, {"empty_answers": 9, "frames_with_caption": 10}, 0.5)
+    assert "with the offline rules backend, the captions it reads" in line
+    assert "with a model backend, check the model and prompt" in line

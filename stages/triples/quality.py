@@ -42,7 +42,11 @@ SHARES = QualityShares(
         # counted by the stage before these: answers that were no triples even after the retry (parsed = false)
         Share("unparsed", "frames_with_caption", "unparsed_fraction", "answers that could not be read as triples"),
     ),
-    fix="check the model and prompt (stages.triples.<backend>.prompt, .structured), or set stages.triples.quality_warn_above",
+    fix=(
+        "with a model backend, check the model and prompt (stages.triples.<backend>.prompt, .structured); with the "
+        "offline rules backend, the captions it reads (a caption backend that names objects and their relations); "
+        "or set stages.triples.quality_warn_above"
+    ),
 )
 
 
