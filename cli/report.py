@@ -86,11 +86,8 @@ def report(
     names = list(runs or [])
     # the store still names the runs (ids, or all of them when none are given); --no-store only keeps
     # the report from reading its entries (the embedding map)
-    store = _store_of(ctx) if not (no_store and names) else None
-    paths = resolve_runs(names, store)
-    if store is None and not no_store:
-        store = _store_around(paths)
-    if no_store:
-        store = None
+    listing = None if (no_store and names) else _store_of(ctx)
+    paths = resolve_runs(names, listing)
+    store = None if no_store else listing or _store_around(paths)
     md = write_report(paths, out, store=store, provenance={"command": " ".join(["hyperdcm-pipe", *sys.argv[1:]])}, figure_formats=formats)
     typer.echo(f"wrote {md} and {md.with_name('REPORT.html')} ({time.perf_counter() - t0:.1f} s)")

@@ -87,6 +87,16 @@ def _reconstruct() -> Any:
     return fn
 
 
+def _decode_with_traj_pickle(ref: Decoded, tmp_path: Path, raw: bytes) -> Decoded:
+    """Decode the reference frames as a processed folder whose scene_1 has ``raw`` as its traj_data.pkl;
+    that trajectory must be the one counted unreadable."""
+    root = write_processed(tmp_path / "proc", ref.table)
+    (root / "scene_1" / "traj_data.pkl").write_bytes(raw)
+    out = decode(root)
+    assert out.counters["trajectories_unreadable"] == 1
+    return out
+
+
 @pytest.mark.parametrize(
     "position",
     [
@@ -99,25 +109,32 @@ def _reconstruct() -> Any:
 def test_a_traj_data_pickle_asking_for_a_huge_array_is_refused(
     ref: Decoded, tmp_path: Path, position: Any
 ) -> None:
-    root = write_processed(tmp_path / "proc", ref.table)
     raw = pickle.dumps({"position": position, "yaw": [0.0]})
     assert len(raw) < 300
-    (root / "scene_1" / "traj_data.pkl").write_bytes(raw)
-    out = decode(root)
-    assert out.counters["trajectories_unreadable"] == 1
+    out = _decode_with_traj_pickle(ref, tmp_path, raw)
     assert any("scene_1/traj_data.pkl" in w and "larger than" in w for w in out.warnings), out.warnings
 
 
 def test_a_traj_data_pickle_repeating_one_list_is_refused_before_it_expands(ref: Decoded, tmp_path: Path) -> None:
-    root = write_processed(tmp_path / "proc", ref.table)
     row = [0.0] * 1000
     rows = [row] * 20_000  # the memo stores `row` once: 20 million numbers in ~50 kB of pickle
     raw = pickle.dumps({"position": rows, "yaw": rows})
     assert len(raw) < 100_000
-    (root / "scene_1" / "traj_data.pkl").write_bytes(raw)
-    out = decode(root)
-    assert out.counters["trajectories_unreadable"] == 1
+    out = _decode_with_traj_pickle(ref, tmp_path, raw)
     assert any("scene_1/traj_data.pkl" in w and "over and over" in w for w in out.warnings), out.warnings
+
+
+def _decode_traced(path: Path) -> tuple[Decoded, int]:
+    """Decode ``path``; the result and the peak of Python's allocations while it ran (bytes)."""
+    import tracemalloc
+
+    tracemalloc.start()
+    try:
+        out = decode(path)
+        _, peak = tracemalloc.get_traced_memory()
+    finally:
+        tracemalloc.stop()
+    return out, peak
 
 
 def _zstd_bomb(expands_to: int, fill: int) -> bytes:
@@ -140,7 +157,6 @@ def test_a_zstd_chunk_that_expands_past_its_declared_size_is_lost_without_the_me
     tmp_path: Path, summary: bool
 ) -> None:
     import struct
-    import tracemalloc
 
     from mcap.reader import make_reader
 
@@ -159,12 +175,7 @@ def test_a_zstd_chunk_that_expands_past_its_declared_size_is_lost_without_the_me
     bomb = tmp_path / "bomb.mcap"
     bomb.write_bytes(bytes(data))
     del data
-    tracemalloc.start()
-    try:
-        out = decode(bomb)
-        _, peak = tracemalloc.get_traced_memory()
-    finally:
-        tracemalloc.stop()
+    out, peak = _decode_traced(bomb)
     assert out.counters["messages_lost"] > 0
     assert any(f"the chunk at byte {chunk.chunk_start_offset}" in w and "does not decompress" in w for w in out.warnings)
     assert peak < 64 << 20, f"decoding the bomb took {peak >> 20} MB"
@@ -195,7 +206,6 @@ def _ros1_chunks(data: bytes) -> list[tuple[int, int, int]]:
 @pytest.mark.parametrize("name", ["bomb.bag", "bomb.bag.active"], ids=["rosbags", "record_by_record"])
 def test_a_bz2_chunk_that_expands_past_its_declared_size_is_lost_without_the_memory(tmp_path: Path, name: str) -> None:
     import bz2
-    import tracemalloc
 
     mcap = write_mcap(tmp_path / "s.mcap", make_scene(), compression="none")
     bag = mcap_to_ros1(mcap, tmp_path / "s.bag", "bz2", chunk_threshold=50_000)
@@ -209,12 +219,7 @@ def test_a_bz2_chunk_that_expands_past_its_declared_size_is_lost_without_the_mem
     bad = tmp_path / name  # ".bag" is read by rosbags, ".bag.active" record by record
     bad.write_bytes(bytes(data))
     del data
-    tracemalloc.start()
-    try:
-        out = decode(bad)
-        _, peak = tracemalloc.get_traced_memory()
-    finally:
-        tracemalloc.stop()
+    out, peak = _decode_traced(bad)
     assert peak < 64 << 20, f"decoding the bomb took {peak >> 20} MB"
     assert any(f"the chunk at byte {record}" in w and "decompresses to more than" in w for w in out.warnings), out.warnings
 
