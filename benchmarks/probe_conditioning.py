@@ -20,8 +20,11 @@ collapsed to a constant and the policy drives the scene's mean path whatever
 its goal. Whether training did that is the last line per scene: the spread
 of the image encoders' features across the cases (std over cases / RMS,
 current view and goal pair) for the trained weights and for a fresh
-initialisation of the same config (seed 0). The store is the run directory's
-grandparent; nothing is written.
+initialisation of the same config (seed 0). A heading-error line follows: the
+views shifted 4 pixels sideways (:func:`training.data.shift_heading`, the view
+of a robot turned by atan(4 / f)), and how far the policy turns its 4th
+waypoint back, against the turn the labels of that state ask for. The store is
+the run directory's grandparent; nothing is written.
 """
 
 from __future__ import annotations
@@ -98,6 +101,27 @@ def main() -> None:
                 flush=True,
             )
         print(f"  encoder features' spread across cases, trained vs fresh init: {_feature_spreads(model, b)} vs {_feature_spreads(fresh, b)}")
+        print(f"  {_heading_response(model, diffusion, assembler, cases, base, cfg.focal_px)}", flush=True)
+
+
+def _heading_response(model: Any, diffusion: Any, assembler: Any, cases: Any, base: Any, focal_px: float, shift: int = 4) -> str:
+    """Median turn of waypoint 4 when the views show a robot turned left / right by atan(shift / f), same noise."""
+    import math
+
+    import torch
+
+    def angle(w: Any) -> Any:
+        return torch.rad2deg(torch.atan2(w[:, 3, 1], w[:, 3, 0]))
+
+    turns = []
+    for k in (shift, -shift):
+        b = assembler.assemble(cases, np.zeros(len(cases), bool), split="test", shifts=np.full(len(cases), k))
+        with torch.no_grad():
+            wp = diffusion.sample(model, model.encode(b.obs, b.goal, torch.zeros(len(cases), dtype=torch.bool)), torch.Generator().manual_seed(0))
+        turns.append(float((angle(wp) - angle(base)).median()))
+    asked = math.degrees(math.atan(shift / focal_px))
+    return (f"robot turned {asked:.1f} deg left / right (views shifted {shift} px): waypoint 4 turns {turns[0]:+.1f} / {turns[1]:+.1f} deg "
+            f"(labels of that state: {-asked:+.1f} / {asked:+.1f})")
 
 
 def _relative_spread(x: Any) -> float:

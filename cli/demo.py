@@ -58,7 +58,7 @@ def demo(
         plan = replace(plan, online=replace(plan.online, episodes_per_scene=online_episodes))
     config = session.config_path or Path(CONFIG_NAME)
     if not config.exists():
-        config.write_text(project_template(demo=True, registry=session.registry))
+        config.write_text(project_template(demo=True, registry=session.registry, demo_data=plan.data_dir.as_posix()))
         typer.echo(f"wrote {config}")
     session.config_path = config
     report_dir = out or Path("report-quick" if quick else "report")

@@ -85,8 +85,8 @@ def report(
     t0 = time.perf_counter()
     names = list(runs or [])
     # the store still names the runs (ids, or all of them when none are given); --no-store only keeps
-    # the report from reading its entries (the embedding map)
-    listing = None if (no_store and names) else _store_of(ctx)
+    # the report from reading its entries (the embedding map), and run directories need no store at all
+    listing = None if (no_store and names and all(Path(n).exists() for n in names)) else _store_of(ctx)
     paths = resolve_runs(names, listing)
     store = None if no_store else listing or _store_around(paths)
     md = write_report(paths, out, store=store, provenance={"command": " ".join(["hyperdcm-pipe", *sys.argv[1:]])}, figure_formats=formats)

@@ -75,7 +75,7 @@ def study(
     session = ctx.obj
     config = session.config_path or Path(CONFIG_NAME)
     if not config.exists():
-        config.write_text(project_template(demo=True, registry=session.registry))
+        config.write_text(project_template(demo=True, registry=session.registry, demo_data=plan.data_dir.as_posix()))
         typer.echo(f"wrote {config}")
     session.config_path = config
     n_main, n_sweep = len(plan.main_jobs()), len(plan.sweep_jobs())

@@ -541,9 +541,17 @@ class MultiScenePolicy:
     uses_images = True
 
     def __init__(
-        self, model: NomadPolicy, cfg: NomadConfig, diffusion: NomadDiffusion, scenes: Mapping[str, SceneSampling], name: str = "learned"
+        self,
+        model: NomadPolicy,
+        cfg: NomadConfig,
+        diffusion: NomadDiffusion,
+        scenes: Mapping[str, SceneSampling],
+        name: str = "learned",
+        goal_guidance: float = 1.0,
     ) -> None:
         self.model = model.eval()
+        #: 1: goal-conditioned, as NoMaD deploys; 0: the goal masked (its exploration mode); else classifier-free guidance
+        self.goal_guidance = float(goal_guidance)
         self.cfg = cfg
         self.diffusion = diffusion
         self.scenes = dict(scenes)
@@ -604,9 +612,11 @@ class MultiScenePolicy:
         obs, goal = self._inputs(context, index, groups)
         t1 = time.perf_counter()
         with torch.no_grad():
-            cond = self.model.encode(obs, goal, torch.zeros(obs.shape[0], dtype=torch.bool, device=obs.device))
+            n, w = obs.shape[0], self.goal_guidance
+            cond = self.model.encode(obs, goal, torch.full((n,), w == 0.0, dtype=torch.bool, device=obs.device))
+            uncond = None if w in (0.0, 1.0) else self.model.encode(obs, goal, torch.ones(n, dtype=torch.bool, device=obs.device))
             streams = [(len(rows), self.scenes[scene].generator) for scene, rows in groups]
-            wp = self.diffusion.sample_groups(self.model, cond, streams).cpu().numpy()
+            wp = self.diffusion.sample_groups(self.model, cond, streams, uncond, w).cpu().numpy()
         out = np.empty((len(index), wp.shape[1], 2))
         start = 0
         for scene, rows in groups:  # back to metres in the base frame, scene by scene
@@ -696,8 +706,8 @@ class LoadedRun:
         sampler = NomadSampler(self.model, self.cfg, pre, noise_seed(policy_seed, setup.scene), self.diffusion)
         return SpacingUnitsPolicy(sampler, setup.spacing_m, name=self.spec.method, odom_yaw_offset_rad=math.radians(setup.odom_yaw_offset_deg))
 
-    def scenes_policy(self, setups: Sequence[SceneSetup], policy_seed: int = 0) -> MultiScenePolicy:
-        """One policy for all ``setups``' scenes, each as :meth:`policy` would deploy it (same noise seed)."""
+    def scenes_policy(self, setups: Sequence[SceneSetup], policy_seed: int = 0, goal_guidance: float = 1.0) -> MultiScenePolicy:
+        """One policy for all ``setups``' scenes, each as :meth:`policy` would deploy it (same noise seed); see :class:`MultiScenePolicy`."""
         import torch
 
         parts = {}
@@ -706,7 +716,7 @@ class LoadedRun:
             gen.manual_seed(noise_seed(policy_seed, setup.scene))
             pre = FramePreprocessor(self.cfg, setup.provenance.decode_config(), setup.provenance.camera_jpeg_quality)
             parts[setup.scene] = SceneSampling(pre, setup.spacing_m, math.radians(setup.odom_yaw_offset_deg), gen)
-        return MultiScenePolicy(self.model, self.cfg, self.diffusion, parts, name=self.spec.method)
+        return MultiScenePolicy(self.model, self.cfg, self.diffusion, parts, name=self.spec.method, goal_guidance=goal_guidance)
 
 
 def load_run_model(run_dir: Path, stage: int | None = None, device: str = "cpu") -> LoadedRun:
@@ -825,7 +835,7 @@ class RunEvaluation:
             by_size.setdefault((es.world.camera.width, es.world.camera.height), []).append(es)
         out: dict[str, MultiScenePolicy] = {}
         for group in by_size.values():
-            policy = loaded.scenes_policy([self.setups[es.scene] for es in group], self.policy_seed)
+            policy = loaded.scenes_policy([self.setups[es.scene] for es in group], self.policy_seed, self.config.goal_guidance)
             out.update(dict.fromkeys([es.scene for es in group], policy))
         return out
 

@@ -127,6 +127,9 @@ class OnlineConfig:
     record_trajectories: bool = False
     #: A blocked substep keeps its free axis component instead of stopping the robot (step 4).
     slide_on_collision: bool = False
+    #: How a learned policy weighs its goal image: 1 as NoMaD deploys, 0 the goal masked (NoMaD's
+    #: exploration mode), other values classifier-free guidance (policies.nomad.diffusion.NomadDiffusion.sample_groups).
+    goal_guidance: float = 1.0
 
     def __post_init__(self) -> None:
         problems = []
@@ -150,6 +153,8 @@ class OnlineConfig:
             problems.append("context_frames must be >= 1")
         if self.batch_size < 0:
             problems.append("batch_size must be >= 0")
+        if not 0 <= self.goal_guidance < math.inf:
+            problems.append(f"goal_guidance must be a finite number >= 0, got {self.goal_guidance}")
         if problems:
             raise ConfigError("online eval config: " + "; ".join(problems))
 
@@ -159,6 +164,8 @@ class OnlineConfig:
         d.pop("batch_size")  # does not change results
         if not d["slide_on_collision"]:
             d.pop("slide_on_collision")  # results from before the option keep their settings (and cache) unchanged
+        if d["goal_guidance"] == 1.0:
+            d.pop("goal_guidance")  # likewise
         return d
 
 

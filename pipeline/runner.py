@@ -28,6 +28,8 @@ from pipeline.stage import NullProgress, Progress, SourceFile, StageConfig, Stag
 from pipeline.store import ArtifactStore, Entry, RebuildMark, open_store
 
 Status = Literal["HIT", "MISS"]
+#: why a planned entry that has no earlier version is built
+NOT_BUILT = "not built yet"
 
 
 @dataclass
@@ -96,7 +98,15 @@ def _diff(old: Any, new: Any, path: str = "") -> list[str]:
         for k in sorted(set(old) | set(new)):
             out += _diff(old.get(k, "<unset>"), new.get(k, "<unset>"), f"{path}.{k}" if path else k)
         return out
-    return [] if old == new else [f"{path}: {old!r} -> {new!r}"]
+    return [] if old == new else [f"{path}: {_shown(old)} -> {_shown(new)}"]
+
+
+def _shown(value: Any, limit: int = 60) -> str:
+    """A setting's value for the plan's one-line reason: a whole settings table (a backend's, say) is counted, not printed."""
+    if isinstance(value, dict):
+        return f"{{{len(value)} settings}}"
+    text = repr(value)
+    return text if len(text) <= limit else text[: limit - 1] + "…"
 
 
 class Runner:
@@ -206,10 +216,11 @@ class Runner:
         node.status, node.reason = "MISS", self._why_new(node)
 
     def _why_new(self, node: PlanNode) -> str:
-        upstream_new = [n.stage for n in node.inputs.values() if n.status == "MISS"]
+        # an input that was never built either has not "changed": on a fresh store every stage is just new
+        upstream_new = [n.stage for n in node.inputs.values() if n.status == "MISS" and n.reason != NOT_BUILT]
         previous = self._latest_for(node)
         if previous is None:
-            return f"new input ({', '.join(upstream_new)} changed)" if upstream_new else "not built yet"
+            return f"new input ({', '.join(upstream_new)} changed)" if upstream_new else NOT_BUILT
         m = previous.manifest
         reasons = []
         stage = self.registry.stage(node.stage)
@@ -226,7 +237,7 @@ class Runner:
             reasons.append(f"new input ({', '.join(changed_inputs)})")
         if node.source and (m.get("source") or {}).get("digest") != node.source.digest:
             reasons.append("new recording content")
-        return "; ".join(reasons) or "not built yet"
+        return "; ".join(reasons) or NOT_BUILT
 
     def _latest_for(self, node: PlanNode) -> Entry | None:
         if node.stage not in self._latest_cache:

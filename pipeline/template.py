@@ -28,7 +28,8 @@ def _toml_value(v: object) -> str:
     return json.dumps(v)  # strings and lists of scalars read back as TOML
 
 
-def project_template(demo: bool, registry: StageRegistry) -> str:
+def project_template(demo: bool, registry: StageRegistry, demo_data: str = DEMO_DATA) -> str:
+    """The commented hyperdcm.toml `init` writes; ``demo``: scenes A..E reading ``demo_data/<scene>/*.mcap``."""
     lines = [
         "# hyperdcm-pipe project. `hyperdcm-pipe config show` prints it resolved, defaults included.",
         "[project]",
@@ -47,7 +48,7 @@ def project_template(demo: bool, registry: StageRegistry) -> str:
     ]
     if demo:
         for s in DEMO_SCENES:
-            lines += [f"[scenes.{s}]", f'recordings = ["{DEMO_DATA}/{s}/*.mcap"]', ""]
+            lines += [f"[scenes.{s}]", f'recordings = ["{demo_data}/{s}/*.mcap"]', ""]
     else:
         lines += [
             "[scenes.A]",

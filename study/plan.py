@@ -224,8 +224,17 @@ class StudyPlan:
         return replace(self, seeds=tuple(range(n)))
 
 
+def recordings_sets(data_dir: Path, scenes: tuple[str, ...]) -> tuple[str, ...]:
+    """``--set`` strings pointing each scene at the simulator's recordings under ``data_dir``.
+
+    A plan trains on the recordings it simulated, whatever an existing project config names
+    (``demo --data DIR`` beside a config that reads data/sim would otherwise train on the old data).
+    """
+    return tuple(f'scenes.{s}.recordings=["{(data_dir / s).as_posix()}/*.mcap"]' for s in scenes)
+
+
 def demo_plan(data_dir: Path = Path("data/sim")) -> StudyPlan:
-    return StudyPlan(name="demo", data_dir=data_dir, sim=SimConfig())
+    return StudyPlan(name="demo", data_dir=data_dir, sim=SimConfig(), project_sets=recordings_sets(data_dir, DEMO_SCENES))
 
 
 def quick_plan(data_dir: Path = Path("data/sim-quick")) -> StudyPlan:
@@ -238,7 +247,7 @@ def quick_plan(data_dir: Path = Path("data/sim-quick")) -> StudyPlan:
         train_sets=("train.eval_cases=24", "train.checkpoint_every_epochs=0"),
         # short routes (two or three subgoals): a smoke look at the chain, in half the closed-loop steps
         online=OnlineProtocol(episodes_per_scene=1, leg_min_s=3.0, leg_max_s=5.0),
-        project_sets=tuple(f'scenes.{s}.recordings=["{(data_dir / s).as_posix()}/*.mcap"]' for s in scenes),
+        project_sets=recordings_sets(data_dir, scenes),
     )
 
 
@@ -283,7 +292,7 @@ def study_plan(
         epochs_per_scene=base.epochs_per_scene if quick else STUDY_EPOCHS,
         train_sets=train_sets,
         online=online,
-        project_sets=tuple(f'scenes.{s}.recordings=["{(data_dir / s).as_posix()}/*.mcap"]' for s in base.scenes),
+        project_sets=recordings_sets(data_dir, base.scenes),
         sweep_capacities=CAPACITY_SWEEP if sweep else (),
         sweep_methods=tuple(m for m in replaying if m in sweep_methods) if sweep_methods else replaying,
         sweep_seeds=tuple(range(min(3, seeds))) if not quick else (0,),

@@ -180,3 +180,30 @@ def test_a_negative_seed_is_a_one_line_config_error(toy_project: Path, tmp_path:
 
     with pytest.raises(ConfigError, match="--policy-seed must be >= 0, got -3"):
         plan_run_evaluation(tmp_path / "no-run", policy_seed=-3)
+
+
+def test_report_no_store_still_finds_runs_by_id(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """`report RUN-ID --no-store`: the store names the runs (ids and prefixes), only its entries are left unread."""
+    import reporting
+
+    from pipeline.config import StoreSettings
+    from pipeline.store import open_store
+
+    store = tmp_path / "artifacts"
+    open_store(StoreSettings(), tmp_path, store).backend.ensure()
+    for run_id in ("hyp-9b25e42d2eda", "none-9c04cc6240df"):
+        (store / "runs" / run_id).mkdir(parents=True)
+        (store / "runs" / run_id / "run.json").write_text("{}")
+    seen: list = []
+    monkeypatch.setattr(reporting, "write_report", lambda paths, out, store=None, **kw: seen.append((paths, store)) or out / "REPORT.md")
+    monkeypatch.chdir(tmp_path)
+    cases = {  # RUNS as given -> the run folders reported
+        ("hyp-9b25e42d2eda", "none-9c04"): ["hyp-9b25e42d2eda", "none-9c04cc6240df"],  # an id, a prefix
+        (str(store / "runs" / "hyp-9b25e42d2eda"),): ["hyp-9b25e42d2eda"],  # a folder
+    }
+    for args, expected in cases.items():
+        res = CliRunner().invoke(app, ["--artifacts", str(store), "report", *args, "--no-store", "--out", str(tmp_path / "r")])
+        assert res.exit_code == 0, res.output
+        paths, used = seen.pop()
+        assert [p.name for p in paths] == expected
+        assert used is None  # --no-store: the report reads no entries

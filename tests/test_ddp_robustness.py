@@ -47,18 +47,23 @@ def _alive(pid: int) -> bool:
 
 @pytest.mark.skipif(not Path("/proc").is_dir(), reason="reads /proc to see the ranks")
 @pytest.mark.slow
-@pytest.mark.parametrize("sig", [signal.SIGKILL, signal.SIGTERM])
-def test_ranks_end_with_a_killed_launcher(tmp_path: Path, sig: signal.Signals) -> None:
+@pytest.mark.parametrize(
+    ("sig", "sigint_ignored"),
+    [(signal.SIGKILL, True), (signal.SIGTERM, True), (signal.SIGKILL, False)],  # False: torch's parent-death SIGINT ends the ranks
+)
+def test_ranks_end_with_a_killed_launcher(tmp_path: Path, sig: signal.Signals, sigint_ignored: bool) -> None:
     script = (
         "import sys\n"
         "from training.distributed import launch\n"
         "from tests.test_ddp_robustness import _sleeping_rank\n"
         "launch(_sleeping_rank, 2, sys.argv[1], 'cpu')\n"
     )
+    scratch = tmp_path / "tmpdir"  # the launcher's TMPDIR: its rendezvous folder goes there
+    scratch.mkdir()
     # what `hyperdcm-pipe train --nproc 2 &` in a shell script gets: SIGINT ignored, inherited by the ranks
     launcher = subprocess.Popen(
-        [sys.executable, "-c", script, str(tmp_path)], cwd=REPO, env=cli_env(),
-        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_IGN),
+        [sys.executable, "-c", script, str(tmp_path)], cwd=REPO, env={**cli_env(), "TMPDIR": str(scratch)},
+        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_IGN if sigint_ignored else signal.SIG_DFL),
     )  # fmt: skip
     pids: list[int] = []
     try:
@@ -74,6 +79,7 @@ def test_ranks_end_with_a_killed_launcher(tmp_path: Path, sig: signal.Signals) -
         while any(_alive(p) for p in pids) and time.monotonic() < deadline:
             time.sleep(0.2)
         assert not any(_alive(p) for p in pids), f"ranks {pids} outlived their launcher (killed by {sig.name})"
+        assert not list(scratch.glob("hyperdcm-ddp-*")), "the killed launcher's rendezvous folder was left behind"
     finally:
         if launcher.poll() is None:
             launcher.kill()

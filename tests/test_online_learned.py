@@ -49,6 +49,7 @@ from evaluation.learned_policy import (
 )
 from evaluation.online import EPISODE_COLUMNS, OnlineConfig
 from evaluation.online_files import ONLINE_DIR
+from pipeline.errors import ConfigError
 from tests.conftest import TINY_POLICY
 
 torch.set_num_threads(1)
@@ -401,6 +402,49 @@ def test_a_scenes_noise_draws_do_not_depend_on_the_other_scenes(project: dict) -
         assert torch.equal(out[others:], ref)
 
 
+def test_goal_guidance_masks_or_weighs_the_goal_image(project: dict) -> None:
+    """OnlineConfig.goal_guidance: 0 drives with the goal masked (the goal image then changes nothing), 1 is
+    NoMaD's deployment, and w guides each DDPM step by eps_u + w (eps_c - eps_u), checked by hand."""
+    loaded = load_run_model(project["run"])
+    model, diffusion, cfg = loaded.model, loaded.diffusion, loaded.cfg
+    plan = plan_run_evaluation(project["run"], ["A"], 1, OnlineConfig())
+    h, w = cfg.image_size
+    rng = np.random.default_rng(0)
+    context = rng.integers(0, 256, (3, cfg.num_context_frames, h * 2, w * 2, 3), dtype=np.uint8)
+    goals = [rng.integers(0, 256, (3, h * 2, w * 2, 3), dtype=np.uint8) for _ in range(2)]
+
+    def waypoints(guidance: float, goal: np.ndarray) -> np.ndarray:
+        policy = loaded.scenes_policy([plan.setups["A"]], policy_seed=3, goal_guidance=guidance)
+        policy.reset(goal)
+        policy.begin_scenes(["A"] * 3)
+        return policy.act(context, np.arange(3))
+
+    masked = [waypoints(0.0, g) for g in goals]
+    np.testing.assert_array_equal(masked[0], masked[1])  # the goal image is not read
+    shown = [waypoints(1.0, g) for g in goals]
+    assert not np.array_equal(shown[0], shown[1])
+    assert not np.array_equal(shown[0], masked[0])
+    assert not np.array_equal(waypoints(3.0, goals[0]), shown[0])
+
+    class RowWise:
+        """A noise network linear in its context vector: guiding it is sampling it at u + w (c - u)."""
+
+        @staticmethod
+        def predict_noise(x, t, c):
+            return 0.1 * x + c[:, :1, None]
+
+    torch.manual_seed(0)
+    c, u = torch.randn(4, 8), torch.randn(4, 8)
+    for weight in (0.5, 2.0, 4.0):
+        guided = diffusion.sample_groups(RowWise(), c, [(4, torch.Generator().manual_seed(1))], u, weight)
+        by_hand = diffusion.sample_groups(RowWise(), u + weight * (c - u), [(4, torch.Generator().manual_seed(1))])
+        torch.testing.assert_close(guided, by_hand, rtol=1e-5, atol=1e-5)
+    assert "goal_guidance" not in OnlineConfig().to_dict()  # results cached before the option keep their key
+    assert OnlineConfig(goal_guidance=0.0).to_dict()["goal_guidance"] == 0.0
+    with pytest.raises(ConfigError, match="goal_guidance"):
+        OnlineConfig(goal_guidance=-1.0)
+
+
 # --------------------------------------------------------------------------------- (d)
 
 
@@ -449,6 +493,10 @@ def test_cli_evaluates_a_run_writes_and_reuses_its_results(project: dict) -> Non
     rows = pq.read_table(out / "online_episodes.parquet").to_pylist()
     assert len(rows) == 2 and all(r["max_steps"] == 20 for r in rows)
     assert plan_run_evaluation(run, ["A"], 2, OnlineConfig(step_limit_factor=0.2)).cached() is not None
+    masked = CliRunner().invoke(_app(), [*args, "--step-factor", "0.2", "--goal-guidance", "0"])
+    assert masked.exit_code == 0, masked.output
+    assert "reusing" not in masked.stderr
+    assert json.loads((out / "online_summary.json").read_text())["config"]["engine"]["goal_guidance"] == 0.0
 
 
 def test_a_run_trained_without_context_frames_is_driven_with_its_own_window(project: dict) -> None:
@@ -622,8 +670,6 @@ def test_a_run_on_recordings_without_yaw_offsets_deploys_without_them(project: d
 
 
 def test_recordings_of_one_scene_made_two_ways_are_a_config_error(project: dict, straight_b: Path, monkeypatch: pytest.MonkeyPatch) -> None:
-    from pipeline.errors import ConfigError
-
     offset_b = Path(project["frames"]["B"].manifest["source"]["path"])
     _recordings_of(monkeypatch, project, {"B": [offset_b, straight_b]})
     loaded = load_run_model(project["run"])

@@ -395,3 +395,84 @@ def test_batch_assembly_gathers_each_samples_own_frames_across_scenes() -> None:
         assert torch.equal(batch.goal[i], asm.normalise(torch.from_numpy(scene.images[smp["goal"] : smp["goal"] + 1]))[0])
         np.testing.assert_array_equal(batch.actions[i].numpy(), anchors.actions[smp["anchor"]])
     assert batch.obs.dtype == torch.float32 and batch.goal_mask.tolist() == mask.tolist()
+
+
+def test_a_shifted_view_is_a_turned_robot_and_its_labels_turn_back() -> None:
+    """policy.yaw_augment_px: a view shifted k pixels is the simulator's view from a robot turned atan(k / f) left,
+    and the shifted sample's labels are the same route seen from that robot."""
+    from sim.layout import build_world
+    from sim.planner import OccupancyGrid
+    from training.data import shift_heading
+
+    cfg = preset("cpu", yaw_augment_px=4)
+    assert cfg.to_dict()["yaw_augment_px"] == 4 and "yaw_augment_px" not in preset("cpu").to_dict()  # old run ids stay
+    h, w = cfg.image_size
+    f = cfg.focal_px
+    world = build_world("A", 0, width=w, height=h)
+    grid = OccupancyGrid(world, 0.2)
+    rng = np.random.default_rng(1)
+    closer = 0
+    for _ in range(12):
+        x, y = grid.random_free_point(rng)
+        yaw = rng.uniform(-math.pi, math.pi)
+        base = world.render(x, y, yaw).transpose(2, 0, 1).astype(np.uint8)
+        for k in (-3, 3):
+            turned = world.render(x, y, yaw + math.atan(k / f)).transpose(2, 0, 1).astype(float)
+            obs = np.repeat(base[None, None], 2, axis=1)  # two context frames
+            shifted = obs.copy()
+            shift_heading(shifted, np.zeros((1, 8, 2), np.float32), np.array([k]), f)
+            assert np.array_equal(shifted[0, 0], shifted[0, 1])  # every context frame alike
+            inner = slice(abs(k), w - abs(k))  # the columns that stay in view
+            err = np.abs(shifted[0, 0][..., inner] - turned[..., inner]).mean()
+            closer += err < np.abs(base[..., inner] - turned[..., inner]).mean()
+    assert closer >= 22  # of 24: the shift stands for the turn (a nearly uniform view may not say)
+
+    # labels: world points ahead in the frame of a robot at yaw, then of the robot turned by atan(k / f)
+    pts = rng.uniform(-3, 3, (5, 8, 2))
+    ks = np.array([-4, -1, 0, 2, 4])
+    yaw = 0.7
+
+    def local(p: np.ndarray, heading: float) -> np.ndarray:
+        c, s = math.cos(heading), math.sin(heading)
+        return np.stack([c * p[..., 0] + s * p[..., 1], -s * p[..., 0] + c * p[..., 1]], axis=-1)
+
+    actions = local(pts, yaw).astype(np.float32)
+    obs = rng.integers(0, 256, (5, 2, 3, h, w), dtype=np.uint8)
+    before = obs.copy()
+    shift_heading(obs, actions, ks, f)
+    for i, k in enumerate(ks):
+        np.testing.assert_allclose(actions[i], local(pts[i], yaw + math.atan(k / f)), atol=1e-5)
+    assert np.array_equal(obs[2], before[2])  # k = 0 untouched
+    assert np.array_equal(obs[3][..., 2:], before[3][..., :-2]) and np.array_equal(obs[3][..., :2], np.repeat(before[3][..., :1], 2, -1))
+    with pytest.raises(ConfigError, match="yaw_augment_px"):
+        preset("cpu", yaw_augment_px=16)
+
+
+def test_the_action_read_out_adds_its_masked_mse_and_reaches_the_encoders() -> None:
+    """policy.action_aux_weight: total = NoMaD's loss + w x masked mean of |head(cond) - normalised actions|^2; off, the
+    model and its state dict are NoMaD's (no head), and the other weights start the same either way."""
+    cfg0 = preset("cpu", **TINY)
+    cfg1 = preset("cpu", **TINY, action_aux_weight=0.5)
+    assert "action_aux_weight" not in cfg0.to_dict() and cfg1.to_dict()["action_aux_weight"] == 0.5
+    torch.manual_seed(0)
+    m0 = NomadPolicy(cfg0)
+    torch.manual_seed(0)
+    m1 = NomadPolicy(cfg1)
+    assert m0.action_head is None and not any(k.startswith("action_head") for k in m0.state_dict())
+    shared = m0.state_dict()
+    assert all(torch.equal(v, m1.state_dict()[k]) for k, v in shared.items())
+    b = tiny_batch(cfg0)
+    b.action_mask = torch.tensor([1.0, 0.0, 1.0, 1.0])
+    out0 = NomadDiffusion(cfg0).loss(m0, b, torch.Generator().manual_seed(0))
+    diff1 = NomadDiffusion(cfg1)
+    out1 = diff1.loss(m1, b, torch.Generator().manual_seed(0))
+    per = ((m1.read_out_actions(out1.cond) - diff1.normalizer.to_model(b.actions)) ** 2).mean(dim=(1, 2))
+    by_hand = (per * b.action_mask).mean() / (b.action_mask.mean() + 1e-2)
+    assert float((out1.total - out0.total).detach()) == pytest.approx(0.5 * float(by_hand.detach()), rel=1e-5)
+    out1.total.backward()
+    out0.total.backward()
+    g0 = m0.vision_encoder.compress_obs.weight.grad
+    g1 = m1.vision_encoder.compress_obs.weight.grad
+    assert not torch.allclose(g0, g1)  # the read-out's error reaches the encoders
+    with pytest.raises(ConfigError, match="action_aux_weight"):
+        preset("cpu", action_aux_weight=-1.0)

@@ -40,12 +40,25 @@ def test_results_are_correct_and_per_recording(toy_runner) -> None:
 
 def test_miss_reasons_name_what_changed(toy_runner) -> None:
     runner = toy_runner()
+    fresh = runner.plan("toy", ["A"])  # a fresh store: nothing changed, everything is new
+    assert {n.reason for n in fresh.nodes} == {"not built yet"}
     runner.run(runner.plan("toy", ["A"]))
     plan = toy_runner(("squares.offset=5",)).plan("toy", ["A"])
     by_stage = {n.stage: n for n in plan.nodes}
     assert by_stage["numbers"].status == "HIT"
     assert by_stage["squares"].status == "MISS" and "new config (offset: 1 -> 5)" in by_stage["squares"].reason
     assert by_stage["total"].status == "MISS" and "new input (squares)" in by_stage["total"].reason
+
+
+def test_miss_reasons_count_a_settings_table_that_appears_instead_of_printing_it() -> None:
+    from pipeline.runner import _diff
+
+    old = {"backend": "offline", "offline": {"seed": 0}}
+    new = {"backend": "transformers", "transformers": {f"k{i}": "x" * 40 for i in range(12)}, "prompt": "p" * 300}
+    changes = _diff(old, new)
+    assert "backend: 'offline' -> 'transformers'" in changes
+    assert "offline: {1 settings} -> '<unset>'" in changes and "transformers: '<unset>' -> {12 settings}" in changes
+    assert all(len(c) < 150 for c in changes), changes  # one row of `run --dry-run`, not a page
 
 
 def test_adding_a_recording_builds_only_that_recording(toy_project: Path, toy_runner, tmp_path, monkeypatch) -> None:

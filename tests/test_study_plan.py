@@ -110,3 +110,18 @@ def test_protocol_settings_change_named_fields_and_refuse_unknown_or_mistyped_on
         base.engine_config(["target_waypont=2"])
     with pytest.raises(ConfigError, match="target_waypoint 9 outside 0..7"):
         base.engine_config(["target_waypoint=9"])
+
+
+def test_a_demo_trains_on_the_recordings_it_simulated_and_its_config_names_them() -> None:
+    """`demo --data DIR` and `demo --quick` point every scene at the plan's own recordings, over an older config
+    that reads data/sim, and a config the demo writes reads them too (`status` and `embed plot` afterwards)."""
+    import tomllib
+
+    from pipeline.template import project_template
+    from stages import default_registry
+    from study.plan import demo_plan, quick_plan
+
+    for plan, folder in ((demo_plan(Path("elsewhere/sim")), "elsewhere/sim"), (quick_plan(), "data/sim-quick"), (demo_plan(), "data/sim")):
+        assert plan.project_sets == tuple(f'scenes.{s}.recordings=["{folder}/{s}/*.mcap"]' for s in plan.scenes)
+        written = tomllib.loads(project_template(True, default_registry(), demo_data=plan.data_dir.as_posix()))
+        assert {s: v["recordings"] for s, v in written["scenes"].items()} == {s: [f"{folder}/{s}/*.mcap"] for s in plan.scenes}

@@ -14,6 +14,7 @@ memories hold references, the pixels stay in the store's frames.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 
@@ -193,6 +194,33 @@ def load_scene(
     return scene, emb
 
 
+def shift_heading(obs: np.ndarray, actions: np.ndarray, shifts: np.ndarray, focal_px: float) -> None:
+    """Make each sample one whose robot faced atan(k / f) further left (k < 0: right), in place.
+
+    A pure turn of a pinhole camera moves the image sideways by about f tan(turn) pixels (the
+    scene moves right when the robot turns left); the edge column fills what comes into view. The
+    route ahead, unchanged in the world, then lies rotated by -turn in the robot's frame, so the
+    labels become the turn back onto it: states off the recorded heading with corrective labels,
+    as a camera mounted turned on the recording robot would give (Bojarski et al. 2016 use side cameras).
+    obs (B, K, 3, H, W) uint8, actions (B, T, 2) in the robot's frame, shifts (B,) int.
+    """
+    for k in np.unique(shifts[shifts != 0]).tolist():
+        rows = np.flatnonzero(shifts == k)
+        view = obs[rows]
+        if k > 0:
+            view[..., k:] = view[..., :-k].copy()
+            view[..., :k] = view[..., k : k + 1]
+        else:
+            view[..., :k] = view[..., -k:].copy()
+            view[..., k:] = view[..., k - 1 : k]
+        obs[rows] = view
+        turn = -math.atan(k / focal_px)
+        c, s = math.cos(turn), math.sin(turn)
+        x, y = actions[rows, :, 0].copy(), actions[rows, :, 1].copy()
+        actions[rows, :, 0] = c * x - s * y
+        actions[rows, :, 1] = s * x + c * y
+
+
 class BatchAssembler:
     """Samples (frame references) -> a :class:`NomadBatch` of normalised float tensors."""
 
@@ -217,8 +245,12 @@ class BatchAssembler:
         # in place on a fresh float copy: the same two operations, without two more batch-sized buffers
         return images.to(torch.float32, copy=True).sub_(self._mean).div_(self._std).to(self.device)
 
-    def assemble(self, samples: np.ndarray, goal_mask: np.ndarray, split: str = "train") -> NomadBatch:
-        """Gather the context/goal images and labels of ``samples`` (in their order)."""
+    def assemble(self, samples: np.ndarray, goal_mask: np.ndarray, split: str = "train", shifts: np.ndarray | None = None) -> NomadBatch:
+        """Gather the context/goal images and labels of ``samples`` (in their order).
+
+        ``shifts`` (one int per sample, :attr:`NomadConfig.yaw_augment_px`): simulated heading errors, see
+        :func:`shift_heading`.
+        """
         k = self.cfg.num_context_frames
         h, w = self.cfg.image_size
         b = len(samples)
@@ -237,6 +269,8 @@ class BatchAssembler:
             obs[sel] = images[anchors.context[idx].reshape(-1)].reshape(len(sel), k, 3, h, w)
             goal[sel] = images[samples["goal"][sel]]
             actions[sel] = anchors.actions[idx]
+        if shifts is not None and np.any(shifts):
+            shift_heading(obs, actions, np.asarray(shifts), self.cfg.focal_px)
         return NomadBatch(
             obs=self.normalise(torch.from_numpy(obs).view(b * k, 3, h, w)).view(b, k, 3, h, w),
             goal=self.normalise(torch.from_numpy(goal)),

@@ -63,6 +63,7 @@ from __future__ import annotations
 import json
 import logging
 import os
+import shutil
 import sys
 import tempfile
 import threading
@@ -354,8 +355,8 @@ def launch(fn: RankFn, nproc: int, payload: Any, device: str) -> None:
 LAUNCHER_POLL_S = 0.5
 
 
-def _exit_with_launcher(launcher_pid: int) -> None:
-    """End this rank once the launcher that spawned it is gone.
+def _exit_with_launcher(launcher_pid: int, tmp: str) -> None:
+    """End this rank once the launcher that spawned it is gone, removing the launch's ``tmp`` folder.
 
     Why: a launcher killed by SIGKILL or SIGTERM (a scheduler's time limit,
     ``timeout``, an OOM kill) runs no ``finally``, and torch's own
@@ -369,6 +370,7 @@ def _exit_with_launcher(launcher_pid: int) -> None:
     def watch() -> None:
         while os.getppid() == launcher_pid:
             time.sleep(LAUNCHER_POLL_S)
+        shutil.rmtree(tmp, ignore_errors=True)  # the killed launcher's TemporaryDirectory: each rank tries
         os._exit(1)  # nobody reads the code; interpreter teardown could hang in a collective
 
     threading.Thread(target=watch, name="hyperdcm-launcher-watch", daemon=True).start()
@@ -377,12 +379,14 @@ def _exit_with_launcher(launcher_pid: int) -> None:
 def _rank_entry(rank: int, fn: RankFn, payload: Any, world: int, device: str, tmp: str, launcher_pid: int | None = None) -> None:
     d: Dist | None = None
     if launcher_pid is not None:
-        _exit_with_launcher(launcher_pid)
+        _exit_with_launcher(launcher_pid, tmp)
     try:
         d = init_process(rank, world, rank, device, f"file://{tmp}/rendezvous")
         fn(d, payload)
         teardown(d)
-    except KeyboardInterrupt:
+    except KeyboardInterrupt:  # Ctrl-C, or torch's parent-death signal: then the launcher left its folder behind
+        if launcher_pid is not None and os.getppid() != launcher_pid:
+            shutil.rmtree(tmp, ignore_errors=True)
         sys.exit(130)
     except BaseException as exc:  # noqa: BLE001 -- every failure becomes one record, never a traceback per rank
         if isinstance(exc, SystemExit) and not exc.code:

@@ -125,6 +125,7 @@ _TRACKED_METRICS = ("sr", "gc_waypoint_cos", "gc_trajectory_cos", "gc_action_mse
 
 # tags of the per-epoch random streams (continual.hooks.SCENE_BATCHES_STREAM, 5, comes after them)
 _S_GOALS, _S_PERM, _S_MASK, _S_TORCH, _S_NOISE = range(5)
+_S_HEADING = 6  # policy.yaw_augment_px's view shifts
 
 
 #: a scene with fewer test cases than this (and than train.eval_cases asks for) is warned about
@@ -257,6 +258,7 @@ class SequentialTrainer:
         self.optimizer = nomad_optimizer(self.model, policy)
         self.ema = EmaWeights(self.model, policy.ema_power, policy.ema_max_decay)
         self.generator = torch.Generator()
+        self._heading_rng: np.random.Generator | None = None  # per epoch, with policy.yaw_augment_px
         self.results = ResultsTable(run_dir.results_parquet, run_dir.results_json)
         self.predictions = PredictionsTable(run_dir.predictions_parquet)
         self.hook_times = HookTimes()
@@ -531,6 +533,7 @@ class SequentialTrainer:
         samples = np.concatenate(parts) if parts else np.zeros(0, SAMPLE_DTYPE)
         order = np.random.default_rng([self.seed, stage, epoch, _S_PERM]).permutation(len(samples))
         mask_rng = np.random.default_rng([self.seed, stage, epoch, _S_MASK])
+        self._heading_rng = np.random.default_rng([self.seed, stage, epoch, _S_HEADING]) if self.cfg.yaw_augment_px else None
         sums = {"loss": 0.0, "diffusion": 0.0, "extra": 0.0}
         for k in range(plan.steps_per_epoch):
             with _Timer(times, "step_seconds"):
@@ -554,7 +557,10 @@ class SequentialTrainer:
         goal_mask = mask_rng.random(len(batch_samples)) < cfg.goal_mask_prob
         rows, shard = self.dist.shard_batch(batch_samples, goal_mask)
         self.trace.record(plan.stage, epoch, pos.global_step, batch_samples, shard, replay)
-        batch = self.assembler.assemble(batch_samples[rows], goal_mask[rows])
+        shifts = None
+        if self._heading_rng is not None:
+            shifts = self._heading_rng.integers(-cfg.yaw_augment_px, cfg.yaw_augment_px + 1, len(batch_samples))[rows]
+        batch = self.assembler.assemble(batch_samples[rows], goal_mask[rows], shifts=shifts)
         out = self.diffusion.loss(self.train_model, batch, self.generator, shard)
         extra = self.method.extra_loss(out, batch, ctx)
         loss = out.total if extra is None else out.total + extra

@@ -39,6 +39,7 @@ part of the run id, so a changed config is a new run, never a silent resume.
 from __future__ import annotations
 
 import dataclasses
+import math
 from dataclasses import dataclass
 from typing import Any, Literal
 
@@ -72,6 +73,13 @@ class NomadConfig:
     image_mean: tuple[float, float, float] = (0.485, 0.456, 0.406)
     image_std: tuple[float, float, float] = (0.229, 0.224, 0.225)
 
+    #: simulated heading errors in training (0: off, as NoMaD): each training sample's views shift
+    #: horizontally by k pixels, |k| <= this, and its waypoint labels rotate by -atan(k / f), the turn that
+    #: shift stands for (f: the policy image's focal length in pixels, from ``camera_fov_deg``)
+    yaw_augment_px: int = 0
+    #: horizontal field of view of the training images (the simulator's cameras: 90)
+    camera_fov_deg: float = 90.0
+
     # ---- vision encoder + fusion -------------------------------------------
     encoder: EncoderKind = "efficientnet-b0"
     #: channels of the strided conv stages when ``encoder == "conv"``
@@ -104,6 +112,10 @@ class NomadConfig:
     # ---- loss --------------------------------------------------------------
     #: loss = alpha * distance MSE + (1 - alpha) * masked noise MSE
     alpha: float = 1e-4
+    #: + this weight x the MSE of a linear read-out of the context vector against the (normalised)
+    #: actions, action-masked samples (0: off, as NoMaD). The noise loss alone teaches the encoders
+    #: slowly what the actions depend on; the read-out asks the context vector to carry it.
+    action_aux_weight: float = 0.0
 
     # ---- optimiser recipe --------------------------------------------------
     lr: float = 1e-4
@@ -169,6 +181,10 @@ class NomadConfig:
             problems.append(f"beta_schedule {self.beta_schedule!r} is not one of {', '.join(BETA_SCHEDULES)}")
         if self.prediction_type != "epsilon":  # the loss regresses the noise; a sampler told otherwise misreads it
             problems.append(f"prediction_type {self.prediction_type!r}: only 'epsilon' is trained")
+        if not 0.0 <= self.action_aux_weight < math.inf:
+            problems.append(f"action_aux_weight must be a finite number >= 0, got {self.action_aux_weight}")
+        if not 0 <= self.yaw_augment_px < self.image_size[1] // 2 or not 0.0 < self.camera_fov_deg < 180.0:
+            problems.append(f"yaw_augment_px must lie in 0..{self.image_size[1] // 2 - 1} and camera_fov_deg in (0, 180)")
         if problems:
             raise ConfigError("policy config: " + "; ".join(problems))
 
@@ -176,8 +192,19 @@ class NomadConfig:
     def num_context_frames(self) -> int:
         return self.context_size + 1
 
+    @property
+    def focal_px(self) -> float:
+        """The policy image's horizontal focal length in pixels (pinhole camera)."""
+        return (self.image_size[1] / 2.0) / math.tan(math.radians(self.camera_fov_deg) / 2.0)
+
     def to_dict(self) -> dict[str, Any]:
-        return {k: list(v) if isinstance(v, tuple) else v for k, v in dataclasses.asdict(self).items()}
+        d = {k: list(v) if isinstance(v, tuple) else v for k, v in dataclasses.asdict(self).items()}
+        # runs trained before these options keep their settings (and run ids)
+        if not d["yaw_augment_px"]:
+            del d["yaw_augment_px"], d["camera_fov_deg"]
+        if not d["action_aux_weight"]:
+            del d["action_aux_weight"]
+        return d
 
     def replace(self, **changes: Any) -> NomadConfig:
         """A copy with ``changes`` applied, converted to the fields' types; unknown names are an error."""

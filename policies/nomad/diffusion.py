@@ -164,6 +164,14 @@ class NomadDiffusion:
             dist_loss = shard.scaled_sum(dist_sq) / max(shard.visible, 1.0)
             diff_loss = shard.mean(noise_mse * batch.action_mask) / (shard.supervised / shard.size + 1e-2)
         total = self.cfg.alpha * dist_loss + (1.0 - self.cfg.alpha) * diff_loss
+        if self.cfg.action_aux_weight > 0:
+            core = getattr(policy, "module", policy)  # DistributedDataParallel keeps the policy as .module
+            read_mse = F.mse_loss(core.read_out_actions(cond), target, reduction="none").mean(dim=(1, 2))
+            if shard is None:
+                read_loss = masked_mean(read_mse, batch.action_mask)
+            else:
+                read_loss = shard.mean(read_mse * batch.action_mask) / (shard.supervised / shard.size + 1e-2)
+            total = total + self.cfg.action_aux_weight * read_loss
         return LossOutput(total, diff_loss, dist_loss, noisy, timesteps, noise, noise_pred, cond, shard)
 
     @torch.no_grad()
@@ -177,7 +185,14 @@ class NomadDiffusion:
         return self.normalizer.to_waypoints(x)
 
     @torch.no_grad()
-    def sample_groups(self, policy: NomadPolicy, cond: Tensor, groups: Sequence[tuple[int, torch.Generator]]) -> Tensor:
+    def sample_groups(
+        self,
+        policy: NomadPolicy,
+        cond: Tensor,
+        groups: Sequence[tuple[int, torch.Generator]],
+        uncond: Tensor | None = None,
+        guidance: float = 1.0,
+    ) -> Tensor:
         """:meth:`sample` for consecutive row groups with a noise stream each: ``groups`` is (rows, generator) in row order.
 
         The noise network runs once per DDPM step over all rows (its cost is
@@ -185,6 +200,12 @@ class NomadDiffusion:
         initial noise and its scheduler steps' variance noise, exactly as
         :meth:`sample` would for those rows alone, so a group's draws do not
         depend on the other groups.
+
+        With ``uncond`` (the same rows' context vectors with the goal masked),
+        each step's noise is classifier-free guided (Ho & Salimans 2022):
+        eps = eps(uncond) + guidance * (eps(cond) - eps(uncond)), both from one
+        network call over the stacked rows. NoMaD trains the two modes it needs
+        (goal masking); ``guidance`` > 1 weighs the goal more than it learned to.
         """
         sizes = [int(n) for n, _g in groups]
         if sum(sizes) != cond.shape[0]:
@@ -193,8 +214,14 @@ class NomadDiffusion:
         spans = [(a, b, g) for a, b, (_n, g) in zip(bounds[:-1], bounds[1:], groups)]
         shape = (self.cfg.len_traj_pred, 2)
         x = torch.cat([torch.randn((b - a, *shape), generator=g) for a, b, g in spans]).to(cond.device)
+        both = None if uncond is None else torch.cat([cond, uncond])
+        n = cond.shape[0]
         for t in self.sample_scheduler.timesteps:
-            eps = policy.predict_noise(x, t.to(cond.device), cond)
+            if both is None:
+                eps = policy.predict_noise(x, t.to(cond.device), cond)
+            else:
+                e = policy.predict_noise(torch.cat([x, x]), t.to(cond.device), both)
+                eps = e[n:] + guidance * (e[:n] - e[n:])
             # the scheduler step is elementwise: per group, so each draws its variance noise from its own generator
             x = torch.cat([self.sample_scheduler.step(eps[a:b], t, x[a:b], generator=g).prev_sample for a, b, g in spans])
         return self.normalizer.to_waypoints(x)

@@ -177,6 +177,8 @@ class NomadPolicy(nn.Module):
             cond_predict_scale=cfg.cond_predict_scale,
         )
         self.dist_pred_net = DistanceHead(cfg.encoding_size, cfg.dist_hidden)
+        # created last and only when used: the other modules' initial weights, and old checkpoints, stay as they were
+        self.action_head = nn.Linear(cfg.encoding_size, cfg.len_traj_pred * 2) if cfg.action_aux_weight > 0 else None
 
     def encode(self, obs: Tensor, goal: Tensor, goal_mask: Tensor) -> Tensor:
         return self.vision_encoder(obs, goal, goal_mask)
@@ -186,6 +188,11 @@ class NomadPolicy(nn.Module):
 
     def predict_distance(self, cond: Tensor) -> Tensor:
         return self.dist_pred_net(cond)
+
+    def read_out_actions(self, cond: Tensor) -> Tensor:
+        """The auxiliary linear read-out (``policy.action_aux_weight``): (B, T, 2) normalised actions."""
+        assert self.action_head is not None, "policy.action_aux_weight is 0: no read-out"
+        return self.action_head(cond).view(cond.shape[0], self.cfg.len_traj_pred, 2)
 
     def forward(self, obs: Tensor, goal: Tensor, goal_mask: Tensor, noisy_actions: Tensor, timesteps: Tensor) -> tuple[Tensor, Tensor, Tensor]:
         """(context vector, predicted noise, predicted distance) in one call."""
