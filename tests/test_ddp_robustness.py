@@ -47,11 +47,8 @@ def _alive(pid: int) -> bool:
 
 @pytest.mark.skipif(not Path("/proc").is_dir(), reason="reads /proc to see the ranks")
 @pytest.mark.slow
-@pytest.mark.parametrize(
-    ("sig", "sigint_ignored"),
-    [(signal.SIGKILL, True), (signal.SIGTERM, True), (signal.SIGKILL, False)],  # False: torch's parent-death SIGINT ends the ranks
-)
-def test_ranks_end_with_a_killed_launcher(tmp_path: Path, sig: signal.Signals, sigint_ignored: bool) -> None:
+@pytest.mark.parametrize("sig", [signal.SIGKILL, signal.SIGTERM])
+def test_ranks_end_with_a_killed_launcher(tmp_path: Path, sig: signal.Signals) -> None:
     script = (
         "import sys\n"
         "from training.distributed import launch\n"
@@ -63,7 +60,7 @@ def test_ranks_end_with_a_killed_launcher(tmp_path: Path, sig: signal.Signals, s
     # what `hyperdcm-pipe train --nproc 2 &` in a shell script gets: SIGINT ignored, inherited by the ranks
     launcher = subprocess.Popen(
         [sys.executable, "-c", script, str(tmp_path)], cwd=REPO, env={**cli_env(), "TMPDIR": str(scratch)},
-        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_IGN if sigint_ignored else signal.SIG_DFL),
+        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_IGN),
     )  # fmt: skip
     pids: list[int] = []
     try:

@@ -384,9 +384,7 @@ def _rank_entry(rank: int, fn: RankFn, payload: Any, world: int, device: str, tm
         d = init_process(rank, world, rank, device, f"file://{tmp}/rendezvous")
         fn(d, payload)
         teardown(d)
-    except KeyboardInterrupt:  # Ctrl-C, or torch's parent-death signal: then the launcher left its folder behind
-        if launcher_pid is not None and os.getppid() != launcher_pid:
-            shutil.rmtree(tmp, ignore_errors=True)
+    except KeyboardInterrupt:
         sys.exit(130)
     except BaseException as exc:  # noqa: BLE001 -- every failure becomes one record, never a traceback per rank
         if isinstance(exc, SystemExit) and not exc.code:
