@@ -53,8 +53,8 @@ def main() -> None:
     from training.samples import draw_test_cases, draw_train_samples
 
     torch.set_num_threads(1)
-    spec = load_run_model(args.run).spec
-    base = load_run_model(args.run).cfg
+    loaded = load_run_model(args.run)  # the checkpoint is read once; only its config and inputs are used
+    spec, base = loaded.spec, loaded.cfg
     store = open_store(StoreSettings(), Path.cwd(), str(args.run.resolve().parent.parent))
     frames = [store.get("decode", key) for key in spec.inputs[args.scene]]
     scene, _ = load_scene(SceneInputs(args.scene, frames), 0, base, dict(spec.train.get("waypoint_spacing") or {}))
