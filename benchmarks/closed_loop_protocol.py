@@ -13,7 +13,8 @@ one of the closed-loop engine's (:class:`evaluation.online.OnlineConfig`, e.g. `
 drives every episode with those engine settings changed and prints the paired difference in SR (per episode,
 the same episodes and noise seeds: the mean with its 95 % bootstrap interval, and the sign test over the
 episodes only one of the two solves). Results are cached in
-the run's ``online/`` like any closed-loop evaluation (a rerun reads them back). The
+the run's ``online/`` like any closed-loop evaluation: each setting's under
+``online/by_settings/<key>/``, so a rerun reads all of them back. The
 README's detour pilot was measured with it.
 """
 

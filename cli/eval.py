@@ -97,7 +97,7 @@ def online(
     subgoal_spacing: Annotated[float, typer.Option("--subgoal-spacing", min=0.0, help="Seconds of driving between subgoal images along the route (the study's protocol: 2); 0: the goal image alone.")] = 0.0,
     subgoal_radius: Annotated[float, typer.Option("--subgoal-radius", min=0.0, help="The next subgoal image is handed over within this distance (m) of the current one.")] = 0.5,
     waypoint: Annotated[int, typer.Option("--waypoint", "-w", min=0, max=7, help="Index of the predicted waypoint the controller drives to (NoMaD's deployment: 2).")] = 1,
-    goal_guidance: Annotated[float, typer.Option("--goal-guidance", min=0.0, help="How learned policies weigh the goal image: 1 as NoMaD deploys, 0 masked (its exploration mode), above 1 classifier-free guidance.")] = 1.0,
+    goal_guidance: Annotated[float, typer.Option("--goal-guidance", min=0.0, help="How learned policies weigh the goal image: 1 as NoMaD deploys, 0 masked (its exploration mode), above 1 classifier-free guidance (at most 100).")] = 1.0,
     stage: Annotated[Optional[int], typer.Option("--stage", help="Evaluate the runs' checkpoint after this stage (1-based; default: the final stage).", show_default=False)] = None,
     policy_seed: Annotated[int, typer.Option("--policy-seed", help="Seed of the learned policies' diffusion noise.")] = 0,
     force: Annotated[bool, typer.Option("--force", help="Recompute runs' results even when <run>/online/ holds them for these settings.")] = False,

@@ -65,9 +65,12 @@ span scenes) change the draws; both are part of the stored settings.
 Results and reuse: :func:`evaluate_run_online` writes
 ``online_episodes.parquet`` and ``online_summary.json`` into
 ``<run_dir>/online/``, with every setting that changes the numbers (and the
-key of those settings) under ``config.learned``. A later call with the same
-settings reads them back instead of driving the episodes again; a changed
-setting -- scenes, episodes, engine config, checkpoint, seeds -- recomputes.
+key of those settings) under ``config.learned``, and keeps a copy under
+``online/by_settings/<key>/``. A later call with the same settings reads
+them back instead of driving the episodes again, also after other settings
+were evaluated in between (the kept copy becomes the current one); a setting
+never evaluated -- scenes, episodes, engine config, checkpoint, seeds --
+computes.
 """
 
 from __future__ import annotations
@@ -83,7 +86,7 @@ import numpy as np
 
 from evaluation.episodes import EpisodeConfig, EpisodeSet, make_episodes
 from evaluation.online import ENGINE_VERSION, OnlineConfig, OnlineResults, run_scenes
-from evaluation.online_files import ONLINE_DIR
+from evaluation.online_files import BY_SETTINGS_DIR, ONLINE_DIR
 from evaluation.policy_api import SpacingUnitsPolicy, spacing_units_to_base
 from pipeline.errors import ConfigError, HyperdcmError
 from pipeline.filehash import sha256_file
@@ -793,15 +796,55 @@ class RunEvaluation:
     def unseen_scenes(self) -> list[str]:
         return [s for s in self.scenes if not self.setups[s].trained_on]
 
+    @property
+    def kept_dir(self) -> Path:
+        """Where these settings' results are kept beside the run's current ones (see ``BY_SETTINGS_DIR``)."""
+        return self.out_dir / BY_SETTINGS_DIR / self.key
+
     def cached(self) -> OnlineResults | None:
-        """The stored results if they were computed with exactly these settings."""
-        res = OnlineResults.read(self.out_dir)
+        """The stored results if they were computed with exactly these settings.
+
+        Results kept from an earlier evaluation under these settings become the run's current
+        ones again (written into :attr:`out_dir`), as if they had just been computed.
+        """
+        res = self._stored(self.out_dir)
+        if res is None:
+            res = self._stored(self.kept_dir)
+            if res is not None:
+                self._write(res, self.out_dir)
+        return res
+
+    def check_writable(self) -> None:
+        """A LearnedPolicyError now unless both result folders can be written, before any episode is driven.
+
+        Why: the results are written after every episode has run; a file where ``online/``,
+        ``online/by_settings/`` or this key's folder should be (or a read-only run folder) ended
+        there in a NotADirectoryError / FileExistsError / PermissionError traceback, the episodes lost.
+        """
+        for folder in (self.out_dir, self.out_dir / BY_SETTINGS_DIR, self.kept_dir):
+            if folder.exists() and not folder.is_dir():
+                raise LearnedPolicyError(f"{folder} is a file, where the run's online results go: move it away, then rerun")
+        for folder in (self.out_dir, self.kept_dir):
+            try:
+                folder.mkdir(parents=True, exist_ok=True)
+            except OSError as exc:
+                raise LearnedPolicyError(f"cannot create {folder} for the run's online results ({exc.strerror}): make {self.run.path} writable, then rerun") from None
+
+    def _write(self, res: OnlineResults, folder: Path) -> None:
+        """``res.write(folder)``, a failure to write a LearnedPolicyError naming the folder (never a traceback)."""
+        try:
+            res.write(folder)
+        except OSError as exc:
+            raise LearnedPolicyError(f"cannot write the run's online results into {folder} ({exc.strerror or exc}): make it writable, then rerun") from None
+
+    def _stored(self, folder: Path) -> OnlineResults | None:
+        res = OnlineResults.read(folder)
         if res is None or res.config.get("learned", {}).get("key") != self.key:
             return None
         return res
 
     def run_episodes(self, episode_sets: Mapping[str, EpisodeSet] | None = None, progress: Progress | None = None) -> OnlineResults:
-        """Drive the episodes (no reuse), write the results into :attr:`out_dir`, return them."""
+        """Drive the episodes (no reuse), write the results into :attr:`out_dir` and :attr:`kept_dir`, return them."""
         for s, es in (episode_sets or {}).items():
             if s in self.episode_configs and es.config != self.episode_configs[s]:
                 raise ConfigError(
@@ -810,6 +853,7 @@ class RunEvaluation:
                 )
         from policies.nomad.diffusion import NomadDiffusion
 
+        self.check_writable()
         model, cfg = load_ema_policy(self.checkpoint, self.spec, self.device)
         loaded = LoadedRun(self.run, self.spec, self.checkpoint, self.stage, model, cfg, NomadDiffusion(cfg))
         if self.config.context_frames != loaded.cfg.num_context_frames:
@@ -825,7 +869,8 @@ class RunEvaluation:
             if progress is not None:
                 progress(scene, per_scene[es.scene])
             out.extend(per_scene[es.scene])
-        out.write(self.out_dir)
+        self._write(out, self.out_dir)
+        self._write(out, self.kept_dir)
         return out
 
     def _policies(self, loaded: LoadedRun, sets: Sequence[EpisodeSet]) -> dict[str, MultiScenePolicy]:
@@ -871,11 +916,20 @@ def plan_run_evaluation(
     run, spec = open_run(run_dir)
     path, st = select_checkpoint(run, spec, stage)
     results_dir = run.path / ONLINE_DIR
-    if results_dir.exists() and not results_dir.is_dir():
-        # found now, not when the results are written after every episode has been driven
-        raise LearnedPolicyError(f"{results_dir} is a file, where the run's online results go: move it away, then rerun")
+    for folder in (results_dir, results_dir / BY_SETTINGS_DIR):
+        if folder.exists() and not folder.is_dir():
+            # found now, not when the results are written after every episode has been driven
+            raise LearnedPolicyError(f"{folder} is a file, where the run's online results go: move it away, then rerun")
     cfg = config or OnlineConfig()
-    frames = NomadConfig.from_dict(spec.policy).num_context_frames
+    policy_cfg = NomadConfig.from_dict(spec.policy)
+    if cfg.goal_guidance != 1.0 and policy_cfg.goal_mask_prob == 0.0:
+        # guidance other than 1 reads the goal-masked mode (0: it alone), which such a run never trained:
+        # the episodes would drive an untrained context vector and look like measured results
+        raise ConfigError(
+            f"run {spec.run_id} was trained with policy.goal_mask_prob=0, so its goal-masked mode is untrained and "
+            f"goal_guidance {cfg.goal_guidance:g} (--goal-guidance) would drive with it: use 1, or a run trained with goal masking"
+        )
+    frames = policy_cfg.num_context_frames
     if cfg.context_frames != frames:
         # the window is the policy's, not a deployment choice: a run trained with another context_size
         # (policy.context_size=0: the current view alone) is driven with its own

@@ -65,6 +65,7 @@ Metrics per :mod:`evaluation.metrics`. Results are one row per episode
 
 from __future__ import annotations
 
+import hashlib
 import json
 import math
 import os
@@ -78,7 +79,7 @@ import numpy as np
 
 from evaluation.episodes import Episode, EpisodeConfig, EpisodeSet, make_episodes, view
 from evaluation.metrics import aggregate, episode_spl
-from evaluation.online_files import EPISODES_FILE, SUMMARY_FILE
+from evaluation.online_files import EPISODES_DIGEST_KEY, EPISODES_FILE, SUMMARY_FILE
 from evaluation.policy_api import OnlinePolicy, PrivilegedPolicy, check_waypoints, uses_images, wrap_angle
 from pipeline.errors import ConfigError
 from sim.themes import SAMPLE_RATE_HZ
@@ -104,6 +105,13 @@ EPISODE_COLUMNS: tuple[str, ...] = (
 
 #: Bump when the same inputs would now give different numbers.
 ENGINE_VERSION = "3"
+
+
+#: Upper bound of ``OnlineConfig.goal_guidance``. Classifier-free guidance is used with weights of a few units;
+#: far above, every DDPM step's noise estimate is the amplified difference of the two modes, the clipped sample
+#: saturates at the action bounds and the waypoints stop depending on the weight (on a tiny test run 1e6, 1e30
+#: and 1e39 gave the same waypoints, and drove episodes), so the episodes measure the clipping, not the policy.
+MAX_GOAL_GUIDANCE = 100.0
 
 
 @dataclass(frozen=True)
@@ -153,8 +161,15 @@ class OnlineConfig:
             problems.append("context_frames must be >= 1")
         if self.batch_size < 0:
             problems.append("batch_size must be >= 0")
-        if not 0 <= self.goal_guidance < math.inf:
-            problems.append(f"goal_guidance must be a finite number >= 0, got {self.goal_guidance}")
+        w = self.goal_guidance
+        if isinstance(w, bool) or not isinstance(w, (int, float)):
+            # a string ended in a TypeError from the comparison below
+            problems.append(f"goal_guidance must be a number, got {w!r}")
+        elif not 0 <= w <= MAX_GOAL_GUIDANCE:  # also NaN, which fails every comparison
+            problems.append(f"goal_guidance must lie in 0..{MAX_GOAL_GUIDANCE:g} (1: as NoMaD deploys, 0: the goal masked), got {w}")
+        else:
+            # an int 2 would enter the results' key as 2, not 2.0: the same setting under a second key
+            object.__setattr__(self, "goal_guidance", float(w))
         if problems:
             raise ConfigError("online eval config: " + "; ".join(problems))
 
@@ -281,12 +296,15 @@ class OnlineResults:
         pq_path, js_path = out_dir / EPISODES_FILE, out_dir / SUMMARY_FILE
         tmp = out_dir / f".{pq_path.name}.{os.getpid()}.tmp"
         pq.write_table(self.arrow_table(), tmp, compression="zstd")
+        digest = hashlib.sha256(tmp.read_bytes()).hexdigest()
         # the old summary goes first: stopped before the new one lands, the folder holds no
         # summary rather than one that describes other episodes than the parquet's
         js_path.unlink(missing_ok=True)
         os.replace(tmp, pq_path)
         tmp = out_dir / f".{js_path.name}.{os.getpid()}.tmp"
-        tmp.write_text(json.dumps(self.summary(), indent=2, sort_keys=False))
+        # the digest of the episodes file beside it: a parquet edited by hand keeps its schema's settings stamp
+        # (pyarrow writes a read table's metadata back), so only its bytes tell that it is not what was computed
+        tmp.write_text(json.dumps({**self.summary(), EPISODES_DIGEST_KEY: digest}, indent=2, sort_keys=False))
         os.replace(tmp, js_path)
         return {"parquet": pq_path, "summary": js_path}
 
@@ -296,18 +314,31 @@ class OnlineResults:
 
         Lets a caller reuse finished results instead of driving the episodes again.
         """
+        import pyarrow as pa
         import pyarrow.parquet as pq
 
         out_dir = Path(out_dir)
         pq_path, js_path = out_dir / EPISODES_FILE, out_dir / SUMMARY_FILE
         try:
             summary = json.loads(js_path.read_text())
-            table = pq.read_table(pq_path)
-            rows = table.to_pylist()
-            stamp = json.loads((table.schema.metadata or {}).get(b"hyperdcm.online", b"null"))
+            data = pq_path.read_bytes()  # read once: the bytes hashed are the bytes parsed
         except (OSError, ValueError):
             return None
         if not isinstance(summary, dict) or summary.get("engine_version") != ENGINE_VERSION:
+            return None
+        # Rows edited by hand (a success flipped, a step count changed) keep the parquet's settings stamp and
+        # would pass every check below, shown as measured; the digest written beside them tells. Checked
+        # before parsing, so damaged bytes never reach pyarrow. A summary written before the digest was
+        # kept has none and is judged by the checks below alone, as it was: stored studies' closed-loop
+        # results stay reusable rather than being driven again.
+        digest = summary.get(EPISODES_DIGEST_KEY)
+        if digest is not None and digest != hashlib.sha256(data).hexdigest():
+            return None
+        try:
+            table = pq.read_table(pa.BufferReader(data))
+            rows = table.to_pylist()
+            stamp = json.loads((table.schema.metadata or {}).get(b"hyperdcm.online", b"null"))
+        except (pa.ArrowException, ValueError):
             return None
         config, episodes, timing = summary.get("config"), summary.get("episodes", []), summary.get("timing")
         if not (isinstance(config, dict) and isinstance(episodes, list) and isinstance(timing, dict)):

@@ -14,3 +14,9 @@ ONLINE_DIR = "online"
 EPISODES_FILE = "online_episodes.parquet"
 #: the settings, the aggregates and the timing, as JSON
 SUMMARY_FILE = "online_summary.json"
+#: key of the summary holding the SHA-256 of the episodes file written with it (absent in summaries written before it)
+EPISODES_DIGEST_KEY = "episodes_file_sha256"
+#: sub-directory of ``ONLINE_DIR`` keeping every evaluation's two files under its settings' key, so that
+#: evaluating a run under one setting, then another, then the first again drives its episodes twice, not three times;
+#: ``ONLINE_DIR`` itself holds the files of the evaluation asked for last, which the report reads
+BY_SETTINGS_DIR = "by_settings"

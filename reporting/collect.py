@@ -32,6 +32,7 @@ Rules, checked here so every later step can rely on them:
 
 from __future__ import annotations
 
+import hashlib
 import json
 import math
 from collections.abc import Sequence
@@ -41,7 +42,7 @@ from typing import Any
 
 import pyarrow.parquet as pq
 
-from evaluation.online_files import EPISODES_FILE, ONLINE_DIR, SUMMARY_FILE
+from evaluation.online_files import EPISODES_DIGEST_KEY, EPISODES_FILE, ONLINE_DIR, SUMMARY_FILE
 from pipeline.keys import content_key
 from reporting.errors import ReportError
 from reporting.paper import method_rank, paper_method
@@ -354,6 +355,13 @@ def _load_online(path: Path, spec: RunSpec, run_id: str) -> tuple[OnlineRecord |
         return None, f"{js_path} has aggregates only; {EPISODES_FILE} is needed to average per run"
     if rows is None:
         return None, "no online results"
+    summary: dict[str, Any] = {}
+    if js_path.is_file():
+        try:
+            loaded = json.loads(js_path.read_text())
+            summary = loaded if isinstance(loaded, dict) else {}
+        except (OSError, ValueError):
+            summary = {}
     labels = sorted({str(r.get("method")) for r in rows})
     if len(labels) > 1:
         mine = {run_id, spec.method, path.name, str(path)}
@@ -363,13 +371,14 @@ def _load_online(path: Path, spec: RunSpec, run_id: str) -> tuple[OnlineRecord |
         rows = picked
     if not rows:
         return None, f"{pq_path} has no episodes"
-    _check_episodes(rows, pq_path, path)
-    protocol: dict[str, Any] = {}
-    if js_path.is_file():
-        try:
-            protocol = dict(json.loads(js_path.read_text()).get("config") or {})
-        except (OSError, ValueError):
-            protocol = {}
+    _check_episodes(rows, pq_path, path)  # first: a damaged row is named
+    digest = summary.get(EPISODES_DIGEST_KEY)  # absent in summaries written before it was kept
+    if digest is not None and digest != hashlib.sha256(pq_path.read_bytes()).hexdigest():
+        # rows edited or replaced after the evaluation keep the table's settings stamp; only the bytes tell
+        return None, (f"{pq_path} does not match the digest its evaluation wrote into {js_path} (edited or replaced since): "
+                      f"rerun `hyperdcm-pipe eval online {path} --force` with the run's settings")
+    config = summary.get("config")
+    protocol: dict[str, Any] = dict(config) if isinstance(config, dict) else {}
     return OnlineRecord(rows, source, protocol), None
 
 

@@ -307,6 +307,7 @@ def test_hyp_on_two_ranks_matches_single_process(project: Path, single_hyp: dict
     for a, b, s in zip(t0, t1, ref):
         assert a["step"] == b["step"] == s["step"]
         assert a["batch"] == b["batch"] == s["batch"] and a["replay"] == b["replay"] == s["replay"]
+        assert a["goal_mask"] == b["goal_mask"] == s["goal_mask"]
         replayed += a["replay"] is not None
         n = a["size"]
         assert a["rows"] == [0, n // 2] and b["rows"] == [n // 2, n]

@@ -48,7 +48,7 @@ from evaluation.learned_policy import (
     scene_setup,
 )
 from evaluation.online import EPISODE_COLUMNS, OnlineConfig
-from evaluation.online_files import ONLINE_DIR
+from evaluation.online_files import BY_SETTINGS_DIR, ONLINE_DIR
 from pipeline.errors import ConfigError
 from tests.conftest import TINY_POLICY
 
@@ -497,6 +497,16 @@ def test_cli_evaluates_a_run_writes_and_reuses_its_results(project: dict) -> Non
     assert masked.exit_code == 0, masked.output
     assert "reusing" not in masked.stderr
     assert json.loads((out / "online_summary.json").read_text())["config"]["engine"]["goal_guidance"] == 0.0
+
+    # every setting's results are kept: back to an earlier one, they are read back, not driven again,
+    # and become the run's current results (the folder the report reads)
+    kept = sorted(p.name for p in (out / BY_SETTINGS_DIR).iterdir())
+    assert len(kept) == 3 and plan_run_evaluation(run, ["A"], 2).key in kept
+    back = CliRunner().invoke(_app(), [*args, "--step-factor", "0.2"])
+    assert back.exit_code == 0, back.output
+    assert "reusing" in back.stderr and back.stdout.split("episodes in")[0] == short.stdout.split("episodes in")[0]
+    assert pq.read_table(out / "online_episodes.parquet").to_pylist() == rows
+    assert "goal_guidance" not in json.loads((out / "online_summary.json").read_text())["config"]["engine"]  # NoMaD's 1, left out
 
 
 def test_a_run_trained_without_context_frames_is_driven_with_its_own_window(project: dict) -> None:

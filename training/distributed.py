@@ -464,8 +464,11 @@ class StepTrace:
     def active(self) -> bool:
         return self.path is not None
 
-    def record(self, stage: int, epoch: int, step: int, batch: np.ndarray, shard: BatchShard | None, replay: np.ndarray | None) -> None:
-        """One step: the global ``batch``, this rank's rows of it, the replayed samples appended to it."""
+    def record(
+        self, stage: int, epoch: int, step: int, batch: np.ndarray, shard: BatchShard | None, replay: np.ndarray | None,
+        goal_mask: np.ndarray | None = None, shifts: np.ndarray | None = None,
+    ) -> None:
+        """One step: the global ``batch``, this rank's rows of it, the replayed samples appended to it, their goal mask and view shifts."""
         if self.path is None:
             return
         if self._file is None:
@@ -484,5 +487,7 @@ class StepTrace:
             "rows": [start, stop],
             "batch": refs(batch),
             "replay": None if replay is None else refs(replay),
+            "goal_mask": None if goal_mask is None else [bool(m) for m in goal_mask],
+            "shifts": None if shifts is None else [int(v) for v in shifts],  # this rank's rows
         }
         self._file.write(json.dumps(line) + "\n")

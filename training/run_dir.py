@@ -36,7 +36,8 @@ from pipeline.plain import plain
 from pipeline.store import ArtifactStore
 from pipeline.temporaries import remove_dead_writers_temporaries
 
-#: bump when the trainer would produce different results from the same spec
+#: bump when the trainer would produce different results from the same spec (tests/test_run_identity.py
+#: pins what a seed draws under each version: samples, goal masks, view shifts, replay)
 TRAINER_VERSION = "2"  # 2: SI integrates the task gradient; cluster memories share an exact budget
 RUNS_DIR = "runs"
 
@@ -174,6 +175,8 @@ def find_run(store: ArtifactStore, name: str) -> RunDir:
     if (p / "run.json").exists():
         return RunDir(p)
     root = runs_root(store)
+    if root.exists() and not root.is_dir():  # listing it would end in a NotADirectoryError traceback
+        raise HyperdcmError(f"run id {name!r} is looked up in {root}, which is a file, not the store's runs folder: move it away, or pass the run directory")
     hits = sorted(d for d in root.iterdir() if d.is_dir() and d.name.startswith(name)) if root.exists() else []
     if not hits:
         known = ", ".join(d.name for d in sorted(root.iterdir())[:8]) if root.exists() else "none"

@@ -556,10 +556,10 @@ class SequentialTrainer:
         batch_samples = current if replay is None or len(replay) == 0 else np.concatenate([current, replay])
         goal_mask = mask_rng.random(len(batch_samples)) < cfg.goal_mask_prob
         rows, shard = self.dist.shard_batch(batch_samples, goal_mask)
-        self.trace.record(plan.stage, epoch, pos.global_step, batch_samples, shard, replay)
         shifts = None
         if self._heading_rng is not None:
             shifts = self._heading_rng.integers(-cfg.yaw_augment_px, cfg.yaw_augment_px + 1, len(batch_samples))[rows]
+        self.trace.record(plan.stage, epoch, pos.global_step, batch_samples, shard, replay, goal_mask, shifts)
         batch = self.assembler.assemble(batch_samples[rows], goal_mask[rows], shifts=shifts)
         out = self.diffusion.loss(self.train_model, batch, self.generator, shard)
         extra = self.method.extra_loss(out, batch, ctx)

@@ -48,6 +48,16 @@ EncoderKind = Literal["efficientnet-b0", "conv"]
 BETA_SCHEDULES = ("linear", "scaled_linear", "squaredcos_cap_v2", "laplace", "sigmoid")
 
 
+#: Upper bound of ``action_aux_weight``. NoMaD's two loss terms weigh at most 1 (alpha, 1 - alpha); a read-out
+#: weighted beyond 100 drowns them, and a weight near float32's range (1e308 was accepted) makes the first loss
+#: infinite, which the trainer then reports as a diverged run and blames on the learning rate.
+MAX_ACTION_AUX_WEIGHT = 100.0
+#: Range of ``camera_fov_deg``. The focal length is (W / 2) / tan(fov / 2): towards 180 deg it goes to 0 (179.9999999
+#: was accepted: f = 7e-9 px, so a 1-pixel shift stood for a 90 deg turn), towards 0 to infinity (no shift stands for
+#: any turn). Pinhole cameras, and the simulator's (90 deg), lie well inside.
+MIN_CAMERA_FOV_DEG, MAX_CAMERA_FOV_DEG = 1.0, 170.0
+
+
 @dataclass(frozen=True)
 class NomadConfig:
     """One NoMaD policy: sample construction, networks, diffusion, loss, optimiser."""
@@ -181,12 +191,39 @@ class NomadConfig:
             problems.append(f"beta_schedule {self.beta_schedule!r} is not one of {', '.join(BETA_SCHEDULES)}")
         if self.prediction_type != "epsilon":  # the loss regresses the noise; a sampler told otherwise misreads it
             problems.append(f"prediction_type {self.prediction_type!r}: only 'epsilon' is trained")
-        if not 0.0 <= self.action_aux_weight < math.inf:
-            problems.append(f"action_aux_weight must be a finite number >= 0, got {self.action_aux_weight}")
-        if not 0 <= self.yaw_augment_px < self.image_size[1] // 2 or not 0.0 < self.camera_fov_deg < 180.0:
-            problems.append(f"yaw_augment_px must lie in 0..{self.image_size[1] // 2 - 1} and camera_fov_deg in (0, 180)")
+        problems.extend(self._heading_problems())
         if problems:
             raise ConfigError("policy config: " + "; ".join(problems))
+
+    def _heading_problems(self) -> list[str]:
+        """What is wrong with the read-out weight and the heading augmentation (empty: nothing).
+
+        Checked for type as well: a Python caller's ``NomadConfig(yaw_augment_px=2.5)`` was accepted and
+        handed the trainer a fractional pixel count, ``NomadConfig(camera_fov_deg="90")`` ended in a
+        TypeError from the comparison below (``--set`` converts its values before they get here).
+        """
+        out: list[str] = []
+        w = self.action_aux_weight
+        if isinstance(w, bool) or not isinstance(w, (int, float)):
+            out.append(f"action_aux_weight must be a number, got {w!r}")
+        elif not 0.0 <= w <= MAX_ACTION_AUX_WEIGHT:
+            out.append(f"action_aux_weight must lie in 0..{MAX_ACTION_AUX_WEIGHT:g} (0: off), got {w}")
+        k, half = self.yaw_augment_px, self.image_size[1] // 2
+        if isinstance(k, bool) or not isinstance(k, int):
+            out.append(f"yaw_augment_px must be a whole number of pixels, got {k!r}")
+        elif not 0 <= k < half:
+            # from half the width on, most of the shifted view would be the repeated edge column
+            out.append(f"yaw_augment_px must lie in 0..{half - 1} (under half the policy image's width {self.image_size[1]}), got {k}")
+        fov = self.camera_fov_deg
+        if isinstance(fov, bool) or not isinstance(fov, (int, float)):
+            out.append(f"camera_fov_deg must be a number, got {fov!r}")
+        elif not MIN_CAMERA_FOV_DEG <= fov <= MAX_CAMERA_FOV_DEG:
+            out.append(f"camera_fov_deg must lie in {MIN_CAMERA_FOV_DEG:g}..{MAX_CAMERA_FOV_DEG:g} degrees, got {fov}")
+        elif fov != 90.0 and k == 0:
+            # to_dict drops the field when yaw_augment_px is 0 (it changes nothing then), so the run id would
+            # be the run without it: a setting that is silently ignored
+            out.append(f"camera_fov_deg={fov:g} only matters with yaw_augment_px > 0: set policy.yaw_augment_px too, or leave camera_fov_deg at 90")
+        return out
 
     @property
     def num_context_frames(self) -> int:

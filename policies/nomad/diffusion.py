@@ -106,6 +106,13 @@ def masked_mean(per_sample: Tensor, mask: Tensor) -> Tensor:
     return (per_sample * mask).mean() / (mask.mean() + 1e-2)
 
 
+def _action_masked_mean(per_sample: Tensor, mask: Tensor, shard: BatchShard | None) -> Tensor:
+    """:func:`masked_mean`, or with ``shard`` this rank's scaled share of it over the global batch."""
+    if shard is None:
+        return masked_mean(per_sample, mask)
+    return shard.mean(per_sample * mask) / (shard.supervised / shard.size + 1e-2)
+
+
 class NomadDiffusion:
     """Training loss and DDPM sampling of a :class:`NomadPolicy`."""
 
@@ -159,19 +166,14 @@ class NomadDiffusion:
         noise_mse = F.mse_loss(noise_pred, noise, reduction="none").mean(dim=(1, 2))
         if shard is None:
             dist_loss = dist_sq.sum() / visible.sum().clamp_min(1.0)
-            diff_loss = masked_mean(noise_mse, batch.action_mask)
         else:
             dist_loss = shard.scaled_sum(dist_sq) / max(shard.visible, 1.0)
-            diff_loss = shard.mean(noise_mse * batch.action_mask) / (shard.supervised / shard.size + 1e-2)
+        diff_loss = _action_masked_mean(noise_mse, batch.action_mask, shard)
         total = self.cfg.alpha * dist_loss + (1.0 - self.cfg.alpha) * diff_loss
         if self.cfg.action_aux_weight > 0:
             core = getattr(policy, "module", policy)  # DistributedDataParallel keeps the policy as .module
             read_mse = F.mse_loss(core.read_out_actions(cond), target, reduction="none").mean(dim=(1, 2))
-            if shard is None:
-                read_loss = masked_mean(read_mse, batch.action_mask)
-            else:
-                read_loss = shard.mean(read_mse * batch.action_mask) / (shard.supervised / shard.size + 1e-2)
-            total = total + self.cfg.action_aux_weight * read_loss
+            total = total + self.cfg.action_aux_weight * _action_masked_mean(read_mse, batch.action_mask, shard)
         return LossOutput(total, diff_loss, dist_loss, noisy, timesteps, noise, noise_pred, cond, shard)
 
     @torch.no_grad()
