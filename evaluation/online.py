@@ -68,7 +68,6 @@ from __future__ import annotations
 import hashlib
 import json
 import math
-import os
 import time
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import asdict, dataclass, field
@@ -288,24 +287,30 @@ class OnlineResults:
         return pa.table(cols, schema=schema)
 
     def write(self, out_dir: Path) -> dict[str, Path]:
-        """Write ``online_episodes.parquet`` and ``online_summary.json`` (atomically) into ``out_dir``."""
+        """Write ``online_episodes.parquet`` and ``online_summary.json`` (atomically) into ``out_dir``.
+
+        Temporaries that a killed writer on this host left there are removed first.
+        """
+        import pyarrow as pa
         import pyarrow.parquet as pq
+
+        from pipeline.temporaries import remove_dead_writers_temporaries, write_atomic
 
         out_dir = Path(out_dir)
         out_dir.mkdir(parents=True, exist_ok=True)
+        remove_dead_writers_temporaries(out_dir)
         pq_path, js_path = out_dir / EPISODES_FILE, out_dir / SUMMARY_FILE
-        tmp = out_dir / f".{pq_path.name}.{os.getpid()}.tmp"
-        pq.write_table(self.arrow_table(), tmp, compression="zstd")
-        digest = hashlib.sha256(tmp.read_bytes()).hexdigest()
+        sink = pa.BufferOutputStream()
+        pq.write_table(self.arrow_table(), sink, compression="zstd")
+        data = sink.getvalue().to_pybytes()
+        # the digest of the episodes file beside it: a parquet edited by hand keeps its schema's settings stamp
+        # (pyarrow writes a read table's metadata back), so only its bytes tell that it is not what was computed
+        summary = json.dumps({**self.summary(), EPISODES_DIGEST_KEY: hashlib.sha256(data).hexdigest()}, indent=2, sort_keys=False)
         # the old summary goes first: stopped before the new one lands, the folder holds no
         # summary rather than one that describes other episodes than the parquet's
         js_path.unlink(missing_ok=True)
-        os.replace(tmp, pq_path)
-        tmp = out_dir / f".{js_path.name}.{os.getpid()}.tmp"
-        # the digest of the episodes file beside it: a parquet edited by hand keeps its schema's settings stamp
-        # (pyarrow writes a read table's metadata back), so only its bytes tell that it is not what was computed
-        tmp.write_text(json.dumps({**self.summary(), EPISODES_DIGEST_KEY: digest}, indent=2, sort_keys=False))
-        os.replace(tmp, js_path)
+        write_atomic(pq_path, lambda f: f.write(data))
+        write_atomic(js_path, lambda f: f.write(summary.encode("utf-8")))
         return {"parquet": pq_path, "summary": js_path}
 
     @classmethod

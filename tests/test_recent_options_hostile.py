@@ -330,3 +330,22 @@ def test_report_run_id_lookups_still_name_what_is_wrong(run: Path, tmp_path: Pat
     finally:
         (run.parent / "none-zz1").rmdir()
         (run.parent / "none-zz2").rmdir()
+
+
+def test_a_killed_writers_temporaries_are_removed_by_the_next_write(tmp_path: Path) -> None:
+    """A writer killed between its temporary and the rename left `.online_*.tmp` files in online/ for good."""
+    import os
+    import socket
+    import subprocess
+    import sys
+
+    dead = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True, text=True, check=True)
+    host = socket.gethostname()
+    leftover = tmp_path / f".{EPISODES_FILE}.{host}.{int(dead.stdout)}.0badf00d.tmp"
+    live = tmp_path / f".{SUMMARY_FILE}.{host}.{os.getpid()}.0badf00d.tmp"  # a writer still running (this process)
+    tmp_path.mkdir(exist_ok=True)
+    leftover.write_bytes(b"PAR1 half a table")
+    live.write_bytes(b"{")
+    _results({"engine": {}}).write(tmp_path)
+    assert sorted(p.name for p in tmp_path.iterdir()) == sorted([EPISODES_FILE, SUMMARY_FILE, live.name])
+    assert OnlineResults.read(tmp_path) is not None

@@ -499,6 +499,8 @@ class SequentialTrainer:
             fix = f"lower the strength of {self.spec.method} (its method.*_lambda setting)"
         else:
             fix = f"lower policy.lr (now {self.cfg.lr:g}) or set policy.grad_clip_norm (now {self.cfg.grad_clip_norm})"
+            if self.cfg.action_aux_weight:  # its term is in the loss summed here, so it may be what blew up
+                fix += f", or lower policy.action_aux_weight (now {self.cfg.action_aux_weight:g})"
         raise TrainingDivergedError(
             f"run {self.spec.run_id}: the training loss became {', '.join(f'{k} {v}' for k, v in bad.items())} in stage "
             f"{plan.stage + 1} ({name}) epoch {epoch + 1}: the weights diverged, so this epoch was not checkpointed and "
