@@ -87,7 +87,9 @@ class NomadConfig:
     #: horizontally by k pixels, |k| <= this, and its waypoint labels rotate by -atan(k / f), the turn that
     #: shift stands for (f: the policy image's focal length in pixels, from ``camera_fov_deg``)
     yaw_augment_px: int = 0
-    #: horizontal field of view of the training images (the simulator's cameras: 90)
+    #: horizontal field of view of the training images as decoded, i.e. after decode's crop to the policy's
+    #: aspect (the simulator's cameras: 90, which the crop leaves whole); a wider camera cropped to 4:3 shows less
+    #: than its lens's field of view: give what the frames show, 2 atan((w1 / w0) tan(fov / 2)) for a crop of w0 to w1 pixels
     camera_fov_deg: float = 90.0
 
     # ---- vision encoder + fusion -------------------------------------------
