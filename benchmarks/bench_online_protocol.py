@@ -9,7 +9,7 @@ drive the same episodes (episode set ``--seed``, diffusion noise
 ``--seed``), so per-episode outcomes are paired across methods. Printed:
 SR and SPL per method (and per scene with ``--per-scene``), then for the
 best and the worst run that is not ``joint`` the paired SR difference with
-a 95 % percentile bootstrap CI over episodes
+a 95 % (expanded) percentile bootstrap CI over episodes
 (:func:`reporting.statistics.bootstrap_ci`). Nothing is written into the
 runs' ``online/`` directories.
 """

@@ -27,34 +27,8 @@ from dataclasses import dataclass
 from reporting.collect import RunRecord, how_runs_differ
 from reporting.errors import ReportError
 from reporting.metrics import SRMatrix, run_metrics
+from reporting.statistics import t975
 from training.results import summarise
-
-#: t(0.975, df) for df = 1..30, from standard tables (scipy.stats.t.ppf agrees to 5e-4)
-_T975 = (12.706, 4.303, 3.182, 2.776, 2.571, 2.447, 2.365, 2.306, 2.262, 2.228,
-         2.201, 2.179, 2.160, 2.145, 2.131, 2.120, 2.110, 2.101, 2.093, 2.086,
-         2.080, 2.074, 2.069, 2.064, 2.060, 2.056, 2.052, 2.048, 2.045, 2.042)  # fmt: skip
-_Z975 = 1.959963984540054
-
-
-def t975(df: int) -> float:
-    """t(0.975, df); beyond the table the Cornish-Fisher expansion in 1/df (within 1e-5 from df = 30 on).
-
-    Why not the normal 1.96 beyond the table: at df = 21 it is 5.8 % below t, so an interval of 22 seeds
-    would be too narrow (and could exclude 0 where the t interval does not); scipy is no dependency.
-    """
-    if df < 1:
-        raise ValueError("a t interval needs at least 2 values")
-    if df <= len(_T975):
-        return _T975[df - 1]
-    z = _Z975
-    terms = (
-        (z**3 + z) / 4,
-        (5 * z**5 + 16 * z**3 + 3 * z) / 96,
-        (3 * z**7 + 19 * z**5 + 17 * z**3 - 15 * z) / 384,
-        (79 * z**9 + 776 * z**7 + 1482 * z**5 - 1920 * z**3 - 945 * z) / 92160,
-    )
-    return z + sum(g / df ** (k + 1) for k, g in enumerate(terms))
-
 
 @dataclass(frozen=True)
 class Interval:

@@ -102,8 +102,13 @@ class GroupFinal:
     spread_kind: str
 
 
-def group_final(group: MethodGroup, scenes: Sequence[str], n_cases: int) -> GroupFinal | None:
-    """Spread: the sample std over seeds of the scene-mean final SR; with one seed, the binomial std of that mean at SR 50 %."""
+def group_final(group: MethodGroup, scenes: Sequence[str], case_counts: Sequence[int]) -> GroupFinal | None:
+    """Spread: the sample std over seeds of the scene-mean final SR; with one seed, the binomial std of that mean at SR 50 %.
+
+    ``case_counts``: the test cases of each of ``scenes``. The mean of k scene SRs has the std
+    sqrt(sum_i std_i^2) / k; with unequal counts the largest count's std over sqrt(k) understated it
+    (96 and 24 cases: 3.6 points against 5.7).
+    """
     per_run = [final_sr(r) for r in group.runs]
     per_run = [f for f in per_run if all(s in f for s in scenes)]
     if not per_run:
@@ -113,7 +118,10 @@ def group_final(group: MethodGroup, scenes: Sequence[str], n_cases: int) -> Grou
     if len(means) >= 2:
         spread, kind = statistics.stdev(means), f"sample std over {len(means)} seeds"
     else:
-        spread, kind = binomial_std(n_cases) / math.sqrt(len(scenes)), f"binomial std at SR 50 % with {n_cases} cases per scene, one seed"
+        spread = math.sqrt(sum(binomial_std(n) ** 2 for n in case_counts)) / len(case_counts)
+        lo, hi = min(case_counts), max(case_counts)
+        per_scene_cases = f"{lo}" if lo == hi else f"{lo}–{hi}"
+        kind = f"binomial std at SR 50 % with {per_scene_cases} cases per scene, one seed"
     return GroupFinal(group, per_scene, statistics.fmean(means), spread, kind)
 
 
@@ -151,9 +159,9 @@ def floor_blocks(study: Study, refs: OfflineReferences | str) -> list[Any]:
     scenes = [s.scene for s in refs.scenes if s.sr("scene", refs.delta) is not None]
     if not scenes:
         return [*blocks, Paragraph("offline floor not computed: no scene of the reference run has test cases")]
-    n_cases = max((s.n_cases for s in refs.scenes), default=0)
+    counts = {s.scene: s.n_cases for s in refs.scenes}
     d = refs.delta
-    finals = [f for g in study.groups if (f := group_final(g, scenes, n_cases)) is not None]
+    finals = [f for g in study.groups if (f := group_final(g, scenes, [counts[s] for s in scenes])) is not None]
     ref_group = next((f for f in finals if any(r.run_id == refs.run_id for r in f.group.runs)), None)
     label = f"`{ref_group.group.key}` final SR" if ref_group else "final SR"
     fmt = lambda v: "n/a" if v is None else f"{v:.1f}"  # noqa: E731

@@ -37,7 +37,7 @@ from reporting.occupancy import occupancy
 from reporting.offline_floor import floor_blocks, offline_references
 from reporting.render import render_html, render_markdown, write_atomic
 from reporting.style import DEFAULT_FIGURE_FORMATS, FIGURE_FORMATS
-from reporting.statistics import BOOTSTRAP_SEED, EQUIVALENCE_MARGIN, LEVEL, MIN_PAIRS, RESAMPLES, binomial_std
+from reporting.statistics import BOOTSTRAP_SEED, EQUIVALENCE_MARGIN, LEVEL, MIN_PAIRS, NULL_EXCLUSION, RESAMPLES, binomial_std
 from reporting.summary import summary_paragraph
 from reporting.tables import ResultTable, comparisons, sr_matrix, table_forgetting, table_one, table_relative, table_two
 
@@ -57,8 +57,22 @@ def _cells(table: ResultTable, row: int) -> list[str]:
     r = table.rows[row]
     for j, (col, cell) in enumerate(zip(table.columns, r.cells)):
         text = cell.fmt(col.digits) + (f" {PARTIAL}" if r.is_partial(j) else "")
+        if 0 < cell.n < r.n_seeds:  # a seed without a value here: the row's n would overstate this cell's
+            text += f" (n={cell.n})"
         out.append(f"**{text}**" if table.is_best(row, j) else text)
     return out
+
+
+def _fewer_seeds_note(*tables: ResultTable | None) -> list[Any]:
+    """The sentence that explains "(n=K)" after a cell, where a table has one."""
+    if not any(0 < c.n < r.n_seeds for t in tables if t is not None for r in t.rows for c in r.cells):
+        return []
+    return [
+        Paragraph(
+            "(n=K) after a cell: averaged over the K seeds that have a value there, fewer than the row's n (a seed whose "
+            "evaluations the cell needs all have no SR)."
+        )
+    ]
 
 
 def _bold_note(table: ResultTable) -> Paragraph:
@@ -135,6 +149,7 @@ def _table_one_blocks(study: Study, t1: ResultTable) -> list[Any]:
                 "scene it averages has test cases."
             )
         )
+    blocks += _fewer_seeds_note(t1)
     if any(r.is_partial(j) for r in t1.rows for j in range(len(t1.columns))):
         blocks.append(
             Paragraph(
@@ -193,20 +208,22 @@ def _forgetting_blocks(study: Study, tf: ResultTable, rel: ResultTable | None) -
             _metric_table(rel, "Final SR relative to joint's (%).", {}),
             _bold_note(rel),
         ]
-    return [*blocks, *_missing_note(study)]
+    return [*blocks, *_fewer_seeds_note(tf, rel), *_missing_note(study)]
 
 
 def _paired_blocks(wanted: Sequence[tuple[ResultTable | None, list[str]]], key: str) -> list[Any]:
     """``key`` against every other method on the ``wanted`` columns of the tables (None: a table not drawn), paired by seed."""
     names = {"mean": "SR / joint's (%)", "SR %": "closed-loop SR %"}
-    # the fewest pairs any decided row has: a row of 5 pairs beside rows of 6 still cannot reach p < 5 %
-    rows, fewest_decided = [], 0
+    # the fewest pairs any decided row has, and the fewest non-zero differences (the sign test drops ties): a
+    # row of 5 pairs beside rows of 6 still cannot reach p < 5 %
+    rows, fewest_decided, fewest_signs = [], 0, 0
     for table, cols in wanted:
         for other, col, c in comparisons(table, key, cols) if table is not None else []:
             if c.n >= MIN_PAIRS:
                 fewest_decided = min(fewest_decided, c.n) if fewest_decided else c.n
+                fewest_signs = min(fewest_signs, c.nonzero) if fewest_signs else c.nonzero
             ci = f"[{c.ci[0]:+.1f}, {c.ci[1]:+.1f}]" if c.ci else "–"
-            p = f"{c.p:.2g}" if c.p is not None else "–"
+            p = f"{c.p:.3g}" if c.p is not None else "–"  # .2g printed the floor 0.0625 as 0.062
             diff = f"{c.diff:+.1f}" if c.diff is not None else "–"
             better = "higher" if col.higher_is_better else "lower"
             rows.append([other.group.label, f"`{other.group.key}`", f"{names.get(col.name, col.name)} ({better} is better)", str(c.n), diff, ci, p, c.words()])
@@ -215,28 +232,41 @@ def _paired_blocks(wanted: Sequence[tuple[ResultTable | None, list[str]]], key: 
     explain = Paragraph(
         f"`{key}` against every other method, paired by seed (seed s fixes initialisation, sample order and evaluation "
         f"noise for every method): the mean over the paired seeds of `{key}`'s value minus the other's, its "
-        f"{100 * LEVEL:g} % percentile bootstrap CI ({RESAMPLES:,} resamples, seed {BOOTSTRAP_SEED}), and the exact two-sided "
-        "sign test. Decision, from the CI alone: **better** / **worse** when it excludes 0 (in the metric's better "
+        f"{100 * LEVEL:g} % expanded percentile bootstrap CI ({RESAMPLES:,} resamples, seed {BOOTSTRAP_SEED}; Hesterberg 2015: "
+        "the percentile interval widened by sqrt(n / (n − 1)) and t's quantile, without which it is far too narrow for a "
+        "few seeds), and the exact two-sided sign test. Decision, from the CI alone: **better** / **worse** when it excludes 0 (in the metric's better "
         f"direction or against it), **no difference within ±{EQUIVALENCE_MARGIN:g} points** when it lies inside that "
-        f"equivalence margin, otherwise **inconclusive**; with fewer than {MIN_PAIRS} paired seeds the comparison "
-        "cannot be decided (a percentile bootstrap of so few values is about their range)."
-        + _few_pairs_caution(fewest_decided)
+        f"equivalence margin (±{EQUIVALENCE_MARGIN:g} % of joint's for SR relative to joint's), otherwise **inconclusive**; with fewer than {MIN_PAIRS} paired seeds the comparison "
+        "cannot be decided (a bootstrap of so few values is about their range)."
+        + _few_pairs_caution(fewest_decided, fewest_signs)
     )
     header = ["Other method", "id", "Metric", "n", f"{key} − other", "95% CI", "sign test p", "Decision"]
     table = Table(header, rows, caption=f"Paired comparisons of `{key}` with every other method.", align=["l", "l", "l", "r", "r", "r", "r", "l"])
     return [Heading(f"Paired comparisons: `{key}` against every other method"), explain, table]
 
 
-def _few_pairs_caution(pairs: int) -> str:
-    """With few pairs the sign test cannot reach 5 % and the bootstrap runs narrow: say so where it applies."""
-    floor = 2.0 / 2**pairs if pairs else 1.0
-    if pairs < MIN_PAIRS or floor <= 1.0 - LEVEL:
+def _few_pairs_caution(pairs: int, signs: int | None = None) -> str:
+    """With few pairs the sign test cannot reach 5 % and the interval errs more often: say so where it applies.
+
+    ``signs``: the fewest non-zero differences of a decided row (default ``pairs``); the sign test's floor is 2 / 2^signs.
+    """
+    signs = pairs if signs is None else signs
+    if pairs < MIN_PAIRS:
         return ""
-    return (
-        f" Caution: with {pairs} pairs the exact sign test cannot go below p = {floor:.4g}, and the percentile bootstrap "
-        "of so few differences is narrower than a t interval (it leaves out the uncertainty of their spread), so a "
-        "CI that only just excludes 0 is weaker evidence than its 95 % suggests."
-    )
+    floor = 2.0 / 2**signs if signs else 1.0
+    error = NULL_EXCLUSION.get(pairs)
+    parts = []
+    if floor > 1.0 - LEVEL:
+        ties = f" ({pairs - signs} of them tied, which it drops)" if signs < pairs else ""
+        parts.append(f"with {pairs} pairs{ties} the exact sign test cannot go below p = {floor:.4g}")
+    if error is not None:
+        parts.append(
+            f"for two equal methods the {100 * LEVEL:g} % interval of {pairs} pairs still excludes 0 in about {error:g} % of "
+            "draws (normal per-seed differences; more when they are skewed), not 5 %"
+        )
+    if not parts:
+        return ""
+    return " Caution: " + "; ".join(parts) + ", so a CI that only just excludes 0 is weaker evidence than its 95 % suggests."
 
 
 def _occupancy_blocks(study: Study) -> list[Any]:
@@ -329,8 +359,8 @@ def _capacity_difference_blocks(points: list[SweepPoint], caps: list[int], metho
             f"the {'/'.join(map(str, pairs))} seeds both have (`reporting.capacity.sweep_differences`; the bootstrap of "
             "the paired tables above is close to the range of 3 values, so the sweep uses t). Bold: the interval "
             "excludes 0. " + verdict + " Where a size has 5 or more paired seeds (the Table I runs), the paired "
-            "comparisons above use the percentile bootstrap, narrower than t at 5 pairs, and may decide where this "
-            "interval does not; read them with the caution stated there."
+            "comparisons above use the expanded percentile bootstrap, about 0.9 of t's width at 5 pairs, and may decide where "
+            "this interval does not; read them with the caution stated there."
         ),
         Table(
             ["Other method", "id", *[str(c) for c in caps]], rows,

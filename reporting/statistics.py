@@ -5,10 +5,19 @@ order and the evaluation noise of every method, so method a on seed s is
 compared with method b on the same seed s, and the unit of evidence is the
 per-seed difference d_s = a_s - b_s.
 
-* the mean difference with a 95 % percentile bootstrap interval: resample
-  the n differences with replacement ``resamples`` times (seeded, so a report
-  is reproducible), take the 2.5th and 97.5th percentiles of the resampled
-  means (Efron & Tibshirani, "An Introduction to the Bootstrap");
+* the mean difference with a 95 % *expanded* percentile bootstrap interval
+  (Hesterberg, "What Teachers Should Know About the Bootstrap", The American
+  Statistician 2015): resample the n differences with replacement
+  ``resamples`` times (seeded, so a report is reproducible) and take the
+  percentiles of the resampled means at alpha'/2 and 1 - alpha'/2, where
+  alpha'/2 = Phi(-sqrt(n / (n - 1)) t(0.975, n - 1)). The plain percentile
+  interval (Efron & Tibshirani's 2.5th and 97.5th percentiles) is too narrow
+  for few values: it divides the spread by n instead of n - 1 and uses the
+  normal quantile instead of t's. For two equal methods with normal per-seed
+  differences it excludes 0 in 15.8 % of draws at 5 seeds, 14.0 % at 6 and
+  11.1 % at 8 instead of 5 %; the expanded interval in 8.3 %, 6.5 % and 4.7 %
+  (:data:`NULL_EXCLUSION`). Skewed differences raise both (13.7 % at 5 seeds
+  for a centred exponential), as they do a t interval's;
 * an exact two-sided sign test: under "no difference" each non-zero d_s is
   positive with probability 1/2, so p = min(1, 2 * sum_{i <= min(k, m-k)}
   C(m, i) / 2^m) with m non-zero differences of which k are positive;
@@ -19,11 +28,11 @@ per-seed difference d_s = a_s - b_s.
   otherwise "inconclusive"; and "cannot be decided" with fewer than
   ``min_pairs`` paired seeds.
 
-Why ``min_pairs`` = 5 by default: the percentile bootstrap of n <= 4 values
-is close to their range (with n = 3 the smallest value is the whole resample
-with probability 1/27 > 2.5 %, so the interval is exactly [min, max]), and it
-excludes 0 whenever all differences share a sign -- which two equal methods
-do with probability 1/4 at n = 3. From 5 pairs on that chance is 1/16.
+Why ``min_pairs`` = 5 by default: a bootstrap of n <= 4 values is close to
+their range (with n = 3 the smallest value is the whole resample with
+probability 1/27, far above the expanded tail), so it excludes 0 whenever all
+differences share a sign -- which two equal methods do with probability 1/4
+at n = 3. From 5 pairs on that chance is 1/16, and it falls by half per pair.
 """
 
 from __future__ import annotations
@@ -41,6 +50,10 @@ MIN_PAIRS = 5
 RESAMPLES = 10_000
 BOOTSTRAP_SEED = 0
 LEVEL = 0.95
+#: paired seeds -> % of draws in which the interval of two equal methods (normal per-seed differences) excludes 0,
+#: measured (4000 draws each, seed 2026; tests/test_report_stats.py checks them); from 8 pairs on it is within about
+#: a point of 5 % (4.7, 5.8 and 5.6 % at 8, 9 and 10 pairs; one standard error is 0.34 points)
+NULL_EXCLUSION: dict[int, float] = {5: 8.3, 6: 6.5, 7: 6.0}
 #: a per-seed difference or CI end closer to 0 than this is 0: float noise, far below any SR or rate resolution
 ZERO_TOLERANCE = 1e-9
 
@@ -73,14 +86,52 @@ def paired_differences(a: Mapping[int, float | None], b: Mapping[int, float | No
 
 
 def bootstrap_ci(diffs: np.ndarray, level: float = LEVEL, resamples: int = RESAMPLES, seed: int = BOOTSTRAP_SEED) -> tuple[float, float]:
-    """Percentile bootstrap interval of the mean of ``diffs`` (Efron & Tibshirani)."""
+    """Expanded percentile bootstrap interval of the mean of ``diffs`` (Hesterberg 2015; see the module docstring)."""
+    if level != LEVEL:
+        raise ValueError(f"bootstrap_ci widens by t(0.975, n - 1): it gives {100 * LEVEL:g} % intervals only, not {100 * level:g} %")
+    n = len(diffs)
+    if n < 2:
+        raise ValueError(f"a bootstrap interval needs at least 2 differences, got {n}")
     rng = np.random.default_rng(seed)
-    means = diffs[rng.integers(0, len(diffs), size=(resamples, len(diffs)))].mean(axis=1)
-    tail = 100.0 * (1.0 - level) / 2.0
+    means = diffs[rng.integers(0, n, size=(resamples, n))].mean(axis=1)
+    tail = 100.0 * expanded_tail(n)
     lo, hi = np.percentile(means, [tail, 100.0 - tail])
     # a resampled mean that is 0 in exact arithmetic (0.1 + 0.2 - 0.3) is 5e-17 in floats: the CI end that
     # decides must read 0 there, not "excludes 0"
     return _snap(float(lo)), _snap(float(hi))
+
+
+def expanded_tail(n: int) -> float:
+    """alpha'/2 = Phi(-sqrt(n / (n - 1)) t(0.975, n - 1)): the tail each end of the expanded 95 % interval leaves (n >= 2)."""
+    z = math.sqrt(n / (n - 1)) * t975(n - 1)
+    return 0.5 * math.erfc(z / math.sqrt(2.0))
+
+
+#: t(0.975, df) for df = 1..30, from standard tables (scipy.stats.t.ppf agrees to 5e-4)
+_T975 = (12.706, 4.303, 3.182, 2.776, 2.571, 2.447, 2.365, 2.306, 2.262, 2.228,
+         2.201, 2.179, 2.160, 2.145, 2.131, 2.120, 2.110, 2.101, 2.093, 2.086,
+         2.080, 2.074, 2.069, 2.064, 2.060, 2.056, 2.052, 2.048, 2.045, 2.042)  # fmt: skip
+_Z975 = 1.959963984540054
+
+
+def t975(df: int) -> float:
+    """t(0.975, df); beyond the table the Cornish-Fisher expansion in 1/df (within 1e-5 from df = 30 on).
+
+    Why not the normal 1.96 beyond the table: at df = 21 it is 5.8 % below t, so an interval of 22 seeds
+    would be too narrow (and could exclude 0 where the t interval does not); scipy is no dependency.
+    """
+    if df < 1:
+        raise ValueError("a t interval needs at least 2 values")
+    if df <= len(_T975):
+        return _T975[df - 1]
+    z = _Z975
+    terms = (
+        (z**3 + z) / 4,
+        (5 * z**5 + 16 * z**3 + 3 * z) / 96,
+        (3 * z**7 + 19 * z**5 + 17 * z**3 - 15 * z) / 384,
+        (79 * z**9 + 776 * z**7 + 1482 * z**5 - 1920 * z**3 - 945 * z) / 92160,
+    )
+    return z + sum(g / df ** (k + 1) for k, g in enumerate(terms))
 
 
 def sign_test_p(diffs: np.ndarray) -> float:
@@ -109,6 +160,10 @@ class Comparison:
     decision: str  #: "better", "worse", "equivalent", "inconclusive" or "undecided" (a's view)
     margin: float
     min_pairs: int
+    #: paired seeds whose difference is not 0: the sign test's sample (it drops ties)
+    nonzero: int = 0
+    #: what ``margin`` is counted in
+    unit: str = "points"
 
     @property
     def n(self) -> int:
@@ -126,7 +181,7 @@ class Comparison:
     @property
     def size_note(self) -> str:
         """"by less than 2 points" when :attr:`within_margin`, else empty."""
-        return f"by less than {self.margin:g} points" if self.within_margin else ""
+        return f"by less than {self.margin:g} {self.unit}" if self.within_margin else ""
 
     def words(self) -> str:
         """The decision as the report prints it."""
@@ -134,7 +189,7 @@ class Comparison:
             return f"{self.decision}, {self.size_note}"
         if self.decision == "equivalent":
             # margin 0 (a rate, not points): only identical values on every seed get here
-            return f"no difference within ±{self.margin:g} points" if self.margin else "no difference"
+            return f"no difference within ±{self.margin:g} {self.unit}" if self.margin else "no difference"
         if self.decision == "undecided":
             if self.n == 0:
                 return "cannot be decided (no seed in common)"
@@ -156,14 +211,18 @@ def compare(
     higher_is_better: bool,
     margin: float = EQUIVALENCE_MARGIN,
     min_pairs: int = MIN_PAIRS,
+    unit: str = "points",
 ) -> Comparison:
-    """a against b paired by seed (a and b: seed -> value): the mean difference, its CI, p and the decision."""
+    """a against b paired by seed (a and b: seed -> value): the mean difference, its CI, p and the decision.
+
+    ``unit``: what ``margin`` is counted in (SR points; "% of joint's" for SR relative to joint's).
+    """
     paired = paired_differences(a, b)
     seeds, d = tuple(paired), np.array(list(paired.values()), dtype=float)
     if len(d) == 0:
-        return Comparison(seeds, None, None, None, "undecided", margin, min_pairs)
+        return Comparison(seeds, None, None, None, "undecided", margin, min_pairs, unit=unit)
     if len(d) < 2:
-        return Comparison(seeds, _snap(float(d.mean())), None, None, "undecided", margin, min_pairs)
+        return Comparison(seeds, _snap(float(d.mean())), None, None, "undecided", margin, min_pairs, int(np.count_nonzero(d)), unit)
     lo, hi = bootstrap_ci(d)
     if len(d) < min_pairs:
         decision = "undecided"
@@ -173,4 +232,4 @@ def compare(
         decision = "equivalent"
     else:
         decision = "inconclusive"
-    return Comparison(seeds, _snap(float(d.mean())), (lo, hi), sign_test_p(d), decision, margin, min_pairs)
+    return Comparison(seeds, _snap(float(d.mean())), (lo, hi), sign_test_p(d), decision, margin, min_pairs, int(np.count_nonzero(d)), unit)

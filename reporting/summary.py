@@ -123,7 +123,7 @@ def summary_paragraph(study: Study, t1: ResultTable, tf: ResultTable) -> str:
         )
     out = [
         f"Every comparison is paired by seed (seeds {', '.join(map(str, study.seeds))}) and stated as the mean difference with its "
-        f"{100 * LEVEL:g} % bootstrap CI ({RESAMPLES:,} resamples) and an exact sign test; a decision needs at least "
+        f"{100 * LEVEL:g} % expanded percentile bootstrap CI ({RESAMPLES:,} resamples) and an exact sign test; a decision needs at least "
         f"{MIN_PAIRS} paired seeds, and \"no difference\" means the CI lies within ±{EQUIVALENCE_MARGIN:g} points."
     ]
     if gaps := study.missing_seeds_text():

@@ -70,6 +70,8 @@ class Column:
     higher_is_better: bool
     #: half-width of "no difference" in the column's unit (SR points by default)
     margin: float = EQUIVALENCE_MARGIN
+    #: what the margin is counted in, as the decision words name it
+    unit: str = "points"
 
 
 @dataclass
@@ -124,14 +126,14 @@ class ResultTable:
                 continue
             ranked.sort(key=lambda ir: ir[1].cells[j].mean, reverse=col.higher_is_better)  # type: ignore[arg-type,return-value]
             (i, best), (k, second) = ranked[:2]
-            c = compare(best.values[j], second.values[j], col.higher_is_better, col.margin)
+            c = compare(best.values[j], second.values[j], col.higher_is_better, col.margin, unit=col.unit)
             unseparated = None
             if c.decision == "better":
                 # Why every row and not only the runner-up: paired CIs are not transitive. A third row with a
                 # slightly worse mean but noisy per-seed differences (or fewer shared seeds) can be inside the
                 # best's CI, and "best" would then claim more than the data show.
                 for other_i, other in ranked[2:]:
-                    oc = compare(best.values[j], other.values[j], col.higher_is_better, col.margin)
+                    oc = compare(best.values[j], other.values[j], col.higher_is_better, col.margin, unit=col.unit)
                     if oc.decision != "better":
                         unseparated = (other_i, oc)
                         break
@@ -197,7 +199,8 @@ def table_forgetting(study: Study, digits: int = 1) -> ResultTable:
 
 def table_relative(study: Study, digits: int = 1) -> ResultTable | None:
     """Final SR per scene as % of joint's on the same scene and seed, and its mean over scenes; None without joint."""
-    cols = [Column(s, digits, True) for s in study.scenes] + [Column("mean", digits, True)]
+    # the unit is % of joint's SR, not SR points: the equivalence margin reads "±2 % of joint's"
+    cols = [Column(s, digits, True, unit="% of joint's") for s in study.scenes] + [Column("mean", digits, True, unit="% of joint's")]
     rows = []
     for g in study.groups:
         joint = study.counterpart("joint", g)
@@ -226,7 +229,7 @@ def comparisons(table: ResultTable, key: str, columns: Sequence[str]) -> list[tu
     for name in columns:
         j = table.column_index(name)
         col = table.columns[j]
-        out += [(other, col, compare(mine.values[j], other.values[j], col.higher_is_better, col.margin)) for other in table.rows if other is not mine]
+        out += [(other, col, compare(mine.values[j], other.values[j], col.higher_is_better, col.margin, unit=col.unit)) for other in table.rows if other is not mine]
     return out
 
 

@@ -389,13 +389,20 @@ def test_binomial_std_is_scipys() -> None:
 
 
 def test_bootstrap_interval_agrees_with_scipys_percentile_bootstrap() -> None:
-    """Other random streams, the same estimator: the ends agree to a few Monte Carlo errors."""
+    """Other random streams, the same estimator: the ends agree to a few Monte Carlo errors.
+
+    The expanded interval is scipy's percentile interval at the level 1 - 2 alpha'/2, with
+    alpha'/2 = Phi(-sqrt(n / (n - 1)) t(0.975, n - 1)) (Hesterberg 2015), from scipy's own quantiles.
+    """
     from reporting.statistics import bootstrap_ci
 
     rng = np.random.default_rng(1)
     for n in (5, 8, 20):
         d = rng.normal(2.0, 5.0, n)
-        ref = stats.bootstrap((d,), np.mean, method="percentile", n_resamples=10_000, random_state=3).confidence_interval
+        tail = float(stats.norm.cdf(-np.sqrt(n / (n - 1)) * stats.t.ppf(0.975, n - 1)))
+        ref = stats.bootstrap(
+            (d,), np.mean, method="percentile", n_resamples=10_000, random_state=3, confidence_level=1.0 - 2.0 * tail
+        ).confidence_interval
         lo, hi = bootstrap_ci(d)
         tol = 0.1 * float(np.std(d))
         assert lo == pytest.approx(ref.low, abs=tol) and hi == pytest.approx(ref.high, abs=tol), n

@@ -10,6 +10,7 @@ REPORT.md is checked against means and stds computed here independently.
 from __future__ import annotations
 
 import json
+import math
 import os
 import re
 import statistics
@@ -670,3 +671,18 @@ def test_offline_floor_stale_cache_and_missing_store_give_a_note(study: dict[str
     cache.write_text(json.dumps({**d, "fingerprint": "0" * 16}))  # the runs changed: computed again (and fails here)
     refs = offline_references(load_study([study["runs"]["joint", 0]]), tmp_path, study["store"])
     assert isinstance(refs, str) and refs.startswith("LookupError")
+
+
+def test_one_seeds_spread_counts_each_scenes_own_test_cases(monkeypatch: pytest.MonkeyPatch) -> None:
+    """std of the mean of k scene SRs = sqrt(sum std_i^2) / k: 96 and 24 cases give 5.7 points (the largest count's 3.6 before)."""
+    import reporting.offline_floor as floor
+    from reporting.collect import MethodGroup
+
+    monkeypatch.setattr(floor, "final_sr", lambda run: {"A": 50.0, "B": 50.0})
+    group = MethodGroup("joint", "", [object()])  # type: ignore[list-item]
+    got = floor.group_final(group, ["A", "B"], [96, 24])
+    assert got is not None and got.spread == pytest.approx(math.sqrt(0.25 / 96 + 0.25 / 24) * 100 / 2)
+    assert round(got.spread, 1) == 5.7 and "24–96 cases per scene" in got.spread_kind
+    same = floor.group_final(group, ["A", "B"], [96, 96])
+    assert same is not None and same.spread == pytest.approx(100 * math.sqrt(0.25 / 96) / math.sqrt(2))
+    assert "with 96 cases per scene" in same.spread_kind

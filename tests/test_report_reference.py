@@ -49,9 +49,9 @@ def test_bootstrap_is_the_same_on_every_run_and_machine() -> None:
     """PCG64 seeded with 0 is one stream on every platform: the CI of fixed differences is pinned to the digit."""
     d = np.array([1.0, 2.0, 3.0, 4.0, 10.0])
     assert bootstrap_ci(d) == bootstrap_ci(d.copy())
-    assert bootstrap_ci(d) == pytest.approx((1.8, 7.0), abs=1e-9)
+    assert bootstrap_ci(d) == pytest.approx((1.2, 8.8), abs=1e-9)
     c = compare(dict(enumerate(d)), {s: 0.0 for s in range(5)}, higher_is_better=True)
-    assert c.ci == pytest.approx((1.8, 7.0), abs=1e-9) and c.p == pytest.approx(0.0625) and c.words() == "better"
+    assert c.ci == pytest.approx((1.2, 8.8), abs=1e-9) and c.p == pytest.approx(0.0625) and c.words() == "better"
 
 
 def test_zero_variance_and_all_zero_differences() -> None:
@@ -194,7 +194,7 @@ def test_no_bold_for_a_best_that_a_third_method_is_not_separated_from(tmp_path: 
     other = sep.unseparated[1]
     assert other.diff == pytest.approx(diffs.mean()) and other.ci == pytest.approx(bootstrap_ci(diffs)) and other.words() == "inconclusive"
     assert not any(t1.is_best(i, d) for i in range(len(keys)))
-    assert "Drop (`hyp` is separated from the runner-up `euc` but not from `tiny-er`: -1.1 [95% CI -8.7, +6.5], inconclusive)" in _bold_note(t1).text
+    assert "Drop (`hyp` is separated from the runner-up `euc` but not from `tiny-er`: -1.1 [95% CI -12.0, +9.8], inconclusive)" in _bold_note(t1).text
     sentence = _best_sentence(t1, "Drop", "Drop")
     assert sentence is not None and sentence.endswith("inconclusive, so it is not the best.")
 

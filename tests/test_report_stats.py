@@ -19,7 +19,7 @@ import numpy as np
 import pytest
 
 from reporting.metrics import SRMatrix, run_metrics
-from reporting.statistics import bootstrap_ci, compare, paired_differences, sign_test_p
+from reporting.statistics import NULL_EXCLUSION, bootstrap_ci, compare, expanded_tail, paired_differences, sign_test_p
 
 NAN = float("nan")
 
@@ -27,18 +27,50 @@ NAN = float("nan")
 # ---- reporting.statistics -----------------------------------------------------------------
 
 
+def reference_tail(n: int) -> float:
+    """Hesterberg's expanded tail, alpha'/2 = Phi(-sqrt(n / (n - 1)) t(0.975, n - 1)), from scipy's t and normal."""
+    from scipy import stats
+
+    return float(stats.norm.cdf(-math.sqrt(n / (n - 1)) * stats.t.ppf(0.975, n - 1)))
+
+
 def reference_bootstrap(d: np.ndarray, seed: int = 0, resamples: int = 10_000) -> tuple[float, float]:
-    """One resample at a time, with the report's seed: the same stream, drawn independently."""
+    """One resample at a time, with the report's seed: the same stream, drawn independently, cut at the expanded tails."""
     rng = np.random.default_rng(seed)
     means = [d[rng.integers(0, len(d), size=len(d))].mean() for _ in range(resamples)]
-    lo, hi = np.percentile(means, [2.5, 97.5])
+    tail = 100.0 * expanded_tail(len(d))  # checked against scipy's below; its last digits move the cut
+    lo, hi = np.percentile(means, [tail, 100.0 - tail])
     return float(lo), float(hi)
 
 
 def exact_bootstrap_quantiles(d: np.ndarray) -> tuple[float, float]:
-    """The 2.5 % / 97.5 % points of the exact bootstrap distribution: all n^n equally likely resamples."""
+    """The expanded tails' points of the exact bootstrap distribution: all n^n equally likely resamples."""
     means = np.sort([float(np.mean(c)) for c in itertools.product(d, repeat=len(d))])
-    return float(np.quantile(means, 0.025)), float(np.quantile(means, 0.975))
+    tail = reference_tail(len(d))
+    return float(np.quantile(means, tail)), float(np.quantile(means, 1.0 - tail))
+
+
+@pytest.mark.parametrize("n", [2, 3, 5, 6, 8, 10, 20, 30, 31, 50])
+def test_expanded_tail_against_scipy(n: int) -> None:
+    # 5e-4 in t(0.975, df) (the table's digits) moves the tail by under 1 % of itself
+    assert expanded_tail(n) == pytest.approx(reference_tail(n), rel=1e-2)
+    assert expanded_tail(n) < 0.025  # always wider than the plain percentile interval
+
+
+def test_two_equal_methods_are_called_different_about_as_often_as_the_table_says() -> None:
+    """The plain percentile interval excluded 0 for two equal methods in 15.8 % of 5-seed draws; a 95 % interval should in 5 %."""
+    rng = np.random.default_rng(7)
+    draws = 1500
+    rates = {}
+    for n in (5, 8):
+        hits = 0
+        for _ in range(draws):
+            lo, hi = bootstrap_ci(rng.normal(0.0, 5.0, n))
+            hits += lo > 0 or hi < 0
+        rates[n] = 100.0 * hits / draws
+    se = 100.0 * math.sqrt(0.05 * 0.95 / draws)  # 0.56 points
+    assert abs(rates[5] - NULL_EXCLUSION[5]) < 4 * se, rates
+    assert rates[5] < 12.0 and rates[8] < 5.0 + 4 * se, rates  # the plain interval: 15.8 and 11.1
 
 
 def test_bootstrap_of_equal_differences_is_that_point() -> None:
@@ -48,7 +80,7 @@ def test_bootstrap_of_equal_differences_is_that_point() -> None:
 
 @pytest.mark.parametrize("d", [[1.0, 4.0], [3.0, -2.0, 7.0]])
 def test_bootstrap_of_two_or_three_values_is_their_range(d: list[float]) -> None:
-    # the smallest (largest) value fills a whole resample with probability 1/n^n > 2.5 % (1/4, 1/27)
+    # the smallest (largest) value fills a whole resample with probability 1/n^n (1/4, 1/27), above the expanded tail
     assert bootstrap_ci(np.array(d)) == (min(d), max(d))
 
 
@@ -333,7 +365,7 @@ def test_paired_table_numbers_and_decisions(report: str) -> None:
             row = got[other, metric]
             assert row[3] == "6"
             assert row[4] == f"{diff:+.1f}" and row[5] == f"[{lo:+.1f}, {hi:+.1f}]", (other, metric)
-            assert row[6] == f"{p:.2g}"
+            assert row[6] == f"{p:.3g}"
             want = ("better" if (lo > 0) == up else "worse") if lo > 0 or hi < 0 else ("no difference within ±2 points" if -2 <= lo and hi <= 2 else "inconclusive")
             assert row[7] == want, (other, metric)
     assert got["euc", "Drop"][7] == "better" and got["tiny-er", "Drop"][7] == "inconclusive" and got["joint", "Drop"][7] == "worse"
@@ -535,3 +567,45 @@ def test_methods_without_every_seed_are_named_beside_their_means(runs: dict[tupl
     rows = _md_table(md, "## Table I analog")
     assert {r[1].strip("`"): int(r[2]) for r in rows if r[1].strip("`") in given} == {m: len(s) for m, s in given.items()}  # n per row
     assert "Caution: not every method" not in report  # every method of the shared report has all six seeds
+
+
+def test_a_cell_over_fewer_seeds_than_its_row_says_so_and_ties_lower_the_sign_tests_floor(tmp_path: Path) -> None:
+    """A seed whose first evaluation had no test case has no Drop: the row said n = 6 over a mean of 5 seeds.
+
+    And a tie (a zero difference) leaves the sign test 5 signs of 6 pairs, whose floor 0.0625 the caution now names.
+    """
+    from reporting import write_report
+    from reporting.collect import load_study
+    from reporting.report import _few_pairs_caution
+    from reporting.tables import table_one
+
+    scenes = ("A", "B")
+    root = tmp_path / "runs"
+    for method, off in (("joint", 0), ("none", -20), ("hyp", -5), ("euc", -8)):
+        for s in range(6):
+            def sr_of(t: int, j: str, off: int = off, s: int = s) -> float:
+                return 80.0 + (off + s if (t, j) == (2, "A") else 0)
+
+            cases = (lambda t, j: 0 if (t, j) == (1, "A") else 96) if (method, s) == ("hyp", 0) else (lambda t, j: 96)
+            write_run(root, method, s, sr_of=sr_of, scenes=scenes, n_cases=cases)
+    t1 = table_one(load_study([root]))
+    hyp = next(r for r in t1.rows if r.group.key == "hyp")
+    drop = t1.column_index("Drop")
+    assert hyp.n_seeds == 6 and hyp.cells[drop].n == 5
+    md = write_report([root], tmp_path / "report", figure_formats=("png",)).read_text()
+    row = next(line for line in md.splitlines() if line.startswith("| ") and "`hyp`" in line and "| 6 |" in line)
+    assert "(n=5)" in row and "(n=K) after a cell" in md
+    assert "(n=" not in next(line for line in md.splitlines() if line.startswith("| ") and "`euc`" in line and "| 6 |" in line)
+
+    words = _few_pairs_caution(6, 5)
+    assert "1 of them tied" in words and "p = 0.0625" in words
+    assert _few_pairs_caution(6).count("sign test") == 0 and "6.5 %" in _few_pairs_caution(6)  # 6 signs: p can reach 0.031
+    assert _few_pairs_caution(10) == ""
+
+
+def test_the_margin_of_sr_relative_to_joints_is_named_in_its_own_unit() -> None:
+    seeds = range(6)
+    base = {s: 90.0 for s in seeds}
+    close = {s: 90.0 + [0.3, -0.2, 0.1, -0.4, 0.2, 0.0][s] for s in seeds}
+    assert compare(close, base, True, unit="% of joint's").words() == "no difference within ±2 % of joint's"
+    assert compare(close, base, True).words() == "no difference within ±2 points"
