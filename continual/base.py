@@ -87,7 +87,14 @@ class ContinualConfig:
 
     EWC needs a large lambda because the Fisher is the mean of squared
     *mini-batch* gradients (the empirical Fisher common in EWC code), which for a 32-sample batch of a
-    low-loss diffusion objective is ~1e-8 per weight.
+    low-loss diffusion objective is ~1e-8 per weight. That estimate shrinks about as 1/B with the batch
+    size B (near a minimum the batch gradient averages B per-sample ones): on a least-squares model at
+    its optimum it was 0.025 of the per-sample Fisher at B = 32 and 0.003 at B = 256. So ``ewc_lambda`` is
+    tuned for the ``cpu`` preset's batch of 32; with the ``paper`` preset's 256 the same value is roughly
+    8x weaker: scale it by B / 32 to keep its strength. Conventions: EWC's penalty here is
+    ``ewc_lambda * sum F (theta - theta*)^2``, so ``ewc_lambda`` is twice Kirkpatrick et al.'s lambda (they
+    halve it); SI's is ``(si_lambda / 2) sum Omega (theta - theta*)^2``, so ``si_lambda`` is twice Zenke et
+    al.'s c.
 
     tau (one per embedding space, whose scales differ): the memory was
     streamed with the demo scenes' training samples (no training needed) and
@@ -97,9 +104,11 @@ class ContinualConfig:
     euc 1.3 (6, 4; median pairwise |z| distance 1.19). visfeat 0.5: the
     visual ball points (median pairwise distance 0.68) do not separate the
     scenes, so no tau makes later scenes open clusters; at the earlier 0.75 a
-    demo run opened only 2 clusters and held 256 of its 1280 items, at 0.5 it
-    opens all 10 and holds 1163 (hyp: 1078), the capacity the comparison
-    assumes (`hyperdcm-pipe memory show RUN`).
+    demo run opened only 2 clusters, at 0.5 it opens all 10
+    (`hyperdcm-pipe memory show RUN`). How full the memory is no longer
+    depends on tau: the clusters share one budget, and every replay method
+    holds exactly min(items offered, 1280) (the counts 1163 and 1078 once
+    measured here came from the per-cluster rule before it).
     """
 
     # ---- replay (tiny-er, visfeat, euc, hyp): same capacity and ratio for all

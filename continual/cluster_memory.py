@@ -47,7 +47,10 @@ a sample reference plus its embedding (no pixels). For each new embedding x:
    the previous centre 5 iterations end at most 3e-4 from the converged mean
    against 7e-6 from the Euclidean mean (medians 3e-8 and 5e-8), and even 7
    leave 2e-5; the Einstein midpoint starts 15x closer than the Euclidean
-   mean but after 5 iterations is no closer (at most 1.6e-5).
+   mean but after 5 iterations is no closer (at most 1.6e-5). Those figures
+   are scene A's; on other data 5 iterations end farther from the converged
+   mean (up to 1.9e-4 on synthetic 5-d clusters of 10 points at c = 1, 1.4e-3
+   at c = 2), which moves only decisions at near-ties.
 
 Replay draws n items uniformly without replacement from the union of all
 clusters. Everything is float64 NumPy except the two hyperbolic calls,
