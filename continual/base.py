@@ -248,6 +248,10 @@ class ContinualMethod(ABC):
         pass
 
     # ---- inspection ------------------------------------------------------------
+    def setting_warnings(self, batch_size: int) -> list[str]:
+        """Warnings about the method's settings for a policy trained in batches of ``batch_size`` (logged at the run's start)."""
+        return []
+
     def memory_summary(self) -> dict[str, Any] | None:
         """What ``hyperdcm-pipe memory show`` prints; None for methods without memory."""
         return None

@@ -67,8 +67,25 @@ def ewc_penalty(params: Iterable[Tensor], fisher: Iterable[Tensor], anchor: Iter
     return lam * total
 
 
+#: the batch size ``ContinualConfig.ewc_lambda``'s default was chosen at (the ``cpu`` preset's)
+TUNED_BATCH = 32
+
+
 class EWC(ContinualMethod):
     spec = MethodSpec("ewc", "NoMaD-CL + EWC", "EWC", ("ewc_lambda", "ewc_gamma", "ewc_fisher_batches"))
+
+    def setting_warnings(self, batch_size: int) -> list[str]:
+        # the mini-batch Fisher shrinks about as 1 / batch size (ContinualConfig's docstring), so the default
+        # strength chosen at 32 is another regulariser at another batch size: a row that looks like EWC's is not
+        if batch_size == TUNED_BATCH or self.config.ewc_lambda != type(self.config)().ewc_lambda:
+            return []
+        scaled = self.config.ewc_lambda * batch_size / TUNED_BATCH
+        return [
+            f"WARNING ewc: method.ewc_lambda {self.config.ewc_lambda:g} was chosen at batch size {TUNED_BATCH}; its Fisher "
+            f"(squared mini-batch gradients) shrinks about as 1/batch size, so at {batch_size} the penalty is about "
+            f"{batch_size / TUNED_BATCH:.3g}x {'weaker' if batch_size > TUNED_BATCH else 'stronger'}: "
+            f"--set method.ewc_lambda={scaled:g} keeps its strength"
+        ]
 
     def __init__(self, config: Any, seed: int = 0) -> None:
         super().__init__(config)

@@ -75,3 +75,13 @@ def test_online_update_and_method_hooks() -> None:
     assert ewc.fisher[0].tolist() == pytest.approx([38.25 + 162.0, 13.0 + 18.0])
     assert ewc.anchor[0].tolist() == [1.0, 0.0]
     assert float(ewc.extra_loss(None, None, ctx).detach()) == 0.0  # type: ignore[arg-type]
+
+
+def test_the_default_strength_at_another_batch_size_is_warned_about() -> None:
+    """ewc_lambda's default was chosen at batch 32; the mini-batch Fisher shrinks as 1/B, so at 256 it is ~8x weaker."""
+    ewc = EWC(ContinualConfig())
+    assert ewc.setting_warnings(32) == []
+    (line,) = ewc.setting_warnings(256)
+    assert line.startswith("WARNING ewc:") and "8x weaker" in line and "method.ewc_lambda=8e+08" in line
+    assert "stronger" in ewc.setting_warnings(16)[0]
+    assert EWC(ContinualConfig(ewc_lambda=5e8)).setting_warnings(256) == []  # a strength the user chose stands

@@ -430,6 +430,9 @@ class SequentialTrainer:
             self.log(self._stage_line(stage))
 
     def run(self) -> list[dict[str, Any]]:
+        if self.dist.is_main:
+            for warning in self.method.setting_warnings(self.cfg.batch_size):
+                self.log(warning)
         path, saved = self._resume_state()
         if self.dist.is_main and path is not None and saved is not None:
             self._evaluate_missing_stages(path, saved)
