@@ -316,6 +316,23 @@ def test_paper_preset_has_nomads_sizes() -> None:
         b = tiny_batch(cfg, b=1)
         cond = model.encode(b.obs, b.goal, b.goal_mask)
     assert cond.shape == (1, 256)
+    # NoMaD keeps EfficientNet's head dropout (p = 0.2) on the pooled features while training, none in eval
+    assert cfg.encoder_dropout == 0.2 and cfg.to_dict()["encoder_dropout"] == 0.2
+    from policies.nomad.model import EfficientNetEncoder
+
+    obs_enc = next(m for m in model.modules() if isinstance(m, EfficientNetEncoder))
+    x = torch.randn(4, 3, 96, 96)
+    obs_enc.train()
+    with torch.no_grad():
+        zeros = float((obs_enc(x) == 0).float().mean())
+    obs_enc.eval()
+    with torch.no_grad():
+        assert float((obs_enc(x) == 0).float().mean()) < 0.01 and 0.1 < zeros < 0.3
+    # a run stored before the field trained without it; the conv encoder has none, and its runs keep their ids
+    assert NomadConfig.from_dict({k: v for k, v in cfg.to_dict().items() if k != "encoder_dropout"}).encoder_dropout == 0.0
+    assert "encoder_dropout" not in preset("cpu").to_dict()
+    with pytest.raises(ConfigError, match="encoder_dropout must lie in"):
+        preset("paper", encoder_dropout=1.0)
 
 
 def test_cpu_preset_and_config_errors() -> None:

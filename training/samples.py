@@ -14,11 +14,14 @@ action mask), cut from one trajectory as NoMaD's ViNT_Dataset cuts it
   trajectory of the scene, distance label ``max_dist_cat``, action mask 0;
 * action_mask = ``min_action_distance < k < max_action_distance`` and not negative.
 
-One deliberate difference: NoMaD lets the current frame run to the end of a
-trajectory and pads the missing future by repeating the last position; here
-a current frame needs all 8 future frames in its trajectory, so no label is
-ever an artificial stop. (Trajectories of the demo are 44-83 frames long; this
-drops 8 of them per trajectory.)
+A current frame needs all 8 future frames in its trajectory, so no label is
+ever an artificial stop. NoMaD's index does the same (``_build_index`` stops
+``len_traj_pred * waypoint_spacing`` frames before a trajectory's end), so its
+code that pads a short future with the last position never runs there.
+(Trajectories of the demo are 44-83 frames long; this drops 8 of them per
+trajectory.) Negative goals differ slightly: NoMaD draws them from any frame
+of any trajectory, the current one included; here from another training
+trajectory of the same scene.
 
 Goal offsets are redrawn every epoch, as NoMaD's ``__getitem__`` does, from a
 generator seeded by (run seed, stage, epoch), so an epoch's samples are a

@@ -96,6 +96,9 @@ class NomadConfig:
     encoder: EncoderKind = "efficientnet-b0"
     #: channels of the strided conv stages when ``encoder == "conv"``
     conv_channels: tuple[int, ...] = (16, 32, 64, 96)
+    #: dropout on the pooled EfficientNet features while training: NoMaD keeps EfficientNet-B0's head
+    #: dropout (p = 0.2) on both encoders' features; the ``conv`` encoder has none
+    encoder_dropout: float = 0.2
     #: token width; EfficientNet's 1280 features are projected to it
     encoding_size: int = 256
     mha_num_layers: int = 4
@@ -193,6 +196,8 @@ class NomadConfig:
             problems.append(f"beta_schedule {self.beta_schedule!r} is not one of {', '.join(BETA_SCHEDULES)}")
         if self.prediction_type != "epsilon":  # the loss regresses the noise; a sampler told otherwise misreads it
             problems.append(f"prediction_type {self.prediction_type!r}: only 'epsilon' is trained")
+        if not 0.0 <= self.encoder_dropout < 1.0:  # also NaN
+            problems.append(f"encoder_dropout must lie in [0, 1), got {self.encoder_dropout}")
         problems.extend(self._heading_problems())
         if problems:
             raise ConfigError("policy config: " + "; ".join(problems))
@@ -243,6 +248,8 @@ class NomadConfig:
             del d["yaw_augment_px"], d["camera_fov_deg"]
         if not d["action_aux_weight"]:
             del d["action_aux_weight"]
+        if d["encoder"] == "conv":
+            del d["encoder_dropout"]  # it changes nothing there, and the cpu preset's runs keep their ids
         return d
 
     def replace(self, **changes: Any) -> NomadConfig:
@@ -253,6 +260,9 @@ class NomadConfig:
 
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> NomadConfig:
+        if "encoder_dropout" not in data and data.get("encoder", cls.encoder) != "conv":
+            # an EfficientNet run stored before the field was trained without the dropout: resumed, it goes on without
+            data = {**data, "encoder_dropout": 0.0}
         return cls().replace(**data)
 
 

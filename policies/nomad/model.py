@@ -48,7 +48,7 @@ class EfficientNetEncoder(nn.Module):
 
     out_dim = 1280
 
-    def __init__(self, in_channels: int) -> None:
+    def __init__(self, in_channels: int, dropout: float = 0.0) -> None:
         super().__init__()
         try:
             from efficientnet_pytorch import EfficientNet
@@ -61,10 +61,12 @@ class EfficientNetEncoder(nn.Module):
             ) from None
         net = EfficientNet.from_name("efficientnet-b0", in_channels=in_channels)
         self.net = replace_batchnorm_with_groupnorm(net)
+        # NoMaD applies the net's own head dropout after pooling (NoMaD_ViNT.forward); a module, so eval() turns it off
+        self.dropout = nn.Dropout(dropout)
 
     def forward(self, x: Tensor) -> Tensor:
         feats = self.net.extract_features(x)
-        return self.net._avg_pooling(feats).flatten(1)
+        return self.dropout(self.net._avg_pooling(feats).flatten(1))
 
 
 class ConvEncoder(nn.Module):
@@ -90,7 +92,7 @@ class ConvEncoder(nn.Module):
 
 def make_image_encoder(cfg: NomadConfig, in_channels: int) -> nn.Module:
     if cfg.encoder == "efficientnet-b0":
-        return EfficientNetEncoder(in_channels)
+        return EfficientNetEncoder(in_channels, cfg.encoder_dropout)
     return ConvEncoder(in_channels, cfg.conv_channels)
 
 
