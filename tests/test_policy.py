@@ -493,3 +493,28 @@ def test_the_action_read_out_adds_its_masked_mse_and_reaches_the_encoders() -> N
     assert not torch.allclose(g0, g1)  # the read-out's error reaches the encoders
     with pytest.raises(ConfigError, match="action_aux_weight"):
         preset("cpu", action_aux_weight=-1.0)
+
+
+def test_a_scene_that_mixes_robots_step_lengths_is_warned_about() -> None:
+    """One spacing scales every label: 0.12 m and 0.38 m a frame in one scene (two of NoMaD's data sets) got labels 3x apart, silently."""
+    from training.samples import mixed_spacing_warning
+
+    rng = np.random.default_rng(0)
+
+    def trajectories(steps: list[float]) -> tuple[np.ndarray, np.ndarray]:
+        xy, traj = [], []
+        for t, step in enumerate(steps):
+            n = 40
+            heading = rng.uniform(-np.pi, np.pi)
+            d = step * rng.uniform(0.9, 1.1, n)  # a robot's own speed varies a little
+            path = np.cumsum(np.stack([d * np.cos(heading), d * np.sin(heading)], axis=1), axis=0)
+            path[10:15] = path[9]  # it stands still a moment: not another spacing
+            xy.append(path)
+            traj += [t] * n
+        return np.concatenate(xy), np.array(traj)
+
+    xy, traj = trajectories([0.12] * 10 + [0.38] * 10)
+    line = mixed_spacing_warning("A", xy, traj, 0.3)
+    assert line is not None and line.startswith("WARNING scene A:") and "0.12" in line and "0.38" in line and "own scene" in line
+    assert mixed_spacing_warning("A", *trajectories([0.25] * 20), 0.25) is None
+    assert mixed_spacing_warning("A", *trajectories([0.2, 0.3] * 10), 0.25) is None  # 1.5x: one robot at two speeds

@@ -230,6 +230,39 @@ def draw_test_cases(scene: SceneFrames, cfg: NomadConfig, n_cases: int, seed: in
     return out
 
 
+#: per-trajectory step lengths this far apart (90th over 10th percentile) read as several robots or data sets in one scene
+MIXED_SPACING_RATIO = 2.0
+
+
+def mixed_spacing_warning(name: str, xy: np.ndarray, traj: np.ndarray, spacing: float) -> str | None:
+    """A warning when the scene's trajectories move at very different distances per frame; else None.
+
+    Why: one waypoint spacing scales every trajectory's labels, so trajectories recorded at 0.12 m and
+    0.38 m a frame (two of NoMaD's data sets) get labels a factor 3 apart in length, and the success
+    tolerance in metres with them. NoMaD fixes one spacing per data set, which a scene that mixes data
+    sets cannot have. Only moving steps count (a robot standing still is not another spacing), and only
+    trajectories with at least 5 of them.
+    """
+    medians = []
+    for t in np.unique(traj):
+        rows = np.flatnonzero(traj == t)
+        steps = np.linalg.norm(np.diff(xy[rows], axis=0), axis=1)
+        moving = steps[steps > 1e-3]
+        if moving.size >= 5:
+            medians.append(float(np.median(moving)))
+    if len(medians) < 2:
+        return None
+    lo, hi = (float(v) for v in np.percentile(medians, [10, 90]))
+    if lo <= 0 or hi / lo <= MIXED_SPACING_RATIO:
+        return None
+    return (
+        f"WARNING scene {name}: its trajectories move {lo:.3f}-{hi:.3f} m a frame (10th-90th percentile of their "
+        f"median steps, {len(medians)} trajectories), as if recorded by several robots or data sets, but one waypoint "
+        f"spacing ({spacing:.3f} m) scales all their labels: give each robot or data set its own scene (NoMaD fixes "
+        "one spacing per data set), each with train.waypoint_spacing={SCENE=metres} where known"
+    )
+
+
 def resolve_spacing(name: str, xy: np.ndarray, traj: np.ndarray, overrides: Mapping[str, float]) -> float:
     """The scene's waypoint spacing: the configured value, else the median step length."""
     if name in overrides:

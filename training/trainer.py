@@ -90,6 +90,7 @@ from training.samples import (
     SceneFrames,
     draw_test_cases,
     draw_train_samples,
+    mixed_spacing_warning,
     no_test_cause,
     no_train_cause,
     short_trajectories_cause,
@@ -307,6 +308,8 @@ class SequentialTrainer:
                 warning = same_embedding_warning(name, emb[scene.anchors["train"].rows], self.spec.method, self.method.embedding)
                 if warning:
                     self.log(warning)
+            if (mixed := mixed_spacing_warning(name, scene.xy, scene.traj, scene.spacing)) is not None:
+                self.log(mixed)
             self.assembler.add_scene(scene)
             self.test_cases[i] = draw_test_cases(scene, self.cfg, self.train_cfg.eval_cases, self.train_cfg.eval_seed)
             cases = len(self.test_cases[i])
