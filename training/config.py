@@ -32,6 +32,11 @@ class TrainConfig:
     checkpoint_every_epochs: int = 2
     #: metres per waypoint step, per scene; a scene not listed uses its median step length
     waypoint_spacing: dict[str, float] = field(default_factory=dict)
+    #: restart the weights' EMA (and its decay schedule) at each stage's start, so the weights evaluated after
+    #: a stage average that stage's training alone. Off, as one NoMaD training would run it, the EMA goes on
+    #: through the run and the weights evaluated after stages B..E still carry 7-31 % of the weights before
+    #: the stage at the cpu preset's ~160 steps a scene, less for joint's longer stages (README, the policy section)
+    ema_per_stage: bool = False
 
     def __post_init__(self) -> None:
         problems = []
@@ -54,4 +59,7 @@ class TrainConfig:
         return replace_fields(self, "train", changes)
 
     def to_dict(self) -> dict[str, Any]:
-        return dataclasses.asdict(self)
+        d = dataclasses.asdict(self)
+        if not d["ema_per_stage"]:
+            del d["ema_per_stage"]  # runs trained before the option keep their settings (and run ids)
+        return d

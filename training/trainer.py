@@ -468,6 +468,9 @@ class SequentialTrainer:
         plan = self._plan_stage(stage, resume_scheduler)
         if resume_scheduler is None:
             pos.epoch, pos.stage_steps, pos.stage_seconds, pos.hook_seconds, pos.epoch_losses = 0, 0, 0.0, 0.0, []
+            if self.train_cfg.ema_per_stage and stage > 0:
+                # a fresh average from the stage's first weights; a resume inside the stage restores the saved one
+                self.ema = EmaWeights(self.model, self.cfg.ema_power, self.cfg.ema_max_decay)
             with _Timer(pos, "stage_seconds"):
                 if self.dist.is_main:
                     self.method.begin_scene(plan.ctx)
