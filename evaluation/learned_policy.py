@@ -821,9 +821,7 @@ class RunEvaluation:
         ``online/by_settings/`` or this key's folder should be (or a read-only run folder) ended
         there in a NotADirectoryError / FileExistsError / PermissionError traceback, the episodes lost.
         """
-        for folder in (self.out_dir, self.out_dir / BY_SETTINGS_DIR, self.kept_dir):
-            if folder.exists() and not folder.is_dir():
-                raise LearnedPolicyError(f"{folder} is a file, where the run's online results go: move it away, then rerun")
+        _refuse_files_where_results_go(self.out_dir, self.out_dir / BY_SETTINGS_DIR, self.kept_dir)
         for folder in (self.out_dir, self.kept_dir):
             try:
                 folder.mkdir(parents=True, exist_ok=True)
@@ -885,6 +883,12 @@ class RunEvaluation:
         return out
 
 
+def _refuse_files_where_results_go(*folders: Path) -> None:
+    for folder in folders:
+        if folder.exists() and not folder.is_dir():
+            raise LearnedPolicyError(f"{folder} is a file, where the run's online results go: move it away, then rerun")
+
+
 def plan_run_evaluation(
     run_dir: Path,
     scenes: Sequence[str] | None = None,
@@ -916,10 +920,7 @@ def plan_run_evaluation(
     run, spec = open_run(run_dir)
     path, st = select_checkpoint(run, spec, stage)
     results_dir = run.path / ONLINE_DIR
-    for folder in (results_dir, results_dir / BY_SETTINGS_DIR):
-        if folder.exists() and not folder.is_dir():
-            # found now, not when the results are written after every episode has been driven
-            raise LearnedPolicyError(f"{folder} is a file, where the run's online results go: move it away, then rerun")
+    _refuse_files_where_results_go(results_dir, results_dir / BY_SETTINGS_DIR)  # now, not after every episode is driven
     cfg = config or OnlineConfig()
     policy_cfg = NomadConfig.from_dict(spec.policy)
     if cfg.goal_guidance != 1.0 and policy_cfg.goal_mask_prob == 0.0:

@@ -243,11 +243,14 @@ def mixed_spacing_warning(name: str, xy: np.ndarray, traj: np.ndarray, spacing: 
     sets cannot have. Only moving steps count (a robot standing still is not another spacing), and only
     trajectories with at least 5 of them.
     """
+    # rows are contiguous per trajectory (build_anchors relies on it too): one pass over the steps, cut at
+    # the boundaries, instead of a search of every row per trajectory (hours of recordings hold thousands)
+    steps = np.linalg.norm(np.diff(xy, axis=0), axis=1)
+    bounds = np.concatenate([[0], np.flatnonzero(np.diff(traj) != 0) + 1, [len(traj)]])
     medians = []
-    for t in np.unique(traj):
-        rows = np.flatnonzero(traj == t)
-        steps = np.linalg.norm(np.diff(xy[rows], axis=0), axis=1)
-        moving = steps[steps > 1e-3]
+    for a, b in zip(bounds[:-1].tolist(), bounds[1:].tolist()):
+        seg = steps[a : b - 1]  # the steps between this trajectory's own frames
+        moving = seg[seg > 1e-3]
         if moving.size >= 5:
             medians.append(float(np.median(moving)))
     if len(medians) < 2:
