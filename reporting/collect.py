@@ -40,6 +40,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+import pyarrow as pa
 import pyarrow.parquet as pq
 
 from evaluation.online_files import EPISODES_DIGEST_KEY, EPISODES_FILE, ONLINE_DIR, SUMMARY_FILE
@@ -336,8 +337,14 @@ def expand_paths(paths: Sequence[Path]) -> list[Path]:
 
 
 def _read_parquet_rows(path: Path, what: str, fix: str = REEVALUATE) -> list[dict[str, Any]]:
+    return _read_parquet_file(path, what, fix)[0]
+
+
+def _read_parquet_file(path: Path, what: str, fix: str) -> tuple[list[dict[str, Any]], bytes]:
+    """The rows of ``path`` and the bytes they were parsed from (read once, so a digest of them is of these rows)."""
     try:
-        return pq.read_table(path).to_pylist()
+        data = path.read_bytes()
+        return pq.read_table(pa.BufferReader(data)).to_pylist(), data
     except Exception as exc:  # pyarrow raises several types for damaged files
         raise ReportError(f"{path}: unreadable {what} ({exc}); {fix}, or leave this run out") from None
 
@@ -349,8 +356,9 @@ def _load_online(path: Path, spec: RunSpec, run_id: str) -> tuple[OnlineRecord |
     js_path = folder / SUMMARY_FILE
     rows: list[dict[str, Any]] | None = None
     source = pq_path
+    data = b""
     if pq_path.is_file():
-        rows = _read_parquet_rows(pq_path, "online episodes table", f"rerun `hyperdcm-pipe eval online {path} --force` with the run's settings")
+        rows, data = _read_parquet_file(pq_path, "online episodes table", f"rerun `hyperdcm-pipe eval online {path} --force` with the run's settings")
     elif js_path.is_file():
         return None, f"{js_path} has aggregates only; {EPISODES_FILE} is needed to average per run"
     if rows is None:
@@ -373,7 +381,7 @@ def _load_online(path: Path, spec: RunSpec, run_id: str) -> tuple[OnlineRecord |
         return None, f"{pq_path} has no episodes"
     _check_episodes(rows, pq_path, path)  # first: a damaged row is named
     digest = summary.get(EPISODES_DIGEST_KEY)  # absent in summaries written before it was kept
-    if digest is not None and digest != hashlib.sha256(pq_path.read_bytes()).hexdigest():
+    if digest is not None and digest != hashlib.sha256(data).hexdigest():
         # rows edited or replaced after the evaluation keep the table's settings stamp; only the bytes tell
         return None, (f"{pq_path} does not match the digest its evaluation wrote into {js_path} (edited or replaced since): "
                       f"rerun `hyperdcm-pipe eval online {path} --force` with the run's settings")

@@ -39,7 +39,7 @@ from reporting.render import render_html, render_markdown, write_atomic
 from reporting.style import DEFAULT_FIGURE_FORMATS, FIGURE_FORMATS
 from reporting.statistics import BOOTSTRAP_SEED, EQUIVALENCE_MARGIN, LEVEL, MIN_PAIRS, NULL_EXCLUSION, RESAMPLES, binomial_std
 from reporting.summary import summary_paragraph
-from reporting.tables import ResultTable, comparisons, sr_matrix, table_forgetting, table_one, table_relative, table_two
+from reporting.tables import ResultTable, comparisons, joint_zero_scenes, sr_matrix, table_forgetting, table_one, table_relative, table_two
 
 REPORT_MD = "REPORT.md"
 REPORT_HTML = "REPORT.html"
@@ -174,6 +174,21 @@ def _missing_note(study: Study) -> list[Any]:
     ]
 
 
+def _joint_zero_note(study: Study) -> list[Any]:
+    """Which scenes the † means of SR relative to joint's leave out, because joint's final SR is 0 there."""
+    zeros = joint_zero_scenes(study)
+    if not zeros:
+        return []
+    items = [f"`{run_id}` (seed {seed}): scene {scene}" for run_id, seed, scene in zeros]
+    return [
+        Paragraph(
+            f"{PARTIAL} in the mean column: joint's final SR is 0 on these scenes, so no ratio exists there; that seed's mean "
+            "is over the other scenes, for every method alike:"
+        ),
+        Bullets(items),
+    ]
+
+
 def _metric_table(table: ResultTable, caption: str, arrows: dict[str, str]) -> Table:
     header = ["Method", "id", "n", *[f"{c.name} {arrows.get(c.name, '')}".strip() for c in table.columns]]
     rows = [[r.group.label, f"`{r.group.key}`", str(r.n_seeds), *_cells(table, i)] for i, r in enumerate(table.rows)]
@@ -207,6 +222,7 @@ def _forgetting_blocks(study: Study, tf: ResultTable, rel: ResultTable | None) -
             ),
             _metric_table(rel, "Final SR relative to joint's (%).", {}),
             _bold_note(rel),
+            *_joint_zero_note(study),
         ]
     return [*blocks, *_fewer_seeds_note(tf, rel), *_missing_note(study)]
 

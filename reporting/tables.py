@@ -212,12 +212,25 @@ def table_relative(study: Study, digits: int = 1) -> ResultTable | None:
         values: list[SeedValues] = [{s: v.get(scene) for s, v in rel.items()} for scene in study.scenes]
         values.append({s: sum(v.values()) / len(v) if v else None for s, v in rel.items()})
         partial = any(m.partial("Final SR") or joint_runs[s].partial("Final SR") for s, m in mine.items())
-        rows.append(TableRow(g, values, None, [partial] * len(cols)))
+        # a scene where joint's SR is 0 has no ratio: that seed's mean is over fewer scenes, which the cell must say
+        fewer_scenes = any(len(v) < len(study.scenes) for v in rel.values())
+        rows.append(TableRow(g, values, None, [partial] * len(study.scenes) + [partial or fewer_scenes]))
     if not rows:
         return None
     t = ResultTable(cols, rows)
     t.mark_best()
     return t
+
+
+def joint_zero_scenes(study: Study) -> list[tuple[str, int, str]]:
+    """(joint run id, seed, scene) where joint's final SR is 0: SR relative to joint's is undefined there."""
+    out = []
+    for g in study.groups:
+        if g.method == "joint":
+            for r in g.runs:
+                final = sr_matrix(r).final()
+                out += [(r.run_id, r.seed, s) for s in study.scenes if final.get(s) == 0.0]
+    return out
 
 
 def comparisons(table: ResultTable, key: str, columns: Sequence[str]) -> list[tuple[TableRow, Column, Comparison]]:

@@ -609,3 +609,25 @@ def test_the_margin_of_sr_relative_to_joints_is_named_in_its_own_unit() -> None:
     close = {s: 90.0 + [0.3, -0.2, 0.1, -0.4, 0.2, 0.0][s] for s in seeds}
     assert compare(close, base, True, unit="% of joint's").words() == "no difference within ±2 % of joint's"
     assert compare(close, base, True).words() == "no difference within ±2 points"
+
+
+def test_a_scene_where_joint_scores_0_is_left_out_of_the_relative_mean_and_the_cell_says_so(tmp_path: Path) -> None:
+    """SR relative to joint's has no value where joint's final SR is 0: the mean over scenes is then over fewer, marked †."""
+    from reporting import write_report
+
+    def joint_sr(seed: int) -> Any:
+        return lambda t, j: 0.0 if (seed, t, j) == (1, 3, "B") else sr("joint", seed, t, j)
+
+    root = tmp_path / "runs"
+    seeds = range(3)
+    paths = [write_run(root, "joint", s, sr_of=joint_sr(s)) for s in seeds] + [write_run(root, "hyp", s) for s in seeds]
+    md = write_report(paths, tmp_path / "report").read_text()
+    rows = _md_table(md, "Final SR on each scene as a percentage")
+    row = next(r for r in rows[1:] if r[1] == "`hyp`")
+    per_seed = [[100 * sr("hyp", s, 3, j) / joint_sr(s)(3, j) for j in SCENES if joint_sr(s)(3, j)] for s in seeds]
+    assert [len(v) for v in per_seed] == [3, 2, 3]
+    means = np.array([np.mean(v) for v in per_seed])
+    assert row[-1] == f"{means.mean():.1f} ± {means.std(ddof=1):.1f} †", row
+    assert "†" not in row[3] and "(n=2)" in row[4]  # scene B's own cell: one seed fewer, counted as such
+    note = md.split("joint's final SR is 0 on these scenes", 1)[1].split("\n\n", 2)[1]
+    assert note.strip() == f"- `{paths[1].name}` (seed 1): scene B"  # paths[1]: joint, seed 1
