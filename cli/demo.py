@@ -21,7 +21,7 @@ from pipeline.errors import ConfigError
 def demo(
     ctx: typer.Context,
     quick: Annotated[bool, typer.Option("--quick", help="Small scenes, 2 epochs per scene, 1 online episode per scene: a smoke look (a few minutes).")] = False,
-    seeds: Annotated[int, typer.Option("--seeds", help="Seeds per method (3 for the real comparison).")] = 1,
+    seeds: Annotated[int, typer.Option("--seeds", help="Seeds per method (the report decides comparisons from 5 paired seeds on; `hyperdcm-pipe study` is the benchmark).")] = 1,
     methods: Annotated[Optional[str], typer.Option("--methods", help="Comma-separated subset of the Table I methods (default: all nine).")] = None,
     workers: Annotated[int, typer.Option("--workers", "-j", help="Training processes in parallel, one torch thread each (0: one per core).")] = 0,
     out: Annotated[Optional[Path], typer.Option("--out", help="Report directory (default: report/ or report-quick/).")] = None,

@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
-from typing import TYPE_CHECKING, Annotated, Optional
+from typing import TYPE_CHECKING, Annotated, Any, Optional
 
 import typer
 
@@ -106,6 +106,7 @@ def online(
     out: Annotated[Optional[Path], typer.Option("--out", "-o", help="Also write the combined online_episodes.parquet and online_summary.json here.")] = None,
     per_scene: Annotated[bool, typer.Option("--per-scene", help="Also print SR/SPL/collisions per scene.")] = False,
     fmt: Annotated[str, typer.Option("--format", help="table or json")] = "table",
+    protocol: Annotated[str, typer.Option("--protocol", help="default (the options' values), or study: the benchmark's closed loop (`hyperdcm-pipe study`: 8 episodes per scene on 6-10 s routes at least 1 m apart, a subgoal image every 2 s, 0.5 m radii), which then sets --episodes, --success-radius, --subgoal-spacing and --subgoal-radius.")] = "default",
 ) -> None:
     """Drive each policy from start poses to goal images in every scene; print SR, SPL and collisions per metre.
 
@@ -127,9 +128,13 @@ def online(
         raise ConfigError(f"--stage {stage} picks a training run's checkpoint, and no RUN is given; drop --stage or name the runs")
     if out is not None:
         _check_out(out)
-    cfg = OnlineConfig(success_radius_m=success_radius, step_limit_factor=step_factor, subgoal_radius_m=subgoal_radius, target_waypoint=waypoint,
-                       goal_guidance=goal_guidance)
-    template = EpisodeConfig(subgoal_spacing_s=subgoal_spacing)  # the routes' other settings stay the defaults
+    one_of(protocol, ("default", "study"))
+    if protocol == "study":
+        episodes, template, cfg = _study_protocol(ctx, step_factor, waypoint, goal_guidance)
+    else:
+        cfg = OnlineConfig(success_radius_m=success_radius, step_limit_factor=step_factor, subgoal_radius_m=subgoal_radius, target_waypoint=waypoint,
+                           goal_guidance=goal_guidance)
+        template = EpisodeConfig(subgoal_spacing_s=subgoal_spacing)  # the routes' other settings stay the defaults
     say = (lambda m: None) if fmt == "json" else (lambda m: typer.echo(m, err=True))
     dirs = _distinct_runs([(r, resolve_run(ctx, r).path) for r in run_args])
     if out is not None and any(_same_path(out, d / ONLINE_DIR) for d in dirs):
@@ -144,6 +149,25 @@ def online(
     # warnings go to stderr in either format: JSON on stdout stays parseable, and is not silently trusted
     done = run_comparison(plan, force=force, threads=threads, say=say, warn=lambda m: typer.echo(m, err=True))
     _show(done.results, done.reused, fmt, per_scene, out)
+
+
+#: the options ``--protocol study`` sets, by parameter name
+_STUDY_SETS = {"episodes": "--episodes", "success_radius": "--success-radius", "subgoal_spacing": "--subgoal-spacing", "subgoal_radius": "--subgoal-radius"}
+
+
+def _study_protocol(ctx: typer.Context, step_factor: float, waypoint: int, goal_guidance: float) -> tuple[int, Any, Any]:
+    """Episodes per scene, episode template and engine config of the study's closed loop, with the engine options given."""
+    import dataclasses
+
+    from study.plan import OnlineProtocol
+
+    # by the source's name: typer's Context may be its own copy of click's, with its own ParameterSource enum
+    given = [flag for name, flag in _STUDY_SETS.items() if getattr(ctx.get_parameter_source(name), "name", "") == "COMMANDLINE"]
+    if given:
+        raise ConfigError(f"--protocol study sets {', '.join(given)} itself; drop {'it' if len(given) == 1 else 'them'}, or leave out --protocol study")
+    study = OnlineProtocol()
+    engine = dataclasses.replace(study.engine_config(), step_limit_factor=step_factor, target_waypoint=waypoint, goal_guidance=goal_guidance)
+    return study.episodes_per_scene, study.episode_config(), engine
 
 
 def _scripted_names(policy: list[str] | None) -> list[str]:

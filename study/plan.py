@@ -1,6 +1,6 @@
 """What the study runs: every Table I method x seeds on the five demo scenes, in three sizes, and a capacity sweep.
 
-``demo`` is the real comparison at the ``cpu`` preset's defaults (12 epochs
+``demo`` is the full pipeline at the ``cpu`` preset's defaults (12 epochs
 per scene, 96 test cases per scene, the full simulator scenes), one seed by
 default. ``quick`` is a smoke look at the same pipeline: small scenes (5
 short trajectories each), 2 epochs per scene, 24 test cases, 1 closed-loop

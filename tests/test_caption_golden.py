@@ -67,11 +67,12 @@ def test_heuristic_names_the_visible_categories(sim_pipeline: dict[str, dict[str
         captions = scene["caption"].column("caption").to_pylist()
         triples = scene["triples"].column("triples").to_pylist()
         assert all(scene["caption"].column("ok").to_pylist())
+        assert len(stamps) == len(captions) == len(triples) > 0  # zip below would hide a row lost by a stage
         for ts, caption, ts_triples in zip(stamps, captions, triples):
             scores.add(named_categories(caption, DEFAULT_PALETTE), visible_categories(truth[ts]))
             relations.add([(t["subject"], t["predicate"], t["object"]) for t in ts_triples], truth[ts], DEFAULT_PALETTE)
     summary = scores.summary()
-    assert scores.frames >= 300, summary
+    assert scores.frames == sum(scene["decode"].num_rows for scene in sim_pipeline.values()), summary
     assert scores.precision >= PRECISION_FLOOR, summary
     assert scores.recall >= RECALL_FLOOR, summary
     assert scores.recall_from(30) >= RECALL_30PX_FLOOR, summary
@@ -85,6 +86,7 @@ def test_rules_parser_reads_every_caption_back_exactly(sim_pipeline: dict[str, d
         images = scene["decode"].column("image").to_pylist()
         captions = scene["caption"].column("caption").to_pylist()
         stored = scene["triples"].column("triples").to_pylist()
+        assert len(images) == len(captions) == len(stored) > 0
         for image, caption, triples in zip(images, captions, stored):
             d = captioner.describe(image)
             assert d is not None and d.text == caption
@@ -92,4 +94,4 @@ def test_rules_parser_reads_every_caption_back_exactly(sim_pipeline: dict[str, d
             assert parse_caption(caption) == expected, caption
             assert [(t["subject"], t["predicate"], t["object"]) for t in triples] == expected
             n += 1
-    assert n >= 300
+    assert n == sum(scene["decode"].num_rows for scene in sim_pipeline.values())

@@ -84,7 +84,10 @@ def test_machine_failures_map_to_store_errors(code: int) -> None:
     failed = "access denied" if code == errno.EACCES else "cannot write"  # a permission is not a full disk
     assert str(err).startswith(f"/store/t/ab/key/part-00000.parquet: {failed} (")
     # pyarrow's form: no errno, the system's words in the message
-    assert environment_failure(OSError(f"Error writing bytes to file. Detail: [errno {code}] {os.strerror(code)}")) is not None
+    text = environment_failure(OSError(f"Error writing bytes to file. Detail: [errno {code}] {os.strerror(code)}"))
+    assert isinstance(text, StoreError) and text.exit_code == 4
+    assert str(text).startswith(f"{failed} (Error writing bytes to file. Detail: [errno {code}]")
+    assert str(text).split("); ", 1)[1] == str(err).split("); ", 1)[1]  # the same fix as for the errno it names
     assert environment_failure(FileNotFoundError(errno.ENOENT, "No such file or directory", "x")) is None
 
 

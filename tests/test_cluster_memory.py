@@ -207,14 +207,6 @@ def test_summary_names_scenes_and_centre_norms() -> None:
     assert s["clusters"][1]["centre_radius"] == pytest.approx(2 * math.atanh(0.5))
 
 
-def test_karcher_mean_reference_test_exists() -> None:
-    """The brute-force Karcher check lives with the hyperbolic maths (another module's test)."""
-    import tests.test_hyperbolic as th
-
-    assert hasattr(th, "test_karcher_mean_matches_brute_force_in_2d")
-    assert hasattr(th, "test_karcher_mean_is_a_stationary_minimum_in_128d")
-
-
 def _stream(mem: ClusterMemory, pts: np.ndarray, start: int = 0, scene: int = 0) -> list:
     return mem.insert_many(pts, refs(list(range(start, start + len(pts))), scene=scene))
 

@@ -78,10 +78,13 @@ def test_format_typos_are_refused_not_answered_with_a_table(toy_project: Path) -
 
 def test_a_store_of_a_newer_version_is_refused_by_read_only_commands(toy_project: Path) -> None:
     run_cli(["run", "toy", "--scene", "A"], toy_project, check=True)
+    before = {p: p.read_bytes() for p in (toy_project / "artifacts").rglob("manifest.json")}
+    assert before
     (toy_project / "artifacts" / "STORE.json").write_text(json.dumps({"layout": 99}))
     for args in (["status"], ["cache", "ls", "--format", "json"], ["cache", "verify"], ["cache", "gc", "--grace", "0", "-y"], ["run", "toy"]):
         _one_line_error(run_cli(args, toy_project), "store layout 99", code=4)
-    assert len(list((toy_project / "artifacts").glob("*/*/*/manifest.json"))) > 0  # gc removed nothing
+    after = {p: p.read_bytes() for p in (toy_project / "artifacts").rglob("manifest.json")}
+    assert after == before  # gc and verify removed, moved and rewrote nothing
 
 
 def test_a_config_saved_with_a_byte_order_mark_reads_as_without(toy_project: Path) -> None:

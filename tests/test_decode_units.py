@@ -55,7 +55,7 @@ def test_config_defaults_and_validation() -> None:
         {"rate_hz": 4.0, "max_frame_gap_s": 0.1},
         {"yaw_offset": float("nan")},
     ):
-        with pytest.raises(ValidationError):
+        with pytest.raises(ValidationError, match=next(reversed(bad))):  # the error names the (last) field given
             DecodeConfig(**bad)
     assert DecodeConfig().motion_split_for("mcap") and not DecodeConfig().motion_split_for("processed")
     assert not DecodeConfig(trajectory_split="none").motion_split_for("mcap")
@@ -121,7 +121,7 @@ def test_cdr_pose_fast_path_matches_the_schema_decoder(msgtype: str) -> None:
     assert fast[:3] == pytest.approx((1.25, -3.5, 0.0))
     assert checked_yaw(*fast[3:7]) == pytest.approx(0.7)
     assert cdr_header_stamp(data) == 1_700_000_000_123_456_789
-    with pytest.raises(ValueError):
+    with pytest.raises(ValueError, match="CDR message too short"):
         cdr_pose(msgtype, data[:30])
 
 

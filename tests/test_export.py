@@ -187,12 +187,22 @@ def test_readme_reading_examples_run(demo: Path, tmp_path: Path) -> None:
     (project,) = [e for e in _current(demo) if e["stage"] == "project"]
     out = tmp_path / "hf"
     run_cli(["export", "--scene", "B", "--format", "hf", "--out", str(out)], demo, check=True)
+    rows = int(project["rows"])
+    reference = pq.read_table(project["data"])
+    first_trajectory = int(np.count_nonzero(np.asarray(reference.column("trajectory").to_numpy()) == 0))
+    scopes = []
     for code in examples:
         scope: dict = {"data": project["data"], "out": str(out)}  # type: ignore[type-arg]
         exec(compile(code, "README.md", "exec"), scope)
-        result = scope.get("df", scope.get("table", scope.get("ds")))
-        assert result is not None and len(result) > 0, code
-    assert scope["frames"].num_rows == project["rows"]
+        scopes.append(scope)
+    pandas_df, polars_df, arrow, duck, hf = scopes
+    # what each example's comment promises
+    assert len(pandas_df["df"]) == rows and pandas_df["df"]["ball"].iloc[0].shape == (128,) and pandas_df["df"]["ball"].iloc[0].dtype == np.float32
+    assert polars_df["df"].columns == ["scene", "frame", "ball"] and polars_df["df"].height == first_trajectory > 0
+    assert arrow["table"].num_rows == rows and arrow["unit"] == b"1 (curvature units)"
+    assert len(duck["df"]) == rows and len(duck["df"]["ball"].iloc[0]) == 128
+    assert hf["ds"].num_rows == rows
+    assert hf["frames"].num_rows == project["rows"]
 
 
 def test_a_lerobot_export_decodes_back_into_the_same_frames(demo: Path, tmp_path: Path) -> None:

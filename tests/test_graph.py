@@ -141,11 +141,11 @@ def test_graph_options_and_warnings() -> None:
 
 
 def test_vocabulary_is_validated_and_part_of_the_key() -> None:
-    with pytest.raises(ValidationError):
+    with pytest.raises(ValidationError, match="relations must be distinct"):
         GraphConfig(relations=("on", "On"))
-    with pytest.raises(ValidationError):
+    with pytest.raises(ValidationError, match="catch_all 'near' must be a new"):
         GraphConfig(catch_all="near")
-    with pytest.raises(ValidationError):
+    with pytest.raises(ValidationError, match="relations\n.*at least 1 item"):
         GraphConfig(relations=())
 
     def key(cfg: GraphConfig) -> str:

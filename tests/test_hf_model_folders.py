@@ -260,6 +260,11 @@ def test_bfloat16_weights_run_on_cpu_deterministically(lm: Path, vlm: Path, tmp_
     got = answers(bf16, dtype="bfloat16")
     assert got == answers(bf16, dtype="bfloat16") and all(isinstance(a, str) for a in got)
     assert captions(vlm, dtype="bfloat16") == captions(vlm, dtype="bfloat16")
+    # and bfloat16 is what ran, as the entry's description says
+    backend = HFTripleBackend(HFTriplesConfig(model=str(bf16), max_new_tokens=5, device="cpu", dtype="bfloat16"), 8)
+    captioner = HFCaptioner(HFCaptionConfig(model=str(vlm), max_new_tokens=5, device="cpu", dtype="bfloat16"))
+    for loaded, info in ((backend.loaded, backend.describe_info()), (captioner.loaded, captioner.describe_info())):
+        assert info["dtype"] == "bfloat16" and {p.dtype for p in loaded.model.parameters()} == {torch.bfloat16}
 
 
 # ------------------------------------------------------------- architectures
@@ -278,8 +283,27 @@ def test_a_base_llm_without_chat_template_is_prompted_with_plain_text(tmp_path: 
     folder = save_lm(tmp_path / "base", "qwen2", chat_template=False)
     backend = HFTripleBackend(HFTriplesConfig(model=str(folder), max_new_tokens=5, device="cpu"), 8)
     assert backend.describe_info()["chat_template"] is False
+    prompted: list[str] = []
+
+    class Spy:  # the tokenizer, recording the texts it is called on
+        def __init__(self, tok: Any) -> None:
+            self.tok = tok
+
+        def __call__(self, texts: list[str], **kw: Any) -> Any:
+            prompted.extend(texts)
+            return self.tok(texts, **kw)
+
+        def __getattr__(self, name: str) -> Any:
+            return getattr(self.tok, name)
+
+    backend.loaded.tokenizer = Spy(backend.loaded.tokenizer)
     results = backend.triples_batch(CAPTIONS)
     assert len(results) == len(CAPTIONS) and backend.generate_calls >= 1
+    # each prompt is the extraction prompt's turns as plain text, the caption in it, no chat markup
+    assert len(prompted) >= len(CAPTIONS)
+    for caption in CAPTIONS:
+        text = next(t for t in prompted if caption in t)
+        assert text.endswith("\n\n") and "<|im_start|>" not in text and "<|" not in text
 
 
 def test_idefics3_captions_are_the_models_and_batch_invariant(tmp_path: Path) -> None:

@@ -179,9 +179,9 @@ def test_karcher_mean_special_cases() -> None:
     mc = PoincareBall(c).karcher_mean(xc)
     assert torch.allclose(mc, ball.karcher_mean(x) / math.sqrt(c), atol=1e-13)
     assert _riemannian_grad_norm(PoincareBall(c), mc, xc) < 1e-10
-    with pytest.raises(ValueError):
+    with pytest.raises(ValueError, match="on or outside the ball's boundary"):
         ball.karcher_mean(torch.tensor([[1.0, 0.0]], dtype=torch.float64))
-    with pytest.raises(ValueError):
+    with pytest.raises(ValueError, match="non-empty"):
         ball.karcher_mean(torch.zeros(0, 2))
 
 

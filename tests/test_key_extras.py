@@ -25,9 +25,10 @@ def test_replacing_a_local_model_in_place_moves_the_key(tmp_path: Path) -> None:
     )
     first = _caption_key(root)
     assert _caption_key(root) == first
+    decode_before = {n.key for n in runner(root).plan("caption").nodes if n.stage == "decode"}
     (model / "model.safetensors").write_bytes(b"\0" * 128)  # new weights, same path
     second = _caption_key(root)
     assert second != first
     plan = runner(root).plan("caption")
     decode_keys = {n.key for n in plan.nodes if n.stage == "decode"}
-    assert len(decode_keys) == 1  # upstream untouched
+    assert decode_keys == decode_before  # upstream untouched: the weights reach the caption key only

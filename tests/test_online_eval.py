@@ -47,7 +47,7 @@ def test_spl_on_hand_made_numbers() -> None:
     assert spl([True, True], [4.0, 3.0], [2.0, 4.0]) == pytest.approx((1.0 + 0.75) / 2)
     assert episode_spl(False, 5.0, 5.0) == 0.0
     assert episode_spl(True, 5.0, 0.0) == 1.0
-    with pytest.raises(ValueError):
+    with pytest.raises(ValueError, match="shortest path length must be > 0"):
         episode_spl(True, 0.0, 1.0)
     assert success_rate([1, 0, 0, 1]) == 0.5
     assert collisions_per_metre([2, 1], [1.0, 2.0]) == pytest.approx(1.0)
@@ -389,6 +389,22 @@ def test_cli_online_scripted_writes_table(tmp_path) -> None:
     # a chain, handed over along the way (arriving within the success radius may leave its last nodes unvisited)
     assert all(r["success"] and r["subgoals"] > 2 and r["subgoals_reached"] > 2 for r in rows), rows
     assert json.loads((chain / "online_summary.json").read_text())["config"]["episodes"]["subgoal_spacing_s"] == 2.0
+    # or the study's whole protocol at once: its routes, episode count and radii, the same settings the study stores
+    from study.plan import OnlineProtocol
+
+    study = tmp_path / "study"
+    res = CliRunner().invoke(app, ["eval", "online", "--policy", "oracle", "--scenes", "E", "--protocol", "study", "-o", str(study)])
+    assert res.exit_code == 0, res.output
+    config = json.loads((study / "online_summary.json").read_text())["config"]
+    protocol = OnlineProtocol()
+    assert {k: config["episodes"][k] for k in ("episodes_per_scene", "leg_min_s", "leg_max_s", "min_goal_distance_m", "subgoal_spacing_s")} == {
+        "episodes_per_scene": protocol.episodes_per_scene, "leg_min_s": protocol.leg_min_s, "leg_max_s": protocol.leg_max_s,
+        "min_goal_distance_m": protocol.min_goal_distance_m, "subgoal_spacing_s": protocol.subgoal_spacing_s,
+    }  # fmt: skip
+    assert config["engine"]["success_radius_m"] == protocol.success_radius_m and config["engine"]["subgoal_radius_m"] == protocol.subgoal_radius_m
+    assert pq.read_table(study / "online_episodes.parquet").num_rows == protocol.episodes_per_scene
+    clash = CliRunner().invoke(app, ["eval", "online", "--policy", "oracle", "--scenes", "E", "--protocol", "study", "-n", "3"])
+    assert clash.exit_code != 0 and isinstance(clash.exception, ConfigError) and "--episodes" in str(clash.exception)
 
 
 def test_load_run_policy_says_what_is_missing(tmp_path) -> None:

@@ -189,7 +189,8 @@ def test_sampler_equals_the_trainers_offline_sampling(project: dict) -> None:
     np.testing.assert_allclose(policy.act(views_arr[context], np.arange(n)), preview.goal_conditioned * setup.spacing_m, rtol=1e-6)
     assert setup.spacing_source == "trained" and abs(setup.spacing_m - 0.125) < 0.01  # A's median step ~ its nominal 0.5 m/s / 4 Hz
     # reproducible noise: a policy per scene is seeded by (policy seed, scene)
-    assert noise_seed(0, "A") != noise_seed(0, "B") and noise_seed(0, "A") == noise_seed(0, "A")
+    # pinned values: a seed from the process-salted hash(scene) would differ between runs and fail here
+    assert noise_seed(0, "A") == 1051047128 and noise_seed(3, "B") == 1547936031
 
 
 # --------------------------------------------------------------------------------- (b)

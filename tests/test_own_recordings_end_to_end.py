@@ -122,19 +122,28 @@ def test_a_5hz_camera_is_not_cut_into_pieces_too_short_to_train(tmp_path: Path) 
     assert lengths.max() >= 24, f"{len(lengths)} trajectories, longest {lengths.max()} frames"
 
 
-def test_a_10hz_camera_gives_even_frames_or_a_warning(tmp_path: Path) -> None:
+@pytest.mark.parametrize("image_hz", [10.0, 12.0])
+def test_a_camera_rate_gives_the_true_waypoint_spacing_and_a_warning_when_steps_are_uneven(tmp_path: Path, image_hz: float) -> None:
+    """At the default rate_hz = 4, a 12 Hz camera keeps every third frame (even steps); a 10 Hz one alternates
+    0.2 and 0.3 s gaps, which decode names, and the spacing lies between those two steps' lengths."""
     from training.samples import median_step_length
 
-    sc = make_scene(phases=(("move", 30.0),), image_hz=10.0, pose_hz=50.0, width=64, height=48)
+    sc = make_scene(phases=(("move", 30.0),), image_hz=image_hz, pose_hz=50.0, width=64, height=48)
     write_mcap(tmp_path / "data" / "drive.mcap", sc)
     root = own_project(tmp_path, {"lab": ["data/drive.mcap"]})
     run_cli(["run", "decode"], root, check=True)
     f = frames(root, "lab")
     xy, traj = np.c_[f["x"], f["y"]], np.array(f["trajectory"])
-    true_step = 0.5 / 4.0  # 0.5 m/s at 4 Hz
+    speed = 0.5  # m/s, make_scene's "move"
     spacing = median_step_length(xy, traj)
-    warned = any("rate_hz" in w for w in manifest_warnings(root, "decode", "lab"))
-    assert warned or abs(spacing - true_step) / true_step < 0.1, f"waypoint spacing {spacing:.4f} m for a {true_step} m step"
+    warnings = [w for w in manifest_warnings(root, "decode", "lab") if "rate_hz" in w]
+    if image_hz == 12.0:
+        assert warnings == []
+        assert abs(spacing - speed / 4.0) / (speed / 4.0) < 0.1, f"waypoint spacing {spacing:.4f} m for a {speed / 4.0} m step"
+    else:
+        assert len(warnings) == 1 and warnings[0].startswith("decode: the camera runs at 10 Hz"), warnings
+        shortest, longest = speed * 0.2, speed * 0.3
+        assert 0.95 * shortest <= spacing <= 1.05 * longest, f"waypoint spacing {spacing:.4f} m, steps of {shortest}-{longest} m"
 
 
 # ---------------------------------------------------------------------------

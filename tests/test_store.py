@@ -12,7 +12,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
 
-from pipeline.errors import CorruptEntryError, StageError, StoreError
+from pipeline.errors import CorruptEntryError, LockTimeoutError, StageError, StoreError
 from pipeline.locks import SoftLock, make_lock
 from pipeline.store import ArtifactStore, EntryWriter
 from schemas.table import TableSchema
@@ -164,7 +164,7 @@ def test_soft_lock_heartbeat_keeps_a_live_holder(tmp_path: Path) -> None:
         time.sleep(0.8)  # several stale periods: the heartbeat must keep it fresh
         waiter = SoftLock(tmp_path / "k.lock", timeout_s=0.3, stale_after_s=0.3)
         assert waiter.held_by_other()
-        with pytest.raises(Exception, match="waited"):
+        with pytest.raises(LockTimeoutError, match="waited"):
             waiter.__enter__()
 
 

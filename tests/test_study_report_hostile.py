@@ -37,8 +37,8 @@ def _one(runs: Path, method: str) -> Path:
     return sorted(runs.glob(f"{method}-*"))[0]
 
 
-def _one_line_error(proc: Any) -> str:
-    assert proc.returncode not in (0, 70), proc.stderr  # 70: the CLI's "unexpected error" (a traceback on file)
+def _one_line_error(proc: Any, code: int) -> str:
+    assert proc.returncode == code, proc.stderr  # not 70, the CLI's "unexpected error" (a traceback on file)
     assert "Traceback" not in proc.stderr and "unexpected" not in proc.stderr, proc.stderr
     return proc.stderr
 
@@ -47,7 +47,7 @@ def _one_line_error(proc: Any) -> str:
 def test_report_out_that_is_or_lies_under_a_file_is_refused_in_one_line(runs: Path, tmp_path: Path, where: str) -> None:
     (tmp_path / "a_file").write_text("mine\n")
     proc = run_cli(["report", str(runs), "--out", str(tmp_path / where), "--no-store"], tmp_path)
-    err = _one_line_error(proc)
+    err = _one_line_error(proc, 1)  # a ReportError
     assert f"--out {tmp_path / where}" in err and "file" in err
     assert (tmp_path / "a_file").read_text() == "mine\n"
 
@@ -182,7 +182,7 @@ def test_an_interrupted_rerun_leaves_the_earlier_report_and_its_figures_as_they_
 def test_study_data_that_is_a_file_names_the_data_option(tmp_path: Path) -> None:
     (tmp_path / "afile").write_text("")
     proc = run_cli(["study", "--quick", "--data", "afile/below"], tmp_path)
-    err = _one_line_error(proc)
+    err = _one_line_error(proc, 2)  # a ConfigError: the option is wrong
     assert "--data afile/below: afile is a file" in err and "simulating" not in proc.stdout
 
 

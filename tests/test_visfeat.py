@@ -101,7 +101,7 @@ def test_visfeat_loads_a_weights_file(tmp_path: Path) -> None:
         run_stage(VisfeatStage(), VisfeatConfig(input_size=64, weights_path=str(path), weights_sha256="0" * 64), decode=frames)
     with pytest.raises(ConfigError, match="state dict"):  # the prefix is not stripped: nothing matches
         run_stage(VisfeatStage(), VisfeatConfig(input_size=64, weights_path=str(path), weights_sha256=sha), decode=frames)
-    with pytest.raises(ValidationError):
+    with pytest.raises(ValidationError, match="norm = 'batch' needs weights_path"):
         VisfeatConfig(norm="batch")  # random BatchNorm features vanish: needs a weights file
-    with pytest.raises(ValidationError):
+    with pytest.raises(ValidationError, match="weights_path and weights_sha256 go together"):
         VisfeatConfig(weights_path=str(path))
