@@ -183,6 +183,8 @@ class HostileServer(_LoopbackServer):
     def __init__(self, mode: tuple[str, Any]) -> None:
         self.mode = mode
         self.seen: list[tuple[str, str, dict[str, str]]] = []
+        #: a trickle ran its whole length (the client waited for all of it)
+        self.trickled_to_end = False
 
     def handler(self) -> type[BaseHTTPRequestHandler]:
         srv = self
@@ -210,6 +212,7 @@ class HostileServer(_LoopbackServer):
                             self.wfile.write(b" ")
                             self.wfile.flush()
                             time.sleep(0.1)
+                        srv.trickled_to_end = True
                         self.close_connection = True
                     else:
                         code, body = (200, value) if kind == "raw" else value

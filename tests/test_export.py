@@ -146,7 +146,10 @@ def test_lerobot_export_matches_the_v3_layout_and_the_frames(demo: Path, tmp_pat
     assert data.column("index").to_pylist() == list(range(n)) and set(data.column("task_index").to_pylist()) == {0}
 
     episodes = pq.read_table(out / "meta" / "episodes" / "chunk-000" / "file-000.parquet").to_pylist()
-    assert len(episodes) == info["total_episodes"] == 2 and info["splits"] == {"train": "0:2"}
+    (decode,) = [e for e in _current(demo) if e["stage"] == "decode"]
+    frames = pq.read_table(decode["data"], columns=["recording", "trajectory"])
+    n_episodes = len(set(zip(frames.column("recording").to_pylist(), frames.column("trajectory").to_pylist())))  # one per (recording, trajectory)
+    assert len(episodes) == info["total_episodes"] == n_episodes > 1 and info["splits"] == {"train": f"0:{n_episodes}"}
     ep_col = np.asarray(data.column("episode_index").to_numpy())
     fi = np.asarray(data.column("frame_index").to_numpy())
     ts = np.asarray(data.column("timestamp").to_numpy())

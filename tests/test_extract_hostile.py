@@ -3,7 +3,6 @@ failure or an unread answer, never a crash from inside a library and never a sto
 
 from __future__ import annotations
 
-import time
 from pathlib import Path
 
 import pytest
@@ -24,14 +23,19 @@ def test_deeply_nested_json_answers_are_unread_not_a_crash() -> None:
         assert parse_llm_triples(answer, strict=True) is None
 
 
-def test_bracket_garbage_is_read_in_linear_time() -> None:
-    # 16 000 characters is what max_tokens = 512 allows; the old scan took ~25 s on it, per answer and per retry
-    t0 = time.monotonic()
+def test_bracket_garbage_is_not_parsed_once_per_bracket(monkeypatch: pytest.MonkeyPatch) -> None:
+    # 16 000 characters is what max_tokens = 512 allows; the old scan tried a JSON parse from every opening
+    # bracket (~25 s per answer and per retry). Counted, not timed: the parses tried stay a handful.
+    import stages.triples.llm_output as llm_output
+
+    parses: list[int] = []
+    load = llm_output._load_loose
+    monkeypatch.setattr(llm_output, "_load_loose", lambda text: parses.append(len(text)) or load(text))
     assert parse_llm_triples("[" * 16_000) is None
     assert parse_llm_triples("{\"a\": " * 3000) is None
     got = parse_llm_triples("noise " + "[x " * 4000 + ' then [["cup", "on", "table"]]')
-    assert time.monotonic() - t0 < 3.0
     assert got == [("cup", "on", "table")]
+    assert len(parses) <= 4, f"{len(parses)} parses tried"
 
 
 def test_triples_stage_survives_a_nested_answer_and_counts_it(tmp_path: Path) -> None:

@@ -18,6 +18,11 @@ NOT_IMPORTED = {
     "pipeline": ("cli", "training", "study", "reporting", "evaluation", "continual"),
     "policies": ("cli", "training", "continual", "study"),
     "sim": ("cli", "training", "study"),
+    # the extraction stages, the maths and the schemas sit below every consumer of their artifacts
+    "stages": ("cli", "training", "study", "reporting", "evaluation", "continual", "policies", "exporting"),
+    "hyperbolic": ("cli", "training", "study", "reporting", "evaluation", "continual", "policies", "stages", "pipeline"),
+    "schemas": ("cli", "training", "study", "reporting", "evaluation", "continual", "policies", "stages"),
+    "exporting": ("cli", "training", "study", "reporting", "evaluation", "continual"),
 }
 
 

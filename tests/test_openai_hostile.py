@@ -7,7 +7,6 @@ misbehaviour mode and checks what the client and the caption stage make of it.
 from __future__ import annotations
 
 import json
-import time
 from pathlib import Path
 
 import pytest
@@ -66,10 +65,10 @@ def test_a_redirect_is_not_followed_and_the_key_stays_home(monkeypatch: pytest.M
 def test_a_trickling_server_meets_the_total_deadline() -> None:
     with HostileServer(("trickle", 6.0)) as srv:
         cap = captioner(srv.base_url, timeout_s=0.8, max_retries=0)
-        t0 = time.monotonic()
         assert cap.caption_batch([IMAGE]) == [None]
-        took = time.monotonic() - t0
-        assert took < 3.0, took  # each byte came within the timeout, the whole answer did not
+        # each byte came within the timeout, the whole answer did not: the client gave up while the server
+        # was still sending (ordered by events, not by a wall-clock bound a loaded machine could break)
+        assert not srv.trickled_to_end
         assert "timed out after 0.8 s (after 1 attempt)" in cap.client.last_error
 
 

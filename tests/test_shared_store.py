@@ -84,9 +84,11 @@ def _kill_mid_write(project: Path, tmp_path: Path) -> Path:
 def test_soft_lock_of_a_writer_killed_on_this_machine_is_broken_at_once(toy_project: Path, tmp_path: Path) -> None:
     _soft(toy_project)
     lock = _kill_mid_write(toy_project, tmp_path)
-    t0 = time.monotonic()
-    rerun = run_cli(["run", "numbers", "--scene", "A", *SLOW], toy_project, check=True)  # stale time: the default 60 s
-    assert "1 built" in rerun.stdout and time.monotonic() - t0 < 30, "a dead local holder's lock should not wait to go stale"
+    # a stale time of an hour and a lock timeout of 20 s: a lock not broken at once would end this rerun in a
+    # LockTimeoutError (exit 4), so success says the dead pid was seen, with no wall-clock bound to race
+    never_stale = ["--set", "store.soft_lock_stale_after_s=3600", "--set", "store.lock_timeout_s=20"]
+    rerun = run_cli(["run", "numbers", "--scene", "A", *never_stale, *SLOW], toy_project)
+    assert rerun.returncode == 0 and "1 built" in rerun.stdout, (rerun.stdout, rerun.stderr)
     assert not lock.exists() and len(_manifests(toy_project)) == 1
 
 

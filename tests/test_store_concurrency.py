@@ -119,10 +119,10 @@ def test_an_object_lock_holder_whose_clock_runs_behind_keeps_its_lock_while_it_b
         stop.set()
         t.join()
     # the holder died: the object stops changing, and the waiter takes over in a few heartbeats
+    # taken before its 5 s timeout is the check (a wall-clock upper bound would race a loaded machine)
     _, waiter = _object_lock(tmp_path, stale_after_s=0.6, timeout_s=5.0)
-    t0 = time.monotonic()
     with waiter:
-        assert time.monotonic() - t0 < 1.5
+        pass
 
 
 def test_an_object_lock_of_a_dead_holder_whose_clock_ran_ahead_is_still_broken(tmp_path: Path) -> None:
@@ -130,9 +130,9 @@ def test_an_object_lock_of_a_dead_holder_whose_clock_ran_ahead_is_still_broken(t
     client, waiter = _object_lock(tmp_path, stale_after_s=0.5, timeout_s=5.0)
     client.put(".locks/k.json", _foreign_holder_body(-3600.0, 0), if_none_match=True)
     t0 = time.monotonic()
-    with waiter:
+    with waiter:  # taken before its 5 s timeout, although the holder's clock says its beat is an hour young
         waited = time.monotonic() - t0
-    assert 0.5 <= waited < 3.0
+    assert waited >= 0.5  # only after a stale period of silence (a lower bound: load cannot break it)
 
 
 def test_a_store_on_a_filesystem_without_flock_says_to_use_soft_locks(toy_project: Path, tmp_path: Path) -> None:
