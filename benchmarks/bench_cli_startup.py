@@ -55,6 +55,8 @@ DEMO_COMMANDS: dict[str, tuple[list[str], dict[str, str]]] = {
     "demo: status (planned in full)": ([*CLI, "status"], FULL),
     "demo: run extract --scene B (cached)": ([*CLI, "-q", "run", "extract", "--scene", "B"], {}),
     "demo: run extract --scene B (cached, planned in full)": ([*CLI, "-q", "run", "extract", "--scene", "B"], FULL),
+    "demo: cache ls (into a pipe: aligned columns)": ([*CLI, "cache", "ls"], {}),
+    "demo: cache ls (a terminal's width: rich table)": ([*CLI, "cache", "ls"], {"COLUMNS": "160"}),
 }
 
 

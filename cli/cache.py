@@ -80,16 +80,28 @@ def ls(
         for r in rows:
             typer.echo(r["data"])
         return
+    from cli.render import aligned_columns, into_pipe
+
+    columns = ("stage", "key", "scene", "recording", "rows", "size", "created")
+    cells = [[r["stage"], r["key"][:12], r["scene"], r["recording"], str(r["rows"]), human_bytes(r["bytes"]), r["created"][:19]] for r in rows]
+    total = f"{len(rows)} entries, {human_bytes(sum(r['bytes'] for r in rows))}"
+    if into_pipe():  # every cell whole on one line per entry, for `| grep` and `> file`, and fast on large stores
+        typer.echo(f"artifact store {store.location}" + (" (current config)" if current else ""))
+        typer.echo(aligned_columns(list(columns), cells, right=frozenset({4, 5})))
+        typer.echo(total)
+        for d in damaged:
+            typer.echo(f"damaged {d}")
+        return
     # names and paths are the user's and printed as they are: "run[1].mcap" is no markup for rich to eat
     table = Table(title=f"artifact store {escape(store.location)}" + (" (current config)" if current else ""))
-    for col in ("stage", "key", "scene", "recording", "rows", "size", "created"):
+    for col in columns:
         # on a narrow terminal a cell wraps or folds onto more lines, never cut to "…"
         table.add_column(col, justify="right" if col in ("rows", "size") else "left", overflow="fold")
-    for r in rows:
-        table.add_row(r["stage"], r["key"][:12], r["scene"], escape(r["recording"]), str(r["rows"]), human_bytes(r["bytes"]), escape(r["created"][:19]))
+    for c in cells:
+        table.add_row(*[escape(v) for v in c])
     console = stdout_console()
     console.print(table)
-    console.print(f"{len(rows)} entries, {human_bytes(sum(r['bytes'] for r in rows))}")
+    console.print(total)
     for d in damaged:
         console.print(f"[red]damaged[/] {escape(d)}")
 

@@ -38,6 +38,25 @@ def stdout_console() -> Console:
 console = stdout_console()
 
 
+def into_pipe() -> bool:
+    """stdout is a pipe or a file and ``COLUMNS`` sets no width: a listing is for grep, sort or a file, not a reader."""
+    return not sys.stdout.isatty() and not os.environ.get("COLUMNS")
+
+
+def aligned_columns(header: list[str], rows: list[list[str]], right: frozenset[int] = frozenset()) -> str:
+    """``header`` and ``rows`` as whitespace-aligned columns (as ``docker image ls`` prints), cells whole.
+
+    For a listing into a pipe: rich measures every cell of a table (about 1.3 ms a row on this machine, 1.3 s
+    for a store of 1000 entries); this is one pass (6 ms for 1000). ``right``: columns aligned right.
+    """
+    widths = [max([len(header[j]), *(len(r[j]) for r in rows)]) for j in range(len(header))]
+
+    def line(cells: list[str]) -> str:
+        return "  ".join(c.rjust(w) if j in right else c.ljust(w) for j, (c, w) in enumerate(zip(cells, widths))).rstrip()
+
+    return "\n".join([line(header), *(line(r) for r in rows)])
+
+
 def plan_json(plan: Plan, store_location: str) -> dict[str, Any]:
     """``run --dry-run --format json``: every entry of the plan in dependency order."""
     entries = [

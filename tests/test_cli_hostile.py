@@ -242,3 +242,14 @@ def test_a_key_that_names_no_single_entry_is_a_usage_error_not_a_store_problem(t
     for args, needle in cases:
         _one_line(run_cli(args, toy_project), 2, needle)
     assert json.loads(run_cli(["cache", "show", keys[0][:8]], toy_project, check=True).stdout)["key"] == keys[0]
+
+
+def test_a_listing_into_a_pipe_is_one_aligned_line_per_row_with_every_cell_whole() -> None:
+    from cli.render import aligned_columns
+
+    text = aligned_columns(["stage", "recording", "rows"], [["caption", "data/a b/rec_1.mcap", "7"], ["visfeat", "x", "12345"]], right=frozenset({2}))
+    assert text.splitlines() == [
+        "stage    recording             rows",
+        "caption  data/a b/rec_1.mcap      7",
+        "visfeat  x                    12345",
+    ]
