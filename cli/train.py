@@ -67,6 +67,9 @@ def train(
     plan.run_dir.initialise(plan.spec, runner.store)
     results = ResultsTable(plan.run_dir.results_parquet, plan.run_dir.results_json)
     if len(results.stages_done()) == len(plan.spec.scenes):
+        if results.repair_json():
+            typer.echo(f"warning: {plan.run_dir.results_json} did not hold the rows of {plan.run_dir.results_parquet} "
+                       "(a run killed between the two writes); rewritten from them", err=True)
         typer.echo(f"run {plan.spec.run_id} is complete; results in {plan.run_dir.path}")
     else:
         results = _train_locked(plan, runner, request, n)

@@ -136,6 +136,8 @@ class OnlineRecord:
             )
         else:
             parts.append("the policy sees the goal image alone")
+        if "episodes_per_scene" in episodes:  # runs driven with other counts are then told apart as mixed protocols
+            parts.insert(0, f"{episodes['episodes_per_scene']} episodes per scene")
         goal = f"success within {engine['success_radius_m']:g} m of the goal"
         if "step_limit_factor" in engine:
             goal += f" within {engine['step_limit_factor']:g}x the shortest path's time at top speed"
@@ -387,7 +389,35 @@ def _load_online(path: Path, spec: RunSpec, run_id: str) -> tuple[OnlineRecord |
                       f"rerun `hyperdcm-pipe eval online {path} --force` with the run's settings")
     config = summary.get("config")
     protocol: dict[str, Any] = dict(config) if isinstance(config, dict) else {}
+    mismatch = _not_the_runs_closed_loop(protocol, rows, spec)
+    if mismatch:
+        # a quick check (`eval online RUN --scenes A`, `--stage 1`, `--episodes 2`) replaces online/; averaged into
+        # Table II it would read as the run's result
+        return None, (f"{pq_path} {mismatch}, not the run's closed loop: rerun `hyperdcm-pipe eval online {path} --force` "
+                      "with the study's settings (`--protocol study`), or go back to them (kept under online/by_settings/)")
     return OnlineRecord(rows, source, protocol), None
+
+
+def _not_the_runs_closed_loop(protocol: dict[str, Any], rows: list[dict[str, Any]], spec: RunSpec) -> str | None:
+    """Why these episodes are not the final checkpoint's on the run's own scenes, as many per scene as the
+    protocol draws (None: they are). What a summary does not record is not checked (older results)."""
+    learned = protocol.get("learned")
+    if isinstance(learned, dict):
+        stage = (learned.get("checkpoint") or {}).get("stage")
+        if isinstance(stage, int) and stage != len(spec.scenes):
+            return f"holds the checkpoint after stage {stage} of {len(spec.scenes)}"
+        scenes = learned.get("scenes")
+        if isinstance(scenes, list) and sorted(map(str, scenes)) != sorted(spec.scenes):
+            return f"was driven on scenes {','.join(map(str, scenes))} while the run trained on {','.join(spec.scenes)}"
+    wanted = (protocol.get("episodes") or {}).get("episodes_per_scene")
+    if isinstance(wanted, int):
+        per_scene: dict[str, int] = {}
+        for r in rows:
+            per_scene[str(r.get("scene"))] = per_scene.get(str(r.get("scene")), 0) + 1
+        if any(n != wanted for n in per_scene.values()):
+            counts = ", ".join(f"{k} {v}" for k, v in sorted(per_scene.items()))
+            return f"holds {counts} episodes per scene where its protocol draws {wanted} each"
+    return None
 
 
 #: episode columns Table II computes with, and what each must hold

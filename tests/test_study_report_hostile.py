@@ -267,3 +267,38 @@ def test_a_run_folder_that_lost_its_run_json_is_named_not_skipped(runs: Path) ->
     (runs / "killed-before-its-spec" / "checkpoints").mkdir(parents=True)  # what a kill in the first second leaves
     lost.rename(runs.parent / lost.name)
     assert len(load_study([runs]).runs) == 5
+
+
+@pytest.mark.parametrize(
+    ("learned", "episodes", "named"),
+    [
+        ({"checkpoint": {"stage": 1}, "scenes": ["A", "B", "C"]}, {}, "the checkpoint after stage 1 of 3"),
+        ({"checkpoint": {"stage": 3}, "scenes": ["A"]}, {}, "driven on scenes A while the run trained on A,B,C"),
+        ({"checkpoint": {"stage": 3}, "scenes": ["A", "B", "C"]}, {"episodes_per_scene": 8}, "where its protocol draws 8 each"),
+    ],
+)
+def test_a_quick_check_that_replaced_a_runs_closed_loop_is_listed_not_averaged(
+    tmp_path: Path, learned: dict[str, Any], episodes: dict[str, Any], named: str
+) -> None:
+    """`eval online RUN --scenes A` (or --stage 1, --episodes 2) rewrites online/: the report must not read it as the run's."""
+    from reporting import write_report
+
+    root = tmp_path / "runs"
+    engine = {"success_radius_m": 0.5, "subgoal_radius_m": 0.5}
+    for s in range(6):
+        write_run(root, "joint", s)
+        for method in ("hyp", "euc"):
+            run = write_run(root, method, s)
+            ok = {"checkpoint": {"stage": 3}, "scenes": ["A", "B", "C"]}
+            odd = (method, s) == ("hyp", 2)
+            # 10 episodes over A, B, C (4, 3, 3): only the odd run's protocol says how many each scene should have
+            _write_online(run, 9 if method == "hyp" else 2, {"engine": engine, "episodes": episodes if odd else {}, "learned": learned if odd else ok})
+    study = load_study([root])
+    (odd_run,) = [r for r in study.runs if r.method == "hyp" and r.seed == 2]
+    assert odd_run.online is None and named in (odd_run.online_note or "") and "eval online" in odd_run.online_note
+    assert all(r.online is not None for r in study.runs if r.method != "joint" and r is not odd_run)
+    md = write_report([root], tmp_path / "report", figure_formats=("png",)).read_text()
+    section = md[md.index("## Table II analog") : md.index("## Figures")]
+    assert odd_run.run_id in section and named in section  # listed with why, among the runs without online results
+    hyp_row = next(line for line in section.splitlines() if line.startswith("| HyperDCM-Hyp"))
+    assert "| 5 |" in hyp_row, hyp_row  # the other five seeds: 90 % each, the odd one not among them

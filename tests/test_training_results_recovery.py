@@ -129,3 +129,45 @@ def test_train_waits_while_another_process_trains_the_run(trained: tuple[Path, P
     out, err = proc.communicate(timeout=300)
     assert proc.returncode == 0, said + err
     assert rows_without_times(run / "results.parquet") == rows_without_times(trained[2] / "results.parquet")
+
+
+def test_a_results_json_a_stage_behind_its_parquet_is_rewritten_by_the_next_train(trained: tuple[Path, Path, Path], run: Path) -> None:
+    """Killed between its two writes (an earlier version committed the parquet first), a finished run's JSON
+    lacked the last stage for good: `train` answered "complete" from the parquet and never rewrote it."""
+    import json
+
+    project = trained[0]
+    body = json.loads((run / "results.json").read_text())
+    full_rows = body["rows"]
+    behind = [r for r in full_rows if r["stage"] == 1]
+    (run / "results.json").write_text(json.dumps({"rows": behind, "summary": {}}))
+    proc = run_cli(train_args(), project, check=True)
+    assert "is complete" in proc.stdout and "rewritten from them" in proc.stderr, proc.stderr
+    again = json.loads((run / "results.json").read_text())
+    assert again == body  # rows and summary as the run wrote them
+    quiet = run_cli(train_args(), project, check=True)
+    assert "rewritten" not in quiet.stderr
+
+
+def test_the_results_parquet_is_written_last(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """A kill between the two writes must leave the stage undone (the parquet says which are), not a complete run."""
+    import training.results as results_mod
+    from training.results import ResultsTable
+
+    table = ResultsTable(tmp_path / "results.parquet", tmp_path / "results.json")
+    row = {"run_id": "r", "method": "none", "seed": 0, "stage": 1, "stage_scene": "A", "eval_scene": "A", "sr": 50.0, "n_cases": 4,
+           "gc_waypoint_cos": 0.9, "gc_action_mse": 1.0, "train_loss": 0.1, "stage_seconds": 1.0, "stage_steps": 10, "eval_seconds": 0.1}
+    written: list[str] = []
+    real = results_mod.write_atomic
+
+    def dies_before_the_parquet(path: Path, write: Any) -> None:
+        written.append(path.name)
+        if path.suffix == ".parquet":
+            raise KeyboardInterrupt  # the kill
+        real(path, write)
+
+    monkeypatch.setattr(results_mod, "write_atomic", dies_before_the_parquet)
+    with pytest.raises(KeyboardInterrupt):
+        table.add_stage([row])
+    assert written == ["results.json", "results.parquet"] and not (tmp_path / "results.parquet").exists()
+    assert ResultsTable(tmp_path / "results.parquet", tmp_path / "results.json").stages_done() == set()

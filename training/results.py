@@ -27,8 +27,6 @@ paper, the average forgetting (best minus final SR of each earlier scene).
 from __future__ import annotations
 
 import json
-import os
-import uuid
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
@@ -38,6 +36,7 @@ import pyarrow.parquet as pq
 
 from pipeline.errors import StoreError, environment_failure
 from pipeline.plain import plain
+from pipeline.temporaries import remove_dead_writers_temporaries, write_atomic
 
 RESULT_FIELDS: list[tuple[str, pa.DataType]] = [
     ("run_id", pa.string()),
@@ -119,13 +118,28 @@ class ResultsTable:
         self._write()
 
     def _write(self) -> None:
+        # the JSON first, the parquet last: the parquet says which stages are done, so a kill between the two
+        # leaves a stage to evaluate again (and both rewritten), never a "complete" run whose JSON lacks a stage
+        self._write_json()
         table = pa.Table.from_pylist([{n: r.get(n) for n, _ in RESULT_FIELDS} for r in self.rows], schema=RESULT_SCHEMA)
-        tmp = self.parquet.with_name(f".{self.parquet.name}.{uuid.uuid4().hex[:8]}")
-        pq.write_table(table, tmp, compression="zstd")
-        os.replace(tmp, self.parquet)
-        tmpj = self.json_path.with_name(f".{self.json_path.name}.{uuid.uuid4().hex[:8]}")
-        tmpj.write_text(json.dumps(plain({"rows": self.rows, "summary": summarise(self.rows)}), indent=2) + "\n")
-        os.replace(tmpj, self.json_path)
+        write_atomic(self.parquet, lambda f: pq.write_table(table, f, compression="zstd"))
+
+    def _write_json(self) -> None:
+        body = (json.dumps(plain({"rows": self.rows, "summary": summarise(self.rows)}), indent=2) + "\n").encode()
+        write_atomic(self.json_path, lambda f: f.write(body))
+
+    def repair_json(self) -> bool:
+        """Rewrite ``results.json`` from the parquet's rows when it is missing, unreadable or says other rows
+        (written by a version that committed the parquet first and was killed between the two); whether it did."""
+        try:
+            held = json.loads(self.json_path.read_text()).get("rows")
+        except (OSError, ValueError, AttributeError):
+            held = None
+        if not self.rows or held == json.loads(json.dumps(plain(self.rows))):
+            return False
+        remove_dead_writers_temporaries(self.json_path.parent)
+        self._write_json()
+        return True
 
 
 NO_CASES = "n/a (0 test cases)"
