@@ -241,7 +241,10 @@ def init(
         raise ConfigError(f"{named}: its folder {path.parent} does not exist; create it first, or name a config in an existing folder")
     text = project_template(demo=demo, registry=s.registry)
     try:
-        path.write_text(text, encoding="utf-8")
+        from pipeline.temporaries import write_atomic
+
+        # whole or not at all: `init --force` killed midway must not leave a truncated config that loads as no scenes
+        write_atomic(path, lambda f: f.write(text.encode("utf-8")))
     except OSError as exc:  # a read-only project folder, a full disk: the store's advice would not fit
         raise ConfigError(f"{path}: cannot write the config ({exc.strerror or exc}); run init in a folder you can write to, or pass --config PATH") from None
     typer.echo(f"wrote {path}")

@@ -58,7 +58,10 @@ def demo(
         plan = replace(plan, online=replace(plan.online, episodes_per_scene=online_episodes))
     config = session.config_path or Path(CONFIG_NAME)
     if not config.exists():
-        config.write_text(project_template(demo=True, registry=session.registry, demo_data=plan.data_dir.as_posix()))
+        from pipeline.temporaries import write_atomic
+
+        text = project_template(demo=True, registry=session.registry, demo_data=plan.data_dir.as_posix())
+        write_atomic(config, lambda f: f.write(text.encode("utf-8")))  # a truncated one would load as no scenes
         typer.echo(f"wrote {config}")
     session.config_path = config
     report_dir = out or Path("report-quick" if quick else "report")

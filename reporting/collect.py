@@ -359,6 +359,11 @@ def _load_online(path: Path, spec: RunSpec, run_id: str) -> tuple[OnlineRecord |
     rows: list[dict[str, Any]] | None = None
     source = pq_path
     data = b""
+    if pq_path.is_file() and not js_path.is_file():
+        # the summary is written last (after the digest of these rows): without it the evaluation was interrupted,
+        # and the rows may be the ones it was replacing
+        return None, (f"{pq_path} has no {SUMMARY_FILE} beside it (an evaluation was interrupted): "
+                      f"rerun `hyperdcm-pipe eval online {path}` with the run's settings")
     if pq_path.is_file():
         rows, data = _read_parquet_file(pq_path, "online episodes table", f"rerun `hyperdcm-pipe eval online {path} --force` with the run's settings")
     elif js_path.is_file():

@@ -14,8 +14,6 @@ same in every figure, and scene colours the scene order.
 from __future__ import annotations
 
 import math
-import os
-import uuid
 from collections.abc import Callable, Iterator, Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass
@@ -26,6 +24,7 @@ import numpy as np
 
 from reporting.collect import MethodGroup, RunRecord, Study
 from hyperbolic.maps import pairwise_euclidean, pairwise_poincare, pca2, separation, tangent_pca_disk
+from pipeline.temporaries import write_atomic
 from reporting import style
 from reporting.capacity import SweepPoint
 from reporting.embeddings import EmbeddingSet
@@ -71,14 +70,9 @@ def save(drawn: Drawn, stem: Path, formats: Sequence[str] = style.DEFAULT_FIGURE
         with _styled():
             for fmt in formats:
                 path = stem.with_name(f"{stem.name}.{fmt}")
-                tmp = stem.with_name(f".{stem.name}.{uuid.uuid4().hex[:8]}.{fmt}")
-                try:
-                    # no creation date in the SVG/PDF: a rerun with the same results changes no bytes there
-                    meta = {"svg": {"Date": None}, "pdf": {"CreationDate": None}}.get(fmt, {})
-                    drawn.fig.savefig(tmp, format=fmt, dpi=style.PNG_DPI, metadata=meta)
-                    os.replace(tmp, path)
-                finally:
-                    tmp.unlink(missing_ok=True)
+                # no creation date in the SVG/PDF: a rerun with the same results changes no bytes there
+                meta = {"svg": {"Date": None}, "pdf": {"CreationDate": None}}.get(fmt, {})
+                write_atomic(path, lambda f, fmt=fmt, meta=meta: drawn.fig.savefig(f, format=fmt, dpi=style.PNG_DPI, metadata=meta))
                 written.append(path)
     finally:
         _pyplot().close(drawn.fig)

@@ -12,11 +12,10 @@ from __future__ import annotations
 
 import base64
 import html
-import os
 import re
-import uuid
 from pathlib import Path
 
+from pipeline import temporaries
 from reporting.document import Block, Bullets, Code, Details, Document, Figure, Heading, Paragraph, Table
 
 _INLINE = re.compile(r"\*\*(.+?)\*\*|`([^`]+)`")
@@ -148,14 +147,6 @@ def render_html(doc: Document, base: Path) -> str:
 
 
 def write_atomic(path: Path, data: str | bytes) -> None:
-    """Write to a temporary file beside ``path``, fsync, and rename over it."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.{uuid.uuid4().hex[:8]}.tmp")
-    try:
-        with open(tmp, "wb") as f:
-            f.write(data.encode("utf-8") if isinstance(data, str) else data)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    finally:
-        tmp.unlink(missing_ok=True)
+    """``data`` (text as UTF-8) into ``path`` whole or not at all (:func:`pipeline.temporaries.write_atomic`)."""
+    body = data.encode("utf-8") if isinstance(data, str) else data
+    temporaries.write_atomic(path, lambda f: f.write(body))

@@ -27,6 +27,7 @@ from continual.registry import replay_methods
 from pipeline.errors import HyperdcmError
 from pipeline.locks import pid_alive
 from pipeline.store import ArtifactStore
+from pipeline.temporaries import remove_dead_writers_temporaries
 from reporting.capacity import SweepPoint, sweep_differences, sweep_points
 from reporting.collect import ONLINE_DIR, RunRecord, Study, check_one_trainer_version, expand_paths, load_run, load_study, memory_summary, settings_diff
 from reporting.errors import ReportError
@@ -692,6 +693,9 @@ _STAGING = ".figures.partial-"
 def _remove_abandoned_staging(out_dir: Path) -> None:
     """Figure folders that a report killed on this host left in ``out_dir`` (a live one's, or another host's, are kept)."""
     host = socket.gethostname()
+    for folder in (out_dir, out_dir / "figures"):  # and the files a killed writer left half-written there
+        if folder.is_dir():
+            remove_dead_writers_temporaries(folder)
     for p in out_dir.glob(f"{_STAGING}*"):
         try:
             owner, pid, _ = p.name[len(_STAGING) :].rsplit("-", 2)

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import json
 import multiprocessing
+import shutil
 from pathlib import Path
 from typing import Any
 
@@ -302,3 +303,15 @@ def test_a_quick_check_that_replaced_a_runs_closed_loop_is_listed_not_averaged(
     assert odd_run.run_id in section and named in section  # listed with why, among the runs without online results
     hyp_row = next(line for line in section.splitlines() if line.startswith("| HyperDCM-Hyp"))
     assert "| 5 |" in hyp_row, hyp_row  # the other five seeds: 90 % each, the odd one not among them
+
+
+def test_episodes_without_their_summary_are_an_interrupted_evaluation_not_a_result(runs: Path) -> None:
+    """`OnlineResults.write` removes the summary, writes the rows, then the summary: rows alone may be the old ones."""
+    run = _one(runs, "hyp")
+    path = _write_online(run, 6, None)
+    (path.parent / "online_summary.json").unlink()
+    try:
+        (record,) = [r for r in load_study([runs]).runs if r.path == run]
+        assert record.online is None and "interrupted" in (record.online_note or "") and f"eval online {run}" in record.online_note
+    finally:
+        shutil.rmtree(path.parent)  # the runs are the module's: leave this one as it was

@@ -11,8 +11,6 @@ every stage, like the results table.
 
 from __future__ import annotations
 
-import os
-import uuid
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -20,6 +18,7 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
+from pipeline.temporaries import write_atomic
 from training.results import read_run_table
 
 if TYPE_CHECKING:  # readers of the table need no torch
@@ -74,9 +73,7 @@ class PredictionsTable:
         self.rows = [r for r in self.rows if int(r["stage"]) != stage] + rows
         self.rows.sort(key=lambda r: (int(r["stage"]), str(r["eval_scene"]), int(r["case"])))
         table = pa.Table.from_pylist(self.rows, schema=PREDICTION_SCHEMA)
-        tmp = self.path.with_name(f".{self.path.name}.{uuid.uuid4().hex[:8]}")
-        pq.write_table(table, tmp, compression="zstd")
-        os.replace(tmp, self.path)
+        write_atomic(self.path, lambda f: pq.write_table(table, f, compression="zstd"))
 
 
 def trajectories(row: dict[str, Any], column: str) -> np.ndarray:

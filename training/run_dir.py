@@ -23,8 +23,6 @@ so ``hyperdcm-pipe cache gc`` never deletes data a run's results depend on.
 from __future__ import annotations
 
 import json
-import os
-import uuid
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -34,7 +32,7 @@ from pipeline.keys import content_key
 from pipeline.locks import KeyLock, LockMode
 from pipeline.plain import plain
 from pipeline.store import ArtifactStore
-from pipeline.temporaries import remove_dead_writers_temporaries
+from pipeline.temporaries import remove_dead_writers_temporaries, write_atomic
 
 #: bump when the trainer would produce different results from the same spec (tests/test_run_identity.py
 #: pins what a seed draws under each version: samples, goal masks, view shifts, replay)
@@ -87,13 +85,8 @@ class RunSpec:
 
 
 def write_json_atomic(path: Path, data: Any) -> None:
-    tmp = path.with_name(f".{path.name}.{uuid.uuid4().hex[:8]}")
-    with open(tmp, "w") as f:
-        json.dump(plain(data), f, indent=2, sort_keys=True)
-        f.write("\n")
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
+    body = (json.dumps(plain(data), indent=2, sort_keys=True) + "\n").encode()
+    write_atomic(path, lambda f: f.write(body))
 
 
 class RunDir:
@@ -154,7 +147,8 @@ class RunDir:
     def initialise(self, spec: RunSpec, store: ArtifactStore) -> None:
         """Create the directory, write run.json (once), pin the artifact keys, drop a killed writer's temporaries."""
         self.checkpoints.mkdir(parents=True, exist_ok=True)
-        remove_dead_writers_temporaries(self.checkpoints)
+        for folder in (self.path, self.checkpoints):  # results and run.json beside, checkpoints below
+            remove_dead_writers_temporaries(folder)
         if not self.spec_path.exists():
             write_json_atomic(self.spec_path, {"run_id": spec.run_id, "spec": spec.to_dict()})
         store.pin(f"run-{spec.run_id}", [k for keys in spec.inputs.values() for k in keys])
