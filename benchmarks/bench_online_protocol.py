@@ -80,7 +80,7 @@ def main() -> None:
                 results.extend(run_episode_set(sets[s], pol, cfg, loaded.spec.method))
             print(f"  {loaded.spec.method}: {time.perf_counter() - t1:.0f} s", flush=True)
     for r in results.table():
-        print(f"{r['method']:>10}  SR {r['sr']:5.1f} %  SPL {r['spl']:5.1f} %  collisions/m {r['collisions_per_m'] or 0:.2f}  ({r['episodes']} episodes)")
+        print(f"{r['method']:>10}  SR {r['sr']:5.1f} %  SPL {r['spl']:5.1f} %  collisions/m {'n/a' if r['collisions_per_m'] is None else format(r['collisions_per_m'], '.2f')}  ({r['episodes']} episodes)")
     if args.per_scene:
         for r in results.per_scene():
             print(f"{r['method']:>10} {r['scene']}  SR {r['sr']:5.1f} %  SPL {r['spl']:5.1f} %")

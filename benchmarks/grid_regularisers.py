@@ -31,7 +31,9 @@ GRID = {
 
 
 def _mean_std(xs: list[float]) -> str:
-    return f"{statistics.mean(xs):6.1f} ± {statistics.stdev(xs) if len(xs) > 1 else 0.0:4.1f}"
+    if len(xs) < 2:  # no spread is known from one seed; "± 0.0" would read as perfectly reproducible
+        return f"{statistics.mean(xs):6.1f} (1 seed)"
+    return f"{statistics.mean(xs):6.1f} ± {statistics.stdev(xs):4.1f}"
 
 
 def main() -> None:

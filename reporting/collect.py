@@ -53,7 +53,7 @@ from training.run_dir import TRAINER_VERSION, RunDir, RunSpec
 #: the trainer version of a run.json written before specs recorded it
 UNKNOWN_VERSION = "?"
 #: results.parquet columns the report needs
-RESULT_COLUMNS = ("stage", "stage_scene", "eval_scene", "sr", "gc_waypoint_cos", "stage_seconds", "stage_steps")
+RESULT_COLUMNS = ("stage", "stage_scene", "eval_scene", "sr", "gc_waypoint_cos", "gc_action_mse", "train_loss", "stage_seconds", "stage_steps")
 #: the per-case evaluation metrics of a results row: undefined (None) for an evaluation over zero test cases
 EVAL_METRICS = ("sr", "gc_waypoint_cos", "gc_trajectory_cos", "gc_action_mse", "uc_waypoint_cos", "uc_action_mse", "dist_mse")
 

@@ -40,7 +40,7 @@ from reporting.render import render_html, render_markdown, write_atomic
 from reporting.style import DEFAULT_FIGURE_FORMATS, FIGURE_FORMATS
 from reporting.statistics import BOOTSTRAP_SEED, EQUIVALENCE_MARGIN, LEVEL, MIN_PAIRS, NULL_EXCLUSION, RESAMPLES, binomial_std
 from reporting.summary import summary_paragraph
-from reporting.tables import ResultTable, comparisons, joint_zero_scenes, sr_matrix, table_forgetting, table_one, table_relative, table_two
+from reporting.tables import PARTIAL, ResultTable, cell_text, comparisons, joint_zero_scenes, sr_matrix, table_forgetting, table_one, table_relative, table_two
 
 REPORT_MD = "REPORT.md"
 REPORT_HTML = "REPORT.html"
@@ -50,18 +50,11 @@ FIGURE_STEMS = ("forgetting", "sr_seen", "gc_cosine", "training_cost", "embeddin
 
 
 #: marks a number computed without an evaluation that had no SR (zero test cases)
-PARTIAL = "†"
 
 
 def _cells(table: ResultTable, row: int) -> list[str]:
-    out = []
-    r = table.rows[row]
-    for j, (col, cell) in enumerate(zip(table.columns, r.cells)):
-        text = cell.fmt(col.digits) + (f" {PARTIAL}" if r.is_partial(j) else "")
-        if 0 < cell.n < r.n_seeds:  # a seed without a value here: the row's n would overstate this cell's
-            text += f" (n={cell.n})"
-        out.append(f"**{text}**" if table.is_best(row, j) else text)
-    return out
+    texts = [cell_text(table, row, j) for j in range(len(table.columns))]
+    return [f"**{t}**" if table.is_best(row, j) else t for j, t in enumerate(texts)]
 
 
 def _fewer_seeds_note(*tables: ResultTable | None) -> list[Any]:

@@ -23,7 +23,7 @@ from __future__ import annotations
 
 from reporting.collect import Study, settings_diff
 from reporting.statistics import EQUIVALENCE_MARGIN, LEVEL, MIN_PAIRS, RESAMPLES, Comparison, compare
-from reporting.tables import ResultTable, TableRow, comparisons
+from reporting.tables import PARTIAL, ResultTable, TableRow, cell_text, comparisons
 
 #: (table, column, how the sentence names it): the metrics the paragraph speaks about
 _SPOKEN = (("one", "Drop", "Drop"), ("forgetting", "Final SR", "final SR"), ("forgetting", "Forgetting", "Forgetting"))
@@ -55,13 +55,13 @@ def _best_sentence(table: ResultTable, col: str, what: str) -> str | None:
         return None
     best, second, c = table.rows[sep.best], table.rows[sep.runner_up], sep.comparison
     text = (
-        f"Best mean {what}: {_name(best)} ({best.cells[j].fmt(1)}); against the runner-up {_name(second)} "
-        f"({second.cells[j].fmt(1)}), {_evidence(c)}: {_verdict(c, best)}"
+        f"Best mean {what}: {_name(best)} ({cell_text(table, sep.best, j)}); against the runner-up {_name(second)} "
+        f"({cell_text(table, sep.runner_up, j)}), {_evidence(c)}: {_verdict(c, best)}"
     )
     if sep.unseparated is not None:  # separated from the runner-up, not from a row ranked below it
         k, oc = sep.unseparated
         other = table.rows[k]
-        text += f"; but against {_name(other)} ({other.cells[j].fmt(1)}), {_evidence(oc)}: {oc.words()}, so it is not the best"
+        text += f"; but against {_name(other)} ({cell_text(table, k, j)}), {_evidence(oc)}: {oc.words()}, so it is not the best"
     return text + "."
 
 
@@ -100,7 +100,7 @@ def _none_sentence(study: Study, t1: ResultTable) -> list[str]:
         c = compare(none.values[drop], joint.values[drop], higher_is_better=False)
         meaning = {"worse": "training without replay forgets more than joint retraining", "better": "training without replay forgets less than joint retraining"}
         out.append(
-            f"{_name(none)} against {_name(joint)} on Drop ({none.cells[drop].fmt(1)} against {joint.cells[drop].fmt(1)}), "
+            f"{_name(none)} against {_name(joint)} on Drop ({cell_text(t1, t1.rows.index(none), drop)} against {cell_text(t1, t1.rows.index(joint), drop)}), "
             # a separated difference inside the margin keeps its "by less than 2 points", as every other sentence does
             f"{_evidence(c)}: {meaning.get(c.decision, c.words())}{', ' + c.size_note if c.separated and c.size_note else ''}."
         )
@@ -133,4 +133,8 @@ def summary_paragraph(study: Study, t1: ResultTable, tf: ResultTable) -> str:
     for hyp in study.groups_of("hyp"):
         out += [s for key, col, what in _SPOKEN if (s := _hyp_sentence(tables[key], hyp.key, col, what))]
     out += _none_sentence(study, t1)
-    return " ".join(out)
+    text = " ".join(out)
+    if PARTIAL in text:  # the marks travel with the numbers; say once what they mean
+        text += (f" {PARTIAL}: computed without an evaluation that has no SR (no test cases), so over fewer scenes than the "
+                 "column names; its comparisons pair seeds whose values may average different scenes (listed under Forgetting metrics).")
+    return text

@@ -159,6 +159,20 @@ def run_sr_summary(run: RunRecord) -> tuple[list[float | None], float | None]:
     return [None if st["sr_seen"] is None else float(st["sr_seen"]) for st in s["stages"]], (None if s["drop"] is None else float(s["drop"]))
 
 
+#: after a number computed without an evaluation that has no SR (so over fewer scenes than its column names)
+PARTIAL = "†"
+
+
+def cell_text(table: ResultTable, row: int, col: int) -> str:
+    """A cell as the report prints it everywhere: mean ± std, † when partial, (n=K) when over fewer seeds than its row."""
+    r, column = table.rows[row], table.columns[col]
+    cell = r.cells[col]
+    text = cell.fmt(column.digits) + (f" {PARTIAL}" if r.is_partial(col) else "")
+    if 0 < cell.n < r.n_seeds:  # a seed without a value here: the row's n would overstate this cell's
+        text += f" (n={cell.n})"
+    return text
+
+
 def table_one(study: Study, digits: int = 1) -> ResultTable:
     """SR(1~X) per stage and Drop per method variant (Drop is '-' in a one-scene study)."""
     cols = [Column(label, digits, True) for label in study.stage_labels] + [Column("Drop", digits, False)]

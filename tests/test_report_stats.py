@@ -631,3 +631,25 @@ def test_a_scene_where_joint_scores_0_is_left_out_of_the_relative_mean_and_the_c
     assert "†" not in row[3] and "(n=2)" in row[4]  # scene B's own cell: one seed fewer, counted as such
     note = md.split("joint's final SR is 0 on these scenes", 1)[1].split("\n\n", 2)[1]
     assert note.strip() == f"- `{paths[1].name}` (seed 1): scene B"  # paths[1]: joint, seed 1
+
+
+def test_the_summary_carries_the_marks_of_the_numbers_it_quotes(tmp_path: Path) -> None:
+    """A final SR computed without a scene (no test cases there) is † in the table; the summary quoted it bare."""
+    from reporting.collect import load_study
+    from reporting.summary import summary_paragraph
+    from reporting.tables import PARTIAL, cell_text, table_forgetting, table_one
+
+    root = tmp_path / "runs"
+
+    def hyp_sr(seed: int) -> Any:
+        return lambda t, j: NAN if (seed, t, j) == (0, 3, "A") else sr("hyp", seed, t, j)
+
+    paths = [write_run(root, m, s) for m in ("joint", "none") for s in SEEDS] + [write_run(root, "hyp", s, sr_of=hyp_sr(s)) for s in SEEDS]
+    study = load_study(paths)
+    t1, tf = table_one(study), table_forgetting(study)
+    para = summary_paragraph(study, t1, tf)
+    final = tf.column_index("Final SR")
+    hyp = next(i for i, r in enumerate(tf.rows) if r.group.key == "hyp")
+    quoted = cell_text(tf, hyp, final)
+    assert quoted.endswith(PARTIAL) and f"({quoted})" in para, para  # as the table prints it
+    assert f"{PARTIAL}: computed without an evaluation that has no SR" in para

@@ -315,3 +315,12 @@ def test_episodes_without_their_summary_are_an_interrupted_evaluation_not_a_resu
         assert record.online is None and "interrupted" in (record.online_note or "") and f"eval online {run}" in record.online_note
     finally:
         shutil.rmtree(path.parent)  # the runs are the module's: leave this one as it was
+
+
+def test_a_results_table_without_a_column_the_summary_reads_is_named(tmp_path: Path) -> None:
+    """gc_action_mse and train_loss are read by the summary: without them the report ended in a bare KeyError."""
+    run = write_run(tmp_path / "runs", "hyp", 0)
+    table = pq.read_table(run / "results.parquet")
+    pq.write_table(table.drop_columns(["train_loss"]), run / "results.parquet")
+    with pytest.raises(ReportError, match=r"results\.parquet: columns train_loss missing"):
+        load_study([run])
