@@ -62,6 +62,8 @@ class SweepPoint:
     forgetting: Interval
     drop: Interval
     forgetting_by_seed: tuple[float, ...]  #: in ``seeds`` order, for the paired differences
+    #: a run's Forgetting or Drop here was computed without an evaluation that has no SR (fewer scenes)
+    partial: bool = False
 
 
 @dataclass(frozen=True)
@@ -86,9 +88,28 @@ def memory_size(run: RunRecord) -> int | None:
     return int(value) if value is not None else None
 
 
+def sweep_left_out(runs: Sequence[RunRecord], methods: Sequence[str]) -> list[tuple[RunRecord, str]]:
+    """The sweep runs :func:`sweep_points` leaves out, each with why (the report lists them: never silently fewer seeds)."""
+    out: list[tuple[RunRecord, str]] = []
+    seen: set[str] = set()
+    for run in runs:
+        if run.method not in methods or memory_size(run) is None or run.run_id in seen:
+            continue
+        seen.add(run.run_id)
+        if not run.complete:
+            out.append((run, f"{len(run.stages_done)} of {len(run.spec.scenes)} stages done"))
+            continue
+        matrix = SRMatrix.from_rows(run.rows, run.spec.scenes)
+        if run_metrics(matrix)["Forgetting"] is None or summarise(run.rows)["drop"] is None:
+            out.append((run, "no Forgetting or Drop: its evaluations have no test cases where those need them"))
+    return out
+
+
 def sweep_points(runs: Sequence[RunRecord], methods: Sequence[str]) -> list[SweepPoint]:
-    """The sweep's points, by method (in ``methods`` order) then size; runs without a value are skipped."""
+    """The sweep's points, by method (in ``methods`` order) then size; runs without a value are left out
+    (:func:`sweep_left_out` says which and why)."""
     cells: dict[tuple[str, int], dict[int, tuple[float, float]]] = {}
+    partial: set[tuple[str, int]] = set()
     taken: dict[tuple[str, int, int], RunRecord] = {}
     for run in runs:
         cap = memory_size(run)
@@ -105,11 +126,14 @@ def sweep_points(runs: Sequence[RunRecord], methods: Sequence[str]) -> list[Swee
                 f"{first.path} ({mine or 'same settings'}) and {run.path} ({theirs or 'same settings'}); "
                 "pass the runs of one setting only (move the others out of the folders given)"
             )
-        forgetting = run_metrics(SRMatrix.from_rows(run.rows, run.spec.scenes))["Forgetting"]
+        matrix = SRMatrix.from_rows(run.rows, run.spec.scenes)
+        forgetting = run_metrics(matrix)["Forgetting"]
         drop = summarise(run.rows)["drop"]
         if forgetting is None or drop is None:
             continue
         cells.setdefault((run.method, cap), {})[run.seed] = (float(forgetting), float(drop))
+        if matrix.partial("Forgetting") or matrix.partial("Drop"):
+            partial.add((run.method, cap))
     out = []
     for (method, cap), by_seed in sorted(cells.items(), key=lambda kv: (list(methods).index(kv[0][0]), kv[0][1])):
         seeds = tuple(sorted(by_seed))
@@ -117,7 +141,7 @@ def sweep_points(runs: Sequence[RunRecord], methods: Sequence[str]) -> list[Swee
             SweepPoint(
                 method, cap, seeds,
                 Interval.of([by_seed[s][0] for s in seeds]), Interval.of([by_seed[s][1] for s in seeds]),
-                tuple(by_seed[s][0] for s in seeds),
+                tuple(by_seed[s][0] for s in seeds), (method, cap) in partial,
             )
         )  # fmt: skip
     return out

@@ -28,7 +28,7 @@ from pipeline.errors import HyperdcmError
 from pipeline.locks import pid_alive
 from pipeline.store import ArtifactStore
 from pipeline.temporaries import remove_dead_writers_temporaries
-from reporting.capacity import SweepPoint, sweep_differences, sweep_points
+from reporting.capacity import SweepPoint, sweep_differences, sweep_left_out, sweep_points
 from reporting.collect import ONLINE_DIR, RunRecord, Study, check_one_trainer_version, expand_paths, load_run, load_study, memory_summary, settings_diff
 from reporting.errors import ReportError
 from reporting.document import Bullets, Code, Details, Document, Figure, Heading, Paragraph, Table
@@ -307,15 +307,20 @@ def _occupancy_blocks(study: Study) -> list[Any]:
     ]
 
 
-def _capacity_blocks(points: list[SweepPoint], study: Study) -> list[Any]:
+def _capacity_blocks(points: list[SweepPoint], study: Study, left_out: Sequence[tuple[RunRecord, str]] = ()) -> list[Any]:
     from reporting.paper import paper_method
 
     caps = sorted({p.capacity for p in points})
     methods = [m for m in replay_methods() if any(p.method == m for p in points)]
     cell = {(p.method, p.capacity): p for p in points}
+    most = max((len(p.seeds) for p in points), default=0)
+
+    def text(p: SweepPoint, what: str) -> str:
+        out = getattr(p, what).text() + (f" {PARTIAL}" if p.partial else "")
+        return out + (f" (n={len(p.seeds)})" if len(p.seeds) < most else "")
 
     def row(m: str, what: str) -> list[str]:
-        return [paper_method(m).label, f"`{m}`", *[getattr(cell[m, c], what).text() if (m, c) in cell else "–" for c in caps]]
+        return [paper_method(m).label, f"`{m}`", *[text(cell[m, c], what) if (m, c) in cell else "–" for c in caps]]
 
     header = ["Method", "id", *[str(c) for c in caps]]
     seeds = sorted({len(p.seeds) for p in points})
@@ -338,6 +343,13 @@ def _capacity_blocks(points: list[SweepPoint], study: Study) -> list[Any]:
         Table(header, [row(m, "forgetting") for m in methods], caption="Forgetting (SR points) by memory size.", align=["l", "l", *["r"] * len(caps)]),
         Table(header, [row(m, "drop") for m in methods], caption="Drop (SR points) by memory size.", align=["l", "l", *["r"] * len(caps)]),
     ]
+    if any(p.partial for p in points) or any(len(p.seeds) < most for p in points):
+        blocks.append(Paragraph(f"{PARTIAL}: a run's value there was computed without an evaluation that has no SR; (n=K): over K seeds, fewer than the sweep's {most}."))
+    if left_out:
+        blocks += [
+            Paragraph(f"Left out of the sweep ({len(left_out)} run{'s' if len(left_out) != 1 else ''}), so their points have fewer seeds:"),
+            Bullets([f"`{r.run_id}` ({r.method}, memory_size {r.spec.method_config.get('memory_size')}, seed {r.seed}): {why}" for r, why in left_out]),
+        ]
     return blocks + _capacity_difference_blocks(points, caps, "hyp")
 
 
@@ -651,7 +663,8 @@ def _write(
         extra = [load_run(p) for p in expand_paths(sweep_runs)]
         check_one_trainer_version([*study.runs, *study.incomplete, *extra])
         sweep = sweep_points([*study.runs, *extra], replay_methods())
-        doc.add(*_capacity_blocks(sweep, study))
+        left_out = sweep_left_out([*study.runs, *study.incomplete, *extra], replay_methods())
+        doc.add(*_capacity_blocks(sweep, study, left_out))
     # The figures are drawn into a hidden folder and moved beside REPORT.md only once the pages are rendered:
     # drawn in place, an interrupted rerun (Ctrl-C, a kill, a full disk) left the earlier REPORT.md showing
     # this run's figures beside its own numbers.

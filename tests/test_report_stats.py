@@ -653,3 +653,27 @@ def test_the_summary_carries_the_marks_of_the_numbers_it_quotes(tmp_path: Path) 
     quoted = cell_text(tf, hyp, final)
     assert quoted.endswith(PARTIAL) and f"({quoted})" in para, para  # as the table prints it
     assert f"{PARTIAL}: computed without an evaluation that has no SR" in para
+
+
+def test_a_sweep_point_over_fewer_seeds_says_which_run_is_missing_and_a_partial_one_is_marked(tmp_path: Path) -> None:
+    """An unfinished sweep run vanished from its point, and a value computed without a scene was shown bare."""
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    from reporting import write_report
+
+    def matrix(f: float, hole: bool = False) -> Any:
+        return lambda t, j: NAN if hole and (t, j) == (2, "A") else (60.0 if t < 3 or j == "C" else 60.0 - f)
+
+    root = tmp_path / "runs"
+    main = [write_run(root, "joint", s) for s in range(3)]
+    main += [write_run(root, "hyp", s, method_config={"memory_size": 1280}, sr_of=matrix(8.0)) for s in range(3)]
+    sweep = [write_run(root, "hyp", s, method_config={"memory_size": 64}, sr_of=matrix(12.0 + s, hole=s == 1)) for s in range(3)]
+    unfinished = sweep[2]
+    results = pq.read_table(unfinished / "results.parquet").to_pylist()
+    pq.write_table(pa.Table.from_pylist([r for r in results if r["stage"] < 3], schema=pq.read_schema(unfinished / "results.parquet")), unfinished / "results.parquet")
+    md = write_report(main, tmp_path / "out", sweep_runs=sweep).read_text()
+    rows = _md_table(md, "## Capacity sweep")
+    (hyp,) = [r for r in rows[1:3] if r[1] == "`hyp`"]
+    assert hyp[2].endswith(" † (n=2)") and "(n=" not in hyp[3], hyp  # seeds 0 and 1 at 64; seed 1 lacks (2, A)
+    assert "Left out of the sweep (1 run)" in md and f"`{unfinished.name}` (hyp, memory_size 64, seed 2): 2 of 3 stages done" in md
