@@ -5,7 +5,8 @@ and renamed onto ``--out`` only after its last file (``export.json``), so a
 killed or failed export never leaves ``--out`` holding part of a dataset that
 reads as the whole of it (a Parquet folder with some of its parts, an HF
 folder without some rows). A sibling left by a killed export is removed by the
-next export to the same folder.
+next export to the same folder, after a whole export among them is put back on
+``--out`` if a kill left none there.
 """
 
 from __future__ import annotations
@@ -36,17 +37,29 @@ def _sibling(out: Path, kind: str) -> Path:
 
 
 def _remove_abandoned(out: Path) -> None:
-    """Siblings of ``out`` that an export killed on this host left behind (a live one's are kept)."""
+    """Siblings of ``out`` that an export killed on this host left behind (a live one's are kept).
+
+    Killed between :func:`publish`'s two renames, an export leaves no ``out`` at all: its finished folder
+    (holding its receipt) and the earlier export beside it. The finished one is moved onto ``out``, else the
+    earlier one back, before the rest is removed: neither is lost, whatever the next export does.
+    """
     host = socket.gethostname()
-    for kind in (_PARTIAL, _OLD):
-        for p in out.parent.glob(f".{out.name}.{kind}-*"):
+    dead: dict[str, list[Path]] = {_PARTIAL: [], _OLD: []}
+    for kind in dead:
+        for p in sorted(out.parent.glob(f".{out.name}.{kind}-*")):
             try:
                 owner, pid, _ = p.name[len(f".{out.name}.{kind}-") :].rsplit("-", 2)
-                dead = owner == host and not pid_alive(int(pid))
+                if owner == host and not pid_alive(int(pid)) and p.is_dir() and not p.is_symlink():
+                    dead[kind].append(p)
             except ValueError:  # not a name this module writes
                 continue
-            if dead and p.is_dir() and not p.is_symlink():
-                shutil.rmtree(p, ignore_errors=True)
+    if not out.exists():
+        whole = [p for p in dead[_PARTIAL] if (p / RECEIPT).is_file()] or dead[_OLD]
+        if whole:
+            os.rename(whole[0], out)
+            dead[_PARTIAL if whole[0] in dead[_PARTIAL] else _OLD].remove(whole[0])
+    for p in dead[_PARTIAL] + dead[_OLD]:
+        shutil.rmtree(p, ignore_errors=True)
 
 
 def prepare(out: Path, force: bool) -> Path:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 import subprocess
 from pathlib import Path
 
@@ -125,3 +126,33 @@ def test_gc_under_another_config_while_an_export_reads_keeps_what_it_reads(demo:
     # the lease went with the export: the next gc removes the other config's entry
     gc = run_cli(["cache", "gc", "--grace", "0", "--yes"], demo, check=True)
     assert "1 entries" in gc.stdout, gc.stdout
+
+
+def test_an_export_killed_between_its_two_renames_loses_neither_export(tmp_path: Path) -> None:
+    """Killed after moving the earlier export aside and before moving the new one in: no --out, two hidden
+    siblings, which the next export deleted both of. Now the finished one is put on --out first."""
+    import socket
+
+    from exporting.output import RECEIPT, discard, prepare
+
+    dead_pid = subprocess.Popen(["true"]).pid  # reaped below: a pid that no longer runs
+    os.waitpid(dead_pid, 0)
+    out = tmp_path / "export"
+    tag = f"{socket.gethostname()}-{dead_pid}-0000abcd"
+    earlier, finished = tmp_path / f".export.old-{tag}", tmp_path / f".export.partial-{tag}"
+    for folder, fmt in ((earlier, "lerobot"), (finished, "hf")):
+        folder.mkdir()
+        (folder / RECEIPT).write_text(json.dumps({"format": fmt}))
+    staging = prepare(out, force=True)
+    assert json.loads((out / RECEIPT).read_text())["format"] == "hf"  # the finished export, on --out
+    assert not earlier.exists() and not finished.exists()
+    discard(staging)  # this export then fails: the finished one stays
+    assert json.loads((out / RECEIPT).read_text())["format"] == "hf"
+    # killed before the new one was whole: the earlier export goes back
+    out2 = tmp_path / "again"
+    (tmp_path / f".again.old-{tag}").mkdir()
+    (tmp_path / f".again.old-{tag}" / RECEIPT).write_text(json.dumps({"format": "lerobot"}))
+    (tmp_path / f".again.partial-{tag}").mkdir()  # no receipt: not whole
+    discard(prepare(out2, force=True))
+    assert json.loads((out2 / RECEIPT).read_text())["format"] == "lerobot"
+    assert sorted(p.name for p in tmp_path.iterdir() if p.name.startswith(".again.")) == []
