@@ -51,7 +51,7 @@ from sim.recorder import (
     write_recording,
 )
 from sim.themes import SAMPLE_RATE_HZ, SCENE_IDS, platform_of, theme
-from pipeline.temporaries import remove_dead_writers_temporaries, temporary_beside
+from pipeline.temporaries import remove_dead_writers_temporaries, temporary_beside, write_atomic
 
 #: Bump when the same key would now produce different bytes.
 SIM_VERSION = "4"
@@ -359,23 +359,30 @@ def generate_dataset(
 
     workers = cfg.workers or (os.cpu_count() or 1)
     workers = max(1, min(workers, len(todo)))
-    if workers == 1:
-        for s, i, key, path in todo:
-            p, frames, secs = _generate_one(str(out_dir), s, i, seed, cfg, key)
-            done += 1
-            emit(GenerationEvent(s, recording_name(i), Path(p), "written", frames, secs, done, total))
-    elif todo:
-        # spawn, not fork: a parent that has loaded torch (tests, the demo) holds
-        # OpenMP/allocator locks that a forked child can inherit locked and hang on
-        with ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("spawn")) as pool:
-            futs = {pool.submit(_generate_one, str(out_dir), s, i, seed, cfg, key): (s, i) for s, i, key, _ in todo}
-            for fut in as_completed(futs):
-                s, i = futs[fut]
-                p, frames, secs = fut.result()
+    pending = {(s, i) for s, i, _, _ in todo}
+    written: set[tuple[str, int]] = set()
+    try:
+        if workers == 1:
+            for s, i, key, path in todo:
+                p, frames, secs = _generate_one(str(out_dir), s, i, seed, cfg, key)
+                written.add((s, i))
                 done += 1
                 emit(GenerationEvent(s, recording_name(i), Path(p), "written", frames, secs, done, total))
-    written = {(s, i) for s, i, _, _ in todo}
-    _write_report(out_dir, seed, [(s, i, key, path, (s, i) in written) for s, i, key, path in jobs])
+        elif todo:
+            # spawn, not fork: a parent that has loaded torch (tests, the demo) holds
+            # OpenMP/allocator locks that a forked child can inherit locked and hang on
+            with ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("spawn")) as pool:
+                futs = {pool.submit(_generate_one, str(out_dir), s, i, seed, cfg, key): (s, i) for s, i, key, _ in todo}
+                for fut in as_completed(futs):
+                    s, i = futs[fut]
+                    p, frames, secs = fut.result()
+                    written.add((s, i))
+                    done += 1
+                    emit(GenerationEvent(s, recording_name(i), Path(p), "written", frames, secs, done, total))
+    finally:
+        # also after a failed worker or Ctrl-C: the recordings already in place keep the versions that wrote them
+        kept = [(s, i, key, path, (s, i) in written) for s, i, key, path in jobs if (s, i) not in pending or (s, i) in written]
+        _write_report(out_dir, seed, kept)
     return result
 
 
@@ -396,7 +403,5 @@ def _write_report(out_dir: Path, seed: int, files: list[tuple[str, int, str, Pat
             entry = {"generation_key": key, "seed": int(seed), "libraries": libraries if written else None}
         recordings[name] = entry
     body = {"generator": SIM_LIBRARY, "sim_version": SIM_VERSION, "recordings": dict(sorted(recordings.items()))}
-    tmp = temporary_beside(report_path)
-    out_dir.mkdir(parents=True, exist_ok=True)
-    tmp.write_text(json.dumps(body, indent=1, sort_keys=True) + "\n")
-    os.replace(tmp, report_path)
+    text = (json.dumps(body, indent=1, sort_keys=True) + "\n").encode()
+    write_atomic(report_path, lambda f: f.write(text))

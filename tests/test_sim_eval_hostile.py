@@ -406,3 +406,21 @@ def test_a_second_run_from_other_worlds_is_warned_about_in_a_comparison(tmp_path
     (line,) = shared.warnings()
     assert "seed 5" in line and "seed 3" in line
     assert shared.key == lp.plan_run_evaluation(run, ["A"], 1, episode_configs={"A": EpisodeConfig(episodes_per_scene=1, seed=3)}).key
+
+
+def test_recordings_written_before_a_failure_keep_their_provenance(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """GENERATION.json was written after the last recording only: a failed one left those before it 'libraries: None'."""
+    import sim.generate as gen
+
+    real = gen._generate_one
+
+    def second_fails(out: str, scene: str, *args: object) -> object:
+        if scene == "B":
+            raise RuntimeError("a worker died")
+        return real(out, scene, *args)
+
+    monkeypatch.setattr(gen, "_generate_one", second_fails)
+    with pytest.raises(RuntimeError, match="a worker died"):
+        gen.generate_dataset(tmp_path, "AB", seed=1, config=TINY_SIM)
+    recordings = json.loads((tmp_path / gen.GENERATION_REPORT).read_text())["recordings"]
+    assert set(recordings) == {"A/rec_00.mcap"} and recordings["A/rec_00.mcap"]["libraries"] == gen.library_versions()
