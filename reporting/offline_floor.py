@@ -122,6 +122,8 @@ def group_final(group: MethodGroup, scenes: Sequence[str], case_counts: Sequence
         lo, hi = min(case_counts), max(case_counts)
         per_scene_cases = f"{lo}" if lo == hi else f"{lo}–{hi}"
         kind = f"binomial std at SR 50 % with {per_scene_cases} cases per scene, one seed"
+    if len(per_run) < len(group.runs):  # said, not silently fewer: a seed without a scene's final SR is left out
+        kind += f"; {len(group.runs) - len(per_run)} of {len(group.runs)} seeds left out (a scene without a final SR)"
     return GroupFinal(group, per_scene, statistics.fmean(means), spread, kind)
 
 

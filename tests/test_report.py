@@ -686,3 +686,14 @@ def test_one_seeds_spread_counts_each_scenes_own_test_cases(monkeypatch: pytest.
     same = floor.group_final(group, ["A", "B"], [96, 96])
     assert same is not None and same.spread == pytest.approx(100 * math.sqrt(0.25 / 96) / math.sqrt(2))
     assert "with 96 cases per scene" in same.spread_kind
+
+
+def test_a_seed_without_a_scenes_final_sr_is_said_to_be_left_out_of_the_floor_comparison(monkeypatch: pytest.MonkeyPatch) -> None:
+    import reporting.offline_floor as floor
+    from reporting.collect import MethodGroup
+
+    finals = iter([{"A": 40.0, "B": 60.0}, {"A": 50.0}, {"A": 44.0, "B": 64.0}])  # seed 1 has no final SR on B
+    monkeypatch.setattr(floor, "final_sr", lambda run: next(finals))
+    got = floor.group_final(MethodGroup("joint", "", [object()] * 3), ["A", "B"], [96, 96])  # type: ignore[list-item]
+    assert got is not None and got.mean == pytest.approx((50.0 + 54.0) / 2)
+    assert "sample std over 2 seeds; 1 of 3 seeds left out (a scene without a final SR)" == got.spread_kind
