@@ -46,3 +46,15 @@ def test_the_scene_summary_line_names_the_share() -> None:
     old = report.as_dict()
     del old["info"]["quality"]  # an entry made before the share was recorded
     assert GraphStage.scene_summary([old]) is None
+
+
+def test_a_share_of_nothing_is_recorded_as_not_measured() -> None:
+    """0 triples: unknown_predicate_fraction over them was stored as 0.0, a clean number that measured nothing."""
+    from stages.llm_client.quality_shares import QualityShares, Share
+
+    shares = QualityShares("triples", (Share("unknown_predicates", "triples", "unknown_predicate_fraction", "triples outside the vocabulary"),), "fix")
+    info: dict = {}  # type: ignore[type-arg]
+    assert shares.record(info, {"triples": 0, "unknown_predicates": 0}, 0.1) == []
+    assert info["quality"] == {"unknown_predicate_fraction": None, "warn_above": 0.1}
+    shares.record(info, {"triples": 8, "unknown_predicates": 2}, 0.1)
+    assert info["quality"]["unknown_predicate_fraction"] == 0.25

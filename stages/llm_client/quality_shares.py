@@ -22,7 +22,7 @@ class QualityShares:
     shares: tuple[Share, ...]
     fix: str  #: what to do when a share is too high
 
-    def fractions(self, counters: Mapping[str, int]) -> dict[str, float]:
+    def fractions(self, counters: Mapping[str, int]) -> dict[str, float | None]:
         return {s.name: _fraction(counters.get(s.part, 0), counters.get(s.whole, 0)) for s in self.shares}
 
     def over(self, counters: Mapping[str, int], limit: float) -> list[str]:
@@ -55,5 +55,6 @@ class QualityShares:
         return f"{', '.join(over)}; {self.fix}" if over else None
 
 
-def _fraction(part: int, whole: int) -> float:
-    return round(part / whole, 4) if whole else 0.0
+def _fraction(part: int, whole: int) -> float | None:
+    # a share of nothing is not measured: null in the manifest, never a clean-looking 0.0
+    return round(part / whole, 4) if whole else None
