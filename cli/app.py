@@ -10,7 +10,7 @@ import json
 import sys
 from enum import Enum
 from pathlib import Path
-from typing import TYPE_CHECKING, Annotated, Optional
+from typing import TYPE_CHECKING, Annotated, Any, Optional
 
 import typer
 
@@ -321,8 +321,25 @@ def _say_interrupted() -> None:
     sys.exit(130)
 
 
+def _one_line_warnings(python_form: Any) -> Any:
+    """A ``warnings.showwarning`` printing our own warnings as one ``warning:`` line, like every other message;
+    a library's keep Python's form (``python_form``)."""
+    ours = Path(__file__).resolve().parents[1]
+
+    def show(message: Warning | str, category: type[Warning], filename: str, lineno: int, file: Any = None, line: str | None = None) -> None:
+        if "site-packages" not in filename and Path(filename).resolve().is_relative_to(ours):
+            typer.echo(f"warning: {message}", err=True)
+        else:
+            python_form(message, category, filename, lineno, file, line)
+
+    return show
+
+
 def main() -> None:
     import os
+    import warnings
+
+    warnings.showwarning = _one_line_warnings(warnings.showwarning)
 
     if os.environ.get("_HYPERDCM_PIPE_COMPLETE"):  # a TAB press asks for completions (the script's call)
         from typer.completion import completion_init

@@ -128,7 +128,7 @@ def online(
         raise ConfigError(f"--stage {stage} picks a training run's checkpoint, and no RUN is given; drop --stage or name the runs")
     if out is not None:
         _check_out(out)
-    one_of(protocol, ("default", "study"))
+    one_of(protocol, ("default", "study"), option="--protocol")
     if protocol == "study":
         episodes, template, cfg = _study_protocol(ctx, step_factor, waypoint, goal_guidance)
     else:

@@ -60,7 +60,9 @@ class Session:
         if given is not None:
             if isinstance(given, str) and uri_scheme(given):
                 return given
-            return Path(given).expanduser().absolute()  # HYPERDCM_ARTIFACTS='~/store': no shell expanded it
+            from pipeline.home import expand_home
+
+            return expand_home(given, "--artifacts (or HYPERDCM_ARTIFACTS)").absolute()  # HYPERDCM_ARTIFACTS='~/store': no shell expanded it
         return None if loaded is not None else Path("artifacts").absolute()
 
     def load(self, required: bool = True) -> LoadedConfig:

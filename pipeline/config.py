@@ -19,6 +19,7 @@ from typing import Any, Literal, Optional
 from pydantic import BaseModel, Field, ValidationError, field_validator
 
 from pipeline.errors import ConfigError, UnknownSceneError
+from pipeline.home import expand_home
 from pipeline.plan_reads import saw_file, saw_glob
 from pipeline.executors.settings import ExecutorSettings
 from pipeline.strict import StrictModel
@@ -260,7 +261,7 @@ class LoadedConfig:
         """
         out: list[tuple[str, Path]] = []
         for item in self.config.scenes[scene].recordings:
-            p = Path(item).expanduser()
+            p = expand_home(item, f"scenes.{scene}.recordings")
             full = p if p.is_absolute() else self.base_dir / p
             # a file named with brackets ("run [final].mcap") is that file, not a pattern that matches none
             if glob.has_magic(item) and not full.exists():

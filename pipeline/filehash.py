@@ -134,9 +134,14 @@ class FileDigests:
     def _give_up(self, exc: Exception) -> None:
         self._unusable = True
         self.close()
+        in_the_way = next((p for p in (self._dir, *self._dir.parents) if p.exists() and not p.is_dir()), None)
+        fix = (
+            f"{in_the_way} is a file, not a folder: point HYPERDCM_STATE_DIR at a directory to get the memo back"
+            if in_the_way is not None
+            else "Delete that file (or set HYPERDCM_STATE_DIR to a local directory) to get the memo back"
+        )
         warnings.warn(
-            f"{self._dir / 'filehash.sqlite'}: file digest memo unusable ({exc}); hashing recordings every run. "
-            "Delete that file (or set HYPERDCM_STATE_DIR to a local directory) to get the memo back",
+            f"{self._dir / 'filehash.sqlite'}: file digest memo unusable ({exc}); hashing recordings every run. {fix}",
             RuntimeWarning,
             stacklevel=3,
         )

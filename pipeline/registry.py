@@ -11,6 +11,7 @@ from __future__ import annotations
 import importlib
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
+from pathlib import Path
 
 from pipeline.errors import UnknownStageError
 from pipeline.stage import Stage
@@ -34,8 +35,7 @@ class StageRegistry:
             if spec is None:
                 raise UnknownStageError(f"unknown stage '{name}'; known: {', '.join(self.targets_and_stages())}")
             if isinstance(spec, str):
-                module, _, cls_name = spec.partition(":")
-                cls = getattr(importlib.import_module(module), cls_name)
+                cls = _stage_class(name, spec)
             else:
                 cls = spec
             self._loaded[name] = cls()
@@ -83,9 +83,27 @@ def load_registry(base: StageRegistry, plugins: Sequence[str]) -> StageRegistry:
             module = importlib.import_module(name)
         except ImportError as exc:
             raise ConfigError(f"project.plugins: cannot import '{name}' ({exc}); install it or fix the name") from None
+        except Exception as exc:  # the plugin's own code failed at import (a SyntaxError, its own raise): for its author to fix, not a bug of ours
+            where = f" at {Path(exc.filename).name} line {exc.lineno}" if isinstance(exc, SyntaxError) and exc.filename else ""
+            raise ConfigError(f"project.plugins: importing '{name}' failed ({type(exc).__name__}{where}: {exc}); fix the plugin") from None
         extra = getattr(module, "STAGE_SPECS", None)
         if not isinstance(extra, Mapping):
             raise ConfigError(f"project.plugins: module '{name}' defines no STAGE_SPECS mapping")
         specs.update(extra)
         targets.update(getattr(module, "TARGETS", {}))
     return StageRegistry(specs=specs, targets=targets)
+
+
+def _stage_class(name: str, spec: str) -> type[Stage]:
+    """The class a ``"module:Class"`` spec names, or a ConfigError saying which part of the spec is wrong."""
+    from pipeline.errors import ConfigError
+
+    module_name, _, cls_name = spec.partition(":")
+    try:
+        module = importlib.import_module(module_name)
+    except Exception as exc:  # whatever the import raised, the spec (or its module) is what the user fixes
+        raise ConfigError(f"stage '{name}' = '{spec}': importing {module_name} failed ({type(exc).__name__}: {exc}); fix the STAGE_SPECS entry or the module") from None
+    cls = getattr(module, cls_name, None)
+    if cls is None:
+        raise ConfigError(f"stage '{name}' = '{spec}': module {module_name} has no attribute {cls_name!r}; fix the STAGE_SPECS entry")
+    return cls

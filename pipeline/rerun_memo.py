@@ -30,6 +30,7 @@ Standard library only: this runs before typer, pydantic or the stages load.
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import json
 import os
@@ -190,9 +191,10 @@ def remember(argv: Sequence[str], reads: PlanReads, stdout: str, stderr: str = "
         path.parent.mkdir(parents=True, exist_ok=True)
         tmp.write_text(json.dumps(record))
         os.replace(tmp, path)  # a concurrent reader sees the old record or the new one, never half
-    except OSError:
+    except OSError:  # best effort: a state folder that is a file, or read-only, costs the memo, never the command
         if tmp is not None:
-            tmp.unlink(missing_ok=True)
+            with contextlib.suppress(OSError):  # missing_ok covers only FileNotFoundError, not "a file is in the way"
+                tmp.unlink(missing_ok=True)
 
 
 def replay(argv: Sequence[str]) -> bool:

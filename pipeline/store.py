@@ -24,6 +24,7 @@ from pathlib import Path, PurePosixPath
 from typing import TYPE_CHECKING, Any
 
 from pipeline.errors import CorruptEntryError, KeyArgumentError, StoreError
+from pipeline.home import expand_home
 from pipeline.locks import KeyLock, LockMode
 from pipeline.shards import ShardJournal
 from pipeline.storage import open_backend, uri_scheme
@@ -342,11 +343,11 @@ def open_store(settings: StoreSettings, base_dir: Path, override: Path | str | N
     # "~/store" as the shell would read it: a literal "~" folder in the project would be a second, empty
     # store (every entry rebuilt), and a folder named "~" invites a fatal `rm -rf ~`
     if override is not None:
-        root = override if uri_scheme(str(override)) else Path(override).expanduser()
+        root = override if uri_scheme(str(override)) else expand_home(override, "--artifacts (or HYPERDCM_ARTIFACTS)")
     elif uri_scheme(settings.path):
         root = settings.path
     else:
-        root = base_dir / Path(settings.path).expanduser()
+        root = base_dir / expand_home(settings.path, "store.path")
     return ArtifactStore(
         root,
         lock_mode=settings.lock,

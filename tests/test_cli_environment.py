@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import errno
+import os
 import resource
 import subprocess
 from pathlib import Path
@@ -10,7 +11,7 @@ from pathlib import Path
 import pytest
 
 from pipeline.errors import StoreError, environment_failure
-from tests.conftest import CLI, cli_env, run_cli
+from tests.conftest import CLI, REPO, cli_env, run_cli
 
 
 def _one_line(proc: subprocess.CompletedProcess[str], code: int, *needles: str) -> str:
@@ -191,3 +192,55 @@ def test_access_denied_names_who_owns_the_path_and_its_mode(tmp_path: Path) -> N
     missing = part.parent / "new.json"
     err = environment_failure(PermissionError(errno.EACCES, os.strerror(errno.EACCES), str(missing)))
     assert err is not None and f"; {part.parent} is owned by {owner}, mode " in str(err)
+
+
+def test_a_state_folder_that_is_a_file_costs_the_memos_never_the_command(toy_project: Path, tmp_path: Path) -> None:
+    """HYPERDCM_STATE_DIR naming a file: `status` printed its answer, then exit 70 (and JSON on stdout with it)."""
+    import json
+
+    afile = tmp_path / "afile"
+    afile.write_text("")
+    run_cli(["run", "toy", "--scene", "A"], toy_project, check=True)
+    for fmt in ([], ["--format", "json"]):
+        proc = run_cli(["status", *fmt], toy_project, HYPERDCM_STATE_DIR=str(afile))
+        assert proc.returncode == 0 and "unexpected" not in proc.stderr, proc.stderr
+        assert f"warning: {afile}/filehash.sqlite: file digest memo unusable" in proc.stderr and f"{afile} is a file, not a folder" in proc.stderr
+        assert "RuntimeWarning" not in proc.stderr  # one line, as every message of the CLI
+        if fmt:
+            json.loads(proc.stdout)
+
+
+@pytest.mark.parametrize(
+    ("source", "says"),
+    [
+        ("def x(:\n", "importing 'brokenplug' failed (SyntaxError at brokenplug.py line 1"),
+        ("raise RuntimeError('needs a GPU')\n", "importing 'brokenplug' failed (RuntimeError: needs a GPU); fix the plugin"),
+        ("STAGE_SPECS = {'foo': 'brokenplug:Nope'}\n", "stage 'foo' = 'brokenplug:Nope': module brokenplug has no attribute 'Nope'"),
+        ("STAGE_SPECS = {'foo': 'no_such_module_q:X'}\n", "stage 'foo' = 'no_such_module_q:X': importing no_such_module_q failed"),
+    ],
+)
+def test_a_broken_plugin_is_the_plugins_error_in_one_line(toy_project: Path, source: str, says: str) -> None:
+    """A plugin's SyntaxError, or a spec naming a missing class, was exit 70 'a bug in hyperdcm-pipe'."""
+    (toy_project / "brokenplug.py").write_text(source)
+    cfg = toy_project / "hyperdcm.toml"
+    text = cfg.read_text()
+    assert "plugins = [" in text
+    cfg.write_text(text.replace("plugins = [", 'plugins = ["brokenplug", ', 1))
+    args = ["run", "foo", "--dry-run"] if "STAGE_SPECS" in source else ["status"]
+    proc = run_cli(args, toy_project, PYTHONPATH=f"{REPO}{os.pathsep}{toy_project}")
+    assert proc.returncode == 2 and says in proc.stderr and "unexpected" not in proc.stderr, proc.stderr
+
+
+@pytest.mark.parametrize(
+    ("args", "env", "named"),
+    [
+        (["run", "toy", "--dry-run", "--set", 'scenes.A.recordings=["~nouserxyz/a.mcap"]'], {}, "scenes.A.recordings: '~nouserxyz/a.mcap'"),
+        (["status", "--set", 'store.path="~nouserxyz/s"'], {}, "store.path: '~nouserxyz/s'"),
+        (["--artifacts", "~nouserxyz/s", "status"], {}, "--artifacts"),
+        (["cache", "ls"], {"HYPERDCM_ARTIFACTS": "~nouserxyz/s"}, "HYPERDCM_ARTIFACTS"),
+    ],
+)
+def test_a_home_of_no_such_user_is_named_where_it_was_written(toy_project: Path, args: list[str], env: dict[str, str], named: str) -> None:
+    """`~nouser/...` was an unexpected RuntimeError ('Could not determine home directory'), exit 70."""
+    proc = run_cli(args, toy_project, HYPERDCM_DEBUG="", **env)
+    assert proc.returncode == 2 and named in proc.stderr and "no user 'nouserxyz'" in proc.stderr, proc.stderr

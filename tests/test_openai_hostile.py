@@ -99,3 +99,23 @@ def test_the_stage_never_caches_an_unusable_answer_as_a_caption(tmp_path: Path) 
     with OpenAIStub() as good:  # the same key against a good server: asked again, not reused
         built = build(root, "caption", [f"caption.openai.base_url={good.base_url}"])["caption"]
         assert len(good.requests) == 4 and all(r["ok"] and r["caption"].startswith("caption ") for r in built.rows)
+
+
+@pytest.mark.parametrize("url", ["http://[::1", "http://127.0.0.1:abc/v1", "http://exa mple.com/v1", "http:///v1"])
+def test_a_base_url_that_is_no_url_is_a_config_error_before_any_request(url: str) -> None:
+    """A non-numeric port or a space failed every frame as 'unreachable' (exit 10, retry records); '[::1' was exit 70."""
+    from pydantic import ValidationError
+
+    with pytest.raises(ValidationError, match=r"(?s)base_url.*not a valid URL"):
+        OpenAICaptionConfig(base_url=url, model="m")
+
+
+@pytest.mark.parametrize("key", ["a\nb", "€uro", "tab\there"])
+def test_an_api_key_no_header_can_carry_is_named_without_being_printed(key: str, monkeypatch: pytest.MonkeyPatch) -> None:
+    """A key with a line break or a non-ASCII character ended in the HTTP library's error, which printed the key."""
+    from pipeline.errors import ConfigError
+
+    monkeypatch.setenv("HOSTILE_KEY", key)
+    with pytest.raises(ConfigError, match="environment variable HOSTILE_KEY .*export it again") as info:
+        captioner("http://127.0.0.1:9/v1", api_key_env="HOSTILE_KEY")
+    assert key not in str(info.value)

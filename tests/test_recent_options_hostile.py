@@ -349,3 +349,21 @@ def test_a_killed_writers_temporaries_are_removed_by_the_next_write(tmp_path: Pa
     _results({"engine": {}}).write(tmp_path)
     assert sorted(p.name for p in tmp_path.iterdir()) == sorted([EPISODES_FILE, SUMMARY_FILE, live.name])
     assert OnlineResults.read(tmp_path) is not None
+
+
+def test_a_whole_run_id_beside_a_copy_named_after_it_is_that_run(tmp_path: Path) -> None:
+    """`memory show ewc-<id>` with runs/ewc-<id>.bak beside it: 'ambiguous prefix; give more of the id' (it was whole)."""
+    from pipeline.store import ArtifactStore
+    from training.run_dir import find_run
+
+    (tmp_path / "store").mkdir()
+    (tmp_path / "store" / "STORE.json").write_text('{"layout": 2, "created_by": "hyperdcm-pipe"}')
+    store = ArtifactStore(tmp_path / "store")
+    for name in ("ewc-aaaaaaaaaaaa", "ewc-aaaaaaaaaaaa.bak", "ewc-aaab00000000"):
+        (tmp_path / "store" / "runs" / name).mkdir(parents=True)
+    assert find_run(store, "ewc-aaaaaaaaaaaa").path.name == "ewc-aaaaaaaaaaaa"
+    assert find_run(store, "ewc-aaab").path.name == "ewc-aaab00000000"
+    with pytest.raises(HyperdcmError, match="ambiguous"):
+        find_run(store, "ewc-aaa")
+    with pytest.raises(HyperdcmError, match="names no run"):
+        find_run(store, "")

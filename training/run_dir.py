@@ -171,7 +171,11 @@ def find_run(store: ArtifactStore, name: str) -> RunDir:
     root = runs_root(store)
     if root.exists() and not root.is_dir():  # listing it would end in a NotADirectoryError traceback
         raise HyperdcmError(f"run id {name!r} is looked up in {root}, which is a file, not the store's runs folder: move it away, or pass the run directory")
+    if not name.strip():
+        raise HyperdcmError(f"run id {name!r} names no run; pass a run id, a unique prefix of one, or a run directory")
     hits = sorted(d for d in root.iterdir() if d.is_dir() and d.name.startswith(name)) if root.exists() else []
+    exact = [d for d in hits if d.name == name]
+    hits = exact or hits  # a whole id is that run, even beside a copy named after it ("<id>.bak")
     if not hits:
         known = ", ".join(d.name for d in sorted(root.iterdir())[:8]) if root.exists() else "none"
         raise HyperdcmError(f"no training run {name!r} in {root} (runs: {known or 'none'}); pass a run id or a run directory")

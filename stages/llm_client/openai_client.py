@@ -200,6 +200,12 @@ class OpenAIChatClient:
         self.schema_error = ""
         self.url = config.base_url + "/chat/completions"
         self._key = os.environ.get(config.api_key_env) or None
+        if self._key is not None and not (self._key.isascii() and self._key.isprintable()):
+            # an HTTP header cannot carry it, and the library's error would print the key itself
+            raise ConfigError(
+                f"environment variable {config.api_key_env} ({self.field}.api_key_env) holds a line break, a control or a "
+                "non-ASCII character; an API key is one line of ASCII: export it again"
+            )
         self._headers = {"Content-Type": "application/json", "Accept": "application/json"}
         if self._key:
             self._headers["Authorization"] = f"Bearer {self._key}"

@@ -47,4 +47,13 @@ class OpenAIEndpointConfig(StageConfig):
         v = value.strip().rstrip("/")
         if not (v.startswith("http://") or v.startswith("https://")):
             raise ValueError("must start with http:// or https://, e.g. http://localhost:8000/v1")
+        from urllib.parse import urlsplit
+
+        try:  # checked here, not by the first request: a port that is no number failed every frame as "unreachable"
+            parts = urlsplit(v)
+            parts.port  # noqa: B018 -- reading it validates it
+        except ValueError as exc:
+            raise ValueError(f"not a valid URL ({exc}), e.g. http://localhost:8000/v1") from None
+        if not parts.hostname or any(c.isspace() or not c.isprintable() for c in v):
+            raise ValueError("not a valid URL (no host, or a space or control character in it), e.g. http://localhost:8000/v1")
         return v
