@@ -394,6 +394,10 @@ def _load_online(path: Path, spec: RunSpec, run_id: str) -> tuple[OnlineRecord |
                       f"rerun `hyperdcm-pipe eval online {path} --force` with the run's settings")
     config = summary.get("config")
     protocol: dict[str, Any] = dict(config) if isinstance(config, dict) else {}
+    damaged = [k for k in ("engine", "episodes", "learned") if k in protocol and not isinstance(protocol[k], dict)]
+    damaged += [f"learned.{k}" for k in ("checkpoint",) if isinstance(protocol.get("learned"), dict) and not isinstance(protocol["learned"].get(k, {}), dict)]
+    if damaged:
+        return None, f"{js_path}: config.{', config.'.join(damaged)} is not an object (damaged): rerun `hyperdcm-pipe eval online {path} --force` with the run's settings"
     mismatch = _not_the_runs_closed_loop(protocol, rows, spec)
     if mismatch:
         # a quick check (`eval online RUN --scenes A`, `--stage 1`, `--episodes 2`) replaces online/; averaged into

@@ -324,3 +324,14 @@ def test_a_results_table_without_a_column_the_summary_reads_is_named(tmp_path: P
     pq.write_table(table.drop_columns(["train_loss"]), run / "results.parquet")
     with pytest.raises(ReportError, match=r"results\.parquet: columns train_loss missing"):
         load_study([run])
+
+
+@pytest.mark.parametrize("config", [{"engine": {}, "episodes": 5}, {"engine": {}, "learned": {"checkpoint": [1]}}, {"engine": 3}])
+def test_a_damaged_summary_config_is_a_note_not_a_crash(runs: Path, config: dict[str, Any]) -> None:
+    run = _one(runs, "euc")
+    path = _write_online(run, 6, config)
+    try:
+        (record,) = [r for r in load_study([runs]).runs if r.path == run]
+        assert record.online is None and "is not an object (damaged)" in (record.online_note or "")
+    finally:
+        shutil.rmtree(path.parent)
