@@ -281,6 +281,8 @@ def _is_replaceable(path: Path) -> bool:
 def _check_output(out_dir: Path, scene_ids: Sequence[str]) -> None:
     """ConfigError unless ``out_dir`` (and each scene folder in it) can hold recordings: checked before any work."""
     for d in [out_dir, *(out_dir / s for s in scene_ids)]:
+        if d.is_symlink() and not d.exists():  # a dangling link: mkdir says "File exists" deep in the generator
+            raise ConfigError(f"--out {out_dir}: {d} is a symbolic link to {os.readlink(d)!r}, which does not exist; create its target or pass another --out")
         if d.exists() and not d.is_dir():
             raise ConfigError(f"--out {out_dir}: {d} is a file, not a directory; remove it or pass another --out")
     for parent in out_dir.parents:

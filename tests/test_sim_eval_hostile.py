@@ -424,3 +424,12 @@ def test_recordings_written_before_a_failure_keep_their_provenance(tmp_path: Pat
         gen.generate_dataset(tmp_path, "AB", seed=1, config=TINY_SIM)
     recordings = json.loads((tmp_path / gen.GENERATION_REPORT).read_text())["recordings"]
     assert set(recordings) == {"A/rec_00.mcap"} and recordings["A/rec_00.mcap"]["libraries"] == gen.library_versions()
+
+
+def test_an_out_that_is_a_dangling_link_is_named(tmp_path: Path) -> None:
+    from pipeline.errors import ConfigError
+    from sim.generate import generate_dataset
+
+    (tmp_path / "dlink").symlink_to(tmp_path / "nowhere")
+    with pytest.raises(ConfigError, match="dlink is a symbolic link to .*nowhere.*, which does not exist"):
+        generate_dataset(tmp_path / "dlink", "A", seed=1, config=TINY_SIM)

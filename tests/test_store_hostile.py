@@ -92,6 +92,9 @@ def test_an_entry_folder_or_manifest_of_the_wrong_kind_is_a_damaged_entry(tmp_pa
         ('{"layout": 9}', "store layout 9, this hyperdcm-pipe reads layouts 1, 2"),
         ("{{{", "STORE.json: unreadable"),
         ("[2]", "STORE.json: unreadable"),
+        ('{"layout": "2"}', "STORE.json: 'layout' is '2', not a whole number"),  # was "store layout 2, this reads layouts 1, 2"
+        ('{"layout": true}', "STORE.json: 'layout' is True, not a whole number"),  # was read as layout 1
+        ("[" * 5000 + "]" * 5000, "STORE.json: unreadable"),  # RecursionError, exit 70
         (None, "STORE.json: unreadable"),  # a folder
     ],
 )

@@ -188,8 +188,10 @@ def check_store_marker(raw: bytes, marker: str, root: str, elsewhere: str, fresh
     backend's user points at another store ("point --artifacts at another directory", "a new prefix")."""
     try:
         layout = json.loads(raw).get("layout")
-    except (UnicodeDecodeError, ValueError, AttributeError):  # binary, not JSON, not an object
+    except (UnicodeDecodeError, ValueError, AttributeError, RecursionError):  # binary, not JSON, not an object
         raise StoreError(f"{marker}: unreadable; restore it or {elsewhere}") from None
+    if not isinstance(layout, int) or isinstance(layout, bool):  # "2", 2.0 and true are no layout this code wrote
+        raise StoreError(f"{marker}: 'layout' is {layout!r}, not a whole number; restore it or {elsewhere}")
     if layout not in READABLE_LAYOUTS:
         raise StoreError(
             f"{root}: store layout {layout}, this hyperdcm-pipe reads layouts "
