@@ -510,6 +510,20 @@ def test_cli_evaluates_a_run_writes_and_reuses_its_results(project: dict) -> Non
     assert "goal_guidance" not in json.loads((out / "online_summary.json").read_text())["config"]["engine"]  # NoMaD's 1, left out
 
 
+def test_eval_online_protocol_study_is_the_studys_own_closed_loop(project: dict) -> None:
+    """`eval online RUN --protocol study --episode-seed s --policy-seed s` drives what `study` drives for seed s
+    (the same settings key, so it reads back the study's results rather than driving them again)."""
+    from typer.testing import CliRunner
+
+    from study.plan import OnlineProtocol
+
+    run, protocol = project["run"], OnlineProtocol()
+    studys = plan_run_evaluation(run, ["A"], config=protocol.engine_config(), episode_config=protocol.episode_config(), **protocol.seeds(1))
+    res = CliRunner().invoke(_app(), ["eval", "online", str(run), "--scenes", "A", "--protocol", "study", "--episode-seed", "1", "--policy-seed", "1"])
+    assert res.exit_code == 0, res.output
+    assert studys.key in {p.name for p in (run / ONLINE_DIR / BY_SETTINGS_DIR).iterdir()}
+
+
 def test_a_run_trained_without_context_frames_is_driven_with_its_own_window(project: dict) -> None:
     """policy.context_size=0 (the current view alone) is a valid run; the closed loop gives it one frame, not four."""
     from cli.session import Session
