@@ -63,6 +63,8 @@ UNKEYED: dict[str, str] = {
 #: field's table that change it, or (settings to compare with, settings that change it)
 ALTERNATIVES: dict[str, dict[str, Any] | tuple[dict[str, Any], dict[str, Any]]] = {
     "decode.format": {"format": "mcap"},
+    "caption.openai.base_url": {"base_url": "http://localhost:8001/v1"},  # "<default> x" is no URL (a space)
+    "triples.openai.base_url": {"base_url": "http://localhost:8001/v1"},
     "decode.extrinsic": {"extrinsic": [[1, 0, 0, 0.1], [0, 1, 0, 0], [0, 0, 1, 0], [0, 0, 0, 1]]},
     "decode.image_topic": {"image_topic": "/camera/image"},
     "decode.pose_topic": {"pose_topic": "/odom"},
