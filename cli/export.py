@@ -39,10 +39,12 @@ def export(
     session = ctx.obj
     session.overrides = list(set_ or [])
     runner = session.runner()
-    scenes = runner.config.scene_ids([scene])
-    if len(scenes) != 1:
-        from pipeline.errors import ConfigError
+    from pipeline.errors import ConfigError
 
+    if not scene.strip():
+        raise ConfigError(f"--scene {scene!r}: names no scene; pass one scene id (declared: {', '.join(runner.config.config.scenes)})")
+    scenes = list(dict.fromkeys(runner.config.scene_ids([scene])))  # A,A is one scene
+    if len(scenes) != 1:
         raise ConfigError(f"--scene {scene}: export writes one scene at a time; run it once per scene")
     scene = scenes[0]
     t0 = time.perf_counter()

@@ -129,12 +129,24 @@ def parse_override(text: str) -> tuple[list[str], Any]:
     return parts, value
 
 
+def with_stage_prefix(parts: list[str], stage_names: Sequence[str]) -> list[str]:
+    """``decode.rate_hz`` is short for ``stages.decode.rate_hz``. A stage named like a top-level table (the
+    ``project`` stage and ``[project]``) keeps the shorthand for its own fields; a field of the table
+    (``project.name``, ``project.plugins``) is the table's, as written."""
+    if parts[0] not in stage_names:
+        return parts
+    table = ProjectConfig.model_fields.get(parts[0])
+    model = table.annotation if table is not None else None
+    if len(parts) > 1 and isinstance(model, type) and issubclass(model, BaseModel) and parts[1] in model.model_fields:
+        return parts
+    return ["stages", *parts]
+
+
 def apply_overrides(data: dict[str, Any], overrides: Sequence[str], stage_names: Sequence[str]) -> dict[str, Any]:
     out = _deep_copy(data)
     for text in overrides:
         parts, value = parse_override(text)
-        if parts[0] in stage_names:  # shorthand: decode.rate_hz=2
-            parts = ["stages", *parts]
+        parts = with_stage_prefix(parts, stage_names)  # shorthand: decode.rate_hz=2
         node = out
         for p in parts[:-1]:
             nxt = node.setdefault(p, {})
@@ -374,7 +386,7 @@ def load_config(path: Path | None, overrides: Sequence[str] = (), stage_names: S
     stage_texts = []
     for text in overrides:
         parts, _ = parse_override(text)
-        parts = ["stages", *parts] if parts[0] in stage_names else parts
+        parts = with_stage_prefix(parts, stage_names)
         if parts[0] == "stages" and len(parts) > 1:
             stage_texts.append(text)
             if parts[1] not in touched:

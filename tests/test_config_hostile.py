@@ -106,3 +106,24 @@ def test_a_recording_named_with_brackets_is_that_file_not_a_pattern(tmp_path: Pa
     loaded = load_config(cfg)
     assert loaded.recordings("A") == [("data/run [final].mcap", tmp_path / "data" / "run [final].mcap")]
     assert [label for label, _ in loaded.recordings("B")] == ["data/other.mcap"]  # a pattern still globs
+
+
+def test_set_reaches_the_project_table_and_the_project_stage_alike(toy_project: Path) -> None:
+    """`--set project.name=x` was rewritten to the stage named "project" (`unknown key stages.project.name`)."""
+    from pipeline.config import with_stage_prefix
+
+    stages = ["decode", "project"]
+    assert with_stage_prefix(["project", "name"], stages) == ["project", "name"]
+    assert with_stage_prefix(["project", "plugins"], stages) == ["project", "plugins"]
+    assert with_stage_prefix(["project", "scale"], stages) == ["stages", "project", "scale"]  # the stage's own field
+    assert with_stage_prefix(["decode", "rate_hz"], stages) == ["stages", "decode", "rate_hz"]
+    assert with_stage_prefix(["store", "path"], stages) == ["store", "path"]
+    shown = run_cli(["config", "show", "--set", "project.name=renamed"], toy_project)
+    assert shown.returncode == 0 and "renamed" in shown.stdout, shown.stderr
+
+
+def test_export_of_no_scene_or_one_scene_twice_says_so(toy_project: Path) -> None:
+    empty = run_cli(["export", "--scene", "", "--out", "x"], toy_project)
+    assert empty.returncode == 2 and "names no scene; pass one scene id (declared: A, B)" in empty.stderr, empty.stderr
+    twice = run_cli(["export", "--scene", "A,A", "--out", "x"], toy_project)
+    assert "one scene at a time" not in twice.stderr, twice.stderr  # A,A is scene A
