@@ -484,7 +484,7 @@ def _read_spec(run_dir: RunDir) -> tuple[RunSpec, str]:
         spec = run_dir.spec()  # its own error for a file that is no JSON or lacks a key
         raw = json.loads(run_dir.spec_path.read_text())
         version = raw["spec"].get("trainer_version", UNKNOWN_VERSION)
-    except (AttributeError, TypeError, KeyError, ValueError) as exc:
+    except (AttributeError, TypeError, KeyError, ValueError, OverflowError, RecursionError) as exc:
         raise ReportError(f"{run_dir.spec_path}: not a run spec ({type(exc).__name__}: {exc}); leave this run out, or retrain it") from None
     if not isinstance(spec.scenes, tuple) or not spec.scenes or not all(isinstance(x, str) for x in spec.scenes):
         raise ReportError(f"{run_dir.spec_path}: spec.scenes is {list(spec.scenes)!r}, not a list of scene ids; leave this run out, or retrain it")

@@ -335,3 +335,20 @@ def test_a_damaged_summary_config_is_a_note_not_a_crash(runs: Path, config: dict
         assert record.online is None and "is not an object (damaged)" in (record.online_note or "")
     finally:
         shutil.rmtree(path.parent)
+
+
+@pytest.mark.parametrize(
+    "edit",
+    [{"seed": 1e999}, {"seed": True}, {"scenes": "ABC"}, {"preset": 5}, {"policy": {"lr": float("nan")}}],
+    ids=["seed-inf", "seed-bool", "scenes-str", "preset-int", "policy-nan"],
+)
+def test_a_hand_edited_run_spec_is_one_line_not_an_unexpected_error(tmp_path: Path, edit: dict[str, Any]) -> None:
+    """run.json with "seed": 1e999 was an OverflowError, NaN in policy a ValueError from the keys, "preset": 5 a
+    TypeError in the HTML, all exit 70; "scenes": "ABC" and "seed": true were read as if meant."""
+    run = write_run(tmp_path / "runs", "hyp", 0)
+    body = json.loads((run / "run.json").read_text())
+    body["spec"].update(edit)
+    (run / "run.json").write_text(json.dumps(body))  # json writes NaN and Infinity as Python reads them back
+    proc = run_cli(["report", str(run), "--out", str(tmp_path / "rep"), "--no-store"], tmp_path)
+    err = _one_line_error(proc, 1)
+    assert f"{run / 'run.json'}: not a readable run spec" in err or f"{run / 'run.json'}: not a run spec" in err, err

@@ -72,6 +72,9 @@ class RunSpec:
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> RunSpec:
+        # what tuple() and int() would quietly accept: "scenes": "AB" as A and B, "seed": true as 1
+        if isinstance(d["scenes"], str) or isinstance(d["seed"], bool) or not isinstance(d["preset"], str):
+            raise TypeError("scenes must be a list, seed a whole number and preset a name")
         return cls(
             method=d["method"],
             scenes=tuple(d["scenes"]),
@@ -135,9 +138,12 @@ class RunDir:
 
     def spec(self) -> RunSpec:
         try:
-            return RunSpec.from_dict(json.loads(self.spec_path.read_text())["spec"])
-        # TypeError, AttributeError, ValueError: valid JSON of the wrong shape (a list, "scenes": 3, "seed": "x")
-        except (OSError, KeyError, TypeError, AttributeError, ValueError) as exc:
+            spec = RunSpec.from_dict(json.loads(self.spec_path.read_text())["spec"])
+            spec.run_id  # noqa: B018 -- hashing every field refuses NaN and values no key can hold, here and not later
+            return spec
+        # TypeError, AttributeError, ValueError: valid JSON of the wrong shape (a list, "scenes": 3, "seed": "x");
+        # OverflowError: "seed": 1e999; RecursionError: nesting no reader can follow
+        except (OSError, KeyError, TypeError, AttributeError, ValueError, OverflowError, RecursionError) as exc:
             why = f"no field {exc.args[0]!r}" if isinstance(exc, KeyError) and exc.args else str(exc)
             raise HyperdcmError(
                 f"{self.spec_path}: not a readable run spec ({why}); it was edited or written by another version: "
