@@ -374,9 +374,11 @@ def _load_online(path: Path, spec: RunSpec, run_id: str) -> tuple[OnlineRecord |
     if js_path.is_file():
         try:
             loaded = json.loads(js_path.read_text())
-            summary = loaded if isinstance(loaded, dict) else {}
-        except (OSError, ValueError):
-            summary = {}
+        except (OSError, ValueError, RecursionError):
+            loaded = None
+        if not isinstance(loaded, dict):  # damaged: neither its digest nor its settings can vouch for the rows
+            return None, f"{js_path}: unreadable (damaged): rerun `hyperdcm-pipe eval online {path} --force` with the run's settings"
+        summary = loaded
     labels = sorted({str(r.get("method")) for r in rows})
     if len(labels) > 1:
         mine = {run_id, spec.method, path.name, str(path)}

@@ -352,3 +352,16 @@ def test_a_hand_edited_run_spec_is_one_line_not_an_unexpected_error(tmp_path: Pa
     proc = run_cli(["report", str(run), "--out", str(tmp_path / "rep"), "--no-store"], tmp_path)
     err = _one_line_error(proc, 1)
     assert f"{run / 'run.json'}: not a readable run spec" in err or f"{run / 'run.json'}: not a run spec" in err, err
+
+
+@pytest.mark.parametrize("text", ["{not json", "[1, 2]", "[" * 5000 + "]" * 5000])
+def test_an_unreadable_online_summary_is_a_note_never_a_crash_or_trusted_rows(runs: Path, text: str) -> None:
+    """Unreadable, it was read as {} (no digest, no settings: the rows reported as measured); nested, a RecursionError."""
+    run = _one(runs, "euc")
+    path = _write_online(run, 6, None)
+    (path.parent / "online_summary.json").write_text(text)
+    try:
+        (record,) = [r for r in load_study([runs]).runs if r.path == run]
+        assert record.online is None and "unreadable (damaged)" in (record.online_note or "")
+    finally:
+        shutil.rmtree(path.parent)
