@@ -99,10 +99,19 @@ def sweep_left_out(runs: Sequence[RunRecord], methods: Sequence[str]) -> list[tu
         if not run.complete:
             out.append((run, f"{len(run.stages_done)} of {len(run.spec.scenes)} stages done"))
             continue
-        matrix = SRMatrix.from_rows(run.rows, run.spec.scenes)
-        if run_metrics(matrix)["Forgetting"] is None or summarise(run.rows)["drop"] is None:
+        if _sweep_value(run) is None:
             out.append((run, "no Forgetting or Drop: its evaluations have no test cases where those need them"))
     return out
+
+
+def _sweep_value(run: RunRecord) -> tuple[float, float, bool] | None:
+    """A complete run's (Forgetting, Drop, partial), None when either is undefined: one rule for
+    :func:`sweep_points` and :func:`sweep_left_out`, so a run is either a point's or listed."""
+    matrix = SRMatrix.from_rows(run.rows, run.spec.scenes)
+    forgetting, drop = run_metrics(matrix)["Forgetting"], summarise(run.rows)["drop"]
+    if forgetting is None or drop is None:
+        return None
+    return float(forgetting), float(drop), matrix.partial("Forgetting") or matrix.partial("Drop")
 
 
 def sweep_points(runs: Sequence[RunRecord], methods: Sequence[str]) -> list[SweepPoint]:
@@ -126,13 +135,11 @@ def sweep_points(runs: Sequence[RunRecord], methods: Sequence[str]) -> list[Swee
                 f"{first.path} ({mine or 'same settings'}) and {run.path} ({theirs or 'same settings'}); "
                 "pass the runs of one setting only (move the others out of the folders given)"
             )
-        matrix = SRMatrix.from_rows(run.rows, run.spec.scenes)
-        forgetting = run_metrics(matrix)["Forgetting"]
-        drop = summarise(run.rows)["drop"]
-        if forgetting is None or drop is None:
+        value = _sweep_value(run)
+        if value is None:
             continue
-        cells.setdefault((run.method, cap), {})[run.seed] = (float(forgetting), float(drop))
-        if matrix.partial("Forgetting") or matrix.partial("Drop"):
+        cells.setdefault((run.method, cap), {})[run.seed] = value[:2]
+        if value[2]:
             partial.add((run.method, cap))
     out = []
     for (method, cap), by_seed in sorted(cells.items(), key=lambda kv: (list(methods).index(kv[0][0]), kv[0][1])):
