@@ -11,8 +11,9 @@ import fnmatch
 import glob
 import os
 import re
+import stat
 import sys
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path, PurePosixPath
 from typing import Any, Literal, Optional
 
@@ -97,9 +98,15 @@ class ProjectConfig(StrictModel):
         return scenes
 
 
-def format_validation_error(exc: ValidationError, where: str, prefix: str = "") -> str:
+def format_validation_error(
+    exc: ValidationError, where: str, prefix: str = "", origin: Callable[[list[str]], str | None] | None = None
+) -> str:
+    """One line naming the first bad field; ``origin`` maps its dotted path to the ``--set`` that gave it, if one did."""
     err = exc.errors()[0]
     loc = ".".join(str(p) for p in (prefix, *err["loc"]) if p != "")
+    came_from = origin(loc.split(".")) if origin is not None else None
+    if came_from is not None:  # the file does not hold the value: naming it sent the user to the wrong place
+        where = came_from
     if err["type"] == "extra_forbidden":
         return f"{where}: unknown key '{loc}'; remove it or check its spelling"
     if err["type"] == "missing":
@@ -127,6 +134,16 @@ def parse_override(text: str) -> tuple[list[str], Any]:
     except ValueError as exc:  # e.g. an integer of more digits than Python converts
         raise ConfigError(f"--set {text!r}: the value cannot be read ({exc})") from None
     return parts, value
+
+
+def override_of(set_paths: Sequence[tuple[list[str], str]], loc: list[str]) -> str | None:
+    """``--set 'TEXT'`` when the last of ``set_paths`` (dotted path, text) that reaches ``loc`` (a dotted path
+    into the config, a table above it or a field below it) gave the value; None when the file did."""
+    for parts, text in reversed(set_paths):
+        n = min(len(parts), len(loc))
+        if parts[:n] == loc[:n]:
+            return f"--set {text!r}"
+    return None
 
 
 def with_stage_prefix(parts: list[str], stage_names: Sequence[str]) -> list[str]:
@@ -173,13 +190,63 @@ def find_config(start: Path | None = None) -> Path | None:
     return None
 
 
+def _is_descriptor_path(path: Path) -> bool:
+    """/dev/fd/N or /proc/<pid>/fd/N: a shell's process substitution, not a file in a project folder."""
+    parent = path.parent.as_posix()
+    return parent in ("/dev/fd", "/proc/self/fd") or bool(re.fullmatch(r"/proc/\d+/fd", parent))
+
+
+#: how long a config given as a named pipe may take to see its writer
+PIPE_WAIT_S = 10.0
+
+
+#: what each named pipe gave: it can be read once, and a command reads its config more than once
+_pipe_texts: dict[str, bytes] = {}
+
+
+def _read_pipe(path: Path) -> bytes:
+    """The bytes written to the FIFO ``path`` (``-c <(envsubst < tmpl.toml)``); an error when no process
+    writes to it within ``PIPE_WAIT_S``, where a plain open() would wait for one for ever."""
+    key = os.path.abspath(path)
+    if key not in _pipe_texts:
+        _pipe_texts[key] = _drain_pipe(path)
+    return _pipe_texts[key]
+
+
+def _drain_pipe(path: Path) -> bytes:
+    import select
+
+    fd = os.open(path, os.O_RDONLY | os.O_NONBLOCK)  # does not wait for a writer
+    try:
+        # Linux reports no hang-up on a FIFO that never had a writer: it waits here until one writes
+        if not select.select([fd], [], [], PIPE_WAIT_S)[0]:
+            raise ConfigError(
+                f"{path}: a named pipe that no process wrote to in {PIPE_WAIT_S:.0f} s; start its writer first, "
+                "or write the config to a file"
+            )
+        os.set_blocking(fd, True)
+        chunks = []
+        while chunk := os.read(fd, 1 << 16):
+            chunks.append(chunk)
+        return b"".join(chunks)
+    finally:
+        os.close(fd)
+
+
 def read_toml(path: Path) -> dict[str, Any]:
     saw_file(path)
     try:
-        with open(path, "rb") as f:
-            # utf-8-sig: Windows editors (Notepad) start UTF-8 files with a byte-order mark, which tomllib
-            # refuses as "Invalid statement (at line 1, column 1)" although the text is fine
-            return tomllib.loads(f.read().decode("utf-8-sig"))
+        kind = os.stat(path).st_mode
+    except (OSError, ValueError):
+        kind = None  # open() below names what is wrong
+    if kind is not None and not (stat.S_ISREG(kind) or stat.S_ISDIR(kind) or stat.S_ISFIFO(kind)):
+        # /dev/null reads as an empty config, a terminal waits for typing
+        raise ConfigError(f"{path}: a device, not a config file; write the config to a file and give its path")
+    try:
+        # utf-8-sig: Windows editors (Notepad) start UTF-8 files with a byte-order mark, which tomllib
+        # refuses as "Invalid statement (at line 1, column 1)" although the text is fine
+        text = _read_pipe(path) if kind is not None and stat.S_ISFIFO(kind) else path.read_bytes()
+        return tomllib.loads(text.decode("utf-8-sig"))
     except FileNotFoundError:
         raise ConfigError(f"{path}: config file not found; run `hyperdcm-pipe init` to write one") from None
     except IsADirectoryError:
@@ -229,10 +296,20 @@ class LoadedConfig:
         #: those ``--set`` texts as given: a command this one tells the user to run must repeat them, or it
         #: builds the entries of another config
         self.stage_overrides = tuple(stage_overrides)
+        #: every ``--set`` as (the dotted path it sets, its text), for :meth:`override_of`
+        self.override_paths: list[tuple[list[str], str]] = []
+
+    def override_of(self, loc: list[str]) -> str | None:
+        """:func:`override_of` with this config's ``--set`` options."""
+        return override_of(self.override_paths, loc)
 
     @property
     def base_dir(self) -> Path:
-        return self.path.parent if self.path else Path.cwd()
+        """The folder relative paths in the config start from: the config's own, or the working directory
+        for a config that has no folder of its own (none given, or ``-c <(...)``, whose /dev/fd/N has no data)."""
+        if self.path is None or _is_descriptor_path(self.path):
+            return Path.cwd()
+        return self.path.parent
 
     @property
     def where(self) -> str:
@@ -273,30 +350,47 @@ class LoadedConfig:
         """
         out: list[tuple[str, Path]] = []
         for item in self.config.scenes[scene].recordings:
+            if "\x00" in item:  # no file system takes it; os and glob raise ValueError from deep inside
+                raise ConfigError(
+                    f"{self.where}: scenes.{scene}.recordings: {item!r} contains a NUL character; remove it from the path"
+                )
             p = expand_home(item, f"scenes.{scene}.recordings")
             full = p if p.is_absolute() else self.base_dir / p
-            # a file named with brackets ("run [final].mcap") is that file, not a pattern that matches none
-            if glob.has_magic(item) and not full.exists():
-                matches = sorted(glob.glob(str(full)))
-                saw_glob(str(full), matches)
-                if not matches:
-                    raise ConfigError(
-                        f"{self.where}: scenes.{scene}.recordings: pattern '{item}' matches no file; "
-                        "generate the data (e.g. `hyperdcm-pipe sim generate`) or fix the pattern"
-                    )
-                for m in matches:
-                    mp = Path(m)
-                    out.append((mp.relative_to(self.base_dir).as_posix() if mp.is_relative_to(self.base_dir) else m, mp))
-            else:
-                out.append((item, full))
+            try:
+                out += self._expand(scene, item, full)
+            except OSError as exc:  # a component too long for the file system, a loop of links
+                raise ConfigError(
+                    f"{self.where}: scenes.{scene}.recordings: '{item}' cannot be looked up ({exc.strerror or exc}); fix the path"
+                ) from None
         seen: set[str] = set()
         unique = []
         for label, path in out:
-            where = os.path.realpath(path)
+            try:
+                where = os.path.realpath(path, strict=False)
+            except OSError:  # looked up again by decode, which names the file and the error
+                where = os.path.abspath(path)
             if where not in seen:
                 seen.add(where)
                 unique.append((label, path))
         return unique
+
+    def _expand(self, scene: str, item: str, full: Path) -> list[tuple[str, Path]]:
+        """(label, path) of the files one ``recordings`` item names: itself, or a pattern's matches."""
+        # a file named with brackets ("run [final].mcap") is that file, not a pattern that matches none
+        if not (glob.has_magic(item) and not full.exists()):
+            return [(item, full)]
+        matches = sorted(glob.glob(str(full)))
+        saw_glob(str(full), matches)
+        if not matches:
+            raise ConfigError(
+                f"{self.where}: scenes.{scene}.recordings: pattern '{item}' matches no file; "
+                "generate the data (e.g. `hyperdcm-pipe sim generate`) or fix the pattern"
+            )
+        out = []
+        for m in matches:
+            mp = Path(m)
+            out.append((mp.relative_to(self.base_dir).as_posix() if mp.is_relative_to(self.base_dir) else m, mp))
+        return out
 
     def stage_settings(
         self, stage: str, scene: str | None = None, recording: str | None = None, model: type[BaseModel] | None = None
@@ -365,14 +459,21 @@ def load_config(path: Path | None, overrides: Sequence[str] = (), stage_names: S
     raw = read_toml(path) if path else {}
     data = apply_overrides(raw, overrides, stage_names)
     where = str(path) if path else CONFIG_NAME
+    set_paths = [(with_stage_prefix(parse_override(t)[0], stage_names), t) for t in overrides]
     try:
         cfg = ProjectConfig.model_validate(data)
     except ValidationError as exc:
-        raise ConfigError(format_validation_error(exc, where)) from None
+        raise ConfigError(format_validation_error(exc, where, origin=lambda loc: override_of(set_paths, loc))) from None
     unknown = [s for s in cfg.stages if stage_names and s not in stage_names]
     if unknown:
         raise ConfigError(
             f"{where}: unknown stage '[stages.{unknown[0]}]'; known stages: {', '.join(stage_names)}"
+        )
+    # checked whichever executor runs: a typo here was found only by the first run on Ray, maybe on a cluster
+    unknown = [s for s in cfg.executor.ray.stages if stage_names and s not in stage_names]
+    if unknown:
+        raise ConfigError(
+            f"{where}: unknown stage '[executor.ray.stages.{unknown[0]}]'; known stages: {', '.join(stage_names)}"
         )
     for scene_id, sc in cfg.scenes.items():
         tables = [(f"scenes.{scene_id}.stages", sc.stages)] + [
@@ -391,4 +492,6 @@ def load_config(path: Path | None, overrides: Sequence[str] = (), stage_names: S
             stage_texts.append(text)
             if parts[1] not in touched:
                 touched.append(parts[1])
-    return LoadedConfig(cfg, path, data, touched, stage_texts)
+    loaded = LoadedConfig(cfg, path, data, touched, stage_texts)
+    loaded.override_paths = set_paths
+    return loaded

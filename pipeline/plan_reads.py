@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import glob
 import os
+import stat
 from collections.abc import Iterable, Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass, field
@@ -52,9 +53,12 @@ def file_identity(path: str | os.PathLike[str]) -> list[int] | None:
     """(st_dev, st_ino, st_size, st_mtime_ns, st_ctime_ns), or None for a path that does not exist."""
     try:
         st = os.stat(path)
-    except (FileNotFoundError, NotADirectoryError):
+    except (OSError, ValueError):  # missing, or not to be looked up (a loop of links, a name too long, a NUL)
         return None
-    return [st.st_dev, st.st_ino, st.st_size, st.st_mtime_ns, st.st_ctime_ns]
+    ident: list[int | str] = [st.st_dev, st.st_ino, st.st_size, st.st_mtime_ns, st.st_ctime_ns]
+    if stat.S_ISFIFO(st.st_mode):  # a pipe's stat says nothing of what the next writer sends
+        ident.append(RACY)
+    return ident  # type: ignore[return-value]
 
 
 def _listing(directory: str | os.PathLike[str]) -> list[str] | None:
@@ -155,7 +159,7 @@ def saw_tree(root: Path, folders: Iterable[Path] | None = None) -> None:
 def unchanged(reads: PlanReads) -> bool:
     """True when every recorded file, glob and directory is exactly as it was."""
     for path, ident in reads.files.items():
-        if file_identity(path) != ident:
+        if (ident is not None and ident[-1] == RACY) or file_identity(path) != ident:
             return False
     for pattern, found in reads.globs.items():
         if sorted(glob.glob(pattern)) != found:

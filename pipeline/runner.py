@@ -141,7 +141,7 @@ class Runner:
             except ValidationError as exc:
                 field = str(exc.errors()[0]["loc"][0]) if exc.errors() and exc.errors()[0]["loc"] else None
                 where = f"stages.{name}" if scene is None else self.config.settings_origin(name, scene, recording, field)
-                raise ConfigError(format_validation_error(exc, self.config.where, where)) from None
+                raise ConfigError(format_validation_error(exc, self.config.where, where, origin=self.config.override_of)) from None
             resolved = stage.at_project(cfg, self.config.base_dir)
             self._configs[cache_key] = (resolved, stage.keyed_config(resolved, cfg.keyed_dump()))
         return self._configs[cache_key]

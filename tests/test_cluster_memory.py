@@ -365,3 +365,36 @@ def test_batch_insert_refuses_a_bad_row_before_inserting_any() -> None:
     assert len(mem) == 0 and mem.offered == 0
     with pytest.raises(ValueError, match="3 values"):
         mem.insert_many(np.zeros((2, 3)), refs([0, 1]))
+
+
+@pytest.mark.parametrize("geometry", ["poincare", "euclidean"])
+def test_a_memory_that_lumps_several_scenes_into_one_cluster_is_flagged(geometry: str) -> None:
+    """What `train` and `memory show` print when tau is too large for the embeddings (or all graphs are empty)."""
+    from training.memory_view import one_cluster_warning, render_memory
+
+    rng = np.random.default_rng(0)
+    a, b = rng.normal(0, 0.05, (20, 4)), rng.normal(0, 0.05, (20, 4)) + np.array([0.3, 0, 0, 0])
+
+    def memory(tau: float) -> ClusterMemory:
+        mem = ClusterMemory(max_clusters=4, capacity=16, tau=tau, geometry=geometry)  # type: ignore[arg-type]
+        mem.insert_many(a, refs(list(range(20)), scene=0))
+        mem.insert_many(b, refs(list(range(20)), scene=1))
+        return mem
+
+    lumped = memory(tau=10.0)
+    summary = {"method": "euc", "stage": 2, "stage_scene": "B", "stage_done": True, "epoch": 0, **lumped.summary(["A", "B"])}
+    assert len(summary["clusters"]) == 1 and summary["clusters"][0]["scenes"] == {"A": 20, "B": 20}
+    warning = one_cluster_warning(summary, "euc")
+    assert warning is not None and "all 40 items of 2 scenes in one cluster" in warning and "tau = 10.0" in warning
+    assert "method.tau_euc" in warning and warning in render_memory(summary, "euc-0123", "last.pt")
+
+    # apart: several clusters; one scene in one cluster; a memory of one allowed cluster says nothing
+    apart = memory(tau=0.2)
+    assert len(apart.summary()["clusters"]) > 1
+    assert one_cluster_warning({**apart.summary(["A", "B"])}, "euc") is None
+    single = ClusterMemory(max_clusters=4, capacity=16, tau=10.0, geometry=geometry)  # type: ignore[arg-type]
+    single.insert_many(a, refs(list(range(20)), scene=0))
+    assert one_cluster_warning(single.summary(["A"]), "euc") is None
+    one_allowed = ClusterMemory(max_clusters=1, capacity=64, tau=10.0, geometry=geometry)  # type: ignore[arg-type]
+    one_allowed.insert_many(np.concatenate([a, b]), np.concatenate([refs(list(range(20)), 0), refs(list(range(20)), 1)]))
+    assert one_cluster_warning(one_allowed.summary(["A", "B"]), "euc") is None

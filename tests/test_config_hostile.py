@@ -127,3 +127,110 @@ def test_export_of_no_scene_or_one_scene_twice_says_so(toy_project: Path) -> Non
     assert empty.returncode == 2 and "names no scene; pass one scene id (declared: A, B)" in empty.stderr, empty.stderr
     twice = run_cli(["export", "--scene", "A,A", "--out", "x"], toy_project)
     assert "one scene at a time" not in twice.stderr, twice.stderr  # A,A is scene A
+
+
+# ---- hostile paths and config files --------------------------------------------------------------
+def _scene_config(tmp_path: Path, recordings: str) -> Path:
+    cfg = tmp_path / "hyperdcm.toml"
+    cfg.write_text(f'[project]\nname = "p"\n\n[scenes.A]\nrecordings = [{recordings}]\n')
+    return cfg
+
+
+def test_a_nul_in_a_recordings_path_is_a_config_error_naming_the_field(tmp_path: Path) -> None:
+    cfg = load_config(_scene_config(tmp_path, '"data/\\u0000x.mcap"'))
+    with pytest.raises(ConfigError, match=r"scenes\.A\.recordings: 'data/\\x00x\.mcap' contains a NUL character"):
+        cfg.recordings("A")
+
+
+def test_a_path_component_too_long_for_the_file_system_is_a_config_error(tmp_path: Path) -> None:
+    long = "a" * 300  # NAME_MAX is 255 on the usual Linux file systems
+    (tmp_path / "data").mkdir()  # the long name is then the first component looked up that fails
+    cfg = load_config(_scene_config(tmp_path, f'"data/{long}/*.mcap"'))
+    with pytest.raises(ConfigError, match=r"scenes\.A\.recordings: 'data/a+/\*\.mcap' cannot be looked up \(File name too long\)"):
+        cfg.recordings("A")
+
+
+def test_a_loop_of_links_in_a_pattern_matches_nothing_and_is_not_a_crash(tmp_path: Path) -> None:
+    from pipeline.plan_reads import file_identity, recording, unchanged
+
+    (tmp_path / "data").mkdir()
+    (tmp_path / "data" / "loop").symlink_to("loop")
+    cfg = load_config(_scene_config(tmp_path, '"data/loop/*.mcap"'))
+    with recording() as reads:  # the planner records what it looked at, the loop included
+        with pytest.raises(ConfigError, match="pattern 'data/loop/\\*.mcap' matches no file"):
+            cfg.recordings("A")
+    assert file_identity(tmp_path / "data" / "loop" / "x") is None and unchanged(reads)
+
+
+def test_a_config_given_as_a_device_is_refused(tmp_path: Path) -> None:
+    with pytest.raises(ConfigError, match="/dev/null: a device, not a config file"):
+        load_config(Path("/dev/null"))  # it reads as an empty config: no scenes, no store, no error
+
+
+def test_a_named_pipe_without_a_writer_is_an_error_not_a_hang(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    import os
+    import threading
+
+    import pipeline.config as config_module
+
+    monkeypatch.setattr(config_module, "PIPE_WAIT_S", 0.3)
+    fifo = tmp_path / "hyperdcm.toml"
+    os.mkfifo(fifo)
+    with pytest.raises(ConfigError, match="a named pipe that no process wrote to in 0 s"):
+        load_config(fifo)
+
+    # with a writer it reads, and a second read in the same process gets the same text, not a wait
+    text = '[project]\nname = "piped"\n\n[scenes.A]\nrecordings = ["data/a.mcap"]\n'
+    writer = threading.Thread(target=lambda: fifo.write_text(text))
+    writer.start()
+    try:
+        first = load_config(fifo)
+    finally:
+        writer.join(5)
+    again = load_config(fifo)
+    assert first.config.project.name == again.config.project.name == "piped"
+    assert first.base_dir == tmp_path  # a named pipe in a project folder is that folder's config
+
+
+def test_a_process_substitution_config_finds_paths_from_the_working_directory(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    from pipeline.config import LoadedConfig, ProjectConfig
+
+    monkeypatch.chdir(tmp_path)
+    for fd_path in ("/dev/fd/63", "/proc/self/fd/63", "/proc/4242/fd/10"):
+        assert LoadedConfig(ProjectConfig(), Path(fd_path), {}).base_dir == tmp_path, fd_path
+    assert LoadedConfig(ProjectConfig(), tmp_path / "sub" / "hyperdcm.toml", {}).base_dir == tmp_path / "sub"
+
+
+@pytest.mark.parametrize(
+    ("body", "needle"),
+    [("{a = {when = 1979-05-27}}", "a.when is a date"), ("{t = [1, 07:32:00]}", "t[1] is a time"), ("{x = nan}", "x is nan")],
+)
+def test_extra_body_fields_json_cannot_carry_are_refused_at_load(body: str, needle: str) -> None:
+    from pydantic import ValidationError
+
+    from stages.llm_client.openai_settings import OpenAIEndpointConfig
+
+    import tomllib
+
+    value = tomllib.loads(f"v = {body}")["v"]
+    with pytest.raises(ValidationError, match=needle.replace("[", r"\[").replace("]", r"\]")):
+        OpenAIEndpointConfig(model="m", extra_body=value)
+    ok = OpenAIEndpointConfig(model="m", extra_body={"chat_template_kwargs": {"enable_thinking": False}, "stop": ["\n"], "seed": 1})
+    assert ok.extra_body["chat_template_kwargs"] == {"enable_thinking": False}
+
+
+def test_a_bad_value_from_set_names_the_set_not_the_file(toy_project: Path) -> None:
+    proc = run_cli(["run", "toy", "-n", "--set", "chunked.shard_rows=lots"], toy_project)
+    _one_line_error(proc, "--set 'chunked.shard_rows=lots'", "stages.chunked.shard_rows")
+    assert "hyperdcm.toml" not in proc.stderr
+    proc = run_cli(["status", "--set", "store.lock=x"], toy_project)
+    _one_line_error(proc, "--set 'store.lock=x'", "'store.lock'")
+    # a value from the file still names the file, with a --set of another field beside it
+    (toy_project / "hyperdcm.toml").write_text(TOY_CONFIG + '\n[scenes.A.stages.numbers]\nscael = 2\n')
+    _one_line_error(run_cli(["run", "toy", "-n", "--set", "chunked.shard_rows=5"], toy_project), "hyperdcm.toml", "scenes.A.stages.numbers.scael")
+
+
+def test_a_typo_in_a_ray_stage_table_is_an_error_with_the_local_executor_too(toy_project: Path) -> None:
+    (toy_project / "hyperdcm.toml").write_text(TOY_CONFIG + "\n[executor.ray.stages.numbrs]\nbatch_size = 4\n")
+    for args in (["status"], ["run", "toy", "-n"]):
+        _one_line_error(run_cli(args, toy_project), "hyperdcm.toml", "unknown stage '[executor.ray.stages.numbrs]'", "known stages: ")

@@ -49,7 +49,7 @@ batch_size = 16
 num_cpus = 2
 
 [executor.ray.stages.caption]
-batch_size = 16                 # local: one shard of 256; on Ray: 7 chunks of 16
+batch_size = 16                 # local: one shard of 256; on Ray: chunks of 16
 compute = "actors"
 
 [executor.ray.stages.triples]
@@ -73,6 +73,17 @@ def cli(args: list[str], cwd: Path, monkeypatch: pytest.MonkeyPatch) -> int:
         main()
     code = exc.value.code
     return 0 if code is None else int(code)
+
+
+#: work items per chunk in PROJECT's settings, and the counter (None: every frame) that counts the items
+CHUNKING = {"caption": (16, "distinct_images"), "triples": (8, "distinct_captions"), "embed": (16, None), "visfeat": (16, None)}
+
+
+def expected_chunks(stage: str, counters: dict[str, int], frames: int) -> int:
+    """How many chunks ``stage`` cuts its work into from scratch: the items it computes, ``CHUNKING``'s size at a time."""
+    size, counter = CHUNKING[stage]
+    items = frames if counter is None else counters[counter] - counters.get("resumed", 0)
+    return -(-items // size)
 
 
 def committed(root: Path, store: str) -> dict[str, Any]:
@@ -170,22 +181,26 @@ def test_ray_extract_gives_the_local_keys_and_rows(sim_project: Path, ray_local:
 
     local, remote = committed(sim_project, "local"), committed(sim_project, "ray")
     assert tuple(local) == tuple(remote) == EXTRACT
+    frames = local["decode"].entry.read().num_rows
+    assert frames > 0
     for stage in EXTRACT:
         a, b = local[stage], remote[stage]
         assert a.key == b.key, stage
         ta, tb = a.entry.read(), b.entry.read()
-        assert ta.num_rows == tb.num_rows > 50 and ta.equals(tb), stage
+        assert ta.num_rows == tb.num_rows == frames and ta.equals(tb), stage  # one row per decoded frame
         ra, rb = a.entry.manifest["report"], b.entry.manifest["report"]
         assert ra["counters"] == rb["counters"] and ra["warnings"] == rb["warnings"], stage
         assert "executor" not in ra["info"]
         if stage in BATCH_STAGES:
             ex = rb["info"]["executor"]
-            assert ex["kind"] == "ray" and ex["workers"] == 2 and ex["chunks"] >= 7, (stage, ex)
+            assert ex["kind"] == "ray" and ex["workers"] == 2 and ex["chunks"] == expected_chunks(stage, ra["counters"], frames), (stage, ex)
+            assert ex["chunks"] > 1, (stage, ex)  # several actors and the reassembly were exercised
             assert ex["compute"] == COMPUTE[stage] and ex["process_s"] > 0
         else:
             assert "executor" not in rb["info"]
     assert local["caption"].entry.manifest["report"]["info"]["backend"] == remote["caption"].entry.manifest["report"]["info"]["backend"] == "heuristic"
-    assert remote["caption"].entry.manifest["report"]["counters"]["captioned"] > 50
+    counters = remote["caption"].entry.manifest["report"]["counters"]
+    assert counters["captioned"] == counters["distinct_images"] > 0  # every distinct image, once
 
     # a second run on Ray is all cached
     assert cli(["--artifacts", "ray", "run", "extract", "--scene", "B", "--executor", "ray"], sim_project, monkeypatch) == 0

@@ -279,6 +279,52 @@ def test_object_backend_over_a_pyarrow_filesystem(tmp_path: Path) -> None:
     assert a.get("t", key) is None and [p for p in edir.rglob("*") if p.is_file()] == []
 
 
+def test_an_object_store_that_does_not_answer_is_said_while_it_waits_and_is_a_store_error(tmp_path: Path, monkeypatch) -> None:  # type: ignore[no-untyped-def]
+    """Without network or credentials a client retries for minutes: a warning after a few seconds, then one
+    StoreError naming the store, never the client's OSError as "a bug"."""
+    import threading
+    import warnings
+
+    import pytest
+
+    import pipeline.storage.object_backend as object_backend
+    from pipeline.errors import StoreError
+    from pipeline.storage.object_backend import ObjectBackend
+
+    warned = threading.Event()
+
+    class Unreachable:
+        def uri(self, key: str = "") -> str:
+            return "gs://bucket/x"
+
+        def get(self, key: str):  # type: ignore[no-untyped-def]
+            assert warned.wait(10), "the slow-contact warning should come while the request still waits"
+            raise OSError("google::cloud::Status(UNAVAILABLE: Retry policy exhausted ...\n more detail)")
+
+    monkeypatch.setattr(object_backend, "SLOW_CONTACT_S", 0.05)
+    seen: list[str] = []
+
+    def show(message, *args, **kwargs):  # type: ignore[no-untyped-def]
+        seen.append(str(message))
+        warned.set()
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("always")
+        warnings.showwarning = show
+        with pytest.raises(StoreError, match=r"gs://bucket/x: the object store did not answer \(google::cloud::Status\(UNAVAILABLE: Retry policy exhausted \.\.\. more detail\)\); check the network"):
+            ObjectBackend(Unreachable(), staging_dir=tmp_path / "staging")  # type: ignore[arg-type]
+    assert seen == ["gs://bucket/x has not answered in 0 s; still trying (Ctrl-C stops; check the network, the credentials and the address)"]
+
+
+def test_a_gcs_store_retries_for_a_bounded_time_unless_its_uri_says_otherwise() -> None:
+    from pipeline.storage import GCS_RETRY_LIMIT_S, _bounded_retries
+
+    assert _bounded_retries("gs://bucket/p") == f"gs://bucket/p?retry_limit_seconds={GCS_RETRY_LIMIT_S}"
+    assert _bounded_retries("gs://bucket/p?scheme=http") == f"gs://bucket/p?scheme=http&retry_limit_seconds={GCS_RETRY_LIMIT_S}"
+    assert _bounded_retries("gs://bucket/p?retry_limit_seconds=600") == "gs://bucket/p?retry_limit_seconds=600"
+    assert _bounded_retries("hdfs://host/p") == "hdfs://host/p"
+
+
 # ---- extraction leases its inputs -----------------------------------------
 
 

@@ -40,6 +40,19 @@ def local_path(root: str | Path) -> Path:
     return Path(root)
 
 
+#: how long pyarrow's GCS client retries a call that fails (its default, 15 minutes, looks like a hang: with no
+#: network or credentials the first call of a command waited that long without a word)
+GCS_RETRY_LIMIT_S = 30
+
+
+def _bounded_retries(uri: str) -> str:
+    """``uri`` with ``retry_limit_seconds`` for a GCS store that does not set it (a query option of its own wins)."""
+    scheme = uri_scheme(uri)
+    if scheme not in ("gs", "gcs") or "retry_limit_seconds=" in uri:
+        return uri
+    return f"{uri}{'&' if '?' in uri else '?'}retry_limit_seconds={GCS_RETRY_LIMIT_S}"
+
+
 def open_backend(
     root: str | Path,
     lock_mode: LockMode = "flock",
@@ -66,7 +79,7 @@ def open_backend(
         from pipeline.storage.objects import FsObjectClient
 
         try:
-            fs, base = pafs.FileSystem.from_uri(uri)
+            fs, base = pafs.FileSystem.from_uri(_bounded_retries(uri))
         except (ValueError, OSError) as exc:  # ArrowInvalid is a ValueError
             raise StoreError(f"{uri}: not a store location pyarrow can open ({exc})") from None
         client = FsObjectClient(fs, base, uri_prefix=uri)

@@ -228,6 +228,10 @@ class ObjectShardJournal:
         self.client.delete([o.key for o in self.client.list(self.prefix)])
 
 
+#: after how long a store that has not answered its first request is said to be slow
+SLOW_CONTACT_S = 5.0
+
+
 class ObjectBackend:
     remote = True
 
@@ -249,10 +253,39 @@ class ObjectBackend:
         # as the local store does on every open: a newer version's store (or a damaged STORE.json) is
         # refused before `cache ls/verify/gc` or `status` read or remove anything, not only once a write
         # comes; one GET per open
-        got = self.client.get("STORE.json")
+        got = self._first_contact()
         if got is not None:
             self._check_marker(got[0])
             self._ensured = True  # ensure() would only read and check it again
+
+    def _first_contact(self) -> tuple[bytes, str] | None:
+        """STORE.json, or None; a store that does not answer is a StoreError, and one that is slow to is said.
+
+        Without network or credentials a client retries for a long time (pyarrow's GCS client for 15 minutes
+        unless told otherwise), and a command that opens a store printed nothing meanwhile."""
+        import warnings
+
+        notice = threading.Timer(
+            SLOW_CONTACT_S,
+            lambda: warnings.warn(
+                f"{self.root} has not answered in {SLOW_CONTACT_S:.0f} s; still trying (Ctrl-C stops; check the network, "
+                "the credentials and the address)",
+                stacklevel=1,
+            ),
+        )
+        notice.daemon = True
+        notice.start()
+        try:
+            return self.client.get("STORE.json")
+        except OSError as exc:
+            reason = " ".join(str(exc).split())
+            reason = reason if len(reason) <= 300 else reason[:300] + " ..."
+            raise StoreError(
+                f"{self.root}: the object store did not answer ({reason}); check the network, the credentials "
+                "and the address, or give --artifacts a local directory"
+            ) from None
+        finally:
+            notice.cancel()
 
     @property
     def location(self) -> str:

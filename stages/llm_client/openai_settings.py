@@ -7,6 +7,7 @@ imports the client.
 
 from __future__ import annotations
 
+import math
 from typing import Any
 
 from pydantic import Field, field_validator
@@ -57,3 +58,26 @@ class OpenAIEndpointConfig(StageConfig):
         if not parts.hostname or any(c.isspace() or not c.isprintable() for c in v):
             raise ValueError("not a valid URL (no host, or a space or control character in it), e.g. http://localhost:8000/v1")
         return v
+
+    @field_validator("extra_body")
+    @classmethod
+    def _json_fields(cls, value: dict[str, Any]) -> dict[str, Any]:
+        # the fields go into the request's JSON body as written: a TOML date or time, which JSON has no
+        # type for, failed every request deep in the client instead of at config load
+        def check(v: Any, where: str) -> None:
+            if isinstance(v, dict):
+                for k, item in v.items():
+                    check(item, f"{where}.{k}")
+            elif isinstance(v, list):
+                for i, item in enumerate(v):
+                    check(item, f"{where}[{i}]")
+            elif isinstance(v, float) and not math.isfinite(v):
+                raise ValueError(f"{where} is {v}, which JSON has no number for; leave the field out or write a finite number")
+            elif not (v is None or isinstance(v, (str, bool, int, float))):
+                raise ValueError(
+                    f"{where} is a {type(v).__name__}, which a JSON request body cannot carry; write it as a string, e.g. \"1979-05-27\""
+                )
+
+        for key, item in value.items():
+            check(item, key)
+        return value
