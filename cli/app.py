@@ -15,7 +15,7 @@ from typing import TYPE_CHECKING, Annotated, Any, Optional
 import typer
 
 from cli.cache import cache_app
-from pipeline.errors import HyperdcmError, environment_failure
+from pipeline.errors import HyperdcmError, environment_failure, path_failure
 
 if TYPE_CHECKING:
     from cli.session import Session
@@ -359,7 +359,7 @@ def main() -> None:
             _say_interrupted()
         raise
     except Exception as exc:  # a bug or a failure nobody foresaw: one line here, the traceback kept for the report
-        machine = environment_failure(exc) if isinstance(exc, OSError) else None
+        machine = (environment_failure(exc) if isinstance(exc, OSError) else None) or path_failure(exc)
         if machine is not None:
             typer.echo(f"error: {machine}", err=True)
             sys.exit(machine.exit_code)

@@ -56,6 +56,13 @@ class StoreSettings(StrictModel):
     s3_endpoint: Optional[str] = None
     s3_region: Optional[str] = None
 
+    @field_validator("path")
+    @classmethod
+    def _no_nul(cls, value: str) -> str:
+        if "\x00" in value:  # a path no file system takes: `cache ls` listed "0 entries" of a store it never found
+            raise ValueError("contains a NUL character; remove it from the path")
+        return value
+
 
 class RecordingSettings(StrictModel):
     """Stage settings for the recordings of a scene that ``match`` names."""

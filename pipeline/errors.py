@@ -139,3 +139,25 @@ def environment_failure(exc: OSError) -> StoreError | None:
     return StoreError(
         f"{where}{failed} ({what}); {fix} (or point --artifacts at another directory), then rerun: finished entries are kept"
     )
+
+
+def path_failure(exc: BaseException) -> ConfigError | None:
+    """A one-line :class:`ConfigError` for a path no file system can look up: a component longer than the
+    file system allows, a loop of symbolic links, a NUL character (None: not one of those).
+
+    Such a path comes from the user (a config value, an option, an environment variable), and every
+    command that touches a path would otherwise need its own guard; this is the net under them all.
+    """
+    import errno
+
+    if isinstance(exc, ValueError) and "embedded null byte" in str(exc):
+        return ConfigError("a path given (in the config, an option or an environment variable) contains a NUL character; remove it")
+    if not isinstance(exc, OSError) or exc.errno not in (errno.ENAMETOOLONG, errno.ELOOP):
+        return None
+    where = f"{exc.filename}: " if exc.filename else ""
+    fix = (
+        "shorten the path (a file system allows up to 255 bytes per name)"
+        if exc.errno == errno.ENAMETOOLONG
+        else "a symbolic link on the way points back at itself; fix or remove it"
+    )
+    return ConfigError(f"{where}{exc.strerror or exc}; {fix}")

@@ -234,3 +234,28 @@ def test_a_typo_in_a_ray_stage_table_is_an_error_with_the_local_executor_too(toy
     (toy_project / "hyperdcm.toml").write_text(TOY_CONFIG + "\n[executor.ray.stages.numbrs]\nbatch_size = 4\n")
     for args in (["status"], ["run", "toy", "-n"]):
         _one_line_error(run_cli(args, toy_project), "hyperdcm.toml", "unknown stage '[executor.ray.stages.numbrs]'", "known stages: ")
+
+
+def test_a_nul_in_the_store_path_is_refused_not_listed_as_an_empty_store(toy_project: Path) -> None:
+    (toy_project / "hyperdcm.toml").write_text(TOY_CONFIG.replace("[project]", '[store]\npath = "art\\u0000x"\n\n[project]', 1))
+    for args in (["cache", "ls"], ["status"]):
+        _one_line_error(run_cli(args, toy_project), "'store.path'", "contains a NUL character")
+
+
+@pytest.mark.parametrize("args", [["status"], ["cache", "ls"], ["sim", "generate", "--scenes", "A", "--out", "{long}"], ["report", "{long}"]])
+def test_a_path_with_a_component_too_long_is_a_one_line_error_from_every_command(toy_project: Path, args: list[str]) -> None:
+    long = str(toy_project / ("a" * 300))
+    full = ["--artifacts", long, *args] if "{long}" not in args else [a.replace("{long}", long) for a in args]
+    _one_line_error(run_cli(full, toy_project), "File name too long", "shorten the path")
+
+
+def test_path_failures_are_config_errors_and_other_failures_are_not() -> None:
+    import errno
+
+    from pipeline.errors import path_failure
+
+    loop = path_failure(OSError(errno.ELOOP, "Too many levels of symbolic links", "/data/loop/x.mcap"))
+    assert isinstance(loop, ConfigError) and str(loop).startswith("/data/loop/x.mcap: Too many levels of symbolic links; a symbolic link")
+    assert "NUL character" in str(path_failure(ValueError("embedded null byte")))
+    assert path_failure(OSError(errno.EIO, "Input/output error")) is None
+    assert path_failure(ValueError("something else")) is None and path_failure(KeyError("x")) is None
