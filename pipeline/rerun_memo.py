@@ -24,7 +24,10 @@ within its own tick.
 
 Records live in the state directory beside the file-digest table (stat
 identities mean nothing on another machine), one JSON file per
-invocation. ``HYPERDCM_NO_RERUN_MEMO=1`` turns replay and recording off.
+invocation and machine. A command that read anything on a network file
+system (NFS, SMB, Ceph, Lustre, FUSE mounts) keeps no record: such a client
+may return a stat from its attribute cache for up to a minute after another
+machine changed the file. ``HYPERDCM_NO_RERUN_MEMO=1`` turns replay and recording off.
 Standard library only: this runs before typer, pydantic or the stages load.
 """
 
@@ -35,6 +38,7 @@ import hashlib
 import json
 import os
 import shutil
+import socket
 import sys
 import time
 from collections.abc import Sequence
@@ -156,7 +160,11 @@ def invocation_key(argv: Sequence[str]) -> str:
     # a table drawn for UTF-8 does not encode to ASCII or Latin-1 (PYTHONIOENCODING, LANG), where rich draws another
     encoding = [str(getattr(sys.stdout, "encoding", "")).lower(), str(getattr(sys.stdout, "errors", ""))]
     body = json.dumps(
-        {"format": MEMO_FORMAT, "argv": list(argv), "cwd": os.getcwd(), "env": env, "tty": tty, "width": width, "encoding": encoding},
+        {
+            "format": MEMO_FORMAT, "argv": list(argv), "cwd": os.getcwd(), "env": env, "tty": tty, "width": width, "encoding": encoding,
+            # a home folder shared by several machines holds one state folder: a record is this machine's only
+            "host": socket.gethostname(),
+        },
         sort_keys=True,
     )
     return hashlib.sha256(body.encode()).hexdigest()
@@ -183,6 +191,8 @@ def remember(argv: Sequence[str], reads: PlanReads, stdout: str, stderr: str = "
         if _saved_since_start(loaded):
             return  # what ran may be the older code: a record would vouch for the newer
         reads.add_files(plugins)
+        if _on_network_file_system(reads):
+            return  # another machine's change may not show in this one's stat for up to a minute
         reads.mark_racy(_started_ns)  # every read came after the start
         path = _record_path(invocation_key(argv))
         record = {"format": MEMO_FORMAT, "code": _code_at_start, "reads": reads.to_dict(), "stdout": stdout, "stderr": stderr}
@@ -195,6 +205,64 @@ def remember(argv: Sequence[str], reads: PlanReads, stdout: str, stderr: str = "
         if tmp is not None:
             with contextlib.suppress(OSError):  # missing_ok covers only FileNotFoundError, not "a file is in the way"
                 tmp.unlink(missing_ok=True)
+
+
+#: file system types whose clients cache what stat returns (NFS's attribute cache holds it for up to 60 s by
+#: default), or that other machines write to behind this one's back
+NETWORK_FS_TYPES = frozenset(
+    {"nfs", "nfs4", "cifs", "smb3", "smbfs", "9p", "ceph", "lustre", "glusterfs", "gpfs", "beegfs", "afs", "ocfs2", "gfs2"}
+)
+
+
+def network_devices(mountinfo: str | None = None) -> set[int]:
+    """``st_dev`` of every mounted network file system (Linux ``/proc/self/mountinfo``; empty elsewhere).
+
+    A FUSE file system counts too (sshfs, s3fs, rclone, gcsfuse, juicefs): it is most often a remote one."""
+    if mountinfo is None:
+        try:
+            mountinfo = Path("/proc/self/mountinfo").read_text()
+        except OSError:
+            return set()
+    devices = set()
+    for line in mountinfo.splitlines():
+        fields, sep, rest = line.partition(" - ")
+        parts, kind = fields.split(), rest.split()
+        if not sep or len(parts) < 3 or not kind or ":" not in parts[2]:
+            continue
+        fs_type = kind[0]
+        if fs_type in NETWORK_FS_TYPES or fs_type == "fuse" or fs_type.startswith("fuse."):
+            major, _, minor = parts[2].partition(":")
+            if major.isdigit() and minor.isdigit():
+                devices.add(os.makedev(int(major), int(minor)))
+    return devices
+
+
+def _fixed_prefix(pattern: str) -> str:
+    parts = []
+    for part in pattern.split(os.sep):
+        if any(c in part for c in "*?["):
+            break
+        parts.append(part)
+    return os.sep.join(parts) or "."
+
+
+def _on_network_file_system(reads: PlanReads) -> bool:
+    """True when any file, pattern or folder ``reads`` looked at lies on a network file system."""
+    remote = network_devices()
+    if not remote:
+        return False
+    # a pattern's folder is the part before its first wildcard ("data/*/x.mcap" -> "data")
+    folders = [*reads.listings, *(_fixed_prefix(p) for p in reads.globs)]
+    for ident in reads.files.values():
+        if ident is not None and ident[0] in remote:
+            return True
+    for folder in folders:
+        try:
+            if os.stat(folder).st_dev in remote:
+                return True
+        except (OSError, ValueError):
+            continue  # missing: its absence is what the record holds
+    return False
 
 
 def replay(argv: Sequence[str]) -> bool:

@@ -299,3 +299,51 @@ def test_a_replayed_run_keeps_its_pins_for_another_projects_gc(project: tuple[Pa
     (other / "data").symlink_to(cwd / "data")
     _cli(other, "cache", "gc", "--grace", "0", "--yes", **env)
     assert {m.parent.name for m in (tmp_path / "shared").rglob("manifest.json")} == kept
+
+
+# ---- files another machine changes ---------------------------------------------------------------
+MOUNTINFO = """\
+26 32 0:24 / /proc rw,relatime - proc proc rw
+32 1 8:1 / / rw,relatime - ext4 /dev/sda1 rw
+40 32 0:52 / /mnt/data rw,relatime - nfs4 server:/export rw,vers=4.2
+41 32 0:53 / /mnt/share rw,relatime - cifs //server/share rw
+42 32 0:54 / /home/u/remote rw,nosuid - fuse.sshfs u@host:/ rw
+43 32 0:55 / /mnt/lustre rw - lustre 10.0.0.1@tcp:/fs rw
+44 30 0:27 / /dev/shm rw,relatime - tmpfs tmpfs rw
+garbage line
+"""
+
+
+def test_the_network_file_systems_are_read_from_the_mount_table() -> None:
+    assert memo.network_devices(MOUNTINFO) == {os.makedev(0, 52), os.makedev(0, 53), os.makedev(0, 54), os.makedev(0, 55)}
+    assert memo.network_devices("") == set()
+
+
+def test_a_command_that_read_a_file_on_a_network_file_system_keeps_no_record(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """NFS clients answer stat from an attribute cache for up to a minute: a record could replay an answer
+    another machine's change had made stale."""
+    state = _state(tmp_path, monkeypatch)
+    monkeypatch.setattr(memo, "_code_at_start", None, raising=False)
+    data = tmp_path / "data"
+    data.mkdir()
+    (data / "a.mcap").write_bytes(b"x")
+    argv = ["status", "network-file-system-test"]
+    memo.replay(argv)  # the command starts, its code fingerprinted
+    with recording() as reads:
+        saw_file(data / "a.mcap")
+    here = os.stat(data).st_dev
+    monkeypatch.setattr(memo, "network_devices", lambda: {here})  # the folder's device is a network mount
+    memo.remember(argv, reads, "1 cached\n")
+    assert list(state.rglob("rerun/*/*.json")) == []
+    monkeypatch.setattr(memo, "network_devices", lambda: {here + 1})  # another device is: a record as usual
+    memo.remember(argv, reads, "1 cached\n")
+    assert len(list(state.rglob("rerun/*/*.json"))) == 1
+
+
+def test_a_record_is_for_the_machine_that_made_it(monkeypatch: pytest.MonkeyPatch) -> None:
+    """A home folder on NFS holds one state folder for every machine that mounts it."""
+    argv = ["status"]
+    monkeypatch.setattr(memo.socket, "gethostname", lambda: "node-1")
+    one = memo.invocation_key(argv)
+    monkeypatch.setattr(memo.socket, "gethostname", lambda: "node-2")
+    assert memo.invocation_key(argv) != one
