@@ -135,8 +135,11 @@ def test_an_export_killed_between_its_two_renames_loses_neither_export(tmp_path:
 
     from exporting.output import RECEIPT, discard, prepare
 
-    dead_pid = subprocess.Popen(["true"]).pid  # reaped below: a pid that no longer runs
-    os.waitpid(dead_pid, 0)
+    # a pid that no longer runs; waited for through its Popen, since subprocess reaps a dropped Popen's child
+    # when the next one starts, and an os.waitpid of our own then raised ChildProcessError
+    done = subprocess.Popen(["true"])
+    done.wait()
+    dead_pid = done.pid
     out = tmp_path / "export"
     tag = f"{socket.gethostname()}-{dead_pid}-0000abcd"
     earlier, finished = tmp_path / f".export.old-{tag}", tmp_path / f".export.partial-{tag}"
