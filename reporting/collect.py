@@ -47,6 +47,7 @@ from evaluation.online_files import EPISODES_DIGEST_KEY, EPISODES_FILE, ONLINE_D
 from pipeline.keys import content_key
 from reporting.errors import ReportError
 from reporting.paper import method_rank, paper_method
+from training.machine import machine_kind, read_machines
 from training.results import REEVALUATE
 from training.run_dir import TRAINER_VERSION, RunDir, RunSpec
 
@@ -158,6 +159,18 @@ class RunRecord:
     online_note: str | None = None
     #: run.json's trainer_version: results of two versions differ for one spec, so they never share a table
     trainer_version: str = TRAINER_VERSION
+    #: {stage: [machine descriptions]} from the run's machine.json (empty: not recorded)
+    machines: dict[int, list[dict[str, str]]] = field(default_factory=dict)
+
+    @property
+    def machine_kinds(self) -> list[str]:
+        """The kinds of machine that trained or evaluated the run, in order of first use (empty: not recorded)."""
+        kinds: list[str] = []
+        for stage in sorted(self.machines):
+            for desc in self.machines[stage]:
+                if (kind := machine_kind(desc)) not in kinds:
+                    kinds.append(kind)
+        return kinds
 
     @property
     def method(self) -> str:
@@ -476,7 +489,7 @@ def load_run(path: Path) -> RunRecord:
     online, note = _load_online(run_dir.path, spec, run_dir.run_id)
     return RunRecord(
         path=run_dir.path, run_id=run_dir.run_id, spec=spec, rows=rows, predictions=preds, online=online, online_note=note,
-        trainer_version=version,
+        trainer_version=version, machines=read_machines(run_dir.path),
     )
 
 

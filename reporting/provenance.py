@@ -17,6 +17,7 @@ from datetime import datetime, timezone
 from typing import Any
 
 from reporting.collect import RunRecord
+from training.machine import cpu_model
 
 PACKAGES = (
     "hyperdcm-pipe", "numpy", "pyarrow", "pydantic", "typer", "matplotlib", "torch",
@@ -36,6 +37,7 @@ def machine() -> dict[str, Any]:
         "python": sys.version.split()[0],
         "machine": platform.machine(),
         "processor": platform.processor() or "unknown",
+        "cpu": cpu_model(),
         "cpu_count": os.cpu_count(),
         "hostname": platform.node(),
     }

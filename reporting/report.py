@@ -30,6 +30,7 @@ from pipeline.store import ArtifactStore
 from pipeline.temporaries import remove_dead_writers_temporaries
 from reporting.capacity import SweepPoint, sweep_differences, sweep_left_out, sweep_points
 from reporting.collect import ONLINE_DIR, RunRecord, Study, check_one_trainer_version, expand_paths, load_run, load_study, memory_summary, settings_diff
+from training.machine import MACHINE_FILE
 from reporting.errors import ReportError
 from reporting.document import Bullets, Code, Details, Document, Figure, Heading, Paragraph, Table
 from reporting.paper import PAPER_METHODS, PAPER_TABLE_I, PAPER_TABLE_I_COLUMNS, PAPER_TABLE_II, TABLE_I_SOURCE, TABLE_II_SOURCE
@@ -405,6 +406,39 @@ def _online_protocols(study: Study) -> list[str]:
     return sorted({run.online.protocol_text() or UNRECORDED_PROTOCOL for run in study.runs if run.online is not None})
 
 
+def machine_kinds(runs: Sequence[RunRecord]) -> list[str]:
+    """The kinds of machine ``runs`` were trained on, in order of first appearance."""
+    kinds: list[str] = []
+    for r in runs:
+        kinds += [k for k in r.machine_kinds if k not in kinds]
+    return kinds
+
+
+def _machine_blocks(study: Study) -> list[Any]:
+    """A caution when the compared runs come from more than one kind of machine (or only some say theirs)."""
+    runs = study.runs
+    kinds = machine_kinds(runs)
+    unrecorded = [r for r in runs if not r.machine_kinds]
+    if len(kinds) + (1 if kinds and unrecorded else 0) <= 1:
+        return []
+    def n_runs(n: int) -> str:
+        return f"{n} run{'' if n == 1 else 's'}"
+
+    counts = [f"{k} ({n_runs(sum(1 for r in runs if k in r.machine_kinds))})" for k in kinds]
+    if unrecorded:
+        counts.append(f"not recorded ({n_runs(len(unrecorded))}, trained before runs kept `{MACHINE_FILE}`)")
+    return [
+        Paragraph(
+            f"Caution: the runs in these tables were trained on more than one kind of machine: {'; '.join(counts)}. "
+            "One seed gives the same bits only on one kind (torch picks its float kernels by the CPU's instruction "
+            "set): on another the weights differ in their last digits, a test case near the success radius can flip, "
+            "and a cluster memory's decisions follow the embeddings' last digits. So the pairing by seed holds only "
+            "in part, and differences between runs of different kinds are partly the machines'. Train every run on "
+            "one kind (rerun `study` there) before reading small differences."
+        )
+    ]
+
+
 def _protocols_mixed(study: Study) -> bool:
     return len(_online_protocols(study)) > 1
 
@@ -547,14 +581,24 @@ def _provenance_blocks(study: Study, out_dir: Path, provenance: Mapping[str, Any
     runs = study.all_runs
     total = sum(r.wall_seconds for r in runs)
     variant = {id(r): g.variant for g in study.groups for r in g.runs}
+    kinds = machine_kinds(runs)
+    label = {k: f"M{i + 1}" for i, k in enumerate(kinds)}
     rows = [
-        [f"`{r.run_id}`", r.method, variant.get(id(r), "") or "–", str(r.seed), r.spec.preset, f"{len(r.stages_done)}/{len(r.spec.scenes)}", f"{r.wall_seconds:.1f}", str(r.path)]
+        [
+            f"`{r.run_id}`", r.method, variant.get(id(r), "") or "–", str(r.seed), r.spec.preset,
+            f"{len(r.stages_done)}/{len(r.spec.scenes)}", f"{r.wall_seconds:.1f}",
+            ", ".join(label[k] for k in r.machine_kinds) or "–", str(r.path),
+        ]
         for r in runs
     ]
+    machines = "; ".join(f"{label[k]}: {k}" for k in kinds) if kinds else f"not recorded (runs trained before they kept `{MACHINE_FILE}`)"
     blocks += [
         Heading("Runs", 3),
-        Paragraph(f"Wall time per run = the sum over its stages of training (`stage_seconds`) and evaluation (`eval_seconds`); {total:.1f} s over all {len(runs)} runs. Seeds: {', '.join(sorted({str(r.seed) for r in runs}))}."),
-        Table(["Run", "Method", "Variant", "Seed", "Preset", "Stages", "Wall s", "Path"], rows, align=["l", "l", "l", "r", "l", "r", "r", "l"]),
+        Paragraph(
+            f"Wall time per run = the sum over its stages of training (`stage_seconds`) and evaluation (`eval_seconds`); {total:.1f} s over all {len(runs)} runs. "
+            f"Seeds: {', '.join(sorted({str(r.seed) for r in runs}))}. Machines that trained them (a run's `{MACHINE_FILE}`): {machines}."
+        ),
+        Table(["Run", "Method", "Variant", "Seed", "Preset", "Stages", "Wall s", "Machine", "Path"], rows, align=["l", "l", "l", "r", "l", "r", "r", "l", "l"]),
         Paragraph("Each run's full configuration and the artifact keys it read (`hyperdcm-pipe cache show KEY` prints an input's manifest):"),
     ]
     blocks += [Details(f"{r.run_id} ({r.method}, seed {r.seed})", [Code(run_config(r), "json")]) for r in runs]
@@ -644,6 +688,7 @@ def _write(
         noise = ", ".join(f"{binomial_std(n):.1f} points with {n} test cases" for n in n_cases)
         doc.add(Paragraph(f"Sampling noise for scale: one scene's SR has a binomial std of up to {noise} per scene (at SR 50 %)."))
     doc.add(*_table_one_blocks(study, t1))
+    doc.add(*_machine_blocks(study))
     doc.add(*floor_blocks(study, offline_references(study, out_dir, store)))
     doc.add(*_forgetting_blocks(study, tf, rel))
     doc.add(*_occupancy_blocks(study))

@@ -171,3 +171,39 @@ def test_the_results_parquet_is_written_last(tmp_path: Path, monkeypatch: pytest
         table.add_stage([row])
     assert written == ["results.json", "results.parquet"] and not (tmp_path / "results.parquet").exists()
     assert ResultsTable(tmp_path / "results.parquet", tmp_path / "results.json").stages_done() == set()
+
+
+def test_a_run_keeps_which_kind_of_machine_trained_each_stage_and_the_report_says_when_kinds_differ(
+    trained: tuple[Path, Path, Path], run: Path
+) -> None:
+    """One seed gives the same bits only on one kind of CPU with one torch build: a report that compares runs
+    from two kinds must say so, since the pairing by seed then holds only in part."""
+    import json
+
+    import torch
+
+    from training.machine import MACHINE_FILE, cpu_model, machine_kind, read_machines
+
+    project = trained[0]
+    stages = read_machines(run)
+    here = {"cpu": cpu_model(), "torch": torch.__version__, "torch_cpu_capability": str(torch.backends.cpu.get_cpu_capability()), "device": "cpu"}
+    assert stages == {1: [here], 2: [here]}  # both stages, trained and evaluated by this machine
+
+    # a second run of another seed, "trained elsewhere": its record names another instruction set
+    run_cli(train_args("--seed", "1"), project, check=True)
+    other = next(p for p in (project / "artifacts" / "runs").iterdir() if p != run)
+    elsewhere = {**here, "torch_cpu_capability": "AVX2" if here["torch_cpu_capability"] != "AVX2" else "DEFAULT"}
+    (other / MACHINE_FILE).write_text(json.dumps({"stages": {"1": [elsewhere], "2": [elsewhere]}}))
+    run_cli(["report", str(run), str(other), "--out", str(project / "mixed")], project, check=True)
+    md = (project / "mixed" / "REPORT.md").read_text()
+    assert "Caution: the runs in these tables were trained on more than one kind of machine" in md
+    assert f"{machine_kind(here)} (1 run)" in md and f"{machine_kind(elsewhere)} (1 run)" in md
+    assert f"M1: {machine_kind(here)}; M2: {machine_kind(elsewhere)}" in md
+
+    # one kind: no caution; a run without a record beside a recorded one: the caution names it
+    (other / MACHINE_FILE).write_text(json.dumps({"stages": {"1": [here], "2": [here]}}))
+    run_cli(["report", str(run), str(other), "--out", str(project / "one")], project, check=True)
+    assert "more than one kind of machine" not in (project / "one" / "REPORT.md").read_text()
+    (other / MACHINE_FILE).unlink()
+    run_cli(["report", str(run), str(other), "--out", str(project / "unrecorded")], project, check=True)
+    assert "not recorded (1 run, trained before runs kept `machine.json`)" in (project / "unrecorded" / "REPORT.md").read_text()

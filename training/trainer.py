@@ -81,6 +81,7 @@ from training.config import TrainConfig
 from training.data import BatchAssembler, SceneInputs, load_scene, split_lengths
 from training.distributed import SINGLE, Dist, StepTrace
 from training.evaluate import evaluate_cases
+from training.machine import describe_machine, record_machine
 from training.memory_view import one_cluster_warning
 from training.predictions import PredictionsTable, preview_rows
 from training.results import NO_CASES, ResultsTable, defined_mean
@@ -261,6 +262,7 @@ class SequentialTrainer:
         self.generator = torch.Generator()
         self._heading_rng: np.random.Generator | None = None  # per epoch, with policy.yaw_augment_px
         self.results = ResultsTable(run_dir.results_parquet, run_dir.results_json)
+        self._machine = describe_machine(str(self.device))  # what decides the bits this process's steps give
         self.predictions = PredictionsTable(run_dir.predictions_parquet)
         self.hook_times = HookTimes()
         self.dist = dist or SINGLE
@@ -428,6 +430,7 @@ class SequentialTrainer:
             self._ensure_scenes(stage)
             with reading_checkpoint(stage_path):
                 method.load_state_dict(state["method"], self.context(stage))
+            self._note_machine(stage)
             self.results.add_stage(self._evaluate(stage, pos, method))
             self.log(f"stage {stage + 1} ({name}) had no results rows: evaluated again from {stage_path.name}")
             self.log(self._stage_line(stage))
@@ -449,8 +452,10 @@ class SequentialTrainer:
             if not pos.stage_done:
                 mid = state is not None and pos.epoch > 0 and pos.stage == stage
                 sched_state = state.get("lr_scheduler") if (mid and state is not None) else None
+                self._note_machine(stage)
                 self._train_stage(stage, pos, resume_scheduler=sched_state)
             if self.dist.is_main and stage + 1 not in self.results.stages_done():
+                self._note_machine(stage)
                 self.results.add_stage(self._evaluate(stage, pos))
                 self.log(self._stage_line(stage))
                 self._track_stage(stage, pos.global_step)
@@ -458,6 +463,11 @@ class SequentialTrainer:
             pos = Position(stage=stage, global_step=pos.global_step)
             state = None
         return self.results.rows
+
+    def _note_machine(self, stage: int) -> None:
+        """Keep in the run folder which kind of machine trains or evaluates ``stage`` (0-based); rank 0 writes."""
+        if self.dist.is_main:
+            record_machine(self.run_dir.path, stage + 1, self._machine)
 
     def _scheduler(self, total_steps: int, warmup_steps: int) -> Any:
         from diffusers.optimization import get_cosine_schedule_with_warmup
