@@ -286,10 +286,13 @@ def test_sharded_ddp_gradient_is_the_single_process_gradient(tmp_path: Path) -> 
 
 
 @pytest.mark.slow
-def test_hyp_on_two_ranks_matches_single_process(project: Path, single_hyp: dict[str, Any], steps: int, tmp_path: Path) -> None:
+def test_hyp_on_two_ranks_matches_single_process(
+    project: Path, single_hyp: dict[str, Any], steps: int, tmp_path: Path, request: pytest.FixtureRequest
+) -> None:
     done = cli([*train_args("hyp"), "--nproc", "2"], project, HYPERDCM_TRAIN_TRACE=str(tmp_path))
     assert done.returncode == 0, done.stdout + done.stderr
     run = run_dir_of(done.stdout)
+    request.addfinalizer(lambda: shutil.rmtree(run, ignore_errors=True))  # the resume test below trains this run id anew
     assert run.name == single_hyp["run_id"]  # --nproc is not part of the run id
     assert "(2 processes, gloo)" in done.stdout and "Drop = SR(1~A) - SR(1~B)" in done.stdout
     assert done.stdout.count("stage 1/2 (A) epoch 1/3") == 1  # rank 0 alone reports progress
@@ -316,10 +319,9 @@ def test_hyp_on_two_ranks_matches_single_process(project: Path, single_hyp: dict
     # only whole files, and the same ones as the single-process run
     assert run_files(run) == run_files(single_hyp["dir"])
     assert run_files(run) == {
-        "run.json", "results.parquet", "results.json", "predictions.parquet",
+        "run.json", "results.parquet", "results.json", "predictions.parquet", "machine.json",
         "checkpoints/latest.pt", "checkpoints/stage-01-A.pt", "checkpoints/stage-02-B.pt",
     }
-    shutil.rmtree(run)
 
 
 # ---- (c) resume across process counts -----------------------------------------------------------------
