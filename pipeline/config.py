@@ -7,6 +7,7 @@ keys; errors come out as one line naming the file and the dotted field.
 
 from __future__ import annotations
 
+import errno
 import fnmatch
 import glob
 import os
@@ -284,6 +285,26 @@ def plugin_names(raw: Mapping[str, Any], path: Path) -> list[str]:
     return list(plugins)
 
 
+def _exists(path: Path, pattern: bool) -> bool:
+    """Whether ``path`` exists; OSError for a name longer than the file system allows, and for a loop of links
+    unless ``path`` is a pattern's literal name (the pattern then matches no file, an error naming it too).
+
+    Not Path.exists: it says False for a loop (and from Python 3.13 for a name too long), so a recording that
+    no file system can look up was planned and failed in decode as "cannot read the recording", advising read
+    access, where a pattern or a scene's other recordings were refused naming ``scenes.<id>.recordings``.
+    """
+    saw_file(path)  # a loop fixed, or a file arriving, changes what this answers
+    try:
+        os.stat(path)
+    except OSError as exc:
+        if exc.errno == errno.ENAMETOOLONG or (exc.errno == errno.ELOOP and not pattern):
+            raise
+        return False
+    except ValueError:
+        return False
+    return True
+
+
 class LoadedConfig:
     """A validated project config plus where it came from."""
 
@@ -384,7 +405,8 @@ class LoadedConfig:
     def _expand(self, scene: str, item: str, full: Path) -> list[tuple[str, Path]]:
         """(label, path) of the files one ``recordings`` item names: itself, or a pattern's matches."""
         # a file named with brackets ("run [final].mcap") is that file, not a pattern that matches none
-        if not (glob.has_magic(item) and not full.exists()):
+        if not glob.has_magic(item) or _exists(full, pattern=True):
+            _exists(full, pattern=False)  # OSError for a file no file system can look up
             return [(item, full)]
         matches = sorted(glob.glob(str(full)))
         saw_glob(str(full), matches)

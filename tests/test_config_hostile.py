@@ -150,6 +150,17 @@ def test_a_path_component_too_long_for_the_file_system_is_a_config_error(tmp_pat
         cfg.recordings("A")
 
 
+@pytest.mark.parametrize(("name", "error"), [("a" * 300 + ".mcap", "File name too long"), ("loop/x.mcap", "Too many levels of symbolic links")])
+def test_a_recording_named_without_a_pattern_that_cannot_be_looked_up_is_a_config_error(tmp_path: Path, name: str, error: str) -> None:
+    """Not only a pattern: a plain file name too long, or under a loop of links, was planned and failed in
+    decode as "cannot read the recording" (exit 3, advising read access), never naming the field."""
+    (tmp_path / "data").mkdir()
+    (tmp_path / "data" / "loop").symlink_to("loop")
+    cfg = load_config(_scene_config(tmp_path, f'"data/{name}"'))
+    with pytest.raises(ConfigError, match=rf"scenes\.A\.recordings: 'data/[^']+' cannot be looked up \({error}\); fix the path"):
+        cfg.recordings("A")
+
+
 def test_a_loop_of_links_in_a_pattern_matches_nothing_and_is_not_a_crash(tmp_path: Path) -> None:
     from pipeline.plan_reads import file_identity, recording, unchanged
 
