@@ -493,16 +493,21 @@ def load_config(path: Path | None, overrides: Sequence[str] = (), stage_names: S
         cfg = ProjectConfig.model_validate(data)
     except ValidationError as exc:
         raise ConfigError(format_validation_error(exc, where, origin=lambda loc: override_of(set_paths, loc))) from None
+
+    def named(loc: list[str]) -> str:  # the --set that gave a table, or the file
+        return override_of(set_paths, loc) or where
+
     unknown = [s for s in cfg.stages if stage_names and s not in stage_names]
     if unknown:
         raise ConfigError(
-            f"{where}: unknown stage '[stages.{unknown[0]}]'; known stages: {', '.join(stage_names)}"
+            f"{named(['stages', unknown[0]])}: unknown stage '[stages.{unknown[0]}]'; known stages: {', '.join(stage_names)}"
         )
     # checked whichever executor runs: a typo here was found only by the first run on Ray, maybe on a cluster
     unknown = [s for s in cfg.executor.ray.stages if stage_names and s not in stage_names]
     if unknown:
         raise ConfigError(
-            f"{where}: unknown stage '[executor.ray.stages.{unknown[0]}]'; known stages: {', '.join(stage_names)}"
+            f"{named(['executor', 'ray', 'stages', unknown[0]])}: unknown stage '[executor.ray.stages.{unknown[0]}]'; "
+            f"known stages: {', '.join(stage_names)}"
         )
     for scene_id, sc in cfg.scenes.items():
         tables = [(f"scenes.{scene_id}.stages", sc.stages)] + [
@@ -511,7 +516,9 @@ def load_config(path: Path | None, overrides: Sequence[str] = (), stage_names: S
         for prefix, table in tables:
             bad = [s for s in table if stage_names and s not in stage_names]
             if bad:
-                raise ConfigError(f"{where}: unknown stage '{prefix}.{bad[0]}'; known stages: {', '.join(stage_names)}")
+                raise ConfigError(
+                    f"{named([*prefix.split('.'), bad[0]])}: unknown stage '{prefix}.{bad[0]}'; known stages: {', '.join(stage_names)}"
+                )
     touched = []
     stage_texts = []
     for text in overrides:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import re
 from pathlib import Path
 
 import pytest
@@ -239,6 +240,16 @@ def test_a_bad_value_from_set_names_the_set_not_the_file(toy_project: Path) -> N
     # a value from the file still names the file, with a --set of another field beside it
     (toy_project / "hyperdcm.toml").write_text(TOY_CONFIG + '\n[scenes.A.stages.numbers]\nscael = 2\n')
     _one_line_error(run_cli(["run", "toy", "-n", "--set", "chunked.shard_rows=5"], toy_project), "hyperdcm.toml", "scenes.A.stages.numbers.scael")
+
+
+@pytest.mark.parametrize(
+    "text", ["stages.nosuch.x=1", "executor.ray.stages.nosuch.batch_size=4", "scenes.A.stages.nosuch.x=1"]
+)
+def test_an_unknown_stage_from_set_names_the_set_not_the_file(tmp_path: Path, text: str) -> None:
+    """The file does not hold it: naming the file sent the user looking for a table that is not there."""
+    with pytest.raises(ConfigError, match=rf"^--set '{re.escape(text)}': unknown stage '[^']*nosuch\]?'") as info:
+        load_config(_scene_config(tmp_path, '"data/a.mcap"'), [text], stage_names=["decode", "squares"])
+    assert "hyperdcm.toml" not in str(info.value)
 
 
 def test_a_typo_in_a_ray_stage_table_is_an_error_with_the_local_executor_too(toy_project: Path) -> None:
