@@ -214,13 +214,19 @@ NETWORK_FS_TYPES = frozenset(
 )
 
 
+#: the mount table :func:`network_devices` reads (Linux; absent elsewhere)
+MOUNT_TABLE = Path("/proc/self/mountinfo")
+
+
 def network_devices(mountinfo: str | None = None) -> set[int]:
     """``st_dev`` of every mounted network file system (Linux ``/proc/self/mountinfo``; empty elsewhere).
 
     A FUSE file system counts too (sshfs, s3fs, rclone, gcsfuse, juicefs): it is most often a remote one."""
     if mountinfo is None:
         try:
-            mountinfo = Path("/proc/self/mountinfo").read_text()
+            # errors="replace": the table holds mount points' bytes as they are (a USB stick's Latin-1 label), and
+            # a UnicodeDecodeError here escaped remember() after the command had printed its answer
+            mountinfo = MOUNT_TABLE.read_text(errors="replace")
         except OSError:
             return set()
     devices = set()

@@ -319,6 +319,15 @@ def test_the_network_file_systems_are_read_from_the_mount_table() -> None:
     assert memo.network_devices("") == set()
 
 
+def test_a_mount_point_named_in_bytes_that_are_no_utf_8_is_read_past(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """The kernel writes mount points' names as they are: one in Latin-1 made every command that keeps a record
+    end in "unexpected UnicodeDecodeError" after printing its answer."""
+    table = tmp_path / "mountinfo"
+    table.write_bytes(MOUNTINFO.encode() + b"45 32 0:56 / /media/u/donn\xe9es rw - nfs server:/x rw\n")
+    monkeypatch.setattr(memo, "MOUNT_TABLE", table)
+    assert os.makedev(0, 56) in memo.network_devices() and os.makedev(0, 52) in memo.network_devices()
+
+
 def test_a_command_that_read_a_file_on_a_network_file_system_keeps_no_record(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     """NFS clients answer stat from an attribute cache for up to a minute: a record could replay an answer
     another machine's change had made stale."""
