@@ -340,6 +340,15 @@ class LoadedConfig:
         return self.path.parent
 
     @property
+    def project_file(self) -> Path:
+        """The config file that stands for this project (its run pins are named after it): the one given, or the
+        working directory's for none or for ``-c <(...)``, whose /dev/fd/63 every such config shares (and a gc
+        from one project took another's pins for its own, and removed what only the other one reaches)."""
+        if self.path is None or _is_descriptor_path(self.path):
+            return Path.cwd() / CONFIG_NAME
+        return self.path
+
+    @property
     def where(self) -> str:
         return str(self.path) if self.path else CONFIG_NAME
 

@@ -315,7 +315,7 @@ class Runner:
         that `cache gc` from another project keeps them; gc from this project leaves these pins out and
         keeps what its current config reaches.
         """
-        where = str((self.config.path or Path.cwd() / "hyperdcm.toml").absolute())
+        where = str(self.config.project_file.absolute())
         return f"project-{hashlib.sha256(where.encode('utf-8', 'surrogateescape')).hexdigest()[:16]}-"
 
     def _pin_project(self, plan: Plan) -> None:

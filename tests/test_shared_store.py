@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 import signal
 import socket
 import subprocess
@@ -17,6 +18,7 @@ import time
 from pathlib import Path
 
 import pyarrow as pa
+import pytest
 
 from pipeline.locks import node_id
 from pipeline.store import ArtifactStore, EntryWriter
@@ -391,6 +393,31 @@ def test_gc_from_one_project_keeps_what_another_project_on_the_store_last_ran(to
     # the other project finds its entries gone and rebuilds them: nothing it reads was half removed
     rerun = run_cli(["--artifacts", str(store), "run", "squares", "--scene", "A"], other, check=True)
     assert _entry_keys(store) == mine | theirs, rerun.stdout
+
+
+@pytest.mark.skipif(shutil.which("bash") is None or not Path("/dev/fd").is_dir(), reason="process substitution needs bash and /dev/fd")
+def test_gc_keeps_another_projects_entries_when_both_give_their_config_as_a_process_substitution(toy_project: Path, tmp_path: Path) -> None:
+    """`-c <(envsubst < tmpl.toml)` is /dev/fd/63 in every project: the pins of a run were named after that path,
+    so gc from one such project took another's pins for its own and removed what only the other one reaches."""
+    import shlex
+
+    store = tmp_path / "shared"
+    other = tmp_path / "other"
+    other.mkdir()
+    (other / "hyperdcm.toml").write_text((toy_project / "hyperdcm.toml").read_text().replace("offset = 1", "offset = 3").replace('"data/', '"../data/'))
+
+    def piped(cwd: Path, *args: str) -> None:
+        line = f"{shlex.join(CLI)} --artifacts {shlex.quote(str(store))} -c <(cat hyperdcm.toml) {shlex.join(args)}"
+        proc = subprocess.run(["bash", "-c", line], cwd=cwd, env=cli_env(), capture_output=True, text=True, timeout=300)
+        assert proc.returncode == 0, proc.stdout + proc.stderr
+
+    piped(toy_project, "run", "squares", "--scene", "A")
+    mine = _entry_keys(store)
+    piped(other, "run", "squares", "--scene", "A")
+    theirs = _entry_keys(store) - mine
+    assert theirs, "the other project's offset gives other entries"
+    piped(toy_project, "cache", "gc", "--grace", "0", "--yes")
+    assert _entry_keys(store) == mine | theirs
 
 
 def test_a_store_path_under_the_home_directory_is_the_home_directorys(toy_project: Path, tmp_path: Path) -> None:
