@@ -222,23 +222,39 @@ def _read_pipe(path: Path) -> bytes:
 
 
 def _drain_pipe(path: Path) -> bytes:
-    import select
+    import threading
 
-    fd = os.open(path, os.O_RDONLY | os.O_NONBLOCK)  # does not wait for a writer
-    try:
-        # Linux reports no hang-up on a FIFO that never had a writer: it waits here until one writes
-        if not select.select([fd], [], [], PIPE_WAIT_S)[0]:
-            raise ConfigError(
-                f"{path}: a named pipe that no process wrote to in {PIPE_WAIT_S:.0f} s; start its writer first, "
-                "or write the config to a file"
-            )
-        os.set_blocking(fd, True)
-        chunks = []
-        while chunk := os.read(fd, 1 << 16):
-            chunks.append(chunk)
-        return b"".join(chunks)
-    finally:
-        os.close(fd)
+    opened = threading.Event()
+    got: list[bytes | BaseException] = []
+
+    def read() -> None:
+        try:
+            # a blocking open returns once a process opens the pipe to write, on every POSIX system; a select() on
+            # a non-blocking one waits for that writer on Linux only: POSIX lets it say "readable" at once (macOS
+            # does), and the read then gives end of file, an empty config instead of the writer's
+            with open(path, "rb") as f:
+                opened.set()
+                got.append(f.read())
+        except BaseException as exc:  # handed to the caller, whose handlers name the file
+            got.append(exc)
+        finally:
+            opened.set()
+
+    reader = threading.Thread(target=read, name=f"read {path}", daemon=True)
+    reader.start()
+    if not opened.wait(PIPE_WAIT_S):
+        try:  # lets the reader's open return (at end of file), so that no thread is left waiting on the pipe
+            os.close(os.open(path, os.O_WRONLY | os.O_NONBLOCK))
+        except OSError:
+            pass
+        raise ConfigError(
+            f"{path}: a named pipe that no process wrote to in {PIPE_WAIT_S:.0f} s; start its writer first, "
+            "or write the config to a file"
+        )
+    reader.join()
+    if isinstance(got[0], BaseException):
+        raise got[0]
+    return got[0]
 
 
 def read_toml(path: Path) -> dict[str, Any]:

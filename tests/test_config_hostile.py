@@ -204,6 +204,36 @@ def test_a_named_pipe_without_a_writer_is_an_error_not_a_hang(tmp_path: Path, mo
     assert first.base_dir == tmp_path  # a named pipe in a project folder is that folder's config
 
 
+def test_a_named_pipe_whose_writer_starts_later_is_waited_for_where_select_says_end_of_file(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """POSIX lets select() call a FIFO with no writer yet readable, and read() then gives end of file (macOS does
+    both); only Linux waits for the writer there. The config read was then empty: no scenes, no error."""
+    import os
+    import select
+    import threading
+    import time
+
+    monkeypatch.setattr(select, "select", lambda r, w, x, *timeout: (list(r), [], []))  # what POSIX allows
+    fifo = tmp_path / "hyperdcm.toml"
+    os.mkfifo(fifo)
+    text = '[project]\nname = "late"\n\n[scenes.A]\nrecordings = ["data/a.mcap"]\n'
+
+    def write() -> None:
+        time.sleep(0.3)  # the writer starts after the command
+        fifo.write_text(text)
+
+    writer = threading.Thread(target=write, daemon=True)
+    writer.start()
+    try:
+        cfg = load_config(fifo)
+    finally:
+        writer.join(5)
+        if writer.is_alive():  # no reader took its text: let its open return
+            os.close(os.open(fifo, os.O_RDONLY | os.O_NONBLOCK))
+    assert cfg.config.project.name == "late" and list(cfg.config.scenes) == ["A"]
+
+
 def test_a_process_substitution_config_finds_paths_from_the_working_directory(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     from pipeline.config import LoadedConfig, ProjectConfig
 
