@@ -247,6 +247,8 @@ def _drain_pipe(path: Path) -> bytes:
             os.close(os.open(path, os.O_WRONLY | os.O_NONBLOCK))
         except OSError:
             pass
+        # and waits for it: a reader woken late shares the pipe with the next read's, and took a later writer's text
+        reader.join(1.0)
         raise ConfigError(
             f"{path}: a named pipe that no process wrote to in {PIPE_WAIT_S:.0f} s; start its writer first, "
             "or write the config to a file"
