@@ -207,3 +207,22 @@ def test_a_run_keeps_which_kind_of_machine_trained_each_stage_and_the_report_say
     (other / MACHINE_FILE).unlink()
     run_cli(["report", str(run), str(other), "--out", str(project / "unrecorded")], project, check=True)
     assert "not recorded (1 run, trained before runs kept `machine.json`)" in (project / "unrecorded" / "REPORT.md").read_text()
+
+
+@pytest.mark.parametrize(
+    ("cpuinfo", "model"),
+    [
+        ("processor\t: 0\nvendor_id\t: AuthenticAMD\nmodel name\t: AMD EPYC  7B13 64-Core Processor\n", "AMD EPYC 7B13 64-Core Processor"),
+        # ARM Linux names no model: two ARM CPUs differ in their implementer and part numbers (0xd0c: Neoverse N1)
+        ("processor\t: 0\nBogoMIPS\t: 50.00\nFeatures\t: fp asimd\nCPU implementer\t: 0x41\nCPU architecture: 8\n"
+         "CPU variant\t: 0x3\nCPU part\t: 0xd0c\nCPU revision\t: 1\n\nprocessor\t: 1\nCPU implementer\t: 0x41\nCPU part\t: 0xd0c\n",
+         "ARM CPU implementer 0x41, part 0xd0c"),
+    ],
+)
+def test_the_cpu_model_tells_arm_cpus_apart(tmp_path: Path, monkeypatch: pytest.MonkeyPatch, cpuinfo: str, model: str) -> None:
+    """platform.processor() says "aarch64" for every ARM CPU, which made all of them one kind of machine."""
+    import training.machine as machine
+
+    (tmp_path / "cpuinfo").write_text(cpuinfo)
+    monkeypatch.setattr(machine, "CPU_INFO", tmp_path / "cpuinfo")
+    assert machine.cpu_model() == model

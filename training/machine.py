@@ -20,15 +20,37 @@ from typing import Any
 MACHINE_FILE = "machine.json"
 
 
+#: where Linux describes the CPU
+CPU_INFO = Path("/proc/cpuinfo")
+
+
 def cpu_model() -> str:
-    """The CPU's model name (/proc/cpuinfo on Linux, else what the platform module says)."""
+    """The CPU's model name: /proc/cpuinfo on Linux (on ARM, which has no model name there, the implementer and
+    part numbers), ``machdep.cpu.brand_string`` on macOS, else what the platform module says.
+
+    platform.processor() says only "aarch64" or "arm", which would make every ARM CPU one kind of machine."""
     try:
-        for line in Path("/proc/cpuinfo").read_text(errors="replace").splitlines():
+        arm: dict[str, str] = {}
+        for line in CPU_INFO.read_text(errors="replace").splitlines():
             key, sep, value = line.partition(":")
-            if sep and key.strip() in ("model name", "Model", "cpu model"):
+            key = key.strip()
+            if sep and key in ("model name", "Model", "cpu model"):
                 return " ".join(value.split())
+            if sep and key in ("CPU implementer", "CPU part") and key not in arm:
+                arm[key] = value.strip()
+        if len(arm) == 2:
+            return f"ARM CPU implementer {arm['CPU implementer']}, part {arm['CPU part']}"
     except OSError:
         pass
+    if platform.system() == "Darwin":
+        import subprocess
+
+        try:
+            brand = subprocess.run(["sysctl", "-n", "machdep.cpu.brand_string"], capture_output=True, text=True, timeout=5).stdout
+        except (OSError, subprocess.SubprocessError):
+            brand = ""
+        if brand.strip():
+            return " ".join(brand.split())
     return platform.processor() or platform.machine() or "unknown"
 
 
