@@ -252,23 +252,29 @@ def _fixed_prefix(pattern: str) -> str:
     return os.sep.join(parts) or "."
 
 
+def _device_of(path: str) -> int | None:
+    """``st_dev`` of ``path``, or of its nearest ancestor that exists: a file missing on NFS may be there on the
+    server already, and whether it is shows through the same attribute cache as its folder's."""
+    p = Path(path).absolute()
+    for candidate in (p, *p.parents):
+        try:
+            return os.stat(candidate).st_dev
+        except (OSError, ValueError):
+            continue
+    return None
+
+
 def _on_network_file_system(reads: PlanReads) -> bool:
-    """True when any file, pattern or folder ``reads`` looked at lies on a network file system."""
+    """True when any file, pattern or folder ``reads`` looked at, there or missing, lies on a network file system."""
     remote = network_devices()
     if not remote:
         return False
     # a pattern's folder is the part before its first wildcard ("data/*/x.mcap" -> "data")
     folders = [*reads.listings, *(_fixed_prefix(p) for p in reads.globs)]
-    for ident in reads.files.values():
-        if ident is not None and ident[0] in remote:
+    for name, ident in reads.files.items():
+        if (ident[0] if ident is not None else _device_of(name)) in remote:
             return True
-    for folder in folders:
-        try:
-            if os.stat(folder).st_dev in remote:
-                return True
-        except (OSError, ValueError):
-            continue  # missing: its absence is what the record holds
-    return False
+    return any(_device_of(folder) in remote for folder in folders)
 
 
 def replay(argv: Sequence[str]) -> bool:

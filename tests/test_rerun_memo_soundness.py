@@ -349,6 +349,28 @@ def test_a_command_that_read_a_file_on_a_network_file_system_keeps_no_record(tmp
     assert len(list(state.rglob("rerun/*/*.json"))) == 1
 
 
+def test_a_command_that_found_a_file_missing_on_a_network_file_system_keeps_no_record(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """A file absent here may already be on the NFS server: its absence comes through the same attribute cache,
+    so a record of "no such recording" could replay after another machine wrote it."""
+    state = _state(tmp_path, monkeypatch)
+    monkeypatch.setattr(memo, "_code_at_start", None, raising=False)
+    data = tmp_path / "data"
+    data.mkdir()
+    argv = ["status", "network-file-system-missing-test"]
+    memo.replay(argv)
+    with recording() as reads:
+        saw_file(data / "later" / "a.mcap")  # neither the file nor its folder exists yet
+    here = os.stat(data).st_dev
+    monkeypatch.setattr(memo, "network_devices", lambda: {here})
+    memo.remember(argv, reads, "no data\n")
+    assert list(state.rglob("rerun/*/*.json")) == []
+    monkeypatch.setattr(memo, "network_devices", lambda: {here + 1})
+    memo.remember(argv, reads, "no data\n")
+    assert len(list(state.rglob("rerun/*/*.json"))) == 1
+
+
 def test_a_record_is_for_the_machine_that_made_it(monkeypatch: pytest.MonkeyPatch) -> None:
     """A home folder on NFS holds one state folder for every machine that mounts it."""
     argv = ["status"]
