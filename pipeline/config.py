@@ -267,7 +267,8 @@ def read_toml(path: Path) -> dict[str, Any]:
         kind = None  # open() below names what is wrong
     if kind is not None and not (stat.S_ISREG(kind) or stat.S_ISDIR(kind) or stat.S_ISFIFO(kind)):
         # /dev/null reads as an empty config, a terminal waits for typing
-        raise ConfigError(f"{path}: a device, not a config file; write the config to a file and give its path")
+        what = "a socket" if stat.S_ISSOCK(kind) else "a device"
+        raise ConfigError(f"{path}: {what}, not a config file; write the config to a file and give its path")
     try:
         # utf-8-sig: Windows editors (Notepad) start UTF-8 files with a byte-order mark, which tomllib
         # refuses as "Invalid statement (at line 1, column 1)" although the text is fine

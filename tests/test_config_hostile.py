@@ -179,6 +179,22 @@ def test_a_config_given_as_a_device_is_refused(tmp_path: Path) -> None:
         load_config(Path("/dev/null"))  # it reads as an empty config: no scenes, no store, no error
 
 
+def test_a_config_given_as_a_socket_is_refused_as_a_socket(tmp_path: Path) -> None:
+    import socket
+
+    path = tmp_path / "hyperdcm.toml"
+    server = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+    try:
+        try:
+            server.bind(str(path))
+        except OSError as exc:  # a socket path is limited to about 100 bytes (macOS's temporary folders are long)
+            pytest.skip(f"cannot bind a socket at {path}: {exc}")
+        with pytest.raises(ConfigError, match="hyperdcm.toml: a socket, not a config file"):
+            load_config(path)
+    finally:
+        server.close()
+
+
 def test_a_named_pipe_without_a_writer_is_an_error_not_a_hang(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     import os
     import threading
