@@ -334,6 +334,7 @@ class LoadedConfig:
         raw: dict[str, Any],
         overridden_stages: Sequence[str] = (),
         stage_overrides: Sequence[str] = (),
+        override_paths: Sequence[tuple[list[str], str]] = (),
     ) -> None:
         self.config = config
         self.path = path
@@ -344,7 +345,7 @@ class LoadedConfig:
         #: builds the entries of another config
         self.stage_overrides = tuple(stage_overrides)
         #: every ``--set`` as (the dotted path it sets, its text), for :meth:`override_of`
-        self.override_paths: list[tuple[list[str], str]] = []
+        self.override_paths = list(override_paths)
 
     def override_of(self, loc: list[str]) -> str | None:
         """:func:`override_of` with this config's ``--set`` options."""
@@ -354,9 +355,7 @@ class LoadedConfig:
     def base_dir(self) -> Path:
         """The folder relative paths in the config start from: the config's own, or the working directory
         for a config that has no folder of its own (none given, or ``-c <(...)``, whose /dev/fd/N has no data)."""
-        if self.path is None or _is_descriptor_path(self.path):
-            return Path.cwd()
-        return self.path.parent
+        return self.project_file.parent
 
     @property
     def project_file(self) -> Path:
@@ -432,9 +431,10 @@ class LoadedConfig:
 
     def _expand(self, scene: str, item: str, full: Path) -> list[tuple[str, Path]]:
         """(label, path) of the files one ``recordings`` item names: itself, or a pattern's matches."""
-        # a file named with brackets ("run [final].mcap") is that file, not a pattern that matches none
-        if not glob.has_magic(item) or _exists(full, pattern=True):
+        if not glob.has_magic(item):
             _exists(full, pattern=False)  # OSError for a file no file system can look up
+            return [(item, full)]
+        if _exists(full, pattern=True):  # a file named with brackets ("run [final].mcap") is that file
             return [(item, full)]
         matches = sorted(glob.glob(str(full)))
         saw_glob(str(full), matches)
@@ -556,6 +556,4 @@ def load_config(path: Path | None, overrides: Sequence[str] = (), stage_names: S
             stage_texts.append(text)
             if parts[1] not in touched:
                 touched.append(parts[1])
-    loaded = LoadedConfig(cfg, path, data, touched, stage_texts)
-    loaded.override_paths = set_paths
-    return loaded
+    return LoadedConfig(cfg, path, data, touched, stage_texts, set_paths)

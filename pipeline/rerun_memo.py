@@ -34,6 +34,7 @@ Standard library only: this runs before typer, pydantic or the stages load.
 from __future__ import annotations
 
 import contextlib
+import glob
 import hashlib
 import json
 import os
@@ -246,7 +247,7 @@ def network_devices(mountinfo: str | None = None) -> set[int]:
 def _fixed_prefix(pattern: str) -> str:
     parts = []
     for part in pattern.split(os.sep):
-        if any(c in part for c in "*?["):
+        if glob.has_magic(part):
             break
         parts.append(part)
     return os.sep.join(parts) or "."

@@ -30,7 +30,6 @@ from pipeline.store import ArtifactStore
 from pipeline.temporaries import remove_dead_writers_temporaries
 from reporting.capacity import SweepPoint, sweep_differences, sweep_left_out, sweep_points
 from reporting.collect import ONLINE_DIR, RunRecord, Study, check_one_trainer_version, expand_paths, load_run, load_study, memory_summary, settings_diff
-from training.machine import MACHINE_FILE
 from reporting.errors import ReportError
 from reporting.document import Bullets, Code, Details, Document, Figure, Heading, Paragraph, Table
 from reporting.paper import PAPER_METHODS, PAPER_TABLE_I, PAPER_TABLE_I_COLUMNS, PAPER_TABLE_II, TABLE_I_SOURCE, TABLE_II_SOURCE
@@ -42,6 +41,7 @@ from reporting.style import DEFAULT_FIGURE_FORMATS, FIGURE_FORMATS
 from reporting.statistics import BOOTSTRAP_SEED, EQUIVALENCE_MARGIN, LEVEL, MIN_PAIRS, NULL_EXCLUSION, RESAMPLES, binomial_std
 from reporting.summary import summary_paragraph
 from reporting.tables import PARTIAL, ResultTable, cell_text, comparisons, joint_zero_scenes, sr_matrix, table_forgetting, table_one, table_relative, table_two
+from training.machine import MACHINE_FILE
 
 REPORT_MD = "REPORT.md"
 REPORT_HTML = "REPORT.html"
