@@ -144,14 +144,40 @@ def parse_override(text: str) -> tuple[list[str], Any]:
     return parts, value
 
 
-def override_of(set_paths: Sequence[tuple[list[str], str]], loc: list[str]) -> str | None:
+def override_of(
+    set_paths: Sequence[tuple[list[str], str]], loc: list[str], file_data: Mapping[str, Any] | None = None, where: str = CONFIG_NAME
+) -> str | None:
     """``--set 'TEXT'`` when the last of ``set_paths`` (dotted path, text) that reaches ``loc`` (a dotted path
-    into the config, a table above it or a field below it) gave the value; None when the file did."""
+    into the config, a table above it or a field below it) gave the value; None when the file did.
+
+    A ``--set`` of a field below ``loc`` gave only part of it: where ``file_data`` (the file as read, before
+    the ``--set`` options) holds ``loc`` too, the error is in the two together (a table's check of one field
+    against another), and both are named: ``hyperdcm.toml and --set 'TEXT'``."""
     for parts, text in reversed(set_paths):
         n = min(len(parts), len(loc))
         if parts[:n] == loc[:n]:
+            if len(parts) > len(loc) and file_data is not None and _file_gives_part(file_data, loc, [p for p, _ in set_paths]):
+                return f"{where} and --set {text!r}"
             return f"--set {text!r}"
     return None
+
+
+def _file_gives_part(data: Mapping[str, Any], loc: list[str], set_parts: Sequence[list[str]]) -> bool:
+    """Whether ``data`` holds a value under ``loc`` that no ``--set`` path replaces."""
+    node: Any = data
+    for part in loc:
+        if not isinstance(node, Mapping) or part not in node:
+            return False
+        node = node[part]
+    stack: list[tuple[list[str], Any]] = [(loc, node)]
+    while stack:
+        path, value = stack.pop()
+        if any(p == path[: len(p)] for p in set_parts):
+            continue
+        if not isinstance(value, Mapping) or not value:
+            return True
+        stack.extend(([*path, str(k)], v) for k, v in value.items())
+    return False
 
 
 def with_stage_prefix(parts: list[str], stage_names: Sequence[str]) -> list[str]:
@@ -335,10 +361,13 @@ class LoadedConfig:
         overridden_stages: Sequence[str] = (),
         stage_overrides: Sequence[str] = (),
         override_paths: Sequence[tuple[list[str], str]] = (),
+        file_raw: dict[str, Any] | None = None,
     ) -> None:
         self.config = config
         self.path = path
         self.raw = raw
+        #: the file as read, before the ``--set`` options (None: the same as ``raw``)
+        self.file_raw = raw if file_raw is None else file_raw
         #: stages whose ``[stages.X]`` table a ``--set`` changed: validated even when the command does not plan them
         self.overridden_stages = list(overridden_stages)
         #: those ``--set`` texts as given: a command this one tells the user to run must repeat them, or it
@@ -349,7 +378,7 @@ class LoadedConfig:
 
     def override_of(self, loc: list[str]) -> str | None:
         """:func:`override_of` with this config's ``--set`` options."""
-        return override_of(self.override_paths, loc)
+        return override_of(self.override_paths, loc, self.file_raw, self.where)
 
     @property
     def base_dir(self) -> Path:
@@ -520,10 +549,10 @@ def load_config(path: Path | None, overrides: Sequence[str] = (), stage_names: S
     try:
         cfg = ProjectConfig.model_validate(data)
     except ValidationError as exc:
-        raise ConfigError(format_validation_error(exc, where, origin=lambda loc: override_of(set_paths, loc))) from None
+        raise ConfigError(format_validation_error(exc, where, origin=lambda loc: override_of(set_paths, loc, raw, where))) from None
 
     def named(loc: list[str]) -> str:  # the --set that gave a table, or the file
-        return override_of(set_paths, loc) or where
+        return override_of(set_paths, loc, raw, where) or where
 
     unknown = [s for s in cfg.stages if stage_names and s not in stage_names]
     if unknown:
@@ -556,4 +585,4 @@ def load_config(path: Path | None, overrides: Sequence[str] = (), stage_names: S
             stage_texts.append(text)
             if parts[1] not in touched:
                 touched.append(parts[1])
-    return LoadedConfig(cfg, path, data, touched, stage_texts, set_paths)
+    return LoadedConfig(cfg, path, data, touched, stage_texts, set_paths, raw)

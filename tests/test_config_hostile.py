@@ -288,6 +288,20 @@ def test_a_bad_value_from_set_names_the_set_not_the_file(toy_project: Path) -> N
     _one_line_error(run_cli(["run", "toy", "-n", "--set", "chunked.shard_rows=5"], toy_project), "hyperdcm.toml", "scenes.A.stages.numbers.scael")
 
 
+def test_a_check_of_two_fields_names_the_file_and_the_set_when_each_gave_one(tmp_path: Path) -> None:
+    """decode's check of max_frame_gap_s against rate_hz: the file gave one, a valid --set the other. Naming the
+    --set alone told the user their option was wrong; it is the pair."""
+    (tmp_path / "a.mcap").write_bytes(b"")
+    cfg = _scene_config(tmp_path, '"a.mcap"')
+    cfg.write_text(cfg.read_text() + "\n[stages.decode]\nmax_frame_gap_s = 0.2\n")
+    proc = run_cli(["status", "--set", "decode.rate_hz=4"], tmp_path)
+    _one_line_error(proc, f"{cfg} and --set 'decode.rate_hz=4': 'stages.decode'", "max_frame_gap_s=0.2")
+    # the --set replaced the only value the file gave under the table: the --set alone
+    proc = run_cli(["status", "--set", "decode.max_frame_gap_s=0.1"], tmp_path)
+    _one_line_error(proc, "--set 'decode.max_frame_gap_s=0.1': 'stages.decode'")
+    assert "hyperdcm.toml" not in proc.stderr
+
+
 @pytest.mark.parametrize(
     "text", ["stages.nosuch.x=1", "executor.ray.stages.nosuch.batch_size=4", "scenes.A.stages.nosuch.x=1"]
 )
