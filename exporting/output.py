@@ -69,10 +69,14 @@ def prepare(out: Path, force: bool) -> Path:
     if out.exists() and not out.is_dir():
         raise ConfigError(f"--out {out}: is a file; name a new or empty folder")
     if out.exists() and any(out.iterdir()):
+        earlier = (out / RECEIPT).is_file()
         if not force:
-            raise ConfigError(f"--out {out}: is not empty; name a new folder, or pass --force to replace what is in it")
+            # --force is offered only where it would be taken: over an earlier export
+            fix = "pass --force to replace it" if earlier else "move this one away yourself"
+            what = "holds an earlier export" if earlier else "is not empty"
+            raise ConfigError(f"--out {out}: {what}; name a new folder, or {fix}")
         # --force deletes the folder: only one this command wrote, never a project or a home directory named by mistake
-        if not (out / RECEIPT).is_file():
+        if not earlier:
             raise ConfigError(
                 f"--out {out}: holds no {RECEIPT}, so it is not an earlier export and --force does not replace it; "
                 "name a new folder, or move this one away yourself"

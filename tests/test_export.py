@@ -278,3 +278,24 @@ def test_export_of_a_config_whose_frames_are_not_built_is_exit_6_with_the_comman
     assert proc.returncode == 6 and proc.stdout == "", proc
     assert "scene B: decode is not built for the current config" in proc.stderr
     assert "hyperdcm-pipe run decode --scene B" in proc.stderr and not (tmp_path / "out").exists()
+
+
+def test_a_full_folder_is_offered_force_only_when_it_holds_an_earlier_export(tmp_path: Path) -> None:
+    # --force replaces an earlier export and refuses any other folder, so the refusal of a folder that is
+    # no export must not tell the user to pass --force (which is then refused in turn)
+    from exporting.output import RECEIPT, prepare
+    from pipeline.errors import ConfigError
+
+    mine = tmp_path / "mine"
+    mine.mkdir()
+    (mine / "notes.txt").write_text("keep me")
+    with pytest.raises(ConfigError) as refused:
+        prepare(mine, force=False)
+    assert "--force" not in str(refused.value) and "is not empty" in str(refused.value), refused.value
+    earlier = tmp_path / "earlier"
+    earlier.mkdir()
+    (earlier / RECEIPT).write_text("{}")
+    with pytest.raises(ConfigError) as offered:
+        prepare(earlier, force=False)
+    assert "an earlier export" in str(offered.value) and "--force" in str(offered.value), offered.value
+    assert (mine / "notes.txt").read_text() == "keep me"
