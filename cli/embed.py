@@ -81,7 +81,7 @@ def load_points(ctx: typer.Context, source: str, scenes: list[str] | None, overr
     """Per scene: z, ball (float32 arrays) of the non-empty frames; and the curvature."""
     import numpy as np
 
-    from pipeline.errors import HyperdcmError
+    from pipeline.errors import HyperdcmError, MissingArtifactsError
     from schemas.embeddings import vectors
 
     session = ctx.obj
@@ -92,7 +92,7 @@ def load_points(ctx: typer.Context, source: str, scenes: list[str] | None, overr
     nodes = [n for n in plan.nodes if n.stage == source]
     missing = sorted({n.unit.scene for n in nodes if n.entry is None})
     if missing:
-        raise HyperdcmError(
+        raise MissingArtifactsError(
             f"{source} is not built for scene(s) {', '.join(missing)}; run `hyperdcm-pipe run {source} --scene {','.join(missing)}` first"
         )
     if not nodes:
@@ -176,7 +176,7 @@ def pretrain_cmd(
 ) -> None:
     """Train the R-GCN by DistMult link prediction on the committed graphs of SCENES and
     write a weights file; the lines to put under [stages.embed] are printed."""
-    from pipeline.errors import HyperdcmError
+    from pipeline.errors import HyperdcmError, MissingArtifactsError
     from stages.embed.distmult import pretrain, save_weights
     from stages.embed.stage import graph_relations
 
@@ -191,7 +191,7 @@ def pretrain_cmd(
         raise HyperdcmError("no scenes to pre-train on: declare [scenes.X] in hyperdcm.toml or pass --scenes")
     missing = sorted({n.unit.scene for n in nodes if n.entry is None})
     if missing:
-        raise HyperdcmError(f"graph is not built for scene(s) {', '.join(missing)}; run `hyperdcm-pipe run graph --scene {','.join(missing)}` first")
+        raise MissingArtifactsError(f"graph is not built for scene(s) {', '.join(missing)}; run `hyperdcm-pipe run graph --scene {','.join(missing)}` first")
     relations = graph_relations(nodes[0].entry)
     tables = [n.entry.read() for n in nodes if n.entry is not None]
     cfg, _ = runner.stage_config("embed")

@@ -85,6 +85,15 @@ def tiny_project(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return decoded_project(tmp_path_factory.mktemp("hostile"), ("A", "B"), first_move_s=20.0, last_move_s=15.0)
 
 
+def test_embed_of_scenes_whose_artifacts_are_not_built_is_exit_6_with_the_command(tiny_project: Path, tmp_path: Path) -> None:
+    # the same failure as train's and export's (exit 6, README's exit-code table), not "another error" (1)
+    line = one_error_line(run_cli(["embed", "plot", "--scenes", "B", "--source", "visfeat", "--out", str(tmp_path / "m.png")], tiny_project), 6)
+    assert "visfeat is not built for scene(s) B" in line and "`hyperdcm-pipe run visfeat --scene B`" in line, line
+    line = one_error_line(run_cli(["embed", "pretrain", "--scenes", "B", "--out", str(tmp_path / "w.pt")], tiny_project), 6)
+    assert "graph is not built for scene(s) B" in line and "`hyperdcm-pipe run graph --scene B`" in line, line
+    assert not (tmp_path / "m.png").exists() and not (tmp_path / "w.pt").exists()
+
+
 def test_a_diverging_run_stops_instead_of_reporting_nan_weights_as_results(tiny_project: Path) -> None:
     args = ["train", "--method", "none", "--scenes", "A,B", "--epochs-per-scene", "2", "--set", "train.eval_cases=4"]
     for s in [*TINY_POLICY, "policy.lr=1e12", "policy.grad_clip_norm=1e30"]:
