@@ -115,6 +115,22 @@ class OnlineRecord:
     source: Path
     #: the engine and episode settings (``online_summary.json``'s config), empty when unknown
     protocol: dict[str, Any] = field(default_factory=dict)
+    #: the closed-loop engine's version that drove the episodes (``online_summary.json``'s), None when unknown
+    engine_version: str | None = None
+
+    def protocol_settings(self) -> dict[str, Any] | None:
+        """Every recorded setting that makes two runs' closed-loop numbers one measure (None: not recorded).
+
+        The engine version, all engine settings and all episode settings but ``episode_seed``: each study
+        seed drives its own episode set, which is the pairing, not another protocol. Why all of them and
+        not :meth:`protocol_text`'s: that sentence names a few (radii, route lengths), so runs driven with
+        another ``target_waypoint`` or control rate read as one protocol and were ranked and paired.
+        """
+        engine = self.protocol.get("engine") or {}
+        if "success_radius_m" not in engine:
+            return None
+        episodes = {k: v for k, v in (self.protocol.get("episodes") or {}).items() if k != "episode_seed"}
+        return {"engine_version": self.engine_version, "engine": engine, "episodes": episodes}
 
     def protocol_text(self) -> str | None:
         """E.g. "start-goal routes of 6-10 s ...; a subgoal image every 2 s ...; success within 0.5 m of the goal ..."."""
@@ -419,7 +435,8 @@ def _load_online(path: Path, spec: RunSpec, run_id: str) -> tuple[OnlineRecord |
         # Table II it would read as the run's result
         return None, (f"{pq_path} {mismatch}, not the run's closed loop: rerun `hyperdcm-pipe eval online {path} --force` "
                       "with the study's settings (`--protocol study`), or go back to them (kept under online/by_settings/)")
-    return OnlineRecord(rows, source, protocol), None
+    version = summary.get("engine_version")
+    return OnlineRecord(rows, source, protocol, None if version is None else str(version)), None
 
 
 def _not_the_runs_closed_loop(protocol: dict[str, Any], rows: list[dict[str, Any]], spec: RunSpec) -> str | None:
@@ -519,11 +536,12 @@ def _config_signature(spec: RunSpec) -> dict[str, Any]:
     }
 
 
-def _flatten(d: Any, prefix: str = "") -> dict[str, Any]:
+def flatten_settings(d: Any, prefix: str = "") -> dict[str, Any]:
+    """Nested settings as {dotted name: value}, e.g. {"engine.target_waypoint": 1}."""
     if isinstance(d, dict):
         out: dict[str, Any] = {}
         for k, v in d.items():
-            out.update(_flatten(v, f"{prefix}.{k}" if prefix else str(k)))
+            out.update(flatten_settings(v, f"{prefix}.{k}" if prefix else str(k)))
         return out
     return {prefix: d}
 
@@ -532,7 +550,7 @@ def _variant_labels(signatures: list[dict[str, Any]]) -> list[str]:
     """For several variants of one method: the settings that differ, ``key=value`` (inputs by a short hash)."""
     flats = []
     for sig in signatures:
-        flat = _flatten({k: v for k, v in sig.items() if k != "inputs"})
+        flat = flatten_settings({k: v for k, v in sig.items() if k != "inputs"})
         flat["inputs"] = content_key(sig["inputs"])[:8]
         flats.append(flat)
     keys = sorted({k for f in flats for k in f})
@@ -554,9 +572,14 @@ def how_runs_differ(a: RunSpec, b: RunSpec) -> tuple[str, str]:
 
 def settings_diff(groups: Sequence[MethodGroup]) -> list[str]:
     """The preset/policy/train fields whose values differ between ``groups`` (dotted names, sorted)."""
-    flats = [_flatten({"preset": g.runs[0].spec.preset, "policy": g.runs[0].spec.policy, "train": g.runs[0].spec.train}) for g in groups]
+    return fields_that_differ([{"preset": g.runs[0].spec.preset, "policy": g.runs[0].spec.policy, "train": g.runs[0].spec.train} for g in groups])
+
+
+def fields_that_differ(settings: Sequence[dict[str, Any]]) -> list[str]:
+    """The fields of nested ``settings`` whose values differ between them (dotted names, sorted; absent counts as null)."""
+    flats = [flatten_settings(s) for s in settings]
     keys = sorted({k for f in flats for k in f})
-    return [k for k in keys if len({json.dumps(f.get(k), sort_keys=True) for f in flats}) > 1]
+    return [k for k in keys if len({json.dumps(f.get(k), sort_keys=True, default=str) for f in flats}) > 1]
 
 
 def check_one_trainer_version(records: Sequence[RunRecord]) -> None:

@@ -14,6 +14,7 @@ figure as current.
 from __future__ import annotations
 
 import importlib.util
+import json
 import os
 import shutil
 import socket
@@ -29,7 +30,7 @@ from pipeline.locks import pid_alive
 from pipeline.store import ArtifactStore
 from pipeline.temporaries import remove_dead_writers_temporaries
 from reporting.capacity import SweepPoint, sweep_differences, sweep_left_out, sweep_points
-from reporting.collect import ONLINE_DIR, RunRecord, Study, check_one_trainer_version, expand_paths, load_run, load_study, memory_summary, settings_diff
+from reporting.collect import ONLINE_DIR, RunRecord, Study, check_one_trainer_version, expand_paths, fields_that_differ, flatten_settings, load_run, load_study, memory_summary, settings_diff
 from reporting.errors import ReportError
 from reporting.document import Bullets, Code, Details, Document, Figure, Heading, Paragraph, Table
 from reporting.paper import PAPER_METHODS, PAPER_TABLE_I, PAPER_TABLE_I_COLUMNS, PAPER_TABLE_II, TABLE_I_SOURCE, TABLE_II_SOURCE
@@ -401,9 +402,16 @@ def _listing(methods: Sequence[str]) -> str:
 UNRECORDED_PROTOCOL = f"not recorded (no engine settings in {ONLINE_DIR}/online_summary.json)"
 
 
-def _online_protocols(study: Study) -> list[str]:
-    """The distinct closed-loop protocols of the runs with online results (an unrecorded one counts as one)."""
-    return sorted({run.online.protocol_text() or UNRECORDED_PROTOCOL for run in study.runs if run.online is not None})
+def _online_protocols(study: Study) -> list[tuple[dict[str, Any] | None, list[RunRecord]]]:
+    """The distinct closed-loop protocols of the runs with online results, each with its runs (an unrecorded one
+    counts as one). Told apart by every recorded setting (:meth:`reporting.collect.OnlineRecord.protocol_settings`),
+    not by the sentence that describes them, which names a few."""
+    found: dict[str, tuple[dict[str, Any] | None, list[RunRecord]]] = {}
+    for run in study.runs:
+        if run.online is not None:
+            settings = run.online.protocol_settings()
+            found.setdefault(json.dumps(settings, sort_keys=True, default=str), (settings, []))[1].append(run)
+    return [found[k] for k in sorted(found)]
 
 
 def machine_kinds(runs: Sequence[RunRecord]) -> list[str]:
@@ -444,11 +452,20 @@ def _protocols_mixed(study: Study) -> bool:
 
 
 def _protocol_sentence(study: Study) -> str:
-    texts = _online_protocols(study)
-    if not texts or texts == [UNRECORDED_PROTOCOL]:
+    protocols = _online_protocols(study)
+    if not protocols or (len(protocols) == 1 and protocols[0][0] is None):
         return ""
-    if len(texts) == 1:
-        return f" Protocol: {texts[0]}."
+    if len(protocols) == 1:
+        return f" Protocol: {protocols[0][1][0].online.protocol_text()}."  # type: ignore[union-attr]
+    # two protocols may read as one sentence (it names a few settings): the settings that differ tell them apart
+    differ = fields_that_differ([settings or {} for settings, _ in protocols])
+    texts = []
+    for settings, runs in protocols:
+        text = runs[0].online.protocol_text() if runs[0].online is not None else None
+        flat = flatten_settings(settings) if settings is not None else {}
+        values = ", ".join(f"`{k}` = {json.dumps(flat.get(k), default=str)}" for k in differ[:4]) if settings is not None else ""
+        runs_text = f"{len(runs)} run{'' if len(runs) == 1 else 's'}, e.g. `{runs[0].run_id}`"
+        texts.append(f"{text or UNRECORDED_PROTOCOL}{f' with {values}' if values else ''} ({runs_text})")
     return (
         " Caution: the runs were evaluated under different protocols (" + " | ".join(texts) + "); their rows are not "
         "comparable, so no column is bold and no closed-loop comparison is decided. Evaluate every run with one "

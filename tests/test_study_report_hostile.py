@@ -365,3 +365,47 @@ def test_an_unreadable_online_summary_is_a_note_never_a_crash_or_trusted_rows(ru
         assert record.online is None and "unreadable (damaged)" in (record.online_note or "")
     finally:
         shutil.rmtree(path.parent)
+
+
+def _closed_loop_study(root: Path, hyp_engine: dict[str, Any], hyp_episodes: dict[str, Any]) -> None:
+    """Six seeds of joint, hyp (9 of 10 episodes reached) and euc (2 of 10), every run driven as the study drives
+    it (episode set and noise seed = the run's seed) unless ``hyp_*`` change hyp's settings."""
+    engine = {"success_radius_m": 0.5, "subgoal_radius_m": 0.5, "target_waypoint": 1, "control_rate_hz": 4.0}
+    for s in range(6):
+        write_run(root, "joint", s)
+        for method, reached in (("hyp", 9), ("euc", 2)):
+            run = write_run(root, method, s)
+            episodes = {"seed": 0, "episode_seed": s}
+            learned = {"checkpoint": {"stage": 3}, "scenes": ["A", "B", "C"], "policy_seed": s}
+            if method == "hyp":
+                _write_online(run, reached, {"engine": {**engine, **hyp_engine}, "episodes": {**episodes, **hyp_episodes}, "learned": learned})
+            else:
+                _write_online(run, reached, {"engine": engine, "episodes": episodes, "learned": learned})
+
+
+@pytest.mark.parametrize("hyp_engine", [{"target_waypoint": 2}, {"control_rate_hz": 8.0}])
+def test_closed_loop_settings_that_the_protocol_sentence_omits_still_make_two_protocols(tmp_path: Path, hyp_engine: dict[str, Any]) -> None:
+    """hyp driven with another engine setting read as the same protocol, because only the sentence describing
+    a protocol was compared: its 90 % against euc's 20 % was bold and "better"."""
+    from reporting import write_report
+
+    _closed_loop_study(tmp_path / "runs", hyp_engine, {})
+    md = write_report([tmp_path / "runs"], tmp_path / "report", figure_formats=("png",)).read_text()
+    section = md[md.index("## Table II analog") : md.index("## Figures")]
+    (name,) = hyp_engine
+    assert "different protocols" in section and f"engine.{name}" in section, section
+    assert not any("**" in line for line in section.splitlines() if line.startswith("| HyperDCM"))
+    assert "closed-loop SR" not in md[md.index("## Paired comparisons") : md.index("## Table II analog")]
+
+
+def test_closed_loop_runs_of_one_protocol_stay_one_protocol(tmp_path: Path) -> None:
+    """The seeds drive their own episode sets and noise: that is the pairing, not a second protocol."""
+    from reporting import write_report
+
+    _closed_loop_study(tmp_path / "runs", {}, {})
+    md = write_report([tmp_path / "runs"], tmp_path / "report", figure_formats=("png",)).read_text()
+    section = md[md.index("## Table II analog") : md.index("## Figures")]
+    assert "different protocols" not in section
+    hyp = next(line for line in section.splitlines() if line.startswith("| HyperDCM-Hyp"))
+    assert "**90.0 ± 0.0**" in hyp
+    assert "closed-loop SR % (higher is better) | 6 | +70.0" in md
