@@ -132,6 +132,13 @@ class OnlineRecord:
         episodes = {k: v for k, v in (self.protocol.get("episodes") or {}).items() if k != "episode_seed"}
         return {"engine_version": self.engine_version, "engine": engine, "episodes": episodes}
 
+    def pairing(self) -> dict[str, int]:
+        """What pairs this run's episodes with another method's of the same seed, as recorded: the episode set
+        (``episodes.episode_seed``) and the policy's noise seed (``learned.policy_seed``); absent ones left out."""
+        episodes, learned = self.protocol.get("episodes") or {}, self.protocol.get("learned") or {}
+        found = {"episode set": episodes.get("episode_seed"), "noise seed": learned.get("policy_seed")}
+        return {k: v for k, v in found.items() if isinstance(v, int) and not isinstance(v, bool)}
+
     def protocol_text(self) -> str | None:
         """E.g. "start-goal routes of 6-10 s ...; a subgoal image every 2 s ...; success within 0.5 m of the goal ..."."""
         engine = self.protocol.get("engine") or {}

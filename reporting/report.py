@@ -451,6 +451,29 @@ def _protocols_mixed(study: Study) -> bool:
     return len(_online_protocols(study)) > 1
 
 
+def _unpaired_closed_loop(study: Study) -> list[str]:
+    """Per seed whose runs drove other episode sets (or noise seeds) than each other: "seed 3: `hyp-..` episode set 0, ...".
+
+    Why: Table II pairs runs by seed, as the study drives them (a seed's episode set and noise seed are the seed).
+    A run evaluated by hand (``eval online RUN``, episode set 0 for every seed) met other start-goal pairs than
+    the other methods' runs of its seed, so a per-seed difference is no paired difference, and every seed of it
+    drove the same episodes, so its spread over seeds understates the episodes' noise: a CI from them is too narrow.
+    What a summary does not record is taken to agree.
+    """
+    by_seed: dict[int, list[tuple[str, dict[str, int]]]] = {}
+    for run in study.runs:
+        if run.online is not None:
+            by_seed.setdefault(run.seed, []).append((run.run_id, run.online.pairing()))
+    out = []
+    for seed, drives in sorted(by_seed.items()):
+        recorded = sorted({k for _, p in drives for k in p})
+        differ = [k for k in recorded if len({p[k] for _, p in drives if k in p}) > 1]
+        if differ:
+            listed = ", ".join(f"`{run_id}` " + " and ".join(f"{k} {p[k]}" for k in differ if k in p) for run_id, p in drives)
+            out.append(f"seed {seed}: {listed}")
+    return out
+
+
 def _protocol_sentence(study: Study) -> str:
     protocols = _online_protocols(study)
     if not protocols or (len(protocols) == 1 and protocols[0][0] is None):
@@ -497,7 +520,16 @@ def _table_two_blocks(study: Study, t2: ResultTable | None, missing: list[RunRec
                  _paper(p[0] if p else None), _paper(p[1] if p else None), _paper(p[2] if p else None, 2)]
             )  # fmt: skip
         blocks.append(Table(header, rows, caption="Table II analog: closed-loop SR, SPL and collisions per metre (Episodes: all runs together).", align=["l", "l", *["r"] * 8]))
-        if not _protocols_mixed(study):  # else the caution above says why nothing is bold
+        if unpaired := _unpaired_closed_loop(study):
+            blocks.append(
+                Paragraph(
+                    "Caution: the closed-loop runs of one seed drove other episodes (or noise seeds), so they are not paired "
+                    f"by seed and no column is bold and no closed-loop comparison is decided: {'; '.join(unpaired)}. A seed's "
+                    "runs must drive that seed's episode set and noise seed, as `study` does: rerun `hyperdcm-pipe eval online "
+                    "RUN --force --episode-seed S --policy-seed S` with the run's seed S, and report again."
+                )
+            )
+        elif not _protocols_mixed(study):  # else the caution above says why nothing is bold
             blocks.append(_bold_note(t2))
     if missing:
         items = [f"`{r.run_id}` ({r.method}, seed {r.seed}): {r.online_note or 'no online results'}" for r in missing]
@@ -710,10 +742,12 @@ def _write(
     doc.add(*_forgetting_blocks(study, tf, rel))
     doc.add(*_occupancy_blocks(study))
     t2, no_online = table_two(study)
-    if t2 is not None and _protocols_mixed(study):
-        # a difference between two protocols' rows measures the protocols as much as the methods
+    # a difference between two protocols' rows measures the protocols as much as the methods, and one between
+    # runs of a seed that drove other episodes is no paired difference
+    not_comparable = _protocols_mixed(study) or bool(_unpaired_closed_loop(study))
+    if t2 is not None and not_comparable:
         t2.separation = {}
-    paired_t2 = None if _protocols_mixed(study) else t2
+    paired_t2 = None if not_comparable else t2
     hyps = study.groups_of("hyp")
     for g in hyps:
         doc.add(*_paired_blocks([(t1, ["Drop"]), (tf, ["Final SR", "Forgetting", "BWT"]), (rel, ["mean"]), (paired_t2, ["SR %"])], g.key))

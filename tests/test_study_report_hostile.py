@@ -409,3 +409,24 @@ def test_closed_loop_runs_of_one_protocol_stay_one_protocol(tmp_path: Path) -> N
     hyp = next(line for line in section.splitlines() if line.startswith("| HyperDCM-Hyp"))
     assert "**90.0 ± 0.0**" in hyp
     assert "closed-loop SR % (higher is better) | 6 | +70.0" in md
+
+
+@pytest.mark.parametrize("hyp_drive", [{"episodes": {"episode_seed": 0}}, {"learned": {"policy_seed": 0}}])
+def test_closed_loop_runs_of_one_seed_on_other_episode_sets_are_not_paired(tmp_path: Path, hyp_drive: dict[str, Any]) -> None:
+    """hyp driven by hand (`eval online RUN`: episode set 0 and noise seed 0 for every seed) against euc driven on
+    each seed's own: the per-seed differences compared other episodes, yet were decided "better" and bold."""
+    from reporting import write_report
+
+    root = tmp_path / "runs"
+    _closed_loop_study(root, {}, hyp_drive.get("episodes", {}))
+    if "learned" in hyp_drive:
+        for run in root.glob("hyp-*"):
+            summary = json.loads((run / "online" / "online_summary.json").read_text())
+            summary["config"]["learned"].update(hyp_drive["learned"])
+            (run / "online" / "online_summary.json").write_text(json.dumps(summary))
+    md = write_report([root], tmp_path / "report", figure_formats=("png",)).read_text()
+    section = md[md.index("## Table II analog") : md.index("## Figures")]
+    assert "not paired" in section and "seed 3" in section, section
+    assert not any("**" in line for line in section.splitlines() if line.startswith("| HyperDCM"))
+    assert "closed-loop SR" not in md[md.index("## Paired comparisons") : md.index("## Table II analog")]
+    assert "| 90.0 ± 0.0 |" in section  # the means of each run's own episodes stand
