@@ -19,6 +19,10 @@ Rules, checked here so every later step can rely on them:
   input entries (run.json's ``inputs``) overlap;
 * run.json is a spec and results.parquet's stage, scene and metric columns hold
   scene ids and numbers (else an error naming the file, row and column);
+* results.parquet holds, for each stage t it has, one row per scene seen by
+  then (scenes 1..t), each with stage t's scene, as the trainer writes them
+  (else an error naming the stage and scene: a row given twice or of another
+  scene would be averaged into SR(1~X));
 * a run is *complete* when its results hold every stage 1..len(scenes);
   only complete runs enter tables and figures, the others are listed;
   with no complete run at all there is nothing to report (an error);
@@ -105,6 +109,39 @@ def _check_types(rows: list[dict[str, Any]], path: Path) -> None:
         for key in ("stage_scene", "eval_scene"):
             if not isinstance(r.get(key), str):
                 raise ReportError(f"{path}: row {i} has {key} = {r.get(key)!r}, not a scene id; {REEVALUATE}, or leave this run out")
+
+
+def _check_layout(rows: list[dict[str, Any]], scenes: Sequence[str], path: Path) -> None:
+    """A :class:`ReportError` for rows that the trainer cannot have written for a run of ``scenes``.
+
+    It writes, for each stage t it finished, one row per scene seen by then (``scenes[:t]``), each with the
+    stage's scene ``scenes[t - 1]``. Why checked: SR(1~X) averages a stage's rows, so a row given twice (two
+    tables merged) weighs its scene twice, a row of a scene not trained yet or of another run's scene is
+    averaged in, and a lost row made the cell † as if its scene had no test case; each read as measured.
+    """
+    seen: dict[tuple[int, str], int] = {}
+    for r in rows:
+        t, scene = int(r["stage"]), str(r["eval_scene"])
+        problem = None
+        if t > len(scenes):
+            problem = f"a row for stage {t}, but the run trains {len(scenes)} scenes"
+        elif r["stage_scene"] != scenes[t - 1]:
+            problem = f"stage {t} has stage_scene {r['stage_scene']}, but the run's stage {t} trains {scenes[t - 1]}"
+        elif scene not in scenes[:t]:
+            problem = f"stage {t} has a row for scene {scene}, which the run had not trained by then ({', '.join(scenes[:t])})"
+        if problem:
+            raise ReportError(f"{path}: {problem}; the table was not written by this trainer or was edited: {REEVALUATE}, or leave this run out")
+        seen[t, scene] = seen.get((t, scene), 0) + 1
+    for (t, scene), n in sorted(seen.items()):
+        if n > 1:
+            raise ReportError(f"{path}: stage {t} has {n} rows for scene {scene} (tables merged?); {REEVALUATE}, or leave this run out")
+    for t in sorted({t for t, _ in seen}):
+        lost = [s for s in scenes[:t] if (t, s) not in seen]
+        if lost:
+            raise ReportError(
+                f"{path}: stage {t} has no row for scene{'s' if len(lost) > 1 else ''} {', '.join(lost)} (the trainer writes one per "
+                f"scene seen, null SR where a scene has no test case); {REEVALUATE}, or leave this run out"
+            )
 
 
 @dataclass
@@ -508,6 +545,7 @@ def load_run(path: Path) -> RunRecord:
         if missing:
             raise ReportError(f"{run_dir.results_parquet}: columns {', '.join(missing)} missing; was it written by this version's trainer?")
         _check_types(rows, run_dir.results_parquet)
+        _check_layout(rows, spec.scenes, run_dir.results_parquet)
         rows = undefined_as_none(rows)
     preds = _read_parquet_rows(run_dir.predictions_parquet, "predictions table") if run_dir.predictions_parquet.is_file() else []
     online, note = _load_online(run_dir.path, spec, run_dir.run_id)

@@ -521,6 +521,14 @@ def test_invalid_inputs_are_errors(study: dict[str, Any], tmp_path: Path) -> Non
     spec = json.loads((runs["none", 0] / "run.json").read_text())
     spec["spec"]["scenes"] = ["B", "A", "C"]
     write_json_atomic(other / "run.json", spec)
+    # its results as a run trained in that order writes them: stage 1 trains and evaluates B
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    swap = {"A": "B", "B": "A", "C": "C"}
+    table = pq.read_table(other / "results.parquet")
+    rows = [{**r, "stage_scene": swap[r["stage_scene"]], "eval_scene": swap[r["eval_scene"]]} for r in table.to_pylist()]
+    pq.write_table(pa.Table.from_pylist(rows, schema=table.schema), other / "results.parquet")
     with pytest.raises(ReportError, match=r"different scene orders.*B,A,C: none-reordered"):
         write_report([runs["none", 0], other], tmp_path / "o2")
     # ... but one that never finished a stage (refused before its first, say) is only listed as incomplete

@@ -430,3 +430,41 @@ def test_closed_loop_runs_of_one_seed_on_other_episode_sets_are_not_paired(tmp_p
     assert not any("**" in line for line in section.splitlines() if line.startswith("| HyperDCM"))
     assert "closed-loop SR" not in md[md.index("## Paired comparisons") : md.index("## Table II analog")]
     assert "| 90.0 ± 0.0 |" in section  # the means of each run's own episodes stand
+
+
+def _edit_results(run: Path, edit: Any) -> Path:
+    path = run / "results.parquet"
+    table = pq.read_table(path)
+    pq.write_table(pa.Table.from_pylist(edit(table.to_pylist()), schema=table.schema), path)
+    return path
+
+
+def _with(rows: list[dict[str, Any]], stage: int, scene: str, **changes: Any) -> list[dict[str, Any]]:
+    """``rows`` plus a copy of the (stage, scene) row with ``changes``."""
+    row = next(r for r in rows if (r["stage"], r["eval_scene"]) == (stage, scene))
+    return [*rows, {**row, **changes}]
+
+
+@pytest.mark.parametrize(
+    ("edit", "named"),
+    [
+        # stage 2 on A twice (two tables merged): SR(1~B) averaged A twice, 40.7 instead of 61.0, while Forgetting took the last
+        (lambda rows: _with(rows, 2, "A", sr=0.0), "stage 2 has 2 rows for scene A"),
+        # stage 1 also evaluated on C, not trained yet: SR(1~A) 33.0 and Drop -25.7 instead of 66.0 and 7.3
+        (lambda rows: _with(rows, 1, "A", eval_scene="C", sr=0.0), "stage 1 has a row for scene C"),
+        # a scene the run never trained: SR(1~C) 44.0 instead of 58.7
+        (lambda rows: _with(rows, 3, "C", eval_scene="Z", sr=0.0), "stage 3 has a row for scene Z"),
+        # stage 2 said to have trained C: not this run's stage
+        (lambda rows: [{**r, "stage_scene": "C"} if r["stage"] == 2 else r for r in rows], "stage 2 has stage_scene C"),
+        # a row lost: marked † as if the scene had no test case
+        (lambda rows: [r for r in rows if (r["stage"], r["eval_scene"]) != (3, "B")], "stage 3 has no row for scene B"),
+    ],
+)
+def test_results_rows_that_do_not_fit_the_runs_stages_and_scenes_are_named_never_averaged(tmp_path: Path, edit: Any, named: str) -> None:
+    """The trainer writes one row per stage t and scene seen by then (scenes 1..t), with the stage's scene: any
+    other table was merged or edited, and its rows were averaged into SR(1~X) and Drop as if measured."""
+    run = write_run(tmp_path / "runs", "hyp", 0)
+    path = _edit_results(run, edit)
+    with pytest.raises(ReportError, match=named) as info:
+        load_study([run])
+    assert str(path) in str(info.value) and "rerun the same `hyperdcm-pipe train` command" in str(info.value)
