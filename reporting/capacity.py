@@ -8,6 +8,10 @@ Student t interval of the mean over the seeds, mean ± t(0.975, n - 1) *
 s / sqrt(n), not a paired comparison: it says how well a point is pinned
 down. Points with fewer than 2 seeds have no interval.
 
+The sweep's runs must differ from the study's in ``memory_size`` alone (one
+scene order, one set of recordings, one setting per method besides the size:
+:func:`check_sweep_runs`), else the report is refused.
+
 Whether two methods differ at a size is read from the paired difference
 (:func:`sweep_differences`): seeds are paired across methods as in the
 study, so the unit of evidence is d_s = Forgetting(a, s) - Forgetting(b, s)
@@ -24,7 +28,7 @@ import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 
-from reporting.collect import RunRecord, how_runs_differ
+from reporting.collect import RunRecord, check_one_data_set, how_runs_differ
 from reporting.errors import ReportError
 from reporting.metrics import SRMatrix, run_metrics
 from reporting.statistics import t975
@@ -112,6 +116,35 @@ def _sweep_value(run: RunRecord) -> tuple[float, float, bool] | None:
     if forgetting is None or drop is None:
         return None
     return float(forgetting), float(drop), matrix.partial("Forgetting") or matrix.partial("Drop")
+
+
+def check_sweep_runs(runs: Sequence[RunRecord], methods: Sequence[str], scenes: Sequence[str]) -> None:
+    """A :class:`ReportError` when the sweep's complete runs (``runs``: the study's first, then the sweep's) differ
+    in more than ``memory_size``: another scene order, other recordings, or other settings than their method's
+    first run.
+
+    Why: the sweep reads as Forgetting against memory size alone ("every other setting is the study's") and
+    pairs the methods by seed at each size; a run trained in another order, on other worlds or for other
+    epochs moved its point and its paired difference for a reason the table does not name.
+    """
+    swept = [r for r in runs if r.method in methods and memory_size(r) is not None and r.complete]
+    for r in swept:
+        if tuple(r.spec.scenes) != tuple(scenes):
+            raise ReportError(
+                f"the capacity sweep's run {r.path} was trained in scene order {','.join(r.spec.scenes)}, the study's runs in "
+                f"{','.join(scenes)}; its Forgetting is over other scenes: pass sweep runs of the study's order only"
+            )
+    check_one_data_set(swept)
+    first: dict[str, RunRecord] = {}
+    for r in swept:
+        ref = first.setdefault(r.method, r)
+        mine, theirs = how_runs_differ(ref.spec, r.spec, ignore_method=("memory_size",))
+        if mine or theirs:
+            raise ReportError(
+                f"the capacity sweep's runs of {r.method} differ in more than memory_size: {ref.path} ({mine}) and {r.path} "
+                f"({theirs}); a sweep varies the memory size alone: pass runs of one setting only (move the others out "
+                "of the folders given), or train the missing sizes with the study's settings"
+            )
 
 
 def sweep_points(runs: Sequence[RunRecord], methods: Sequence[str]) -> list[SweepPoint]:

@@ -609,9 +609,16 @@ def _variant_labels(signatures: list[dict[str, Any]]) -> list[str]:
     return labels
 
 
-def how_runs_differ(a: RunSpec, b: RunSpec) -> tuple[str, str]:
-    """The settings that tell two runs of one method apart, as the report labels its variants."""
-    la, lb = _variant_labels([_config_signature(a), _config_signature(b)])
+def how_runs_differ(a: RunSpec, b: RunSpec, ignore_method: Sequence[str] = ()) -> tuple[str, str]:
+    """The settings that tell two runs of one method apart, as the report labels its variants.
+
+    ``ignore_method``: method settings left out (the capacity sweep's ``memory_size``, which it varies);
+    with any, the inputs are left out too (:func:`check_one_data_set` is the rule for those).
+    """
+    sigs = [_config_signature(a), _config_signature(b)]
+    if ignore_method:
+        sigs = [{**sig, "method": {k: v for k, v in sig["method"].items() if k not in ignore_method}, "inputs": {}} for sig in sigs]
+    la, lb = _variant_labels(sigs)
     return la, lb
 
 

@@ -29,7 +29,7 @@ from pipeline.errors import HyperdcmError
 from pipeline.locks import pid_alive
 from pipeline.store import ArtifactStore
 from pipeline.temporaries import remove_dead_writers_temporaries
-from reporting.capacity import SweepPoint, sweep_differences, sweep_left_out, sweep_points
+from reporting.capacity import SweepPoint, check_sweep_runs, sweep_differences, sweep_left_out, sweep_points
 from reporting.collect import ONLINE_DIR, RunRecord, Study, check_one_trainer_version, expand_paths, fields_that_differ, flatten_settings, load_run, load_study, memory_summary, settings_diff
 from reporting.errors import ReportError
 from reporting.document import Bullets, Code, Details, Document, Figure, Heading, Paragraph, Table
@@ -758,7 +758,8 @@ def _write(
     if sweep_runs:
         extra = [load_run(p) for p in expand_paths(sweep_runs)]
         check_one_trainer_version([*study.runs, *study.incomplete, *extra])
-        sweep = sweep_points([*study.runs, *extra], replay_methods())
+        sweep = sweep_points([*study.runs, *extra], replay_methods())  # first: it names two runs of one size and seed
+        check_sweep_runs([*study.runs, *extra], replay_methods(), study.scenes)
         left_out = sweep_left_out([*study.runs, *study.incomplete, *extra], replay_methods())
         doc.add(*_capacity_blocks(sweep, study, left_out))
     # The figures are drawn into a hidden folder and moved beside REPORT.md only once the pages are rendered:

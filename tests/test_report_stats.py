@@ -677,3 +677,48 @@ def test_a_sweep_point_over_fewer_seeds_says_which_run_is_missing_and_a_partial_
     (hyp,) = [r for r in rows[1:3] if r[1] == "`hyp`"]
     assert hyp[2].endswith(" † (n=2)") and "(n=" not in hyp[3], hyp  # seeds 0 and 1 at 64; seed 1 lacks (2, A)
     assert "Left out of the sweep (1 run)" in md and f"`{unfinished.name}` (hyp, memory_size 64, seed 2): 2 of 3 stages done" in md
+
+
+@pytest.mark.parametrize(
+    ("change", "named"),
+    [
+        ({"scenes": ["C", "B", "A"]}, "scene order C,B,A"),
+        ({"train": {"eval_cases": 96, "epochs_per_scene": 50}}, "train.epochs_per_scene"),
+        ({"method_config": {"memory_size": 64, "replay_ratio": 0.25}}, "method.replay_ratio"),
+        ({"inputs": {s: ["f" * 64] for s in SCENES}}, "different recordings"),
+    ],
+)
+def test_capacity_sweep_runs_differ_from_the_study_in_memory_size_only(tmp_path: Path, change: dict[str, Any], named: str) -> None:
+    """Sweep runs of hyp trained in another scene order, for other epochs, with another replay ratio or on other
+    recordings were points of "Forgetting against memory size" ("every other setting is the study's"), and their
+    paired differences against tiny-er were bold."""
+    import json
+
+    from reporting import write_report
+    from reporting.errors import ReportError
+
+    def matrix(f: float) -> Any:
+        return lambda t, j: 60.0 if t < 3 or j == "C" else 60.0 - f
+
+    root = tmp_path / "runs"
+    main, sweep = [write_run(root, "joint", s) for s in range(3)], []
+    for method, f in (("hyp", 8.0), ("tiny-er", 12.0)):
+        for s in range(3):
+            main.append(write_run(root, method, s, method_config={"memory_size": 1280, "replay_ratio": 0.5}, sr_of=matrix(f + s)))
+            sweep.append(write_run(root, method, s, method_config={"memory_size": 64, "replay_ratio": 0.5}, sr_of=matrix(2 * f + s)))
+    odd = [p for p in sweep if p.name.startswith("hyp-")][1]
+    body = json.loads((odd / "run.json").read_text())
+    body["spec"].update(change)
+    (odd / "run.json").write_text(json.dumps(body))
+    if "scenes" in change:  # its results as a run of that order writes them
+        import pyarrow as pa
+        import pyarrow.parquet as pq
+
+        swap = {"A": "C", "C": "A", "B": "B"}
+        table = pq.read_table(odd / "results.parquet")
+        rows = [{**r, "stage_scene": swap[r["stage_scene"]], "eval_scene": swap[r["eval_scene"]]} for r in table.to_pylist()]
+        pq.write_table(pa.Table.from_pylist(rows, schema=table.schema), odd / "results.parquet")
+    with pytest.raises(ReportError, match=named) as info:
+        write_report(main, tmp_path / "out", sweep_runs=sweep, figure_formats=("png",))
+    assert odd.name in str(info.value)
+    assert not (tmp_path / "out" / "REPORT.md").exists()
