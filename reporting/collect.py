@@ -19,6 +19,10 @@ Rules, checked here so every later step can rely on them:
   input entries (run.json's ``inputs``) overlap;
 * run.json is a spec and results.parquet's stage, scene and metric columns hold
   scene ids and numbers (else an error naming the file, row and column);
+* results.parquet holds, for each stage t it has, one row per scene seen by
+  then (scenes 1..t), each with stage t's scene, as the trainer writes them
+  (else an error naming the stage and scene: a row given twice or of another
+  scene would be averaged into SR(1~X));
 * a run is *complete* when its results hold every stage 1..len(scenes);
   only complete runs enter tables and figures, the others are listed;
   with no complete run at all there is nothing to report (an error);
@@ -107,6 +111,39 @@ def _check_types(rows: list[dict[str, Any]], path: Path) -> None:
                 raise ReportError(f"{path}: row {i} has {key} = {r.get(key)!r}, not a scene id; {REEVALUATE}, or leave this run out")
 
 
+def _check_layout(rows: list[dict[str, Any]], scenes: Sequence[str], path: Path) -> None:
+    """A :class:`ReportError` for rows that the trainer cannot have written for a run of ``scenes``.
+
+    It writes, for each stage t it finished, one row per scene seen by then (``scenes[:t]``), each with the
+    stage's scene ``scenes[t - 1]``. Why checked: SR(1~X) averages a stage's rows, so a row given twice (two
+    tables merged) weighs its scene twice, a row of a scene not trained yet or of another run's scene is
+    averaged in, and a lost row made the cell † as if its scene had no test case; each read as measured.
+    """
+    seen: dict[tuple[int, str], int] = {}
+    for r in rows:
+        t, scene = int(r["stage"]), str(r["eval_scene"])
+        problem = None
+        if t > len(scenes):
+            problem = f"a row for stage {t}, but the run trains {len(scenes)} scenes"
+        elif r["stage_scene"] != scenes[t - 1]:
+            problem = f"stage {t} has stage_scene {r['stage_scene']}, but the run's stage {t} trains {scenes[t - 1]}"
+        elif scene not in scenes[:t]:
+            problem = f"stage {t} has a row for scene {scene}, which the run had not trained by then ({', '.join(scenes[:t])})"
+        if problem:
+            raise ReportError(f"{path}: {problem}; the table was not written by this trainer or was edited: {REEVALUATE}, or leave this run out")
+        seen[t, scene] = seen.get((t, scene), 0) + 1
+    for (t, scene), n in sorted(seen.items()):
+        if n > 1:
+            raise ReportError(f"{path}: stage {t} has {n} rows for scene {scene} (tables merged?); {REEVALUATE}, or leave this run out")
+    for t in sorted({t for t, _ in seen}):
+        lost = [s for s in scenes[:t] if (t, s) not in seen]
+        if lost:
+            raise ReportError(
+                f"{path}: stage {t} has no row for scene{'s' if len(lost) > 1 else ''} {', '.join(lost)} (the trainer writes one per "
+                f"scene seen, null SR where a scene has no test case); {REEVALUATE}, or leave this run out"
+            )
+
+
 @dataclass
 class OnlineRecord:
     """A run's closed-loop episodes (the rows of ``online_episodes.parquet``)."""
@@ -115,6 +152,29 @@ class OnlineRecord:
     source: Path
     #: the engine and episode settings (``online_summary.json``'s config), empty when unknown
     protocol: dict[str, Any] = field(default_factory=dict)
+    #: the closed-loop engine's version that drove the episodes (``online_summary.json``'s), None when unknown
+    engine_version: str | None = None
+
+    def protocol_settings(self) -> dict[str, Any] | None:
+        """Every recorded setting that makes two runs' closed-loop numbers one measure (None: not recorded).
+
+        The engine version, all engine settings and all episode settings but ``episode_seed``: each study
+        seed drives its own episode set, which is the pairing, not another protocol. Why all of them and
+        not :meth:`protocol_text`'s: that sentence names a few (radii, route lengths), so runs driven with
+        another ``target_waypoint`` or control rate read as one protocol and were ranked and paired.
+        """
+        engine = self.protocol.get("engine") or {}
+        if "success_radius_m" not in engine:
+            return None
+        episodes = {k: v for k, v in (self.protocol.get("episodes") or {}).items() if k != "episode_seed"}
+        return {"engine_version": self.engine_version, "engine": engine, "episodes": episodes}
+
+    def pairing(self) -> dict[str, int]:
+        """What pairs this run's episodes with another method's of the same seed, as recorded: the episode set
+        (``episodes.episode_seed``) and the policy's noise seed (``learned.policy_seed``); absent ones left out."""
+        episodes, learned = self.protocol.get("episodes") or {}, self.protocol.get("learned") or {}
+        found = {"episode set": episodes.get("episode_seed"), "noise seed": learned.get("policy_seed")}
+        return {k: v for k, v in found.items() if isinstance(v, int) and not isinstance(v, bool)}
 
     def protocol_text(self) -> str | None:
         """E.g. "start-goal routes of 6-10 s ...; a subgoal image every 2 s ...; success within 0.5 m of the goal ..."."""
@@ -419,7 +479,8 @@ def _load_online(path: Path, spec: RunSpec, run_id: str) -> tuple[OnlineRecord |
         # Table II it would read as the run's result
         return None, (f"{pq_path} {mismatch}, not the run's closed loop: rerun `hyperdcm-pipe eval online {path} --force` "
                       "with the study's settings (`--protocol study`), or go back to them (kept under online/by_settings/)")
-    return OnlineRecord(rows, source, protocol), None
+    version = summary.get("engine_version")
+    return OnlineRecord(rows, source, protocol, None if version is None else str(version)), None
 
 
 def _not_the_runs_closed_loop(protocol: dict[str, Any], rows: list[dict[str, Any]], spec: RunSpec) -> str | None:
@@ -484,6 +545,7 @@ def load_run(path: Path) -> RunRecord:
         if missing:
             raise ReportError(f"{run_dir.results_parquet}: columns {', '.join(missing)} missing; was it written by this version's trainer?")
         _check_types(rows, run_dir.results_parquet)
+        _check_layout(rows, spec.scenes, run_dir.results_parquet)
         rows = undefined_as_none(rows)
     preds = _read_parquet_rows(run_dir.predictions_parquet, "predictions table") if run_dir.predictions_parquet.is_file() else []
     online, note = _load_online(run_dir.path, spec, run_dir.run_id)
@@ -519,11 +581,12 @@ def _config_signature(spec: RunSpec) -> dict[str, Any]:
     }
 
 
-def _flatten(d: Any, prefix: str = "") -> dict[str, Any]:
+def flatten_settings(d: Any, prefix: str = "") -> dict[str, Any]:
+    """Nested settings as {dotted name: value}, e.g. {"engine.target_waypoint": 1}."""
     if isinstance(d, dict):
         out: dict[str, Any] = {}
         for k, v in d.items():
-            out.update(_flatten(v, f"{prefix}.{k}" if prefix else str(k)))
+            out.update(flatten_settings(v, f"{prefix}.{k}" if prefix else str(k)))
         return out
     return {prefix: d}
 
@@ -532,7 +595,7 @@ def _variant_labels(signatures: list[dict[str, Any]]) -> list[str]:
     """For several variants of one method: the settings that differ, ``key=value`` (inputs by a short hash)."""
     flats = []
     for sig in signatures:
-        flat = _flatten({k: v for k, v in sig.items() if k != "inputs"})
+        flat = flatten_settings({k: v for k, v in sig.items() if k != "inputs"})
         flat["inputs"] = content_key(sig["inputs"])[:8]
         flats.append(flat)
     keys = sorted({k for f in flats for k in f})
@@ -546,17 +609,29 @@ def _variant_labels(signatures: list[dict[str, Any]]) -> list[str]:
     return labels
 
 
-def how_runs_differ(a: RunSpec, b: RunSpec) -> tuple[str, str]:
-    """The settings that tell two runs of one method apart, as the report labels its variants."""
-    la, lb = _variant_labels([_config_signature(a), _config_signature(b)])
+def how_runs_differ(a: RunSpec, b: RunSpec, ignore_method: Sequence[str] = ()) -> tuple[str, str]:
+    """The settings that tell two runs of one method apart, as the report labels its variants.
+
+    ``ignore_method``: method settings left out (the capacity sweep's ``memory_size``, which it varies);
+    with any, the inputs are left out too (:func:`check_one_data_set` is the rule for those).
+    """
+    sigs = [_config_signature(a), _config_signature(b)]
+    if ignore_method:
+        sigs = [{**sig, "method": {k: v for k, v in sig["method"].items() if k not in ignore_method}, "inputs": {}} for sig in sigs]
+    la, lb = _variant_labels(sigs)
     return la, lb
 
 
 def settings_diff(groups: Sequence[MethodGroup]) -> list[str]:
     """The preset/policy/train fields whose values differ between ``groups`` (dotted names, sorted)."""
-    flats = [_flatten({"preset": g.runs[0].spec.preset, "policy": g.runs[0].spec.policy, "train": g.runs[0].spec.train}) for g in groups]
+    return fields_that_differ([{"preset": g.runs[0].spec.preset, "policy": g.runs[0].spec.policy, "train": g.runs[0].spec.train} for g in groups])
+
+
+def fields_that_differ(settings: Sequence[dict[str, Any]]) -> list[str]:
+    """The fields of nested ``settings`` whose values differ between them (dotted names, sorted; absent counts as null)."""
+    flats = [flatten_settings(s) for s in settings]
     keys = sorted({k for f in flats for k in f})
-    return [k for k in keys if len({json.dumps(f.get(k), sort_keys=True) for f in flats}) > 1]
+    return [k for k in keys if len({json.dumps(f.get(k), sort_keys=True, default=str) for f in flats}) > 1]
 
 
 def check_one_trainer_version(records: Sequence[RunRecord]) -> None:

@@ -14,6 +14,7 @@ figure as current.
 from __future__ import annotations
 
 import importlib.util
+import json
 import os
 import shutil
 import socket
@@ -28,8 +29,8 @@ from pipeline.errors import HyperdcmError
 from pipeline.locks import pid_alive
 from pipeline.store import ArtifactStore
 from pipeline.temporaries import remove_dead_writers_temporaries
-from reporting.capacity import SweepPoint, sweep_differences, sweep_left_out, sweep_points
-from reporting.collect import ONLINE_DIR, RunRecord, Study, check_one_trainer_version, expand_paths, load_run, load_study, memory_summary, settings_diff
+from reporting.capacity import SweepPoint, check_sweep_runs, sweep_differences, sweep_left_out, sweep_points
+from reporting.collect import ONLINE_DIR, RunRecord, Study, check_one_trainer_version, expand_paths, fields_that_differ, flatten_settings, load_run, load_study, memory_summary, settings_diff
 from reporting.errors import ReportError
 from reporting.document import Bullets, Code, Details, Document, Figure, Heading, Paragraph, Table
 from reporting.paper import PAPER_METHODS, PAPER_TABLE_I, PAPER_TABLE_I_COLUMNS, PAPER_TABLE_II, TABLE_I_SOURCE, TABLE_II_SOURCE
@@ -401,9 +402,16 @@ def _listing(methods: Sequence[str]) -> str:
 UNRECORDED_PROTOCOL = f"not recorded (no engine settings in {ONLINE_DIR}/online_summary.json)"
 
 
-def _online_protocols(study: Study) -> list[str]:
-    """The distinct closed-loop protocols of the runs with online results (an unrecorded one counts as one)."""
-    return sorted({run.online.protocol_text() or UNRECORDED_PROTOCOL for run in study.runs if run.online is not None})
+def _online_protocols(study: Study) -> list[tuple[dict[str, Any] | None, list[RunRecord]]]:
+    """The distinct closed-loop protocols of the runs with online results, each with its runs (an unrecorded one
+    counts as one). Told apart by every recorded setting (:meth:`reporting.collect.OnlineRecord.protocol_settings`),
+    not by the sentence that describes them, which names a few."""
+    found: dict[str, tuple[dict[str, Any] | None, list[RunRecord]]] = {}
+    for run in study.runs:
+        if run.online is not None:
+            settings = run.online.protocol_settings()
+            found.setdefault(json.dumps(settings, sort_keys=True, default=str), (settings, []))[1].append(run)
+    return [found[k] for k in sorted(found)]
 
 
 def machine_kinds(runs: Sequence[RunRecord]) -> list[str]:
@@ -443,12 +451,44 @@ def _protocols_mixed(study: Study) -> bool:
     return len(_online_protocols(study)) > 1
 
 
+def _unpaired_closed_loop(study: Study) -> list[str]:
+    """Per seed whose runs drove other episode sets (or noise seeds) than each other: "seed 3: `hyp-..` episode set 0, ...".
+
+    Why: Table II pairs runs by seed, as the study drives them (a seed's episode set and noise seed are the seed).
+    A run evaluated by hand (``eval online RUN``, episode set 0 for every seed) met other start-goal pairs than
+    the other methods' runs of its seed, so a per-seed difference is no paired difference, and every seed of it
+    drove the same episodes, so its spread over seeds understates the episodes' noise: a CI from them is too narrow.
+    What a summary does not record is taken to agree.
+    """
+    by_seed: dict[int, list[tuple[str, dict[str, int]]]] = {}
+    for run in study.runs:
+        if run.online is not None:
+            by_seed.setdefault(run.seed, []).append((run.run_id, run.online.pairing()))
+    out = []
+    for seed, drives in sorted(by_seed.items()):
+        recorded = sorted({k for _, p in drives for k in p})
+        differ = [k for k in recorded if len({p[k] for _, p in drives if k in p}) > 1]
+        if differ:
+            listed = ", ".join(f"`{run_id}` " + " and ".join(f"{k} {p[k]}" for k in differ if k in p) for run_id, p in drives)
+            out.append(f"seed {seed}: {listed}")
+    return out
+
+
 def _protocol_sentence(study: Study) -> str:
-    texts = _online_protocols(study)
-    if not texts or texts == [UNRECORDED_PROTOCOL]:
+    protocols = _online_protocols(study)
+    if not protocols or (len(protocols) == 1 and protocols[0][0] is None):
         return ""
-    if len(texts) == 1:
-        return f" Protocol: {texts[0]}."
+    if len(protocols) == 1:
+        return f" Protocol: {protocols[0][1][0].online.protocol_text()}."  # type: ignore[union-attr]
+    # two protocols may read as one sentence (it names a few settings): the settings that differ tell them apart
+    differ = fields_that_differ([settings or {} for settings, _ in protocols])
+    texts = []
+    for settings, runs in protocols:
+        text = runs[0].online.protocol_text() if runs[0].online is not None else None
+        flat = flatten_settings(settings) if settings is not None else {}
+        values = ", ".join(f"`{k}` = {json.dumps(flat.get(k), default=str)}" for k in differ[:4]) if settings is not None else ""
+        runs_text = f"{len(runs)} run{'' if len(runs) == 1 else 's'}, e.g. `{runs[0].run_id}`"
+        texts.append(f"{text or UNRECORDED_PROTOCOL}{f' with {values}' if values else ''} ({runs_text})")
     return (
         " Caution: the runs were evaluated under different protocols (" + " | ".join(texts) + "); their rows are not "
         "comparable, so no column is bold and no closed-loop comparison is decided. Evaluate every run with one "
@@ -480,7 +520,16 @@ def _table_two_blocks(study: Study, t2: ResultTable | None, missing: list[RunRec
                  _paper(p[0] if p else None), _paper(p[1] if p else None), _paper(p[2] if p else None, 2)]
             )  # fmt: skip
         blocks.append(Table(header, rows, caption="Table II analog: closed-loop SR, SPL and collisions per metre (Episodes: all runs together).", align=["l", "l", *["r"] * 8]))
-        if not _protocols_mixed(study):  # else the caution above says why nothing is bold
+        if unpaired := _unpaired_closed_loop(study):
+            blocks.append(
+                Paragraph(
+                    "Caution: the closed-loop runs of one seed drove other episodes (or noise seeds), so they are not paired "
+                    f"by seed and no column is bold and no closed-loop comparison is decided: {'; '.join(unpaired)}. A seed's "
+                    "runs must drive that seed's episode set and noise seed, as `study` does: rerun `hyperdcm-pipe eval online "
+                    "RUN --force --episode-seed S --policy-seed S` with the run's seed S, and report again."
+                )
+            )
+        elif not _protocols_mixed(study):  # else the caution above says why nothing is bold
             blocks.append(_bold_note(t2))
     if missing:
         items = [f"`{r.run_id}` ({r.method}, seed {r.seed}): {r.online_note or 'no online results'}" for r in missing]
@@ -693,10 +742,12 @@ def _write(
     doc.add(*_forgetting_blocks(study, tf, rel))
     doc.add(*_occupancy_blocks(study))
     t2, no_online = table_two(study)
-    if t2 is not None and _protocols_mixed(study):
-        # a difference between two protocols' rows measures the protocols as much as the methods
+    # a difference between two protocols' rows measures the protocols as much as the methods, and one between
+    # runs of a seed that drove other episodes is no paired difference
+    not_comparable = _protocols_mixed(study) or bool(_unpaired_closed_loop(study))
+    if t2 is not None and not_comparable:
         t2.separation = {}
-    paired_t2 = None if _protocols_mixed(study) else t2
+    paired_t2 = None if not_comparable else t2
     hyps = study.groups_of("hyp")
     for g in hyps:
         doc.add(*_paired_blocks([(t1, ["Drop"]), (tf, ["Final SR", "Forgetting", "BWT"]), (rel, ["mean"]), (paired_t2, ["SR %"])], g.key))
@@ -707,7 +758,8 @@ def _write(
     if sweep_runs:
         extra = [load_run(p) for p in expand_paths(sweep_runs)]
         check_one_trainer_version([*study.runs, *study.incomplete, *extra])
-        sweep = sweep_points([*study.runs, *extra], replay_methods())
+        sweep = sweep_points([*study.runs, *extra], replay_methods())  # first: it names two runs of one size and seed
+        check_sweep_runs([*study.runs, *extra], replay_methods(), study.scenes)
         left_out = sweep_left_out([*study.runs, *study.incomplete, *extra], replay_methods())
         doc.add(*_capacity_blocks(sweep, study, left_out))
     # The figures are drawn into a hidden folder and moved beside REPORT.md only once the pages are rendered:

@@ -365,3 +365,106 @@ def test_an_unreadable_online_summary_is_a_note_never_a_crash_or_trusted_rows(ru
         assert record.online is None and "unreadable (damaged)" in (record.online_note or "")
     finally:
         shutil.rmtree(path.parent)
+
+
+def _closed_loop_study(root: Path, hyp_engine: dict[str, Any], hyp_episodes: dict[str, Any]) -> None:
+    """Six seeds of joint, hyp (9 of 10 episodes reached) and euc (2 of 10), every run driven as the study drives
+    it (episode set and noise seed = the run's seed) unless ``hyp_*`` change hyp's settings."""
+    engine = {"success_radius_m": 0.5, "subgoal_radius_m": 0.5, "target_waypoint": 1, "control_rate_hz": 4.0}
+    for s in range(6):
+        write_run(root, "joint", s)
+        for method, reached in (("hyp", 9), ("euc", 2)):
+            run = write_run(root, method, s)
+            episodes = {"seed": 0, "episode_seed": s}
+            learned = {"checkpoint": {"stage": 3}, "scenes": ["A", "B", "C"], "policy_seed": s}
+            if method == "hyp":
+                _write_online(run, reached, {"engine": {**engine, **hyp_engine}, "episodes": {**episodes, **hyp_episodes}, "learned": learned})
+            else:
+                _write_online(run, reached, {"engine": engine, "episodes": episodes, "learned": learned})
+
+
+@pytest.mark.parametrize("hyp_engine", [{"target_waypoint": 2}, {"control_rate_hz": 8.0}])
+def test_closed_loop_settings_that_the_protocol_sentence_omits_still_make_two_protocols(tmp_path: Path, hyp_engine: dict[str, Any]) -> None:
+    """hyp driven with another engine setting read as the same protocol, because only the sentence describing
+    a protocol was compared: its 90 % against euc's 20 % was bold and "better"."""
+    from reporting import write_report
+
+    _closed_loop_study(tmp_path / "runs", hyp_engine, {})
+    md = write_report([tmp_path / "runs"], tmp_path / "report", figure_formats=("png",)).read_text()
+    section = md[md.index("## Table II analog") : md.index("## Figures")]
+    (name,) = hyp_engine
+    assert "different protocols" in section and f"engine.{name}" in section, section
+    assert not any("**" in line for line in section.splitlines() if line.startswith("| HyperDCM"))
+    assert "closed-loop SR" not in md[md.index("## Paired comparisons") : md.index("## Table II analog")]
+
+
+def test_closed_loop_runs_of_one_protocol_stay_one_protocol(tmp_path: Path) -> None:
+    """The seeds drive their own episode sets and noise: that is the pairing, not a second protocol."""
+    from reporting import write_report
+
+    _closed_loop_study(tmp_path / "runs", {}, {})
+    md = write_report([tmp_path / "runs"], tmp_path / "report", figure_formats=("png",)).read_text()
+    section = md[md.index("## Table II analog") : md.index("## Figures")]
+    assert "different protocols" not in section
+    hyp = next(line for line in section.splitlines() if line.startswith("| HyperDCM-Hyp"))
+    assert "**90.0 ± 0.0**" in hyp
+    assert "closed-loop SR % (higher is better) | 6 | +70.0" in md
+
+
+@pytest.mark.parametrize("hyp_drive", [{"episodes": {"episode_seed": 0}}, {"learned": {"policy_seed": 0}}])
+def test_closed_loop_runs_of_one_seed_on_other_episode_sets_are_not_paired(tmp_path: Path, hyp_drive: dict[str, Any]) -> None:
+    """hyp driven by hand (`eval online RUN`: episode set 0 and noise seed 0 for every seed) against euc driven on
+    each seed's own: the per-seed differences compared other episodes, yet were decided "better" and bold."""
+    from reporting import write_report
+
+    root = tmp_path / "runs"
+    _closed_loop_study(root, {}, hyp_drive.get("episodes", {}))
+    if "learned" in hyp_drive:
+        for run in root.glob("hyp-*"):
+            summary = json.loads((run / "online" / "online_summary.json").read_text())
+            summary["config"]["learned"].update(hyp_drive["learned"])
+            (run / "online" / "online_summary.json").write_text(json.dumps(summary))
+    md = write_report([root], tmp_path / "report", figure_formats=("png",)).read_text()
+    section = md[md.index("## Table II analog") : md.index("## Figures")]
+    assert "not paired" in section and "seed 3" in section, section
+    assert not any("**" in line for line in section.splitlines() if line.startswith("| HyperDCM"))
+    assert "closed-loop SR" not in md[md.index("## Paired comparisons") : md.index("## Table II analog")]
+    assert "| 90.0 ± 0.0 |" in section  # the means of each run's own episodes stand
+
+
+def _edit_results(run: Path, edit: Any) -> Path:
+    path = run / "results.parquet"
+    table = pq.read_table(path)
+    pq.write_table(pa.Table.from_pylist(edit(table.to_pylist()), schema=table.schema), path)
+    return path
+
+
+def _with(rows: list[dict[str, Any]], stage: int, scene: str, **changes: Any) -> list[dict[str, Any]]:
+    """``rows`` plus a copy of the (stage, scene) row with ``changes``."""
+    row = next(r for r in rows if (r["stage"], r["eval_scene"]) == (stage, scene))
+    return [*rows, {**row, **changes}]
+
+
+@pytest.mark.parametrize(
+    ("edit", "named"),
+    [
+        # stage 2 on A twice (two tables merged): SR(1~B) averaged A twice, 40.7 instead of 61.0, while Forgetting took the last
+        (lambda rows: _with(rows, 2, "A", sr=0.0), "stage 2 has 2 rows for scene A"),
+        # stage 1 also evaluated on C, not trained yet: SR(1~A) 33.0 and Drop -25.7 instead of 66.0 and 7.3
+        (lambda rows: _with(rows, 1, "A", eval_scene="C", sr=0.0), "stage 1 has a row for scene C"),
+        # a scene the run never trained: SR(1~C) 44.0 instead of 58.7
+        (lambda rows: _with(rows, 3, "C", eval_scene="Z", sr=0.0), "stage 3 has a row for scene Z"),
+        # stage 2 said to have trained C: not this run's stage
+        (lambda rows: [{**r, "stage_scene": "C"} if r["stage"] == 2 else r for r in rows], "stage 2 has stage_scene C"),
+        # a row lost: marked † as if the scene had no test case
+        (lambda rows: [r for r in rows if (r["stage"], r["eval_scene"]) != (3, "B")], "stage 3 has no row for scene B"),
+    ],
+)
+def test_results_rows_that_do_not_fit_the_runs_stages_and_scenes_are_named_never_averaged(tmp_path: Path, edit: Any, named: str) -> None:
+    """The trainer writes one row per stage t and scene seen by then (scenes 1..t), with the stage's scene: any
+    other table was merged or edited, and its rows were averaged into SR(1~X) and Drop as if measured."""
+    run = write_run(tmp_path / "runs", "hyp", 0)
+    path = _edit_results(run, edit)
+    with pytest.raises(ReportError, match=named) as info:
+        load_study([run])
+    assert str(path) in str(info.value) and "rerun the same `hyperdcm-pipe train` command" in str(info.value)
