@@ -496,7 +496,9 @@ def _not_the_runs_closed_loop(protocol: dict[str, Any], rows: list[dict[str, Any
             return f"was driven on scenes {','.join(map(str, scenes))} while the run trained on {','.join(spec.scenes)}"
     wanted = (protocol.get("episodes") or {}).get("episodes_per_scene")
     if isinstance(wanted, int):
-        per_scene: dict[str, int] = {}
+        driven = learned.get("scenes") if isinstance(learned, dict) else None
+        # a scene the engine drove no episode of counts as 0: left out, the run's SR would cover fewer scenes
+        per_scene: dict[str, int] = {str(s): 0 for s in (driven if isinstance(driven, list) else spec.scenes)}
         for r in rows:
             per_scene[str(r.get("scene"))] = per_scene.get(str(r.get("scene")), 0) + 1
         if any(n != wanted for n in per_scene.values()):

@@ -305,6 +305,22 @@ def test_a_quick_check_that_replaced_a_runs_closed_loop_is_listed_not_averaged(
     assert "| 5 |" in hyp_row, hyp_row  # the other five seeds: 90 % each, the odd one not among them
 
 
+def test_a_closed_loop_that_drove_no_episode_of_one_scene_is_listed_not_averaged(tmp_path: Path) -> None:
+    """Ten episodes, all in scene A, where the protocol draws ten a scene over A, B, C: every scene that has
+    rows has the right count, and the run's SR covered one scene of three as if it were the run's."""
+    root = tmp_path / "runs"
+    learned = {"checkpoint": {"stage": 3}, "scenes": ["A", "B", "C"]}
+    from evaluation.online import OnlineResults
+
+    run = write_run(root, "hyp", 0)
+    _write_online(run, 9, {"engine": {}})
+    rows = [{**r, "scene": "A"} for r in pq.read_table(run / "online" / "online_episodes.parquet").to_pylist()]
+    config = {"engine": {"success_radius_m": 0.5}, "episodes": {"episodes_per_scene": 10}, "learned": learned}
+    OnlineResults(rows=rows, config=config).write(run / "online")  # as the engine writes them, digest included
+    (record,) = load_study([root]).runs
+    assert record.online is None and "A 10, B 0, C 0 episodes per scene" in (record.online_note or ""), record.online_note
+
+
 def test_episodes_without_their_summary_are_an_interrupted_evaluation_not_a_result(runs: Path) -> None:
     """`OnlineResults.write` removes the summary, writes the rows, then the summary: rows alone may be the old ones."""
     run = _one(runs, "hyp")
