@@ -77,7 +77,9 @@ def _bold_note(table: ResultTable) -> Paragraph:
     for j, sep in sorted(table.separation.items()):
         c, name = sep.comparison, table.columns[j].name
         best, second = table.rows[sep.best].group.key, table.rows[sep.runner_up].group.key
-        if c.decision == "undecided":
+        if c.confound:
+            withheld.append(f"{name} (`{best}` against `{second}`: {c.words()})")
+        elif c.decision == "undecided":
             undecided.append(name)
         elif c.decision != "better":
             withheld.append(f"{name} (`{best}` against `{second}`: {c.interval(table.columns[j].digits)}, {c.words()})")
@@ -155,7 +157,7 @@ def _table_one_blocks(study: Study, t1: ResultTable) -> list[Any]:
         )
     diff = settings_diff(study.groups)
     if diff:
-        blocks.append(Paragraph(f"Caution: the rows were not all trained with the same settings; they differ in {', '.join(f'`{d}`' for d in diff)}. Compare rows with equal settings only (see Provenance)."))
+        blocks.append(Paragraph(f"Caution: the rows were not all trained with the same settings; they differ in {', '.join(f'`{d}`' for d in diff)}. Compare rows with equal settings only (see Provenance); no difference between rows trained with other settings is decided or bold."))
     return [*blocks, paper]
 
 

@@ -164,6 +164,9 @@ class Comparison:
     nonzero: int = 0
     #: what ``margin`` is counted in
     unit: str = "points"
+    #: settings (dotted names) the two methods were trained with differently: the difference measures them as
+    #: much as the methods, so nothing is decided (``decision`` "undecided")
+    confound: tuple[str, ...] = ()
 
     @property
     def n(self) -> int:
@@ -191,6 +194,8 @@ class Comparison:
             # margin 0 (a rate, not points): only identical values on every seed get here
             return f"no difference within ±{self.margin:g} {self.unit}" if self.margin else "no difference"
         if self.decision == "undecided":
+            if self.confound:
+                return f"not decided (trained with other {', '.join(f'`{k}`' for k in self.confound)})"
             if self.n == 0:
                 return "cannot be decided (no seed in common)"
             return f"cannot be decided (needs at least {self.min_pairs} paired seeds)"

@@ -21,9 +21,9 @@ trained with other settings is named with the settings that differ.
 
 from __future__ import annotations
 
-from reporting.collect import Study, settings_diff
-from reporting.statistics import EQUIVALENCE_MARGIN, LEVEL, MIN_PAIRS, RESAMPLES, Comparison, compare
-from reporting.tables import PARTIAL, ResultTable, TableRow, cell_text, comparisons
+from reporting.collect import Study
+from reporting.statistics import EQUIVALENCE_MARGIN, LEVEL, MIN_PAIRS, RESAMPLES, Comparison
+from reporting.tables import PARTIAL, ResultTable, TableRow, cell_text, compare_rows, comparisons
 
 #: (table, column, how the sentence names it): the metrics the paragraph speaks about
 _SPOKEN = (("one", "Drop", "Drop"), ("forgetting", "Final SR", "final SR"), ("forgetting", "Forgetting", "Forgetting"))
@@ -73,10 +73,8 @@ def _hyp_sentence(table: ResultTable, key: str, col: str, what: str) -> str | No
     by_words: dict[str, list[str]] = {}
     decisions: dict[str, Comparison] = {}  # a comparison behind each wording, to phrase it
     for other, c in found:
-        diff = settings_diff([hyp.group, other.group])
-        note = f"; trained with different {', '.join(diff[:3])}" if diff else ""
-        shown = c.ci is not None and c.decision != "undecided"
-        evidence = f" ({c.interval()}{note})" if shown else (f" ({note[2:]})" if note else "")
+        # a comparison of methods trained with other settings says so in its words (compare_rows)
+        evidence = f" ({c.interval()})" if c.ci is not None and c.decision != "undecided" else ""
         by_words.setdefault(c.words(), []).append(f"{_name(other)}{evidence}")
         decisions.setdefault(c.words(), c)
     parts = []
@@ -97,7 +95,7 @@ def _none_sentence(study: Study, t1: ResultTable) -> list[str]:
         joint = t1.row_of(jg.key) if jg is not None else None
         if joint is None:
             continue
-        c = compare(none.values[drop], joint.values[drop], higher_is_better=False)
+        c = compare_rows(none, joint, drop, t1.columns[drop])
         meaning = {"worse": "training without replay forgets more than joint retraining", "better": "training without replay forgets less than joint retraining"}
         out.append(
             f"{_name(none)} against {_name(joint)} on Drop ({cell_text(t1, t1.rows.index(none), drop)} against {cell_text(t1, t1.rows.index(joint), drop)}), "

@@ -25,10 +25,10 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any
 
-from reporting.collect import MethodGroup, RunRecord, Study
+from reporting.collect import MethodGroup, RunRecord, Study, settings_diff
 from reporting.metrics import METRICS, SRMatrix, run_metrics
 from reporting.paper import PAPER_TABLE_I, PAPER_TABLE_II
 from reporting.statistics import EQUIVALENCE_MARGIN, Comparison, compare
@@ -126,14 +126,14 @@ class ResultTable:
                 continue
             ranked.sort(key=lambda ir: ir[1].cells[j].mean, reverse=col.higher_is_better)  # type: ignore[arg-type,return-value]
             (i, best), (k, second) = ranked[:2]
-            c = compare(best.values[j], second.values[j], col.higher_is_better, col.margin, unit=col.unit)
+            c = compare_rows(best, second, j, col)
             unseparated = None
             if c.decision == "better":
                 # Why every row and not only the runner-up: paired CIs are not transitive. A third row with a
                 # slightly worse mean but noisy per-seed differences (or fewer shared seeds) can be inside the
                 # best's CI, and "best" would then claim more than the data show.
                 for other_i, other in ranked[2:]:
-                    oc = compare(best.values[j], other.values[j], col.higher_is_better, col.margin, unit=col.unit)
+                    oc = compare_rows(best, other, j, col)
                     if oc.decision != "better":
                         unseparated = (other_i, oc)
                         break
@@ -256,8 +256,16 @@ def comparisons(table: ResultTable, key: str, columns: Sequence[str]) -> list[tu
     for name in columns:
         j = table.column_index(name)
         col = table.columns[j]
-        out += [(other, col, compare(mine.values[j], other.values[j], col.higher_is_better, col.margin, unit=col.unit)) for other in table.rows if other is not mine]
+        out += [(other, col, compare_rows(mine, other, j, col)) for other in table.rows if other is not mine]
     return out
+
+
+def compare_rows(a: TableRow, b: TableRow, j: int, col: Column) -> Comparison:
+    """Row ``a`` against row ``b`` on column ``j``, paired by seed; undecided where the two methods were trained
+    with other preset, policy or train settings (a difference of 8 and 12 epochs per scene is no method's)."""
+    c = compare(a.values[j], b.values[j], col.higher_is_better, col.margin, unit=col.unit)
+    differ = settings_diff([a.group, b.group])
+    return replace(c, decision="undecided", confound=tuple(differ)) if differ else c
 
 
 def _online_numbers(run: RunRecord) -> dict[str, Any] | None:

@@ -250,7 +250,7 @@ def expected(method: str, seed: int) -> dict[str, float]:
 def write_run(
     root: Path, method: str, seed: int, memory: dict[int, dict[str, Any]] | None = None,
     method_config: dict[str, Any] | None = None, sr_of: Any = None,
-    n_cases: Any = lambda t, j: 96, scenes: tuple[str, ...] = SCENES,
+    n_cases: Any = lambda t, j: 96, scenes: tuple[str, ...] = SCENES, train: dict[str, Any] | None = None,
 ) -> Path:
     """One run's results; ``memory``: stage -> its memory columns (memory_size, memory_capacity, ...);
     ``sr_of(stage, scene)``: the SR matrix (default: this file's ``sr``); ``n_cases(stage, scene)``:
@@ -259,7 +259,7 @@ def write_run(
     from training.run_dir import RunDir, RunSpec, write_json_atomic
 
     spec = RunSpec(
-        method=method, scenes=scenes, preset="cpu", seed=seed, policy={"lr": 0.003}, train={"eval_cases": 96},
+        method=method, scenes=scenes, preset="cpu", seed=seed, policy={"lr": 0.003}, train=train or {"eval_cases": 96},
         method_config=method_config or {}, inputs={s: ["0" * 64] for s in scenes},
     )  # fmt: skip
     value = sr_of or (lambda t, j: sr(method, seed, t, j))
@@ -369,6 +369,35 @@ def test_paired_table_numbers_and_decisions(report: str) -> None:
             want = ("better" if (lo > 0) == up else "worse") if lo > 0 or hi < 0 else ("no difference within ±2 points" if -2 <= lo and hi <= 2 else "inconclusive")
             assert row[7] == want, (other, metric)
     assert got["euc", "Drop"][7] == "better" and got["tiny-er", "Drop"][7] == "inconclusive" and got["joint", "Drop"][7] == "worse"
+
+
+def test_methods_trained_with_other_settings_are_neither_bold_nor_decided(tmp_path: Path) -> None:
+    """hyp's Drop is separated from euc's (the bold test above) when both train alike; trained 12 epochs a scene
+    against euc's default, the same numbers measure the epochs as much as the method."""
+    from reporting import write_report
+    from reporting.collect import load_study
+    from reporting.tables import table_one
+
+    root = tmp_path / "runs"
+    paths = [
+        write_run(root, m, s, train={"eval_cases": 96, "epochs_per_scene": 12} if m == "hyp" else None)
+        for m in ("joint", "none", "euc", "hyp") for s in SEEDS
+    ]  # fmt: skip
+    t1 = table_one(load_study(paths))
+    drop = t1.column_index("Drop")
+    sep = t1.separation[drop]
+    assert [r.group.key for r in t1.rows][sep.best] == "hyp" and not sep.bold
+    assert sep.comparison.words() == "not decided (trained with other `train.epochs_per_scene`)"
+    assert sep.comparison.diff == pytest.approx(reference("hyp", "euc", "Drop")[0])  # the numbers stay
+    md = write_report(paths, tmp_path / "out").read_text()
+    paired = _md_table(md, "## Paired comparisons")
+    assert len(paired) > 1 and all(r[-1] == "not decided (trained with other `train.epochs_per_scene`)" for r in paired[1:]), paired
+    summary = md.split("## Summary", 1)[1].split("\n## ", 1)[0]
+    assert "better than" not in summary and "worse than" not in summary, summary
+    for heading in ("## Table I analog", "## Forgetting metrics"):
+        hyp = next(r for r in _md_table(md, heading) if r[1] == "`hyp`")
+        assert not any("**" in c for c in hyp), hyp
+    assert "Drop (`hyp` against `euc`: not decided (trained with other `train.epochs_per_scene`))" in md
 
 
 def test_report_marks_the_run_without_an_sr_and_notes_the_bold_rule(report: str) -> None:
