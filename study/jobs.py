@@ -2,7 +2,7 @@
 
 Workers are spawned processes (:func:`study.runner.slot_loop`) running one job at a time with one torch
 thread: on a 2-core laptop two single-threaded trainings beat one two-threaded one. A job sends event
-tuples through a queue so the parent can show progress, and ends with a
+tuples through its own pipe (``put``, as on a queue) so the parent can show progress, and ends with a
 ``("result", label, JobOutcome)`` or ``("error", label, message)`` event; its
 stdout and stderr (warnings, the traceback of a failure, a crash's fault
 dump) go to its log file. A job holds its run directory's lock while it

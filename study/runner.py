@@ -12,6 +12,7 @@ then raises an error naming each with its log (``<report>/logs/``).
 from __future__ import annotations
 
 import multiprocessing
+import multiprocessing.connection
 import os
 import platform
 import re
@@ -20,7 +21,6 @@ import sys
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from queue import Empty
 from typing import Any
 
 from pipeline.errors import ConfigError, HyperdcmError
@@ -74,7 +74,26 @@ class _Slot:
 
     process: Any  # multiprocessing.process.BaseProcess
     inbox: Any  # multiprocessing.Queue of (TrainJob, log path), None to stop
+    #: the read end of this worker's own event pipe; None once it reached its end (the worker is gone)
+    events: Any  # multiprocessing.connection.Connection | None
     job: _Running | None = None
+
+
+@dataclass
+class EventSender:
+    """A worker's end of its event pipe, with the ``put`` of a queue (what jobs call).
+
+    Why a pipe per worker and not one queue for all: a ``multiprocessing.Queue`` shared by the workers has one
+    write lock, and a worker killed while its feeder thread held it (an out-of-memory kill during an epoch
+    event) left it taken, so every other worker's events, results included, waited forever and so did the
+    study. A pipe has one writer; one killed halfway through a message ends its own pipe (the parent reads
+    end of file), nobody else's.
+    """
+
+    conn: Any  # multiprocessing.connection.Connection, the write end
+
+    def put(self, event: tuple) -> None:
+        self.conn.send(event)
 
 
 @dataclass
@@ -83,22 +102,22 @@ class _Running:
     slot: _Slot
     log: Path
     run_dir: str | None = None
-    #: when the process was seen dead without a last event: its queued events may still be in the pipe
+    #: when the process was seen dead without a last event: its events may still be in its pipe
     dead_since: float | None = None
 
 
-#: how long after a job's process ended its last event may still arrive through the queue
+#: how long after a job's process ended its last event may still arrive through its pipe
 _LAST_EVENT_GRACE_S = 2.0
 
 
-def slot_loop(inbox: Any, target: Any, args: SessionArgs, queue: Any, parent: int) -> None:
+def slot_loop(inbox: Any, target: Any, args: SessionArgs, events: EventSender, parent: int) -> None:
     """A worker process: run the jobs its inbox hands it, one after another, until it gets None."""
     die_with_parent()
     # a terminal's Ctrl-C reaches every process of the group; the parent stops the workers itself
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     while (item := inbox.get()) is not None:
         job, log = item
-        target(job, args, queue, log, parent)
+        target(job, args, events, log, parent)
 
 
 def job_log(log_dir: Path, label: str) -> Path:
@@ -136,7 +155,6 @@ def train_all(
         raise ConfigError(f"workers must be >= 1, got {workers}")
     progress = StudyProgress(jobs, echo, workers=workers)
     ctx = multiprocessing.get_context("spawn")
-    queue = ctx.Queue()
     log_dir.mkdir(parents=True, exist_ok=True)
     waiting = list(jobs)
     slots: list[_Slot] = []
@@ -150,11 +168,29 @@ def train_all(
                 return slot
         if len(slots) < workers:
             inbox = ctx.Queue()
-            proc = ctx.Process(target=slot_loop, args=(inbox, target, args, queue, os.getpid()), name=f"study worker {len(slots)}")
+            reader, writer = ctx.Pipe(duplex=False)
+            proc = ctx.Process(
+                target=slot_loop, args=(inbox, target, args, EventSender(writer), os.getpid()), name=f"study worker {len(slots)}"
+            )
             proc.start()
-            slots.append(_Slot(proc, inbox))
+            writer.close()  # the worker holds the only write end, so its death is an end of file here
+            slots.append(_Slot(proc, inbox, reader))
             return slots[-1]
         return None
+
+    def events() -> list[tuple]:
+        """The events that arrived within half a second, from every worker's pipe."""
+        by_pipe = {slot.events: slot for slot in slots if slot.events is not None}
+        if not by_pipe:
+            time.sleep(0.5)
+            return []
+        got = []
+        for conn in multiprocessing.connection.wait(list(by_pipe), timeout=0.5):
+            try:
+                got.append(conn.recv())
+            except (EOFError, OSError):  # the worker ended, maybe halfway through a message: its pipe is done
+                _close(by_pipe[conn])
+        return got
 
     def fail(r: _Running, why: str) -> None:
         where = f"; run {r.run_dir}" if r.run_dir else ""
@@ -173,11 +209,7 @@ def train_all(
                 log = job_log(log_dir, job.label)
                 slot.job = running[job.label] = _Running(job, slot, log)
                 slot.inbox.put((job, str(log)))
-            try:
-                event = queue.get(timeout=0.5)
-            except Empty:
-                event = None
-            if event is not None:
+            for event in events():
                 kind, label = event[0], event[1]
                 if kind in ("result", "error") and label not in running:
                     pass  # it came after its process had been given up as dead, and that was reported
@@ -203,21 +235,32 @@ def train_all(
                     continue
                 r = slot.job
                 if r is None:  # died between jobs: a new slot takes its place when one is needed
+                    _close(slot)
                     slots.remove(slot)
-                elif r.dead_since is None:
-                    r.dead_since = now
-                elif now - r.dead_since > _LAST_EVENT_GRACE_S:
-                    fail(finish(r.job.label), _died(slot.process))
-                    slots.remove(slot)
+                else:
+                    # once its pipe's end was read, every event it sent has been handled; until then its last
+                    # ones may still be on the way (a process it started may hold the pipe open a little longer)
+                    r.dead_since = now if r.dead_since is None else r.dead_since
+                    if slot.events is None or now - r.dead_since > _LAST_EVENT_GRACE_S:
+                        fail(finish(r.job.label), _died(slot.process))
+                        _close(slot)
+                        slots.remove(slot)
             progress.tick()
         for slot in slots:
             slot.inbox.put(None)
         for slot in slots:
             slot.process.join(timeout=30)
+            _close(slot)
     except BaseException:
         _stop(slots)
         raise
     return outcomes, failed
+
+
+def _close(slot: _Slot) -> None:
+    if slot.events is not None:
+        slot.events.close()
+        slot.events = None
 
 
 def _stop(slots: list[_Slot]) -> None:

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import os
 import signal
+import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -38,7 +39,18 @@ def stub_job(job: TrainJob, args: SessionArgs, queue: Any, log: str, parent: int
         os.kill(os.getpid(), signal.SIGKILL)
     if job.method == "slow":
         time.sleep(120)
+    if job.method == "jam":  # killed while it sends an event: a big one, so that it dies halfway through
+        threading.Thread(target=_flood, args=(queue, job.label), daemon=True).start()
+        time.sleep(0.5)
+        os.kill(os.getpid(), signal.SIGKILL)
+    if job.method == "late":  # still running when the jam job dies, its events sent after that
+        time.sleep(2.0)
     queue.put(("result", job.label, JobOutcome(job, Path(f"/runs/{job.method}-{job.seed}"), True, 0.0, 0.0)))
+
+
+def _flood(queue: Any, label: str) -> None:
+    while True:
+        queue.put(("noise", label, "x" * 8_000_000))
 
 
 def _jobs(methods: tuple[str, ...], seeds: int = 1) -> list[TrainJob]:
@@ -151,3 +163,15 @@ def test_workers_run_job_after_job_and_a_dead_one_is_replaced(tmp_path: Path) ->
     dead = pids["die/seed0"]
     assert len(set(pids.values())) <= 3, "a process per job: each paid the imports again"
     assert not pid_alive(dead)
+
+
+@pytest.mark.timeout(60)
+def test_a_worker_killed_while_it_sends_an_event_fails_alone_and_the_others_report(tmp_path: Path) -> None:
+    """A worker killed in the middle of sending (an out-of-memory kill during an epoch event) must not take the
+    others' events with it: with one queue for all, its lock stayed taken and the study waited forever."""
+    jobs = _jobs(("jam",)) + _jobs(("late",), seeds=3)
+    t0 = time.monotonic()
+    outcomes, failed = train_all(jobs, _args(tmp_path), 2, lambda line: None, log_dir=tmp_path, target=stub_job)
+    assert list(failed) == ["jam/seed0"] and "killed by SIGKILL" in failed["jam/seed0"]
+    assert sorted(o.job.label for o in outcomes) == sorted(j.label for j in jobs if j.method == "late")
+    assert time.monotonic() - t0 < 60
