@@ -38,7 +38,10 @@ class JobOutcome:
     run_dir: Path
     trained: bool  # False: the run was already complete in the store
     train_seconds: float
+    #: seconds the closed loop drove episodes: 0 without a closed loop or when its results were read back
     online_seconds: float
+    #: the closed loop's results were stored from an earlier study with these settings, and read back
+    online_reused: bool = False
 
 
 def _session(args: SessionArgs) -> StudySession:
@@ -91,16 +94,32 @@ def run_job(job: TrainJob, args: SessionArgs, queue: Any) -> JobOutcome:
         if trained:
             prepared.trainer.run()
         train_s = time.perf_counter() - t0
-        t1 = time.perf_counter()
+        online_s, reused = 0.0, False
         if job.online.episodes_per_scene > 0:
-            from evaluation.learned_policy import evaluate_run_online
-
             queue.put(("online", job.label))
-            evaluate_run_online(
-                prepared.run_dir.path, scenes=list(job.scenes), config=job.online.engine_config(),
-                episode_config=job.online.episode_config(), **job.online.seeds(job.seed),
-            )
-    return JobOutcome(job, prepared.run_dir.path, trained, train_s, time.perf_counter() - t1)
+            online_s, reused = evaluate_online(job, prepared.run_dir.path)
+    return JobOutcome(job, prepared.run_dir.path, trained, train_s, online_s, reused)
+
+
+def evaluate_online(job: TrainJob, run_dir: Path) -> tuple[float, bool]:
+    """The job's closed loop (``evaluate_run_online``'s two steps): (seconds it drove episodes, whether stored
+    results were read back instead).
+
+    Why not time the whole call: reading stored results back takes a tenth of a second or so, which a
+    threshold on the time cannot tell from an evaluation; the progress then printed "online evaluation 0s"
+    and averaged those reads into the closed loop's ETA.
+    """
+    from evaluation.learned_policy import plan_run_evaluation
+
+    t0 = time.perf_counter()
+    plan = plan_run_evaluation(
+        run_dir, scenes=list(job.scenes), config=job.online.engine_config(),
+        episode_config=job.online.episode_config(), **job.online.seeds(job.seed),
+    )
+    if plan.cached() is not None:
+        return 0.0, True
+    plan.run_episodes(None, None)
+    return time.perf_counter() - t0, False
 
 
 def die_with_parent() -> None:

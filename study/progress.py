@@ -8,10 +8,6 @@ from dataclasses import dataclass, field
 
 from study.plan import TrainJob
 
-#: a closed-loop evaluation shorter than this found its results cached
-ONLINE_CACHED_S = 0.05
-
-
 def _duration(seconds: float) -> str:
     seconds = max(0, int(round(seconds)))
     m, s = divmod(seconds, 60)
@@ -36,7 +32,7 @@ class StudyProgress:
     echo: Callable[[str], None]
     every_s: float = 20.0
     workers: int = 1
-    #: seconds of each closed-loop evaluation that did work (cached ones take ~0 s and stay out)
+    #: seconds of each closed-loop evaluation that drove episodes (results read back are no evaluation and stay out)
     online_seconds: list[float] = field(default_factory=list)
     started: float = field(default_factory=time.perf_counter)
     done_units: dict[str, float] = field(default_factory=dict)
@@ -113,7 +109,7 @@ class StudyProgress:
         self.finished.add(label)
         if failed:
             self.failed.add(label)
-        if online_seconds > ONLINE_CACHED_S:
+        if online_seconds > 0:  # the job's own measure: 0 for results read back (study.jobs.evaluate_online)
             self.online_seconds.append(online_seconds)
         if trained:
             self.done_units[label] = self._units_of(label)

@@ -27,7 +27,7 @@ from pipeline.errors import ConfigError, HyperdcmError
 from study.frontend import Echo, StudyFrontend, StudySession
 from study.jobs import JobOutcome, SessionArgs, die_with_parent, job_process
 from study.plan import StudyPlan, TrainJob
-from study.progress import ONLINE_CACHED_S, StudyProgress
+from study.progress import StudyProgress
 
 
 class StudyError(HyperdcmError):
@@ -218,7 +218,9 @@ def train_all(
                     out = event[2]
                     outcomes.append(out)
                     note = f"trained in {out.train_seconds:.0f}s" if out.trained else "already trained (cached)"
-                    if out.online_seconds > ONLINE_CACHED_S:
+                    if out.online_reused:
+                        note += ", closed-loop results reused"
+                    elif out.online_seconds > 0:
                         note += f", online evaluation {out.online_seconds:.0f}s"
                     progress.job_done(label, note, trained=out.trained, online_seconds=out.online_seconds)
                 elif kind == "error":

@@ -45,6 +45,9 @@ def stub_job(job: TrainJob, args: SessionArgs, queue: Any, log: str, parent: int
         os.kill(os.getpid(), signal.SIGKILL)
     if job.method == "late":  # still running when the jam job dies, its events sent after that
         time.sleep(2.0)
+    if job.method == "reread":  # trained and evaluated before: both read back, in a fraction of a second
+        queue.put(("result", job.label, JobOutcome(job, Path(f"/runs/{job.method}-{job.seed}"), False, 0.0, 0.0, online_reused=True)))
+        return
     queue.put(("result", job.label, JobOutcome(job, Path(f"/runs/{job.method}-{job.seed}"), True, 0.0, 0.0)))
 
 
@@ -175,3 +178,39 @@ def test_a_worker_killed_while_it_sends_an_event_fails_alone_and_the_others_repo
     assert list(failed) == ["jam/seed0"] and "killed by SIGKILL" in failed["jam/seed0"]
     assert sorted(o.job.label for o in outcomes) == sorted(j.label for j in jobs if j.method == "late")
     assert time.monotonic() - t0 < 60
+
+
+def test_closed_loop_results_read_back_are_not_reported_as_an_evaluation_nor_timed_for_the_eta(tmp_path: Path) -> None:
+    """Reading stored closed-loop results takes a tenth of a second or so: counted as an evaluation, it printed
+    "online evaluation 0s" for each and an ETA of seconds for the closed loops left to drive."""
+    jobs = [TrainJob("reread", s, ("A", "B"), "cpu", 1, (), OnlineProtocol(episodes_per_scene=8)) for s in range(3)]
+    lines: list[str] = []
+    train_all(jobs, _args(tmp_path), 1, lines.append, log_dir=tmp_path, target=stub_job)
+    done = [line for line in lines if "already trained" in line]
+    assert len(done) == 3 and all("closed-loop results reused" in line for line in done), done
+    assert not any("online evaluation" in line or "closed loop ~" in line for line in lines), lines
+
+
+def test_a_job_that_finds_its_closed_loop_results_reads_them_back_and_says_so(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    import evaluation.learned_policy as learned
+    from study.jobs import evaluate_online
+
+    driven: list[str] = []
+
+    class Plan:
+        def __init__(self, stored: bool) -> None:
+            self.stored = stored
+
+        def cached(self) -> Any:
+            return object() if self.stored else None
+
+        def run_episodes(self, episode_sets: Any, progress: Any) -> Any:
+            driven.append("driven")
+            return object()
+
+    job = TrainJob("hyp", 0, ("A", "B"), "cpu", 1, (), OnlineProtocol(episodes_per_scene=8))
+    monkeypatch.setattr(learned, "plan_run_evaluation", lambda *a, **kw: Plan(stored=True))
+    assert evaluate_online(job, tmp_path) == (0.0, True) and driven == []
+    monkeypatch.setattr(learned, "plan_run_evaluation", lambda *a, **kw: Plan(stored=False))
+    seconds, reused = evaluate_online(job, tmp_path)
+    assert not reused and seconds >= 0.0 and driven == ["driven"]
