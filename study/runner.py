@@ -58,10 +58,12 @@ def simulate(plan: StudyPlan, frontend: StudyFrontend) -> float:
     return time.perf_counter() - t0
 
 
-def extract(session: StudySession, frontend: StudyFrontend) -> float:
+def extract(session: StudySession, frontend: StudyFrontend, scenes: tuple[str, ...]) -> float:
+    """Every stage of the study's ``scenes``: not of every scene the project declares, which a project with
+    scenes of its own besides A..E would extract for nothing (or fail on, its recordings being elsewhere)."""
     t0 = time.perf_counter()
     runner = session.runner()
-    graph = runner.plan(runner.registry.names)
+    graph = runner.plan(runner.registry.names, scenes=list(scenes))
     with frontend.extraction_events() as events:
         summary = runner.run(graph, events)
     frontend.echo(f"extraction: {len(summary.computed)} built, {len(summary.hits)} cached")
@@ -318,7 +320,7 @@ def run_study(session: StudySession, plan: StudyPlan, report_dir: Path, frontend
     seconds: dict[str, float] = {}
     session.overrides = list(session.overrides) + list(plan.project_sets)
     seconds["simulate"] = simulate(plan, frontend)
-    seconds["extract"] = extract(session, frontend)
+    seconds["extract"] = extract(session, frontend, plan.scenes)
     config = session.config_path.resolve()
     artifacts = session.artifacts_root(session.load())
     args = SessionArgs(config, artifacts.resolve() if artifacts else None, tuple(session.overrides), frontend.make_session)

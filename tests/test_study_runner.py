@@ -92,7 +92,7 @@ def _study(tmp_path: Path, monkeypatch: pytest.MonkeyPatch, methods: tuple[str, 
     import study.runner as runner
 
     monkeypatch.setattr(runner, "simulate", lambda plan, frontend: 0.0)
-    monkeypatch.setattr(runner, "extract", lambda session, frontend: 0.0)
+    monkeypatch.setattr(runner, "extract", lambda session, frontend, scenes: 0.0)
     monkeypatch.setattr(runner, "job_process", stub_job)
     got: dict[str, Any] = {}
 
@@ -214,3 +214,29 @@ def test_a_job_that_finds_its_closed_loop_results_reads_them_back_and_says_so(tm
     monkeypatch.setattr(learned, "plan_run_evaluation", lambda *a, **kw: Plan(stored=False))
     seconds, reused = evaluate_online(job, tmp_path)
     assert not reused and seconds >= 0.0 and driven == ["driven"]
+
+
+def test_extraction_covers_the_studys_scenes_only(tmp_path: Path) -> None:
+    """In a project of its own scenes besides the study's A..E, the study extracted those too: hours of
+    captioning for scenes it never trains on, or an error for one whose recordings are elsewhere."""
+    from contextlib import nullcontext
+    from types import SimpleNamespace
+
+    from study.runner import extract
+
+    planned: list[Any] = []
+
+    class Runner:
+        registry = SimpleNamespace(names=["decode", "caption"])
+
+        def plan(self, target: Any, scenes: Any = None) -> str:
+            planned.append(scenes)
+            return "graph"
+
+        def run(self, graph: str, events: Any) -> Any:
+            return SimpleNamespace(computed=[], hits=[])
+
+    session = SimpleNamespace(runner=Runner)
+    frontend = StudyFrontend(make_session=_no_session, sim_progress=lambda out: None, extraction_events=nullcontext, echo=[].append)  # type: ignore[arg-type]
+    extract(session, frontend, ("A", "B"))  # type: ignore[arg-type]
+    assert planned == [["A", "B"]]
