@@ -23,7 +23,10 @@ the same initial weights and the same stream of current-scene batches.
 
 from __future__ import annotations
 
+import glob
+import json
 import math
+import os
 from collections.abc import Sequence
 from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
@@ -229,8 +232,14 @@ def recordings_sets(data_dir: Path, scenes: tuple[str, ...]) -> tuple[str, ...]:
 
     A plan trains on the recordings it simulated, whatever an existing project config names
     (``demo --data DIR`` beside a config that reads data/sim would otherwise train on the old data).
+    The folder is made absolute from the working directory, where the simulator writes: a config reads
+    relative paths from its own folder, so ``-c proj/hyperdcm.toml`` looked for them under proj/ (no file
+    there, or older recordings). Its name is a literal in the pattern (``runs [2026]`` is no character
+    class) and a TOML string (a quote in it would end it); recordings inside the config's folder keep
+    their relative labels, so the store's entries are the same.
     """
-    return tuple(f'scenes.{s}.recordings=["{(data_dir / s).as_posix()}/*.mcap"]' for s in scenes)
+    folder = glob.escape(Path(os.path.abspath(data_dir)).as_posix())
+    return tuple(f"scenes.{s}.recordings=[{json.dumps(f'{folder}/{glob.escape(s)}/*.mcap')}]" for s in scenes)
 
 
 def demo_plan(data_dir: Path = Path("data/sim")) -> StudyPlan:

@@ -122,6 +122,26 @@ def test_a_demo_trains_on_the_recordings_it_simulated_and_its_config_names_them(
     from study.plan import demo_plan, quick_plan
 
     for plan, folder in ((demo_plan(Path("elsewhere/sim")), "elsewhere/sim"), (quick_plan(), "data/sim-quick"), (demo_plan(), "data/sim")):
-        assert plan.project_sets == tuple(f'scenes.{s}.recordings=["{folder}/{s}/*.mcap"]' for s in plan.scenes)
+        assert plan.project_sets == tuple(f'scenes.{s}.recordings=["{Path(folder).absolute().as_posix()}/{s}/*.mcap"]' for s in plan.scenes)
         written = tomllib.loads(project_template(True, default_registry(), demo_data=plan.data_dir.as_posix()))
         assert {s: v["recordings"] for s, v in written["scenes"].items()} == {s: [f"{folder}/{s}/*.mcap"] for s in plan.scenes}
+
+
+@pytest.mark.parametrize("data", ["data", "runs [2026]", 'say "hi"'])
+def test_the_recordings_a_study_simulates_are_the_ones_its_config_reads(tmp_path: Path, monkeypatch: pytest.MonkeyPatch, data: str) -> None:
+    """The simulator writes under --data from the working directory; the config read it from the config's own
+    folder (`-c proj/hyperdcm.toml`: no file there, or older recordings), a folder name with brackets as a glob
+    pattern, and one with a quote as no list at all."""
+    from pipeline.config import load_config
+    from study.plan import study_plan
+
+    monkeypatch.chdir(tmp_path)  # where the command runs, and so where the simulator writes
+    plan = study_plan(1, data_root=Path(data), quick=True)
+    for s in plan.scenes:
+        (tmp_path / plan.data_dir / s).mkdir(parents=True)
+        (tmp_path / plan.data_dir / s / "rec_00.mcap").write_bytes(b"")
+    (tmp_path / "proj").mkdir()
+    (tmp_path / "proj" / "hyperdcm.toml").write_text('[project]\nname = "p"\n[scenes.A]\nrecordings = ["data/A/*.mcap"]\n')
+    config = load_config(Path("proj/hyperdcm.toml"), plan.project_sets)
+    for s in plan.scenes:
+        assert [path for _, path in config.recordings(s)] == [tmp_path / plan.data_dir / s / "rec_00.mcap"]
