@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import os
 import signal
+import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -38,7 +39,21 @@ def stub_job(job: TrainJob, args: SessionArgs, queue: Any, log: str, parent: int
         os.kill(os.getpid(), signal.SIGKILL)
     if job.method == "slow":
         time.sleep(120)
+    if job.method == "jam":  # killed while it sends an event: a big one, so that it dies halfway through
+        threading.Thread(target=_flood, args=(queue, job.label), daemon=True).start()
+        time.sleep(0.5)
+        os.kill(os.getpid(), signal.SIGKILL)
+    if job.method == "late":  # still running when the jam job dies, its events sent after that
+        time.sleep(2.0)
+    if job.method == "reread":  # trained and evaluated before: both read back, in a fraction of a second
+        queue.put(("result", job.label, JobOutcome(job, Path(f"/runs/{job.method}-{job.seed}"), False, 0.0, 0.0, online_reused=True)))
+        return
     queue.put(("result", job.label, JobOutcome(job, Path(f"/runs/{job.method}-{job.seed}"), True, 0.0, 0.0)))
+
+
+def _flood(queue: Any, label: str) -> None:
+    while True:
+        queue.put(("noise", label, "x" * 8_000_000))
 
 
 def _jobs(methods: tuple[str, ...], seeds: int = 1) -> list[TrainJob]:
@@ -77,7 +92,7 @@ def _study(tmp_path: Path, monkeypatch: pytest.MonkeyPatch, methods: tuple[str, 
     import study.runner as runner
 
     monkeypatch.setattr(runner, "simulate", lambda plan, frontend: 0.0)
-    monkeypatch.setattr(runner, "extract", lambda session, frontend: 0.0)
+    monkeypatch.setattr(runner, "extract", lambda session, frontend, scenes: 0.0)
     monkeypatch.setattr(runner, "job_process", stub_job)
     got: dict[str, Any] = {}
 
@@ -151,3 +166,77 @@ def test_workers_run_job_after_job_and_a_dead_one_is_replaced(tmp_path: Path) ->
     dead = pids["die/seed0"]
     assert len(set(pids.values())) <= 3, "a process per job: each paid the imports again"
     assert not pid_alive(dead)
+
+
+@pytest.mark.timeout(60)
+def test_a_worker_killed_while_it_sends_an_event_fails_alone_and_the_others_report(tmp_path: Path) -> None:
+    """A worker killed in the middle of sending (an out-of-memory kill during an epoch event) must not take the
+    others' events with it: with one queue for all, its lock stayed taken and the study waited forever."""
+    jobs = _jobs(("jam",)) + _jobs(("late",), seeds=3)
+    t0 = time.monotonic()
+    outcomes, failed = train_all(jobs, _args(tmp_path), 2, lambda line: None, log_dir=tmp_path, target=stub_job)
+    assert list(failed) == ["jam/seed0"] and "killed by SIGKILL" in failed["jam/seed0"]
+    assert sorted(o.job.label for o in outcomes) == sorted(j.label for j in jobs if j.method == "late")
+    assert time.monotonic() - t0 < 60
+
+
+def test_closed_loop_results_read_back_are_not_reported_as_an_evaluation_nor_timed_for_the_eta(tmp_path: Path) -> None:
+    """Reading stored closed-loop results takes a tenth of a second or so: counted as an evaluation, it printed
+    "online evaluation 0s" for each and an ETA of seconds for the closed loops left to drive."""
+    jobs = [TrainJob("reread", s, ("A", "B"), "cpu", 1, (), OnlineProtocol(episodes_per_scene=8)) for s in range(3)]
+    lines: list[str] = []
+    train_all(jobs, _args(tmp_path), 1, lines.append, log_dir=tmp_path, target=stub_job)
+    done = [line for line in lines if "already trained" in line]
+    assert len(done) == 3 and all("closed-loop results reused" in line for line in done), done
+    assert not any("online evaluation" in line or "closed loop ~" in line for line in lines), lines
+
+
+def test_a_job_that_finds_its_closed_loop_results_reads_them_back_and_says_so(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    import evaluation.learned_policy as learned
+    from study.jobs import evaluate_online
+
+    driven: list[str] = []
+
+    class Plan:
+        def __init__(self, stored: bool) -> None:
+            self.stored = stored
+
+        def cached(self) -> Any:
+            return object() if self.stored else None
+
+        def run_episodes(self, episode_sets: Any, progress: Any) -> Any:
+            driven.append("driven")
+            return object()
+
+    job = TrainJob("hyp", 0, ("A", "B"), "cpu", 1, (), OnlineProtocol(episodes_per_scene=8))
+    monkeypatch.setattr(learned, "plan_run_evaluation", lambda *a, **kw: Plan(stored=True))
+    assert evaluate_online(job, tmp_path) == (0.0, True) and driven == []
+    monkeypatch.setattr(learned, "plan_run_evaluation", lambda *a, **kw: Plan(stored=False))
+    seconds, reused = evaluate_online(job, tmp_path)
+    assert not reused and seconds >= 0.0 and driven == ["driven"]
+
+
+def test_extraction_covers_the_studys_scenes_only(tmp_path: Path) -> None:
+    """In a project of its own scenes besides the study's A..E, the study extracted those too: hours of
+    captioning for scenes it never trains on, or an error for one whose recordings are elsewhere."""
+    from contextlib import nullcontext
+    from types import SimpleNamespace
+
+    from study.runner import extract
+
+    planned: list[Any] = []
+
+    class Runner:
+        registry = SimpleNamespace(names=["decode", "caption"])
+
+        def plan(self, target: Any, scenes: Any = None) -> str:
+            planned.append(scenes)
+            return "graph"
+
+        def run(self, graph: str, events: Any) -> Any:
+            return SimpleNamespace(computed=[], hits=[])
+
+    session = SimpleNamespace(runner=Runner)
+    frontend = StudyFrontend(make_session=_no_session, sim_progress=lambda out: None, extraction_events=nullcontext, echo=[].append)  # type: ignore[arg-type]
+    extract(session, frontend, ("A", "B"))  # type: ignore[arg-type]
+    assert planned == [["A", "B"]]
