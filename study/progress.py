@@ -18,8 +18,16 @@ def _duration(seconds: float) -> str:
 class StudyProgress:
     """Counts scene-epochs (the unit of :meth:`TrainJob.units`) and extrapolates the rate.
 
-    The ETA assumes the remaining work trains at the rate measured so far;
-    methods whose steps cost more (EWC, SI) make it optimistic while they run.
+    Once a job has finished, the ETA is the remaining jobs' expected wall
+    time over ``workers`` processes, each job expected to take as long as
+    the finished jobs of its size (scene-epochs) took, start to end, or
+    proportionally longer; so a run's fixed costs (start, evaluations, closed
+    loop) count, which the scene-epoch rate alone left out: it assumed the
+    remaining work trains at the rate of the epochs so far, and with `joint`
+    (the most scene-epochs, the fewest per second of fixed cost) first, a
+    quick study's ETA after its first run was 3m56s where 10m35s followed.
+    Before any job has finished, that rate is all there is; methods whose
+    steps cost more (EWC, SI) make either optimistic while they run.
     Closed-loop evaluations get their own ETA once no training is left (a
     rerun over trained runs does only those): the unfinished jobs that
     evaluate online, times the mean evaluation time measured so far, over
@@ -44,6 +52,10 @@ class StudyProgress:
     #: jobs that ended without a result: finished, but not "done"
     failed: set[str] = field(default_factory=set)
     where: dict[str, str] = field(default_factory=dict)
+    #: when each job started here (its "start" event)
+    started_at: dict[str, float] = field(default_factory=dict)
+    #: (units, seconds start to end) of each job that trained here and finished
+    took: dict[str, tuple[float, float]] = field(default_factory=dict)
     _last_line: float = 0.0
     _first_epoch_at: float | None = None
 
@@ -64,11 +76,30 @@ class StudyProgress:
         return self._first_epoch_at is not None and sum(self.done_units.values()) < self.total_units
 
     def _training_eta(self) -> str:
+        if self.took:
+            return f"training ETA ~{_duration(self._seconds_left())}"
         done = sum(self.done_units.values())
         if done <= 0 or self._first_epoch_at is None:
             return "training ETA: measuring"
         rate = done / max(time.perf_counter() - self._first_epoch_at, 1e-6)
         return f"training ETA ~{_duration((self.total_units - done) / rate)}"
+
+    def _expected_seconds(self, units: float) -> float:
+        """How long a job of ``units`` takes, start to end, from the finished jobs (at least one)."""
+        same = [sec for u, sec in self.took.values() if u == units]
+        if same:
+            return sum(same) / len(same)
+        return units * sum(sec for _, sec in self.took.values()) / max(sum(u for u, _ in self.took.values()), 1e-9)
+
+    def _seconds_left(self) -> float:
+        now = time.perf_counter()
+        left = [
+            max(self._expected_seconds(self._units_of(j.label)) - (now - self.started_at.get(j.label, now)), 0.0)
+            for j in self.jobs
+            if j.label not in self.finished and j.label not in self.cached
+        ]
+        # more workers than jobs left do not make the longest one shorter
+        return max(sum(left) / max(self.workers, 1), max(left, default=0.0))
 
     def _online_eta(self) -> str:
         left = sum(1 for j in self.jobs if j.online.episodes_per_scene > 0 and j.label not in self.finished)
@@ -86,6 +117,7 @@ class StudyProgress:
     def handle(self, event: tuple) -> None:
         kind, label = event[0], event[1]
         if kind == "start":
+            self.started_at[label] = time.perf_counter()
             self.where[label] = "starting"
             self.echo(f"{label}: run {event[2]}")
         elif kind == "epoch":
@@ -113,6 +145,8 @@ class StudyProgress:
             self.online_seconds.append(online_seconds)
         if trained:
             self.done_units[label] = self._units_of(label)
+            if not failed and label in self.started_at:
+                self.took[label] = (self._units_of(label), time.perf_counter() - self.started_at[label])
         else:
             self.cached.add(label)
             self.done_units.pop(label, None)

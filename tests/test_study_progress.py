@@ -68,3 +68,32 @@ def test_a_resumed_run_counts_only_the_epochs_left_and_a_failed_one_is_not_done(
     assert progress.done_units[jobs[0].label] == jobs[0].units() - jobs[0].units_before(1, epochs - 1)
     progress.job_done(jobs[2].label, "FAILED: its process was killed by SIGKILL", trained=False, failed=True)
     assert progress.status_line().startswith(f"[1/{len(jobs)} runs done, 1 failed"), progress.status_line()
+
+
+def test_once_a_job_has_finished_the_eta_counts_what_whole_jobs_took(monkeypatch) -> None:  # type: ignore[no-untyped-def]
+    """joint first, 30 s of start-up before its first epoch: the rate of scene-epochs since then left those
+    seconds (and each run's evaluations) out, and the ETA came out short."""
+    import time
+
+    clock = [0.0]
+    monkeypatch.setattr(time, "perf_counter", lambda: clock[0])
+    jobs = [_job("joint", 0), _job("hyp", 0), _job("none", 0)]  # joint 3 units a scene-epoch count, the others 2
+    progress = StudyProgress(jobs, [].append, workers=1)
+    progress.handle(("start", jobs[0].label, "joint-run"))
+    clock[0] = 30.0
+    progress.handle(("epoch", jobs[0].label, 0, 1, 2, 1))
+    clock[0] = 100.0
+    progress.job_done(jobs[0].label, "trained")
+    # hyp and none, each 2/3 of joint's units: 2 x 100 x 2/3 = 133 s (the epoch rate said 4 units x 70 s / 6 = 47 s)
+    assert progress.eta() == "training ETA ~2m13s", progress.eta()
+    progress.handle(("start", jobs[1].label, "hyp-run"))
+    clock[0] = 130.0  # hyp is 30 s in: 67 - 30 + 67 s left
+    assert progress.eta() == "training ETA ~1m43s", progress.eta()
+    clock[0] = 170.0
+    progress.job_done(jobs[1].label, "trained")
+    assert progress.eta() == "training ETA ~1m10s", progress.eta()  # none: as long as hyp, its size, took
+    two = StudyProgress(jobs, [].append, workers=2)
+    two.handle(("start", jobs[0].label, "joint-run"))
+    clock[0] = 270.0
+    two.job_done(jobs[0].label, "trained")
+    assert two.eta() == "training ETA ~1m07s", two.eta()  # two jobs of 67 s on two workers: one job's time
