@@ -235,11 +235,12 @@ def recordings_sets(data_dir: Path, scenes: tuple[str, ...]) -> tuple[str, ...]:
     The folder is made absolute from the working directory, where the simulator writes: a config reads
     relative paths from its own folder, so ``-c proj/hyperdcm.toml`` looked for them under proj/ (no file
     there, or older recordings). Its name is a literal in the pattern (``runs [2026]`` is no character
-    class) and a TOML string (a quote in it would end it); recordings inside the config's folder keep
+    class) and a TOML string (a quote in it would end it; a character beyond U+FFFF stays itself, since
+    JSON's surrogate-pair escape is no TOML escape); recordings inside the config's folder keep
     their relative labels, so the store's entries are the same.
     """
     folder = glob.escape(Path(os.path.abspath(data_dir)).as_posix())
-    return tuple(f"scenes.{s}.recordings=[{json.dumps(f'{folder}/{glob.escape(s)}/*.mcap')}]" for s in scenes)
+    return tuple(f"scenes.{s}.recordings=[{json.dumps(f'{folder}/{glob.escape(s)}/*.mcap', ensure_ascii=False)}]" for s in scenes)
 
 
 def demo_plan(data_dir: Path = Path("data/sim")) -> StudyPlan:

@@ -8,6 +8,7 @@ from dataclasses import dataclass, field
 
 from study.plan import TrainJob
 
+
 def _duration(seconds: float) -> str:
     seconds = max(0, int(round(seconds)))
     m, s = divmod(seconds, 60)
@@ -16,7 +17,7 @@ def _duration(seconds: float) -> str:
 
 @dataclass
 class StudyProgress:
-    """Counts scene-epochs (the unit of :meth:`TrainJob.units`) and extrapolates the rate.
+    """Counts scene-epochs (the unit of :meth:`TrainJob.units`) and how long finished jobs took, and extrapolates.
 
     Once a job has finished, the ETA is the remaining jobs' expected wall
     time over ``workers`` processes, each job expected to take as long as
@@ -76,7 +77,8 @@ class StudyProgress:
         return self._first_epoch_at is not None and sum(self.done_units.values()) < self.total_units
 
     def _training_eta(self) -> str:
-        if self.took:
+        # once every epoch is trained, what is left is closed loop, which _online_eta counts (jobs' times include it)
+        if self.took and sum(self.done_units.values()) < self.total_units:
             return f"training ETA ~{_duration(self._seconds_left())}"
         done = sum(self.done_units.values())
         if done <= 0 or self._first_epoch_at is None:

@@ -127,7 +127,7 @@ def test_a_demo_trains_on_the_recordings_it_simulated_and_its_config_names_them(
         assert {s: v["recordings"] for s, v in written["scenes"].items()} == {s: [f"{folder}/{s}/*.mcap"] for s in plan.scenes}
 
 
-@pytest.mark.parametrize("data", ["data", "runs [2026]", 'say "hi"'])
+@pytest.mark.parametrize("data", ["data", "runs [2026]", 'say "hi"', "runs 😀"])
 def test_the_recordings_a_study_simulates_are_the_ones_its_config_reads(tmp_path: Path, monkeypatch: pytest.MonkeyPatch, data: str) -> None:
     """The simulator writes under --data from the working directory; the config read it from the config's own
     folder (`-c proj/hyperdcm.toml`: no file there, or older recordings), a folder name with brackets as a glob
